@@ -1,0 +1,1 @@
+"""Camera-to-CMM calibration from images of a standard sphere."""

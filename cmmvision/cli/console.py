@@ -1,0 +1,94 @@
+"""One object owns printing: results to stdout, progress and messages to stderr."""
+
+from __future__ import annotations
+
+import json
+import sys
+from collections.abc import Iterable, Iterator, Sequence
+from typing import Any, TypeVar
+
+T = TypeVar("T")
+
+
+class Console:
+    """Printing for the CLI.
+
+    Parameters
+    ----------
+    quiet : bool
+        Suppress progress bars and informational messages (results still print).
+    verbose : bool
+        Print debug messages too.
+    """
+
+    def __init__(self, quiet: bool = False, verbose: bool = False) -> None:
+        self.quiet = quiet
+        self.verbose = verbose
+
+    def out(self, text: str = "") -> None:
+        """A result line on stdout."""
+        sys.stdout.write(text + "\n")
+        sys.stdout.flush()
+
+    def json(self, obj: Any) -> None:
+        """A result as one JSON line on stdout."""
+        self.out(json.dumps(obj, separators=(", ", ": ")))
+
+    def info(self, text: str) -> None:
+        if not self.quiet:
+            sys.stderr.write(text + "\n")
+            sys.stderr.flush()
+
+    def debug(self, text: str) -> None:
+        if self.verbose:
+            sys.stderr.write(text + "\n")
+            sys.stderr.flush()
+
+    def warn(self, text: str) -> None:
+        sys.stderr.write(f"warning: {text}\n")
+        sys.stderr.flush()
+
+    def error(self, text: str) -> None:
+        sys.stderr.write(f"error: {text}\n")
+        sys.stderr.flush()
+
+    def progress(
+        self, iterable: Iterable[T], *, total: int | None = None, desc: str = ""
+    ) -> Iterator[T]:
+        """Wrap an iterable in a progress bar on stderr (none when quiet)."""
+        if self.quiet:
+            yield from iterable
+            return
+        from tqdm import tqdm
+
+        yield from tqdm(iterable, total=total, desc=desc, file=sys.stderr, leave=False,
+                        dynamic_ncols=True)
+
+    def table(self, headers: Sequence[str], rows: Iterable[Sequence[Any]],
+              *, stream: str = "out") -> None:
+        """Print an aligned text table (stdout by default, or ``stream='err'``)."""
+        cells = [[_fmt(c) for c in r] for r in rows]
+        widths = [len(h) for h in headers]
+        for r in cells:
+            for i, c in enumerate(r):
+                widths[i] = max(widths[i], len(c))
+        lines = ["  ".join(h.ljust(w) for h, w in zip(headers, widths)),
+                 "  ".join("-" * w for w in widths)]
+        lines += ["  ".join(c.rjust(w) for c, w in zip(r, widths)) for r in cells]
+        for line in lines:
+            if stream == "out":
+                self.out(line)
+            else:
+                self.info(line)
+
+
+def _fmt(value: Any) -> str:
+    if isinstance(value, float):
+        if value != value:
+            return "nan"
+        if value == 0 or 1e-3 <= abs(value) < 1e6:
+            return f"{value:.4f}"
+        return f"{value:.3e}"
+    if value is None:
+        return "-"
+    return str(value)

@@ -1,0 +1,1 @@
+"""Simulators that produce ground truth: sphere images, sessions, workspace frames."""

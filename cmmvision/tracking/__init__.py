@@ -1,0 +1,1 @@
+"""Workspace tracking: fiducial markers, unknown obstacles, point clouds."""
