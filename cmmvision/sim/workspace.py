@@ -1,0 +1,549 @@
+"""Synthetic workspace camera frames: a scene ray-cast with open3d.
+
+The camera sits at the calibration's pose (``X_cam = R @ X_cmm + T``, FORMATS.md
+section 3) and looks at the CMM table (the plane ``z = 0``, lightly textured), at
+solid objects with matte (Lambert) shading, at the machine's moving parts (any
+extra bodies) and at printed fiducial markers: the ``cv2.aruco`` marker image is
+looked up texel by texel where a ray meets the marker's square (a "sticker" quad
+with a white quiet zone around the black square).
+
+Every pixel's ray goes through :meth:`cmmvision.camera.Camera.rays`, so the lens
+distortion is that of the camera model.  Evaluating the tight Newton
+undistortion on 1.3 million pixels takes seconds, so the renderer evaluates it
+on a grid every ``ray_grid_px`` pixels and interpolates the normalized ray
+coordinates with a bicubic spline; the test suite checks that the interpolated
+rays re-project to their pixels within 1e-3 px.
+
+Anti-aliasing is adaptive: a first pass shades one ray per pixel; pixels whose
+surface, marker texel or shade differs from a neighbour are shaded again with
+``supersample x supersample`` rays and averaged, which gives the sub-pixel edge
+positions a corner detector needs at a fraction of the cost of supersampling
+everything.  Rendering a 1280x1024 frame takes well under a second.
+
+The ray casting runs in the camera frame (rays from the origin) in open3d's
+float32; hit points on markers and on the table are recomputed in float64 from
+the exact plane equations, so marker texels land where the marker really is.
+
+open3d is imported inside the functions that need it (its import is slow).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+from typing import Any
+
+import cv2
+import numpy as np
+import trimesh
+
+from cmmvision.camera import Camera
+from cmmvision.frames import RigidTransform
+
+TABLE_INDEX = 0
+"""Value of :attr:`WorkspaceFrame.body_index` for pixels that see the table."""
+NOTHING_INDEX = -1
+"""Value of :attr:`WorkspaceFrame.body_index` for pixels that see nothing (background)."""
+
+
+def aruco_dictionary(name: str) -> Any:
+    """The ``cv2.aruco`` predefined dictionary called ``name`` (e.g. ``"DICT_APRILTAG_36h11"``).
+
+    Raises
+    ------
+    ValueError
+        If OpenCV has no predefined dictionary of that name.
+    """
+    code = getattr(cv2.aruco, str(name), None)
+    if not isinstance(code, int) or not str(name).startswith("DICT_"):
+        raise ValueError(f"unknown cv2.aruco dictionary {name!r}")
+    return cv2.aruco.getPredefinedDictionary(code)
+
+
+def marker_texture(dictionary: str, marker_id: int) -> np.ndarray:
+    """The marker's cells, one texel per cell, including the 1-cell black border.
+
+    Returns
+    -------
+    ndarray, shape (n + 2, n + 2), uint8
+        0 (black) or 255 (white); row 0 is the top of the printed marker.
+    """
+    d = aruco_dictionary(dictionary)
+    n = int(d.markerSize) + 2
+    if not 0 <= int(marker_id) < int(d.bytesList.shape[0]):
+        raise ValueError(f"marker id {marker_id} is not in {dictionary}")
+    return cv2.aruco.generateImageMarker(d, int(marker_id), n, borderBits=1)
+
+
+@dataclass(frozen=True)
+class MarkerDecal:
+    """A printed marker stuck somewhere in the scene.
+
+    Parameters
+    ----------
+    dictionary : str
+        ``cv2.aruco`` predefined dictionary name.
+    marker_id : int
+    size_mm : float
+        Edge length of the black square, mm.
+    marker2cmm : RigidTransform
+        Marker frame (OpenCV's: origin at the square's centre, x right, y toward the
+        top of the printed image, z out of the face) in CMM coordinates.
+    margin_mm : float or None
+        Width of the white quiet zone around the square, mm (default ``size_mm / 4``).
+    """
+
+    dictionary: str
+    marker_id: int
+    size_mm: float
+    marker2cmm: RigidTransform
+    margin_mm: float | None = None
+
+    @property
+    def quiet_half_mm(self) -> float:
+        margin = self.size_mm / 4 if self.margin_mm is None else float(self.margin_mm)
+        return self.size_mm / 2 + margin
+
+    def corners_mm(self) -> np.ndarray:
+        """Black-square corners in CMM coordinates, cv2.aruco order, shape (4, 3), mm."""
+        h = self.size_mm / 2
+        local = np.array([[-h, h, 0.0], [h, h, 0.0], [h, -h, 0.0], [-h, -h, 0.0]])
+        return self.marker2cmm.apply(local)
+
+
+@dataclass(frozen=True)
+class Body:
+    """A solid in the scene: a mesh in its own frame and where it is.
+
+    Parameters
+    ----------
+    name : str
+    mesh : trimesh.Trimesh
+        In the body frame, mm.
+    pose : RigidTransform
+        ``body2cmm``.
+    albedo : float
+        Matte reflectance, 0..1.
+    """
+
+    name: str
+    mesh: trimesh.Trimesh
+    pose: RigidTransform = field(default_factory=RigidTransform.identity)
+    albedo: float = 0.5
+
+
+@dataclass(frozen=True)
+class WorkspaceFrame:
+    """A rendered frame and its ground truth.
+
+    Attributes
+    ----------
+    image : ndarray, shape (H, W), uint8
+        The captured grey image (with noise).
+    body_index : ndarray, shape (H, W), int32
+        What the pixel centre's ray meets first: ``-1`` nothing, ``0`` the table,
+        ``i + 1`` the i-th body of :attr:`names`.
+    depth_mm : ndarray, shape (H, W), float64
+        Camera-frame z of that point, mm (``inf`` for nothing).
+    names : tuple of str
+        Body names, in the order of ``body_index - 1``.
+    """
+
+    image: np.ndarray
+    body_index: np.ndarray
+    depth_mm: np.ndarray
+    names: tuple[str, ...]
+
+
+@dataclass
+class _Shaded:
+    value: np.ndarray  # (N,) intensity 0..1
+    index: np.ndarray  # (N,) int32 body index
+    code: np.ndarray  # (N,) int64: index and marker texel, for edge detection
+    depth: np.ndarray  # (N,) camera z, mm
+
+
+class WorkspaceRenderer:
+    """Ray-cast frames of a workspace seen by one camera.
+
+    Parameters
+    ----------
+    camera : Camera
+    cmm2camera : RigidTransform
+        ``X_cam = R @ X_cmm + T``.
+    table_albedo : float
+        Reflectance of the table plane ``z = 0``.
+    table_texture : float
+        Relative amplitude of the table's smooth texture (0 for a plain table).
+    table_half_extent_mm : float or None
+        The table is the square ``|x - cx|, |y - cy| <= half`` around ``table_center_mm``;
+        None for an infinite plane.
+    light_cmm : array_like, shape (3,)
+        Direction toward a distant light, CMM frame.
+    ambient : float
+        Ambient fraction of the shading, 0..1.
+    supersample : int
+        Rays per pixel side on edge pixels (1 turns anti-aliasing off).
+    ray_grid_px : int
+        Step of the grid on which the exact undistortion is evaluated.
+    """
+
+    def __init__(
+        self,
+        camera: Camera,
+        cmm2camera: RigidTransform,
+        *,
+        table_albedo: float = 0.62,
+        table_texture: float = 0.06,
+        table_center_mm: Sequence[float] = (0.0, 0.0),
+        table_half_extent_mm: float | None = None,
+        light_cmm: Sequence[float] = (0.35, -0.25, 1.0),
+        ambient: float = 0.45,
+        supersample: int = 4,
+        ray_grid_px: int = 8,
+    ) -> None:
+        if supersample < 1:
+            raise ValueError(f"supersample must be >= 1, got {supersample}")
+        self.camera = camera
+        self.cmm2camera = cmm2camera
+        self.table_albedo = float(table_albedo)
+        self.table_texture = float(table_texture)
+        self.table_center_mm = np.asarray(table_center_mm, dtype=np.float64)
+        self.table_half_extent_mm = table_half_extent_mm
+        light = np.asarray(light_cmm, dtype=np.float64)
+        self.light_cam = cmm2camera.apply_vectors(light / np.linalg.norm(light))
+        self.ambient = float(ambient)
+        self.supersample = int(supersample)
+        # The table plane in the camera frame: n . X = d.
+        self._table_n = cmm2camera.rotation[:, 2].copy()
+        self._table_d = float(self._table_n @ cmm2camera.translation)
+        self._build_ray_spline(int(ray_grid_px))
+        self._tex_map = _table_texture_map(self.table_texture)
+
+    # ---------------------------------------------------------------- rays
+    def _build_ray_spline(self, step: int) -> None:
+        from scipy.interpolate import RectBivariateSpline
+
+        cam = self.camera
+        us = np.arange(-2.0 * step, cam.width + 2.0 * step, step, dtype=np.float64)
+        vs = np.arange(-2.0 * step, cam.height + 2.0 * step, step, dtype=np.float64)
+        gu, gv = np.meshgrid(us, vs)
+        n = cam.undistort_points(np.column_stack([gu.ravel(), gv.ravel()]))
+        if not np.all(np.isfinite(n)):
+            raise ValueError("the camera's distortion cannot be inverted over the whole image")
+        nx = n[:, 0].reshape(gu.shape)
+        ny = n[:, 1].reshape(gu.shape)
+        px = np.arange(cam.width, dtype=np.float64)
+        py = np.arange(cam.height, dtype=np.float64)
+        self._norm = np.stack(
+            [RectBivariateSpline(vs, us, nx, kx=3, ky=3)(py, px),
+             RectBivariateSpline(vs, us, ny, kx=3, ky=3)(py, px)], axis=-1
+        )
+        d = np.concatenate([self._norm.reshape(-1, 2), np.ones((cam.width * cam.height, 1))],
+                           axis=1)
+        self._pixel_dirs = d / np.linalg.norm(d, axis=1, keepdims=True)
+
+    def rays_px(self, u_px: np.ndarray, v_px: np.ndarray) -> np.ndarray:
+        """Unit camera-frame rays through captured pixels ``(u, v)``, shape (N, 3).
+
+        Bilinear interpolation of the per-pixel normalized coordinates (which come
+        from the bicubic spline of the exact undistortion); on a one-pixel scale the
+        map is smooth enough that this adds well under 1e-4 px (tested: below 1e-3 px).
+        """
+        u = np.asarray(u_px, dtype=np.float64).ravel()
+        v = np.asarray(v_px, dtype=np.float64).ravel()
+        h, w = self.camera.height, self.camera.width
+        i0 = np.clip(np.floor(v).astype(np.int64), 0, h - 2)
+        j0 = np.clip(np.floor(u).astype(np.int64), 0, w - 2)
+        fv = (v - i0)[:, None]
+        fu = (u - j0)[:, None]
+        g = self._norm
+        xy = ((1 - fv) * ((1 - fu) * g[i0, j0] + fu * g[i0, j0 + 1])
+              + fv * ((1 - fu) * g[i0 + 1, j0] + fu * g[i0 + 1, j0 + 1]))
+        d = np.column_stack([xy, np.ones(len(xy))])
+        return d / np.linalg.norm(d, axis=1, keepdims=True)
+
+    # ------------------------------------------------------------- shading
+    def _table_albedo(self, p_cmm: np.ndarray) -> np.ndarray:
+        if self.table_texture <= 0 or not len(p_cmm):
+            return np.full(len(p_cmm), self.table_albedo)
+        # Texture map: 2 mm texels, repeating every 1024 mm; bilinear lookup.
+        m = p_cmm[:, :2] / _TEX_MM
+        f = np.floor(m)
+        fr = m - f
+        i = f.astype(np.int64) % _TEX_N
+        i1 = (i + 1) % _TEX_N
+        t = self._tex_map
+        val = ((1 - fr[:, 1]) * ((1 - fr[:, 0]) * t[i[:, 1], i[:, 0]] + fr[:, 0] * t[i[:, 1], i1[:, 0]])
+               + fr[:, 1] * ((1 - fr[:, 0]) * t[i1[:, 1], i[:, 0]] + fr[:, 0] * t[i1[:, 1], i1[:, 0]]))
+        return self.table_albedo * val
+
+    def _shade(self, dirs: np.ndarray, setup: _Setup) -> _Shaded:
+        import open3d as o3d
+
+        n_rays = len(dirs)
+        rays = np.zeros((n_rays, 6), dtype=np.float32)
+        rays[:, 3:] = dirs
+        t_obj = np.full(n_rays, np.inf)
+        index = np.full(n_rays, NOTHING_INDEX, dtype=np.int32)
+        normal = np.zeros((n_rays, 3))
+        albedo = np.zeros(n_rays)
+        code = np.full(n_rays, -1, dtype=np.int64)
+        if setup.scene is not None:
+            hit = setup.scene.cast_rays(o3d.core.Tensor(rays))
+            t = hit["t_hit"].numpy().astype(np.float64)
+            gid = hit["geometry_ids"].numpy().astype(np.int64)
+            ok = np.isfinite(t)
+            t_obj[ok] = t[ok]
+            body = np.where(ok, gid, -1)
+            index[ok] = (body[ok] + 1).astype(np.int32)
+            normal[ok] = hit["primitive_normals"].numpy()[ok]
+            albedo[ok] = setup.albedo[body[ok]]
+            code[ok] = 2 * (body[ok] + 1)
+        # The table plane, exact in float64.
+        denom = dirs @ self._table_n
+        with np.errstate(divide="ignore", invalid="ignore"):
+            t_tab = np.where(denom < -1e-12, self._table_d / denom, np.inf)
+        t_tab[t_tab <= 0] = np.inf
+        p_tab_cmm = self.cmm2camera.inverse().apply(
+            np.where(np.isfinite(t_tab)[:, None], dirs * np.nan_to_num(t_tab, posinf=0)[:, None], 0)
+        ) if n_rays else np.zeros((0, 3))
+        if self.table_half_extent_mm is not None and n_rays:
+            off = np.abs(p_tab_cmm[:, :2] - self.table_center_mm)
+            t_tab[np.any(off > self.table_half_extent_mm, axis=1)] = np.inf
+        on_table = t_tab < t_obj
+        t_obj = np.where(on_table, t_tab, t_obj)
+        index[on_table] = TABLE_INDEX
+        normal[on_table] = self._table_n
+        albedo[on_table] = self._table_albedo(p_tab_cmm[on_table])
+        code[on_table] = 0
+        # Markers: exact plane intersection, texel lookup.
+        for k, m in enumerate(setup.markers):
+            r_m2c = self.cmm2camera.rotation @ m.marker2cmm.rotation
+            o_m = self.cmm2camera.apply(m.marker2cmm.translation)
+            n_m = r_m2c[:, 2]
+            # Cull to the rays within the cone around the marker's quiet zone.
+            dist = float(np.linalg.norm(o_m))
+            cos_cone = np.cos(min(np.arctan2(m.quiet_half_mm * 1.5, dist) * 1.05, np.pi / 2))
+            idx = np.nonzero(dirs @ (o_m / dist) >= cos_cone)[0]
+            if not len(idx):
+                continue
+            dn = dirs[idx] @ n_m
+            with np.errstate(divide="ignore", invalid="ignore"):
+                t_m = (n_m @ o_m) / dn
+            cand = (dn < -1e-9) & (t_m > 0) & (t_m <= t_obj[idx] + setup.marker_tolerance_mm)
+            idx = idx[cand]
+            t_m = t_m[cand]
+            if not len(idx):
+                continue
+            local = (dirs[idx] * t_m[:, None] - o_m) @ r_m2c
+            half_q = m.quiet_half_mm
+            inside = (np.abs(local[:, 0]) <= half_q) & (np.abs(local[:, 1]) <= half_q)
+            idx = idx[inside]
+            t_m = t_m[inside]
+            local = local[inside]
+            tex = setup.textures[k]
+            cells = tex.shape[0]
+            s = m.size_mm
+            col = np.floor((local[:, 0] + s / 2) / s * cells).astype(np.int64)
+            row = np.floor((s / 2 - local[:, 1]) / s * cells).astype(np.int64)
+            in_sq = (col >= 0) & (col < cells) & (row >= 0) & (row < cells)
+            white = np.ones(len(idx), dtype=bool)
+            white[in_sq] = tex[row[in_sq], col[in_sq]] > 127
+            t_obj[idx] = t_m
+            normal[idx] = n_m
+            albedo[idx] = np.where(white, 0.88, 0.05)
+            code[idx] = 2 * (1000 + k) + white
+            # A marker on a body keeps the body's index (it is part of it).
+        lam = np.abs(normal @ self.light_cam)
+        value = albedo * (self.ambient + (1.0 - self.ambient) * lam)
+        value[index == NOTHING_INDEX] = 0.08
+        depth = t_obj * dirs[:, 2]
+        return _Shaded(value, index, code, depth)
+
+    def _setup(self, bodies: Sequence[Body], markers: Sequence[MarkerDecal]) -> _Setup:
+        import open3d as o3d
+
+        scene = None
+        albedo = np.zeros(max(len(bodies), 1))
+        if bodies:
+            scene = o3d.t.geometry.RaycastingScene()
+            for i, b in enumerate(bodies):
+                body2cam = self.cmm2camera @ b.pose
+                v = body2cam.apply(np.asarray(b.mesh.vertices, dtype=np.float64))
+                gid = scene.add_triangles(
+                    o3d.core.Tensor(v.astype(np.float32)),
+                    o3d.core.Tensor(np.asarray(b.mesh.faces, dtype=np.uint32)),
+                )
+                if gid != i:  # pragma: no cover - open3d numbers geometries 0, 1, ...
+                    raise RuntimeError("unexpected open3d geometry id")
+                albedo[i] = b.albedo
+        textures = [marker_texture(m.dictionary, m.marker_id) for m in markers]
+        return _Setup(scene, albedo, list(markers), textures)
+
+    # -------------------------------------------------------------- render
+    def render(
+        self,
+        bodies: Sequence[Body] = (),
+        markers: Sequence[MarkerDecal] = (),
+        *,
+        noise_sigma: float = 1.0,
+        blur_sigma_px: float = 0.5,
+        exposure: float = 255.0,
+        rng: np.random.Generator | None = None,
+    ) -> WorkspaceFrame:
+        """Render one frame.
+
+        Parameters
+        ----------
+        bodies : sequence of Body
+            Objects and machine parts (their meshes need not be closed).
+        markers : sequence of MarkerDecal
+            Printed markers; a marker within 0.5 mm in front of or behind the surface
+            under it is drawn on that surface.
+        noise_sigma : float
+            Standard deviation of the additive Gaussian noise, grey levels.
+        blur_sigma_px : float
+            Gaussian lens blur, px (0 for none).
+        exposure : float
+            Grey level of a white Lambert surface facing the light.
+        rng : numpy Generator, optional
+            For the noise (default: seeded 0).
+
+        Returns
+        -------
+        WorkspaceFrame
+        """
+        rng = np.random.default_rng(0) if rng is None else rng
+        cam = self.camera
+        setup = self._setup(bodies, markers)
+        first = self._shade(self._pixel_dirs, setup)
+        h, w = cam.height, cam.width
+        value = first.value.reshape(h, w).copy()
+        code = first.code.reshape(h, w)
+        if self.supersample > 1:
+            edge = np.zeros((h, w), dtype=bool)
+            for arr, tol in ((code, 0), (value, 0.02)):
+                dv = np.abs(arr[1:, :] - arr[:-1, :]) > tol
+                dh = np.abs(arr[:, 1:] - arr[:, :-1]) > tol
+                edge[1:, :] |= dv
+                edge[:-1, :] |= dv
+                edge[:, 1:] |= dh
+                edge[:, :-1] |= dh
+            rows, cols = np.nonzero(edge)
+            if len(rows):
+                ss = self.supersample
+                off = (np.arange(ss) + 0.5) / ss - 0.5
+                ou, ov = np.meshgrid(off, off)
+                su = (cols[:, None] + ou.ravel()[None, :]).ravel()
+                sv = (rows[:, None] + ov.ravel()[None, :]).ravel()
+                sub = self._shade(self.rays_px(su, sv), setup)
+                value[rows, cols] = sub.value.reshape(-1, ss * ss).mean(axis=1)
+        img = value * exposure
+        if blur_sigma_px > 0:
+            img = cv2.GaussianBlur(img, (0, 0), blur_sigma_px)
+        if noise_sigma > 0:
+            img = img + rng.normal(0.0, noise_sigma, img.shape)
+        image = np.clip(np.round(img), 0, 255).astype(np.uint8)
+        return WorkspaceFrame(
+            image=image,
+            body_index=first.index.reshape(h, w),
+            depth_mm=first.depth.reshape(h, w),
+            names=tuple(b.name for b in bodies),
+        )
+
+    def point_cloud(self, frame: WorkspaceFrame, *, step: int = 1,
+                    noise_mm: float = 0.0, rng: np.random.Generator | None = None) -> np.ndarray:
+        """The frame's depth as a point cloud in CMM coordinates (a simulated depth camera).
+
+        Parameters
+        ----------
+        frame : WorkspaceFrame
+        step : int
+            Take every ``step``-th pixel in each direction.
+        noise_mm : float
+            Gaussian noise added along each ray, mm.
+
+        Returns
+        -------
+        ndarray, shape (N, 3), mm
+        """
+        h, w = frame.depth_mm.shape
+        depth = frame.depth_mm[::step, ::step]
+        v, u = np.mgrid[0:h:step, 0:w:step]
+        ok = np.isfinite(depth)
+        dirs = self.rays_px(u[ok].astype(np.float64), v[ok].astype(np.float64))
+        dist = depth[ok] / dirs[:, 2]
+        if noise_mm > 0:
+            rng = np.random.default_rng(0) if rng is None else rng
+            dist = dist + rng.normal(0.0, noise_mm, dist.shape)
+        return self.cmm2camera.inverse().apply(dirs * dist[:, None])
+
+
+@dataclass
+class _Setup:
+    scene: Any
+    albedo: np.ndarray
+    markers: list[MarkerDecal]
+    textures: list[np.ndarray]
+    marker_tolerance_mm: float = 0.5
+
+
+_TEX_MM = 2.0
+_TEX_N = 512
+
+
+def _table_texture_map(amplitude: float) -> np.ndarray:
+    """A smooth, seeded, periodic texture: 1 +- amplitude, float64 (512, 512)."""
+    rng = np.random.default_rng(20240611)
+    noise = rng.normal(0.0, 1.0, (_TEX_N, _TEX_N)).astype(np.float32)
+    pad = 16
+    big = np.pad(noise, pad, mode="wrap")
+    smooth = cv2.GaussianBlur(big, (0, 0), 4.0)[pad:-pad, pad:-pad].astype(np.float64)
+    smooth /= max(float(np.abs(smooth).max()), 1e-12)
+    return 1.0 + amplitude * smooth
+
+
+def look_at(eye_mm: Sequence[float], target_mm: Sequence[float],
+            up_cmm: Sequence[float] = (0.0, 1.0, 0.0)) -> RigidTransform:
+    """``cmm2camera`` of a camera at ``eye_mm`` looking at ``target_mm``.
+
+    The camera's z axis points at the target; its image ``v`` (down) axis is as
+    close to ``-up_cmm`` as the view allows.
+
+    Returns
+    -------
+    RigidTransform
+        ``X_cam = R @ X_cmm + T``.
+    """
+    eye = np.asarray(eye_mm, dtype=np.float64)
+    z = np.asarray(target_mm, dtype=np.float64) - eye
+    z /= np.linalg.norm(z)
+    up = np.asarray(up_cmm, dtype=np.float64)
+    x = np.cross(z, up)
+    if np.linalg.norm(x) < 1e-9:
+        raise ValueError("up_cmm is parallel to the viewing direction")
+    x /= np.linalg.norm(x)
+    y = np.cross(z, x)
+    r = np.vstack([x, y, z])
+    return RigidTransform(r, -r @ eye)
+
+
+def paper_workspace_camera() -> tuple[Camera, RigidTransform]:
+    """The seed paper's camera over a CMM table, the pose the tracking tests use.
+
+    1280x1024 px, 5.3 um pixels, 6 mm lens with mild distortion (the fixture
+    ``paper_camera`` of the tests), mounted 700 mm above the table, 326 mm in
+    front (-y) of the point it looks at, (300, 250, 0) mm: the optical axis is
+    tilted 25 degrees from vertical, 772 mm from the table; the view covers
+    roughly 900 x 800 mm of the table, and a 40 mm marker near the centre spans
+    about 55 px.
+    """
+    cam = Camera.from_focal(1280, 1024, 6.0, 0.0053,
+                            distortion=(-0.12, 0.08, 2e-4, -1e-4, -0.01),
+                            principal_px=(641.3, 509.8))
+    tilt = np.deg2rad(25.0)
+    height = 700.0
+    target = np.array([300.0, 250.0, 0.0])
+    eye = target + np.array([0.0, -height * np.tan(tilt), height])
+    return cam, look_at(eye, target, up_cmm=(0.0, 1.0, 0.0))
