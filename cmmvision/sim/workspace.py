@@ -274,8 +274,10 @@ class WorkspaceRenderer:
         i = f.astype(np.int64) % _TEX_N
         i1 = (i + 1) % _TEX_N
         t = self._tex_map
-        val = ((1 - fr[:, 1]) * ((1 - fr[:, 0]) * t[i[:, 1], i[:, 0]] + fr[:, 0] * t[i[:, 1], i1[:, 0]])
-               + fr[:, 1] * ((1 - fr[:, 0]) * t[i1[:, 1], i[:, 0]] + fr[:, 0] * t[i1[:, 1], i1[:, 0]]))
+        a, b = fr[:, 0], fr[:, 1]
+        x0, x1, y0, y1 = i[:, 0], i1[:, 0], i[:, 1], i1[:, 1]
+        val = ((1 - b) * ((1 - a) * t[y0, x0] + a * t[y0, x1])
+               + b * ((1 - a) * t[y1, x0] + a * t[y1, x1]))
         return self.table_albedo * val
 
     def _shade(self, dirs: np.ndarray, setup: _Setup) -> _Shaded:
