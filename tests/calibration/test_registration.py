@@ -1,0 +1,78 @@
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from cmmvision.calibration.registration import kabsch, pose_error, register, stability
+from cmmvision.exceptions import CalibrationError
+from cmmvision.frames import RigidTransform
+
+TRUTH = RigidTransform.from_euler_xyz([2.9, 0.1, -0.4], [10.0, 20.0, 450.0])
+
+
+def _data(camera, rng, n=60):
+    cmm = rng.uniform([-150, -120, -60], [150, 120, 60], (n, 3))
+    return cmm, camera.project(TRUTH.apply(cmm))
+
+
+def test_registration_exact_data_exact_pose(paper_camera, rng):
+    cmm, uv = _data(paper_camera, rng)
+    reg = register(cmm, uv, paper_camera)
+    rot, tr = pose_error(reg.cmm2camera, TRUTH)
+    assert rot < 1e-10 and tr < 1e-8
+    assert reg.outliers == () and reg.rms_px < 1e-8
+
+
+def test_registration_one_bad_observation_is_reported_and_dropped(paper_camera, rng):
+    cmm, uv = _data(paper_camera, rng)
+    uv = uv + rng.normal(0, 0.1, uv.shape)
+    bad = uv.copy()
+    bad[7] += [2.0, -1.5]
+    reg = register(cmm, bad, paper_camera)
+    clean = register(cmm, uv, paper_camera)
+    assert reg.outliers == (7,)
+    assert not reg.inliers[7] and reg.inliers.sum() == len(uv) - 1
+    assert clean.outliers == ()
+    # the fit without the outlier is as good as the clean one
+    assert pose_error(reg.cmm2camera, TRUTH)[1] < 3 * max(pose_error(clean.cmm2camera, TRUTH)[1],
+                                                          0.01)
+    assert np.linalg.norm(reg.residuals_px[7]) > 2.0
+
+
+def test_registration_covariance_matches_scatter(paper_camera, rng):
+    cmm, uv = _data(paper_camera, rng, n=30)
+    params, sig = [], []
+    for _ in range(60):
+        reg = register(cmm, uv + rng.normal(0, 0.1, uv.shape), paper_camera)
+        params.append(np.r_[reg.cmm2camera.euler_xyz_rad, reg.cmm2camera.translation])
+        sig.append(reg.std_params)
+    ratio = np.std(params, axis=0) / np.mean(sig, axis=0)
+    assert np.all((ratio > 0.65) & (ratio < 1.4)), ratio
+    assert reg.mean_um is not None and reg.mean_um == pytest.approx(
+        np.mean(reg.distances_px) * 5.3, rel=1e-9)
+
+
+def test_registration_needs_six_observations(paper_camera, rng):
+    cmm, uv = _data(paper_camera, rng, n=5)
+    with pytest.raises(CalibrationError, match="at least 6"):
+        register(cmm, uv, paper_camera)
+
+
+def test_registration_kabsch_recovers_transform(rng):
+    a = rng.normal(0, 100, (10, 3))
+    t = kabsch(a, TRUTH.apply(a))
+    assert pose_error(t, TRUTH)[0] < 1e-12 and pose_error(t, TRUTH)[1] < 1e-9
+
+
+def test_registration_stability_follows_formats_definition():
+    poses = [RigidTransform.from_euler_xyz([0.1 + d, 0.2, 0.3 - d], [1.0, 2.0 + 2 * d, 3.0])
+             for d in (0.0, 1e-3, 3e-3)]
+    stab, paper = stability(poses)
+    s = np.std([0.0, 1e-3, 3e-3], ddof=1)
+    v = np.var([0.0, 1e-3, 3e-3], ddof=1)
+    assert stab["rotation_rad"] == pytest.approx(np.sqrt(2) * s, rel=1e-6)
+    assert stab["translation_mm"] == pytest.approx(2 * s, rel=1e-6)
+    assert paper["rotation"] == pytest.approx(np.sqrt(2) * v, rel=1e-5)
+    assert paper["translation"] == pytest.approx(4 * v, rel=1e-6)
+    with pytest.raises(ValueError, match="at least 2"):
+        stability(poses[:1])
