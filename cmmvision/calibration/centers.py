@@ -393,9 +393,8 @@ def estimate_center(points_px: Any, camera: Camera, method: str = DEFAULT_METHOD
         raise ValueError(f"points_px must have shape (N, 2), got {pts.shape}")
     pts = pts[np.all(np.isfinite(pts), axis=1)]
     ell_px = Ellipse.from_estimate(pts)
-    if not ell_px:
+    if isinstance(ell_px, FailedFit):
         return ell_px
-    assert isinstance(ell_px, Ellipse)
     f = camera.focal_px
 
     if method == "conventional":
@@ -411,9 +410,8 @@ def estimate_center(points_px: Any, camera: Camera, method: str = DEFAULT_METHOD
 
     if method == "paper":
         ce = CharacteristicEllipse.from_estimate(xy)
-        if not ce:
+        if isinstance(ce, FailedFit):
             return ce
-        assert isinstance(ce, CharacteristicEllipse)
         # equations 7 and 8 with f = 1 (normalized coordinates)
         l_n = np.tan(0.5 * (np.arctan(ce.d + ce.a) + np.arctan(ce.d - ce.a)))
         xy_c = l_n * np.array([np.cos(ce.theta), np.sin(ce.theta)])
@@ -422,9 +420,8 @@ def estimate_center(points_px: Any, camera: Camera, method: str = DEFAULT_METHOD
         return CenterEstimate(method, c_px, d / np.linalg.norm(d), ell_px, ce.rms * f, len(xy))
 
     ell_n = Ellipse.from_estimate(xy)
-    if not ell_n:
+    if isinstance(ell_n, FailedFit):
         return ell_n
-    assert isinstance(ell_n, Ellipse)
     cone = _cone_axis_from_conic(ell_n)
     if isinstance(cone, FailedFit):
         return cone

@@ -336,9 +336,10 @@ class Ellipse:
         c0, a0, b0, th0 = geo
         p = np.array([c0[0], c0[1], a0, b0, th0])
         if refine:
-            p = _refine(pts, p, None, loss, f_scale)
-            if isinstance(p, FailedFit):
-                return p
+            refined = _refine(pts, p, None, loss, f_scale)
+            if isinstance(refined, FailedFit):
+                return refined
+            p = refined
         e = cls(p[:2], p[2], p[3], p[4])
         r = e.residuals(pts)
         return cls(e.center, e.a, e.b, e.theta, float(np.sqrt(np.mean(r * r))), len(pts))
@@ -491,9 +492,10 @@ class CharacteristicEllipse:
             dd = d0 * scale
             p0 = np.array([dd * c, dd * s, a0, b0, theta0])
         if refine:
-            p = _refine(pts, p0, "origin", loss, f_scale)
-            if isinstance(p, FailedFit):
-                return p
+            refined = _refine(pts, p0, "origin", loss, f_scale)
+            if isinstance(refined, FailedFit):
+                return refined
+            p = refined
         else:
             p = np.array([p0[0], p0[1], p0[2], p0[3], np.arctan2(p0[1], p0[0])])
         cx, cy, a, b = p[:4]
