@@ -1,0 +1,470 @@
+"""Find the standard sphere in a grey image (pipeline step 1).
+
+The sphere is a bright, nearly elliptical blob (a ceramic ball lit from the
+camera side) 30-300 px across, anywhere in the image, on a dark or cluttered
+background; a fixture edge may hide part of its outline.  The search is coarse
+and fast; the sub-pixel work is done by :mod:`cmmvision.calibration.edges`.
+
+Method
+------
+1. Grey conversion (:func:`as_grey`: 8/16-bit or float, colour -> grey) and a
+   downsampled, lightly smoothed copy (factor 2 for megapixel images).
+2. Binary masks at a few grey levels (Otsu's threshold and one above it, so a
+   sphere that touches bright clutter at Otsu's level separates higher up).
+3. The outer contour of every blob of plausible size, and a RANSAC ellipse fit
+   to the contour points: 5-point hypotheses drawn from contiguous runs of the
+   contour (so a straight run cut by an occluder, or a clutter blob merged with
+   the sphere, is not needed by a hypothesis), scored by inlier count; the best
+   is refitted to its inliers.
+4. A blob is a sphere when the inliers cover most of the ellipse's perimeter
+   (angular coverage >= ``min_coverage``), the axis ratio is that of a sphere's
+   image, and the ellipse's inside is filled with foreground.
+5. Candidates from the different levels that describe the same sphere are
+   merged (the lowest level, i.e. the fullest outline, wins); two distinct
+   spheres are reported as ambiguous rather than guessed between.
+
+The result is a value, never an exception in the middle: a
+:class:`SphereCandidate` (truthy) or a :class:`DetectFailure` (falsy, with a
+``reason`` the caller turns into the observation's ``error`` string).  Only
+unusable arrays (empty, wrong shape or dtype, NaN) raise ``ValueError``.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Any
+
+import cv2
+import numpy as np
+
+__all__ = [
+    "DetectFailure",
+    "SphereCandidate",
+    "as_grey",
+    "find_sphere",
+]
+
+#: Downsampled images are kept at most this many pixels on their long side.
+_MAX_COARSE_SIDE_PX = 720
+#: RANSAC: number of ellipse hypotheses per contour.
+_N_HYPOTHESES = 48
+#: Fixed pseudo-random generator seed: detection is deterministic.
+_SEED = 20240611
+
+
+def as_grey(image: Any) -> np.ndarray:
+    """Check an image array and return it as a grey float32 image in [0, 1].
+
+    Parameters
+    ----------
+    image : array_like, shape (H, W), (H, W, 1), (H, W, 3) or (H, W, 4)
+        8-bit, 16-bit (or other integer) or floating-point image; colour is in
+        OpenCV's BGR(A) order.  Integer images are scaled by their dtype's
+        maximum; float images are taken as they are (any finite range).
+
+    Returns
+    -------
+    ndarray, shape (H, W), float32
+
+    Raises
+    ------
+    ValueError
+        Empty array, wrong number of dimensions or channels, a non-numeric
+        dtype, an image smaller than 8 x 8 px, or non-finite values.
+    """
+    if image is None:
+        raise ValueError("image is None (an unreadable or missing image file?)")
+    arr = np.asarray(image)
+    if arr.dtype == np.bool_:
+        arr = arr.astype(np.uint8) * 255
+    if arr.size == 0:
+        raise ValueError(f"image is empty (shape {arr.shape})")
+    if not (np.issubdtype(arr.dtype, np.integer) or np.issubdtype(arr.dtype, np.floating)):
+        raise ValueError(f"image dtype must be integer or floating point, got {arr.dtype}")
+    if arr.ndim == 3 and arr.shape[2] == 1:
+        arr = arr[:, :, 0]
+    if arr.ndim == 3 and arr.shape[2] not in (3, 4):
+        raise ValueError(f"colour image must have 1, 3 or 4 channels, got shape {arr.shape}")
+    if arr.ndim not in (2, 3):
+        raise ValueError(f"image must have shape (H, W) or (H, W, C), got {arr.shape}")
+    if arr.shape[0] < 8 or arr.shape[1] < 8:
+        raise ValueError(f"image too small: {arr.shape[1]}x{arr.shape[0]} px (need 8x8 or more)")
+    if np.issubdtype(arr.dtype, np.integer):
+        info = np.iinfo(arr.dtype)
+        scale = 1.0 / float(info.max)
+        if arr.dtype in (np.uint8, np.uint16):
+            grey = arr.astype(np.float32)
+        else:
+            grey = arr.astype(np.float64).astype(np.float32)
+        if grey.ndim == 3:
+            code = cv2.COLOR_BGR2GRAY if grey.shape[2] == 3 else cv2.COLOR_BGRA2GRAY
+            grey = np.asarray(cv2.cvtColor(grey, code), dtype=np.float32)
+        grey *= np.float32(scale)
+        if info.min < 0:
+            grey = np.clip(grey, 0.0, 1.0)
+        return np.ascontiguousarray(grey)
+    grey = arr.astype(np.float32, copy=False)
+    if not np.isfinite(grey).all():
+        raise ValueError("image contains NaN or infinite values")
+    if grey.ndim == 3:
+        code = cv2.COLOR_BGR2GRAY if grey.shape[2] == 3 else cv2.COLOR_BGRA2GRAY
+        grey = np.asarray(cv2.cvtColor(grey, code), dtype=np.float32)
+    return np.ascontiguousarray(grey)
+
+
+@dataclass(frozen=True)
+class SphereCandidate:
+    """The sphere's approximate outline in the captured image.
+
+    Attributes
+    ----------
+    center_px : ndarray, shape (2,)
+        Centre ``(u, v)`` of the approximate outline ellipse, captured px
+        (OpenCV convention, (0, 0) the centre of the top-left pixel).
+    semi_axes_px : ndarray, shape (2,)
+        Semi-axes ``(a, b)``, ``a >= b``, px.
+    angle_rad : float
+        Angle of the ``a`` axis from the ``u`` axis (towards ``v``), rad.
+    radius_px : float
+        ``sqrt(a * b)``, px.
+    roi_px : tuple of int
+        ``(u0, v0, u1, v1)``: the region of interest ``image[v0:v1, u0:u1]``
+        holding the outline with a margin for the edge search.
+    coverage : float
+        Fraction (0-1) of the outline's perimeter supported by the blob's contour
+        (less than 1 when part of the outline is hidden or merged with clutter).
+    score : float
+        Detection score (coverage times fill), for ranking.
+    """
+
+    center_px: np.ndarray
+    semi_axes_px: np.ndarray
+    angle_rad: float
+    radius_px: float
+    roi_px: tuple[int, int, int, int]
+    coverage: float
+    score: float
+
+    def __bool__(self) -> bool:
+        return True
+
+    @property
+    def ok(self) -> bool:
+        """Always True (a :class:`DetectFailure` has ``ok`` False)."""
+        return True
+
+    @property
+    def reason(self) -> str:
+        """Empty: nothing went wrong."""
+        return ""
+
+    def radial_distance_px(self, points_px: Any) -> np.ndarray:
+        """Approximate signed distance of points from the outline ellipse.
+
+        The distance along the ray from the centre: ``|p - c| (1 - 1/rho)``
+        with ``rho`` the point's elliptic radius; positive outside, px.  It
+        exceeds the normal distance by at most a factor ``a / b``.
+
+        Parameters
+        ----------
+        points_px : array_like, shape (N, 2)
+
+        Returns
+        -------
+        ndarray, shape (N,)
+        """
+        return _radial_distance(np.asarray(points_px, dtype=np.float64), self.center_px,
+                                self.semi_axes_px, self.angle_rad)
+
+    def outward_normals(self, points_px: Any) -> np.ndarray:
+        """Outward unit normals of the outline ellipse's level set through each point.
+
+        Parameters
+        ----------
+        points_px : array_like, shape (N, 2)
+
+        Returns
+        -------
+        ndarray, shape (N, 2)
+        """
+        p = np.asarray(points_px, dtype=np.float64) - self.center_px
+        c, s = np.cos(self.angle_rad), np.sin(self.angle_rad)
+        x = c * p[:, 0] + s * p[:, 1]
+        y = -s * p[:, 0] + c * p[:, 1]
+        gx = x / self.semi_axes_px[0] ** 2
+        gy = y / self.semi_axes_px[1] ** 2
+        n = np.stack([c * gx - s * gy, s * gx + c * gy], axis=1)
+        norm = np.linalg.norm(n, axis=1, keepdims=True)
+        return np.asarray(n / np.maximum(norm, 1e-300))
+
+
+@dataclass(frozen=True)
+class DetectFailure:
+    """No usable sphere in the image.  Falsy; ``reason`` says why.
+
+    Attributes
+    ----------
+    reason : str
+        One line for the observation's ``error`` string, e.g. ``"no sphere
+        found"`` or ``"two spheres (ambiguous): ..."``.
+    """
+
+    reason: str
+
+    def __bool__(self) -> bool:
+        return False
+
+    @property
+    def ok(self) -> bool:
+        """Always False."""
+        return False
+
+
+def _radial_distance(p: np.ndarray, c: np.ndarray, axes: np.ndarray, angle: float) -> np.ndarray:
+    d = p - c
+    cs, sn = np.cos(angle), np.sin(angle)
+    x = cs * d[:, 0] + sn * d[:, 1]
+    y = -sn * d[:, 0] + cs * d[:, 1]
+    rho = np.sqrt((x / axes[0]) ** 2 + (y / axes[1]) ** 2)
+    r = np.hypot(x, y)
+    return np.asarray(r * (1.0 - 1.0 / np.maximum(rho, 1e-12)))
+
+
+def _ellipse_params(box: tuple[Any, ...]) -> tuple[np.ndarray, np.ndarray, float]:
+    """cv2.fitEllipse's RotatedRect -> centre, semi-axes (a >= b), angle of a (rad)."""
+    (cx, cy), (w, h), ang = box
+    a, b = w / 2.0, h / 2.0
+    t = np.deg2rad(ang)
+    if b > a:
+        a, b = b, a
+        t += np.pi / 2
+    return np.array([cx, cy], dtype=np.float64), np.array([a, b], dtype=np.float64), float(t)
+
+
+def _residuals_many(pts: np.ndarray, prm: np.ndarray) -> np.ndarray:
+    """Radial residuals (H, M) of points (M, 2) against H ellipses (cx, cy, a, b, t)."""
+    dx = pts[None, :, 0] - prm[:, 0:1]
+    dy = pts[None, :, 1] - prm[:, 1:2]
+    cs, sn = np.cos(prm[:, 4:5]), np.sin(prm[:, 4:5])
+    x = cs * dx + sn * dy
+    y = -sn * dx + cs * dy
+    rho = np.sqrt((x / prm[:, 2:3]) ** 2 + (y / prm[:, 3:4]) ** 2)
+    return np.asarray(np.abs(np.hypot(x, y) * (1.0 - 1.0 / np.maximum(rho, 1e-12))))
+
+
+@dataclass(frozen=True)
+class _Blob:
+    center: np.ndarray
+    axes: np.ndarray
+    angle: float
+    coverage: float
+    fill: float
+    score: float
+
+
+def _fit_blob(contour: np.ndarray, mask: np.ndarray, u8: np.ndarray, r_min: float,
+              r_max: float, rng: np.random.Generator, min_coverage: float) -> _Blob | None:
+    """RANSAC ellipse on one blob's contour (coarse px); None when it is no sphere."""
+    pts = contour.reshape(-1, 2).astype(np.float64)
+    m = len(pts)
+    if m < 12:
+        return None
+    if m > 400:  # plenty for a coarse outline: subsample evenly
+        pts = pts[np.linspace(0, m - 1, 400).astype(np.int64)]
+        m = len(pts)
+    tol = 1.2
+    # hypotheses: 5 points evenly spread over a contiguous run of the contour
+    fracs = np.array([0.25, 0.4, 0.55, 0.7, 0.85, 1.0])
+    starts = rng.integers(0, m, _N_HYPOTHESES)
+    spans = fracs[rng.integers(0, len(fracs), _N_HYPOTHESES)] * m
+    steps = np.arange(6) / 6.0
+    all_idx = (starts[:, None] + spans[:, None] * steps[None, :]).astype(np.int64) % m
+    pts32 = pts.astype(np.float32)
+    prm = []
+    for idx in all_idx:
+        sample = pts32[idx]
+        try:
+            c, ax, t = _ellipse_params(cv2.fitEllipse(sample))
+        except cv2.error:
+            continue
+        if not (np.all(np.isfinite(ax)) and ax[1] > 0.5 * r_min and ax[0] < 2.0 * r_max
+                and ax[0] < 2.2 * ax[1]):
+            continue
+        prm.append([c[0], c[1], ax[0], ax[1], t])
+    if not prm:
+        return None
+    prm_arr = np.asarray(prm)
+    res = _residuals_many(pts, prm_arr)
+    counts = (res < tol).sum(axis=1)
+    best = int(np.argmax(counts))
+    inl = res[best] < tol
+    params = prm_arr[best]
+    for _ in range(2):
+        if inl.sum() < 6:
+            return None
+        c, ax, t = _ellipse_params(cv2.fitEllipse(pts[inl].astype(np.float32)))
+        params = np.array([c[0], c[1], ax[0], ax[1], t])
+        inl = _residuals_many(pts, params[None])[0] < tol
+    c, ax, t = params[:2], params[2:4], float(params[4])
+    r = float(np.sqrt(ax[0] * ax[1]))
+    if not (r_min <= r <= r_max and ax[0] <= 1.8 * ax[1]):
+        return None
+    # angular coverage of the inliers around the ellipse
+    d = pts[inl] - c
+    ang = np.arctan2(d[:, 1], d[:, 0])
+    bins = np.unique(((ang + np.pi) / (2 * np.pi) * 48).astype(np.int64) % 48)
+    coverage = len(bins) / 48.0
+    if coverage < min_coverage:
+        return None
+    # fill: foreground fraction inside the ellipse (0.85 of its size)
+    fill = _fill_fraction(mask, c, ax * 0.85, t)
+    if fill < 0.6:
+        return None
+    # edge contrast: brighter just inside than just outside along most of the outline
+    if _step_fraction(u8, c, ax, t) < 0.5:
+        return None
+    return _Blob(c, ax, t, coverage, fill, coverage * fill)
+
+
+_UNIT_DISC = None
+
+
+def _unit_disc() -> np.ndarray:
+    global _UNIT_DISC
+    if _UNIT_DISC is None:
+        g = np.linspace(-1, 1, 15)
+        x, y = np.meshgrid(g, g)
+        keep = x * x + y * y <= 1.0
+        _UNIT_DISC = np.stack([x[keep], y[keep]], axis=1)
+    return _UNIT_DISC
+
+
+def _step_fraction(u8: np.ndarray, c: np.ndarray, ax: np.ndarray, t: float) -> float:
+    """Fraction of 48 directions in which the grey level drops across the outline."""
+    phi = np.linspace(0, 2 * np.pi, 48, endpoint=False)
+    cs, sn = np.cos(t), np.sin(t)
+    out = []
+    for k in (0.85, 1.2):
+        x, y = k * ax[0] * np.cos(phi), k * ax[1] * np.sin(phi)
+        u = np.clip(np.rint(c[0] + cs * x - sn * y).astype(np.int64), 0, u8.shape[1] - 1)
+        v = np.clip(np.rint(c[1] + sn * x + cs * y).astype(np.int64), 0, u8.shape[0] - 1)
+        out.append(u8[v, u].astype(np.float64))
+    return float(np.mean(out[0] - out[1] > 0.15 * 255))
+
+
+def _fill_fraction(mask: np.ndarray, c: np.ndarray, ax: np.ndarray, t: float) -> float:
+    q = _unit_disc() * ax
+    cs, sn = np.cos(t), np.sin(t)
+    u = np.rint(c[0] + cs * q[:, 0] - sn * q[:, 1]).astype(np.int64)
+    v = np.rint(c[1] + sn * q[:, 0] + cs * q[:, 1]).astype(np.int64)
+    ok = (u >= 0) & (v >= 0) & (u < mask.shape[1]) & (v < mask.shape[0])
+    if not ok.any():
+        return 0.0
+    return float(np.count_nonzero(mask[v[ok], u[ok]])) / len(u)
+
+
+def find_sphere(
+    image: Any,
+    *,
+    min_diameter_px: float = 24.0,
+    max_diameter_px: float = 360.0,
+    min_coverage: float = 0.55,
+    margin_px: float = 8.0,
+) -> SphereCandidate | DetectFailure:
+    """Find the one bright sphere in an image.
+
+    Parameters
+    ----------
+    image : array_like, shape (H, W) or (H, W, C)
+        8- or 16-bit or float image (colour converted to grey), see :func:`as_grey`.
+    min_diameter_px, max_diameter_px : float
+        Accepted size of the sphere's image (``2 sqrt(a b)``), px.
+    min_coverage : float
+        Least fraction of the outline that must be visible (0-1).
+    margin_px : float
+        Added around the outline's bounding box for :attr:`SphereCandidate.roi_px`, px.
+
+    Returns
+    -------
+    SphereCandidate or DetectFailure
+        The candidate (truthy), or a falsy failure whose ``reason`` is one of
+        ``"blank image (no contrast)"``, ``"no sphere found"`` or
+        ``"two spheres (ambiguous): ..."``.
+
+    Raises
+    ------
+    ValueError
+        For an unusable array (see :func:`as_grey`).
+    """
+    grey = as_grey(image)
+    h, w = grey.shape
+    r_min, r_max = 0.5 * float(min_diameter_px), 0.5 * float(max_diameter_px)
+    ds = max(1, min(int(r_min // 5), int(np.ceil(max(h, w) / _MAX_COARSE_SIDE_PX))))
+    small = grey if ds == 1 else cv2.resize(grey, (w // ds, h // ds), interpolation=cv2.INTER_AREA)
+    small = cv2.GaussianBlur(small, (5, 5), 1.0)
+    lo, hi, _, _ = cv2.minMaxLoc(small)
+    if not hi - lo > 1e-6 * max(1.0, abs(hi)):
+        return DetectFailure("blank image (no contrast)")
+    u8 = np.clip((small - lo) * (255.0 / (hi - lo)), 0, 255).astype(np.uint8)
+    t_otsu, _ = cv2.threshold(u8, 0, 255, cv2.THRESH_BINARY + cv2.THRESH_OTSU)
+    # half-way to the background first: the fullest outline of a limb-darkened sphere
+    levels = [0.5 * t_otsu, t_otsu, t_otsu + 0.35 * (255 - t_otsu)]
+    rs_min, rs_max = r_min / ds, r_max / ds
+    rng = np.random.default_rng(_SEED)
+    found: list[tuple[_Blob, int]] = []
+    for li, level in enumerate(levels):
+        _, mask = cv2.threshold(u8, level, 255, cv2.THRESH_BINARY)
+        contours, _ = cv2.findContours(mask, cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_NONE)
+        for cont in contours:
+            if len(cont) < np.pi * rs_min:  # shorter than half a minimal circle
+                continue
+            x, y, bw, bh = cv2.boundingRect(cont)
+            if max(bw, bh) < 1.4 * rs_min:
+                continue
+            blob = _fit_blob(cont, mask, u8, rs_min, rs_max, rng, min_coverage)
+            if blob is not None:
+                found.append((blob, li))
+    if not found:
+        return DetectFailure("no sphere found")
+    # merge the same sphere seen at several levels: keep the lowest level's outline
+    found.sort(key=lambda bl: (bl[1], -bl[0].score))
+    distinct: list[_Blob] = []
+    for blob, _ in found:
+        rb = float(np.sqrt(blob.axes[0] * blob.axes[1]))
+        same = False
+        for other in distinct:
+            ro = float(np.sqrt(other.axes[0] * other.axes[1]))
+            if np.linalg.norm(blob.center - other.center) < 0.6 * max(rb, ro):
+                same = True
+                break
+        if not same:
+            distinct.append(blob)
+    if len(distinct) >= 2:
+        best = sorted(distinct, key=lambda b: -b.score)
+        a, b = best[0], best[1]
+        if b.score >= 0.6 * a.score:
+            def desc(bl: _Blob) -> str:
+                cu, cv = bl.center * ds + (ds - 1) / 2.0
+                return f"({cu:.0f}, {cv:.0f}) d={2 * ds * np.sqrt(bl.axes[0] * bl.axes[1]):.0f} px"
+            return DetectFailure(f"two spheres (ambiguous): at {desc(a)} and {desc(b)}")
+        distinct = [a]
+    blob = distinct[0]
+    # coarse px -> full px: pixel centres of an INTER_AREA downsample sit at ds*i + (ds-1)/2
+    center = blob.center * ds + (ds - 1) / 2.0
+    axes = blob.axes * ds
+    cs, sn = np.cos(blob.angle), np.sin(blob.angle)
+    half_u = np.sqrt((axes[0] * cs) ** 2 + (axes[1] * sn) ** 2) + margin_px + ds
+    half_v = np.sqrt((axes[0] * sn) ** 2 + (axes[1] * cs) ** 2) + margin_px + ds
+    u0 = int(max(0, np.floor(center[0] - half_u)))
+    v0 = int(max(0, np.floor(center[1] - half_v)))
+    u1 = int(min(w, np.ceil(center[0] + half_u) + 1))
+    v1 = int(min(h, np.ceil(center[1] + half_v) + 1))
+    return SphereCandidate(
+        center_px=center,
+        semi_axes_px=axes,
+        angle_rad=blob.angle,
+        radius_px=float(np.sqrt(axes[0] * axes[1])),
+        roi_px=(u0, v0, u1, v1),
+        coverage=blob.coverage,
+        score=blob.score,
+    )

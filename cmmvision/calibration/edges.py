@@ -1,0 +1,606 @@
+"""Sub-pixel edge points of the sphere's outline (pipeline step 2).
+
+Input: a grey image and the approximate outline from
+:func:`cmmvision.calibration.detect.find_sphere`.  Output: an :class:`EdgeResult`
+with edge points in CAPTURED pixel coordinates (OpenCV convention, (0, 0) the
+centre of the top-left pixel), their outward unit normals, weights and
+diagnostics.  Undistortion is the caller's (``Camera.undistort_points``,
+tightly converged), or :meth:`EdgeResult.edges_undistorted`.
+
+Stages (all vectorised over the edge points; no Python loop per pixel)
+----------------------------------------------------------------------
+1. **Pixel edges**: Canny (L2 gradient, thresholds from the gradient inside the
+   band) in the region of interest, kept only inside a band of half-width
+   ``band_px`` around the approximate outline (shading noise inside the disc
+   and clutter outside cannot reach the fit), and only where the grey-level
+   gradient points inward within ``max_normal_angle_deg`` of the outline's
+   normal (a bright sphere).  Edge pixels failing that test are *foreign*
+   (a fixture edge crossing the outline, clutter); points closer than
+   ``guard_px`` to a foreign pixel are dropped, since their profiles are mixed.
+2. **Contour tracing**: the kept edge pixels are grouped in 8-connected chains;
+   chains shorter than ``min_chain_px`` are noise and are dropped.
+3. **Gaussian interpolation** (the paper's sub-pixel step): the grey level is
+   sampled along the gradient direction through each edge pixel (cubic-spline
+   interpolation, ``profile_step_px`` spacing); its derivative is the gradient
+   profile ``g(t)``; the parabola through ``ln g`` at the maximum and its two
+   neighbours 1 px away is the log of a Gaussian, whose vertex is the edge:
+   ``t* = t0 + (ln g- - ln g+) / (2 (ln g- - 2 ln g0 + ln g+))``.
+4. **Curvature / outlier filtering**: a RANSAC ellipse through the sub-pixel
+   points, a smooth radial-residual model (ellipse plus a low-order Fourier
+   series in the polar angle, which absorbs lens distortion of the outline)
+   fitted robustly to the inliers; points farther than ``max(k sigma, floor)``
+   from it are outliers; the chains are re-traced from the inliers, short runs
+   dropped, and each run of at least ``curvature_min_px`` pixels must bend like
+   the outline (its fitted-circle curvature within ``curvature_tol`` of the
+   ellipse's, and towards the sphere centre): a straight fixture edge that
+   happens to touch the outline is rejected as a whole.
+5. **Bias correction** (``bias_correction="model"``): the maximum-gradient edge
+   of a shaded, blurred sphere lies INSIDE the silhouette: the Lambertian
+   shading falls to the limb as ``sqrt(1 - rho^2)``, so the blurred profile's
+   steepest point moves inward, and a curved edge blurred in 2-D moves inward
+   by a further ``sigma^2 / (2 R)``.  All profiles, aligned on their Gaussian
+   edge, are pooled and normalised, and one profile model is fitted to them:
+   ``I(w) = [A + B sqrt(w (2 R - w)) / R] H(w)`` (``w`` the depth inside the
+   silhouette, ``R`` the local radius) convolved with a Gaussian PSF of width
+   ``sigma``; the fit gives the silhouette's offset ``delta`` from the Gaussian
+   edge, and every point moves outward by ``delta + sigma^2 / (2 R_k)`` with
+   ``R_k`` its outline's local radius of curvature.  The diagnostics keep the
+   estimated ``delta`` and ``sigma``.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Any
+
+import cv2
+import numpy as np
+from scipy import ndimage, optimize, special
+
+from cmmvision.calibration.detect import DetectFailure, SphereCandidate, as_grey, find_sphere
+
+__all__ = ["EdgeOptions", "EdgeResult", "extract_edges"]
+
+
+@dataclass(frozen=True)
+class EdgeOptions:
+    """Tuning of :func:`extract_edges` (defaults suit 30-300 px spheres).
+
+    Attributes
+    ----------
+    band_px : float or None
+        Half-width of the band around the approximate outline in which edges
+        are searched, px; None: ``max(4, 0.05 r)`` with ``r`` the candidate's radius.
+    max_normal_angle_deg : float
+        Largest angle between an edge pixel's inward gradient and the outline's
+        normal, deg.
+    guard_px : float
+        Points closer than this to a foreign edge pixel are dropped, px.
+    min_chain_px : int
+        Shortest chain of edge pixels kept (contour tracing), px.
+    profile_half_px, profile_step_px : float
+        Grey profiles along the gradient direction span ``+-profile_half_px``
+        at ``profile_step_px`` spacing, px.
+    outlier_sigma, outlier_floor_px : float
+        Outliers are farther than ``max(outlier_sigma * sigma_robust,
+        outlier_floor_px)`` from the smooth outline model, px.
+    harmonics : int
+        Order of the Fourier series of radial residuals (distortion of the outline).
+    curvature_min_px : int
+        Chains at least this long are checked for curvature, px.
+    curvature_tol : float
+        Allowed relative difference between a chain's curvature and the outline's.
+    bias_correction : str
+        ``"model"`` (fit the edge profile, move points to the silhouette) or
+        ``"none"`` (the paper's Gaussian-interpolated gradient maximum).
+    min_points : int
+        Fewer kept points than this make the result not ``ok``.
+    """
+
+    band_px: float | None = None
+    max_normal_angle_deg: float = 30.0
+    guard_px: float = 3.0
+    min_chain_px: int = 5
+    profile_half_px: float = 4.0
+    profile_step_px: float = 0.5
+    outlier_sigma: float = 3.5
+    outlier_floor_px: float = 0.1
+    harmonics: int = 6
+    curvature_min_px: int = 12
+    curvature_tol: float = 0.5
+    bias_correction: str = "model"
+    min_points: int = 20
+
+    def __post_init__(self) -> None:
+        if self.bias_correction not in ("model", "none"):
+            raise ValueError(
+                f"bias_correction must be 'model' or 'none', got {self.bias_correction!r}"
+            )
+        if self.band_px is not None and not self.band_px > 0:
+            raise ValueError(f"band_px must be positive, got {self.band_px}")
+        if not (self.profile_step_px > 0 and self.profile_half_px >= 3 * self.profile_step_px
+                and self.profile_half_px >= 2.5):
+            raise ValueError("need profile_step_px > 0 and profile_half_px >= 2.5 px")
+        if abs(1.0 / self.profile_step_px - round(1.0 / self.profile_step_px)) > 1e-9:
+            raise ValueError("profile_step_px must divide 1 px (0.5, 0.25, ...)")
+
+
+@dataclass(frozen=True)
+class EdgeResult:
+    """Sub-pixel edge points of one sphere image.
+
+    Attributes
+    ----------
+    points_px : ndarray, shape (N, 2)
+        Edge points in captured pixel coordinates (OpenCV convention), px.
+        With ``bias_correction="model"`` they estimate the silhouette itself.
+    normals : ndarray, shape (N, 2)
+        Outward unit normals (from the grey-level gradient).
+    weights : ndarray, shape (N,)
+        Quality in [0, 1]: edge strength relative to the median, times a
+        bisquare weight of the point's residual from the smooth outline.
+    raw_count : int
+        Canny edge pixels inside the band (before any filtering).
+    kept_count : int
+        ``N``.
+    candidate : SphereCandidate or DetectFailure
+        The approximate outline used (or why none was found).
+    ok : bool
+        True when ``N >= min_points``.
+    reason : str
+        Why the result is not ok ("" when it is).
+    offset_px : float
+        Outward shift applied to every Gaussian edge point by the bias
+        correction (without the per-point curvature term), px; 0 without it.
+    blur_sigma_px : float
+        Width of the Gaussian PSF estimated from the profiles, px (NaN if unknown).
+    counts : dict
+        Points after each stage: ``band``, ``chains``, ``subpixel``, ``guard``,
+        ``ransac``, ``curvature``.
+    residual_rms_px : float
+        RMS distance of the kept points from the smooth outline model, px.
+    """
+
+    points_px: np.ndarray
+    normals: np.ndarray
+    weights: np.ndarray
+    raw_count: int
+    kept_count: int
+    candidate: SphereCandidate | DetectFailure
+    ok: bool
+    reason: str = ""
+    offset_px: float = 0.0
+    blur_sigma_px: float = float("nan")
+    counts: dict[str, int] = field(default_factory=dict)
+    residual_rms_px: float = float("nan")
+
+    def __bool__(self) -> bool:
+        return self.ok
+
+    def edges_undistorted(self, camera: Any) -> np.ndarray:
+        """The edge points undistorted to IDEAL pixels of ``camera`` (tight Newton).
+
+        Parameters
+        ----------
+        camera : cmmvision.camera.Camera
+
+        Returns
+        -------
+        ndarray, shape (N, 2)
+            ``camera.undistort_to_ideal_px(points_px)``, px; for normalized
+            coordinates call ``camera.undistort_points(points_px)``.
+        """
+        if len(self.points_px) == 0:
+            return np.zeros((0, 2))
+        return np.asarray(camera.undistort_to_ideal_px(self.points_px))
+
+
+def _failed(reason: str, candidate: SphereCandidate | DetectFailure, raw: int = 0,
+            counts: dict[str, int] | None = None) -> EdgeResult:
+    z = np.zeros((0, 2))
+    return EdgeResult(z, z.copy(), np.zeros(0), raw, 0, candidate, False, reason,
+                      counts=counts or {})
+
+
+# ----------------------------------------------------------------------------- helpers
+def _ellipse_frame(p: np.ndarray, c: np.ndarray, ang: float) -> tuple[np.ndarray, np.ndarray]:
+    d = p - c
+    cs, sn = np.cos(ang), np.sin(ang)
+    return cs * d[:, 0] + sn * d[:, 1], -sn * d[:, 0] + cs * d[:, 1]
+
+
+def _radial_residual(p: np.ndarray, c: np.ndarray, ax: np.ndarray, ang: float) -> np.ndarray:
+    x, y = _ellipse_frame(p, c, ang)
+    rho = np.sqrt((x / ax[0]) ** 2 + (y / ax[1]) ** 2)
+    return np.asarray(np.hypot(x, y) * (1.0 - 1.0 / np.maximum(rho, 1e-12)))
+
+
+def _curvature_radius(p: np.ndarray, c: np.ndarray, ax: np.ndarray, ang: float) -> np.ndarray:
+    """Radius of curvature of the ellipse at the points' polar parameters, px."""
+    x, y = _ellipse_frame(p, c, ang)
+    t = np.arctan2(y / ax[1], x / ax[0])
+    a, b = ax
+    return np.asarray(((a * np.sin(t)) ** 2 + (b * np.cos(t)) ** 2) ** 1.5 / (a * b))
+
+
+def _ellipse_from_box(box: Any) -> tuple[np.ndarray, np.ndarray, float]:
+    (cx, cy), (w, h), deg = box
+    a, b, t = w / 2.0, h / 2.0, np.deg2rad(deg)
+    if b > a:
+        a, b, t = b, a, t + np.pi / 2
+    return np.array([cx, cy]), np.array([a, b]), float(t)
+
+
+def _ransac_ellipse(p: np.ndarray, tol: float, rng: np.random.Generator,
+                    n_hyp: int = 64) -> np.ndarray:
+    """Inlier mask of the best ellipse through points (N, 2) (6-point hypotheses)."""
+    n = len(p)
+    p32 = p.astype(np.float32)
+    idx = rng.integers(0, n, size=(n_hyp, 6))
+    prm = []
+    for row in idx:
+        try:
+            c, ax, t = _ellipse_from_box(cv2.fitEllipse(p32[row]))
+        except cv2.error:
+            continue
+        if np.all(np.isfinite(ax)) and ax[1] > 1.0 and ax[0] < 4 * ax[1]:
+            prm.append((c, ax, t))
+    best = np.zeros(n, dtype=bool)
+    for c, ax, t in prm:
+        inl = np.abs(_radial_residual(p, c, ax, t)) < tol
+        if inl.sum() > best.sum():
+            best = inl
+    return best
+
+
+def _fourier_design(phi: np.ndarray, order: int) -> np.ndarray:
+    cols = [np.ones_like(phi)]
+    for k in range(1, order + 1):
+        cols += [np.cos(k * phi), np.sin(k * phi)]
+    return np.stack(cols, axis=1)
+
+
+def _smooth_residual(res: np.ndarray, phi: np.ndarray, order: int,
+                     mask: np.ndarray) -> tuple[np.ndarray, float]:
+    """Huber-IRLS Fourier fit of residuals vs angle on ``mask``; (model at all, sigma)."""
+    order = max(0, min(order, (int(mask.sum()) - 1) // 6))
+    design = _fourier_design(phi, order)
+    w = np.ones(int(mask.sum()))
+    a, r = design[mask], res[mask]
+    coef = np.zeros(design.shape[1])
+    sigma = 1.0
+    for _ in range(4):
+        sw = np.sqrt(w)
+        coef = np.linalg.lstsq(a * sw[:, None], r * sw, rcond=None)[0]
+        e = r - a @ coef
+        sigma = 1.4826 * float(np.median(np.abs(e))) + 1e-6
+        k = 1.5 * sigma
+        w = np.minimum(1.0, k / np.maximum(np.abs(e), 1e-12))
+    return design @ coef, sigma
+
+
+def _chains(mask: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """8-connected chains of a binary mask: (labels image, pixel count per label)."""
+    n, labels, stats, _ = cv2.connectedComponentsWithStats(mask, connectivity=8)
+    return labels, stats[:, cv2.CC_STAT_AREA]
+
+
+def _interp_rows(prof: np.ndarray, t: np.ndarray, at: np.ndarray) -> np.ndarray:
+    """Linear interpolation of each row of ``prof`` (on the uniform grid ``t``) at ``at``."""
+    x = (at - t[0]) / (t[1] - t[0])
+    i = np.clip(np.floor(x).astype(np.int64), 0, len(t) - 2)
+    f = np.clip(x - i, 0.0, 1.0)
+    rows = np.arange(len(prof))
+    return np.asarray(prof[rows, i] * (1 - f) + prof[rows, i + 1] * f)
+
+
+def _blurred_power(nu: float, x: np.ndarray) -> np.ndarray:
+    """``F_nu(x) = integral_0^inf w^nu phi(x - w) dw`` (phi the unit Gaussian).
+
+    The unit-Gaussian blur of the ramp ``max(0, w)^nu`` at depth ``x``;
+    closed form through the parabolic cylinder function,
+    ``Gamma(nu + 1) / sqrt(2 pi) exp(-x^2 / 4) D_{-nu-1}(-x)``; ``F_0`` is the
+    normal CDF.
+    """
+    xc = np.clip(x, -9.0, 14.0)
+    d, _ = special.pbdv(-nu - 1.0, -xc)
+    return np.asarray(special.gamma(nu + 1.0) / np.sqrt(2 * np.pi) * np.exp(-xc * xc / 4) * d)
+
+
+def _profile_model(u: np.ndarray, s: float, sigma: float, beta: float, radius: float,
+                   ref_in: float, ref_out: float) -> np.ndarray:
+    """Normalised model profile at outward distances ``u`` (px) from the Gaussian edge.
+
+    Unblurred: ``(1 - beta) + beta sqrt(w (2R - w)) / R`` inside the silhouette
+    (``w = s - u > 0``, the Lambertian limb of a sphere lit from the camera,
+    expanded as ``sqrt(2/R) w^0.5 - sqrt(2) / (4 R^1.5) w^1.5``), 0 outside;
+    blurred by a Gaussian of ``sigma`` in closed form (:func:`_blurred_power`);
+    normalised to 0 at ``ref_out`` and 1 at ``ref_in`` like the data.
+    """
+    uu = np.concatenate([u, [ref_in, ref_out]])
+    x = (s - uu) / sigma
+    c12 = np.sqrt(2.0 / radius) * np.sqrt(sigma)
+    c32 = np.sqrt(2.0) / (4.0 * radius ** 1.5) * sigma ** 1.5
+    val = ((1.0 - beta) * special.ndtr(x)
+           + beta * (c12 * _blurred_power(0.5, x) - c32 * _blurred_power(1.5, x)))
+    top, bottom = val[-2], val[-1]
+    return np.asarray((val[:-2] - bottom) / (top - bottom + 1e-12))
+
+
+def _fit_profile(u: np.ndarray, y: np.ndarray, radius: float, ref_in: float,
+                 ref_out: float) -> tuple[float, float]:
+    """Fit (s, sigma) of the pooled normalised profiles; returns (s, sigma), px."""
+    # bin the pooled samples (robust median per 0.1 px bin) to keep the fit small
+    edges = np.arange(-ref_out - 0.05, ref_out + 0.1, 0.1)
+    which = np.digitize(u, edges)
+    ub, yb = [], []
+    for k in np.unique(which):
+        sel = which == k
+        if sel.sum() >= 3:
+            ub.append(float(np.median(u[sel])))
+            yb.append(float(np.median(y[sel])))
+    ub_arr, yb_arr = np.asarray(ub), np.asarray(yb)
+
+    def fun(q: np.ndarray) -> np.ndarray:
+        s, log_sigma, beta = q
+        return _profile_model(ub_arr, s, float(np.exp(log_sigma)), beta, radius,
+                              ref_in, ref_out) - yb_arr
+
+    sol = optimize.least_squares(fun, x0=np.array([0.3, np.log(1.0), 0.5]),
+                                 bounds=([-2.0, np.log(0.2), 0.0], [3.0, np.log(4.0), 1.0]),
+                                 x_scale=np.array([0.1, 0.1, 0.1]), method="trf")
+    return float(sol.x[0]), float(np.exp(sol.x[1]))
+
+
+# -------------------------------------------------------------------------- the stage
+def extract_edges(
+    image: Any,
+    candidate: SphereCandidate | DetectFailure | None = None,
+    *,
+    options: EdgeOptions | None = None,
+) -> EdgeResult:
+    """Sub-pixel edge points of the sphere's outline in one image.
+
+    Parameters
+    ----------
+    image : array_like, shape (H, W) or (H, W, C)
+        8- or 16-bit or float image; colour is converted to grey.
+    candidate : SphereCandidate or DetectFailure, optional
+        The approximate outline; None: :func:`find_sphere` is called.
+    options : EdgeOptions, optional
+
+    Returns
+    -------
+    EdgeResult
+        ``ok`` False (with ``reason``) when no sphere was found or too few
+        edge points survive; the points are in captured pixels.
+
+    Raises
+    ------
+    ValueError
+        For an unusable image array (empty, wrong shape or dtype, NaN).
+    """
+    opt = options if options is not None else EdgeOptions()
+    grey = as_grey(image)
+    cand = find_sphere(grey) if candidate is None else candidate
+    if not isinstance(cand, SphereCandidate):
+        reason = cand.reason if isinstance(cand, DetectFailure) else "no sphere candidate"
+        return _failed(reason, cand)
+    h, w = grey.shape
+    r = float(cand.radius_px)
+    band = float(opt.band_px) if opt.band_px is not None else max(4.0, 0.05 * r)
+    c0, ax0, ang0 = cand.center_px, cand.semi_axes_px, float(cand.angle_rad)
+    # ROI holding the band plus the profile half-length
+    pad = band + opt.profile_half_px + 3.0
+    cs, sn = np.cos(ang0), np.sin(ang0)
+    hu = np.sqrt((ax0[0] * cs) ** 2 + (ax0[1] * sn) ** 2) + pad
+    hv = np.sqrt((ax0[0] * sn) ** 2 + (ax0[1] * cs) ** 2) + pad
+    u0, v0 = int(max(0, np.floor(c0[0] - hu))), int(max(0, np.floor(c0[1] - hv)))
+    u1, v1 = int(min(w, np.ceil(c0[0] + hu) + 1)), int(min(h, np.ceil(c0[1] + hv) + 1))
+    if u1 - u0 < 8 or v1 - v0 < 8:
+        return _failed("sphere outline outside the image", cand)
+    roi = grey[v0:v1, u0:u1]
+    origin = np.array([u0, v0], dtype=np.float64)
+
+    # ---- 1. pixel edges in the band
+    lo_v, hi_v, _, _ = cv2.minMaxLoc(roi)
+    if not hi_v - lo_v > 0:
+        return _failed("no contrast around the sphere", cand)
+    u8 = np.clip((roi - lo_v) * (255.0 / (hi_v - lo_v)), 0, 255).astype(np.uint8)
+    dx16 = cv2.Sobel(u8, cv2.CV_16S, 1, 0, ksize=3)
+    dy16 = cv2.Sobel(u8, cv2.CV_16S, 0, 1, ksize=3)
+    vv, uu = np.mgrid[0:roi.shape[0], 0:roi.shape[1]]
+    # band mask from the candidate ellipse (radial distance, cheap enough at ROI size)
+    pix = np.stack([uu.ravel() + u0, vv.ravel() + v0], axis=1).astype(np.float64)
+    dist = _radial_residual(pix, c0, ax0, ang0).reshape(roi.shape)
+    inband = np.abs(dist) <= band
+    inguard = np.abs(dist) <= band + opt.guard_px + 1.0
+    mag = np.hypot(dx16.astype(np.float32), dy16.astype(np.float32))
+    band_mag = mag[inband]
+    if band_mag.size == 0:
+        return _failed("empty edge band", cand)
+    top = float(np.percentile(band_mag, 97))
+    if not top > 0:
+        return _failed("no edge around the sphere", cand)
+    canny = cv2.Canny(dx16, dy16, 0.2 * top, 0.45 * top, L2gradient=True)
+    edge = (canny > 0) & inguard
+    ev, eu = np.nonzero(edge)
+    if len(ev) == 0:
+        return _failed("no edge pixels around the sphere", cand)
+    # float gradient for directions
+    gx = cv2.Scharr(roi, cv2.CV_32F, 1, 0)
+    gy = cv2.Scharr(roi, cv2.CV_32F, 0, 1)
+    g = np.stack([gx[ev, eu], gy[ev, eu]], axis=1).astype(np.float64)
+    gn = np.linalg.norm(g, axis=1)
+    p_all = np.stack([eu, ev], axis=1).astype(np.float64) + origin
+    n_model = cand.outward_normals(p_all)
+    n_meas = -g / np.maximum(gn, 1e-12)[:, None]  # bright sphere: outward = -gradient
+    cos_ok = np.cos(np.deg2rad(opt.max_normal_angle_deg))
+    agrees = (np.sum(n_meas * n_model, axis=1) >= cos_ok) & (gn > 0)
+    in_b = inband[ev, eu]
+    raw_count = int(in_b.sum())
+    counts: dict[str, int] = {"band": raw_count}
+    good_px = agrees & in_b
+    foreign = ~agrees
+    # ---- 2. chains
+    good_mask = np.zeros(roi.shape, np.uint8)
+    good_mask[ev[good_px], eu[good_px]] = 1
+    labels, sizes = _chains(good_mask)
+    lab = labels[ev, eu]
+    keep = good_px & (sizes[lab] >= opt.min_chain_px)
+    counts["chains"] = int(keep.sum())
+    # guard: distance of every edge pixel to the nearest foreign edge pixel
+    if foreign.any():
+        fmask = np.full(roi.shape, 255, np.uint8)
+        fmask[ev[foreign], eu[foreign]] = 0
+        dguard = cv2.distanceTransform(fmask, cv2.DIST_L2, 3)
+        near_foreign = dguard[ev, eu] < opt.guard_px
+    else:
+        near_foreign = np.zeros(len(ev), dtype=bool)
+
+    idx = np.nonzero(keep)[0]
+    if len(idx) < opt.min_points:
+        return _failed(f"too few edge pixels ({len(idx)})", cand, raw_count, counts)
+    p = p_all[idx]
+    nrm = n_meas[idx]
+    nf = near_foreign[idx]
+    cidx = lab[idx]
+
+    # ---- 3. profiles along the normals and Gaussian interpolation
+    step = opt.profile_step_px
+    nsteps = int(round(opt.profile_half_px / step))
+    t = np.arange(-nsteps, nsteps + 1) * step
+    coeffs = ndimage.spline_filter(roi.astype(np.float64), order=3, mode="nearest")
+    q = (p - origin)[:, None, :] + t[None, :, None] * nrm[:, None, :]
+    prof = ndimage.map_coordinates(coeffs, [q[..., 1].ravel(), q[..., 0].ravel()], order=3,
+                                   mode="nearest", prefilter=False).reshape(len(p), len(t))
+    k1 = int(round(1.0 / step))  # samples per px
+    half = k1 // 2 if k1 >= 2 else 1
+    # gradient profile (outward decrease) with a 1 px baseline, at t[half:-half]
+    gprof = prof[:, : len(t) - 2 * half] - prof[:, 2 * half:]
+    tg = t[half: len(t) - half]
+    centre_zone = np.abs(tg) <= 1.0 + 1e-9
+    gz = np.where(centre_zone[None, :], gprof, -np.inf)
+    kmax = np.argmax(gz, axis=1)
+    rows = np.arange(len(p))
+    ok = (kmax - k1 >= 0) & (kmax + k1 < gprof.shape[1])
+    km = np.clip(kmax - k1, 0, gprof.shape[1] - 1)
+    kp = np.clip(kmax + k1, 0, gprof.shape[1] - 1)
+    g0, gm, gp = gprof[rows, kmax], gprof[rows, km], gprof[rows, kp]
+    ok &= (g0 > 0) & (gm > 0) & (gp > 0)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        lm, l0, lp = np.log(gm), np.log(g0), np.log(gp)
+        den = lm - 2 * l0 + lp
+        off = np.where(den < 0, 0.5 * (lm - lp) / den, np.nan)
+    ok &= np.isfinite(off) & (np.abs(off) <= 1.0)
+    tpk = tg[kmax] + np.where(ok, off, 0.0)
+    amp = np.where(ok, g0, 0.0)
+    med_amp = float(np.median(amp[ok])) if ok.any() else 0.0
+    ok &= amp > 0.25 * med_amp
+    counts["subpixel"] = int(ok.sum())
+    ok &= ~nf
+    counts["guard"] = int(ok.sum())
+    if ok.sum() < opt.min_points:
+        return _failed(f"too few sub-pixel edge points ({int(ok.sum())})", cand, raw_count, counts)
+    sub = p + tpk[:, None] * nrm
+
+    # ---- 4. RANSAC ellipse + smooth outline model + chains + curvature
+    rng = np.random.default_rng(7)
+    tol = max(1.0, 0.01 * r)
+    sel = np.nonzero(ok)[0]
+    inl = np.zeros(len(p), dtype=bool)
+    inl[sel] = _ransac_ellipse(sub[sel], tol, rng)
+    if inl.sum() < opt.min_points:
+        return _failed("no consistent outline among the edge points", cand, raw_count, counts)
+    c1 = c0
+    ax1, ang1 = ax0, ang0
+    res = np.zeros(len(p))
+    sigma = 1.0
+    for _ in range(2):
+        c1, ax1, ang1 = _ellipse_from_box(cv2.fitEllipse(sub[inl].astype(np.float32)))
+        res = _radial_residual(sub, c1, ax1, ang1)
+        d = sub - c1
+        phi = np.arctan2(d[:, 1], d[:, 0])
+        smooth, sigma = _smooth_residual(res, phi, opt.harmonics, inl)
+        res = res - smooth
+        thr = max(opt.outlier_sigma * sigma, opt.outlier_floor_px)
+        inl = ok & (np.abs(res) <= thr)
+        if inl.sum() < opt.min_points:
+            return _failed("no consistent outline among the edge points", cand, raw_count,
+                           counts)
+    counts["ransac"] = int(inl.sum())
+    # re-trace chains on the inliers; drop short runs; curvature test on long runs
+    imask = np.zeros(roi.shape, np.uint8)
+    pin = (p[inl] - origin).astype(np.int64)
+    imask[pin[:, 1], pin[:, 0]] = 1
+    labels2, sizes2 = _chains(imask)
+    lab2 = np.zeros(len(p), dtype=np.int64)
+    lab2[inl] = labels2[pin[:, 1], pin[:, 0]]
+    inl &= sizes2[lab2] >= opt.min_chain_px
+    rc = _curvature_radius(sub, c1, ax1, ang1)
+    for lbl in np.unique(lab2[inl]):
+        members = np.nonzero(inl & (lab2 == lbl))[0]
+        if len(members) < opt.curvature_min_px:
+            continue
+        pts = sub[members]
+        m = pts.mean(axis=0)
+        a_mat = np.column_stack([2 * (pts - m), np.ones(len(pts))])
+        b_vec = np.sum((pts - m) ** 2, axis=1)
+        sol, *_ = np.linalg.lstsq(a_mat, b_vec, rcond=None)
+        cc = sol[:2] + m
+        rad2 = sol[2] + sol[:2] @ sol[:2]
+        kappa_chain = 1.0 / np.sqrt(rad2) if rad2 > 0 else 0.0
+        # a chain bending away from the sphere centre has the wrong sign
+        if np.dot(cc - m, c1 - m) < 0:
+            kappa_chain = -kappa_chain
+        kappa_ell = float(np.mean(1.0 / rc[members]))
+        sag_noise = 8.0 * sigma / max(len(members), 1) ** 2  # curvature noise scale
+        if abs(kappa_chain - kappa_ell) > opt.curvature_tol * kappa_ell + 4.0 * sag_noise:
+            inl[members] = False
+    counts["curvature"] = int(inl.sum())
+    _ = cidx
+    if inl.sum() < opt.min_points:
+        return _failed(f"too few edge points after filtering ({int(inl.sum())})", cand,
+                       raw_count, counts)
+
+    # ---- 5. bias correction from the pooled edge profile
+    offset, blur = 0.0, float("nan")
+    keep_idx = np.nonzero(inl)[0]
+    shift = tpk[keep_idx].copy()
+    if opt.bias_correction == "model":
+        ref_out = opt.profile_half_px - 1.0
+        ref_in = -min(2.0, opt.profile_half_px - 1.5)
+        u_all = t[None, :] - tpk[keep_idx, None]
+        pr = prof[keep_idx]
+        # per-profile normalisation: 0 at ref_out, 1 at ref_in (linear interpolation)
+        y_out = _interp_rows(pr, t, ref_out + tpk[keep_idx])
+        y_in = _interp_rows(pr, t, ref_in + tpk[keep_idx])
+        span = y_in - y_out
+        good = span > 0.25 * float(np.median(span))
+        yn = (pr[good] - y_out[good, None]) / span[good, None]
+        uu_pool = u_all[good]
+        inside = np.abs(uu_pool) <= ref_out
+        offset, blur = _fit_profile(uu_pool[inside], yn[inside], r, ref_in, ref_out)
+        shift = shift + offset + blur ** 2 / (2.0 * rc[keep_idx])
+    pts_out = p[keep_idx] + shift[:, None] * nrm[keep_idx]
+    amp_k = np.clip(amp[keep_idx] / max(med_amp, 1e-12), 0.0, 1.0)
+    thr = max(opt.outlier_sigma * sigma, opt.outlier_floor_px)
+    bis = np.clip(1.0 - (res[keep_idx] / thr) ** 2, 0.0, 1.0) ** 2
+    weights = amp_k * bis
+    rms = float(np.sqrt(np.mean(res[keep_idx] ** 2)))
+    n_kept = len(keep_idx)
+    ok_final = n_kept >= opt.min_points
+    return EdgeResult(
+        points_px=pts_out,
+        normals=nrm[keep_idx].copy(),
+        weights=weights,
+        raw_count=raw_count,
+        kept_count=n_kept,
+        candidate=cand,
+        ok=ok_final,
+        reason="" if ok_final else f"too few edge points ({n_kept})",
+        offset_px=float(offset),
+        blur_sigma_px=float(blur),
+        counts=counts,
+        residual_rms_px=rms,
+    )
