@@ -1,0 +1,139 @@
+"""``cmmvision calibrate`` and ``cmmvision check``: validate, delegate, print."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+from typing import Any
+
+import click
+
+from cmmvision.calibration.centers import DEFAULT_METHOD, METHODS
+from cmmvision.cli import pass_console
+from cmmvision.cli.console import Console
+
+
+def _progress(console: Console, desc: str) -> Any:
+    def wrap(it: Any, n: int) -> Any:
+        return console.progress(it, total=n, desc=desc)
+
+    return wrap
+
+
+def _fmt_px(v: Any) -> str:
+    return "-" if v is None else f"{v[0]:.3f}, {v[1]:.3f}"
+
+
+@click.command()
+@click.argument("session", type=click.Path(path_type=Path))
+@click.option("--out", "out", type=click.Path(path_type=Path), default=None,
+              help="Write calibration.json here (default SESSION/calibration.json).")
+@click.option("--method", type=click.Choice(METHODS), default=DEFAULT_METHOD, show_default=True,
+              help="Centre-image method.")
+@click.option("--rerun", "rerun_path", type=click.Path(path_type=Path), default=None,
+              help="Save a Rerun recording (.rrd) of images, fits and the 3D scene.")
+@click.option("--jobs", type=click.IntRange(1, 64), default=1, show_default=True,
+              help="Processes measuring images in parallel.")
+@click.option("--json", "as_json", is_flag=True, help="Print the result as JSON instead.")
+@pass_console
+def calibrate(console: Console, session: Path, out: Path | None, method: str,
+              rerun_path: Path | None, jobs: int, as_json: bool) -> int:
+    """Calibrate the camera to the CMM from a session folder (FORMATS.md sections 2-3).
+
+    Exit 0 on success, 2 for bad input (including fewer than 6 usable images).
+    """
+    from cmmvision.calibration.pipeline import calibrate_session, record_calibration
+    from cmmvision.calibration.result import write_calibration
+    from cmmvision.calibration.session import load_session
+
+    sess = load_session(session)
+    cal, meas = calibrate_session(sess, method, processes=jobs,
+                                  progress=_progress(console, "images"))
+    out_path = out if out is not None else sess.root / "calibration.json"
+    write_calibration(cal, out_path)
+    for o in cal.observations:
+        if o.error:
+            console.warn(f"{sess.points_path}: line {o.line}: {o.image}: {o.error}")
+        elif o.outlier and o.residual_px is not None:
+            console.warn(f"{sess.points_path}: line {o.line}: {o.image}: outlier "
+                         f"(residual {o.residual_px[0]:+.3f}, {o.residual_px[1]:+.3f} px), "
+                         "left out of the fit")
+    if rerun_path is not None:
+        from cmmvision.viz.rerun_log import Recorder
+
+        with Recorder("cmmvision-calibrate", rerun_path) as rec:
+            record_calibration(rec, sess, cal, meas)
+        console.info(f"recording: {rerun_path}")
+    if as_json:
+        console.out(json.dumps(cal.to_json(out_path.parent)))
+        return 0
+    rows = []
+    for o in cal.observations:
+        res = None if o.residual_px is None else float((o.residual_px ** 2).sum() ** 0.5)
+        rows.append([o.image, o.group, _fmt_px(o.center_px), res,
+                     o.error or ("outlier" if o.outlier else "")])
+    console.table(["image", "group", "center_px", "residual_px", "note"], rows)
+    e = cal.cmm2camera.euler_xyz_rad
+    t = cal.cmm2camera.translation
+    usable = len(cal.usable)
+    console.out("")
+    console.out(f"method {cal.method}: {usable}/{len(cal.observations)} images used, "
+                f"{len(cal.outliers)} outlier(s)")
+    fr = "-" if cal.reprojection_mean_um is None else f"{cal.reprojection_mean_um:.3f} um"
+    console.out(f"F_RT {fr}   RMS {cal.reprojection_rms_px:.4f} px")
+    console.out(f"euler_xyz_rad {e[0]:.6f} {e[1]:.6f} {e[2]:.6f}   "
+                f"translation_mm {t[0]:.3f} {t[1]:.3f} {t[2]:.3f}")
+    if cal.stability is not None and cal.stability_paper is not None:
+        console.out(f"stability ({len(cal.groups)} groups): rotation "
+                    f"{cal.stability['rotation_rad']:.3e} rad, translation "
+                    f"{cal.stability['translation_mm']:.4f} mm   (paper's figure: "
+                    f"{cal.stability_paper['rotation']:.3e}, "
+                    f"{cal.stability_paper['translation']:.4f})")
+    console.out(f"wrote {out_path}")
+    return 0
+
+
+@click.command()
+@click.argument("session", type=click.Path(path_type=Path))
+@click.option("--calibration", "calibration_path", type=click.Path(path_type=Path),
+              required=True, help="The calibration.json to check against.")
+@click.option("--max-reprojection-um", type=float, default=None,
+              help="Fail when the mean reprojection distance (F_RT) exceeds this, um.")
+@click.option("--max-reprojection-px", type=float, default=None,
+              help="Fail when the RMS reprojection distance exceeds this, px.")
+@click.option("--max-pose-change-mm", type=float, default=None,
+              help="Fail when a point of the working volume moves more than this, mm.")
+@click.option("--config", "config_path", type=click.Path(path_type=Path), default=None,
+              help="A check file (TOML) with the thresholds (see calibration/checks/).")
+@click.option("--json-out", type=click.Path(path_type=Path), default=None,
+              help="Also write the JSON report to this file.")
+@click.option("--method", type=click.Choice(METHODS), default=None,
+              help="Centre-image method (default: the calibration's).")
+@pass_console
+def check(console: Console, session: Path, calibration_path: Path,
+          max_reprojection_um: float | None, max_reprojection_px: float | None,
+          max_pose_change_mm: float | None, config_path: Path | None, json_out: Path | None,
+          method: str | None) -> int:
+    """Re-measure SESSION against an existing calibration: has the camera moved?
+
+    Prints a one-line verdict and the JSON report; exit 0 pass, 1 fail, 2 bad input.
+    """
+    from cmmvision.calibration.check import CheckLimits, load_limits, run_check
+    from cmmvision.calibration.result import load_calibration
+    from cmmvision.calibration.session import load_session
+
+    limits = load_limits(config_path) if config_path is not None else CheckLimits()
+    limits = limits.override(max_reprojection_um=max_reprojection_um,
+                             max_reprojection_px=max_reprojection_px,
+                             max_pose_change_mm=max_pose_change_mm)
+    cal = load_calibration(calibration_path)
+    sess = load_session(session)
+    report = run_check(sess, cal, limits, method=method,
+                       progress=_progress(console, "images"))
+    text = json.dumps(report.to_json(), indent=1)
+    if json_out is not None:
+        json_out.parent.mkdir(parents=True, exist_ok=True)
+        json_out.write_text(text + "\n")
+    console.out(report.verdict)
+    console.out(json.dumps(report.to_json()))
+    return 0 if report.passed else 1
