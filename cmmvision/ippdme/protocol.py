@@ -296,6 +296,7 @@ _MANTISSA = re.compile(r"[+-]?[0-9.]*")
 _EXPONENT = re.compile(r"[eE][+-]?([0-9]*)")
 _ETAG = re.compile(r"E[0-9]{4}")
 _PUNCT: Final = "(),"
+_BAD_SPACE = re.compile(r"(?<![(), ]) +(?![(), ])")
 
 # error numbers
 _TAG, _SPACE6, _CHAR, _PROTO = 1, 2, 7, 8
@@ -371,36 +372,20 @@ def _unspace(body: str, tag: str | None, *, trailing_ok: bool) -> str:
     """
     if " " not in body:
         return body
-    out: list[str] = []
-    stringing = False
-    space_before = False
-    punct_before = False
-    for c in body:
-        if stringing:
-            if c == '"':
-                stringing = False
-            out.append(c)
-            continue
-        if c == " ":
-            if not punct_before:
-                space_before = True
-            continue
-        if space_before:
-            if c in _PUNCT:
-                space_before = False
-                punct_before = True
-            else:
+    # A maximal run of spaces is illegal when neither its left neighbour nor its
+    # right neighbour is one of "(),"; string contents are exempt.  Splitting
+    # at the quotes leaves the outside parts at even indices, and a part's
+    # ends then stand for a quote or the line end, neither of which is "(),".
+    parts = body.split('"')
+    for k in range(0, len(parts), 2):
+        part = parts[k]
+        if " " in part:
+            if _BAD_SPACE.search(part) is not None:
                 raise ParseError("ILLEGAL SPACE", _ARGS, tag=tag)
-        elif c in _PUNCT:
-            punct_before = True
-        else:
-            punct_before = False
-            if c == '"':
-                stringing = True
-        out.append(c)
-    if space_before or (not trailing_ok and not stringing and body[-1] == " "):
+            parts[k] = part.replace(" ", "")
+    if not trailing_ok and len(parts) % 2 == 1 and body.endswith(" "):
         raise ParseError("ILLEGAL SPACE", _ARGS, tag=tag)
-    return "".join(out)
+    return '"'.join(parts)
 
 
 def _number(s: str, i: int, tag: str | None, name: str | None) -> tuple[Number, int]:
