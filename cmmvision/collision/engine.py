@@ -1,0 +1,845 @@
+"""The collision engine: clearances and exact linear-move checks on python-fcl.
+
+This is the only module that imports ``fcl``.  It follows the measured facts
+of ``FCL_NOTES.md`` (pitfall numbers in brackets):
+
+* fresh ``CollisionResult`` / ``DistanceResult`` per query [2];
+* ``collide`` decides contact, ``distance`` is only asked of separated pairs [3];
+* nearest points are normalised in one place, :func:`_nearest_points` [4];
+* a BVH is a surface, so every solid also has an inside test [5]
+  (primitives and hulls analytically, meshes with open3d's ray-casting
+  occupancy, built lazily);
+* transforms only from (rotation matrix, translation) [9];
+* cylinders and capsules are centred on their origin [10];
+* ``fcl.Convex`` faces are flattened with a count before each face [11];
+* ``fcl.continuousCollide`` is never called [1];
+* fcl objects are built once and moved with ``setTransform`` [13]; an Engine
+  is therefore not thread-safe [8]: give each thread its own.
+
+Broad phase.  Every obstacle's world AABB is kept in one numpy array,
+refreshed only for objects whose revision changed (the World's version
+counter tells when to look).  A query computes the moving parts' AABBs and
+the AABB-to-AABB distance to every obstacle in one vectorised step; only
+pairs whose AABBs overlap are given to ``collide``, and distances are
+computed best-first by that lower bound, stopping as soon as the bound
+exceeds the best distance found (branch and bound).  Far objects cost one
+row of a numpy comparison.  (fcl's ``DynamicAABBTreeCollisionManager`` gives
+the same pruning but needs a Python callback per candidate pair and an
+``update()`` after every move [12]; for tens of objects the array is faster.)
+
+The table is the solid half-space below ``table_z_mm``; its distance, contact
+and first-contact fraction are computed analytically from each part's lowest
+point (exact, and free).
+
+Linear moves.  The axes only translate, so a convex part sweeps the Minkowski
+sum of itself and the move segment.  The tip sphere sweeps an fcl ``Capsule``
+(exact); a cylinder moving along its own axis sweeps a longer ``Cylinder``
+(exact); otherwise a cylinder sweeps the exact sum of its circumscribed
+prism and the segment (:mod:`cmmvision.collision.sweep`), so a verdict never
+misses a contact and a clearance is low by at most the prism's sagitta
+(default 0.004 mm, see :attr:`Engine.sagitta_mm`).  Machine boxes sweep exact
+polytopes.  Obstacles stay BVH meshes (non-convex parts need no
+decomposition because only the convex probe moves).  One ``collide`` per
+candidate pair gives the verdict; the fraction of first contact is found by
+bisection on the swept prefix ``hull(start, start + t d)``.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass, field
+from typing import Any
+
+import fcl
+import numpy as np
+
+from cmmvision.collision.probe import ProbeSpec, head_rotation
+from cmmvision.collision.scene import TABLE, Safety
+from cmmvision.collision.sweep import (
+    DEFAULT_SAGITTA_MM,
+    ConvexPolytope,
+    box_polytope,
+    cylinder_prism,
+    prism_sides,
+    sweep_polytope,
+)
+from cmmvision.collision.world import World, WorldObject
+from cmmvision.exceptions import CollisionError
+
+_BVH_CACHE: dict[str, Any] = {}
+_OCCUPANCY_CACHE: dict[str, Any] = {}
+_CREQ = fcl.CollisionRequest()
+_CREQ_CONTACT = fcl.CollisionRequest(num_max_contacts=1, enable_contact=True)
+_DREQ = fcl.DistanceRequest(enable_nearest_points=True)
+_BVH_NODE = fcl.CollisionObject(fcl.BVHModel()).getNodeType()
+_SPHERE_NODE = fcl.CollisionObject(fcl.Sphere(1.0)).getNodeType()
+
+
+# ------------------------------------------------------------------ results
+@dataclass(frozen=True)
+class Closest:
+    """The nearest pair: object, probe (or machine) part, and the nearest points.
+
+    ``point_mm`` lies on the object, ``probe_point_mm`` on the part; both (3,), CMM mm.
+    """
+
+    object: str
+    probe_part: str
+    distance_mm: float
+    point_mm: np.ndarray
+    probe_point_mm: np.ndarray
+
+    def to_json(self) -> dict[str, Any]:
+        return {"object": self.object, "probe_part": self.probe_part,
+                "point_mm": _round(self.point_mm)}
+
+
+@dataclass(frozen=True)
+class Contact:
+    """A contact (or the first approach within ``stop_mm``) along a move.
+
+    ``fraction`` is how far along the move (0 to 1); ``point_mm`` (3,) is on the object.
+    """
+
+    object: str
+    probe_part: str
+    fraction: float
+    point_mm: np.ndarray
+    touching: bool = True
+
+    def to_json(self) -> dict[str, Any]:
+        return {"object": self.object, "probe_part": self.probe_part,
+                "fraction": round(float(self.fraction), 6), "point_mm": _round(self.point_mm)}
+
+
+@dataclass(frozen=True)
+class PairClearance:
+    """Distance of one (part, object) pair; ``0`` and ``in_contact`` when they touch."""
+
+    object: str
+    probe_part: str
+    distance_mm: float
+    in_contact: bool
+    point_mm: np.ndarray | None = None
+    probe_point_mm: np.ndarray | None = None
+
+
+@dataclass(frozen=True)
+class Clearance:
+    """Result of :meth:`Engine.clearance` at one probe position.
+
+    Parameters
+    ----------
+    status : str
+        ``'clear'``, ``'warn'`` or ``'collision'`` under the world's :class:`Safety`.
+    min_clearance_mm : float
+        Smallest distance from any probe/machine part to any object or the table; 0 in contact.
+    in_contact : bool
+    closest : Closest or None
+        The nearest pair when separated.
+    contacts : tuple of PairClearance
+        The pairs in contact (surface contact or a part inside a solid).
+    pairs : tuple of PairClearance
+        Every pair within ``within_mm`` (default the warn threshold), nearest first.
+    """
+
+    status: str
+    min_clearance_mm: float
+    in_contact: bool
+    closest: Closest | None
+    contacts: tuple[PairClearance, ...] = ()
+    pairs: tuple[PairClearance, ...] = ()
+
+
+@dataclass(frozen=True)
+class MoveCheck:
+    """Result of :meth:`Engine.check_move` for a linear move.
+
+    Parameters
+    ----------
+    status : str
+        ``'clear'``, ``'warn'`` or ``'collision'``.
+    min_clearance_mm : float
+        Minimum clearance over the whole move (0 when touching); ``inf`` when
+        not computed (``clearance=False`` and nothing within ``clearance_mm``).
+    contact : Contact or None
+        The first contact (or first approach within ``stop_mm``), collisions only.
+    closest : Closest or None
+        Where the minimum clearance is attained, when separated.
+    start_mm, end_mm : ndarray, shape (3,)
+    head_angles_deg : tuple of float
+    """
+
+    status: str
+    min_clearance_mm: float
+    contact: Contact | None
+    closest: Closest | None
+    start_mm: np.ndarray = field(repr=False, default_factory=lambda: np.zeros(3))
+    end_mm: np.ndarray = field(repr=False, default_factory=lambda: np.zeros(3))
+    head_angles_deg: tuple[float, float] = (0.0, 0.0)
+
+    @property
+    def ok(self) -> bool:
+        """True unless the move is a collision."""
+        return self.status != "collision"
+
+
+def _round(v: np.ndarray, nd: int = 4) -> list[float]:
+    return [round(float(x), nd) for x in np.asarray(v).reshape(-1)]
+
+
+# ------------------------------------------------------------- fcl helpers
+def _tf(rotation: np.ndarray, translation: np.ndarray) -> Any:
+    """An fcl.Transform from a 3x3 rotation matrix and a translation only [9]."""
+    return fcl.Transform(np.ascontiguousarray(rotation, dtype=np.float64),
+                         np.ascontiguousarray(translation, dtype=np.float64))
+
+
+def bvh_model(vertices: np.ndarray, faces: np.ndarray) -> Any:
+    """An fcl BVHModel (OBBRSS) of a triangle mesh."""
+    m = fcl.BVHModel()
+    m.beginModel(len(vertices), len(faces))
+    m.addSubModel(np.ascontiguousarray(vertices, dtype=np.float64),
+                  np.ascontiguousarray(faces, dtype=np.int64))
+    m.endModel()
+    return m
+
+
+def convex_geometry(vertices: np.ndarray, faces: np.ndarray) -> Any:
+    """An fcl.Convex with faces flattened as ``[3, i, j, k, 3, ...]`` [11]."""
+    f = np.asarray(faces, dtype=np.int64)
+    flat = np.empty((len(f), 4), dtype=np.int64)
+    flat[:, 0] = 3
+    flat[:, 1:] = f
+    return fcl.Convex(np.ascontiguousarray(vertices, dtype=np.float64), len(f), flat.ravel())
+
+
+def collide(o1: Any, o2: Any) -> bool:
+    """Whether two fcl objects touch (fresh result per call [2])."""
+    return bool(fcl.collide(o1, o2, _CREQ, fcl.CollisionResult()) > 0)
+
+
+def contact_point(o1: Any, o2: Any) -> np.ndarray | None:
+    """One contact position (world frame) of two touching objects, or None."""
+    res = fcl.CollisionResult()
+    if fcl.collide(o1, o2, _CREQ_CONTACT, res) and res.contacts:
+        return np.asarray(res.contacts[0].pos, dtype=np.float64)
+    return None
+
+
+def _nearest_points(o1: Any, o2: Any, res: Any, d: float) -> tuple[np.ndarray, np.ndarray]:
+    """Nearest points of ``distance(o1, o2)`` as (on o1, on o2), world frame [4].
+
+    Measured on python-fcl 0.7: with a BVHModel operand the mesh point comes
+    first whatever the argument order, and for a Sphere both points are in
+    the objects' local frames; shape-shape pairs come in (o1, o2) order in
+    the world frame.  The interpretation is checked against the distance.
+    """
+    p, q = (np.asarray(x, dtype=np.float64) for x in res.nearest_points)
+    t1, t2 = o1.getNodeType(), o2.getNodeType()
+    mesh1, mesh2 = t1 == _BVH_NODE, t2 == _BVH_NODE
+    if mesh1 or mesh2:
+        mesh_obj, shape_obj = (o1, o2) if mesh1 else (o2, o1)
+        pm, ps = p, q
+        if shape_obj.getNodeType() == _SPHERE_NODE:
+            pm = mesh_obj.getRotation() @ pm + mesh_obj.getTranslation()
+            ps = shape_obj.getRotation() @ ps + shape_obj.getTranslation()
+        a, b = (pm, ps) if mesh1 else (ps, pm)
+    else:
+        a, b = p, q
+    if abs(float(np.linalg.norm(a - b)) - d) > 1e-6 + 1e-6 * abs(d):
+        if abs(float(np.linalg.norm(b - a)) - d) > 1e-4 + 1e-4 * abs(d):
+            raise CollisionError(f"fcl nearest points inconsistent with distance {d}")
+    return a, b
+
+
+def distance(o1: Any, o2: Any) -> tuple[float, np.ndarray, np.ndarray]:
+    """Distance and nearest points (on o1, on o2) of two *separated* objects [3]."""
+    res = fcl.DistanceResult()
+    d = float(fcl.distance(o1, o2, _DREQ, res))
+    a, b = _nearest_points(o1, o2, res, d)
+    return d, a, b
+
+
+# --------------------------------------------------------------- obstacles
+class _Obstacle:
+    """An object of the world as fcl sees it, with an inside test."""
+
+    def __init__(self, obj: WorldObject) -> None:
+        self.name = obj.name
+        self.kind = obj.kind
+        self.revision = obj.revision
+        self.key = obj.key
+        self.world2object = obj.pose.inverse()
+        self.poly: ConvexPolytope | None = None
+        self.params = obj.params
+        self.mesh = obj.mesh
+        if obj.kind == "box":
+            geom: Any = fcl.Box(*obj.params)
+        elif obj.kind == "cylinder":
+            geom = fcl.Cylinder(obj.params[0], obj.params[1])
+        elif obj.kind == "sphere":
+            geom = fcl.Sphere(obj.params[0])
+        elif obj.kind == "convex":
+            self.poly = ConvexPolytope.from_mesh(obj.mesh.vertices, obj.mesh.faces)
+            geom = convex_geometry(self.poly.vertices, self.poly.faces)
+        else:
+            geom = _BVH_CACHE.get(obj.key)
+            if geom is None:
+                geom = bvh_model(obj.mesh.vertices, obj.mesh.faces)
+                _BVH_CACHE[obj.key] = geom
+        self.geometry = geom
+        self.fcl = fcl.CollisionObject(geom, _tf(obj.pose.rotation, obj.pose.translation))
+        self.bounds = obj.bounds_mm()
+        self.local_bounds = np.asarray(obj.mesh.bounds, dtype=np.float64)
+
+    def contains(self, point_mm: np.ndarray) -> bool:
+        """Whether a CMM point is inside this solid."""
+        if np.any(point_mm < self.bounds[0]) or np.any(point_mm > self.bounds[1]):
+            return False
+        p = self.world2object.apply(point_mm)
+        if self.kind == "box":
+            return bool(np.all(np.abs(p) <= 0.5 * np.asarray(self.params)))
+        if self.kind == "cylinder":
+            r, h = self.params
+            return bool(p[0] ** 2 + p[1] ** 2 <= r * r and abs(p[2]) <= 0.5 * h)
+        if self.kind == "sphere":
+            return bool(p @ p <= self.params[0] ** 2)
+        if self.kind == "convex":
+            assert self.poly is not None
+            return bool(self.poly.contains(p)[0])
+        return _mesh_contains(self.key, self.mesh, p)
+
+
+def _mesh_contains(key: str, mesh: Any, p_local: np.ndarray) -> bool:
+    """Point-in-solid for a watertight mesh (open3d ray-casting occupancy, cached)."""
+    scene = _OCCUPANCY_CACHE.get(key)
+    if scene is None:
+        try:
+            import open3d as o3d
+        except ImportError:  # pragma: no cover - open3d is a dependency
+            return bool(mesh.contains(p_local[None, :])[0])
+        core: Any = o3d.core
+        scene = o3d.t.geometry.RaycastingScene()
+        scene.add_triangles(core.Tensor(np.asarray(mesh.vertices, dtype=np.float32)),
+                            core.Tensor(np.asarray(mesh.faces, dtype=np.uint32)))
+        _OCCUPANCY_CACHE[key] = scene
+    import open3d as o3d
+
+    tensor: Any = o3d.core.Tensor
+    q = tensor(np.asarray(p_local, dtype=np.float32).reshape(1, 3))
+    return bool(scene.compute_occupancy(q, nsamples=3).numpy()[0] > 0.5)
+
+
+# ------------------------------------------------------------ moving parts
+@dataclass
+class _Part:
+    """A probe or machine part: its stationary fcl object and sweep templates."""
+
+    name: str
+    kind: str  # 'sphere' | 'cylinder' | 'box'
+    radius_mm: float
+    local_z0: float  # cylinder extent along the local axis (probe parts)
+    local_z1: float
+    rotation: np.ndarray  # part frame -> CMM (head rotation, or identity for machine)
+    offset_mm: np.ndarray  # centre of the part relative to the reference point
+    follows: np.ndarray  # how the part moves with the tip displacement (1 = fully)
+    half_mm: np.ndarray  # box half sizes
+    ignore: frozenset[str]
+    obj: Any = None
+    poly: ConvexPolytope | None = None  # circumscribed prism / box, in the part frame
+    reference: str = "tip"
+
+    def center(self, ref_mm: np.ndarray) -> np.ndarray:
+        return ref_mm * self.follows + self.offset_mm
+
+    def axis(self) -> np.ndarray:
+        return self.rotation[:, 2]
+
+    def aabb(self, center: np.ndarray) -> np.ndarray:
+        if self.kind == "sphere":
+            e = np.full(3, self.radius_mm)
+        elif self.kind == "cylinder":
+            u = self.axis()
+            half = 0.5 * (self.local_z1 - self.local_z0)
+            e = np.abs(u) * half + self.radius_mm * np.sqrt(np.clip(1.0 - u * u, 0.0, 1.0))
+        else:
+            e = np.abs(self.rotation) @ self.half_mm
+        return np.vstack([center - e, center + e])
+
+    def lowest_z(self, center: np.ndarray) -> float:
+        return float(self.aabb(center)[0, 2])
+
+
+class Engine:
+    """Clearance and move checks of the probe (and machine) against a :class:`World`.
+
+    Parameters
+    ----------
+    world : World
+        Read at every query; changes are picked up through ``world.version``.
+    probe : ProbeSpec, optional
+        The probe; default ``world.probe``.  Change with :meth:`set_probe`.
+    machine : bool
+        Include the machine's moving parts (when the world has a machine).
+    sagitta_mm : float
+        Bound on how far the circumscribed prisms of swept cylinders stick
+        out (the clearance of a swept cylinder is low by at most this).
+
+    Notes
+    -----
+    Not thread-safe (fcl objects carry their poses): one Engine per thread.
+    """
+
+    def __init__(self, world: World, probe: ProbeSpec | None = None, *, machine: bool = True,
+                 sagitta_mm: float = DEFAULT_SAGITTA_MM) -> None:
+        self.world = world
+        self.sagitta_mm = float(sagitta_mm)
+        self.use_machine = bool(machine)
+        self._probe = probe or world.probe
+        self._obstacles: dict[str, _Obstacle] = {}
+        self._names: list[str] = []
+        self._lo = np.zeros((0, 3))
+        self._hi = np.zeros((0, 3))
+        self._synced = -1
+        self._parts_cache: dict[tuple[float, float], list[_Part]] = {}
+
+    # ------------------------------------------------------------ settings
+    @property
+    def probe(self) -> ProbeSpec:
+        return self._probe
+
+    @property
+    def safety(self) -> Safety:
+        return self.world.safety
+
+    def set_probe(self, probe: ProbeSpec) -> None:
+        """Mount another probe (stylus, head angles); rebuilds the part templates."""
+        self._probe = probe
+        self._parts_cache.clear()
+
+    def set_head_angles(self, head_angles_deg: Sequence[float]) -> None:
+        """Index the head to ``(A, B)`` degrees (the default for later queries)."""
+        self._probe = self._probe.with_head_angles(head_angles_deg)
+
+    # ----------------------------------------------------------- world sync
+    def _sync(self) -> None:
+        if self._synced == self.world.version:
+            return
+        current = {o.name: o for o in self.world.objects}
+        for name in list(self._obstacles):
+            if name not in current:
+                del self._obstacles[name]
+        for name, obj in current.items():
+            have = self._obstacles.get(name)
+            if have is None or have.revision != obj.revision:
+                if have is not None and have.key == obj.key:
+                    have.revision = obj.revision
+                    have.world2object = obj.pose.inverse()
+                    have.fcl.setTransform(_tf(obj.pose.rotation, obj.pose.translation))
+                    have.bounds = obj.bounds_mm()
+                else:
+                    self._obstacles[name] = _Obstacle(obj)
+        self._names = list(self._obstacles)
+        obs = [self._obstacles[n] for n in self._names]
+        self._lo = np.array([o.bounds[0] for o in obs]).reshape(-1, 3)
+        self._hi = np.array([o.bounds[1] for o in obs]).reshape(-1, 3)
+        self._synced = self.world.version
+
+    def _parts(self, head_angles_deg: Sequence[float] | None) -> list[_Part]:
+        ab = tuple(float(x) for x in (self._probe.head_angles_deg if head_angles_deg is None
+                                      else head_angles_deg))
+        if len(ab) != 2:
+            raise ValueError(f"head_angles_deg must be (A, B), got {head_angles_deg}")
+        key = (ab[0], ab[1])
+        parts = self._parts_cache.get(key)
+        if parts is not None:
+            return parts
+        rot = head_rotation(key)
+        parts = []
+        for pp in self._probe.parts():
+            if pp.kind == "sphere":
+                geom: Any = fcl.Sphere(pp.radius_mm)
+                part = _Part(pp.name, "sphere", pp.radius_mm, 0.0, 0.0, rot, np.zeros(3),
+                             np.ones(3), np.zeros(3), frozenset())
+            else:
+                geom = fcl.Cylinder(pp.radius_mm, pp.length_mm)
+                mid = 0.5 * (pp.start_mm + pp.end_mm)
+                half = 0.5 * pp.length_mm
+                part = _Part(pp.name, "cylinder", pp.radius_mm, -half, half, rot,
+                             rot[:, 2] * mid, np.ones(3), np.zeros(3), frozenset())
+                part.poly = cylinder_prism(pp.radius_mm, -half, half,
+                                           prism_sides(pp.radius_mm, self.sagitta_mm))
+            part.obj = fcl.CollisionObject(geom, _tf(rot, np.zeros(3)))
+            parts.append(part)
+        machine = self.world.machine if self.use_machine else None
+        if machine is not None:
+            pivot_off = self._probe.total_length_mm * rot[:, 2]
+            for mp in machine.parts:
+                if mp.kind == "box":
+                    geom = fcl.Box(*mp.size_mm)
+                    poly = box_polytope(mp.size_mm)
+                    half_mm = 0.5 * mp.size_mm
+                else:
+                    geom = fcl.Cylinder(mp.size_mm[0], mp.size_mm[2])
+                    poly = cylinder_prism(mp.size_mm[0], -0.5 * mp.size_mm[2],
+                                          0.5 * mp.size_mm[2],
+                                          prism_sides(mp.size_mm[0], self.sagitta_mm))
+                    half_mm = np.zeros(3)
+                # centre = follows * (tip + pivot_off) + center_mm
+                kind = "box" if mp.kind == "box" else "cylinder"
+                part = _Part(mp.name, kind, float(mp.size_mm[0]) if kind == "cylinder" else 0.0,
+                             -0.5 * mp.size_mm[2], 0.5 * mp.size_mm[2], np.eye(3),
+                             mp.follows * pivot_off + mp.center_mm, mp.follows.copy(), half_mm,
+                             frozenset(mp.ignore), reference="pivot")
+                part.poly = poly
+                part.obj = fcl.CollisionObject(geom, _tf(np.eye(3), np.zeros(3)))
+                parts.append(part)
+        self._parts_cache[key] = parts
+        return parts
+
+    # ---------------------------------------------------------- primitives
+    def _candidates(self, lo: np.ndarray, hi: np.ndarray) -> np.ndarray:
+        """Lower bounds (AABB distances) from a box to every obstacle, shape (N,)."""
+        gap = np.maximum(0.0, np.maximum(self._lo - hi, lo - self._hi))
+        return np.sqrt(np.einsum("ij,ij->i", gap, gap))
+
+    def _table_distance(self, low_z: float) -> float:
+        return low_z - self.world.table_z_mm
+
+    # ------------------------------------------------------------ queries
+    def clearance(self, tip_mm: Sequence[float] | np.ndarray,
+                  head_angles_deg: Sequence[float] | None = None, *,
+                  within_mm: float | None = None) -> Clearance:
+        """Clearance of the probe (and machine) at a tip position.
+
+        Parameters
+        ----------
+        tip_mm : array_like, shape (3,), mm
+            Tip centre in CMM coordinates.
+        head_angles_deg : (A, B), optional
+            Default: the probe's current head angles.
+        within_mm : float, optional
+            List every pair closer than this in ``pairs`` (default ``clearance_mm``).
+
+        Returns
+        -------
+        Clearance
+        """
+        tip = _point(tip_mm, "tip_mm")
+        self._sync()
+        within = self.safety.clearance_mm if within_mm is None else float(within_mm)
+        parts = self._parts(head_angles_deg)
+        contacts: list[PairClearance] = []
+        pending: list[tuple[float, _Part, int]] = []
+        table_pairs: list[PairClearance] = []
+        for part in parts:
+            c = part.center(tip)
+            part.obj.setTranslation(c)
+            box = part.aabb(c)
+            dz = self._table_distance(float(box[0, 2]))
+            if TABLE not in part.ignore:
+                if dz <= 0:
+                    contacts.append(PairClearance(TABLE, part.name, 0.0, True))
+                else:
+                    lowest = self._lowest_point(part, c)
+                    table_pairs.append(PairClearance(
+                        TABLE, part.name, dz, False,
+                        np.array([lowest[0], lowest[1], self.world.table_z_mm]), lowest))
+            if not self._names:
+                continue
+            lb = self._candidates(box[0], box[1])
+            for i in range(len(lb)):
+                ob = self._obstacles[self._names[i]]
+                if ob.name in part.ignore:
+                    continue
+                if lb[i] <= 0.0 and (collide(part.obj, ob.fcl) or ob.contains(c)):
+                    contacts.append(PairClearance(ob.name, part.name, 0.0, True))
+                    continue
+                pending.append((float(lb[i]), part, int(i)))
+        pending.sort(key=lambda x: x[0])
+        best = min((p.distance_mm for p in table_pairs), default=math.inf)
+        pairs: list[PairClearance] = list(p for p in table_pairs if p.distance_mm < within)
+        closest: Closest | None = None
+        for p in table_pairs:
+            if p.distance_mm == best and p.point_mm is not None and p.probe_point_mm is not None:
+                closest = Closest(TABLE, p.probe_part, best, p.point_mm, p.probe_point_mm)
+        for lb_i, part, i in pending:
+            if lb_i >= max(best, within):
+                break
+            ob = self._obstacles[self._names[i]]
+            d, a, b = distance(part.obj, ob.fcl)
+            if d < within:
+                pairs.append(PairClearance(ob.name, part.name, d, False, b, a))
+            if d < best:
+                best = d
+                closest = Closest(ob.name, part.name, d, b, a)
+        pairs.sort(key=lambda p: p.distance_mm)
+        if contacts:
+            return Clearance("collision", 0.0, True, None, tuple(contacts),
+                             tuple(contacts) + tuple(pairs))
+        status = self.safety.classify(best, False)
+        return Clearance(status, best, False, closest, (), tuple(pairs))
+
+    def _lowest_point(self, part: _Part, c: np.ndarray) -> np.ndarray:
+        if part.kind == "sphere":
+            return c - np.array([0.0, 0.0, part.radius_mm])
+        if part.kind == "box":
+            return np.array([c[0], c[1], c[2] - float((np.abs(part.rotation) @ part.half_mm)[2])])
+        u = part.axis()
+        half = 0.5 * (part.local_z1 - part.local_z0)
+        end = c - np.sign(u[2]) * half * u if u[2] != 0 else c
+        w = np.array([u[0] * u[2], u[1] * u[2], u[2] * u[2] - 1.0])  # -z with u removed
+        n = np.linalg.norm(w)
+        return end + (w / n * part.radius_mm if n > 1e-12 else np.zeros(3))
+
+    # ---------------------------------------------------------------- moves
+    def _swept(self, part: _Part, start_c: np.ndarray, d: np.ndarray) -> Any:
+        """An fcl object of the part swept from centre ``start_c`` by ``d`` (exact / outer)."""
+        length = float(np.linalg.norm(d))
+        if length == 0.0:
+            part.obj.setTranslation(start_c)
+            return part.obj
+        if part.kind == "sphere":
+            rot = _frame_z(d / length)
+            return fcl.CollisionObject(fcl.Capsule(part.radius_mm, length),
+                                       _tf(rot, start_c + 0.5 * d))
+        if part.kind == "cylinder":
+            u = part.axis()
+            along = float(d @ u)
+            if np.linalg.norm(d - along * u) <= 1e-9 * max(1.0, length):
+                total = (part.local_z1 - part.local_z0) + abs(along)
+                return fcl.CollisionObject(fcl.Cylinder(part.radius_mm, total),
+                                           _tf(part.rotation, start_c + 0.5 * d))
+        assert part.poly is not None
+        d_local = part.rotation.T @ d
+        poly = sweep_polytope(part.poly, d_local)
+        return fcl.CollisionObject(convex_geometry(poly.vertices, poly.faces),
+                                   _tf(part.rotation, start_c))
+
+    def check_move(self, start_mm: Sequence[float] | np.ndarray,
+                   end_mm: Sequence[float] | np.ndarray,
+                   head_angles_deg: Sequence[float] | None = None, *,
+                   clearance: bool = True,
+                   skip: Callable[[str, str], bool] | None = None) -> MoveCheck:
+        """Check a linear move of the tip from ``start_mm`` to ``end_mm``.
+
+        Parameters
+        ----------
+        start_mm, end_mm : array_like, shape (3,), mm
+            Tip centre positions in CMM coordinates.
+        head_angles_deg : (A, B), optional
+            Default: the probe's current head angles.
+        clearance : bool
+            Also compute the minimum clearance over the move (branch and bound
+            over distances).  With ``False`` only pairs whose bounding boxes
+            come within ``clearance_mm`` are measured, which is enough for the
+            status; ``min_clearance_mm`` is then ``inf`` for a clear move.
+        skip : callable (object, part) -> bool, optional
+            Allowed contacts: pairs for which it returns True are not checked.
+
+        Returns
+        -------
+        MoveCheck
+        """
+        a = _point(start_mm, "start_mm")
+        b = _point(end_mm, "end_mm")
+        self._sync()
+        ab = self._probe.head_angles_deg if head_angles_deg is None else head_angles_deg
+        ab_t = (float(ab[0]), float(ab[1]))
+        d = b - a
+        safety = self.safety
+        stop = safety.stop_mm
+        parts = self._parts(ab_t)
+        touches: list[tuple[str, _Part, Any]] = []  # (object, part, obstacle or None)
+        near: list[tuple[float, _Part, Any, Any]] = []  # (lower bound, part, swept, obstacle)
+        table_best = (math.inf, None)  # type: tuple[float, _Part | None]
+        limit = math.inf if clearance else safety.clearance_mm
+        swept_cache: dict[str, Any] = {}
+        for part in parts:
+            pd = d * part.follows
+            c0 = part.center(a)
+            box0 = part.aabb(c0)
+            lo = np.minimum(box0[0], box0[0] + pd)
+            hi = np.maximum(box0[1], box0[1] + pd)
+            if TABLE not in part.ignore and not (skip and skip(TABLE, part.name)):
+                dz = self._table_distance(float(lo[2]))
+                if dz <= 0:
+                    touches.append((TABLE, part, None))
+                elif dz < table_best[0]:
+                    table_best = (dz, part)
+            if not self._names:
+                continue
+            lb = self._candidates(lo, hi)
+            for i in np.flatnonzero(lb < limit):
+                ob = self._obstacles[self._names[i]]
+                if ob.name in part.ignore or (skip and skip(ob.name, part.name)):
+                    continue
+                sw = swept_cache.get(part.name)
+                if sw is None:
+                    sw = self._swept(part, c0, pd)
+                    swept_cache[part.name] = sw
+                if lb[i] <= 0.0 and (collide(sw, ob.fcl) or ob.contains(c0)):
+                    touches.append((ob.name, part, ob))
+                    continue
+                near.append((float(lb[i]), part, sw, ob))
+        if touches:
+            first = self._first_contact(a, d, touches)
+            return MoveCheck("collision", 0.0, first, None, a, b, ab_t)
+        best = table_best[0]
+        closest: Closest | None = None
+        if table_best[1] is not None:
+            closest = self._table_closest(table_best[1], a, d)
+        near.sort(key=lambda x: x[0])
+        measured: list[tuple[float, _Part, Any, Any]] = []
+        for lb_i, part, sw, ob in near:
+            if lb_i >= best:
+                break
+            dist, pa, pb = distance(sw, ob.fcl)
+            measured.append((dist, part, sw, ob))
+            if dist < best:
+                best = dist
+                closest = Closest(ob.name, part.name, dist, pb, pa)
+        if not clearance and best >= safety.clearance_mm:
+            # pairs beyond clearance_mm were not measured: only a bound is known
+            return MoveCheck("clear", math.inf, None, None, a, b, ab_t)
+        status = safety.classify(best, False)
+        contact: Contact | None = None
+        if status == "collision":
+            within_pairs = [(m[1], m[3]) for m in measured if m[0] < stop]
+            for lb_i, part, _sw, ob in near:
+                if lb_i < stop and not any(p is part and o is ob for p, o in within_pairs):
+                    if any(m[1] is part and m[3] is ob for m in measured):
+                        continue
+                    if distance(_sw, ob.fcl)[0] < stop:
+                        within_pairs.append((part, ob))
+            contact = self._first_within(a, d, within_pairs, table_best, stop)
+        return MoveCheck(status, best, contact, closest, a, b, ab_t)
+
+    def _table_closest(self, part: _Part, a: np.ndarray, d: np.ndarray) -> Closest:
+        pd = d * part.follows
+        c = part.center(a) + (pd if pd[2] < 0 else 0.0)
+        low = self._lowest_point(part, c)
+        point = np.array([low[0], low[1], self.world.table_z_mm])
+        return Closest(TABLE, part.name, float(low[2] - point[2]), point, low)
+
+    def _first_contact(self, a: np.ndarray, d: np.ndarray,
+                       touches: list[tuple[str, _Part, Any]]) -> Contact:
+        """The earliest touching pair's fraction by bisection on swept prefixes."""
+        tol = _fraction_tol(d)
+        best: Contact | None = None
+        for name, part, ob in touches:
+            if best is not None and best.fraction == 0.0:
+                break
+            pd = d * part.follows
+            c0 = part.center(a)
+            upper = 1.0 if best is None else best.fraction
+            if ob is None:  # the table, analytic
+                low0 = part.lowest_z(c0) - self.world.table_z_mm
+                if low0 <= 0:
+                    t = 0.0
+                else:
+                    t = low0 / -pd[2] if pd[2] < 0 else 1.0
+                if best is not None and t >= best.fraction:
+                    continue
+                low = self._lowest_point(part, c0 + t * pd)
+                best = Contact(TABLE, part.name, float(t),
+                               np.array([low[0], low[1], self.world.table_z_mm]))
+                continue
+
+            def hit(t: float, part: _Part = part, ob: Any = ob, c0: np.ndarray = c0,
+                    pd: np.ndarray = pd) -> bool:
+                if t == 0.0:
+                    part.obj.setTranslation(c0)
+                    return collide(part.obj, ob.fcl) or ob.contains(c0)
+                return collide(self._swept(part, c0, t * pd), ob.fcl)
+
+            if best is not None and not hit(upper):
+                continue
+            t = _bisect(hit, upper, tol)
+            point = self._contact_point(part, ob, c0, pd, t, tol)
+            best = Contact(name, part.name, float(t), point)
+        assert best is not None
+        return best
+
+    def _contact_point(self, part: _Part, ob: Any, c0: np.ndarray, pd: np.ndarray, t: float,
+                       tol: float) -> np.ndarray:
+        """A point on the obstacle where the part touches at fraction ``t``."""
+        t_lo = max(0.0, t - tol)
+        part.obj.setTranslation(c0 + t_lo * pd)
+        if t > 0.0 and not collide(part.obj, ob.fcl):
+            _, pa, pb = distance(part.obj, ob.fcl)
+            return pb
+        part.obj.setTranslation(c0 + t * pd)
+        p = contact_point(part.obj, ob.fcl)
+        return p if p is not None else c0 + t * pd
+
+    def _first_within(self, a: np.ndarray, d: np.ndarray, pairs: list[tuple[_Part, Any]],
+                      table_best: tuple[float, _Part | None], stop: float) -> Contact:
+        """Where a move that does not touch first comes within ``stop_mm`` of anything."""
+        tol = _fraction_tol(d)
+        best: Contact | None = None
+        tpart = table_best[1]
+        if tpart is not None and table_best[0] < stop:
+            pd = d * tpart.follows
+            c0 = tpart.center(a)
+            low0 = tpart.lowest_z(c0) - self.world.table_z_mm
+            t = 0.0 if low0 < stop else (low0 - stop) / -pd[2]
+            t = float(min(max(t, 0.0), 1.0))
+            low = self._lowest_point(tpart, c0 + t * pd)
+            best = Contact(TABLE, tpart.name, t,
+                           np.array([low[0], low[1], self.world.table_z_mm]), False)
+        for part, ob in pairs:
+            pd = d * part.follows
+            c0 = part.center(a)
+
+            def within(t: float, part: _Part = part, ob: Any = ob, c0: np.ndarray = c0,
+                       pd: np.ndarray = pd) -> bool:
+                return distance(self._swept(part, c0, t * pd), ob.fcl)[0] < stop
+
+            upper = 1.0 if best is None else best.fraction
+            if best is not None and not within(upper):
+                continue
+            t = _bisect(within, upper, tol)
+            part.obj.setTranslation(c0 + t * pd)
+            _, pa, pb = distance(part.obj, ob.fcl)
+            best = Contact(ob.name, part.name, float(t), pb, False)
+        assert best is not None
+        return best
+
+
+def _fraction_tol(d: np.ndarray) -> float:
+    """Bisection tolerance on the fraction: 1e-4, finer for long moves (<= 1 um)."""
+    length = float(np.linalg.norm(d))
+    return min(1e-4, 1e-3 / length) if length > 0 else 1e-4
+
+
+def _bisect(pred: Callable[[float], bool], upper: float, tol: float) -> float:
+    """Smallest t in [0, upper] with pred(t) (pred(upper) true), to within ``tol`` above."""
+    if pred(0.0):
+        return 0.0
+    lo, hi = 0.0, upper
+    while hi - lo > tol:
+        mid = 0.5 * (lo + hi)
+        if pred(mid):
+            hi = mid
+        else:
+            lo = mid
+    return hi
+
+
+def _frame_z(z: np.ndarray) -> np.ndarray:
+    """A rotation whose third column is the unit vector ``z``."""
+    helper = np.array([1.0, 0.0, 0.0]) if abs(z[0]) < 0.9 else np.array([0.0, 1.0, 0.0])
+    x = np.cross(helper, z)
+    x /= np.linalg.norm(x)
+    y = np.cross(z, x)
+    return np.column_stack([x, y, z])
+
+
+def _point(value: Any, name: str) -> np.ndarray:
+    arr = np.asarray(value, dtype=np.float64).reshape(-1)
+    if arr.shape != (3,) or not np.all(np.isfinite(arr)):
+        raise ValueError(f"{name} must be 3 finite numbers, got {value!r}")
+    return arr
