@@ -299,12 +299,12 @@ def _fit_blob(contour: np.ndarray, mask: np.ndarray, u8: np.ndarray, r_min: floa
     best = int(np.argmax(counts))
     inl = res[best] < tol
     params = prm_arr[best]
-    for _ in range(2):
+    for tol_k in (tol, 0.9, 0.7):  # tighten: drop the junctions with an occluder's edge
         if inl.sum() < 6:
             return None
         c, ax, t = _ellipse_params(cv2.fitEllipse(pts[inl].astype(np.float32)))
         params = np.array([c[0], c[1], ax[0], ax[1], t])
-        inl = _residuals_many(pts, params[None])[0] < tol
+        inl = _residuals_many(pts, params[None])[0] < tol_k
     c, ax, t = params[:2], params[2:4], float(params[4])
     r = float(np.sqrt(ax[0] * ax[1]))
     if not (r_min <= r <= r_max and ax[0] <= 1.8 * ax[1]):

@@ -101,7 +101,7 @@ class EdgeOptions:
     max_normal_angle_deg: float = 30.0
     guard_px: float = 3.0
     min_chain_px: int = 5
-    profile_half_px: float = 4.0
+    profile_half_px: float = 6.0
     profile_step_px: float = 0.5
     outlier_sigma: float = 3.5
     outlier_floor_px: float = 0.1
@@ -331,7 +331,7 @@ def _fit_profile(u: np.ndarray, y: np.ndarray, radius: float, ref_in: float,
                  ref_out: float) -> tuple[float, float]:
     """Fit (s, sigma) of the pooled normalised profiles; returns (s, sigma), px."""
     # bin the pooled samples (robust median per 0.1 px bin) to keep the fit small
-    edges = np.arange(-ref_out - 0.05, ref_out + 0.1, 0.1)
+    edges = np.arange(ref_in - 0.55, ref_out + 0.1, 0.1)
     which = np.digitize(u, edges)
     ub, yb = [], []
     for k in np.unique(which):
@@ -568,8 +568,8 @@ def extract_edges(
     keep_idx = np.nonzero(inl)[0]
     shift = tpk[keep_idx].copy()
     if opt.bias_correction == "model":
-        ref_out = opt.profile_half_px - 1.0
-        ref_in = -min(2.0, opt.profile_half_px - 1.5)
+        ref_out = min(4.0, opt.profile_half_px - 1.0)
+        ref_in = -min(4.0, opt.profile_half_px - 1.5, 0.3 * r)
         u_all = t[None, :] - tpk[keep_idx, None]
         pr = prof[keep_idx]
         # per-profile normalisation: 0 at ref_out, 1 at ref_in (linear interpolation)
@@ -579,7 +579,7 @@ def extract_edges(
         good = span > 0.25 * float(np.median(span))
         yn = (pr[good] - y_out[good, None]) / span[good, None]
         uu_pool = u_all[good]
-        inside = np.abs(uu_pool) <= ref_out
+        inside = (uu_pool >= ref_in - 0.5) & (uu_pool <= ref_out)
         offset, blur = _fit_profile(uu_pool[inside], yn[inside], r, ref_in, ref_out)
         shift = shift + offset + blur ** 2 / (2.0 * rc[keep_idx])
     pts_out = p[keep_idx] + shift[:, None] * nrm[keep_idx]

@@ -1,0 +1,172 @@
+"""extract_edges on rendered images with an exact outline."""
+
+from __future__ import annotations
+
+import importlib.util
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from cmmvision.calibration.detect import DetectFailure, find_sphere
+from cmmvision.calibration.edges import EdgeOptions, EdgeResult, extract_edges
+
+_spec = importlib.util.spec_from_file_location(
+    "edge_render", Path(__file__).with_name("edge_render.py"))
+assert _spec is not None and _spec.loader is not None
+er = importlib.util.module_from_spec(_spec)
+_spec.loader.exec_module(er)
+
+NONE = EdgeOptions(bias_correction="none")
+
+
+def _shape_for(center, axes):
+    m = int(np.ceil(max(center[0], center[1]) + max(axes) + 30))
+    return (m, m)
+
+
+@pytest.mark.parametrize(("axes", "angle", "blur"), [
+    ((15.0, 15.0), 0.0, 0.7),
+    ((50.0, 46.0), 0.5, 0.7),
+    ((50.0, 50.0), 0.0, 1.0),
+    ((150.0, 135.0), 2.0, 1.0),
+])
+def test_extract_edges_corrected_points_on_exact_outline(axes, angle, blur):
+    center = (axes[0] + 25.37, axes[0] + 20.81)
+    img = er.render(_shape_for(center, axes), center, axes, angle, blur_sigma_px=blur,
+                    ambient=0.3, diffuse=0.55, supersample=8 if axes[0] < 100 else 4)
+    res = extract_edges(img)
+    assert isinstance(res, EdgeResult) and res.ok and res
+    d = er.outline_distance(res.points_px, center, axes, angle)
+    assert abs(d.mean()) < 0.02          # the stated target on noise-free renders
+    assert np.abs(d).max() < 0.2
+    # nearly the whole outline is kept (a few px per chain end at most)
+    assert res.kept_count > 0.9 * 2 * np.pi * np.sqrt(axes[0] * axes[1]) * 0.75
+    assert res.points_px.shape == (res.kept_count, 2)
+    assert res.normals.shape == (res.kept_count, 2) and res.weights.shape == (res.kept_count,)
+    assert abs(res.blur_sigma_px - np.hypot(blur, 0.29)) < 0.1
+
+
+def test_extract_edges_uncorrected_edge_sits_inside_the_silhouette():
+    """The known systematic effect: the Gaussian (max-gradient) edge lies inside."""
+    center, axes = (80.3, 80.8), (50.0, 50.0)
+    img = er.render((170, 170), center, axes, blur_sigma_px=1.0, ambient=0.3, diffuse=0.55)
+    raw = extract_edges(img, options=NONE)
+    fixed = extract_edges(img)
+    d_raw = er.outline_distance(raw.points_px, center, axes)
+    d_fix = er.outline_distance(fixed.points_px, center, axes)
+    assert d_raw.mean() < -0.1                 # a fraction of a pixel inside
+    assert abs(d_fix.mean()) < 0.02
+    assert fixed.offset_px == pytest.approx(-d_raw.mean(), abs=0.03)
+    assert raw.offset_px == 0.0 and np.isnan(raw.blur_sigma_px)
+    # a flat (unshaded) disc has only the small curvature shift sigma^2 / (2 R)
+    flat = er.render((170, 170), center, axes, blur_sigma_px=1.0, ambient=0.85, diffuse=0.0)
+    d_flat = er.outline_distance(extract_edges(flat, options=NONE).points_px, center, axes)
+    assert d_flat.mean() == pytest.approx(-(1.0 + 1 / 12) / (2 * 50), abs=0.006)
+
+
+def test_extract_edges_normals_point_outward():
+    center, axes = (90.3, 85.8), (60.0, 50.0)
+    img = er.render((180, 180), center, axes, 0.3, blur_sigma_px=0.8)
+    res = extract_edges(img)
+    c, s = np.cos(0.3), np.sin(0.3)
+    p = res.points_px - center
+    x, y = c * p[:, 0] + s * p[:, 1], -s * p[:, 0] + c * p[:, 1]
+    gx, gy = x / axes[0] ** 2, y / axes[1] ** 2
+    n = np.stack([c * gx - s * gy, s * gx + c * gy], axis=1)
+    n /= np.linalg.norm(n, axis=1, keepdims=True)
+    assert np.allclose(np.linalg.norm(res.normals, axis=1), 1.0)
+    assert np.min(np.sum(n * res.normals, axis=1)) > 0.97
+
+
+def test_extract_edges_rejects_fixture_edge():
+    center, r = (160.3, 150.8), 60.0
+    occ = ((center[0], center[1] + 0.55 * r), (0.2, 1.0), 0.15)
+    img = er.render((300, 320), center, (r, r), blur_sigma_px=0.8, occluder=occ,
+                    ambient=0.3, diffuse=0.55)
+    res = extract_edges(img)
+    assert res.ok
+    d = er.outline_distance(res.points_px, center, (r, r))
+    assert np.abs(d).max() < 0.2 and abs(d.mean()) < 0.03
+    # nothing kept on or near the fixture's edge
+    n = np.array([0.2, 1.0]) / np.hypot(0.2, 1.0)
+    side = (res.points_px - occ[0]) @ n
+    assert side.max() < -2.0
+    assert res.counts["band"] > res.kept_count
+
+
+def test_extract_edges_cluttered_background(rng):
+    clutter = [(0, 0, 90, 300, 0.35), (215, 20, 320, 90, 0.5), (120, 215, 300, 300, 0.3)]
+    center, axes = (160.2, 140.6), (40.0, 40.0)
+    img = er.render((300, 320), center, axes, blur_sigma_px=0.8, noise_sigma=0.004, rng=rng,
+                    clutter=clutter, ambient=0.3, diffuse=0.55)
+    res = extract_edges(img)
+    d = er.outline_distance(res.points_px, center, axes)
+    assert res.ok and np.abs(d).max() < 0.3 and abs(d.mean()) < 0.03
+
+
+def test_extract_edges_noisy_image_is_unbiased(rng):
+    center, axes = (100.4, 100.7), (70.0, 70.0)
+    means = []
+    for _ in range(3):
+        img = er.render((200, 200), center, axes, blur_sigma_px=0.8, noise_sigma=0.01, rng=rng,
+                        ambient=0.3, diffuse=0.55)
+        res = extract_edges(img)
+        d = er.outline_distance(res.points_px, center, axes)
+        assert res.ok and np.abs(d).max() < 1.0
+        means.append(d.mean())
+    assert abs(np.mean(means)) < 0.03
+
+
+def test_extract_edges_16_bit_and_8_bit_match_float():
+    center, axes = (80.3, 80.8), (45.0, 45.0)
+    img = er.render((170, 170), center, axes, blur_sigma_px=0.8, ambient=0.3, diffuse=0.55,
+                    dtype=np.float64)
+    outs = [extract_edges(x) for x in (img, np.rint(img * 65535).astype(np.uint16),
+                                       np.rint(img * 255).astype(np.uint8))]
+    dm = [er.outline_distance(o.points_px, center, axes).mean() for o in outs]
+    assert abs(dm[0] - dm[1]) < 0.002 and abs(dm[2]) < 0.02
+
+
+def test_extract_edges_failures_are_values():
+    res = extract_edges(np.full((100, 100), 0.2, np.float32))
+    assert not res and not res.ok and res.reason == "blank image (no contrast)"
+    assert isinstance(res.candidate, DetectFailure)
+    assert res.points_px.shape == (0, 2) and res.kept_count == 0
+    two = np.maximum(er.render((200, 300), (60.2, 100.0), (30.0, 30.0)),
+                     er.render((200, 300), (220.2, 100.0), (30.0, 30.0)))
+    assert extract_edges(two).reason.startswith("two spheres")
+    with pytest.raises(ValueError, match="empty"):
+        extract_edges(np.zeros((0, 0)))
+
+
+def test_extract_edges_too_few_points_is_not_ok():
+    img = er.render((120, 120), (60.3, 60.2), (20.0, 20.0), blur_sigma_px=0.8)
+    res = extract_edges(img, options=EdgeOptions(min_points=10_000))
+    assert not res.ok and "too few" in res.reason
+
+
+def test_extract_edges_uses_given_candidate():
+    img = er.render((170, 170), (80.3, 80.8), (45.0, 45.0), blur_sigma_px=0.8)
+    cand = find_sphere(img)
+    assert extract_edges(img, cand).candidate is cand
+
+
+def test_edges_undistorted_matches_camera(paper_camera):
+    img = er.render((1024, 1280), (900.3, 300.8), (45.0, 42.0), 0.2, blur_sigma_px=0.8)
+    res = extract_edges(img)
+    und = res.edges_undistorted(paper_camera)
+    assert und.shape == res.points_px.shape
+    assert np.allclose(paper_camera.project(
+        np.column_stack([paper_camera.ideal_px_to_normalized(und), np.ones(len(und))])),
+        res.points_px, atol=1e-6)
+
+
+@pytest.mark.parametrize(("kw", "match"), [
+    ({"bias_correction": "magic"}, "bias_correction"),
+    ({"band_px": -1.0}, "band_px"),
+    ({"profile_step_px": 0.3}, "divide"),
+])
+def test_edge_options_validate(kw, match):
+    with pytest.raises(ValueError, match=match):
+        EdgeOptions(**kw)
