@@ -39,25 +39,12 @@ import trimesh
 
 from cmmvision.camera import Camera
 from cmmvision.frames import RigidTransform
+from cmmvision.tracking.markers import aruco_dictionary
 
 TABLE_INDEX = 0
 """Value of :attr:`WorkspaceFrame.body_index` for pixels that see the table."""
 NOTHING_INDEX = -1
 """Value of :attr:`WorkspaceFrame.body_index` for pixels that see nothing (background)."""
-
-
-def aruco_dictionary(name: str) -> Any:
-    """The ``cv2.aruco`` predefined dictionary called ``name`` (e.g. ``"DICT_APRILTAG_36h11"``).
-
-    Raises
-    ------
-    ValueError
-        If OpenCV has no predefined dictionary of that name.
-    """
-    code = getattr(cv2.aruco, str(name), None)
-    if not isinstance(code, int) or not str(name).startswith("DICT_"):
-        raise ValueError(f"unknown cv2.aruco dictionary {name!r}")
-    return cv2.aruco.getPredefinedDictionary(code)
 
 
 def marker_texture(dictionary: str, marker_id: int) -> np.ndarray:

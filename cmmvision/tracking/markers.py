@@ -1,0 +1,486 @@
+"""Fiducial markers: detection, sub-pixel corners, poses, and hysteresis.
+
+Pipeline for one frame:
+
+1. :class:`MarkerDetector` finds ``cv2.aruco`` markers (one detector per
+   dictionary in use), on the full frame or on regions of interest predicted
+   from the last poses.
+2. Corners are refined by :func:`refine_corners`: cv2.aruco's corner
+   refinement (``CORNER_REFINE_SUBPIX``) is biased toward the inside of a
+   blurred convex corner by 0.15-0.2 px on a ~50 px marker, so each side of
+   the black square is instead located by sub-pixel edge points (the
+   mid-level crossing of the intensity profile across the edge, between the
+   local black and white levels, which blur does not move), undistorted
+   through the camera model, fitted with a straight line (the sides are straight
+   after undistortion), and adjacent lines intersected.  On simulated frames
+   this brings the corner error from ~0.2 px to a few hundredths.
+3. :func:`marker_pose` solves each marker's pose with ``cv2.solvePnP``
+   (``SOLVEPNP_IPPE_SQUARE``) on the undistorted (normalized) corners.
+4. :func:`object_pose` turns that into the object's pose in CMM coordinates
+   through the calibration (``object2cmm = camera2cmm @ marker2camera @
+   object2marker``).  An object that rests on the table may only slide and
+   turn on it: its pose is ``T(x, y, z0) Rz(yaw) R0`` about its nominal pose
+   (z0, R0), and (x, y, yaw) are solved by Gauss-Newton on the corner
+   reprojection errors (a single camera is weak along its viewing ray, the
+   table removes exactly that weakness).
+5. :class:`PoseFilter` holds the reported pose so noise does not flicker the
+   world: a new estimate replaces it when it moves more than a threshold, or
+   when N consecutive estimates agree on a smaller but real change.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Iterable, Sequence
+from dataclasses import dataclass, field
+
+import cv2
+import numpy as np
+
+from cmmvision.camera import Camera
+from cmmvision.frames import RigidTransform, rotvec_to_matrix
+
+_HALF_CORNERS = np.array([[-1.0, 1.0, 0.0], [1.0, 1.0, 0.0], [1.0, -1.0, 0.0], [-1.0, -1.0, 0.0]])
+
+
+def aruco_dictionary(name: str) -> cv2.aruco.Dictionary:
+    """The ``cv2.aruco`` predefined dictionary called ``name`` (e.g. ``"DICT_APRILTAG_36h11"``).
+
+    Raises
+    ------
+    ValueError
+        If OpenCV has no predefined dictionary of that name.
+    """
+    code = getattr(cv2.aruco, str(name), None)
+    if not isinstance(code, int) or not str(name).startswith("DICT_"):
+        raise ValueError(f"unknown cv2.aruco dictionary {name!r}")
+    return cv2.aruco.getPredefinedDictionary(code)
+
+
+def marker_corners_local(size_mm: float) -> np.ndarray:
+    """The black square's corners in the marker frame, cv2.aruco order, shape (4, 3), mm.
+
+    ``(-s/2, s/2, 0), (s/2, s/2, 0), (s/2, -s/2, 0), (-s/2, -s/2, 0)`` (FORMATS.md section 4).
+    """
+    return _HALF_CORNERS * (float(size_mm) / 2.0)
+
+
+@dataclass(frozen=True)
+class MarkerSpec:
+    """A marker that tracks an object (the ``[object.marker]`` table of a scene).
+
+    The scene's own ``cmmvision.collision.scene.Marker`` has the same fields and may be
+    passed wherever a MarkerSpec is expected.
+
+    Parameters
+    ----------
+    dictionary : str
+        ``cv2.aruco`` predefined dictionary name.
+    id : int
+        The marker id (the name the scene file uses).
+    size_mm : float
+        Black square's edge length, mm.
+    marker2object : RigidTransform
+        The marker's frame in the object's frame.
+    rests_on_table : bool
+        Only x, y and yaw of the object may change.
+    """
+
+    dictionary: str
+    id: int
+    size_mm: float
+    marker2object: RigidTransform = field(default_factory=RigidTransform.identity)
+    rests_on_table: bool = False
+
+
+@dataclass(frozen=True)
+class MarkerDetection:
+    """One detected marker.
+
+    Attributes
+    ----------
+    dictionary : str
+    marker_id : int
+    corners_px : ndarray, shape (4, 2), px
+        Captured-image corners in cv2.aruco order (refined when refinement succeeded).
+    normalized : ndarray or None, shape (4, 2)
+        The same corners undistorted to normalized coordinates (set by refinement).
+    """
+
+    dictionary: str
+    marker_id: int
+    corners_px: np.ndarray
+    normalized: np.ndarray | None = None
+
+
+class MarkerDetector:
+    """``cv2.aruco`` detection for the dictionaries a scene uses.
+
+    Parameters
+    ----------
+    dictionaries : iterable of str
+        Predefined dictionary names.
+    """
+
+    def __init__(self, dictionaries: Iterable[str]) -> None:
+        self._detectors: dict[str, cv2.aruco.ArucoDetector] = {}
+        for name in sorted(set(dictionaries)):
+            params = cv2.aruco.DetectorParameters()
+            params.cornerRefinementMethod = cv2.aruco.CORNER_REFINE_SUBPIX
+            self._detectors[name] = cv2.aruco.ArucoDetector(aruco_dictionary(name), params)
+
+    @property
+    def dictionaries(self) -> tuple[str, ...]:
+        return tuple(self._detectors)
+
+    def detect(
+        self, image: np.ndarray, rois: Sequence[tuple[int, int, int, int]] | None = None
+    ) -> list[MarkerDetection]:
+        """Detect markers.
+
+        Parameters
+        ----------
+        image : ndarray, shape (H, W), uint8
+            Grey image.
+        rois : sequence of (x0, y0, x1, y1), optional
+            Search only these pixel rectangles (clipped to the image); markers found
+            in several overlapping rectangles are reported once.
+
+        Returns
+        -------
+        list of MarkerDetection
+            Sorted by (dictionary, id); a marker id seen twice keeps its first hit.
+        """
+        img = _as_grey(image)
+        h, w = img.shape
+        boxes = [(0, 0, w, h)] if rois is None else [
+            (max(0, int(x0)), max(0, int(y0)), min(w, int(x1)), min(h, int(y1)))
+            for x0, y0, x1, y1 in rois
+        ]
+        found: dict[tuple[str, int], MarkerDetection] = {}
+        for x0, y0, x1, y1 in boxes:
+            if x1 - x0 < 8 or y1 - y0 < 8:
+                continue
+            crop = img[y0:y1, x0:x1]
+            for name, det in self._detectors.items():
+                corners, ids, _ = det.detectMarkers(crop)
+                if ids is None:
+                    continue
+                for c, i in zip(corners, ids.ravel()):
+                    key = (name, int(i))
+                    if key not in found:
+                        pts = c.reshape(4, 2).astype(np.float64) + (x0, y0)
+                        found[key] = MarkerDetection(name, int(i), pts)
+        return [found[k] for k in sorted(found)]
+
+
+def _as_grey(image: np.ndarray) -> np.ndarray:
+    img = np.asarray(image)
+    if img.ndim == 3:
+        img = cv2.cvtColor(img, cv2.COLOR_BGR2GRAY)
+    if img.ndim != 2:
+        raise ValueError(f"image must have shape (H, W) or (H, W, 3), got {img.shape}")
+    if img.dtype != np.uint8:
+        if img.dtype == np.uint16:
+            img = (img >> 8).astype(np.uint8)
+        else:
+            img = np.clip(img, 0, 255).astype(np.uint8)
+    return img
+
+
+def refine_corners(
+    image: np.ndarray, detection: MarkerDetection, camera: Camera, *, cells: int = 8
+) -> MarkerDetection:
+    """Sub-pixel corners from straight-line fits to the black square's sides.
+
+    For each side, edge points are taken at the mid-level crossing of intensity
+    profiles across the side (between the local black and white levels), over the
+    middle 70 % of the side; they are undistorted to normalized coordinates and
+    fitted with a total-least-squares line; adjacent lines meet at the corners.
+
+    Parameters
+    ----------
+    image : ndarray, shape (H, W), uint8
+    detection : MarkerDetection
+        With approximate corners (a pixel or so).
+    camera : Camera
+    cells : int
+        Cells across the marker including its border (sets the search width: half
+        a border cell).
+
+    Returns
+    -------
+    MarkerDetection
+        Refined ``corners_px`` and ``normalized``; the input unchanged (with
+        ``normalized`` from the plain undistortion) when a side has too few edge points.
+    """
+    img = _as_grey(image).astype(np.float32)
+    c = detection.corners_px
+    side_px = float(np.mean(np.linalg.norm(c - np.roll(c, -1, axis=0), axis=1)))
+    half = float(np.clip(0.45 * side_px / cells, 1.0, 4.0))
+    n_samp = int(np.clip(side_px * 0.7, 6, 200))
+    t = np.linspace(0.15, 0.85, n_samp)
+    offs = np.linspace(-half, half, int(np.ceil(2 * half / 0.25)) + 1)
+    center = c.mean(axis=0)
+    lines = []
+    for k in range(4):
+        a, b = c[k], c[(k + 1) % 4]
+        d = (b - a) / np.linalg.norm(b - a)
+        n = np.array([d[1], -d[0]])
+        if n @ (a - center) < 0:
+            n = -n  # outward
+        base = a[None, :] + t[:, None] * (b - a)[None, :]
+        pts = base[:, None, :] + offs[None, :, None] * n[None, None, :]
+        prof = cv2.remap(img, pts[..., 0].astype(np.float32), pts[..., 1].astype(np.float32),
+                         cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE).astype(np.float64)
+        dark = prof[:, : len(offs) // 3].min(axis=1)
+        bright = prof[:, -(len(offs) // 3):].max(axis=1)
+        level = 0.5 * (dark + bright)
+        contrast = bright - dark
+        above = prof >= level[:, None]
+        # first crossing from dark (inside) to bright (outside)
+        idx = np.argmax(above, axis=1)
+        ok = (contrast > 20) & (idx > 0)
+        rows = np.nonzero(ok)[0]
+        i1 = idx[rows]
+        p0 = prof[rows, i1 - 1]
+        p1 = prof[rows, i1]
+        frac = (level[rows] - p0) / np.maximum(p1 - p0, 1e-9)
+        s = offs[i1 - 1] + frac * (offs[1] - offs[0])
+        edge = base[rows] + s[:, None] * n[None, :]
+        if len(edge) < 4:
+            return MarkerDetection(detection.dictionary, detection.marker_id, c,
+                                   camera.undistort_points(c))
+        lines.append(edge)
+    sizes = [len(e) for e in lines]
+    norm_all = camera.undistort_points(np.vstack(lines))
+    fitted = []
+    start = 0
+    for m in sizes:
+        q = norm_all[start : start + m]
+        start += m
+        q = q[np.all(np.isfinite(q), axis=1)]
+        mu = q.mean(axis=0)
+        _, _, vt = np.linalg.svd(q - mu, full_matrices=False)
+        nrm = vt[1]
+        fitted.append(np.array([nrm[0], nrm[1], -nrm @ mu]))
+    corners_n = np.zeros((4, 2))
+    for k in range(4):
+        # corner k is shared by side k-1 (from corner k-1 to k) and side k (k to k+1)
+        p = np.cross(fitted[k - 1], fitted[k])
+        if abs(p[2]) < 1e-15:
+            return MarkerDetection(detection.dictionary, detection.marker_id, c,
+                                   camera.undistort_points(c))
+        corners_n[k] = p[:2] / p[2]
+    corners_px = camera.distort_normalized(corners_n)
+    if np.max(np.linalg.norm(corners_px - c, axis=1)) > 3.0:
+        return MarkerDetection(detection.dictionary, detection.marker_id, c,
+                               camera.undistort_points(c))
+    return MarkerDetection(detection.dictionary, detection.marker_id, corners_px, corners_n)
+
+
+def _normalized(detection: MarkerDetection, camera: Camera) -> np.ndarray:
+    if detection.normalized is not None:
+        return detection.normalized
+    return camera.undistort_points(detection.corners_px)
+
+
+def marker_pose(
+    detection: MarkerDetection, size_mm: float, camera: Camera
+) -> tuple[RigidTransform, float]:
+    """The marker's pose in the camera frame (IPPE on the square), and its RMS residual.
+
+    Parameters
+    ----------
+    detection : MarkerDetection
+    size_mm : float
+    camera : Camera
+
+    Returns
+    -------
+    marker2camera : RigidTransform
+    rms_px : float
+        RMS corner reprojection error, in pixels of the mean focal length.
+    """
+    n = _normalized(detection, camera)
+    obj = marker_corners_local(size_mm)
+    ok, rvec, tvec = cv2.solvePnP(obj, n.reshape(-1, 1, 2), np.eye(3), None,
+                                  flags=cv2.SOLVEPNP_IPPE_SQUARE)
+    if not ok:
+        raise ValueError("solvePnP failed on the marker's corners")
+    pose = RigidTransform(rotvec_to_matrix(rvec.ravel()), tvec.ravel())
+    return pose, _rms_px(pose, obj, n, camera)
+
+
+def _rms_px(marker2camera: RigidTransform, obj: np.ndarray, n: np.ndarray,
+            camera: Camera) -> float:
+    p = marker2camera.apply(obj)
+    r = p[:, :2] / p[:, 2:3] - n
+    return float(np.sqrt(np.mean(np.sum(r**2, axis=1))) * camera.focal_px)
+
+
+@dataclass(frozen=True)
+class PoseEstimate:
+    """An object's pose from one frame.
+
+    Attributes
+    ----------
+    object2cmm : RigidTransform
+    rms_px : float
+        RMS corner reprojection error, px.
+    dof : int
+        6, or 3 for a table-constrained solve.
+    """
+
+    object2cmm: RigidTransform
+    rms_px: float
+    dof: int
+
+
+def _rz(yaw: float) -> np.ndarray:
+    c, s = np.cos(yaw), np.sin(yaw)
+    return np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
+
+
+def object_pose(
+    detection: MarkerDetection,
+    spec: MarkerSpec,
+    camera: Camera,
+    cmm2camera: RigidTransform,
+    nominal_object2cmm: RigidTransform,
+    *,
+    iterations: int = 8,
+) -> PoseEstimate:
+    """The object's pose in CMM coordinates from its marker.
+
+    Parameters
+    ----------
+    detection : MarkerDetection
+        The object's marker, corners refined or not.
+    spec : MarkerSpec
+    camera : Camera
+    cmm2camera : RigidTransform
+        The calibration, ``X_cam = R @ X_cmm + T``.
+    nominal_object2cmm : RigidTransform
+        The scene file's pose: it fixes z, roll and pitch of an object that rests on
+        the table.
+    iterations : int
+        Gauss-Newton iterations of the table-constrained solve.
+
+    Returns
+    -------
+    PoseEstimate
+    """
+    n = _normalized(detection, camera)
+    m2c, rms = marker_pose(detection, spec.size_mm, camera)
+    object2marker = spec.marker2object.inverse()
+    free = cmm2camera.inverse() @ m2c @ object2marker
+    if not spec.rests_on_table:
+        return PoseEstimate(free, rms, 6)
+    r0 = nominal_object2cmm.rotation
+    z0 = float(nominal_object2cmm.translation[2])
+    # Start from the free solution projected onto the constraint.
+    m = free.rotation @ r0.T
+    params = np.array([free.translation[0], free.translation[1], np.arctan2(m[1, 0], m[0, 0])])
+    # Corners in the object frame, and the camera transform.
+    corners_obj = spec.marker2object.apply(marker_corners_local(spec.size_mm))
+    r_c, t_c = cmm2camera.rotation, cmm2camera.translation
+    f = camera.focal_px
+
+    def residual(p: np.ndarray) -> np.ndarray:
+        rot = _rz(p[2]) @ r0
+        x_cmm = corners_obj @ rot.T + np.array([p[0], p[1], z0])
+        x_cam = x_cmm @ r_c.T + t_c
+        return ((x_cam[:, :2] / x_cam[:, 2:3] - n) * f).ravel()
+
+    steps = np.array([1e-3, 1e-3, 1e-6])
+    r = residual(params)
+    for _ in range(iterations):
+        jac = np.empty((r.size, 3))
+        for k in range(3):
+            dp = np.zeros(3)
+            dp[k] = steps[k]
+            jac[:, k] = (residual(params + dp) - residual(params - dp)) / (2 * steps[k])
+        delta, *_ = np.linalg.lstsq(jac, -r, rcond=None)
+        params = params + delta
+        r = residual(params)
+        if np.abs(delta[:2]).max() < 1e-7 and abs(delta[2]) < 1e-10:
+            break
+    pose = RigidTransform(_rz(params[2]) @ r0, np.array([params[0], params[1], z0]))
+    rms3 = float(np.sqrt(np.mean(r.reshape(-1, 2) ** 2 @ np.ones(2))))
+    return PoseEstimate(pose, rms3, 3)
+
+
+def pose_deviation(a: RigidTransform, b: RigidTransform) -> tuple[float, float]:
+    """Translation distance (mm) and rotation angle (deg) between two poses."""
+    d_mm = float(np.linalg.norm(a.translation - b.translation))
+    rel = a.rotation @ b.rotation.T
+    cos = np.clip((np.trace(rel) - 1.0) / 2.0, -1.0, 1.0)
+    return d_mm, float(np.degrees(np.arccos(cos)))
+
+
+class PoseFilter:
+    """Hysteresis on one object's pose, so noise does not flicker the world.
+
+    The reported pose changes only when a new estimate moves more than
+    ``move_mm`` / ``move_deg`` from it (a real move: reported at once), or when
+    ``consistent_frames`` estimates in a row all lie within ``move_mm`` /
+    ``move_deg`` of their own mean and that mean differs from the reported pose by
+    more than ``settle_mm`` / ``settle_deg`` (a small real change: reported as the
+    mean).  Otherwise the last reported pose stands.
+
+    Parameters
+    ----------
+    move_mm, move_deg : float
+        Jump threshold.
+    consistent_frames : int
+        N for the slow path.
+    settle_mm, settle_deg : float
+        Smallest change the slow path reports.
+    """
+
+    def __init__(self, move_mm: float = 0.5, move_deg: float = 0.3, consistent_frames: int = 5,
+                 settle_mm: float = 0.1, settle_deg: float = 0.05) -> None:
+        self.move_mm = float(move_mm)
+        self.move_deg = float(move_deg)
+        self.consistent_frames = int(consistent_frames)
+        self.settle_mm = float(settle_mm)
+        self.settle_deg = float(settle_deg)
+        self.reported: RigidTransform | None = None
+        self._recent: list[RigidTransform] = []
+
+    def reset(self) -> None:
+        self.reported = None
+        self._recent = []
+
+    def update(self, estimate: RigidTransform) -> tuple[RigidTransform, bool]:
+        """Feed one estimate; return the reported pose and whether it changed."""
+        if self.reported is None:
+            self.reported = estimate
+            self._recent = []
+            return estimate, True
+        d_mm, d_deg = pose_deviation(estimate, self.reported)
+        if d_mm > self.move_mm or d_deg > self.move_deg:
+            self.reported = estimate
+            self._recent = []
+            return estimate, True
+        self._recent.append(estimate)
+        self._recent = self._recent[-self.consistent_frames :]
+        if len(self._recent) < self.consistent_frames:
+            return self.reported, False
+        mean = _mean_pose(self._recent)
+        spread = [pose_deviation(p, mean) for p in self._recent]
+        if max(s[0] for s in spread) > self.move_mm or max(s[1] for s in spread) > self.move_deg:
+            return self.reported, False
+        m_mm, m_deg = pose_deviation(mean, self.reported)
+        if m_mm > self.settle_mm or m_deg > self.settle_deg:
+            self.reported = mean
+            self._recent = []
+            return mean, True
+        return self.reported, False
+
+
+def _mean_pose(poses: Sequence[RigidTransform]) -> RigidTransform:
+    from scipy.spatial.transform import Rotation
+
+    rot = Rotation.from_matrix(np.stack([p.rotation for p in poses])).mean().as_matrix()
+    return RigidTransform(rot, np.mean([p.translation for p in poses], axis=0))
