@@ -1,0 +1,85 @@
+"""Unknown obstacles: changed regions against the empty table, as conservative volumes."""
+
+from __future__ import annotations
+
+import itertools
+
+import numpy as np
+import pytest
+import trimesh
+
+from cmmvision.frames import RigidTransform
+from cmmvision.sim.workspace import Body
+from cmmvision.tracking.obstacles import ExpectedView, ObstacleDetector
+
+
+def _box(size, pose):
+    mesh = trimesh.creation.box(size)
+    mesh.apply_translation((0.0, 0.0, size[2] / 2))
+    corners = np.array(list(itertools.product(*[(-s / 2, s / 2) for s in size[:2]],
+                                              (0.0, size[2]))))
+    return mesh, pose.apply(corners)
+
+
+@pytest.mark.parametrize("size,xy,yaw", [((60.0, 50.0, 80.0), (450.0, 150.0), 30.0),
+                                         ((30.0, 120.0, 25.0), (200.0, 420.0), -60.0)])
+def test_unknown_box_becomes_obstacle_containing_it(workspace, empty_table, size, xy, yaw):
+    cam, cmm2camera, renderer = workspace
+    pose = RigidTransform.from_euler_xyz_deg((0, 0, yaw), (*xy, 0.0))
+    mesh, corners = _box(size, pose)
+    image = renderer.render([Body("box", mesh, pose)], [], rng=np.random.default_rng(5)).image
+    det = ObstacleDetector(cam, cmm2camera, empty_table, max_height_mm=300.0)
+    regions = det.detect(image)
+    assert len(regions) == 1
+    (r,) = regions
+    assert r.contains(corners).all()
+    assert r.aabb_mm[0, 2] == pytest.approx(0.0, abs=1e-9)
+    assert r.aabb_mm[1, 2] == pytest.approx(300.0, abs=1e-9)
+    assert np.all(r.aabb_mm[0] <= corners.min(axis=0) + 1e-9)
+    assert np.all(r.aabb_mm[1] >= corners.max(axis=0) - 1e-9)
+    mesh_hull = r.mesh()
+    assert mesh_hull.is_watertight and mesh_hull.volume > trimesh.creation.box(size).volume
+    # conservative but not absurd: the footprint at the table is near the box's
+    low = r.hull_vertices_mm[r.hull_vertices_mm[:, 2] < 1e-6]
+    assert np.linalg.norm(low[:, :2].mean(axis=0) - corners[:, :2].mean(axis=0)) < 40.0
+    assert r.pixels > 500
+
+
+def test_no_obstacle_on_empty_table_even_with_exposure_change(workspace, empty_table):
+    cam, cmm2camera, renderer = workspace
+    det = ObstacleDetector(cam, cmm2camera, empty_table)
+    other = renderer.render([], [], rng=np.random.default_rng(6), exposure=255.0 * 1.12).image
+    assert det.detect(other) == []
+    assert not det.changed_mask(other).any()
+
+
+def test_known_objects_are_masked_out(workspace, empty_table):
+    cam, cmm2camera, renderer = workspace
+    pose = RigidTransform.from_euler_xyz_deg((0, 0, 10), (300.0, 250.0, 0.0))
+    mesh, _ = _box((100.0, 70.0, 40.0), pose)
+    image = renderer.render([Body("known", mesh, pose)], [], rng=np.random.default_rng(8)).image
+    det = ObstacleDetector(cam, cmm2camera, empty_table)
+    assert len(det.detect(image)) == 1
+    view = ExpectedView(cam, cmm2camera, det.factor)
+    mask = view.mask([mesh.copy().apply_transform(pose.as_matrix())])
+    assert mask.sum() > 100
+    assert det.detect(image, mask) == []
+
+
+def test_detector_rejects_reference_of_wrong_size(workspace):
+    cam, cmm2camera, _ = workspace
+    with pytest.raises(ValueError, match="reference image is 640x480, the camera 1280x1024"):
+        ObstacleDetector(cam, cmm2camera, np.zeros((480, 640), np.uint8))
+
+
+def test_low_camera_uses_apex_as_top(workspace, empty_table):
+    """Below max_height_mm, the volume reaches up to the camera centre, not beyond."""
+    cam, cmm2camera, renderer = workspace
+    pose = RigidTransform.from_euler_xyz_deg((0, 0, 0), (300.0, 250.0, 0.0))
+    mesh, corners = _box((50.0, 50.0, 50.0), pose)
+    image = renderer.render([Body("box", mesh, pose)], [], rng=np.random.default_rng(9)).image
+    det = ObstacleDetector(cam, cmm2camera, empty_table, max_height_mm=5000.0)
+    (r,) = det.detect(image)
+    eye = cmm2camera.inverse().translation
+    assert r.aabb_mm[1, 2] == pytest.approx(eye[2])
+    assert r.contains(corners).all()
