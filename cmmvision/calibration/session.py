@@ -1,0 +1,444 @@
+"""Calibration sessions (FORMATS.md section 2) and simulator truth (section 8).
+
+A session is a folder::
+
+    session/
+      session.toml      camera = "camera.yaml", points = "spheres.csv", [target] diameter_mm
+      camera.yaml
+      spheres.csv       image,group,x_mm,y_mm,z_mm  (group optional, default 0)
+      images/...
+
+:func:`load_session` reads and checks it completely (every image exists, every
+coordinate is a number, every group has at least 6 rows) and raises one
+:class:`~cmmvision.exceptions.InputError` naming the file, the key or CSV line,
+and what was expected.  :func:`write_session` writes the three text files.
+
+``truth.json`` sits beside a simulated session; :func:`load_truth` reads it
+into a :class:`Truth`, :func:`write_truth` writes it.
+"""
+
+from __future__ import annotations
+
+import csv
+import json
+import math
+import tomllib
+from collections import Counter
+from collections.abc import Iterable
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from cmmvision.camera import Camera
+from cmmvision.exceptions import InputError
+from cmmvision.frames import RigidTransform
+
+__all__ = [
+    "BadRow",
+    "MIN_ROWS_PER_GROUP",
+    "Session",
+    "SessionRow",
+    "Truth",
+    "TruthObservation",
+    "load_session",
+    "load_truth",
+    "write_session",
+    "write_truth",
+]
+
+MIN_ROWS_PER_GROUP = 6
+TRUTH_FORMAT = "cmmvision.truth/1"
+_IMAGE_SUFFIXES = {".png", ".tif", ".tiff", ".jpg", ".jpeg", ".pgm", ".bmp"}
+
+
+@dataclass(frozen=True)
+class SessionRow:
+    """One row of ``spheres.csv``.
+
+    Parameters
+    ----------
+    image : Path
+        Absolute path of the image.
+    group : int
+    cmm_mm : ndarray, shape (3,), mm
+        The sphere centre the CMM reported.
+    line : int
+        Line number in ``spheres.csv`` (the header is line 1).
+    name : str
+        The image path as written in the CSV (relative to the session folder).
+    """
+
+    image: Path
+    group: int
+    cmm_mm: np.ndarray
+    line: int
+    name: str = ""
+
+
+@dataclass(frozen=True)
+class Session:
+    """A calibration session read from its folder.
+
+    Parameters
+    ----------
+    root : Path
+        The session folder.
+    camera : Camera
+    camera_path : Path
+    diameter_mm : float
+        Diameter of the target sphere.
+    rows : list of SessionRow
+    points_path : Path
+        The ``spheres.csv`` file.
+    """
+
+    root: Path
+    camera: Camera
+    camera_path: Path
+    diameter_mm: float
+    rows: list[SessionRow]
+    points_path: Path | None = None
+
+    @property
+    def groups(self) -> list[int]:
+        """The distinct group numbers, sorted."""
+        return sorted({r.group for r in self.rows})
+
+    def rows_of(self, group: int) -> list[SessionRow]:
+        return [r for r in self.rows if r.group == group]
+
+    @property
+    def cmm_mm(self) -> np.ndarray:
+        """All CMM points, shape (N, 3), mm."""
+        return np.array([r.cmm_mm for r in self.rows], dtype=np.float64).reshape(-1, 3)
+
+
+def _session_toml(path: Path) -> tuple[Path, Path]:
+    """(folder, session.toml) from a folder or a session.toml path."""
+    if path.is_dir():
+        return path, path / "session.toml"
+    return path.parent, path
+
+
+def load_session(path: str | Path) -> Session:
+    """Read a session folder (or its ``session.toml``) and check every row.
+
+    Parameters
+    ----------
+    path : str or Path
+        The session folder or its ``session.toml``.
+
+    Returns
+    -------
+    Session
+
+    Raises
+    ------
+    InputError
+        For a missing or malformed file, key or row; the message names the file,
+        the key or ``line N`` of ``spheres.csv``, and what was expected.
+    """
+    root, toml_path = _session_toml(Path(path))
+    if not toml_path.is_file():
+        raise InputError("file not found", file=toml_path,
+                         expected="a session folder with session.toml (FORMATS.md section 2)")
+    try:
+        meta = tomllib.loads(toml_path.read_text(errors="replace"))
+    except tomllib.TOMLDecodeError as exc:
+        raise InputError(f"not valid TOML: {exc}", file=toml_path) from None
+
+    def text_key(key: str, default: str) -> str:
+        value = meta.get(key, default)
+        if not isinstance(value, str) or not value:
+            raise InputError("not a path", file=toml_path, where=key,
+                             expected="a file name relative to the session folder")
+        return value
+
+    camera_path = root / text_key("camera", "camera.yaml")
+    points_path = root / text_key("points", "spheres.csv")
+    target = meta.get("target")
+    if not isinstance(target, dict):
+        raise InputError("missing table", file=toml_path, where="[target]",
+                         expected="a [target] table with diameter_mm")
+    dia = target.get("diameter_mm")
+    if isinstance(dia, bool) or not isinstance(dia, int | float):
+        raise InputError("missing or not a number" if dia is None else "not a number",
+                         file=toml_path, where="target.diameter_mm",
+                         expected="the sphere diameter in mm, e.g. 25.0")
+    if not (math.isfinite(dia) and dia > 0):
+        raise InputError(f"must be positive, got {dia}", file=toml_path,
+                         where="target.diameter_mm", expected="a positive diameter in mm")
+    camera = Camera.load(camera_path)
+    rows = _read_points(points_path, root)
+    return Session(root=root, camera=camera, camera_path=camera_path, diameter_mm=float(dia),
+                   rows=rows, points_path=points_path)
+
+
+def _read_points(path: Path, root: Path) -> list[SessionRow]:
+    if not path.is_file():
+        raise InputError("file not found", file=path,
+                         expected="spheres.csv with columns image,group,x_mm,y_mm,z_mm")
+    with path.open(newline="", errors="replace") as fh:
+        reader = csv.reader(fh)
+        try:
+            header = next(reader)
+        except StopIteration:
+            raise InputError("empty file", file=path, where="line 1",
+                             expected="a header image,group,x_mm,y_mm,z_mm") from None
+        names = [h.strip() for h in header]
+        missing = [c for c in ("image", "x_mm", "y_mm", "z_mm") if c not in names]
+        if missing:
+            raise InputError(f"missing column{'s' if len(missing) > 1 else ''} "
+                             f"{', '.join(missing)}", file=path, where="line 1",
+                             expected="a header image,group,x_mm,y_mm,z_mm (group optional)")
+        col = {n: names.index(n) for n in ("image", "group", "x_mm", "y_mm", "z_mm")
+               if n in names}
+        rows: list[SessionRow] = []
+        for lineno, rec in enumerate(reader, start=2):
+            if not rec or all(not f.strip() for f in rec):
+                continue
+            if len(rec) < len(names):
+                raise InputError(f"has {len(rec)} fields", file=path, where=f"line {lineno}",
+                                 expected=f"{len(names)} fields ({','.join(names)})")
+            name = rec[col["image"]].strip()
+            if not name:
+                raise InputError("empty image path", file=path, where=f"line {lineno}",
+                                 expected="an image file relative to the session folder")
+            xyz = []
+            for key in ("x_mm", "y_mm", "z_mm"):
+                raw = rec[col[key]].strip()
+                try:
+                    value = float(raw)
+                except ValueError:
+                    value = math.nan
+                if not math.isfinite(value):
+                    raise InputError(f"{key} is not a number: {raw!r}", file=path,
+                                     where=f"line {lineno}", expected="a coordinate in mm")
+                xyz.append(value)
+            group = 0
+            if "group" in col:
+                raw = rec[col["group"]].strip()
+                if raw:
+                    try:
+                        group = int(raw)
+                    except ValueError:
+                        raise InputError(f"group is not an integer: {raw!r}", file=path,
+                                         where=f"line {lineno}",
+                                         expected="an integer group number") from None
+            image = root / name
+            if not image.is_file():
+                raise InputError(f"image not found: {name}", file=path, where=f"line {lineno}",
+                                 expected="an existing image file relative to the session "
+                                          "folder")
+            rows.append(SessionRow(image=image, group=group, cmm_mm=np.array(xyz), line=lineno,
+                                   name=name))
+    if not rows:
+        raise InputError("no rows", file=path, expected="one row per image")
+    counts = Counter(r.group for r in rows)
+    for g, k in sorted(counts.items()):
+        if k < MIN_ROWS_PER_GROUP:
+            first = next(r.line for r in rows if r.group == g)
+            raise InputError(f"group {g} has {k} row{'s' if k != 1 else ''}", file=path,
+                             where=f"line {first}",
+                             expected=f"at least {MIN_ROWS_PER_GROUP} rows per group")
+    return rows
+
+
+def write_session(
+    root: str | Path, camera: Camera, diameter_mm: float,
+    rows: Iterable[tuple[str, int, Any]],
+    *, camera_name: str = "camera.yaml", points_name: str = "spheres.csv",
+) -> Path:
+    """Write ``session.toml``, ``camera.yaml`` and ``spheres.csv`` into ``root``.
+
+    Parameters
+    ----------
+    root : str or Path
+        The session folder (created if needed); images are the caller's.
+    camera : Camera
+    diameter_mm : float
+    rows : iterable of (image, group, (x_mm, y_mm, z_mm))
+        ``image`` relative to ``root``.
+
+    Returns
+    -------
+    Path
+        The folder.
+    """
+    root = Path(root)
+    root.mkdir(parents=True, exist_ok=True)
+    (root / "session.toml").write_text(
+        f'camera = "{camera_name}"\npoints = "{points_name}"\n\n'
+        f"[target]\ndiameter_mm = {float(diameter_mm)!r}   # the standard sphere\n")
+    camera.save(root / camera_name)
+    with (root / points_name).open("w", newline="") as fh:
+        w = csv.writer(fh, lineterminator="\n")
+        w.writerow(["image", "group", "x_mm", "y_mm", "z_mm"])
+        for image, group, xyz in rows:
+            w.writerow([image, int(group), *(f"{float(v):.6f}" for v in xyz)])
+    return root
+
+
+# -------------------------------------------------------------------- truth
+@dataclass(frozen=True)
+class TruthObservation:
+    """One image's ground truth (FORMATS.md section 8 ``observations``).
+
+    ``extra`` holds the optional keys (e.g. ``diameter_px``, ``occluded_fraction``,
+    ``clutter``).
+    """
+
+    image: str
+    group: int
+    cmm_mm: np.ndarray
+    center_cam_mm: np.ndarray
+    center_px: np.ndarray
+    ellipse_center_px: np.ndarray
+    extra: dict[str, Any] = field(default_factory=dict)
+
+    def to_json(self) -> dict[str, Any]:
+        return {"image": self.image, "group": int(self.group),
+                "cmm_mm": [float(v) for v in self.cmm_mm],
+                "center_cam_mm": [float(v) for v in self.center_cam_mm],
+                "center_px": [float(v) for v in self.center_px],
+                "ellipse_center_px": [float(v) for v in self.ellipse_center_px],
+                **self.extra}
+
+
+@dataclass(frozen=True)
+class BadRow:
+    """A row made unusable on purpose (``why``: e.g. "no sphere")."""
+
+    image: str
+    why: str
+    extra: dict[str, Any] = field(default_factory=dict)
+
+    def to_json(self) -> dict[str, Any]:
+        return {"image": self.image, "why": self.why, **self.extra}
+
+
+@dataclass(frozen=True)
+class Truth:
+    """The simulator's ground truth of a session (``truth.json``).
+
+    Parameters
+    ----------
+    camera : Camera
+    sphere_diameter_mm : float
+    cmm2camera : RigidTransform
+        ``X_camera = R @ X_cmm + T`` (equation 9 angles in ``euler_xyz_rad``).
+    observations : list of TruthObservation
+    bad_rows : list of BadRow
+    extra : dict
+        Other top-level keys (preset name, seed, ...).
+    """
+
+    camera: Camera
+    sphere_diameter_mm: float
+    cmm2camera: RigidTransform
+    observations: list[TruthObservation]
+    bad_rows: list[BadRow] = field(default_factory=list)
+    extra: dict[str, Any] = field(default_factory=dict)
+
+    def by_image(self) -> dict[str, TruthObservation]:
+        return {o.image: o for o in self.observations}
+
+    def to_json(self) -> dict[str, Any]:
+        cam = self.camera.to_dict()
+        return {"format": TRUTH_FORMAT, "camera": cam,
+                "sphere_diameter_mm": float(self.sphere_diameter_mm),
+                "cmm_to_camera": self.cmm2camera.to_json(),
+                "observations": [o.to_json() for o in self.observations],
+                "bad_rows": [b.to_json() for b in self.bad_rows],
+                **self.extra}
+
+
+def write_truth(path: str | Path, truth: Truth) -> Path:
+    """Write ``truth.json`` (FORMATS.md section 8)."""
+    p = Path(path)
+    p.write_text(json.dumps(truth.to_json(), indent=1) + "\n")
+    return p
+
+
+def _vec(obj: dict[str, Any], key: str, n: int, file: Path, where: str) -> np.ndarray:
+    if key not in obj:
+        raise InputError("missing key", file=file, where=f"{where}.{key}",
+                         expected=f"{n} numbers")
+    try:
+        v = np.asarray(obj[key], dtype=np.float64)
+    except (TypeError, ValueError):
+        raise InputError("not numeric", file=file, where=f"{where}.{key}",
+                         expected=f"{n} numbers") from None
+    if v.shape != (n,):
+        raise InputError(f"has shape {v.shape}", file=file, where=f"{where}.{key}",
+                         expected=f"{n} numbers")
+    return v
+
+
+def load_truth(path: str | Path) -> Truth:
+    """Read ``truth.json`` (a path to it, or the session folder holding it).
+
+    Raises
+    ------
+    InputError
+        Naming the file and key for a missing or malformed file.
+    """
+    p = Path(path)
+    if p.is_dir():
+        p = p / "truth.json"
+    if not p.is_file():
+        raise InputError("file not found", file=p, expected="truth.json (FORMATS.md section 8)")
+    try:
+        data = json.loads(p.read_text(errors="replace"))
+    except json.JSONDecodeError as exc:
+        raise InputError(f"not valid JSON: {exc.msg}", file=p, where=f"line {exc.lineno}") \
+            from None
+    if not isinstance(data, dict):
+        raise InputError("not an object", file=p, expected="a JSON object")
+    if data.get("format") != TRUTH_FORMAT:
+        raise InputError(f"format is {data.get('format')!r}", file=p, where="format",
+                         expected=repr(TRUTH_FORMAT))
+    if not isinstance(data.get("camera"), dict):
+        raise InputError("missing key", file=p, where="camera", expected="a camera object")
+    camera = Camera._from_mapping(data["camera"], p)
+    dia = data.get("sphere_diameter_mm")
+    if isinstance(dia, bool) or not isinstance(dia, int | float) or not dia > 0:
+        raise InputError("missing or not positive", file=p, where="sphere_diameter_mm",
+                         expected="a diameter in mm")
+    pose = RigidTransform.from_json(data.get("cmm_to_camera"), file=p)
+    obs_raw = data.get("observations")
+    if not isinstance(obs_raw, list):
+        raise InputError("missing key", file=p, where="observations", expected="a list")
+    known = {"image", "group", "cmm_mm", "center_cam_mm", "center_px", "ellipse_center_px"}
+    obs = []
+    for i, o in enumerate(obs_raw):
+        where = f"observations[{i}]"
+        if not isinstance(o, dict) or not isinstance(o.get("image"), str):
+            raise InputError("not an observation", file=p, where=where,
+                             expected="an object with image, cmm_mm, center_px, ...")
+        obs.append(TruthObservation(
+            image=o["image"], group=int(o.get("group", 0)),
+            cmm_mm=_vec(o, "cmm_mm", 3, p, where),
+            center_cam_mm=_vec(o, "center_cam_mm", 3, p, where),
+            center_px=_vec(o, "center_px", 2, p, where),
+            ellipse_center_px=_vec(o, "ellipse_center_px", 2, p, where),
+            extra={k: v for k, v in o.items() if k not in known}))
+    bad = []
+    for i, b in enumerate(data.get("bad_rows", []) or []):
+        if not isinstance(b, dict) or not isinstance(b.get("image"), str):
+            raise InputError("not a bad row", file=p, where=f"bad_rows[{i}]",
+                             expected='{"image": ..., "why": ...}')
+        bad.append(BadRow(b["image"], str(b.get("why", "")),
+                          {k: v for k, v in b.items() if k not in ("image", "why")}))
+    top = {"format", "camera", "sphere_diameter_mm", "cmm_to_camera", "observations",
+           "bad_rows"}
+    return Truth(camera=camera, sphere_diameter_mm=float(dia), cmm2camera=pose,
+                 observations=obs, bad_rows=bad,
+                 extra={k: v for k, v in data.items() if k not in top})
+
+
+def image_suffix_ok(name: str) -> bool:
+    """Whether a file name has one of the image suffixes FORMATS.md allows."""
+    return Path(name).suffix.lower() in _IMAGE_SUFFIXES

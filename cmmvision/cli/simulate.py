@@ -1,0 +1,119 @@
+"""``cmmvision simulate``: synthetic sessions, sphere images and the projection-error map."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import click
+
+from cmmvision.cli import pass_console
+from cmmvision.cli.console import Console
+from cmmvision.exceptions import InputError
+
+
+@click.group()
+def simulate() -> None:
+    """Simulate sphere images, calibration sessions with truth, and error maps."""
+
+
+@simulate.command("session")
+@click.option("--preset", default="paper", show_default=True,
+              help="Built-in preset (paper, wide, noisy) or a path to a preset .toml file.")
+@click.option("--out", "out_dir", required=True, type=click.Path(path_type=Path),
+              help="Session folder to write (new, empty, or an earlier simulated session).")
+@click.option("--seed", type=int, default=None, help="Random seed (default: the preset's).")
+@click.option("--groups", type=click.IntRange(min=1), default=None,
+              help="Number of groups (default: the preset's).")
+@click.option("--positions", type=click.IntRange(min=1), default=None,
+              help="Good positions per group (default: the preset's).")
+@pass_console
+def session(console: Console, preset: str, out_dir: Path, seed: int | None,
+            groups: int | None, positions: int | None) -> int:
+    """Write a calibration session (session.toml, camera.yaml, spheres.csv, images/)
+    plus truth.json."""
+    from cmmvision.sim.sessions import load_preset, simulate_session
+
+    p = load_preset(preset)
+    out = simulate_session(p, out_dir, seed=seed, groups=groups, positions=positions,
+                           progress=console.progress)
+    from cmmvision.calibration.session import load_truth
+
+    truth = load_truth(out)
+    n_obs, n_bad = len(truth.observations), len(truth.bad_rows)
+    console.out(f"{out}: {n_obs + n_bad} images in {truth.extra['groups']} groups "
+                f"({n_bad} bad rows), preset {p.name}, seed {truth.extra['seed']}")
+    return 0
+
+
+def _triple(text: str, option: str) -> tuple[float, float, float]:
+    try:
+        vals = [float(v) for v in text.replace(" ", "").split(",")]
+    except ValueError:
+        vals = []
+    if len(vals) != 3:
+        raise InputError(f"not three numbers: {text!r}", where=option, expected="X,Y,Z")
+    return vals[0], vals[1], vals[2]
+
+
+@simulate.command("image")
+@click.option("--camera", "camera_path", required=True, type=click.Path(path_type=Path),
+              help="camera.yaml of the camera.")
+@click.option("--center-mm", "center", required=True,
+              help="Sphere centre in the camera frame, mm: X,Y,Z (Z > 0).")
+@click.option("--diameter-mm", type=click.FloatRange(min=0, min_open=True), default=25.0,
+              show_default=True)
+@click.option("--out", "out_path", required=True, type=click.Path(path_type=Path),
+              help="Image file to write (.png or .tif).")
+@click.option("--bits", type=click.Choice(["8", "16"]), default="8", show_default=True)
+@click.option("--noise/--no-noise", default=True, show_default=True,
+              help="Shot and read noise.")
+@click.option("--psf-sigma-px", type=click.FloatRange(min=0), default=0.7, show_default=True)
+@click.option("--light", default="0,0,-1", show_default=True,
+              help="Direction toward the light in the camera frame.")
+@click.option("--ambient", type=click.FloatRange(0, 1), default=0.35, show_default=True)
+@click.option("--clutter", type=click.IntRange(min=0), default=0, show_default=True,
+              help="Number of background objects.")
+@click.option("--occlude", type=click.FloatRange(0, 0.95), default=0.0, show_default=True,
+              help="Fraction of the outline hidden by a fixture edge.")
+@click.option("--occlude-deg", type=float, default=0.0, show_default=True,
+              help="Side the fixture edge comes from (degrees from +u toward +v).")
+@click.option("--seed", type=int, default=0, show_default=True)
+@pass_console
+def image(console: Console, camera_path: Path, center: str, diameter_mm: float, out_path: Path,
+          bits: str, noise: bool, psf_sigma_px: float, light: str, ambient: float, clutter: int,
+          occlude: float, occlude_deg: float, seed: int) -> int:
+    """Render one sphere image and print its truth (JSON)."""
+    import cv2
+    import numpy as np
+
+    from cmmvision.camera import Camera
+    from cmmvision.sim.spheres import (
+        Occluder,
+        RenderOptions,
+        exact_ellipse_px,
+        render_sphere,
+        true_center_px,
+    )
+
+    cam = Camera.load(camera_path)
+    c = _triple(center, "--center-mm")
+    if c[2] <= diameter_mm / 2:
+        raise InputError(f"Z = {c[2]} mm", where="--center-mm",
+                         expected="a sphere in front of the camera (Z > radius)")
+    opts = RenderOptions(bit_depth=int(bits), full_well_e=10000.0 if noise else None,
+                         psf_sigma_px=psf_sigma_px, light_dir_cam=_triple(light, "--light"),
+                         ambient=ambient, clutter=clutter)
+    ell = exact_ellipse_px(cam, c, diameter_mm)
+    if occlude > 0:
+        opts = RenderOptions(**{**opts.__dict__, "occluder": Occluder.covering(
+            ell.center_px, float(np.mean(ell.semi_axes_px)), occlude, np.deg2rad(occlude_deg))})
+    img = render_sphere(cam, c, diameter_mm, options=opts, rng=np.random.default_rng(seed))
+    if out_path.suffix.lower() not in (".png", ".tif", ".tiff"):
+        raise InputError(f"unsupported suffix {out_path.suffix!r}", where="--out",
+                         expected=".png, .tif or .tiff")
+    if not cv2.imwrite(str(out_path), img):
+        raise InputError("could not write", file=out_path, where="--out")
+    console.json({"image": str(out_path), "center_cam_mm": list(c),
+                  "center_px": true_center_px(cam, c).tolist(),
+                  "ellipse": ell.to_json()})
+    return 0

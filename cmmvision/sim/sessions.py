@@ -1,0 +1,474 @@
+"""Synthetic calibration sessions with ground truth.
+
+A *preset* (a TOML file, see ``calibration/presets/*.toml`` and
+``calibration/README.md``) describes the camera, its pose relative to the CMM,
+the sphere, the CMM volume and noise, how sphere positions are spread over the
+image, the image formation (shading, PSF, sensor noise, bit depth) and the
+nuisances (clutter, a fixture edge occluding the outline, rows without a sphere).
+
+:func:`simulate_session` writes the session folder of FORMATS.md section 2 plus
+``truth.json`` (section 8).  Positions of one group are drawn as a Latin
+hypercube over (u, v, log image diameter): each of the ``positions`` strata of
+the image width, height and diameter range holds one sphere, so every group
+spreads over the whole field and over near and far.  A position is kept only if
+the whole silhouette (plus ``margin_px``) lies inside the image and the CMM
+point inside the CMM volume; otherwise it is redrawn.
+
+Random numbers: one ``numpy.random.SeedSequence(seed)``; each group and each
+image gets its own child stream, so a session is reproducible bit for bit, and
+a ``--groups`` override keeps the first groups of the full session unchanged.
+"""
+
+from __future__ import annotations
+
+import re
+import tomllib
+from collections.abc import Callable, Iterable, Iterator
+from dataclasses import dataclass, replace
+from pathlib import Path
+from typing import Any, TypeVar
+
+import cv2
+import numpy as np
+
+from cmmvision.calibration.session import (
+    BadRow,
+    Truth,
+    TruthObservation,
+    write_session,
+    write_truth,
+)
+from cmmvision.camera import Camera
+from cmmvision.exceptions import CmmvisionError, InputError
+from cmmvision.frames import RigidTransform
+from cmmvision.sim.spheres import (
+    Occluder,
+    RenderOptions,
+    SphereSpec,
+    exact_ellipse_px,
+    exact_outline_px,
+    render_frame,
+    true_center_px,
+    undistort_px,
+)
+
+__all__ = ["Preset", "PRESETS_DIR", "list_presets", "load_preset", "sample_positions",
+           "simulate_session"]
+
+T = TypeVar("T")
+ProgressFn = Callable[..., Iterator[Any]]
+
+#: The built-in presets: the top-level ``calibration/presets/`` folder of the checkout.
+PRESETS_DIR = Path(__file__).resolve().parents[2] / "calibration" / "presets"
+
+
+@dataclass(frozen=True)
+class Preset:
+    """A simulation preset (one TOML file).
+
+    Parameters
+    ----------
+    name, description : str
+    source : Path or None
+        The TOML file it was read from.
+    seed : int
+        Default seed.
+    groups, positions : int
+        Groups of the session and good positions per group.
+    camera : Camera
+    cmm2camera : RigidTransform
+        ``X_cam = R @ X_cmm + T``.
+    diameter_mm : float
+    volume_min_mm, volume_max_mm : ndarray, shape (3,)
+        The CMM volume holding every sphere centre.
+    cmm_noise_um : float
+        Standard deviation per axis of the CMM points written to spheres.csv.
+    diameter_px : tuple of float
+        Range of sphere image diameters.
+    margin_px : float
+        Minimum distance of every silhouette from the image border.
+    render : RenderOptions
+        Image formation (no occluder, no clutter: those are per image).
+    clutter_fraction : float
+    clutter_objects : int
+    occlusion_fraction : float
+    occlusion_outline : tuple of float
+        Range of the fraction of the outline an occluder hides.
+    occlusion_intensity : float
+    no_sphere_rows : int
+        Extra rows whose image shows no sphere.
+    """
+
+    name: str
+    description: str
+    source: Path | None
+    seed: int
+    groups: int
+    positions: int
+    camera: Camera
+    cmm2camera: RigidTransform
+    diameter_mm: float
+    volume_min_mm: np.ndarray
+    volume_max_mm: np.ndarray
+    cmm_noise_um: float
+    diameter_px: tuple[float, float]
+    margin_px: float
+    render: RenderOptions
+    clutter_fraction: float = 0.0
+    clutter_objects: int = 6
+    occlusion_fraction: float = 0.0
+    occlusion_outline: tuple[float, float] = (0.1, 0.3)
+    occlusion_intensity: float = 0.22
+    no_sphere_rows: int = 0
+
+
+def list_presets() -> list[str]:
+    """Names of the built-in presets."""
+    return sorted(p.stem for p in PRESETS_DIR.glob("*.toml")) if PRESETS_DIR.is_dir() else []
+
+
+class _Reader:
+    """Typed access to a parsed TOML document with errors naming file and key."""
+
+    def __init__(self, data: dict[str, Any], file: Path) -> None:
+        self.data = data
+        self.file = file
+
+    def _get(self, key: str, default: Any) -> Any:
+        node: Any = self.data
+        parts = key.split(".")
+        for i, part in enumerate(parts):
+            if not isinstance(node, dict):
+                raise InputError("not a table", file=self.file, where=".".join(parts[:i]))
+            if part not in node:
+                if default is _REQUIRED:
+                    raise InputError("missing key", file=self.file, where=key)
+                return default
+            node = node[part]
+        return node
+
+    def number(self, key: str, default: Any = None, *, lo: float | None = None,
+               hi: float | None = None, positive: bool = False) -> float:
+        v = self._get(key, _REQUIRED if default is None else default)
+        if isinstance(v, bool) or not isinstance(v, int | float):
+            raise InputError(f"not a number: {v!r}", file=self.file, where=key,
+                             expected="a number")
+        v = float(v)
+        if positive and not v > 0:
+            raise InputError(f"must be positive, got {v}", file=self.file, where=key)
+        if (lo is not None and v < lo) or (hi is not None and v > hi):
+            raise InputError(f"out of range: {v}", file=self.file, where=key,
+                             expected=f"a number in [{lo}, {hi}]")
+        return v
+
+    def integer(self, key: str, default: Any = None, *, lo: int = 0) -> int:
+        v = self._get(key, _REQUIRED if default is None else default)
+        if isinstance(v, bool) or not isinstance(v, int) or v < lo:
+            raise InputError(f"not an integer >= {lo}: {v!r}", file=self.file, where=key,
+                             expected=f"an integer >= {lo}")
+        return int(v)
+
+    def vector(self, key: str, n: int | tuple[int, ...], default: Any = None) -> np.ndarray:
+        v = self._get(key, _REQUIRED if default is None else default)
+        sizes = (n,) if isinstance(n, int) else n
+        ok = (isinstance(v, list) and len(v) in sizes
+              and all(isinstance(x, int | float) and not isinstance(x, bool) for x in v))
+        if not ok:
+            want = " or ".join(str(s) for s in sizes)
+            raise InputError(f"not a list of {want} numbers: {v!r}", file=self.file, where=key,
+                             expected=f"[{', '.join(['number'] * sizes[0])}]")
+        return np.asarray(v, dtype=np.float64)
+
+    def text(self, key: str, default: str) -> str:
+        v = self._get(key, default)
+        if not isinstance(v, str):
+            raise InputError(f"not a string: {v!r}", file=self.file, where=key)
+        return v
+
+
+_REQUIRED = object()
+
+
+def _resolve_preset(name_or_path: str | Path) -> Path:
+    p = Path(name_or_path)
+    if p.suffix.lower() == ".toml" or p.exists() or len(p.parts) > 1:
+        if not p.is_file():
+            raise InputError("file not found", file=p, expected="a preset TOML file")
+        return p
+    candidate = PRESETS_DIR / f"{name_or_path}.toml"
+    if not candidate.is_file():
+        names = ", ".join(list_presets()) or "none found"
+        raise InputError(f"unknown preset {str(name_or_path)!r}", where="--preset",
+                         expected=f"one of {names}, or a path to a .toml file")
+    return candidate
+
+
+def load_preset(name_or_path: str | Path) -> Preset:
+    """Read a preset by built-in name (``paper``, ``wide``, ``noisy``) or TOML path.
+
+    Raises
+    ------
+    InputError
+        Unknown name, missing file, invalid TOML, or a key missing or out of range
+        (the message names the file and key).
+    """
+    path = _resolve_preset(name_or_path)
+    try:
+        data = tomllib.loads(path.read_text(errors="replace"))
+    except tomllib.TOMLDecodeError as exc:
+        raise InputError(f"not valid TOML: {exc}", file=path) from None
+    r = _Reader(data, path)
+    width = r.integer("camera.width", lo=1)
+    height = r.integer("camera.height", lo=1)
+    pix = r.number("camera.pixel_size_mm", positive=True)
+    focal = r.number("camera.focal_mm", positive=True)
+    pp = r.vector("camera.principal_px", 2, [(width - 1) / 2, (height - 1) / 2])
+    dist = r.vector("camera.distortion", (4, 5, 8, 12, 14), [0.0] * 5)
+    camera = Camera.from_focal(width, height, focal, pix, distortion=dist,
+                               principal_px=(float(pp[0]), float(pp[1])))
+    pose = RigidTransform.from_euler_xyz(r.vector("pose.euler_xyz_rad", 3),
+                                         r.vector("pose.translation_mm", 3))
+    vmin = r.vector("cmm.volume_min_mm", 3)
+    vmax = r.vector("cmm.volume_max_mm", 3)
+    if np.any(vmax <= vmin):
+        raise InputError("volume_max_mm must exceed volume_min_mm on every axis", file=path,
+                         where="cmm.volume_max_mm")
+    dpx = r.vector("sampling.diameter_px", 2)
+    if not 0 < dpx[0] <= dpx[1]:
+        raise InputError(f"bad range {dpx.tolist()}", file=path, where="sampling.diameter_px",
+                         expected="[smallest, largest] image diameter in px, 0 < smallest")
+    light = r.vector("image.light_dir_cam", 3, [0.0, 0.0, -1.0])
+    if not np.linalg.norm(light) > 0:
+        raise InputError("zero vector", file=path, where="image.light_dir_cam")
+    bits = r.integer("image.bit_depth", 8, lo=8)
+    if bits not in (8, 16):
+        raise InputError(f"bit_depth is {bits}", file=path, where="image.bit_depth",
+                         expected="8 or 16")
+    full_well = r.number("image.full_well_e", 10000.0, lo=0.0)
+    render = RenderOptions(
+        supersample=r.integer("image.supersample", 8, lo=1),
+        light_dir_cam=(float(light[0]), float(light[1]), float(light[2])),
+        ambient=r.number("image.ambient", 0.35, lo=0.0, hi=1.0),
+        albedo=r.number("image.albedo", 0.85, lo=0.0, hi=1.0),
+        background=r.number("image.background", 0.04, lo=0.0, hi=1.0),
+        psf_sigma_px=r.number("image.psf_sigma_px", 0.7, lo=0.0),
+        full_well_e=full_well if full_well > 0 else None,
+        read_noise_e=r.number("image.read_noise_e", 12.0, lo=0.0),
+        bit_depth=bits,
+    )
+    occ = r.vector("occlusion.outline_fraction", 2, [0.1, 0.3])
+    if not 0 <= occ[0] <= occ[1] < 1:
+        raise InputError(f"bad range {occ.tolist()}", file=path,
+                         where="occlusion.outline_fraction", expected="0 <= low <= high < 1")
+    return Preset(
+        name=r.text("name", path.stem),
+        description=r.text("description", ""),
+        source=path,
+        seed=r.integer("seed", 0),
+        groups=r.integer("groups", 10, lo=1),
+        positions=r.integer("positions", 10, lo=1),
+        camera=camera,
+        cmm2camera=pose,
+        diameter_mm=r.number("target.diameter_mm", positive=True),
+        volume_min_mm=vmin,
+        volume_max_mm=vmax,
+        cmm_noise_um=r.number("cmm.noise_um", 0.5, lo=0.0),
+        diameter_px=(float(dpx[0]), float(dpx[1])),
+        margin_px=r.number("sampling.margin_px", 10.0, lo=0.0),
+        render=render,
+        clutter_fraction=r.number("clutter.fraction_of_images", 0.0, lo=0.0, hi=1.0),
+        clutter_objects=r.integer("clutter.objects", 6),
+        occlusion_fraction=r.number("occlusion.fraction_of_images", 0.0, lo=0.0, hi=1.0),
+        occlusion_outline=(float(occ[0]), float(occ[1])),
+        occlusion_intensity=r.number("occlusion.intensity", 0.22, lo=0.0, hi=1.0),
+        no_sphere_rows=r.integer("bad_rows.no_sphere", 0),
+    )
+
+
+# ------------------------------------------------------------------ sampling
+def _position_ok(preset: Preset, center_cam: np.ndarray) -> bool:
+    cam = preset.camera
+    if center_cam[2] <= preset.diameter_mm:
+        return False
+    x_cmm = preset.cmm2camera.inverse().apply(center_cam)
+    if np.any(x_cmm < preset.volume_min_mm) or np.any(x_cmm > preset.volume_max_mm):
+        return False
+    pts = exact_outline_px(cam, center_cam, preset.diameter_mm, 128, uniform="angle")
+    m = preset.margin_px
+    return bool(np.all(np.isfinite(pts)) and pts[:, 0].min() >= m and pts[:, 1].min() >= m
+                and pts[:, 0].max() <= cam.width - 1 - m and pts[:, 1].max() <= cam.height - 1 - m)
+
+
+def sample_positions(preset: Preset, n: int, rng: np.random.Generator,
+                     max_tries: int = 400) -> np.ndarray:
+    """Sphere centres of one group in the camera frame, shape (n, 3), mm.
+
+    Latin hypercube over (u, v, log diameter); each draw is kept only when the
+    silhouette is inside the image (with ``margin_px``) and the CMM point inside
+    the CMM volume, else redrawn in the same diameter stratum.
+
+    Raises
+    ------
+    CmmvisionError
+        When the preset's constraints cannot be met (e.g. a volume the camera
+        does not see).
+    """
+    cam = preset.camera
+    f_px = cam.focal_px
+    lo, hi = np.log(preset.diameter_px[0]), np.log(preset.diameter_px[1])
+    strata = np.column_stack([rng.permutation(n) for _ in range(3)]).astype(np.float64)
+    out = np.zeros((n, 3))
+    for i in range(n):
+        for attempt in range(max_tries):
+            q = (strata[i] + rng.uniform(size=3)) / n
+            if attempt >= max_tries // 2:  # give up the u, v strata, keep the diameter one
+                q[:2] = rng.uniform(size=2)
+            d_px = float(np.exp(lo + q[2] * (hi - lo)))
+            rad = 0.5 * d_px + preset.margin_px
+            u = rad + q[0] * max(cam.width - 1 - 2 * rad, 0.0)
+            v = rad + q[1] * max(cam.height - 1 - 2 * rad, 0.0)
+            xy = undistort_px(cam, np.array([[u, v]]))[0]
+            if not np.all(np.isfinite(xy)):
+                continue
+            ray = np.array([xy[0], xy[1], 1.0])
+            ray /= np.linalg.norm(ray)
+            dist = f_px * preset.diameter_mm / d_px
+            centre = dist * ray
+            if _position_ok(preset, centre):
+                out[i] = centre
+                break
+        else:
+            raise CmmvisionError(
+                f"preset {preset.name!r}: no sphere position of about {d_px:.0f} px found "
+                f"inside both the image and the CMM volume after {max_tries} tries; "
+                "check [pose], [cmm] and [sampling]")
+    return out
+
+
+# ------------------------------------------------------------------- writing
+def _identity_progress(iterable: Iterable[T], *, total: int | None = None,
+                       desc: str = "") -> Iterator[T]:
+    yield from iterable
+
+
+_STALE = re.compile(r"^g\d+_p\d+\.(png|tif|tiff)$")
+
+
+def _prepare_out(out_dir: Path) -> None:
+    if out_dir.exists() and not out_dir.is_dir():
+        raise InputError("exists and is not a folder", file=out_dir, where="--out")
+    if out_dir.is_dir() and any(out_dir.iterdir()) and not (out_dir / "truth.json").is_file():
+        raise InputError("folder exists and is not empty", file=out_dir, where="--out",
+                         expected="a new or empty folder, or an earlier simulated session")
+    (out_dir / "images").mkdir(parents=True, exist_ok=True)
+    for old in (out_dir / "images").iterdir():
+        if _STALE.match(old.name):
+            old.unlink()
+
+
+def simulate_session(
+    preset: Preset | str | Path,
+    out_dir: str | Path,
+    seed: int | None = None,
+    groups: int | None = None,
+    positions: int | None = None,
+    progress: ProgressFn | None = None,
+) -> Path:
+    """Write a simulated calibration session with ``truth.json``.
+
+    Parameters
+    ----------
+    preset : Preset, or a preset name or TOML path
+    out_dir : str or Path
+        New or empty folder (an earlier simulated session is overwritten).
+    seed : int, optional
+        Overrides the preset's seed.
+    groups, positions : int, optional
+        Override the preset's group count and good positions per group.
+    progress : callable, optional
+        ``progress(iterable, total=..., desc=...)`` wrapping the image loop
+        (e.g. :meth:`cmmvision.cli.console.Console.progress`).
+
+    Returns
+    -------
+    Path
+        The session folder.
+    """
+    p = preset if isinstance(preset, Preset) else load_preset(preset)
+    if groups is not None:
+        p = replace(p, groups=int(groups))
+    if positions is not None:
+        p = replace(p, positions=int(positions))
+    if p.groups < 1 or p.positions < 1:
+        raise InputError(f"groups={p.groups}, positions={p.positions}",
+                         where="--groups/--positions", expected="at least 1 each")
+    seed = p.seed if seed is None else int(seed)
+    out = Path(out_dir)
+    _prepare_out(out)
+    cam = p.camera
+    pose = p.cmm2camera
+    to_cmm = pose.inverse()
+    root_seq = np.random.SeedSequence(seed)
+    group_seqs = root_seq.spawn(p.groups)
+
+    # plan every row first (geometry only), then render
+    plan: list[dict[str, Any]] = []
+    for g in range(p.groups):
+        geo_seq, img_seq = group_seqs[g].spawn(2)
+        grng = np.random.default_rng(geo_seq)
+        n_bad = sum(1 for k in range(p.no_sphere_rows) if k % p.groups == g)
+        centres = sample_positions(p, p.positions + n_bad, grng)
+        img_rngs = [np.random.default_rng(s) for s in img_seq.spawn(len(centres))]
+        for i, c in enumerate(centres):
+            plan.append({"group": g, "index": i, "center_cam": c, "bad": i >= p.positions,
+                         "rng": img_rngs[i]})
+
+    rows: list[tuple[str, int, np.ndarray]] = []
+    observations: list[TruthObservation] = []
+    bad_rows: list[BadRow] = []
+    wrap = progress or _identity_progress
+    for item in wrap(plan, total=len(plan), desc="rendering"):
+        g, i, c = item["group"], item["index"], item["center_cam"]
+        rng: np.random.Generator = item["rng"]
+        name = f"images/g{g:02d}_p{i:02d}.png"
+        cmm_true = to_cmm.apply(c)
+        cmm_noisy = cmm_true + rng.normal(scale=p.cmm_noise_um * 1e-3, size=3)
+        clutter = p.clutter_objects if rng.uniform() < p.clutter_fraction else 0
+        opts = replace(p.render, clutter=clutter)
+        extra: dict[str, Any] = {}
+        if item["bad"]:
+            img = render_frame(cam, [], opts, rng)
+            bad_rows.append(BadRow(name, "no sphere",
+                                   {"group": g, "cmm_mm": [float(v) for v in cmm_true]}))
+        else:
+            ell = exact_ellipse_px(cam, c, p.diameter_mm)
+            if rng.uniform() < p.occlusion_fraction:
+                frac = float(rng.uniform(*p.occlusion_outline))
+                direction = float(rng.uniform(0, 2 * np.pi))
+                occ = Occluder.covering(ell.center_px, float(np.mean(ell.semi_axes_px)), frac,
+                                        direction, p.occlusion_intensity)
+                opts = replace(opts, occluder=occ)
+                extra["occluded_outline_fraction"] = round(frac, 4)
+                extra["occluder"] = {"point_px": list(occ.point_px), "normal": list(occ.normal)}
+            if clutter:
+                extra["clutter"] = clutter
+            img = render_frame(cam, [SphereSpec((float(c[0]), float(c[1]), float(c[2])),
+                                                p.diameter_mm)], opts, rng)
+            observations.append(TruthObservation(
+                image=name, group=g, cmm_mm=cmm_true, center_cam_mm=c,
+                center_px=true_center_px(cam, c), ellipse_center_px=ell.center_px,
+                extra={"ellipse": ell.to_json(), **extra}))
+        if not cv2.imwrite(str(out / name), img):
+            raise CmmvisionError(f"could not write {out / name}")
+        rows.append((name, g, cmm_noisy))
+
+    write_session(out, cam, p.diameter_mm, rows)
+    truth = Truth(camera=cam, sphere_diameter_mm=p.diameter_mm, cmm2camera=pose,
+                  observations=observations, bad_rows=bad_rows,
+                  extra={"preset": p.name, "seed": seed, "groups": p.groups,
+                         "positions": p.positions, "cmm_noise_um": p.cmm_noise_um,
+                         "ellipse_center_definition":
+                             "best-fit (Sampson) ellipse of the exact captured outline, "
+                             "720 points uniform in arc length"})
+    write_truth(out / "truth.json", truth)
+    return out

@@ -1,0 +1,163 @@
+"""The session folder reader/writer (FORMATS.md section 2) and truth.json (section 8)."""
+
+from __future__ import annotations
+
+import json
+
+import cv2
+import numpy as np
+import pytest
+
+from cmmvision.calibration.session import (
+    load_session,
+    load_truth,
+    write_session,
+)
+from cmmvision.cli import run
+from cmmvision.exceptions import InputError
+
+
+def _hand_session(tmp_path, camera, n=6, groups=(0,)):
+    """A session written by hand: tiny black PNGs, rows in the given groups."""
+    (tmp_path / "images").mkdir()
+    rows = []
+    for g in groups:
+        for i in range(n):
+            name = f"images/g{g}_{i}.png"
+            cv2.imwrite(str(tmp_path / name), np.zeros((4, 4), np.uint8))
+            rows.append((name, g, (10.0 * i, -5.0 * g, 1.25)))
+    write_session(tmp_path, camera, 25.0, rows)
+    return tmp_path
+
+
+def test_session_simulated_paper_reads_back(tmp_path, capsys):
+    out = tmp_path / "s"
+    code = run(["-q", "simulate", "session", "--preset", "paper", "--out", str(out),
+                "--groups", "2", "--positions", "6", "--seed", "3"])
+    assert code == 0
+    assert capsys.readouterr().out.strip() == (
+        f"{out}: 12 images in 2 groups (0 bad rows), preset paper, seed 3")
+    s = load_session(out)
+    assert s.diameter_mm == 25.0
+    assert len(s.rows) == 12 and s.groups == [0, 1]
+    assert all(r.image.is_file() for r in s.rows)
+    assert s.rows[0].name == "images/g00_p00.png" and s.rows[0].line == 2
+    # camera.yaml as OpenCV itself reads it
+    fs = cv2.FileStorage(str(s.camera_path), cv2.FILE_STORAGE_READ)
+    k = fs.getNode("camera_matrix").mat()
+    d = fs.getNode("distortion_coefficients").mat().ravel()
+    assert fs.getNode("image_width").real() == 1280
+    assert fs.getNode("image_height").real() == 1024
+    assert fs.getNode("pixel_size_mm").real() == pytest.approx(0.0053)
+    fs.release()
+    np.testing.assert_allclose(k[0, 0], 6.0 / 0.0053)
+    np.testing.assert_allclose(d, [-0.12, 0.08, 2e-4, -1e-4, -0.01])
+    # the truth agrees with the session: CMM noise of 0.5 um per axis, pose maps CMM to camera
+    truth = load_truth(out)
+    assert len(truth.observations) == 12 and truth.bad_rows == []
+    by = truth.by_image()
+    diffs = np.array([r.cmm_mm - by[r.name].cmm_mm for r in s.rows])
+    assert 0 < np.abs(diffs).max() < 5 * 0.5e-3
+    for o in truth.observations:
+        np.testing.assert_allclose(truth.cmm2camera.apply(o.cmm_mm), o.center_cam_mm, atol=1e-9)
+        proj, _ = cv2.projectPoints(o.center_cam_mm[None], np.zeros(3), np.zeros(3), k, d)
+        np.testing.assert_allclose(proj.ravel(), o.center_px, atol=1e-9)
+        assert 0 < np.hypot(*(o.center_px - o.ellipse_center_px)) < 10.0
+        np.testing.assert_array_equal(o.ellipse_center_px, o.extra["ellipse"]["center_px"])
+    np.testing.assert_allclose(truth.cmm2camera.euler_xyz_rad, [1.574, -0.014, -0.008],
+                               atol=1e-12)
+    img = cv2.imread(str(s.rows[0].image), cv2.IMREAD_UNCHANGED)
+    assert img.shape == (1024, 1280) and img.dtype == np.uint8
+
+
+def test_session_roundtrip_by_hand(tmp_path, paper_camera):
+    root = _hand_session(tmp_path, paper_camera, groups=(0, 3))
+    s = load_session(root / "session.toml")
+    assert s.groups == [0, 3]
+    assert [r.line for r in s.rows] == list(range(2, 14))
+    np.testing.assert_allclose(s.cmm_mm[7], [10.0, -15.0, 1.25])
+    np.testing.assert_allclose(s.camera.matrix, paper_camera.matrix)
+
+
+def test_session_group_column_is_optional(tmp_path, paper_camera):
+    root = _hand_session(tmp_path, paper_camera)
+    lines = (root / "spheres.csv").read_text().splitlines()
+    out = ["image,x_mm,y_mm,z_mm"] + [",".join([ln.split(",")[0], *ln.split(",")[2:]])
+                                       for ln in lines[1:]]
+    (root / "spheres.csv").write_text("\n".join(out) + "\n")
+    assert load_session(root).groups == [0]
+
+
+def test_session_missing_image_names_row(tmp_path, paper_camera):
+    root = _hand_session(tmp_path, paper_camera)
+    (root / "images" / "g0_3.png").unlink()
+    with pytest.raises(InputError, match=r"spheres\.csv: line 5: image not found: "
+                                         r"images/g0_3\.png"):
+        load_session(root)
+
+
+def test_session_non_numeric_coordinate_names_row(tmp_path, paper_camera):
+    root = _hand_session(tmp_path, paper_camera)
+    text = (root / "spheres.csv").read_text().replace("images/g0_2.png,0,20.000000",
+                                                      "images/g0_2.png,0,twenty")
+    (root / "spheres.csv").write_text(text)
+    with pytest.raises(InputError, match=r"spheres\.csv: line 4: x_mm is not a number: "
+                                         r"'twenty'"):
+        load_session(root)
+
+
+def test_session_missing_columns(tmp_path, paper_camera):
+    root = _hand_session(tmp_path, paper_camera)
+    text = (root / "spheres.csv").read_text().replace("image,group,x_mm,y_mm,z_mm",
+                                                      "image,group,x_mm,y_mm")
+    (root / "spheres.csv").write_text(text)
+    with pytest.raises(InputError, match=r"spheres\.csv: line 1: missing column z_mm"):
+        load_session(root)
+
+
+def test_session_too_few_rows_per_group(tmp_path, paper_camera):
+    root = _hand_session(tmp_path, paper_camera, n=6, groups=(0,))
+    lines = (root / "spheres.csv").read_text().splitlines()
+    lines[-1] = lines[-1].replace("images/g0_5.png,0,", "images/g0_5.png,1,")
+    (root / "spheres.csv").write_text("\n".join(lines) + "\n")
+    with pytest.raises(InputError, match=r"group 0 has 5 rows .*at least 6 rows per group"):
+        load_session(root)
+
+
+def test_session_camera_without_matrix(tmp_path, paper_camera):
+    root = _hand_session(tmp_path, paper_camera)
+    (root / "camera.yaml").write_text("%YAML:1.0\n---\nimage_width: 1280\nimage_height: 1024\n")
+    with pytest.raises(InputError, match=r"camera\.yaml: camera_matrix: missing key"):
+        load_session(root)
+
+
+def test_session_toml_errors(tmp_path, paper_camera):
+    with pytest.raises(InputError, match=r"session\.toml: file not found"):
+        load_session(tmp_path)
+    root = _hand_session(tmp_path, paper_camera)
+    (root / "session.toml").write_text('camera = "camera.yaml"\n[target]\ndiameter_mm = "big"\n')
+    with pytest.raises(InputError, match=r"target\.diameter_mm: not a number"):
+        load_session(root)
+    (root / "session.toml").write_text('camera = "camera.yaml"\n')
+    with pytest.raises(InputError, match=r"\[target\]: missing table"):
+        load_session(root)
+    (root / "session.toml").write_text("camera = \n")
+    with pytest.raises(InputError, match=r"session\.toml: not valid TOML"):
+        load_session(root)
+
+
+def test_session_cli_error_is_one_line(tmp_path, paper_camera, capsys):
+    """A bad session given to the simulator's reader through the CLI path: exit 2, one line."""
+    code = run(["simulate", "session", "--preset", str(tmp_path / "nope.toml"),
+                "--out", str(tmp_path / "x")])
+    assert code == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert err == [f"error: {tmp_path / 'nope.toml'}: file not found (expected a preset TOML "
+                   "file)"]
+
+
+def test_truth_bad_format(tmp_path):
+    p = tmp_path / "truth.json"
+    p.write_text(json.dumps({"format": "other"}))
+    with pytest.raises(InputError, match=r"truth\.json: format: format is 'other'"):
+        load_truth(tmp_path)
