@@ -1,0 +1,229 @@
+"""Accuracy and speed of the calibration against simulator ground truth.
+
+Run:  .venv/bin/python benchmarks/bench_calibration.py [--quick] [--seeds N] [--mc K]
+
+1. Sessions: for the ``paper`` and ``wide`` presets and several seeds, a
+   simulated session (``cmmvision.sim.sessions.simulate_session``) is measured
+   once (sphere finding and sub-pixel edges do not depend on the method), then
+   every centre-image method runs on the same edge points and is registered.
+   Against ``truth.json``: RMS and max centre-image error (px), pose error
+   (rotation angle of R_est R_true^T in urad, |T_est - T_true| in mm), F_RT
+   (um) and the stability sigma_RT over the groups.  Ratios paper/conventional
+   and default/paper.
+2. Bias and scatter (Monte Carlo): fixed sphere positions (taken from a
+   session's truth, spread over the field), rendered K times with different
+   noise seeds; per method the bias (|mean error|), the scatter (RMS deviation
+   from the mean) and the total RMS error, in px, RMS over the positions; the
+   scatter is compared with the Cramer-Rao bound of the cone fit for the
+   rendered edge (sigma^2 (J^T J)^-1 with sigma the measured edge-point noise,
+   projected to pixels).
+3. Speed: median time to process one image (read, find, edges, fit, centre)
+   on one core, and the wall time of a whole session calibration incl. I/O.
+"""
+
+from __future__ import annotations
+
+import argparse
+import statistics
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+from cmmvision.calibration.centers import DEFAULT_METHOD, METHODS, estimate_center
+from cmmvision.calibration.conics import FailedFit
+from cmmvision.calibration.edges import extract_edges
+from cmmvision.calibration.detect import find_sphere
+from cmmvision.calibration.pipeline import (
+    ImageMeasurement,
+    calibrate_measurements,
+    calibrate_session,
+    measure_file,
+    measure_session,
+)
+from cmmvision.calibration.registration import pose_error
+from cmmvision.calibration.session import load_session, load_truth
+from cmmvision.sim.sessions import load_preset, simulate_session
+from cmmvision.sim.spheres import render_sphere
+
+
+def _remeasure(meas: list[ImageMeasurement], camera, method: str, dia: float
+               ) -> list[ImageMeasurement]:
+    out = []
+    for m in meas:
+        if not m.ok:
+            out.append(m)
+            continue
+        est = estimate_center(m.edges_px, camera, method, diameter_mm=dia)
+        out.append(ImageMeasurement(m.edges_px, None if isinstance(est, FailedFit) else est,
+                                    None if not isinstance(est, FailedFit) else est.reason))
+    return out
+
+
+def bench_sessions(presets: list[str], seeds: list[int], groups: int, positions: int,
+                   tmp: Path) -> dict[str, dict[str, dict[str, list[float]]]]:
+    res: dict[str, dict[str, dict[str, list[float]]]] = {}
+    for preset in presets:
+        res[preset] = {m: {} for m in METHODS}
+        for seed in seeds:
+            folder = tmp / f"{preset}_{seed}"
+            simulate_session(preset, folder, seed=seed, groups=groups, positions=positions)
+            sess = load_session(folder)
+            truth = load_truth(folder)
+            by = truth.by_image()
+            base = measure_session(sess, "conventional")
+            for method in METHODS:
+                meas = _remeasure(base, sess.camera, method, sess.diameter_mm)
+                errs = [np.linalg.norm(m.center.center_px - by[r.name].center_px)
+                        for r, m in zip(sess.rows, meas) if m.ok and r.name in by]
+                cal = calibrate_measurements(sess, meas, method)
+                rot, tr = pose_error(cal.cmm2camera, truth.cmm2camera)
+                d = res[preset][method]
+                e = np.array(errs)
+                d.setdefault("center_rms_px", []).append(float(np.sqrt(np.mean(e * e))))
+                d.setdefault("center_max_px", []).append(float(e.max()))
+                d.setdefault("rot_urad", []).append(rot * 1e6)
+                d.setdefault("trans_mm", []).append(tr)
+                d.setdefault("frt_um", []).append(cal.reprojection_mean_um or float("nan"))
+                if cal.stability is not None:
+                    d.setdefault("stab_rot_urad", []).append(cal.stability["rotation_rad"] * 1e6)
+                    d.setdefault("stab_trans_mm", []).append(cal.stability["translation_mm"])
+                d.setdefault("outliers", []).append(float(len(cal.outliers)))
+            print(f"  {preset} seed {seed}: {len(sess.rows)} images, "
+                  f"{sum(m.ok for m in base)} usable", file=sys.stderr)
+    return res
+
+
+COLS = [("center_rms_px", "ctr RMS px", "{:.4f}"), ("center_max_px", "ctr max px", "{:.4f}"),
+        ("rot_urad", "rot urad", "{:.1f}"), ("trans_mm", "trans mm", "{:.4f}"),
+        ("frt_um", "F_RT um", "{:.4f}"), ("stab_rot_urad", "stab rot urad", "{:.1f}"),
+        ("stab_trans_mm", "stab trans mm", "{:.4f}")]
+
+
+def _mean(d: dict[str, list[float]], k: str) -> float:
+    v = d.get(k)
+    return float(np.mean(v)) if v else float("nan")
+
+
+def print_session_table(res: dict[str, dict[str, dict[str, list[float]]]], nseeds: int) -> None:
+    print(f"\n## Sessions: mean over {nseeds} seed(s) per preset")
+    head = "| preset | method | " + " | ".join(c[1] for c in COLS) + " |"
+    print(head)
+    print("|" + "---|" * (len(COLS) + 2))
+    for preset, per in res.items():
+        for method in METHODS:
+            d = per[method]
+            print(f"| {preset} | {method} | " + " | ".join(
+                c[2].format(_mean(d, c[0])) for c in COLS) + " |")
+        for num, den in (("paper", "conventional"), (DEFAULT_METHOD, "paper")):
+            print(f"| {preset} | ratio {num}/{den} | " + " | ".join(
+                f"{_mean(per[num], c[0]) / _mean(per[den], c[0]):.3f}" for c in COLS) + " |")
+
+
+def bench_monte_carlo(presets: list[str], k: int, n_pos: int, tmp: Path) -> None:
+    print(f"\n## Bias and scatter: {n_pos} fixed positions x {k} noise seeds (px, RMS over "
+          "positions)")
+    print("| preset | method | bias | scatter | total | total/scatter | scatter/CRB |")
+    print("|---|---|---|---|---|---|---|")
+    for preset in presets:
+        p = load_preset(preset)
+        folder = tmp / f"{preset}_geom"
+        if not (folder / "truth.json").is_file():
+            simulate_session(preset, folder, seed=1, groups=1, positions=max(n_pos, 6))
+        truth = load_truth(folder)
+        obs = truth.observations[:n_pos]
+        errs: dict[str, list[list[np.ndarray]]] = {m: [[] for _ in obs] for m in METHODS}
+        crb: list[list[float]] = [[] for _ in obs]
+        for j, o in enumerate(obs):
+            for s in range(k):
+                img = render_sphere(p.camera, o.center_cam_mm, p.diameter_mm, options=p.render,
+                                    rng=np.random.default_rng(1000 + s))
+                cand = find_sphere(img)
+                if not cand:
+                    continue
+                edges = extract_edges(img, cand)
+                if not edges.ok:
+                    continue
+                for method in METHODS:
+                    est = estimate_center(edges.points_px, p.camera, method,
+                                          diameter_mm=p.diameter_mm)
+                    if isinstance(est, FailedFit):
+                        continue
+                    errs[method][j].append(est.center_px - o.center_px)
+                    if method == "cone" and est.cov_px is not None:
+                        crb[j].append(float(np.sqrt(np.trace(est.cov_px))))
+        crb_pos = np.array([np.mean(c) for c in crb])
+        for method in METHODS:
+            bias, scat, tot = [], [], []
+            for e in errs[method]:
+                a = np.array(e)
+                mu = a.mean(axis=0)
+                bias.append(float(np.linalg.norm(mu)))
+                scat.append(float(np.sqrt(np.mean(np.sum((a - mu) ** 2, axis=1)))))
+                tot.append(float(np.sqrt(np.mean(np.sum(a * a, axis=1)))))
+            b = float(np.sqrt(np.mean(np.square(bias))))
+            sc = float(np.sqrt(np.mean(np.square(scat))))
+            t = float(np.sqrt(np.mean(np.square(tot))))
+            ratio_crb = float(np.sqrt(np.mean(np.square(scat))) / np.sqrt(np.mean(crb_pos**2)))
+            print(f"| {preset} | {method} | {b:.4f} | {sc:.4f} | {t:.4f} | {t / sc:.2f} | "
+                  f"{ratio_crb:.2f} |")
+
+
+def bench_speed(tmp: Path, n_images: int) -> None:
+    folder = tmp / "speed"
+    simulate_session("paper", folder, seed=7, groups=max(1, n_images // 10), positions=10)
+    sess = load_session(folder)
+    times = []
+    for r in sess.rows[: min(30, len(sess.rows))]:
+        t0 = time.perf_counter()
+        measure_file(r.image, sess.camera, DEFAULT_METHOD, diameter_mm=sess.diameter_mm)
+        times.append(time.perf_counter() - t0)
+    t0 = time.perf_counter()
+    calibrate_session(sess, DEFAULT_METHOD)
+    wall1 = time.perf_counter() - t0
+    t0 = time.perf_counter()
+    calibrate_session(sess, DEFAULT_METHOD, processes=2)
+    wall2 = time.perf_counter() - t0
+    print("\n## Speed (1280x1024 images, paper preset)")
+    print("| measure | value | target | ratio |")
+    print("|---|---|---|---|")
+    med = statistics.median(times) * 1e3
+    print(f"| one image (read, find, edges, fit, centre), median, 1 process | {med:.1f} ms | "
+          f"50 ms | {med / 50:.2f} |")
+    print(f"| {len(sess.rows)}-image session incl. I/O, 1 process | {wall1:.2f} s | "
+          f"{len(sess.rows) / 10:.0f} s | {wall1 / (len(sess.rows) / 10):.2f} |")
+    print(f"| {len(sess.rows)}-image session incl. I/O, 2 processes | {wall2:.2f} s | "
+          f"{len(sess.rows) / 10:.0f} s | {wall2 / (len(sess.rows) / 10):.2f} |")
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--quick", action="store_true", help="a short run (1 seed, small sessions)")
+    ap.add_argument("--seeds", type=int, default=3)
+    ap.add_argument("--mc", type=int, default=20, help="noise seeds of the Monte Carlo")
+    ap.add_argument("--positions", type=int, default=6, help="positions of the Monte Carlo")
+    ap.add_argument("--skip", default="", help="comma list of parts to skip: sessions,mc,speed")
+    args = ap.parse_args(argv)
+    skip = set(filter(None, args.skip.split(",")))
+    presets = ["paper", "wide"]
+    if args.quick:
+        seeds, groups, positions, mc, npos, nspeed = [1], 3, 8, 6, 3, 20
+    else:
+        seeds, groups, positions, mc, npos, nspeed = (list(range(1, args.seeds + 1)), 10, 10,
+                                                      args.mc, args.positions, 100)
+    with tempfile.TemporaryDirectory(prefix="bench_cal_") as d:
+        tmp = Path(d)
+        if "sessions" not in skip:
+            res = bench_sessions(presets, seeds, groups, positions, tmp)
+            print_session_table(res, len(seeds))
+        if "mc" not in skip:
+            bench_monte_carlo(presets, mc, npos, tmp)
+        if "speed" not in skip:
+            bench_speed(tmp, nspeed)
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
