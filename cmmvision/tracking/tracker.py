@@ -1,0 +1,469 @@
+"""The per-frame workspace tracker: frames in, world updates out.
+
+::
+
+    tracker = WorkspaceTracker(scene, calibration, reference_image=empty_table)
+    world = World.from_scene(scene)
+    for frame in frames:
+        report = tracker.process(frame)            # FrameReport: objects, unknown
+        changes = tracker.apply(report, world)     # set_pose / add_obstacle / remove
+
+``process`` is pure computation on one image (no I/O), fast enough for a live
+camera: markers are searched in regions of interest predicted from the last
+poses (with a full-frame search every ``full_frame_every`` frames and whenever
+a marker is missing), and the unknown-object comparison runs on a downsampled
+image with the known-world mask cached until a pose changes.
+
+State kept between frames: each object's :class:`~cmmvision.tracking.markers.PoseFilter`
+(hysteresis), the unknown obstacles with the number of frames each has been
+clear (an obstacle is added at once, conservative, and removed after
+``clear_frames`` frames without its region), and the last poses for the ROIs.
+Call :meth:`WorkspaceTracker.reset` between unrelated images (the ``track``
+command does).
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Sequence
+from dataclasses import dataclass, field, replace
+from typing import TYPE_CHECKING, Any
+
+import numpy as np
+import trimesh
+
+from cmmvision.camera import Camera
+from cmmvision.frames import RigidTransform
+from cmmvision.tracking.markers import (
+    MarkerDetection,
+    MarkerDetector,
+    PoseFilter,
+    marker_corners_local,
+    object_pose,
+    pose_deviation,
+    refine_corners,
+)
+from cmmvision.tracking.obstacles import ExpectedView, ObstacleDetector, UnknownRegion
+
+if TYPE_CHECKING:  # pragma: no cover
+    from cmmvision.collision.scene import Scene
+    from cmmvision.collision.world import World
+
+
+@dataclass(frozen=True)
+class TrackerOptions:
+    """Tuning of :class:`WorkspaceTracker` (the defaults suit the paper's camera).
+
+    Parameters
+    ----------
+    factor : int
+        Downsampling of the unknown-object comparison.
+    roi_margin : float
+        ROI half-size around a predicted marker, in marker sizes.
+    full_frame_every : int
+        Search the whole frame every this many frames (new markers, lost ones).
+    move_mm, move_deg, consistent_frames : float, float, int
+        Pose hysteresis (:class:`~cmmvision.tracking.markers.PoseFilter`).
+    clear_frames : int
+        An unknown obstacle is removed after this many frames without its region.
+    unknown_update_mm : float
+        A tracked obstacle's volume is replaced when its box moves by more than this.
+    known_dilate_blocks : int
+        Margin of the known-world mask, in downsampled blocks.
+    threshold : float
+        Grey-level change threshold of the unknown-object comparison.
+    min_pixels : int
+        Smallest unknown region, px.
+    """
+
+    factor: int = 4
+    roi_margin: float = 1.0
+    full_frame_every: int = 15
+    move_mm: float = 0.5
+    move_deg: float = 0.3
+    consistent_frames: int = 5
+    clear_frames: int = 3
+    unknown_update_mm: float = 2.0
+    known_dilate_blocks: int = 1
+    threshold: float = 18.0
+    min_pixels: int = 200
+
+
+@dataclass(frozen=True)
+class ObjectObservation:
+    """What one frame says about one marker-tracked object.
+
+    Attributes
+    ----------
+    name : str
+    detected : bool
+        Its marker was found in this frame.
+    pose : RigidTransform or None
+        The reported (hysteresis-filtered) ``object2cmm``; the last one when not detected.
+    estimate : RigidTransform or None
+        This frame's unfiltered estimate.
+    deviation_mm, deviation_deg : float or None
+        Of ``pose`` from the nominal pose.
+    changed : bool
+        ``pose`` differs from the previously reported one (the world needs updating).
+    marker_id : int
+    rms_px : float or None
+        Corner reprojection RMS of the estimate, px.
+    corners_px : ndarray, shape (4, 2), or None
+        The refined marker corners.
+    why : str or None
+        Why the object was not detected.
+    """
+
+    name: str
+    detected: bool
+    pose: RigidTransform | None
+    estimate: RigidTransform | None
+    deviation_mm: float | None
+    deviation_deg: float | None
+    changed: bool
+    marker_id: int
+    rms_px: float | None = None
+    corners_px: np.ndarray | None = None
+    why: str | None = None
+
+    def to_json(self) -> dict[str, Any]:
+        """The ``objects`` entry of FORMATS.md section 9."""
+        if not self.detected or self.pose is None:
+            return {"name": self.name, "detected": False, "why": self.why or "not detected"}
+        return {
+            "name": self.name,
+            "detected": True,
+            "translation_mm": [round(float(v), 3) for v in self.pose.translation],
+            "euler_xyz_deg": [round(float(v), 4) for v in self.pose.euler_xyz_deg],
+            "deviation_mm": round(float(self.deviation_mm or 0.0), 3),
+            "deviation_deg": round(float(self.deviation_deg or 0.0), 4),
+        }
+
+
+@dataclass(frozen=True)
+class TrackedUnknown:
+    """An unknown obstacle the tracker holds: a stable name and its current region."""
+
+    name: str
+    region: UnknownRegion
+    changed: bool
+    age_frames: int = 1
+
+
+@dataclass(frozen=True)
+class FrameReport:
+    """Everything one frame says about the workspace.
+
+    Attributes
+    ----------
+    frame_index : int
+    objects : tuple of ObjectObservation
+        One per marker-tracked object of the scene, in scene order.
+    unknown : tuple of TrackedUnknown
+        The unknown obstacles held after this frame (including ones not seen for
+        fewer than ``clear_frames`` frames).
+    seen_unknown : tuple of UnknownRegion
+        The regions found in this very frame.
+    removed : tuple of str
+        Unknown obstacles that cleared in this frame.
+    unknown_checked : bool
+        False when the tracker has no reference image.
+    timings_ms : dict
+        ``markers``, ``unknown``, ``total``.
+    """
+
+    frame_index: int
+    objects: tuple[ObjectObservation, ...]
+    unknown: tuple[TrackedUnknown, ...]
+    seen_unknown: tuple[UnknownRegion, ...]
+    removed: tuple[str, ...] = ()
+    unknown_checked: bool = True
+    timings_ms: dict[str, float] = field(default_factory=dict)
+
+    def to_json(self, image: str | None = None) -> dict[str, Any]:
+        """One line of the ``track`` report (FORMATS.md section 9)."""
+        out: dict[str, Any] = {}
+        if image is not None:
+            out["image"] = image
+        out["objects"] = [o.to_json() for o in self.objects]
+        out["unknown"] = [r.to_json() for r in self.seen_unknown]
+        return out
+
+
+@dataclass(frozen=True)
+class _Tracked:
+    name: str
+    mesh: trimesh.Trimesh
+    nominal: RigidTransform
+    marker: Any  # scene Marker or tracking MarkerSpec: dictionary, id, size_mm, marker2object, ...
+
+
+def machine_meshes(machine: Any, pivot_mm: Any) -> list[trimesh.Trimesh]:
+    """The machine's parts as meshes in CMM coordinates for a pivot position.
+
+    Parameters
+    ----------
+    machine : cmmvision.collision.machine.MachineModel
+    pivot_mm : array_like, shape (3,)
+    """
+    out = []
+    for part in machine.parts:
+        c = part.center_at(np.asarray(pivot_mm, dtype=np.float64))
+        if part.kind == "box":
+            m = trimesh.creation.box(np.asarray(part.size_mm, dtype=np.float64))
+        else:
+            m = trimesh.creation.cylinder(radius=float(part.size_mm[0]),
+                                          height=float(part.size_mm[2]), sections=32)
+        m.apply_translation(c)
+        out.append(m)
+    return out
+
+
+class WorkspaceTracker:
+    """Markers and unknown obstacles, frame by frame.
+
+    Parameters
+    ----------
+    scene : cmmvision.collision.scene.Scene
+        Objects (mesh, nominal pose, optional marker), ``tracking`` bounds, machine.
+    calibration : Calibration or (Camera, RigidTransform)
+        The camera and ``cmm2camera``; anything with ``.camera`` and ``.cmm2camera``.
+    reference_image : ndarray, shape (H, W), optional
+        The empty table from the same camera; without it no unknown objects are sought.
+    options : TrackerOptions, optional
+    """
+
+    def __init__(self, scene: Scene, calibration: Any, reference_image: np.ndarray | None = None,
+                 *, options: TrackerOptions | None = None) -> None:
+        if isinstance(calibration, tuple):
+            camera, cmm2camera = calibration
+        else:
+            camera, cmm2camera = calibration.camera, calibration.cmm2camera
+        if not isinstance(camera, Camera) or not isinstance(cmm2camera, RigidTransform):
+            raise TypeError("calibration must be a Calibration or a (Camera, RigidTransform)")
+        self.camera: Camera = camera
+        self.cmm2camera: RigidTransform = cmm2camera
+        self.scene = scene
+        self.options = options or TrackerOptions()
+        self.max_height_mm = float(getattr(getattr(scene, "tracking", None), "max_height_mm",
+                                           300.0))
+        self.max_deviation_mm = float(getattr(getattr(scene, "tracking", None),
+                                              "max_deviation_mm", 2.0))
+        self.table_z_mm = float(getattr(scene, "table_z_mm", 0.0))
+        self._objects = [o for o in scene.objects]
+        self._tracked = [_Tracked(o.name, o.mesh, o.pose, o.marker)
+                         for o in scene.objects if o.marker is not None]
+        self._detector = MarkerDetector(t.marker.dictionary for t in self._tracked)
+        self._obstacles: ObstacleDetector | None = None
+        self._view: ExpectedView | None = None
+        if reference_image is not None:
+            self.set_reference(reference_image)
+        self.reset()
+
+    # ------------------------------------------------------------------ state
+    def reset(self) -> None:
+        """Forget all state (poses, hysteresis, unknown obstacles)."""
+        o = self.options
+        self._filters = {t.name: PoseFilter(o.move_mm, o.move_deg, o.consistent_frames)
+                         for t in self._tracked}
+        self._frame = 0
+        self._unknown: dict[str, tuple[TrackedUnknown, int]] = {}  # name -> (held, clear count)
+        self._next_unknown = 1
+        self._mask_key: tuple[Any, ...] | None = None
+        self._mask: np.ndarray | None = None
+        self._all_found_last = False
+
+    def set_reference(self, reference_image: np.ndarray) -> None:
+        """Use a new empty-table reference image."""
+        o = self.options
+        self._obstacles = ObstacleDetector(
+            self.camera, self.cmm2camera, reference_image, factor=o.factor,
+            threshold=o.threshold, min_pixels=o.min_pixels, max_height_mm=self.max_height_mm,
+            table_z_mm=self.table_z_mm)
+        if self._view is None:
+            self._view = ExpectedView(self.camera, self.cmm2camera, o.factor)
+
+    @property
+    def tracked_names(self) -> tuple[str, ...]:
+        return tuple(t.name for t in self._tracked)
+
+    def current_pose(self, name: str) -> RigidTransform:
+        """The reported pose of an object (its nominal pose until tracked)."""
+        f = self._filters.get(name)
+        if f is not None and f.reported is not None:
+            return f.reported
+        for o in self._objects:
+            if o.name == name:
+                return o.pose
+        raise KeyError(name)
+
+    # ------------------------------------------------------------ per frame
+    def _rois(self) -> list[tuple[int, int, int, int]] | None:
+        o = self.options
+        if not self._all_found_last or self._frame % o.full_frame_every == 0:
+            return None
+        rois = []
+        for t in self._tracked:
+            pose = self.current_pose(t.name)
+            pts = (self.cmm2camera @ pose @ t.marker.marker2object).apply(
+                marker_corners_local(t.marker.size_mm))
+            if np.any(pts[:, 2] <= 0):
+                return None
+            px = self.camera.project(pts)
+            lo, hi = px.min(axis=0), px.max(axis=0)
+            m = o.roi_margin * float(np.max(hi - lo)) + 8.0
+            rois.append((int(lo[0] - m), int(lo[1] - m), int(hi[0] + m) + 1, int(hi[1] + m) + 1))
+        return rois
+
+    def process(self, frame: np.ndarray, *, machine_pivot_mm: Any = None,
+                extra_meshes_cmm: Sequence[trimesh.Trimesh] = ()) -> FrameReport:
+        """Track one frame.
+
+        Parameters
+        ----------
+        frame : ndarray, shape (H, W) or (H, W, 3), uint8 or uint16
+        machine_pivot_mm : array_like, shape (3,), optional
+            Where the machine is (masks its moving parts out of the unknown search).
+        extra_meshes_cmm : sequence of trimesh.Trimesh
+            More known geometry to mask (the probe, say), in CMM coordinates.
+
+        Returns
+        -------
+        FrameReport
+        """
+        img = np.asarray(frame)
+        if img.shape[:2] != (self.camera.height, self.camera.width):
+            raise ValueError(f"frame is {img.shape[1]}x{img.shape[0]}, the camera "
+                             f"{self.camera.width}x{self.camera.height}")
+        t0 = time.perf_counter()
+        rois = self._rois()
+        detections = self._detector.detect(img, rois)
+        if rois is not None and len(detections) < len(self._tracked):
+            detections = self._detector.detect(img)
+        by_key: dict[tuple[str, int], MarkerDetection] = {
+            (d.dictionary, d.marker_id): d for d in detections}
+        observations = []
+        found_all = True
+        for t in self._tracked:
+            observations.append(self._observe(img, t, by_key.get((t.marker.dictionary,
+                                                                   int(t.marker.id)))))
+            found_all &= observations[-1].detected
+        self._all_found_last = found_all
+        t1 = time.perf_counter()
+        seen: list[UnknownRegion] = []
+        removed: list[str] = []
+        checked = self._obstacles is not None
+        if self._obstacles is not None:
+            mask = self._known_mask(machine_pivot_mm, extra_meshes_cmm)
+            seen = self._obstacles.detect(img, mask)
+            removed = self._update_unknown(seen)
+        t2 = time.perf_counter()
+        self._frame += 1
+        held = tuple(u for u, _ in self._unknown.values())
+        return FrameReport(
+            frame_index=self._frame - 1, objects=tuple(observations), unknown=held,
+            seen_unknown=tuple(seen), removed=tuple(removed), unknown_checked=checked,
+            timings_ms={"markers": 1e3 * (t1 - t0), "unknown": 1e3 * (t2 - t1),
+                        "total": 1e3 * (t2 - t0)})
+
+    def _observe(self, img: np.ndarray, t: _Tracked,
+                 det: MarkerDetection | None) -> ObjectObservation:
+        flt = self._filters[t.name]
+        mid = int(t.marker.id)
+        if det is None:
+            pose = flt.reported
+            dev = pose_deviation(pose, t.nominal) if pose is not None else (None, None)
+            return ObjectObservation(t.name, False, pose, None, dev[0], dev[1], False, mid,
+                                     why=f"marker {mid} not visible")
+        refined = refine_corners(img, det, self.camera)
+        est = object_pose(refined, t.marker, self.camera, self.cmm2camera, t.nominal)
+        pose, changed = flt.update(est.object2cmm)
+        d_mm, d_deg = pose_deviation(pose, t.nominal)
+        return ObjectObservation(t.name, True, pose, est.object2cmm, d_mm, d_deg, changed, mid,
+                                 est.rms_px, refined.corners_px)
+
+    def _known_mask(self, pivot: Any, extra: Sequence[trimesh.Trimesh]) -> np.ndarray | None:
+        assert self._view is not None
+        poses = tuple((o.name, self.current_pose(o.name).as_matrix().round(3).tobytes())
+                      for o in self._objects)
+        key = (poses, None if pivot is None else tuple(np.round(np.asarray(pivot, float), 2)),
+               tuple(id(m) for m in extra))
+        if key != self._mask_key:
+            meshes = [o.mesh.copy().apply_transform(self.current_pose(o.name).as_matrix())
+                      for o in self._objects]
+            machine = getattr(self.scene, "machine", None)
+            if machine is not None and pivot is not None:
+                meshes += machine_meshes(machine, pivot)
+            meshes += list(extra)
+            self._mask = self._view.mask(meshes, dilate_blocks=self.options.known_dilate_blocks)
+            self._mask_key = key
+        return self._mask
+
+    def _update_unknown(self, seen: list[UnknownRegion]) -> list[str]:
+        o = self.options
+        matched: set[str] = set()
+        new: dict[str, tuple[TrackedUnknown, int]] = {}
+        for region in seen:
+            best, best_iou = None, 0.0
+            for name, (held, _) in self._unknown.items():
+                if name in matched:
+                    continue
+                iou = _iou(region.bbox_px, held.region.bbox_px)
+                if iou > best_iou:
+                    best, best_iou = name, iou
+            if best is not None and best_iou > 0.2:
+                held = self._unknown[best][0]
+                moved = float(np.abs(region.aabb_mm - held.region.aabb_mm).max())
+                if moved > o.unknown_update_mm:
+                    item = TrackedUnknown(best, region, True, held.age_frames + 1)
+                else:
+                    item = TrackedUnknown(best, held.region, False, held.age_frames + 1)
+                matched.add(best)
+                new[best] = (item, 0)
+            else:
+                name = f"unknown-{self._next_unknown}"
+                self._next_unknown += 1
+                new[name] = (TrackedUnknown(name, region, True), 0)
+                matched.add(name)
+        removed = []
+        for name, (held, clear) in self._unknown.items():
+            if name in matched:
+                continue
+            if clear + 1 >= o.clear_frames:
+                removed.append(name)
+            else:
+                new[name] = (replace(held, changed=False), clear + 1)
+        self._unknown = new
+        return removed
+
+    # ---------------------------------------------------------------- world
+    def apply(self, report: FrameReport, world: World) -> int:
+        """Bring a collision World up to date with a report; returns the number of changes.
+
+        Tracked objects that moved get ``world.set_pose``; new or grown unknown
+        obstacles ``world.add_obstacle`` (as the convex hull of their volume);
+        cleared ones ``world.remove``.
+        """
+        changes = 0
+        for obs in report.objects:
+            if obs.changed and obs.pose is not None and obs.name in world:
+                world.set_pose(obs.name, obs.pose)
+                changes += 1
+        for u in report.unknown:
+            if u.changed or u.name not in world:
+                world.add_obstacle(u.name, points=u.region.hull_vertices_mm)
+                changes += 1
+        for name in report.removed:
+            if name in world:
+                world.remove(name)
+                changes += 1
+        return changes
+
+
+def _iou(a: tuple[int, int, int, int], b: tuple[int, int, int, int]) -> float:
+    ix = max(0, min(a[2], b[2]) - max(a[0], b[0]))
+    iy = max(0, min(a[3], b[3]) - max(a[1], b[1]))
+    inter = ix * iy
+    union = (a[2] - a[0]) * (a[3] - a[1]) + (b[2] - b[0]) * (b[3] - b[1]) - inter
+    return inter / union if union > 0 else 0.0

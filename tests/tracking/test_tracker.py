@@ -1,0 +1,113 @@
+"""The per-frame tracker on ray-cast frames: poses, unknown obstacles, world updates."""
+
+from __future__ import annotations
+
+import itertools
+
+import numpy as np
+import pytest
+import trimesh
+
+from cmmvision.collision.engine import Engine
+from cmmvision.collision.world import World
+from cmmvision.frames import RigidTransform
+from cmmvision.sim.workspace import Body
+from cmmvision.tracking.markers import pose_deviation
+from cmmvision.tracking.tracker import TrackerOptions, WorkspaceTracker
+
+from .conftest import make_scene, render_scene
+
+
+@pytest.fixture(scope="module")
+def scene():
+    return make_scene()
+
+
+def test_moved_fixture_moves_in_world_and_changes_the_verdict(workspace, scene):
+    cam, cmm2camera, renderer = workspace
+    truth = RigidTransform.from_euler_xyz_deg((0, 0, 35.0), (310.0, 300.0, 10.0))
+    image = render_scene(renderer, scene, {"fixture-plate": truth}, seed=1)
+    tracker = WorkspaceTracker(scene, (cam, cmm2camera))
+    report = tracker.process(image)
+    plate, vise = report.objects
+    assert plate.name == "fixture-plate" and plate.detected and plate.changed
+    d_mm, d_deg = pose_deviation(plate.pose, truth)
+    assert d_mm < 0.5 and d_deg < 0.2
+    assert plate.deviation_mm == pytest.approx(60.0, abs=0.5)
+    assert plate.deviation_deg == pytest.approx(20.0, abs=0.2)
+    assert vise.detected and vise.deviation_mm < 0.5 and vise.deviation_deg < 0.2
+    assert report.unknown_checked is False and report.unknown == ()
+
+    world = World.from_scene(scene)
+    engine = Engine(world)
+    down = ((355.0, 300.0, 100.0), (355.0, 300.0, 10.0))
+    assert engine.check_move(*down).status == "clear"
+    assert tracker.apply(report, world) == 2
+    assert pose_deviation(world.get("fixture-plate").pose, truth)[0] < 0.5
+    assert engine.check_move(*down).status == "collision"
+
+    # the next frame (new noise, ROI search) changes nothing: no flicker
+    again = tracker.process(render_scene(renderer, scene, {"fixture-plate": truth}, seed=2))
+    assert all(o.detected and not o.changed for o in again.objects)
+    assert again.objects[0].pose is plate.pose
+    version = world.version
+    assert tracker.apply(again, world) == 0 and world.version == version
+
+
+def test_hidden_marker_is_reported_not_detected(workspace, scene):
+    cam, cmm2camera, renderer = workspace
+    # a lid over the vise marker hides it
+    lid = trimesh.creation.box((70.0, 70.0, 2.0))
+    vise = scene.object("vise").pose
+    lid_pose = RigidTransform(vise.rotation, vise.translation + [0.0, 0.0, 40.0])
+    image = render_scene(renderer, scene, extra=[Body("lid", lid, lid_pose)], seed=3)
+    report = WorkspaceTracker(scene, (cam, cmm2camera)).process(image)
+    plate, v = report.objects
+    assert plate.detected
+    assert not v.detected and v.pose is None
+    assert v.to_json() == {"name": "vise", "detected": False, "why": "marker 9 not visible"}
+
+
+def test_unknown_box_added_to_world_then_removed_when_clear(workspace, scene, empty_table):
+    cam, cmm2camera, renderer = workspace
+    size = (50.0, 40.0, 70.0)
+    pose = RigidTransform.from_euler_xyz_deg((0, 0, 25.0), (330.0, 160.0, 35.0))
+    box = Body("intruder", trimesh.creation.box(size), pose)
+    corners = pose.apply(np.array(list(itertools.product(*[(-s / 2, s / 2) for s in size]))))
+    tracker = WorkspaceTracker(scene, (cam, cmm2camera), reference_image=empty_table,
+                               options=TrackerOptions(clear_frames=2))
+    world = World.from_scene(scene)
+    engine = Engine(world)
+    move = ((260.0, 160.0, 40.0), (400.0, 160.0, 40.0))
+    assert engine.check_move(*move).status == "clear"
+
+    report = tracker.process(render_scene(renderer, scene, extra=[box], seed=4))
+    assert len(report.seen_unknown) == 1  # the known fixtures and the riser are masked
+    (u,) = report.unknown
+    assert u.name == "unknown-1" and u.changed
+    assert u.region.contains(corners).all()
+    line = report.to_json("frames/0001.png")
+    assert line["unknown"][0]["pixels"] == u.region.pixels
+    assert np.all(np.array(line["unknown"][0]["aabb_mm"][0]) <= corners.min(axis=0) + 1e-3)
+    tracker.apply(report, world)
+    assert "unknown-1" in world
+    assert engine.check_move(*move).status == "collision"
+
+    clear_frame = render_scene(renderer, scene, seed=5)
+    r1 = tracker.process(clear_frame)
+    assert r1.seen_unknown == () and [x.name for x in r1.unknown] == ["unknown-1"]
+    assert r1.removed == ()
+    r2 = tracker.process(clear_frame)
+    assert r2.unknown == () and r2.removed == ("unknown-1",)
+    tracker.apply(r2, world)
+    assert "unknown-1" not in world
+    assert engine.check_move(*move).status == "clear"
+
+
+def test_tracker_rejects_bad_inputs(workspace, scene):
+    cam, cmm2camera, _ = workspace
+    with pytest.raises(TypeError, match="Calibration or a"):
+        WorkspaceTracker(scene, (cmm2camera, cam))
+    tracker = WorkspaceTracker(scene, (cam, cmm2camera))
+    with pytest.raises(ValueError, match="frame is 640x480, the camera 1280x1024"):
+        tracker.process(np.zeros((480, 640), np.uint8))
