@@ -34,8 +34,8 @@ import numpy as np
 
 from cmmvision.calibration.centers import DEFAULT_METHOD, METHODS, estimate_center
 from cmmvision.calibration.conics import FailedFit
-from cmmvision.calibration.edges import extract_edges
 from cmmvision.calibration.detect import find_sphere
+from cmmvision.calibration.edges import extract_edges
 from cmmvision.calibration.pipeline import (
     ImageMeasurement,
     calibrate_measurements,
