@@ -268,8 +268,7 @@ class WorkspaceRenderer:
         return self.table_albedo * val
 
     def _shade(self, dirs: np.ndarray, setup: _Setup) -> _Shaded:
-        import open3d as o3d
-
+        o3d = _open3d()
         n_rays = len(dirs)
         rays = np.zeros((n_rays, 6), dtype=np.float32)
         rays[:, 3:] = dirs
@@ -351,8 +350,7 @@ class WorkspaceRenderer:
         return _Shaded(value, index, code, depth)
 
     def _setup(self, bodies: Sequence[Body], markers: Sequence[MarkerDecal]) -> _Setup:
-        import open3d as o3d
-
+        o3d = _open3d()
         scene = None
         albedo = np.zeros(max(len(bodies), 1))
         if bodies:
@@ -428,9 +426,9 @@ class WorkspaceRenderer:
                 sv = (rows[:, None] + ov.ravel()[None, :]).ravel()
                 sub = self._shade(self.rays_px(su, sv), setup)
                 value[rows, cols] = sub.value.reshape(-1, ss * ss).mean(axis=1)
-        img = value * exposure
+        img: np.ndarray = value * exposure
         if blur_sigma_px > 0:
-            img = cv2.GaussianBlur(img, (0, 0), blur_sigma_px)
+            img = np.asarray(cv2.GaussianBlur(img, (0, 0), blur_sigma_px), dtype=np.float64)
         if noise_sigma > 0:
             img = img + rng.normal(0.0, noise_sigma, img.shape)
         image = np.clip(np.round(img), 0, 255).astype(np.uint8)
@@ -493,8 +491,8 @@ def _table_texture_map(amplitude: float) -> np.ndarray:
     return 1.0 + amplitude * smooth
 
 
-def look_at(eye_mm: Sequence[float], target_mm: Sequence[float],
-            up_cmm: Sequence[float] = (0.0, 1.0, 0.0)) -> RigidTransform:
+def look_at(eye_mm: Sequence[float] | np.ndarray, target_mm: Sequence[float] | np.ndarray,
+            up_cmm: Sequence[float] | np.ndarray = (0.0, 1.0, 0.0)) -> RigidTransform:
     """``cmm2camera`` of a camera at ``eye_mm`` looking at ``target_mm``.
 
     The camera's z axis points at the target; its image ``v`` (down) axis is as
@@ -536,3 +534,10 @@ def paper_workspace_camera() -> tuple[Camera, RigidTransform]:
     target = np.array([300.0, 250.0, 0.0])
     eye = target + np.array([0.0, -height * np.tan(tilt), height])
     return cam, look_at(eye, target, up_cmm=(0.0, 1.0, 0.0))
+
+
+def _open3d() -> Any:
+    """open3d, imported on first use (its import takes a second or more)."""
+    import open3d
+
+    return open3d

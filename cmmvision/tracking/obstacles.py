@@ -111,8 +111,7 @@ class ExpectedView:
         out = np.zeros(self.shape, dtype=bool)
         if not meshes_cmm:
             return out
-        import open3d as o3d
-
+        o3d = _open3d()
         scene = o3d.t.geometry.RaycastingScene()
         for m in meshes_cmm:
             v = self.cmm2camera.apply(np.asarray(m.vertices, dtype=np.float64))
@@ -239,7 +238,8 @@ class ObstacleDetector:
             Largest first.
         """
         changed = self.changed_mask(image, known_mask)
-        n, labels, stats, _ = cv2.connectedComponentsWithStats(changed.astype(np.uint8), 8)
+        n, labels, stats, _ = cv2.connectedComponentsWithStats(changed.astype(np.uint8),
+                                                               connectivity=8)
         f = self.factor
         regions = []
         for lab in range(1, n):
@@ -291,3 +291,10 @@ class ObstacleDetector:
             else:
                 return None  # rays that never reach the table: not an obstacle on it
         return np.vstack(out)
+
+
+def _open3d() -> Any:
+    """open3d, imported on first use (its import takes a second or more)."""
+    import open3d
+
+    return open3d
