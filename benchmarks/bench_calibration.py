@@ -24,6 +24,7 @@ Run:  .venv/bin/python benchmarks/bench_calibration.py [--quick] [--seeds N] [--
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import statistics
 import sys
 import tempfile
@@ -122,9 +123,12 @@ def print_session_table(res: dict[str, dict[str, dict[str, list[float]]]], nseed
                 f"{_mean(per[num], c[0]) / _mean(per[den], c[0]):.3f}" for c in COLS) + " |")
 
 
-def bench_monte_carlo(presets: list[str], k: int, n_pos: int, tmp: Path) -> None:
+def bench_monte_carlo(presets: list[str], k: int, n_pos: int, tmp: Path,
+                      view_light: bool = False) -> None:
+    """Bias, scatter and CRB; ``view_light`` renders with the light along each sphere's
+    viewing ray (a diagnostic: symmetric limb shading, so no edge asymmetry)."""
     print(f"\n## Bias and scatter: {n_pos} fixed positions x {k} noise seeds (px, RMS over "
-          "positions)")
+          f"positions){' -- diagnostic: light along the viewing ray' if view_light else ''}")
     print("| preset | method | bias | scatter | total | total/scatter | scatter/CRB |")
     print("|---|---|---|---|---|---|---|")
     for preset in presets:
@@ -137,8 +141,12 @@ def bench_monte_carlo(presets: list[str], k: int, n_pos: int, tmp: Path) -> None
         errs: dict[str, list[list[np.ndarray]]] = {m: [[] for _ in obs] for m in METHODS}
         crb: list[list[float]] = [[] for _ in obs]
         for j, o in enumerate(obs):
+            opts = p.render
+            if view_light:
+                c = np.asarray(o.center_cam_mm, dtype=float)
+                opts = dataclasses.replace(opts, light_dir_cam=tuple(-c / np.linalg.norm(c)))
             for s in range(k):
-                img = render_sphere(p.camera, o.center_cam_mm, p.diameter_mm, options=p.render,
+                img = render_sphere(p.camera, o.center_cam_mm, p.diameter_mm, options=opts,
                                     rng=np.random.default_rng(1000 + s))
                 cand = find_sphere(img)
                 if not cand:
@@ -204,7 +212,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--seeds", type=int, default=3)
     ap.add_argument("--mc", type=int, default=20, help="noise seeds of the Monte Carlo")
     ap.add_argument("--positions", type=int, default=6, help="positions of the Monte Carlo")
-    ap.add_argument("--skip", default="", help="comma list of parts to skip: sessions,mc,speed")
+    ap.add_argument("--skip", default="",
+                    help="comma list of parts to skip: sessions,mc,mcview,speed")
     args = ap.parse_args(argv)
     skip = set(filter(None, args.skip.split(",")))
     presets = ["paper", "wide"]
@@ -220,6 +229,8 @@ def main(argv: list[str] | None = None) -> int:
             print_session_table(res, len(seeds))
         if "mc" not in skip:
             bench_monte_carlo(presets, mc, npos, tmp)
+        if "mcview" not in skip:
+            bench_monte_carlo(presets, mc, npos, tmp, view_light=True)
         if "speed" not in skip:
             bench_speed(tmp, nspeed)
     return 0
