@@ -117,3 +117,62 @@ def image(console: Console, camera_path: Path, center: str, diameter_mm: float, 
                   "center_px": true_center_px(cam, c).tolist(),
                   "ellipse": ell.to_json()})
     return 0
+
+
+@simulate.command("distortion-map")
+@click.option("--radius-mm", type=click.FloatRange(min=0, min_open=True), required=True,
+              help="Sphere radius R, mm.")
+@click.option("--distance-mm", type=click.FloatRange(min=0, min_open=True), required=True,
+              help="Distance Z of the plane of sphere centres in front of the camera, mm.")
+@click.option("--focal-mm", type=click.FloatRange(min=0, min_open=True), required=True,
+              help="Focal length f, mm.")
+@click.option("--fov-deg", type=click.FloatRange(min=0, max=90, min_open=True, max_open=True),
+              default=45.0, show_default=True, help="Field angles tx, ty in [-fov, fov].")
+@click.option("--step-deg", type=click.FloatRange(min=0, min_open=True), default=1.0,
+              show_default=True, help="Grid step of the field angles.")
+@click.option("--out", "out_path", type=click.Path(path_type=Path), default=None,
+              help="Heat map PNG; the CSV is written beside it (same name, .csv).")
+@click.option("--csv", "csv_path", type=click.Path(path_type=Path), default=None,
+              help="Also (or only) write the CSV grid here.")
+@click.option("--pixel-size-mm", type=click.FloatRange(min=0, min_open=True), default=None,
+              help="Pixel pitch, to report the error in pixels too.")
+@pass_console
+def distortion_map_cmd(console: Console, radius_mm: float, distance_mm: float, focal_mm: float,
+                       fov_deg: float, step_deg: float, out_path: Path | None,
+                       csv_path: Path | None, pixel_size_mm: float | None) -> int:
+    """Exact sensor distance between a sphere's ellipse centre and its centre's image over the
+    field (the paper's figure 7); prints mean and max in micrometres."""
+    import cv2
+
+    from cmmvision.sim.distortion import distortion_map, draw_map_png, write_map_csv
+
+    if out_path is None and csv_path is None:
+        raise InputError("nothing to write", where="--out/--csv",
+                         expected="--out map.png and/or --csv map.csv")
+    if out_path is not None and out_path.suffix.lower() != ".png":
+        raise InputError(f"unsupported suffix {out_path.suffix!r}", where="--out",
+                         expected="a .png file")
+    if distance_mm <= radius_mm:
+        raise InputError(f"distance {distance_mm} mm <= radius {radius_mm} mm",
+                         where="--distance-mm", expected="a sphere in front of the camera")
+    if step_deg > fov_deg:
+        raise InputError(f"step {step_deg} > fov {fov_deg}", where="--step-deg",
+                         expected="a step no larger than --fov-deg")
+    m = distortion_map(radius_mm, distance_mm, focal_mm, fov_deg, step_deg)
+    written = []
+    if out_path is not None:
+        if not cv2.imwrite(str(out_path), draw_map_png(m)):
+            raise InputError("could not write", file=out_path, where="--out")
+        written += [out_path, write_map_csv(out_path.with_suffix(".csv"), m)]
+    if csv_path is not None:
+        written.append(write_map_csv(csv_path, m))
+    for p in written:
+        console.info(f"wrote {p}")
+    tx, ty = m.argmax_deg()
+    line = (f"projection error over {len(m.tx_deg)}x{len(m.ty_deg)} field angles: "
+            f"mean {m.mean_um:.4f} um, max {m.max_um:.4f} um at tx={tx:g}, ty={ty:g} deg")
+    if pixel_size_mm is not None:
+        px = 1e-3 / pixel_size_mm
+        line += f" (mean {m.mean_um * px:.4f} px, max {m.max_um * px:.4f} px)"
+    console.out(line)
+    return 0
