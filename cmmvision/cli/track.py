@@ -1,0 +1,147 @@
+"""``cmmvision track``: where the scene's objects really are, and what else is there.
+
+FORMATS.md section 9: one JSON line per image, then a summary line; exit 0 when
+every marker-tracked object was found within ``[tracking] max_deviation_mm`` of
+its nominal pose and nothing unknown was seen, 1 otherwise, 2 for bad input.
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+from typing import Any
+
+import click
+import numpy as np
+
+from cmmvision.cli import pass_console
+from cmmvision.cli.console import Console
+from cmmvision.exceptions import InputError
+
+IMAGE_SUFFIXES = {".png", ".tif", ".tiff", ".jpg", ".jpeg", ".bmp", ".pgm"}
+
+
+def read_grey(path: Path, *, where: str | None = None) -> np.ndarray:
+    """An 8- or 16-bit image file as 8-bit grey, shape (H, W).
+
+    Raises
+    ------
+    InputError
+        If the file is missing or not a readable image.
+    """
+    import cv2
+
+    if not path.is_file():
+        raise InputError("file not found", file=path, where=where, expected="an image file")
+    img = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
+    if img is None:
+        raise InputError("not a readable image", file=path, where=where,
+                         expected="an 8- or 16-bit PNG/TIFF/JPEG image")
+    if img.ndim == 3:
+        code = cv2.COLOR_BGRA2GRAY if img.shape[2] == 4 else cv2.COLOR_BGR2GRAY
+        img = cv2.cvtColor(img, code)
+    if img.dtype == np.uint16:
+        img = (img >> 8).astype(np.uint8)
+    elif img.dtype != np.uint8:
+        raise InputError(f"pixel type {img.dtype}", file=path, where=where,
+                         expected="an 8- or 16-bit image")
+    return np.ascontiguousarray(img)
+
+
+def _image_list(items: tuple[Path, ...]) -> list[Path]:
+    out: list[Path] = []
+    for p in items:
+        if p.is_dir():
+            found = sorted(q for q in p.iterdir() if q.suffix.lower() in IMAGE_SUFFIXES)
+            if not found:
+                raise InputError("no images in the folder", file=p,
+                                 expected="PNG/TIFF/JPEG files")
+            out.extend(found)
+        elif p.is_file():
+            out.append(p)
+        else:
+            raise InputError("file not found", file=p, where="--images",
+                             expected="an image file or a folder of images")
+    if not out:
+        raise InputError("no images given", where="--images", expected="DIR or FILE...")
+    return out
+
+
+@click.command()
+@click.argument("scene", type=click.Path(path_type=Path))
+@click.argument("more_images", nargs=-1, type=click.Path(path_type=Path))
+@click.option("--calibration", "calibration_path", type=click.Path(path_type=Path),
+              required=True, help="calibration.json (its camera.yaml is found beside it).")
+@click.option("--images", "images", type=click.Path(path_type=Path), multiple=True,
+              help="An image folder or image files (more may follow as arguments).")
+@click.option("--reference", "reference", type=click.Path(path_type=Path), default=None,
+              help="An image of the empty table from the same camera (finds unknown objects).")
+@click.option("--out", "out", type=click.Path(path_type=Path), default=None,
+              help="Also write the JSON lines to this file.")
+@pass_console
+def track(console: Console, scene: Path, more_images: tuple[Path, ...],
+          calibration_path: Path, images: tuple[Path, ...], reference: Path | None,
+          out: Path | None) -> int:
+    """Find the scene's marker-tracked objects and unknown obstacles in still images.
+
+    Prints one JSON object per image (FORMATS.md section 9) and a summary line.
+    Exit 0 when every tracked object is within the scene's [tracking]
+    max_deviation_mm of nominal and nothing unknown was seen, 1 otherwise, 2 for
+    bad input.
+    """
+    from cmmvision.calibration.result import load_calibration
+    from cmmvision.collision.scene import load_scene
+    from cmmvision.tracking.tracker import WorkspaceTracker
+
+    files = _image_list(tuple(images) + tuple(more_images))
+    sc = load_scene(scene)
+    cal = load_calibration(calibration_path)
+    cam = cal.camera
+    size = f"{cam.width}x{cam.height}"
+    ref_img = None
+    if reference is not None:
+        ref_img = read_grey(reference, where="--reference")
+        if ref_img.shape != (cam.height, cam.width):
+            raise InputError(f"image is {ref_img.shape[1]}x{ref_img.shape[0]}", file=reference,
+                             where="--reference", expected=f"{size} like the camera")
+    tracker = WorkspaceTracker(sc, cal, reference_image=ref_img)
+    if not tracker.tracked_names:
+        console.info("the scene has no marker-tracked objects")
+    if ref_img is None:
+        console.info("no --reference image: unknown objects are not looked for")
+    sink = None if out is None else out.open("w")
+    max_dev = tracker.max_deviation_mm
+    counts = {"images": 0, "detected": 0, "missing": 0, "deviating": 0, "unknown": 0}
+    try:
+        for path in console.progress(files, total=len(files), desc="images"):
+            img = read_grey(path)
+            if img.shape != (cam.height, cam.width):
+                raise InputError(f"image is {img.shape[1]}x{img.shape[0]}", file=path,
+                                 expected=f"{size} like the camera")
+            tracker.reset()  # still images are independent: no hysteresis between them
+            report = tracker.process(img)
+            line: dict[str, Any] = report.to_json(path.as_posix())
+            counts["images"] += 1
+            for o in report.objects:
+                if o.detected:
+                    counts["detected"] += 1
+                    if (o.deviation_mm or 0.0) > max_dev:
+                        counts["deviating"] += 1
+                else:
+                    counts["missing"] += 1
+            counts["unknown"] += len(report.seen_unknown)
+            text = json.dumps(line, separators=(", ", ": "))
+            console.out(text)
+            if sink is not None:
+                sink.write(text + "\n")
+        ok = counts["missing"] == 0 and counts["deviating"] == 0 and counts["unknown"] == 0
+        summary = {"summary": True, **counts, "max_deviation_mm": max_dev,
+                   "unknown_checked": ref_img is not None, "ok": ok}
+        text = json.dumps(summary, separators=(", ", ": "))
+        console.out(text)
+        if sink is not None:
+            sink.write(text + "\n")
+    finally:
+        if sink is not None:
+            sink.close()
+    return 0 if ok else 1
