@@ -48,6 +48,8 @@ __all__ = [
 _MAX_COARSE_SIDE_PX = 720
 #: RANSAC: number of ellipse hypotheses per contour.
 _N_HYPOTHESES = 48
+#: ... tried in batches of this many, stopping once one fits nearly the whole contour.
+_BATCH = 8
 #: Fixed pseudo-random generator seed: detection is deterministic.
 _SEED = 20240611
 
@@ -276,29 +278,35 @@ def _fit_blob(contour: np.ndarray, mask: np.ndarray, u8: np.ndarray, r_min: floa
     # hypotheses: 5 points evenly spread over a contiguous run of the contour
     fracs = np.array([0.25, 0.4, 0.55, 0.7, 0.85, 1.0])
     starts = rng.integers(0, m, _N_HYPOTHESES)
+    # the first batch spans the whole contour (an unobstructed sphere is done at once)
     spans = fracs[rng.integers(0, len(fracs), _N_HYPOTHESES)] * m
+    spans[:_BATCH] = m
     steps = np.arange(6) / 6.0
     all_idx = (starts[:, None] + spans[:, None] * steps[None, :]).astype(np.int64) % m
     pts32 = pts.astype(np.float32)
-    prm = []
-    for idx in all_idx:
-        sample = pts32[idx]
-        try:
-            c, ax, t = _ellipse_params(cv2.fitEllipse(sample))
-        except cv2.error:
-            continue
-        if not (np.all(np.isfinite(ax)) and ax[1] > 0.5 * r_min and ax[0] < 2.0 * r_max
-                and ax[0] < 2.2 * ax[1]):
-            continue
-        prm.append([c[0], c[1], ax[0], ax[1], t])
-    if not prm:
+    best_count, params = -1, None
+    for b0 in range(0, _N_HYPOTHESES, _BATCH):
+        prm = []
+        for idx in all_idx[b0:b0 + _BATCH]:
+            try:
+                c, ax, t = _ellipse_params(cv2.fitEllipse(pts32[idx]))
+            except cv2.error:
+                continue
+            if not (np.all(np.isfinite(ax)) and ax[1] > 0.5 * r_min and ax[0] < 2.0 * r_max
+                    and ax[0] < 2.2 * ax[1]):
+                continue
+            prm.append([c[0], c[1], ax[0], ax[1], t])
+        if prm:
+            prm_arr = np.asarray(prm)
+            counts = (_residuals_many(pts, prm_arr) < tol).sum(axis=1)
+            k = int(np.argmax(counts))
+            if counts[k] > best_count:
+                best_count, params = int(counts[k]), prm_arr[k]
+        if best_count >= 0.92 * m:
+            break
+    if params is None:
         return None
-    prm_arr = np.asarray(prm)
-    res = _residuals_many(pts, prm_arr)
-    counts = (res < tol).sum(axis=1)
-    best = int(np.argmax(counts))
-    inl = res[best] < tol
-    params = prm_arr[best]
+    inl = _residuals_many(pts, params[None])[0] < tol
     for tol_k in (tol, 0.9, 0.7):  # tighten: drop the junctions with an occluder's edge
         if inl.sum() < 6:
             return None
@@ -424,6 +432,8 @@ def find_sphere(
             blob = _fit_blob(cont, mask, u8, rs_min, rs_max, rng, min_coverage)
             if blob is not None:
                 found.append((blob, li))
+        if any(b.coverage >= 0.9 for b, _ in found):
+            break  # a complete outline: the higher levels cannot do better
     if not found:
         return DetectFailure("no sphere found")
     # merge the same sphere seen at several levels: keep the lowest level's outline

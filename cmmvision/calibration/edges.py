@@ -57,7 +57,13 @@ import cv2
 import numpy as np
 from scipy import ndimage, optimize, special
 
-from cmmvision.calibration.detect import DetectFailure, SphereCandidate, as_grey, find_sphere
+from cmmvision.calibration.detect import (
+    DetectFailure,
+    SphereCandidate,
+    _residuals_many,
+    as_grey,
+    find_sphere,
+)
 
 __all__ = ["EdgeOptions", "EdgeResult", "extract_edges"]
 
@@ -93,6 +99,11 @@ class EdgeOptions:
     bias_correction : str
         ``"model"`` (fit the edge profile, move points to the silhouette) or
         ``"none"`` (the paper's Gaussian-interpolated gradient maximum).
+    per_point_model : bool
+        With ``bias_correction="model"``: fit the edge model to every profile
+        (the silhouette position per point, the limb shading share smoothed
+        around the outline) rather than shifting all Gaussian edges by the
+        pooled offset.
     min_points : int
         Fewer kept points than this make the result not ``ok``.
     """
@@ -109,6 +120,7 @@ class EdgeOptions:
     curvature_min_px: int = 12
     curvature_tol: float = 0.5
     bias_correction: str = "model"
+    per_point_model: bool = True
     min_points: int = 20
 
     def __post_init__(self) -> None:
@@ -233,24 +245,33 @@ def _ellipse_from_box(box: Any) -> tuple[np.ndarray, np.ndarray, float]:
 
 def _ransac_ellipse(p: np.ndarray, tol: float, rng: np.random.Generator,
                     n_hyp: int = 64) -> np.ndarray:
-    """Inlier mask of the best ellipse through points (N, 2) (6-point hypotheses)."""
+    """Inlier mask of the best ellipse through points (N, 2) (6-point hypotheses).
+
+    Hypotheses are scored on at most 300 of the points (all hypotheses at once).
+    """
     n = len(p)
     p32 = p.astype(np.float32)
     idx = rng.integers(0, n, size=(n_hyp, 6))
-    prm = []
-    for row in idx:
+    probe = p if n <= 300 else p[np.linspace(0, n - 1, 300).astype(np.int64)]
+    prm: list[list[float]] = []
+    for k, row in enumerate(idx):
         try:
             c, ax, t = _ellipse_from_box(cv2.fitEllipse(p32[row]))
         except cv2.error:
             continue
         if np.all(np.isfinite(ax)) and ax[1] > 1.0 and ax[0] < 4 * ax[1]:
-            prm.append((c, ax, t))
-    best = np.zeros(n, dtype=bool)
-    for c, ax, t in prm:
-        inl = np.abs(_radial_residual(p, c, ax, t)) < tol
-        if inl.sum() > best.sum():
-            best = inl
-    return best
+            prm.append([c[0], c[1], ax[0], ax[1], t])
+        if k % 8 == 7 and prm:  # stop early once one ellipse explains nearly every point
+            sc = (_residuals_many(probe, np.asarray(prm)) < tol).sum(axis=1)
+            if sc.max() >= 0.95 * len(probe):
+                break
+    if not prm:
+        return np.zeros(n, dtype=bool)
+    prm_arr = np.asarray(prm)
+    probe = p if n <= 300 else p[np.linspace(0, n - 1, 300).astype(np.int64)]
+    score = (_residuals_many(probe, prm_arr) < tol).sum(axis=1)
+    c, ax, t = np.split(prm_arr[int(np.argmax(score))], [2, 4])
+    return np.asarray(np.abs(_radial_residual(p, c, ax, float(t[0]))) < tol)
 
 
 def _fourier_design(phi: np.ndarray, order: int) -> np.ndarray:
@@ -260,23 +281,38 @@ def _fourier_design(phi: np.ndarray, order: int) -> np.ndarray:
     return np.stack(cols, axis=1)
 
 
-def _smooth_residual(res: np.ndarray, phi: np.ndarray, order: int,
-                     mask: np.ndarray) -> tuple[np.ndarray, float]:
-    """Huber-IRLS Fourier fit of residuals vs angle on ``mask``; (model at all, sigma)."""
+def _fourier_fit(values: np.ndarray, phi: np.ndarray, order: int,
+                 mask: np.ndarray) -> tuple[np.ndarray, int, float]:
+    """Huber-IRLS Fourier series in the angle ``phi`` fitted to ``values[mask]``.
+
+    Returns
+    -------
+    coef : ndarray
+    order : int
+        The order used (lowered when there are few points).
+    sigma : float
+        Robust (MAD) scale of the fit's residuals.
+    """
     order = max(0, min(order, (int(mask.sum()) - 1) // 6))
-    design = _fourier_design(phi, order)
-    w = np.ones(int(mask.sum()))
-    a, r = design[mask], res[mask]
+    design = _fourier_design(phi[mask], order)
+    r = values[mask]
+    w = np.ones(len(r))
     coef = np.zeros(design.shape[1])
     sigma = 1.0
     for _ in range(4):
         sw = np.sqrt(w)
-        coef = np.linalg.lstsq(a * sw[:, None], r * sw, rcond=None)[0]
-        e = r - a @ coef
+        coef = np.linalg.lstsq(design * sw[:, None], r * sw, rcond=None)[0]
+        e = r - design @ coef
         sigma = 1.4826 * float(np.median(np.abs(e))) + 1e-6
-        k = 1.5 * sigma
-        w = np.minimum(1.0, k / np.maximum(np.abs(e), 1e-12))
-    return design @ coef, sigma
+        w = np.minimum(1.0, 1.5 * sigma / np.maximum(np.abs(e), 1e-12))
+    return coef, order, sigma
+
+
+def _smooth_residual(res: np.ndarray, phi: np.ndarray, order: int,
+                     mask: np.ndarray) -> tuple[np.ndarray, float]:
+    """Robust Fourier model of residuals vs angle fitted on ``mask``: (model at all, sigma)."""
+    coef, order, sigma = _fourier_fit(res, phi, order, mask)
+    return _fourier_design(phi, order) @ coef, sigma
 
 
 def _chains(mask: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -294,17 +330,111 @@ def _interp_rows(prof: np.ndarray, t: np.ndarray, at: np.ndarray) -> np.ndarray:
     return np.asarray(prof[rows, i] * (1 - f) + prof[rows, i + 1] * f)
 
 
-def _blurred_power(nu: float, x: np.ndarray) -> np.ndarray:
+_POWER_X0, _POWER_X1, _POWER_DX = -9.0, 14.0, 0.004
+_POWER_TABLES: dict[float, np.ndarray] = {}
+
+
+def _blurred_power_exact(nu: float, x: np.ndarray) -> np.ndarray:
     """``F_nu(x) = integral_0^inf w^nu phi(x - w) dw`` (phi the unit Gaussian).
 
-    The unit-Gaussian blur of the ramp ``max(0, w)^nu`` at depth ``x``;
-    closed form through the parabolic cylinder function,
+    The unit-Gaussian blur of the ramp ``max(0, w)^nu`` at depth ``x``, in
+    closed form through the parabolic cylinder function:
     ``Gamma(nu + 1) / sqrt(2 pi) exp(-x^2 / 4) D_{-nu-1}(-x)``; ``F_0`` is the
     normal CDF.
     """
-    xc = np.clip(x, -9.0, 14.0)
+    xc = np.clip(x, _POWER_X0, _POWER_X1)
     d, _ = special.pbdv(-nu - 1.0, -xc)
     return np.asarray(special.gamma(nu + 1.0) / np.sqrt(2 * np.pi) * np.exp(-xc * xc / 4) * d)
+
+
+def _blurred_power(nu: float, x: np.ndarray) -> np.ndarray:
+    """:func:`_blurred_power_exact` from a table (linear interpolation, error < 1e-6)."""
+    table = _POWER_TABLES.get(nu)
+    if table is None:
+        grid = np.arange(_POWER_X0, _POWER_X1 + _POWER_DX / 2, _POWER_DX)
+        table = _blurred_power_exact(nu, grid)
+        _POWER_TABLES[nu] = table
+    pos = (np.clip(x, _POWER_X0, _POWER_X1 - 1e-9) - _POWER_X0) / _POWER_DX
+    i = pos.astype(np.int64)
+    f = pos - i
+    return np.asarray(table[i] * (1.0 - f) + table[i + 1] * f)
+
+
+def _limb_basis(x: np.ndarray, sigma: float, radius: float) -> tuple[np.ndarray, ...]:
+    """The two blurred profile components at depth ``x = (s - t) / sigma`` and d/dx.
+
+    ``B1 = Phi(x)`` (the blurred step) and ``B2 = G_sigma * [sqrt(w (2R - w)) / R]``
+    (the blurred Lambertian limb, expanded to ``w^1.5``), with their derivatives
+    ``dF_nu/dx = nu F_{nu-1}``.
+    """
+    c12 = np.sqrt(2.0 / radius) * np.sqrt(sigma)
+    c32 = np.sqrt(2.0) / (4.0 * radius ** 1.5) * sigma ** 1.5
+    f05 = _blurred_power(0.5, x)
+    b1 = special.ndtr(x)
+    b2 = c12 * f05 - c32 * _blurred_power(1.5, x)
+    d1 = np.exp(-0.5 * x * x) / np.sqrt(2 * np.pi)
+    d2 = c12 * 0.5 * _blurred_power(-0.5, x) - c32 * 1.5 * f05
+    return b1, b2, d1, d2
+
+
+def _fit_points(prof: np.ndarray, t: np.ndarray, mask: np.ndarray, s0: np.ndarray,
+                sigma: float, radius: float, beta: np.ndarray | None,
+                iterations: int = 6) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Per-profile silhouette positions by vectorised Gauss-Newton.
+
+    Model of profile ``k`` at samples ``t`` (px along the outward normal):
+    ``y = a_k + c1_k B1(x) + c2_k B2(x)``, ``x = (s_k - t) / sigma``
+    (:func:`_limb_basis`).  With ``beta`` given, ``c1 = b (1 - beta_k)`` and
+    ``c2 = b beta_k`` (unknowns ``s, a, b``); without, ``a, c1, c2`` are all
+    free.  Only samples where ``mask`` is True count.
+
+    Returns
+    -------
+    s : ndarray, shape (N,)
+        Silhouette positions along the normals, px.
+    beta : ndarray, shape (N,)
+        ``c2 / (c1 + c2)`` (the limb shading share), NaN where undefined.
+    ok : ndarray of bool, shape (N,)
+        Converged, with a positive edge contrast, within 1.5 px of the start.
+    """
+    n = len(prof)
+    s = s0.astype(np.float64).copy()
+    wgt = mask.astype(np.float64)
+    nlin = 2 if beta is not None else 3
+    lin = np.zeros((n, nlin))
+    eye = 1e-12 * np.eye(nlin + 1)[None]
+    for it in range(iterations):
+        x = (s[:, None] - t[None, :]) / sigma
+        b1, b2, d1, d2 = _limb_basis(x, sigma, radius)
+        if beta is not None:
+            bb = beta[:, None]
+            cols = np.stack([np.ones_like(x), (1 - bb) * b1 + bb * b2], axis=2)
+        else:
+            cols = np.stack([np.ones_like(x), b1, b2], axis=2)  # (N, M, L)
+        if it == 0:  # start: the linear parameters for the initial s (projection)
+            cols_t = (cols * wgt[..., None]).transpose(0, 2, 1)
+            lin = np.linalg.solve(cols_t @ cols + eye[:, :nlin, :nlin],
+                                  cols_t @ prof[..., None])[..., 0]
+        if beta is not None:
+            dy = lin[:, 1:2] * ((1 - bb) * d1 + bb * d2) / sigma
+        else:
+            dy = (lin[:, 1:2] * d1 + lin[:, 2:3] * d2) / sigma
+        r = prof - (cols @ lin[..., None])[..., 0]
+        # joint Gauss-Newton step on (linear parameters, s)
+        full = np.concatenate([cols, dy[..., None]], axis=2)
+        full_t = (full * wgt[..., None]).transpose(0, 2, 1)
+        step = np.linalg.solve(full_t @ full + eye, full_t @ r[..., None])[..., 0]
+        lin = lin + step[:, :nlin]
+        s = s + np.clip(step[:, -1], -0.5, 0.5)
+    if beta is not None:
+        contrast = lin[:, 1]
+        beta_out = beta.astype(np.float64)
+    else:
+        contrast = lin[:, 1] + lin[:, 2]
+        with np.errstate(divide="ignore", invalid="ignore"):
+            beta_out = np.where(np.abs(contrast) > 0, lin[:, 2] / contrast, np.nan)
+    ok = np.isfinite(s) & (contrast > 0) & (np.abs(s - s0) < 1.5)
+    return s, beta_out, ok
 
 
 def _profile_model(u: np.ndarray, s: float, sigma: float, beta: float, radius: float,
@@ -330,16 +460,13 @@ def _profile_model(u: np.ndarray, s: float, sigma: float, beta: float, radius: f
 def _fit_profile(u: np.ndarray, y: np.ndarray, radius: float, ref_in: float,
                  ref_out: float) -> tuple[float, float]:
     """Fit (s, sigma) of the pooled normalised profiles; returns (s, sigma), px."""
-    # bin the pooled samples (robust median per 0.1 px bin) to keep the fit small
-    edges = np.arange(ref_in - 0.55, ref_out + 0.1, 0.1)
-    which = np.digitize(u, edges)
-    ub, yb = [], []
-    for k in np.unique(which):
-        sel = which == k
-        if sel.sum() >= 3:
-            ub.append(float(np.median(u[sel])))
-            yb.append(float(np.median(y[sel])))
-    ub_arr, yb_arr = np.asarray(ub), np.asarray(yb)
+    # bin the pooled samples (mean per 0.1 px bin) to keep the fit small
+    which = np.floor((u - (ref_in - 0.55)) / 0.1).astype(np.int64)
+    which -= which.min()
+    cnt = np.bincount(which)
+    used = cnt >= 3
+    ub_arr = (np.bincount(which, weights=u)[used] / cnt[used])
+    yb_arr = (np.bincount(which, weights=y)[used] / cnt[used])
 
     def fun(q: np.ndarray) -> np.ndarray:
         s, log_sigma, beta = q
@@ -581,7 +708,29 @@ def extract_edges(
         uu_pool = u_all[good]
         inside = (uu_pool >= ref_in - 0.5) & (uu_pool <= ref_out)
         offset, blur = _fit_profile(uu_pool[inside], yn[inside], r, ref_in, ref_out)
-        shift = shift + offset + blur ** 2 / (2.0 * rc[keep_idx])
+        shift = shift + offset
+        if opt.per_point_model:
+            # per-point fits: first with the limb share free, to learn how it varies
+            # around the outline (an oblique light), then with that share smoothed
+            win = ((t[None, :] >= (tpk[keep_idx, None] + ref_in - 0.5))
+                   & (t[None, :] <= (tpk[keep_idx, None] + ref_out)))
+            d = sub[keep_idx] - c1
+            phi_k = np.arctan2(d[:, 1], d[:, 0])
+            few = np.arange(len(keep_idx))
+            if len(few) > 400:  # the share varies slowly: a subset is plenty
+                few = np.linspace(0, len(few) - 1, 400).astype(np.int64)
+            _, beta_k, ok_k = _fit_points(pr[few], t, win[few], shift[few], blur, r, None,
+                                          iterations=4)
+            good_b = ok_k & np.isfinite(beta_k) & (np.abs(beta_k) < 3)
+            if good_b.sum() >= 20:
+                coef, order, _ = _fourier_fit(beta_k, phi_k[few], 2, good_b)
+                beta_s = np.clip(_fourier_design(phi_k, order) @ coef, 0.0, 1.0)
+            else:
+                beta_s = np.full(len(keep_idx), 0.5)
+            s_fit, _, ok_fit = _fit_points(pr, t, win, shift, blur, r, beta_s,
+                                           iterations=4)
+            shift = np.where(ok_fit, s_fit, shift)
+        shift = shift + blur ** 2 / (2.0 * rc[keep_idx])
     pts_out = p[keep_idx] + shift[:, None] * nrm[keep_idx]
     amp_k = np.clip(amp[keep_idx] / max(med_amp, 1e-12), 0.0, 1.0)
     thr = max(opt.outlier_sigma * sigma, opt.outlier_floor_px)
