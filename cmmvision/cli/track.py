@@ -33,13 +33,14 @@ def read_grey(path: Path, *, where: str | None = None) -> np.ndarray:
 
     if not path.is_file():
         raise InputError("file not found", file=path, where=where, expected="an image file")
-    img = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
-    if img is None:
+    raw = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
+    if raw is None:
         raise InputError("not a readable image", file=path, where=where,
                          expected="an 8- or 16-bit PNG/TIFF/JPEG image")
+    img = np.asarray(raw)
     if img.ndim == 3:
         code = cv2.COLOR_BGRA2GRAY if img.shape[2] == 4 else cv2.COLOR_BGR2GRAY
-        img = cv2.cvtColor(img, code)
+        img = np.asarray(cv2.cvtColor(img, code))
     if img.dtype == np.uint16:
         img = (img >> 8).astype(np.uint8)
     elif img.dtype != np.uint8:
