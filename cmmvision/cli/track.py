@@ -42,7 +42,7 @@ def read_grey(path: Path, *, where: str | None = None) -> np.ndarray:
         code = cv2.COLOR_BGRA2GRAY if img.shape[2] == 4 else cv2.COLOR_BGR2GRAY
         img = np.asarray(cv2.cvtColor(img, code))
     if img.dtype == np.uint16:
-        img = (img >> 8).astype(np.uint8)
+        img = np.right_shift(img.astype(np.uint16), 8).astype(np.uint8)
     elif img.dtype != np.uint8:
         raise InputError(f"pixel type {img.dtype}", file=path, where=where,
                          expected="an 8- or 16-bit image")
