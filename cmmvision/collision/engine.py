@@ -372,6 +372,51 @@ class _Part:
         return float(self.aabb(center)[0, 2])
 
 
+# ------------------------------------------------------------------ PtMeas
+@dataclass(frozen=True)
+class PtMeasCheck:
+    """Result of :meth:`Engine.check_ptmeas`: the three motions of one probing.
+
+    Parameters
+    ----------
+    status : str
+        Worst status of the three segments, where the tip's intended touch of
+        the target surface at the nominal point does not count.
+    min_clearance_mm : float
+        Over all segments, without the allowed tip-target contact.
+    contact : Contact or None
+        The first forbidden contact (``segment`` tells in which motion).
+    segment : str or None
+        ``'approach'``, ``'search'`` or ``'retract'`` of ``contact`` / ``closest``.
+    closest : Closest or None
+    approach_mm, touch_mm, retract_mm : ndarray, shape (3,)
+        Tip centre at the approach point, at the touch, and after the retract.
+    target : str or None
+        The object the tip touches as intended (None: no allowed touch).
+    surface_found : bool
+        Whether the search touches a surface (else the tip runs on to the end
+        of the search, and a real CMM reports "surface not found").
+    moves : tuple of MoveCheck
+        The underlying move checks (approach, search parts, retract parts).
+    """
+
+    status: str
+    min_clearance_mm: float
+    contact: Contact | None
+    segment: str | None
+    closest: Closest | None
+    approach_mm: np.ndarray
+    touch_mm: np.ndarray
+    retract_mm: np.ndarray
+    target: str | None
+    surface_found: bool
+    moves: tuple[MoveCheck, ...] = ()
+
+
+_RANK = {"clear": 0, "warn": 1, "collision": 2}
+
+
+
 class Engine:
     """Clearance and move checks of the probe (and machine) against a :class:`World`.
 
@@ -807,6 +852,143 @@ class Engine:
             best = Contact(ob.name, part.name, float(t), pb, False)
         assert best is not None
         return best
+
+    def check_ptmeas(self, current_mm: Sequence[float] | np.ndarray,
+                     surface_mm: Sequence[float] | np.ndarray,
+                     normal: Sequence[float] | np.ndarray, *, approach_mm: float = 2.0,
+                     search_mm: float = 2.0, retract_mm: float = 2.0,
+                     head_angles_deg: Sequence[float] | None = None,
+                     touch_tolerance_mm: float = 1.0) -> PtMeasCheck:
+        """Check one I++ ``PtMeas``: approach, search (touch) and retract.
+
+        The motions (IPPDME.md section 9; ``n`` the unit normal, ``r`` the
+        tip radius, ``P`` the nominal surface point):
+
+        1. approach from ``current_mm`` to ``A = P + (approach_mm + r) n``;
+        2. search from ``A`` toward ``S = P - search_mm n`` until the tip
+           touches (nominally at ``C = P + r n``);
+        3. retract from the touch by ``retract_mm`` along ``n`` (back to ``A``
+           when negative).
+
+        Allowed contact, by pair and region: only the tip may touch, only the
+        object it first touches on the search line (the *target*), and only
+        if that first contact lies within ``touch_tolerance_mm`` of ``P``.
+        The tip's approach to its target is exempt from the warn and stop
+        thresholds (it is meant to come close) but a contact with the target
+        anywhere else (on the approach, on the retract) is a collision.  The
+        stylus, body and machine are checked against everything, the tip
+        against every other object, all with the normal thresholds.  When the
+        search finds no surface the tip runs on to ``S`` (a real CMM answers
+        "surface not found") and the whole search is checked like a move.
+
+        Parameters
+        ----------
+        current_mm : (3,) mm
+            Tip centre before the command.
+        surface_mm : (3,) mm
+            Nominal surface point ``P``.
+        normal : (3,)
+            Approach direction, out of the material (normalised here).
+        approach_mm, search_mm, retract_mm : float
+            ``Tool.PtMeasPar`` values.
+        head_angles_deg : (A, B), optional
+        touch_tolerance_mm : float
+            How far from ``P`` the tip's first contact may lie.
+
+        Returns
+        -------
+        PtMeasCheck
+
+        Raises
+        ------
+        ValueError
+            A zero normal or non-finite input.
+        """
+        cur = _point(current_mm, "current_mm")
+        p = _point(surface_mm, "surface_mm")
+        n = _point(normal, "normal")
+        norm = float(np.linalg.norm(n))
+        if norm < 1e-12:
+            raise ValueError("the PtMeas normal (IJK) has no length")
+        n = n / norm
+        r = self.probe.tip_radius_mm
+        ha = head_angles_deg
+        approach = p + (float(approach_mm) + r) * n
+        end = p - float(search_mm) * n
+
+        def tip_only(obj: str, part: str) -> bool:
+            return part != "tip"
+
+        probe = self.check_move(approach, end, ha, skip=tip_only, clearance=False)
+        first = probe.contact if probe.status == "collision" else None
+        # (segment, check, mode): 'full' thresholds, 'stop' (no warn), 'contact' (touch only)
+        segs: list[tuple[str, MoveCheck, str]] = []
+        target: str | None = None
+        found = first is not None and first.touching
+        if first is not None and first.touching:
+            touch = approach + first.fraction * (end - approach)
+            if first.fraction == 0.0 or float(np.linalg.norm(first.point_mm - p)) > \
+                    float(touch_tolerance_mm):
+                segs.append(("search", probe, "full"))
+            else:
+                target = first.object
+        else:
+            touch = end
+        ret = touch + float(retract_mm) * n if retract_mm >= 0 else approach
+        if target is None:
+            segs.insert(0, ("approach", self.check_move(cur, approach, ha), "full"))
+            if segs[-1][0] != "search":
+                segs.append(("search", self.check_move(approach, end, ha), "full"))
+            segs.append(("retract", self.check_move(touch, ret, ha), "full"))
+        else:
+            tgt = target
+
+            def others(obj: str, part: str) -> bool:
+                return obj == tgt
+
+            def shank(obj: str, part: str) -> bool:
+                return obj != tgt or part == "tip"
+
+            def pair(obj: str, part: str) -> bool:
+                return not (part == "tip" and obj == tgt)
+
+            length = float(np.linalg.norm(ret - touch))
+            off = min(self.safety.stop_mm + 0.01, length)
+            start = touch + off * (ret - touch) / max(length, 1e-12)
+            for seg, a0, a1, b0 in (("approach", cur, approach, cur),
+                                    ("search", approach, touch, approach),
+                                    ("retract", touch, ret, start)):
+                segs.append((seg, self.check_move(a0, a1, ha, skip=others), "full"))
+                segs.append((seg, self.check_move(a0, a1, ha, skip=shank), "stop"))
+                if seg != "search" and float(np.linalg.norm(a1 - b0)) > 0:
+                    segs.append((seg, self.check_move(b0, a1, ha, skip=pair,
+                                                      clearance=False), "contact"))
+        status = "clear"
+        best = math.inf
+        contact: Contact | None = None
+        closest: Closest | None = None
+        segment: str | None = None
+        for seg, chk, mode in segs:
+            if mode == "contact":
+                if chk.status == "collision" and chk.contact is not None and \
+                        chk.contact.touching and status != "collision":
+                    status, contact, segment, best = "collision", chk.contact, seg, 0.0
+                continue
+            if chk.status == "collision" and status != "collision":
+                status, contact, segment = "collision", chk.contact, seg
+            elif mode == "full" and _RANK[chk.status] > _RANK[status]:
+                status = chk.status
+            if mode == "full" and chk.min_clearance_mm < best:
+                best = chk.min_clearance_mm
+                closest = chk.closest
+                if status != "collision":
+                    segment = seg
+        if status == "collision":
+            closest = None
+            if contact is not None and contact.touching:
+                best = 0.0
+        return PtMeasCheck(status, best, contact, segment, closest, approach, touch, ret,
+                           target, found, tuple(c for _, c, _ in segs))
 
 
 def _fraction_tol(d: np.ndarray) -> float:

@@ -242,6 +242,29 @@ def primitive_mesh(kind: str, params: tuple[float, ...]) -> trimesh.Trimesh:
     raise ValueError(f"unknown primitive {kind!r}")
 
 
+def _probe(table: Any, file: Path) -> ProbeSpec:
+    """``[probe]``, optionally based on a probe file (``file = "../models/probes/x.toml"``,
+    an optional key: the probe file's keys, overridden by the scene's)."""
+    if not isinstance(table, Mapping):
+        raise InputError("not a table", file=file, where="[probe]", expected="a TOML table")
+    if "file" not in table:
+        return probe_from_table(table, file=file)
+    ref = table["file"]
+    if not isinstance(ref, str):
+        raise InputError(f"bad value {ref!r}", file=file, where="[probe].file",
+                         expected="a path to a probe TOML file")
+    ppath = (file.parent / ref).resolve()
+    if not ppath.is_file():
+        raise InputError(f"probe file not found: {ppath}", file=file, where="[probe].file")
+    try:
+        base = tomllib.loads(ppath.read_text(encoding="utf-8"))
+    except (tomllib.TOMLDecodeError, UnicodeDecodeError) as exc:
+        raise InputError(f"not valid TOML ({exc})", file=ppath) from None
+    probe_from_table(base, file=ppath, where="probe")
+    merged = {**base, **{k: v for k, v in table.items() if k != "file"}}
+    return probe_from_table(merged, file=file)
+
+
 def _marker(table: Any, file: Path, where: str) -> Marker:
     _check_keys(table, MARKER_KEYS, file, where)
     for key in ("dictionary", "id", "size_mm"):
@@ -361,7 +384,7 @@ def scene_from_dict(data: Mapping[str, Any], *, file: Path) -> Scene:
             raise InputError(f"machine file not found: {mpath}", file=file,
                              where="[machine].file")
         machine = load_machine(mpath)
-    probe = probe_from_table(data.get("probe", {}), file=file)
+    probe = _probe(data.get("probe", {}), file)
     safety_t = data.get("safety", {})
     _check_keys(safety_t, {"clearance_mm", "stop_mm"}, file, "[safety]")
     clearance = _number(safety_t.get("clearance_mm", 5.0), file, "[safety].clearance_mm",
