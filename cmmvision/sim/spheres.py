@@ -144,30 +144,57 @@ def undistort_px(camera: Camera, points_px: Any, *, tol_px: float = 1e-9,
     if _has_tilt(camera):
         return camera.undistort_points(m, tol_px=tol_px)
     x = _ideal_to_normalized(camera, m) if initial is None else np.array(initial, dtype=float)
-    idx = np.arange(len(m))  # the points still iterating
     h = 1e-7
+    step_x = np.array([h, 0.0])
+    step_y = np.array([0.0, h])
+    ok = np.zeros(len(m), dtype=bool)
     for _ in range(30):
-        xa = x[idx]
-        f = _distort_numpy(camera, xa)
-        r = f - m[idx]
-        err = np.hypot(r[:, 0], r[:, 1])
-        keep = ~(err < tol_px)
-        if not np.any(keep):
-            idx = idx[:0]
+        f = _distort_numpy(camera, x)
+        r = f - m
+        ok = np.hypot(r[:, 0], r[:, 1]) < tol_px
+        if ok.all():
             break
-        idx, xa, f, r = idx[keep], xa[keep], f[keep], r[keep]
-        jx = (_distort_numpy(camera, xa + [h, 0.0]) - f) / h
-        jy = (_distort_numpy(camera, xa + [0.0, h]) - f) / h
+        jx = (_distort_numpy(camera, x + step_x) - f) / h
+        jy = (_distort_numpy(camera, x + step_y) - f) / h
         det = jx[:, 0] * jy[:, 1] - jy[:, 0] * jx[:, 1]
         with np.errstate(divide="ignore", invalid="ignore"):
-            x[idx, 0] = xa[:, 0] - (jy[:, 1] * r[:, 0] - jy[:, 0] * r[:, 1]) / det
-            x[idx, 1] = xa[:, 1] - (-jx[:, 1] * r[:, 0] + jx[:, 0] * r[:, 1]) / det
-    if len(idx):
-        f = _distort_numpy(camera, x[idx])
-        bad = idx[~(np.hypot(*(f - m[idx]).T) < tol_px)]
-        if len(bad):
-            x[bad] = camera.undistort_points(m[bad], tol_px=tol_px)
+            dx = (jy[:, 1] * r[:, 0] - jy[:, 0] * r[:, 1]) / det
+            dy = (-jx[:, 1] * r[:, 0] + jx[:, 0] * r[:, 1]) / det
+        dx[ok] = 0.0
+        dy[ok] = 0.0
+        x[:, 0] -= dx
+        x[:, 1] -= dy
+    bad = ~ok
+    if np.any(bad):
+        x[bad] = camera.undistort_points(m[bad], tol_px=tol_px)
     return x
+
+
+def _undistort_grid(camera: Camera, us: np.ndarray, vs: np.ndarray,
+                    step: int = 8) -> np.ndarray:
+    """Exact normalized coordinates of every pixel centre of a box, shape (len(vs), len(us), 2).
+
+    Newton starts from a bilinear interpolation of an exactly undistorted lattice
+    every ``step`` pixels, so one or two iterations finish it.
+    """
+    from scipy.ndimage import map_coordinates
+
+    gu, gv = np.meshgrid(us, vs)
+    centres = np.column_stack([gu.ravel(), gv.ravel()])
+    if not camera.has_distortion or len(us) * len(vs) < 4 * step * step:
+        return undistort_px(camera, centres).reshape(len(vs), len(us), 2)
+    lu = np.arange(us[0], us[-1] + step, step)
+    lv = np.arange(vs[0], vs[-1] + step, step)
+    lgu, lgv = np.meshgrid(lu, lv)
+    lat = undistort_px(camera, np.column_stack([lgu.ravel(), lgv.ravel()]))
+    lat = lat.reshape(len(lv), len(lu), 2)
+    if not np.all(np.isfinite(lat)):
+        return undistort_px(camera, centres).reshape(len(vs), len(us), 2)
+    fu = (gu.ravel() - us[0]) / step
+    fv = (gv.ravel() - vs[0]) / step
+    guess = np.column_stack([map_coordinates(lat[:, :, k], [fv, fu], order=1, mode="nearest")
+                             for k in range(2)])
+    return undistort_px(camera, centres, initial=guess).reshape(len(vs), len(us), 2)
 
 
 def _unit_rays(xy: np.ndarray) -> np.ndarray:
@@ -503,9 +530,7 @@ def _render_sphere_into(frame: np.ndarray, camera: Camera, sphere: SphereSpec,
     u0, v0, u1, v1 = roi
     us = np.arange(u0, u1, dtype=np.float64)
     vs = np.arange(v0, v1, dtype=np.float64)
-    gu, gv = np.meshgrid(us, vs)
-    centres = np.column_stack([gu.ravel(), gv.ravel()])
-    xy_c = undistort_px(camera, centres).reshape(len(vs), len(us), 2)
+    xy_c = _undistort_grid(camera, us, vs)
     rays = _unit_rays(xy_c.reshape(-1, 2)).reshape(len(vs), len(us), 3)
     a = c / np.linalg.norm(c)
     rho = float(np.arcsin(r / np.linalg.norm(c)))
@@ -518,80 +543,109 @@ def _render_sphere_into(frame: np.ndarray, camera: Camera, sphere: SphereSpec,
     dv = np.concatenate([dv, dv[-1:, :]], axis=0) if dv.shape[0] else np.zeros(theta.shape)
     half_diag = 0.5 * np.hypot(np.nan_to_num(du, nan=1.0), np.nan_to_num(dv, nan=1.0))
     margin = opts.band_factor * half_diag + 1e-12
-    # supersample the outline band (coverage) and, inside it, a few more pixels where the
-    # shading changes fast near the limb (a centre sample would misjudge their mean)
-    band = (theta <= rho + margin) & (theta >= rho - opts.shade_band * margin)
-    inside = (theta < rho - margin) & ~band
+    # the outline band is supersampled exactly (coverage and shading); inside it, a few
+    # more pixels where the shading changes fast near the limb get a coarser supersampling
+    # of their shading only (they are fully covered; rays from the local linearisation)
+    band = np.abs(theta - rho) <= margin
+    limb = (theta < rho - margin) & (theta >= rho - opts.shade_band * margin)
+    inside = (theta < rho - margin) & ~limb
     light = np.asarray(opts.light_dir_cam, dtype=np.float64)
     light = light / np.linalg.norm(light)
+    gx = np.gradient(xy_c, axis=1) if len(us) > 1 else np.zeros_like(xy_c)
+    gy = np.gradient(xy_c, axis=0) if len(vs) > 1 else np.zeros_like(xy_c)
+
+    def linearised(bv: np.ndarray, bu: np.ndarray, offsets: np.ndarray) -> np.ndarray:
+        return (xy_c[bv, bu][:, None, :]
+                + offsets[None, :, 0:1] * gx[bv, bu][:, None, :]
+                + offsets[None, :, 1:2] * gy[bv, bu][:, None, :]).reshape(-1, 2)
 
     bg = frame[v0:v1, u0:u1].astype(np.float64)
     out = bg.copy()
     if np.any(inside):
         out[inside] = _shade(rays[inside], c, r, light, opts)
+    if np.any(limb):
+        k = max(2, int(opts.supersample) // 2)
+        offsets = _offsets(k)
+        lv, lu = np.nonzero(limb)
+        lrays = _unit_rays(linearised(lv, lu, offsets))
+        out[lv, lu] = _shade(lrays, c, r, light, opts).reshape(-1, k * k).mean(axis=1)
     if np.any(band):
         n = int(opts.supersample)
-        off = (np.arange(n) + 0.5) / n - 0.5
-        ou, ov = np.meshgrid(off, off)
-        offsets = np.column_stack([ou.ravel(), ov.ravel()])
+        offsets = _offsets(n)
         bv, bu = np.nonzero(band)
         base = np.column_stack([us[bu], vs[bv]])
         sub = (base[:, None, :] + offsets[None, :, :]).reshape(-1, 2)
-        # start Newton from the pixel centre's solution moved by the local pixel steps
-        gx = np.gradient(xy_c, axis=1) if len(us) > 1 else np.zeros_like(xy_c)
-        gy = np.gradient(xy_c, axis=0) if len(vs) > 1 else np.zeros_like(xy_c)
-        guess = (xy_c[bv, bu][:, None, :]
-                 + offsets[None, :, 0:1] * gx[bv, bu][:, None, :]
-                 + offsets[None, :, 1:2] * gy[bv, bu][:, None, :]).reshape(-1, 2)
-        srays = _unit_rays(undistort_px(camera, sub, initial=guess))
+        # Newton from the pixel centre's solution moved along the local pixel steps
+        srays = _unit_rays(undistort_px(camera, sub, initial=linearised(bv, bu, offsets)))
         hit = (srays @ a) >= np.cos(rho)
         hit &= np.isfinite(srays[:, 0])
         val = np.zeros(len(sub))
         if np.any(hit):
             val[hit] = _shade(srays[hit], c, r, light, opts)
-        hit2 = hit.reshape(-1, n * n)
-        cover = hit2.mean(axis=1)
+        cover = hit.reshape(-1, n * n).mean(axis=1)
         out[bv, bu] = val.reshape(-1, n * n).mean(axis=1) + (1.0 - cover) * bg[bv, bu]
     frame[v0:v1, u0:u1] = out
     return roi
 
 
+def _offsets(n: int) -> np.ndarray:
+    """Sub-sample offsets from a pixel centre, an n x n grid, shape (n * n, 2)."""
+    off = (np.arange(n) + 0.5) / n - 0.5
+    ou, ov = np.meshgrid(off, off)
+    return np.column_stack([ou.ravel(), ov.ravel()])
+
+
 def _draw_clutter(frame: np.ndarray, keep_out: list[tuple[int, int, int, int]], count: int,
                   rng: np.random.Generator) -> None:
-    """Random background objects: rotated plates, round holes/discs and cables."""
+    """Random background objects: rotated plates, round holes/discs and cables.
+
+    Objects are drawn anti-aliased (16x sub-pixel) and kept clear of ``keep_out`` boxes
+    (the spheres' regions), so they never touch a silhouette.
+    """
     h, w = frame.shape
     placed = 0
     tries = 0
     while placed < count and tries < 50 * max(count, 1):
         tries += 1
-        kind = rng.integers(3)
+        kind = int(rng.integers(3))
         level = float(rng.uniform(0.08, 0.45))
-        layer = np.zeros((h, w), dtype=np.uint8)
-        cu, cv = rng.uniform(0, w), rng.uniform(0, h)
-        size = rng.uniform(15, 0.25 * min(w, h))
+        centre = np.array([rng.uniform(0, w), rng.uniform(0, h)])
+        size = float(rng.uniform(15, 0.25 * min(w, h)))
         if kind == 0:
             ang = rng.uniform(0, np.pi)
             half = np.array([size, size * rng.uniform(0.2, 1.0)])
             rot = np.array([[np.cos(ang), -np.sin(ang)], [np.sin(ang), np.cos(ang)]])
-            corners = np.array([[-1, -1], [1, -1], [1, 1], [-1, 1]]) * half
-            poly = corners @ rot.T + [cu, cv]
-            cv2.fillPoly(layer, [np.round(poly * 16).astype(np.int32)], 255, cv2.LINE_AA, 4)
+            pts = np.array([[-1, -1], [1, -1], [1, 1], [-1, 1]]) * half @ rot.T + centre
+            pad = 2.0
         elif kind == 1:
-            cv2.circle(layer, (int(cu * 16), int(cv * 16)), int(size * 0.4 * 16), 255, -1,
-                       cv2.LINE_AA, 4)
+            rad = 0.4 * size
+            pts = np.array([centre - rad, centre + rad])
+            pad = 2.0
         else:
-            p2 = np.array([cu, cv]) + rng.normal(size=2) * size * 2
-            cv2.line(layer, (int(cu * 16), int(cv * 16)), (int(p2[0] * 16), int(p2[1] * 16)),
-                     255, int(rng.uniform(2, 8)), cv2.LINE_AA, 4)
-        ys, xs = np.nonzero(layer)
-        if len(xs) == 0:
+            thick = int(rng.uniform(2, 8))
+            pts = np.array([centre, centre + rng.normal(size=2) * size * 2])
+            pad = thick + 2.0
+        lo = np.maximum(np.floor(pts.min(axis=0) - pad), 0).astype(int)
+        hi = np.minimum(np.ceil(pts.max(axis=0) + pad) + 1, [w, h]).astype(int)
+        if np.any(hi <= lo):
             continue
-        box = (xs.min(), ys.min(), xs.max() + 1, ys.max() + 1)
+        box = (int(lo[0]), int(lo[1]), int(hi[0]), int(hi[1]))
         if any(box[0] < k[2] and k[0] < box[2] and box[1] < k[3] and k[1] < box[3]
                for k in keep_out):
             continue
+        layer = np.zeros((box[3] - box[1], box[2] - box[0]), dtype=np.uint8)
+        q = np.round((pts - lo) * 16).astype(np.int32)
+        if kind == 0:
+            cv2.fillPoly(layer, [q], 255, cv2.LINE_AA, 4)
+        elif kind == 1:
+            cv2.circle(layer, tuple(int(v) for v in (q[0] + q[1]) // 2), int(rad * 16), 255,
+                       -1, cv2.LINE_AA, 4)
+        else:
+            cv2.line(layer, tuple(int(v) for v in q[0]), tuple(int(v) for v in q[1]), 255,
+                     thick, cv2.LINE_AA, 4)
         cov = layer.astype(np.float64) / 255.0
-        frame[:] = frame * (1.0 - cov) + level * cov
+        sub = frame[box[1]:box[3], box[0]:box[2]]
+        sub[:] = sub * (1.0 - cov) + level * cov
         placed += 1
 
 
