@@ -14,12 +14,20 @@ from __future__ import annotations
 import argparse
 import tempfile
 import time
+from functools import partial
 from pathlib import Path
 
 import numpy as np
 
 from cmmvision.sim.sessions import load_preset, simulate_session
-from cmmvision.sim.spheres import Occluder, RenderOptions, exact_ellipse_px, render_sphere
+from cmmvision.sim.spheres import (
+    Occluder,
+    RenderOptions,
+    SphereSpec,
+    exact_ellipse_px,
+    render_frame_intensity,
+    render_sphere,
+)
 
 
 def _best_of(fn, repeat: int) -> float:
@@ -47,15 +55,12 @@ def frame_table(repeat: int) -> None:
                  ("clutter 8 + occluder", RenderOptions(**{**paper.render.__dict__,
                                                            "clutter": 8, "occluder": occ}))]
         for label, opts in cases:
+            spec = [SphereSpec((float(c[0]), float(c[1]), float(c[2])), 25.0)]
             if opts is None:
-                from cmmvision.sim.spheres import SphereSpec, render_frame_intensity
-
-                spec = [SphereSpec(tuple(c), 25.0)]
-                t = _best_of(lambda: render_frame_intensity(cam, spec, paper.render, rng),
+                t = _best_of(partial(render_frame_intensity, cam, spec, paper.render, rng),
                              repeat)
             else:
-                o = opts
-                t = _best_of(lambda: render_sphere(cam, c, 25.0, options=o, rng=rng), repeat)
+                t = _best_of(partial(render_sphere, cam, c, 25.0, options=opts, rng=rng), repeat)
             rows.append((d_px, label, t * 1e3))
     print("per frame (1280x1024, paper camera, 8x8 supersampling at the outline)")
     print(f"{'diameter_px':>11}  {'case':<22}  {'ms/frame':>9}  {'vs 1 s':>7}")
