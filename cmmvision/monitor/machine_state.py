@@ -1,0 +1,757 @@
+"""What the guard knows about the machine, tracked from the I++ DME traffic alone.
+
+The collision checks of a move depend on state that the measuring software
+changes with ordinary commands (IPPDME.md section 10): where the probe is,
+which coordinate system its coordinates are in, which tool is mounted at
+which head angles, and the probing distances of ``PtMeas``.  A
+:class:`MachineState` follows that state from the lines a proxy sees:
+
+* :meth:`MachineState.command` when a command is passed to the CMM,
+* :meth:`MachineState.response` for every line the CMM sends back
+  (transactions are followed by tag: ``&`` ... ``#`` / ``!`` ... ``%``;
+  a command's effect is applied when its ``%`` arrives without an error),
+* :meth:`MachineState.abort` when an ``AbortE`` is passed on.
+
+Positions are kept in **machine coordinates** (``MachineCsy``, the frame of
+the collision world), as the tip centre of the active tool.  Every
+coordinate a client sends or receives is in the *active* coordinate system;
+:meth:`MachineState.to_machine` / :meth:`MachineState.from_machine` convert
+with the transformations set by ``SetCsyTransformation``.
+
+Transformations (:class:`CsyTransform`) follow NIST's reading of spec 1.4.3
+section 6.3.3.3 (used by NIST's server and confirmed by
+``SetCsyTransformation.res``): ``X0, Y0, Z0`` are the machine origin in the
+other system's coordinates and ``Theta, Psi, Phi`` are z-x-z Euler angles
+(psi about Z, then theta about the new X, then phi about the new Z)::
+
+    p_csy = M(theta, psi, phi) @ p_machine + (X0, Y0, Z0)
+    p_machine = M.T @ (p_csy - (X0, Y0, Z0))
+
+Each definable system's transformation is relative to ``MachineCsy``.
+
+The position is *unknown* (:attr:`MachineState.position_known` false, with a
+reason) at the start of a connection, after ``AbortE``, after a motion
+command ended in an error that may have left the machine somewhere else,
+after an emergency stop or another unsolicited error, during and after an
+``EnableUser`` period, and after a tool change (the reference point is now
+another tip).  Fresh data makes it known again: a ``Get`` answer with X, Y
+and Z, an ``OnMoveReportE`` report, a ``PtMeas`` result, an ``E0000 # GoTo``
+event, and the completion of a ``GoTo``, ``PtMeas`` or ``Home`` (when the
+home position is known) from a known position.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Iterable, Sequence
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+
+from cmmvision.frames import RigidTransform
+from cmmvision.ippdme.protocol import (
+    ACK,
+    DATA,
+    DONE,
+    ERROR,
+    Arg,
+    Command,
+    EventTag,
+    Name,
+    Number,
+    Response,
+    String,
+)
+
+__all__ = ["CsyTransform", "ProbingDistances", "MachineState", "SELECTABLE_CSY",
+           "DEFINABLE_CSY", "NO_MOTION_ERRORS", "head_angles_from_vector",
+           "ptmeas_path", "PtMeasPath"]
+
+#: Systems ``SetCoordSystem`` may select [S 6.3.3.1].
+SELECTABLE_CSY = ("MachineCsy", "MoveableMachineCsy", "MultipleArmCsy", "PartCsy")
+#: Systems ``SetCsyTransformation`` may define [S 6.3.3.3].
+DEFINABLE_CSY = ("PartCsy", "JogDisplayCsy", "JogMoveCsy", "SensorCsy",
+                 "MoveableMachineCsy", "MultipleArmCsy")
+
+#: Errors a server raises before any motion starts: the machine is where it was.
+NO_MOTION_ERRORS = frozenset({
+    1, 2, 7, 8, 501, 502, 504, 505, 506, 507, 508, 509, 510, 511, 512, 513, 514, 515,
+    1007, 1008, 1010, 1011, 1012, 1502, 1503, 2000, 2002, 2500, 2505,
+})
+
+_POSITION_ITEMS = ("X", "Y", "Z")
+
+
+# ------------------------------------------------------------------ transforms
+
+
+@dataclass(frozen=True)
+class CsyTransform:
+    """A coordinate system defined by ``SetCsyTransformation(csy, X0, Y0, Z0, Theta, Psi, Phi)``.
+
+    Parameters
+    ----------
+    origin_mm : tuple of 3 float, mm
+        ``(X0, Y0, Z0)``: the machine origin in this system's coordinates.
+    theta_deg, psi_deg, phi_deg : float, deg
+        z-x-z Euler angles (spec Appendix A's matrix; see the module docstring).
+    """
+
+    origin_mm: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    theta_deg: float = 0.0
+    psi_deg: float = 0.0
+    phi_deg: float = 0.0
+
+    @classmethod
+    def identity(cls) -> CsyTransform:
+        return cls()
+
+    @property
+    def matrix(self) -> np.ndarray:
+        """``M``, shape (3, 3): machine directions to this system's directions."""
+        t, p, f = (math.radians(a) for a in (self.theta_deg, self.psi_deg, self.phi_deg))
+        c1, s1, c2, s2, c3, s3 = (math.cos(t), math.sin(t), math.cos(p), math.sin(p),
+                                  math.cos(f), math.sin(f))
+        return np.array([
+            [c2 * c3 - c1 * s2 * s3, s2 * c3 + c1 * c2 * s3, s1 * s3],
+            [-c2 * s3 - c1 * s2 * c3, -s2 * s3 + c1 * c2 * c3, s1 * c3],
+            [s1 * s2, -s1 * c2, c1],
+        ])
+
+    @property
+    def machine2csy(self) -> RigidTransform:
+        """The rigid transform ``p_csy = R @ p_machine + t``."""
+        return RigidTransform(self.matrix, np.asarray(self.origin_mm, dtype=np.float64))
+
+    @property
+    def is_identity(self) -> bool:
+        return self == CsyTransform()
+
+    def from_machine(self, p_mm: Sequence[float] | np.ndarray) -> np.ndarray:
+        """A machine point in this system, shape (3,), mm."""
+        return self.matrix @ np.asarray(p_mm, dtype=np.float64) + np.asarray(self.origin_mm)
+
+    def to_machine(self, p_mm: Sequence[float] | np.ndarray) -> np.ndarray:
+        """A point of this system in machine coordinates, shape (3,), mm."""
+        return self.matrix.T @ (np.asarray(p_mm, dtype=np.float64) - np.asarray(self.origin_mm))
+
+    def direction_to_machine(self, v: Sequence[float] | np.ndarray) -> np.ndarray:
+        """A direction of this system in machine coordinates (no translation), shape (3,)."""
+        return self.matrix.T @ np.asarray(v, dtype=np.float64)
+
+
+def head_angles_from_vector(u: Sequence[float] | np.ndarray) -> tuple[float, float]:
+    """Head angles ``(A, B)`` (deg) whose tip-to-body direction is ``u``.
+
+    Inverse of :func:`cmmvision.collision.probe.head_direction`:
+    ``u = (sin A sin B, -sin A cos B, cos A)``.  ``AlignTool(i, j, k, ...)``
+    points the stylus opposite to ``(i, j, k)``, so ``u = (i, j, k)`` normalised.
+
+    Raises
+    ------
+    ValueError
+        For a zero or non-finite vector.
+    """
+    v = np.asarray(u, dtype=np.float64).reshape(3)
+    n = float(np.linalg.norm(v))
+    if not np.isfinite(n) or n == 0.0:
+        raise ValueError(f"need a non-zero direction, got {v}")
+    v = v / n
+    a = math.degrees(math.acos(max(-1.0, min(1.0, float(v[2])))))
+    b = 0.0 if abs(math.sin(math.radians(a))) < 1e-12 else math.degrees(
+        math.atan2(float(v[0]), float(-v[1])))
+    return a, b
+
+
+# ------------------------------------------------------------------- probing
+
+
+@dataclass(frozen=True)
+class ProbingDistances:
+    """The active tool's ``PtMeasPar`` distances (mm); ``None`` while unknown."""
+
+    approach_mm: float | None = None
+    search_mm: float | None = None
+    retract_mm: float | None = None
+
+    @property
+    def known(self) -> bool:
+        return None not in (self.approach_mm, self.search_mm, self.retract_mm)
+
+
+@dataclass(frozen=True)
+class PtMeasPath:
+    """The path of one ``PtMeas`` in machine coordinates (spec 6.3.2.13).
+
+    ``approach_mm`` A (where the search starts), ``contact_mm`` the tip centre
+    at the nominal contact ``P + r n``, ``search_end_mm`` S (end of search),
+    ``retract_mm`` where the tip ends when contact happens at the nominal
+    point, and ``normal`` the unit approach direction n (out of the material).
+    """
+
+    start_mm: np.ndarray
+    point_mm: np.ndarray
+    normal: np.ndarray
+    approach_mm: np.ndarray
+    contact_mm: np.ndarray
+    search_end_mm: np.ndarray
+    retract_mm: np.ndarray
+
+
+def ptmeas_path(start_mm: np.ndarray, point_mm: np.ndarray, normal: np.ndarray | None,
+                distances: ProbingDistances, tip_radius_mm: float) -> PtMeasPath:
+    """The approach, search and retract points of a ``PtMeas``.
+
+    Parameters
+    ----------
+    start_mm : ndarray, shape (3,), mm
+        Tip centre before the command (machine coordinates).
+    point_mm : ndarray, shape (3,), mm
+        The nominal surface point P.
+    normal : ndarray, shape (3,), or None
+        ``IJK`` in machine coordinates; ``None``: from P toward the start.
+    distances : ProbingDistances
+        Must be known.
+    tip_radius_mm : float
+
+    Raises
+    ------
+    ValueError
+        For a zero direction (I++ error 1010) or unknown distances.
+    """
+    if not distances.known:
+        raise ValueError("probing distances unknown")
+    assert distances.approach_mm is not None and distances.search_mm is not None
+    assert distances.retract_mm is not None
+    p = np.asarray(point_mm, dtype=np.float64)
+    s0 = np.asarray(start_mm, dtype=np.float64)
+    n = (s0 - p) if normal is None else np.asarray(normal, dtype=np.float64)
+    norm = float(np.linalg.norm(n))
+    if not np.isfinite(norm) or norm < 1e-12:
+        raise ValueError("the approach direction has no norm")
+    n = n / norm
+    approach = p + (distances.approach_mm + tip_radius_mm) * n
+    contact = p + tip_radius_mm * n
+    search_end = p - distances.search_mm * n
+    retract = contact + distances.retract_mm * n if distances.retract_mm >= 0 else approach
+    return PtMeasPath(s0, p, n, approach, contact, search_end, retract)
+
+
+# ---------------------------------------------------------------- the state
+
+
+@dataclass
+class _Txn:
+    command: Command
+    errors: list[tuple[int, int]] = field(default_factory=list)  # (severity, code)
+    data: list[Response] = field(default_factory=list)
+    #: machine-frame target of a checked move (set by the guard), or None
+    target_mm: np.ndarray | None = None
+    head_angles_deg: tuple[float, float] | None = None
+
+
+def _num(a: Arg | None) -> float | None:
+    if isinstance(a, Name) and a.args is not None and len(a.args) == 1 and isinstance(
+            a.args[0], Number):
+        return a.args[0].value
+    if isinstance(a, Number):
+        return a.value
+    return None
+
+
+def _string_arg(cmd: Command) -> str | None:
+    for a in cmd.args:
+        if isinstance(a, String):
+            return a.value
+    return None
+
+
+def _items(args: Iterable[Arg]) -> dict[str, Name]:
+    out: dict[str, Name] = {}
+    for a in args:
+        if isinstance(a, Name) and a.path not in out:
+            out[a.path] = a
+    return out
+
+
+class MachineState:
+    """The machine state a collision check depends on, followed from the traffic.
+
+    Parameters
+    ----------
+    home_tip_mm : array_like, shape (3,), mm, optional
+        Tip centre at ``Home`` in machine coordinates (from the machine model).
+        Without it, the position after ``Home`` is unknown until reported.
+    head_angles_deg : (A, B), deg
+        Head angles assumed until the traffic tells otherwise.
+
+    Attributes
+    ----------
+    csy : str
+        The active coordinate system.
+    transforms : dict of str to CsyTransform
+    tool : str or None
+        The active tool's name (``None``: not known).
+    head_angles_deg : tuple of float
+    probing : ProbingDistances
+    ptmeas_report, scan_report : tuple of str
+        Item names of ``OnPtMeasReport`` / ``OnScanReport``.
+    daemons : dict of str to tuple of str
+        Running ``OnMoveReportE`` daemons (E tag -> reported items).
+    in_session, homed, user_enabled, server_error : bool or None
+    locked_axes : frozenset of str
+    """
+
+    def __init__(self, *, home_tip_mm: Sequence[float] | np.ndarray | None = None,
+                 head_angles_deg: Sequence[float] = (0.0, 0.0)) -> None:
+        self.home_tip_mm = None if home_tip_mm is None else np.asarray(
+            home_tip_mm, dtype=np.float64).reshape(3).copy()
+        self._position: np.ndarray | None = None
+        self.position_source = ""
+        self.unknown_reason = "no position seen yet on this connection"
+        self.csy = "MachineCsy"
+        self.transforms: dict[str, CsyTransform] = {}
+        self.tool: str | None = None
+        self.found_tool: str | None = None
+        self.head_angles_deg: tuple[float, float] = (float(head_angles_deg[0]),
+                                                     float(head_angles_deg[1]))
+        self.probing = ProbingDistances()
+        self.ptmeas_report: tuple[str, ...] = ("X", "Y", "Z")
+        self.scan_report: tuple[str, ...] = ("X", "Y", "Z", "Q")
+        self.daemons: dict[str, tuple[str, ...]] = {}
+        self.in_session = False
+        self.homed: bool | None = None
+        self.user_enabled = False
+        self.server_error = False
+        self.locked_axes: frozenset[str] = frozenset()
+        self.change_tool_actions: dict[str, tuple[str, np.ndarray | None]] = {}
+        self.last_error: tuple[int, int, str] | None = None
+        self._open: dict[str, _Txn] = {}
+
+    # ------------------------------------------------------------ position
+    @property
+    def position_known(self) -> bool:
+        return self._position is not None
+
+    @property
+    def position_mm(self) -> np.ndarray | None:
+        """Tip centre in machine coordinates, shape (3,), or ``None`` while unknown."""
+        return None if self._position is None else self._position.copy()
+
+    def set_position(self, p_mm: Sequence[float] | np.ndarray, source: str) -> None:
+        """Record a fresh machine-frame position (``source`` names where it came from)."""
+        p = np.asarray(p_mm, dtype=np.float64).reshape(3)
+        if not np.all(np.isfinite(p)):
+            return
+        self._position = p.copy()
+        self.position_source = source
+        self.unknown_reason = ""
+
+    def forget_position(self, reason: str) -> None:
+        """Mark the position unknown (fail closed until fresh data arrives)."""
+        self._position = None
+        self.position_source = ""
+        self.unknown_reason = reason
+
+    def transform(self, csy: str | None = None) -> CsyTransform:
+        """The transformation of ``csy`` (default the active one); identity for MachineCsy."""
+        name = self.csy if csy is None else csy
+        if name == "MachineCsy":
+            return CsyTransform()
+        return self.transforms.get(name, CsyTransform())
+
+    def to_machine(self, p_mm: Sequence[float] | np.ndarray) -> np.ndarray:
+        """Active-system point to machine coordinates."""
+        return self.transform().to_machine(p_mm)
+
+    def from_machine(self, p_mm: Sequence[float] | np.ndarray) -> np.ndarray:
+        """Machine point to the active system."""
+        return self.transform().from_machine(p_mm)
+
+    def position_active_mm(self) -> np.ndarray | None:
+        """The position in the active coordinate system, or None."""
+        return None if self._position is None else self.from_machine(self._position)
+
+    def goto_target(self, cmd: Command) -> tuple[np.ndarray | None, tuple[float, float]]:
+        """Machine-frame tip target and head angles of a ``GoTo`` (axes not named keep
+        their value).
+
+        Returns ``(None, angles)`` when an axis is missing and the position is unknown.
+        """
+        items = _items(cmd.args)
+        ab = list(self.head_angles_deg)
+        for k, key in enumerate(("Tool.A", "Tool.B")):
+            v = _num(items.get(key))
+            if v is not None:
+                ab[k] = v
+        given = [_num(items.get(axis)) for axis in _POSITION_ITEMS]
+        cur = self.position_active_mm()
+        if cur is None:
+            if any(v is None for v in given):
+                return None, (ab[0], ab[1])
+            cur = np.zeros(3)
+        target = np.array([cur[i] if v is None else v for i, v in enumerate(given)])
+        return self.to_machine(target), (ab[0], ab[1])
+
+    def ptmeas_point(self, cmd: Command) -> tuple[np.ndarray | None, np.ndarray | None]:
+        """Nominal point (machine frame) and IJK (machine frame, or None) of a ``PtMeas``."""
+        items = _items(cmd.args)
+        given = [_num(items.get(axis)) for axis in _POSITION_ITEMS]
+        cur = self.position_active_mm()
+        if cur is None and any(v is None for v in given):
+            return None, None
+        base = np.zeros(3) if cur is None else cur
+        p = np.array([base[i] if v is None else v for i, v in enumerate(given)])
+        ijk_item = items.get("IJK")
+        ijk = None
+        if ijk_item is not None and ijk_item.args is not None:
+            try:
+                ijk = self.transform().direction_to_machine(np.array(ijk_item.numbers()))
+            except ValueError:
+                ijk = None
+        return self.to_machine(p), ijk
+
+    # ------------------------------------------------------------- traffic
+    def command(self, cmd: Command, *, target_mm: np.ndarray | None = None,
+                head_angles_deg: tuple[float, float] | None = None) -> None:
+        """A command passed on to the CMM (``target_mm``: the guard's predicted end)."""
+        self._open[cmd.tag] = _Txn(cmd, target_mm=None if target_mm is None else
+                                   np.asarray(target_mm, dtype=np.float64).copy(),
+                                   head_angles_deg=head_angles_deg)
+        if cmd.name == "EnableUser":
+            # the operator may move the machine as soon as the server accepts it
+            self.forget_position("EnableUser: the operator may move the machine")
+
+    def abort(self) -> None:
+        """An ``AbortE`` was passed on: motion stops somewhere unknown."""
+        self.forget_position("AbortE: the machine stopped somewhere unknown")
+
+    def response(self, resp: Response) -> None:
+        """One line from the CMM."""
+        if resp.tag == "E0000":
+            self._unsolicited(resp)
+            return
+        txn = self._open.get(resp.tag)
+        if resp.kind == ACK:
+            return
+        if resp.kind == ERROR:
+            err = resp.error
+            if err is not None:
+                self.last_error = (err.severity, err.code, err.text)
+                if err.severity >= 2:
+                    self.server_error = True
+                if txn is not None:
+                    txn.errors.append((err.severity, err.code))
+            return
+        if resp.kind == DATA:
+            if txn is not None:
+                txn.data.append(resp)
+                self._data(txn, resp)
+            elif resp.tag in self.daemons:
+                self._report(resp)
+            return
+        if resp.kind == DONE and txn is not None:
+            del self._open[resp.tag]
+            self._done(txn)
+
+    # --------------------------------------------------------- data lines
+    def _update_from_items(self, items: dict[str, Name], source: str) -> None:
+        vals = [_num(items.get(axis)) for axis in _POSITION_ITEMS]
+        if all(v is not None for v in vals):
+            self.set_position(self.to_machine(np.array(vals, dtype=np.float64)), source)
+        elif any(v is not None for v in vals) and self._position is not None:
+            cur = self.from_machine(self._position)
+            p = np.array([cur[i] if v is None else v for i, v in enumerate(vals)])
+            self.set_position(self.to_machine(p), source)
+        a, b = _num(items.get("Tool.A")), _num(items.get("Tool.B"))
+        if a is not None or b is not None:
+            self.head_angles_deg = (self.head_angles_deg[0] if a is None else a,
+                                    self.head_angles_deg[1] if b is None else b)
+
+    def _report(self, resp: Response) -> None:
+        if self.user_enabled:
+            # reports during a user-enabled period are positions, but the operator may
+            # move on at once; keep them as the latest known position anyway
+            pass
+        self._update_from_items(_items(resp.items), "OnMoveReportE")
+
+    def _data(self, txn: _Txn, resp: Response) -> None:
+        name = txn.command.name
+        items = _items(resp.items)
+        if name == "Get":
+            self._update_from_items(items, "Get")
+        elif name in ("GetProp", "GetPropE"):
+            self._props(items)
+        elif name in ("IsHomed", "GetXtdErrStatus"):
+            v = _num(items.get("IsHomed"))
+            if v is not None:
+                self.homed = bool(v)
+            u = _num(items.get("IsUserEnabled"))
+            if u is not None:
+                self.user_enabled = bool(u)
+        elif name == "IsUserEnabled":
+            u = _num(items.get("IsUserEnabled"))
+            if u is not None:
+                self.user_enabled = bool(u)
+        elif name == "GetCoordSystem":
+            cs = items.get("CoordSystem")
+            if cs is not None and cs.args and isinstance(cs.args[0], Name):
+                self.csy = cs.args[0].path
+        elif name == "GetCsyTransformation":
+            self._csy_answer(txn.command, resp)
+        elif name == "GetChangeToolAction":
+            self._change_tool_action(txn.command, items)
+        elif name == "AlignTool":
+            nums = [a.value for a in resp.items if isinstance(a, Number)]
+            if not nums and resp.items and isinstance(resp.items[0], Name):
+                try:
+                    nums = list(resp.items[0].numbers())
+                except ValueError:
+                    nums = []
+            if len(nums) >= 3:
+                try:
+                    u = self.transform().direction_to_machine(np.array(nums[:3]))
+                    txn.head_angles_deg = head_angles_from_vector(u)
+                except ValueError:
+                    pass
+        elif name == "OnMoveReportE":
+            pass  # the daemon's reports come after its %, handled by _report
+
+    def _props(self, items: dict[str, Name]) -> None:
+        probing = self.probing
+        for path, item in items.items():
+            key = path[:-4] if path.endswith(".Act") else path
+            if not key.startswith("Tool.PtMeasPar."):
+                continue
+            v = _num(item)
+            if v is None:
+                continue
+            field_name = key[len("Tool.PtMeasPar."):]
+            if field_name == "Approach":
+                probing = ProbingDistances(v, probing.search_mm, probing.retract_mm)
+            elif field_name == "Search":
+                probing = ProbingDistances(probing.approach_mm, v, probing.retract_mm)
+            elif field_name == "Retract":
+                probing = ProbingDistances(probing.approach_mm, probing.search_mm, v)
+        self.probing = probing
+
+    def _csy_answer(self, cmd: Command, resp: Response) -> None:
+        csy = cmd.args[0].path if cmd.args and isinstance(cmd.args[0], Name) else None
+        item = resp.items[0] if resp.items else None
+        if csy is None or not isinstance(item, Name) or item.args is None:
+            return
+        try:
+            v = item.numbers()
+        except ValueError:
+            return
+        if len(v) == 6:
+            self.transforms[csy] = CsyTransform((v[0], v[1], v[2]), v[3], v[4], v[5])
+
+    def _change_tool_action(self, cmd: Command, items: dict[str, Name]) -> None:
+        tool = _string_arg(cmd)
+        act = items.get("ChangeToolAction")
+        if tool is None or act is None or not act.args:
+            return
+        kind = act.args[0].path if isinstance(act.args[0], Name) else ""
+        sub = _items(act.args[1:])
+        xyz = [_num(sub.get(axis)) for axis in _POSITION_ITEMS]
+        point = None
+        if all(v is not None for v in xyz):
+            point = self.to_machine(np.array(xyz, dtype=np.float64))
+        self.change_tool_actions[tool] = (kind, point)
+
+    def _unsolicited(self, resp: Response) -> None:
+        if resp.kind == ERROR:
+            err = resp.error
+            if err is not None:
+                self.last_error = (err.severity, err.code, err.text)
+                if err.severity >= 2:
+                    self.server_error = True
+                    self.forget_position(f"unsolicited error {err.code:04d} ({err.text})")
+            return
+        if resp.kind != DATA or not resp.items or not isinstance(resp.items[0], Name):
+            return
+        ev = resp.items[0]
+        sub = _items(ev.args or ())
+        if ev.path == "GoTo":
+            self._update_from_items(sub, "E0000 GoTo")
+        elif ev.path == "PtMeas":
+            self._update_from_items(sub, "E0000 PtMeas")
+        elif ev.path == "ChangeTool":
+            name = next((a.value for a in ev.args or () if isinstance(a, String)), None)
+            self._tool_changed(name, "the server changed the tool")
+        elif ev.path == "SetProp":
+            self._props(sub)
+
+    # -------------------------------------------------------- completions
+    def _tool_changed(self, name: str | None, why: str) -> None:
+        self.tool = name
+        self.probing = ProbingDistances()
+        self.forget_position(f"{why}: the reference point is another tip")
+
+    def _done(self, txn: _Txn) -> None:
+        cmd = txn.command
+        name = cmd.name
+        severe = [code for sev, code in txn.errors if sev >= 2]
+        warned = [code for sev, code in txn.errors if sev < 2]
+        if name in ("GoTo", "PtMeas", "Home", "ChangeTool", "AlignTool", "ReQualify") or (
+                name.startswith("Scan") and not name.endswith("Hint")) or name in (
+                "AlignPart", "CenterPart", "TiltPart", "TiltCenterPart"):
+            self.user_enabled = False  # implied DisableUser
+        if severe:
+            if name == "StartSession" or name == "EndSession":
+                return
+            if any(code not in NO_MOTION_ERRORS for code in severe) and _moves(name):
+                self.forget_position(f"{name} ended with error {severe[0]:04d}")
+            return
+        if name == "StartSession":
+            self.in_session = True
+            self.server_error = False
+            self.ptmeas_report = ("X", "Y", "Z")
+            self.scan_report = ("X", "Y", "Z", "Q")
+            self.daemons.clear()
+        elif name == "EndSession":
+            self.in_session = False
+            self.daemons.clear()
+        elif name in ("ClearAllErrors",):
+            self.server_error = False
+        elif name == "Home":
+            self.homed = True
+            if self.home_tip_mm is not None:
+                self.set_position(self.home_tip_mm, "Home")
+            else:
+                self.forget_position("homed, but the home position is not known")
+        elif name == "GoTo":
+            if txn.head_angles_deg is not None:
+                self.head_angles_deg = txn.head_angles_deg
+            if txn.target_mm is not None:
+                self.set_position(txn.target_mm, "GoTo target")
+            else:
+                target, ab = self.goto_target(cmd)
+                self.head_angles_deg = ab
+                if target is not None:
+                    self.set_position(target, "GoTo target")
+        elif name == "PtMeas":
+            self._ptmeas_done(txn)
+        elif name == "AlignTool":
+            if txn.head_angles_deg is not None:
+                self.head_angles_deg = txn.head_angles_deg
+        elif name in ("ChangeTool", "SetTool"):
+            self._tool_changed(_string_arg(cmd), name)
+        elif name == "FindTool":
+            self.found_tool = _string_arg(cmd)
+        elif name == "SetCoordSystem":
+            if cmd.args and isinstance(cmd.args[0], Name):
+                self.csy = cmd.args[0].path
+        elif name == "SetCsyTransformation":
+            self._set_csy(cmd)
+        elif name == "SetProp":
+            items = _items(cmd.args)
+            if warned:
+                # a value was clamped: which one is not said; forget the probing ones set
+                for path in items:
+                    key = path[:-4] if path.endswith(".Act") else path
+                    if key.startswith("Tool.PtMeasPar."):
+                        self.probing = ProbingDistances()
+            else:
+                self._props(items)
+        elif name == "OnPtMeasReport":
+            self.ptmeas_report = tuple(a.path for a in cmd.args if isinstance(a, Name))
+        elif name == "OnScanReport":
+            self.scan_report = tuple(a.path for a in cmd.args if isinstance(a, Name))
+        elif name == "OnMoveReportE":
+            self.daemons[cmd.tag] = tuple(a.path for a in cmd.args if isinstance(a, Name))
+        elif name == "StopDaemon":
+            for a in cmd.args:
+                if isinstance(a, EventTag):
+                    self.daemons.pop(a.tag, None)
+        elif name == "StopAllDaemons":
+            self.daemons.clear()
+        elif name == "EnableUser":
+            self.user_enabled = True
+            self.forget_position("EnableUser: the operator may move the machine")
+        elif name == "DisableUser":
+            self.user_enabled = False
+        elif name == "LockAxis":
+            self.locked_axes = frozenset(a.path for a in cmd.args if isinstance(a, Name))
+        elif name == "AbortE":
+            self.server_error = True
+            self.forget_position("AbortE: the machine stopped somewhere unknown")
+        elif _moves(name) and name not in ("Home", "GoTo", "PtMeas"):
+            # scans, ReQualify, part moves: the end position is not predictable
+            self.forget_position(f"{name} moved the machine to an unreported position")
+
+    def _set_csy(self, cmd: Command) -> None:
+        if len(cmd.args) != 7 or not isinstance(cmd.args[0], Name):
+            return
+        nums = [_num(a) for a in cmd.args[1:]]
+        if any(v is None for v in nums):
+            return
+        v = [float(x) for x in nums if x is not None]
+        self.transforms[cmd.args[0].path] = CsyTransform((v[0], v[1], v[2]), v[3],
+                                                         v[4] % 360.0, v[5] % 360.0)
+
+    def _ptmeas_done(self, txn: _Txn) -> None:
+        """After PtMeas the tip is at the retract point of the measured contact.
+
+        The reported X, Y, Z (when the report format has all three) are the tip
+        centre at contact; the retract goes from there along n by ``Retract``,
+        or back to the approach point when ``Retract < 0`` [S 6.3.2.13].  Without
+        a full position in the report, the guard's prediction (``target_mm``) is
+        used; without either the position becomes unknown.
+        """
+        start = self._position
+        point, ijk = self.ptmeas_point(txn.command)
+        contact = None
+        for resp in txn.data:
+            items = _items(resp.items)
+            vals = [_num(items.get(axis)) for axis in _POSITION_ITEMS]
+            if all(v is not None for v in vals):
+                contact = self.to_machine(np.array(vals, dtype=np.float64))
+            a, b = _num(items.get("Tool.A")), _num(items.get("Tool.B"))
+            if a is not None or b is not None:
+                self.head_angles_deg = (self.head_angles_deg[0] if a is None else a,
+                                        self.head_angles_deg[1] if b is None else b)
+        n = ijk
+        if n is None and start is not None and point is not None:
+            n = start - point
+        d = self.probing
+        ok_n = n is not None and float(np.linalg.norm(n)) > 1e-12
+        if contact is not None and ok_n and d.known:
+            assert n is not None and d.retract_mm is not None
+            n = n / float(np.linalg.norm(n))
+            if d.retract_mm >= 0:
+                self.set_position(contact + d.retract_mm * n, "PtMeas result + retract")
+                return
+        if txn.target_mm is not None:
+            self.set_position(txn.target_mm, "PtMeas retract (predicted)")
+        elif contact is not None:
+            self.set_position(contact, "PtMeas contact")
+        else:
+            self.forget_position("PtMeas result without a position")
+
+    # ---------------------------------------------------------------- info
+    def snapshot(self) -> dict[str, Any]:
+        """A JSON-ready summary (for the decision log and ``Guard.stats``)."""
+        p = self._position
+        return {
+            "position_mm": None if p is None else [round(float(x), 4) for x in p],
+            "position_source": self.position_source,
+            "unknown_reason": self.unknown_reason or None,
+            "csy": self.csy,
+            "tool": self.tool,
+            "head_angles_deg": [round(x, 4) for x in self.head_angles_deg],
+            "probing_mm": [self.probing.approach_mm, self.probing.search_mm,
+                           self.probing.retract_mm],
+            "in_session": self.in_session,
+            "homed": self.homed,
+            "user_enabled": self.user_enabled,
+            "server_error": self.server_error,
+        }
+
+
+def _moves(name: str) -> bool:
+    from cmmvision.ippdme.protocol import MOVING_COMMANDS
+
+    return name in MOVING_COMMANDS
