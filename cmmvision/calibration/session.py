@@ -356,9 +356,17 @@ class Truth:
 
 
 def write_truth(path: str | Path, truth: Truth) -> Path:
-    """Write ``truth.json`` (FORMATS.md section 8)."""
+    """Write ``truth.json`` (FORMATS.md section 8), one observation per line."""
     p = Path(path)
-    p.write_text(json.dumps(truth.to_json(), indent=1) + "\n")
+    data = truth.to_json()
+    lines = []
+    for key, value in data.items():
+        if key in ("observations", "bad_rows") and value:
+            body = ",\n".join("  " + json.dumps(v) for v in value)
+            lines.append(f"{json.dumps(key)}: [\n{body}\n ]")
+        else:
+            lines.append(f"{json.dumps(key)}: {json.dumps(value)}")
+    p.write_text("{\n " + ",\n ".join(lines) + "\n}\n")
     return p
 
 

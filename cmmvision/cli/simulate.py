@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+from dataclasses import replace
 from pathlib import Path
 
 import click
@@ -105,8 +106,9 @@ def image(console: Console, camera_path: Path, center: str, diameter_mm: float, 
                          ambient=ambient, clutter=clutter)
     ell = exact_ellipse_px(cam, c, diameter_mm)
     if occlude > 0:
-        opts = RenderOptions(**{**opts.__dict__, "occluder": Occluder.covering(
-            ell.center_px, float(np.mean(ell.semi_axes_px)), occlude, np.deg2rad(occlude_deg))})
+        occ = Occluder.covering(ell.center_px, float(np.mean(ell.semi_axes_px)), occlude,
+                                float(np.deg2rad(occlude_deg)))
+        opts = replace(opts, occluder=occ)
     img = render_sphere(cam, c, diameter_mm, options=opts, rng=np.random.default_rng(seed))
     if out_path.suffix.lower() not in (".png", ".tif", ".tiff"):
         raise InputError(f"unsupported suffix {out_path.suffix!r}", where="--out",

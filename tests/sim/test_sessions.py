@@ -117,3 +117,24 @@ def test_cli_simulate_session_bad_preset(tmp_path, capsys):
     bad.write_text((PRESETS_DIR / "paper.toml").read_text().replace("[target]\n", "[tgt]\n"))
     assert run(["simulate", "session", "--preset", str(bad), "--out", str(tmp_path / "x")]) == 2
     assert "target.diameter_mm: missing key" in capsys.readouterr().err
+
+
+def test_cli_simulate_image_prints_truth(tmp_path, capsys, paper_camera):
+    import json
+
+    cam_path = tmp_path / "camera.yaml"
+    paper_camera.save(cam_path)
+    out = tmp_path / "sphere.png"
+    code = run(["-q", "simulate", "image", "--camera", str(cam_path), "--center-mm", "30,-20,300",
+                "--out", str(out), "--bits", "16", "--no-noise", "--occlude", "0.2"])
+    assert code == 0
+    rec = json.loads(capsys.readouterr().out)
+    img = cv2.imread(str(out), cv2.IMREAD_UNCHANGED)
+    assert img.dtype == np.uint16 and img.shape == (1024, 1280)
+    u, v = np.round(rec["center_px"]).astype(int)
+    assert img[v, u] > 0.5 * 65535
+    np.testing.assert_allclose(rec["ellipse"]["center_px"],
+                               exact_ellipse_px(paper_camera, (30, -20, 300), 25.0).center_px)
+    assert run(["simulate", "image", "--camera", str(cam_path), "--center-mm", "1,2",
+                "--out", str(out)]) == 2
+    assert "--center-mm: not three numbers: '1,2' (expected X,Y,Z)" in capsys.readouterr().err
