@@ -515,6 +515,104 @@ def _components(s: str, i: int, tag: str, name: str) -> tuple[list[tuple[int, ob
             raise ParseError("BAD COMMAND ARGUMENTS", _ARGS, tag=tag, name=name)
 
 
+_NUM_RE = r"[+-]?[0-9.]*(?:[eE][+-]?[0-9]*)?"
+_FAST_ITEM = re.compile(
+    r"(?:([A-Z][A-Za-z0-9]*(?:\.[A-Z][A-Za-z0-9]*)*)"          # 1 path
+    rf"(\((?:({_NUM_RE})|({_NUM_RE}),({_NUM_RE}),({_NUM_RE}))?\))?"  # 2 parens, 3 value, 4-6 ijk
+    rf"|({_NUM_RE})"                                             # 7 number
+    r'|"([ !#-~]+)")'                                            # 8 string
+    r"([,)])")                                                   # 9 delimiter
+
+
+def _fast_number(text: str | None) -> Number | None:
+    """A number literal if it is valid per the grammar, else ``None``."""
+    if not text:
+        return None
+    if "e" in text or "E" in text:
+        try:
+            return _number(text, 0, None, None)[0]
+        except ParseError:
+            return None
+    mant = text[1:] if text[0] in "+-" else text
+    dots = mant.count(".")
+    if dots > 1 or not 1 <= len(mant) - dots <= 16:
+        return None
+    return Number(float(text), text)
+
+
+def _fast_components(s: str, i: int
+                     ) -> tuple[list[tuple[int, object]], tuple[Arg, ...], int] | None:
+    """Components and arguments of a well-formed argument list, in one pass.
+
+    Covers the lines that :func:`_components` accepts (items such as
+    ``Tool.PtMeasPar.Speed(5)``, ``X()``, ``IJK(0, 0, 1)``, numbers, strings,
+    enums, event tags); returns ``None`` at the first doubt so that the
+    careful scanner produces the exact NIST error.
+    """
+    comps: list[tuple[int, object]] = []
+    args: list[Arg] = []
+    if s[i:i + 1] == ")":
+        return comps, (), i + 1
+    n = len(s)
+    match = _FAST_ITEM.match
+    append = comps.append
+    while i < n:
+        m = match(s, i)
+        if m is None:
+            return None
+        path, paren, val, ii, jj, kk, num, st, delim = m.groups()
+        if path is not None:
+            parts = path.split(".")
+            for k, word in enumerate(parts):
+                if k:
+                    append((_DOT, None))
+                if word in _KEYWORDS:
+                    append((_KW, word))
+                elif _ETAG.fullmatch(word):
+                    append((_ETAGK, word))
+                else:
+                    return None
+            if paren is None:
+                if len(parts) == 1 and comps[-1][0] == _ETAGK:
+                    args.append(EventTag(path))
+                else:
+                    args.append(Name(path, None))
+            elif ii is not None:
+                if parts[-1] != "IJK":
+                    return None
+                trio = (_fast_number(ii), _fast_number(jj), _fast_number(kk))
+                if trio[0] is None or trio[1] is None or trio[2] is None:
+                    return None
+                append((_PIJK, trio))
+                args.append(Name(path, trio))  # type: ignore[arg-type]
+            elif val is not None and val != "":
+                v = _fast_number(val)
+                if v is None or parts[-1] == "IJK":
+                    return None
+                append((_PNUM, v))
+                args.append(Name(path, (v,)))
+            elif val == "":
+                return None
+            else:
+                append((_PEMPTY, None))
+                args.append(Name(path, ()))
+        elif st is not None:
+            sv = String(st)
+            append((_STR, sv))
+            args.append(sv)
+        else:
+            v = _fast_number(num)
+            if v is None:
+                return None
+            append((_NUM, v))
+            args.append(v)
+        i = m.end()
+        if delim == ")":
+            return comps, tuple(args), i
+        append((_COMMA, None))
+    return None
+
+
 class _Fault(Exception):
     """Internal: a NIST rule broken inside a make function."""
 
@@ -1074,7 +1172,12 @@ def parse_command(line: str, *, strict: bool = True) -> Command:
     if not name or j >= len(body) or body[j] != "(" or (strict and name not in COMMANDS_14):
         raise ParseError("BAD COMMAND NAME", _CMD, tag=tag)
     if strict:
-        comps, end = _components(body, j + 1, tag, name)
+        fast = _fast_components(body, j + 1)
+        if fast is not None:
+            comps, args, end = fast
+        else:
+            comps, end = _components(body, j + 1, tag, name)
+            args = ()
         if end != len(body):
             raise ParseError("BAD CHARACTER AFTER COMMAND END", _CMD, tag=tag, name=name)
         _check_tag_kind(tag, name)
@@ -1083,7 +1186,9 @@ def parse_command(line: str, *, strict: bool = True) -> Command:
             make(comps)  # type: ignore[operator]
         except _Fault as fault:
             raise ParseError(fault.reason, fault.code, tag=tag, name=name) from None
-        return Command(tag, name, _ast_from_components(comps, tag, name))
+        if fast is None:
+            args = _ast_from_components(comps, tag, name)
+        return Command(tag, name, args)
     reader = _Reader(body, tag, name, groups=False)
     args, end = reader.arglist(j + 1, ")")
     if end != len(body):
