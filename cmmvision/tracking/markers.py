@@ -20,8 +20,8 @@ Pipeline for one frame:
    through the calibration (``object2cmm = camera2cmm @ marker2camera @
    object2marker``).  An object that rests on the table may only slide and
    turn on it: its pose is ``T(x, y, z0) Rz(yaw) R0`` about its nominal pose
-   (z0, R0), and (x, y, yaw) are solved by Gauss-Newton on the corner
-   reprojection errors (a single camera is weak along its viewing ray, the
+   (z0, R0), and (x, y, yaw) are solved by Gauss-Newton (analytic Jacobian)
+   on the corner reprojection errors (a single camera is weak along its viewing ray, the
    table removes exactly that weakness).
 5. :class:`PoseFilter` holds the reported pose so noise does not flicker the
    world: a new estimate replaces it when it moves more than a threshold, or
@@ -190,17 +190,81 @@ def _as_grey(image: np.ndarray) -> np.ndarray:
 def refine_corners(
     image: np.ndarray, detection: MarkerDetection, camera: Camera, *, cells: int = 8
 ) -> MarkerDetection:
-    """Sub-pixel corners from straight-line fits to the black square's sides.
+    """Sub-pixel corners of one marker; see :func:`refine_many`."""
+    return refine_many(image, [detection], camera, cells=cells)[0]
+
+
+def _side_edges(img: np.ndarray, c: np.ndarray, cells: int) -> list[np.ndarray] | None:
+    """Sub-pixel edge points along the 4 sides of a marker with corners ``c`` (captured px)."""
+    h, w = img.shape
+    side_px = float(np.mean(np.linalg.norm(c - np.roll(c, -1, axis=0), axis=1)))
+    half = float(np.clip(0.45 * side_px / cells, 1.0, 4.0))
+    n_samp = int(np.clip(side_px * 0.7, 6, 120))
+    t = np.linspace(0.15, 0.85, n_samp)
+    offs = np.linspace(-half, half, int(np.ceil(2 * half / 0.25)) + 1)
+    # Work on a float crop around the marker (never convert the whole frame).
+    pad = int(np.ceil(half)) + 3
+    x0 = max(int(np.floor(c[:, 0].min())) - pad, 0)
+    y0 = max(int(np.floor(c[:, 1].min())) - pad, 0)
+    x1 = min(int(np.ceil(c[:, 0].max())) + pad + 1, w)
+    y1 = min(int(np.ceil(c[:, 1].max())) + pad + 1, h)
+    if x1 - x0 < 4 or y1 - y0 < 4:
+        return None
+    crop = img[y0:y1, x0:x1].astype(np.float32)
+    origin = np.array([x0, y0], dtype=np.float64)
+    center = c.mean(axis=0)
+    third = max(len(offs) // 3, 1)
+    edges = []
+    for k in range(4):
+        a, b = c[k], c[(k + 1) % 4]
+        d = (b - a) / np.linalg.norm(b - a)
+        n = np.array([d[1], -d[0]])
+        if n @ (a - center) < 0:
+            n = -n  # outward
+        base = a[None, :] + t[:, None] * (b - a)[None, :]
+        pts = base[:, None, :] + offs[None, :, None] * n[None, None, :] - origin
+        prof = cv2.remap(crop, pts[..., 0].astype(np.float32), pts[..., 1].astype(np.float32),
+                         cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE).astype(np.float64)
+        dark = prof[:, :third].min(axis=1)
+        bright = prof[:, -third:].max(axis=1)
+        level = 0.5 * (dark + bright)
+        above = prof >= level[:, None]
+        idx = np.argmax(above, axis=1)  # first crossing from dark (inside) to bright
+        rows = np.nonzero(((bright - dark) > 20) & (idx > 0))[0]
+        if len(rows) < 4:
+            return None
+        i1 = idx[rows]
+        p0 = prof[rows, i1 - 1]
+        p1 = prof[rows, i1]
+        frac = (level[rows] - p0) / np.maximum(p1 - p0, 1e-9)
+        s = offs[i1 - 1] + frac * (offs[1] - offs[0])
+        edges.append(base[rows] + s[:, None] * n[None, :])
+    return edges
+
+
+def _line(q: np.ndarray) -> np.ndarray:
+    q = q[np.all(np.isfinite(q), axis=1)]
+    mu = q.mean(axis=0)
+    _, _, vt = np.linalg.svd(q - mu, full_matrices=False)
+    nrm = vt[1]
+    return np.array([nrm[0], nrm[1], -nrm @ mu])
+
+
+def refine_many(
+    image: np.ndarray, detections: Sequence[MarkerDetection], camera: Camera, *, cells: int = 8
+) -> list[MarkerDetection]:
+    """Sub-pixel corners from straight-line fits to the black squares' sides.
 
     For each side, edge points are taken at the mid-level crossing of intensity
     profiles across the side (between the local black and white levels), over the
-    middle 70 % of the side; they are undistorted to normalized coordinates and
-    fitted with a total-least-squares line; adjacent lines meet at the corners.
+    middle 70 % of the side; they are undistorted to normalized coordinates (one
+    batched Newton solve for all markers) and fitted with a total-least-squares
+    line; adjacent lines meet at the corners.
 
     Parameters
     ----------
     image : ndarray, shape (H, W), uint8
-    detection : MarkerDetection
+    detections : sequence of MarkerDetection
         With approximate corners (a pixel or so).
     camera : Camera
     cells : int
@@ -209,73 +273,51 @@ def refine_corners(
 
     Returns
     -------
-    MarkerDetection
-        Refined ``corners_px`` and ``normalized``; the input unchanged (with
-        ``normalized`` from the plain undistortion) when a side has too few edge points.
+    list of MarkerDetection
+        Refined ``corners_px`` and ``normalized``; a detection whose sides have too
+        few edge points, or whose corners would move by more than 3 px, comes back
+        with its own corners (and ``normalized`` from the plain undistortion).
     """
-    img = _as_grey(image).astype(np.float32)
-    c = detection.corners_px
-    side_px = float(np.mean(np.linalg.norm(c - np.roll(c, -1, axis=0), axis=1)))
-    half = float(np.clip(0.45 * side_px / cells, 1.0, 4.0))
-    n_samp = int(np.clip(side_px * 0.7, 6, 200))
-    t = np.linspace(0.15, 0.85, n_samp)
-    offs = np.linspace(-half, half, int(np.ceil(2 * half / 0.25)) + 1)
-    center = c.mean(axis=0)
-    lines = []
-    for k in range(4):
-        a, b = c[k], c[(k + 1) % 4]
-        d = (b - a) / np.linalg.norm(b - a)
-        n = np.array([d[1], -d[0]])
-        if n @ (a - center) < 0:
-            n = -n  # outward
-        base = a[None, :] + t[:, None] * (b - a)[None, :]
-        pts = base[:, None, :] + offs[None, :, None] * n[None, None, :]
-        prof = cv2.remap(img, pts[..., 0].astype(np.float32), pts[..., 1].astype(np.float32),
-                         cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE).astype(np.float64)
-        dark = prof[:, : len(offs) // 3].min(axis=1)
-        bright = prof[:, -(len(offs) // 3):].max(axis=1)
-        level = 0.5 * (dark + bright)
-        contrast = bright - dark
-        above = prof >= level[:, None]
-        # first crossing from dark (inside) to bright (outside)
-        idx = np.argmax(above, axis=1)
-        ok = (contrast > 20) & (idx > 0)
-        rows = np.nonzero(ok)[0]
-        i1 = idx[rows]
-        p0 = prof[rows, i1 - 1]
-        p1 = prof[rows, i1]
-        frac = (level[rows] - p0) / np.maximum(p1 - p0, 1e-9)
-        s = offs[i1 - 1] + frac * (offs[1] - offs[0])
-        edge = base[rows] + s[:, None] * n[None, :]
-        if len(edge) < 4:
-            return MarkerDetection(detection.dictionary, detection.marker_id, c,
-                                   camera.undistort_points(c))
-        lines.append(edge)
-    sizes = [len(e) for e in lines]
-    norm_all = camera.undistort_points(np.vstack(lines))
-    fitted = []
+    img = _as_grey(image)
+    per: list[list[np.ndarray] | None] = [_side_edges(img, d.corners_px, cells)
+                                          for d in detections]
+    chunks = [e for edges in per if edges is not None for e in edges]
+    plain = [d.corners_px for d in detections]
+    all_pts = np.vstack(chunks + plain) if chunks or plain else np.zeros((0, 2))
+    norm_all = camera.undistort_points(all_pts) if len(all_pts) else all_pts
+    out_n: list[np.ndarray | None] = []
     start = 0
-    for m in sizes:
-        q = norm_all[start : start + m]
-        start += m
-        q = q[np.all(np.isfinite(q), axis=1)]
-        mu = q.mean(axis=0)
-        _, _, vt = np.linalg.svd(q - mu, full_matrices=False)
-        nrm = vt[1]
-        fitted.append(np.array([nrm[0], nrm[1], -nrm @ mu]))
-    corners_n = np.zeros((4, 2))
-    for k in range(4):
-        # corner k is shared by side k-1 (from corner k-1 to k) and side k (k to k+1)
-        p = np.cross(fitted[k - 1], fitted[k])
-        if abs(p[2]) < 1e-15:
-            return MarkerDetection(detection.dictionary, detection.marker_id, c,
-                                   camera.undistort_points(c))
-        corners_n[k] = p[:2] / p[2]
-    corners_px = camera.distort_normalized(corners_n)
-    if np.max(np.linalg.norm(corners_px - c, axis=1)) > 3.0:
-        return MarkerDetection(detection.dictionary, detection.marker_id, c,
-                               camera.undistort_points(c))
-    return MarkerDetection(detection.dictionary, detection.marker_id, corners_px, corners_n)
+    for edges in per:
+        if edges is None:
+            out_n.append(None)
+            continue
+        lines = []
+        for e in edges:
+            lines.append(_line(norm_all[start : start + len(e)]))
+            start += len(e)
+        corners = np.zeros((4, 2))
+        ok = True
+        for k in range(4):  # corner k joins side k-1 (corner k-1 to k) and side k
+            p = np.cross(lines[k - 1], lines[k])
+            if abs(p[2]) < 1e-15:
+                ok = False
+                break
+            corners[k] = p[:2] / p[2]
+        out_n.append(corners if ok else None)
+    plain_n = norm_all[start:].reshape(-1, 4, 2)
+    fine = [n for n in out_n if n is not None]
+    fine_px = camera.distort_normalized(np.vstack(fine)).reshape(-1, 4, 2) if fine else []
+    result = []
+    j = 0
+    for i, (d, n) in enumerate(zip(detections, out_n)):
+        if n is not None:
+            px = fine_px[j]
+            j += 1
+            if np.max(np.linalg.norm(px - d.corners_px, axis=1)) <= 3.0:
+                result.append(MarkerDetection(d.dictionary, d.marker_id, px, n))
+                continue
+        result.append(MarkerDetection(d.dictionary, d.marker_id, d.corners_px, plain_n[i]))
+    return result
 
 
 def _normalized(detection: MarkerDetection, camera: Camera) -> np.ndarray:
@@ -386,23 +428,26 @@ def object_pose(
     r_c, t_c = cmm2camera.rotation, cmm2camera.translation
     f = camera.focal_px
 
-    def residual(p: np.ndarray) -> np.ndarray:
-        rot = _rz(p[2]) @ r0
-        x_cmm = corners_obj @ rot.T + np.array([p[0], p[1], z0])
-        x_cam = x_cmm @ r_c.T + t_c
-        return ((x_cam[:, :2] / x_cam[:, 2:3] - n) * f).ravel()
+    def residual_jacobian(p: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        off = corners_obj @ (_rz(p[2]) @ r0).T  # rotated corner offsets, (4, 3)
+        x_cam = (off + np.array([p[0], p[1], z0])) @ r_c.T + t_c
+        z = x_cam[:, 2:3]
+        proj = x_cam[:, :2] / z
+        res = ((proj - n) * f).ravel()
+        # d x_cam / d(x, y, yaw): columns of R_c times e_x, e_y and (-off_y, off_x, 0)
+        d_x = np.broadcast_to(r_c[:, 0], (4, 3))
+        d_y = np.broadcast_to(r_c[:, 1], (4, 3))
+        d_t = np.column_stack([-off[:, 1], off[:, 0], np.zeros(4)]) @ r_c.T
+        jac = np.empty((8, 3))
+        for k, dx in enumerate((d_x, d_y, d_t)):
+            jac[:, k] = (f * (dx[:, :2] - proj * dx[:, 2:3]) / z).ravel()
+        return res, jac
 
-    steps = np.array([1e-3, 1e-3, 1e-6])
-    r = residual(params)
+    r, jac = residual_jacobian(params)
     for _ in range(iterations):
-        jac = np.empty((r.size, 3))
-        for k in range(3):
-            dp = np.zeros(3)
-            dp[k] = steps[k]
-            jac[:, k] = (residual(params + dp) - residual(params - dp)) / (2 * steps[k])
         delta, *_ = np.linalg.lstsq(jac, -r, rcond=None)
         params = params + delta
-        r = residual(params)
+        r, jac = residual_jacobian(params)
         if np.abs(delta[:2]).max() < 1e-7 and abs(delta[2]) < 1e-10:
             break
     pose = RigidTransform(_rz(params[2]) @ r0, np.array([params[0], params[1], z0]))

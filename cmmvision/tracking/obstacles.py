@@ -203,9 +203,14 @@ class ObstacleDetector:
         valid = np.ones(img.shape, dtype=bool) if known_mask is None else ~known_mask
         if valid.sum() < 16:
             return np.zeros(img.shape, dtype=bool)
-        gain = float(np.median(img[valid])) / max(float(np.median(self._ref[valid])), 1e-6)
+        # Medians on every 3rd valid block: as robust, a third of the cost.
+        sub = valid.copy()
+        sub.flat[1::3] = False
+        sub.flat[2::3] = False
+        gain = float(np.median(img[sub])) / max(float(np.median(self._ref[sub])), 1e-6)
         diff = np.abs(img - gain * self._ref)
-        mad = float(np.median(np.abs(diff[valid] - np.median(diff[valid]))))
+        ds = diff[sub]
+        mad = float(np.median(np.abs(ds - np.median(ds))))
         sigma = 1.4826 * mad
         thr = max(self.threshold, self.noise_k * sigma)
         strong = ((diff > thr) & valid).astype(np.uint8)

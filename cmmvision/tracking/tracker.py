@@ -41,7 +41,7 @@ from cmmvision.tracking.markers import (
     marker_corners_local,
     object_pose,
     pose_deviation,
-    refine_corners,
+    refine_many,
 )
 from cmmvision.tracking.obstacles import ExpectedView, ObstacleDetector, UnknownRegion
 
@@ -59,7 +59,9 @@ class TrackerOptions:
     factor : int
         Downsampling of the unknown-object comparison.
     roi_margin : float
-        ROI half-size around a predicted marker, in marker sizes.
+        ROI margin around a predicted marker, in marker sizes.
+    min_roi_px : int
+        Smallest ROI side, px.
     full_frame_every : int
         Search the whole frame every this many frames (new markers, lost ones).
     move_mm, move_deg, consistent_frames : float, float, int
@@ -77,7 +79,8 @@ class TrackerOptions:
     """
 
     factor: int = 4
-    roi_margin: float = 1.0
+    roi_margin: float = 0.5
+    min_roi_px: int = 200
     full_frame_every: int = 15
     move_mm: float = 0.5
     move_deg: float = 0.3
@@ -312,9 +315,12 @@ class WorkspaceTracker:
                 return None
             px = self.camera.project(pts)
             lo, hi = px.min(axis=0), px.max(axis=0)
-            m = o.roi_margin * float(np.max(hi - lo)) + 8.0
-            rois.append((int(lo[0] - m), int(lo[1] - m), int(hi[0] + m) + 1, int(hi[1] + m) + 1))
-        return rois
+            # cv2.aruco misses markers in tight crops: keep every crop >= min_roi_px square
+            half = np.maximum((0.5 + o.roi_margin) * (hi - lo) + 8.0, 0.5 * o.min_roi_px)
+            c = 0.5 * (lo + hi)
+            rois.append((int(c[0] - half[0]), int(c[1] - half[1]),
+                         int(c[0] + half[0]) + 1, int(c[1] + half[1]) + 1))
+        return _merge_boxes(rois)
 
     def process(self, frame: np.ndarray, *, machine_pivot_mm: Any = None,
                 extra_meshes_cmm: Sequence[trimesh.Trimesh] = ()) -> FrameReport:
@@ -341,8 +347,10 @@ class WorkspaceTracker:
         detections = self._detector.detect(img, rois)
         if rois is not None and len(detections) < len(self._tracked):
             detections = self._detector.detect(img)
+        wanted = {(t.marker.dictionary, int(t.marker.id)) for t in self._tracked}
+        mine = [d for d in detections if (d.dictionary, d.marker_id) in wanted]
         by_key: dict[tuple[str, int], MarkerDetection] = {
-            (d.dictionary, d.marker_id): d for d in detections}
+            (d.dictionary, d.marker_id): d for d in refine_many(img, mine, self.camera)}
         observations = []
         found_all = True
         for t in self._tracked:
@@ -376,12 +384,11 @@ class WorkspaceTracker:
             dev = pose_deviation(pose, t.nominal) if pose is not None else (None, None)
             return ObjectObservation(t.name, False, pose, None, dev[0], dev[1], False, mid,
                                      why=f"marker {mid} not visible")
-        refined = refine_corners(img, det, self.camera)
-        est = object_pose(refined, t.marker, self.camera, self.cmm2camera, t.nominal)
+        est = object_pose(det, t.marker, self.camera, self.cmm2camera, t.nominal)
         pose, changed = flt.update(est.object2cmm)
         d_mm, d_deg = pose_deviation(pose, t.nominal)
         return ObjectObservation(t.name, True, pose, est.object2cmm, d_mm, d_deg, changed, mid,
-                                 est.rms_px, refined.corners_px)
+                                 est.rms_px, det.corners_px)
 
     def _known_mask(self, pivot: Any, extra: Sequence[trimesh.Trimesh]) -> np.ndarray | None:
         assert self._view is not None
@@ -459,6 +466,25 @@ class WorkspaceTracker:
                 world.remove(name)
                 changes += 1
         return changes
+
+
+def _merge_boxes(boxes: list[tuple[int, int, int, int]]) -> list[tuple[int, int, int, int]]:
+    """Merge overlapping boxes (x0, y0, x1, y1) until none overlap."""
+    out = list(boxes)
+    merged = True
+    while merged:
+        merged = False
+        for i in range(len(out)):
+            for j in range(i + 1, len(out)):
+                a, b = out[i], out[j]
+                if a[0] < b[2] and b[0] < a[2] and a[1] < b[3] and b[1] < a[3]:
+                    out[i] = (min(a[0], b[0]), min(a[1], b[1]), max(a[2], b[2]), max(a[3], b[3]))
+                    del out[j]
+                    merged = True
+                    break
+            if merged:
+                break
+    return out
 
 
 def _iou(a: tuple[int, int, int, int], b: tuple[int, int, int, int]) -> float:
