@@ -306,7 +306,8 @@ def refine_many(
         out_n.append(corners if ok else None)
     plain_n = norm_all[start:].reshape(-1, 4, 2)
     fine = [n for n in out_n if n is not None]
-    fine_px = camera.distort_normalized(np.vstack(fine)).reshape(-1, 4, 2) if fine else []
+    fine_px = (camera.distort_normalized(np.vstack(fine)).reshape(-1, 4, 2) if fine
+               else np.zeros((0, 4, 2)))
     result = []
     j = 0
     for i, (d, n) in enumerate(zip(detections, out_n)):
