@@ -202,6 +202,88 @@ class _Tracked:
     marker: Any  # scene Marker or tracking MarkerSpec: dictionary, id, size_mm, marker2object, ...
 
 
+def bbox_iou(a: UnknownRegion, b: UnknownRegion) -> float:
+    """Overlap of two regions' image boxes (intersection over union)."""
+    return _iou(a.bbox_px, b.bbox_px)
+
+
+def aabb_xy_iou(a: UnknownRegion, b: UnknownRegion) -> float:
+    """Overlap of two regions' table footprints (their boxes in x, y)."""
+    lo = np.maximum(a.aabb_mm[0, :2], b.aabb_mm[0, :2])
+    hi = np.minimum(a.aabb_mm[1, :2], b.aabb_mm[1, :2])
+    inter = float(np.prod(np.clip(hi - lo, 0, None)))
+    area = (float(np.prod(a.aabb_mm[1, :2] - a.aabb_mm[0, :2]))
+            + float(np.prod(b.aabb_mm[1, :2] - b.aabb_mm[0, :2])) - inter)
+    return inter / area if area > 0 else 0.0
+
+
+class UnknownBook:
+    """The lifecycle of unknown obstacles: stable names, add at once, remove when clear.
+
+    A region seen in a frame is matched to a held obstacle by ``overlap`` (> 0.2);
+    a held obstacle's volume is replaced when its box moves by more than
+    ``update_mm``; an obstacle not seen for ``clear_frames`` frames is removed.
+
+    Parameters
+    ----------
+    clear_frames : int
+    update_mm : float
+    overlap : callable (UnknownRegion, UnknownRegion) -> float
+    prefix : str
+        Names are ``prefix-1``, ``prefix-2``, ...
+    """
+
+    def __init__(self, clear_frames: int, update_mm: float,
+                 overlap: Any = bbox_iou, prefix: str = "unknown") -> None:
+        self.clear_frames = int(clear_frames)
+        self.update_mm = float(update_mm)
+        self.overlap = overlap
+        self.prefix = prefix
+        self._held: dict[str, tuple[TrackedUnknown, int]] = {}
+        self._next = 1
+
+    @property
+    def held(self) -> tuple[TrackedUnknown, ...]:
+        return tuple(u for u, _ in self._held.values())
+
+    def update(self, seen: Sequence[UnknownRegion]) -> list[str]:
+        """Feed one frame's regions; returns the names removed in this frame."""
+        matched: set[str] = set()
+        new: dict[str, tuple[TrackedUnknown, int]] = {}
+        for region in seen:
+            best, best_iou = None, 0.0
+            for name, (held, _) in self._held.items():
+                if name in matched:
+                    continue
+                iou = self.overlap(region, held.region)
+                if iou > best_iou:
+                    best, best_iou = name, iou
+            if best is not None and best_iou > 0.2:
+                held = self._held[best][0]
+                moved = float(np.abs(region.aabb_mm - held.region.aabb_mm).max())
+                if moved > self.update_mm:
+                    item = TrackedUnknown(best, region, True, held.age_frames + 1)
+                else:
+                    item = TrackedUnknown(best, held.region, False, held.age_frames + 1)
+                matched.add(best)
+                new[best] = (item, 0)
+            else:
+                name = f"{self.prefix}-{self._next}"
+                self._next += 1
+                new[name] = (TrackedUnknown(name, region, True), 0)
+                matched.add(name)
+        removed = []
+        for name, (held, clear) in self._held.items():
+            if name in matched:
+                continue
+            if clear + 1 >= self.clear_frames:
+                removed.append(name)
+            else:
+                new[name] = (replace(held, changed=False), clear + 1)
+        self._held = new
+        return removed
+
+
 def machine_meshes(machine: Any, pivot_mm: Any) -> list[trimesh.Trimesh]:
     """The machine's parts as meshes in CMM coordinates for a pivot position.
 
@@ -271,8 +353,7 @@ class WorkspaceTracker:
         self._filters = {t.name: PoseFilter(o.move_mm, o.move_deg, o.consistent_frames)
                          for t in self._tracked}
         self._frame = 0
-        self._unknown: dict[str, tuple[TrackedUnknown, int]] = {}  # name -> (held, clear count)
-        self._next_unknown = 1
+        self._unknown = UnknownBook(o.clear_frames, o.unknown_update_mm, bbox_iou)
         self._mask_key: tuple[Any, ...] | None = None
         self._mask: np.ndarray | None = None
         self._all_found_last = False
@@ -365,10 +446,10 @@ class WorkspaceTracker:
         if self._obstacles is not None:
             mask = self._known_mask(machine_pivot_mm, extra_meshes_cmm)
             seen = self._obstacles.detect(img, mask)
-            removed = self._update_unknown(seen)
+            removed = self._unknown.update(seen)
         t2 = time.perf_counter()
         self._frame += 1
-        held = tuple(u for u, _ in self._unknown.values())
+        held = self._unknown.held
         return FrameReport(
             frame_index=self._frame - 1, objects=tuple(observations), unknown=held,
             seen_unknown=tuple(seen), removed=tuple(removed), unknown_checked=checked,
@@ -407,65 +488,33 @@ class WorkspaceTracker:
             self._mask_key = key
         return self._mask
 
-    def _update_unknown(self, seen: list[UnknownRegion]) -> list[str]:
-        o = self.options
-        matched: set[str] = set()
-        new: dict[str, tuple[TrackedUnknown, int]] = {}
-        for region in seen:
-            best, best_iou = None, 0.0
-            for name, (held, _) in self._unknown.items():
-                if name in matched:
-                    continue
-                iou = _iou(region.bbox_px, held.region.bbox_px)
-                if iou > best_iou:
-                    best, best_iou = name, iou
-            if best is not None and best_iou > 0.2:
-                held = self._unknown[best][0]
-                moved = float(np.abs(region.aabb_mm - held.region.aabb_mm).max())
-                if moved > o.unknown_update_mm:
-                    item = TrackedUnknown(best, region, True, held.age_frames + 1)
-                else:
-                    item = TrackedUnknown(best, held.region, False, held.age_frames + 1)
-                matched.add(best)
-                new[best] = (item, 0)
-            else:
-                name = f"unknown-{self._next_unknown}"
-                self._next_unknown += 1
-                new[name] = (TrackedUnknown(name, region, True), 0)
-                matched.add(name)
-        removed = []
-        for name, (held, clear) in self._unknown.items():
-            if name in matched:
-                continue
-            if clear + 1 >= o.clear_frames:
-                removed.append(name)
-            else:
-                new[name] = (replace(held, changed=False), clear + 1)
-        self._unknown = new
-        return removed
-
     # ---------------------------------------------------------------- world
     def apply(self, report: FrameReport, world: World) -> int:
-        """Bring a collision World up to date with a report; returns the number of changes.
+        """Bring a collision World up to date with a report (see :func:`apply_report`)."""
+        return apply_report(report, world)
 
-        Tracked objects that moved get ``world.set_pose``; new or grown unknown
-        obstacles ``world.add_obstacle`` (as the convex hull of their volume);
-        cleared ones ``world.remove``.
-        """
-        changes = 0
-        for obs in report.objects:
-            if obs.changed and obs.pose is not None and obs.name in world:
-                world.set_pose(obs.name, obs.pose)
-                changes += 1
-        for u in report.unknown:
-            if u.changed or u.name not in world:
-                world.add_obstacle(u.name, points=u.region.hull_vertices_mm)
-                changes += 1
-        for name in report.removed:
-            if name in world:
-                world.remove(name)
-                changes += 1
-        return changes
+
+def apply_report(report: FrameReport, world: World) -> int:
+    """Bring a collision World up to date with a report; returns the number of changes.
+
+    Tracked objects that moved get ``world.set_pose``; new or grown unknown
+    obstacles ``world.add_obstacle`` (as the convex hull of their volume); cleared
+    ones ``world.remove``.  Used for camera and point-cloud reports alike.
+    """
+    changes = 0
+    for obs in report.objects:
+        if obs.changed and obs.pose is not None and obs.name in world:
+            world.set_pose(obs.name, obs.pose)
+            changes += 1
+    for u in report.unknown:
+        if u.changed or u.name not in world:
+            world.add_obstacle(u.name, points=u.region.hull_vertices_mm)
+            changes += 1
+    for name in report.removed:
+        if name in world:
+            world.remove(name)
+            changes += 1
+    return changes
 
 
 def _merge_boxes(boxes: list[tuple[int, int, int, int]]) -> list[tuple[int, int, int, int]]:
