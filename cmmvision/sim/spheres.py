@@ -294,16 +294,25 @@ class Ellipse:
         ``(a, b)`` with ``a >= b``.
     angle_rad : float
         Direction of the major axis from the ``u`` axis (toward ``v``), in [0, pi).
+    fit_rms_px, fit_max_px : float
+        RMS and largest (Sampson) distance of the fitted points from the ellipse, px;
+        for an exact outline they measure how far it is from an ellipse (NaN: unknown).
     """
 
     center_px: np.ndarray
     semi_axes_px: np.ndarray
     angle_rad: float
+    fit_rms_px: float = float("nan")
+    fit_max_px: float = float("nan")
 
     def to_json(self) -> dict[str, Any]:
-        return {"center_px": [float(v) for v in self.center_px],
-                "semi_axes_px": [float(v) for v in self.semi_axes_px],
-                "angle_rad": float(self.angle_rad)}
+        out: dict[str, Any] = {"center_px": [float(v) for v in self.center_px],
+                               "semi_axes_px": [float(v) for v in self.semi_axes_px],
+                               "angle_rad": float(self.angle_rad)}
+        if np.isfinite(self.fit_rms_px):
+            out["fit_rms_px"] = float(self.fit_rms_px)
+            out["fit_max_px"] = float(self.fit_max_px)
+        return out
 
 
 def _ellipse_from_conic(q: np.ndarray) -> tuple[np.ndarray, np.ndarray, float]:
@@ -368,8 +377,9 @@ def fit_ellipse_px(points_px: Any) -> Ellipse:
     sa, sb = abs(sa), abs(sb)
     if sb > sa:
         sa, sb, th = sb, sa, th + np.pi / 2
+    res = np.abs(sol.fun) * scale
     return Ellipse(np.array([cx, cy]) * scale + mean, np.array([sa, sb]) * scale,
-                   float(th % np.pi))
+                   float(th % np.pi), float(np.sqrt(np.mean(res**2))), float(res.max()))
 
 
 def exact_ellipse_px(
@@ -717,15 +727,22 @@ def add_sensor_noise(intensity: np.ndarray, options: RenderOptions,
     accurate for the thousands of electrons of a lit sphere.
     """
     top = 255 if options.bit_depth == 8 else 65535
-    img = np.clip(intensity, 0.0, 1.0)
     if options.full_well_e is not None and options.full_well_e > 0:
         rng = rng if rng is not None else np.random.default_rng()
-        fw = float(options.full_well_e)
-        e = (img * fw).astype(np.float32)
-        sigma = np.sqrt(e + np.float32(options.read_noise_e ** 2))
-        e += sigma * rng.standard_normal(e.shape, dtype=np.float32)
-        img = e / np.float32(fw)
-    dn = np.clip(np.rint(img * top), 0, top)
+        fw = np.float32(options.full_well_e)
+        e = np.clip(intensity, 0.0, 1.0).astype(np.float32)
+        e *= fw                                            # electrons
+        sigma = e + np.float32(options.read_noise_e ** 2)  # shot + read variance
+        np.sqrt(sigma, out=sigma)
+        noise = rng.standard_normal(e.shape, dtype=np.float32)
+        noise *= sigma
+        e += noise
+        e *= np.float32(top) / fw
+        dn = e
+    else:
+        dn = np.clip(intensity, 0.0, 1.0) * top
+    np.clip(dn, 0, top, out=dn)
+    np.rint(dn, out=dn)
     return dn.astype(np.uint8 if options.bit_depth == 8 else np.uint16)
 
 

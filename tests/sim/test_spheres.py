@@ -78,6 +78,12 @@ def test_exact_ellipse_center_equals_conic_center_without_distortion(paper_camer
     for c in ([0.0, 0.0, 300.0], [80.0, -60.0, 250.0], [-140.0, 90.0, 330.0]):
         got = S.exact_ellipse_center_px(cam, c, 25.0)
         np.testing.assert_allclose(got, conic_center_px(cam, c, 25.0), atol=1e-7)
+        assert S.exact_ellipse_px(cam, c, 25.0).fit_max_px < 1e-9  # the outline is an ellipse
+    # with distortion it is only nearly one; the fit reports by how much
+    ell = S.exact_ellipse_px(paper_camera, [-140.0, 90.0, 330.0], 25.0)
+    assert 1e-5 < ell.fit_max_px < 0.05 and ell.fit_rms_px < ell.fit_max_px
+    assert set(ell.to_json()) == {"center_px", "semi_axes_px", "angle_rad", "fit_rms_px",
+                                  "fit_max_px"}
 
 
 def test_render_centroid_equals_conic_center_without_distortion(paper_camera):
