@@ -54,6 +54,7 @@ from scipy.spatial.transform import Rotation
 from cmmvision.collision.machine import MachineModel
 from cmmvision.collision.probe import ProbeSpec, head_direction
 from cmmvision.collision.scene import Safety, Scene
+from cmmvision.exceptions import CollisionError
 from cmmvision.ippdme.protocol import (
     Arg,
     Command,
@@ -80,6 +81,8 @@ _RESERVED_TOOLS: Final = ("BaseTool", "UnDefTool", "NoTool", "RefTool")
 _ROTATE_S: Final = 1.0
 #: A finished search leaves the tip this far before the contact (mm), so it rests clear.
 _BACKOFF_MM: Final = 1e-4
+#: A crashed move stops this far before the first contact (mm), where it is still clear.
+_CRASH_STOP_MM: Final = 0.005
 _A_RANGE_DEG: Final = (0.0, 115.0)
 _B_RANGE_DEG: Final = (-180.0, 180.0)
 _INDEX_STEP_DEG: Final = 7.5
@@ -290,11 +293,12 @@ _STUB = ProbeSpec(tip_diameter_mm=1.0, stylus_length_mm=0.5, stylus_diameter_mm=
 
 
 def default_machine(travel_mm: Sequence[Sequence[float]] | None = None,
-                    home_mm: Sequence[float] = (0.0, 0.0, 0.0)) -> MachineModel:
+                    home_mm: Sequence[float] = (0.0, 0.0, 500.0)) -> MachineModel:
     """A machine with no moving parts: travel (of the pivot) and home only.
 
-    Default travel: +-2000 mm on every axis, home at the origin (a generous
-    box for protocol replays, whose coordinates come from other machines).
+    Default travel: +-2000 mm on every axis (a generous box for protocol
+    replays, whose coordinates come from other machines), home 500 mm above
+    the origin.
     """
     travel = np.asarray(travel_mm if travel_mm is not None else [[-2000.0, 2000.0]] * 3,
                         dtype=np.float64)
@@ -840,6 +844,11 @@ class VirtualCMM:
         """Move the tip straight to ``target_mm`` (machine csy); 2504 on a collision."""
         start, ang = self.state()
         frac, hit = self.check_linear(start, target_mm, ang, skip)
+        if hit is not None:
+            # stop at the first contact, just short of it (the engine's fraction is
+            # within 1 um above the contact), so that the machine can back away
+            length = float(np.linalg.norm(target_mm - start))
+            frac = max(0.0, frac - _CRASH_STOP_MM / length) if length > 0 else 0.0
         await self.run(Motion.linear(start, target_mm, ang, speed, accel, frac))
         if hit is not None:
             self._collided(hit, cmd)
@@ -880,8 +889,8 @@ class VirtualCMM:
         self._need_homed(cmd)
         self.user_enabled = False
         tip, ang = self.state()
-        target = self.from_machine(tip)
         new_ang = ang.copy()
+        named: dict[int, float] = {}
         seen: set[str] = set()
         for a in cmd.args:
             if not isinstance(a, Name) or a.path in seen:
@@ -892,7 +901,7 @@ class VirtualCMM:
             except ValueError:
                 raise _err(509, cmd) from None
             if a.path in ("X", "Y", "Z"):
-                target["XYZ".index(a.path)] = v
+                named["XYZ".index(a.path)] = v
             elif a.path in ("Tool.A", "Tool.B", "Tool.C"):
                 new_ang["ABC".index(a.path[-1])] = v
             elif a.path == "R":
@@ -903,12 +912,17 @@ class VirtualCMM:
         if not seen:
             raise _err(502, cmd)
         self._check_angles(new_ang, cmd)
-        target_m = self.to_machine(target)
-        # the tip after the rotation (pivot fixed), then the straight move
+        # the head turns first about the fixed pivot (the axes do not move, so the
+        # tool point swings round); then the straight move to the named axes, the
+        # others keeping their values after the rotation
         pivot = tip + self._length() * head_direction(ang[:2])
+        turned = pivot - self._length() * head_direction(new_ang[:2])
+        target = self.from_machine(turned)
+        for k, v in named.items():
+            target[k] = v
+        target_m = self.to_machine(target)
         if not np.allclose(new_ang, ang):
-            self._check_travel(pivot - self._length() * head_direction(new_ang[:2]), new_ang,
-                               cmd)
+            self._check_travel(turned, new_ang, cmd)
         self._check_travel(target_m, new_ang, cmd)
         await self.rotate_to(new_ang, cmd)
         speed, accel = self._gotopar()
@@ -1036,10 +1050,44 @@ class VirtualCMM:
                                         skip=lambda obj, part: part != "tip")
         if check.status != "collision" or check.contact is None:
             return None, n_default
-        f = float(check.contact.fraction)
+        f = self._refine_contact(a_pt, s_pt, float(check.contact.fraction), ang)
         centre = a_pt + f * (s_pt - a_pt)
         normal = _unit(centre - np.asarray(check.contact.point_mm, dtype=np.float64))
         return f, (normal if normal is not None else n_default)
+
+    def _tip_distance(self, tip_mm: np.ndarray, ang: np.ndarray, within_mm: float) -> float:
+        try:
+            c = self._engine.clearance(tip_mm, (float(ang[0]), float(ang[1])),
+                                       within_mm=within_mm)
+        except CollisionError:  # fcl's nearest points degenerate at a distance of ~0
+            return 0.0
+        if c.in_contact and any(p.probe_part == "tip" for p in c.contacts):
+            return 0.0
+        return min((p.distance_mm for p in c.pairs if p.probe_part == "tip"),
+                   default=math.inf)
+
+    def _refine_contact(self, a_pt: np.ndarray, s_pt: np.ndarray, f: float,
+                        ang: np.ndarray) -> float:
+        """Sharpen the engine's first-contact fraction of the tip by conservative advancement.
+
+        Starts just before the bisection's bracket (not touching) and steps
+        along the search by the tip's distance to the nearest surface, which
+        can never step through it, until that distance is below 1e-6 mm.
+        """
+        seg = float(np.linalg.norm(s_pt - a_pt))
+        if seg == 0.0:
+            return f
+        d = (s_pt - a_pt) / seg
+        s = max(0.0, f * seg - 2e-3)
+        for _ in range(50):
+            dist = self._tip_distance(a_pt + s * d, ang, 0.5)
+            if dist <= 1e-6:
+                break
+            if not math.isfinite(dist) or s + dist > f * seg:
+                # nothing nearer than the bracket: keep the engine's answer
+                return f
+            s += dist
+        return s / seg
 
     def _travel_fraction(self, a: np.ndarray, b: np.ndarray, ang: np.ndarray) -> float:
         """How far along ``a -> b`` (0..1) the pivot stays within the travel."""
