@@ -285,6 +285,10 @@ class MachineState:
         Without it, the position after ``Home`` is unknown until reported.
     head_angles_deg : (A, B), deg
         Head angles assumed until the traffic tells otherwise.
+    probe_length_mm : float, optional
+        Tip centre to head pivot: a head rotation (``AlignTool``) swings the tip
+        about the pivot.  Without it the position after a rotation is the
+        guard's prediction, or unknown.
 
     Attributes
     ----------
@@ -304,7 +308,9 @@ class MachineState:
     """
 
     def __init__(self, *, home_tip_mm: Sequence[float] | np.ndarray | None = None,
-                 head_angles_deg: Sequence[float] = (0.0, 0.0)) -> None:
+                 head_angles_deg: Sequence[float] = (0.0, 0.0),
+                 probe_length_mm: float | None = None) -> None:
+        self.probe_length_mm = None if probe_length_mm is None else float(probe_length_mm)
         self.home_tip_mm = None if home_tip_mm is None else np.asarray(
             home_tip_mm, dtype=np.float64).reshape(3).copy()
         self._position: np.ndarray | None = None
@@ -511,8 +517,8 @@ class MachineState:
                     nums = []
             if len(nums) >= 3:
                 try:
-                    u = self.transform().direction_to_machine(np.array(nums[:3]))
-                    txn.head_angles_deg = head_angles_from_vector(u)
+                    uvec = self.transform().direction_to_machine(np.array(nums[:3]))
+                    txn.head_angles_deg = head_angles_from_vector(uvec)
                 except ValueError:
                     pass
         elif name == "OnMoveReportE":
@@ -618,7 +624,9 @@ class MachineState:
             self.server_error = False
         elif name == "Home":
             self.homed = True
-            if self.home_tip_mm is not None:
+            if txn.target_mm is not None:
+                self.set_position(txn.target_mm, "Home")
+            elif self.home_tip_mm is not None:
                 self.set_position(self.home_tip_mm, "Home")
             else:
                 self.forget_position("homed, but the home position is not known")
@@ -635,8 +643,7 @@ class MachineState:
         elif name == "PtMeas":
             self._ptmeas_done(txn)
         elif name == "AlignTool":
-            if txn.head_angles_deg is not None:
-                self.head_angles_deg = txn.head_angles_deg
+            self._rotated(txn.head_angles_deg, txn.target_mm)
         elif name in ("ChangeTool", "SetTool"):
             self._tool_changed(_string_arg(cmd), name)
         elif name == "FindTool":
@@ -681,6 +688,24 @@ class MachineState:
         elif _moves(name) and name not in ("Home", "GoTo", "PtMeas"):
             # scans, ReQualify, part moves: the end position is not predictable
             self.forget_position(f"{name} moved the machine to an unreported position")
+
+    def _rotated(self, angles: tuple[float, float] | None, target_mm: np.ndarray | None) -> None:
+        """The head turned about its pivot to ``angles``: the tip swung round."""
+        if angles is None:
+            self.forget_position("head rotated to unknown angles")
+            return
+        old = self.head_angles_deg
+        self.head_angles_deg = angles
+        if self._position is not None and self.probe_length_mm is not None:
+            from cmmvision.collision.probe import head_direction
+
+            pivot = self._position + self.probe_length_mm * head_direction(old)
+            self.set_position(pivot - self.probe_length_mm * head_direction(angles),
+                              "head rotation")
+        elif target_mm is not None:
+            self.set_position(target_mm, "head rotation (predicted)")
+        else:
+            self.forget_position("head rotated: the tip moved")
 
     def _set_csy(self, cmd: Command) -> None:
         if len(cmd.args) != 7 or not isinstance(cmd.args[0], Name):

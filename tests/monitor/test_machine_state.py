@@ -104,7 +104,8 @@ def test_position_unknown_after_abort_motion_error_enable_user_and_tool_change()
     assert not s.server_error
     feed(s, "00005 Get(X(), Y(), Z())", "# X(1), Y(2), Z(3)")
     # an error raised before motion keeps the position
-    feed(s, "00006 GoTo(X(1e6))", '! Error(3, 1008, "GoTo", "Target position out of machine volume")')
+    feed(s, "00006 GoTo(X(1e6))",
+         '! Error(3, 1008, "GoTo", "Target position out of machine volume")')
     np.testing.assert_allclose(s.position_mm, [1, 2, 3])
     feed(s, "00007 EnableUser()")
     assert not s.position_known and s.user_enabled

@@ -1,0 +1,1203 @@
+"""The collision guard: an I++ DME proxy that refuses moves the world says would collide.
+
+The guard sits between the measuring software (its client) and the CMM (its
+server).  It is a server to the one and a client to the other
+(IPPDME.md section 10)::
+
+    measuring software  --I++-->  Guard  --I++-->  CMM controller
+                         <------         <------
+                                   |
+                     World + Engine (collision/), MachineState, policy
+
+* **Forwarding.**  Every line it does not refuse goes on unchanged (the bytes
+  received, CR LF re-appended); every CMM line comes back unchanged.
+  :class:`~cmmvision.monitor.machine_state.MachineState` follows the state
+  the geometry depends on from both directions.
+* **Checks.**  Commands that can move the machine (GoTo, PtMeas, Home,
+  ChangeTool, AlignTool, ReQualify, the scans except the hints, AlignPart,
+  CenterPart, TiltPart, TiltCenterPart, the 2.x motion commands, and
+  EnableUser by policy) are held until every earlier transaction still open
+  at the CMM has completed (so the start position is the real one), then
+  planned (:func:`plan_motion`: GoTo a straight segment, after a head
+  rotation about the pivot when Tool.A/B change; PtMeas approach, search and
+  retract [S 6.3.2.13]; Home Z up first, then to the home point, as the
+  virtual CMM does) and checked with the :class:`~cmmvision.collision.engine.Engine`
+  in a worker thread, so ``AbortE`` is never delayed: it is forwarded the
+  moment it is read.
+* **Refusals.**  A refused command is not forwarded; it is answered with its
+  own tag: ``&``, ``! Error(3, 80xx, "Name", "...")`` (the text names the
+  probe part, the object and the clearance), ``%``, in transaction order.
+  The guard then behaves as a server in error state until ``ClearAllErrors``
+  (or a new session): it answers 0514 to everything except
+  ``GetErrStatusE``, ``GetXtdErrStatus``, ``ClearAllErrors``,
+  ``StartSession``/``EndSession`` and ``AbortE``.
+* **Fail closed.**  Motion is refused (with the reason) while there is no
+  world, while the world is stale (:meth:`Guard.set_blind`, or a
+  ``world_ok`` hook returning a reason), while the position is unknown and
+  cannot be read, while the probing distances of a PtMeas are unknown, and
+  for commands whose path cannot be predicted.  Unknown commands
+  (vendor extensions included) are refused unless allowed by name.
+* **Fresh data.**  When a move reaches the head of the queue and the
+  position (or the probing distances, or a tool change's action) is not
+  known, the guard asks the CMM itself with a tag of its own
+  (:attr:`GuardPolicy.query_tag`): nothing else is open at that moment, so
+  the tag cannot clash, and the answers are swallowed.
+* **Mirroring.**  Where a server would refuse a motion command without
+  moving (outside a session: 0507; in error state: 0514; a malformed line:
+  its parse error), the guard answers exactly that itself, so the client
+  sees the same answers with and without the guard.
+
+Decisions go to a JSON-lines log (one object per checked command, flushed at
+once, kept across client and CMM disconnects), to :attr:`Guard.stats`, and to
+Rerun through :class:`~cmmvision.viz.rerun_log.Recorder`.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import json
+import logging
+import math
+import time
+from collections import Counter, deque
+from collections.abc import Awaitable, Callable, Sequence
+from concurrent.futures import ThreadPoolExecutor
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import IO, Any, Final
+
+import numpy as np
+
+from cmmvision.collision.engine import Engine
+from cmmvision.collision.probe import head_direction
+from cmmvision.collision.world import World
+from cmmvision.exceptions import ConnectionClosed
+from cmmvision.ippdme.errors import ERRORS
+from cmmvision.ippdme.protocol import (
+    ACK,
+    COMMANDS_14,
+    DATA,
+    DONE,
+    ERROR,
+    EVENT_TAG,
+    MOVING_COMMANDS,
+    Command,
+    Error,
+    Number,
+    ParseError,
+    Response,
+    String,
+    format_response,
+    parse_command,
+    parse_response,
+)
+from cmmvision.ippdme.transport import DEFAULT_PORT, FramingError, LineStream, open_connection
+from cmmvision.monitor.machine_state import MachineState, ProbingDistances, ptmeas_path
+from cmmvision.monitor.policy import decide, worst
+from cmmvision.viz.rerun_log import Recorder, color
+
+__all__ = ["GuardPolicy", "Guard", "GuardStats", "Decision", "Segment", "plan_motion",
+           "CODE_COLLISION", "CODE_UNKNOWN_POSITION", "CODE_STALE_WORLD", "CODE_UNCHECKABLE",
+           "CODE_PROBING_UNKNOWN", "CODE_HOME_UNKNOWN", "CODE_UNKNOWN_COMMAND", "GUARD_CODES"]
+
+log = logging.getLogger(__name__)
+
+# Server-defined error numbers (8000-8999) of the guard's refusals.
+CODE_COLLISION: Final = 8001
+CODE_UNKNOWN_POSITION: Final = 8002
+CODE_STALE_WORLD: Final = 8003
+CODE_UNCHECKABLE: Final = 8004
+CODE_PROBING_UNKNOWN: Final = 8005
+CODE_HOME_UNKNOWN: Final = 8006
+CODE_UNKNOWN_COMMAND: Final = 8007
+GUARD_CODES: Final = {
+    CODE_COLLISION: "predicted collision",
+    CODE_UNKNOWN_POSITION: "position unknown",
+    CODE_STALE_WORLD: "collision world not available or stale",
+    CODE_UNCHECKABLE: "motion cannot be predicted",
+    CODE_PROBING_UNKNOWN: "probing distances unknown",
+    CODE_HOME_UNKNOWN: "home position unknown",
+    CODE_UNKNOWN_COMMAND: "unknown command",
+}
+
+#: Commands answered in error state (the others get 0514), as the server does.
+ERROR_STATE_ALLOWED: Final = frozenset({"GetErrStatusE", "GetXtdErrStatus", "ClearAllErrors",
+                                        "EndSession", "StartSession", "AbortE"})
+#: Motion whose path the guard cannot predict: refused unless allowed by name.
+UNPREDICTABLE: Final = frozenset({
+    "ReQualify", "ScanOnCurve", "ScanInPlaneEndIsSphere", "ScanInPlaneEndIsPlane",
+    "ScanInPlaneEndIsCyl", "ScanInCylEndIsSphere", "ScanInCylEndIsPlane", "AlignPart",
+    "CenterPart", "TiltPart", "TiltCenterPart", "Step", "GoToOnCircle", "GoToOnSpiral",
+    "PtMeasSelfCenter", "PtMeasSelfCenterLocked", "ScanOnHelix", "DataAcquire",
+    "ScanOnLine", "ScanOnCircle",
+})
+#: Largest head-angle step between the clearance checks of a rotation, deg.
+ROTATION_STEP_DEG: Final = 1.0
+_PTMEAS_ITEMS: Final = ("Tool.PtMeasPar.Approach()", "Tool.PtMeasPar.Search()",
+                        "Tool.PtMeasPar.Retract()")
+
+
+# ------------------------------------------------------------------- policy
+
+
+@dataclass(frozen=True)
+class GuardPolicy:
+    """How the guard decides.
+
+    Parameters
+    ----------
+    refuse : frozenset of str
+        Verdicts refused (``{'collision'}``; add ``'warn'`` to refuse moves
+        closer than ``clearance_mm`` too).
+    allow : frozenset of str
+        Command names passed on without a check (unknown commands, vendor
+        extensions, motion whose path cannot be predicted).  The position is
+        unknown after such a command until fresh data arrives.
+    allow_enable_user : bool
+        Pass ``EnableUser`` (the operator may jog the machine; the guard
+        cannot see those moves, and the position is unknown afterwards).
+    query : bool
+        Ask the CMM for missing state (position, probing distances, a tool
+        change's action) with :attr:`query_tag` before checking a move.
+    query_tag : str
+        The command tag of the guard's own queries (used only while nothing
+        else is open at the CMM).
+    clearance : bool
+        Compute every move's minimum clearance (for the log); otherwise only
+        pairs within ``clearance_mm`` are measured, which is enough for the verdict.
+    home_pivot_mm : tuple of 3 float, optional
+        Head pivot at Home when the world has no machine model.
+    query_timeout_s : float
+        How long to wait for an answer to the guard's own query.
+    """
+
+    refuse: frozenset[str] = frozenset({"collision"})
+    allow: frozenset[str] = frozenset()
+    allow_enable_user: bool = False
+    query: bool = True
+    query_tag: str = "99999"
+    clearance: bool = False
+    home_pivot_mm: tuple[float, float, float] | None = None
+    query_timeout_s: float = 30.0
+
+
+# ---------------------------------------------------------------- decisions
+
+
+@dataclass(frozen=True)
+class Segment:
+    """One straight piece of a planned motion, machine coordinates (mm)."""
+
+    start_mm: np.ndarray
+    end_mm: np.ndarray
+    head_angles_deg: tuple[float, float]
+    label: str
+    skip_tip: bool = False
+
+
+@dataclass(frozen=True)
+class Rotation:
+    """A head rotation about a fixed pivot from ``start_deg`` to ``end_deg`` (A, B)."""
+
+    pivot_mm: np.ndarray
+    start_deg: tuple[float, float]
+    end_deg: tuple[float, float]
+    label: str = "head rotation"
+
+
+@dataclass(frozen=True)
+class Plan:
+    """The motion of one command: rotations and segments in order, and where it ends."""
+
+    steps: tuple[Segment | Rotation, ...]
+    end_mm: np.ndarray | None
+    end_angles_deg: tuple[float, float]
+
+
+@dataclass(frozen=True)
+class Decision:
+    """The guard's verdict on one command.
+
+    ``status`` is ``'clear'``, ``'warn'``, ``'collision'`` (checked moves),
+    ``'refused'`` (not checkable: fail closed) or ``'passed'`` (forwarded
+    unchecked: allowed by policy, or mirrored server behaviour).
+    """
+
+    allowed: bool
+    status: str
+    reason: str
+    code: int = 0
+    severity: int = 3
+    clearance_mm: float | None = None
+    probe_part: str | None = None
+    object: str | None = None
+    plan: Plan | None = None
+    check_ms: float = 0.0
+    mirror: bool = False  # answered as the server would (no guard error state of its own)
+
+    def to_json(self) -> dict[str, Any]:
+        d: dict[str, Any] = {"status": self.status, "allowed": self.allowed,
+                             "reason": self.reason}
+        if self.code:
+            d["code"] = self.code
+        if self.clearance_mm is not None:
+            d["min_clearance_mm"] = (None if math.isinf(self.clearance_mm)
+                                     else round(float(self.clearance_mm), 4))
+        if self.probe_part:
+            d["probe_part"] = self.probe_part
+        if self.object:
+            d["object"] = self.object
+        if self.plan is not None:
+            pts = [s.start_mm for s in self.plan.steps if isinstance(s, Segment)]
+            if pts:
+                d["from_mm"] = [round(float(x), 4) for x in pts[0]]
+            if self.plan.end_mm is not None:
+                d["to_mm"] = [round(float(x), 4) for x in self.plan.end_mm]
+        d["check_ms"] = round(self.check_ms, 3)
+        return d
+
+
+def _refuse(code: int, reason: str, **kw: Any) -> Decision:
+    return Decision(False, "refused" if code != CODE_COLLISION else "collision", reason,
+                    code, **kw)
+
+
+def _mirror(code: int, name: str) -> Decision:
+    err = ERRORS[code]
+    return Decision(False, "passed", err[1], code, err[0], mirror=True)
+
+
+class _NeedData(Exception):
+    """Planning needs state the guard does not have (``what``: position, probing)."""
+
+    def __init__(self, what: str, reason: str) -> None:
+        self.what = what
+        self.reason = reason
+        super().__init__(reason)
+
+
+def _item(cmd: Command, path: str) -> float | None:
+    a = cmd.arg(path)
+    if a is None:
+        return None
+    try:
+        return a.value()
+    except ValueError:
+        return None
+
+
+def plan_motion(cmd: Command, state: MachineState, *, probe_length_mm: float,
+                tip_radius_mm: float, home_pivot_mm: np.ndarray | None) -> Plan:
+    """The predicted motion of a checkable command, in machine coordinates.
+
+    Parameters
+    ----------
+    cmd : Command
+        ``GoTo``, ``PtMeas``, ``Home`` or ``AlignTool``.
+    state : MachineState
+        Position, active coordinate system, head angles, probing distances.
+    probe_length_mm : float
+        Tip centre to head pivot (head rotations turn the probe about the pivot).
+    tip_radius_mm : float
+    home_pivot_mm : ndarray, shape (3,), optional
+        Head pivot at Home.
+
+    Raises
+    ------
+    _NeedData
+        When the position, the probing distances or the home position is unknown.
+    ValueError
+        For a command that is not planned here or malformed values.
+    """
+    start = state.position_mm
+    if start is None:
+        raise _NeedData("position", state.unknown_reason or "position unknown")
+    ab0 = state.head_angles_deg
+    name = cmd.name
+    if name == "GoTo":
+        target, ab1 = state.goto_target(cmd)
+        assert target is not None
+        steps: list[Segment | Rotation] = []
+        cur = start
+        if ab1 != ab0:
+            pivot = start + probe_length_mm * head_direction(ab0)
+            steps.append(Rotation(pivot, ab0, ab1))
+            cur = pivot - probe_length_mm * head_direction(ab1)
+        if not np.allclose(cur, target, atol=1e-9):
+            steps.append(Segment(cur, target, ab1, "GoTo"))
+        return Plan(tuple(steps), target, ab1)
+    if name == "PtMeas":
+        point, ijk = state.ptmeas_point(cmd)
+        assert point is not None
+        if not state.probing.known:
+            raise _NeedData("probing", "the active tool's probing distances are unknown")
+        path = ptmeas_path(start, point, ijk, state.probing, tip_radius_mm)
+        d = state.probing
+        assert d.retract_mm is not None
+        # the tip may touch during the search (that is the measurement); only it
+        steps = [Segment(start, path.approach_mm, ab0, "PtMeas approach"),
+                 Segment(path.approach_mm, path.contact_mm, ab0, "PtMeas search",
+                         skip_tip=True)]
+        back = path.retract_mm
+        steps.append(Segment(path.contact_mm, back, ab0, "PtMeas retract", skip_tip=True))
+        return Plan(tuple(steps), back, ab0)
+    if name == "Home":
+        if home_pivot_mm is None:
+            raise _NeedData("home", "the home position is not known (no machine model "
+                                    "in the scene and no home given)")
+        home_tip = np.asarray(home_pivot_mm, dtype=np.float64) - probe_length_mm * \
+            head_direction(ab0)
+        up = np.array([start[0], start[1], max(start[2], home_tip[2])])
+        steps = []
+        if not np.allclose(up, start):
+            steps.append(Segment(start, up, ab0, "Home: Z up"))
+        if not np.allclose(up, home_tip):
+            steps.append(Segment(up, home_tip, ab0, "Home: to the home point"))
+        return Plan(tuple(steps), home_tip, ab0)
+    if name == "AlignTool":
+        nums = [a.value for a in cmd.args if isinstance(a, Number)]
+        if len(nums) not in (4, 8):
+            raise ValueError("AlignTool needs 4 or 8 numbers")
+        from cmmvision.monitor.machine_state import head_angles_from_vector
+
+        u = state.transform().direction_to_machine(np.array(nums[:3]))
+        ab1 = head_angles_from_vector(u)
+        pivot = start + probe_length_mm * head_direction(ab0)
+        end = pivot - probe_length_mm * head_direction(ab1)
+        return Plan((Rotation(pivot, ab0, ab1),), end, ab1)
+    raise ValueError(f"{name} is not planned by the guard")
+
+
+# -------------------------------------------------------------------- stats
+
+
+@dataclass
+class GuardStats:
+    """Counters of a guard (all connections)."""
+
+    connections: int = 0
+    commands: int = 0
+    forwarded: int = 0
+    moves_checked: int = 0
+    refused: int = 0
+    mirrored: int = 0
+    aborts: int = 0
+    queries: int = 0
+    framing_errors: int = 0
+    reasons: Counter[str] = field(default_factory=Counter)
+    check_ms: deque[float] = field(default_factory=lambda: deque(maxlen=1000))
+
+    def to_json(self) -> dict[str, Any]:
+        ms = sorted(self.check_ms)
+        return {"connections": self.connections, "commands": self.commands,
+                "forwarded": self.forwarded, "moves_checked": self.moves_checked,
+                "refused": self.refused, "mirrored": self.mirrored, "aborts": self.aborts,
+                "queries": self.queries, "framing_errors": self.framing_errors,
+                "reasons": dict(self.reasons),
+                "median_check_ms": ms[len(ms) // 2] if ms else None}
+
+
+# ---------------------------------------------------------------- the proxy
+
+CmmFactory = Callable[[], Awaitable[LineStream]]
+
+
+@dataclass
+class _Entry:
+    """A client transaction in order: forwarded (open at the CMM) or answered locally."""
+
+    tag: str
+    forwarded: bool
+    lines: list[str] = field(default_factory=list)  # local: the ! and % still to send
+
+
+class _Held:
+    """The command the worker is deciding (for AbortE to answer with 0006)."""
+
+    def __init__(self, cmd: Command) -> None:
+        self.cmd = cmd
+        self.aborted = False
+
+
+class _Session:
+    """One client connection and its CMM connection."""
+
+    def __init__(self, guard: Guard, client: LineStream) -> None:
+        self.guard = guard
+        self.client = client
+        self.cmm: LineStream | None = None
+        self.cmm_lost: str | None = None
+        self.state = guard._new_state()
+        self.order: deque[_Entry] = deque()
+        self.idle = asyncio.Event()
+        self.idle.set()
+        self.inbox: asyncio.Queue[tuple[Command, str] | tuple[str, Error]] = asyncio.Queue(
+            maxsize=guard.max_pending)
+        self.refusing: str | None = None
+        self.held: _Held | None = None
+        self.query: tuple[str, asyncio.Future[list[Response]], list[Response]] | None = None
+        self.closed = False
+
+    # ---------------------------------------------------------- output
+    def send(self, line: str) -> None:
+        if self.closed:
+            return
+        try:
+            self.client.write_raw(line.encode("ascii") + b"\r\n")
+        except ConnectionClosed:
+            self.closed = True
+
+    def _flush(self) -> None:
+        while self.order and not self.order[0].forwarded:
+            entry = self.order.popleft()
+            for line in entry.lines:
+                self.send(line)
+        if not self.order:
+            self.idle.set()
+
+    def local(self, tag: str, error: Error | None, *, data: Sequence[str] = (),
+              ack: bool = True) -> None:
+        """Answer a normal-tag command locally, in transaction order."""
+        if ack:
+            self.send(f"{tag} {ACK}")
+        lines = [f"{tag} {DATA} {d}" for d in data]
+        if error is not None:
+            lines.append(format_response(Response(tag, ERROR, error)))
+        lines.append(f"{tag} {DONE}")
+        self.order.append(_Entry(tag, False, lines))
+        self.idle.clear()
+        self._flush()
+
+    def local_event(self, tag: str, error: Error | None, data: Sequence[str] = ()) -> None:
+        """Answer an E-tag command locally (event lines may go at any time)."""
+        self.send(f"{tag} {ACK}")
+        for d in data:
+            self.send(f"{tag} {DATA} {d}")
+        if error is not None:
+            self.send(format_response(Response(tag, ERROR, error)))
+        self.send(f"{tag} {DONE}")
+
+    def enter_error_state(self, reason: str) -> None:
+        if self.state.in_session:
+            self.refusing = reason
+
+    def forward(self, cmd: Command, line: str, **state_kw: Any) -> bool:
+        """Pass a command line to the CMM unchanged; False when the CMM is gone."""
+        if self.cmm is None or self.cmm_lost is not None:
+            return False
+        try:
+            self.cmm.write_raw(line.encode("ascii") + b"\r\n")
+        except ConnectionClosed as exc:
+            self._lose_cmm(str(exc))
+            return False
+        self.state.command(cmd, **state_kw)
+        self.guard.stats.forwarded += 1
+        if not cmd.is_event:
+            self.order.append(_Entry(cmd.tag, True))
+            self.idle.clear()
+        return True
+
+    def _lose_cmm(self, why: str) -> None:
+        if self.cmm_lost is not None:
+            return
+        self.cmm_lost = why or "CMM connection lost"
+        self.state.forget_position(f"CMM connection lost ({self.cmm_lost})")
+        self.guard._event(f"CMM connection lost: {self.cmm_lost}", level="ERROR")
+        err = Error.from_code(503, "Guard")
+        for entry in list(self.order):
+            if entry.forwarded:
+                entry.forwarded = False
+                entry.lines = [format_response(Response(entry.tag, ERROR, err)),
+                               f"{entry.tag} {DONE}"]
+        if self.query is not None and not self.query[1].done():
+            self.query[1].set_exception(ConnectionClosed(self.cmm_lost))
+        self._flush()
+
+    # ------------------------------------------------------- client side
+    async def client_reader(self) -> None:
+        client = self.client
+        guard = self.guard
+        while True:
+            try:
+                line = await client.read_line()
+            except FramingError as exc:
+                guard.stats.framing_errors += 1
+                await self._bad_line(exc.tag, Error.from_code(7, "Framing"))
+                continue
+            except ConnectionClosed:
+                return
+            guard.stats.commands += 1
+            try:
+                cmd = parse_command(line, strict=False)
+            except ParseError as exc:
+                code = exc.code if exc.code in ERRORS else 8
+                await self._bad_line(exc.tag, Error.from_code(
+                    code, exc.name or "Parser", severity=2 if code == 1 else None))
+                continue
+            if cmd.is_event:
+                self._fast(cmd, line)
+                with contextlib.suppress(ConnectionClosed):
+                    await client.drain()
+                continue
+            await self.inbox.put((cmd, line))
+
+    async def _bad_line(self, tag: str | None, error: Error) -> None:
+        """A line that did not parse: answered as the server would; never forwarded."""
+        if tag is None:
+            self.send(format_response(Response(EVENT_TAG, ERROR, error)))
+            return
+        if tag.startswith("E"):
+            self.local_event(tag, error)
+            self.enter_error_state(f"bad line ({error.code:04d})")
+            return
+        await self.inbox.put((tag, error))
+
+    def _fast(self, cmd: Command, line: str) -> None:
+        """E-tag commands: never queued behind a move being decided."""
+        guard = self.guard
+        name = cmd.name
+        if name == "AbortE":
+            guard.stats.aborts += 1
+            self._abort_pending()
+            self.state.abort()
+            guard._event("AbortE forwarded", level="WARN")
+            if not self.forward(cmd, line):
+                self.local_event(cmd.tag, None)
+            return
+        if name == "GetErrStatusE" and self.refusing is not None:
+            self.local_event(cmd.tag, None, data=("ErrStatus(1)",))
+            return
+        if self.refusing is not None and name not in ERROR_STATE_ALLOWED:
+            self.local_event(cmd.tag, Error.from_code(514, name))
+            return
+        if name not in COMMANDS_14 and name not in guard.policy.allow:
+            guard._decided(self, cmd, _refuse(
+                CODE_UNKNOWN_COMMAND, f"unknown command {name} refused by the guard "
+                                      "(it cannot know whether it moves the machine)"))
+            self.local_event(cmd.tag, guard._error(cmd, CODE_UNKNOWN_COMMAND,
+                                                   f"Unknown command {name} refused by the "
+                                                   "guard"))
+            self.enter_error_state("unknown command")
+            return
+        if not self.forward(cmd, line):
+            self.local_event(cmd.tag, Error.from_code(503, name))
+
+    def _abort_pending(self) -> None:
+        """AbortE: what the guard still holds is aborted as a server would (0006)."""
+        held = self.held
+        if held is not None and not held.aborted:
+            held.aborted = True
+            self.local(held.cmd.tag, Error.from_code(6, held.cmd.name))
+        while not self.inbox.empty():
+            item = self.inbox.get_nowait()
+            if isinstance(item[1], Error):
+                tag, err = item[0], item[1]
+                self.local(tag, Error.from_code(6, err.method))
+            else:
+                cmd = item[0]
+                assert isinstance(cmd, Command)
+                self.local(cmd.tag, Error.from_code(6, cmd.name))
+
+    # ------------------------------------------------------------ worker
+    async def worker(self) -> None:
+        guard = self.guard
+        while True:
+            item = await self.inbox.get()
+            if isinstance(item[1], Error):
+                tag, err = item[0], item[1]
+                assert isinstance(tag, str)
+                self.local(tag, err)
+                if err.severity >= 2:
+                    self.enter_error_state(f"bad line ({err.code:04d})")
+                continue
+            cmd, line = item[0], item[1]
+            assert isinstance(cmd, Command) and isinstance(line, str)
+            name = cmd.name
+            if self.refusing is not None and name not in ERROR_STATE_ALLOWED:
+                self.local(cmd.tag, Error.from_code(514, name))
+                continue
+            if self.cmm_lost is not None:
+                self.local(cmd.tag, Error.from_code(503, name))
+                continue
+            if name in MOVING_COMMANDS or name == "EnableUser":
+                await self._move(cmd, line)
+                continue
+            if name not in COMMANDS_14 and name not in guard.policy.allow:
+                d = _refuse(CODE_UNKNOWN_COMMAND,
+                            f"unknown command {name} refused by the guard (it cannot know "
+                            "whether it moves the machine)")
+                guard._decided(self, cmd, d)
+                self.local(cmd.tag, guard._error(cmd, d.code, _short(d.reason)))
+                self.enter_error_state(d.reason)
+                continue
+            if name in ("ClearAllErrors", "StartSession", "EndSession"):
+                self.refusing = None
+            if not self.forward(cmd, line):
+                self.local(cmd.tag, Error.from_code(503, name))
+
+    async def _move(self, cmd: Command, line: str) -> None:
+        guard = self.guard
+        held = _Held(cmd)
+        self.held = held
+        try:
+            await self.idle.wait()  # the head of the queue: the start position is real
+            if held.aborted:
+                return
+            decision = await guard._decide(self, cmd, line)
+            if held.aborted:
+                return
+            guard._decided(self, cmd, decision)
+            if decision.allowed:
+                target = decision.plan.end_mm if decision.plan is not None else None
+                angles = decision.plan.end_angles_deg if decision.plan is not None else None
+                if not self.forward(cmd, line, target_mm=target, head_angles_deg=angles):
+                    self.local(cmd.tag, Error.from_code(503, cmd.name))
+                return
+            if decision.mirror:
+                err = Error.from_code(decision.code, cmd.name)
+                self.local(cmd.tag, err)
+                if err.severity >= 2 and decision.code != 514:
+                    self.enter_error_state(f"{cmd.name}: {err.text}")
+                return
+            self.local(cmd.tag, guard._error(cmd, decision.code, _short(decision.reason),
+                                             severity=decision.severity))
+            if decision.severity >= 2:
+                self.enter_error_state(decision.reason)
+        finally:
+            self.held = None
+
+    # ------------------------------------------------------- CMM side
+    async def cmm_reader(self) -> None:
+        assert self.cmm is not None
+        cmm = self.cmm
+        while True:
+            try:
+                line = await cmm.read_line()
+            except FramingError as exc:
+                log.warning("guard: dropped a bad line from the CMM: %s", exc)
+                continue
+            except ConnectionClosed as exc:
+                self._lose_cmm(str(exc))
+                return
+            try:
+                resp = parse_response(line, strict=False)
+            except ParseError:
+                self.send(line)  # not ours to judge: pass it through untouched
+                continue
+            q = self.query
+            if q is not None and resp.tag == q[0]:
+                q[2].append(resp)
+                self.state.response(resp)
+                if resp.kind == DONE and not q[1].done():
+                    q[1].set_result(q[2])
+                continue
+            self.send(line)
+            self.state.response(resp)
+            if resp.kind == DONE and resp.tag[0] != "E":
+                self._completed(resp.tag)
+            with contextlib.suppress(ConnectionClosed):
+                await self.client.drain()
+
+    def _completed(self, tag: str) -> None:
+        for entry in self.order:
+            if entry.forwarded and entry.tag == tag:
+                self.order.remove(entry)
+                break
+        self._flush()
+        if self.state.position_known:
+            self.guard._position(self.state.position_mm)
+
+    async def ask(self, line: str) -> list[Response]:
+        """Send the guard's own query (nothing else is open) and wait for its lines."""
+        assert self.cmm is not None
+        fut: asyncio.Future[list[Response]] = asyncio.get_running_loop().create_future()
+        cmd = parse_command(line, strict=False)
+        self.query = (cmd.tag, fut, [])
+        self.state.command(cmd)
+        self.guard.stats.queries += 1
+        try:
+            self.cmm.write_raw(line.encode("ascii") + b"\r\n")
+            async with asyncio.timeout(self.guard.policy.query_timeout_s):
+                return await fut
+        finally:
+            self.query = None
+
+
+def _short(text: str) -> str:
+    """An error text the wire accepts: printable, no double quotes, at most 200 chars."""
+    out = "".join(c if 32 <= ord(c) <= 126 and c != '"' else "'" for c in text)
+    return out[:200] or "refused"
+
+
+class Guard:
+    """The I++ DME collision guard (see the module docstring).
+
+    Parameters
+    ----------
+    world : World or None
+        The live collision world (``None``: no scene; motion is refused).
+    engine : Engine, optional
+        Default ``Engine(world)``.  Used from one worker thread only.
+    cmm : (host, port), "host:port", or async callable returning a LineStream
+        The CMM to connect to for each client connection.
+    policy : GuardPolicy, optional
+    recorder : Recorder, optional
+        Rerun logging (probe position on ``cmm_time``, checked moves coloured
+        by status, refusals as events).
+    log_path : str or Path, optional
+        JSON-lines decision log (appended, flushed after every line).
+    world_ok : callable returning None or a reason, optional
+        Asked before every check; a reason (e.g. ``"camera blind"``) refuses motion.
+    max_pending : int
+        Commands read ahead of the one being decided before reading pauses.
+
+    Examples
+    --------
+    >>> guard = Guard(world, cmm=("127.0.0.1", 1295))              # doctest: +SKIP
+    >>> await guard.serve(("127.0.0.1", 1294))                     # doctest: +SKIP
+    """
+
+    def __init__(self, world: World | None, engine: Engine | None = None,
+                 cmm: tuple[str, int] | str | CmmFactory = ("127.0.0.1", DEFAULT_PORT), *,
+                 policy: GuardPolicy | None = None, recorder: Recorder | None = None,
+                 log_path: str | Path | None = None,
+                 world_ok: Callable[[], str | None] | None = None,
+                 max_pending: int = 64) -> None:
+        self.world = world
+        self.engine = engine if engine is not None or world is None else Engine(world)
+        self.policy = policy or GuardPolicy()
+        self.recorder = recorder or Recorder.disabled()
+        self.world_ok = world_ok
+        self.max_pending = int(max_pending)
+        self.stats = GuardStats()
+        self._blind: str | None = None
+        self._cmm = cmm
+        self._lock = asyncio.Lock()
+        self._session: _Session | None = None
+        self._executor = ThreadPoolExecutor(max_workers=1, thread_name_prefix="guard-check")
+        self._t0 = time.monotonic()
+        self._moves = 0
+        self._log: IO[str] | None = None
+        self.log_path = None if log_path is None else Path(log_path)
+        if self.log_path is not None:
+            self.log_path.parent.mkdir(parents=True, exist_ok=True)
+            self._log = self.log_path.open("a", encoding="utf-8", buffering=1)
+        if world is not None:
+            self._log_scene(world)
+
+    # --------------------------------------------------------------- hooks
+    def set_blind(self, reason: str) -> None:
+        """Mark the world stale (the monitor is blind): motion is refused with ``reason``."""
+        self._blind = str(reason) or "monitor blind"
+        self._event(f"world stale: {self._blind}", level="WARN")
+
+    def clear_blind(self) -> None:
+        """The world is live again."""
+        if self._blind is not None:
+            self._event("world live again")
+        self._blind = None
+
+    @property
+    def blind(self) -> str | None:
+        """Why the world is stale, or None."""
+        return self._blind
+
+    @property
+    def state(self) -> MachineState | None:
+        """The machine state of the current connection (None without a client)."""
+        return self._session.state if self._session is not None else None
+
+    # ------------------------------------------------------------ serving
+    async def start(self, listen: tuple[str, int] = ("127.0.0.1", DEFAULT_PORT)
+                    ) -> asyncio.Server:
+        """Listen on TCP (127.0.0.1 unless told otherwise); returns the asyncio server."""
+        from cmmvision.ippdme.transport import start_server
+
+        host, port = listen
+        return await start_server(self.handle, host, port)
+
+    async def serve(self, listen: tuple[str, int] = ("127.0.0.1", DEFAULT_PORT)) -> None:
+        """Listen and serve until cancelled."""
+        server = await self.start(listen)
+        async with server:
+            await server.serve_forever()
+
+    async def _connect_cmm(self) -> LineStream:
+        cmm = self._cmm
+        if callable(cmm):
+            return await cmm()
+        if isinstance(cmm, str):
+            host, _, port = cmm.rpartition(":")
+            return await open_connection(host or "127.0.0.1", int(port))
+        return await open_connection(cmm[0], int(cmm[1]))
+
+    async def handle(self, client: LineStream) -> None:
+        """Serve one client connection (a transport Handler); one client at a time."""
+        async with self._lock:
+            self.stats.connections += 1
+            session = _Session(self, client)
+            self._session = session
+            loop = asyncio.get_running_loop()
+            tasks: list[asyncio.Task[None]] = []
+            try:
+                try:
+                    session.cmm = await self._connect_cmm()
+                except (OSError, TimeoutError, ConnectionClosed) as exc:
+                    session.cmm_lost = f"cannot connect to the CMM: {exc}"
+                    self._event(session.cmm_lost, level="ERROR")
+                if session.cmm is not None:
+                    tasks.append(loop.create_task(session.cmm_reader()))
+                tasks.append(loop.create_task(session.worker()))
+                self._event(f"client connected: {client.peer}")
+                await session.client_reader()
+            finally:
+                session.closed = True
+                self._session = None
+                for t in tasks:
+                    t.cancel()
+                for t in tasks:
+                    with contextlib.suppress(asyncio.CancelledError, Exception):
+                        await t
+                if session.cmm is not None:
+                    with contextlib.suppress(Exception):
+                        await session.cmm.aclose()
+                self._event(f"client disconnected: {client.peer}")
+
+    def close(self) -> None:
+        """Release the worker thread and the log file (the guard can no longer check)."""
+        self._executor.shutdown(wait=False)
+        if self._log is not None:
+            self._log.close()
+            self._log = None
+        self.recorder.close()
+
+    # ------------------------------------------------------------ decide
+    def _new_state(self) -> MachineState:
+        ab = self.world.probe.head_angles_deg if self.world is not None else (0.0, 0.0)
+        length = self.engine.probe.total_length_mm if self.engine is not None else None
+        return MachineState(home_tip_mm=None, head_angles_deg=ab, probe_length_mm=length)
+
+    def _home_pivot(self) -> np.ndarray | None:
+        if self.policy.home_pivot_mm is not None:
+            return np.asarray(self.policy.home_pivot_mm, dtype=np.float64)
+        if self.world is not None and self.world.machine is not None:
+            return np.asarray(self.world.machine.home_mm, dtype=np.float64)
+        return None
+
+    def _probe_dims(self) -> tuple[float, float]:
+        probe = self.engine.probe if self.engine is not None else None
+        if probe is None:
+            return 0.0, 0.0
+        return probe.total_length_mm, probe.tip_radius_mm
+
+    def _stale(self) -> str | None:
+        if self.world is None or self.engine is None:
+            return "no collision world (no scene loaded)"
+        if self._blind is not None:
+            return f"monitor blind: {self._blind}"
+        if self.world_ok is not None:
+            try:
+                why = self.world_ok()
+            except Exception as exc:  # a broken hook fails closed
+                why = f"world check failed: {exc}"
+            if why:
+                return str(why)
+        return None
+
+    async def _decide(self, s: _Session, cmd: Command, line: str) -> Decision:
+        name = cmd.name
+        policy = self.policy
+        st = s.state
+        # what a server would answer without moving: mirror it
+        if not st.in_session:
+            return _mirror(507, name)
+        if st.server_error:
+            return _mirror(514, name)
+        if name in COMMANDS_14:
+            try:
+                parse_command(line, strict=True)
+            except ParseError as exc:
+                code = exc.code if exc.code in ERRORS else 8
+                return _mirror(code, name)
+        if name in policy.allow:
+            st.forget_position(f"{name} passed unchecked (allowed by policy)")
+            return Decision(True, "passed", f"{name} allowed unchecked by policy")
+        if name == "EnableUser":
+            if policy.allow_enable_user:
+                return Decision(True, "passed", "EnableUser allowed by policy; the position "
+                                                "is unknown until reported")
+            return _refuse(CODE_UNCHECKABLE, "EnableUser refused by policy: the guard cannot "
+                                             "see the operator's moves")
+        stale = self._stale()
+        if stale is not None:
+            return _refuse(CODE_STALE_WORLD, f"motion refused: {stale}")
+        if name == "ChangeTool":
+            return await self._change_tool(s, cmd)
+        if name in UNPREDICTABLE or name not in ("GoTo", "PtMeas", "Home", "AlignTool"):
+            return _refuse(CODE_UNCHECKABLE, f"{name} refused: its path cannot be predicted "
+                                             "by the guard (allow it by name to pass it "
+                                             "unchecked)")
+        length, radius = self._probe_dims()
+        for _ in range(4):
+            try:
+                plan = plan_motion(cmd, st, probe_length_mm=length, tip_radius_mm=radius,
+                                   home_pivot_mm=self._home_pivot())
+                break
+            except _NeedData as need:
+                if need.what == "home":
+                    return _refuse(CODE_HOME_UNKNOWN, f"Home refused: {need.reason}")
+                fetched = policy.query and await self._fetch(s, need.what)
+                if not fetched:
+                    code = (CODE_PROBING_UNKNOWN if need.what == "probing"
+                            else CODE_UNKNOWN_POSITION)
+                    return _refuse(code, f"{name} refused: {need.reason}")
+            except ValueError as exc:
+                if "no norm" in str(exc):
+                    return _mirror(1010, name)
+                return _refuse(CODE_UNCHECKABLE, f"{name} refused: {exc}")
+        else:  # pragma: no cover - every branch above returns or breaks
+            return _refuse(CODE_UNKNOWN_POSITION, f"{name} refused: state unknown")
+        loop = asyncio.get_running_loop()
+        return await loop.run_in_executor(self._executor, self._check, cmd, plan)
+
+    async def _fetch(self, s: _Session, what: str) -> bool:
+        """Ask the CMM for the position or the probing distances; True when now known."""
+        tag = self.policy.query_tag
+        if what == "position":
+            line = f"{tag} Get(X(), Y(), Z())"
+        elif what == "probing":
+            line = f"{tag} GetProp({', '.join(_PTMEAS_ITEMS)})"
+        else:
+            return False
+        try:
+            lines = await s.ask(line)
+        except (TimeoutError, ConnectionClosed):
+            return False
+        await self._undo_query_error(s, lines)
+        if what == "position":
+            return s.state.position_known
+        return s.state.probing.known
+
+    async def _undo_query_error(self, s: _Session, lines: list[Response]) -> None:
+        """An error to the guard's own query must not leave the CMM in error state."""
+        aborted = s.held is not None and s.held.aborted
+        if not aborted and any(r.kind == ERROR and r.error is not None
+                               and r.error.severity >= 2 for r in lines):
+            with contextlib.suppress(TimeoutError, ConnectionClosed):
+                await s.ask(f"{self.policy.query_tag} ClearAllErrors()")
+
+    async def _change_tool(self, s: _Session, cmd: Command) -> Decision:
+        tool = next((a.value for a in cmd.args if isinstance(a, String)), None)
+        if tool is None:
+            return _mirror(502, cmd.name)
+        if self.policy.query:
+            try:
+                lines = await s.ask(f'{self.policy.query_tag} GetChangeToolAction("{tool}")')
+            except (TimeoutError, ConnectionClosed):
+                lines = []
+            failed = any(r.kind == ERROR for r in lines)
+            await self._undo_query_error(s, lines)
+            if failed:
+                # an unknown tool: the CMM refuses the change without moving
+                return Decision(True, "passed", f"ChangeTool: the CMM does not know {tool!r} "
+                                                "(it will refuse without moving)")
+        action = s.state.change_tool_actions.get(tool)
+        if action is None:
+            return _refuse(CODE_UNCHECKABLE, f"ChangeTool refused: how the change of {tool} "
+                                             "moves the machine is unknown")
+        kind, point = action
+        if kind == "Switch":
+            return Decision(True, "clear", f"ChangeTool to {tool}: Switch (no motion)")
+        if kind in ("MoveAuto", "MoveMan") and point is not None:
+            start = s.state.position_mm
+            if start is None and await self._fetch(s, "position"):
+                start = s.state.position_mm
+            if start is None:
+                return _refuse(CODE_UNKNOWN_POSITION, "ChangeTool refused: position unknown")
+            seg = Segment(start, point, s.state.head_angles_deg, f"ChangeTool to {tool}")
+            plan = Plan((seg,), None, s.state.head_angles_deg)
+            loop = asyncio.get_running_loop()
+            return await loop.run_in_executor(self._executor, self._check, cmd, plan)
+        return _refuse(CODE_UNCHECKABLE, f"ChangeTool refused: a {kind} change cannot be "
+                                         "checked by the guard")
+
+    def _check(self, cmd: Command, plan: Plan) -> Decision:
+        """Check every step of a plan with the engine (runs in the worker thread)."""
+        assert self.engine is not None
+        t0 = time.perf_counter()
+        engine = self.engine
+        safety = engine.safety
+        statuses: list[str] = []
+        best = math.inf
+        pair: tuple[str | None, str | None] = (None, None)
+        first_bad: tuple[str, str | None, str | None, float] | None = None
+        for step in plan.steps:
+            if isinstance(step, Segment):
+                skip = (lambda obj, part: part == "tip") if step.skip_tip else None
+                mc = engine.check_move(step.start_mm, step.end_mm, step.head_angles_deg,
+                                       clearance=self.policy.clearance, skip=skip)
+                status = mc.status
+                clr = mc.min_clearance_mm
+                where: tuple[str | None, str | None]
+                if mc.contact is not None:
+                    where = (mc.contact.probe_part, mc.contact.object)
+                elif mc.closest is not None:
+                    where = (mc.closest.probe_part, mc.closest.object)
+                else:
+                    where = (None, None)
+            else:
+                status, clr, where = self._check_rotation(step)
+            statuses.append(status)
+            if clr < best:
+                best, pair = clr, where
+            if status in self.policy.refuse and first_bad is None:
+                label = step.label
+                first_bad = (label, where[0], where[1], clr)
+        status = worst(statuses) if statuses else "clear"
+        ms = (time.perf_counter() - t0) * 1e3
+        if first_bad is not None:
+            label, part, obj, clr = first_bad
+            verdict = decide(clr, clr <= 0.0, safety, what=f"{part} / {obj}")
+            text = (f"Predicted collision: {part or 'probe'} would hit {obj or 'an object'} "
+                    f"({label}, clearance {max(clr, 0.0):.3f} mm < stop "
+                    f"{safety.stop_mm:g} mm)" if status == "collision" else
+                    f"Refused ({status}): {part} near {obj} ({label}, clearance "
+                    f"{clr:.3f} mm; {verdict.reason})")
+            return Decision(False, status, text, CODE_COLLISION, 3, clr, part, obj, plan, ms)
+        reason = "clear" if status == "clear" else (
+            f"warn: {pair[0]} {best:.3f} mm from {pair[1]}")
+        return Decision(True, status, reason, 0, 0, best, pair[0], pair[1], plan, ms)
+
+    def _check_rotation(self, rot: Rotation) -> tuple[str, float, tuple[str | None, str | None]]:
+        """A head rotation about the pivot, checked at steps of at most 1 degree.
+
+        Between two checked angles the probe moves at most ``L * step / 2``
+        (``L`` the probe length) from the nearer checked pose, so every pose
+        must clear ``stop_mm`` by that margin too (conservative).
+        """
+        assert self.engine is not None
+        engine = self.engine
+        safety = engine.safety
+        length = engine.probe.total_length_mm + engine.probe.tip_radius_mm
+        a0, a1 = np.asarray(rot.start_deg), np.asarray(rot.end_deg)
+        span = float(np.max(np.abs(a1 - a0)))
+        steps = max(1, int(math.ceil(span / ROTATION_STEP_DEG)))
+        margin = length * math.radians(span / steps) / 2.0
+        best = math.inf
+        where: tuple[str | None, str | None] = (None, None)
+        status = "clear"
+        for k in range(steps + 1):
+            ab = a0 + (k / steps) * (a1 - a0)
+            tip = rot.pivot_mm - engine.probe.total_length_mm * head_direction(ab)
+            c = engine.clearance(tip, (float(ab[0]), float(ab[1])),
+                                 within_mm=safety.clearance_mm + margin)
+            clr = c.min_clearance_mm - margin
+            if c.in_contact:
+                hit = c.contacts[0]
+                return "collision", 0.0, (hit.probe_part, hit.object)
+            if clr < best:
+                best = clr
+                if c.closest is not None:
+                    where = (c.closest.probe_part, c.closest.object)
+            s = safety.classify(max(clr, 0.0))
+            status = worst((status, s))
+        return status, best, where
+
+    def _error(self, cmd: Command, code: int, text: str, *, severity: int = 3) -> Error:
+        return Error(severity, code, cmd.name, _short(text))
+
+    # ---------------------------------------------------------- outputs
+    def _decided(self, s: _Session, cmd: Command, d: Decision) -> None:
+        stats = self.stats
+        if d.plan is not None or d.status in ("collision", "warn", "clear"):
+            stats.moves_checked += 1
+            stats.check_ms.append(d.check_ms)
+        if d.mirror:
+            stats.mirrored += 1
+        elif not d.allowed:
+            stats.refused += 1
+            stats.reasons[GUARD_CODES.get(d.code, str(d.code))] += 1
+        entry = {"time_s": round(time.monotonic() - self._t0, 6), "tag": cmd.tag,
+                 "command": cmd.format() if _formats(cmd) else cmd.name, **d.to_json()}
+        snap = s.state.snapshot()
+        entry["position_known"] = snap["position_mm"] is not None
+        if self._log is not None:
+            try:
+                self._log.write(json.dumps(entry) + "\n")
+            except (OSError, ValueError):
+                log.exception("guard: cannot write the decision log")
+        self._record(cmd, d)
+
+    def _record(self, cmd: Command, d: Decision) -> None:
+        rec = self.recorder
+        if not rec.enabled:
+            return
+        rec.set_time("cmm_time", seconds=time.monotonic() - self._t0)
+        if d.plan is not None:
+            pts: list[np.ndarray] = []
+            for step in d.plan.steps:
+                if isinstance(step, Segment):
+                    if not pts:
+                        pts.append(step.start_mm)
+                    pts.append(step.end_mm)
+            if len(pts) >= 2:
+                self._moves += 1
+                rec.lines3d(f"world/guard/moves/{self._moves:05d}", [np.array(pts)],
+                            rgba=[color(d.status if d.status in ("clear", "warn", "collision")
+                                        else "blind")], radii=[0.5])
+        if not d.allowed and not d.mirror:
+            rec.text("events", f"{cmd.tag} {cmd.name} refused: {d.reason}", level="WARN")
+
+    def _position(self, p_mm: np.ndarray | None) -> None:
+        rec = self.recorder
+        if not rec.enabled or p_mm is None:
+            return
+        rec.set_time("cmm_time", seconds=time.monotonic() - self._t0)
+        rec.points3d("world/probe/tip", p_mm, rgba=[color("probe")], radii=[2.0])
+
+    def _event(self, text: str, *, level: str = "INFO") -> None:
+        log.info("guard: %s", text)
+        rec = self.recorder
+        if rec.enabled:
+            rec.set_time("cmm_time", seconds=time.monotonic() - self._t0)
+            rec.text("events", text, level=level)
+
+    def _log_scene(self, world: World) -> None:
+        rec = self.recorder
+        if not rec.enabled:
+            return
+        for obj in world.objects:
+            mesh = obj.mesh
+            rec.mesh(f"world/objects/{obj.name}", obj.pose.apply(mesh.vertices), mesh.faces)
+
+
+def _formats(cmd: Command) -> bool:
+    try:
+        cmd.format()
+    except (ValueError, TypeError):
+        return False
+    return True
+
+
+def parse_address(text: str, *, default_host: str = "127.0.0.1") -> tuple[str, int]:
+    """``HOST:PORT`` (or ``PORT``) to ``(host, port)``.
+
+    Raises
+    ------
+    ValueError
+        For a missing or bad port.
+    """
+    host, sep, port = text.rpartition(":")
+    if not sep:
+        host, port = default_host, text
+    try:
+        p = int(port)
+    except ValueError:
+        raise ValueError(f"bad port in {text!r} (expected HOST:PORT)") from None
+    if not 0 <= p <= 65535:
+        raise ValueError(f"port {p} out of range in {text!r}")
+    return (host.strip("[]") or default_host), p
+
+
+__all__ += ["parse_address", "ProbingDistances"]
