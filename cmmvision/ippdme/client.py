@@ -555,6 +555,42 @@ class Client:
             raise
         return tr
 
+    async def run_program(self, steps: Iterable[Any], *, stop_on_error: bool = True,
+                          timeout: float | None = None,
+                          on_step: Callable[[Any, Transaction], Any] | None = None
+                          ) -> list[Transaction]:
+        """Play a program: send each command in order and wait for its ``%``.
+
+        Parameters
+        ----------
+        steps : iterable of ProgramStep, Command or str
+            Program steps (:func:`~cmmvision.ippdme.program.read_program`),
+            commands, or raw lines (sent verbatim).
+        stop_on_error : bool
+            Raise the first :class:`IppError` (class >= 2); otherwise go on and
+            leave the errors in the returned transactions.
+        on_step : callable, optional
+            Called with ``(step, transaction)`` after each completed step.
+
+        Returns
+        -------
+        list of Transaction
+            One per step, in order.
+        """
+        done: list[Transaction] = []
+        limit = self.timeout if timeout is None else timeout
+        for step in steps:
+            cmd = getattr(step, "command", step)
+            tr = await (self.send_raw(cmd) if isinstance(cmd, str) else self.send_command(cmd))
+            await asyncio.wait_for(asyncio.shield(tr.done), limit)
+            done.append(tr)
+            if on_step is not None:
+                on_step(step, tr)
+            failure = tr.failure()
+            if failure is not None and stop_on_error:
+                raise failure
+        return done
+
     async def call(self, name: str, *args: Arg, timeout: float | None = None) -> Transaction:
         """Send and wait for completion (``%``); raises :class:`IppError` on a severe error."""
         tr = await self.send(name, *args)

@@ -295,3 +295,23 @@ def test_sync_client_over_tcp() -> None:
     assert [parse_command(line).name for _, line in cmm.received][:3] == [
         "StartSession", "GoTo", "Get"]
     assert parse_response("00001 %") == Response("00001", "%")
+
+
+@run
+async def test_run_program_plays_steps_in_order_and_stops_on_error() -> None:
+    from cmmvision.ippdme.program import parse_program
+
+    cmm = ScriptedCmm()
+    client = await connected(cmm)
+    steps = parse_program("StartSession()\nGoTo(X(10))\n// far out\nGoTo(X(5000))\n"
+                          "GoTo(X(20))\nEndSession()\n")
+    seen: list[str] = []
+    with pytest.raises(IppError, match="2500") as info:
+        await client.run_program(steps, on_step=lambda st, tr: seen.append(tr.tag))
+    assert info.value.tag == "00003" and seen == ["00001", "00002", "00003"]
+    done = await client.run_program([s.command for s in steps[3:]] + ["00099 Home()"],
+                                    stop_on_error=False)
+    assert [t.command.name for t in done] == ["GoTo", "EndSession", "Home"]
+    assert [line for _, line in cmm.received][-3:] == [
+        "00004 GoTo(X(20))", "00005 EndSession()", "00099 Home()"]
+    await client.close()
