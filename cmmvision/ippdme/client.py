@@ -78,6 +78,9 @@ T = TypeVar("T")
 
 Value = float | str | tuple[float, ...] | None
 
+# errors a server answers without the command's tag, for a line it could not read
+_LINE_ERRORS = frozenset({1, 2, 7, 8})
+
 
 class IppError(ProtocolError):
     """An error the server reported (``! Error(...)``) for a command.
@@ -335,6 +338,7 @@ class Client:
         self._event_wake = asyncio.Event()
         self.anomalies: list[str] = []
         self.closed: BaseException | None = None
+        self._awaiting_ack: Transaction | None = None
         self._reader = self._loop.create_task(self._read_loop())
 
     # ------------------------------------------------------------ lifecycle
@@ -390,6 +394,16 @@ class Client:
 
     def _dispatch(self, resp: Response) -> None:
         if resp.tag == EVENT_TAG or (resp.tag == "00000" and resp.kind != DATA):
+            err = resp.error
+            tr = self._awaiting_ack
+            if (err is not None and err.code in _LINE_ERRORS and tr is not None
+                    and not tr.acked.done()):
+                # the server could not read our line, so it answered without
+                # our tag (NIST: E0000 !, pyippdme: 00000 !): that line failed
+                tr.errors.append(err)
+                self._pending.pop(tr.tag, None)
+                self._daemons.pop(tr.tag, None)
+                tr._feed(Response(tr.tag, DONE))
             self._events.append(resp)
             self._event_wake.set()
             for handler in list(self._event_handlers):
@@ -526,6 +540,7 @@ class Client:
             return await self._write(command, line)
         async with self._ack_gate:
             tr = await self._write(command, line)
+            self._awaiting_ack = tr
             try:
                 if command.name == "StartSession":
                     # nothing else may go out before StartSession's %
@@ -534,6 +549,8 @@ class Client:
                     await asyncio.wait_for(asyncio.shield(tr.acked), wait_ack)
             except TimeoutError:
                 raise TimeoutError(f"no ack for {line!r} within {wait_ack} s") from None
+            finally:
+                self._awaiting_ack = None
         return tr
 
     async def _write(self, command: Command, line: str) -> Transaction:

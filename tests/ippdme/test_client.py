@@ -315,3 +315,31 @@ async def test_run_program_plays_steps_in_order_and_stops_on_error() -> None:
     assert [line for _, line in cmm.received][-3:] == [
         "00004 GoTo(X(20))", "00005 EndSession()", "00099 Home()"]
     await client.close()
+
+
+@run
+async def test_a_line_the_server_cannot_read_fails_its_transaction() -> None:
+    """NIST answers a bad tag with ``E0000 !`` and pyippdme with ``00000 !``: no & for us."""
+    net = MemoryNetwork()
+
+    async def picky(stream: LineStream) -> None:
+        async for line in stream:
+            if line.endswith(" Home()"):
+                await stream.write_line(err("E0000", 1, line[:30]))
+            elif "IsHomed" in line:
+                await stream.write_lines([err("00000", 8, "parser", severity=3,
+                                              text="Protocol error"), "00000 %"])
+            else:
+                await stream.write_lines([line[:5] + " &", line[:5] + " %"])
+
+    await net.start_server(picky, "cmm")
+    client = Client(await net.open_connection("cmm"), ack_timeout=2)
+    with pytest.raises(IppError) as info:
+        await client.home()
+    assert info.value.code == 1 and info.value.tag == "00001"
+    with pytest.raises(IppError, match="0008"):
+        await client.is_homed()
+    await client.clear_all_errors()                    # and the session goes on
+    assert not client.in_use("00001") and client.anomalies == []
+    assert (await client.next_event(timeout=1)).error.code == 1  # type: ignore[union-attr]
+    await client.close()
