@@ -52,8 +52,8 @@ from cmmvision.sim.spheres import (
     undistort_px,
 )
 
-__all__ = ["Preset", "PRESETS_DIR", "list_presets", "load_preset", "sample_positions",
-           "simulate_session"]
+__all__ = ["Preset", "PRESETS_DIR", "list_presets", "load_preset", "sample_cut_position",
+           "sample_positions", "simulate_session"]
 
 T = TypeVar("T")
 ProgressFn = Callable[..., Iterator[Any]]
@@ -97,6 +97,8 @@ class Preset:
     occlusion_intensity : float
     no_sphere_rows : int
         Extra rows whose image shows no sphere.
+    cut_rows : int
+        Extra rows whose sphere is cut by the image border (part of the outline outside).
     """
 
     name: str
@@ -120,6 +122,7 @@ class Preset:
     occlusion_outline: tuple[float, float] = (0.1, 0.3)
     occlusion_intensity: float = 0.22
     no_sphere_rows: int = 0
+    cut_rows: int = 0
 
 
 def list_presets() -> list[str]:
@@ -282,6 +285,7 @@ def load_preset(name_or_path: str | Path) -> Preset:
         occlusion_outline=(float(occ[0]), float(occ[1])),
         occlusion_intensity=r.number("occlusion.intensity", 0.22, lo=0.0, hi=1.0),
         no_sphere_rows=r.integer("bad_rows.no_sphere", 0),
+        cut_rows=r.integer("bad_rows.cut_by_border", 0),
     )
 
 
@@ -343,6 +347,42 @@ def sample_positions(preset: Preset, n: int, rng: np.random.Generator,
                 f"inside both the image and the CMM volume after {max_tries} tries; "
                 "check [pose], [cmm] and [sampling]")
     return out
+
+
+def sample_cut_position(preset: Preset, rng: np.random.Generator,
+                        max_tries: int = 400) -> np.ndarray:
+    """A sphere centre (camera frame, mm) whose silhouette the image border cuts.
+
+    The centre's image lies inside the image, 20-60 % of the image radius from
+    one border, so a good part of the outline is outside the image.
+    """
+    cam = preset.camera
+    lo, hi = np.log(preset.diameter_px[0]), np.log(preset.diameter_px[1])
+    for _ in range(max_tries):
+        d_px = float(np.exp(rng.uniform(lo, hi)))
+        rad = 0.5 * d_px
+        depth = rad * rng.uniform(0.2, 0.6)
+        side = int(rng.integers(4))
+        along = rng.uniform(rad, (cam.height if side < 2 else cam.width) - 1 - rad)
+        if side == 0:
+            uv = (depth, along)
+        elif side == 1:
+            uv = (cam.width - 1 - depth, along)
+        elif side == 2:
+            uv = (along, depth)
+        else:
+            uv = (along, cam.height - 1 - depth)
+        xy = undistort_px(cam, np.array([uv]))[0]
+        if not np.all(np.isfinite(xy)):
+            continue
+        ray = np.array([xy[0], xy[1], 1.0])
+        centre = cam.focal_px * preset.diameter_mm / d_px * ray / np.linalg.norm(ray)
+        x_cmm = preset.cmm2camera.inverse().apply(centre)
+        if (centre[2] > preset.diameter_mm and np.all(x_cmm >= preset.volume_min_mm)
+                and np.all(x_cmm <= preset.volume_max_mm)):
+            return centre
+    raise CmmvisionError(f"preset {preset.name!r}: no position cut by the image border found "
+                         "inside the CMM volume")
 
 
 # ------------------------------------------------------------------- writing
@@ -416,11 +456,16 @@ def simulate_session(
     for g in range(p.groups):
         geo_seq, img_seq = group_seqs[g].spawn(2)
         grng = np.random.default_rng(geo_seq)
-        n_bad = sum(1 for k in range(p.no_sphere_rows) if k % p.groups == g)
-        centres = sample_positions(p, p.positions + n_bad, grng)
+        # bad rows are dealt to the groups in turn: first the no-sphere ones, then the cut ones
+        kinds = ["no sphere"] * p.no_sphere_rows + ["cut by the image border"] * p.cut_rows
+        mine = [k for j, k in enumerate(kinds) if j % p.groups == g]
+        n_none = mine.count("no sphere")
+        centres = list(sample_positions(p, p.positions + n_none, grng))
+        centres += [sample_cut_position(p, grng) for k in mine if k != "no sphere"]
+        bad: list[str | None] = [None] * p.positions + sorted(mine, key=kinds.index)
         img_rngs = [np.random.default_rng(s) for s in img_seq.spawn(len(centres))]
         for i, c in enumerate(centres):
-            plan.append({"group": g, "index": i, "center_cam": c, "bad": i >= p.positions,
+            plan.append({"group": g, "index": i, "center_cam": np.asarray(c), "bad": bad[i],
                          "rng": img_rngs[i]})
 
     rows: list[tuple[str, int, np.ndarray]] = []
@@ -436,10 +481,17 @@ def simulate_session(
         clutter = p.clutter_objects if rng.uniform() < p.clutter_fraction else 0
         opts = replace(p.render, clutter=clutter)
         extra: dict[str, Any] = {}
-        if item["bad"]:
+        spec = SphereSpec((float(c[0]), float(c[1]), float(c[2])), p.diameter_mm)
+        if item["bad"] == "no sphere":
             img = render_frame(cam, [], opts, rng)
             bad_rows.append(BadRow(name, "no sphere",
                                    {"group": g, "cmm_mm": [float(v) for v in cmm_true]}))
+        elif item["bad"] is not None:
+            img = render_frame(cam, [spec], opts, rng)
+            bad_rows.append(BadRow(name, item["bad"], {
+                "group": g, "cmm_mm": [float(v) for v in cmm_true],
+                "center_cam_mm": [float(v) for v in c],
+                "center_px": [float(v) for v in true_center_px(cam, c)]}))
         else:
             ell = exact_ellipse_px(cam, c, p.diameter_mm)
             if rng.uniform() < p.occlusion_fraction:
@@ -452,8 +504,7 @@ def simulate_session(
                 extra["occluder"] = {"point_px": list(occ.point_px), "normal": list(occ.normal)}
             if clutter:
                 extra["clutter"] = clutter
-            img = render_frame(cam, [SphereSpec((float(c[0]), float(c[1]), float(c[2])),
-                                                p.diameter_mm)], opts, rng)
+            img = render_frame(cam, [spec], opts, rng)
             observations.append(TruthObservation(
                 image=name, group=g, cmm_mm=cmm_true, center_cam_mm=c,
                 center_px=true_center_px(cam, c), ellipse_center_px=ell.center_px,

@@ -16,7 +16,7 @@ from cmmvision.sim.sessions import (
     sample_positions,
     simulate_session,
 )
-from cmmvision.sim.spheres import exact_ellipse_px
+from cmmvision.sim.spheres import exact_ellipse_px, exact_outline_px
 
 
 def test_presets_builtin_load():
@@ -32,7 +32,7 @@ def test_presets_builtin_load():
     np.testing.assert_allclose(paper.volume_max_mm - paper.volume_min_mm, [700, 1000, 660])
     assert load_preset(PRESETS_DIR / "wide.toml").camera.focal_mm == pytest.approx(3.5)
     noisy = load_preset("noisy")
-    assert noisy.no_sphere_rows == 2 and noisy.occlusion_fraction > 0 and noisy.render.clutter == 0
+    assert noisy.no_sphere_rows == 2 and noisy.cut_rows == 1 and noisy.occlusion_fraction > 0 and noisy.render.clutter == 0
 
 
 def test_preset_wide_distortion_invertible_everywhere():
@@ -86,16 +86,26 @@ def test_session_noisy_bad_rows_occlusion_and_16bit(tmp_path):
     out = simulate_session("noisy", tmp_path / "n", seed=5, groups=2, positions=6)
     s = load_session(out)
     truth = load_truth(out)
-    assert len(s.rows) == 14
-    assert [b.image for b in truth.bad_rows] == ["images/g00_p06.png", "images/g01_p06.png"]
-    assert all(b.why == "no sphere" for b in truth.bad_rows)
+    assert len(s.rows) == 15
+    assert [(b.image, b.why) for b in truth.bad_rows] == [
+        ("images/g00_p06.png", "no sphere"), ("images/g00_p07.png", "cut by the image border"),
+        ("images/g01_p06.png", "no sphere")]
     assert {r.name for r in s.rows} == ({o.image for o in truth.observations}
                                         | {b.image for b in truth.bad_rows})
     for b in truth.bad_rows:
         img = cv2.imread(str(out / b.image), cv2.IMREAD_UNCHANGED)
         assert img.dtype == np.uint16
-        # no sphere: nothing as bright as the sphere's lit centre (0.55 of full scale)
-        assert np.percentile(img, 99.99) < 0.5 * 65535
+        if b.why == "no sphere":
+            # nothing as bright as the sphere's lit centre (0.55 of full scale)
+            assert np.percentile(img, 99.99) < 0.5 * 65535
+        else:
+            cam = truth.camera
+            u, v = b.extra["center_px"]
+            assert 0 <= u <= cam.width - 1 and 0 <= v <= cam.height - 1
+            outline = exact_outline_px(cam, b.extra["center_cam_mm"], 25.0, 360)
+            outside = ((outline[:, 0] < 0) | (outline[:, 0] > cam.width - 1)
+                       | (outline[:, 1] < 0) | (outline[:, 1] > cam.height - 1))
+            assert 0.15 < outside.mean() < 0.5
     occluded = [o for o in truth.observations if "occluded_outline_fraction" in o.extra]
     assert occluded, "the noisy preset occludes about a fifth of the images"
     for o in truth.observations:
