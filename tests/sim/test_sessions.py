@@ -32,7 +32,8 @@ def test_presets_builtin_load():
     np.testing.assert_allclose(paper.volume_max_mm - paper.volume_min_mm, [700, 1000, 660])
     assert load_preset(PRESETS_DIR / "wide.toml").camera.focal_mm == pytest.approx(3.5)
     noisy = load_preset("noisy")
-    assert noisy.no_sphere_rows == 2 and noisy.cut_rows == 1 and noisy.occlusion_fraction > 0 and noisy.render.clutter == 0
+    assert noisy.no_sphere_rows == 2 and noisy.cut_rows == 1
+    assert noisy.occlusion_fraction > 0 and noisy.render.clutter == 0
 
 
 def test_preset_wide_distortion_invertible_everywhere():
