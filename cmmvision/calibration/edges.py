@@ -55,7 +55,7 @@ from typing import Any
 
 import cv2
 import numpy as np
-from scipy import ndimage, optimize, special
+from scipy import ndimage, optimize, signal, special
 
 from cmmvision.calibration.detect import (
     DetectFailure,
@@ -104,6 +104,10 @@ class EdgeOptions:
         (the silhouette position per point, the limb shading share smoothed
         around the outline) rather than shifting all Gaussian edges by the
         pooled offset.
+    focal_px : float or None
+        Focal length of the camera, px: gives the sphere's angular radius (the
+        lean of the limb's normals toward the camera) to the shading model;
+        None: fitted from the shading for large spheres, neglected for small.
     min_points : int
         Fewer kept points than this make the result not ``ok``.
     """
@@ -121,6 +125,7 @@ class EdgeOptions:
     curvature_tol: float = 0.5
     bias_correction: str = "model"
     per_point_model: bool = True
+    focal_px: float | None = None
     min_points: int = 20
 
     def __post_init__(self) -> None:
@@ -133,6 +138,8 @@ class EdgeOptions:
         if not (self.profile_step_px > 0 and self.profile_half_px >= 3 * self.profile_step_px
                 and self.profile_half_px >= 2.5):
             raise ValueError("need profile_step_px > 0 and profile_half_px >= 2.5 px")
+        if self.focal_px is not None and not self.focal_px > 0:
+            raise ValueError(f"focal_px must be positive, got {self.focal_px}")
         if abs(1.0 / self.profile_step_px - round(1.0 / self.profile_step_px)) > 1e-9:
             raise ValueError("profile_step_px must divide 1 px (0.5, 0.25, ...)")
 
@@ -268,10 +275,9 @@ def _ransac_ellipse(p: np.ndarray, tol: float, rng: np.random.Generator,
     if not prm:
         return np.zeros(n, dtype=bool)
     prm_arr = np.asarray(prm)
-    probe = p if n <= 300 else p[np.linspace(0, n - 1, 300).astype(np.int64)]
     score = (_residuals_many(probe, prm_arr) < tol).sum(axis=1)
-    c, ax, t = np.split(prm_arr[int(np.argmax(score))], [2, 4])
-    return np.asarray(np.abs(_radial_residual(p, c, ax, float(t[0]))) < tol)
+    best = prm_arr[int(np.argmax(score))]
+    return np.asarray(np.abs(_radial_residual(p, best[:2], best[2:4], float(best[4]))) < tol)
 
 
 def _fourier_design(phi: np.ndarray, order: int) -> np.ndarray:
@@ -437,6 +443,188 @@ def _fit_points(prof: np.ndarray, t: np.ndarray, mask: np.ndarray, s0: np.ndarra
     return s, beta_out, ok
 
 
+@dataclass(frozen=True)
+class _Shading:
+    """Lambertian + ambient model of the sphere's inside: ``I = a + b max(0, n . l)``.
+
+    ``n`` is the surface normal in the sphere's local view frame (x, y along the
+    image axes, z away from the camera) of the orthographic sphere through the
+    outline ellipse, ``l`` the unit direction toward the light (``(0, 0, -1)``:
+    a light at the camera).
+    """
+
+    a: float
+    b: float
+    light: np.ndarray
+    limb_tilt_rad: float = 0.0
+
+
+def _cos_polar(rho: np.ndarray, tilt: float) -> np.ndarray:
+    """Cosine of the angle between the surface normal and the central view ray.
+
+    For a sphere of angular radius ``tilt`` seen in perspective, the point
+    imaged at normalised radius ``rho`` (1 on the outline) has
+    ``cos(alpha) = k rho^2 + sqrt((1 - rho^2) (1 - k^2 rho^2))`` with
+    ``k = sin(tilt)`` (exact for the ray at ``sin(theta) = k rho``); ``k = 0`` is
+    the orthographic ``sqrt(1 - rho^2)``; on the outline ``cos(alpha) = k``: the
+    limb's normals lean toward the camera.
+    """
+    k = np.sin(tilt)
+    r2 = np.clip(rho * rho, 0.0, 1.0)
+    return np.asarray(k * r2 + np.sqrt((1.0 - r2) * (1.0 - k * k * r2)))
+
+
+def _disc_normals(xn: np.ndarray, yn: np.ndarray, ang: float, tilt: float = 0.0) -> np.ndarray:
+    """Unit normals (N, 3) at normalised ellipse coordinates (see :func:`_cos_polar`)."""
+    cs, sn = np.cos(ang), np.sin(ang)
+    rho = np.hypot(xn, yn)
+    ca = _cos_polar(rho, tilt)
+    sa = np.sqrt(np.clip(1.0 - ca * ca, 0.0, 1.0))
+    scale = np.where(rho > 0, sa / np.maximum(rho, 1e-12), 0.0)
+    nx = scale * (cs * xn - sn * yn)
+    ny = scale * (sn * xn + cs * yn)
+    return np.stack([nx, ny, -ca], axis=1)
+
+
+def _fit_shading(coeffs: np.ndarray, origin: np.ndarray, c: np.ndarray, ax: np.ndarray,
+                 ang: float, seen_dirs: np.ndarray,
+                 tilt_rad: float | None = None, rho_max: float = 0.85) -> _Shading | None:
+    """Fit :class:`_Shading` to the grey levels inside the outline.
+
+    ``tilt_rad`` (the sphere's angular radius) fixes the limb tilt; None fits it.
+
+    Samples on a polar grid (normalised radius 0.1 to ``rho_max``, kept 3 PSF
+    widths inside the outline so the blur of the steep limb does not enter) in the directions where
+    the outline is seen (``seen_dirs``: 48 booleans), so an occluder is mostly
+    avoided; a linear start (no clipping) refined with a robust loss.
+    """
+    rho = np.linspace(0.1, max(0.3, min(0.85, rho_max)), 10)
+    psi = (np.arange(48) + 0.5) * (2 * np.pi / 48)
+    psi = psi[seen_dirs]
+    if len(psi) < 12:
+        return None
+    rr, pp = np.meshgrid(rho, psi)
+    xn, yn = (rr * np.cos(pp)).ravel(), (rr * np.sin(pp)).ravel()
+    cs, sn = np.cos(ang), np.sin(ang)
+    px = c[0] + cs * ax[0] * xn - sn * ax[1] * yn - origin[0]
+    py = c[1] + sn * ax[0] * xn + cs * ax[1] * yn - origin[1]
+    vals = ndimage.map_coordinates(coeffs, [py, px], order=3, mode="nearest", prefilter=False)
+    normals = _disc_normals(xn, yn, ang)
+    design = np.column_stack([np.ones(len(vals)), normals])
+    sol = np.linalg.lstsq(design, vals, rcond=None)[0]
+    m = sol[1:]
+    if not np.linalg.norm(m) > 0:
+        return None
+    l0 = m / np.linalg.norm(m)
+    spread = float(np.percentile(vals, 95) - np.percentile(vals, 5)) + 1e-6
+
+    use = np.ones(len(vals), dtype=bool)
+
+    def fun(q: np.ndarray) -> np.ndarray:
+        th, ph = q[2], q[3]
+        tilt = q[4] if tilt_rad is None else tilt_rad
+        light = np.array([np.sin(th) * np.cos(ph), np.sin(th) * np.sin(ph), -np.cos(th)])
+        nrm = _disc_normals(xn[use], yn[use], ang, tilt)
+        return np.asarray((q[0] + q[1] * np.maximum(nrm @ light, 0.0) - vals[use]) / spread)
+
+    th0 = float(np.arccos(np.clip(-l0[2], -1.0, 1.0)))
+    ph0 = float(np.arctan2(l0[1], l0[0]))
+    q0 = np.array([sol[0], float(np.linalg.norm(m)), th0, ph0,
+                   0.05 if tilt_rad is None else tilt_rad])
+    lo = np.array([-np.inf, 0.0, 0.0, -np.inf, 0.0])
+    hi = np.array([np.inf, np.inf, np.pi / 2 + 0.5, np.inf, 0.6])
+    try:
+        res = optimize.least_squares(fun, np.clip(q0, lo + 1e-9, hi - 1e-9), bounds=(lo, hi),
+                                     loss="soft_l1", f_scale=0.05, max_nfev=50)
+        # trim what the model cannot explain (an occluder, clutter, a highlight), refit
+        e = np.abs(fun(res.x))
+        keep = e < max(3.0 * 1.4826 * float(np.median(e)), 0.01)
+        if keep.sum() >= 40:
+            use[np.nonzero(use)[0][~keep]] = False
+            res = optimize.least_squares(fun, res.x, bounds=(lo, hi), loss="soft_l1",
+                                         f_scale=0.02, max_nfev=50)
+    except ValueError:
+        return None
+    a_, b_, th, ph, tilt = res.x
+    if tilt_rad is not None:
+        tilt = tilt_rad
+    if not b_ > 0:
+        return None
+    light = np.array([np.sin(th) * np.cos(ph), np.sin(th) * np.sin(ph), -np.cos(th)])
+    return _Shading(float(a_), float(b_), light, float(tilt))
+
+
+_TAB_U0, _TAB_DU, _TAB_N = -10.0, 0.02, 1001
+
+
+def _profile_tables(shade: _Shading, background: float, sigma: float,
+                    radii: np.ndarray, dirs: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Blurred edge profiles ``P_k(u)`` (u outward from the silhouette, px) per direction.
+
+    For each sector ``k`` (outward image direction ``dirs[k]``, rad; the outline's
+    radius ``radii[k]`` px) the inside is ``shade`` along the depth ``w``
+    (normalised radius ``1 - w / R_k``) minus ``background``, the outside 0;
+    convolved with the Gaussian PSF.  Returns the table (K, _TAB_N) on the grid
+    ``_TAB_U0 + i _TAB_DU`` and its derivative in u.
+    """
+    u = _TAB_U0 + _TAB_DU * np.arange(_TAB_N)
+    w = np.clip(-u[None, :], 0.0, None)
+    rho = np.clip(1.0 - w / radii[:, None], 0.0, 1.0)
+    lxy = shade.light[0] * np.cos(dirs) + shade.light[1] * np.sin(dirs)
+    cos_a = _cos_polar(rho, shade.limb_tilt_rad)
+    lam = lxy[:, None] * np.sqrt(np.clip(1.0 - cos_a ** 2, 0.0, 1.0)) + (-shade.light[2]) * cos_a
+    f = np.where(u[None, :] <= 0, shade.a + shade.b * np.maximum(lam, 0.0) - background, 0.0)
+    # the step sits on the node u = 0: half weight there keeps it centred
+    f[:, int(round(-_TAB_U0 / _TAB_DU))] *= 0.5
+    half = int(np.ceil(5.0 * sigma / _TAB_DU))
+    xk = np.arange(-half, half + 1) * _TAB_DU
+    kernel = np.exp(-0.5 * (xk / sigma) ** 2)
+    kernel /= kernel.sum()
+    padded = np.concatenate([np.repeat(f[:, :1], half, axis=1), f,
+                             np.repeat(f[:, -1:], half, axis=1)], axis=1)
+    tab = signal.fftconvolve(padded, kernel[None, :], mode="valid", axes=1)
+    dtab = np.gradient(tab, _TAB_DU, axis=1)
+    return tab, dtab
+
+
+def _table_lookup(tab: np.ndarray, rows: np.ndarray, u: np.ndarray) -> np.ndarray:
+    pos = np.clip((u - _TAB_U0) / _TAB_DU, 0.0, _TAB_N - 1.000001)
+    i = pos.astype(np.int64)
+    f = pos - i
+    r = rows[:, None]
+    return np.asarray(tab[r, i] * (1.0 - f) + tab[r, i + 1] * f)
+
+
+def _fit_points_table(prof: np.ndarray, t: np.ndarray, mask: np.ndarray, s0: np.ndarray,
+                      tab: np.ndarray, dtab: np.ndarray, rows: np.ndarray,
+                      iterations: int = 5) -> tuple[np.ndarray, np.ndarray]:
+    """Per-profile silhouette positions: ``y = c0 + c1 P_row(t - s)``, Gauss-Newton.
+
+    Returns ``s`` (px along the outward normal) and an ok mask (converged, positive
+    contrast, within 1.5 px of the start).
+    """
+    s = s0.astype(np.float64).copy()
+    wgt = mask.astype(np.float64)
+    lin = np.zeros((len(prof), 2))
+    eye = 1e-12 * np.eye(3)[None]
+    for it in range(iterations):
+        u = t[None, :] - s[:, None]
+        pu = _table_lookup(tab, rows, u)
+        cols = np.stack([np.ones_like(pu), pu], axis=2)
+        if it == 0:
+            cols_t = (cols * wgt[..., None]).transpose(0, 2, 1)
+            lin = np.linalg.solve(cols_t @ cols + eye[:, :2, :2], cols_t @ prof[..., None])[..., 0]
+        dy = -lin[:, 1:2] * _table_lookup(dtab, rows, u)
+        r = prof - (cols @ lin[..., None])[..., 0]
+        full = np.concatenate([cols, dy[..., None]], axis=2)
+        full_t = (full * wgt[..., None]).transpose(0, 2, 1)
+        step = np.linalg.solve(full_t @ full + eye, full_t @ r[..., None])[..., 0]
+        lin = lin + step[:, :2]
+        s = s + np.clip(step[:, 2], -0.5, 0.5)
+    ok = np.isfinite(s) & (lin[:, 1] > 0.3) & (lin[:, 1] < 3.0) & (np.abs(s - s0) < 1.5)
+    return s, ok
+
+
 def _profile_model(u: np.ndarray, s: float, sigma: float, beta: float, radius: float,
                    ref_in: float, ref_out: float) -> np.ndarray:
     """Normalised model profile at outward distances ``u`` (px) from the Gaussian edge.
@@ -477,6 +665,43 @@ def _fit_profile(u: np.ndarray, y: np.ndarray, radius: float, ref_in: float,
                                  bounds=([-2.0, np.log(0.2), 0.0], [3.0, np.log(4.0), 1.0]),
                                  x_scale=np.array([0.1, 0.1, 0.1]), method="trf")
     return float(sol.x[0]), float(np.exp(sol.x[1]))
+
+
+def _model_shift(pr: np.ndarray, t: np.ndarray, tpk: np.ndarray, shift0: np.ndarray,
+                 pts: np.ndarray, nrm: np.ndarray, coeffs: np.ndarray, origin: np.ndarray,
+                 c: np.ndarray, ax: np.ndarray, ang: float, blur: float, ref_in: float,
+                 ref_out: float, tilt_rad: float | None) -> np.ndarray:
+    """Per-point silhouette offsets along the normals from the shading-aware edge model.
+
+    The sphere's inside is fitted with a Lambertian + ambient model
+    (:func:`_fit_shading`), which predicts the unblurred profile across the limb
+    in every direction (an oblique light makes one side of the limb lit and the
+    other dark); blurred with the PSF (:func:`_profile_tables`, 36 sectors) it is
+    fitted to every profile for its silhouette position (offset and gain free).
+    Falls back to ``shift0`` (the pooled correction) where a fit fails.
+    """
+    d = pts - c
+    phi = np.arctan2(d[:, 1], d[:, 0])
+    seen = np.zeros(48, dtype=bool)
+    seen[((phi % (2 * np.pi)) / (2 * np.pi) * 48).astype(np.int64) % 48] = True
+    rho_max = 1.0 - 3.0 * blur / float(np.sqrt(ax[0] * ax[1]))
+    shade = _fit_shading(coeffs, origin, c, ax, ang, seen, tilt_rad, rho_max)
+    if shade is None:
+        return shift0
+    out_samples = t[None, :] >= (tpk[:, None] + ref_out - 0.5)
+    bg = float(np.median(pr[out_samples])) if out_samples.any() else 0.0
+    k = 36
+    sector = (((np.arctan2(nrm[:, 1], nrm[:, 0]) % (2 * np.pi)) / (2 * np.pi) * k)
+              .astype(np.int64) % k)
+    dirs = (np.arange(k) + 0.5) * (2 * np.pi / k)
+    # the outline's radius in each direction (radial distance to the ellipse)
+    cs, sn = np.cos(dirs - ang), np.sin(dirs - ang)
+    radii = 1.0 / np.sqrt((cs / ax[0]) ** 2 + (sn / ax[1]) ** 2)
+    tab, dtab = _profile_tables(shade, bg, blur, radii, dirs)
+    win = ((t[None, :] >= (tpk[:, None] + ref_in - 0.5))
+           & (t[None, :] <= (tpk[:, None] + ref_out)))
+    s_fit, ok = _fit_points_table(pr, t, win, shift0, tab, dtab, sector)
+    return np.asarray(np.where(ok, s_fit, shift0))
 
 
 # -------------------------------------------------------------------------- the stage
@@ -709,27 +934,19 @@ def extract_edges(
         inside = (uu_pool >= ref_in - 0.5) & (uu_pool <= ref_out)
         offset, blur = _fit_profile(uu_pool[inside], yn[inside], r, ref_in, ref_out)
         shift = shift + offset
-        if opt.per_point_model:
-            # per-point fits: first with the limb share free, to learn how it varies
-            # around the outline (an oblique light), then with that share smoothed
-            win = ((t[None, :] >= (tpk[keep_idx, None] + ref_in - 0.5))
-                   & (t[None, :] <= (tpk[keep_idx, None] + ref_out)))
-            d = sub[keep_idx] - c1
-            phi_k = np.arctan2(d[:, 1], d[:, 0])
-            few = np.arange(len(keep_idx))
-            if len(few) > 400:  # the share varies slowly: a subset is plenty
-                few = np.linspace(0, len(few) - 1, 400).astype(np.int64)
-            _, beta_k, ok_k = _fit_points(pr[few], t, win[few], shift[few], blur, r, None,
-                                          iterations=4)
-            good_b = ok_k & np.isfinite(beta_k) & (np.abs(beta_k) < 3)
-            if good_b.sum() >= 20:
-                coef, order, _ = _fourier_fit(beta_k, phi_k[few], 2, good_b)
-                beta_s = np.clip(_fourier_design(phi_k, order) @ coef, 0.0, 1.0)
+        if opt.per_point_model and r >= 15.0 * blur:
+            # the silhouette ellipse: the Gaussian-edge ellipse grown by the pooled offset
+            ax_sil = ax1 + offset + blur ** 2 / (2.0 * r)
+            # the limb tilt (angular radius) from the focal length, else fitted (large
+            # spheres) or neglected (small ones, where it is below 0.05 rad)
+            if opt.focal_px is not None:
+                tilt: float | None = float(np.arctan(np.sqrt(ax_sil[0] * ax_sil[1])
+                                                     / opt.focal_px))
             else:
-                beta_s = np.full(len(keep_idx), 0.5)
-            s_fit, _, ok_fit = _fit_points(pr, t, win, shift, blur, r, beta_s,
-                                           iterations=4)
-            shift = np.where(ok_fit, s_fit, shift)
+                tilt = None if r >= 60.0 else 0.0
+            shift = _model_shift(pr, t, tpk[keep_idx], shift, sub[keep_idx], nrm[keep_idx],
+                                 coeffs, origin, c1, ax_sil, ang1, blur, ref_in, ref_out,
+                                 tilt)
         shift = shift + blur ** 2 / (2.0 * rc[keep_idx])
     pts_out = p[keep_idx] + shift[:, None] * nrm[keep_idx]
     amp_k = np.clip(amp[keep_idx] / max(med_amp, 1e-12), 0.0, 1.0)

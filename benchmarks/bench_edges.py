@@ -1,0 +1,190 @@
+"""Image side of the calibration: speed per stage, and the edge bias against truth.
+
+Run:  .venv/bin/python benchmarks/bench_edges.py [--quick]
+
+Images come from the project's simulator (``cmmvision.sim.spheres``: exact
+silhouette of a perspective sphere, Lambertian + ambient shading, Gaussian
+PSF, shot and read noise, 8-bit) on the seed paper's camera (1280 x 1024).
+
+Table 1 (speed, ONE core: OpenCV and BLAS limited to one thread): median and
+p90 ms of ``find_sphere``, of ``extract_edges`` without the bias correction
+(Canny, chains, Gaussian interpolation, filtering) and with it (the edge-model
+fits), for spheres 30, 100 and 300 px across.
+
+Table 2 (bias): noise-free 16-bit renders (the quantisation is negligible) at
+several PSF widths and sizes, the sphere 25 deg off the axis.  Signed distance
+of the edge points from the exact silhouette outline (negative = inside):
+``gauss`` is the paper's Gaussian-interpolated gradient maximum, ``model`` the
+default (edge-profile model).  Beside them, the error of the centre of the
+ellipse fitted to the points against the exact outline's ellipse centre: the
+inward edge shift moves the centre outward by about ``2 delta rho tan(phi)``
+(here ~ delta * 0.1 for a 100 px sphere), what the correction removes.
+
+Table 3 (noise): the paper preset's noise (10 000 e- full well, 8 bit), Monte
+Carlo over seeds on one geometry: mean edge offset (bias) and the per-point
+scatter, for the two edge estimators.
+"""
+
+from __future__ import annotations
+
+import os
+
+os.environ.setdefault("OMP_NUM_THREADS", "1")
+os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
+os.environ.setdefault("MKL_NUM_THREADS", "1")
+
+import argparse  # noqa: E402
+import time  # noqa: E402
+
+import cv2  # noqa: E402
+import numpy as np  # noqa: E402
+from scipy.spatial import cKDTree  # noqa: E402
+
+from cmmvision.calibration.detect import find_sphere  # noqa: E402
+from cmmvision.calibration.edges import EdgeOptions, extract_edges  # noqa: E402
+from cmmvision.camera import Camera  # noqa: E402
+from cmmvision.sim.spheres import (  # noqa: E402
+    RenderOptions,
+    exact_ellipse_center_px,
+    exact_outline_px,
+    fit_ellipse_px,
+    render_sphere,
+)
+
+DIAMETER_MM = 25.0
+GAUSS = EdgeOptions(bias_correction="none")
+POOLED = EdgeOptions(per_point_model=False)
+MODEL = EdgeOptions()
+FOCAL = EdgeOptions(focal_px=1132.0755)  # the paper camera's 6 mm / 5.3 um
+
+
+def paper_camera() -> Camera:
+    return Camera.from_focal(1280, 1024, 6.0, 0.0053,
+                             distortion=(-0.12, 0.08, 2e-4, -1e-4, -0.01),
+                             principal_px=(641.3, 509.8))
+
+
+def sphere_at(camera: Camera, diameter_px: float, off_axis_deg: float,
+              azimuth_deg: float = 30.0) -> np.ndarray:
+    """Camera-frame centre (mm) of a sphere imaged ~diameter_px across, off_axis_deg off the axis."""
+    phi, az = np.deg2rad(off_axis_deg), np.deg2rad(azimuth_deg)
+    dist = camera.fx * DIAMETER_MM / diameter_px
+    d = np.array([np.sin(phi) * np.cos(az), np.sin(phi) * np.sin(az), np.cos(phi)])
+    return d * dist
+
+
+def signed_outline_distance(points: np.ndarray, outline: np.ndarray, center: np.ndarray
+                            ) -> np.ndarray:
+    """Distance of points to a dense closed polyline, negative inside."""
+    tree = cKDTree(outline)
+    _, i = tree.query(points)
+    n = len(outline)
+    a, b = outline[(i - 1) % n], outline[(i + 1) % n]
+    tang = b - a
+    tang /= np.linalg.norm(tang, axis=1, keepdims=True)
+    normal = np.stack([tang[:, 1], -tang[:, 0]], axis=1)
+    # orient outward (away from the outline's centroid)
+    flip = np.sum(normal * (outline[i] - center), axis=1) < 0
+    normal[flip] *= -1
+    return np.asarray(np.sum((points - outline[i]) * normal, axis=1))
+
+
+def timed(fn, reps: int) -> np.ndarray:
+    fn()
+    out = []
+    for _ in range(reps):
+        t0 = time.perf_counter()
+        fn()
+        out.append((time.perf_counter() - t0) * 1e3)
+    return np.asarray(out)
+
+
+def speed_table(reps: int) -> None:
+    cv2.setNumThreads(1)
+    cam = paper_camera()
+    print("\nTable 1: speed on one core, 1280x1024 8-bit, paper preset noise (ms)")
+    print(f"{'diam px':>8} {'points':>7} | {'find med':>8} {'p90':>6} | {'edges(gauss) med':>16}"
+          f" {'p90':>6} | {'find+edges(model) med':>21} {'p90':>6} | {'fits share':>10}")
+    for d_px in (30.0, 100.0, 300.0):
+        c = sphere_at(cam, d_px, 20.0)
+        img = render_sphere(cam, c, DIAMETER_MM, rng=np.random.default_rng(3))
+        cand = find_sphere(img)
+        t_find = timed(lambda img=img: find_sphere(img), reps)
+        t_gauss = timed(lambda img=img, cand=cand: extract_edges(img, cand, options=GAUSS), reps)
+        t_all = timed(lambda img=img: extract_edges(img), reps)
+        n = extract_edges(img).kept_count
+        fits = np.median(t_all) - np.median(t_find) - np.median(t_gauss)
+        print(f"{d_px:8.0f} {n:7d} | {np.median(t_find):8.2f} {np.percentile(t_find, 90):6.2f} | "
+              f"{np.median(t_gauss):16.2f} {np.percentile(t_gauss, 90):6.2f} | "
+              f"{np.median(t_all):21.2f} {np.percentile(t_all, 90):6.2f} | "
+              f"{fits:8.2f}ms")
+    print("target: find + edges (incl. the model fits) well under 50 ms median")
+
+
+def bias_table(quick: bool) -> None:
+    cam = paper_camera()
+    psfs = (0.7, 1.0, 1.3) if not quick else (0.7,)
+    sizes = (30.0, 100.0, 300.0) if not quick else (30.0, 100.0)
+    print("\nTable 2: edge offset from the exact silhouette, noise-free 16-bit (px; - = inside)")
+    print(f"{'psf px':>6} {'diam px':>7} {'off deg':>7} | {'gauss mean':>10} {'std':>6} | "
+          f"{'pooled mean':>11} {'std':>6} | {'model mean':>10} {'std':>6} {'max|d|':>6} | "
+          f"{'blur est':>8} | {'ctr err gauss':>13} {'pooled':>7} {'model':>7}")
+    worst = 0.0
+    for psf in psfs:
+        opts = RenderOptions(psf_sigma_px=psf, full_well_e=None, bit_depth=16)
+        for d_px in sizes:
+            for off in (0.0, 25.0):
+                c = sphere_at(cam, d_px, off)
+                img = render_sphere(cam, c, DIAMETER_MM, options=opts)
+                outline = exact_outline_px(cam, c, DIAMETER_MM, n=6000)
+                truth_ctr = exact_ellipse_center_px(cam, c, DIAMETER_MM)
+                centre = outline.mean(axis=0)
+                row = []
+                for o in (GAUSS, POOLED, MODEL):
+                    e = extract_edges(img, options=o)
+                    d = signed_outline_distance(e.points_px, outline, centre)
+                    ctr = fit_ellipse_px(e.points_px).center_px
+                    row.append((d.mean(), d.std(), np.abs(d).max(),
+                                float(np.linalg.norm(ctr - truth_ctr)), e.blur_sigma_px))
+                g, pl, m = row
+                worst = max(worst, abs(m[0]))
+                print(f"{psf:6.2f} {d_px:7.0f} {off:7.0f} | {g[0]:+10.4f} {g[1]:6.4f} | "
+                      f"{pl[0]:+11.4f} {pl[1]:6.4f} | {m[0]:+10.4f} {m[1]:6.4f} {m[2]:6.3f} | "
+                      f"{m[4]:8.3f} | {g[3]:13.4f} {pl[3]:7.4f} {m[3]:7.4f}")
+    print(f"worst |mean offset| after correction: {worst:.4f} px (target < 0.02)")
+
+
+def noise_table(quick: bool) -> None:
+    cam = paper_camera()
+    seeds = 8 if not quick else 3
+    print("\nTable 3: paper preset noise (8 bit, 10000 e-), Monte Carlo over "
+          f"{seeds} seeds, 100 px sphere 25 deg off axis (px)")
+    c = sphere_at(cam, 100.0, 25.0)
+    outline = exact_outline_px(cam, c, DIAMETER_MM, n=6000)
+    centre = outline.mean(axis=0)
+    print(f"{'estimator':>10} | {'bias (mean)':>11} {'sd of mean':>10} | {'per-point sd':>12} |"
+          f" {'points':>6}")
+    for name, o in (("gauss", GAUSS), ("pooled", POOLED), ("model", MODEL)):
+        means, sds, counts = [], [], []
+        for s in range(seeds):
+            img = render_sphere(cam, c, DIAMETER_MM, rng=np.random.default_rng(100 + s))
+            e = extract_edges(img, options=o)
+            d = signed_outline_distance(e.points_px, outline, centre)
+            means.append(d.mean())
+            sds.append(d.std())
+            counts.append(e.kept_count)
+        print(f"{name:>10} | {np.mean(means):+11.4f} {np.std(means, ddof=1):10.4f} | "
+              f"{np.mean(sds):12.4f} | {int(np.mean(counts)):6d}")
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--quick", action="store_true", help="fewer repetitions and cases")
+    args = ap.parse_args()
+    speed_table(5 if args.quick else 21)
+    bias_table(args.quick)
+    noise_table(args.quick)
+
+
+if __name__ == "__main__":
+    main()
