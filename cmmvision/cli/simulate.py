@@ -46,6 +46,22 @@ def session(console: Console, preset: str, out_dir: Path, seed: int | None,
     return 0
 
 
+@simulate.command("presets")
+@pass_console
+def presets(console: Console) -> int:
+    """List the built-in presets (calibration/presets/*.toml)."""
+    from cmmvision.sim.sessions import PRESETS_DIR, list_presets, load_preset
+
+    rows = []
+    for name in list_presets():
+        p = load_preset(name)
+        rows.append((name, f"{p.groups}x{p.positions}", f"{p.camera.focal_mm:g} mm",
+                     p.description))
+    console.table(["preset", "groups x positions", "lens", "description"], rows)
+    console.info(f"(in {PRESETS_DIR}; pass --preset path/to/file.toml for your own)")
+    return 0
+
+
 def _triple(text: str, option: str) -> tuple[float, float, float]:
     try:
         vals = [float(v) for v in text.replace(" ", "").split(",")]

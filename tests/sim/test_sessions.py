@@ -149,3 +149,13 @@ def test_cli_simulate_image_prints_truth(tmp_path, capsys, paper_camera):
     assert run(["simulate", "image", "--camera", str(cam_path), "--center-mm", "1,2",
                 "--out", str(out)]) == 2
     assert "--center-mm: not three numbers: '1,2' (expected X,Y,Z)" in capsys.readouterr().err
+
+
+def test_cli_simulate_presets_lists_builtin(capsys):
+    assert run(["-q", "simulate", "presets"]) == 0
+    lines = capsys.readouterr().out.splitlines()
+    assert lines[0].split() == ["preset", "groups", "x", "positions", "lens", "description"]
+    names = [ln.split()[0] for ln in lines[2:]]
+    assert names == sorted(list_presets()) and {"paper", "wide", "noisy"} <= set(names)
+    paper = next(ln for ln in lines if ln.startswith("paper"))
+    assert "10x10" in paper and "6 mm" in paper
