@@ -157,5 +157,5 @@ def test_cli_simulate_presets_lists_builtin(capsys):
     assert lines[0].split() == ["preset", "groups", "x", "positions", "lens", "description"]
     names = [ln.split()[0] for ln in lines[2:]]
     assert names == sorted(list_presets()) and {"paper", "wide", "noisy"} <= set(names)
-    paper = next(ln for ln in lines if ln.startswith("paper"))
+    paper = next(ln for ln in lines if ln.split()[0] == "paper")
     assert "10x10" in paper and "6 mm" in paper
