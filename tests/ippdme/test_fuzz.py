@@ -184,3 +184,25 @@ def test_fuzz_transport_on_random_bytes_never_hangs(chunks: list[bytes], max_lin
                 lines += 1
     data = b"".join(chunks)
     assert asyncio.run(main()) <= data.count(b"\r\n")
+
+
+@settings(max_examples=40, deadline=3000, suppress_health_check=[HealthCheck.too_slow])
+@given(st.lists(st.one_of(mutated(), st.text(alphabet=ALPHABET, max_size=60)), max_size=15))
+def test_fuzz_client_survives_any_server_lines(noise: list[str]) -> None:
+    """Garbage from the server never kills the client's reader or hangs a transaction."""
+    from cmmvision.ippdme.client import Client
+
+    async def main() -> None:
+        a, b = await memory_pipe()
+        client = Client(a, ack_timeout=2)
+        for line in noise:
+            b.write_raw(line.encode("latin-1", "replace") + b"\r\n")
+        home = asyncio.create_task(client.send("Home"))
+        async with asyncio.timeout(2):
+            sent = await b.read_line()
+            b.write_raw(sent[:5].encode() + b" &\r\n" + sent[:5].encode() + b" %\r\n")
+            tr = await home
+            await tr.done
+        assert client.closed is None
+        await client.close()
+    asyncio.run(main())

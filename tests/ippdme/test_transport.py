@@ -228,3 +228,39 @@ async def test_tcp_loopback_server_and_client() -> None:
         with pytest.raises(ConnectionClosed):
             await client.read_line(timeout=2)
         await client.aclose()
+
+
+@run
+async def test_tcp_half_close_and_reset_are_clean() -> None:
+    seen: list[str] = []
+    ended: asyncio.Queue[str] = asyncio.Queue()
+
+    async def server_side(stream: LineStream) -> None:
+        while True:
+            try:
+                line = await stream.read_line()
+            except ConnectionClosed as exc:
+                await ended.put(str(exc))
+                break
+            seen.append(line)
+        if line == "00001 Home()":   # after the peer's FIN this side can still write
+            await stream.write_line('E0000 # KeyPress("bye")')
+
+    server = await start_server(server_side, port=0)
+    async with server:
+        host, port = server_address(server)
+        c1 = await open_connection(host, port)
+        await c1.write_line("00001 Home()")
+        await c1.write_eof()
+        assert "peer closed" in await asyncio.wait_for(ended.get(), 2)
+        assert await c1.read_line(timeout=2) == 'E0000 # KeyPress("bye")'
+        with pytest.raises(ConnectionClosed):       # the server closed after its line
+            await c1.read_line(timeout=2)
+        await c1.aclose()
+        c2 = await open_connection(host, port)
+        await c2.write_line("00002 Home()")
+        await asyncio.sleep(0.05)
+        c2.abort()
+        why = await asyncio.wait_for(ended.get(), 2)
+        assert why.startswith(("connection reset", "peer closed")), why
+        assert seen == ["00001 Home()", "00002 Home()"]
