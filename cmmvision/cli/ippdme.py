@@ -75,3 +75,119 @@ def serve(console: Console, scene_path: Path | None, host: str, port: int,
     except KeyboardInterrupt:
         console.info("stopped")
     return 0
+
+
+# ---------------------------------------------------------------- guard
+# (appended by the guard's engineer; ``serve`` above belongs to the virtual CMM)
+
+
+def _address(text: str, option: str) -> tuple[str, int]:
+    from cmmvision.monitor.guard import parse_address
+
+    try:
+        return parse_address(text)
+    except ValueError as exc:
+        raise InputError(str(exc), where=option, expected="HOST:PORT, e.g. 127.0.0.1:1294"
+                         ) from None
+
+
+def _command_names(text: str | None) -> frozenset[str]:
+    import re
+
+    if not text:
+        return frozenset()
+    names = [n.strip() for n in text.split(",") if n.strip()]
+    for n in names:
+        if not re.fullmatch(r"[A-Za-z][A-Za-z0-9]*(\.[A-Za-z][A-Za-z0-9]*)*", n):
+            raise InputError(f"bad command name {n!r}", where="--allow",
+                             expected="I++ command names separated by commas, e.g. "
+                                      "ReQualify,XX.Vendor")
+    return frozenset(names)
+
+
+@click.command()
+@click.option("--listen", default="127.0.0.1:1294", show_default=True,
+              help="Address the measuring software connects to (127.0.0.1: this computer).")
+@click.option("--cmm", "cmm_address", required=True, help="The CMM controller, HOST:PORT.")
+@click.option("--scene", "scene_path", type=click.Path(path_type=Path), required=True,
+              help="scene.toml (or its folder): the collision world.")
+@click.option("--rerun", "rerun_path", type=click.Path(path_type=Path), default=None,
+              help="Save a Rerun recording (.rrd): probe position, checked moves, refusals.")
+@click.option("--allow", "allow", default=None,
+              help="Commands passed on unchecked (comma separated): unknown or "
+                   "unpredictable ones the guard would refuse.")
+@click.option("--log", "log_path", type=click.Path(path_type=Path), default=None,
+              help="JSON-lines decision log (appended).")
+@click.option("--refuse-warn", is_flag=True,
+              help="Refuse moves closer than the scene's clearance_mm too.")
+@click.option("--allow-enable-user", is_flag=True,
+              help="Pass EnableUser (the operator's moves cannot be checked).")
+@click.option("--home", "home", default=None,
+              help="Head pivot at Home, X,Y,Z in mm (when the scene has no machine model).")
+@click.option("--connections", default=0, show_default=True, type=int,
+              help="Exit after serving this many client connections (0: run until Ctrl-C).")
+@pass_console
+def guard(console: Console, listen: str, cmm_address: str, scene_path: Path,
+          rerun_path: Path | None, allow: str | None, log_path: Path | None,
+          refuse_warn: bool, allow_enable_user: bool, home: str | None,
+          connections: int) -> int:
+    """Run the collision guard between measuring software and a CMM (I++ DME proxy).
+
+    Every command that can move the machine is checked against the scene
+    before it is passed on; a predicted collision is refused with error 8001
+    and the guard then answers 0514 until ClearAllErrors.  Prints the guard's
+    statistics as JSON when it stops.
+    """
+    from cmmvision.collision.engine import Engine
+    from cmmvision.collision.scene import load_scene
+    from cmmvision.collision.world import World
+    from cmmvision.monitor.guard import Guard, GuardPolicy
+    from cmmvision.viz.rerun_log import Recorder
+
+    host, port = _address(listen, "--listen")
+    cmm = _address(cmm_address, "--cmm")
+    if connections < 0:
+        raise InputError(f"--connections {connections}", where="--connections",
+                         expected="0 or more")
+    home_mm = None
+    if home is not None:
+        try:
+            vals = tuple(float(v) for v in home.split(","))
+        except ValueError:
+            vals = ()
+        if len(vals) != 3:
+            raise InputError(f"bad value {home!r}", where="--home", expected="X,Y,Z in mm")
+        home_mm = (vals[0], vals[1], vals[2])
+    policy = GuardPolicy(refuse=frozenset({"collision", "warn"} if refuse_warn
+                                          else {"collision"}),
+                         allow=_command_names(allow), allow_enable_user=allow_enable_user,
+                         home_pivot_mm=home_mm)
+    scene = load_scene(scene_path)
+    world = World.from_scene(scene)
+    recorder = (Recorder("cmmvision-guard", rerun_path) if rerun_path is not None
+                else Recorder.disabled())
+    g = Guard(world, Engine(world), cmm, policy=policy, recorder=recorder, log_path=log_path)
+
+    async def main() -> None:
+        try:
+            tcp = await g.start((host, port))
+        except OSError as exc:
+            raise InputError(f"cannot listen on {host}:{port} ({exc.strerror or exc})",
+                             where="--listen", expected="a free local address") from None
+        from cmmvision.ippdme.transport import server_address
+
+        h, p = server_address(tcp)
+        console.info(f"guard listening on {h}:{p}, CMM {cmm[0]}:{cmm[1]}, scene "
+                     f"{scene.path or scene_path} ({len(world)} objects)")
+        async with tcp:
+            while connections == 0 or g.stats.connections < connections or g.state is not None:
+                await asyncio.sleep(0.05)
+
+    try:
+        asyncio.run(main())
+    except KeyboardInterrupt:
+        console.info("stopped")
+    finally:
+        g.close()
+    console.json(g.stats.to_json())
+    return 0
