@@ -1,0 +1,457 @@
+"""The I++ DME server side: sessions, queues, transaction order, error state, daemons.
+
+Most tests talk raw wire lines to an :class:`IppServer` over the in-memory
+network, so the exact lines and their order are asserted; one TCP smoke test.
+"""
+
+from __future__ import annotations
+
+import asyncio
+from collections.abc import Awaitable, Callable
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pytest
+
+from cmmvision.cli import run as cli_run
+from cmmvision.collision.scene import Scene, scene_from_dict
+from cmmvision.ippdme.client import Client
+from cmmvision.ippdme.protocol import Response, parse_response, prop
+from cmmvision.ippdme.server import IppServer
+from cmmvision.ippdme.simulator import VirtualCMM
+from cmmvision.ippdme.transport import LineStream, MemoryNetwork, open_connection, server_address
+
+
+class Wire:
+    """Raw lines to and from the server; every received line is kept in ``lines``."""
+
+    def __init__(self, stream: LineStream) -> None:
+        self.stream = stream
+        self.lines: list[str] = []
+
+    async def send(self, *lines: str) -> None:
+        for line in lines:
+            await self.stream.write_line(line)
+
+    async def read(self, timeout: float = 10.0) -> str:
+        line = await self.stream.read_line(timeout=timeout)
+        parse_response(line)  # every server line is well formed
+        self.lines.append(line)
+        return line
+
+    async def until(self, last: str, timeout: float = 10.0) -> list[str]:
+        """Read up to and including the line ``last``; returns those lines."""
+        got = []
+        while True:
+            line = await self.read(timeout)
+            got.append(line)
+            if line == last:
+                return got
+
+    async def transact(self, line: str) -> list[str]:
+        """Send one command and read to its ``%`` (other tags' lines included)."""
+        await self.send(line)
+        return await self.until(f"{line[:5]} %")
+
+    async def quiet(self, seconds: float = 0.2) -> list[str]:
+        """Lines arriving within ``seconds`` (expecting none, usually)."""
+        got = []
+        try:
+            while True:
+                got.append(await self.read(seconds))
+        except TimeoutError:
+            return got
+
+
+def box_scene(tmp_path: Path) -> Scene:
+    data = {"units": "mm",
+            "object": [{"name": "cube", "box_mm": [100.0, 100.0, 100.0],
+                        "translation_mm": [200.0, 200.0, 50.0]}]}
+    return scene_from_dict(data, file=tmp_path / "scene.toml")
+
+
+def run(body: Callable[[Wire], Awaitable[Any]], cmm: VirtualCMM | None = None,
+        server: IppServer | None = None) -> Any:
+    async def main() -> Any:
+        net = MemoryNetwork()
+        srv = server or IppServer(cmm or VirtualCMM(speed_factor=50.0))
+        await net.start_server(srv.handle, "cmm")
+        wire = Wire(await net.open_connection("cmm"))
+        try:
+            return await body(wire)
+        finally:
+            await wire.stream.aclose()
+    return asyncio.run(asyncio.wait_for(main(), 60))
+
+
+def kinds(lines: list[str], tag: str) -> list[str]:
+    return [line[6] for line in lines if line.startswith(tag)]
+
+
+def error_codes(lines: list[str], tag: str) -> list[int]:
+    out = []
+    for line in lines:
+        r = parse_response(line)
+        if r.tag == tag and r.error is not None:
+            out.append(r.error.code)
+    return out
+
+
+def assert_transaction_order(lines: list[str]) -> None:
+    """Each tag's lines: & first, % last; no command-tag line after a later tag's start
+    before the earlier % (the ordering rule), E-tag lines exempt."""
+    seen_done: set[str] = set()
+    open_order: list[str] = []
+    for line in lines:
+        r: Response = parse_response(line)
+        if r.tag.startswith("E"):
+            continue
+        if r.kind == "&":
+            open_order.append(r.tag)
+            continue
+        assert r.tag not in seen_done, f"line after % for {r.tag}: {line}"
+        # every command-tag transaction acked before this one must be complete
+        idx = open_order.index(r.tag)
+        for earlier in open_order[:idx]:
+            assert earlier in seen_done, f"{line!r} before the % of {earlier}"
+        if r.kind == "%":
+            seen_done.add(r.tag)
+
+
+# ------------------------------------------------------------------ sessions
+def test_commands_outside_a_session_are_refused() -> None:
+    async def body(w: Wire) -> None:
+        assert await w.transact("00001 Get(X())") == [
+            "00001 &", '00001 ! Error(3, 0507, "Get", "Illegal command")', "00001 %"]
+        assert await w.transact("00002 StartSession()") == ["00002 &", "00002 %"]
+        got = await w.transact("00003 StartSession()")
+        assert error_codes(got, "00003") == [8]
+        await w.transact("00004 ClearAllErrors()")
+        got = await w.transact("00005 Get(X(), Y())")
+        assert kinds(got, "00005") == ["&", "#", "%"]
+        assert await w.transact("00006 EndSession()") == ["00006 &", "00006 %"]
+        got = await w.transact("00007 Home()")
+        assert error_codes(got, "00007") == [507]
+        assert await w.transact("00008 EndSession()") == ["00008 &", "00008 %"]
+    run(body)
+
+
+def test_bad_tag_is_answered_under_e0000_only() -> None:
+    async def body(w: Wire) -> None:
+        await w.transact("00001 StartSession()")
+        await w.send("0x001 Get(X())")
+        line = await w.read()
+        assert line.startswith("E0000 ! Error(2, 0001, ")
+        assert await w.quiet() == []                     # no & or % for it
+        # not an error state: the session goes on
+        got = await w.transact("00002 Get(X())")
+        assert kinds(got, "00002") == ["&", "#", "%"]
+    run(body)
+
+
+def test_malformed_lines_get_their_own_tag_and_the_error_state() -> None:
+    async def body(w: Wire) -> None:
+        await w.transact("00001 StartSession()")
+        got = await w.transact("00002 Get(X(1,,2))")
+        assert kinds(got, "00002") == ["&", "!", "%"]
+        assert error_codes(got, "00002")[0] in (502, 509)
+        got = await w.transact("00003 Get(X())")
+        assert error_codes(got, "00003") == [514]       # error state: ClearAllErrors first
+        await w.transact("00004 ClearAllErrors()")
+        got = await w.transact("00005 NoSuchCommand()")
+        assert error_codes(got, "00005") == [507]
+        got = await w.transact("E0006 GetErrStatusE()")
+        assert got == ["E0006 &", "E0006 # ErrStatus(1)", "E0006 %"]
+    run(body)
+
+
+def test_illegal_bytes_and_long_lines_are_0007_and_the_server_stays_up() -> None:
+    async def body(w: Wire) -> None:
+        await w.transact("00001 StartSession()")
+        w.stream.write_raw(b"00002 Get(X(\xff))\r\n")
+        got = await w.until("00002 %")
+        assert error_codes(got, "00002") == [7]
+        await w.transact("00003 ClearAllErrors()")
+        w.stream.write_raw(b"00004 Get(" + b"X()," * 20000 + b"X())\r\n")
+        got = await w.until("00004 %")
+        assert error_codes(got, "00004") == [7]
+        await w.transact("00005 ClearAllErrors()")
+        got = await w.transact("00006 Get(X())")
+        assert kinds(got, "00006") == ["&", "#", "%"]
+    run(body)
+
+
+# ------------------------------------------------------- queues and ordering
+def test_transactions_complete_in_order_while_a_move_runs() -> None:
+    async def body(w: Wire) -> None:
+        await w.transact("00001 StartSession()")
+        await w.transact("00002 Home()")
+        await w.transact("00003 SetProp(Tool.GoToPar.Speed(50))")
+        # a 2 s (simulated) move, then queued commands, one of them malformed
+        await w.send("00004 GoTo(X(100))", "00005 Get(X())", "00006 IsHomed()",
+                     "E0007 GetErrStatusE()")
+        got = await w.until("00006 %")
+        assert_transaction_order(w.lines)
+        # the E-tagged command overtakes the running move
+        assert got.index("E0007 %") < got.index("00004 %")
+        # Get runs after the move: it sees the target
+        assert "00005 # X(100)" in got
+        assert got.index("00004 %") < got.index("00005 &") or \
+            got.index("00005 &") < got.index("00004 %")  # acks come on receipt
+        assert got.index("00005 &") < got.index("00004 %")
+    run(body)
+
+
+def test_an_error_aborts_the_pending_commands_with_0006() -> None:
+    async def body(w: Wire) -> None:
+        await w.transact("00001 StartSession()")
+        await w.transact("00002 Home()")
+        await w.send("00003 GoTo(X(1000000))", "00004 Get(X())", "00005 GoTo(X(10))")
+        got = await w.until("00005 %")
+        assert_transaction_order(w.lines)
+        assert error_codes(got, "00003") == [1008]
+        assert error_codes(got, "00004") == [6]
+        assert error_codes(got, "00005") == [6]
+        got = await w.transact("00006 Get(X())")
+        assert error_codes(got, "00006") == [514]
+        got = await w.transact("00007 GetXtdErrStatus()")
+        assert kinds(got, "00007") == ["&", "#", "#", "%"]
+        await w.transact("00008 ClearAllErrors()")
+        got = await w.transact("E0009 GetErrStatusE()")
+        assert "E0009 # ErrStatus(0)" in got
+    run(body)
+
+
+def test_aborte_stops_motion_and_fails_running_and_pending() -> None:
+    cmm = VirtualCMM(speed_factor=10.0)
+
+    async def body(w: Wire) -> None:
+        await w.transact("00001 StartSession()")
+        await w.transact("00002 Home()")
+        await w.transact("00003 SetProp(Tool.GoToPar.Speed(20))")
+        start = cmm.tip_machine_mm()
+        await w.send("00004 GoTo(X(200))", "00005 Get(X())", "00006 Home()")
+        await w.until("00006 &")
+        await asyncio.sleep(0.2)
+        assert cmm.moving
+        got = await w.transact("E0007 AbortE()")
+        # running and pending end with 0006 each, AbortE's % comes last
+        assert got[-1] == "E0007 %"
+        assert error_codes(got, "00004") == [6]
+        assert error_codes(got, "00005") == [6]
+        assert error_codes(got, "00006") == [6]
+        assert_transaction_order(w.lines)
+        assert not cmm.moving
+        stopped = cmm.tip_machine_mm()
+        assert 0 < stopped[0] - start[0] < 200              # stopped part-way
+        await asyncio.sleep(0.2)
+        assert cmm.tip_machine_mm() == pytest.approx(stopped)  # and stays there
+        got = await w.transact("00008 Get(X())")
+        assert error_codes(got, "00008") == [514]
+        await w.transact("00009 ClearAllErrors()")
+        got = await w.transact("00010 Get(X())")
+        r = parse_response(got[1])
+        assert r.item("X") is not None and r.item("X").value() == pytest.approx(stopped[0])  # type: ignore[union-attr]
+    run(body, cmm)
+
+
+def test_flow_control_delays_acks_when_the_queue_is_full() -> None:
+    cmm = VirtualCMM(speed_factor=10.0)
+    server = IppServer(cmm, max_pending=2)
+
+    async def body(w: Wire) -> None:
+        await w.transact("00001 StartSession()")
+        await w.transact("00002 Home()")
+        await w.transact("00003 SetProp(Tool.GoToPar.Speed(50))")
+        await w.send("00004 GoTo(X(50))", "00005 Get(X())", "00006 Get(X())",
+                     "00007 Get(X())", "00008 Get(X())")
+        early = await w.quiet(0.1)
+        assert "00004 &" in early and "00008 &" not in early   # acks held back
+        got = early + await w.until("00008 %")
+        assert_transaction_order(w.lines)
+        assert all(kinds(got, f"0000{k}") == ["&", "#", "%"] for k in (5, 6, 7, 8))
+    run(body, server=server)
+
+
+# ------------------------------------------------------------------- daemons
+def test_on_move_report_streams_while_moving_and_stops_cleanly() -> None:
+    cmm = VirtualCMM(speed_factor=10.0)
+
+    async def body(w: Wire) -> None:
+        await w.transact("00001 StartSession()")
+        await w.transact("00002 Home()")
+        await w.transact("00003 SetProp(Tool.GoToPar.Speed(100), Tool.GoToPar.Accel(1000))")
+        assert await w.transact("E0004 OnMoveReportE(Dis(10), X(), Y(), Z())") == [
+            "E0004 &", "E0004 %"]
+        assert await w.quiet(0.2) == []                       # no reports at rest
+        got = await w.transact("00005 GoTo(X(100), Y(0), Z(300))")
+        reports = [parse_response(x) for x in got if x.startswith("E0004 #")]
+        assert len(reports) >= 5
+        pts = np.array([[a.value() for a in r.items] for r in reports])  # type: ignore[union-attr]
+        steps = np.linalg.norm(np.diff(pts, axis=0), axis=1)
+        assert np.all(steps >= 10 - 1e-9)                            # Dis semantics
+        assert [r.items and [a.path for a in r.items] for r in reports][0] == ["X", "Y", "Z"]  # type: ignore[union-attr]
+        got = await w.transact("E0006 OnMoveReportE(Time(1), X())")
+        got = await w.transact("E0004 OnMoveReportE(Time(1), X())")
+        assert error_codes(got, "E0004") == [515]            # already running
+        await w.transact("00007 ClearAllErrors()")
+        await w.send("00008 GoTo(X(0))")
+        await asyncio.sleep(0.3)
+        got = await w.transact("00009 StopDaemon(E0004)")     # queued behind the move
+        assert got.index("00008 %") < got.index("00009 %")
+        assert any(x.startswith("E0004 #") for x in got)
+        await w.transact("00010 GoTo(X(50))")
+        assert not any(x.startswith("E0004") for x in w.lines[w.lines.index("00009 %"):])
+        got = await w.transact("00016 StopDaemon(E0004)")
+        assert error_codes(got, "00016") == [513]
+        await w.transact("00011 ClearAllErrors()")
+        assert kinds(await w.transact("00012 StopAllDaemons()"), "00012") == ["&", "%"]
+        got = await w.transact("00013 StopAllDaemons()")
+        assert error_codes(got, "00013") == [512]            # a warning ...
+        got = await w.transact("E0014 GetErrStatusE()")
+        assert "E0014 # ErrStatus(0)" in got                 # ... not an error state
+    run(body, cmm)
+
+
+def test_time_daemon_reports_at_most_ten_per_second() -> None:
+    cmm = VirtualCMM(speed_factor=1.0)
+
+    async def body(w: Wire) -> None:
+        await w.transact("00001 StartSession()")
+        cmm.homed = True
+        await w.transact("00002 SetProp(Tool.GoToPar.Speed(100), Tool.GoToPar.Accel(3000))")
+        await w.transact("E0003 OnMoveReportE(Time(0.1), Dis(0), X())")
+        x0 = cmm.tip_machine_mm()[0]
+        t0 = asyncio.get_running_loop().time()
+        got = await w.transact(f"00004 GoTo(X({x0 + 60:g}))")
+        seconds = asyncio.get_running_loop().time() - t0
+        n = sum(1 for x in got if x.startswith("E0003 #"))
+        assert 2 <= n <= 10 * seconds + 1
+    run(body, cmm)
+
+
+def test_daemon_reports_once_after_a_virtual_move() -> None:
+    async def body(w: Wire) -> None:
+        await w.transact("00001 StartSession()")
+        await w.transact("E0002 OnMoveReportE(Time(1), X(), Y(), Z())")
+        await w.transact("00003 SetCsyTransformation(PartCsy, 10, 0, 0, 0, 0, 0)")
+        await w.transact("00004 SetCoordSystem(PartCsy)")
+        got = await w.quiet(0.5)
+        assert len([x for x in got if x.startswith("E0002 #")]) == 1
+    run(body)
+
+
+def test_end_session_stops_daemons() -> None:
+    async def body(w: Wire) -> None:
+        await w.transact("00001 StartSession()")
+        await w.transact("E0002 OnMoveReportE(Time(0.1), X())")
+        await w.transact("00003 EndSession()")
+        await w.transact("00004 StartSession()")
+        got = await w.transact("00005 StopDaemon(E0002)")
+        assert error_codes(got, "00005") == [513]
+    run(body)
+
+
+# -------------------------------------------------------------- connections
+def test_one_client_at_a_time_and_state_survives_a_disconnect() -> None:
+    cmm = VirtualCMM(speed_factor=20.0)
+
+    async def main() -> None:
+        net = MemoryNetwork()
+        server = IppServer(cmm)
+        await net.start_server(server.handle, "cmm")
+        first = Wire(await net.open_connection("cmm"))
+        await first.transact("00001 StartSession()")
+        await first.transact("00002 Home()")
+        second = Wire(await net.open_connection("cmm"))
+        await second.send("00001 StartSession()")
+        with pytest.raises(TimeoutError):
+            await second.read(0.3)                           # waits for the first client
+        await first.send("00003 GoTo(X(300))")
+        await first.until("00003 &")
+        first.stream.abort()                                 # drop mid-move
+        assert await second.until("00001 %") == ["00001 &", "00001 %"]
+        assert not cmm.moving                                # the move was stopped
+        got = await second.transact("00002 IsHomed()")
+        assert "00002 # IsHomed(1)" in got                   # the machine keeps its state
+        await second.stream.aclose()
+        assert server.connections == 2
+    asyncio.run(asyncio.wait_for(main(), 30))
+
+
+def test_unsolicited_events_use_e0000() -> None:
+    cmm = VirtualCMM()
+    server = IppServer(cmm)
+
+    async def body(w: Wire) -> None:
+        await w.transact("00001 StartSession()")
+        assert server.post_event(prop("KeyPress", "Done"))
+        assert await w.read() == 'E0000 # KeyPress("Done")'
+        from cmmvision.ippdme.protocol import Error
+        server.post_error(Error.from_code(500, "EmergencyStop"))
+        assert await w.read() == 'E0000 ! Error(3, 0500, "EmergencyStop", "Emergency stop")'
+        got = await w.transact("E0002 GetErrStatusE()")
+        assert "E0002 # ErrStatus(1)" in got
+    run(body, server=server)
+
+
+def test_collision_program_run_directly_reports_2504(tmp_path: Path) -> None:
+    """What the guard test contrasts with: no guard, the machine crashes."""
+    cmm = VirtualCMM(box_scene(tmp_path), speed_factor=100.0)
+
+    async def body(w: Wire) -> None:
+        for line in ("00001 StartSession()", "00002 Home()",
+                     "00003 GoTo(X(200), Y(200), Z(300))"):
+            got = await w.transact(line)
+            assert not error_codes(got, line[:5])
+        got = await w.transact("00004 GoTo(X(200), Y(200), Z(0))")
+        assert got[1:] == ['00004 ! Error(3, 2504, "GoTo", "Collision")', "00004 %"]
+        pos = cmm.tip_machine_mm()
+        assert pos[2] > 100.0                                 # stopped at the cube's top
+    run(body, cmm)
+
+
+def test_tcp_smoke() -> None:
+    async def main() -> None:
+        server = IppServer(VirtualCMM(speed_factor=50.0))
+        tcp = await server.serve_tcp("127.0.0.1", 0)
+        host, port = server_address(tcp)
+        assert host == "127.0.0.1"
+        async with tcp:
+            client = Client(await open_connection(host, port))
+            await client.start_session()
+            await client.home()
+            await client.goto(10, 20, 30)
+            assert await client.get_position() == pytest.approx((10, 20, 30))
+            await client.end_session()
+            await client.close()
+    asyncio.run(asyncio.wait_for(main(), 30))
+
+
+def test_server_survives_the_client_vanishing_with_lines_pending() -> None:
+    cmm = VirtualCMM(speed_factor=20.0)
+
+    async def main() -> None:
+        net = MemoryNetwork()
+        server = IppServer(cmm)
+        await net.start_server(server.handle, "cmm")
+        w = Wire(await net.open_connection("cmm"))
+        await w.send("00001 StartSession()", "00002 Home()",
+                     "E0003 OnMoveReportE(Time(0.1), X())", "00004 GoTo(X(100))")
+        await w.stream.aclose()
+        await asyncio.sleep(0.3)
+        assert not server.connected
+        w2 = Wire(await net.open_connection("cmm"))
+        assert await w2.transact("00001 StartSession()") == ["00001 &", "00001 %"]
+        await w2.stream.aclose()
+    asyncio.run(asyncio.wait_for(main(), 30))
+
+
+# -------------------------------------------------------------------- CLI
+def test_serve_rejects_bad_input(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    assert cli_run(["serve", "--scene", str(tmp_path / "missing.toml")]) == 2
+    assert "file not found" in capsys.readouterr().err
+    assert cli_run(["serve", "--speed-factor", "0"]) == 2
+    assert "--speed-factor" in capsys.readouterr().err
+    assert cli_run(["serve", "--port", "70000"]) == 2
