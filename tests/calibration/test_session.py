@@ -161,3 +161,27 @@ def test_truth_bad_format(tmp_path):
     p.write_text(json.dumps({"format": "other"}))
     with pytest.raises(InputError, match=r"truth\.json: format: format is 'other'"):
         load_truth(tmp_path)
+
+
+@pytest.mark.slow
+def test_session_full_paper_preset_as_documented(tmp_path, capsys):
+    """The exact command of the issue: the whole paper session (10 groups x 10 positions)."""
+    out = tmp_path / "paper"
+    assert run(["-q", "simulate", "session", "--preset", "paper", "--out", str(out)]) == 0
+    assert capsys.readouterr().out.strip() == (
+        f"{out}: 100 images in 10 groups (0 bad rows), preset paper, seed 20240")
+    s = load_session(out)
+    assert len(s.rows) == 100 and s.groups == list(range(10))
+    assert all(len(s.rows_of(g)) == 10 for g in s.groups)
+    truth = load_truth(out)
+    diam = np.array([2 * o.extra["ellipse"]["semi_axes_px"][1] for o in truth.observations])
+    assert diam.min() >= 30 and diam.max() <= 300 * 1.05
+    assert diam.min() < 40 and diam.max() > 200     # near and far in every session
+    for o in truth.observations:
+        c, (a, _) = np.array(o.extra["ellipse"]["center_px"]), o.extra["ellipse"]["semi_axes_px"]
+        assert np.all(c - a >= 0) and c[0] + a <= 1279 and c[1] + a <= 1023
+    cmm = np.array([o.cmm_mm for o in truth.observations])
+    assert np.all(np.ptp(cmm, axis=0) > [200, 300, 150])   # spread through the CMM volume
+    fs = cv2.FileStorage(str(s.camera_path), cv2.FILE_STORAGE_READ)
+    assert fs.getNode("camera_matrix").mat().shape == (3, 3)
+    fs.release()
