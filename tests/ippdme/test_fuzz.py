@@ -137,7 +137,7 @@ args = st.recursive(
 )
 
 
-@FUZZ
+@settings(max_examples=150, deadline=1000, suppress_health_check=[HealthCheck.too_slow])
 @given(names.filter(lambda n: not n.endswith("E")), st.integers(1, 99999),
        st.lists(args, max_size=5))
 def test_fuzz_format_then_parse_is_identity_for_any_well_formed_command(
