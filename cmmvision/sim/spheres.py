@@ -708,7 +708,13 @@ def render_frame_intensity(
     if opts.psf_sigma_px > 0:
         k = 2 * int(np.ceil(4.0 * opts.psf_sigma_px)) + 1
         whole = opts.clutter > 0 or opts.occluder is not None
-        boxes = [(0, 0, camera.width, camera.height)] if whole else rois
+        if whole:
+            boxes = [(0, 0, camera.width, camera.height)]
+        elif len(rois) > 1:  # one union box, so that no pixel is blurred twice
+            boxes = [(min(b[0] for b in rois), min(b[1] for b in rois),
+                      max(b[2] for b in rois), max(b[3] for b in rois))]
+        else:
+            boxes = rois
         for u0, v0, u1, v1 in boxes:
             # blur a box one kernel wider than the rendered region; outside it is flat
             bu0, bv0 = max(u0 - k, 0), max(v0 - k, 0)

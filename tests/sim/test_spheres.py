@@ -214,3 +214,15 @@ def test_render_rejects_bad_input(paper_camera):
         S.render_sphere(paper_camera, (0, 0, 100), 0.0)
     with pytest.raises(ValueError, match="bit_depth must be 8 or 16"):
         S.RenderOptions(bit_depth=12)
+
+
+def test_two_spheres_blur_like_the_whole_frame(paper_camera):
+    """Blurring only the rendered region equals blurring the whole frame."""
+    spec = [S.SphereSpec((-60.0, 0.0, 400.0), 25.0), S.SphereSpec((-40.0, 10.0, 420.0), 25.0)]
+    opts = S.RenderOptions(full_well_e=None, psf_sigma_px=1.2)
+    roi_blur = S.render_frame_intensity(paper_camera, spec, opts)
+    sharp = S.render_frame_intensity(paper_camera, spec,
+                                     S.RenderOptions(**{**opts.__dict__, "psf_sigma_px": 0.0}))
+    k = 2 * int(np.ceil(4 * 1.2)) + 1
+    whole = cv2.GaussianBlur(sharp, (k, k), 1.2, borderType=cv2.BORDER_REPLICATE)
+    np.testing.assert_allclose(roi_blur, whole, atol=1e-12)
