@@ -159,3 +159,11 @@ def test_cli_simulate_presets_lists_builtin(capsys):
     assert names == sorted(list_presets()) and {"paper", "wide", "noisy"} <= set(names)
     paper = next(ln for ln in lines if ln.split()[0] == "paper")
     assert "10x10" in paper and "6 mm" in paper
+
+
+def test_cli_simulate_session_out_is_a_file(tmp_path, capsys):
+    target = tmp_path / "file.txt"
+    target.write_text("x")
+    assert run(["simulate", "session", "--out", str(target), "--groups", "1"]) == 2
+    assert capsys.readouterr().err.strip() == (
+        f"error: {target}: --out: exists and is not a folder")
