@@ -9,6 +9,16 @@ Only pixels near the outline are supersampled (``n x n`` sub-samples, default
 8 x 8): a pixel whose centre ray is farther than ``band_factor`` times the
 pixel's angular half-diagonal from the cone is classified from its centre alone
 (for a smooth ``theta`` the whole pixel then lies on one side of the cone).
+Fully covered pixels within ``shade_band`` band widths of the outline, where the
+shading falls off quickly toward the limb, get a coarser supersampling of their
+shading.  Newton starts from a bilinear interpolation of an exactly undistorted
+8-px lattice (pixel centres) or from the pixel centre's linearisation
+(sub-samples), so one or two iterations finish it.
+
+Accuracy (``benchmarks/bench_render.py``, no distortion, noise 0): the coverage
+centroid lies within 0.002 px of the closed-form conic centre for 30-300 px
+spheres at 8 x 8 sub-samples, and the covered area within 1e-4 of the
+ellipse's.
 
 Shading: a matte white ceramic ball, Lambertian plus ambient,
 ``I = albedo * (ambient + (1 - ambient) * max(0, n . l))`` with ``n`` the
