@@ -227,6 +227,10 @@ def _read_points(path: Path, root: Path) -> list[SessionRow]:
                         raise InputError(f"group is not an integer: {raw!r}", file=path,
                                          where=f"line {lineno}",
                                          expected="an integer group number") from None
+            if not image_suffix_ok(name):
+                raise InputError(f"not an image file name: {name}", file=path,
+                                 where=f"line {lineno}",
+                                 expected="a .png, .tif, .tiff, .jpg, .jpeg, .pgm or .bmp file")
             image = root / name
             if not image.is_file():
                 raise InputError(f"image not found: {name}", file=path, where=f"line {lineno}",

@@ -48,7 +48,7 @@ Truth:
 from __future__ import annotations
 
 from collections.abc import Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from typing import Any
 
 import cv2
@@ -516,7 +516,6 @@ class RenderOptions:
     bit_depth: int = 8
     occluder: Occluder | None = None
     clutter: int = 0
-    extra: dict[str, Any] = field(default_factory=dict, compare=False)
 
     def __post_init__(self) -> None:
         if int(self.supersample) < 1:

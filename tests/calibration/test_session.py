@@ -106,6 +106,16 @@ def test_session_non_numeric_coordinate_names_row(tmp_path, paper_camera):
         load_session(root)
 
 
+def test_session_row_that_is_not_an_image(tmp_path, paper_camera):
+    root = _hand_session(tmp_path, paper_camera)
+    (root / "notes.txt").write_text("x")
+    text = (root / "spheres.csv").read_text().replace("images/g0_4.png", "notes.txt")
+    (root / "spheres.csv").write_text(text)
+    with pytest.raises(InputError, match=r"spheres\.csv: line 6: not an image file name: "
+                                         r"notes\.txt"):
+        load_session(root)
+
+
 def test_session_missing_columns(tmp_path, paper_camera):
     root = _hand_session(tmp_path, paper_camera)
     text = (root / "spheres.csv").read_text().replace("image,group,x_mm,y_mm,z_mm",
