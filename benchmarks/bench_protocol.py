@@ -15,6 +15,10 @@ Run:  .venv/bin/python benchmarks/bench_protocol.py [--lines N] [--seed S]
    parse, lenient response parse, formatting) and lines/s.  The guard's
    budget is 0.2 ms per non-moving command in total, so a parse must be
    well under 50 us.
+3. Transport: wall-clock round trip of one line through an echo peer
+   (write_line -> read_line -> write_line -> read_line) over the in-memory
+   pipe and over TCP loopback, median and p99 over 2000 round trips; this is
+   the floor of what any proxy hop adds.
 
 The seed corpus is a few hand-written lines plus, when present, NIST's
 command and response files (read in place from ``$CMMVISION_NIST_DIR`` or
@@ -24,6 +28,7 @@ command and response files (read in place from ``$CMMVISION_NIST_DIR`` or
 from __future__ import annotations
 
 import argparse
+import asyncio
 import os
 import random
 import statistics
@@ -38,6 +43,13 @@ from cmmvision.ippdme.protocol import (
     format_response,
     parse_command,
     parse_response,
+)
+from cmmvision.ippdme.transport import (
+    LineStream,
+    memory_pipe,
+    open_connection,
+    server_address,
+    start_server,
 )
 
 SEEDS = [
@@ -168,6 +180,45 @@ def speed() -> None:
           f"{worst / 200:.3f} x the guard's 0.2 ms budget")
 
 
+async def _round_trips(client: LineStream, n: int) -> list[float]:
+    line = "00012 GoTo(X(10), Y(20), Z(30))"
+    times = []
+    for _ in range(n):
+        t0 = time.perf_counter()
+        await client.write_line(line)
+        await client.read_line()
+        times.append(time.perf_counter() - t0)
+    return times
+
+
+async def _echo(stream: LineStream) -> None:
+    async for line in stream:
+        await stream.write_line(line)
+
+
+async def _transport(n: int) -> list[tuple[str, list[float]]]:
+    a, b = await memory_pipe()
+    echo = asyncio.create_task(_echo(b))
+    mem = await _round_trips(a, n)
+    await a.aclose()
+    await echo
+    server = await start_server(_echo, port=0)
+    async with server:
+        client = await open_connection(*server_address(server))
+        tcp = await _round_trips(client, n)
+        await client.aclose()
+    return [("memory pipe", mem), ("TCP loopback", tcp)]
+
+
+def transport(n: int = 2000) -> None:
+    print(f"\n3. Transport round trip of one line through an echo peer ({n} trips, wall clock)")
+    print(f"{'link':<16}{'median us':>10}{'p99 us':>10}")
+    for label, times in asyncio.run(_transport(n)):
+        times.sort()
+        print(f"{label:<16}{statistics.median(times) * 1e6:>10.1f}"
+              f"{times[int(len(times) * 0.99)] * 1e6:>10.1f}")
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--lines", type=int, default=100_000)
@@ -175,6 +226,7 @@ def main(argv: list[str] | None = None) -> int:
     args = ap.parse_args(argv)
     crashes = robustness(args.lines, args.seed)
     speed()
+    transport()
     return 1 if crashes else 0
 
 

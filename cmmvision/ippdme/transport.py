@@ -368,8 +368,14 @@ async def start_server(handler: Handler, host: str = "127.0.0.1", port: int = DE
     and do not stop the server.
     """
     async def connected(reader: asyncio.StreamReader, writer: asyncio.StreamWriter) -> None:
-        await _serve_one(handler, LineStream(reader, writer, max_line=max_line,
-                                             max_buffer=max_buffer))
+        stream = LineStream(reader, writer, max_line=max_line, max_buffer=max_buffer)
+        try:
+            await _serve_one(handler, stream)
+        except asyncio.CancelledError:
+            # this task is the top of the connection (shutdown cancels it); ending
+            # it normally avoids Python 3.11's "Exception in callback" log from
+            # StreamReaderProtocol, which calls task.exception() on it
+            writer.transport.abort()
 
     return await asyncio.start_server(connected, host, port, limit=max_buffer)
 
