@@ -66,7 +66,7 @@ def paper_camera() -> Camera:
 
 def sphere_at(camera: Camera, diameter_px: float, off_axis_deg: float,
               azimuth_deg: float = 30.0) -> np.ndarray:
-    """Camera-frame centre (mm) of a sphere imaged ~diameter_px across, off_axis_deg off the axis."""
+    """Camera-frame centre (mm) of a sphere ~diameter_px across, off_axis_deg off the axis."""
     phi, az = np.deg2rad(off_axis_deg), np.deg2rad(azimuth_deg)
     dist = camera.fx * DIAMETER_MM / diameter_px
     d = np.array([np.sin(phi) * np.cos(az), np.sin(phi) * np.sin(az), np.cos(phi)])

@@ -19,7 +19,9 @@ Method
 4. A blob is a sphere when the inliers cover most of the ellipse's perimeter
    (angular coverage >= ``min_coverage``), the axis ratio is that of a sphere's
    image, and the ellipse's inside is filled with foreground.
-5. Candidates from the different levels that describe the same sphere are
+5. A lit sphere is shaded, a flat disc of clutter is not: when shaded
+   candidates exist, the flat ones are dropped (:func:`_shading_ratio`).
+6. Candidates from the different levels that describe the same sphere are
    merged (the lowest level, i.e. the fullest outline, wins); two distinct
    spheres are reported as ambiguous rather than guessed between.
 
@@ -50,6 +52,8 @@ _MAX_COARSE_SIDE_PX = 720
 _N_HYPOTHESES = 48
 #: ... tried in batches of this many, stopping once one fits nearly the whole contour.
 _BATCH = 8
+#: Least interior grey spread (over the edge contrast) of a shaded sphere, see _shading_ratio.
+_MIN_SHADING = 0.2
 #: Fixed pseudo-random generator seed: detection is deterministic.
 _SEED = 20240611
 
@@ -250,7 +254,8 @@ def _residuals_many(pts: np.ndarray, prm: np.ndarray) -> np.ndarray:
     cs, sn = np.cos(prm[:, 4:5]), np.sin(prm[:, 4:5])
     x = cs * dx + sn * dy
     y = -sn * dx + cs * dy
-    rho = np.sqrt((x / prm[:, 2:3]) ** 2 + (y / prm[:, 3:4]) ** 2)
+    rho = np.sqrt((x / np.maximum(prm[:, 2:3], 1e-9)) ** 2
+                  + (y / np.maximum(prm[:, 3:4], 1e-9)) ** 2)
     return np.asarray(np.abs(np.hypot(x, y) * (1.0 - 1.0 / np.maximum(rho, 1e-12))))
 
 
@@ -262,6 +267,7 @@ class _Blob:
     coverage: float
     fill: float
     score: float
+    shading: float
 
 
 def _fit_blob(contour: np.ndarray, mask: np.ndarray, u8: np.ndarray, r_min: float,
@@ -331,7 +337,7 @@ def _fit_blob(contour: np.ndarray, mask: np.ndarray, u8: np.ndarray, r_min: floa
     # edge contrast: brighter just inside than just outside along most of the outline
     if _step_fraction(u8, c, ax, t) < 0.5:
         return None
-    return _Blob(c, ax, t, coverage, fill, coverage * fill)
+    return _Blob(c, ax, t, coverage, fill, coverage * fill, _shading_ratio(u8, c, ax, t))
 
 
 _UNIT_DISC = None
@@ -358,6 +364,43 @@ def _step_fraction(u8: np.ndarray, c: np.ndarray, ax: np.ndarray, t: float) -> f
         v = np.clip(np.rint(c[1] + sn * x + cs * y).astype(np.int64), 0, u8.shape[0] - 1)
         out.append(u8[v, u].astype(np.float64))
     return float(np.mean(out[0] - out[1] > 0.15 * 255))
+
+
+def _shading_ratio(u8: np.ndarray, c: np.ndarray, ax: np.ndarray, t: float) -> float:
+    """How much the inside looks like a lit sphere: Lambert slope over edge contrast.
+
+    The grey level inside the outline (normalised radius <= 0.8, 3 px from the rim) is fitted with
+    the unclipped Lambert model ``I = a + m . n`` (``n`` the normal of the
+    orthographic sphere through the outline); returns ``|m|`` over the edge
+    contrast (median inside minus median just outside), or 0 when the model
+    explains less than half of the variance.  A lit sphere gives about 0.5-1;
+    a flat disc of clutter (a hole, a washer) a few hundredths, a disc crossed
+    by a cable or a plate a poor fit.
+    """
+    # stay 3 coarse px inside: the blurred rim of a small flat disc looks "shaded"
+    q = _unit_disc() * max(0.3, min(0.8, 1.0 - 3.0 / float(ax[1])))
+    cs, sn = np.cos(t), np.sin(t)
+    x, y = q[:, 0] * ax[0], q[:, 1] * ax[1]
+    u = np.clip(np.rint(c[0] + cs * x - sn * y).astype(np.int64), 0, u8.shape[1] - 1)
+    v = np.clip(np.rint(c[1] + sn * x + cs * y).astype(np.int64), 0, u8.shape[0] - 1)
+    inside = u8[v, u].astype(np.float64)
+    phi = np.linspace(0, 2 * np.pi, 48, endpoint=False)
+    xo, yo = 1.25 * ax[0] * np.cos(phi), 1.25 * ax[1] * np.sin(phi)
+    uo = np.clip(np.rint(c[0] + cs * xo - sn * yo).astype(np.int64), 0, u8.shape[1] - 1)
+    vo = np.clip(np.rint(c[1] + sn * xo + cs * yo).astype(np.int64), 0, u8.shape[0] - 1)
+    contrast = max(float(np.median(inside)) - float(np.median(u8[vo, uo])), 1.0)
+    nx = cs * q[:, 0] - sn * q[:, 1]
+    ny = sn * q[:, 0] + cs * q[:, 1]
+    nz = -np.sqrt(np.clip(1.0 - q[:, 0] ** 2 - q[:, 1] ** 2, 0.0, 1.0))
+    design = np.column_stack([np.ones(len(inside)), nx, ny, nz])
+    coef = np.linalg.lstsq(design, inside, rcond=None)[0]
+    resid = inside - design @ coef
+    total = float(np.sum((inside - inside.mean()) ** 2))
+    slope = float(np.linalg.norm(coef[1:]))
+    # noise alone explains nothing: compare the fit with the variance it leaves
+    if total <= 0 or float(np.sum(resid ** 2)) > 0.5 * total:
+        return 0.0
+    return slope / contrast
 
 
 def _fill_fraction(mask: np.ndarray, c: np.ndarray, ax: np.ndarray, t: float) -> float:
@@ -432,7 +475,7 @@ def find_sphere(
             blob = _fit_blob(cont, mask, u8, rs_min, rs_max, rng, min_coverage)
             if blob is not None:
                 found.append((blob, li))
-        if any(b.coverage >= 0.9 for b, _ in found):
+        if any(b.coverage >= 0.9 and b.shading >= _MIN_SHADING for b, _ in found):
             break  # a complete outline: the higher levels cannot do better
     if not found:
         return DetectFailure("no sphere found")
@@ -449,6 +492,10 @@ def find_sphere(
                 break
         if not same:
             distinct.append(blob)
+    # a shaded blob is a sphere, a flat one clutter (a hole, a washer): drop the flat ones
+    distinct = [b for b in distinct if b.shading >= _MIN_SHADING]
+    if not distinct:
+        return DetectFailure("no sphere found (only flat, unshaded blobs)")
     if len(distinct) >= 2:
         best = sorted(distinct, key=lambda b: -b.score)
         a, b = best[0], best[1]

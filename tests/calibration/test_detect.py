@@ -103,6 +103,18 @@ def test_find_sphere_no_sphere(rng):
     assert find_sphere(plates).reason == "no sphere found"
 
 
+def test_find_sphere_ignores_flat_clutter_discs(rng):
+    """Holes and washers are round but flat; the lit sphere is shaded."""
+    sphere = er.render((300, 400), (300.5, 150.5), (40.0, 40.0), blur_sigma_px=0.8,
+                       noise_sigma=0.005, rng=rng)
+    disc = er.render((300, 400), (90.5, 140.5), (45.0, 45.0), blur_sigma_px=0.8,
+                     ambient=0.45, diffuse=0.0)
+    cand = find_sphere(np.maximum(sphere, disc))
+    assert cand and np.linalg.norm(cand.center_px - (300.5, 150.5)) < 1.5
+    res = find_sphere(disc)
+    assert not res and res.reason == "no sphere found (only flat, unshaded blobs)"
+
+
 def test_find_sphere_size_limits():
     img = er.render((300, 300), (150.2, 150.7), (40.0, 40.0), blur_sigma_px=0.8)
     assert find_sphere(img)

@@ -8,7 +8,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from cmmvision.calibration.detect import DetectFailure, find_sphere
+from cmmvision.calibration.detect import DetectFailure, SphereCandidate, find_sphere
 from cmmvision.calibration.edges import EdgeOptions, EdgeResult, extract_edges
 
 _spec = importlib.util.spec_from_file_location(
@@ -61,7 +61,11 @@ def test_extract_edges_uncorrected_edge_sits_inside_the_silhouette():
     assert raw.offset_px == 0.0 and np.isnan(raw.blur_sigma_px)
     # a flat (unshaded) disc has only the small curvature shift sigma^2 / (2 R)
     flat = er.render((170, 170), center, axes, blur_sigma_px=1.0, ambient=0.85, diffuse=0.0)
-    d_flat = er.outline_distance(extract_edges(flat, options=NONE).points_px, center, axes)
+    assert not find_sphere(flat)  # unshaded: find_sphere takes it for clutter
+    cand = SphereCandidate(np.array([80.0, 81.0]), np.array([49.0, 49.0]), 0.0, 49.0,
+                           (0, 0, 170, 170), 1.0, 1.0)
+    d_flat = er.outline_distance(extract_edges(flat, cand, options=NONE).points_px,
+                                 center, axes)
     assert d_flat.mean() == pytest.approx(-(1.0 + 1 / 12) / (2 * 50), abs=0.006)
 
 
