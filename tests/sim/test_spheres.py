@@ -226,3 +226,22 @@ def test_two_spheres_blur_like_the_whole_frame(paper_camera):
     k = 2 * int(np.ceil(4 * 1.2)) + 1
     whole = cv2.GaussianBlur(sharp, (k, k), 1.2, borderType=cv2.BORDER_REPLICATE)
     np.testing.assert_allclose(roi_blur, whole, atol=1e-12)
+
+
+@pytest.mark.parametrize("center", [[0.0, 0.0, 160.0], [95.0, -70.0, 230.0],
+                                    [-150.0, 100.0, 300.0], [260.0, 190.0, 520.0]])
+def test_render_silhouette_matches_exact_outline_polygon(paper_camera, center):
+    """With distortion: the rendered coverage has the area and the centroid of the polygon
+    through 4000 exact outline points (shoelace formulas), independently of any fit."""
+    img = S.render_frame_intensity(paper_camera, [S.SphereSpec(tuple(center), 25.0)], FLAT)
+    v, u = np.nonzero(img)
+    w = img[v, u]
+    centroid = np.array([(w * u).sum(), (w * v).sum()]) / w.sum()
+    p = S.exact_outline_px(paper_camera, center, 25.0, 4000)
+    x, y = p[:, 0], p[:, 1]
+    xn, yn = np.roll(x, -1), np.roll(y, -1)
+    cross = x * yn - xn * y
+    area = cross.sum() / 2
+    poly_centroid = np.array([((x + xn) * cross).sum(), ((y + yn) * cross).sum()]) / (6 * area)
+    assert w.sum() == pytest.approx(abs(area), rel=3e-4)
+    assert np.hypot(*(centroid - poly_centroid)) < 0.005
