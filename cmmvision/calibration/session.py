@@ -180,7 +180,7 @@ def _read_points(path: Path, root: Path) -> list[SessionRow]:
     if not path.is_file():
         raise InputError("file not found", file=path,
                          expected="spheres.csv with columns image,group,x_mm,y_mm,z_mm")
-    with path.open(newline="", errors="replace") as fh:
+    with path.open(newline="", encoding="utf-8-sig", errors="replace") as fh:
         reader = csv.reader(fh)
         try:
             header = next(reader)

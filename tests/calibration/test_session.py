@@ -79,6 +79,14 @@ def test_session_roundtrip_by_hand(tmp_path, paper_camera):
     np.testing.assert_allclose(s.camera.matrix, paper_camera.matrix)
 
 
+def test_session_csv_with_bom_and_crlf(tmp_path, paper_camera):
+    root = _hand_session(tmp_path, paper_camera)
+    text = (root / "spheres.csv").read_text()
+    (root / "spheres.csv").write_bytes(b"\xef\xbb\xbf" + text.replace("\n", "\r\n").encode())
+    s = load_session(root)
+    assert len(s.rows) == 6 and s.rows[-1].line == 7
+
+
 def test_session_group_column_is_optional(tmp_path, paper_camera):
     root = _hand_session(tmp_path, paper_camera)
     lines = (root / "spheres.csv").read_text().splitlines()
