@@ -14,7 +14,8 @@ the tag prefix::
 event tags counted separately, never reusing a tag written in the file).
 :func:`assign_tags` re-tags a command list for sending through a client.
 :func:`read_nist_records` reads NIST's ``.prg``/``.res`` framing (strings
-separated by ``\\\\`` lines, ended by two ``:`` lines) for replays.
+separated by ``\\\\`` lines, ended by two ``:`` lines) and :func:`read_nist_log`
+NIST's recorded client/server traffic (``ClientServerLogs/*.log``), for replays.
 
 Only :func:`read_program` and :func:`read_nist_records` touch files.
 """
@@ -31,7 +32,7 @@ from cmmvision.exceptions import InputError
 from cmmvision.ippdme.protocol import Command, ParseError, is_event_name, parse_command
 
 __all__ = ["ProgramStep", "TagCounter", "parse_program", "read_program", "assign_tags",
-           "read_nist_records", "program_text"]
+           "read_nist_records", "program_text", "LogEntry", "parse_nist_log", "read_nist_log"]
 
 _TAGGED = re.compile(r"[0-9E][0-9]{4} ")
 _NAME = re.compile(r"[A-Za-z][A-Za-z0-9.]*")
@@ -219,3 +220,57 @@ def read_nist_records(path: str | Path) -> list[str]:
         raise InputError("no NIST records found", file=p,
                          expected="strings separated by '\\\\' lines, ended by ':' lines")
     return out
+
+
+class LogEntry(NamedTuple):
+    """One wire line of a NIST client/server log.
+
+    ``direction`` is ``"sent"`` or ``"received"`` as seen by the program that
+    wrote the log; ``time_s`` the time of day in seconds (1 s resolution);
+    ``stamp`` the original ``YY:MM:DD_hh:mm:ss`` text.
+    """
+
+    time_s: float
+    direction: str
+    line: str
+    stamp: str
+
+
+_LOG_LINE = re.compile(r"(\d\d):(\d\d):(\d\d)_(\d\d):(\d\d):(\d\d) (Sent|[Rr]eceived): (.*)")
+
+
+def parse_nist_log(text: str) -> list[LogEntry]:
+    """The wire lines of a NIST log's text (banner and blank lines skipped).
+
+    Each entry looks like ``04:08:12_08:20:57 Sent: 00001 StartSession()``,
+    the line ending CR CR LF; the wire line is returned without line ends.
+    """
+    out: list[LogEntry] = []
+    for raw in text.split("\n"):
+        m = _LOG_LINE.fullmatch(raw.rstrip("\r"))
+        if m is None:
+            continue
+        hh, mm, ss = int(m.group(4)), int(m.group(5)), int(m.group(6))
+        out.append(LogEntry(hh * 3600.0 + mm * 60.0 + ss, m.group(7).lower(), m.group(8),
+                            raw[:17]))
+    return out
+
+
+def read_nist_log(path: str | Path) -> list[LogEntry]:
+    """Read a NIST ``ClientServerLogs/*.log`` file (see :func:`parse_nist_log`).
+
+    Raises
+    ------
+    InputError
+        If the file cannot be read or holds no log line.
+    """
+    p = Path(path)
+    try:
+        text = p.read_bytes().decode("latin-1")
+    except OSError as exc:
+        raise InputError(f"cannot read NIST log: {exc.strerror}", file=p) from exc
+    entries = parse_nist_log(text)
+    if not entries:
+        raise InputError("no log lines found", file=p,
+                         expected="lines like '04:08:12_08:20:57 Sent: 00001 StartSession()'")
+    return entries

@@ -156,3 +156,27 @@ def test_conformance_accepted_records_round_trip_through_the_formatter() -> None
             assert back.error == resp.error
         # canonical output keeps 6 decimals: within half a unit of the 6th decimal
         assert got == pytest.approx(want, abs=5.01e-7, rel=1e-15), text
+
+
+def test_conformance_recorded_nist_traffic_parses() -> None:
+    """Every line of NIST's 64 recorded client/server runs parses (lenient, as a client
+    or proxy reads them), except the deliberately bad commands of the two error files."""
+    from cmmvision.ippdme.program import read_nist_log
+
+    assert NIST is not None
+    logs = sorted((NIST / "testSuiteUtilities" / "I++test_files" / "ClientServerLogs")
+                  .glob("*Client.log"))
+    assert len(logs) == 64
+    entries = bad_commands = 0
+    for log in logs:
+        for entry in read_nist_log(log):
+            entries += 1
+            if entry.direction == "received":
+                parse_response(entry.line)
+                continue
+            try:
+                parse_command(entry.line, strict=False)
+            except ParseError:
+                assert log.name in ("parserCmdErrors_Client.log", "numbersErrorCmd_Client.log")
+                bad_commands += 1
+    assert entries > 6000 and bad_commands == 51

@@ -104,3 +104,21 @@ def test_read_nist_records_framing(tmp_path: Path) -> None:
     (tmp_path / "empty.prg").write_bytes(b"hello\r\n")
     with pytest.raises(InputError, match="no NIST records"):
         read_nist_records(tmp_path / "empty.prg")
+
+
+def test_read_nist_log_entries(tmp_path: Path) -> None:
+    from cmmvision.ippdme.program import LogEntry, read_nist_log
+
+    path = tmp_path / "GoTo_Client.log"
+    path.write_bytes(b"04:08:12_08:20:57 *********** Starting DME file: x.prg **********\r\n"
+                     b"04:08:12_08:20:57 Sent: 00001 StartSession()\r\r\n\r\n"
+                     b"04:08:12_08:20:58 Received: 00001 &\r\r\n\r\n"
+                     b"04:08:12_08:21:00 received: 00001 %\r\r\n")
+    assert read_nist_log(path) == [
+        LogEntry(30057.0, "sent", "00001 StartSession()", "04:08:12_08:20:57"),
+        LogEntry(30058.0, "received", "00001 &", "04:08:12_08:20:58"),
+        LogEntry(30060.0, "received", "00001 %", "04:08:12_08:21:00"),
+    ]
+    (tmp_path / "empty.log").write_text("nothing here\n")
+    with pytest.raises(InputError, match="no log lines"):
+        read_nist_log(tmp_path / "empty.log")
