@@ -145,7 +145,7 @@ def load_session(path: str | Path) -> Session:
         raise InputError("file not found", file=toml_path,
                          expected="a session folder with session.toml (FORMATS.md section 2)")
     try:
-        meta = tomllib.loads(toml_path.read_text(errors="replace"))
+        meta = tomllib.loads(toml_path.read_text(encoding="utf-8-sig", errors="replace"))
     except tomllib.TOMLDecodeError as exc:
         raise InputError(f"not valid TOML: {exc}", file=toml_path) from None
 
