@@ -4,7 +4,8 @@ A *preset* (a TOML file, see ``calibration/presets/*.toml`` and
 ``calibration/README.md``) describes the camera, its pose relative to the CMM,
 the sphere, the CMM volume and noise, how sphere positions are spread over the
 image, the image formation (shading, PSF, sensor noise, bit depth) and the
-nuisances (clutter, a fixture edge occluding the outline, rows without a sphere).
+nuisances (clutter, a fixture edge occluding the outline, extra rows whose image
+shows no sphere or a sphere cut by the image border, listed in ``bad_rows``).
 
 :func:`simulate_session` writes the session folder of FORMATS.md section 2 plus
 ``truth.json`` (section 8).  Positions of one group are drawn as a Latin
