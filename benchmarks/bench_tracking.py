@@ -81,8 +81,10 @@ def accuracy(renderer, cam, cmm2camera, frames: int) -> list[list]:
     for mode in ("table 3-DOF", "free 6-DOF"):
         errs = []
         for _ in range(frames):
-            truths, decals = [], []
-            for i in range(5):
+            truths: list[RigidTransform] = []
+            decals = []
+            while len(truths) < 5:
+                i = len(truths)
                 if mode == "table 3-DOF":
                     t = RigidTransform.from_euler_xyz_deg(
                         (0, 0, rng.uniform(-180, 180)),
@@ -91,6 +93,10 @@ def accuracy(renderer, cam, cmm2camera, frames: int) -> list[list]:
                     t = RigidTransform.from_euler_xyz_deg(
                         (rng.uniform(-15, 15), rng.uniform(-15, 15), rng.uniform(-180, 180)),
                         (rng.uniform(40, 560), rng.uniform(80, 520), rng.uniform(0, 100)))
+                # markers (with their quiet zones) must not overlap
+                if any(np.linalg.norm(t.translation[:2] - u.translation[:2]) < 90.0
+                       for u in truths):
+                    continue
                 truths.append(t)
                 decals.append(MarkerDecal(DICT, 20 + i, 40.0, t))
             img = renderer.render([], decals, rng=rng).image
@@ -101,8 +107,10 @@ def accuracy(renderer, cam, cmm2camera, frames: int) -> list[list]:
                 est = object_pose(refine_corners(img, d, cam), spec, cam, cmm2camera, nominal)
                 errs.append(pose_deviation(est.object2cmm, truths[k]))
         e = np.array(errs)
-        rows.append([mode, len(e), float(np.mean(e[:, 0])), float(np.max(e[:, 0])),
-                     float(np.mean(e[:, 1])), float(np.max(e[:, 1]))])
+        rows.append([mode, f"{len(e)}/{5 * frames}", float(np.mean(e[:, 0])),
+                     float(np.percentile(e[:, 0], 95)), float(np.max(e[:, 0])),
+                     float(np.mean(e[:, 1])), float(np.percentile(e[:, 1], 95)),
+                     float(np.max(e[:, 1]))])
     return rows
 
 
@@ -144,10 +152,11 @@ def main() -> None:
     cam, cmm2camera = paper_workspace_camera()
     renderer = WorkspaceRenderer(cam, cmm2camera)
     print("pose accuracy vs truth (5 markers of 40 mm per frame, random poses on the table)")
-    print(f"{'mode':<14}{'n':>4}{'mean mm':>10}{'max mm':>10}{'mean deg':>10}{'max deg':>10}"
-          f"   target: 0.5 mm, 0.2 deg")
+    print(f"{'mode':<14}{'found':>7}{'mean mm':>9}{'p95 mm':>9}{'max mm':>9}{'mean deg':>10}"
+          f"{'p95 deg':>9}{'max deg':>9}   target: 0.5 mm, 0.2 deg")
     for r in accuracy(renderer, cam, cmm2camera, args.accuracy_frames):
-        print(f"{r[0]:<14}{r[1]:>4}{r[2]:>10.3f}{r[3]:>10.3f}{r[4]:>10.3f}{r[5]:>10.3f}")
+        print(f"{r[0]:<14}{r[1]:>7}{r[2]:>9.3f}{r[3]:>9.3f}{r[4]:>9.3f}{r[5]:>10.3f}"
+              f"{r[6]:>9.3f}{r[7]:>9.3f}")
     rows, render_s = timing(renderer, cam, cmm2camera, args.frames)
     print()
     load = os.getloadavg()[0]

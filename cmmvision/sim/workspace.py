@@ -15,7 +15,8 @@ coordinates with a bicubic spline; the test suite checks that the interpolated
 rays re-project to their pixels within 1e-3 px.
 
 Anti-aliasing is adaptive: a first pass shades one ray per pixel; pixels whose
-surface, marker texel or shade differs from a neighbour are shaded again with
+surface, marker texel or shade differs from a neighbour (and their own
+neighbours, for edges that only clip a pixel's corner) are shaded again with
 ``supersample x supersample`` rays and averaged, which gives the sub-pixel edge
 positions a corner detector needs at a fraction of the cost of supersampling
 everything.  Rendering a 1280x1024 frame takes well under a second.
@@ -417,6 +418,9 @@ class WorkspaceRenderer:
                 edge[:-1, :] |= dv
                 edge[:, 1:] |= dh
                 edge[:, :-1] |= dh
+            # An edge may cut a pixel's corner with every 4-neighbour centre on the same
+            # side: grow the set by one pixel so those are supersampled too.
+            edge = cv2.dilate(edge.astype(np.uint8), np.ones((3, 3), np.uint8)).astype(bool)
             rows, cols = np.nonzero(edge)
             if len(rows):
                 ss = self.supersample

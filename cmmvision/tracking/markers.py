@@ -8,9 +8,10 @@ Pipeline for one frame:
 2. Corners are refined by :func:`refine_corners`: cv2.aruco's corner
    refinement (``CORNER_REFINE_SUBPIX``) is biased toward the inside of a
    blurred convex corner by 0.15-0.2 px on a ~50 px marker, so each side of
-   the black square is instead located by sub-pixel edge points (the
-   mid-level crossing of the intensity profile across the edge, between the
-   local black and white levels, which blur does not move), undistorted
+   the black square is instead located by sub-pixel edge points (the area
+   estimator on the intensity profile across the edge, normalized between the
+   local black and white levels: neither blur nor pixel locking moves it),
+   undistorted
    through the camera model, fitted with a straight line (the sides are straight
    after undistortion), and adjacent lines intersected.  On simulated frames
    this brings the corner error from ~0.2 px to a few hundredths.
@@ -225,19 +226,18 @@ def _side_edges(img: np.ndarray, c: np.ndarray, cells: int) -> list[np.ndarray] 
         pts = base[:, None, :] + offs[None, :, None] * n[None, None, :] - origin
         prof = cv2.remap(crop, pts[..., 0].astype(np.float32), pts[..., 1].astype(np.float32),
                          cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE).astype(np.float64)
-        dark = prof[:, :third].min(axis=1)
-        bright = prof[:, -third:].max(axis=1)
-        level = 0.5 * (dark + bright)
-        above = prof >= level[:, None]
-        idx = np.argmax(above, axis=1)  # first crossing from dark (inside) to bright
-        rows = np.nonzero(((bright - dark) > 20) & (idx > 0))[0]
+        dark = np.median(prof[:, :third], axis=1)
+        bright = np.median(prof[:, -third:], axis=1)
+        contrast = bright - dark
+        rows = np.nonzero(contrast > 20)[0]
         if len(rows) < 4:
             return None
-        i1 = idx[rows]
-        p0 = prof[rows, i1 - 1]
-        p1 = prof[rows, i1]
-        frac = (level[rows] - p0) / np.maximum(p1 - p0, 1e-9)
-        s = offs[i1 - 1] + frac * (offs[1] - offs[0])
+        # Area estimator: for a monotone step, the edge lies where the normalized
+        # profile's integral says; unlike a threshold crossing of interpolated
+        # samples it has no pixel-locking bias (pixel values integrate the step).
+        q = np.clip((prof[rows] - dark[rows, None]) / contrast[rows, None], 0.0, 1.0)
+        step = offs[1] - offs[0]
+        s = offs[-1] - step * (q.sum(axis=1) - 0.5 * (q[:, 0] + q[:, -1]))
         edges.append(base[rows] + s[:, None] * n[None, :])
     return edges
 
@@ -255,11 +255,13 @@ def refine_many(
 ) -> list[MarkerDetection]:
     """Sub-pixel corners from straight-line fits to the black squares' sides.
 
-    For each side, edge points are taken at the mid-level crossing of intensity
-    profiles across the side (between the local black and white levels), over the
-    middle 70 % of the side; they are undistorted to normalized coordinates (one
-    batched Newton solve for all markers) and fitted with a total-least-squares
-    line; adjacent lines meet at the corners.
+    For each side, edge points come from intensity profiles across the side over
+    its middle 70 %: the profile is normalized between the local black and white
+    levels (medians of its ends) and the edge put where its integral says (the
+    area estimator, free of the pixel-locking bias of a threshold crossing); they
+    are undistorted to normalized coordinates (one batched Newton solve for all
+    markers) and fitted with a total-least-squares line; adjacent lines meet at
+    the corners.
 
     Parameters
     ----------
