@@ -17,7 +17,8 @@ point inside the CMM volume; otherwise it is redrawn.
 
 Random numbers: one ``numpy.random.SeedSequence(seed)``; each group and each
 image gets its own child stream, so a session is reproducible bit for bit, and
-a ``--groups`` override keeps the first groups of the full session unchanged.
+a ``--groups`` override keeps the first groups of the full session unchanged
+(for presets without bad rows, which are dealt to the groups in turn).
 """
 
 from __future__ import annotations

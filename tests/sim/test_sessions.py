@@ -72,6 +72,11 @@ def test_session_reproducible_and_seeded(tmp_path):
     c = simulate_session("paper", tmp_path / "c", seed=12, groups=1, positions=6)
     assert (a / "spheres.csv").read_text() == (b / "spheres.csv").read_text()
     assert (a / "spheres.csv").read_text() != (c / "spheres.csv").read_text()
+    # more groups: the first group stays as it was
+    d = simulate_session("paper", tmp_path / "d", seed=11, groups=2, positions=6)
+    la = (a / "spheres.csv").read_text().splitlines()
+    ld = (d / "spheres.csv").read_text().splitlines()
+    assert len(ld) == 13 and ld[:7] == la
     ia = cv2.imread(str(a / "images/g00_p03.png"), cv2.IMREAD_UNCHANGED)
     ib = cv2.imread(str(b / "images/g00_p03.png"), cv2.IMREAD_UNCHANGED)
     np.testing.assert_array_equal(ia, ib)
