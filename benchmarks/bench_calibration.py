@@ -41,7 +41,6 @@ from cmmvision.calibration.pipeline import (
     ImageMeasurement,
     calibrate_measurements,
     calibrate_session,
-    measure_file,
     measure_session,
 )
 from cmmvision.calibration.registration import pose_error
@@ -180,30 +179,52 @@ def bench_monte_carlo(presets: list[str], k: int, n_pos: int, tmp: Path,
 
 
 def bench_speed(tmp: Path, n_images: int) -> None:
+    """Wall time and CPU time (``time.process_time``: robust on a shared, loaded machine)."""
+    from cmmvision.calibration.pipeline import read_image
+
     folder = tmp / "speed"
     simulate_session("paper", folder, seed=7, groups=max(1, n_images // 10), positions=10)
     sess = load_session(folder)
-    times = []
+    stages: dict[str, list[float]] = {k: [] for k in ("read", "find", "edges", "fit", "total")}
+    walls = []
     for r in sess.rows[: min(30, len(sess.rows))]:
-        t0 = time.perf_counter()
-        measure_file(r.image, sess.camera, DEFAULT_METHOD, diameter_mm=sess.diameter_mm)
-        times.append(time.perf_counter() - t0)
-    t0 = time.perf_counter()
+        w0, c0 = time.perf_counter(), time.process_time()
+        img = read_image(r.image)
+        c1 = time.process_time()
+        cand = find_sphere(img)
+        c2 = time.process_time()
+        edges = extract_edges(img, cand)
+        c3 = time.process_time()
+        estimate_center(edges.points_px, sess.camera, DEFAULT_METHOD,
+                        diameter_mm=sess.diameter_mm)
+        c4 = time.process_time()
+        walls.append(time.perf_counter() - w0)
+        for k, v in zip(("read", "find", "edges", "fit", "total"),
+                        (c1 - c0, c2 - c1, c3 - c2, c4 - c3, c4 - c0)):
+            stages[k].append(v)
+    t0, c0 = time.perf_counter(), time.process_time()
     calibrate_session(sess, DEFAULT_METHOD)
-    wall1 = time.perf_counter() - t0
+    wall1, cpu1 = time.perf_counter() - t0, time.process_time() - c0
     t0 = time.perf_counter()
     calibrate_session(sess, DEFAULT_METHOD, processes=2)
     wall2 = time.perf_counter() - t0
-    print("\n## Speed (1280x1024 images, paper preset)")
+    n = len(sess.rows)
+    print("\n## Speed (1280x1024 images, paper preset; CPU = process time of this process)")
     print("| measure | value | target | ratio |")
     print("|---|---|---|---|")
-    med = statistics.median(times) * 1e3
-    print(f"| one image (read, find, edges, fit, centre), median, 1 process | {med:.1f} ms | "
-          f"50 ms | {med / 50:.2f} |")
-    print(f"| {len(sess.rows)}-image session incl. I/O, 1 process | {wall1:.2f} s | "
-          f"{len(sess.rows) / 10:.0f} s | {wall1 / (len(sess.rows) / 10):.2f} |")
-    print(f"| {len(sess.rows)}-image session incl. I/O, 2 processes | {wall2:.2f} s | "
-          f"{len(sess.rows) / 10:.0f} s | {wall2 / (len(sess.rows) / 10):.2f} |")
+    for k in ("read", "find", "edges", "fit"):
+        print(f"| one image, {k}, median CPU | {statistics.median(stages[k]) * 1e3:.1f} ms | | |")
+    med = statistics.median(stages["total"]) * 1e3
+    print(f"| one image (read, find, edges, fit, centre), median CPU, 1 process | {med:.1f} ms "
+          f"| 50 ms | {med / 50:.2f} |")
+    medw = statistics.median(walls) * 1e3
+    print(f"| the same, median wall | {medw:.1f} ms | 50 ms | {medw / 50:.2f} |")
+    print(f"| {n}-image session incl. I/O, 1 process, CPU | {cpu1:.2f} s | {n / 10:.0f} s | "
+          f"{cpu1 / (n / 10):.2f} |")
+    print(f"| {n}-image session incl. I/O, 1 process, wall | {wall1:.2f} s | {n / 10:.0f} s | "
+          f"{wall1 / (n / 10):.2f} |")
+    print(f"| {n}-image session incl. I/O, 2 processes, wall | {wall2:.2f} s | {n / 10:.0f} s | "
+          f"{wall2 / (n / 10):.2f} |")
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -419,7 +419,8 @@ def estimate_center(points_px: Any, camera: Camera, method: str = DEFAULT_METHOD
         d = np.array([xy_c[0], xy_c[1], 1.0])
         return CenterEstimate(method, c_px, d / np.linalg.norm(d), ell_px, ce.rms * f, len(xy))
 
-    ell_n = Ellipse.from_estimate(xy)
+    # the conic method needs the refined ellipse; as the cone fit's start the direct fit will do
+    ell_n = Ellipse.from_estimate(xy, refine=method == "conic")
     if isinstance(ell_n, FailedFit):
         return ell_n
     cone = _cone_axis_from_conic(ell_n)
