@@ -104,6 +104,10 @@ class EdgeOptions:
         (the silhouette position per point, the limb shading share smoothed
         around the outline) rather than shifting all Gaussian edges by the
         pooled offset.
+    profile_smoothing_px : float
+        With ``bias_correction="model"``: Gaussian smoothing (px) of the profiles
+        before the gradient peak is located (the peak only aligns the profiles
+        for the model fit, which measures its shift); 0: none.
     focal_px : float or None
         Focal length of the camera, px: gives the sphere's angular radius (the
         lean of the limb's normals toward the camera) to the shading model;
@@ -125,6 +129,7 @@ class EdgeOptions:
     curvature_tol: float = 0.5
     bias_correction: str = "model"
     per_point_model: bool = True
+    profile_smoothing_px: float = 0.0
     focal_px: float | None = None
     min_points: int = 20
 
@@ -550,6 +555,11 @@ def _fit_shading(coeffs: np.ndarray, origin: np.ndarray, c: np.ndarray, ax: np.n
         tilt = tilt_rad
     if not b_ > 0:
         return None
+    # trust the model only where it explains the inside well
+    e = fun(res.x) * spread
+    v = vals[use]
+    if float(np.sum(e ** 2)) > 0.05 * float(np.sum((v - v.mean()) ** 2)):
+        return None
     light = np.array([np.sin(th) * np.cos(ph), np.sin(th) * np.sin(ph), -np.cos(th)])
     return _Shading(float(a_), float(b_), light, float(tilt))
 
@@ -678,12 +688,17 @@ def _model_shift(pr: np.ndarray, t: np.ndarray, tpk: np.ndarray, shift0: np.ndar
     in every direction (an oblique light makes one side of the limb lit and the
     other dark); blurred with the PSF (:func:`_profile_tables`, 36 sectors) it is
     fitted to every profile for its silhouette position (offset and gain free).
-    Falls back to ``shift0`` (the pooled correction) where a fit fails.
+    Falls back to ``shift0`` (the pooled correction) where a fit fails, and for
+    the whole image when the outline is seen in less than 3/4 of the directions
+    or the shading model leaves more than 5 % of the inside's grey variance
+    unexplained (a dim, noisy sphere under an oblique lamp).
     """
     d = pts - c
     phi = np.arctan2(d[:, 1], d[:, 0])
     seen = np.zeros(48, dtype=bool)
     seen[((phi % (2 * np.pi)) / (2 * np.pi) * 48).astype(np.int64) % 48] = True
+    if seen.sum() < 36:  # the outline must be seen nearly all round to map the shading
+        return shift0
     rho_max = 1.0 - 3.0 * blur / float(np.sqrt(ax[0] * ax[1]))
     shade = _fit_shading(coeffs, origin, c, ax, ang, seen, tilt_rad, rho_max)
     if shade is None:
@@ -738,10 +753,21 @@ def extract_edges(
     if not isinstance(cand, SphereCandidate):
         reason = cand.reason if isinstance(cand, DetectFailure) else "no sphere candidate"
         return _failed(reason, cand)
+    return _extract(grey, cand, cand, opt, passes_left=2)
+
+
+def _extract(grey: np.ndarray, cand: SphereCandidate, band_cand: SphereCandidate,
+             opt: EdgeOptions, passes_left: int) -> EdgeResult:
+    """:func:`extract_edges` with the band around ``band_cand``.
+
+    When the outline fitted to the edge points lies well off the band's centre
+    line (a coarse candidate skewed by an occluder), the search is repeated
+    around the fitted outline (``passes_left`` more times at most).
+    """
     h, w = grey.shape
-    r = float(cand.radius_px)
+    r = float(band_cand.radius_px)
     band = float(opt.band_px) if opt.band_px is not None else max(4.0, 0.05 * r)
-    c0, ax0, ang0 = cand.center_px, cand.semi_axes_px, float(cand.angle_rad)
+    c0, ax0, ang0 = band_cand.center_px, band_cand.semi_axes_px, float(band_cand.angle_rad)
     # ROI holding the band plus the profile half-length
     pad = band + opt.profile_half_px + 3.0
     cs, sn = np.cos(ang0), np.sin(ang0)
@@ -794,6 +820,11 @@ def extract_edges(
     counts: dict[str, int] = {"band": raw_count}
     good_px = agrees & in_b
     foreign = ~agrees
+    if foreign.any():  # a foreign edge is a structure (a chain), not a noise speck
+        fmask0 = np.zeros(roi.shape, np.uint8)
+        fmask0[ev[foreign], eu[foreign]] = 1
+        flab, fsizes = _chains(fmask0)
+        foreign &= fsizes[flab[ev, eu]] >= opt.min_chain_px
     # ---- 2. chains
     good_mask = np.zeros(roi.shape, np.uint8)
     good_mask[ev[good_px], eu[good_px]] = 1
@@ -829,7 +860,14 @@ def extract_edges(
     k1 = int(round(1.0 / step))  # samples per px
     half = k1 // 2 if k1 >= 2 else 1
     # gradient profile (outward decrease) with a 1 px baseline, at t[half:-half]
-    gprof = prof[:, : len(t) - 2 * half] - prof[:, 2 * half:]
+    # with the model correction the peak is only the alignment of the profiles, so it
+    # may be found on a smoothed profile (less noise; its systematic shift is measured
+    # by the pooled model fit like the rest); the paper's estimator uses the raw one
+    pk = prof
+    if opt.bias_correction == "model" and opt.profile_smoothing_px > 0:
+        pk = ndimage.gaussian_filter1d(prof, opt.profile_smoothing_px / step, axis=1,
+                                       mode="nearest")
+    gprof = pk[:, : len(t) - 2 * half] - pk[:, 2 * half:]
     tg = t[half: len(t) - half]
     centre_zone = np.abs(tg) <= 1.0 + 1e-9
     gz = np.where(centre_zone[None, :], gprof, -np.inf)
@@ -902,18 +940,38 @@ def extract_edges(
         cc = sol[:2] + m
         rad2 = sol[2] + sol[:2] @ sol[:2]
         kappa_chain = 1.0 / np.sqrt(rad2) if rad2 > 0 else 0.0
-        # a chain bending away from the sphere centre has the wrong sign
-        if np.dot(cc - m, c1 - m) < 0:
+        # a chain bending away from the sphere (centre of curvature outside) has the
+        # wrong sign; judged against the points' inward normals
+        if float(np.mean(np.sum((cc - pts) * (-nrm[members]), axis=1))) < 0:
             kappa_chain = -kappa_chain
         kappa_ell = float(np.mean(1.0 / rc[members]))
-        sag_noise = 8.0 * sigma / max(len(members), 1) ** 2  # curvature noise scale
-        if abs(kappa_chain - kappa_ell) > opt.curvature_tol * kappa_ell + 4.0 * sag_noise:
+        n_m = float(len(members))
+        # the test only means something when the chain is long enough for the
+        # allowed curvature error to bend it by 3 noise widths (sagitta k L^2 / 8)
+        if opt.curvature_tol * kappa_ell * n_m ** 2 / 8.0 < 3.0 * sigma:
+            continue
+        # curvature noise of a least-squares arc of n unit-spaced points, 4 sigma
+        kappa_noise = 27.0 * sigma / (np.sqrt(n_m) * n_m ** 2)
+        if abs(kappa_chain - kappa_ell) > opt.curvature_tol * kappa_ell + 4.0 * kappa_noise:
             inl[members] = False
     counts["curvature"] = int(inl.sum())
     _ = cidx
     if inl.sum() < opt.min_points:
         return _failed(f"too few edge points after filtering ({int(inl.sum())})", cand,
                        raw_count, counts)
+    # the fitted outline strays from the band's centre line: search again around it
+    probe = c1 + np.array([[np.cos(q), np.sin(q)] for q in np.linspace(0, 2 * np.pi, 16,
+                                                                        endpoint=False)])
+    dirs = probe - c1
+    cs1, sn1 = np.cos(ang1), np.sin(ang1)
+    xr, yr = cs1 * dirs[:, 0] + sn1 * dirs[:, 1], -sn1 * dirs[:, 0] + cs1 * dirs[:, 1]
+    on_fit = c1 + dirs / np.sqrt((xr / ax1[0]) ** 2 + (yr / ax1[1]) ** 2)[:, None]
+    stray = float(np.max(np.abs(_radial_residual(on_fit, c0, ax0, ang0))))
+    if passes_left > 0 and stray > 0.3 * band:
+        refined = SphereCandidate(c1, np.asarray(ax1, dtype=np.float64), float(ang1),
+                                  float(np.sqrt(ax1[0] * ax1[1])), cand.roi_px,
+                                  cand.coverage, cand.score)
+        return _extract(grey, cand, refined, opt, passes_left - 1)
 
     # ---- 5. bias correction from the pooled edge profile
     offset, blur = 0.0, float("nan")
