@@ -226,8 +226,8 @@ def _side_edges(img: np.ndarray, c: np.ndarray, cells: int) -> list[np.ndarray] 
         pts = base[:, None, :] + offs[None, :, None] * n[None, None, :] - origin
         prof = cv2.remap(crop, pts[..., 0].astype(np.float32), pts[..., 1].astype(np.float32),
                          cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE).astype(np.float64)
-        dark = np.median(prof[:, :third], axis=1)
-        bright = np.median(prof[:, -third:], axis=1)
+        dark = prof[:, :third].mean(axis=1)
+        bright = prof[:, -third:].mean(axis=1)
         contrast = bright - dark
         rows = np.nonzero(contrast > 20)[0]
         if len(rows) < 4:
@@ -257,7 +257,7 @@ def refine_many(
 
     For each side, edge points come from intensity profiles across the side over
     its middle 70 %: the profile is normalized between the local black and white
-    levels (medians of its ends) and the edge put where its integral says (the
+    levels (means of its outer thirds) and the edge put where its integral says (the
     area estimator, free of the pixel-locking bias of a threshold crossing); they
     are undistorted to normalized coordinates (one batched Newton solve for all
     markers) and fitted with a total-least-squares line; adjacent lines meet at

@@ -203,10 +203,9 @@ class ObstacleDetector:
         valid = np.ones(img.shape, dtype=bool) if known_mask is None else ~known_mask
         if valid.sum() < 16:
             return np.zeros(img.shape, dtype=bool)
-        # Medians on every 3rd valid block: as robust, a third of the cost.
-        sub = valid.copy()
-        sub.flat[1::3] = False
-        sub.flat[2::3] = False
+        # Medians on every 7th valid block: as robust, a seventh of the cost.
+        sub = np.zeros_like(valid)
+        sub.flat[::7] = valid.flat[::7]
         gain = float(np.median(img[sub])) / max(float(np.median(self._ref[sub])), 1e-6)
         diff = np.abs(img - gain * self._ref)
         ds = diff[sub]
