@@ -142,12 +142,16 @@ def image(console: Console, camera_path: Path, center: str, diameter_mm: float, 
               help="Sphere radius R, mm.")
 @click.option("--distance-mm", type=click.FloatRange(min=0, min_open=True), required=True,
               help="Distance Z of the plane of sphere centres in front of the camera, mm.")
-@click.option("--focal-mm", type=click.FloatRange(min=0, min_open=True), required=True,
-              help="Focal length f, mm.")
+@click.option("--focal-mm", type=click.FloatRange(min=0, min_open=True), default=None,
+              help="Focal length f, mm (pinhole map).")
+@click.option("--camera", "camera_path", type=click.Path(path_type=Path), default=None,
+              help="Instead of --focal-mm: a camera.yaml; the map then includes its lens "
+                   "distortion (exact captured outlines; grid points outside the image are "
+                   "left out).")
 @click.option("--fov-deg", type=click.FloatRange(min=0, max=90, min_open=True, max_open=True),
               default=45.0, show_default=True, help="Field angles tx, ty in [-fov, fov].")
-@click.option("--step-deg", type=click.FloatRange(min=0, min_open=True), default=1.0,
-              show_default=True, help="Grid step of the field angles.")
+@click.option("--step-deg", type=click.FloatRange(min=0, min_open=True), default=None,
+              help="Grid step of the field angles [1; 5 with --camera].")
 @click.option("--out", "out_path", type=click.Path(path_type=Path), default=None,
               help="Heat map PNG; the CSV is written beside it (same name, .csv).")
 @click.option("--csv", "csv_path", type=click.Path(path_type=Path), default=None,
@@ -155,15 +159,26 @@ def image(console: Console, camera_path: Path, center: str, diameter_mm: float, 
 @click.option("--pixel-size-mm", type=click.FloatRange(min=0, min_open=True), default=None,
               help="Pixel pitch, to report the error in pixels too.")
 @pass_console
-def distortion_map_cmd(console: Console, radius_mm: float, distance_mm: float, focal_mm: float,
-                       fov_deg: float, step_deg: float, out_path: Path | None,
-                       csv_path: Path | None, pixel_size_mm: float | None) -> int:
+def distortion_map_cmd(console: Console, radius_mm: float, distance_mm: float,
+                       focal_mm: float | None, camera_path: Path | None, fov_deg: float,
+                       step_deg: float | None, out_path: Path | None, csv_path: Path | None,
+                       pixel_size_mm: float | None) -> int:
     """Exact sensor distance between a sphere's ellipse centre and its centre's image over the
     field (the paper's figure 7); prints mean and max in micrometres."""
     import cv2
+    import numpy as np
 
-    from cmmvision.sim.distortion import distortion_map, draw_map_png, write_map_csv
+    from cmmvision.sim.distortion import (
+        camera_distortion_map,
+        distortion_map,
+        draw_map_png,
+        write_map_csv,
+    )
 
+    if (focal_mm is None) == (camera_path is None):
+        raise InputError("give exactly one of them", where="--focal-mm/--camera",
+                         expected="--focal-mm F for the pinhole map or --camera camera.yaml")
+    step = step_deg if step_deg is not None else (1.0 if camera_path is None else 5.0)
     if out_path is None and csv_path is None:
         raise InputError("nothing to write", where="--out/--csv",
                          expected="--out map.png and/or --csv map.csv")
@@ -173,10 +188,27 @@ def distortion_map_cmd(console: Console, radius_mm: float, distance_mm: float, f
     if distance_mm <= radius_mm:
         raise InputError(f"distance {distance_mm} mm <= radius {radius_mm} mm",
                          where="--distance-mm", expected="a sphere in front of the camera")
-    if step_deg > fov_deg:
-        raise InputError(f"step {step_deg} > fov {fov_deg}", where="--step-deg",
+    if step > fov_deg:
+        raise InputError(f"step {step} > fov {fov_deg}", where="--step-deg",
                          expected="a step no larger than --fov-deg")
-    m = distortion_map(radius_mm, distance_mm, focal_mm, fov_deg, step_deg)
+    if camera_path is not None:
+        from cmmvision.camera import Camera
+
+        cam = Camera.load(camera_path)
+        if cam.pixel_size_mm is None:
+            raise InputError("missing key", file=camera_path, where="pixel_size_mm",
+                             expected="the pixel size, for a map in micrometres")
+        pixel_size_mm = pixel_size_mm or cam.pixel_size_mm
+        m = camera_distortion_map(cam, radius_mm, distance_mm, fov_deg, step,
+                                  progress=console.progress)
+        m = replace(m, note=f"{camera_path.name} with its distortion")
+        if not np.isfinite(m.error_um).any():
+            raise InputError("no sphere of the grid is wholly inside the image",
+                             where="--distance-mm/--fov-deg",
+                             expected="a distance and field that the camera sees")
+    else:
+        assert focal_mm is not None
+        m = distortion_map(radius_mm, distance_mm, focal_mm, fov_deg, step)
     written = []
     if out_path is not None:
         if not cv2.imwrite(str(out_path), draw_map_png(m)):
@@ -187,7 +219,11 @@ def distortion_map_cmd(console: Console, radius_mm: float, distance_mm: float, f
     for p in written:
         console.info(f"wrote {p}")
     tx, ty = m.argmax_deg()
-    line = (f"projection error over {len(m.tx_deg)}x{len(m.ty_deg)} field angles: "
+    n_valid = int(np.isfinite(m.error_um).sum())
+    where = f"{len(m.tx_deg)}x{len(m.ty_deg)} field angles"
+    if n_valid < m.error_um.size:
+        where += f" ({n_valid} inside the image)"
+    line = (f"projection error over {where}: "
             f"mean {m.mean_um:.4f} um, max {m.max_um:.4f} um at tx={tx:g}, ty={ty:g} deg")
     if pixel_size_mm is not None:
         px = 1e-3 / pixel_size_mm

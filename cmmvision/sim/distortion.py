@@ -22,6 +22,12 @@ The map follows the paper: sphere centres ``Z (tan tx, tan ty, 1)`` in the plane
 ``tan(phi) = sqrt(tan^2 tx + tan^2 ty)`` and ``L = Z sqrt(1 + tan^2 phi)``.
 The error depends on the lens only through ``f``: it is the pinhole geometry
 of the sphere, with no lens distortion.
+
+:func:`camera_distortion_map` is the same map for a real camera (``camera.yaml``):
+the distance between the centre of the best-fit ellipse of the exact *captured*
+outline (lens distortion included, :func:`cmmvision.sim.spheres.exact_ellipse_px`)
+and ``cv2.projectPoints`` of the centre, over the grid points whose silhouette
+lies inside the image.
 """
 
 from __future__ import annotations
@@ -35,6 +41,7 @@ import numpy as np
 
 __all__ = [
     "DistortionMap",
+    "camera_distortion_map",
     "distortion_map",
     "draw_map_png",
     "projection_error_mm",
@@ -99,6 +106,8 @@ class DistortionMap:
         Vertical field angles.
     error_um : ndarray, shape (m, n)
         ``error_um[j, i]`` at ``(tx_deg[i], ty_deg[j])``, micrometres.
+    note : str
+        What the map is of (shown on the plot), e.g. "pinhole" or a camera file.
     """
 
     radius_mm: float
@@ -107,6 +116,7 @@ class DistortionMap:
     tx_deg: np.ndarray
     ty_deg: np.ndarray
     error_um: np.ndarray
+    note: str = "pinhole camera (no lens distortion)"
 
     @property
     def mean_um(self) -> float:
@@ -148,14 +158,62 @@ def distortion_map(radius_mm: float, distance_mm: float, focal_mm: float,
                          angles.copy(), angles.copy(), err)
 
 
+def camera_distortion_map(camera: Any, radius_mm: float, distance_mm: float,
+                          fov_deg: float = 45.0, step_deg: float = 5.0,
+                          progress: Any = None) -> DistortionMap:
+    """The projection error of a real camera (distortion included) over the field.
+
+    Parameters
+    ----------
+    camera : cmmvision.camera.Camera
+        Needs ``pixel_size_mm`` (the error is reported in micrometres on the sensor).
+    radius_mm, distance_mm, fov_deg, step_deg : float
+        As :func:`distortion_map`.
+    progress : callable, optional
+        ``progress(iterable, total=..., desc=...)`` wrapping the grid rows.
+
+    Returns
+    -------
+    DistortionMap
+        NaN where the silhouette is not wholly inside the image; ``focal_mm`` is
+        the camera's.
+    """
+    from cmmvision.sim.spheres import exact_ellipse_px, exact_outline_px, true_center_px
+
+    if camera.pixel_size_mm is None:
+        raise ValueError("the camera needs pixel_size_mm for a map in micrometres")
+    base = distortion_map(radius_mm, distance_mm, float(camera.focal_mm), fov_deg, step_deg)
+    err = np.full(base.error_um.shape, np.nan)
+    rows = range(len(base.ty_deg))
+    wrap = progress or (lambda it, **_: it)
+    for j in wrap(rows, total=len(base.ty_deg), desc="field rows"):
+        for i, tx in enumerate(base.tx_deg):
+            ty = base.ty_deg[j]
+            c = distance_mm * np.array([np.tan(np.deg2rad(tx)), np.tan(np.deg2rad(ty)), 1.0])
+            pts = exact_outline_px(camera, c, 2 * radius_mm, 64, uniform="angle")
+            if (pts.min() < 0 or pts[:, 0].max() > camera.width - 1
+                    or pts[:, 1].max() > camera.height - 1):
+                continue
+            ell = exact_ellipse_px(camera, c, 2 * radius_mm, 360)
+            d_px = float(np.hypot(*(ell.center_px - true_center_px(camera, c))))
+            err[j, i] = d_px * camera.pixel_size_mm * 1e3
+    return DistortionMap(base.radius_mm, base.distance_mm, base.focal_mm, base.tx_deg,
+                         base.ty_deg, err, note="camera with its lens distortion")
+
+
 def write_map_csv(path: str | Path, m: DistortionMap) -> Path:
-    """FORMATS.md section 7: ``tx_deg,ty_deg,error_um``, one row per grid point."""
+    """FORMATS.md section 7: ``tx_deg,ty_deg,error_um``, one row per grid point.
+
+    Grid points without a value (NaN: outside a camera's image) are left out.
+    """
     p = Path(path)
     with p.open("w", newline="") as fh:
         w = csv.writer(fh, lineterminator="\n")
         w.writerow(["tx_deg", "ty_deg", "error_um"])
         for j, ty in enumerate(m.ty_deg):
             for i, tx in enumerate(m.tx_deg):
+                if not np.isfinite(m.error_um[j, i]):
+                    continue  # outside the image (camera maps)
                 w.writerow([repr(round(float(tx), 6)), repr(round(float(ty), 6)),
                             f"{m.error_um[j, i]:.6f}"])
     return p
@@ -177,6 +235,9 @@ def draw_map_png(m: DistortionMap, *, cell_px: int | None = None) -> np.ndarray:
     grid = np.flipud(np.clip(norm * 255, 0, 255).astype(np.uint8))  # ty up
     heat = cv2.applyColorMap(cv2.resize(grid, (w, h), interpolation=cv2.INTER_NEAREST),
                              cv2.COLORMAP_VIRIDIS)
+    missing = np.flipud(~np.isfinite(m.error_um)).astype(np.uint8)
+    if missing.any():  # grid points outside a camera's image: grey
+        heat[cv2.resize(missing, (w, h), interpolation=cv2.INTER_NEAREST) > 0] = (190, 190, 190)
     left, top, right, bottom = 90, 60, 150, 70
     canvas = np.full((top + h + bottom, left + w + right, 3), 255, np.uint8)
     canvas[top:top + h, left:left + w] = heat
@@ -213,8 +274,8 @@ def draw_map_png(m: DistortionMap, *, cell_px: int | None = None) -> np.ndarray:
     title = (f"projection error (um): R = {m.radius_mm:g} mm, Z = {m.distance_mm:g} mm, "
              f"f = {m.focal_mm:g} mm")
     cv2.putText(canvas, title, (left, 25), font, 0.5, black, 1, cv2.LINE_AA)
-    cv2.putText(canvas, f"mean {m.mean_um:.4g} um, max {m.max_um:.4g} um", (left, 47), font,
-                0.45, black, 1, cv2.LINE_AA)
+    cv2.putText(canvas, f"{m.note}; mean {m.mean_um:.4g} um, max {m.max_um:.4g} um",
+                (left, 47), font, 0.45, black, 1, cv2.LINE_AA)
     # colour bar
     bx, bw = left + w + 25, 22
     ramp = np.linspace(255, 0, h).astype(np.uint8)[:, None].repeat(bw, axis=1)

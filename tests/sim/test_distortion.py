@@ -12,6 +12,7 @@ from cmmvision.camera import Camera
 from cmmvision.cli import run
 from cmmvision.sim import spheres as S
 from cmmvision.sim.distortion import (
+    camera_distortion_map,
     distortion_map,
     projection_error_mm,
     second_order_error_mm,
@@ -146,3 +147,42 @@ def test_cli_distortion_map_bad_input(tmp_path, capsys):
     assert "nothing to write" in capsys.readouterr().err
     assert run([*base, "--distance-mm", "1000", "--out", str(tmp_path / "m.jpg")]) == 2
     assert "unsupported suffix '.jpg'" in capsys.readouterr().err
+
+
+def test_camera_map_without_distortion_equals_closed_form():
+    cam = Camera.from_focal(4000, 4000, 8.0, 0.0053)   # a sensor wide enough for +-30 deg
+    m = camera_distortion_map(cam, 20.0, 1000.0, 30.0, 10.0)
+    ref = distortion_map(20.0, 1000.0, 8.0, 30.0, 10.0)
+    assert np.all(np.isfinite(m.error_um))
+    np.testing.assert_allclose(m.error_um, ref.error_um, atol=1e-6)
+
+
+def test_camera_map_with_distortion_leaves_out_what_the_image_misses(tmp_path, paper_camera,
+                                                                     capsys):
+    m = camera_distortion_map(paper_camera, 12.5, 300.0, 30.0, 10.0)
+    ref = distortion_map(12.5, 300.0, float(paper_camera.focal_mm), 30.0, 10.0)
+    valid = np.isfinite(m.error_um)
+    assert 0 < valid.sum() < valid.size and valid[3, 3]          # centre in, corners out
+    assert not valid[0, 0] and not valid[-1, -1]
+    diff = np.abs(m.error_um[valid] - ref.error_um[valid])
+    assert diff.max() > 0.05                                     # the lens matters ...
+    assert np.all(diff < 0.6 * ref.error_um[valid] + 0.05)       # ... but does not dominate
+    cam_path = tmp_path / "camera.yaml"
+    paper_camera.save(cam_path)
+    out = tmp_path / "cam.png"
+    assert run(["-q", "simulate", "distortion-map", "--radius-mm", "12.5", "--distance-mm",
+                "300", "--camera", str(cam_path), "--fov-deg", "30", "--step-deg", "10",
+                "--out", str(out)]) == 0
+    text = capsys.readouterr().out
+    assert text.startswith(f"projection error over 7x7 field angles ({int(valid.sum())} inside "
+                           "the image): ")
+    rows = (tmp_path / "cam.csv").read_text().splitlines()
+    assert len(rows) == 1 + valid.sum()
+    # exactly one of --focal-mm and --camera
+    assert run(["simulate", "distortion-map", "--radius-mm", "12.5", "--distance-mm", "300",
+                "--camera", str(cam_path), "--focal-mm", "6", "--out", str(out)]) == 2
+    assert "give exactly one of them" in capsys.readouterr().err
+    Camera(1280, 1024, paper_camera.matrix).save(cam_path)   # no pixel_size_mm
+    assert run(["simulate", "distortion-map", "--radius-mm", "12.5", "--distance-mm", "300",
+                "--camera", str(cam_path), "--out", str(out)]) == 2
+    assert "pixel_size_mm: missing key" in capsys.readouterr().err
