@@ -4,8 +4,13 @@ Pure functions over the engine's results and the scene's thresholds
 (:class:`~cmmvision.collision.scene.Safety`): below ``clearance_mm`` a move is
 a warning, below ``stop_mm`` or touching it is a (predicted) collision.  The
 path check and the guard decide through :func:`decide`, so that later
-refinements (a braking envelope that grows ``stop_mm`` with speed, watchdogs)
-change every decision in one place.
+refinements change every decision in one place.
+
+The live monitor judges positions rather than commanded moves: the braking
+envelope (:class:`BrakingModel`, ``d = v t_r + v^2 / (2 a)``) is swept along
+the current velocity and :func:`judge_position` gives ``clear`` / ``warn`` /
+``stop`` with the pair that decided; :class:`Watchdogs` say when the monitor
+is ``blind`` (no fresh frame or position), which the guard treats as stop.
 """
 
 from __future__ import annotations
@@ -13,6 +18,7 @@ from __future__ import annotations
 import math
 from collections.abc import Iterable
 from dataclasses import dataclass
+from typing import Any
 
 from cmmvision.collision.scene import Safety
 
@@ -86,5 +92,267 @@ def worst(statuses: Iterable[str]) -> str:
     out = "clear"
     for s in statuses:
         if _RANK[s] > _RANK[out]:
+            out = s
+    return out
+
+
+# ------------------------------------------------------------ live monitor
+#
+# The monitor judges a *position* (where the machine is and how fast it goes),
+# not a commanded move: can the machine still stop before it hits something?
+
+MONITOR_STATUSES = ("clear", "warn", "stop", "blind")
+"""Statuses of the live monitor, least to most severe."""
+_MONITOR_RANK = {s: i for i, s in enumerate(MONITOR_STATUSES)}
+
+
+@dataclass(frozen=True)
+class BrakingModel:
+    """How far the machine travels before it stands still.
+
+    Parameters
+    ----------
+    decel_mm_s2 : float
+        Deceleration the controller achieves when stopping, mm/s^2 (> 0).  The
+        virtual CMM's default ``Tool.GoToPar.Accel`` is 500 mm/s^2.
+    reaction_s : float
+        Time from the position sample to the start of braking (monitor latency,
+        controller reaction), s (>= 0).
+    min_speed_mm_s : float
+        Below this speed the machine counts as standing (no envelope sweep).
+    """
+
+    decel_mm_s2: float = 500.0
+    reaction_s: float = 0.05
+    min_speed_mm_s: float = 0.5
+
+    def __post_init__(self) -> None:
+        if not (self.decel_mm_s2 > 0 and math.isfinite(self.decel_mm_s2)):
+            raise ValueError(f"decel_mm_s2 must be a positive number, got {self.decel_mm_s2}")
+        if not (self.reaction_s >= 0 and math.isfinite(self.reaction_s)):
+            raise ValueError(f"reaction_s must be >= 0, got {self.reaction_s}")
+        if not self.min_speed_mm_s >= 0:
+            raise ValueError(f"min_speed_mm_s must be >= 0, got {self.min_speed_mm_s}")
+
+    def distance_mm(self, speed_mm_s: float) -> float:
+        """Stopping distance ``d = v t_r + v^2 / (2 a)`` at speed ``v``, mm."""
+        return braking_distance_mm(speed_mm_s, self.decel_mm_s2, self.reaction_s)
+
+
+def braking_distance_mm(speed_mm_s: float, decel_mm_s2: float, reaction_s: float = 0.0) -> float:
+    """Distance to stand still from speed ``v``: ``v * reaction_s + v^2 / (2 a)``, mm.
+
+    Parameters
+    ----------
+    speed_mm_s : float
+        Current speed (its magnitude is used), mm/s.
+    decel_mm_s2 : float
+        Braking deceleration, mm/s^2 (> 0).
+    reaction_s : float
+        Dead time before braking starts, s.
+
+    Raises
+    ------
+    ValueError
+        If ``decel_mm_s2`` is not positive or ``reaction_s`` negative.
+    """
+    if not decel_mm_s2 > 0:
+        raise ValueError(f"decel_mm_s2 must be positive, got {decel_mm_s2}")
+    if not reaction_s >= 0:
+        raise ValueError(f"reaction_s must be >= 0, got {reaction_s}")
+    v = abs(float(speed_mm_s))
+    return v * float(reaction_s) + v * v / (2.0 * float(decel_mm_s2))
+
+
+@dataclass(frozen=True)
+class Watchdogs:
+    """When the monitor goes ``blind``, and what blind means for the guard.
+
+    Parameters
+    ----------
+    frame_timeout_s : float
+        Longest gap between camera frames before the world counts as stale, s.
+    position_timeout_s : float
+        Longest gap between CMM positions before the position counts as unknown, s.
+    blind_is_stop : bool
+        A blind monitor refuses motion through the guard (fail closed).  Set
+        False only where another safeguard covers the cell.
+    """
+
+    frame_timeout_s: float = 0.5
+    position_timeout_s: float = 0.25
+    blind_is_stop: bool = True
+
+    def __post_init__(self) -> None:
+        for name in ("frame_timeout_s", "position_timeout_s"):
+            v = getattr(self, name)
+            if not v > 0:
+                raise ValueError(f"{name} must be positive, got {v}")
+
+    def check(self, now_s: float, last_frame_s: float | None,
+              last_position_s: float | None) -> str | None:
+        """Why the monitor is blind at ``now_s``, or None when both inputs are fresh.
+
+        Parameters
+        ----------
+        now_s : float
+            The monitor's current time, s.
+        last_frame_s, last_position_s : float or None
+            Time of the newest camera frame and CMM position (None: none yet), s.
+        """
+        reasons = []
+        if last_frame_s is None:
+            reasons.append("no camera frame yet")
+        elif now_s - last_frame_s > self.frame_timeout_s:
+            reasons.append(f"no camera frame for {now_s - last_frame_s:.2f} s "
+                           f"(limit {self.frame_timeout_s:g} s)")
+        if last_position_s is None:
+            reasons.append("no CMM position yet")
+        elif now_s - last_position_s > self.position_timeout_s:
+            reasons.append(f"no CMM position for {now_s - last_position_s:.2f} s "
+                           f"(limit {self.position_timeout_s:g} s)")
+        return "; ".join(reasons) or None
+
+
+@dataclass(frozen=True)
+class PositionVerdict:
+    """The monitor's judgement of one machine position.
+
+    Attributes
+    ----------
+    status : str
+        ``'clear'``, ``'warn'``, ``'stop'`` (in contact, or the machine cannot
+        stop before coming within ``stop_mm``) or ``'blind'``.
+    reason : str
+        One line: which probe part, which object, how far.
+    probe_part, object : str or None
+        The pair that decided (the nearest, or the first contact).
+    clearance_mm : float
+        Clearance now (0 in contact), mm.
+    envelope_clearance_mm : float or None
+        Smallest clearance over the braking envelope; ``None`` when it is only
+        known to be at least ``clearance_mm`` (not measured further).
+    braking_mm : float
+        Length of the braking envelope, mm.
+    speed_mm_s : float
+    """
+
+    status: str
+    reason: str
+    probe_part: str | None
+    object: str | None
+    clearance_mm: float
+    envelope_clearance_mm: float | None
+    braking_mm: float
+    speed_mm_s: float
+
+    @property
+    def allowed(self) -> bool:
+        """Whether the machine may go on (clear or warn)."""
+        return self.status in ("clear", "warn")
+
+
+def judge_position(now: Any, envelope: Any, safety: Safety, *, braking_mm: float,
+                   speed_mm_s: float, tip_may_touch: bool = False) -> PositionVerdict:
+    """Verdict on a position from the clearance now and the braking-envelope sweep.
+
+    Parameters
+    ----------
+    now : cmmvision.collision.engine.Clearance
+        :meth:`Engine.clearance` at the current tip position.
+    envelope : cmmvision.collision.engine.MoveCheck or None
+        :meth:`Engine.check_move` from the current position over ``braking_mm``
+        along the velocity; None when the machine stands.
+    safety : Safety
+    braking_mm, speed_mm_s : float
+    tip_may_touch : bool
+        Probing: the machine moves at probing speed, so the tip touching (or
+        nearing) a surface is expected.  The tip's own pairs are left out of
+        the verdict (the envelope should then be swept without the tip too);
+        every other part is judged as usual.
+
+    Returns
+    -------
+    PositionVerdict
+        ``stop`` when touching now or when the envelope comes within
+        ``stop_mm``; ``warn`` when either comes within ``clearance_mm`` (or
+        the tip touches while probing).
+    """
+    d_now = float(now.min_clearance_mm)
+    if envelope is None:
+        env: float | None = d_now
+    else:
+        e = float(envelope.min_clearance_mm)
+        env = min(e, d_now) if math.isfinite(e) else None
+    common = {"clearance_mm": d_now, "envelope_clearance_mm": env,
+              "braking_mm": float(braking_mm), "speed_mm_s": float(speed_mm_s)}
+    contacts = list(now.contacts)
+    closest = now.closest
+    d_judge = d_now
+    tip_note = ""
+    tip_obj: str | None = None
+    if tip_may_touch:
+        tip_pairs = [p for p in now.pairs if p.probe_part == "tip"]
+        contacts = [c for c in contacts if c.probe_part != "tip"]
+        others = [p for p in now.pairs if p.probe_part != "tip" and not p.in_contact]
+        if tip_pairs:
+            tp = min(tip_pairs, key=lambda p: p.distance_mm)
+            tip_obj = tp.object
+            verb = "touching" if tp.in_contact else f"{tp.distance_mm:.2f} mm from"
+            tip_note = f"probing: tip {verb} {tp.object} at {speed_mm_s:.1f} mm/s"
+        if closest is not None and closest.probe_part == "tip":
+            closest = None
+        if others:
+            nearest = min(others, key=lambda p: p.distance_mm)
+            d_judge = nearest.distance_mm
+            part_obj: tuple[str | None, str | None] = (nearest.probe_part, nearest.object)
+        else:
+            d_judge = math.inf if tip_pairs else d_now
+            part_obj = (None, None)
+        if env is not None and envelope is None:
+            env = d_judge
+    if contacts:
+        c = contacts[0]
+        return PositionVerdict("stop", f"{c.probe_part} in contact with {c.object}",
+                               c.probe_part, c.object, **common)
+    if envelope is not None and envelope.status == "collision":
+        ct = envelope.contact
+        part, obj = (ct.probe_part, ct.object) if ct is not None else (None, None)
+        at = f" {ct.fraction * braking_mm:.1f} mm ahead" if ct is not None else ""
+        return PositionVerdict(
+            "stop", f"cannot stop in time: {part or 'probe'} reaches {obj or 'an object'}{at} "
+                    f"within the {braking_mm:.1f} mm braking distance at {speed_mm_s:.0f} mm/s "
+                    f"(clearance now {d_now:.2f} mm)", part, obj, **common)
+    if tip_may_touch:
+        part, obj = part_obj
+    else:
+        part, obj = (closest.probe_part, closest.object) if closest is not None else (None, None)
+    if d_judge < safety.stop_mm:
+        return PositionVerdict("stop", f"{part} {d_judge:.2f} mm from {obj}, below stop_mm "
+                                       f"{safety.stop_mm:g}", part, obj, **common)
+    worst_mm = d_judge if env is None else min(env, d_judge)
+    if worst_mm < safety.clearance_mm:
+        use_env = (envelope is not None and env is not None and env < d_judge
+                   and envelope.closest is not None)
+        if use_env:
+            part, obj = envelope.closest.probe_part, envelope.closest.object
+        where = f"within the {braking_mm:.1f} mm braking distance" if use_env else "now"
+        text = (f"{part} {worst_mm:.2f} mm from {obj} {where}, below clearance_mm "
+                f"{safety.clearance_mm:g}")
+        return PositionVerdict("warn", f"{tip_note}; {text}" if tip_note else text,
+                               part, obj, **common)
+    if tip_note:
+        return PositionVerdict("warn", tip_note, "tip", tip_obj, **common)
+    if part is None:
+        return PositionVerdict("clear", "clear", None, None, **common)
+    return PositionVerdict("clear", f"clear: nearest {part} {d_judge:.1f} mm from {obj}",
+                           part, obj, **common)
+
+
+def monitor_worst(statuses: Iterable[str]) -> str:
+    """The most severe of some monitor statuses (``'clear'`` for none)."""
+    out = "clear"
+    for s in statuses:
+        if _MONITOR_RANK[s] > _MONITOR_RANK[out]:
             out = s
     return out
