@@ -52,7 +52,7 @@ class UnknownRegion:
     aabb_mm : ndarray, shape (2, 3), mm
         ``[min, max]`` corners of its axis-aligned box.
     pixels : int
-        Changed pixels (full resolution).
+        Changed pixels (full resolution); for a point-cloud region, its points.
     bbox_px : tuple of int
         ``(x0, y0, x1, y1)`` of the region in the frame, px (exclusive max).
     """
@@ -77,7 +77,7 @@ class UnknownRegion:
 
     def to_json(self) -> dict[str, Any]:
         """The ``unknown`` entry of FORMATS.md section 9."""
-        return {"aabb_mm": np.round(self.aabb_mm, 3).tolist(), "pixels": int(self.pixels)}
+        return {"aabb_mm": (np.round(self.aabb_mm, 3) + 0.0).tolist(), "pixels": int(self.pixels)}
 
 
 def _block_grid(camera: Camera, factor: int) -> tuple[np.ndarray, np.ndarray]:

@@ -137,8 +137,8 @@ class ObjectObservation:
         return {
             "name": self.name,
             "detected": True,
-            "translation_mm": [round(float(v), 3) for v in self.pose.translation],
-            "euler_xyz_deg": [round(float(v), 4) for v in self.pose.euler_xyz_deg],
+            "translation_mm": [round(float(v), 3) + 0.0 for v in self.pose.translation],
+            "euler_xyz_deg": [round(float(v), 4) + 0.0 for v in self.pose.euler_xyz_deg],
             "deviation_mm": round(float(self.deviation_mm or 0.0), 3),
             "deviation_deg": round(float(self.deviation_deg or 0.0), 4),
         }
