@@ -350,6 +350,7 @@ class _Part:
     obj: Any = None
     poly: ConvexPolytope | None = None  # circumscribed prism / box, in the part frame
     reference: str = "tip"
+    capsule: bool = False  # its end caps lie inside the neighbours: sweep it as a capsule
 
     def center(self, ref_mm: np.ndarray) -> np.ndarray:
         return ref_mm * self.follows + self.offset_mm
@@ -503,7 +504,8 @@ class Engine:
             return parts
         rot = head_rotation(key)
         parts = []
-        for pp in self._probe.parts():
+        specs = self._probe.parts()
+        for k, pp in enumerate(specs):
             if pp.kind == "sphere":
                 geom: Any = fcl.Sphere(pp.radius_mm)
                 part = _Part(pp.name, "sphere", pp.radius_mm, 0.0, 0.0, rot, np.zeros(3),
@@ -514,8 +516,10 @@ class Engine:
                 half = 0.5 * pp.length_mm
                 part = _Part(pp.name, "cylinder", pp.radius_mm, -half, half, rot,
                              rot[:, 2] * mid, np.ones(3), np.zeros(3), frozenset())
-                part.poly = cylinder_prism(pp.radius_mm, -half, half,
-                                           prism_sides(pp.radius_mm, self.sagitta_mm))
+                part.poly = _prism(pp.radius_mm, -half, half,
+                                   prism_sides(pp.radius_mm, self.sagitta_mm))
+                part.capsule = k + 1 < len(specs) and _holds_cap(specs[k - 1], pp.radius_mm) \
+                    and _holds_cap(specs[k + 1], pp.radius_mm)
             part.obj = fcl.CollisionObject(geom, _tf(rot, np.zeros(3)))
             parts.append(part)
         machine = self.world.machine if self.use_machine else None
@@ -528,9 +532,8 @@ class Engine:
                     half_mm = 0.5 * mp.size_mm
                 else:
                     geom = fcl.Cylinder(mp.size_mm[0], mp.size_mm[2])
-                    poly = cylinder_prism(mp.size_mm[0], -0.5 * mp.size_mm[2],
-                                          0.5 * mp.size_mm[2],
-                                          prism_sides(mp.size_mm[0], self.sagitta_mm))
+                    poly = _prism(mp.size_mm[0], -0.5 * mp.size_mm[2], 0.5 * mp.size_mm[2],
+                                  prism_sides(mp.size_mm[0], self.sagitta_mm))
                     half_mm = np.zeros(3)
                 # centre = follows * (tip + pivot_off) + center_mm
                 kind = "box" if mp.kind == "box" else "cylinder"
@@ -640,28 +643,38 @@ class Engine:
         return end + (w / n * part.radius_mm if n > 1e-12 else np.zeros(3))
 
     # ---------------------------------------------------------------- moves
-    def _swept(self, part: _Part, start_c: np.ndarray, d: np.ndarray) -> Any:
-        """An fcl object of the part swept from centre ``start_c`` by ``d`` (exact / outer)."""
+    def _swept(self, part: _Part, start_c: np.ndarray, d: np.ndarray) -> list[Any]:
+        """fcl objects whose union is the part swept from centre ``start_c`` by ``d``.
+
+        Exact for the tip (a capsule), for a cylinder moving along its axis (a
+        longer cylinder), for a stylus whose caps lie inside its neighbours
+        (a capsule swept: a parallelepiped slab plus three capsules) and for
+        boxes; a conservative circumscribed prism sweep otherwise.
+        """
         length = float(np.linalg.norm(d))
         if length == 0.0:
             part.obj.setTranslation(start_c)
-            return part.obj
+            return [part.obj]
         if part.kind == "sphere":
             rot = _frame_z(d / length)
-            return fcl.CollisionObject(fcl.Capsule(part.radius_mm, length),
-                                       _tf(rot, start_c + 0.5 * d))
+            return [fcl.CollisionObject(fcl.Capsule(part.radius_mm, length),
+                                        _tf(rot, start_c + 0.5 * d))]
         if part.kind == "cylinder":
             u = part.axis()
             along = float(d @ u)
-            if np.linalg.norm(d - along * u) <= 1e-9 * max(1.0, length):
+            across = d - along * u
+            if np.linalg.norm(across) <= 1e-9 * max(1.0, length):
                 total = (part.local_z1 - part.local_z0) + abs(along)
-                return fcl.CollisionObject(fcl.Cylinder(part.radius_mm, total),
-                                           _tf(part.rotation, start_c + 0.5 * d))
+                return [fcl.CollisionObject(fcl.Cylinder(part.radius_mm, total),
+                                            _tf(part.rotation, start_c + 0.5 * d))]
+            if part.capsule:
+                return _swept_capsule(start_c + part.local_z0 * u, start_c + part.local_z1 * u,
+                                      part.radius_mm, d)
         assert part.poly is not None
         d_local = part.rotation.T @ d
         poly = sweep_polytope(part.poly, d_local)
-        return fcl.CollisionObject(convex_geometry(poly.vertices, poly.faces),
-                                   _tf(part.rotation, start_c))
+        return [fcl.CollisionObject(convex_geometry(poly.vertices, poly.faces),
+                                    _tf(part.rotation, start_c))]
 
     def check_move(self, start_mm: Sequence[float] | np.ndarray,
                    end_mm: Sequence[float] | np.ndarray,
@@ -701,7 +714,15 @@ class Engine:
         near: list[tuple[float, _Part, Any, Any]] = []  # (lower bound, part, swept, obstacle)
         table_best = (math.inf, None)  # type: tuple[float, _Part | None]
         limit = math.inf if clearance else safety.clearance_mm
-        swept_cache: dict[str, Any] = {}
+        swept_cache: dict[str, list[Any]] = {}
+
+        def swept(part: _Part, c0: np.ndarray, pd: np.ndarray) -> list[Any]:
+            sw = swept_cache.get(part.name)
+            if sw is None:
+                sw = self._swept(part, c0, pd)
+                swept_cache[part.name] = sw
+            return sw
+
         for part in parts:
             pd = d * part.follows
             c0 = part.center(a)
@@ -721,14 +742,11 @@ class Engine:
                 ob = self._obstacles[self._names[i]]
                 if ob.name in part.ignore or (skip and skip(ob.name, part.name)):
                     continue
-                sw = swept_cache.get(part.name)
-                if sw is None:
-                    sw = self._swept(part, c0, pd)
-                    swept_cache[part.name] = sw
-                if lb[i] <= 0.0 and (collide(sw, ob.fcl) or ob.contains(c0)):
+                if lb[i] <= 0.0 and (_collide_any(swept(part, c0, pd), ob.fcl)
+                                     or ob.contains(c0)):
                     touches.append((ob.name, part, ob))
                     continue
-                near.append((float(lb[i]), part, sw, ob))
+                near.append((float(lb[i]), part, (c0, pd), ob))
         if touches:
             first = self._first_contact(a, d, touches)
             return MoveCheck("collision", 0.0, first, None, a, b, ab_t)
@@ -737,12 +755,12 @@ class Engine:
         if table_best[1] is not None:
             closest = self._table_closest(table_best[1], a, d)
         near.sort(key=lambda x: x[0])
-        measured: list[tuple[float, _Part, Any, Any]] = []
-        for lb_i, part, sw, ob in near:
+        measured: list[tuple[float, _Part, Any]] = []
+        for lb_i, part, (c0, pd), ob in near:
             if lb_i >= best:
                 break
-            dist, pa, pb = distance(sw, ob.fcl)
-            measured.append((dist, part, sw, ob))
+            dist, pa, pb = _distance_min(swept(part, c0, pd), ob.fcl)
+            measured.append((dist, part, ob))
             if dist < best:
                 best = dist
                 closest = Closest(ob.name, part.name, dist, pb, pa)
@@ -752,12 +770,11 @@ class Engine:
         status = safety.classify(best, False)
         contact: Contact | None = None
         if status == "collision":
-            within_pairs = [(m[1], m[3]) for m in measured if m[0] < stop]
-            for lb_i, part, _sw, ob in near:
-                if lb_i < stop and not any(p is part and o is ob for p, o in within_pairs):
-                    if any(m[1] is part and m[3] is ob for m in measured):
-                        continue
-                    if distance(_sw, ob.fcl)[0] < stop:
+            done = {(id(m[1]), id(m[2])) for m in measured}
+            within_pairs = [(m[1], m[2]) for m in measured if m[0] < stop]
+            for lb_i, part, (c0, pd), ob in near:
+                if lb_i < stop and (id(part), id(ob)) not in done:
+                    if _distance_min(swept(part, c0, pd), ob.fcl)[0] < stop:
                         within_pairs.append((part, ob))
             contact = self._first_within(a, d, within_pairs, table_best, stop)
         return MoveCheck(status, best, contact, closest, a, b, ab_t)
@@ -798,7 +815,7 @@ class Engine:
                 if t == 0.0:
                     part.obj.setTranslation(c0)
                     return collide(part.obj, ob.fcl) or ob.contains(c0)
-                return collide(self._swept(part, c0, t * pd), ob.fcl)
+                return _collide_any(self._swept(part, c0, t * pd), ob.fcl)
 
             if best is not None and not hit(upper):
                 continue
@@ -841,7 +858,7 @@ class Engine:
 
             def within(t: float, part: _Part = part, ob: Any = ob, c0: np.ndarray = c0,
                        pd: np.ndarray = pd) -> bool:
-                return distance(self._swept(part, c0, t * pd), ob.fcl)[0] < stop
+                return _distance_min(self._swept(part, c0, t * pd), ob.fcl)[0] < stop
 
             upper = 1.0 if best is None else best.fraction
             if best is not None and not within(upper):
@@ -989,6 +1006,70 @@ class Engine:
                 best = 0.0
         return PtMeasCheck(status, best, contact, segment, closest, approach, touch, ret,
                            target, found, tuple(c for _, c, _ in segs))
+
+
+_PRISMS: dict[tuple[float, float, float, int], ConvexPolytope] = {}
+_SLAB = box_polytope(np.array([2.0, 2.0, 2.0]))  # topology of a hexahedron, corners (+-1)^3
+
+
+def _prism(radius: float, z0: float, z1: float, sides: int) -> ConvexPolytope:
+    key = (radius, z0, z1, sides)
+    poly = _PRISMS.get(key)
+    if poly is None:
+        poly = _PRISMS[key] = cylinder_prism(radius, z0, z1, sides)
+    return poly
+
+
+def _holds_cap(neighbour: Any, radius: float) -> bool:
+    """Whether a probe part contains the hemispherical cap of radius ``radius`` at its joint."""
+    if neighbour.kind == "sphere":
+        return bool(neighbour.radius_mm >= radius)
+    return bool(neighbour.radius_mm >= radius and neighbour.length_mm >= radius)
+
+
+def _swept_capsule(p0: np.ndarray, p1: np.ndarray, r: float, d: np.ndarray) -> list[Any]:
+    """The capsule ``[p0, p1] (+) ball(r)`` swept by ``d``, exactly, as fcl objects.
+
+    The sweep is ``parallelogram (+) ball(r)``: the parallelogram thickened by
+    ``r`` on both sides (a parallelepiped) together with capsules on its
+    edges.  The edge ``[p0, p0 + d]`` is left out: it lies inside the tip's
+    own sweep (the tip's radius is at least ``r``).
+    """
+    axis = p1 - p0
+    n = np.cross(axis, d)
+    out = [_capsule(p0, p1, r), _capsule(p0 + d, p1 + d, r), _capsule(p1, p1 + d, r)]
+    nn = float(np.linalg.norm(n))
+    if nn > 1e-12:
+        n = n / nn * r
+        c = _SLAB.vertices  # (8, 3) in {-1, 1}^3: x -> axis, y -> d, z -> normal
+        v = p0 + 0.5 * (c[:, :1] + 1.0) * axis + 0.5 * (c[:, 1:2] + 1.0) * d + c[:, 2:3] * n
+        out.append(fcl.CollisionObject(convex_geometry(v, _SLAB.faces),
+                                       _tf(np.eye(3), np.zeros(3))))
+    return out
+
+
+def _capsule(p0: np.ndarray, p1: np.ndarray, r: float) -> Any:
+    axis = p1 - p0
+    length = float(np.linalg.norm(axis))
+    if length == 0.0:
+        return fcl.CollisionObject(fcl.Sphere(r), _tf(np.eye(3), p0))
+    return fcl.CollisionObject(fcl.Capsule(r, length),
+                               _tf(_frame_z(axis / length), 0.5 * (p0 + p1)))
+
+
+def _collide_any(objs: list[Any], other: Any) -> bool:
+    return any(collide(o, other) for o in objs)
+
+
+def _distance_min(objs: list[Any], other: Any) -> tuple[float, np.ndarray, np.ndarray]:
+    """Smallest distance (and nearest points: on the swept part, on ``other``)."""
+    best: tuple[float, np.ndarray, np.ndarray] | None = None
+    for o in objs:
+        r = distance(o, other)
+        if best is None or r[0] < best[0]:
+            best = r
+    assert best is not None
+    return best
 
 
 def _fraction_tol(d: np.ndarray) -> float:
