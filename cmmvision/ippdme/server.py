@@ -409,7 +409,7 @@ class _Connection:
 
     # ------------------------------------------------------------ daemons
     def _start_daemon(self, cmd: Command) -> None:
-        if cmd.tag in self.daemons:
+        if self.daemons:  # one at a time: stop the old one first [S 6.3.2.7]
             raise CommandError.of(515, cmd.name)
         period = dis = math.nan
         items: list[str] = []
@@ -433,8 +433,8 @@ class _Connection:
                 items.append(a.path)
             else:
                 raise CommandError.of(510, cmd.name)
-        if not items:
-            raise CommandError.of(510, cmd.name)
+        if not items:  # NIST's server accepts a daemon without items: report X, Y, Z
+            items = ["X", "Y", "Z"]
         if math.isnan(period) and math.isnan(dis):
             period = DAEMON_MIN_PERIOD_S
         self.daemons[cmd.tag] = asyncio.get_running_loop().create_task(

@@ -256,16 +256,17 @@ class Param:
 
 
 _PARAM_BLOCKS: Final = {
-    "GoToPar": {"Speed": (0.1, 500.0, 100.0), "Accel": (1.0, 3000.0, 500.0)},
-    "PtMeasPar": {"Speed": (0.1, 50.0, 5.0), "Accel": (1.0, 1000.0, 100.0),
+    "GoToPar": {"Speed": (1.0, 500.0, 100.0), "Accel": (1.0, 3000.0, 500.0)},
+    "PtMeasPar": {"Speed": (0.1, 500.0, 5.0), "Accel": (1.0, 1000.0, 100.0),
                   "Approach": (0.0, 100.0, 3.0), "Search": (0.0, 100.0, 5.0),
                   "Retract": (-1.0, 100.0, 3.0)},
 }
 
 
-def _new_params() -> dict[str, dict[str, Param]]:
+def _new_params(measuring: bool = True) -> dict[str, dict[str, Param]]:
+    """Fresh parameter blocks; a tool that cannot measure (NoTool) has no PtMeasPar."""
     return {block: {key: Param(*vals) for key, vals in keys.items()}
-            for block, keys in _PARAM_BLOCKS.items()}
+            for block, keys in _PARAM_BLOCKS.items() if measuring or block != "PtMeasPar"}
 
 
 @dataclass
@@ -350,6 +351,10 @@ class VirtualCMM:
         Head pivot at Home; default the machine's ``home_mm``.
     collisions : bool
         Check moves against the scene (default True when there is a scene).
+    tool : str, optional
+        The tool mounted at start (default: the first named probe).
+    clock : callable
+        Real-time clock in seconds (``time.monotonic``).
     """
 
     machine_class = "CartCMM"
@@ -359,6 +364,7 @@ class VirtualCMM:
                  speed_factor: float = 1.0, probing: str = "scene",
                  tools: dict[str, ProbeSpec] | None = None,
                  home_mm: Sequence[float] | None = None, collisions: bool | None = None,
+                 tool: str | None = None,
                  clock: Callable[[], float] = time.monotonic) -> None:
         if not (speed_factor > 0 and math.isfinite(speed_factor)):
             raise ValueError(f"speed_factor must be a positive number, got {speed_factor}")
@@ -376,19 +382,25 @@ class VirtualCMM:
         named = dict(tools) if tools else {"Probe1": probe0}
         first = next(iter(named.values()))
         self.tools: dict[str, ToolState] = {
-            "NoTool": ToolState("NoTool", None), "RefTool": ToolState("RefTool", first),
-            "BaseTool": ToolState("BaseTool", None), "UnDefTool": ToolState("UnDefTool", None)}
+            "NoTool": ToolState("NoTool", None, _new_params(measuring=False)),
+            "RefTool": ToolState("RefTool", first),
+            "BaseTool": ToolState("BaseTool", None),
+            "UnDefTool": ToolState("UnDefTool", None)}
         for name, spec in named.items():
             if name in _RESERVED_TOOLS:
                 raise ValueError(f"tool name {name!r} is reserved")
             self.tools[name] = ToolState(name, spec.with_head_angles((0.0, 0.0)))
-        self.tool = self.tools[next(iter(named))]
+        start_tool = next(iter(named)) if tool is None else tool
+        if start_tool not in self.tools or start_tool == "UnDefTool":
+            raise ValueError(f"unknown tool {start_tool!r} (known: {', '.join(self.tools)})")
+        self.tool = self.tools[start_tool]
         self.found_tool = self.tool
         self.angles_deg = np.zeros(3)  # A, B, C
         self.homed = False
         self.user_enabled = False
         self.csy = "MachineCsy"
         self.csy_params: dict[str, tuple[float, ...]] = {c: (0.0,) * 6 for c in _CSY_ALL}
+        self.locked: frozenset[str] = frozenset()
         self.ptmeas_format: tuple[str, ...] = ("X", "Y", "Z")
         self.scan_format: tuple[str, ...] = ("X", "Y", "Z", "Q")
         self._motion: Motion | None = None
@@ -521,6 +533,7 @@ class VirtualCMM:
         self.ptmeas_format = ("X", "Y", "Z")
         self.scan_format = ("X", "Y", "Z", "Q")
         self.user_enabled = False
+        self.locked = frozenset()
 
     def end_session(self) -> None:
         """EndSession: tool and csy are kept for the next session."""
@@ -553,7 +566,10 @@ class VirtualCMM:
 
         code = int(_num(cmd.args[0])) if cmd.args else -1
         entry = ERRORS.get(code)
-        reply.data(String(entry[1] if entry else "Unknown error"))
+        if entry is None:  # as NIST's server: a warning, no text
+            reply.warning(_err(504, cmd).error)
+            return
+        reply.data(String(entry[1]))
 
     def _is_homed(self, cmd: Command, reply: Reply) -> None:
         reply.data(prop("IsHomed", 1 if self.homed else 0))
@@ -571,6 +587,25 @@ class VirtualCMM:
         """The ``#`` items of GetXtdErrStatus, one per line."""
         return (prop("IsUserEnabled", 1 if self.user_enabled else 0),
                 prop("IsHomed", 1 if self.homed else 0))
+
+    def _lock_axis(self, cmd: Command, reply: Reply) -> None:
+        """LockAxis: the named axes stay where they are in later moves [S 13.4]."""
+        names = []
+        for a in cmd.args:
+            if not isinstance(a, Name) or a.args or a.path not in ("X", "Y", "Z", "R", "C",
+                                                                   "Phi"):
+                raise _err(509, cmd)
+            names.append(a.path)
+        self.locked = frozenset(names)
+
+    def _no_motion(self, cmd: Command, reply: Reply) -> None:
+        """Scan hints only tune scanning speed: nothing to simulate."""
+
+    def _requalify(self, cmd: Command, reply: Reply) -> None:
+        """ReQualify: a simulated tool is always qualified (no reference sphere is probed)."""
+        self._need_homed(cmd)
+        if not self.tool.can_measure:
+            raise _err(1503, cmd)
 
     def _get(self, cmd: Command, reply: Reply) -> None:
         names = []
@@ -784,6 +819,9 @@ class VirtualCMM:
         elif len(rest) == 2 and rest[0] in tool.params and rest[1] in tool.params[rest[0]]:
             for suffix in ("Act", "Def", "Max", "Min"):
                 lines.append((suffix, "Number"))
+        elif len(rest) == 3 and rest[0] in tool.params and rest[1] in tool.params[rest[0]] \
+                and rest[2] in ("Act", "Def", "Max", "Min"):
+            pass  # a number: nothing below it
         else:
             raise _err(510, cmd)
         for name, kind in lines:
@@ -901,7 +939,8 @@ class VirtualCMM:
             except ValueError:
                 raise _err(509, cmd) from None
             if a.path in ("X", "Y", "Z"):
-                named["XYZ".index(a.path)] = v
+                if a.path not in self.locked:  # locked axes silently stay [S 13.4]
+                    named["XYZ".index(a.path)] = v
             elif a.path in ("Tool.A", "Tool.B", "Tool.C"):
                 new_ang["ABC".index(a.path[-1])] = v
             elif a.path == "R":
@@ -941,6 +980,9 @@ class VirtualCMM:
         v2 = _unit(np.array(nums[3:6])) if len(nums) == 8 else None
         if v1 is None or (len(nums) == 8 and v2 is None):
             raise _err(1010, cmd)
+        for vec in (nums[:3], nums[3:6] if len(nums) == 8 else None):
+            if vec is not None and abs(math.sqrt(sum(x * x for x in vec)) - 1.0) > 1e-6:
+                raise _err(502, cmd)  # NIST: the vectors must be unit vectors
         alpha = nums[3] if len(nums) == 4 else nums[6]
         u = self.dir_to_machine(v1)
         a_deg = math.degrees(math.acos(max(-1.0, min(1.0, u[2]))))
@@ -1126,6 +1168,11 @@ _HANDLERS: Final[dict[str, Callable[..., Any]]] = {
     "IsHomed": VirtualCMM._is_homed,
     "IsUserEnabled": VirtualCMM._is_user_enabled,
     "EnableUser": VirtualCMM._enable_user,
+    "LockAxis": VirtualCMM._lock_axis,
+    "ScanOnLineHint": VirtualCMM._no_motion,
+    "ScanOnCircleHint": VirtualCMM._no_motion,
+    "ScanUnknownHint": VirtualCMM._no_motion,
+    "ReQualify": VirtualCMM._requalify,
     "DisableUser": VirtualCMM._disable_user,
     "Get": VirtualCMM._get,
     "OnPtMeasReport": VirtualCMM._on_ptmeas_report,

@@ -293,8 +293,7 @@ def test_on_move_report_streams_while_moving_and_stops_cleanly() -> None:
         assert np.all(steps >= 10 - 1e-9)                            # Dis semantics
         assert [r.items and [a.path for a in r.items] for r in reports][0] == ["X", "Y", "Z"]  # type: ignore[union-attr]
         got = await w.transact("E0006 OnMoveReportE(Time(1), X())")
-        got = await w.transact("E0004 OnMoveReportE(Time(1), X())")
-        assert error_codes(got, "E0004") == [515]            # already running
+        assert error_codes(got, "E0006") == [515]            # one daemon at a time
         await w.transact("00007 ClearAllErrors()")
         await w.send("00008 GoTo(X(0))")
         await asyncio.sleep(0.3)
@@ -306,6 +305,7 @@ def test_on_move_report_streams_while_moving_and_stops_cleanly() -> None:
         got = await w.transact("00016 StopDaemon(E0004)")
         assert error_codes(got, "00016") == [513]
         await w.transact("00011 ClearAllErrors()")
+        await w.transact("E0015 OnMoveReportE(Time(1), X())")
         assert kinds(await w.transact("00012 StopAllDaemons()"), "00012") == ["&", "%"]
         got = await w.transact("00013 StopAllDaemons()")
         assert error_codes(got, "00013") == [512]            # a warning ...
