@@ -202,6 +202,28 @@ class _Tracked:
     marker: Any  # scene Marker or tracking MarkerSpec: dictionary, id, size_mm, marker2object, ...
 
 
+def _check_markers(scene: Any) -> None:
+    """Every marker id must exist in its dictionary and belong to one object only."""
+    from cmmvision.exceptions import InputError
+    from cmmvision.tracking.markers import aruco_dictionary
+
+    seen: dict[tuple[str, int], str] = {}
+    for i, o in enumerate(scene.objects):
+        m = o.marker
+        if m is None:
+            continue
+        where = f"object[{i}].marker.id"
+        n = int(aruco_dictionary(m.dictionary).bytesList.shape[0])
+        if not 0 <= int(m.id) < n:
+            raise InputError(f"marker id {m.id} is not in {m.dictionary}", file=scene.path,
+                             where=where, expected=f"an id from 0 to {n - 1}")
+        key = (m.dictionary, int(m.id))
+        if key in seen:
+            raise InputError(f"marker {m.id} ({m.dictionary}) is also on {seen[key]!r}",
+                             file=scene.path, where=where, expected="one object per marker")
+        seen[key] = o.name
+
+
 def bbox_iou(a: UnknownRegion, b: UnknownRegion) -> float:
     """Overlap of two regions' image boxes (intersection over union)."""
     return _iou(a.bbox_px, b.bbox_px)
@@ -339,6 +361,7 @@ class WorkspaceTracker:
         self._objects = [o for o in scene.objects]
         self._tracked = [_Tracked(o.name, o.mesh, o.pose, o.marker)
                          for o in scene.objects if o.marker is not None]
+        _check_markers(scene)
         self._detector = MarkerDetector(t.marker.dictionary for t in self._tracked)
         self._obstacles: ObstacleDetector | None = None
         self._view: ExpectedView | None = None

@@ -127,3 +127,20 @@ def test_track_wrong_image_size_and_missing_calibration_exit_2(cell, capsys, mon
     code = run(["track", "scene.toml", "--calibration", "missing.json", "--images", "frames"])
     assert code == 2
     assert "missing.json: file not found" in capsys.readouterr().err
+
+
+@pytest.mark.parametrize("change,message", [
+    ({"id": 7}, "object[1].marker.id: marker 7 (DICT_APRILTAG_36h11) is also on 'fixture-plate' "
+                "(expected one object per marker)"),
+    ({"id": 600}, "object[1].marker.id: marker id 600 is not in DICT_APRILTAG_36h11 "
+                  "(expected an id from 0 to 586)"),
+])
+def test_track_rejects_bad_marker_ids(cell, capsys, tmp_path, change, message):
+    data = scene_dict()
+    data["object"][1]["marker"].update(change)
+    scene = tmp_path / "scene.toml"
+    scene.write_text(tomli_w.dumps(data))
+    code = run(["-q", "track", str(scene), "--calibration", str(cell / "calibration.json"),
+                "--images", str(cell / "frames" / "0001.png")])
+    assert code == 2
+    assert capsys.readouterr().err == f"error: {scene}: {message}\n"
