@@ -480,6 +480,21 @@ class _Setup:
     marker_tolerance_mm: float = 0.5
 
 
+def machine_bodies(machine: Any, pivot_mm: Any, *, albedo: float = 0.75) -> list[Body]:
+    """The machine's moving parts at a pivot position, as bodies to render.
+
+    Parameters
+    ----------
+    machine : cmmvision.collision.machine.MachineModel
+    pivot_mm : array_like, shape (3,)
+        The head pivot's position (CMM frame).
+    """
+    from cmmvision.tracking.tracker import machine_meshes
+
+    return [Body(f"machine/{part.name}", mesh, albedo=albedo)
+            for part, mesh in zip(machine.parts, machine_meshes(machine, pivot_mm))]
+
+
 _TEX_MM = 2.0
 _TEX_N = 512
 

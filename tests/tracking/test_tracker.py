@@ -111,3 +111,25 @@ def test_tracker_rejects_bad_inputs(workspace, scene):
     tracker = WorkspaceTracker(scene, (cam, cmm2camera))
     with pytest.raises(ValueError, match="frame is 640x480, the camera 1280x1024"):
         tracker.process(np.zeros((480, 640), np.uint8))
+
+
+def test_machine_parts_are_masked_at_the_pivot(workspace, scene, empty_table):
+    from pathlib import Path
+
+    from cmmvision.sim.workspace import machine_bodies
+
+    from .conftest import scene_dict
+
+    cam, cmm2camera, renderer = workspace
+    models = Path(__file__).resolve().parents[2] / "models" / "cmm" / "bridge.toml"
+    data = scene_dict()
+    data["machine"] = {"file": str(models)}
+    with_machine = make_scene(data)
+    pivot = (450.0, 250.0, 200.0)
+    parts = machine_bodies(with_machine.machine, pivot)
+    image = render_scene(renderer, with_machine, extra=parts, seed=6)
+    tracker = WorkspaceTracker(with_machine, (cam, cmm2camera), reference_image=empty_table)
+    assert tracker.process(image, machine_pivot_mm=pivot).seen_unknown == ()
+    tracker.reset()
+    # without the machine's position the ram and head are unknown
+    assert len(tracker.process(image).seen_unknown) >= 1
