@@ -90,19 +90,21 @@ def signed_outline_distance(points: np.ndarray, outline: np.ndarray, center: np.
 
 
 def timed(fn, reps: int) -> np.ndarray:
+    """CPU time per call, ms (process time: on a shared machine the wall clock also
+    counts the time other processes hold the core; the process runs one thread)."""
     fn()
     out = []
     for _ in range(reps):
-        t0 = time.perf_counter()
+        t0 = time.process_time()
         fn()
-        out.append((time.perf_counter() - t0) * 1e3)
+        out.append((time.process_time() - t0) * 1e3)
     return np.asarray(out)
 
 
 def speed_table(reps: int) -> None:
     cv2.setNumThreads(1)
     cam = paper_camera()
-    print("\nTable 1: speed on one core, 1280x1024 8-bit, paper preset noise (ms)")
+    print("\nTable 1: speed on one core (CPU ms per image), 1280x1024 8-bit, paper preset noise")
     print(f"{'diam px':>8} {'points':>7} | {'find med':>8} {'p90':>6} | {'edges(gauss) med':>16}"
           f" {'p90':>6} | {'find+edges(model) med':>21} {'p90':>6} | {'fits share':>10}")
     for d_px in (30.0, 100.0, 300.0):

@@ -34,18 +34,34 @@ Stages (all vectorised over the edge points; no Python loop per pixel)
    the outline (its fitted-circle curvature within ``curvature_tol`` of the
    ellipse's, and towards the sphere centre): a straight fixture edge that
    happens to touch the outline is rejected as a whole.
-5. **Bias correction** (``bias_correction="model"``): the maximum-gradient edge
-   of a shaded, blurred sphere lies INSIDE the silhouette: the Lambertian
-   shading falls to the limb as ``sqrt(1 - rho^2)``, so the blurred profile's
-   steepest point moves inward, and a curved edge blurred in 2-D moves inward
-   by a further ``sigma^2 / (2 R)``.  All profiles, aligned on their Gaussian
-   edge, are pooled and normalised, and one profile model is fitted to them:
-   ``I(w) = [A + B sqrt(w (2 R - w)) / R] H(w)`` (``w`` the depth inside the
-   silhouette, ``R`` the local radius) convolved with a Gaussian PSF of width
-   ``sigma``; the fit gives the silhouette's offset ``delta`` from the Gaussian
-   edge, and every point moves outward by ``delta + sigma^2 / (2 R_k)`` with
-   ``R_k`` its outline's local radius of curvature.  The diagnostics keep the
-   estimated ``delta`` and ``sigma``.
+5. **Bias correction** (``bias_correction="model"``, the default): the
+   maximum-gradient edge of a shaded, blurred sphere lies INSIDE the
+   silhouette (the Lambertian shading falls toward the limb, so the blurred
+   profile's steepest point moves inward; a curved edge blurred in 2-D moves
+   inward by a further ``sigma^2 / (2 R)``); the centre image then moves outward
+   by about ``2 delta rho tan(phi)``.  Two models remove it:
+
+   a. *pooled*: all profiles, aligned on their Gaussian edge and normalised,
+      are fitted with one profile ``[(1 - beta) + beta sqrt(w (2R - w)) / R] H(w)``
+      (``w`` the depth inside the silhouette) convolved with a Gaussian PSF in
+      closed form (parabolic cylinder functions); this gives the PSF width
+      ``sigma`` and the silhouette's offset ``delta`` from the Gaussian edge,
+      applied to every point;
+   b. *shading-aware, per point* (when the sphere is at least ``15 sigma`` in
+      radius, seen nearly all round, and its inside obeys the model): the inside
+      is fitted with ``I = a + b max(0, n . l)`` (ambient + Lambert, light
+      direction ``l`` free, the limb's normals leaning toward the camera by the
+      sphere's angular radius, from ``focal_px`` or fitted); this predicts the
+      unblurred profile across the limb in every direction (an oblique light
+      leaves one side of the limb lit and the other dark, which a single pooled
+      profile cannot describe); blurred by the PSF (36 direction sectors) it is
+      fitted to every profile for its own silhouette position (level and gain
+      free, vectorised Gauss-Newton).
+
+   Every point then moves outward by its offset plus ``sigma^2 / (2 R_k)``
+   (``R_k`` the outline's local radius of curvature).  The diagnostics keep the
+   pooled ``delta`` (``offset_px``) and ``sigma`` (``blur_sigma_px``).
+   Measured against the exact silhouette in ``benchmarks/bench_edges.py``.
 """
 
 from __future__ import annotations
@@ -499,9 +515,11 @@ def _fit_shading(coeffs: np.ndarray, origin: np.ndarray, c: np.ndarray, ax: np.n
     ``tilt_rad`` (the sphere's angular radius) fixes the limb tilt; None fits it.
 
     Samples on a polar grid (normalised radius 0.1 to ``rho_max``, kept 3 PSF
-    widths inside the outline so the blur of the steep limb does not enter) in the directions where
-    the outline is seen (``seen_dirs``: 48 booleans), so an occluder is mostly
-    avoided; a linear start (no clipping) refined with a robust loss.
+    widths inside the outline so the blur of the steep limb does not enter) in
+    the directions where the outline is seen (``seen_dirs``: 48 booleans), so an
+    occluder is mostly avoided; a linear start (no clipping), then
+    Levenberg-Marquardt with the analytic Jacobian, trimmed twice at 3 robust
+    sigma (an occluder, clutter, a highlight).
     """
     rho = np.linspace(0.1, max(0.3, min(0.85, rho_max)), 10)
     psi = (np.arange(48) + 0.5) * (2 * np.pi / 48)
@@ -525,42 +543,80 @@ def _fit_shading(coeffs: np.ndarray, origin: np.ndarray, c: np.ndarray, ax: np.n
 
     use = np.ones(len(vals), dtype=bool)
 
-    def fun(q: np.ndarray) -> np.ndarray:
+    fit_tilt = tilt_rad is None
+
+    def unpack(q: np.ndarray) -> tuple[float, float, np.ndarray, float]:
         th, ph = q[2], q[3]
-        tilt = q[4] if tilt_rad is None else tilt_rad
         light = np.array([np.sin(th) * np.cos(ph), np.sin(th) * np.sin(ph), -np.cos(th)])
-        nrm = _disc_normals(xn[use], yn[use], ang, tilt)
-        return np.asarray((q[0] + q[1] * np.maximum(nrm @ light, 0.0) - vals[use]) / spread)
+        tilt = 0.6 / (1.0 + np.exp(-q[4])) if fit_tilt else float(tilt_rad or 0.0)
+        return float(q[0]), float(q[1]), light, float(tilt)
+
+    # per-sample constants: squared normalised radius and the image direction
+    r2_all = xn * xn + yn * yn
+    rn = np.sqrt(np.maximum(r2_all, 1e-24))
+    dx_all = (cs * xn - sn * yn) / rn
+    dy_all = (sn * xn + cs * yn) / rn
+
+    def model(q: np.ndarray, want_jac: bool) -> tuple[np.ndarray, np.ndarray | None]:
+        a_q, b_q, light, tilt = unpack(q)
+        r2, dxu, dyu = r2_all[use], dx_all[use], dy_all[use]
+        k = np.sin(tilt)
+        root = np.sqrt((1.0 - r2) * (1.0 - k * k * r2))
+        ca = k * r2 + root
+        sa = np.sqrt(np.clip(1.0 - ca * ca, 0.0, 1.0))
+        lam = sa * (dxu * light[0] + dyu * light[1]) - ca * light[2]
+        lit = lam > 0
+        f = (a_q + b_q * np.where(lit, lam, 0.0) - vals[use]) / spread
+        if not want_jac:
+            return f, None
+        th, ph = q[2], q[3]
+        dl_th = np.array([np.cos(th) * np.cos(ph), np.cos(th) * np.sin(ph), np.sin(th)])
+        dl_ph = np.array([-np.sin(th) * np.sin(ph), np.sin(th) * np.cos(ph), 0.0])
+        gb = b_q * lit / spread
+        cols = [np.ones_like(f) / spread, np.where(lit, lam, 0.0) / spread,
+                gb * (sa * (dxu * dl_th[0] + dyu * dl_th[1]) - ca * dl_th[2]),
+                gb * (sa * (dxu * dl_ph[0] + dyu * dl_ph[1]))]
+        if fit_tilt:
+            sig = 1.0 / (1.0 + np.exp(-q[4]))
+            dk_dz = np.cos(tilt) * 0.6 * sig * (1.0 - sig)
+            dca = r2 - k * r2 * (1.0 - r2) / np.maximum(root, 1e-12)
+            dsa = -ca / np.maximum(sa, 1e-12) * dca
+            dlam = dsa * (dxu * light[0] + dyu * light[1]) - dca * light[2]
+            cols.append(gb * dlam * dk_dz)
+        return f, np.stack(cols, axis=1)
+
+    def fun(q: np.ndarray) -> np.ndarray:
+        return model(q, False)[0]
+
+    def jac(q: np.ndarray) -> np.ndarray:
+        j = model(q, True)[1]
+        assert j is not None
+        return j
 
     th0 = float(np.arccos(np.clip(-l0[2], -1.0, 1.0)))
     ph0 = float(np.arctan2(l0[1], l0[0]))
-    q0 = np.array([sol[0], float(np.linalg.norm(m)), th0, ph0,
-                   0.05 if tilt_rad is None else tilt_rad])
-    lo = np.array([-np.inf, 0.0, 0.0, -np.inf, 0.0])
-    hi = np.array([np.inf, np.inf, np.pi / 2 + 0.5, np.inf, 0.6])
+    q0 = np.array([sol[0], float(np.linalg.norm(m)), th0, ph0] + ([-2.3] if fit_tilt else []))
+    # Levenberg-Marquardt (MINPACK), then twice: trim what the model cannot explain
+    # (an occluder, clutter, a highlight: beyond 3 robust sigma) and refit
     try:
-        res = optimize.least_squares(fun, np.clip(q0, lo + 1e-9, hi - 1e-9), bounds=(lo, hi),
-                                     loss="soft_l1", f_scale=0.05, max_nfev=50)
-        # trim what the model cannot explain (an occluder, clutter, a highlight), refit
-        e = np.abs(fun(res.x))
-        keep = e < max(3.0 * 1.4826 * float(np.median(e)), 0.01)
-        if keep.sum() >= 40:
+        res = optimize.least_squares(fun, q0, jac=jac, method="lm", max_nfev=100)
+        for _ in range(2):
+            e = np.abs(fun(res.x))
+            keep = e < max(3.0 * 1.4826 * float(np.median(e)), 0.005)
+            if keep.all() or keep.sum() < 40:
+                break
             use[np.nonzero(use)[0][~keep]] = False
-            res = optimize.least_squares(fun, res.x, bounds=(lo, hi), loss="soft_l1",
-                                         f_scale=0.02, max_nfev=50)
+            res = optimize.least_squares(fun, res.x, jac=jac, method="lm", max_nfev=100)
     except ValueError:
         return None
-    a_, b_, th, ph, tilt = res.x
-    if tilt_rad is not None:
-        tilt = tilt_rad
-    if not b_ > 0:
+    a_, b_, light, tilt = unpack(res.x)
+    if not b_ > 0 or not -light[2] > -1.0:
         return None
     # trust the model only where it explains the inside well
     e = fun(res.x) * spread
     v = vals[use]
     if float(np.sum(e ** 2)) > 0.05 * float(np.sum((v - v.mean()) ** 2)):
         return None
-    light = np.array([np.sin(th) * np.cos(ph), np.sin(th) * np.sin(ph), -np.cos(th)])
     return _Shading(float(a_), float(b_), light, float(tilt))
 
 
@@ -607,7 +663,7 @@ def _table_lookup(tab: np.ndarray, rows: np.ndarray, u: np.ndarray) -> np.ndarra
 
 def _fit_points_table(prof: np.ndarray, t: np.ndarray, mask: np.ndarray, s0: np.ndarray,
                       tab: np.ndarray, dtab: np.ndarray, rows: np.ndarray,
-                      iterations: int = 5) -> tuple[np.ndarray, np.ndarray]:
+                      iterations: int = 4) -> tuple[np.ndarray, np.ndarray]:
     """Per-profile silhouette positions: ``y = c0 + c1 P_row(t - s)``, Gauss-Newton.
 
     Returns ``s`` (px along the outward normal) and an ok mask (converged, positive
@@ -667,14 +723,16 @@ def _fit_profile(u: np.ndarray, y: np.ndarray, radius: float, ref_in: float,
     yb_arr = (np.bincount(which, weights=y)[used] / cnt[used])
 
     def fun(q: np.ndarray) -> np.ndarray:
-        s, log_sigma, beta = q
-        return _profile_model(ub_arr, s, float(np.exp(log_sigma)), beta, radius,
-                              ref_in, ref_out) - yb_arr
+        s, log_sigma, z_beta = q
+        sigma = float(np.exp(np.clip(log_sigma, np.log(0.15), np.log(5.0))))
+        beta = 1.0 / (1.0 + np.exp(-z_beta))
+        return _profile_model(ub_arr, s, sigma, beta, radius, ref_in, ref_out) - yb_arr
 
-    sol = optimize.least_squares(fun, x0=np.array([0.3, np.log(1.0), 0.5]),
-                                 bounds=([-2.0, np.log(0.2), 0.0], [3.0, np.log(4.0), 1.0]),
-                                 x_scale=np.array([0.1, 0.1, 0.1]), method="trf")
-    return float(sol.x[0]), float(np.exp(sol.x[1]))
+    # Levenberg-Marquardt (MINPACK); beta = logistic(z) keeps it in (0, 1)
+    sol = optimize.least_squares(fun, x0=np.array([0.3, 0.0, 0.0]), method="lm",
+                                 x_scale=np.array([0.1, 0.1, 0.5]), max_nfev=300)
+    sigma = float(np.exp(np.clip(sol.x[1], np.log(0.15), np.log(5.0))))
+    return float(np.clip(sol.x[0], -2.0, 3.0)), sigma
 
 
 def _model_shift(pr: np.ndarray, t: np.ndarray, tpk: np.ndarray, shift0: np.ndarray,
@@ -787,22 +845,25 @@ def _extract(grey: np.ndarray, cand: SphereCandidate, band_cand: SphereCandidate
     u8 = np.clip((roi - lo_v) * (255.0 / (hi_v - lo_v)), 0, 255).astype(np.uint8)
     dx16 = cv2.Sobel(u8, cv2.CV_16S, 1, 0, ksize=3)
     dy16 = cv2.Sobel(u8, cv2.CV_16S, 0, 1, ksize=3)
-    vv, uu = np.mgrid[0:roi.shape[0], 0:roi.shape[1]]
-    # band mask from the candidate ellipse (radial distance, cheap enough at ROI size)
+    # edge-strength scale for Canny's thresholds: the gradient inside the band,
+    # sampled on every other pixel (the band from the candidate ellipse)
+    vv, uu = np.mgrid[0:roi.shape[0]:2, 0:roi.shape[1]:2]
     pix = np.stack([uu.ravel() + u0, vv.ravel() + v0], axis=1).astype(np.float64)
-    dist = _radial_residual(pix, c0, ax0, ang0).reshape(roi.shape)
-    inband = np.abs(dist) <= band
-    inguard = np.abs(dist) <= band + opt.guard_px + 1.0
-    mag = np.hypot(dx16.astype(np.float32), dy16.astype(np.float32))
-    band_mag = mag[inband]
+    near = np.abs(_radial_residual(pix, c0, ax0, ang0)) <= band
+    sel_v, sel_u = vv.ravel()[near], uu.ravel()[near]
+    band_mag = np.hypot(dx16[sel_v, sel_u].astype(np.float32),
+                        dy16[sel_v, sel_u].astype(np.float32))
     if band_mag.size == 0:
         return _failed("empty edge band", cand)
     top = float(np.percentile(band_mag, 97))
     if not top > 0:
         return _failed("no edge around the sphere", cand)
     canny = cv2.Canny(dx16, dy16, 0.2 * top, 0.45 * top, L2gradient=True)
-    edge = (canny > 0) & inguard
-    ev, eu = np.nonzero(edge)
+    ev, eu = np.nonzero(canny)
+    dist_e = _radial_residual(np.stack([eu + u0, ev + v0], axis=1).astype(np.float64),
+                              c0, ax0, ang0)
+    keep_e = np.abs(dist_e) <= band + opt.guard_px + 1.0
+    ev, eu, dist_e = ev[keep_e], eu[keep_e], dist_e[keep_e]
     if len(ev) == 0:
         return _failed("no edge pixels around the sphere", cand)
     # float gradient for directions
@@ -815,7 +876,7 @@ def _extract(grey: np.ndarray, cand: SphereCandidate, band_cand: SphereCandidate
     n_meas = -g / np.maximum(gn, 1e-12)[:, None]  # bright sphere: outward = -gradient
     cos_ok = np.cos(np.deg2rad(opt.max_normal_angle_deg))
     agrees = (np.sum(n_meas * n_model, axis=1) >= cos_ok) & (gn > 0)
-    in_b = inband[ev, eu]
+    in_b = np.abs(dist_e) <= band
     raw_count = int(in_b.sum())
     counts: dict[str, int] = {"band": raw_count}
     good_px = agrees & in_b
@@ -967,7 +1028,7 @@ def _extract(grey: np.ndarray, cand: SphereCandidate, band_cand: SphereCandidate
     xr, yr = cs1 * dirs[:, 0] + sn1 * dirs[:, 1], -sn1 * dirs[:, 0] + cs1 * dirs[:, 1]
     on_fit = c1 + dirs / np.sqrt((xr / ax1[0]) ** 2 + (yr / ax1[1]) ** 2)[:, None]
     stray = float(np.max(np.abs(_radial_residual(on_fit, c0, ax0, ang0))))
-    if passes_left > 0 and stray > 0.3 * band:
+    if passes_left > 0 and stray > 0.5 * band:
         refined = SphereCandidate(c1, np.asarray(ax1, dtype=np.float64), float(ang1),
                                   float(np.sqrt(ax1[0] * ax1[1])), cand.roi_px,
                                   cand.coverage, cand.score)
