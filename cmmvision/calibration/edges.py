@@ -548,7 +548,10 @@ def _fit_shading(coeffs: np.ndarray, origin: np.ndarray, c: np.ndarray, ax: np.n
     def unpack(q: np.ndarray) -> tuple[float, float, np.ndarray, float]:
         th, ph = q[2], q[3]
         light = np.array([np.sin(th) * np.cos(ph), np.sin(th) * np.sin(ph), -np.cos(th)])
-        tilt = 0.6 / (1.0 + np.exp(-q[4])) if fit_tilt else float(tilt_rad or 0.0)
+        if fit_tilt:
+            tilt = 0.6 / (1.0 + np.exp(-np.clip(q[4], -30.0, 30.0)))
+        else:
+            tilt = float(tilt_rad or 0.0)
         return float(q[0]), float(q[1]), light, float(tilt)
 
     # per-sample constants: squared normalised radius and the image direction
@@ -577,7 +580,7 @@ def _fit_shading(coeffs: np.ndarray, origin: np.ndarray, c: np.ndarray, ax: np.n
                 gb * (sa * (dxu * dl_th[0] + dyu * dl_th[1]) - ca * dl_th[2]),
                 gb * (sa * (dxu * dl_ph[0] + dyu * dl_ph[1]))]
         if fit_tilt:
-            sig = 1.0 / (1.0 + np.exp(-q[4]))
+            sig = 1.0 / (1.0 + np.exp(-np.clip(q[4], -30, 30)))
             dk_dz = np.cos(tilt) * 0.6 * sig * (1.0 - sig)
             dca = r2 - k * r2 * (1.0 - r2) / np.maximum(root, 1e-12)
             dsa = -ca / np.maximum(sa, 1e-12) * dca
@@ -725,7 +728,7 @@ def _fit_profile(u: np.ndarray, y: np.ndarray, radius: float, ref_in: float,
     def fun(q: np.ndarray) -> np.ndarray:
         s, log_sigma, z_beta = q
         sigma = float(np.exp(np.clip(log_sigma, np.log(0.15), np.log(5.0))))
-        beta = 1.0 / (1.0 + np.exp(-z_beta))
+        beta = 1.0 / (1.0 + np.exp(-np.clip(z_beta, -30.0, 30.0)))
         return _profile_model(ub_arr, s, sigma, beta, radius, ref_in, ref_out) - yb_arr
 
     # Levenberg-Marquardt (MINPACK); beta = logistic(z) keeps it in (0, 1)
