@@ -284,8 +284,11 @@ def judge_position(now: Any, envelope: Any, safety: Safety, *, braking_mm: float
     else:
         e = float(envelope.min_clearance_mm)
         env = min(e, d_now) if math.isfinite(e) else None
-    common = {"clearance_mm": d_now, "envelope_clearance_mm": env,
-              "braking_mm": float(braking_mm), "speed_mm_s": float(speed_mm_s)}
+
+    def verdict(status: str, reason: str, part: str | None, obj: str | None) -> PositionVerdict:
+        return PositionVerdict(status, reason, part, obj, d_now, env, float(braking_mm),
+                               float(speed_mm_s))
+
     contacts = list(now.contacts)
     closest = now.closest
     d_judge = d_now
@@ -313,23 +316,23 @@ def judge_position(now: Any, envelope: Any, safety: Safety, *, braking_mm: float
             env = d_judge
     if contacts:
         c = contacts[0]
-        return PositionVerdict("stop", f"{c.probe_part} in contact with {c.object}",
-                               c.probe_part, c.object, **common)
+        return verdict("stop", f"{c.probe_part} in contact with {c.object}",
+                               c.probe_part, c.object)
     if envelope is not None and envelope.status == "collision":
         ct = envelope.contact
         part, obj = (ct.probe_part, ct.object) if ct is not None else (None, None)
         at = f" {ct.fraction * braking_mm:.1f} mm ahead" if ct is not None else ""
-        return PositionVerdict(
+        return verdict(
             "stop", f"cannot stop in time: {part or 'probe'} reaches {obj or 'an object'}{at} "
                     f"within the {braking_mm:.1f} mm braking distance at {speed_mm_s:.0f} mm/s "
-                    f"(clearance now {d_now:.2f} mm)", part, obj, **common)
+                    f"(clearance now {d_now:.2f} mm)", part, obj)
     if tip_may_touch:
         part, obj = part_obj
     else:
         part, obj = (closest.probe_part, closest.object) if closest is not None else (None, None)
     if d_judge < safety.stop_mm:
-        return PositionVerdict("stop", f"{part} {d_judge:.2f} mm from {obj}, below stop_mm "
-                                       f"{safety.stop_mm:g}", part, obj, **common)
+        return verdict("stop", f"{part} {d_judge:.2f} mm from {obj}, below stop_mm "
+                                       f"{safety.stop_mm:g}", part, obj)
     worst_mm = d_judge if env is None else min(env, d_judge)
     if worst_mm < safety.clearance_mm:
         use_env = (envelope is not None and env is not None and env < d_judge
@@ -339,14 +342,14 @@ def judge_position(now: Any, envelope: Any, safety: Safety, *, braking_mm: float
         where = f"within the {braking_mm:.1f} mm braking distance" if use_env else "now"
         text = (f"{part} {worst_mm:.2f} mm from {obj} {where}, below clearance_mm "
                 f"{safety.clearance_mm:g}")
-        return PositionVerdict("warn", f"{tip_note}; {text}" if tip_note else text,
-                               part, obj, **common)
+        return verdict("warn", f"{tip_note}; {text}" if tip_note else text,
+                               part, obj)
     if tip_note:
-        return PositionVerdict("warn", tip_note, "tip", tip_obj, **common)
+        return verdict("warn", tip_note, "tip", tip_obj)
     if part is None:
-        return PositionVerdict("clear", "clear", None, None, **common)
-    return PositionVerdict("clear", f"clear: nearest {part} {d_judge:.1f} mm from {obj}",
-                           part, obj, **common)
+        return verdict("clear", "clear", None, None)
+    return verdict("clear", f"clear: nearest {part} {d_judge:.1f} mm from {obj}",
+                           part, obj)
 
 
 def monitor_worst(statuses: Iterable[str]) -> str:

@@ -1,0 +1,879 @@
+"""The live monitor: camera frames and CMM positions in, a verdict per position out.
+
+::
+
+    monitor = Monitor(scene, world, engine, tracker, recorder, config, guard=guard)
+    monitor.on_frame(image, t)          # tracker -> world updates (objects, unknowns)
+    v = monitor.on_position(xyz, t)     # clearance now and over the braking envelope
+    monitor.status, monitor.blind       # 'clear' / 'warn' / 'stop' / 'blind', and why
+    Guard(world, world_ok=monitor.world_ok)   # or pass guard=: set_blind / clear_blind
+
+Per position (:meth:`Monitor.on_position`):
+
+1. the velocity is the finite difference over the last ``velocity_window_s``
+   of positions (a position log or ``OnMoveReportE`` carries positions only);
+2. the clearance now is :meth:`Engine.clearance` at the tip;
+3. the braking envelope is the straight path the tip still covers while
+   braking, ``d = v t_r + v^2 / (2 a)`` along the velocity
+   (:class:`~cmmvision.monitor.policy.BrakingModel`), checked as one exact
+   swept move (:meth:`Engine.check_move`);
+4. :func:`~cmmvision.monitor.policy.judge_position` gives clear / warn / stop
+   with the probe part, the object and the distance.  At or below
+   ``probing_speed_mm_s`` the tip may touch (PtMeas); the other parts may not.
+
+Per frame (:meth:`Monitor.on_frame`): the tracker (markers, unknown
+obstacles; the machine and the probe at the current position are masked out)
+reports, :func:`~cmmvision.tracking.tracker.apply_report` updates the World,
+and the last position is judged again against the new world.
+
+Watchdogs (:class:`~cmmvision.monitor.policy.Watchdogs`): no frame for
+``frame_timeout_s`` or no position for ``position_timeout_s`` (or none yet)
+makes the monitor ``blind``.  A blind monitor marks a guard in the same
+process stale (:meth:`Guard.set_blind`), so it refuses motion (fail closed),
+unless ``blind_is_stop`` is False.  :meth:`Monitor.tick` runs the watchdogs
+without new data (a driver calls it periodically); :meth:`Monitor.world_ok`
+is the same check shaped as the guard's ``world_ok`` hook.
+
+Time.  Every entry point takes the time ``t`` of its sample, in seconds of one
+clock (the injected ``clock``, default :func:`time.monotonic` from the monitor's
+creation, is used when ``t`` is omitted), so replays and tests are deterministic.
+
+Rerun (through :class:`~cmmvision.viz.rerun_log.Recorder`, two timelines:
+``cmm_time`` in seconds and ``frame``): ``world/camera/image`` (JPEG frames,
+``markers`` outlines, ``unknown`` changed regions), ``world/cell/...`` (table,
+objects at their tracked poses, unknown obstacles, machine parts, probe,
+braking ``envelope``), ``metrics/clearance_mm/{now,envelope}``,
+``metrics/braking_mm``, ``metrics/speed_mm_s``, ``metrics/status_level`` and
+the ``events`` text log.  The 3D poses are logged at most every
+``pose_log_interval_s``; scalars at every position.  Paths are separate from
+the guard's (``world/objects``, ``world/probe/tip``) so both can share one
+recording.
+
+The monitor is single-threaded: call it from one thread (the event loop).
+:meth:`Monitor.track` alone (pure computation on the tracker) may run in a
+worker thread, followed by :meth:`Monitor.apply_frame` in the loop thread.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import math
+import time
+from collections import deque
+from collections.abc import AsyncIterator, Callable, Sequence
+from dataclasses import dataclass, field
+from typing import TYPE_CHECKING, Any
+
+import numpy as np
+import trimesh
+
+from cmmvision.collision.engine import Engine
+from cmmvision.collision.probe import head_rotation
+from cmmvision.monitor.policy import (
+    MONITOR_STATUSES,
+    BrakingModel,
+    PositionVerdict,
+    Watchdogs,
+    judge_position,
+)
+from cmmvision.viz.rerun_log import Recorder, color
+
+if TYPE_CHECKING:  # pragma: no cover
+    from cmmvision.collision.scene import Scene
+    from cmmvision.collision.world import World
+    from cmmvision.tracking.tracker import FrameReport, WorkspaceTracker
+
+__all__ = ["MonitorConfig", "PositionReport", "FrameResult", "Monitor", "RunStats", "probe_meshes",
+           "replay", "run_live"]
+
+STATUS_LEVEL = {s: i for i, s in enumerate(MONITOR_STATUSES)}
+_TIP = "tip"
+
+
+@dataclass(frozen=True)
+class MonitorConfig:
+    """Settings of the live monitor.
+
+    Parameters
+    ----------
+    braking : BrakingModel
+        Deceleration and reaction time of the braking envelope.
+    watchdogs : Watchdogs
+        Frame and position timeouts; whether blind refuses motion.
+    velocity_window_s : float
+        The velocity is estimated over this span of positions, s.
+    probing_speed_mm_s : float
+        At or below this speed the tip may touch (probing); 0 never allows it.
+    exact_envelope : bool
+        Measure the envelope's clearance even when it is above ``clearance_mm``
+        (slower; otherwise it is only known to be at least that).
+    jpeg_quality : int
+        JPEG quality of the logged camera images (1..100).
+    image_every : int
+        Log every n-th camera image (detections and regions are logged for all).
+    pose_log_interval_s : float
+        Smallest interval between logged 3D poses of the probe and machine, s.
+    """
+
+    braking: BrakingModel = field(default_factory=BrakingModel)
+    watchdogs: Watchdogs = field(default_factory=Watchdogs)
+    velocity_window_s: float = 0.03
+    probing_speed_mm_s: float = 10.0
+    exact_envelope: bool = False
+    jpeg_quality: int = 70
+    image_every: int = 1
+    pose_log_interval_s: float = 1.0 / 30.0
+
+    def __post_init__(self) -> None:
+        if not self.velocity_window_s > 0:
+            raise ValueError(f"velocity_window_s must be positive, got {self.velocity_window_s}")
+        if not 1 <= int(self.jpeg_quality) <= 100:
+            raise ValueError(f"jpeg_quality must be 1..100, got {self.jpeg_quality}")
+        if int(self.image_every) < 1:
+            raise ValueError(f"image_every must be >= 1, got {self.image_every}")
+
+
+@dataclass(frozen=True)
+class PositionReport:
+    """One judged position.
+
+    Attributes
+    ----------
+    t_s : float
+    tip_mm : ndarray, shape (3,)
+        Tip centre, CMM coordinates, mm.
+    velocity_mm_s : ndarray, shape (3,)
+    verdict : PositionVerdict
+        The geometric verdict (clear / warn / stop) with its reason.
+    status : str
+        ``verdict.status``, or ``'blind'`` while a watchdog fires.
+    blind : str or None
+        Why the monitor is blind.
+    check_ms : float
+        Time spent in the engine for this position, ms.
+    """
+
+    t_s: float
+    tip_mm: np.ndarray
+    velocity_mm_s: np.ndarray
+    verdict: PositionVerdict
+    status: str
+    blind: str | None
+    check_ms: float
+
+    def to_json(self) -> dict[str, Any]:
+        v = self.verdict
+        env = v.envelope_clearance_mm
+        return {"t_s": round(self.t_s, 6), "tip_mm": [round(float(x), 4) for x in self.tip_mm],
+                "speed_mm_s": round(v.speed_mm_s, 3), "status": self.status,
+                "verdict": v.status, "reason": v.reason, "probe_part": v.probe_part,
+                "object": v.object, "clearance_mm": _num(v.clearance_mm),
+                "envelope_clearance_mm": None if env is None else _num(env),
+                "braking_mm": round(v.braking_mm, 4), "blind": self.blind}
+
+
+@dataclass(frozen=True)
+class FrameResult:
+    """One processed camera frame.
+
+    Attributes
+    ----------
+    t_s : float
+    index : int
+        Frame sequence number (the ``frame`` timeline).
+    report : FrameReport
+        What the tracker saw.
+    changes : int
+        World updates made (moved objects, added and removed obstacles).
+    events : tuple of str
+        The event lines this frame produced.
+    track_ms, total_ms : float
+        Tracker time and the whole frame's time (tracking, world update, logging), ms.
+    """
+
+    t_s: float
+    index: int
+    report: FrameReport
+    changes: int
+    events: tuple[str, ...]
+    track_ms: float
+    total_ms: float
+
+
+def probe_meshes(probe: Any) -> list[tuple[str, trimesh.Trimesh]]:
+    """The probe's solids in the tip frame (local +Z toward the body), for display and masks.
+
+    Parameters
+    ----------
+    probe : ProbeSpec
+
+    Returns
+    -------
+    list of (name, trimesh.Trimesh)
+    """
+    out = []
+    for part in probe.parts():
+        if part.kind == "sphere":
+            m = trimesh.creation.icosphere(subdivisions=2, radius=part.radius_mm)
+        else:
+            m = trimesh.creation.cylinder(radius=part.radius_mm, height=part.length_mm,
+                                          sections=24)
+            m.apply_translation([0.0, 0.0, 0.5 * (part.start_mm + part.end_mm)])
+        out.append((part.name, m))
+    return out
+
+
+def _num(x: float) -> float | None:
+    return round(float(x), 4) if math.isfinite(x) else None
+
+
+class Monitor:
+    """The live monitor (see the module docstring).
+
+    Parameters
+    ----------
+    scene : Scene
+        The cell (machine model, probe, safety thresholds, object meshes).
+    world : World
+        The live collision world; the monitor updates it from the tracker.
+    engine : Engine, optional
+        Default ``Engine(world)``; used from the monitor's thread only.
+    tracker : WorkspaceTracker, optional
+        Without one, no frames are expected (the frame watchdog is off).
+    recorder : Recorder, optional
+        Rerun logging (default: disabled).
+    config : MonitorConfig, optional
+    guard : Guard, optional
+        A guard in the same process: marked stale while the monitor is blind.
+    clock : callable returning seconds, optional
+        Used where a time is not given; default :func:`time.monotonic` counted
+        from the monitor's creation (so ``cmm_time`` starts near 0).
+    on_status : callable (PositionReport) -> None, optional
+        Called when the status changes.
+    """
+
+    def __init__(self, scene: Scene, world: World, engine: Engine | None = None,
+                 tracker: WorkspaceTracker | None = None, recorder: Recorder | None = None,
+                 config: MonitorConfig | None = None, *, guard: Any = None,
+                 clock: Callable[[], float] | None = None,
+                 on_status: Callable[[PositionReport], Any] | None = None) -> None:
+        self.scene = scene
+        self.world = world
+        self.engine = engine if engine is not None else Engine(world)
+        self.tracker = tracker
+        self.recorder = recorder or Recorder.disabled()
+        self.config = config or MonitorConfig()
+        self.guard = guard
+        if clock is None:
+            origin = time.monotonic()
+
+            def clock() -> float:
+                return time.monotonic() - origin
+        self.clock = clock
+        self.on_status = on_status
+        self.events: deque[tuple[float, str, str]] = deque(maxlen=10000)
+        self.positions = 0
+        self.frames = 0
+        self._history: deque[tuple[float, np.ndarray]] = deque()
+        self._velocity = np.zeros(3)
+        self._last_position: PositionReport | None = None
+        self._last_frame: FrameResult | None = None
+        self._last_frame_t: float | None = None
+        self._last_position_t: float | None = None
+        self._blind: str | None = None
+        self._status = "blind"
+        self._head: tuple[float, float] | None = None
+        self._probe_local = probe_meshes(self.engine.probe)
+        self._probe_cache: tuple[tuple[Any, ...], list[trimesh.Trimesh]] | None = None
+        self._pose_logged_t = -math.inf
+        self._detected: dict[str, bool] = {}
+        self._held_unknown: set[str] = set()
+        self._log_static()
+        self._start_blind()
+
+    # ------------------------------------------------------------ state
+    @property
+    def status(self) -> str:
+        """``'clear'``, ``'warn'``, ``'stop'`` or ``'blind'`` (blind until both inputs arrive)."""
+        return self._status
+
+    @property
+    def blind(self) -> str | None:
+        """Why the monitor is blind, or None."""
+        return self._blind
+
+    @property
+    def last_position(self) -> PositionReport | None:
+        return self._last_position
+
+    @property
+    def last_frame(self) -> FrameResult | None:
+        return self._last_frame
+
+    @property
+    def head_angles_deg(self) -> tuple[float, float]:
+        """The head angles used for the checks (the engine's probe unless set)."""
+        if self._head is not None:
+            return self._head
+        a, b = self.engine.probe.head_angles_deg
+        return float(a), float(b)
+
+    def set_head_angles(self, head_angles_deg: Sequence[float]) -> None:
+        """The head was indexed to (A, B) degrees."""
+        a, b = (float(x) for x in head_angles_deg)
+        self._head = (a, b)
+        self._probe_cache = None
+
+    # -------------------------------------------------------- watchdogs
+    def tick(self, t: float | None = None) -> str | None:
+        """Run the watchdogs at time ``t`` (default: the clock); returns the blind reason."""
+        self._update_blind(self.clock() if t is None else float(t))
+        return self._blind
+
+    def world_ok(self) -> str | None:
+        """The guard's ``world_ok`` hook: the blind reason when blind counts as stop."""
+        why = self.tick()
+        return why if why is not None and self.config.watchdogs.blind_is_stop else None
+
+    def _update_blind(self, t: float) -> None:
+        frame_t = self._last_frame_t if self.tracker is not None else t
+        reason = self.config.watchdogs.check(t, frame_t, self._last_position_t)
+        was = self._blind
+        self._blind = reason
+        guard = self.guard if self.config.watchdogs.blind_is_stop else None
+        if reason is not None and was is None:
+            self._event(t, f"monitor blind: {reason}", "WARN")
+            if guard is not None:
+                guard.set_blind(reason)
+        elif reason is None and was is not None:
+            self._event(t, "monitor live: camera and positions fresh" if self.tracker
+                        is not None else "monitor live: positions fresh")
+            if guard is not None:
+                guard.clear_blind()
+        if reason is not None and self._status != "blind":
+            self._set_status("blind", t)
+        elif reason is None and self._status == "blind" and self._last_position is not None:
+            self._set_status(self._last_position.verdict.status, t)
+
+    def _start_blind(self) -> None:
+        waiting = "no CMM position yet" if self.tracker is None else \
+            "no camera frame yet; no CMM position yet"
+        self._blind = waiting
+        t = self.clock()
+        self._event(t, f"monitor blind: {waiting}", "WARN")
+        if self.guard is not None and self.config.watchdogs.blind_is_stop:
+            self.guard.set_blind(waiting)
+
+    # -------------------------------------------------------- positions
+    def _velocity_at(self, t: float, p: np.ndarray) -> np.ndarray:
+        hist = self._history
+        if hist and (t - hist[-1][0] > self.config.watchdogs.position_timeout_s
+                     or t < hist[-1][0]):
+            hist.clear()  # a gap (or time going back): the old samples say nothing
+            self._velocity = np.zeros(3)
+        hist.append((t, p))
+        window = self.config.velocity_window_s
+        while len(hist) > 2 and t - hist[1][0] >= window:
+            hist.popleft()
+        t0, p0 = hist[0]
+        if t - t0 > 0:
+            self._velocity = (p - p0) / (t - t0)
+        return self._velocity
+
+    def on_position(self, tip_mm: Sequence[float] | np.ndarray, t: float | None = None, *,
+                    head_angles_deg: Sequence[float] | None = None) -> PositionReport:
+        """Judge a new CMM position.
+
+        Parameters
+        ----------
+        tip_mm : array_like, shape (3,), mm
+            Tip centre in CMM (machine) coordinates.
+        t : float, optional
+            Sample time, s (default: the clock).
+        head_angles_deg : (A, B), optional
+            The head angles, when they changed.
+
+        Returns
+        -------
+        PositionReport
+        """
+        p = np.asarray(tip_mm, dtype=np.float64).reshape(3)
+        if not np.all(np.isfinite(p)):
+            raise ValueError(f"tip_mm must be finite, got {p}")
+        t = self.clock() if t is None else float(t)
+        if head_angles_deg is not None:
+            self.set_head_angles(head_angles_deg)
+        v = self._velocity_at(t, p).copy()
+        self._last_position_t = t
+        self.positions += 1
+        return self._judge(p, v, t)
+
+    def _judge(self, p: np.ndarray, v: np.ndarray, t: float) -> PositionReport:
+        cfg = self.config
+        head = self.head_angles_deg
+        t0 = time.perf_counter()
+        speed = float(np.linalg.norm(v))
+        moving = speed >= cfg.braking.min_speed_mm_s and speed > 0
+        braking = cfg.braking.distance_mm(speed) if moving else 0.0
+        probing = moving and speed <= cfg.probing_speed_mm_s or \
+            (not moving and cfg.probing_speed_mm_s > 0)
+        now = self.engine.clearance(p, head)
+        envelope = None
+        if moving and braking > 0:
+            end = p + v * (braking / speed)
+            skip = (lambda obj, part: part == _TIP) if probing else None
+            envelope = self.engine.check_move(p, end, head, clearance=cfg.exact_envelope,
+                                              skip=skip)
+        verdict = judge_position(now, envelope, self.engine.safety, braking_mm=braking,
+                                 speed_mm_s=speed, tip_may_touch=probing)
+        check_ms = 1e3 * (time.perf_counter() - t0)
+        self._update_blind(t)
+        status = "blind" if self._blind is not None else verdict.status
+        report = PositionReport(t, p, v, verdict, status, self._blind, check_ms)
+        self._last_position = report
+        self._log_position(report)
+        if status != self._status:
+            self._set_status(status, t, report)
+        return report
+
+    def _set_status(self, status: str, t: float | None, report: PositionReport | None = None
+                    ) -> None:
+        old, self._status = self._status, status
+        if report is None:
+            report = self._last_position
+        if status in ("clear", "warn", "stop") and report is not None:
+            level = {"clear": "INFO", "warn": "WARN", "stop": "ERROR"}[status]
+            self._event(t, f"{old} -> {status}: {report.verdict.reason}", level)
+        if self.on_status is not None and report is not None:
+            self.on_status(report)
+
+    # ----------------------------------------------------------- frames
+    def _pivot(self) -> np.ndarray | None:
+        if self._last_position is None:
+            return None
+        return self.engine.probe.pivot_mm(self._last_position.tip_mm, self.head_angles_deg)
+
+    def _probe_in_cmm(self) -> list[trimesh.Trimesh]:
+        if self._last_position is None:
+            return []
+        tip = self._last_position.tip_mm
+        key = (tuple(np.round(tip, 2)), self.head_angles_deg)
+        if self._probe_cache is not None and self._probe_cache[0] == key:
+            return self._probe_cache[1]
+        m = np.eye(4)
+        m[:3, :3] = head_rotation(self.head_angles_deg)
+        m[:3, 3] = tip
+        meshes = [mesh.copy().apply_transform(m) for _, mesh in self._probe_local]
+        self._probe_cache = (key, meshes)
+        return meshes
+
+    def track(self, frame: np.ndarray) -> FrameReport:
+        """Run the tracker on one frame (no world update; may run in a worker thread).
+
+        Raises
+        ------
+        RuntimeError
+            If the monitor has no tracker.
+        """
+        if self.tracker is None:
+            raise RuntimeError("this monitor has no tracker (no camera)")
+        pivot = self._pivot() if self.world.machine is not None else None
+        return self.tracker.process(frame, machine_pivot_mm=pivot,
+                                    extra_meshes_cmm=self._probe_in_cmm())
+
+    def on_frame(self, frame: np.ndarray, t: float | None = None) -> FrameResult:
+        """Track one camera frame and bring the world up to date.
+
+        Parameters
+        ----------
+        frame : ndarray, shape (H, W), uint8
+        t : float, optional
+            Capture time, s (default: the clock).
+
+        Returns
+        -------
+        FrameResult
+        """
+        t = self.clock() if t is None else float(t)
+        t0 = time.perf_counter()
+        report = self.track(frame)
+        track_ms = 1e3 * (time.perf_counter() - t0)
+        return self.apply_frame(report, t, frame=frame, track_ms=track_ms, started=t0)
+
+    def apply_frame(self, report: FrameReport, t: float, *, frame: np.ndarray | None = None,
+                    track_ms: float = 0.0, started: float | None = None) -> FrameResult:
+        """Apply a tracker report to the world, log it, and judge the position again.
+
+        Parameters
+        ----------
+        report : FrameReport
+        t : float
+            Capture time of the frame, s.
+        frame : ndarray, optional
+            The image, for the log.
+        track_ms : float
+            Time the tracker took (for the result).
+        """
+        from cmmvision.tracking.tracker import apply_report
+
+        t0 = time.perf_counter() if started is None else started
+        index = self.frames
+        self.frames += 1
+        rec = self.recorder
+        rec.set_time("frame", sequence=index)
+        rec.set_time("cmm_time", seconds=t)
+        changes = apply_report(report, self.world)
+        events = self._frame_events(report, t)
+        self._last_frame_t = t
+        self._log_frame(report, frame, index)
+        self._update_blind(t)
+        if changes and self._last_position is not None:
+            last = self._last_position
+            self._judge(last.tip_mm, last.velocity_mm_s, max(t, last.t_s))
+        result = FrameResult(t, index, report, changes, tuple(events), track_ms,
+                             1e3 * (time.perf_counter() - t0))
+        self._last_frame = result
+        rec.scalar("metrics/frame_ms", result.total_ms)
+        return result
+
+    def _frame_events(self, report: FrameReport, t: float) -> list[str]:
+        out: list[tuple[str, str]] = []
+        for obs in report.objects:
+            before = self._detected.get(obs.name)
+            if not obs.detected and before is not False:
+                out.append(("WARN", f"{obs.name}: {obs.why or 'not detected'}"))
+            elif obs.detected and before is False:
+                out.append(("INFO", f"{obs.name}: marker {obs.marker_id} seen again"))
+            self._detected[obs.name] = obs.detected
+            if obs.changed and obs.pose is not None:
+                x, y, z = obs.pose.translation
+                out.append(("WARN" if (obs.deviation_mm or 0.0) > _max_dev(self) else "INFO",
+                            f"{obs.name} at ({x:.1f}, {y:.1f}, {z:.1f}) mm: "
+                            f"{obs.deviation_mm or 0.0:.2f} mm / "
+                            f"{obs.deviation_deg or 0.0:.2f} deg from nominal"))
+        held = {u.name for u in report.unknown}
+        for u in report.unknown:
+            if u.name not in self._held_unknown:
+                lo, hi = u.region.aabb_mm
+                out.append(("WARN", f"unknown obstacle {u.name} added: box "
+                                    f"[{lo[0]:.0f}, {lo[1]:.0f}, {lo[2]:.0f}] - "
+                                    f"[{hi[0]:.0f}, {hi[1]:.0f}, {hi[2]:.0f}] mm"))
+        for name in report.removed:
+            out.append(("INFO", f"unknown obstacle {name} removed (region clear)"))
+        self._held_unknown = held
+        for level, text in out:
+            self._event(t, text, level)
+        return [text for _, text in out]
+
+    # ---------------------------------------------------------- logging
+    def _event(self, t: float | None, text: str, level: str = "INFO") -> None:
+        tt = self.clock() if t is None else t
+        self.events.append((tt, level, text))
+        rec = self.recorder
+        if rec.enabled:
+            rec.set_time("cmm_time", seconds=tt)
+            rec.text("events", text, level=level)
+
+    def _log_static(self) -> None:
+        rec = self.recorder
+        if not rec.enabled:
+            return
+        rec.set_time("cmm_time", seconds=0.0)
+        rec.set_time("frame", sequence=0)
+        lo = np.array([-100.0, -100.0])
+        hi = np.array([1000.0, 1000.0])
+        machine = self.world.machine
+        if machine is not None:
+            lo = machine.travel_mm[:2, 0] - 100.0
+            hi = machine.travel_mm[:2, 1] + 100.0
+        z = self.world.table_z_mm
+        table = trimesh.creation.box(bounds=[[lo[0], lo[1], z - 40.0], [hi[0], hi[1], z]])
+        rec.mesh("world/cell/table", table.vertices, table.faces, rgba=(90, 90, 100, 255))
+        for obj in self.world.objects:
+            rec.mesh(f"world/cell/objects/{obj.name}", obj.mesh.vertices, obj.mesh.faces,
+                     rgba=color("object"))
+            rec.transform(f"world/cell/objects/{obj.name}", obj.pose.rotation,
+                          obj.pose.translation)
+        for name, mesh in self._probe_local:
+            rec.mesh(f"world/cell/probe/{name}", mesh.vertices, mesh.faces, rgba=color("probe"))
+        if machine is not None:
+            for part in machine.parts:
+                if part.kind == "box":
+                    m = trimesh.creation.box(np.asarray(part.size_mm, dtype=np.float64))
+                else:
+                    m = trimesh.creation.cylinder(radius=float(part.size_mm[0]),
+                                                  height=float(part.size_mm[2]), sections=32)
+                rec.mesh(f"world/cell/machine/{part.name}", m.vertices, m.faces,
+                         rgba=color("machine"))
+        tr = self.tracker
+        if tr is not None:
+            cam = tr.camera
+            c2w = tr.cmm2camera.inverse()
+            rec.transform("world/camera", c2w.rotation, c2w.translation, static=True)
+            rec.pinhole("world/camera/image", cam.matrix, cam.width, cam.height,
+                        image_plane_distance=150.0)
+
+    def _log_position(self, r: PositionReport) -> None:
+        rec = self.recorder
+        if not rec.enabled:
+            return
+        rec.set_time("cmm_time", seconds=r.t_s)
+        v = r.verdict
+        rec.scalar("metrics/clearance_mm/now", min(v.clearance_mm, 1e4))
+        if v.envelope_clearance_mm is not None:
+            rec.scalar("metrics/clearance_mm/envelope", min(v.envelope_clearance_mm, 1e4))
+        rec.scalar("metrics/braking_mm", v.braking_mm)
+        rec.scalar("metrics/speed_mm_s", v.speed_mm_s)
+        rec.scalar("metrics/status_level", STATUS_LEVEL[r.status])
+        if r.t_s - self._pose_logged_t < self.config.pose_log_interval_s \
+                and r.status == self._status:
+            return
+        self._pose_logged_t = r.t_s
+        rec.transform("world/cell/probe", head_rotation(self.head_angles_deg), r.tip_mm)
+        machine = self.world.machine
+        if machine is not None:
+            pivot = self.engine.probe.pivot_mm(r.tip_mm, self.head_angles_deg)
+            for part in machine.parts:
+                rec.transform(f"world/cell/machine/{part.name}", None, part.center_at(pivot))
+        speed = v.speed_mm_s
+        if v.braking_mm > 0 and speed > 0:
+            end = r.tip_mm + r.velocity_mm_s * (v.braking_mm / speed)
+            rec.lines3d("world/cell/envelope", [np.array([r.tip_mm, end])],
+                        rgba=[color(r.status)], radii=[1.5])
+        else:
+            rec.points3d("world/cell/envelope", r.tip_mm, rgba=[color(r.status)], radii=[3.0])
+
+    def _log_frame(self, report: FrameReport, frame: np.ndarray | None, index: int) -> None:
+        rec = self.recorder
+        if not rec.enabled:
+            return
+        cfg = self.config
+        if frame is not None and index % cfg.image_every == 0:
+            rec.image("world/camera/image", frame, jpeg_quality=cfg.jpeg_quality)
+        quads = [np.vstack([o.corners_px, o.corners_px[:1]]) for o in report.objects
+                 if o.detected and o.corners_px is not None]
+        rec.lines2d("world/camera/image/markers", quads, rgba=[color("marker")], radii=[1.5])
+        boxes = [np.array([[x0, y0], [x1, y0], [x1, y1], [x0, y1], [x0, y0]], dtype=np.float64)
+                 for (x0, y0, x1, y1) in (r.bbox_px for r in report.seen_unknown)]
+        rec.lines2d("world/camera/image/unknown", boxes, rgba=[color("unknown")], radii=[2.0])
+        for obs in report.objects:
+            if obs.changed and obs.pose is not None:
+                rec.transform(f"world/cell/objects/{obs.name}", obs.pose.rotation,
+                              obs.pose.translation)
+        for u in report.unknown:
+            if u.changed and u.name in self.world:
+                hull = self.world.get(u.name).mesh
+                rec.mesh(f"world/cell/unknown/{u.name}", hull.vertices, hull.faces,
+                         rgba=color("unknown"), static=False)
+        for name in report.removed:
+            rec.log(f"world/cell/unknown/{name}", rec.rr.Clear(recursive=True))
+
+    def close(self) -> None:
+        """Close the recorder (flushes the .rrd)."""
+        self.recorder.close()
+
+
+def _max_dev(monitor: Monitor) -> float:
+    tr = monitor.tracker
+    return float(tr.max_deviation_mm) if tr is not None else 2.0
+
+
+# ------------------------------------------------------------------ drivers
+@dataclass
+class RunStats:
+    """What a driver did: counts, per-event processing times and lag.
+
+    ``lag_ms`` is, per event, how long after its timestamp it was done
+    (replay: in a simulated real-time schedule where each event starts when
+    both it has arrived and the previous one is done; live: wall clock).
+    """
+
+    positions: int = 0
+    frames: int = 0
+    position_ms: list[float] = field(default_factory=list)
+    frame_ms: list[float] = field(default_factory=list)
+    lag_ms: list[float] = field(default_factory=list)
+    duration_s: float = 0.0
+
+    def summary(self) -> dict[str, Any]:
+        def q(xs: list[float], p: float) -> float | None:
+            return round(float(np.percentile(xs, p)), 3) if xs else None
+
+        return {"positions": self.positions, "frames": self.frames,
+                "duration_s": round(self.duration_s, 3),
+                "position_ms_median": q(self.position_ms, 50),
+                "frame_ms_median": q(self.frame_ms, 50),
+                "lag_ms_median": q(self.lag_ms, 50), "lag_ms_p99": q(self.lag_ms, 99),
+                "lag_ms_max": round(max(self.lag_ms), 3) if self.lag_ms else None}
+
+
+def replay(monitor: Monitor, frames: Any = (), positions: Any = (), *,
+           duration_s: float | None = None) -> RunStats:
+    """Feed recorded frames and positions to the monitor in timestamp order, at full speed.
+
+    Parameters
+    ----------
+    monitor : Monitor
+    frames : iterable of (t_s, image or callable returning an image)
+    positions : iterable of PositionSample or (t_s, xyz)
+    duration_s : float, optional
+        Stop after this much recorded time (from the first sample).
+
+    Returns
+    -------
+    RunStats
+        ``lag_ms`` as if the samples arrived in real time: an event starts at
+        ``max(its time, the previous event's end)``, so a lag that stays small
+        means the monitor keeps up.
+    """
+    stats = RunStats()
+    fi = iter(frames)
+    pi = iter(positions)
+
+    def nxt(it: Any) -> Any:
+        item = next(it, None)
+        if item is None:
+            return None
+        t, payload = (item.t_s, item.tip_mm) if hasattr(item, "tip_mm") else item
+        return float(t), payload
+
+    f, p = nxt(fi), nxt(pi)
+    start = min(x[0] for x in (f, p) if x is not None) if (f or p) else 0.0
+    busy_until = -math.inf
+    last_t = start
+    while f is not None or p is not None:
+        take_frame = p is None or (f is not None and f[0] <= p[0])
+        t, payload = f if take_frame else p  # type: ignore[misc]
+        if duration_s is not None and t - start > duration_s:
+            break
+        t0 = time.perf_counter()
+        if take_frame:
+            img = payload() if callable(payload) else payload
+            monitor.on_frame(img, t)
+            stats.frames += 1
+            f = nxt(fi)
+        else:
+            monitor.on_position(payload, t)
+            stats.positions += 1
+            p = nxt(pi)
+        dt = time.perf_counter() - t0
+        (stats.frame_ms if take_frame else stats.position_ms).append(1e3 * dt)
+        begin = max(t, busy_until)
+        busy_until = begin + dt
+        stats.lag_ms.append(1e3 * (busy_until - t))
+        last_t = t
+    stats.duration_s = last_t - start
+    return stats
+
+
+async def run_live(monitor: Monitor, camera: Any = None, positions: Any = None, *,
+                   duration_s: float | None = None, tick_s: float = 0.02,
+                   speed: float = 1.0) -> RunStats:
+    """Run the monitor on live (or paced recorded) sources until they end or time runs out.
+
+    The camera is read in a worker thread (its ``read()`` blocks) and tracked
+    there too (:meth:`Monitor.track`); the world update, the position checks
+    and the logging run in the event loop, so positions are judged while a
+    frame is tracked.  Recorded timestamps are paced at ``speed`` times real
+    time; live samples are stamped with the monitor's clock.
+
+    Parameters
+    ----------
+    monitor : Monitor
+    camera : camera source with ``read()``, optional
+    positions : async iterable or iterable of PositionSample / (t_s or None, xyz), optional
+    duration_s : float, optional
+    tick_s : float
+        Period of the watchdog tick, s.
+    speed : float
+        Pace of recorded timestamps (> 0).
+    """
+    if not speed > 0:
+        raise ValueError(f"speed must be positive, got {speed}")
+    stats = RunStats()
+    clock = monitor.clock
+    t_start = clock()
+    offsets: dict[str, float] = {}
+
+    def stamp(kind: str, t: float | None) -> tuple[float, float]:
+        """(monitor time, due time) of a sample."""
+        now = clock()
+        if t is None:
+            return now, now
+        if kind not in offsets:
+            offsets[kind] = t
+        due = t_start + (t - offsets[kind]) / speed
+        return due, due
+
+    async def wait_until(due: float) -> None:
+        delay = due - clock()
+        if delay > 0:
+            await asyncio.sleep(delay)
+
+    async def camera_task() -> None:
+        while True:
+            item = await asyncio.to_thread(camera.read)
+            if item is None:
+                return
+            t_mon, due = stamp("frame", item[0])
+            await wait_until(due)
+            img = item[1]
+            t0 = time.perf_counter()
+            if callable(img):
+                img = await asyncio.to_thread(img)
+            t1 = time.perf_counter()
+            report = await asyncio.to_thread(monitor.track, img)
+            track_ms = 1e3 * (time.perf_counter() - t1)
+            monitor.apply_frame(report, t_mon, frame=img, track_ms=track_ms, started=t1)
+            stats.frames += 1
+            stats.frame_ms.append(1e3 * (time.perf_counter() - t0))
+            stats.lag_ms.append(1e3 * (clock() - t_mon))
+
+    async def position_task() -> None:
+        async def items() -> AsyncIterator[Any]:
+            if hasattr(positions, "__aiter__"):
+                async for it in positions:
+                    yield it
+            else:
+                for it in positions:
+                    yield it
+
+        async for item in items():
+            t, xyz = (item.t_s, item.tip_mm) if hasattr(item, "tip_mm") else item
+            t_mon, due = stamp("position", t)
+            await wait_until(due)
+            t0 = time.perf_counter()
+            monitor.on_position(xyz, t_mon)
+            stats.positions += 1
+            stats.position_ms.append(1e3 * (time.perf_counter() - t0))
+            stats.lag_ms.append(1e3 * (clock() - t_mon))
+
+    async def ticker() -> None:
+        while True:
+            await asyncio.sleep(tick_s)
+            monitor.tick()
+
+    tasks = []
+    if camera is not None:
+        tasks.append(asyncio.ensure_future(camera_task()))
+    if positions is not None:
+        tasks.append(asyncio.ensure_future(position_task()))
+    tick = asyncio.ensure_future(ticker())
+    try:
+        if tasks:
+            done, pending = await asyncio.wait(
+                tasks, timeout=duration_s, return_when=asyncio.ALL_COMPLETED)
+            for d in done:
+                if d.exception() is not None:
+                    raise d.exception()  # type: ignore[misc]
+        elif duration_s is not None:
+            await asyncio.sleep(duration_s)
+    finally:
+        for task in [*tasks, tick]:
+            task.cancel()
+        for task in [*tasks, tick]:
+            with contextlib.suppress(asyncio.CancelledError, Exception):
+                await task
+    stats.duration_s = clock() - t_start
+    return stats

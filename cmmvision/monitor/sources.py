@@ -1,0 +1,428 @@
+"""Where the live monitor's data comes from: camera frames and CMM positions.
+
+Camera sources (:func:`open_camera`), each with ``read() -> (t_s, image) | None``
+(``None`` at the end; ``t_s`` None for a live source, which the driver stamps
+with its clock; the image may be a callable that renders it when called):
+
+* :class:`DeviceCamera`: a device index (``cv2.VideoCapture``), live;
+* :class:`VideoFileCamera`: a video file, timestamps from its frame rate;
+* :class:`ImageFolderCamera`: the images of a folder in name order, at ``fps``;
+* :class:`SimulatedCamera`: frames ray-cast by :mod:`cmmvision.sim.workspace`
+  of the scene with the machine and probe at the monitor's current position
+  (cached by position, so a standing machine is rendered once).
+
+CMM position sources:
+
+* :class:`IppPositions`: an I++ DME connection; ``StartSession`` then an
+  ``OnMoveReportE(Time(period), X(), Y(), Z())`` daemon (the CMM must accept
+  this connection, e.g. the virtual CMM ``cmmvision serve``);
+* a recorded position log (:func:`read_position_log`, :func:`write_position_log`).
+
+Position log format (CSV or JSON lines, by suffix ``.csv`` / ``.jsonl``)::
+
+    t_s,x,y,z                     # header required; mm, machine coordinates
+    0.000,150.0,300.0,200.0
+    0.005,150.0,300.0,199.5
+
+    {"t_s": 0.0, "x": 150.0, "y": 300.0, "z": 200.0}
+
+``t_s`` is seconds from any origin, non-decreasing; ``x_mm``, ``y_mm``,
+``z_mm`` are accepted for ``x``, ``y``, ``z``.  Blank lines and lines starting
+with ``#`` are ignored.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import csv
+import json
+import math
+from collections.abc import AsyncIterator, Callable, Iterable, Iterator
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from cmmvision.exceptions import InputError
+
+IMAGE_SUFFIXES = {".png", ".tif", ".tiff", ".jpg", ".jpeg", ".bmp", ".pgm"}
+VIDEO_SUFFIXES = {".mp4", ".avi", ".mkv", ".mov", ".m4v", ".webm", ".mjpg", ".mjpeg"}
+FrameItem = tuple[float | None, Any]
+
+
+@dataclass(frozen=True)
+class PositionSample:
+    """One CMM position: time (s) and tip centre (mm, machine coordinates)."""
+
+    t_s: float
+    tip_mm: np.ndarray
+
+
+# ------------------------------------------------------------ position logs
+_AXES = (("x", "x_mm"), ("y", "y_mm"), ("z", "z_mm"))
+
+
+def _row_value(row: dict[str, Any], keys: tuple[str, ...], file: Path, where: str) -> float:
+    for k in keys:
+        if k in row and row[k] not in (None, ""):
+            try:
+                v = float(row[k])
+            except (TypeError, ValueError):
+                raise InputError(f"bad value {row[k]!r}", file=file, where=f"{where}, {k}",
+                                 expected="a number") from None
+            if not math.isfinite(v):
+                raise InputError(f"bad value {row[k]!r}", file=file, where=f"{where}, {k}",
+                                 expected="a finite number")
+            return v
+    raise InputError("missing value", file=file, where=f"{where}, {keys[0]}",
+                     expected="a number")
+
+
+def read_position_log(path: str | Path) -> list[PositionSample]:
+    """Read a position log (CSV with header ``t_s,x,y,z``, or JSON lines).
+
+    Raises
+    ------
+    InputError
+        Naming the file and line for a missing file, a bad header, a bad
+        number or time going backwards.
+    """
+    p = Path(path)
+    if not p.is_file():
+        raise InputError("file not found", file=p, expected="a position log (.csv or .jsonl)")
+    text = p.read_text(encoding="utf-8-sig", errors="replace")
+    rows: list[tuple[int, dict[str, Any]]] = []
+    lines = [(i + 1, ln) for i, ln in enumerate(text.splitlines())
+             if ln.strip() and not ln.lstrip().startswith("#")]
+    if p.suffix.lower() in (".jsonl", ".ndjson", ".json"):
+        for n, ln in lines:
+            try:
+                obj = json.loads(ln)
+            except json.JSONDecodeError as exc:
+                raise InputError(f"not valid JSON: {exc.msg}", file=p, where=f"line {n}",
+                                 expected='{"t_s": ..., "x": ..., "y": ..., "z": ...}') from None
+            if not isinstance(obj, dict):
+                raise InputError("not an object", file=p, where=f"line {n}",
+                                 expected='{"t_s": ..., "x": ..., "y": ..., "z": ...}')
+            rows.append((n, obj))
+    else:
+        if not lines:
+            raise InputError("empty file", file=p, expected="a header t_s,x,y,z and rows")
+        reader = csv.reader([ln for _, ln in lines])
+        header = [h.strip() for h in next(reader)]
+        if "t_s" not in header or not all(any(k in header for k in ks) for ks in _AXES):
+            raise InputError(f"header is {','.join(header)!r}", file=p, where=f"line {lines[0][0]}",
+                             expected="t_s,x,y,z (or t_s,x_mm,y_mm,z_mm)")
+        for (n, _), vals in zip(lines[1:], reader):
+            if len(vals) != len(header):
+                raise InputError(f"{len(vals)} columns", file=p, where=f"line {n}",
+                                 expected=f"{len(header)} columns like the header")
+            rows.append((n, {h: v.strip() for h, v in zip(header, vals)}))
+    out: list[PositionSample] = []
+    last = -math.inf
+    for n, row in rows:
+        where = f"line {n}"
+        t = _row_value(row, ("t_s",), p, where)
+        if t < last:
+            raise InputError(f"t_s {t} is before the previous {last}", file=p, where=where,
+                             expected="non-decreasing times")
+        last = t
+        xyz = np.array([_row_value(row, ks, p, where) for ks in _AXES])
+        out.append(PositionSample(t, xyz))
+    if not out:
+        raise InputError("no positions", file=p, expected="at least one row")
+    return out
+
+
+def write_position_log(path: str | Path, samples: Iterable[PositionSample | tuple[float, Any]]
+                       ) -> Path:
+    """Write a position log (CSV, or JSON lines for a ``.jsonl`` suffix)."""
+    p = Path(path)
+    p.parent.mkdir(parents=True, exist_ok=True)
+    jsonl = p.suffix.lower() in (".jsonl", ".ndjson")
+    with p.open("w", encoding="utf-8", newline="") as fh:
+        if not jsonl:
+            fh.write("t_s,x,y,z\n")
+        for s in samples:
+            t, xyz = (s.t_s, s.tip_mm) if isinstance(s, PositionSample) else s
+            x, y, z = (float(v) for v in np.asarray(xyz, dtype=np.float64).reshape(3))
+            if jsonl:
+                fh.write(json.dumps({"t_s": round(float(t), 6), "x": x, "y": y, "z": z}) + "\n")
+            else:
+                fh.write(f"{float(t):.6f},{x:.4f},{y:.4f},{z:.4f}\n")
+    return p
+
+
+class IppPositions:
+    """CMM positions from an I++ DME connection (``OnMoveReportE`` daemon).
+
+    Parameters
+    ----------
+    host, port : str, int
+    period_s : float
+        Report period asked of the daemon (``Time(period_s)``), s.
+    start_session : bool
+        Send ``StartSession()`` first (and ``EndSession()`` on close).
+    connect : async callable returning a LineStream, optional
+        Instead of TCP (tests: an in-memory network).
+    """
+
+    def __init__(self, host: str = "127.0.0.1", port: int = 1294, *, period_s: float = 0.005,
+                 start_session: bool = True, connect: Callable[[], Any] | None = None) -> None:
+        self.host, self.port = host, int(port)
+        self.period_s = float(period_s)
+        self.start_session = start_session
+        self._connect = connect
+        self.client: Any = None
+
+    async def __aiter__(self) -> AsyncIterator[PositionSample | tuple[None, np.ndarray]]:
+        from cmmvision.ippdme.client import Client
+
+        if self._connect is not None:
+            self.client = Client(await self._connect())
+        else:
+            self.client = await Client.connect(self.host, self.port)
+        client = self.client
+        try:
+            if self.start_session:
+                await client.start_session()
+            daemon = await client.on_move_report("X", "Y", "Z", time_s=self.period_s)
+            async for rep in daemon:
+                try:
+                    xyz = np.array([float(rep["X"]), float(rep["Y"]),  # type: ignore[arg-type]
+                                    float(rep["Z"])])  # type: ignore[arg-type]
+                except (KeyError, TypeError, ValueError):
+                    continue
+                yield (None, xyz)
+        finally:
+            with contextlib.suppress(Exception):
+                if self.start_session and not client.closed:
+                    await asyncio.wait_for(client.end_session(), 2.0)
+            with contextlib.suppress(Exception):
+                await client.close()
+
+
+# ------------------------------------------------------------------ cameras
+def _grey(img: np.ndarray) -> np.ndarray:
+    import cv2
+
+    a = np.asarray(img)
+    if a.ndim == 3:
+        a = np.asarray(cv2.cvtColor(a, cv2.COLOR_BGRA2GRAY if a.shape[2] == 4
+                                    else cv2.COLOR_BGR2GRAY))
+    if a.dtype == np.uint16:
+        a = np.right_shift(a, 8).astype(np.uint8)
+    return np.ascontiguousarray(a, dtype=np.uint8)
+
+
+class DeviceCamera:
+    """A live camera by device index (``cv2.VideoCapture``); frames stamped by the driver."""
+
+    live = True
+
+    def __init__(self, index: int) -> None:
+        import cv2
+
+        self.index = int(index)
+        self._cap = cv2.VideoCapture(self.index)
+        if not self._cap.isOpened():
+            raise InputError(f"cannot open camera device {self.index}", where="--camera",
+                             expected="a connected camera's device index")
+
+    def read(self) -> FrameItem | None:
+        ok, img = self._cap.read()
+        return (None, _grey(img)) if ok else None
+
+    def close(self) -> None:
+        self._cap.release()
+
+
+class VideoFileCamera:
+    """The frames of a video file, timestamped ``i / fps`` (the file's frame rate)."""
+
+    live = False
+
+    def __init__(self, path: str | Path, fps: float | None = None) -> None:
+        import cv2
+
+        self.path = Path(path)
+        self._cap = cv2.VideoCapture(str(self.path))
+        if not self._cap.isOpened():
+            raise InputError("not a readable video", file=self.path, where="--camera",
+                             expected="a video file OpenCV can read")
+        rate = float(self._cap.get(cv2.CAP_PROP_FPS) or 0.0)
+        self.fps = float(fps) if fps else (rate if rate > 0 else 30.0)
+        self._i = 0
+
+    def read(self) -> FrameItem | None:
+        ok, img = self._cap.read()
+        if not ok:
+            return None
+        t = self._i / self.fps
+        self._i += 1
+        return (t, _grey(img))
+
+    def close(self) -> None:
+        self._cap.release()
+
+
+class ImageFolderCamera:
+    """The images of a folder in name order, timestamped ``i / fps``."""
+
+    live = False
+
+    def __init__(self, path: str | Path, fps: float = 30.0) -> None:
+        self.path = Path(path)
+        if not fps > 0:
+            raise ValueError(f"fps must be positive, got {fps}")
+        self.fps = float(fps)
+        self.files = sorted(q for q in self.path.iterdir() if q.suffix.lower() in IMAGE_SUFFIXES)
+        if not self.files:
+            raise InputError("no images in the folder", file=self.path, where="--camera",
+                             expected="PNG/TIFF/JPEG files")
+        self._i = 0
+
+    def read(self) -> FrameItem | None:
+        import cv2
+
+        if self._i >= len(self.files):
+            return None
+        f = self.files[self._i]
+        img = cv2.imread(str(f), cv2.IMREAD_UNCHANGED)
+        if img is None:
+            raise InputError("not a readable image", file=f, expected="an 8- or 16-bit image")
+        t = self._i / self.fps
+        self._i += 1
+        return (t, _grey(img))
+
+    def close(self) -> None:
+        pass
+
+
+class SimulatedCamera:
+    """Frames of the scene rendered with the machine at the current position.
+
+    Parameters
+    ----------
+    scene : Scene
+    camera : Camera
+    cmm2camera : RigidTransform
+    position : callable returning the tip position (3,) mm or None
+        Usually ``lambda: monitor.last_position.tip_mm``.
+    fps : float
+        Frame rate of the timestamps ``i / fps`` (replay) or of a live driver.
+    truth : dict of str to RigidTransform, optional
+        True object poses (default: nominal).
+    extra : sequence of Body, optional
+        More solids (e.g. an unknown box on the table).
+    cache_mm : float
+        Positions are rounded to this for the frame cache.
+    live : bool
+        Stamp frames with the driver's clock instead of ``i / fps``.
+    """
+
+    def __init__(self, scene: Any, camera: Any, cmm2camera: Any,
+                 position: Callable[[], Any], *, fps: float = 30.0,
+                 truth: dict[str, Any] | None = None, extra: Iterable[Any] = (),
+                 cache_mm: float = 1.0, live: bool = False, noise_sigma: float = 1.0) -> None:
+        from cmmvision.sim.workspace import WorkspaceRenderer
+
+        self.scene = scene
+        self.renderer = WorkspaceRenderer(camera, cmm2camera)
+        self.position = position
+        self.fps = float(fps)
+        self.truth = dict(truth or {})
+        self.extra = list(extra)
+        self.cache_mm = float(cache_mm)
+        self.live = bool(live)
+        self.noise_sigma = float(noise_sigma)
+        self._cache: dict[Any, np.ndarray] = {}
+        self._i = 0
+        self.renders = 0
+
+    def empty_table(self) -> np.ndarray:
+        """A reference image of the empty table (for the unknown-object search)."""
+        return self.renderer.render([], [], rng=np.random.default_rng(99)).image
+
+    def render_at(self, tip_mm: Any) -> np.ndarray:
+        """The frame with the tip at ``tip_mm`` (None: no machine drawn), cached."""
+        from cmmvision.sim.workspace import Body, MarkerDecal
+        from cmmvision.tracking.tracker import machine_meshes
+
+        key = None if tip_mm is None else tuple(
+            np.round(np.asarray(tip_mm, dtype=np.float64) / self.cache_mm).astype(int))
+        hit = self._cache.get(key)
+        if hit is not None:
+            return hit
+        bodies, markers = [], []
+        for o in self.scene.objects:
+            pose = self.truth.get(o.name, o.pose)
+            bodies.append(Body(o.name, o.mesh, pose, albedo=0.35))
+            if o.marker is not None:
+                markers.append(MarkerDecal(o.marker.dictionary, o.marker.id, o.marker.size_mm,
+                                           pose @ o.marker.marker2object))
+        if tip_mm is not None:
+            from cmmvision.collision.probe import head_rotation
+            from cmmvision.frames import RigidTransform
+            from cmmvision.monitor.loop import probe_meshes
+
+            tip = np.asarray(tip_mm, dtype=np.float64)
+            probe = self.scene.probe
+            pose = RigidTransform(head_rotation(probe.head_angles_deg), tip)
+            for name, mesh in probe_meshes(probe):
+                bodies.append(Body(f"probe-{name}", mesh, pose, albedo=0.2))
+            if self.scene.machine is not None:
+                for k, m in enumerate(machine_meshes(self.scene.machine, probe.pivot_mm(tip))):
+                    bodies.append(Body(f"machine-{k}", m, albedo=0.55))
+        bodies.extend(self.extra)
+        img = self.renderer.render(bodies, markers, noise_sigma=self.noise_sigma,
+                                   rng=np.random.default_rng(len(self._cache))).image
+        self.renders += 1
+        if len(self._cache) > 256:
+            self._cache.clear()
+        self._cache[key] = img
+        return img
+
+    def read(self) -> FrameItem | None:
+        t = None if self.live else self._i / self.fps
+        self._i += 1
+        return (t, lambda: self.render_at(self.position()))
+
+    def close(self) -> None:
+        self._cache.clear()
+
+
+def open_camera(spec: str, *, fps: float = 30.0) -> Any:
+    """A camera source from a ``--camera`` value: a device index, a video file or a folder.
+
+    (``sim`` is built by the caller, which has the scene and the calibration.)
+
+    Raises
+    ------
+    InputError
+        If the value is none of these.
+    """
+    s = str(spec).strip()
+    if s.isdigit():
+        return DeviceCamera(int(s))
+    p = Path(s)
+    if p.is_dir():
+        return ImageFolderCamera(p, fps=fps)
+    if p.is_file():
+        if p.suffix.lower() in VIDEO_SUFFIXES:
+            return VideoFileCamera(p)
+        raise InputError(f"unsupported file type {p.suffix!r}", file=p, where="--camera",
+                         expected="a video file (" + ", ".join(sorted(VIDEO_SUFFIXES)) + ")")
+    raise InputError(f"no such camera {s!r}", where="--camera",
+                     expected="a device index, a video file, an image folder or 'sim'")
+
+
+def frames_of(source: Any) -> Iterator[FrameItem]:
+    """Iterate a camera source's ``read()`` until it ends."""
+    while True:
+        item = source.read()
+        if item is None:
+            return
+        yield item
