@@ -4,12 +4,16 @@ from __future__ import annotations
 
 import asyncio
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import click
 
 from cmmvision.cli import pass_console
 from cmmvision.cli.console import Console
 from cmmvision.exceptions import InputError
+
+if TYPE_CHECKING:
+    from cmmvision.collision.probe import ProbeSpec
 
 
 @click.command()
@@ -25,11 +29,14 @@ from cmmvision.exceptions import InputError
 @click.option("--probing", type=click.Choice(["scene", "nominal"]), default="scene",
               show_default=True,
               help="PtMeas contact on the scene's geometry, or at the nominal point.")
+@click.option("--tool", "tools", multiple=True, metavar="NAME=PROBE.toml",
+              help="A tool the machine knows, from a probe file (models/probes/*.toml); "
+                   "repeatable.  Default: the scene's probe as Probe1.")
 @click.option("--connections", default=0, show_default=True, type=int,
               help="Exit after serving this many client connections (0: run until Ctrl-C).")
 @pass_console
 def serve(console: Console, scene_path: Path | None, host: str, port: int,
-          speed_factor: float, probing: str, connections: int) -> int:
+          speed_factor: float, probing: str, tools: tuple[str, ...], connections: int) -> int:
     """Run the virtual CMM: an I++ DME server with a simulated bridge CMM.
 
     Moves take real (scaled) time, PtMeas probes the scene's geometry, and a
@@ -51,7 +58,9 @@ def serve(console: Console, scene_path: Path | None, host: str, port: int,
         from cmmvision.collision.scene import load_scene
 
         scene = load_scene(scene_path)
-    cmm = VirtualCMM(scene, speed_factor=speed_factor, probing=probing)
+    cmm = VirtualCMM(scene, speed_factor=speed_factor, probing=probing,
+                     tools=_read_tools(tools) or None)
+    cmm.warm_up()
     server = IppServer(cmm)
 
     async def main() -> None:
@@ -65,7 +74,8 @@ def serve(console: Console, scene_path: Path | None, host: str, port: int,
         h, p = server_address(tcp)
         what = f"scene {scene.path}" if scene is not None and scene.path else "no scene"
         console.info(f"virtual CMM listening on {h}:{p} ({what}, machine "
-                     f"{cmm.machine.name}, speed factor {speed_factor:g})")
+                     f"{cmm.machine.name}, speed factor {speed_factor:g}, tools "
+                     f"{', '.join(n for n in cmm.tools if n not in ('BaseTool', 'UnDefTool'))})")
         async with tcp:
             while connections == 0 or server.connections < connections or server.connected:
                 await asyncio.sleep(0.05)
@@ -191,3 +201,29 @@ def guard(console: Console, listen: str, cmm_address: str, scene_path: Path,
         g.close()
     console.json(g.stats.to_json())
     return 0
+
+
+def _read_tools(specs: tuple[str, ...]) -> dict[str, ProbeSpec]:
+    """``NAME=FILE`` options -> probes (InputError naming the option or file)."""
+    import tomllib
+
+    from cmmvision.collision.probe import probe_from_table
+
+    out: dict[str, ProbeSpec] = {}
+    for spec in specs:
+        name, sep, file = spec.partition("=")
+        if not sep or not name or not file:
+            raise InputError(f"--tool {spec!r}", where="--tool", expected="NAME=PROBE.toml")
+        if name in ("BaseTool", "UnDefTool", "NoTool", "RefTool") or name in out:
+            raise InputError(f"--tool {spec!r}: the name {name!r} is reserved or repeated",
+                             where="--tool", expected="a new tool name")
+        path = Path(file)
+        if not path.is_file():
+            raise InputError("file not found", file=path, where="--tool",
+                             expected="a probe TOML file (models/probes/*.toml)")
+        try:
+            table = tomllib.loads(path.read_text(encoding="utf-8"))
+        except (tomllib.TOMLDecodeError, UnicodeDecodeError) as exc:
+            raise InputError(f"not valid TOML ({exc})", file=path) from None
+        out[name] = probe_from_table(table, file=path, where="probe")
+    return out

@@ -202,8 +202,17 @@ class _Connection:
 
     # ------------------------------------------------------------- output
     def send(self, line: str) -> None:
-        if not self.closed:
-            self.out.put_nowait(line)
+        if self.closed:
+            return
+        if self.out.qsize() >= self.server.max_unsent:
+            # the client stopped reading (daemon reports pile up): drop it, as a
+            # socket whose buffers are full would be; the machine is stopped
+            log.warning("I++ client %s does not read its responses: disconnecting",
+                        self.stream.peer)
+            self.closed = True
+            self.stream.abort()
+            return
+        self.out.put_nowait(line)
 
     def send_error(self, tag: str, error: Error) -> None:
         self.send(format_response(Response(tag, ERROR, error)))
@@ -497,6 +506,10 @@ class IppServer:
         well-formed name (the backend then answers 0501 for what it does not know).
     max_pending : int
         Commands that may wait in the normal queue before acks are delayed.
+    max_unsent : int
+        Response lines that may wait for a client that does not read; beyond
+        that the client is disconnected (the machine stops, the server goes
+        back to listening).
 
     Examples
     --------
@@ -505,9 +518,12 @@ class IppServer:
     >>> mem = await network.start_server(server.handle, "cmm")       # doctest: +SKIP
     """
 
-    def __init__(self, backend: Backend, *, strict: bool = True, max_pending: int = 64) -> None:
-        if max_pending < 1:
-            raise ValueError(f"max_pending must be >= 1, got {max_pending}")
+    def __init__(self, backend: Backend, *, strict: bool = True, max_pending: int = 64,
+                 max_unsent: int = 100_000) -> None:
+        if max_pending < 1 or max_unsent < 1:
+            raise ValueError(f"max_pending and max_unsent must be >= 1, got {max_pending}, "
+                             f"{max_unsent}")
+        self.max_unsent = int(max_unsent)
         self.backend = backend
         self.strict = bool(strict)
         self.max_pending = int(max_pending)

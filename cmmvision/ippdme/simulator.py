@@ -423,6 +423,14 @@ class VirtualCMM:
             self._engine = Engine(world, self._geometry())
         self._tip_mm = self.home_pivot_mm - self._length() * self._u()
 
+    def warm_up(self) -> None:
+        """Build the collision engine's models now (the first query would otherwise)."""
+        if self._engine is not None:
+            tip, ang = self.state()
+            self._engine.clearance(tip, (float(ang[0]), float(ang[1])))
+            self._engine.check_move(tip, tip + np.array([0.0, 0.0, 1.0]),
+                                    (float(ang[0]), float(ang[1])), clearance=False)
+
     # ------------------------------------------------------------ geometry
     def _geometry(self, tool: ToolState | None = None) -> ProbeSpec:
         t = tool or self.tool

@@ -7,6 +7,7 @@ network, so the exact lines and their order are asserted; one TCP smoke test.
 from __future__ import annotations
 
 import asyncio
+import contextlib
 from collections.abc import Awaitable, Callable
 from pathlib import Path
 from typing import Any
@@ -16,6 +17,7 @@ import pytest
 
 from cmmvision.cli import run as cli_run
 from cmmvision.collision.scene import Scene, scene_from_dict
+from cmmvision.exceptions import ConnectionClosed
 from cmmvision.ippdme.client import Client
 from cmmvision.ippdme.protocol import Response, parse_response, prop
 from cmmvision.ippdme.server import IppServer
@@ -455,3 +457,39 @@ def test_serve_rejects_bad_input(tmp_path: Path, capsys: pytest.CaptureFixture[s
     assert cli_run(["serve", "--speed-factor", "0"]) == 2
     assert "--speed-factor" in capsys.readouterr().err
     assert cli_run(["serve", "--port", "70000"]) == 2
+
+
+def test_serve_tool_option_is_validated(tmp_path: Path, capsys: pytest.CaptureFixture[str]
+                                        ) -> None:
+    assert cli_run(["serve", "--tool", "nameonly"]) == 2
+    assert "NAME=PROBE.toml" in capsys.readouterr().err
+    assert cli_run(["serve", "--tool", f"P2={tmp_path / 'none.toml'}"]) == 2
+    assert "file not found" in capsys.readouterr().err
+    bad = tmp_path / "bad.toml"
+    bad.write_text("tip_diameter_mm = -1\n")
+    assert cli_run(["serve", "--tool", f"P2={bad}"]) == 2
+    assert "tip_diameter_mm" in capsys.readouterr().err
+
+
+def test_client_that_stops_reading_is_disconnected() -> None:
+    cmm = VirtualCMM(speed_factor=1.0)
+    server = IppServer(cmm, max_unsent=50)
+
+    async def main() -> None:
+        net = MemoryNetwork()
+        await net.start_server(server.handle, "cmm")
+        w = Wire(await net.open_connection("cmm", max_buffer=1024))
+        await w.transact("00001 StartSession()")
+        # flood without reading: the client's buffer fills, the server's writer
+        # waits, and the answers pile up beyond max_unsent
+        with contextlib.suppress(ConnectionClosed):         # cut off mid-flood
+            await w.send(*[f"{k:05d} Get(X(), Y(), Z())" for k in range(2, 400)])
+        for _ in range(100):
+            if not server.connected:
+                break
+            await asyncio.sleep(0.02)
+        assert not server.connected
+        w2 = Wire(await net.open_connection("cmm"))          # the server goes on
+        assert await w2.transact("00001 StartSession()") == ["00001 &", "00001 %"]
+        await w2.stream.aclose()
+    asyncio.run(asyncio.wait_for(main(), 30))
