@@ -31,9 +31,12 @@ motion commands over time:
   travel limit stops there with 2500.
 
 Coordinates on the wire are the tip centre in the active coordinate system.
-``SetCsyTransformation(csy, X0, Y0, Z0, Theta, Psi, Phi)`` places that
-system in machine coordinates: ``machine = origin + R @ csy`` with
-``R = Rz(Psi) Rx(Theta) Rz(Phi)`` (intrinsic z-x-z Euler angles, degrees).
+``SetCsyTransformation(csy, X0, Y0, Z0, Theta, Psi, Phi)`` follows NIST's
+reading of spec 1.4.3 section 6.3.3.3 and its Appendix A matrix (NIST's
+server, ``SetCsyTransformation.res``, and the guard's
+:mod:`cmmvision.monitor.machine_state` agree): ``p_csy = M @ p_machine + (X0,
+Y0, Z0)`` with ``M = R.T`` and ``R = Rz(Psi) Rx(Theta) Rz(Phi)`` (z-x-z Euler
+angles, degrees), so ``(X0, Y0, Z0)`` is the machine origin in that system.
 Head angles follow FORMATS.md section 4: ``u = Rz(B) Rx(A) (0, 0, 1)`` is the
 direction from the tip toward the probe body; Tool.C turns the stylus about
 its own axis (no geometric effect for the straight styli modelled here).
@@ -503,7 +506,7 @@ class VirtualCMM:
 
     # --------------------------------------------------------- coordinates
     def csy2machine(self, csy: str | None = None) -> tuple[np.ndarray, np.ndarray]:
-        """``(R, origin)`` with ``machine = origin + R @ p`` for the (active) csy."""
+        """``(R, origin)`` with ``machine = R @ (p - origin)`` for the (active) csy."""
         c = csy or self.csy
         if c == "MachineCsy":
             return np.eye(3), np.zeros(3)
@@ -512,11 +515,11 @@ class VirtualCMM:
 
     def to_machine(self, p: np.ndarray) -> np.ndarray:
         rot, origin = self.csy2machine()
-        return origin + rot @ np.asarray(p, dtype=np.float64)
+        return rot @ (np.asarray(p, dtype=np.float64) - origin)
 
     def from_machine(self, p: np.ndarray) -> np.ndarray:
         rot, origin = self.csy2machine()
-        return rot.T @ (np.asarray(p, dtype=np.float64) - origin)
+        return rot.T @ np.asarray(p, dtype=np.float64) + origin
 
     def dir_to_machine(self, v: np.ndarray) -> np.ndarray:
         return self.csy2machine()[0] @ np.asarray(v, dtype=np.float64)

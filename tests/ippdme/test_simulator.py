@@ -282,25 +282,45 @@ def test_ptmeas_with_notool_is_1503(tmp_path: Path) -> None:
 
 
 # -------------------------------------------------------- coordinate systems
+def test_csy_transformation_matches_nist_recording() -> None:
+    """The values NIST's server answered in SetCsyTransformation_Server.log."""
+    cmm = VirtualCMM(speed_factor=200.0, tool="NoTool")
+
+    async def body(c: Client, cmm: VirtualCMM) -> None:
+        await c.home()
+        await c.goto(2, 3, 4)
+        cases = [((0, 0, 0, 0, 180, 0), "PartCsy", (-2, -3, 4)),
+                 ((0, 0, 0, 0, 29, 151), "PartCsy", (-2, -3, 4)),
+                 ((0, 0, 0, 180, 0, 0), "PartCsy", (2, -3, -4)),
+                 ((5, 6, 7, 0, 0, 0), "PartCsy", (7, 9, 11)),
+                 ((1, 0, 0, 90, 0, 0), "MultipleArmCsy", (3, 4, -3))]
+        for params, csy, expected in cases:
+            await c.call("SetCsyTransformation", enum(csy), *[number(v) for v in params])
+            await c.set_coord_system(csy)
+            assert await c.get_position() == pytest.approx(expected, abs=1e-9)
+    run(body, cmm)
+
+
 def test_part_csy_transforms_get_and_goto(tmp_path: Path) -> None:
     cmm = VirtualCMM(box_scene(tmp_path), speed_factor=200.0)
 
     async def body(c: Client, cmm: VirtualCMM) -> None:
         await c.home()
         await c.goto(100, 50, 300)
-        # part csy: origin (100, 0, 0), turned 90 deg about Z (psi)
+        # part csy turned 90 deg about Z (psi), NIST's convention:
+        # p_part = Rz(90).T @ p_machine + (X0, Y0, Z0)
         await c.call("SetCsyTransformation", enum("PartCsy"),
                      *[number(v) for v in (100, 0, 0, 0, 90, 0)])
         await c.set_coord_system("PartCsy")
-        # machine (100, 50, 300) = origin + Rz(90) @ p  ->  p = (50, 0, 300)
-        assert await c.get_position() == pytest.approx((50, 0, 300), abs=1e-9)
-        await c.goto(0, 20, 300)                        # part (0, 20) -> machine (80, 0)
-        assert cmm.tip_machine_mm() == pytest.approx([80, 0, 300], abs=1e-9)
+        # machine (100, 50, 300) -> (50, -100, 300) + (100, 0, 0)
+        assert await c.get_position() == pytest.approx((150, -100, 300), abs=1e-9)
+        await c.goto(0, 20, 300)                        # machine = Rz(90) @ (-100, 20, 300)
+        assert cmm.tip_machine_mm() == pytest.approx([-20, -100, 300], abs=1e-9)
         tr = await c.call("GetCsyTransformation", enum("PartCsy"))
         assert [float(v) for v in tr.values()["GetCsyTransformation"]] == pytest.approx(
             [100, 0, 0, 0, 90, 0])  # type: ignore[union-attr]
         await c.set_coord_system("MachineCsy")
-        assert await c.get_position() == pytest.approx((80, 0, 300), abs=1e-9)
+        assert await c.get_position() == pytest.approx((-20, -100, 300), abs=1e-9)
         with pytest.raises(IppError) as exc:
             await c.call("SetCsyTransformation", enum("PartCsy"),
                          *[number(v) for v in (0, 0, 0, 190, 0, 0)])
