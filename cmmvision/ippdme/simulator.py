@@ -499,6 +499,31 @@ class VirtualCMM:
             if self._engine is not None:
                 self._engine.set_probe(self._geometry().with_head_angles(self._ab()))
 
+    async def jog(self, target_mm: Sequence[float]) -> tuple[str, str] | None:
+        """The operator jogs the machine (after ``EnableUser()``): a straight move of the
+        tip to ``target_mm`` (machine csy) at GoToPar speed, unseen by the client except
+        through ``OnMoveReportE`` reports.
+
+        Returns
+        -------
+        (object, probe part) or None
+            What the jog crashed into (the machine stopped just before it), if anything.
+
+        Raises
+        ------
+        RuntimeError
+            If the user is not enabled or the machine is moving.
+        """
+        if not self.user_enabled or self.moving:
+            raise RuntimeError("jogging needs EnableUser() and a machine at rest")
+        speed, accel = self._gotopar()
+        try:
+            await self.move_linear(np.asarray(target_mm, dtype=np.float64).reshape(3),
+                                   Command("00001", "Jog"), speed=speed, accel=accel)
+        except CommandError:
+            return self.last_collision
+        return None
+
     def abort(self) -> None:
         """Stop at once (the running :meth:`run` is cancelled by the server)."""
         if self._motion is not None:

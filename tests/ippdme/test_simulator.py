@@ -454,3 +454,23 @@ def test_demo_cell_program_with_a_colliding_move_reports_2504() -> None:
     assert cmm.last_collision is not None and cmm.last_collision[0] == "pin"
     z = cmm.tip_machine_mm()[2]
     assert 80.0 + 2.0 < z < 80.0 + 2.0 + 0.01            # stopped on top of the pin
+
+
+def test_jog_while_user_enabled_moves_unseen_but_reported(tmp_path: Path) -> None:
+    cmm = VirtualCMM(box_scene(tmp_path), speed_factor=200.0)
+
+    async def body(c: Client, cmm: VirtualCMM) -> None:
+        await c.home()
+        await c.goto(400, 400, 300)
+        with pytest.raises(RuntimeError):
+            await cmm.jog([400, 300, 300])               # not user-enabled
+        reports: list[dict[str, Any]] = []
+        async with c.on_move_report("X", "Y", "Z", dis_mm=5.0, callback=reports.append):
+            await c.call("EnableUser")
+            assert await cmm.jog([400, 300, 300]) is None
+            assert await cmm.jog([200, 200, 60]) == ("cube", "tip")   # crashes on the top
+            await asyncio.sleep(0.05)
+        assert reports and float(reports[0]["Y"]) < 400   # type: ignore[arg-type]
+        x, y, z = await c.get_position()
+        assert 102.0 < z < 102.01 + 100.0 and (x, y) != (400, 300)
+    run(body, cmm)
