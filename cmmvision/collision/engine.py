@@ -820,22 +820,30 @@ class Engine:
             if best is not None and not hit(upper):
                 continue
             t = _bisect(hit, upper, tol)
-            point = self._contact_point(part, ob, c0, pd, t, tol)
+            t, point = self._contact_point(part, ob, c0, pd, t, tol)
             best = Contact(name, part.name, float(t), point)
         assert best is not None
         return best
 
     def _contact_point(self, part: _Part, ob: Any, c0: np.ndarray, pd: np.ndarray, t: float,
-                       tol: float) -> np.ndarray:
-        """A point on the obstacle where the part touches at fraction ``t``."""
+                       tol: float) -> tuple[float, np.ndarray]:
+        """Refined first-contact fraction and a point on the obstacle where the part touches.
+
+        ``t`` is the upper end of the bisection bracket.  At ``t - tol`` the
+        pair is separated by ``delta``, and the part cannot close that gap
+        faster than it moves, so contact is at or after ``t - tol + delta / |d|``
+        (exact when approaching along the surface normal); the smaller of
+        that and ``t`` is returned.
+        """
         t_lo = max(0.0, t - tol)
         part.obj.setTranslation(c0 + t_lo * pd)
         if t > 0.0 and not collide(part.obj, ob.fcl):
-            _, pa, pb = distance(part.obj, ob.fcl)
-            return pb
+            delta, pa, pb = distance(part.obj, ob.fcl)
+            speed = float(np.linalg.norm(pd))
+            return (min(t, t_lo + delta / speed) if speed > 0 else t), pb
         part.obj.setTranslation(c0 + t * pd)
         p = contact_point(part.obj, ob.fcl)
-        return p if p is not None else c0 + t * pd
+        return t, (p if p is not None else c0 + t * pd)
 
     def _first_within(self, a: np.ndarray, d: np.ndarray, pairs: list[tuple[_Part, Any]],
                       table_best: tuple[float, _Part | None], stop: float) -> Contact:
@@ -869,6 +877,92 @@ class Engine:
             best = Contact(ob.name, part.name, float(t), pb, False)
         assert best is not None
         return best
+
+    def check_rotation(self, tip_mm: Sequence[float] | np.ndarray,
+                       from_deg: Sequence[float], to_deg: Sequence[float], *,
+                       max_step_deg: float = 2.0) -> MoveCheck:
+        """Check a head rotation about the fixed pivot (the tip swings round).
+
+        The angles are interpolated linearly from ``from_deg`` to ``to_deg``.
+        A rotation is not a translation, so no exact sweep exists; instead the
+        clearance is evaluated at angle steps of at most ``max_step_deg`` and
+        an interval is accepted only when the clearance at its ends exceeds
+        how far any point of the probe can move inside it (``L * dtheta / 2``
+        with ``L`` the pivot-to-tip-surface distance and ``dtheta`` the larger
+        angle change in radians); otherwise it is split (down to 1e-3 deg).
+        So contact between samples cannot be missed.  Machine parts do not
+        move during a rotation.
+
+        Parameters
+        ----------
+        tip_mm : (3,) mm
+            Tip centre before the rotation.
+        from_deg, to_deg : (A, B), deg
+
+        Returns
+        -------
+        MoveCheck
+            ``start_mm`` / ``end_mm`` are the tip before and after; the
+            ``fraction`` of a contact is the share of the angle change.
+        """
+        tip = _point(tip_mm, "tip_mm")
+        a0 = np.asarray(from_deg, dtype=np.float64).reshape(2)
+        a1 = np.asarray(to_deg, dtype=np.float64).reshape(2)
+        length = self._probe.total_length_mm
+        pivot = tip + length * head_rotation(a0)[:, 2]
+        reach = length + self._probe.tip_radius_mm
+
+        def at(t: float) -> tuple[np.ndarray, np.ndarray]:
+            ang = a0 + t * (a1 - a0)
+            return pivot - length * head_rotation(ang)[:, 2], ang
+
+        end_tip = at(1.0)[0]
+        span = float(np.max(np.abs(a1 - a0)))
+        n = max(1, int(math.ceil(span / max_step_deg)))
+        cache: dict[float, Clearance] = {}
+
+        def clear_at(t: float) -> Clearance:
+            c = cache.get(t)
+            if c is None:
+                p, ang = at(t)
+                c = cache[t] = self.clearance(p, (float(ang[0]), float(ang[1])), within_mm=0.0)
+            return c
+
+        best = math.inf
+        best_c: Clearance | None = None
+        stack = [(i / n, (i + 1) / n) for i in range(n - 1, -1, -1)]
+        first_contact: float | None = None
+        while stack:
+            t0, t1 = stack.pop()
+            c0, c1 = clear_at(t0), clear_at(t1)
+            for t, c in ((t0, c0), (t1, c1)):
+                if c.in_contact or c.min_clearance_mm < self.safety.stop_mm:
+                    first_contact = t if first_contact is None else min(first_contact, t)
+                if c.min_clearance_mm < best:
+                    best, best_c = c.min_clearance_mm, c
+            if first_contact is not None and t0 >= first_contact:
+                continue
+            move = reach * math.radians(span * (t1 - t0)) / 2.0
+            if min(c0.min_clearance_mm, c1.min_clearance_mm) <= move and \
+                    span * (t1 - t0) > 1e-3:
+                mid = 0.5 * (t0 + t1)
+                stack.append((mid, t1))
+                stack.append((t0, mid))
+        ab_end = (float(a1[0]), float(a1[1]))
+        if first_contact is not None:
+            c = clear_at(first_contact)
+            where = c.contacts[0] if c.contacts else None
+            p, _ = at(first_contact)
+            if where is not None:
+                contact = Contact(where.object, where.probe_part, first_contact, p)
+                return MoveCheck("collision", 0.0, contact, None, tip, end_tip, ab_end)
+            assert c.closest is not None
+            contact = Contact(c.closest.object, c.closest.probe_part, first_contact,
+                              c.closest.point_mm, False)
+            return MoveCheck("collision", c.min_clearance_mm, contact, None, tip, end_tip,
+                             ab_end)
+        closest = best_c.closest if best_c is not None else None
+        return MoveCheck(self.safety.classify(best), best, None, closest, tip, end_tip, ab_end)
 
     def check_ptmeas(self, current_mm: Sequence[float] | np.ndarray,
                      surface_mm: Sequence[float] | np.ndarray,

@@ -27,8 +27,8 @@ pivot.  File format (``models/cmm/*.toml``)::
 
     name = "bridge-700x1000x660"
     table_z_mm = 0.0
-    travel_mm = [[0.0, 700.0], [0.0, 1000.0], [150.0, 810.0]]   # pivot x, y, z
-    home_mm = [0.0, 0.0, 810.0]                                 # pivot at Home
+    travel_mm = [[0.0, 700.0], [0.0, 1000.0], [30.0, 690.0]]    # pivot x, y, z
+    home_mm = [0.0, 0.0, 690.0]                                 # pivot at Home
 
     [[part]]
     name = "ram"

@@ -148,7 +148,7 @@ def test_machine_file_parts_and_travel():
     np.testing.assert_allclose(beam.center_at(np.array([100.0, 200.0, 300.0])),
                                [350, 30, 1100])
     assert m.within_travel(np.array([10.0, 10.0, 200.0]))
-    assert not m.within_travel(np.array([10.0, 10.0, 100.0]))
+    assert not m.within_travel(np.array([10.0, 10.0, 20.0]))
 
 
 def test_machine_file_errors(tmp_path):
