@@ -90,6 +90,12 @@ def _block_grid(camera: Camera, factor: int) -> tuple[np.ndarray, np.ndarray]:
 class ExpectedView:
     """Which (downsampled) pixels the known world covers, by ray casting.
 
+    Each known item (an object, a machine part) is ray cast on its own, in its
+    own frame: its open3d ``RaycastingScene`` is built once, and when it moves only
+    the rays inside its projected bounding box are transformed into its frame and
+    cast again.  Items that did not move keep their last mask, so a moving
+    machine costs a few hundred rays per part per frame, not a full re-render.
+
     Parameters
     ----------
     camera : Camera
@@ -104,27 +110,115 @@ class ExpectedView:
         self.factor = int(factor)
         u, v = _block_grid(camera, self.factor)
         self.shape = u.shape
-        self._rays = camera.rays(np.column_stack([u.ravel(), v.ravel()])).astype(np.float32)
+        self._rays = camera.rays(np.column_stack([u.ravel(), v.ravel()])).reshape(
+            (*self.shape, 3))
+        nxy = self._rays[..., :2] / self._rays[..., 2:3]
+        self._ranges = (nxy[..., 0].min(axis=0), nxy[..., 0].max(axis=0),
+                        nxy[..., 1].min(axis=1), nxy[..., 1].max(axis=1))
+        self._camera2cmm = cmm2camera.inverse()
+        self._scenes: dict[Any, tuple[Any, Any]] = {}  # key -> (mesh, RaycastingScene)
+        self._parts: dict[Any, tuple[bytes, tuple[int, int], np.ndarray]] = {}
 
-    def mask(self, meshes_cmm: Sequence[trimesh.Trimesh], *, dilate_blocks: int = 1) -> np.ndarray:
-        """Blocks whose centre ray meets a known mesh, dilated; shape (H / f, W / f) bool."""
-        out = np.zeros(self.shape, dtype=bool)
-        if not meshes_cmm:
-            return out
+    def _scene(self, key: Any, mesh: trimesh.Trimesh) -> Any:
+        held = self._scenes.get(key)
+        if held is not None and held[0] is mesh:
+            return held[1]
         o3d = _open3d()
         scene = o3d.t.geometry.RaycastingScene()
-        for m in meshes_cmm:
-            v = self.cmm2camera.apply(np.asarray(m.vertices, dtype=np.float64))
-            scene.add_triangles(o3d.core.Tensor(v.astype(np.float32)),
-                                o3d.core.Tensor(np.asarray(m.faces, dtype=np.uint32)))
-        rays = np.zeros((len(self._rays), 6), dtype=np.float32)
-        rays[:, 3:] = self._rays
-        hit = scene.cast_rays(o3d.core.Tensor(rays))
-        out = np.isfinite(hit["t_hit"].numpy()).reshape(self.shape)
+        scene.add_triangles(o3d.core.Tensor(np.asarray(mesh.vertices, dtype=np.float32)),
+                            o3d.core.Tensor(np.asarray(mesh.faces, dtype=np.uint32)))
+        self._scenes[key] = (mesh, scene)
+        return scene
+
+    def _part(self, key: Any, mesh: trimesh.Trimesh,
+              pose: RigidTransform) -> tuple[tuple[int, int], np.ndarray]:
+        stamp = pose.as_matrix().tobytes() + str(id(mesh)).encode()
+        held = self._parts.get(key)
+        if held is not None and held[0] == stamp:
+            return held[1], held[2]
+        f = self.factor
+        hs, ws = self.shape
+        lo, hi = np.asarray(mesh.bounds[0], float), np.asarray(mesh.bounds[1], float)
+        corners = np.array([[x, y, z] for x in (lo[0], hi[0]) for y in (lo[1], hi[1])
+                            for z in (lo[2], hi[2])])
+        cam_pts = (self.cmm2camera @ pose).apply(corners)
+        if np.all(cam_pts[:, 2] <= 0):
+            origin, sub = (0, 0), np.zeros((0, 0), dtype=bool)
+            self._parts[key] = (stamp, origin, sub)
+            return origin, sub
+        near = 1.0  # mm: keep the part of the box in front of the camera
+        if np.any(cam_pts[:, 2] <= near):
+            # clip the box at z = near: its corners in front plus its edges' crossings
+            idx = np.arange(8)
+            edges = [(a, b) for a in idx for b in idx if a < b and bin(a ^ b).count("1") == 1]
+            cross = []
+            for a, b in edges:
+                za, zb = cam_pts[a, 2], cam_pts[b, 2]
+                if (za - near) * (zb - near) < 0:
+                    t = (near - za) / (zb - za)
+                    cross.append(cam_pts[a] + t * (cam_pts[b] - cam_pts[a]))
+            cam_pts = np.vstack([cam_pts[cam_pts[:, 2] > near], *cross])
+        if len(cam_pts) == 0:
+            i0, j0, i1, j1 = 0, 0, 0, 0
+        else:
+            # The (clipped, convex) box projects into the bounding rectangle of its
+            # vertices in normalized coordinates: exact, whatever the distortion.
+            xy = cam_pts[:, :2] / cam_pts[:, 2:3]
+            grow = 2.0 * f / self.camera.focal_px
+            lo_xy, hi_xy = xy.min(axis=0) - grow, xy.max(axis=0) + grow
+            # candidate columns by their x range, rows by their y range (a superset)
+            cx0, cx1, ry0, ry1 = self._ranges
+            cols = np.nonzero((cx1 >= lo_xy[0]) & (cx0 <= hi_xy[0]))[0]
+            rows = np.nonzero((ry1 >= lo_xy[1]) & (ry0 <= hi_xy[1]))[0]
+            if len(rows) == 0:
+                i0, j0, i1, j1 = 0, 0, 0, 0
+            else:
+                i0, i1, j0, j1 = int(rows[0]), int(rows[-1]) + 1, int(cols[0]), int(cols[-1]) + 1
+        if i1 <= i0 or j1 <= j0:
+            origin, sub = (0, 0), np.zeros((0, 0), dtype=bool)
+            self._parts[key] = (stamp, origin, sub)
+            return origin, sub
+        dirs = self._rays[i0:i1, j0:j1].reshape(-1, 3)
+        cam2local = pose.inverse() @ self._camera2cmm
+        rays = np.empty((len(dirs), 6), dtype=np.float32)
+        rays[:, :3] = cam2local.translation
+        rays[:, 3:] = dirs @ cam2local.rotation.T
+        o3d = _open3d()
+        hit = self._scene(key, mesh).cast_rays(o3d.core.Tensor(rays))
+        sub = np.isfinite(hit["t_hit"].numpy()).reshape(i1 - i0, j1 - j0)
+        self._parts[key] = (stamp, (i0, j0), sub)
+        return (i0, j0), sub
+
+    def mask_items(self, items: Sequence[tuple[Any, trimesh.Trimesh, RigidTransform]], *,
+                   dilate_blocks: int = 1) -> np.ndarray:
+        """Blocks whose centre ray meets a known item, dilated; shape (H / f, W / f) bool.
+
+        Parameters
+        ----------
+        items : sequence of (key, mesh, pose)
+            A stable key per item, its mesh in its own frame and its ``object2cmm``.
+        dilate_blocks : int
+            Margin, in blocks.
+        """
+        out = np.zeros(self.shape, dtype=bool)
+        for key, mesh, pose in items:
+            (i0, j0), sub = self._part(key, mesh, pose)
+            if sub.size:
+                out[i0 : i0 + sub.shape[0], j0 : j0 + sub.shape[1]] |= sub
+        keys = {k for k, _, _ in items}
+        for k in [k for k in self._parts if k not in keys]:
+            del self._parts[k]
+            self._scenes.pop(k, None)
         if dilate_blocks > 0:
             k = 2 * dilate_blocks + 1
             out = cv2.dilate(out.astype(np.uint8), np.ones((k, k), np.uint8)).astype(bool)
         return out
+
+    def mask(self, meshes_cmm: Sequence[trimesh.Trimesh], *, dilate_blocks: int = 1) -> np.ndarray:
+        """:meth:`mask_items` for meshes already in CMM coordinates."""
+        ident = RigidTransform.identity()
+        return self.mask_items([(("mesh", i), m, ident) for i, m in enumerate(meshes_cmm)],
+                               dilate_blocks=dilate_blocks)
 
 
 def downsample(image: np.ndarray, factor: int) -> np.ndarray:

@@ -306,6 +306,14 @@ class UnknownBook:
         return removed
 
 
+def _part_mesh(part: Any) -> trimesh.Trimesh:
+    """A machine part's mesh centred at the origin (a box, or a vertical cylinder)."""
+    if part.kind == "box":
+        return trimesh.creation.box(np.asarray(part.size_mm, dtype=np.float64))
+    return trimesh.creation.cylinder(radius=float(part.size_mm[0]),
+                                     height=float(part.size_mm[2]), sections=32)
+
+
 def machine_meshes(machine: Any, pivot_mm: Any) -> list[trimesh.Trimesh]:
     """The machine's parts as meshes in CMM coordinates for a pivot position.
 
@@ -316,13 +324,8 @@ def machine_meshes(machine: Any, pivot_mm: Any) -> list[trimesh.Trimesh]:
     """
     out = []
     for part in machine.parts:
-        c = part.center_at(np.asarray(pivot_mm, dtype=np.float64))
-        if part.kind == "box":
-            m = trimesh.creation.box(np.asarray(part.size_mm, dtype=np.float64))
-        else:
-            m = trimesh.creation.cylinder(radius=float(part.size_mm[0]),
-                                          height=float(part.size_mm[2]), sections=32)
-        m.apply_translation(c)
+        m = _part_mesh(part)
+        m.apply_translation(part.center_at(np.asarray(pivot_mm, dtype=np.float64)))
         out.append(m)
     return out
 
@@ -377,8 +380,7 @@ class WorkspaceTracker:
                          for t in self._tracked}
         self._frame = 0
         self._unknown = UnknownBook(o.clear_frames, o.unknown_update_mm, bbox_iou)
-        self._mask_key: tuple[Any, ...] | None = None
-        self._mask: np.ndarray | None = None
+        self._part_meshes: dict[str, trimesh.Trimesh] = {}
         self._all_found_last = False
 
     def set_reference(self, reference_image: np.ndarray) -> None:
@@ -496,20 +498,24 @@ class WorkspaceTracker:
 
     def _known_mask(self, pivot: Any, extra: Sequence[trimesh.Trimesh]) -> np.ndarray | None:
         assert self._view is not None
-        poses = tuple((o.name, self.current_pose(o.name).as_matrix().round(3).tobytes())
-                      for o in self._objects)
-        key = (poses, None if pivot is None else tuple(np.round(np.asarray(pivot, float), 2)),
-               tuple(id(m) for m in extra))
-        if key != self._mask_key:
-            meshes = [o.mesh.copy().apply_transform(self.current_pose(o.name).as_matrix())
-                      for o in self._objects]
-            machine = getattr(self.scene, "machine", None)
-            if machine is not None and pivot is not None:
-                meshes += machine_meshes(machine, pivot)
-            meshes += list(extra)
-            self._mask = self._view.mask(meshes, dilate_blocks=self.options.known_dilate_blocks)
-            self._mask_key = key
-        return self._mask
+        items: list[tuple[Any, trimesh.Trimesh, RigidTransform]] = [
+            (("object", o.name), o.mesh, self.current_pose(o.name)) for o in self._objects]
+        machine = getattr(self.scene, "machine", None)
+        if machine is not None and pivot is not None:
+            p = np.asarray(pivot, dtype=np.float64)
+            for part in machine.parts:
+                items.append((("machine", part.name), self._part_mesh(part),
+                              RigidTransform(np.eye(3), part.center_at(p))))
+        ident = RigidTransform.identity()
+        items += [(("extra", i), m, ident) for i, m in enumerate(extra)]
+        return self._view.mask_items(items, dilate_blocks=self.options.known_dilate_blocks)
+
+    def _part_mesh(self, part: Any) -> trimesh.Trimesh:
+        mesh = self._part_meshes.get(part.name)
+        if mesh is None:
+            mesh = _part_mesh(part)
+            self._part_meshes[part.name] = mesh
+        return mesh
 
     # ---------------------------------------------------------------- world
     def apply(self, report: FrameReport, world: World) -> int:

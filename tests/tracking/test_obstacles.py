@@ -83,3 +83,40 @@ def test_low_camera_uses_apex_as_top(workspace, empty_table):
     eye = cmm2camera.inverse().translation
     assert r.aabb_mm[1, 2] == pytest.approx(eye[2])
     assert r.contains(corners).all()
+
+
+def test_expected_view_parts_match_a_full_render(workspace):
+    """Per-item casting in bounding rectangles = casting every ray at the whole world."""
+    from cmmvision.tracking.obstacles import _open3d
+
+    cam, cmm2camera, _ = workspace
+    view = ExpectedView(cam, cmm2camera, 4)
+    rng = np.random.default_rng(11)
+    eye = cmm2camera.inverse().translation
+    items = []
+    for k in range(4):
+        mesh = trimesh.creation.box(rng.uniform(20, 120, 3))
+        pose = RigidTransform.from_euler_xyz_deg(rng.uniform(-30, 30, 3),
+                                                 (*rng.uniform(50, 550, 2), 40.0))
+        items.append((k, mesh, pose))
+    # a tall column next to the camera: crosses the camera's z = 0 plane
+    column = trimesh.creation.box((80.0, 80.0, 1200.0))
+    items.append(("column", column, RigidTransform(np.eye(3), eye + [120.0, 60.0, 0.0])))
+    got = view.mask_items(items, dilate_blocks=0)
+    o3d = _open3d()
+    scene = o3d.t.geometry.RaycastingScene()
+    for _, mesh, pose in items:
+        v = (cmm2camera @ pose).apply(np.asarray(mesh.vertices))
+        scene.add_triangles(o3d.core.Tensor(v.astype(np.float32)),
+                            o3d.core.Tensor(np.asarray(mesh.faces, dtype=np.uint32)))
+    rays = np.zeros((view._rays.size // 3, 6), dtype=np.float32)
+    rays[:, 3:] = view._rays.reshape(-1, 3)
+    full = np.isfinite(scene.cast_rays(o3d.core.Tensor(rays))["t_hit"].numpy()).reshape(
+        view.shape)
+    assert full.sum() > 2000
+    assert np.count_nonzero(got != full) <= 3  # float32 ties on silhouette edges only
+    # moving one item recasts only it; the others keep their masks
+    moved = (0, items[0][1], RigidTransform(items[0][2].rotation,
+                                            items[0][2].translation + [30.0, 0.0, 0.0]))
+    again = view.mask_items([moved, *items[1:]], dilate_blocks=0)
+    assert np.count_nonzero(again != got) > 10
