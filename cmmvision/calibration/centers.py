@@ -357,9 +357,161 @@ def fit_cone(xy: np.ndarray, camera: Camera, radius_mm: float, start_cam_mm: np.
 
 
 # ------------------------------------------------------------- entry point
+def _ransac_conic(pts: np.ndarray, threshold: float, n_hyp: int, rng: np.random.Generator,
+                  shape_check: Any = None) -> np.ndarray:
+    """Inlier mask of the best 5-point ellipse hypothesis (Sampson distance <= threshold)."""
+    n = len(pts)
+    m = pts.mean(axis=0)
+    sc = float(np.sqrt(np.mean(np.sum((pts - m) ** 2, axis=1)))) or 1.0
+    q = (pts - m) / sc
+    x, y = q[:, 0], q[:, 1]
+    design = np.column_stack([x * x, x * y, y * y, x, y, np.ones(n)])
+    idx = np.array([rng.choice(n, 5, replace=False) for _ in range(n_hyp)])
+    _, _, vt = np.linalg.svd(design[idx])
+    conics = vt[:, -1, :]                                    # (H, 6)
+    A, B, C, D, E = (conics[:, i:i + 1] for i in range(5))
+    ell_ok = (B[:, 0] ** 2 - 4 * A[:, 0] * C[:, 0]) < 0
+    val = conics @ design.T                                  # (H, N)
+    gx = 2 * A * x + B * y + D
+    gy = B * x + 2 * C * y + E
+    dist = np.abs(val) / np.maximum(np.hypot(gx, gy), 1e-300) * sc
+    inl = dist <= threshold
+    if shape_check is not None:
+        ell_ok &= shape_check(conics, m, sc)
+    score = np.where(ell_ok, inl.sum(axis=1), -1)
+    return np.asarray(inl[int(np.argmax(score))])
+
+
+def _sphere_like(conics: np.ndarray, m: np.ndarray, sc: float, f: float,
+                 tol: float = 0.15) -> np.ndarray:
+    """Which hypothesis conics (in centred, scaled ideal pixels) can be a sphere's outline.
+
+    The undistorted outline of a sphere is the section of a right circular cone
+    by the plane z = 1: its major axis points at the principal point, and with
+    ``tan(phi +- rho) = d +- a`` (``d`` the centre's distance from the
+    principal point, ``a`` the semi-major axis, normalized units) the semi-minor
+    axis is ``b = sin(rho) / sqrt(cos^2 phi - sin^2 rho)``.  A hypothesis whose
+    minor axis or orientation is off by more than ``tol`` (relative) is not a
+    sphere (e.g. an ellipse bent through an occluder's straight edge).
+    """
+    A, B, C, D, E, F = conics.T
+    det = 4 * A * C - B * B
+    with np.errstate(all="ignore"):
+        cx = (B * E - 2 * C * D) / det
+        cy = (B * D - 2 * A * E) / det
+        f0 = F + 0.5 * (D * cx + E * cy)
+        tr, dd = A + C, np.sqrt((A - C) ** 2 + B * B)
+        l1, l2 = (tr - dd) / 2, (tr + dd) / 2           # l1 <= l2: a along l1
+        a = np.sqrt(-f0 / l1) * sc / f
+        b = np.sqrt(-f0 / l2) * sc / f
+        ang = 0.5 * np.arctan2(B, A - C) + np.pi / 2     # direction of the l1 eigenvector
+        c = np.column_stack([cx, cy]) * sc + m          # ideal px relative to principal pt
+        d = np.hypot(c[:, 0], c[:, 1]) / f
+        t1, t2 = np.arctan(d + a), np.arctan(d - a)
+        phi, rho = (t1 + t2) / 2, (t1 - t2) / 2
+        b_pred = np.sin(rho) / np.sqrt(np.cos(phi) ** 2 - np.sin(rho) ** 2)
+        ok = np.abs(b - b_pred) <= tol * a
+        radial = np.arctan2(c[:, 1], c[:, 0])
+        mis = np.abs(np.sin(ang - radial))
+        ecc = 1 - b / a
+        ok &= (mis <= 0.35) | (ecc < 0.02)
+    return np.asarray(np.nan_to_num(ok, nan=0.0).astype(bool))
+
+
+def robust_ellipse(points: np.ndarray, *, threshold: float = 1.0, k_sigma: float = 3.5,
+                   floor: float = 0.1, n_hypotheses: int = 200, iterations: int = 5,
+                   focal_px: float | None = None, min_fraction: float = 0.5,
+                   min_coverage: float = 0.6) -> tuple[Ellipse, np.ndarray] | FailedFit:
+    """The general ellipse of edge points, with outlying points removed.
+
+    Edge runs of an occluder or of clutter that survived the edge filter must
+    not bias any fit.  RANSAC first: ``n_hypotheses`` ellipses through 5 random
+    points (vectorised SVD), scored by the number of points within ``threshold``
+    (Sampson distance); then trimming: the ellipse is refitted (direct fit +
+    orthogonal refinement) to the inliers, and points whose orthogonal residual
+    deviates from the median by more than ``max(k_sigma * 1.4826 MAD, floor)``
+    (never more than twice the RANSAC threshold) are dropped, until the inlier
+    set is stable.  The RANSAC threshold is ``threshold`` or 3 times the edge
+    noise, whichever is larger; the noise is estimated from the differences of
+    a plain fit's residuals between neighbouring points along the outline
+    (runs of outliers are smooth, noise is not).  When the inliers are fewer
+    than ``min_fraction`` of the points, or cover less than ``min_coverage``
+    of the angular extent of all points, outliers cannot be told apart and the
+    plain fit to every point is returned.  The random generator has a
+    fixed seed: results are reproducible.
+
+    Parameters
+    ----------
+    points : ndarray, shape (N, 2)
+        In pixel units (undistorted ideal pixels for a sphere outline, where it is
+        an exact ellipse); ``threshold`` and ``floor`` are in the same units.
+    focal_px : float, optional
+        With it, ``points`` are taken relative to the principal point and only
+        hypotheses shaped like a sphere's outline count (:func:`_sphere_like`).
+
+    Returns
+    -------
+    (Ellipse, inlier mask of shape (N,)) or FailedFit
+    """
+    n = len(points)
+    if n < 6:
+        return FailedFit(f"{n} points, an ellipse fit needs at least 6")
+    plain = Ellipse.from_estimate(points)
+    if isinstance(plain, FailedFit):
+        return plain
+    everything = (plain, np.ones(n, dtype=bool))
+    if n < 12:
+        return everything
+    res0 = plain.residuals(points)
+    ang0 = np.arctan2(*(points - plain.center).T[::-1])
+    order = np.argsort(ang0)
+    # point-to-point noise along the outline: outlier runs are smooth, noise is not
+    noise = 1.4826 * float(np.median(np.abs(np.diff(res0[order])))) / np.sqrt(2)
+    thr = max(threshold, 3.0 * noise)
+    cover_all = _coverage(ang0)
+    check = None
+    if focal_px is not None:
+        fp = float(focal_px)
+
+        def check(cn: np.ndarray, m: np.ndarray, sc: float) -> np.ndarray:
+            return _sphere_like(cn, m, sc, fp)
+
+    keep = _ransac_conic(points, thr, n_hypotheses, np.random.default_rng(7), check)
+    if keep.sum() < max(6, min_fraction * n):
+        return everything
+    ell = Ellipse.from_estimate(points[keep])
+    if isinstance(ell, FailedFit):
+        return everything
+    for _ in range(iterations):
+        res = ell.residuals(points)
+        med = float(np.median(res[keep]))
+        sigma = 1.4826 * float(np.median(np.abs(res[keep] - med)))
+        new = np.abs(res - med) <= min(max(k_sigma * sigma, floor), 2.0 * thr)
+        if new.sum() < max(6, min_fraction * n):
+            return everything
+        if np.array_equal(new, keep):
+            break
+        keep = new
+        refit = Ellipse.from_estimate(points[keep])
+        if isinstance(refit, FailedFit):
+            return everything
+        ell = refit
+    # never trade the whole outline for a short arc: the kept points must surround the centre
+    if _coverage(np.arctan2(*(points[keep] - ell.center).T[::-1])) < min_coverage * cover_all:
+        return everything
+    return ell, keep
+
+
+def _coverage(angles: np.ndarray) -> float:
+    """Angular extent (rad) of directions: 2 pi minus the largest gap."""
+    a = np.sort(angles)
+    return float(2 * np.pi - np.max(np.diff(np.concatenate([a, a[:1] + 2 * np.pi]))))
+
+
 def estimate_center(points_px: Any, camera: Camera, method: str = DEFAULT_METHOD, *,
                     diameter_mm: float | None = None, edge_offset_px: float = 0.0,
-                    distance_mm: float | None = None) -> CenterEstimate | FailedFit:
+                    distance_mm: float | None = None,
+                    robust: bool = True) -> CenterEstimate | FailedFit:
     """The image of the sphere centre from captured edge points.
 
     Parameters
@@ -374,6 +526,9 @@ def estimate_center(points_px: Any, camera: Camera, method: str = DEFAULT_METHOD
         Known inward edge shift for ``cone``, px.
     distance_mm : float, optional
         Known distance of the centre (``cone`` then estimates the edge shift).
+    robust : bool
+        Select the inlier edge points first (:func:`robust_ellipse`, shared by
+        every method); False fits every point.
 
     Returns
     -------
@@ -392,10 +547,26 @@ def estimate_center(points_px: Any, camera: Camera, method: str = DEFAULT_METHOD
     if pts.ndim != 2 or pts.shape[1] != 2:
         raise ValueError(f"points_px must have shape (N, 2), got {pts.shape}")
     pts = pts[np.all(np.isfinite(pts), axis=1)]
+    if len(pts) < 6:
+        return FailedFit(f"{len(pts)} edge points, a fit needs at least 6")
+    f = camera.focal_px
+    xy_all = camera.undistort_points(pts)
+    good = np.all(np.isfinite(xy_all), axis=1)
+    if good.sum() < 6:
+        return FailedFit("edge points outside the distortion model's valid region")
+    pts, xy_all = pts[good], xy_all[good]
+    # common inlier selection, in undistorted coordinates scaled to pixels (exact ellipse there)
+    if robust:
+        sel = robust_ellipse(xy_all * f, focal_px=f)
+        if isinstance(sel, FailedFit):
+            return sel
+        keep = sel[1]
+        pts, xy = pts[keep], xy_all[keep]
+    else:
+        xy = xy_all
     ell_px = Ellipse.from_estimate(pts)
     if isinstance(ell_px, FailedFit):
         return ell_px
-    f = camera.focal_px
 
     if method == "conventional":
         c_px = ell_px.center
@@ -403,10 +574,6 @@ def estimate_center(points_px: Any, camera: Camera, method: str = DEFAULT_METHOD
         d = np.array([xy_c[0], xy_c[1], 1.0])
         return CenterEstimate(method, c_px, d / np.linalg.norm(d), ell_px, ell_px.rms,
                               len(pts))
-
-    xy = _undistorted(pts, camera)
-    if isinstance(xy, FailedFit):
-        return xy
 
     if method == "paper":
         ce = CharacteristicEllipse.from_estimate(xy)

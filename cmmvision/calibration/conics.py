@@ -449,7 +449,9 @@ class CharacteristicEllipse:
 
         Linear least squares by the generalised inverse in the frame rotated to the
         centroid direction, then nonlinear refinement of the orthogonal distances
-        (see the module docstring).
+        (see the module docstring).  The refinement also runs from the general
+        direct fit's ellipse, and the solution with the lower RMS residual wins:
+        on short, noisy arcs the algebraic start can fall into a wrong minimum.
 
         Parameters
         ----------
@@ -466,6 +468,20 @@ class CharacteristicEllipse:
             return FailedFit(f"{len(pts)} points, an ellipse fit needs at least {MIN_POINTS}")
         if not np.all(np.isfinite(pts)):
             return FailedFit("non-finite points")
+        best: CharacteristicEllipse | FailedFit = FailedFit("no start")
+        for start in ("pinv", "general"):
+            fit = cls._fit_from(pts, start, refine, loss, f_scale)
+            if isinstance(fit, CharacteristicEllipse) and (
+                    isinstance(best, FailedFit) or fit.rms < best.rms):
+                best = fit
+            elif isinstance(best, FailedFit) and isinstance(fit, FailedFit):
+                best = fit
+        return best
+
+    @classmethod
+    def _fit_from(cls, pts: np.ndarray, start: str, refine: bool, loss: str,
+                  f_scale: float) -> CharacteristicEllipse | FailedFit:
+        """One fit of equation 4 from the paper's linear start or a general-ellipse start."""
         g = pts.mean(axis=0)
         theta0 = float(np.arctan2(g[1], g[0])) if np.hypot(*g) > 0 else 0.0
         c, s = np.cos(theta0), np.sin(theta0)
@@ -479,12 +495,17 @@ class CharacteristicEllipse:
         design = np.column_stack([-vn * vn, 2 * un, np.ones_like(un)])
         k, d0, w = np.linalg.pinv(design) @ (un * un)
         a2 = w + d0 * d0
-        if not (k > 0 and a2 > 0):
+        if start == "general" or not (k > 0 and a2 > 0):
             # fall back to the general direct fit for the start
-            geo = conic_to_ellipse(direct_conic_fit(pts)) if len(pts) >= MIN_POINTS else None
+            coef = direct_conic_fit(pts)
+            geo = coef if isinstance(coef, FailedFit) else conic_to_ellipse(coef)
             if not isinstance(geo, tuple):
                 return FailedFit("linear fit of equation 4 gives no ellipse")
-            cc, aa, bb, _ = geo
+            cc, aa, bb, th = geo
+            # the axis nearest the radial direction is the paper's a
+            radial = float(np.arctan2(cc[1], cc[0]))
+            if abs(np.sin(th - radial)) > np.sqrt(0.5):
+                aa, bb = bb, aa
             p0 = np.array([cc[0], cc[1], aa, bb, 0.0])
         else:
             a0 = np.sqrt(a2) * scale

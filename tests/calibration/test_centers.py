@@ -88,3 +88,23 @@ def test_centers_failures_are_values(paper_camera):
     with pytest.raises(ValueError, match="diameter"):
         estimate_center(np.zeros((10, 2)), paper_camera, "cone")
     assert set(METHODS) == {"conventional", "paper", "conic", "cone"}
+
+
+def test_centers_occluder_run_does_not_bias_the_fit(paper_camera, rng):
+    # 25 % of the outline replaced by a straight occluder edge through it
+    c = np.array([120.0, -60.0, 380.0])
+    truth = paper_camera.project(c)[0]
+    outline = sphere_outline_px(paper_camera, c, RADIUS, 400)
+    centre = outline.mean(axis=0)
+    direction = np.array([0.6, 0.8])
+    depth = (outline - centre) @ direction
+    hidden = depth > np.quantile(depth, 0.75)
+    cut = float(np.min(depth[hidden]))
+    line = outline[hidden] - ((depth[hidden] - cut)[:, None] * direction[None, :])
+    pts = np.vstack([outline[~hidden], line]) + rng.normal(0, 0.05, (400, 2))
+    for method in ("paper", "conic", "cone"):
+        est = estimate_center(pts, paper_camera, method, diameter_mm=2 * RADIUS)
+        assert np.linalg.norm(est.center_px - truth) < 0.05, method
+        assert est.n_points < 330
+        plain = estimate_center(pts, paper_camera, method, diameter_mm=2 * RADIUS, robust=False)
+        assert np.linalg.norm(plain.center_px - truth) > 0.5
