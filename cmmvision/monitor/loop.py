@@ -70,6 +70,7 @@ import trimesh
 
 from cmmvision.collision.engine import Engine
 from cmmvision.collision.probe import head_rotation
+from cmmvision.exceptions import CollisionError
 from cmmvision.monitor.policy import (
     MONITOR_STATUSES,
     BrakingModel,
@@ -251,13 +252,16 @@ class Monitor:
         from the monitor's creation (so ``cmm_time`` starts near 0).
     on_status : callable (PositionReport) -> None, optional
         Called when the status changes.
+    on_report : callable (PositionReport) -> None, optional
+        Called with every judged position (also the re-judgement after a world change).
     """
 
     def __init__(self, scene: Scene, world: World, engine: Engine | None = None,
                  tracker: WorkspaceTracker | None = None, recorder: Recorder | None = None,
                  config: MonitorConfig | None = None, *, guard: Any = None,
                  clock: Callable[[], float] | None = None,
-                 on_status: Callable[[PositionReport], Any] | None = None) -> None:
+                 on_status: Callable[[PositionReport], Any] | None = None,
+                 on_report: Callable[[PositionReport], Any] | None = None) -> None:
         self.scene = scene
         self.world = world
         self.engine = engine if engine is not None else Engine(world)
@@ -272,6 +276,7 @@ class Monitor:
                 return time.monotonic() - origin
         self.clock = clock
         self.on_status = on_status
+        self.on_report = on_report
         self.events: deque[tuple[float, str, str]] = deque(maxlen=10000)
         self.positions = 0
         self.frames = 0
@@ -289,6 +294,7 @@ class Monitor:
         self._pose_logged_t = -math.inf
         self._detected: dict[str, bool] = {}
         self._held_unknown: set[str] = set()
+        self._skip_logged = False
         self._log_static()
         self._start_blind()
 
@@ -418,15 +424,19 @@ class Monitor:
         braking = cfg.braking.distance_mm(speed) if moving else 0.0
         probing = moving and speed <= cfg.probing_speed_mm_s or \
             (not moving and cfg.probing_speed_mm_s > 0)
-        now = self.engine.clearance(p, head)
-        envelope = None
-        if moving and braking > 0:
-            end = p + v * (braking / speed)
-            skip = (lambda obj, part: part == _TIP) if probing else None
-            envelope = self.engine.check_move(p, end, head, clearance=cfg.exact_envelope,
-                                              skip=skip)
-        verdict = judge_position(now, envelope, self.engine.safety, braking_mm=braking,
-                                 speed_mm_s=speed, tip_may_touch=probing)
+        try:
+            now = self.engine.clearance(p, head)
+            envelope = None
+            if moving and braking > 0:
+                end = p + v * (braking / speed)
+                skip = (lambda obj, part: part == _TIP) if probing else None
+                envelope = self.engine.check_move(p, end, head, clearance=cfg.exact_envelope,
+                                                  skip=skip)
+            verdict = judge_position(now, envelope, self.engine.safety, braking_mm=braking,
+                                     speed_mm_s=speed, tip_may_touch=probing)
+        except CollisionError as exc:  # fail closed: an engine failure is a stop
+            verdict = PositionVerdict("stop", f"collision check failed: {exc}", None, None,
+                                      0.0, None, braking, speed)
         check_ms = 1e3 * (time.perf_counter() - t0)
         self._update_blind(t)
         status = "blind" if self._blind is not None else verdict.status
@@ -435,6 +445,8 @@ class Monitor:
         self._log_position(report)
         if status != self._status:
             self._set_status(status, t, report)
+        if self.on_report is not None:
+            self.on_report(report)
         return report
 
     def _set_status(self, status: str, t: float | None, report: PositionReport | None = None
@@ -497,9 +509,30 @@ class Monitor:
         """
         t = self.clock() if t is None else float(t)
         t0 = time.perf_counter()
+        if self._last_position is None:
+            return self._skip_frame(t, t0)
         report = self.track(frame)
         track_ms = 1e3 * (time.perf_counter() - t0)
         return self.apply_frame(report, t, frame=frame, track_ms=track_ms, started=t0)
+
+    def _skip_frame(self, t: float, t0: float) -> FrameResult:
+        """A frame before any position: the machine and probe cannot be masked out, so
+        it is not tracked (they would become unknown obstacles); it still feeds the
+        frame watchdog."""
+        from cmmvision.tracking.tracker import FrameReport
+
+        index = self.frames
+        self.frames += 1
+        if not self._skip_logged:
+            self._skip_logged = True
+            self._event(t, "frame not tracked: no CMM position yet (the machine cannot be "
+                           "masked out)", "WARN")
+        self._last_frame_t = t
+        self._update_blind(t)
+        result = FrameResult(t, index, FrameReport(-1, (), (), ()), 0, (), 0.0,
+                             1e3 * (time.perf_counter() - t0))
+        self._last_frame = result
+        return result
 
     def apply_frame(self, report: FrameReport, t: float, *, frame: np.ndarray | None = None,
                     track_ms: float = 0.0, started: float | None = None) -> FrameResult:
@@ -743,7 +776,7 @@ def replay(monitor: Monitor, frames: Any = (), positions: Any = (), *,
     busy_until = -math.inf
     last_t = start
     while f is not None or p is not None:
-        take_frame = p is None or (f is not None and f[0] <= p[0])
+        take_frame = p is None or (f is not None and f[0] < p[0])
         t, payload = f if take_frame else p  # type: ignore[misc]
         if duration_s is not None and t - start > duration_s:
             break
@@ -823,6 +856,9 @@ async def run_live(monitor: Monitor, camera: Any = None, positions: Any = None, 
             if callable(img):
                 img = await asyncio.to_thread(img)
             t1 = time.perf_counter()
+            if monitor.last_position is None:
+                monitor.on_frame(img, t_mon)  # not tracked before the first position
+                continue
             report = await asyncio.to_thread(monitor.track, img)
             track_ms = 1e3 * (time.perf_counter() - t1)
             monitor.apply_frame(report, t_mon, frame=img, track_ms=track_ms, started=t1)

@@ -322,8 +322,10 @@ def judge_position(now: Any, envelope: Any, safety: Safety, *, braking_mm: float
         ct = envelope.contact
         part, obj = (ct.probe_part, ct.object) if ct is not None else (None, None)
         at = f" {ct.fraction * braking_mm:.1f} mm ahead" if ct is not None else ""
+        verb = "reaches" if ct is None or ct.touching else \
+            f"comes within stop_mm {safety.stop_mm:g} of"
         return verdict(
-            "stop", f"cannot stop in time: {part or 'probe'} reaches {obj or 'an object'}{at} "
+            "stop", f"cannot stop in time: {part or 'probe'} {verb} {obj or 'an object'}{at} "
                     f"within the {braking_mm:.1f} mm braking distance at {speed_mm_s:.0f} mm/s "
                     f"(clearance now {d_now:.2f} mm)", part, obj)
     if tip_may_touch:

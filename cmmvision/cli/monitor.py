@@ -1,0 +1,195 @@
+"""``cmmvision monitor``: the live monitor on a camera and a CMM position stream.
+
+Validates the inputs and delegates to :mod:`cmmvision.monitor.loop`.  With a
+recorded camera (image folder, video) and ``--positions LOG`` the run is a
+replay at full speed (``--speed 0``, the default for recordings) or paced at
+``--speed`` times real time; a device camera, ``--cmm`` or ``--camera sim``
+with ``--speed`` > 0 run live.  Results: one JSON line per status change
+(``--json``: per position), then a summary line.  Exit 0 when the run ended
+without a ``stop``, 1 when some position was a ``stop``, 2 for bad input.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import json
+from pathlib import Path
+from typing import Any
+
+import click
+
+from cmmvision.cli import pass_console
+from cmmvision.cli.console import Console
+from cmmvision.exceptions import InputError
+
+
+def _address(text: str) -> tuple[str, int]:
+    host, sep, port = text.rpartition(":")
+    if not sep:
+        host, port = "127.0.0.1", text
+    try:
+        num = int(port)
+    except ValueError:
+        num = -1
+    if not 0 < num < 65536:
+        raise InputError(f"bad address {text!r}", where="--cmm", expected="HOST:PORT")
+    return host or "127.0.0.1", num
+
+
+@click.command()
+@click.option("--scene", "scene_path", type=click.Path(path_type=Path), required=True,
+              help="The cell's scene.toml.")
+@click.option("--calibration", "calibration_path", type=click.Path(path_type=Path),
+              required=True, help="calibration.json (its camera.yaml is found beside it).")
+@click.option("--camera", "camera_spec", default=None,
+              help="A device index, a video file, an image folder, or 'sim'.")
+@click.option("--reference", type=click.Path(path_type=Path), default=None,
+              help="Image of the empty table (finds unknown obstacles; 'sim' renders one).")
+@click.option("--cmm", "cmm", default=None, help="HOST:PORT of an I++ DME server.")
+@click.option("--positions", "positions_path", type=click.Path(path_type=Path), default=None,
+              help="A recorded position log (CSV t_s,x,y,z or JSON lines).")
+@click.option("--rerun", "rerun_path", type=click.Path(path_type=Path), default=None,
+              help="Save the Rerun recording to this .rrd file.")
+@click.option("--rerun-connect", is_flag=True, help="Stream to a running Rerun viewer.")
+@click.option("--duration", "duration_s", type=float, default=None,
+              help="Stop after this many seconds.")
+@click.option("--frame-timeout", "frame_timeout_s", type=float, default=0.5, show_default=True,
+              help="No camera frame for this long makes the monitor blind, s.")
+@click.option("--position-timeout", "position_timeout_s", type=float, default=0.25,
+              show_default=True, help="No CMM position for this long makes it blind, s.")
+@click.option("--decel", "decel_mm_s2", type=float, default=500.0, show_default=True,
+              help="Braking deceleration, mm/s^2.")
+@click.option("--reaction", "reaction_s", type=float, default=0.05, show_default=True,
+              help="Reaction time before braking, s.")
+@click.option("--fps", type=float, default=30.0, show_default=True,
+              help="Frame rate of an image folder or of the simulator.")
+@click.option("--speed", type=float, default=None,
+              help="Pace of recorded timestamps (1 = real time, 0 = as fast as possible; "
+                   "default 0 for recordings, 1 otherwise).")
+@click.option("--json", "as_json", is_flag=True, help="One JSON line per position.")
+@pass_console
+def monitor(console: Console, scene_path: Path, calibration_path: Path, camera_spec: str | None,
+            reference: Path | None, cmm: str | None, positions_path: Path | None,
+            rerun_path: Path | None, rerun_connect: bool, duration_s: float | None,
+            frame_timeout_s: float, position_timeout_s: float, decel_mm_s2: float,
+            reaction_s: float, fps: float, speed: float | None, as_json: bool) -> int:
+    """Watch a running CMM: clearance now and over the braking envelope, per position.
+
+    Needs a position source (--cmm or --positions).  Prints one JSON line per
+    status change (every position with --json) and a summary line.  Exit 0
+    without a stop, 1 when a position was a stop, 2 for bad input.
+    """
+    from cmmvision.calibration.result import load_calibration
+    from cmmvision.collision.scene import load_scene
+    from cmmvision.collision.world import World
+    from cmmvision.monitor import sources as src
+    from cmmvision.monitor.loop import Monitor, MonitorConfig, replay, run_live
+    from cmmvision.monitor.policy import BrakingModel, Watchdogs
+    from cmmvision.tracking.tracker import WorkspaceTracker
+    from cmmvision.viz.blueprint import monitor_blueprint
+    from cmmvision.viz.rerun_log import Recorder
+
+    if (cmm is None) == (positions_path is None):
+        raise InputError("give exactly one position source", where="--cmm / --positions",
+                         expected="--cmm HOST:PORT or --positions LOG")
+    if rerun_path is not None and rerun_connect:
+        raise InputError("both --rerun and --rerun-connect", where="--rerun",
+                         expected="one of them")
+    for name, val in (("--frame-timeout", frame_timeout_s),
+                      ("--position-timeout", position_timeout_s), ("--decel", decel_mm_s2),
+                      ("--fps", fps)):
+        if not val > 0:
+            raise InputError(f"{name} {val}", where=name, expected="a positive number")
+    if reaction_s < 0:
+        raise InputError(f"--reaction {reaction_s}", where="--reaction", expected=">= 0")
+    if speed is not None and speed < 0:
+        raise InputError(f"--speed {speed}", where="--speed", expected=">= 0")
+    if duration_s is not None and not duration_s > 0:
+        raise InputError(f"--duration {duration_s}", where="--duration",
+                         expected="a positive number of seconds")
+    address = _address(cmm) if cmm is not None else None
+    scene = load_scene(scene_path)
+    cal = load_calibration(calibration_path)
+    cam = cal.camera
+    samples = src.read_position_log(positions_path) if positions_path is not None else None
+
+    monitor_ref: list[Any] = []
+
+    def current_tip() -> Any:
+        m = monitor_ref[0]
+        return None if m.last_position is None else m.last_position.tip_mm
+
+    camera: Any = None
+    ref_img = None
+    if camera_spec is not None and camera_spec.strip().lower() == "sim":
+        live_sim = samples is None or (speed is not None and speed > 0)
+        camera = src.SimulatedCamera(scene, cam, cal.cmm2camera, current_tip, fps=fps,
+                                     live=live_sim)
+        ref_img = camera.empty_table() if reference is None else None
+    elif camera_spec is not None:
+        camera = src.open_camera(camera_spec, fps=fps)
+    if reference is not None:
+        from cmmvision.cli.track import read_grey
+
+        ref_img = read_grey(reference, where="--reference")
+        if ref_img.shape != (cam.height, cam.width):
+            raise InputError(f"image is {ref_img.shape[1]}x{ref_img.shape[0]}",
+                             file=reference, where="--reference",
+                             expected=f"{cam.width}x{cam.height} like the camera")
+    world = World.from_scene(scene)
+    tracker = WorkspaceTracker(scene, cal, reference_image=ref_img) if camera is not None \
+        else None
+    if camera is None:
+        console.info("no --camera: the world stays as the scene file says")
+    recorder = Recorder("cmmvision-monitor", rerun_path, connect=rerun_connect,
+                        blueprint=monitor_blueprint())
+    config = MonitorConfig(braking=BrakingModel(decel_mm_s2, reaction_s),
+                           watchdogs=Watchdogs(frame_timeout_s, position_timeout_s))
+    stops = 0
+    counts = {"clear": 0, "warn": 0, "stop": 0, "blind": 0}
+    min_clearance = float("inf")
+
+    def on_status(report: Any) -> None:
+        if not as_json:
+            console.json({"event": "status", **report.to_json()})
+
+    def on_report(r: Any) -> None:
+        nonlocal stops, min_clearance
+        counts[r.status] += 1
+        stops += r.verdict.status == "stop"
+        min_clearance = min(min_clearance, r.verdict.clearance_mm)
+        if as_json:
+            console.json(r.to_json())
+
+    mon = Monitor(scene, world, tracker=tracker, recorder=recorder, config=config,
+                  on_status=on_status, on_report=on_report)
+    monitor_ref.append(mon)
+    try:
+        recorded = (samples is not None and (camera is None or not getattr(camera, "live", True)))
+        pace = (0.0 if recorded else 1.0) if speed is None else speed
+        if recorded and pace == 0:
+            frames = src.frames_of(camera) if camera is not None else ()
+            stats = replay(mon, frames, samples or (), duration_s=duration_s)
+        else:
+            positions: Any
+            if address is not None:
+                positions = src.IppPositions(*address)
+            else:
+                positions = samples
+            stats = asyncio.run(run_live(mon, camera, positions, duration_s=duration_s,
+                                         speed=pace or 1.0))
+    except OSError as exc:
+        raise InputError(f"cannot connect: {exc}", where="--cmm", expected="a reachable "
+                         "I++ DME server") from None
+    finally:
+        if camera is not None:
+            camera.close()
+        mon.close()
+    summary = {"summary": True, **stats.summary(), "statuses": counts,
+               "min_clearance_mm": None if min_clearance == float("inf")
+               else round(min_clearance, 4),
+               "events": len(mon.events), "ok": stops == 0}
+    console.out(json.dumps(summary, separators=(", ", ": ")))
+    if rerun_path is not None:
+        console.info(f"recording: {rerun_path}")
+    return 0 if stops == 0 else 1
