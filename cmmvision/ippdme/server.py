@@ -307,12 +307,16 @@ class _Connection:
             self._maybe_error_state(exc.error)
         self.done(tag)
 
-    async def _abort(self, cmd: Command) -> None:
+    async def _abort(self, cmd: Command | None, event: Error | None = None) -> None:
+        """Stop now: the running and pending commands end with 0006 (``event``: an
+        unsolicited ``E0000 !`` first, e.g. an emergency stop), then ``cmd``'s ``%``."""
         self.backend.abort()
         self.error_state = True
         pending = self._take_pending()
         running = self.running
         self.running = None
+        if event is not None:
+            self.send_error(EVENT_TAG, event)
         if running is not None:
             rcmd, task = running
             task.cancel()
@@ -320,7 +324,8 @@ class _Connection:
             self.send_error(rcmd.tag, Error.from_code(6, rcmd.name))
             self.done(rcmd.tag)
         self._fail_pending(pending)
-        self.done(cmd.tag)
+        if cmd is not None:
+            self.done(cmd.tag)
 
     def _take_pending(self) -> list[_Job]:
         jobs = []
@@ -581,6 +586,18 @@ class IppServer:
             return False
         self._conn.send_error(EVENT_TAG, error)
         self._conn._maybe_error_state(error)
+        return True
+
+    async def emergency_stop(self) -> bool:
+        """Simulate the emergency-stop button: the machine stops at once, the client
+        gets ``E0000 ! Error(3, 0500, "EmergencyStop", "Emergency stop")``, the
+        running and pending commands end with 0006, and the server is in error
+        state.  False when no client is connected (the machine is stopped anyway)."""
+        conn = self._conn
+        if conn is None:
+            self.backend.abort()
+            return False
+        await conn._abort(None, Error.from_code(500, "EmergencyStop"))
         return True
 
     async def serve_tcp(self, host: str = "127.0.0.1", port: int = DEFAULT_PORT

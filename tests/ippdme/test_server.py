@@ -493,3 +493,24 @@ def test_client_that_stops_reading_is_disconnected() -> None:
         assert await w2.transact("00001 StartSession()") == ["00001 &", "00001 %"]
         await w2.stream.aclose()
     asyncio.run(asyncio.wait_for(main(), 30))
+
+
+def test_emergency_stop_stops_the_machine_and_reports_e0000() -> None:
+    cmm = VirtualCMM(speed_factor=10.0)
+    server = IppServer(cmm)
+
+    async def body(w: Wire) -> None:
+        await w.transact("00001 StartSession()")
+        await w.transact("00002 Home()")
+        await w.transact("00003 SetProp(Tool.GoToPar.Speed(20))")
+        await w.send("00004 GoTo(X(200))", "00005 Get(X())")
+        await w.until("00005 &")
+        await asyncio.sleep(0.1)
+        assert await server.emergency_stop()
+        got = await w.until("00005 %")
+        assert got[0] == 'E0000 ! Error(3, 0500, "EmergencyStop", "Emergency stop")'
+        assert error_codes(got, "00004") == [6] and error_codes(got, "00005") == [6]
+        assert not cmm.moving
+        got = await w.transact("00006 Get(X())")
+        assert error_codes(got, "00006") == [514]
+    run(body, server=server)
