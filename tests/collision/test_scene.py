@@ -32,9 +32,9 @@ def _cube(tmp_path: Path, name: str = "cube.stl") -> Path:
 def test_load_scene_demo_objects_probe_machine_marker():
     scene = load_scene(DEMO)
     names = [o.name for o in scene.objects]
-    assert names == ["fixture-plate", "bracket", "clamp", "pin"]
+    assert names == ["fixture-plate", "bracket", "clamp", "pin", "riser-block"]
     assert scene.probe.name == "tp20-std" and scene.probe.tip_diameter_mm == 4.0
-    assert scene.safety.clearance_mm == 5.0 and scene.safety.stop_mm == 0.5
+    assert scene.safety.clearance_mm == 2.0 and scene.safety.stop_mm == 0.5
     assert scene.machine is not None and scene.machine.name == "bridge-700x1000x660"
     plate = scene.object("fixture-plate")
     assert plate.kind == "mesh" and plate.mesh.is_watertight
@@ -43,7 +43,7 @@ def test_load_scene_demo_objects_probe_machine_marker():
     pin = scene.object("pin")
     assert pin.kind == "cylinder" and pin.params == (10.0, 80.0)
     corners = plate.marker.corners_object_mm()
-    np.testing.assert_allclose(corners[0], [-110.0, 100.0, 15.0])
+    np.testing.assert_allclose(corners[0], [-110.0, 100.0, 15.0])  # (-s/2, s/2) + (-90, 80)
 
 
 def test_load_scene_pose_euler_convention(tmp_path):

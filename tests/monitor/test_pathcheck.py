@@ -1,0 +1,149 @@
+"""check-path: the demo program's verdicts, the CLI's output and exit codes."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from cmmvision.cli import run
+from cmmvision.collision.engine import Engine
+from cmmvision.collision.scene import load_scene
+from cmmvision.collision.world import World
+from cmmvision.ippdme.program import parse_program
+from cmmvision.monitor.pathcheck import check_program, command_text, tool_angles
+from cmmvision.viz.rerun_log import read_recording
+
+ROOT = Path(__file__).resolve().parents[2]
+DEMO = ROOT / "collision" / "demo"
+
+
+def _rows(text: str) -> list[dict]:
+    return [json.loads(line) for line in text.splitlines() if line.strip()]
+
+
+def _same(got: dict, want: dict) -> None:
+    assert set(got) == set(want), (got, want)
+    for key, value in want.items():
+        if isinstance(value, float):
+            assert got[key] == pytest.approx(value, abs=2e-3), key
+        elif isinstance(value, list):
+            np.testing.assert_allclose(got[key], value, atol=2e-3, err_msg=key)
+        elif isinstance(value, dict):
+            _same(got[key], value)
+        else:
+            assert got[key] == value, key
+
+
+def test_check_path_demo_matches_expected_verdicts(capsys):
+    code = run(["-q", "check-path", str(DEMO / "scene.toml"), str(DEMO / "inspection.prg"),
+                "--start", "350,500,200"])
+    assert code == 1
+    got = _rows(capsys.readouterr().out)
+    want = _rows((DEMO / "expected.jsonl").read_text())
+    assert len(got) == len(want)
+    for g, w in zip(got, want):
+        _same(g, w)
+    assert got[-1] == {"summary": True, "moves": 26, "clear": 20, "warn": 3, "collision": 3}
+    by_line = {r["line"]: r for r in got if "line" in r}
+    wall = by_line[22]  # straight through the bracket's 1 mm wall
+    assert wall["contact"]["object"] == "bracket" and wall["contact"]["fraction"] == \
+        pytest.approx(18.0 / 40.0, abs=1e-4)
+    ram = by_line[39]  # the ram, not the probe, hits the riser block
+    assert ram["contact"]["probe_part"] == "ram" and ram["contact"]["object"] == "riser-block"
+    probe = by_line[10]  # PtMeas of the pocket floor: the intended touch is clear
+    assert probe["status"] == "clear" and probe["target"] == "bracket"
+    np.testing.assert_allclose(probe["touch_mm"], [315.0, 500.0, 37.0], atol=1e-3)
+
+
+def test_check_path_out_file_and_rerun_recording(tmp_path, capsys):
+    out = tmp_path / "report.jsonl"
+    rrd = tmp_path / "path.rrd"
+    prg = tmp_path / "p.prg"
+    prg.write_text("GoTo(X(350), Y(500), Z(150))\n00007 GoTo(X(150), Y(300), Z(60))\n")
+    code = run(["-q", "check-path", str(DEMO / "scene.toml"), str(prg), "--start",
+                "150,300,120", "--out", str(out), "--rerun", str(rrd)])
+    assert code == 1
+    printed = capsys.readouterr().out
+    assert out.read_text() == printed
+    rows = _rows(printed)
+    assert [r.get("status") for r in rows[:2]] == ["clear", "collision"]
+    assert rows[1]["line"] == 2 and rows[1]["command"] == "GoTo(X(150), Y(300), Z(60))"
+    rec = read_recording(rrd)
+    assert rec.has("world/objects/bracket") and rec.has("world/probe/tip")
+    assert rec.has("world/contacts") and "move" in rec.timelines
+    assert any("collision" in t for _, _, t in rec.texts)
+
+
+def test_check_path_clear_program_exits_zero(tmp_path, capsys):
+    prg = tmp_path / "ok.prg"
+    prg.write_text("// nothing near\nGoTo(X(100), Y(800), Z(300))\n"
+                   "SetProp(Tool.GoToPar.Speed(50))\n")
+    code = run(["-q", "check-path", str(DEMO / "scene.toml"), str(prg), "--start",
+                "100,800,200"])
+    assert code == 0
+    rows = _rows(capsys.readouterr().out)
+    assert rows[-1] == {"summary": True, "moves": 1, "clear": 1, "warn": 0, "collision": 0}
+
+
+@pytest.mark.parametrize(("args", "message"), [
+    (["--start", "1,2"], "--start"),
+    (["--start", "a,b,c"], "--start"),
+])
+def test_check_path_bad_start_exits_two(tmp_path, capsys, args, message):
+    prg = tmp_path / "p.prg"
+    prg.write_text("GoTo(X(1))\n")
+    code = run(["check-path", str(DEMO / "scene.toml"), str(prg), *args])
+    assert code == 2
+    err = capsys.readouterr().err
+    assert message in err and err.count("\n") == 1
+
+
+def test_check_path_bad_program_and_scene_exit_two(tmp_path, capsys):
+    prg = tmp_path / "bad.prg"
+    prg.write_text("GoTo(X(1))\nGoTo(X(1)\n")
+    assert run(["check-path", str(DEMO / "scene.toml"), str(prg), "--start", "0,0,0"]) == 2
+    err = capsys.readouterr().err
+    assert "line 2" in err and str(prg) in err
+    prg.write_text("PtMeas(IJK(0, 0, 1))\n")
+    assert run(["check-path", str(DEMO / "scene.toml"), str(prg), "--start", "0,0,300"]) == 2
+    assert "line 1" in capsys.readouterr().err
+    scene = tmp_path / "scene.toml"
+    scene.write_text("[safety]\nstop = 1\n")
+    prg.write_text("GoTo(X(1))\n")
+    assert run(["check-path", str(scene), str(prg), "--start", "0,0,0"]) == 2
+    assert "[safety].stop" in capsys.readouterr().err
+
+
+def test_check_program_head_rotation_swings_the_tip_about_the_pivot():
+    scene = load_scene(DEMO / "scene.toml")
+    engine = Engine(World.from_scene(scene))
+    steps = parse_program("GoTo(Tool.A(90), Tool.B(90))\nGoTo(Tool.A(0), Tool.B(0), Z(400))\n")
+    report = check_program(engine, steps, [100.0, 800.0, 300.0])
+    first, second = report.moves
+    # pivot (100, 800, 410) stays; u = (1, 0, 0): the tip swings to pivot - 110 u
+    np.testing.assert_allclose(first.to_mm, [-10.0, 800.0, 410.0], atol=1e-9)
+    assert first.status == "clear" and first.extra["head_angles_deg"] == [90.0, 90.0]
+    np.testing.assert_allclose(second.to_mm, [100.0, 800.0, 400.0], atol=1e-9)
+
+
+def test_check_program_rotation_into_the_table_is_a_collision():
+    scene = load_scene(DEMO / "scene.toml")
+    engine = Engine(World.from_scene(scene))
+    # horizontal stylus low over the empty table, then index it down: the tip
+    # swings below z = 0
+    steps = parse_program('SetTool("A90B0")\nGoTo(X(100), Y(800), Z(40))\nSetTool("A0B0")\n')
+    report = check_program(engine, steps, [100.0, 800.0, 300.0])
+    assert [m.status for m in report.moves] == ["clear", "clear", "collision"]
+    hit = report.moves[2].contact
+    assert hit is not None and hit.object == "table" and 0.0 < hit.fraction < 1.0
+
+
+def test_command_text_and_tool_angles():
+    assert command_text("00012 GoTo(X(10),Y(20))  ") == "GoTo(X(10),Y(20))"
+    assert command_text("GoTo(X(1))") == "GoTo(X(1))"
+    assert tool_angles("T1_A90B-90") == (90.0, -90.0)
+    assert tool_angles("Probe_A_45_B_7.5") == (45.0, 7.5)
+    assert tool_angles("Probe1") is None
