@@ -43,7 +43,7 @@ from cmmvision.calibration.pipeline import (
     calibrate_session,
     measure_session,
 )
-from cmmvision.calibration.registration import pose_error
+from cmmvision.calibration.registration import kabsch, pose_error
 from cmmvision.calibration.session import load_session, load_truth
 from cmmvision.sim.sessions import load_preset, simulate_session
 from cmmvision.sim.spheres import render_sphere
@@ -84,6 +84,7 @@ def bench_sessions(presets: list[str], seeds: list[int], groups: int, positions:
                 e = np.array(errs)
                 d.setdefault("center_rms_px", []).append(float(np.sqrt(np.mean(e * e))))
                 d.setdefault("center_max_px", []).append(float(e.max()))
+                d.setdefault("center_med_px", []).append(float(np.median(e)))
                 d.setdefault("rot_urad", []).append(rot * 1e6)
                 d.setdefault("trans_mm", []).append(tr)
                 d.setdefault("frt_um", []).append(cal.reprojection_mean_um or float("nan"))
@@ -91,12 +92,21 @@ def bench_sessions(presets: list[str], seeds: list[int], groups: int, positions:
                     d.setdefault("stab_rot_urad", []).append(cal.stability["rotation_rad"] * 1e6)
                     d.setdefault("stab_trans_mm", []).append(cal.stability["translation_mm"])
                 d.setdefault("outliers", []).append(float(len(cal.outliers)))
+                if method == DEFAULT_METHOD:
+                    # the alternative the cone's 3D centres allow: 3D-3D (Kabsch) registration
+                    pairs = [(r.cmm_mm, m.center.center_cam_mm) for r, m in zip(sess.rows, meas)
+                             if m.ok and m.center.center_cam_mm is not None]
+                    k3 = kabsch(np.array([p[0] for p in pairs]), np.array([p[1] for p in pairs]))
+                    rot3, tr3 = pose_error(k3, truth.cmm2camera)
+                    d.setdefault("kabsch_rot_urad", []).append(rot3 * 1e6)
+                    d.setdefault("kabsch_trans_mm", []).append(tr3)
             print(f"  {preset} seed {seed}: {len(sess.rows)} images, "
                   f"{sum(m.ok for m in base)} usable", file=sys.stderr)
     return res
 
 
-COLS = [("center_rms_px", "ctr RMS px", "{:.4f}"), ("center_max_px", "ctr max px", "{:.4f}"),
+COLS = [("center_rms_px", "ctr RMS px", "{:.4f}"), ("center_med_px", "ctr median px", "{:.4f}"),
+        ("center_max_px", "ctr max px", "{:.4f}"),
         ("rot_urad", "rot urad", "{:.1f}"), ("trans_mm", "trans mm", "{:.4f}"),
         ("frt_um", "F_RT um", "{:.4f}"), ("stab_rot_urad", "stab rot urad", "{:.1f}"),
         ("stab_trans_mm", "stab trans mm", "{:.4f}")]
@@ -117,6 +127,9 @@ def print_session_table(res: dict[str, dict[str, dict[str, list[float]]]], nseed
             d = per[method]
             print(f"| {preset} | {method} | " + " | ".join(
                 c[2].format(_mean(d, c[0])) for c in COLS) + " |")
+        k = per[DEFAULT_METHOD]
+        print(f"| {preset} | {DEFAULT_METHOD}, 3D-3D Kabsch pose instead | | | | "
+              f"{_mean(k, 'kabsch_rot_urad'):.1f} | {_mean(k, 'kabsch_trans_mm'):.4f} | | | |")
         for num, den in (("paper", "conventional"), (DEFAULT_METHOD, "paper")):
             print(f"| {preset} | ratio {num}/{den} | " + " | ".join(
                 f"{_mean(per[num], c[0]) / _mean(per[den], c[0]):.3f}" for c in COLS) + " |")
@@ -233,11 +246,13 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--seeds", type=int, default=3)
     ap.add_argument("--mc", type=int, default=20, help="noise seeds of the Monte Carlo")
     ap.add_argument("--positions", type=int, default=6, help="positions of the Monte Carlo")
+    ap.add_argument("--presets", default="paper,wide,noisy",
+                    help="presets of the session part (the Monte Carlo uses paper and wide)")
     ap.add_argument("--skip", default="",
                     help="comma list of parts to skip: sessions,mc,mcview,speed")
     args = ap.parse_args(argv)
     skip = set(filter(None, args.skip.split(",")))
-    presets = ["paper", "wide"]
+    presets = [p for p in args.presets.split(",") if p]
     if args.quick:
         seeds, groups, positions, mc, npos, nspeed = [1], 3, 8, 6, 3, 20
     else:
@@ -249,9 +264,9 @@ def main(argv: list[str] | None = None) -> int:
             res = bench_sessions(presets, seeds, groups, positions, tmp)
             print_session_table(res, len(seeds))
         if "mc" not in skip:
-            bench_monte_carlo(presets, mc, npos, tmp)
+            bench_monte_carlo(["paper", "wide"], mc, npos, tmp)
         if "mcview" not in skip:
-            bench_monte_carlo(presets, mc, npos, tmp, view_light=True)
+            bench_monte_carlo(["paper", "wide"], mc, npos, tmp, view_light=True)
         if "speed" not in skip:
             bench_speed(tmp, nspeed)
     return 0
