@@ -268,8 +268,9 @@ def judge_position(now: Any, envelope: Any, safety: Safety, *, braking_mm: float
     tip_may_touch : bool
         Probing: the machine moves at probing speed, so the tip touching (or
         nearing) a surface is expected.  The tip's own pairs are left out of
-        the verdict (the envelope should then be swept without the tip too);
-        every other part is judged as usual.
+        the verdict while it is within ``stop_mm`` (a warning instead; the
+        envelope should then be swept without the tip); every other part,
+        and the tip farther away, are judged as usual.
 
     Returns
     -------
@@ -295,29 +296,27 @@ def judge_position(now: Any, envelope: Any, safety: Safety, *, braking_mm: float
     tip_note = ""
     tip_obj: str | None = None
     if tip_may_touch:
-        tip_pairs = [p for p in now.pairs if p.probe_part == "tip"]
-        contacts = [c for c in contacts if c.probe_part != "tip"]
-        others = [p for p in now.pairs if p.probe_part != "tip" and not p.in_contact]
-        if tip_pairs:
-            tp = min(tip_pairs, key=lambda p: p.distance_mm)
+        probing = [p for p in now.pairs
+                   if p.probe_part == "tip" and (p.in_contact or p.distance_mm < safety.stop_mm)]
+        if probing:
+            contacts = [c for c in contacts if c.probe_part != "tip"]
+            tp = min(probing, key=lambda p: p.distance_mm)
             tip_obj = tp.object
             verb = "touching" if tp.in_contact else f"{tp.distance_mm:.2f} mm from"
             tip_note = f"probing: tip {verb} {tp.object} at {speed_mm_s:.1f} mm/s"
-        if closest is not None and closest.probe_part == "tip":
-            closest = None
-        if others:
-            nearest = min(others, key=lambda p: p.distance_mm)
-            d_judge = nearest.distance_mm
-            part_obj: tuple[str | None, str | None] = (nearest.probe_part, nearest.object)
-        else:
-            d_judge = math.inf if tip_pairs else d_now
-            part_obj = (None, None)
-        if env is not None and envelope is None:
-            env = d_judge
+            skip_ids = {id(p) for p in probing}
+            rest = [p for p in now.pairs if id(p) not in skip_ids and not p.in_contact]
+            if rest:
+                nearest = min(rest, key=lambda p: p.distance_mm)
+                d_judge = nearest.distance_mm
+                closest = nearest
+            else:
+                d_judge = math.inf
+                closest = None
     if contacts:
         c = contacts[0]
-        return verdict("stop", f"{c.probe_part} in contact with {c.object}",
-                               c.probe_part, c.object)
+        return verdict("stop", f"{c.probe_part} in contact with {c.object}", c.probe_part,
+                       c.object)
     if envelope is not None and envelope.status == "collision":
         ct = envelope.contact
         part, obj = (ct.probe_part, ct.object) if ct is not None else (None, None)
@@ -328,13 +327,10 @@ def judge_position(now: Any, envelope: Any, safety: Safety, *, braking_mm: float
             "stop", f"cannot stop in time: {part or 'probe'} {verb} {obj or 'an object'}{at} "
                     f"within the {braking_mm:.1f} mm braking distance at {speed_mm_s:.0f} mm/s "
                     f"(clearance now {d_now:.2f} mm)", part, obj)
-    if tip_may_touch:
-        part, obj = part_obj
-    else:
-        part, obj = (closest.probe_part, closest.object) if closest is not None else (None, None)
+    part, obj = (closest.probe_part, closest.object) if closest is not None else (None, None)
     if d_judge < safety.stop_mm:
         return verdict("stop", f"{part} {d_judge:.2f} mm from {obj}, below stop_mm "
-                                       f"{safety.stop_mm:g}", part, obj)
+                               f"{safety.stop_mm:g}", part, obj)
     worst_mm = d_judge if env is None else min(env, d_judge)
     if worst_mm < safety.clearance_mm:
         use_env = (envelope is not None and env is not None and env < d_judge
@@ -345,13 +341,13 @@ def judge_position(now: Any, envelope: Any, safety: Safety, *, braking_mm: float
         text = (f"{part} {worst_mm:.2f} mm from {obj} {where}, below clearance_mm "
                 f"{safety.clearance_mm:g}")
         return verdict("warn", f"{tip_note}; {text}" if tip_note else text,
-                               part, obj)
+                       part, obj)
     if tip_note:
         return verdict("warn", tip_note, "tip", tip_obj)
     if part is None:
         return verdict("clear", "clear", None, None)
     return verdict("clear", f"clear: nearest {part} {d_judge:.1f} mm from {obj}",
-                           part, obj)
+                   part, obj)
 
 
 def monitor_worst(statuses: Iterable[str]) -> str:
