@@ -125,9 +125,13 @@ class EdgeOptions:
         before the gradient peak is located (the peak only aligns the profiles
         for the model fit, which measures its shift); 0: none.
     focal_px : float or None
-        Focal length of the camera, px: gives the sphere's angular radius (the
-        lean of the limb's normals toward the camera) to the shading model;
-        None: fitted from the shading for large spheres, neglected for small.
+        Focal length of the camera, px (``camera.fx``): gives the sphere's
+        angular radius (the lean of the limb's normals toward the camera) to the
+        shading model.  Recommended; without it the shading model is used only
+        for spheres smaller than ``max_radius_without_focal_px`` (lean neglected)
+        and larger ones get the pooled correction.
+    max_radius_without_focal_px : float
+        See ``focal_px``, px.
     min_points : int
         Fewer kept points than this make the result not ``ok``.
     """
@@ -147,6 +151,7 @@ class EdgeOptions:
     per_point_model: bool = True
     profile_smoothing_px: float = 0.0
     focal_px: float | None = None
+    max_radius_without_focal_px: float = 40.0
     min_points: int = 20
 
     def __post_init__(self) -> None:
@@ -1056,16 +1061,20 @@ def _extract(grey: np.ndarray, cand: SphereCandidate, band_cand: SphereCandidate
         inside = (uu_pool >= ref_in - 0.5) & (uu_pool <= ref_out)
         offset, blur = _fit_profile(uu_pool[inside], yn[inside], r, ref_in, ref_out)
         shift = shift + offset
-        if opt.per_point_model and r >= 15.0 * blur:
+        # the shading model needs the limb's lean toward the camera (the sphere's
+        # angular radius): from the focal length; without it, only small spheres
+        # (radius < 40 px, lean < ~0.04 rad for usual lenses) use the model with the
+        # lean neglected, larger ones keep the pooled correction (fitting the lean
+        # from the shading proved too noisy: it scatters the centre image)
+        use_model = opt.per_point_model and r >= 15.0 * blur
+        if opt.focal_px is None and r >= opt.max_radius_without_focal_px:
+            use_model = False
+        if use_model:
             # the silhouette ellipse: the Gaussian-edge ellipse grown by the pooled offset
             ax_sil = ax1 + offset + blur ** 2 / (2.0 * r)
-            # the limb tilt (angular radius) from the focal length, else fitted (large
-            # spheres) or neglected (small ones, where it is below 0.05 rad)
+            tilt = 0.0
             if opt.focal_px is not None:
-                tilt: float | None = float(np.arctan(np.sqrt(ax_sil[0] * ax_sil[1])
-                                                     / opt.focal_px))
-            else:
-                tilt = None if r >= 60.0 else 0.0
+                tilt = float(np.arctan(np.sqrt(ax_sil[0] * ax_sil[1]) / opt.focal_px))
             shift = _model_shift(pr, t, tpk[keep_idx], shift, sub[keep_idx], nrm[keep_idx],
                                  coeffs, origin, c1, ax_sil, ang1, blur, ref_in, ref_out,
                                  tilt)
