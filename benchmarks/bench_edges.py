@@ -12,18 +12,18 @@ p90 ms of ``find_sphere``, of ``extract_edges`` without the bias correction
 fits), for spheres 30, 100 and 300 px across.
 
 Table 2 (bias): noise-free 16-bit renders (the quantisation is negligible) at
-several PSF widths and sizes, the sphere 25 deg off the axis.  Signed distance
-of the edge points from the exact silhouette outline (negative = inside):
-``gauss`` is the paper's Gaussian-interpolated gradient maximum, ``pooled`` the
-pooled profile-model offset alone, ``model`` the default (without the camera),
-``+focal`` the default given ``focal_px`` (the recommended call).  Beside
-them, the error of the centre of the ellipse fitted to the points against the exact outline's ellipse centre: the
-inward edge shift moves the centre outward by about ``2 delta rho tan(phi)``
-(here ~ delta * 0.1 for a 100 px sphere), what the correction removes.
+several PSF widths and sizes, the sphere on the axis and 25 deg off it.  Signed
+distance of the edge points from the exact silhouette outline (negative =
+inside): ``gauss`` is the paper's Gaussian-interpolated gradient maximum,
+``pooled`` the pooled profile-model offset alone, ``model`` the default without
+the camera, ``+focal`` the default given ``focal_px`` (the recommended call).
+Beside them, the error of the centre of the ellipse fitted to the points
+against the exact outline's ellipse centre: an inward edge shift that varies
+around the outline (an oblique light on an off-axis sphere) moves it.
 
 Table 3 (noise): the paper preset's noise (10 000 e- full well, 8 bit), Monte
 Carlo over seeds on one geometry: mean edge offset (bias) and the per-point
-scatter, for the two edge estimators.
+scatter, for each edge estimator.
 """
 
 from __future__ import annotations
