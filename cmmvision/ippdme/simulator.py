@@ -86,6 +86,8 @@ _ROTATE_S: Final = 1.0
 _BACKOFF_MM: Final = 1e-4
 #: A crashed move stops this far before the first contact (mm), where it is still clear.
 _CRASH_STOP_MM: Final = 0.005
+#: A move starting in contact may back out upward if it is free after this distance (mm).
+_BACK_OUT_MM: Final = 50.0
 _A_RANGE_DEG: Final = (0.0, 115.0)
 _B_RANGE_DEG: Final = (-180.0, 180.0)
 _INDEX_STEP_DEG: Final = 7.5
@@ -742,6 +744,9 @@ class VirtualCMM:
         if self._engine is not None:
             self._engine.set_probe(self._geometry().with_head_angles(self._ab()))
         self.version += 1
+        hit = self.in_contact()
+        if hit is not None:  # the new stylus is in the part: mounted, and a crash
+            self._collided(hit, Command("00001", "ChangeTool"))
 
     # ------------------------------------------------------- properties
     def _prop_target(self, path: str, cmd: Command) -> tuple[ToolState, list[str]]:
@@ -888,11 +893,42 @@ class VirtualCMM:
         """Fraction of the move ``start -> end`` before the first contact (1.0 when clear)."""
         if self._engine is None or np.allclose(start_mm, end_mm):
             return 1.0, None
-        check = self._engine.check_move(start_mm, end_mm, tuple(angles[:2]), clearance=False,
-                                        skip=skip)
+        frac, hit, _ = self._first_contact(start_mm, end_mm, angles, skip)
+        return frac, hit
+
+    def _first_contact(self, start_mm: np.ndarray, end_mm: np.ndarray, angles: np.ndarray,
+                       skip: Callable[[str, str], bool] | None
+                       ) -> tuple[float, tuple[str, str] | None, np.ndarray | None]:
+        """The engine's first contact along a move: (fraction, (object, part), point).
+
+        fcl's distance degenerates for pairs that touch exactly; the engine then
+        raises CollisionError, and the move is checked by sampling instead
+        (steps of at most 0.1 mm, a contact counted where the pose touches).
+        """
+        ab = (float(angles[0]), float(angles[1]))
+        try:
+            check = self._engine.check_move(start_mm, end_mm, ab, clearance=False, skip=skip)
+        except CollisionError:
+            length = float(np.linalg.norm(end_mm - start_mm))
+            steps = max(1, int(math.ceil(length / 0.1)))
+            for k in range(steps + 1):
+                f = k / steps
+                tip = start_mm + f * (end_mm - start_mm)
+                try:
+                    c = self._engine.clearance(tip, ab, within_mm=0.0)
+                    pairs = [p for p in c.contacts if not (skip and skip(p.object,
+                                                                         p.probe_part))]
+                except CollisionError:
+                    pairs = []
+                    if not (skip and skip("surface", "tip")):
+                        return f, ("surface", "probe"), None
+                if pairs:
+                    return f, (pairs[0].object, pairs[0].probe_part), None
+            return 1.0, None, None
         if check.status != "collision" or check.contact is None:
-            return 1.0, None
-        return float(check.contact.fraction), (check.contact.object, check.contact.probe_part)
+            return 1.0, None, None
+        return (float(check.contact.fraction), (check.contact.object, check.contact.probe_part),
+                np.asarray(check.contact.point_mm, dtype=np.float64))
 
     def check_rotation(self, pivot_mm: np.ndarray, a0: np.ndarray, a1: np.ndarray
                        ) -> tuple[float, tuple[str, str] | None]:
@@ -906,10 +942,9 @@ class VirtualCMM:
             f = k / steps
             ang = a0 + f * (a1 - a0)
             tip = pivot_mm - length * head_direction(ang[:2])
-            c = self._engine.clearance(tip, tuple(ang[:2]), within_mm=0.0)
-            if c.in_contact:
-                hit = c.contacts[0]
-                return (k - 1) / steps, (hit.object, hit.probe_part)
+            hit = self.in_contact(tip, ang)
+            if hit is not None:
+                return (k - 1) / steps, hit
         return 1.0, None
 
     async def move_linear(self, target_mm: np.ndarray, cmd: Command, *, speed: float,
@@ -918,6 +953,8 @@ class VirtualCMM:
         """Move the tip straight to ``target_mm`` (machine csy); 2504 on a collision."""
         start, ang = self.state()
         frac, hit = self.check_linear(start, target_mm, ang, skip)
+        if hit is not None and frac == 0.0 and self._backs_out(start, target_mm, ang, skip):
+            frac, hit = 1.0, None
         if hit is not None:
             # stop at the first contact, just short of it (the engine's fraction is
             # within 1 um above the contact), so that the machine can back away
@@ -926,6 +963,38 @@ class VirtualCMM:
         await self.run(Motion.linear(start, target_mm, ang, speed, accel, frac))
         if hit is not None:
             self._collided(hit, cmd)
+
+    def in_contact(self, tip_mm: np.ndarray | None = None,
+                   angles_deg: np.ndarray | None = None) -> tuple[str, str] | None:
+        """What the probe or machine touches at a pose (default: now), if anything."""
+        if self._engine is None:
+            return None
+        if tip_mm is None or angles_deg is None:
+            tip_mm, angles_deg = self.state()
+        try:
+            c = self._engine.clearance(tip_mm, (float(angles_deg[0]), float(angles_deg[1])),
+                                       within_mm=0.0)
+        except CollisionError:  # fcl degenerates exactly at a touch: that is a contact
+            return ("surface", "probe")
+        if not c.in_contact:
+            return None
+        return c.contacts[0].object, c.contacts[0].probe_part
+
+    def _backs_out(self, start: np.ndarray, target: np.ndarray, ang: np.ndarray,
+                   skip: Callable[[str, str], bool] | None) -> bool:
+        """Whether a move that starts in contact (a tool mounted into the part) backs out:
+        it goes up (within 25 deg of +Z, as an operator raises the ram after a crash),
+        leaves the contact within ``_BACK_OUT_MM`` and is clear from there on."""
+        d = target - start
+        length = float(np.linalg.norm(d))
+        if length == 0.0 or d[2] < math.cos(math.radians(25.0)) * length \
+                or self.in_contact(start, ang) is None:
+            return False
+        for s_mm in np.arange(0.5, min(length, _BACK_OUT_MM) + 1e-9, 0.5):
+            out = start + (s_mm / length) * d
+            if self.in_contact(out, ang) is None:
+                return self.check_linear(out, target, ang, skip)[1] is None
+        return False
 
     def _collided(self, hit: tuple[str, str], cmd: Command) -> None:
         self.last_collision = hit
@@ -1124,13 +1193,13 @@ class VirtualCMM:
         assert n_default is not None
         if self._engine is None:
             return None, n_default
-        check = self._engine.check_move(a_pt, s_pt, tuple(ang[:2]), clearance=False,
-                                        skip=lambda obj, part: part != "tip")
-        if check.status != "collision" or check.contact is None:
+        f0, hit, point = self._first_contact(a_pt, s_pt, ang,
+                                             lambda obj, part: part != "tip")
+        if hit is None:
             return None, n_default
-        f = self._refine_contact(a_pt, s_pt, float(check.contact.fraction), ang)
+        f = self._refine_contact(a_pt, s_pt, f0, ang)
         centre = a_pt + f * (s_pt - a_pt)
-        normal = _unit(centre - np.asarray(check.contact.point_mm, dtype=np.float64))
+        normal = _unit(centre - point) if point is not None else None
         return f, (normal if normal is not None else n_default)
 
     def _tip_distance(self, tip_mm: np.ndarray, ang: np.ndarray, within_mm: float) -> float:

@@ -474,3 +474,26 @@ def test_jog_while_user_enabled_moves_unseen_but_reported(tmp_path: Path) -> Non
         x, y, z = await c.get_position()
         assert 102.0 < z < 102.01 + 100.0 and (x, y) != (400, 300)
     run(body, cmm)
+
+
+def test_change_tool_into_the_part_is_a_crash_and_can_back_out(tmp_path: Path) -> None:
+    long_probe = ProbeSpec(tip_diameter_mm=4.0, stylus_length_mm=55.0,
+                           stylus_diameter_mm=2.5, body_length_mm=60.0, body_diameter_mm=25.0)
+    cmm = VirtualCMM(box_scene(tmp_path), speed_factor=200.0,
+                     tools={"Short": PROBE, "Long": long_probe})
+
+    async def body(c: Client, cmm: VirtualCMM) -> None:
+        await c.home()
+        await c.goto(200, 200, 104)                      # tip 2 mm above the cube's top
+        with pytest.raises(IppError) as exc:
+            await c.change_tool("Long")                  # 5 mm longer: into the cube
+        assert exc.value.error.code == 2504
+        await c.clear_all_errors()
+        assert await c.get_prop("Tool.Name") == "Long"   # it is mounted
+        for deeper in ((200, 200, 90), (230, 200, 99)):   # down or sideways: a crash
+            with pytest.raises(IppError):
+                await c.goto(*deeper)
+            await c.clear_all_errors()
+        await c.goto(200, 200, 200)                      # backing out upward is allowed
+        assert cmm.in_contact() is None
+    run(body, cmm)
