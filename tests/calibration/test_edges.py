@@ -174,3 +174,55 @@ def test_edges_undistorted_matches_camera(paper_camera):
 def test_edge_options_validate(kw, match):
     with pytest.raises(ValueError, match=match):
         EdgeOptions(**kw)
+
+
+def _signed_distance_to_polyline(points, outline):
+    from scipy.spatial import cKDTree
+
+    _, i = cKDTree(outline).query(points)
+    n = len(outline)
+    tang = outline[(i + 1) % n] - outline[(i - 1) % n]
+    tang /= np.linalg.norm(tang, axis=1, keepdims=True)
+    normal = np.stack([tang[:, 1], -tang[:, 0]], axis=1)
+    normal[np.sum(normal * (outline[i] - outline.mean(axis=0)), axis=1) < 0] *= -1
+    return np.sum((points - outline[i]) * normal, axis=1)
+
+
+def test_extract_edges_oblique_light_with_focal_px(paper_camera):
+    """Simulator image: a lamp off to the upper left lights one side of the limb.
+
+    The per-point shading model (given the focal length) puts the edge on the
+    exact silhouette all round; the paper's Gaussian edge is inside by an amount
+    that varies around the outline, which moves the fitted ellipse's centre.
+    """
+    from cmmvision.sim.spheres import (
+        RenderOptions,
+        exact_ellipse_center_px,
+        exact_outline_px,
+        fit_ellipse_px,
+        render_sphere,
+    )
+
+    cam = paper_camera
+    dist = cam.fx * 25.0 / 150.0
+    phi = np.deg2rad(20.0)
+    c = dist * np.array([np.sin(phi) * np.cos(0.5), np.sin(phi) * np.sin(0.5), np.cos(phi)])
+    opts = RenderOptions(psf_sigma_px=1.0, full_well_e=None, bit_depth=16,
+                         light_dir_cam=(-0.4, -0.5, -0.77), ambient=0.25)
+    img = render_sphere(cam, c, 25.0, options=opts)
+    outline = exact_outline_px(cam, c, 25.0, n=4000)
+    truth = exact_ellipse_center_px(cam, c, 25.0)
+    gauss = extract_edges(img, options=NONE)
+    model = extract_edges(img, options=EdgeOptions(focal_px=cam.fx))
+    d_g = _signed_distance_to_polyline(gauss.points_px, outline)
+    d_m = _signed_distance_to_polyline(model.points_px, outline)
+    assert d_g.mean() < -0.1 and d_g.std() > 0.07   # inside, and unevenly so
+    assert abs(d_m.mean()) < 0.03 and d_m.std() < 0.05
+    err_g = np.linalg.norm(fit_ellipse_px(gauss.points_px).center_px - truth)
+    err_m = np.linalg.norm(fit_ellipse_px(model.points_px).center_px - truth)
+    assert err_m < 0.025 and err_m < 0.6 * err_g
+
+
+def test_edge_options_focal_px_must_be_positive():
+    with pytest.raises(ValueError, match="focal_px"):
+        EdgeOptions(focal_px=0.0)
