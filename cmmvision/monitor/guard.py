@@ -263,6 +263,11 @@ def _refuse(code: int, reason: str, **kw: Any) -> Decision:
                     code, **kw)
 
 
+def _server_refuses(reason: str) -> Decision:
+    """Passed on unchecked because the CMM must refuse it without moving."""
+    return Decision(True, "passed", reason)
+
+
 def _mirror(code: int, name: str) -> Decision:
     err = ERRORS[code]
     return Decision(False, "passed", err[1], code, err[0], mirror=True)
@@ -435,6 +440,9 @@ class _Session:
         self.inbox: asyncio.Queue[tuple[Command, str] | tuple[str, Error]] = asyncio.Queue(
             maxsize=guard.max_pending)
         self.refusing: str | None = None
+        self.swallow_ack: set[str] = set()
+        self.acked: set[str] = set()
+        self.error_tag: str | None = None
         self.held: _Held | None = None
         self.query: tuple[str, asyncio.Future[list[Response]], list[Response]] | None = None
         self.closed = False
@@ -456,10 +464,12 @@ class _Session:
         if not self.order:
             self.idle.set()
 
-    def local(self, tag: str, error: Error | None, *, data: Sequence[str] = (),
-              ack: bool = True) -> None:
-        """Answer a normal-tag command locally, in transaction order."""
-        if ack:
+    def local(self, tag: str, error: Error | None, *, data: Sequence[str] = ()) -> None:
+        """Answer a normal-tag command locally, in transaction order (with its ``&``
+        unless the guard acknowledged it on receipt)."""
+        if tag in self.acked:
+            self.acked.discard(tag)
+        else:
             self.send(f"{tag} {ACK}")
         lines = [f"{tag} {DATA} {d}" for d in data]
         if error is not None:
@@ -479,6 +489,7 @@ class _Session:
         self.send(f"{tag} {DONE}")
 
     def enter_error_state(self, reason: str) -> None:
+        """The guard's own error state (a server's, mirrored): 0514 until ClearAllErrors."""
         if self.state.in_session:
             self.refusing = reason
 
@@ -494,9 +505,30 @@ class _Session:
         self.state.command(cmd, **state_kw)
         self.guard.stats.forwarded += 1
         if not cmd.is_event:
+            if cmd.tag in self.acked:
+                self.acked.discard(cmd.tag)
+                self.swallow_ack.add(cmd.tag)  # the client had its & from the guard
             self.order.append(_Entry(cmd.tag, True))
             self.idle.clear()
         return True
+
+    def fail_pending(self) -> None:
+        """AbortE: every command the guard holds would have been pending at a server,
+        which answers each with 0006."""
+        held = self.held
+        if held is not None and not held.aborted:
+            held.aborted = True
+            self.local(held.cmd.tag, Error.from_code(6, held.cmd.name))
+        while not self.inbox.empty():
+            item = self.inbox.get_nowait()
+            if isinstance(item[1], Error):
+                tag, err = item[0], item[1]
+                assert isinstance(tag, str)
+                self.local(tag, Error.from_code(6, err.method))
+            else:
+                cmd = item[0]
+                assert isinstance(cmd, Command)
+                self.local(cmd.tag, Error.from_code(6, cmd.name))
 
     def _lose_cmm(self, why: str) -> None:
         if self.cmm_lost is not None:
@@ -531,15 +563,24 @@ class _Session:
             try:
                 cmd = parse_command(line, strict=False)
             except ParseError as exc:
-                code = exc.code if exc.code in ERRORS else 8
-                await self._bad_line(exc.tag, Error.from_code(
-                    code, exc.name or "Parser", severity=2 if code == 1 else None))
+                # answered as a NIST-strict server answers (its error number)
+                strict_exc = _strict_error(line) or exc
+                code = strict_exc.code if strict_exc.code in ERRORS else 8
+                await self._bad_line(strict_exc.tag, Error.from_code(
+                    code, strict_exc.name or "Parser", severity=2 if code == 1 else None))
                 continue
             if cmd.is_event:
                 self._fast(cmd, line)
                 with contextlib.suppress(ConnectionClosed):
                     await client.drain()
                 continue
+            # the CMM's own ack is passed on (so the client keeps the CMM's pace; a move
+            # is acknowledged once checked and passed on: the flow control of a busy
+            # server [S 6.2.3]); a command that arrives while the guard holds another
+            # is acknowledged on receipt, as a server acknowledges what it queues
+            if self.held is not None or not self.inbox.empty():
+                self.acked.add(cmd.tag)
+                self.send(f"{cmd.tag} {ACK}")
             await self.inbox.put((cmd, line))
 
     async def _bad_line(self, tag: str | None, error: Error) -> None:
@@ -551,6 +592,8 @@ class _Session:
             self.local_event(tag, error)
             self.enter_error_state(f"bad line ({error.code:04d})")
             return
+        self.acked.add(tag)
+        self.send(f"{tag} {ACK}")
         await self.inbox.put((tag, error))
 
     def _fast(self, cmd: Command, line: str) -> None:
@@ -585,19 +628,7 @@ class _Session:
 
     def _abort_pending(self) -> None:
         """AbortE: what the guard still holds is aborted as a server would (0006)."""
-        held = self.held
-        if held is not None and not held.aborted:
-            held.aborted = True
-            self.local(held.cmd.tag, Error.from_code(6, held.cmd.name))
-        while not self.inbox.empty():
-            item = self.inbox.get_nowait()
-            if isinstance(item[1], Error):
-                tag, err = item[0], item[1]
-                self.local(tag, Error.from_code(6, err.method))
-            else:
-                cmd = item[0]
-                assert isinstance(cmd, Command)
-                self.local(cmd.tag, Error.from_code(6, cmd.name))
+        self.fail_pending()
 
     # ------------------------------------------------------------ worker
     async def worker(self) -> None:
@@ -647,6 +678,7 @@ class _Session:
             decision = await guard._decide(self, cmd, line)
             if held.aborted:
                 return
+            self.held = None  # decided: from here on answered below, not by fail_pending
             guard._decided(self, cmd, decision)
             if decision.allowed:
                 target = decision.plan.end_mm if decision.plan is not None else None
@@ -685,6 +717,9 @@ class _Session:
             except ParseError:
                 self.send(line)  # not ours to judge: pass it through untouched
                 continue
+            if resp.kind == ACK and resp.tag in self.swallow_ack:
+                self.swallow_ack.discard(resp.tag)
+                continue
             q = self.query
             if q is not None and resp.tag == q[0]:
                 q[2].append(resp)
@@ -693,9 +728,18 @@ class _Session:
                     q[1].set_result(q[2])
                 continue
             self.send(line)
+            was_error = self.state.server_error
             self.state.response(resp)
-            if resp.kind == DONE and resp.tag[0] != "E":
-                self._completed(resp.tag)
+            if not was_error and self.state.server_error:
+                self.error_tag = resp.tag  # this transaction put the CMM in error state
+            if resp.kind == DONE:
+                self.swallow_ack.discard(resp.tag)
+                if resp.tag[0] != "E":
+                    self._completed(resp.tag)
+                if resp.tag == self.error_tag:
+                    # what the guard still holds is decided when its turn comes: in
+                    # error state that is the server's own 0514 (mirrored)
+                    self.error_tag = None
             with contextlib.suppress(ConnectionClosed):
                 await self.client.drain()
 
@@ -722,6 +766,20 @@ class _Session:
                 return await fut
         finally:
             self.query = None
+
+
+def _strict_error(line: str) -> ParseError | None:
+    """The error a NIST-strict server reports for ``line`` (None if it parses)."""
+    try:
+        parse_command(line, strict=True)
+    except ParseError as exc:
+        return exc
+    return None
+
+
+def _cannot_measure(tool: str | None) -> bool:
+    """Tools a server refuses to measure with (1503 / 0507) [S 6.3.2.14]."""
+    return tool in ("NoTool", "UnDefTool", "BaseTool")
 
 
 def _short(text: str) -> str:
@@ -947,14 +1005,22 @@ class Guard:
             except _NeedData as need:
                 if need.what == "home":
                     return _refuse(CODE_HOME_UNKNOWN, f"Home refused: {need.reason}")
+                if need.what == "probing" and _cannot_measure(st.tool):
+                    return _server_refuses(f"{name} with {st.tool}: the CMM cannot "
+                                           "measure with it and refuses without moving")
                 fetched = policy.query and await self._fetch(s, need.what)
+                if not fetched and st.server_error:
+                    return _mirror(514, name)
                 if not fetched:
                     code = (CODE_PROBING_UNKNOWN if need.what == "probing"
                             else CODE_UNKNOWN_POSITION)
                     return _refuse(code, f"{name} refused: {need.reason}")
             except ValueError as exc:
                 if "no norm" in str(exc):
-                    return _mirror(1010, name)
+                    # a zero direction is refused by every server (1010), after its own
+                    # preconditions (homed, tool): pass it on for the CMM's own answer
+                    return _server_refuses(f"{name}: zero approach direction, the CMM "
+                                           "refuses it without moving (1010)")
                 return _refuse(CODE_UNCHECKABLE, f"{name} refused: {exc}")
         else:  # pragma: no cover - every branch above returns or breaks
             return _refuse(CODE_UNKNOWN_POSITION, f"{name} refused: state unknown")
@@ -970,11 +1036,17 @@ class Guard:
             line = f"{tag} GetProp({', '.join(_PTMEAS_ITEMS)})"
         else:
             return False
+        was_error = s.state.server_error
         try:
             lines = await s.ask(line)
         except (TimeoutError, ConnectionClosed):
             return False
-        await self._undo_query_error(s, lines)
+        if any(r.kind == ERROR and r.error is not None and r.error.code == 514
+               for r in lines):
+            s.state.server_error = True  # the CMM is in error state: it says so
+            return False
+        if not was_error:
+            await self._undo_query_error(s, lines)
         if what == "position":
             return s.state.position_known
         return s.state.probing.known
@@ -992,12 +1064,14 @@ class Guard:
         if tool is None:
             return _mirror(502, cmd.name)
         if self.policy.query:
+            was_error = s.state.server_error
             try:
                 lines = await s.ask(f'{self.policy.query_tag} GetChangeToolAction("{tool}")')
             except (TimeoutError, ConnectionClosed):
                 lines = []
             failed = any(r.kind == ERROR for r in lines)
-            await self._undo_query_error(s, lines)
+            if not was_error:
+                await self._undo_query_error(s, lines)
             if failed:
                 # an unknown tool: the CMM refuses the change without moving
                 return Decision(True, "passed", f"ChangeTool: the CMM does not know {tool!r} "

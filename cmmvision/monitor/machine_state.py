@@ -430,8 +430,11 @@ class MachineState:
             self.forget_position("EnableUser: the operator may move the machine")
 
     def abort(self) -> None:
-        """An ``AbortE`` was passed on: motion stops somewhere unknown."""
+        """An ``AbortE`` was passed on: motion stops somewhere unknown, and the server
+        is in its error state at once (until ``ClearAllErrors``)."""
         self.forget_position("AbortE: the machine stopped somewhere unknown")
+        if self.in_session:
+            self.server_error = True
 
     def response(self, resp: Response) -> None:
         """One line from the CMM."""
@@ -445,7 +448,7 @@ class MachineState:
             err = resp.error
             if err is not None:
                 self.last_error = (err.severity, err.code, err.text)
-                if err.severity >= 2:
+                if err.severity >= 2 and self.in_session:
                     self.server_error = True
                 if txn is not None:
                     txn.errors.append((err.severity, err.code))

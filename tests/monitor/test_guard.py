@@ -75,7 +75,7 @@ class FakeCMM:
                 continue
             if cmd.name == "Get":
                 if self.get_error:
-                    out.append(f'{tag} ! Error(2, 0514, "Get", "Use ClearAllErrors to continue")')
+                    out.append(f'{tag} ! Error(3, 0511, "Get", "Error processing method")')
                 else:
                     x, y, z = self.position
                     out.append(f"{tag} # X({x:g}), Y({y:g}), Z({z:g})")
@@ -195,7 +195,7 @@ def test_move_waits_for_open_transactions_and_refusal_keeps_order(tmp_path: Path
         await client.write_line("00003 GoTo(X(200), Y(200), Z(400))")
         assert await client.read_line() == "00003 &"  # forwarded, % held by the CMM
         await client.write_line("00004 GoTo(X(200), Y(200), Z(40))")  # would collide
-        # the guard must not answer 00004 before 00003 is done
+        # held: not acknowledged (flow control) nor answered before 00003 is done
         with pytest.raises(TimeoutError):
             await client.read_line(timeout=0.2)
         fake.position = (200.0, 200.0, 400.0)
@@ -247,7 +247,7 @@ def test_aborte_is_forwarded_at_once_while_a_move_is_held(tmp_path: Path) -> Non
         await fake.stream.write_lines(["E0005 &", f"00003 {aborted}", "00003 %", "E0005 %"])
         fake.held.clear()
         got = [await client.read_line() for _ in range(7)]
-        # the held move is acknowledged at once and aborted in order, AbortE's % last
+        # the held move is acknowledged and aborted in order, AbortE's % last
         assert got == ["00004 &", "E0005 &", f"00003 {aborted}", "00003 %",
                        f"00004 {aborted}", "00004 %", "E0005 %"]
         assert "00004 GoTo(X(400))" not in fake.received

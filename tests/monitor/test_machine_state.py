@@ -93,6 +93,7 @@ def test_goto_target_keeps_unnamed_axes_in_the_active_csy() -> None:
 def test_position_unknown_after_abort_motion_error_enable_user_and_tool_change() -> None:
     s = MachineState()
     assert not s.position_known and "no position" in s.unknown_reason
+    feed(s, "00000 StartSession()".replace("00000", "09999"))
     feed(s, "00001 Get(X(), Y(), Z())", "# X(1), Y(2), Z(3)")
     s.abort()
     assert not s.position_known and "AbortE" in s.unknown_reason
