@@ -48,10 +48,11 @@ Stages (all vectorised over the edge points; no Python loop per pixel)
       ``sigma`` and the silhouette's offset ``delta`` from the Gaussian edge,
       applied to every point;
    b. *shading-aware, per point* (when the sphere is at least ``15 sigma`` in
-      radius, seen nearly all round, and its inside obeys the model): the inside
-      is fitted with ``I = a + b max(0, n . l)`` (ambient + Lambert, light
-      direction ``l`` free, the limb's normals leaning toward the camera by the
-      sphere's angular radius, from ``focal_px`` or fitted); this predicts the
+      radius, seen nearly all round, its inside obeys the model, and either
+      ``focal_px`` is given or the radius is below ``max_radius_without_focal_px``):
+      the inside is fitted with ``I = a + b max(0, n . l)`` (ambient + Lambert,
+      light direction ``l`` free, the limb's normals leaning toward the camera
+      by the sphere's angular radius ``atan(r / f)``); this predicts the
       unblurred profile across the limb in every direction (an oblique light
       leaves one side of the limb lit and the other dark, which a single pooled
       profile cannot describe); blurred by the PSF (36 direction sectors) it is
