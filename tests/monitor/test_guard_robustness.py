@@ -1,0 +1,224 @@
+"""The guard under abuse: oversized lines, binary garbage, floods, abrupt disconnects.
+
+Each case checks that the guard stays up, refuses motion while the state is not
+clean (its error state, an unknown position), and lets motion through again once
+a clean state returns.  A property test checks the safety invariant on random
+and mutated traffic: no motion command ever reaches the CMM unless the guard's
+decision log holds an "allowed" verdict for it.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
+
+from cmmvision.exceptions import ConnectionClosed
+from cmmvision.ippdme.protocol import MOVING_COMMANDS, ParseError, parse_command
+from cmmvision.ippdme.transport import LineStream
+
+from .test_guard import FakeCMM, _session, _setup, exchange, run
+
+
+async def _read_until(client: LineStream, line: str, timeout: float = 10.0) -> list[str]:
+    out = []
+    async with asyncio.timeout(timeout):
+        while True:
+            got = await client.read_line()
+            out.append(got)
+            if got == line:
+                return out
+
+
+async def _motion_works(client: LineStream, tag: str) -> None:
+    got = await exchange(client, f"{tag} GoTo(X(0), Y(0), Z(310))")
+    assert got == [f"{tag} &", f"{tag} %"], got
+
+
+async def _motion_refused(client: LineStream, tag: str) -> str:
+    got = await exchange(client, f"{tag} GoTo(X(0), Y(0), Z(320))")
+    assert len(got) == 3 and " ! Error(" in got[1], got
+    return got[1]
+
+
+def test_oversized_line_is_answered_and_guard_refuses_until_cleared(tmp_path: Path) -> None:
+    async def main() -> None:
+        guard, fake, client, _ = await _setup(tmp_path)
+        await _session(client)
+        await exchange(client, "00002 Get(X(), Y(), Z())")
+        n = len(fake.received)
+        client.write_raw(b"00003 GoTo(X(" + b"1" * 200_000 + b"))\r\n")
+        got = await _read_until(client, "00003 %")
+        assert got == ["00003 &", '00003 ! Error(3, 0007, "Framing", "Illegal character")',
+                       "00003 %"]
+        assert len(fake.received) == n  # never forwarded
+        assert "0514" in await _motion_refused(client, "00004")
+        await exchange(client, "00005 ClearAllErrors()")
+        await _motion_works(client, "00006")
+        assert guard.stats.framing_errors == 1
+    run(main)
+
+
+def test_binary_garbage_then_clean_state(tmp_path: Path) -> None:
+    async def main() -> None:
+        guard, fake, client, _ = await _setup(tmp_path)
+        await _session(client)
+        await exchange(client, "00002 Get(X(), Y(), Z())")
+        rng = np.random.default_rng(11)
+        n = len(fake.received)
+        blobs = [bytes(rng.integers(0, 256, int(rng.integers(1, 300)), dtype=np.uint8))
+                 for _ in range(200)]
+        for b in blobs:
+            client.write_raw(b + b"\r\n")
+        client.write_raw(b"00003 GoTo(X(\xff\x00))\r\n")  # a tag, then bytes
+        await client.drain()
+        # the guard is still there and answers in order
+        got = await exchange(client, "00004 GetDMEVersion()")
+        assert got[-1] == "00004 %"
+        forwarded = fake.received[n:]
+        assert all(parse_command(x, strict=False).name != "GoTo" for x in forwarded)
+        assert "0514" in await _motion_refused(client, "00005")
+        await exchange(client, "00006 ClearAllErrors()")
+        await _motion_works(client, "00007")
+        assert guard.stats.framing_errors >= 1
+    run(main)
+
+
+def test_flood_of_pipelined_commands_all_answered_in_order(tmp_path: Path) -> None:
+    async def main() -> None:
+        guard, fake, client, _ = await _setup(tmp_path)
+        await _session(client)
+        await exchange(client, "00002 Get(X(), Y(), Z())")
+        lines = []
+        for k in range(3, 3003):
+            lines.append(f"{k:05d} GoTo(X({k % 7}), Y(0), Z(310))" if k % 10 == 0
+                         else f"{k:05d} GetDMEVersion()")
+        # no waiting for acks at all: the client breaks flow control on purpose
+        await client.write_lines(lines)
+        done: list[str] = []
+        async with asyncio.timeout(60):
+            while len(done) < len(lines):
+                got = await client.read_line()
+                if got[6:7] == "%":
+                    done.append(got[:5])
+        assert done == [x[:5] for x in lines]  # every transaction, in order
+        moves = [x for x in fake.received if "GoTo" in x]
+        assert len(moves) == 300 and guard.stats.moves_checked == 300
+        await _motion_works(client, "04000")
+    run(main)
+
+
+def test_abrupt_disconnects_leave_the_guard_serving(tmp_path: Path) -> None:
+    async def main() -> None:
+        fake = FakeCMM()
+        guard, fake, client, net = await _setup(tmp_path, fake=fake)
+        await _session(client)
+        await exchange(client, "00002 Get(X(), Y(), Z())")
+        fake.hold = {"GoTo"}
+        await client.write_line("00003 GoTo(X(10))")
+        assert await client.read_line() == "00003 &"
+        await client.write_line("00004 GoTo(X(20))")  # held by the guard
+        client.write_raw(b"00005 GetDMEV")  # half a line
+        client.abort()  # reset in the middle of everything
+        await asyncio.sleep(0.1)
+        # a new client: fresh CMM connection, no position known, motion refused until
+        # the position is read (the guard asks for it)
+        fake.hold = set()
+        c2 = await net.open_connection("guard")
+        await _session(c2)
+        assert guard.state is not None and not guard.state.position_known
+        got = await exchange(c2, "00002 GoTo(X(0), Y(0), Z(310))")
+        assert got == ["00002 &", "00002 %"]
+        assert fake.received[-2:] == ["99999 Get(X(), Y(), Z())", "00002 GoTo(X(0), Y(0), Z(310))"]
+        # the CMM resets the connection: open work fails with 0503, motion refused
+        fake.hold = {"GoTo"}
+        await c2.write_line("00003 GoTo(X(0), Y(0), Z(320))")
+        assert await c2.read_line() == "00003 &"
+        assert fake.stream is not None
+        fake.stream.abort()
+        got = await _read_until(c2, "00003 %")
+        assert "Error(9, 0503" in got[0]
+        got = await exchange(c2, "00004 GoTo(X(1))")
+        assert "Error(9, 0503" in got[1]
+        await c2.aclose()
+        # and yet another client gets a working guard again
+        fake.hold = set()
+        c3 = await net.open_connection("guard")
+        await _session(c3)
+        await exchange(c3, "00002 Get(X(), Y(), Z())")
+        await _motion_works(c3, "00003")
+        lines = (tmp_path / "decisions.jsonl").read_text().splitlines()
+        assert all(json.loads(x)["tag"] for x in lines)  # every record intact
+        assert guard.stats.connections == 3
+    run(main)
+
+
+# ------------------------------------------------------------- property test
+_VALID = [
+    "GoTo(X(0), Y(0), Z(310))", "GoTo(X(200), Y(200), Z(50))", "GoTo(Z(400))",
+    "PtMeas(X(200), Y(200), Z(100), IJK(0, 0, 1))", "Home()", "Get(X(), Y(), Z())",
+    "ClearAllErrors()", "GetDMEVersion()", "SetProp(Tool.PtMeasPar.Approach(2))",
+    "AlignTool(1, 0, 0, 0)", 'ChangeTool("Probe1")', "EnableUser()", "ReQualify()",
+    "XX.Move(1)", "ScanOnLine(2,2,2,4,4,4,1,1,1,.1)", "SetCoordSystem(PartCsy)",
+    "SetCsyTransformation(PartCsy, 10, 0, 0, 0, 0, 90)",
+]
+
+
+@st.composite
+def traffic(draw: st.DrawFn) -> list[bytes]:
+    out = []
+    for k in range(draw(st.integers(5, 25))):
+        body = draw(st.sampled_from(_VALID))
+        tag = f"{k + 2:05d} "
+        line = (tag + body).encode()
+        mode = draw(st.integers(0, 5))
+        if mode == 1:  # mutate one byte
+            i = draw(st.integers(0, len(line) - 1))
+            line = line[:i] + bytes([draw(st.integers(0, 255))]) + line[i + 1:]
+        elif mode == 2:  # cut
+            line = line[:draw(st.integers(0, len(line)))]
+        elif mode == 3:  # random printable junk
+            line = tag.encode() + draw(st.binary(max_size=40))
+        out.append(line.replace(b"\r", b"").replace(b"\n", b""))
+    return out
+
+
+@settings(max_examples=25, deadline=None, suppress_health_check=[HealthCheck.too_slow,
+                                                                  HealthCheck.function_scoped_fixture])
+@given(lines=traffic())
+def test_no_motion_reaches_the_cmm_without_an_allowed_verdict(tmp_path: Path,
+                                                              lines: list[bytes]) -> None:
+    log = tmp_path / "decisions.jsonl"
+    if log.exists():
+        log.unlink()
+
+    async def main() -> None:
+        guard, fake, client, _ = await _setup(tmp_path)
+        await _session(client)
+        for line in lines:
+            client.write_raw(line + b"\r\n")
+        client.write_raw(b"09999 GetDMEVersion()\r\n")
+        try:
+            await _read_until(client, "09999 %", timeout=20)
+        except ConnectionClosed:  # pragma: no cover - the guard must not drop us
+            pytest.fail("the guard closed the connection")
+        allowed = {json.loads(x)["tag"] for x in log.read_text().splitlines()
+                   if json.loads(x)["allowed"]} if log.exists() else set()
+        for raw in fake.received:
+            try:
+                cmd = parse_command(raw, strict=False)
+            except ParseError:
+                pytest.fail(f"the guard forwarded an unparseable line {raw!r}")
+            if cmd.tag == "99999":
+                assert cmd.name in ("Get", "GetProp", "GetChangeToolAction",
+                                    "ClearAllErrors")
+                continue
+            if cmd.name in MOVING_COMMANDS or cmd.name == "EnableUser":
+                assert cmd.tag in allowed, raw
+        guard.close()
+    run(main)
