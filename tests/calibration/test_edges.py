@@ -127,9 +127,10 @@ def test_extract_edges_16_bit_and_8_bit_match_float():
     img = er.render((170, 170), center, axes, blur_sigma_px=0.8, ambient=0.3, diffuse=0.55,
                     dtype=np.float64)
     outs = [extract_edges(x) for x in (img, np.rint(img * 65535).astype(np.uint16),
-                                       np.rint(img * 255).astype(np.uint8))]
+                                       np.rint(img * 255).astype(np.uint8),
+                                       np.rint(img * 4095).astype(np.uint16))]  # 12-bit data
     dm = [er.outline_distance(o.points_px, center, axes).mean() for o in outs]
-    assert abs(dm[0] - dm[1]) < 0.002 and abs(dm[2]) < 0.02
+    assert abs(dm[0] - dm[1]) < 0.002 and abs(dm[2]) < 0.02 and abs(dm[3] - dm[0]) < 0.005
 
 
 def test_extract_edges_failures_are_values():
