@@ -266,7 +266,7 @@ def test_flow_control_delays_acks_when_the_queue_is_full() -> None:
         await w.transact("00001 StartSession()")
         await w.transact("00002 Home()")
         await w.transact("00003 SetProp(Tool.GoToPar.Speed(50))")
-        await w.send("00004 GoTo(X(50))", "00005 Get(X())", "00006 Get(X())",
+        await w.send("00004 GoTo(X(300))", "00005 Get(X())", "00006 Get(X())",
                      "00007 Get(X())", "00008 Get(X())")
         early = await w.quiet(0.1)
         assert "00004 &" in early and "00008 &" not in early   # acks held back

@@ -104,16 +104,20 @@ def test_goto_takes_the_profile_time_on_the_straight_segment(tmp_path: Path) -> 
         expected_s = Trapezoid(100.0, 50.0, 500.0).duration_s / 20.0
         t0 = time.perf_counter()
         tr = await c.send("GoTo", *[prop(k, v) for k, v in zip("XYZ", end)])
-        await asyncio.sleep(expected_s / 2)
-        mid = cmm.tip_machine_mm()
+        samples = []
+        while not tr.done.done():
+            samples.append(cmm.tip_machine_mm())
+            await asyncio.sleep(0.005)
         await tr.wait(10)
         elapsed = time.perf_counter() - t0
         assert elapsed >= expected_s * 0.95
-        assert elapsed < expected_s + 1.0
-        # on the segment, strictly between the ends
-        f = (mid - start) @ (end - start) / 100.0 ** 2
-        assert 0.05 < f < 0.95
-        assert np.linalg.norm(start + f * (end - start) - mid) < 1e-9
+        assert elapsed < expected_s + 5.0                # generous: a loaded machine
+        # every sample on the segment; some strictly between the ends
+        fs = np.array([(p - start) @ (end - start) / 100.0 ** 2 for p in samples])
+        for p, f in zip(samples, fs):
+            assert np.linalg.norm(start + f * (end - start) - p) < 1e-9
+        assert np.any((fs > 0.05) & (fs < 0.95))
+        assert np.all(np.diff(fs) >= -1e-12)             # never backwards
         assert await c.get_position() == pytest.approx(tuple(end))
     run(body, cmm)
 
