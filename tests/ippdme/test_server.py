@@ -514,3 +514,42 @@ def test_emergency_stop_stops_the_machine_and_reports_e0000() -> None:
         got = await w.transact("00006 Get(X())")
         assert error_codes(got, "00006") == [514]
     run(body, server=server)
+
+
+def test_serve_command_over_tcp(tmp_path: Path) -> None:
+    """`cmmvision serve` end to end: one client, then it exits 0 (--connections 1)."""
+    import socket
+    import threading
+
+    with socket.socket() as sock:
+        sock.bind(("127.0.0.1", 0))
+        port = sock.getsockname()[1]
+    scene = tmp_path / "scene.toml"
+    scene.write_text('units = "mm"\n[[object]]\nname = "cube"\nbox_mm = [100, 100, 100]\n'
+                     'translation_mm = [200, 200, 50]\n')
+    result: list[int] = []
+    thread = threading.Thread(target=lambda: result.append(cli_run(
+        ["-q", "serve", "--scene", str(scene), "--port", str(port), "--speed-factor", "100",
+         "--connections", "1"])), daemon=True)
+    thread.start()
+
+    async def client() -> tuple[float, ...]:
+        for _ in range(100):
+            try:
+                c = Client(await open_connection("127.0.0.1", port, timeout=1.0))
+                break
+            except OSError:
+                await asyncio.sleep(0.05)
+        else:
+            raise AssertionError("serve did not start listening")
+        await c.start_session()
+        await c.home()
+        await c.goto(200, 200, 300)
+        pos = await c.get_position()
+        await c.end_session()
+        await c.close()
+        return pos
+
+    assert asyncio.run(asyncio.wait_for(client(), 30)) == pytest.approx((200, 200, 300))
+    thread.join(10)
+    assert result == [0]
