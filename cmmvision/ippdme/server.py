@@ -305,6 +305,11 @@ class _Connection:
         except CommandError as exc:
             self.send_error(tag, exc.error)
             self._maybe_error_state(exc.error)
+        except Exception:  # a backend bug must not kill the connection
+            log.exception("I++ command %s failed", cmd.format())
+            err = Error.from_code(511, cmd.name)
+            self.send_error(tag, err)
+            self._maybe_error_state(err)
         self.done(tag)
 
     async def _abort(self, cmd: Command | None, event: Error | None = None) -> None:
