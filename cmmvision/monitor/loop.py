@@ -809,7 +809,10 @@ async def run_live(monitor: Monitor, camera: Any = None, positions: Any = None, 
     there too (:meth:`Monitor.track`); the world update, the position checks
     and the logging run in the event loop, so positions are judged while a
     frame is tracked.  Recorded timestamps are paced at ``speed`` times real
-    time; live samples are stamped with the monitor's clock.
+    time and keep their recorded spacing on the monitor's timeline (velocities
+    and watchdogs see recorded time); live samples are stamped with the
+    monitor's clock (use ``speed=1`` with live sources and with a guard, whose
+    ``world_ok`` hook reads the clock).
 
     Parameters
     ----------
@@ -829,15 +832,19 @@ async def run_live(monitor: Monitor, camera: Any = None, positions: Any = None, 
     t_start = clock()
     offsets: dict[str, float] = {}
 
+    def now_mon() -> float:
+        """Monitor time: the clock, run ``speed`` times faster for paced recordings."""
+        return t_start + (clock() - t_start) * speed
+
     def stamp(kind: str, t: float | None) -> tuple[float, float]:
-        """(monitor time, due time) of a sample."""
-        now = clock()
+        """(monitor time, due clock time) of a sample; recorded times keep their spacing."""
         if t is None:
-            return now, now
+            now = now_mon()
+            return now, clock()
         if kind not in offsets:
             offsets[kind] = t
-        due = t_start + (t - offsets[kind]) / speed
-        return due, due
+        rel = t - offsets[kind]
+        return t_start + rel, t_start + rel / speed
 
     async def wait_until(due: float) -> None:
         delay = due - clock()
@@ -864,7 +871,7 @@ async def run_live(monitor: Monitor, camera: Any = None, positions: Any = None, 
             monitor.apply_frame(report, t_mon, frame=img, track_ms=track_ms, started=t1)
             stats.frames += 1
             stats.frame_ms.append(1e3 * (time.perf_counter() - t0))
-            stats.lag_ms.append(1e3 * (clock() - t_mon))
+            stats.lag_ms.append(1e3 * (now_mon() - t_mon) / speed)
 
     async def position_task() -> None:
         async def items() -> AsyncIterator[Any]:
@@ -883,12 +890,12 @@ async def run_live(monitor: Monitor, camera: Any = None, positions: Any = None, 
             monitor.on_position(xyz, t_mon)
             stats.positions += 1
             stats.position_ms.append(1e3 * (time.perf_counter() - t0))
-            stats.lag_ms.append(1e3 * (clock() - t_mon))
+            stats.lag_ms.append(1e3 * (now_mon() - t_mon) / speed)
 
     async def ticker() -> None:
         while True:
             await asyncio.sleep(tick_s)
-            monitor.tick()
+            monitor.tick(now_mon())
 
     tasks = []
     if camera is not None:

@@ -14,7 +14,8 @@ with its clock; the image may be a callable that renders it when called):
 CMM position sources:
 
 * :class:`IppPositions`: an I++ DME connection; ``StartSession`` then an
-  ``OnMoveReportE(Time(period), X(), Y(), Z())`` daemon (the CMM must accept
+  ``OnMoveReportE(Time(0.1), X(), Y(), Z())`` daemon (at most 10 Hz by the
+  standard), polled with ``Get`` while the machine stands (the CMM must accept
   this connection, e.g. the virtual CMM ``cmmvision serve``);
 * a recorded position log (:func:`read_position_log`, :func:`write_position_log`).
 
@@ -156,28 +157,44 @@ def write_position_log(path: str | Path, samples: Iterable[PositionSample | tupl
 
 
 class IppPositions:
-    """CMM positions from an I++ DME connection (``OnMoveReportE`` daemon).
+    """CMM positions from an I++ DME connection (``OnMoveReportE`` daemon, ``Get`` polls).
+
+    I++ DME allows a daemon at most 10 reports per second (``Time`` >= 0.1 s,
+    [S 6.3.2.7]) and a server reports only while the machine moves, so when no
+    report arrives for ``poll_s`` the position is asked with ``Get(X(), Y(), Z())``:
+    a standing machine keeps the position watchdog fed.  At 10 Hz the velocity
+    is a 0.1 s difference: the braking model's reaction time should cover the
+    report period.  (A guard in the same process sees every position of the
+    traffic; feed :meth:`Monitor.on_position` from it instead.)
 
     Parameters
     ----------
     host, port : str, int
     period_s : float
-        Report period asked of the daemon (``Time(period_s)``), s.
+        Report period asked of the daemon (``Time(period_s)``, >= 0.1), s.
+    poll_s : float
+        Ask for the position after this long without a report, s.
     start_session : bool
         Send ``StartSession()`` first (and ``EndSession()`` on close).
     connect : async callable returning a LineStream, optional
         Instead of TCP (tests: an in-memory network).
     """
 
-    def __init__(self, host: str = "127.0.0.1", port: int = 1294, *, period_s: float = 0.005,
-                 start_session: bool = True, connect: Callable[[], Any] | None = None) -> None:
+    def __init__(self, host: str = "127.0.0.1", port: int = 1294, *, period_s: float = 0.1,
+                 poll_s: float = 0.1, start_session: bool = True,
+                 connect: Callable[[], Any] | None = None) -> None:
+        if not period_s >= 0.1:
+            raise ValueError(f"period_s must be >= 0.1 (I++ DME), got {period_s}")
         self.host, self.port = host, int(port)
         self.period_s = float(period_s)
+        self.poll_s = float(poll_s)
         self.start_session = start_session
         self._connect = connect
         self.client: Any = None
+        self.reports = 0
+        self.polls = 0
 
-    async def __aiter__(self) -> AsyncIterator[PositionSample | tuple[None, np.ndarray]]:
+    async def __aiter__(self) -> AsyncIterator[tuple[None, np.ndarray]]:
         from cmmvision.ippdme.client import Client
 
         if self._connect is not None:
@@ -189,12 +206,22 @@ class IppPositions:
             if self.start_session:
                 await client.start_session()
             daemon = await client.on_move_report("X", "Y", "Z", time_s=self.period_s)
-            async for rep in daemon:
+            while True:
+                try:
+                    rep = await daemon.next(timeout=self.poll_s)
+                except StopAsyncIteration:
+                    return
+                except TimeoutError:
+                    pos = await client.get_position()
+                    self.polls += 1
+                    yield (None, np.array([float(v) for v in pos[:3]]))
+                    continue
                 try:
                     xyz = np.array([float(rep["X"]), float(rep["Y"]),  # type: ignore[arg-type]
                                     float(rep["Z"])])  # type: ignore[arg-type]
                 except (KeyError, TypeError, ValueError):
                     continue
+                self.reports += 1
                 yield (None, xyz)
         finally:
             with contextlib.suppress(Exception):
