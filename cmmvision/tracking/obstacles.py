@@ -3,7 +3,12 @@
 A frame is compared with a reference image of the empty table from the same
 camera, after masking out the pixels the known world explains (the known
 objects at their tracked poses and the machine's moving parts, rendered into the
-camera with open3d's ``RaycastingScene`` by :class:`ExpectedView`).  The
+camera with open3d's ``RaycastingScene`` by :class:`ExpectedView`).  Inside the
+known objects' silhouettes the reference may be replaced by their learned
+appearance (:meth:`ObstacleDetector.learn`, from a frame right after their
+poses changed), so that an unknown object put on a fixture is seen; only a
+band along their outlines (pose error) stays skipped, and a region next to
+skipped blocks is grown into them (what they hide cannot be ruled out).  The
 comparison runs on an image downsampled by ``factor`` (area averaging, which
 also averages the noise down):
 
@@ -205,14 +210,17 @@ class ExpectedView:
             (i0, j0), sub = self._part(key, mesh, pose)
             if sub.size:
                 out[i0 : i0 + sub.shape[0], j0 : j0 + sub.shape[1]] |= sub
-        keys = {k for k, _, _ in items}
-        for k in [k for k in self._parts if k not in keys]:
-            del self._parts[k]
-            self._scenes.pop(k, None)
         if dilate_blocks > 0:
             k = 2 * dilate_blocks + 1
             out = cv2.dilate(out.astype(np.uint8), np.ones((k, k), np.uint8)).astype(bool)
         return out
+
+    def retain(self, keys: Any) -> None:
+        """Forget the cached items whose keys are not in ``keys``."""
+        keep = set(keys)
+        for k in [k for k in self._parts if k not in keep]:
+            del self._parts[k]
+            self._scenes.pop(k, None)
 
     def mask(self, meshes_cmm: Sequence[trimesh.Trimesh], *, dilate_blocks: int = 1) -> np.ndarray:
         """:meth:`mask_items` for meshes already in CMM coordinates."""
@@ -251,6 +259,10 @@ class ObstacleDetector:
     margin_blocks : int
         The region is grown by this many blocks before its volume is taken (the
         partly covered blocks at a sharp outline corner differ too little to detect).
+    hidden_blocks : int
+        A region next to skipped (known-world) blocks is grown into them by up to
+        this many blocks: an object partly behind a known outline band or a machine
+        part may continue there.
     max_height_mm : float
         Top of the volume an obstacle may fill (the scene's ``[tracking] max_height_mm``).
     table_z_mm : float
@@ -268,6 +280,7 @@ class ObstacleDetector:
         noise_k: float = 6.0,
         min_pixels: int = 200,
         margin_blocks: int = 2,
+        hidden_blocks: int = 3,
         max_height_mm: float = 300.0,
         table_z_mm: float = 0.0,
     ) -> None:
@@ -284,10 +297,43 @@ class ObstacleDetector:
         self.noise_k = float(noise_k)
         self.min_pixels = int(min_pixels)
         self.margin_blocks = int(margin_blocks)
+        self.hidden_blocks = int(hidden_blocks)
         self.max_height_mm = float(max_height_mm)
         self.table_z_mm = float(table_z_mm)
-        self._ref = downsample(ref, self.factor)
+        self._base_ref = downsample(ref, self.factor)
+        self._ref = self._base_ref.copy()
+        self.learned = np.zeros(self._ref.shape, dtype=bool)
         self._camera2cmm = cmm2camera.inverse()
+
+    def _gain(self, img: np.ndarray, sub: np.ndarray) -> float:
+        return float(np.median(img[sub])) / max(float(np.median(self._ref[sub])), 1e-6)
+
+    def learn(self, image: np.ndarray, blocks: np.ndarray) -> None:
+        """Take ``image`` as the reference inside ``blocks`` (the known objects' interiors).
+
+        The empty-table reference cannot say what a known object looks like; this
+        lets later frames be compared there too, so an unknown object put on a known
+        fixture is seen.  Replaces what an earlier call learned.
+
+        Parameters
+        ----------
+        image : ndarray, shape (H, W)
+        blocks : ndarray, shape (H / f, W / f), bool
+        """
+        img = downsample(image, self.factor)
+        self._ref = self._base_ref.copy()
+        self.learned = np.zeros(self._ref.shape, dtype=bool)
+        table = ~blocks
+        sub = np.zeros_like(table)
+        sub.flat[::7] = table.flat[::7]
+        gain = self._gain(img, sub) if sub.sum() >= 16 else 1.0
+        self._ref[blocks] = img[blocks] / max(gain, 1e-6)
+        self.learned = blocks.copy()
+
+    def forget(self) -> None:
+        """Back to the empty-table reference everywhere."""
+        self._ref = self._base_ref.copy()
+        self.learned = np.zeros(self._ref.shape, dtype=bool)
 
     def changed_mask(self, image: np.ndarray, known_mask: np.ndarray | None = None) -> np.ndarray:
         """The cleaned change mask at the downsampled resolution, bool."""
@@ -300,7 +346,7 @@ class ObstacleDetector:
         # Medians on every 7th valid block: as robust, a seventh of the cost.
         sub = np.zeros_like(valid)
         sub.flat[::7] = valid.flat[::7]
-        gain = float(np.median(img[sub])) / max(float(np.median(self._ref[sub])), 1e-6)
+        gain = self._gain(img, sub)
         diff = np.abs(img - gain * self._ref)
         ds = diff[sub]
         mad = float(np.median(np.abs(ds - np.median(ds))))
@@ -346,7 +392,19 @@ class ObstacleDetector:
                 continue
             x, y, w, h = (int(stats[lab, k]) for k in (cv2.CC_STAT_LEFT, cv2.CC_STAT_TOP,
                                                         cv2.CC_STAT_WIDTH, cv2.CC_STAT_HEIGHT))
-            comp = labels[y : y + h, x : x + w] == lab
+            if known_mask is not None and self.hidden_blocks > 0:
+                # What the skipped blocks next to the region hide cannot be ruled out:
+                # grow the region into them, up to hidden_blocks.
+                g = self.hidden_blocks
+                hs, ws = changed.shape
+                x, y = max(x - g, 0), max(y - g, 0)
+                w, h = min(x + w + 2 * g, ws) - x, min(y + h + 2 * g, hs) - y
+                comp = labels[y : y + h, x : x + w] == lab
+                near = cv2.dilate(comp.astype(np.uint8),
+                                  np.ones((2 * g + 1, 2 * g + 1), np.uint8)).astype(bool)
+                comp = comp | (near & known_mask[y : y + h, x : x + w])
+            else:
+                comp = labels[y : y + h, x : x + w] == lab
             region = self._volume(comp.astype(np.uint8), x, y)
             if region is None:
                 continue

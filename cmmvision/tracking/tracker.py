@@ -29,6 +29,7 @@ from collections.abc import Sequence
 from dataclasses import dataclass, field, replace
 from typing import TYPE_CHECKING, Any
 
+import cv2
 import numpy as np
 import trimesh
 
@@ -76,6 +77,9 @@ class TrackerOptions:
         Grey-level change threshold of the unknown-object comparison.
     min_pixels : int
         Smallest unknown region, px.
+    learn_known : bool
+        Learn the known objects' appearance so unknown objects on them are seen
+        (otherwise the known objects' whole silhouettes are skipped).
     """
 
     factor: int = 4
@@ -90,6 +94,7 @@ class TrackerOptions:
     known_dilate_blocks: int = 1
     threshold: float = 18.0
     min_pixels: int = 200
+    learn_known: bool = True
 
 
 @dataclass(frozen=True)
@@ -381,6 +386,9 @@ class WorkspaceTracker:
         self._frame = 0
         self._unknown = UnknownBook(o.clear_frames, o.unknown_update_mm, bbox_iou)
         self._part_meshes: dict[str, trimesh.Trimesh] = {}
+        self._learned_key: tuple[Any, ...] | None = None
+        if self._obstacles is not None:
+            self._obstacles.forget()
         self._all_found_last = False
 
     def set_reference(self, reference_image: np.ndarray) -> None:
@@ -389,9 +397,10 @@ class WorkspaceTracker:
         self._obstacles = ObstacleDetector(
             self.camera, self.cmm2camera, reference_image, factor=o.factor,
             threshold=o.threshold, min_pixels=o.min_pixels, max_height_mm=self.max_height_mm,
-            table_z_mm=self.table_z_mm)
+            table_z_mm=self.table_z_mm, hidden_blocks=2 * o.known_dilate_blocks + 1)
         if self._view is None:
             self._view = ExpectedView(self.camera, self.cmm2camera, o.factor)
+        self._learned_key = None
 
     @property
     def tracked_names(self) -> tuple[str, ...]:
@@ -469,7 +478,7 @@ class WorkspaceTracker:
         removed: list[str] = []
         checked = self._obstacles is not None
         if self._obstacles is not None:
-            mask = self._known_mask(machine_pivot_mm, extra_meshes_cmm)
+            mask = self._known_mask(img, machine_pivot_mm, extra_meshes_cmm)
             seen = self._obstacles.detect(img, mask)
             removed = self._unknown.update(seen)
         t2 = time.perf_counter()
@@ -496,19 +505,42 @@ class WorkspaceTracker:
         return ObjectObservation(t.name, True, pose, est.object2cmm, d_mm, d_deg, changed, mid,
                                  est.rms_px, det.corners_px)
 
-    def _known_mask(self, pivot: Any, extra: Sequence[trimesh.Trimesh]) -> np.ndarray | None:
-        assert self._view is not None
-        items: list[tuple[Any, trimesh.Trimesh, RigidTransform]] = [
+    def _known_mask(self, img: np.ndarray, pivot: Any,
+                    extra: Sequence[trimesh.Trimesh]) -> np.ndarray:
+        """The blocks the unknown search must skip; learns the known objects' look.
+
+        Machine parts and extra meshes are always skipped.  Known objects are
+        skipped only along their outline (a pose error band); inside it they are
+        compared with their own appearance, learned from the first frame after
+        their poses last changed, so an unknown object put on a fixture is found.
+        """
+        assert self._view is not None and self._obstacles is not None
+        view, det = self._view, self._obstacles
+        d = self.options.known_dilate_blocks
+        obj_items: list[tuple[Any, trimesh.Trimesh, RigidTransform]] = [
             (("object", o.name), o.mesh, self.current_pose(o.name)) for o in self._objects]
+        other: list[tuple[Any, trimesh.Trimesh, RigidTransform]] = []
         machine = getattr(self.scene, "machine", None)
         if machine is not None and pivot is not None:
             p = np.asarray(pivot, dtype=np.float64)
             for part in machine.parts:
-                items.append((("machine", part.name), self._part_mesh(part),
+                other.append((("machine", part.name), self._part_mesh(part),
                               RigidTransform(np.eye(3), part.center_at(p))))
         ident = RigidTransform.identity()
-        items += [(("extra", i), m, ident) for i, m in enumerate(extra)]
-        return self._view.mask_items(items, dilate_blocks=self.options.known_dilate_blocks)
+        other += [(("extra", i), m, ident) for i, m in enumerate(extra)]
+        view.retain([k for k, _, _ in obj_items + other])
+        objects = view.mask_items(obj_items, dilate_blocks=0)
+        moving = view.mask_items(other, dilate_blocks=d)
+        key = tuple((k, pose.as_matrix().tobytes()) for k, _, pose in obj_items)
+        if key != self._learned_key:
+            k3 = np.ones((2 * d + 1, 2 * d + 1), np.uint8)
+            interior = cv2.erode(objects.astype(np.uint8), k3).astype(bool) & ~moving
+            if self.options.learn_known:
+                det.learn(img, interior)
+            self._learned_key = key
+        band = cv2.dilate(objects.astype(np.uint8),
+                          np.ones((2 * d + 1, 2 * d + 1), np.uint8)).astype(bool)
+        return moving | (band & ~det.learned)
 
     def _part_mesh(self, part: Any) -> trimesh.Trimesh:
         mesh = self._part_meshes.get(part.name)

@@ -133,3 +133,26 @@ def test_machine_parts_are_masked_at_the_pivot(workspace, scene, empty_table):
     tracker.reset()
     # without the machine's position the ram and head are unknown
     assert len(tracker.process(image).seen_unknown) >= 1
+
+
+def test_unknown_object_on_a_known_fixture_is_seen(workspace, scene, empty_table):
+    """The fixtures' look is learned from the first frame, so a clamp put on one shows."""
+    cam, cmm2camera, renderer = workspace
+    plate = scene.object("fixture-plate").pose
+    size = (30.0, 20.0, 25.0)
+    clamp_pose = plate @ RigidTransform.from_euler_xyz_deg((0, 0, 10), (-40.0, 20.0, 22.5))
+    clamp = Body("clamp", trimesh.creation.box(size), clamp_pose)
+    corners = clamp_pose.apply(np.array(list(itertools.product(*[(-s / 2, s / 2)
+                                                                for s in size]))))
+    before = render_scene(renderer, scene, seed=7)
+    after = render_scene(renderer, scene, extra=[clamp], seed=8)
+    tracker = WorkspaceTracker(scene, (cam, cmm2camera), reference_image=empty_table)
+    assert tracker.process(before).seen_unknown == ()
+    report = tracker.process(after)
+    (region,) = report.seen_unknown
+    assert region.contains(corners).all()
+    # without learning, the fixture's whole silhouette is skipped and the clamp is missed
+    blind = WorkspaceTracker(scene, (cam, cmm2camera), reference_image=empty_table,
+                             options=TrackerOptions(learn_known=False))
+    blind.process(before)
+    assert blind.process(after).seen_unknown == ()
