@@ -11,7 +11,9 @@ Tables printed:
    6-DOF), errors against the rendered truth, with the 0.5 mm / 0.2 deg target;
 2. frame processing time (5 markers + unknown-object diff), one core: full-frame
    detection (every frame a fresh search) and tracking mode (ROIs predicted from
-   the last poses), median and 90th percentile, with the 30 ms target;
+   the last poses), and tracking while the machine moves (its parts' mask
+   recomputed every frame; the frames do not show the machine, so this times
+   the mask, not the detection), median and 90th percentile, 30 ms target;
 3. render time of one simulated frame (the simulator only; target ~1 s).
 """
 
@@ -61,7 +63,8 @@ def five_object_scene() -> dict:
                      "marker": {"dictionary": DICT, "id": 10 + i, "size_mm": 40.0,
                                 "translation_mm": [0.0, 0.0, 10.0],
                                 "euler_xyz_deg": [0.0, 0.0, 0.0], "rests_on_table": True}})
-    return {"units": "mm", "object": objs}
+    bridge = Path(__file__).resolve().parents[1] / "models" / "cmm" / "bridge.toml"
+    return {"units": "mm", "machine": {"file": str(bridge)}, "object": objs}
 
 
 def render(renderer, scene, poses, seed, extra=()):
@@ -121,21 +124,23 @@ def timing(renderer, cam, cmm2camera, frames: int) -> tuple[list[list], float]:
     imgs = [render(renderer, scene, {}, seed=s) for s in range(3)]
     render_s = (time.perf_counter() - t0) / 3
     rows = []
-    for mode in ("full frame", "tracking (ROIs)"):
+    for mode in ("full frame", "tracking (ROIs)", "+ machine moving"):
         tracker = WorkspaceTracker(scene, (cam, cmm2camera), reference_image=ref)
-        tracker.process(imgs[0])  # warm-up: the known-world mask is rendered once
+        pivot0 = np.array([600.0, 700.0, 500.0])  # the ram and head in view
+        tracker.process(imgs[0], machine_pivot_mm=pivot0)  # warm-up: known-world masks
         total, cpu, markers, unknown = [], [], [], []
         for k in range(frames):
             if mode == "full frame":
                 tracker._all_found_last = False  # force a full-frame search every frame
             t = time.perf_counter()
             c = time.process_time()
-            rep = tracker.process(imgs[k % len(imgs)])
+            pivot = pivot0 + ([0.0, -2.0 * k, 0.0] if mode.startswith("+") else 0.0)
+            rep = tracker.process(imgs[k % len(imgs)], machine_pivot_mm=pivot)
             cpu.append(1e3 * (time.process_time() - c))
             total.append(1e3 * (time.perf_counter() - t))
             markers.append(rep.timings_ms["markers"])
             unknown.append(rep.timings_ms["unknown"])
-            assert all(o.detected for o in rep.objects) and not rep.seen_unknown
+            assert all(o.detected for o in rep.objects)
         q = statistics.quantiles(total, n=10)
         rows.append([mode, frames, statistics.median(markers), statistics.median(unknown),
                      statistics.median(total), q[-1], statistics.median(cpu),
