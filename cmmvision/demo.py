@@ -1,0 +1,711 @@
+"""The built-in demo: calibration, tracking, the virtual CMM and the guard on one cell.
+
+:func:`run_demo` ties every part of cmmvision together on the demo cell of
+``collision/demo/scene.toml`` (the bridge CMM, a probe, a fixture plate with a
+marker, a bracket, a clamp and a pin)::
+
+    simulate a calibration session (the workspace camera)  ->  calibrate
+    true cell = CAD scene + a clamp the CAD lacks + the fixture shifted
+    camera frames of the true cell  ->  WorkspaceTracker  ->  World (the guard's)
+    measuring software (ippdme Client)  ->  Guard  ->  virtual CMM (true cell)
+
+1. **Calibration.**  The camera that watches the table is the seed paper's
+   camera at the tracking pose (:func:`cmmvision.sim.workspace.paper_workspace_camera`:
+   700 mm above the table, tilted 25 degrees).  A small session of sphere
+   images at CMM positions the camera sees is simulated
+   (:func:`cmmvision.sim.sessions.simulate_session`) and calibrated
+   (:func:`cmmvision.calibration.pipeline.calibrate_session`); F_RT, the
+   reprojection RMS and the pose error against the true pose are reported.
+   From here on the tracker uses the *calibrated* pose, the renderer the true one.
+2. **The true cell** differs from the CAD scene in two ways: the fixture plate
+   lies shifted and turned from its nominal place (its marker says where), and a
+   second clamp (``models/fixtures/clamp.stl``) stands on the table left of the
+   plate where the CAD has nothing.
+3. **Virtual CMM and guard** run in this process on loopback TCP (127.0.0.1,
+   ephemeral ports, so parallel runs do not clash): the
+   :class:`~cmmvision.ippdme.simulator.VirtualCMM` simulates the *true* cell (it
+   would report 2504 if the probe hit the clamp); the
+   :class:`~cmmvision.monitor.guard.Guard` checks every move against the
+   collision :class:`~cmmvision.collision.world.World` that the tracker keeps up
+   to date.
+4. **The program** (``collision/demo/demo.prg``) is played line by line with
+   the :class:`~cmmvision.ippdme.client.Client`, as measurement software does:
+   each command is sent when the previous one has completed.  Camera frames are
+   taken between commands (the program is the demo's clock), rendered at the
+   machine's current position and processed by the
+   :class:`~cmmvision.tracking.tracker.WorkspaceTracker`; the tracker's report
+   updates the world (the fixture moves to where its marker says; the clamp
+   becomes the unknown obstacle ``unknown-1``).  Tracking runs only while no
+   guard check is in flight, so the world never changes under a check.
+5. **On a refusal** the demo does what measuring software does with an error of
+   class 3: it stops the program, then sends ``ClearAllErrors`` and
+   ``EndSession``.  The refused move is the descent beside the plate that would
+   hit the clamp; its error names ``unknown-1``.
+
+The summary (:class:`DemoSummary`) goes to ``summary.json``; the recording
+(``demo.rrd``, unless a disabled recorder is given) holds the calibration
+images, the 3D cell, the guard's checked moves coloured by status, the camera
+frames with marker detections and changed regions, the events, the clearance
+time series and the summary as a document.  Files written in ``out_dir``:
+``calibration-session/``, ``calibration.json``, ``guard-log.jsonl``,
+``summary.json``, ``demo.rrd``.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import json
+import math
+import shutil
+import time
+from collections.abc import Callable, Iterable, Iterator
+from dataclasses import dataclass, field, replace
+from pathlib import Path
+from typing import Any, TypeVar
+
+import numpy as np
+
+from cmmvision.exceptions import InputError
+from cmmvision.frames import RigidTransform
+
+T = TypeVar("T")
+ProgressFn = Callable[..., Iterator[Any]]
+
+REPO_ROOT = Path(__file__).resolve().parents[1]
+DEMO_DIR = REPO_ROOT / "collision" / "demo"
+SCENE_FILE = DEMO_DIR / "scene.toml"
+PROGRAM_FILE = DEMO_DIR / "demo.prg"
+CLAMP_MESH = REPO_ROOT / "models" / "fixtures" / "clamp.stl"
+
+#: The fixture plate's true pose relative to its nominal one: (dx, dy) mm and yaw deg.
+FIXTURE_SHIFT_MM: tuple[float, float] = (6.0, -4.0)
+FIXTURE_YAW_DEG: float = 1.5
+#: Where the clamp the CAD scene lacks stands (on the table, left of the plate).
+EXTRA_CLAMP_NAME = "clamp-extra"
+EXTRA_CLAMP_POSE = RigidTransform.from_euler_xyz_deg((0.0, 0.0, 0.0), (150.0, 520.0, 0.0))
+#: The program line (1-based, in demo.prg) of the descent that would hit the clamp.
+CLAMP_MOVE_LINE = 31
+#: Refusal codes of the guard are 8001..8007 (cmmvision.monitor.guard.GUARD_CODES).
+CMM_COLLISION_CODE = 2504
+
+
+@dataclass(frozen=True)
+class RefusedMove:
+    """A command the guard refused.
+
+    Attributes
+    ----------
+    tag : str
+    line : int
+        Line of the program file.
+    command : str
+    code : int
+        The guard's error number (8001 predicted collision ...).
+    reason : str
+        The error text sent to the client.
+    """
+
+    tag: str
+    line: int
+    command: str
+    code: int
+    reason: str
+
+    def to_json(self) -> dict[str, Any]:
+        return {"tag": self.tag, "line": self.line, "command": self.command,
+                "code": self.code, "reason": self.reason}
+
+
+@dataclass(frozen=True)
+class DemoSummary:
+    """What a demo run found (``summary.json``).
+
+    Attributes
+    ----------
+    out_dir : Path
+    recording : Path or None
+        ``demo.rrd`` (None when recording was off).
+    wall_time_s : float
+    stages_s : dict of str to float
+        Wall time per stage, s.
+    calibration : dict
+        ``images``, ``usable``, ``f_rt_um`` (the paper's mean reprojection error),
+        ``rms_px``, ``rotation_error_deg`` and ``translation_error_mm`` of the
+        calibrated pose against the true one.
+    frames : int
+        Camera frames tracked.
+    fixture : dict
+        ``name``, ``found_deviation_mm`` / ``found_deviation_deg`` (tracked pose vs
+        nominal), ``true_deviation_mm`` / ``true_deviation_deg``, ``error_mm`` (tracked
+        vs true position).
+    unknown_obstacles : list of dict
+        ``name`` and ``aabb_mm`` of each unknown obstacle in the world at the end.
+    commands : int
+        Program commands sent (including the clean-up after a refusal).
+    moves_checked : int
+    moves_refused : list of RefusedMove
+    min_clearance_mm : float or None
+        Smallest clearance of the moves the guard let through.
+    min_clearance_command : str or None
+    cmm_collisions : int
+        2504 errors the virtual CMM reported (0: nothing was hit).
+    stopped_at : str or None
+        The program line where the program stopped, or None when it ran to the end.
+    """
+
+    out_dir: Path
+    recording: Path | None
+    wall_time_s: float
+    stages_s: dict[str, float]
+    calibration: dict[str, Any]
+    frames: int
+    fixture: dict[str, Any]
+    unknown_obstacles: list[dict[str, Any]]
+    commands: int
+    moves_checked: int
+    moves_refused: list[RefusedMove]
+    min_clearance_mm: float | None
+    min_clearance_command: str | None
+    cmm_collisions: int
+    stopped_at: str | None
+    quick: bool = False
+    notes: list[str] = field(default_factory=list)
+
+    @property
+    def ok(self) -> bool:
+        """The demo showed what it should: exactly the clamp move refused, no crash."""
+        return (self.cmm_collisions == 0 and len(self.moves_refused) == 1
+                and self.moves_refused[0].line == CLAMP_MOVE_LINE)
+
+    def to_json(self) -> dict[str, Any]:
+        return {
+            "ok": self.ok,
+            "quick": self.quick,
+            "out_dir": str(self.out_dir),
+            "recording": None if self.recording is None else str(self.recording),
+            "wall_time_s": round(self.wall_time_s, 2),
+            "stages_s": {k: round(v, 2) for k, v in self.stages_s.items()},
+            "calibration": self.calibration,
+            "frames": self.frames,
+            "fixture": self.fixture,
+            "unknown_obstacles": self.unknown_obstacles,
+            "commands": self.commands,
+            "moves_checked": self.moves_checked,
+            "moves_refused": [m.to_json() for m in self.moves_refused],
+            "min_clearance_mm": self.min_clearance_mm,
+            "min_clearance_command": self.min_clearance_command,
+            "cmm_collisions": self.cmm_collisions,
+            "stopped_at": self.stopped_at,
+            "notes": list(self.notes),
+        }
+
+    def lines(self) -> list[str]:
+        """The human-readable summary (what ``cmmvision demo`` prints)."""
+        c = self.calibration
+        f = self.fixture
+        out = [
+            f"demo {'(quick) ' if self.quick else ''}finished in {self.wall_time_s:.1f} s"
+            f" ({', '.join(f'{k} {v:.1f} s' for k, v in self.stages_s.items())})",
+            f"calibration: {c['usable']}/{c['images']} images, F_RT {c['f_rt_um']:.3f} um, "
+            f"RMS {c['rms_px']:.4f} px; pose vs truth {c['rotation_error_deg']:.4f} deg, "
+            f"{c['translation_error_mm']:.3f} mm",
+            f"tracking: {self.frames} frames; {f['name']} found {f['found_deviation_mm']:.2f} mm"
+            f" / {f['found_deviation_deg']:.2f} deg from nominal (true "
+            f"{f['true_deviation_mm']:.2f} mm / {f['true_deviation_deg']:.2f} deg, "
+            f"error {f['error_mm']:.3f} mm)",
+        ]
+        if self.unknown_obstacles:
+            for u in self.unknown_obstacles:
+                lo, hi = u["aabb_mm"]
+                out.append(f"unknown obstacle {u['name']}: box "
+                           f"[{lo[0]:.0f}, {lo[1]:.0f}, {lo[2]:.0f}]..[{hi[0]:.0f}, "
+                           f"{hi[1]:.0f}, {hi[2]:.0f}] mm")
+        else:
+            out.append("unknown obstacles: none seen")
+        clear = ("-" if self.min_clearance_mm is None
+                 else f"{self.min_clearance_mm:.2f} mm ({self.min_clearance_command})")
+        out.append(f"guard: {self.commands} commands, {self.moves_checked} moves checked, "
+                   f"{len(self.moves_refused)} refused; minimum clearance of the moves let "
+                   f"through (probing excluded) {clear}")
+        for m in self.moves_refused:
+            out.append(f"refused: line {m.line} {m.command}: {m.code} {m.reason}")
+        out.append(f"virtual CMM: {self.cmm_collisions} collisions (2504)"
+                   + (f"; program stopped at {self.stopped_at}" if self.stopped_at else ""))
+        if self.recording is not None:
+            out.append(f"recording: {self.recording}  (cmmvision replay {self.recording})")
+        out.append("result: " + ("OK, the guard refused the move into the clamp and nothing "
+                                 "was hit" if self.ok else "UNEXPECTED, see above"))
+        return out
+
+
+# ------------------------------------------------------------------ the cell
+
+
+@dataclass(frozen=True)
+class DemoCell:
+    """The demo cell: the CAD scene, the true cell, the camera and its true pose."""
+
+    scene: Any  # cmmvision.collision.scene.Scene (the CAD)
+    true_scene: Any  # the same with the fixture moved and the extra clamp
+    camera: Any  # cmmvision.camera.Camera
+    cmm2camera: RigidTransform  # the true pose
+    fixture: str
+    fixture_true_pose: RigidTransform
+
+
+def demo_cell(scene_path: str | Path = SCENE_FILE) -> DemoCell:
+    """Load the demo scene and build the true cell (no rendering).
+
+    Raises
+    ------
+    InputError
+        When the demo's data files are missing (an installed package without the
+        repository's ``collision/`` and ``models/`` folders).
+    """
+    from cmmvision.collision.scene import SceneObject, load_mesh, load_scene
+    from cmmvision.sim.workspace import paper_workspace_camera
+
+    for p in (Path(scene_path), PROGRAM_FILE, CLAMP_MESH):
+        if not p.is_file():
+            raise InputError("demo data file not found", file=p,
+                             expected="a checkout of the cmmvision repository "
+                                      "(collision/demo and models/)")
+    scene = load_scene(scene_path)
+    fixture = next((o for o in scene.objects if o.marker is not None), None)
+    if fixture is None:
+        raise InputError("no object with a marker", file=scene_path,
+                         expected="a fixture with an [object.marker]")
+    shift = RigidTransform.from_euler_xyz_deg(
+        (0.0, 0.0, FIXTURE_YAW_DEG), (FIXTURE_SHIFT_MM[0], FIXTURE_SHIFT_MM[1], 0.0))
+    # shifted and turned about its own origin, in the table plane
+    true_pose = RigidTransform(shift.rotation @ fixture.pose.rotation,
+                               fixture.pose.translation + shift.translation)
+    clamp = SceneObject(EXTRA_CLAMP_NAME, "mesh", load_mesh(CLAMP_MESH), EXTRA_CLAMP_POSE,
+                        source=CLAMP_MESH)
+    objects = tuple(replace(o, pose=true_pose) if o.name == fixture.name else o
+                    for o in scene.objects) + (clamp,)
+    camera, cmm2camera = paper_workspace_camera()
+    return DemoCell(scene, replace(scene, objects=objects), camera, cmm2camera,
+                    fixture.name, true_pose)
+
+
+def calibration_preset(cell: DemoCell, *, quick: bool) -> Any:
+    """A simulation preset for the workspace camera: the paper's optics at the tracking pose.
+
+    The sphere is carried over the table (x 20..680, y 20..980, z 60..450 mm,
+    inside the bridge CMM's reach) at 36..90 px image diameters (about 330..780 mm
+    from the camera).  Quick: 2 groups of 8 positions; otherwise 4 of 10.
+    """
+    from cmmvision.sim.sessions import load_preset
+
+    p = load_preset("paper")
+    return replace(p, name="demo", description="the demo cell's workspace camera",
+                   camera=cell.camera, cmm2camera=cell.cmm2camera,
+                   volume_min_mm=np.array([20.0, 20.0, 60.0]),
+                   volume_max_mm=np.array([680.0, 980.0, 450.0]),
+                   diameter_px=(36.0, 90.0), groups=2 if quick else 4,
+                   positions=8 if quick else 10)
+
+
+def pose_error(estimate: RigidTransform, truth: RigidTransform) -> tuple[float, float]:
+    """Rotation (deg) and camera-centre position (mm) error of a ``cmm2camera`` estimate."""
+    d = estimate.rotation @ truth.rotation.T
+    ang = math.degrees(math.acos(max(-1.0, min(1.0, (float(np.trace(d)) - 1.0) / 2.0))))
+    c_est = estimate.inverse().translation
+    c_true = truth.inverse().translation
+    return ang, float(np.linalg.norm(c_est - c_true))
+
+
+def _identity(iterable: Iterable[T], **_: Any) -> Iterator[T]:
+    yield from iterable
+
+
+# ------------------------------------------------------------------ frames
+
+
+class _Camera:
+    """The synthetic workspace camera: frames of the true cell at a machine position."""
+
+    def __init__(self, cell: DemoCell, seed: int) -> None:
+        from cmmvision.sim.workspace import Body, MarkerDecal, WorkspaceRenderer
+
+        self.cell = cell
+        self.renderer = WorkspaceRenderer(cell.camera, cell.cmm2camera, supersample=4,
+                                          ray_grid_px=16)
+        self._body = Body
+        self.bodies = []
+        self.markers = []
+        for o in cell.true_scene.objects:
+            self.bodies.append(Body(o.name, o.mesh, o.pose, albedo=0.35))
+            if o.marker is not None:
+                self.markers.append(MarkerDecal(o.marker.dictionary, o.marker.id,
+                                                o.marker.size_mm, o.pose @ o.marker.marker2object))
+        self.rng = np.random.default_rng(seed)
+
+    def _machine(self, pivot_mm: np.ndarray) -> list[Any]:
+        from cmmvision.tracking.tracker import machine_meshes
+
+        machine = self.cell.scene.machine
+        if machine is None:
+            return []
+        return [self._body(f"machine-{i}", m, albedo=0.55)
+                for i, m in enumerate(machine_meshes(machine, pivot_mm))]
+
+    def empty(self, pivot_mm: np.ndarray) -> np.ndarray:
+        """The reference image: the empty table (the machine parked at ``pivot_mm``)."""
+        img: np.ndarray = self.renderer.render(self._machine(pivot_mm), [], rng=self.rng).image
+        return img
+
+    def frame(self, pivot_mm: np.ndarray) -> np.ndarray:
+        img: np.ndarray = self.renderer.render([*self.bodies, *self._machine(pivot_mm)],
+                                               self.markers, rng=self.rng).image
+        return img
+
+
+# ------------------------------------------------------------------- run
+
+
+def run_demo(out_dir: str | Path = "demo-out", *, quick: bool = False,
+             progress: ProgressFn | None = None, recorder: Any = None,
+             info: Callable[[str], None] | None = None, seed: int = 7,
+             frame_every: int | None = None) -> DemoSummary:
+    """Run the demo (see the module docstring) and return its summary.
+
+    Parameters
+    ----------
+    out_dir : str or Path
+        Output folder (created; the demo's own files in it are replaced).
+    quick : bool
+        A smaller calibration session and fewer camera frames (for tests).
+    progress : callable, optional
+        ``progress(iterable, total=..., desc=...)``, e.g.
+        :meth:`cmmvision.cli.console.Console.progress`.
+    recorder : Recorder, optional
+        Where to log; default a recorder writing ``out_dir/demo.rrd`` with the
+        demo's blueprint.  Pass ``Recorder.disabled()`` for none.
+    info : callable, optional
+        Called with one line per stage (progress messages).
+    seed : int
+        Seeds the calibration session and the camera noise.
+    frame_every : int, optional
+        Take a camera frame before every n-th motion command (default 3, quick 8);
+        one frame (quick) or two are taken before the program starts.
+
+    Returns
+    -------
+    DemoSummary
+
+    Raises
+    ------
+    InputError
+        When the demo data files are missing.
+    CmmvisionError
+        When a stage fails (calibration, connections).
+    """
+    from cmmvision.viz.rerun_log import Recorder
+
+    t_start = time.perf_counter()
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    say = info or (lambda _text: None)
+    wrap = progress or _identity
+    own_recorder = recorder is None
+    if own_recorder:
+        from cmmvision.viz.replay import demo_blueprint
+
+        recorder = Recorder("cmmvision-demo", out / "demo.rrd", blueprint=demo_blueprint())
+    stages: dict[str, float] = {}
+    try:
+        cell = demo_cell()
+        t0 = time.perf_counter()
+        say("calibration: simulating the sphere session of the workspace camera")
+        cal_info, calibration = _calibrate(cell, out, quick=quick, seed=seed, wrap=wrap,
+                                           recorder=recorder)
+        stages["calibration"] = time.perf_counter() - t0
+        say(f"calibration: F_RT {cal_info['f_rt_um']:.3f} um, RMS {cal_info['rms_px']:.4f} px, "
+            f"pose error {cal_info['rotation_error_deg']:.4f} deg / "
+            f"{cal_info['translation_error_mm']:.3f} mm")
+        t0 = time.perf_counter()
+        every = frame_every or (8 if quick else 3)
+        result = asyncio.run(_session(cell, calibration, out, recorder=recorder, say=say,
+                                      wrap=wrap, seed=seed, frame_every=every,
+                                      first_frames=1 if quick else 2))
+        frame_s = float(result.pop("frame_s"))
+        stages["camera frames"] = frame_s
+        stages["guarded program"] = time.perf_counter() - t0 - frame_s
+        summary = DemoSummary(
+            out_dir=out, recording=recorder.path if recorder.enabled else None,
+            wall_time_s=time.perf_counter() - t_start, stages_s=stages, calibration=cal_info,
+            quick=quick, **result)
+        (out / "summary.json").write_text(json.dumps(summary.to_json(), indent=2) + "\n",
+                                          encoding="utf-8")
+        _record_summary(recorder, summary)
+    finally:
+        if own_recorder:
+            recorder.close()
+    return summary
+
+
+def _calibrate(cell: DemoCell, out: Path, *, quick: bool, seed: int, wrap: ProgressFn,
+               recorder: Any) -> tuple[dict[str, Any], Any]:
+    from cmmvision.calibration.pipeline import calibrate_session, record_calibration
+    from cmmvision.calibration.result import write_calibration
+    from cmmvision.calibration.session import load_session
+    from cmmvision.sim.sessions import simulate_session
+
+    session_dir = out / "calibration-session"
+    if session_dir.exists():
+        shutil.rmtree(session_dir)
+    preset = calibration_preset(cell, quick=quick)
+    simulate_session(preset, session_dir, seed=seed, progress=wrap)
+    session = load_session(session_dir)
+
+    def measure_progress(it: Iterable[Any], n: int) -> Iterator[Any]:
+        return wrap(it, total=n, desc="calibrating")
+
+    calibration, measurements = calibrate_session(session, progress=measure_progress)
+    write_calibration(calibration, out / "calibration.json")
+    rot, trans = pose_error(calibration.cmm2camera, cell.cmm2camera)
+    info = {"images": len(session.rows), "usable": len(calibration.usable),
+            "method": calibration.method,
+            "f_rt_um": round(float(calibration.reprojection_mean_um or float("nan")), 4),
+            "rms_px": round(float(calibration.reprojection_rms_px), 5),
+            "rotation_error_deg": round(rot, 5), "translation_error_mm": round(trans, 4)}
+    record_calibration(recorder, session, calibration, measurements, jpeg_quality=60)
+    recorder.scalar("metrics/calibration/f_rt_um", info["f_rt_um"])
+    recorder.text("events", f"calibration: F_RT {info['f_rt_um']} um, RMS {info['rms_px']} px, "
+                            f"pose error {info['rotation_error_deg']} deg / "
+                            f"{info['translation_error_mm']} mm vs truth")
+    return info, calibration
+
+
+async def _session(cell: DemoCell, calibration: Any, out: Path, *, recorder: Any,
+                   say: Callable[[str], None], wrap: ProgressFn, seed: int,
+                   frame_every: int, first_frames: int) -> dict[str, Any]:
+    from cmmvision.collision.world import World
+    from cmmvision.ippdme.client import Client
+    from cmmvision.ippdme.program import read_program
+    from cmmvision.ippdme.server import IppServer
+    from cmmvision.ippdme.simulator import VirtualCMM
+    from cmmvision.ippdme.transport import server_address
+    from cmmvision.monitor.guard import GUARD_CODES, Guard, GuardPolicy
+    from cmmvision.tracking.tracker import WorkspaceTracker, apply_report
+
+    steps = read_program(PROGRAM_FILE)
+    camera = _Camera(cell, seed)
+    vcmm = VirtualCMM(cell.true_scene, speed_factor=25.0)
+    say("tracking: the reference image of the empty table")
+    home_pivot = vcmm.pivot_mm()
+    reference = await asyncio.to_thread(camera.empty, home_pivot)
+    tracker = WorkspaceTracker(cell.scene, calibration, reference_image=reference)
+    world = World.from_scene(cell.scene)
+    _record_cell(recorder, cell, calibration)
+
+    log_path = out / "guard-log.jsonl"
+    log_path.unlink(missing_ok=True)
+    server = await IppServer(vcmm).serve_tcp("127.0.0.1", 0)
+    cmm_port = server_address(server)[1]
+    guard = Guard(world, cmm=("127.0.0.1", cmm_port), policy=GuardPolicy(clearance=True),
+                  recorder=_no_close(recorder), log_path=log_path)
+    gserver = await guard.start(("127.0.0.1", 0))
+    guard_port = server_address(gserver)[1]
+    say(f"virtual CMM on 127.0.0.1:{cmm_port}, guard on 127.0.0.1:{guard_port}")
+
+    frames = 0
+    frame_s = 0.0
+    collisions = 0
+    refused: list[RefusedMove] = []
+    commands = 0
+    stopped_at: str | None = None
+    moving = 0
+
+    def track(pivot: np.ndarray) -> tuple[np.ndarray, Any]:
+        img = camera.frame(pivot)
+        return img, tracker.process(img, machine_pivot_mm=pivot)
+
+    async def take_frame() -> None:
+        nonlocal frames, frame_s
+        tf = time.perf_counter()
+        pivot = vcmm.pivot_mm()
+        img, report = await asyncio.to_thread(track, pivot)
+        changes = apply_report(report, world)  # no guard check is in flight here
+        frames += 1
+        _record_frame(recorder, guard, frames, img, report, world, changes, tracker)
+        frame_s += time.perf_counter() - tf
+
+    client = await Client.connect("127.0.0.1", guard_port, timeout=60.0)
+    try:
+        # the camera watches before the program starts
+        for _ in wrap(range(first_frames), total=first_frames, desc="first frames"):
+            await take_frame()
+        for step in wrap(steps, total=len(steps), desc="program"):
+            cmd = step.command
+            if cmd.name in ("GoTo", "PtMeas", "Home"):
+                moving += 1
+                if moving % frame_every == 0:
+                    await take_frame()
+            tr = await client.send_command(cmd)
+            await asyncio.wait_for(asyncio.shield(tr.done), 60.0)
+            commands += 1
+            recorder.set_time("cmm_time", seconds=time.monotonic() - guard._t0)
+            recorder.points3d("world/probe/tip", vcmm.tip_machine_mm(),
+                              rgba=[(70, 130, 230, 255)], radii=[2.0])
+            collisions += sum(1 for e in tr.errors if e.code == CMM_COLLISION_CODE)
+            fail = tr.failure()
+            if fail is None:
+                continue
+            err = fail.error
+            if err.code in GUARD_CODES:
+                refused.append(RefusedMove(cmd.tag, step.line, cmd.format(), err.code,
+                                           err.text))
+                say(f"guard refused line {step.line}: {cmd.format()}: {err.text}")
+            else:
+                say(f"line {step.line} {cmd.format()} failed: {err.code} {err.text}")
+            stopped_at = f"line {step.line} ({cmd.tag} {cmd.name})"
+            # what measuring software does after an error of class 3: clear, end
+            for name in ("ClearAllErrors", "EndSession"):
+                t2 = await client.send(name)
+                await asyncio.wait_for(asyncio.shield(t2.done), 60.0)
+                commands += 1
+            break
+    finally:
+        await client.close()
+        gserver.close()
+        server.close()
+        with _suppress():
+            await gserver.wait_closed()
+        with _suppress():
+            await server.wait_closed()
+        await asyncio.sleep(0)
+        guard.close()
+    if vcmm.last_collision is not None:
+        collisions = max(collisions, 1)
+
+    # the decisions: moves checked, minimum clearance, the clearance time series
+    records = [json.loads(x) for x in log_path.read_text(encoding="utf-8").splitlines() if x]
+    checked = [r for r in records if r.get("status") in ("clear", "warn", "collision")]
+    # probing moves touch the part by design: the minimum is over the other moves
+    passed = [r for r in checked if r["allowed"] and r.get("min_clearance_mm") is not None
+              and "PtMeas" not in str(r.get("command"))]
+    best = min(passed, key=lambda r: r["min_clearance_mm"]) if passed else None
+    for r in checked:
+        if r.get("min_clearance_mm") is not None:
+            kind = ("refused" if not r["allowed"] else
+                    "probing" if "PtMeas" in str(r.get("command")) else "move")
+            recorder.set_time("cmm_time", seconds=float(r["time_s"]))
+            recorder.scalar(f"metrics/clearance_mm/{kind}", float(r["min_clearance_mm"]))
+
+    tracked = tracker.current_pose(cell.fixture)
+    nominal = cell.scene.object(cell.fixture).pose
+    from cmmvision.tracking.markers import pose_deviation
+
+    found_mm, found_deg = pose_deviation(tracked, nominal)
+    true_mm, true_deg = pose_deviation(cell.fixture_true_pose, nominal)
+    fixture = {"name": cell.fixture, "found_deviation_mm": round(float(found_mm), 4),
+               "found_deviation_deg": round(float(found_deg), 4),
+               "true_deviation_mm": round(float(true_mm), 4),
+               "true_deviation_deg": round(float(true_deg), 4),
+               "error_mm": round(float(np.linalg.norm(tracked.translation
+                                                      - cell.fixture_true_pose.translation)), 4)}
+    unknown = [{"name": o.name, "aabb_mm": [[round(float(v), 1) for v in row]
+                                            for row in o.bounds_mm()]}
+               for o in world.objects if o.origin == "obstacle"]
+    return {"frames": frames, "frame_s": frame_s, "fixture": fixture, "unknown_obstacles": unknown,
+            "commands": commands, "moves_checked": guard.stats.moves_checked,
+            "moves_refused": refused,
+            "min_clearance_mm": None if best is None else float(best["min_clearance_mm"]),
+            "min_clearance_command": None if best is None else str(best["command"]),
+            "cmm_collisions": collisions, "stopped_at": stopped_at}
+
+
+class _suppress:
+    def __enter__(self) -> None:
+        return None
+
+    def __exit__(self, exc_type: Any, *_: Any) -> bool:
+        return exc_type is not None and issubclass(exc_type, Exception)
+
+
+def _no_close(recorder: Any) -> Any:
+    """A view of ``recorder`` whose ``close`` does nothing (the guard closes its recorder;
+    the demo closes the file itself after the summary)."""
+    from cmmvision.viz.rerun_log import Recorder
+
+    class _Shared(Recorder):
+        def __init__(self, inner: Recorder) -> None:  # share the stream, do not open one
+            self.__dict__.update(inner.__dict__)
+
+        def close(self) -> None:
+            return None
+
+    return _Shared(recorder)
+
+
+# ------------------------------------------------------------------ rerun
+
+
+def _record_cell(recorder: Any, cell: DemoCell, calibration: Any) -> None:
+    """The true cell (static, dim) so the recording shows what the CAD scene lacks."""
+    if not recorder.enabled:
+        return
+    for o in cell.true_scene.objects:
+        if o.name in (EXTRA_CLAMP_NAME, cell.fixture):
+            recorder.mesh(f"world/truth/{o.name}", o.pose.apply(o.mesh.vertices), o.mesh.faces,
+                          rgba=(255, 255, 255, 60))
+    recorder.text("events", f"true cell: {cell.fixture} shifted by {FIXTURE_SHIFT_MM} mm and "
+                            f"{FIXTURE_YAW_DEG} deg; {EXTRA_CLAMP_NAME} not in the CAD scene")
+
+
+def _record_frame(recorder: Any, guard: Any, index: int, image: np.ndarray, report: Any,
+                  world: Any, changes: int, tracker: Any) -> None:
+    if not recorder.enabled:
+        return
+    from cmmvision.viz.rerun_log import color
+
+    recorder.set_time("cmm_time", seconds=time.monotonic() - guard._t0)
+    recorder.set_time("frame", sequence=index)
+    recorder.image("world/camera/image", image, jpeg_quality=70)
+    corners = [np.vstack([o.corners_px, o.corners_px[:1]]) for o in report.objects
+               if o.detected and o.corners_px is not None]
+    if corners:
+        recorder.lines2d("world/camera/image/markers", corners, rgba=color("marker"))
+    boxes = [np.array([[r.bbox_px[0], r.bbox_px[1]], [r.bbox_px[2], r.bbox_px[1]],
+                       [r.bbox_px[2], r.bbox_px[3]], [r.bbox_px[0], r.bbox_px[3]],
+                       [r.bbox_px[0], r.bbox_px[1]]], dtype=np.float64)
+             for r in report.seen_unknown]
+    if boxes:
+        recorder.lines2d("world/camera/image/unknown", boxes, rgba=color("unknown"))
+    if not changes:
+        return
+    for obs in report.objects:
+        if obs.changed and obs.pose is not None:
+            obj = world.get(obs.name)
+            recorder.mesh(f"world/tracked/{obs.name}", obs.pose.apply(obj.mesh.vertices),
+                          obj.mesh.faces, rgba=color("marker"), static=False)
+            recorder.text("events", f"frame {index}: {obs.name} at "
+                                    f"{np.round(obs.pose.translation, 2).tolist()} mm, "
+                                    f"{obs.deviation_mm:.2f} mm / {obs.deviation_deg:.2f} deg "
+                                    f"from nominal")
+    for u in report.unknown:
+        if u.changed and u.name in world:
+            obj = world.get(u.name)
+            recorder.mesh(f"world/unknown/{u.name}", obj.pose.apply(obj.mesh.vertices),
+                          obj.mesh.faces, rgba=color("unknown"), static=False)
+            lo, hi = u.region.aabb_mm
+            recorder.text("events", f"frame {index}: unknown obstacle {u.name} in "
+                                    f"[{lo[0]:.0f}, {lo[1]:.0f}, {lo[2]:.0f}]..[{hi[0]:.0f}, "
+                                    f"{hi[1]:.0f}, {hi[2]:.0f}] mm added to the world",
+                          level="WARN")
+    del tracker
+
+
+def _record_summary(recorder: Any, summary: DemoSummary) -> None:
+    if not recorder.enabled:
+        return
+    text = "\n".join(["# cmmvision demo", "", *[f"- {line}" for line in summary.lines()], "",
+                      "```json", json.dumps(summary.to_json(), indent=1), "```", ""])
+    recorder.document("summary", text)
+
+
+__all__ = ["run_demo", "DemoSummary", "RefusedMove", "DemoCell", "demo_cell",
+           "calibration_preset", "pose_error", "CLAMP_MOVE_LINE"]
