@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import tomllib
 from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import Any
@@ -22,23 +23,45 @@ def block_scene(folder: Path | None = None) -> Scene:
     return scene_from_dict(data, file=(folder or Path.cwd()) / "scene.toml")
 
 
+TRACKED_TOML = f"""
+units = "mm"
+
+[safety]
+clearance_mm = 5.0
+stop_mm = 0.5
+
+[tracking]
+max_height_mm = 300.0
+max_deviation_mm = 2.0
+
+[[object]]
+name = "fixture-plate"
+box_mm = [120.0, 80.0, 20.0]
+translation_mm = [250.0, 300.0, 10.0]
+euler_xyz_deg = [0.0, 0.0, 15.0]
+
+[object.marker]
+dictionary = "{DICT}"
+id = 7
+size_mm = 40.0
+translation_mm = [0.0, 0.0, 10.0]
+euler_xyz_deg = [0.0, 0.0, 0.0]
+rests_on_table = true
+
+[[object]]
+name = "riser"
+box_mm = [60.0, 60.0, 40.0]
+translation_mm = [150.0, 450.0, 20.0]
+"""
+"""A marker-tracked fixture plate and a plain riser, in the paper camera's view."""
+
+
 def tracked_scene(folder: Path | None = None) -> Scene:
-    """A marker-tracked fixture plate and a plain riser, in the paper camera's view."""
-    data = {
-        "units": "mm",
-        "safety": {"clearance_mm": 5.0, "stop_mm": 0.5},
-        "tracking": {"max_height_mm": 300.0, "max_deviation_mm": 2.0},
-        "object": [
-            {"name": "fixture-plate", "box_mm": [120.0, 80.0, 20.0],
-             "translation_mm": [250.0, 300.0, 10.0], "euler_xyz_deg": [0.0, 0.0, 15.0],
-             "marker": {"dictionary": DICT, "id": 7, "size_mm": 40.0,
-                        "translation_mm": [0.0, 0.0, 10.0], "euler_xyz_deg": [0.0, 0.0, 0.0],
-                        "rests_on_table": True}},
-            {"name": "riser", "box_mm": [60.0, 60.0, 40.0],
-             "translation_mm": [150.0, 450.0, 20.0]},
-        ],
-    }
-    return scene_from_dict(data, file=(folder or Path.cwd()) / "scene.toml")
+    """:data:`TRACKED_TOML` parsed (written to ``folder/scene.toml`` when given)."""
+    path = (folder or Path.cwd()) / "scene.toml"
+    if folder is not None:
+        path.write_text(TRACKED_TOML)
+    return scene_from_dict(tomllib.loads(TRACKED_TOML), file=path)
 
 
 def render(renderer: Any, scene: Scene, poses: Mapping[str, RigidTransform] | None = None,
