@@ -16,6 +16,12 @@ median and 95th percentile time from writing a command line to reading its
 
 The guard's latency benchmark compares guard vs direct on this server; these
 are the "direct" numbers.
+
+Then the probing accuracy against ground truth: ``PtMeas`` on a sphere of
+radius 25 mm (an exact primitive) from random directions over the upper
+hemisphere; the reported tip centre must lie at ``R + r`` from the sphere's
+centre.  Error = ``| |c - centre| - (R + r) |`` in micrometres (median, max),
+and the angle between the reported ``IJK()`` and the true surface normal.
 """
 
 from __future__ import annotations
@@ -27,6 +33,7 @@ import time
 from pathlib import Path
 
 from cmmvision.collision.scene import Scene, load_scene
+from cmmvision.ippdme.protocol import prop
 from cmmvision.ippdme.server import IppServer
 from cmmvision.ippdme.simulator import VirtualCMM
 from cmmvision.ippdme.transport import LineStream, MemoryNetwork, open_connection, server_address
@@ -99,6 +106,51 @@ async def _run(transport: str, scene: Scene | None, n: int) -> dict[str, list[fl
             await stream.aclose()
 
 
+async def _accuracy(n: int, seed: int = 7) -> tuple[list[float], list[float]]:
+    import numpy as np
+
+    from cmmvision.collision.scene import scene_from_dict
+    from cmmvision.ippdme.client import Client
+
+    centre = np.array([300.0, 300.0, 100.0])
+    radius = 25.0
+    scene = scene_from_dict({"units": "mm", "object": [
+        {"name": "sphere", "sphere_mm": radius, "translation_mm": centre.tolist()}]},
+        file=REPO / "scene.toml")
+    cmm = VirtualCMM(scene, speed_factor=1e5)
+    r_tip = cmm.tip_radius_mm
+    server = IppServer(cmm)
+    net = MemoryNetwork()
+    await net.start_server(server.handle, "cmm")
+    c = Client(await net.open_connection("cmm"))
+    await c.start_session()
+    await c.home()
+    await c.call("OnPtMeasReport", *[prop(p) for p in ("X", "Y", "Z", "IJK")])
+    rng = np.random.default_rng(seed)
+    errors_um: list[float] = []
+    angles_deg: list[float] = []
+    for _ in range(n):
+        v = rng.normal(size=3)
+        v[2] = abs(v[2]) + 0.3          # upper part: the stylus comes from above
+        v /= np.linalg.norm(v)
+        nominal = centre + (radius + rng.uniform(-1.0, 1.0)) * v
+        park = centre + (radius + 30.0) * v
+        safe_z = centre[2] + radius + 150.0
+        await c.goto(z=safe_z)
+        await c.goto(park[0], park[1], safe_z)
+        await c.goto(*park)
+        res = await c.ptmeas(*nominal, ijk=tuple(v))
+        p = np.array([res["X"], res["Y"], res["Z"]], dtype=float)
+        errors_um.append(abs(float(np.linalg.norm(p - centre)) - (radius + r_tip)) * 1e3)
+        ijk = np.array(res["IJK"], dtype=float)
+        true_n = (p - centre) / np.linalg.norm(p - centre)
+        # arctan2 of |cross| and dot: arccos is ill-conditioned at small angles
+        angles_deg.append(float(np.degrees(np.arctan2(np.linalg.norm(np.cross(ijk, true_n)),
+                                                      float(ijk @ true_n)))))
+    await c.close()
+    return errors_um, angles_deg
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--n", type=int, default=300, help="repetitions per command")
@@ -124,6 +176,12 @@ def main() -> None:
     print()
     for key in get:
         print(f"{key[0]:<6} {key[1]:<9}  GoTo/Get median ratio {goto[key] / get[key]:.1f}")
+    errs, angs = asyncio.run(_accuracy(max(20, args.n // 5)))
+    print()
+    print(f"PtMeas on a 25 mm sphere, {len(errs)} points from random directions:")
+    print(f"  radial error  median {statistics.median(errs):.2e} um   max {max(errs):.2e} um")
+    print(f"  IJK vs true normal  median {statistics.median(angs):.2e} deg   "
+          f"max {max(angs):.2e} deg")
 
 
 if __name__ == "__main__":

@@ -83,7 +83,7 @@ _RESERVED_TOOLS: Final = ("BaseTool", "UnDefTool", "NoTool", "RefTool")
 #: Time an indexing head needs per rotation, s (simulated).
 _ROTATE_S: Final = 1.0
 #: A finished search leaves the tip this far before the contact (mm), so it rests clear.
-_BACKOFF_MM: Final = 1e-4
+_BACKOFF_MM: Final = 5e-4
 #: A crashed move stops this far before the first contact (mm), where it is still clear.
 _CRASH_STOP_MM: Final = 0.005
 #: A move starting in contact may back out upward if it is free after this distance (mm).
@@ -1197,44 +1197,61 @@ class VirtualCMM:
                                              lambda obj, part: part != "tip")
         if hit is None:
             return None, n_default
-        f = self._refine_contact(a_pt, s_pt, f0, ang)
-        centre = a_pt + f * (s_pt - a_pt)
-        normal = _unit(centre - point) if point is not None else None
+        f, normal = self._refine_contact(a_pt, s_pt, f0, ang)
+        if normal is None and point is not None:
+            normal = _unit(a_pt + f * (s_pt - a_pt) - point)
         return f, (normal if normal is not None else n_default)
 
-    def _tip_distance(self, tip_mm: np.ndarray, ang: np.ndarray, within_mm: float) -> float:
+    def _tip_distance(self, tip_mm: np.ndarray, ang: np.ndarray, within_mm: float
+                      ) -> tuple[float, np.ndarray | None]:
+        """Distance from the tip sphere to the nearest surface, and that surface point."""
         try:
             c = self._engine.clearance(tip_mm, (float(ang[0]), float(ang[1])),
                                        within_mm=within_mm)
         except CollisionError:  # fcl's nearest points degenerate at a distance of ~0
-            return 0.0
+            return 0.0, None
         if c.in_contact and any(p.probe_part == "tip" for p in c.contacts):
-            return 0.0
-        return min((p.distance_mm for p in c.pairs if p.probe_part == "tip"),
-                   default=math.inf)
+            return 0.0, None
+        best = min((p for p in c.pairs if p.probe_part == "tip"),
+                   key=lambda p: p.distance_mm, default=None)
+        if best is None:
+            return math.inf, None
+        return best.distance_mm, best.point_mm
 
     def _refine_contact(self, a_pt: np.ndarray, s_pt: np.ndarray, f: float,
-                        ang: np.ndarray) -> float:
+                        ang: np.ndarray) -> tuple[float, np.ndarray | None]:
         """Sharpen the engine's first-contact fraction of the tip by conservative advancement.
 
         Starts just before the bisection's bracket (not touching) and steps
         along the search by the tip's distance to the nearest surface, which
         can never step through it, until that distance is below 1e-6 mm.
+
+        Returns
+        -------
+        fraction : float
+        normal : ndarray, shape (3,), or None
+            The surface normal at the contact: from the nearest surface point to
+            the tip centre at the last step that was still apart.
         """
         seg = float(np.linalg.norm(s_pt - a_pt))
         if seg == 0.0:
-            return f
+            return f, None
         d = (s_pt - a_pt) / seg
         s = max(0.0, f * seg - 2e-3)
+        normal = None
         for _ in range(50):
-            dist = self._tip_distance(a_pt + s * d, ang, 0.5)
+            centre = a_pt + s * d
+            dist, point = self._tip_distance(centre, ang, 0.5)
+            if point is not None and dist > 1e-9:
+                normal = _unit(centre - point)
             if dist <= 1e-6:
                 break
-            if not math.isfinite(dist) or s + dist > f * seg:
-                # nothing nearer than the bracket: keep the engine's answer
-                return f
+            if not math.isfinite(dist) or s + dist > f * seg + 0.01:
+                # no surface near the engine's contact (its collide test may call a
+                # touch some 10-100 nm early, hence the margin): keep its answer
+                return f, normal
             s += dist
-        return s / seg
+        return s / seg, normal
 
     def _travel_fraction(self, a: np.ndarray, b: np.ndarray, ang: np.ndarray) -> float:
         """How far along ``a -> b`` (0..1) the pivot stays within the travel."""

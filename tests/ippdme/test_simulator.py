@@ -501,3 +501,27 @@ def test_change_tool_into_the_part_is_a_crash_and_can_back_out(tmp_path: Path) -
         await c.goto(200, 200, 200)                      # backing out upward is allowed
         assert cmm.in_contact() is None
     run(body, cmm)
+
+
+def test_ptmeas_on_a_sphere_reports_the_radial_normal(tmp_path: Path) -> None:
+    """Probing along a direction that is not the surface normal: contact where the tip
+    sphere first touches, IJK the true normal there (not the probing direction)."""
+    centre = np.array([300.0, 300.0, 100.0])
+    scene = scene_from_dict({"units": "mm", "probe": PROBE.to_dict(), "object": [
+        {"name": "ball", "sphere_mm": 25.0, "translation_mm": centre.tolist()}]},
+        file=tmp_path / "scene.toml")
+    cmm = VirtualCMM(scene, speed_factor=500.0)
+
+    async def body(c: Client, cmm: VirtualCMM) -> None:
+        await c.home()
+        await c.goto(310, 300, 250)
+        await c.call("OnPtMeasReport", *[prop(p) for p in ("X", "Y", "Z", "IJK")])
+        # straight down, 10 mm off the ball's axis: the contact is off the pole
+        res = await c.ptmeas(310, 300, 123, ijk=(0, 0, 1))
+        p = np.array([res["X"], res["Y"], res["Z"]], dtype=float)
+        assert p[:2] == pytest.approx([310, 300], abs=1e-9)
+        assert np.linalg.norm(p - centre) == pytest.approx(27.0, abs=1e-5)
+        normal = (p - centre) / 27.0
+        assert np.array(res["IJK"], dtype=float) == pytest.approx(normal, abs=1e-5)
+        assert normal[0] > 0.3                            # clearly not the probing direction
+    run(body, cmm)
