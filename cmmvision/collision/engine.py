@@ -248,8 +248,8 @@ def _nearest_points(o1: Any, o2: Any, res: Any, d: float) -> tuple[np.ndarray, n
         a, b = (pm, ps) if mesh1 else (ps, pm)
     else:
         a, b = p, q
-    if abs(float(np.linalg.norm(a - b)) - d) > 1e-6 + 1e-6 * abs(d):
-        if abs(float(np.linalg.norm(b - a)) - d) > 1e-4 + 1e-4 * abs(d):
+    if abs(_norm(a - b) - d) > 1e-6 + 1e-6 * abs(d):
+        if abs(_norm(b - a) - d) > 1e-4 + 1e-4 * abs(d):
             raise CollisionError(f"fcl nearest points inconsistent with distance {d}")
     return a, b
 
@@ -351,6 +351,7 @@ class _Part:
     poly: ConvexPolytope | None = None  # circumscribed prism / box, in the part frame
     reference: str = "tip"
     capsule: bool = False  # its end caps lie inside the neighbours: sweep it as a capsule
+    bound: bool = False  # prism sweep (costly): pre-test on a bounding capsule sweep
 
     def center(self, ref_mm: np.ndarray) -> np.ndarray:
         return ref_mm * self.follows + self.offset_mm
@@ -520,6 +521,7 @@ class Engine:
                                    prism_sides(pp.radius_mm, self.sagitta_mm))
                 part.capsule = k + 1 < len(specs) and _holds_cap(specs[k - 1], pp.radius_mm) \
                     and _holds_cap(specs[k + 1], pp.radius_mm)
+                part.bound = not part.capsule
             part.obj = fcl.CollisionObject(geom, _tf(rot, np.zeros(3)))
             parts.append(part)
         machine = self.world.machine if self.use_machine else None
@@ -581,6 +583,8 @@ class Engine:
         parts = self._parts(head_angles_deg)
         contacts: list[PairClearance] = []
         pending: list[tuple[float, _Part, int]] = []
+        overlap: list[tuple[_Part, Any, np.ndarray]] = []
+        touched: set[str] = set()
         table_pairs: list[PairClearance] = []
         for part in parts:
             c = part.center(tip)
@@ -602,10 +606,27 @@ class Engine:
                 ob = self._obstacles[self._names[i]]
                 if ob.name in part.ignore:
                     continue
-                if lb[i] <= 0.0 and (collide(part.obj, ob.fcl) or ob.contains(c)):
-                    contacts.append(PairClearance(ob.name, part.name, 0.0, True))
-                    continue
+                if lb[i] <= 0.0:
+                    if collide(part.obj, ob.fcl):
+                        contacts.append(PairClearance(ob.name, part.name, 0.0, True))
+                        touched.add(ob.name)
+                        continue
+                    overlap.append((part, ob, c))
                 pending.append((float(lb[i]), part, int(i)))
+        # a part without surface contact is wholly inside or outside a solid; the
+        # probe's parts are joined, so one point (the tip) decides for all of them
+        inside: dict[str, bool] = {}
+        for part, ob, c in overlap:
+            if ob.name in touched and part.reference == "tip":
+                continue
+            if part.reference == "tip":
+                if ob.name not in inside:
+                    inside[ob.name] = ob.contains(tip)
+                hit = inside[ob.name]
+            else:
+                hit = ob.contains(c)
+            if hit:
+                contacts.append(PairClearance(ob.name, part.name, 0.0, True))
         pending.sort(key=lambda x: x[0])
         best = min((p.distance_mm for p in table_pairs), default=math.inf)
         pairs: list[PairClearance] = list(p for p in table_pairs if p.distance_mm < within)
@@ -614,9 +635,15 @@ class Engine:
             if p.distance_mm == best and p.point_mm is not None and p.probe_point_mm is not None:
                 closest = Closest(TABLE, p.probe_part, best, p.point_mm, p.probe_point_mm)
         for lb_i, part, i in pending:
-            if lb_i >= max(best, within):
+            bound = max(best, within)
+            if lb_i >= bound:
                 break
             ob = self._obstacles[self._names[i]]
+            c = part.center(tip)
+            if math.isfinite(bound) and not _collide_any(
+                    self._inflated(part, c, np.zeros(3), bound), ob.fcl):
+                continue  # at least `bound` away
+            part.obj.setTranslation(c)
             d, a, b = distance(part.obj, ob.fcl)
             if d < within:
                 pairs.append(PairClearance(ob.name, part.name, d, False, b, a))
@@ -639,7 +666,7 @@ class Engine:
         half = 0.5 * (part.local_z1 - part.local_z0)
         end = c - np.sign(u[2]) * half * u if u[2] != 0 else c
         w = np.array([u[0] * u[2], u[1] * u[2], u[2] * u[2] - 1.0])  # -z with u removed
-        n = np.linalg.norm(w)
+        n = _norm(w)
         return end + (w / n * part.radius_mm if n > 1e-12 else np.zeros(3))
 
     # ---------------------------------------------------------------- moves
@@ -651,7 +678,7 @@ class Engine:
         (a capsule swept: a parallelepiped slab plus three capsules) and for
         boxes; a conservative circumscribed prism sweep otherwise.
         """
-        length = float(np.linalg.norm(d))
+        length = _norm(d)
         if length == 0.0:
             part.obj.setTranslation(start_c)
             return [part.obj]
@@ -663,7 +690,7 @@ class Engine:
             u = part.axis()
             along = float(d @ u)
             across = d - along * u
-            if np.linalg.norm(across) <= 1e-9 * max(1.0, length):
+            if _norm(across) <= 1e-9 * max(1.0, length):
                 total = (part.local_z1 - part.local_z0) + abs(along)
                 return [fcl.CollisionObject(fcl.Cylinder(part.radius_mm, total),
                                             _tf(part.rotation, start_c + 0.5 * d))]
@@ -675,6 +702,48 @@ class Engine:
         poly = sweep_polytope(part.poly, d_local)
         return [fcl.CollisionObject(convex_geometry(poly.vertices, poly.faces),
                                     _tf(part.rotation, start_c))]
+
+    def _inflated(self, part: _Part, c0: np.ndarray, pd: np.ndarray, m: float) -> list[Any]:
+        """fcl objects containing every point within ``m`` of the part's sweep.
+
+        No collision with them proves the sweep's distance is at least ``m``
+        (a collide costs about 10 us even on large meshes, a distance 0.3-2 ms):
+        the branch and bound uses it to skip pairs that cannot beat the best
+        distance so far, and the verdict to skip pairs beyond ``clearance_mm``.
+        Exact (capsules of radius ``r + m``) for the tip and a capsule stylus,
+        a bounding capsule or box otherwise.
+        """
+        u = part.axis()
+        if part.kind == "sphere":
+            if not np.any(pd):
+                return [fcl.CollisionObject(fcl.Sphere(part.radius_mm + m), _tf(np.eye(3), c0))]
+            return [_capsule(c0, c0 + pd, part.radius_mm + m)]
+        if part.kind == "cylinder":
+            p0, p1 = c0 + part.local_z0 * u, c0 + part.local_z1 * u
+            if not np.any(pd):
+                return [_capsule(p0, p1, part.radius_mm + m)]
+            return _swept_capsule(p0, p1, part.radius_mm + m, pd, start_edge=not part.capsule)
+        size = 2.0 * part.half_mm + 2.0 * m
+        if not np.any(pd):
+            return [fcl.CollisionObject(fcl.Box(*size), _tf(part.rotation, c0))]
+        poly = sweep_polytope(box_polytope(size), part.rotation.T @ pd)
+        return [fcl.CollisionObject(convex_geometry(poly.vertices, poly.faces),
+                                    _tf(part.rotation, c0))]
+
+    def _bound_sweep(self, part: _Part, c0: np.ndarray, pd: np.ndarray) -> list[Any]:
+        """A cheap superset of the part's sweep: its bounding capsule swept (exactly)."""
+        u = part.axis()
+        return _swept_capsule(c0 + part.local_z0 * u, c0 + part.local_z1 * u, part.radius_mm,
+                              pd, start_edge=True)
+
+    def _pair_collides(self, part: _Part, ob: Any, c0: np.ndarray, pd: np.ndarray,
+                       swept: Callable[[_Part, np.ndarray, np.ndarray], list[Any]]) -> bool:
+        """Surface contact of a swept part; parts with costly sweeps are pre-tested on a
+        bounding capsule sweep (no contact there, no contact at all)."""
+        if part.bound and _norm(pd) > 0.0 and \
+                not _collide_any(self._bound_sweep(part, c0, pd), ob.fcl):
+            return False
+        return _collide_any(swept(part, c0, pd), ob.fcl)
 
     def check_move(self, start_mm: Sequence[float] | np.ndarray,
                    end_mm: Sequence[float] | np.ndarray,
@@ -715,6 +784,8 @@ class Engine:
         table_best = (math.inf, None)  # type: tuple[float, _Part | None]
         limit = math.inf if clearance else safety.clearance_mm
         swept_cache: dict[str, list[Any]] = {}
+        overlap: list[tuple[_Part, Any, np.ndarray]] = []
+        touched: set[str] = set()
 
         def swept(part: _Part, c0: np.ndarray, pd: np.ndarray) -> list[Any]:
             sw = swept_cache.get(part.name)
@@ -742,11 +813,25 @@ class Engine:
                 ob = self._obstacles[self._names[i]]
                 if ob.name in part.ignore or (skip and skip(ob.name, part.name)):
                     continue
-                if lb[i] <= 0.0 and (_collide_any(swept(part, c0, pd), ob.fcl)
-                                     or ob.contains(c0)):
-                    touches.append((ob.name, part, ob))
-                    continue
+                if lb[i] <= 0.0:
+                    if self._pair_collides(part, ob, c0, pd, swept):
+                        touches.append((ob.name, part, ob))
+                        touched.add(ob.name)
+                        continue
+                    overlap.append((part, ob, c0))
                 near.append((float(lb[i]), part, (c0, pd), ob))
+        if not touches:
+            # no surface contact: the (joined) probe is wholly inside or outside
+            inside: dict[str, bool] = {}
+            for part, ob, c0 in overlap:
+                if part.reference == "tip":
+                    if ob.name not in inside:
+                        inside[ob.name] = ob.contains(a)
+                    hit = inside[ob.name]
+                else:
+                    hit = ob.contains(c0)
+                if hit:
+                    touches.append((ob.name, part, ob))
         if touches:
             first = self._first_contact(a, d, touches)
             return MoveCheck("collision", 0.0, first, None, a, b, ab_t)
@@ -757,8 +842,12 @@ class Engine:
         near.sort(key=lambda x: x[0])
         measured: list[tuple[float, _Part, Any]] = []
         for lb_i, part, (c0, pd), ob in near:
-            if lb_i >= best:
+            bound = best if clearance else min(best, safety.clearance_mm)
+            if lb_i >= bound:
                 break
+            if math.isfinite(bound) and not _collide_any(self._inflated(part, c0, pd, bound),
+                                                         ob.fcl):
+                continue  # this pair is at least `bound` away
             dist, pa, pb = _distance_min(swept(part, c0, pd), ob.fcl)
             measured.append((dist, part, ob))
             if dist < best:
@@ -773,7 +862,8 @@ class Engine:
             done = {(id(m[1]), id(m[2])) for m in measured}
             within_pairs = [(m[1], m[2]) for m in measured if m[0] < stop]
             for lb_i, part, (c0, pd), ob in near:
-                if lb_i < stop and (id(part), id(ob)) not in done:
+                if lb_i < stop and (id(part), id(ob)) not in done and \
+                        _collide_any(self._inflated(part, c0, pd, stop), ob.fcl):
                     if _distance_min(swept(part, c0, pd), ob.fcl)[0] < stop:
                         within_pairs.append((part, ob))
             contact = self._first_within(a, d, within_pairs, table_best, stop)
@@ -1121,18 +1211,21 @@ def _holds_cap(neighbour: Any, radius: float) -> bool:
     return bool(neighbour.radius_mm >= radius and neighbour.length_mm >= radius)
 
 
-def _swept_capsule(p0: np.ndarray, p1: np.ndarray, r: float, d: np.ndarray) -> list[Any]:
+def _swept_capsule(p0: np.ndarray, p1: np.ndarray, r: float, d: np.ndarray, *,
+                   start_edge: bool = False) -> list[Any]:
     """The capsule ``[p0, p1] (+) ball(r)`` swept by ``d``, exactly, as fcl objects.
 
     The sweep is ``parallelogram (+) ball(r)``: the parallelogram thickened by
     ``r`` on both sides (a parallelepiped) together with capsules on its
-    edges.  The edge ``[p0, p0 + d]`` is left out: it lies inside the tip's
-    own sweep (the tip's radius is at least ``r``).
+    edges.  The edge ``[p0, p0 + d]`` is left out unless ``start_edge``: for
+    a stylus it lies inside the tip's own sweep (the tip's radius is at least ``r``).
     """
     axis = p1 - p0
-    n = np.cross(axis, d)
+    n = _cross(axis, d)
     out = [_capsule(p0, p1, r), _capsule(p0 + d, p1 + d, r), _capsule(p1, p1 + d, r)]
-    nn = float(np.linalg.norm(n))
+    if start_edge:
+        out.append(_capsule(p0, p0 + d, r))
+    nn = _norm(n)
     if nn > 1e-12:
         n = n / nn * r
         c = _SLAB.vertices  # (8, 3) in {-1, 1}^3: x -> axis, y -> d, z -> normal
@@ -1144,7 +1237,7 @@ def _swept_capsule(p0: np.ndarray, p1: np.ndarray, r: float, d: np.ndarray) -> l
 
 def _capsule(p0: np.ndarray, p1: np.ndarray, r: float) -> Any:
     axis = p1 - p0
-    length = float(np.linalg.norm(axis))
+    length = _norm(axis)
     if length == 0.0:
         return fcl.CollisionObject(fcl.Sphere(r), _tf(np.eye(3), p0))
     return fcl.CollisionObject(fcl.Capsule(r, length),
@@ -1168,7 +1261,7 @@ def _distance_min(objs: list[Any], other: Any) -> tuple[float, np.ndarray, np.nd
 
 def _fraction_tol(d: np.ndarray) -> float:
     """Bisection tolerance on the fraction: 1e-4, finer for long moves (<= 1 um)."""
-    length = float(np.linalg.norm(d))
+    length = _norm(d)
     return min(1e-4, 1e-3 / length) if length > 0 else 1e-4
 
 
@@ -1186,12 +1279,23 @@ def _bisect(pred: Callable[[float], bool], upper: float, tol: float) -> float:
     return hi
 
 
+def _cross(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """Cross product of two 3-vectors (np.cross costs ~10 us of argument handling)."""
+    a0, a1, a2 = float(a[0]), float(a[1]), float(a[2])
+    b0, b1, b2 = float(b[0]), float(b[1]), float(b[2])
+    return np.array([a1 * b2 - a2 * b1, a2 * b0 - a0 * b2, a0 * b1 - a1 * b0])
+
+
+def _norm(v: np.ndarray) -> float:
+    return math.sqrt(float(v[0]) ** 2 + float(v[1]) ** 2 + float(v[2]) ** 2)
+
+
 def _frame_z(z: np.ndarray) -> np.ndarray:
     """A rotation whose third column is the unit vector ``z``."""
     helper = np.array([1.0, 0.0, 0.0]) if abs(z[0]) < 0.9 else np.array([0.0, 1.0, 0.0])
-    x = np.cross(helper, z)
-    x /= np.linalg.norm(x)
-    y = np.cross(z, x)
+    x = _cross(helper, z)
+    x /= _norm(x)
+    y = _cross(z, x)
     return np.column_stack([x, y, z])
 
 

@@ -1,0 +1,225 @@
+"""Speed of the collision engine against raw python-fcl and dense sampling.
+
+Run from the repository root (takes about a minute; one core)::
+
+    .venv/bin/python benchmarks/bench_collision.py [--sizes 1k,20k,200k,1M] [--queries 200]
+
+For closed bumpy spheres of about 1k, 20k, 200k and 1M triangles (the part is
+a BVH mesh, the probe a 4 mm tip, a 50 x 2.5 mm stylus and a 60 x 25 mm body)
+it prints, per scene:
+
+* BVH build time (first sync) and the reload time of the same mesh (cache hit);
+* median times of ``Engine.clearance`` (one position), ``Engine.check_move``
+  without clearance (the verdict) and with the minimum clearance, for
+  positions and 1-30 mm moves 0.5-10 mm off the surface;
+* beside each, the median time of the raw python-fcl ``collide`` /
+  ``distance`` calls that query made (recorded, then replayed on the same
+  objects), and their ratio (the wrapper's overhead);
+* beside the move check, dense sampling of the same moves (fcl distance of the
+  probe at every 0.02 mm), extrapolated from a timed subset, and the speed-up;
+* in a separate process, the peak resident memory with the 1M-triangle scene
+  loaded and queried.
+
+Targets (median, one core, 200k scene): verdict < 1 ms, with minimum
+clearance < 3 ms, overhead < 1.5x; BVH build of 1M < 5 s and cached.
+"""
+
+from __future__ import annotations
+
+import argparse
+import resource
+import subprocess
+import sys
+import time
+from typing import Any
+
+import numpy as np
+import trimesh
+
+from cmmvision.collision import engine as engine_mod
+from cmmvision.collision.engine import Engine
+from cmmvision.collision.probe import ProbeSpec
+from cmmvision.collision.scene import Safety
+from cmmvision.collision.world import World, WorldObject
+from cmmvision.frames import RigidTransform
+
+SIZES = {"1k": 16, "20k": 71, "200k": 224, "1M": 500}
+PROBE = ProbeSpec()
+
+
+def bumpy_sphere(count: int) -> trimesh.Trimesh:
+    """A closed UV sphere (radius ~100 mm, 4 count^2 triangles) with 3 mm bumps."""
+    m = trimesh.creation.uv_sphere(radius=100.0, count=[count, count])
+    v = m.vertices
+    r = 100.0 + 3.0 * np.sin(v[:, 0] / 7.0) * np.cos(v[:, 1] / 9.0)
+    m.vertices = v / np.linalg.norm(v, axis=1, keepdims=True) * r[:, None]
+    return m
+
+
+def world_of(mesh: trimesh.Trimesh) -> World:
+    pose = RigidTransform(np.eye(3), [0.0, 0.0, 0.0])
+    return World([WorldObject("part", "mesh", mesh, pose)], probe=PROBE,
+                 safety=Safety(clearance_mm=5.0, stop_mm=0.5), table_z_mm=-1000.0)
+
+
+def near_positions(rng: np.random.Generator, n: int) -> np.ndarray:
+    """Tip centres 0.5-10 mm above the upper half of the sphere (stylus pointing away)."""
+    d = rng.normal(size=(n, 3))
+    d[:, 2] = np.abs(d[:, 2]) + 0.3
+    d /= np.linalg.norm(d, axis=1, keepdims=True)
+    return d * (103.0 + 2.0 + rng.uniform(0.5, 10.0, size=(n, 1)))
+
+
+class Recorder:
+    """Records the raw fcl calls the engine makes (arguments and transforms)."""
+
+    def __init__(self) -> None:
+        self.calls: list[tuple[str, Any, Any, Any, Any]] = []
+        self._fcl = engine_mod.fcl
+
+    def __getattr__(self, name: str) -> Any:
+        return getattr(self._fcl, name)
+
+    def collide(self, o1: Any, o2: Any, req: Any, res: Any) -> Any:
+        self.calls.append(("c", o1, o2, o1.getTransform(), req))
+        return self._fcl.collide(o1, o2, req, res)
+
+    def distance(self, o1: Any, o2: Any, req: Any, res: Any) -> Any:
+        self.calls.append(("d", o1, o2, o1.getTransform(), req))
+        return self._fcl.distance(o1, o2, req, res)
+
+
+def replay(calls: list[tuple[str, Any, Any, Any, Any]]) -> float:
+    """Time the recorded raw calls (setTransform of the moving object + the call)."""
+    fcl = engine_mod.fcl
+    t0 = time.perf_counter()
+    for kind, o1, o2, tf, req in calls:
+        o1.setTransform(tf)
+        if kind == "c":
+            fcl.collide(o1, o2, req, fcl.CollisionResult())
+        else:
+            fcl.distance(o1, o2, req, fcl.DistanceResult())
+    return time.perf_counter() - t0
+
+
+def timed(fn: Any, args_list: list[tuple[Any, ...]]) -> tuple[np.ndarray, np.ndarray]:
+    """Per-query wall time of ``fn`` and of the raw fcl calls it made."""
+    wall, raw = [], []
+    for args in args_list:
+        t0 = time.perf_counter()
+        fn(*args)
+        wall.append(time.perf_counter() - t0)
+    rec = Recorder()
+    engine_mod.fcl = rec  # type: ignore[assignment]
+    try:
+        per_query = []
+        for args in args_list:
+            rec.calls = []
+            fn(*args)
+            per_query.append(list(rec.calls))
+    finally:
+        engine_mod.fcl = rec._fcl
+    for calls in per_query:
+        raw.append(min(replay(calls) for _ in range(3)))
+    return np.array(wall), np.array(raw)
+
+
+def dense_move(engine: Engine, a: np.ndarray, b: np.ndarray, step_mm: float = 0.02,
+               limit: int | None = None) -> tuple[float, int]:
+    """Dense sampling of a move with fcl distances of the probe (time of ``limit`` samples)."""
+    fcl = engine_mod.fcl
+    parts = engine._parts(None)[:3]
+    part = engine._obstacles["part"]
+    n = int(np.ceil(np.linalg.norm(b - a) / step_mm)) + 1
+    ts = np.linspace(0.0, 1.0, n)[: limit or n]
+    t0 = time.perf_counter()
+    for t in ts:
+        p = a + t * (b - a)
+        for q in parts:
+            q.obj.setTranslation(q.center(p))
+            res = fcl.CollisionResult()
+            if not fcl.collide(q.obj, part.fcl, fcl.CollisionRequest(), res):
+                fcl.distance(q.obj, part.fcl, fcl.DistanceRequest(True), fcl.DistanceResult())
+    return (time.perf_counter() - t0) / len(ts) * n, n
+
+
+def bench_scene(label: str, count: int, queries: int, rng: np.random.Generator) -> dict:
+    mesh = bumpy_sphere(count)
+    tri = len(mesh.faces)
+    engine_mod._BVH_CACHE.clear()
+    engine_mod._OCCUPANCY_CACHE.clear()
+    world = world_of(mesh)
+    engine = Engine(world)
+    t0 = time.perf_counter()
+    engine._sync()
+    build = time.perf_counter() - t0
+    t0 = time.perf_counter()
+    Engine(world_of(mesh))._sync()  # a reload of the same mesh: the BVH comes from the cache
+    reload = time.perf_counter() - t0
+    pos = near_positions(rng, queries)
+    dirs = rng.normal(size=(queries, 3))
+    dirs /= np.linalg.norm(dirs, axis=1, keepdims=True)
+    ends = pos + dirs * rng.uniform(1.0, 30.0, size=(queries, 1))
+    engine.clearance(pos[0])  # warm-up (part templates, occupancy scene)
+    engine.check_move(pos[0], ends[0])
+    c_wall, c_raw = timed(lambda p: engine.clearance(p), [(p,) for p in pos])
+    v_wall, v_raw = timed(lambda a, b: engine.check_move(a, b, clearance=False),
+                          list(zip(pos, ends)))
+    m_wall, m_raw = timed(lambda a, b: engine.check_move(a, b), list(zip(pos, ends)))
+    statuses = [engine.check_move(a, b).status for a, b in zip(pos, ends)]
+    dense = [dense_move(engine, a, b, limit=40)[0] for a, b in zip(pos[:10], ends[:10])]
+    return {"scene": label, "triangles": tri, "build_s": build, "reload_s": reload,
+            "clear_ms": np.median(c_wall) * 1e3, "clear_raw_ms": np.median(c_raw) * 1e3,
+            "verdict_ms": np.median(v_wall) * 1e3, "verdict_raw_ms": np.median(v_raw) * 1e3,
+            "move_ms": np.median(m_wall) * 1e3, "move_raw_ms": np.median(m_raw) * 1e3,
+            "dense_ms": float(np.median(dense)) * 1e3,
+            "collisions": sum(s == "collision" for s in statuses), "queries": queries}
+
+
+def memory_child() -> None:
+    """Load and query the 1M-triangle scene; print the peak RSS in MiB."""
+    mesh = bumpy_sphere(SIZES["1M"])
+    engine = Engine(world_of(mesh))
+    p = near_positions(np.random.default_rng(1), 20)
+    for a in p:
+        engine.clearance(a)
+        engine.check_move(a, a + [5.0, 0.0, -2.0])
+    print(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0)
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("--sizes", default="1k,20k,200k,1M")
+    ap.add_argument("--queries", type=int, default=200)
+    ap.add_argument("--memory-child", action="store_true", help=argparse.SUPPRESS)
+    args = ap.parse_args()
+    if args.memory_child:
+        memory_child()
+        return
+    rng = np.random.default_rng(2026)
+    rows = [bench_scene(s, SIZES[s], args.queries, rng) for s in args.sizes.split(",")]
+    head = ["scene", "triangles", "BVH build s", "reload s", "clearance ms", "raw ms", "ratio",
+            "verdict ms", "raw ms", "ratio", "move+clear ms", "raw ms", "ratio",
+            "dense 0.02 mm ms", "speed-up", "collisions"]
+    table = [[r["scene"], str(r["triangles"]), f"{r['build_s']:.2f}", f"{r['reload_s']:.4f}",
+              f"{r['clear_ms']:.3f}", f"{r['clear_raw_ms']:.3f}",
+              f"{r['clear_ms'] / r['clear_raw_ms']:.2f}",
+              f"{r['verdict_ms']:.3f}", f"{r['verdict_raw_ms']:.3f}",
+              f"{r['verdict_ms'] / r['verdict_raw_ms']:.2f}",
+              f"{r['move_ms']:.3f}", f"{r['move_raw_ms']:.3f}",
+              f"{r['move_ms'] / r['move_raw_ms']:.2f}",
+              f"{r['dense_ms']:.1f}", f"{r['dense_ms'] / r['move_ms']:.0f}x",
+              f"{r['collisions']}/{r['queries']}"] for r in rows]
+    widths = [max(len(h), *(len(row[i]) for row in table)) for i, h in enumerate(head)]
+    print("  ".join(h.rjust(w) for h, w in zip(head, widths)))
+    for row in table:
+        print("  ".join(c.rjust(w) for c, w in zip(row, widths)))
+    if "1M" in args.sizes.split(","):
+        out = subprocess.run([sys.executable, __file__, "--memory-child"], capture_output=True,
+                             text=True, check=True)
+        print(f"peak resident memory, 1M-triangle scene loaded and queried: "
+              f"{float(out.stdout.strip()):.0f} MiB")
+
+
+if __name__ == "__main__":
+    main()
