@@ -135,12 +135,16 @@ class WorkspaceFrame:
         Camera-frame z of that point, mm (``inf`` for nothing).
     names : tuple of str
         Body names, in the order of ``body_index - 1``.
+    radiance : ndarray, shape (H, W), float64, or None
+        The anti-aliased shade before exposure, blur and noise (0..1), kept so that
+        :meth:`WorkspaceRenderer.render_moving` can draw moving parts over it.
     """
 
     image: np.ndarray
     body_index: np.ndarray
     depth_mm: np.ndarray
     names: tuple[str, ...]
+    radiance: np.ndarray | None = field(default=None, repr=False)
 
 
 @dataclass
@@ -206,6 +210,7 @@ class WorkspaceRenderer:
         self._table_n = cmm2camera.rotation[:, 2].copy()
         self._table_d = float(self._table_n @ cmm2camera.translation)
         self._build_ray_spline(int(ray_grid_px))
+        self._ranges: tuple[np.ndarray, ...] | None = None
         self._tex_map = _table_texture_map(self.table_texture)
 
     # ---------------------------------------------------------------- rays
@@ -430,18 +435,149 @@ class WorkspaceRenderer:
                 sv = (rows[:, None] + ov.ravel()[None, :]).ravel()
                 sub = self._shade(self.rays_px(su, sv), setup)
                 value[rows, cols] = sub.value.reshape(-1, ss * ss).mean(axis=1)
-        img: np.ndarray = value * exposure
-        if blur_sigma_px > 0:
-            img = np.asarray(cv2.GaussianBlur(img, (0, 0), blur_sigma_px), dtype=np.float64)
-        if noise_sigma > 0:
-            img = img + rng.normal(0.0, noise_sigma, img.shape)
-        image = np.clip(np.round(img), 0, 255).astype(np.uint8)
         return WorkspaceFrame(
-            image=image,
+            image=_capture(value, exposure, blur_sigma_px, noise_sigma, rng),
             body_index=first.index.reshape(h, w),
             depth_mm=first.depth.reshape(h, w),
             names=tuple(b.name for b in bodies),
+            radiance=value,
         )
+
+    def render_moving(
+        self,
+        base: WorkspaceFrame,
+        moving: Sequence[Body],
+        *,
+        noise_sigma: float = 1.0,
+        blur_sigma_px: float = 0.5,
+        exposure: float = 255.0,
+        rng: np.random.Generator | None = None,
+    ) -> WorkspaceFrame:
+        """Draw moving bodies (the machine at a position) over a rendered static frame.
+
+        Only the rays inside the moving bodies' projected bounding rectangle are
+        cast; a pixel takes a moving body's shade where it is nearer than the base
+        frame's surface.  Edge pixels are supersampled against the moving bodies
+        and blended with the base radiance by their covered fraction.  Much faster
+        than :meth:`render` for a machine moving over a static scene (a live
+        simulated camera).  Moving bodies cast no light changes on the static scene
+        (the renderer has no shadows anyway).
+
+        Parameters
+        ----------
+        base : WorkspaceFrame
+            From :meth:`render` of the static scene (it must carry ``radiance``).
+        moving : sequence of Body
+        noise_sigma, blur_sigma_px, exposure, rng
+            As for :meth:`render`.
+
+        Returns
+        -------
+        WorkspaceFrame
+            Moving bodies numbered after the base frame's names.
+        """
+        if base.radiance is None:
+            raise ValueError("the base frame has no radiance (render it with render())")
+        rng = np.random.default_rng(0) if rng is None else rng
+        value = base.radiance.copy()
+        index = base.body_index.copy()
+        depth = base.depth_mm.copy()
+        rect = self._rectangle(moving)
+        if rect is not None:
+            o3d = _open3d()
+            i0, i1, j0, j1 = rect
+            scene = o3d.t.geometry.RaycastingScene()
+            albedo = np.array([b.albedo for b in moving])
+            for b in moving:
+                v = (self.cmm2camera @ b.pose).apply(np.asarray(b.mesh.vertices, dtype=np.float64))
+                scene.add_triangles(o3d.core.Tensor(v.astype(np.float32)),
+                                    o3d.core.Tensor(np.asarray(b.mesh.faces, dtype=np.uint32)))
+            hh, ww = i1 - i0, j1 - j0
+            dirs = self._pixel_dirs.reshape(self.camera.height, self.camera.width, 3)[
+                i0:i1, j0:j1].reshape(-1, 3)
+            base_depth = depth[i0:i1, j0:j1].reshape(-1)
+
+            def cast(d: np.ndarray, limit: np.ndarray) -> tuple[np.ndarray, np.ndarray,
+                                                                 np.ndarray, np.ndarray]:
+                rays = np.zeros((len(d), 6), dtype=np.float32)
+                rays[:, 3:] = d
+                hit = scene.cast_rays(o3d.core.Tensor(rays))
+                t = hit["t_hit"].numpy().astype(np.float64)
+                z = t * d[:, 2]
+                ok = np.isfinite(t) & (z < limit)
+                gid = hit["geometry_ids"].numpy().astype(np.int64)
+                nrm = hit["primitive_normals"].numpy().astype(np.float64)
+                shade = np.zeros(len(d))
+                if ok.any():
+                    lam = np.abs(nrm[ok] @ self.light_cam)
+                    shade[ok] = albedo[gid[ok]] * (self.ambient + (1 - self.ambient) * lam)
+                return ok, shade, z, gid
+
+            ok, shade, z, gid = cast(dirs, base_depth)
+            ok2 = ok.reshape(hh, ww)
+            sub_v = value[i0:i1, j0:j1]
+            sub_v[ok2] = shade.reshape(hh, ww)[ok2]
+            idx = index[i0:i1, j0:j1]
+            idx[ok2] = (len(base.names) + 1 + gid.reshape(hh, ww))[ok2]
+            dep = depth[i0:i1, j0:j1]
+            dep[ok2] = z.reshape(hh, ww)[ok2]
+            if self.supersample > 1 and ok.any():
+                code = np.where(ok2, gid.reshape(hh, ww), -1)
+                edge = np.zeros((hh, ww), dtype=bool)
+                dv = code[1:, :] != code[:-1, :]
+                dh = code[:, 1:] != code[:, :-1]
+                edge[1:, :] |= dv
+                edge[:-1, :] |= dv
+                edge[:, 1:] |= dh
+                edge[:, :-1] |= dh
+                edge = cv2.dilate(edge.astype(np.uint8), np.ones((3, 3), np.uint8)).astype(bool)
+                rows, cols = np.nonzero(edge)
+                if len(rows):
+                    ss = self.supersample
+                    off = (np.arange(ss) + 0.5) / ss - 0.5
+                    ou, ov = np.meshgrid(off, off)
+                    su = (cols[:, None] + j0 + ou.ravel()[None, :]).ravel()
+                    sv = (rows[:, None] + i0 + ov.ravel()[None, :]).ravel()
+                    limit = np.repeat(base.depth_mm[i0:i1, j0:j1][rows, cols], ss * ss)
+                    s_ok, s_shade, _, _ = cast(self.rays_px(su, sv), limit)
+                    s_ok = s_ok.reshape(-1, ss * ss)
+                    s_shade = s_shade.reshape(-1, ss * ss)
+                    frac = s_ok.mean(axis=1)
+                    hit_mean = np.where(frac > 0, (s_shade * s_ok).sum(axis=1)
+                                        / np.maximum(s_ok.sum(axis=1), 1), 0.0)
+                    under = base.radiance[i0:i1, j0:j1][rows, cols]
+                    sub_v[rows, cols] = frac * hit_mean + (1 - frac) * under
+        return WorkspaceFrame(
+            image=_capture(value, exposure, blur_sigma_px, noise_sigma, rng),
+            body_index=index, depth_mm=depth,
+            names=base.names + tuple(b.name for b in moving), radiance=value)
+
+    def _rectangle(self, bodies: Sequence[Body]) -> tuple[int, int, int, int] | None:
+        """Pixel rows/cols ``(i0, i1, j0, j1)`` that may see any of the bodies, or None."""
+        if not bodies:
+            return None
+        if self._ranges is None:
+            n = self._norm
+            self._ranges = (n[..., 0].min(axis=0), n[..., 0].max(axis=0),
+                            n[..., 1].min(axis=1), n[..., 1].max(axis=1))
+        cx0, cx1, ry0, ry1 = self._ranges
+        pts = []
+        for b in bodies:
+            lo, hi = np.asarray(b.mesh.bounds[0], float), np.asarray(b.mesh.bounds[1], float)
+            c = np.array([[x, y, z] for x in (lo[0], hi[0]) for y in (lo[1], hi[1])
+                          for z in (lo[2], hi[2])])
+            pts.append(_clip_front((self.cmm2camera @ b.pose).apply(c)))
+        cam_pts = np.vstack(pts)
+        if len(cam_pts) == 0:
+            return None
+        xy = cam_pts[:, :2] / cam_pts[:, 2:3]
+        grow = 2.0 / self.camera.focal_px
+        lo_xy, hi_xy = xy.min(axis=0) - grow, xy.max(axis=0) + grow
+        cols = np.nonzero((cx1 >= lo_xy[0]) & (cx0 <= hi_xy[0]))[0]
+        rows = np.nonzero((ry1 >= lo_xy[1]) & (ry0 <= hi_xy[1]))[0]
+        if len(rows) == 0 or len(cols) == 0:
+            return None
+        return int(rows[0]), int(rows[-1]) + 1, int(cols[0]), int(cols[-1]) + 1
 
     def point_cloud(self, frame: WorkspaceFrame, *, step: int = 1,
                     noise_mm: float = 0.0, rng: np.random.Generator | None = None) -> np.ndarray:
@@ -493,6 +629,32 @@ def machine_bodies(machine: Any, pivot_mm: Any, *, albedo: float = 0.75) -> list
 
     return [Body(f"machine/{part.name}", mesh, albedo=albedo)
             for part, mesh in zip(machine.parts, machine_meshes(machine, pivot_mm))]
+
+
+def _clip_front(cam_pts: np.ndarray, near: float = 1.0) -> np.ndarray:
+    """The 8 box corners (camera frame) clipped at z = near: corners in front + edge crossings."""
+    front = cam_pts[cam_pts[:, 2] > near]
+    cross = []
+    for a in range(8):
+        for b in range(a + 1, 8):
+            if bin(a ^ b).count("1") != 1:
+                continue
+            za, zb = cam_pts[a, 2], cam_pts[b, 2]
+            if (za - near) * (zb - near) < 0:
+                t = (near - za) / (zb - za)
+                cross.append(cam_pts[a] + t * (cam_pts[b] - cam_pts[a]))
+    return np.vstack([front, *cross]) if cross else front
+
+
+def _capture(value: np.ndarray, exposure: float, blur_sigma_px: float, noise_sigma: float,
+             rng: np.random.Generator) -> np.ndarray:
+    """Radiance -> the captured 8-bit image: exposure, lens blur, noise, rounding."""
+    img: np.ndarray = value * exposure
+    if blur_sigma_px > 0:
+        img = np.asarray(cv2.GaussianBlur(img, (0, 0), blur_sigma_px), dtype=np.float64)
+    if noise_sigma > 0:
+        img = img + rng.normal(0.0, noise_sigma, img.shape)
+    return np.clip(np.round(img), 0, 255).astype(np.uint8)
 
 
 _TEX_MM = 2.0

@@ -121,3 +121,26 @@ def test_noise_is_seeded(renderer):
     assert np.array_equal(a, b)
     assert not np.array_equal(a, c)
     assert 0.5 < np.std(a.astype(float) - c.astype(float)) / np.sqrt(2) < 1.5
+
+
+def test_render_moving_matches_a_full_render(renderer):
+    from pathlib import Path
+
+    from cmmvision.collision.machine import load_machine
+    from cmmvision.sim.workspace import machine_bodies
+
+    bridge = Path(__file__).resolve().parents[2] / "models" / "cmm" / "bridge.toml"
+    parts = machine_bodies(load_machine(bridge), (450.0, 250.0, 200.0))
+    box = trimesh.creation.box((80.0, 60.0, 40.0))
+    static = [Body("b", box, RigidTransform.from_euler_xyz_deg((0, 0, 10), (380.0, 260.0, 20.0)))]
+    base = renderer.render(static, [], noise_sigma=0.0, blur_sigma_px=0.0)
+    full = renderer.render(static + parts, [], noise_sigma=0.0, blur_sigma_px=0.0)
+    fast = renderer.render_moving(base, parts, noise_sigma=0.0, blur_sigma_px=0.0)
+    assert fast.names == full.names
+    np.testing.assert_array_equal(fast.body_index, full.body_index)
+    assert (full.body_index > 1).sum() > 5000  # the ram and head are in view
+    diff = np.abs(fast.image.astype(int) - full.image.astype(int))
+    assert diff.mean() < 0.01 and np.count_nonzero(diff > 2) < 0.01 * (full.body_index > 1).sum()
+    with pytest.raises(ValueError, match="no radiance"):
+        renderer.render_moving(
+            type(base)(base.image, base.body_index, base.depth_mm, base.names), parts)
