@@ -29,6 +29,8 @@ if TYPE_CHECKING:
 @click.option("--probing", type=click.Choice(["scene", "nominal"]), default="scene",
               show_default=True,
               help="PtMeas contact on the scene's geometry, or at the nominal point.")
+@click.option("--home", "home", default=None, metavar="X,Y,Z",
+              help="Head pivot at Home, machine mm (default: the machine file's home_mm).")
 @click.option("--tool", "tools", multiple=True, metavar="NAME=PROBE.toml",
               help="A tool the machine knows, from a probe file (models/probes/*.toml); "
                    "repeatable.  Default: the scene's probe as Probe1.")
@@ -36,7 +38,8 @@ if TYPE_CHECKING:
               help="Exit after serving this many client connections (0: run until Ctrl-C).")
 @pass_console
 def serve(console: Console, scene_path: Path | None, host: str, port: int,
-          speed_factor: float, probing: str, tools: tuple[str, ...], connections: int) -> int:
+          speed_factor: float, probing: str, home: str | None, tools: tuple[str, ...],
+          connections: int) -> int:
     """Run the virtual CMM: an I++ DME server with a simulated bridge CMM.
 
     Moves take real (scaled) time, PtMeas probes the scene's geometry, and a
@@ -58,8 +61,16 @@ def serve(console: Console, scene_path: Path | None, host: str, port: int,
         from cmmvision.collision.scene import load_scene
 
         scene = load_scene(scene_path)
+    home_mm = None
+    if home is not None:
+        try:
+            home_mm = [float(v) for v in home.split(",")]
+        except ValueError:
+            home_mm = []
+        if len(home_mm) != 3 or not all(abs(v) < 1e6 for v in home_mm):
+            raise InputError(f"--home {home!r}", where="--home", expected="X,Y,Z in mm")
     cmm = VirtualCMM(scene, speed_factor=speed_factor, probing=probing,
-                     tools=_read_tools(tools) or None)
+                     tools=_read_tools(tools) or None, home_mm=home_mm)
     cmm.warm_up()
     server = IppServer(cmm)
 

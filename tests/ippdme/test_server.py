@@ -22,7 +22,7 @@ from cmmvision.ippdme.client import Client
 from cmmvision.ippdme.protocol import Response, parse_response, prop
 from cmmvision.ippdme.server import IppServer
 from cmmvision.ippdme.simulator import VirtualCMM
-from cmmvision.ippdme.transport import LineStream, MemoryNetwork, open_connection, server_address
+from cmmvision.ippdme.transport import LineStream, MemoryNetwork, open_connection
 
 
 class Wire:
@@ -414,23 +414,6 @@ def test_collision_program_run_directly_reports_2504(tmp_path: Path) -> None:
     run(body, cmm)
 
 
-def test_tcp_smoke() -> None:
-    async def main() -> None:
-        server = IppServer(VirtualCMM(speed_factor=50.0))
-        tcp = await server.serve_tcp("127.0.0.1", 0)
-        host, port = server_address(tcp)
-        assert host == "127.0.0.1"
-        async with tcp:
-            client = Client(await open_connection(host, port))
-            await client.start_session()
-            await client.home()
-            await client.goto(10, 20, 30)
-            assert await client.get_position() == pytest.approx((10, 20, 30))
-            await client.end_session()
-            await client.close()
-    asyncio.run(asyncio.wait_for(main(), 30))
-
-
 def test_server_survives_the_client_vanishing_with_lines_pending() -> None:
     cmm = VirtualCMM(speed_factor=20.0)
 
@@ -457,6 +440,8 @@ def test_serve_rejects_bad_input(tmp_path: Path, capsys: pytest.CaptureFixture[s
     assert cli_run(["serve", "--speed-factor", "0"]) == 2
     assert "--speed-factor" in capsys.readouterr().err
     assert cli_run(["serve", "--port", "70000"]) == 2
+    assert cli_run(["serve", "--home", "1,2"]) == 2
+    assert "X,Y,Z" in capsys.readouterr().err
 
 
 def test_serve_tool_option_is_validated(tmp_path: Path, capsys: pytest.CaptureFixture[str]
@@ -530,10 +515,10 @@ def test_serve_command_over_tcp(tmp_path: Path) -> None:
     result: list[int] = []
     thread = threading.Thread(target=lambda: result.append(cli_run(
         ["-q", "serve", "--scene", str(scene), "--port", str(port), "--speed-factor", "100",
-         "--connections", "1"])), daemon=True)
+         "--home", "100,100,400", "--connections", "1"])), daemon=True)
     thread.start()
 
-    async def client() -> tuple[float, ...]:
+    async def client() -> tuple[tuple[float, ...], tuple[float, ...]]:
         for _ in range(100):
             try:
                 c = Client(await open_connection("127.0.0.1", port, timeout=1.0))
@@ -544,12 +529,15 @@ def test_serve_command_over_tcp(tmp_path: Path) -> None:
             raise AssertionError("serve did not start listening")
         await c.start_session()
         await c.home()
+        home = await c.get_position()
         await c.goto(200, 200, 300)
         pos = await c.get_position()
         await c.end_session()
         await c.close()
-        return pos
+        return home, pos
 
-    assert asyncio.run(asyncio.wait_for(client(), 30)) == pytest.approx((200, 200, 300))
+    home, pos = asyncio.run(asyncio.wait_for(client(), 30))
+    assert home == pytest.approx((100, 100, 400 - 110))   # pivot minus the default probe
+    assert pos == pytest.approx((200, 200, 300))
     thread.join(10)
     assert result == [0]
