@@ -37,8 +37,13 @@ is protocol, not machine [S 4, 6.2-6.3]:
   position under its own E tag while the machine moves: when ``s`` seconds
   passed or the tip moved ``d`` mm since the last report, polled at most 10
   times per simulated second, plus one report after a virtual move (tool
-  or coordinate-system change).  ``StopDaemon`` / ``StopAllDaemons`` /
-  ``EndSession`` stop them before their own ``%``.
+  or coordinate-system change).  One daemon at a time (a second is 0515, as
+  NIST's server); daemons survive errors and ``AbortE``.  ``StopDaemon`` /
+  ``StopAllDaemons`` / ``EndSession`` stop them before their own ``%``.
+* **Slow clients.**  A client that stops reading while responses pile up
+  (``max_unsent`` lines) is disconnected; the machine stops, the server goes
+  back to listening.  :meth:`IppServer.emergency_stop` simulates the
+  emergency-stop button.
 * **Unsolicited events** (``E0000 #`` / ``E0000 !``): :meth:`IppServer.post_event`.
 """
 
