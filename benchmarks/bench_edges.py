@@ -106,8 +106,9 @@ def speed_table(reps: int) -> None:
     cv2.setNumThreads(1)
     cam = paper_camera()
     print("\nTable 1: speed on one core (CPU ms per image), 1280x1024 8-bit, paper preset noise")
-    print(f"{'diam px':>8} {'points':>7} | {'find med':>8} {'p90':>6} | {'edges(gauss) med':>16}"
-          f" {'p90':>6} | {'find+edges(model) med':>21} {'p90':>6} | {'fits share':>10}")
+    print(f"{'diam px':>8} {'points':>7} | {'find med':>8} {'p90':>6} | {'edges(gauss)':>12} "
+          f"{'p90':>6} | {'find+edges med':>14} {'p90':>6} | {'find+edges +focal':>17} "
+          f"{'p90':>6}")
     for d_px in (30.0, 100.0, 300.0):
         c = sphere_at(cam, d_px, 20.0)
         img = render_sphere(cam, c, DIAMETER_MM, rng=np.random.default_rng(3))
@@ -115,12 +116,12 @@ def speed_table(reps: int) -> None:
         t_find = timed(lambda img=img: find_sphere(img), reps)
         t_gauss = timed(lambda img=img, cand=cand: extract_edges(img, cand, options=GAUSS), reps)
         t_all = timed(lambda img=img: extract_edges(img), reps)
+        t_foc = timed(lambda img=img: extract_edges(img, options=FOCAL), reps)
         n = extract_edges(img).kept_count
-        fits = np.median(t_all) - np.median(t_find) - np.median(t_gauss)
         print(f"{d_px:8.0f} {n:7d} | {np.median(t_find):8.2f} {np.percentile(t_find, 90):6.2f} | "
-              f"{np.median(t_gauss):16.2f} {np.percentile(t_gauss, 90):6.2f} | "
-              f"{np.median(t_all):21.2f} {np.percentile(t_all, 90):6.2f} | "
-              f"{fits:8.2f}ms")
+              f"{np.median(t_gauss):12.2f} {np.percentile(t_gauss, 90):6.2f} | "
+              f"{np.median(t_all):14.2f} {np.percentile(t_all, 90):6.2f} | "
+              f"{np.median(t_foc):17.2f} {np.percentile(t_foc, 90):6.2f}")
     print("target: find + edges (incl. the model fits) well under 50 ms median")
 
 

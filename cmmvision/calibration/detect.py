@@ -9,8 +9,10 @@ Method
 ------
 1. Grey conversion (:func:`as_grey`: 8/16-bit or float, colour -> grey) and a
    downsampled, lightly smoothed copy (factor 2 for megapixel images).
-2. Binary masks at a few grey levels (Otsu's threshold and one above it, so a
-   sphere that touches bright clutter at Otsu's level separates higher up).
+2. Binary masks at a few grey levels: just above the background (the dark
+   side of a sphere under an oblique lamp), half-way to Otsu's threshold,
+   Otsu's and one above it (a sphere that touches bright clutter at a low
+   level separates higher up).
 3. The outer contour of every blob of plausible size, and a RANSAC ellipse fit
    to the contour points: 5-point hypotheses drawn from contiguous runs of the
    contour (so a straight run cut by an occluder, or a clutter blob merged with
@@ -49,7 +51,7 @@ __all__ = [
 #: Downsampled images are kept at most this many pixels on their long side.
 _MAX_COARSE_SIDE_PX = 720
 #: RANSAC: number of ellipse hypotheses per contour.
-_N_HYPOTHESES = 48
+_N_HYPOTHESES = 64
 #: ... tried in batches of this many, stopping once one fits nearly the whole contour.
 _BATCH = 8
 #: Least interior grey spread (over the edge contrast) of a shaded sphere, see _shading_ratio.
@@ -277,12 +279,14 @@ def _fit_blob(contour: np.ndarray, mask: np.ndarray, u8: np.ndarray, r_min: floa
     m = len(pts)
     if m < 12:
         return None
-    if m > 400:  # plenty for a coarse outline: subsample evenly
-        pts = pts[np.linspace(0, m - 1, 400).astype(np.int64)]
+    if m > 600:  # plenty for a coarse outline: subsample evenly
+        pts = pts[np.linspace(0, m - 1, 600).astype(np.int64)]
         m = len(pts)
-    tol = 1.2
+    tol = 0.8
     # hypotheses: 5 points evenly spread over a contiguous run of the contour
-    fracs = np.array([0.25, 0.4, 0.55, 0.7, 0.85, 1.0])
+    # short runs too: merged with a large blob (an occluder, a plate), the sphere's arc
+    # is a small part of the contour
+    fracs = np.array([0.06, 0.12, 0.2, 0.3, 0.45, 0.6, 0.8, 1.0])
     starts = rng.integers(0, m, _N_HYPOTHESES)
     # the first batch spans the whole contour (an unobstructed sphere is done at once)
     spans = fracs[rng.integers(0, len(fracs), _N_HYPOTHESES)] * m
@@ -313,7 +317,7 @@ def _fit_blob(contour: np.ndarray, mask: np.ndarray, u8: np.ndarray, r_min: floa
     if params is None:
         return None
     inl = _residuals_many(pts, params[None])[0] < tol
-    for tol_k in (tol, 0.9, 0.7):  # tighten: drop the junctions with an occluder's edge
+    for tol_k in (tol, 0.8, 0.7):  # tighten: drop the junctions with an occluder's edge
         if inl.sum() < 6:
             return None
         c, ax, t = _ellipse_params(cv2.fitEllipse(pts[inl].astype(np.float32)))
@@ -458,8 +462,14 @@ def find_sphere(
         return DetectFailure("blank image (no contrast)")
     u8 = np.clip((small - lo) * (255.0 / (hi - lo)), 0, 255).astype(np.uint8)
     t_otsu, _ = cv2.threshold(u8, 0, 255, cv2.THRESH_BINARY + cv2.THRESH_OTSU)
-    # half-way to the background first: the fullest outline of a limb-darkened sphere
-    levels = [0.5 * t_otsu, t_otsu, t_otsu + 0.35 * (255 - t_otsu)]
+    # just above the background first (the dark side of a sphere under an oblique lamp
+    # is barely brighter than it), then half-way to Otsu's level, Otsu's, and above
+    bg = float(np.median(u8[::4, ::4]))
+    noise = 1.4826 * float(np.median(np.abs(np.diff(u8[::2, ::2].astype(np.float64), axis=1))))
+    noise /= np.sqrt(2.0)
+    low = bg + max(6.0 * noise, 0.04 * (255.0 - bg), 3.0)
+    levels = sorted({round(x, 1) for x in (low, 0.5 * t_otsu, t_otsu,
+                                           t_otsu + 0.35 * (255 - t_otsu)) if x < 250})
     rs_min, rs_max = r_min / ds, r_max / ds
     rng = np.random.default_rng(_SEED)
     found: list[tuple[_Blob, int]] = []

@@ -672,7 +672,7 @@ def _table_lookup(tab: np.ndarray, rows: np.ndarray, u: np.ndarray) -> np.ndarra
 
 def _fit_points_table(prof: np.ndarray, t: np.ndarray, mask: np.ndarray, s0: np.ndarray,
                       tab: np.ndarray, dtab: np.ndarray, rows: np.ndarray,
-                      iterations: int = 4) -> tuple[np.ndarray, np.ndarray]:
+                      iterations: int = 3) -> tuple[np.ndarray, np.ndarray]:
     """Per-profile silhouette positions: ``y = c0 + c1 P_row(t - s)``, Gauss-Newton.
 
     Returns ``s`` (px along the outward normal) and an ok mask (converged, positive
@@ -782,7 +782,9 @@ def _model_shift(pr: np.ndarray, t: np.ndarray, tpk: np.ndarray, shift0: np.ndar
     tab, dtab = _profile_tables(shade, bg, blur, radii, dirs)
     win = ((t[None, :] >= (tpk[:, None] + ref_in - 0.5))
            & (t[None, :] <= (tpk[:, None] + ref_out)))
-    s_fit, ok = _fit_points_table(pr, t, win, shift0, tab, dtab, sector)
+    cols = np.nonzero(win.any(axis=0))[0]  # only the samples some window uses
+    sl = slice(int(cols[0]), int(cols[-1]) + 1) if len(cols) else slice(0, len(t))
+    s_fit, ok = _fit_points_table(pr[:, sl], t[sl], win[:, sl], shift0, tab, dtab, sector)
     return np.asarray(np.where(ok, s_fit, shift0))
 
 
@@ -1037,7 +1039,9 @@ def _extract(grey: np.ndarray, cand: SphereCandidate, band_cand: SphereCandidate
     xr, yr = cs1 * dirs[:, 0] + sn1 * dirs[:, 1], -sn1 * dirs[:, 0] + cs1 * dirs[:, 1]
     on_fit = c1 + dirs / np.sqrt((xr / ax1[0]) ** 2 + (yr / ax1[1]) ** 2)[:, None]
     stray = float(np.max(np.abs(_radial_residual(on_fit, c0, ax0, ang0))))
-    if passes_left > 0 and stray > 0.5 * band:
+    # ... and points crowd the band's limits (some of the outline may lie outside)
+    at_limit = float(np.mean(np.abs(dist_e[idx][inl]) > band - 1.5))
+    if passes_left > 0 and stray > 0.5 * band and at_limit > 0.02:
         refined = SphereCandidate(c1, np.asarray(ax1, dtype=np.float64), float(ang1),
                                   float(np.sqrt(ax1[0] * ax1[1])), cand.roi_px,
                                   cand.coverage, cand.score)
