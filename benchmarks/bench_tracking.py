@@ -14,7 +14,8 @@ Tables printed:
    the last poses), and tracking while the machine moves (its parts' mask
    recomputed every frame; the frames do not show the machine, so this times
    the mask, not the detection), median and 90th percentile, 30 ms target;
-3. render time of one simulated frame (the simulator only; target ~1 s).
+3. render time of one simulated frame (the simulator only; target ~1 s), and of
+   the machine drawn over a static frame (``render_moving``).
 """
 
 from __future__ import annotations
@@ -39,6 +40,7 @@ from cmmvision.sim.workspace import (  # noqa: E402
     Body,
     MarkerDecal,
     WorkspaceRenderer,
+    machine_bodies,
     paper_workspace_camera,
 )
 from cmmvision.tracking.markers import (  # noqa: E402
@@ -123,6 +125,13 @@ def timing(renderer, cam, cmm2camera, frames: int) -> tuple[list[list], float]:
     t0 = time.perf_counter()
     imgs = [render(renderer, scene, {}, seed=s) for s in range(3)]
     render_s = (time.perf_counter() - t0) / 3
+    # the machine moving over the static frame (a live simulated camera)
+    static = [Body(o.name, o.mesh, o.pose, albedo=0.35) for o in scene.objects]
+    base = renderer.render(static, [])
+    t0 = time.perf_counter()
+    for k in range(3):
+        renderer.render_moving(base, machine_bodies(scene.machine, (450.0, 250.0 + 20 * k, 200.0)))
+    moving_s = (time.perf_counter() - t0) / 3
     rows = []
     for mode in ("full frame", "tracking (ROIs)", "+ machine moving"):
         tracker = WorkspaceTracker(scene, (cam, cmm2camera), reference_image=ref)
@@ -145,7 +154,7 @@ def timing(renderer, cam, cmm2camera, frames: int) -> tuple[list[list], float]:
         rows.append([mode, frames, statistics.median(markers), statistics.median(unknown),
                      statistics.median(total), q[-1], statistics.median(cpu),
                      30.0 / statistics.median(total)])
-    return rows, render_s
+    return rows, (render_s, moving_s)
 
 
 def main() -> None:
@@ -162,7 +171,7 @@ def main() -> None:
     for r in accuracy(renderer, cam, cmm2camera, args.accuracy_frames):
         print(f"{r[0]:<14}{r[1]:>7}{r[2]:>9.3f}{r[3]:>9.3f}{r[4]:>9.3f}{r[5]:>10.3f}"
               f"{r[6]:>9.3f}{r[7]:>9.3f}")
-    rows, render_s = timing(renderer, cam, cmm2camera, args.frames)
+    rows, (render_s, moving_s) = timing(renderer, cam, cmm2camera, args.frames)
     print()
     load = os.getloadavg()[0]
     print("frame processing, 1280x1024, 5 markers + unknown-object diff, one core (ms); "
@@ -176,7 +185,7 @@ def main() -> None:
           "other processes on a shared machine; target: median < 30 ms)")
     print()
     print(f"simulator render, 1280x1024, 5 objects + 5 markers: {render_s:.3f} s per frame "
-          f"(target ~1 s)")
+          f"(target ~1 s); the machine moving over it (render_moving): {moving_s:.3f} s")
 
 
 if __name__ == "__main__":
