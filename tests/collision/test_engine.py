@@ -1,0 +1,183 @@
+"""Engine behaviour: analytic clearances, world updates, solids, thresholds, machine, PtMeas."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+import trimesh
+
+from cmmvision.collision.engine import Engine
+from cmmvision.collision.machine import load_machine
+from cmmvision.collision.probe import ProbeSpec
+from cmmvision.collision.scene import Safety
+from cmmvision.collision.world import World
+from cmmvision.frames import RigidTransform
+
+ROOT = Path(__file__).resolve().parents[2]
+PROBE = ProbeSpec()  # tip r = 2, stylus 50 x 2.5, body 60 x 25
+
+
+def _at(x: float, y: float, z: float, yaw_deg: float = 0.0) -> RigidTransform:
+    return RigidTransform.from_euler_xyz_deg([0.0, 0.0, yaw_deg], [x, y, z])
+
+
+def _world(**kw) -> World:
+    w = World(probe=PROBE, safety=kw.pop("safety", Safety(5.0, 0.5)), **kw)
+    w.add_box("block", [100.0, 100.0, 50.0], _at(200, 200, 25), origin="scene")
+    w.add_obstacle("mblock", mesh=trimesh.creation.box([100.0, 100.0, 50.0]),
+                   pose=_at(500, 200, 25))
+    return w
+
+
+@pytest.mark.parametrize("name,x", [("block", 200.0), ("mblock", 500.0)])
+def test_clearance_above_a_face_is_exact(name, x):
+    e = Engine(_world())
+    c = e.clearance([x + 10.0, 190.0, 63.0])
+    assert c.status == "clear" and not c.in_contact
+    assert c.min_clearance_mm == pytest.approx(11.0, abs=1e-9)
+    assert c.closest.object == name and c.closest.probe_part == "tip"
+    np.testing.assert_allclose(c.closest.point_mm, [x + 10.0, 190.0, 50.0], atol=1e-9)
+    np.testing.assert_allclose(c.closest.probe_point_mm, [x + 10.0, 190.0, 61.0], atol=1e-9)
+
+
+def test_clearance_with_a_horizontal_stylus_finds_the_body():
+    e = Engine(_world())
+    # A = 90, B = 90: body on the +X side; the body's end is 110 mm from the tip
+    c = e.clearance([50.0, 200.0, 40.0], (90.0, 90.0))
+    # body spans x = 100..160 with radius 12.5: its end face lies 150 - 160 = -10 inside
+    # the block (x >= 150): a collision of the body, not of the tip
+    assert c.in_contact and {p.probe_part for p in c.contacts} == {"body"}
+    c2 = e.clearance([35.0, 200.0, 40.0], (90.0, 90.0))
+    assert c2.min_clearance_mm == pytest.approx(150.0 - 145.0, abs=1e-6)
+    assert c2.closest.probe_part == "body"
+
+
+def test_world_updates_are_picked_up_by_version():
+    w = _world()
+    e = Engine(w)
+    v0 = w.version
+    assert e.clearance([200.0, 200.0, 60.0]).min_clearance_mm == pytest.approx(8.0)
+    w.set_pose("block", _at(200, 200, 15))  # 20 mm lower
+    assert w.version == v0 + 1
+    assert e.clearance([200.0, 200.0, 60.0]).min_clearance_mm == pytest.approx(18.0)
+    w.add_obstacle("hull", points=[[210, 195, 55], [210, 205, 55], [210, 200, 65],
+                                   [220, 200, 60]])
+    c = e.clearance([200.0, 200.0, 60.0])
+    assert c.closest.object == "hull" and c.min_clearance_mm == pytest.approx(8.0, abs=1e-6)
+    assert e.check_move([200, 200, 60], [215, 200, 60]).status == "collision"
+    w.remove("hull")
+    assert e.check_move([200, 200, 60], [215, 200, 60]).status == "clear"
+    with pytest.raises(KeyError):
+        w.set_pose("nope", _at(0, 0, 0))
+    with pytest.raises(ValueError, match="watertight"):
+        w.add_obstacle("open", mesh=trimesh.Trimesh([[0, 0, 0], [1, 0, 0], [0, 1, 0]],
+                                                    [[0, 1, 2]]))
+    with pytest.raises(ValueError, match="coplanar"):
+        w.add_obstacle("flat", points=[[0, 0, 0], [1, 0, 0], [0, 1, 0], [1, 1, 0]])
+
+
+def test_probe_inside_a_solid_is_a_collision():
+    e = Engine(_world())
+    for x in (200.0, 500.0):  # primitive and mesh
+        c = e.clearance([x, 200.0, 10.0])
+        assert c.status == "collision" and c.in_contact
+        m = e.check_move([x, 200.0, 10.0], [x + 5.0, 205.0, 12.0])  # wholly inside
+        assert m.status == "collision" and m.contact.fraction == 0.0
+
+
+def test_move_fraction_of_first_contact_and_table():
+    e = Engine(_world())
+    m = e.check_move([100.0, 200.0, 30.0], [200.0, 200.0, 30.0])
+    assert m.status == "collision" and m.contact.object == "block"
+    assert m.contact.fraction == pytest.approx((150.0 - 2.0 - 100.0) / 100.0, abs=1e-5)
+    assert m.contact.point_mm[0] == pytest.approx(150.0, abs=1e-3)
+    t = e.check_move([700.0, 700.0, 40.0], [700.0, 700.0, -10.0])
+    assert t.contact.object == "table" and t.contact.fraction == pytest.approx(38.0 / 50.0)
+
+
+def test_stop_band_is_a_collision_without_touching():
+    e = Engine(_world())
+    # passes 0.3 mm above the block's top (stop_mm = 0.5)
+    m = e.check_move([100.0, 200.0, 52.3], [300.0, 200.0, 52.3])
+    assert m.status == "collision" and m.min_clearance_mm == pytest.approx(0.3, abs=1e-4)
+    assert m.contact is not None and not m.contact.touching
+    # the tip's sphere first comes within 0.5 of the edge x = 150 at this fraction
+    dx = np.sqrt(2.5**2 - 2.3**2)
+    assert m.contact.fraction == pytest.approx((150.0 - dx - 100.0) / 200.0, abs=1e-4)
+    w = e.check_move([100.0, 200.0, 54.0], [300.0, 200.0, 54.0])
+    assert w.status == "warn" and w.min_clearance_mm == pytest.approx(2.0, abs=1e-6)
+
+
+def test_verdict_only_mode_agrees_on_status():
+    e = Engine(_world())
+    rng = np.random.default_rng(3)
+    for _ in range(60):
+        a = rng.uniform([100, 100, 20], [600, 300, 90])
+        b = a + rng.normal(size=3) * 20
+        full = e.check_move(a, b)
+        fast = e.check_move(a, b, clearance=False)
+        assert fast.status == full.status
+        if full.status == "warn":
+            assert fast.min_clearance_mm == pytest.approx(full.min_clearance_mm, abs=1e-9)
+
+
+def test_skip_allows_pairs():
+    e = Engine(_world())
+    a, b = [100.0, 200.0, 30.0], [200.0, 200.0, 30.0]
+    m = e.check_move(a, b, skip=lambda obj, part: obj == "block")
+    assert m.status == "clear"
+
+
+def test_machine_ram_hits_a_tall_part_the_probe_clears():
+    machine = load_machine(ROOT / "models" / "cmm" / "bridge.toml")
+    w = World(probe=PROBE, safety=Safety(5.0, 0.5), machine=machine)
+    w.add_box("tower", [80.0, 80.0, 500.0], _at(600, 200, 250))
+    e = Engine(w)
+    # tip 40 mm beside the tower; the 90 mm ram overhangs it by 5 mm
+    m = e.check_move([520.0, 200.0, 550.0], [520.0, 200.0, 300.0])
+    assert m.status == "collision" and m.contact.probe_part == "ram"
+    # the ram's bottom (pivot + 70 = tip + 180) reaches z = 500 when the tip is at 320
+    assert m.contact.fraction == pytest.approx((550.0 - 320.0) / 250.0, abs=1e-4)
+    assert Engine(w, machine=False).check_move([520.0, 200.0, 550.0],
+                                                [520.0, 200.0, 300.0]).status == "clear"
+
+
+def test_ptmeas_touch_is_clear_and_forbidden_contacts_are_not():
+    w = _world()
+    w.add_box("post", [10.0, 10.0, 80.0], _at(230, 200, 40))  # sticks 30 mm above the block
+    e = Engine(w)
+    ok = e.check_ptmeas([180.0, 200.0, 100.0], [180.0, 200.0, 50.0], [0, 0, 1],
+                        approach_mm=3, search_mm=5, retract_mm=3)
+    assert ok.status == "clear" and ok.target == "block" and ok.surface_found
+    np.testing.assert_allclose(ok.touch_mm, [180.0, 200.0, 52.0], atol=1e-6)
+    # the real surface 0.6 mm below nominal: found within the search, still the target
+    low = e.check_ptmeas([180.0, 200.0, 100.0], [180.0, 200.0, 50.6], [0, 0, 1],
+                         approach_mm=3, search_mm=5, retract_mm=3)
+    assert low.status == "clear" and low.touch_mm[2] == pytest.approx(52.0, abs=1e-3)
+    # approach from the side through the post: a collision on the approach
+    bad = e.check_ptmeas([260.0, 200.0, 54.0], [215.0, 200.0, 50.0], [0, 0, 1],
+                         approach_mm=3, search_mm=5, retract_mm=3)
+    assert bad.status == "collision" and bad.segment == "approach"
+    assert bad.contact.object == "post"
+    # nothing there: the search runs on to its end, no touch
+    air = e.check_ptmeas([700.0, 700.0, 100.0], [700.0, 700.0, 60.0], [0, 0, 1],
+                         approach_mm=3, search_mm=5, retract_mm=3)
+    assert not air.surface_found and air.target is None and air.status == "clear"
+    # only the tip may touch: a tilted stylus whose body meets the post while probing
+    body = e.check_ptmeas([221.0, 180.0, 100.0], [221.0, 200.0, 50.0], [0, 0, 1],
+                          approach_mm=3, search_mm=5, retract_mm=3, head_angles_deg=(20, 90))
+    assert body.status == "collision"
+    assert body.contact.probe_part in {"stylus", "body"}
+
+
+def test_rotation_check_cannot_miss_a_thin_obstacle():
+    w = World(probe=PROBE, safety=Safety(1.0, 0.0), table_z_mm=-1000.0)
+    # a 0.5 mm sheet in the plane x = 50 that the swinging tip must cross
+    w.add_box("sheet", [0.5, 40.0, 40.0], _at(50.0, 0.0, 0.0))
+    e = Engine(w)
+    # pivot at (0, 0, 110): the tip swings in the xz plane from below the pivot to +X
+    r = e.check_rotation([0.0, 0.0, 0.0], (0.0, -90.0), (90.0, -90.0), max_step_deg=30.0)
+    assert r.status == "collision" and r.contact.object == "sheet"
+    np.testing.assert_allclose(r.end_mm, [110.0, 0.0, 110.0], atol=1e-9)
