@@ -227,3 +227,36 @@ def test_extract_edges_oblique_light_with_focal_px(paper_camera):
 def test_edge_options_focal_px_must_be_positive():
     with pytest.raises(ValueError, match="focal_px"):
         EdgeOptions(focal_px=0.0)
+
+
+def test_noisy_preset_conditions_oblique_lamp_occluder_clutter(paper_camera):
+    """The `noisy` preset's worst case: a dim, noisy 16-bit image, a lamp off to the
+    upper left (the lower right limb barely above the background), a fixture edge
+    over part of the outline and clutter around: the sphere is found and the kept
+    edge points lie on its silhouette (none on the fixture's edge)."""
+    from cmmvision.sim.spheres import (
+        Occluder,
+        RenderOptions,
+        exact_outline_px,
+        render_sphere,
+    )
+
+    cam = paper_camera
+    dist = cam.fx * 25.0 / 200.0
+    phi = np.deg2rad(15.0)
+    c = dist * np.array([np.sin(phi) * np.cos(2.0), np.sin(phi) * np.sin(2.0), np.cos(phi)])
+    centre = cam.project(c[None])[0]
+    occ = Occluder.covering(centre, 100.0, 0.2, np.deg2rad(-60.0))
+    opts = RenderOptions(psf_sigma_px=1.3, full_well_e=1500.0, read_noise_e=25.0, bit_depth=16,
+                         background=0.06, albedo=0.55, ambient=0.25,
+                         light_dir_cam=(-0.4, -0.5, -0.77), clutter=8, occluder=occ)
+    img = render_sphere(cam, c, 25.0, options=opts, rng=np.random.default_rng(4))
+    cand = find_sphere(img)
+    assert cand and np.linalg.norm(cand.center_px - centre) < 15.0  # coarse: 0.15 r
+    res = extract_edges(img, cand)
+    assert res.ok and res.kept_count > 150
+    outline = exact_outline_px(cam, c, 25.0, n=4000)
+    d = _signed_distance_to_polyline(res.points_px, outline)
+    assert abs(d.mean()) < 0.15 and np.abs(d).max() < 3.0
+    n = np.asarray(occ.normal) / np.linalg.norm(occ.normal)
+    assert ((res.points_px - np.asarray(occ.point_px)) @ n).max() < -1.0
