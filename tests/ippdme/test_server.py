@@ -14,6 +14,8 @@ from typing import Any
 
 import numpy as np
 import pytest
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
 
 from cmmvision.cli import run as cli_run
 from cmmvision.collision.scene import Scene, scene_from_dict
@@ -541,3 +543,66 @@ def test_serve_command_over_tcp(tmp_path: Path) -> None:
     assert pos == pytest.approx((200, 200, 300))
     thread.join(10)
     assert result == [0]
+
+
+# ------------------------------------------------------- property: any traffic
+_POOL = [
+    "Get(X(), Y(), Z())", "Home()", "GoTo(X(10), Y(5))", "GoTo(X(0))", "GoTo(Z(-3))",
+    "GoTo(X(1e7))", "PtMeas(X(1), Y(1), Z(-20), IJK(0, 0, 1))", "IsHomed()",
+    "ClearAllErrors()", "StartSession()", "EndSession()", "GetXtdErrStatus()",
+    "SetProp(Tool.GoToPar.Speed(1e9))", "GetProp(Tool.GoToPar.Speed())", "StopAllDaemons()",
+    "EnumTools()", "ChangeTool(\"Nope\")", "GoTo(Tool.A(90), Tool.B(45))", "NoSuch()",
+    "Get(X(1,,))", "GoTo(X(1) Y(2))",
+]
+_FAST = ["GetErrStatusE()", "AbortE()", "GetPropE(Tool.Name())", "GetErrStatusE(1)"]
+
+
+@settings(max_examples=40, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@given(st.lists(st.one_of(
+    st.tuples(st.just("cmd"), st.sampled_from(_POOL)),
+    st.tuples(st.just("fast"), st.sampled_from(_FAST)),
+    st.tuples(st.just("bad"), st.sampled_from(["0x01 Get(X())", "Get(X())", "00000 Home()",
+                                               "E0000 AbortE()", "12345Get(X())"]))),
+    min_size=1, max_size=25))
+def test_any_traffic_gets_complete_ordered_answers(script: list[tuple[str, str]]) -> None:
+    """Whatever arrives, every readable tag gets one & and one %, in transaction order,
+    and every line whose tag cannot be read one E0000 error; the server stays up."""
+    cmm = VirtualCMM(speed_factor=1000.0, probing="nominal")
+    lines, expect_tags, bad = [], [], 0
+    n_cmd = n_fast = 0
+    for kind, text in script:
+        if kind == "cmd":
+            n_cmd += 1
+            tag = f"{n_cmd:05d}"
+        elif kind == "fast":
+            n_fast += 1
+            tag = f"E{n_fast:04d}"
+        else:
+            lines.append(text)
+            bad += text[:5] in ("0x01 ", "Get(X", "12345") or text.startswith(("00000",
+                                                                                "E0000"))
+            continue
+        lines.append(f"{tag} {text}")
+        expect_tags.append(tag)
+
+    async def body(w: Wire) -> None:
+        await w.transact("99999 StartSession()")
+        first = len(w.lines)
+        await w.send(*lines)
+        pending = set(expect_tags)
+        while pending:
+            line = await w.read(10)
+            if line[6] == "%" and line[:5] in pending:
+                pending.discard(line[:5])
+        await w.quiet(0.05)
+        got = w.lines[first:]
+        for tag in expect_tags:
+            mine = [x for x in got if x[:5] == tag]
+            assert mine[0] == f"{tag} &" and mine[-1] == f"{tag} %", mine
+            assert mine.count(f"{tag} &") == 1 and mine.count(f"{tag} %") == 1, mine
+        assert sum(1 for x in got if x.startswith("E0000 !")) == bad
+        assert_transaction_order(w.lines)
+        # and the server still answers
+        got = await w.transact("99998 IsHomed()")
+        assert got[0] == "99998 &" and got[-1] == "99998 %"
+    run(body, cmm)
