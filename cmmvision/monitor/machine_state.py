@@ -45,6 +45,7 @@ from __future__ import annotations
 import math
 from collections.abc import Iterable, Sequence
 from dataclasses import dataclass, field
+from functools import cached_property
 from typing import Any
 
 import numpy as np
@@ -107,7 +108,7 @@ class CsyTransform:
     def identity(cls) -> CsyTransform:
         return cls()
 
-    @property
+    @cached_property
     def matrix(self) -> np.ndarray:
         """``M``, shape (3, 3): machine directions to this system's directions."""
         t, p, f = (math.radians(a) for a in (self.theta_deg, self.psi_deg, self.phi_deg))
@@ -124,21 +125,31 @@ class CsyTransform:
         """The rigid transform ``p_csy = R @ p_machine + t``."""
         return RigidTransform(self.matrix, np.asarray(self.origin_mm, dtype=np.float64))
 
-    @property
+    @cached_property
     def is_identity(self) -> bool:
-        return self == CsyTransform()
+        return (self.origin_mm == (0.0, 0.0, 0.0) and self.theta_deg == 0.0
+                and self.psi_deg % 360.0 == 0.0 and self.phi_deg % 360.0 == 0.0)
 
     def from_machine(self, p_mm: Sequence[float] | np.ndarray) -> np.ndarray:
         """A machine point in this system, shape (3,), mm."""
+        if self.is_identity:
+            return np.array(p_mm, dtype=np.float64)
         return self.matrix @ np.asarray(p_mm, dtype=np.float64) + np.asarray(self.origin_mm)
 
     def to_machine(self, p_mm: Sequence[float] | np.ndarray) -> np.ndarray:
         """A point of this system in machine coordinates, shape (3,), mm."""
+        if self.is_identity:
+            return np.array(p_mm, dtype=np.float64)
         return self.matrix.T @ (np.asarray(p_mm, dtype=np.float64) - np.asarray(self.origin_mm))
 
     def direction_to_machine(self, v: Sequence[float] | np.ndarray) -> np.ndarray:
         """A direction of this system in machine coordinates (no translation), shape (3,)."""
+        if self.is_identity:
+            return np.array(v, dtype=np.float64)
         return self.matrix.T @ np.asarray(v, dtype=np.float64)
+
+
+_IDENTITY = CsyTransform()
 
 
 def head_angles_from_vector(u: Sequence[float] | np.ndarray) -> tuple[float, float]:
@@ -364,8 +375,8 @@ class MachineState:
         """The transformation of ``csy`` (default the active one); identity for MachineCsy."""
         name = self.csy if csy is None else csy
         if name == "MachineCsy":
-            return CsyTransform()
-        return self.transforms.get(name, CsyTransform())
+            return _IDENTITY
+        return self.transforms.get(name, _IDENTITY)
 
     def to_machine(self, p_mm: Sequence[float] | np.ndarray) -> np.ndarray:
         """Active-system point to machine coordinates."""
