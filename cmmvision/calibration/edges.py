@@ -393,83 +393,6 @@ def _blurred_power(nu: float, x: np.ndarray) -> np.ndarray:
     return np.asarray(table[i] * (1.0 - f) + table[i + 1] * f)
 
 
-def _limb_basis(x: np.ndarray, sigma: float, radius: float) -> tuple[np.ndarray, ...]:
-    """The two blurred profile components at depth ``x = (s - t) / sigma`` and d/dx.
-
-    ``B1 = Phi(x)`` (the blurred step) and ``B2 = G_sigma * [sqrt(w (2R - w)) / R]``
-    (the blurred Lambertian limb, expanded to ``w^1.5``), with their derivatives
-    ``dF_nu/dx = nu F_{nu-1}``.
-    """
-    c12 = np.sqrt(2.0 / radius) * np.sqrt(sigma)
-    c32 = np.sqrt(2.0) / (4.0 * radius ** 1.5) * sigma ** 1.5
-    f05 = _blurred_power(0.5, x)
-    b1 = special.ndtr(x)
-    b2 = c12 * f05 - c32 * _blurred_power(1.5, x)
-    d1 = np.exp(-0.5 * x * x) / np.sqrt(2 * np.pi)
-    d2 = c12 * 0.5 * _blurred_power(-0.5, x) - c32 * 1.5 * f05
-    return b1, b2, d1, d2
-
-
-def _fit_points(prof: np.ndarray, t: np.ndarray, mask: np.ndarray, s0: np.ndarray,
-                sigma: float, radius: float, beta: np.ndarray | None,
-                iterations: int = 6) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Per-profile silhouette positions by vectorised Gauss-Newton.
-
-    Model of profile ``k`` at samples ``t`` (px along the outward normal):
-    ``y = a_k + c1_k B1(x) + c2_k B2(x)``, ``x = (s_k - t) / sigma``
-    (:func:`_limb_basis`).  With ``beta`` given, ``c1 = b (1 - beta_k)`` and
-    ``c2 = b beta_k`` (unknowns ``s, a, b``); without, ``a, c1, c2`` are all
-    free.  Only samples where ``mask`` is True count.
-
-    Returns
-    -------
-    s : ndarray, shape (N,)
-        Silhouette positions along the normals, px.
-    beta : ndarray, shape (N,)
-        ``c2 / (c1 + c2)`` (the limb shading share), NaN where undefined.
-    ok : ndarray of bool, shape (N,)
-        Converged, with a positive edge contrast, within 1.5 px of the start.
-    """
-    n = len(prof)
-    s = s0.astype(np.float64).copy()
-    wgt = mask.astype(np.float64)
-    nlin = 2 if beta is not None else 3
-    lin = np.zeros((n, nlin))
-    eye = 1e-12 * np.eye(nlin + 1)[None]
-    for it in range(iterations):
-        x = (s[:, None] - t[None, :]) / sigma
-        b1, b2, d1, d2 = _limb_basis(x, sigma, radius)
-        if beta is not None:
-            bb = beta[:, None]
-            cols = np.stack([np.ones_like(x), (1 - bb) * b1 + bb * b2], axis=2)
-        else:
-            cols = np.stack([np.ones_like(x), b1, b2], axis=2)  # (N, M, L)
-        if it == 0:  # start: the linear parameters for the initial s (projection)
-            cols_t = (cols * wgt[..., None]).transpose(0, 2, 1)
-            lin = np.linalg.solve(cols_t @ cols + eye[:, :nlin, :nlin],
-                                  cols_t @ prof[..., None])[..., 0]
-        if beta is not None:
-            dy = lin[:, 1:2] * ((1 - bb) * d1 + bb * d2) / sigma
-        else:
-            dy = (lin[:, 1:2] * d1 + lin[:, 2:3] * d2) / sigma
-        r = prof - (cols @ lin[..., None])[..., 0]
-        # joint Gauss-Newton step on (linear parameters, s)
-        full = np.concatenate([cols, dy[..., None]], axis=2)
-        full_t = (full * wgt[..., None]).transpose(0, 2, 1)
-        step = np.linalg.solve(full_t @ full + eye, full_t @ r[..., None])[..., 0]
-        lin = lin + step[:, :nlin]
-        s = s + np.clip(step[:, -1], -0.5, 0.5)
-    if beta is not None:
-        contrast = lin[:, 1]
-        beta_out = beta.astype(np.float64)
-    else:
-        contrast = lin[:, 1] + lin[:, 2]
-        with np.errstate(divide="ignore", invalid="ignore"):
-            beta_out = np.where(np.abs(contrast) > 0, lin[:, 2] / contrast, np.nan)
-    ok = np.isfinite(s) & (contrast > 0) & (np.abs(s - s0) < 1.5)
-    return s, beta_out, ok
-
-
 @dataclass(frozen=True)
 class _Shading:
     """Lambertian + ambient model of the sphere's inside: ``I = a + b max(0, n . l)``.
@@ -919,7 +842,6 @@ def _extract(grey: np.ndarray, cand: SphereCandidate, band_cand: SphereCandidate
     p = p_all[idx]
     nrm = n_meas[idx]
     nf = near_foreign[idx]
-    cidx = lab[idx]
 
     # ---- 3. profiles along the normals and Gaussian interpolation
     step = opt.profile_step_px
@@ -1027,7 +949,6 @@ def _extract(grey: np.ndarray, cand: SphereCandidate, band_cand: SphereCandidate
         if abs(kappa_chain - kappa_ell) > opt.curvature_tol * kappa_ell + 4.0 * kappa_noise:
             inl[members] = False
     counts["curvature"] = int(inl.sum())
-    _ = cidx
     if inl.sum() < opt.min_points:
         return _failed(f"too few edge points after filtering ({int(inl.sum())})", cand,
                        raw_count, counts)
