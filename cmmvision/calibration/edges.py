@@ -117,9 +117,9 @@ class EdgeOptions:
         ``"model"`` (fit the edge profile, move points to the silhouette) or
         ``"none"`` (the paper's Gaussian-interpolated gradient maximum).
     per_point_model : bool
-        With ``bias_correction="model"``: fit the edge model to every profile
-        (the silhouette position per point, the limb shading share smoothed
-        around the outline) rather than shifting all Gaussian edges by the
+        With ``bias_correction="model"``: where it applies (see ``focal_px``),
+        fit the shading-aware edge model to every profile (the silhouette
+        position per point) rather than shifting all Gaussian edges by the
         pooled offset.
     profile_smoothing_px : float
         With ``bias_correction="model"``: Gaussian smoothing (px) of the profiles
