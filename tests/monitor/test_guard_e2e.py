@@ -31,6 +31,7 @@ from cmmvision.ippdme.server import IppServer
 from cmmvision.ippdme.simulator import VirtualCMM
 from cmmvision.ippdme.transport import LineStream, open_connection, server_address
 from cmmvision.monitor.guard import CODE_COLLISION, UNPREDICTABLE, Guard, GuardPolicy
+from cmmvision.viz.rerun_log import Recorder, read_recording
 
 REPO = Path(__file__).resolve().parents[2]
 SCENE = REPO / "collision" / "demo" / "scene.toml"
@@ -141,7 +142,8 @@ def test_program_with_a_colliding_move_guarded_and_unguarded(tmp_path: Path) -> 
     async def guarded() -> tuple[VirtualCMM, Guard, dict[str, list[str]]]:
         cmm, tcp, port = await _virtual_cmm(scene)
         world = World.from_scene(scene)
-        guard = Guard(world, cmm=("127.0.0.1", port), log_path=tmp_path / "log.jsonl")
+        guard = Guard(world, cmm=("127.0.0.1", port), log_path=tmp_path / "log.jsonl",
+                      recorder=Recorder("cmmvision-guard-test", tmp_path / "guard.rrd"))
         gtcp = await guard.start(("127.0.0.1", 0))
         async with tcp, gtcp:
             stream = await open_connection("127.0.0.1", server_address(gtcp)[1])
@@ -177,6 +179,11 @@ def test_program_with_a_colliding_move_guarded_and_unguarded(tmp_path: Path) -> 
     assert [r["tag"] for r in refused] == [COLLIDING]
     assert refused[0]["object"] == "pin" and refused[0]["status"] == "collision"
     assert {r["tag"] for r in records if r["allowed"]} >= {"00002", "00004", "00005", "00008"}
+    rec = read_recording(tmp_path / "guard.rrd")
+    assert rec.has("world/objects/pin") and rec.has("world/probe/tip")
+    assert rec.has("world/guard/moves") and "cmm_time" in rec.timelines
+    refusals = [t for _, level, t in rec.texts if "refused" in t]
+    assert len(refusals) == 1 and refusals[0].startswith(f"{COLLIDING} GoTo refused")
 
 
 # ------------------------------------------------------------- NIST replay
