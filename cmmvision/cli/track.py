@@ -3,6 +3,10 @@
 FORMATS.md section 9: one JSON line per image, then a summary line; exit 0 when
 every marker-tracked object was found within ``[tracking] max_deviation_mm`` of
 its nominal pose and nothing unknown was seen, 1 otherwise, 2 for bad input.
+
+``deviation_mm`` is the largest distance any point of the object moved from its
+nominal pose (so a fixture turned in place is a deviation too), computed over the
+vertices of its convex hull; ``deviation_deg`` the angle it turned.
 """
 
 from __future__ import annotations

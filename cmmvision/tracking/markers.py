@@ -466,6 +466,34 @@ def pose_deviation(a: RigidTransform, b: RigidTransform) -> tuple[float, float]:
     return d_mm, float(np.degrees(np.arccos(cos)))
 
 
+def object_deviation(a: RigidTransform, b: RigidTransform,
+                     points_mm: np.ndarray) -> tuple[float, float]:
+    """How far an object moved between two poses: largest point displacement and angle.
+
+    Parameters
+    ----------
+    a, b : RigidTransform
+        ``object2cmm`` poses.
+    points_mm : ndarray, shape (N, 3)
+        The object's extreme points in its own frame (its convex hull's vertices: the
+        displacement ``|(Ra - Rb) p + (ta - tb)|`` is convex in ``p``, so its maximum
+        over the solid is at one of them).
+
+    Returns
+    -------
+    deviation_mm : float
+        The largest distance any point of the object moved, mm (a turn in place
+        counts, unlike the distance between the origins).
+    deviation_deg : float
+        The rotation angle between the poses, deg.
+    """
+    pts = np.asarray(points_mm, dtype=np.float64).reshape(-1, 3)
+    d = pts @ (a.rotation - b.rotation).T + (a.translation - b.translation)
+    d_mm = float(np.sqrt((d**2).sum(axis=1)).max()) if len(d) else \
+        float(np.linalg.norm(a.translation - b.translation))
+    return d_mm, pose_deviation(a, b)[1]
+
+
 class PoseFilter:
     """Hysteresis on one object's pose, so noise does not flicker the world.
 

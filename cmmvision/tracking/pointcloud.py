@@ -32,7 +32,7 @@ import numpy as np
 import trimesh
 
 from cmmvision.frames import RigidTransform, as_points
-from cmmvision.tracking.markers import PoseFilter, pose_deviation
+from cmmvision.tracking.markers import PoseFilter, object_deviation
 from cmmvision.tracking.obstacles import UnknownRegion
 from cmmvision.tracking.tracker import (
     FrameReport,
@@ -40,6 +40,7 @@ from cmmvision.tracking.tracker import (
     UnknownBook,
     aabb_xy_iou,
     apply_report,
+    extreme_points,
 )
 
 if TYPE_CHECKING:  # pragma: no cover
@@ -268,7 +269,8 @@ class PointCloudTracker:
             flt = self._filters[name]
             if len(near) < 20:
                 pose = flt.reported
-                dev = pose_deviation(pose, obj.pose) if pose is not None else (None, None)
+                dev = object_deviation(pose, obj.pose, extreme_points(obj.mesh)) \
+                    if pose is not None else (None, None)
                 observations.append(ObjectObservation(
                     name, False, pose, None, dev[0], dev[1], False, -1,
                     why=f"{len(near)} points near the object"))
@@ -279,7 +281,7 @@ class PointCloudTracker:
             if obj.marker is not None and obj.marker.rests_on_table:
                 est = _on_table(est, obj.pose)
             pose, changed = flt.update(est)
-            d_mm, d_deg = pose_deviation(pose, obj.pose)
+            d_mm, d_deg = object_deviation(pose, obj.pose, extreme_points(obj.mesh))
             observations.append(ObjectObservation(name, True, pose, est, d_mm, d_deg, changed,
                                                   -1, rms_px=None))
         explained = np.zeros(len(rest), dtype=bool)

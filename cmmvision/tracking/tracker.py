@@ -40,8 +40,8 @@ from cmmvision.tracking.markers import (
     MarkerDetector,
     PoseFilter,
     marker_corners_local,
+    object_deviation,
     object_pose,
-    pose_deviation,
     refine_many,
 )
 from cmmvision.tracking.obstacles import ExpectedView, ObstacleDetector, UnknownRegion
@@ -111,7 +111,9 @@ class ObjectObservation:
     estimate : RigidTransform or None
         This frame's unfiltered estimate.
     deviation_mm, deviation_deg : float or None
-        Of ``pose`` from the nominal pose.
+        Of ``pose`` from the nominal pose: the largest distance any point of the
+        object moved (so a turn in place counts), and the rotation angle
+        (:func:`~cmmvision.tracking.markers.object_deviation`).
     changed : bool
         ``pose`` differs from the previously reported one (the world needs updating).
     marker_id : int
@@ -205,6 +207,15 @@ class _Tracked:
     mesh: trimesh.Trimesh
     nominal: RigidTransform
     marker: Any  # scene Marker or tracking MarkerSpec: dictionary, id, size_mm, marker2object, ...
+    extreme_mm: np.ndarray  # the mesh's convex-hull vertices (object frame)
+
+
+def extreme_points(mesh: trimesh.Trimesh) -> np.ndarray:
+    """The vertices of a mesh's convex hull, shape (N, 3) (all vertices if qhull fails)."""
+    try:
+        return np.asarray(mesh.convex_hull.vertices, dtype=np.float64)
+    except Exception:  # degenerate (flat) meshes
+        return np.asarray(mesh.vertices, dtype=np.float64)
 
 
 def _check_markers(scene: Any) -> None:
@@ -367,7 +378,7 @@ class WorkspaceTracker:
                                               "max_deviation_mm", 2.0))
         self.table_z_mm = float(getattr(scene, "table_z_mm", 0.0))
         self._objects = [o for o in scene.objects]
-        self._tracked = [_Tracked(o.name, o.mesh, o.pose, o.marker)
+        self._tracked = [_Tracked(o.name, o.mesh, o.pose, o.marker, extreme_points(o.mesh))
                          for o in scene.objects if o.marker is not None]
         _check_markers(scene)
         self._detector = MarkerDetector(t.marker.dictionary for t in self._tracked)
@@ -496,12 +507,13 @@ class WorkspaceTracker:
         mid = int(t.marker.id)
         if det is None:
             pose = flt.reported
-            dev = pose_deviation(pose, t.nominal) if pose is not None else (None, None)
+            dev = object_deviation(pose, t.nominal, t.extreme_mm) if pose is not None \
+                else (None, None)
             return ObjectObservation(t.name, False, pose, None, dev[0], dev[1], False, mid,
                                      why=f"marker {mid} not visible")
         est = object_pose(det, t.marker, self.camera, self.cmm2camera, t.nominal)
         pose, changed = flt.update(est.object2cmm)
-        d_mm, d_deg = pose_deviation(pose, t.nominal)
+        d_mm, d_deg = object_deviation(pose, t.nominal, t.extreme_mm)
         return ObjectObservation(t.name, True, pose, est.object2cmm, d_mm, d_deg, changed, mid,
                                  est.rms_px, det.corners_px)
 

@@ -76,7 +76,13 @@ def test_track_folder_with_moved_fixture_and_intruder_exits_1(cell, capsys, monk
     first, second, summary = _lines(text)
     assert [first["image"], second["image"]] == ["frames/0001.png", "frames/0002.png"]
     plate = second["objects"][0]
-    assert plate["deviation_mm"] == pytest.approx(5.0, abs=0.5)
+    # moved by (3, -4) mm and turned by 3 degrees: its corners moved up to 8.4 mm
+    nominal = RigidTransform.from_euler_xyz_deg((0, 0, 15.0), (250.0, 300.0, 10.0))
+    moved = RigidTransform.from_euler_xyz_deg((0, 0, 18.0), (253.0, 296.0, 10.0))
+    corners = np.array([[x, y, z] for x in (-60, 60) for y in (-40, 40) for z in (-10, 10)])
+    expected = np.linalg.norm(moved.apply(corners) - nominal.apply(corners), axis=1).max()
+    assert plate["deviation_mm"] == pytest.approx(expected, abs=0.3)
+    assert expected > 7.0
     assert plate["deviation_deg"] == pytest.approx(3.0, abs=0.2)
     (unknown,) = second["unknown"]
     lo, hi = np.array(unknown["aabb_mm"])

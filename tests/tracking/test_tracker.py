@@ -33,7 +33,12 @@ def test_moved_fixture_moves_in_world_and_changes_the_verdict(workspace, scene):
     assert plate.name == "fixture-plate" and plate.detected and plate.changed
     d_mm, d_deg = pose_deviation(plate.pose, truth)
     assert d_mm < 0.5 and d_deg < 0.2
-    assert plate.deviation_mm == pytest.approx(60.0, abs=0.5)
+    # deviation_mm is the largest displacement of the plate's corners, turn included
+    nominal = scene.object("fixture-plate").pose
+    corners = np.array(list(itertools.product((-60.0, 60.0), (-40.0, 40.0), (-10.0, 10.0))))
+    expected = np.linalg.norm(truth.apply(corners) - nominal.apply(corners), axis=1).max()
+    assert expected > 70.0  # 60 mm of translation and 20 degrees of turn
+    assert plate.deviation_mm == pytest.approx(expected, abs=0.5)
     assert plate.deviation_deg == pytest.approx(20.0, abs=0.2)
     assert vise.detected and vise.deviation_mm < 0.5 and vise.deviation_deg < 0.2
     assert report.unknown_checked is False and report.unknown == ()
