@@ -47,8 +47,9 @@ The summary (:class:`DemoSummary`) goes to ``summary.json``; the recording
 images, the 3D cell, the guard's checked moves coloured by status, the camera
 frames with marker detections and changed regions, the events, the clearance
 time series and the summary as a document.  Files written in ``out_dir``:
-``calibration-session/``, ``calibration.json``, ``guard-log.jsonl``,
-``summary.json``, ``demo.rrd``.
+``calibration-session/``, ``calibration.json``, ``frames/`` (the empty-table
+reference and the first camera frame), ``guard-log.jsonl``, ``summary.json``,
+``demo.rrd``.
 """
 
 from __future__ import annotations
@@ -65,7 +66,7 @@ from typing import Any, TypeVar
 
 import numpy as np
 
-from cmmvision.exceptions import InputError
+from cmmvision.exceptions import CmmvisionError, InputError
 from cmmvision.frames import RigidTransform
 
 T = TypeVar("T")
@@ -497,6 +498,9 @@ async def _session(cell: DemoCell, calibration: Any, out: Path, *, recorder: Any
     say("tracking: the reference image of the empty table")
     home_pivot = vcmm.pivot_mm()
     reference = await asyncio.to_thread(camera.empty, home_pivot)
+    frames_dir = out / "frames"
+    frames_dir.mkdir(exist_ok=True)
+    _write_png(frames_dir / "reference.png", reference)
     tracker = WorkspaceTracker(cell.scene, calibration, reference_image=reference)
     world = World.from_scene(cell.scene)
     _record_cell(recorder, cell, calibration)
@@ -530,6 +534,8 @@ async def _session(cell: DemoCell, calibration: Any, out: Path, *, recorder: Any
         img, report = await asyncio.to_thread(track, pivot)
         changes = apply_report(report, world)  # no guard check is in flight here
         frames += 1
+        if frames == 1:  # one frame kept for `cmmvision track` (README)
+            _write_png(frames_dir / "0001.png", img)
         _record_frame(recorder, guard, frames, img, report, world, changes, tracker)
         frame_s += time.perf_counter() - tf
 
@@ -624,6 +630,13 @@ class _suppress:
 
     def __exit__(self, exc_type: Any, *_: Any) -> bool:
         return exc_type is not None and issubclass(exc_type, Exception)
+
+
+def _write_png(path: Path, image: np.ndarray) -> None:
+    import cv2
+
+    if not cv2.imwrite(str(path), image):
+        raise CmmvisionError(f"could not write {path}")
 
 
 def _no_close(recorder: Any) -> Any:
