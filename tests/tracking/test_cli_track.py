@@ -150,3 +150,16 @@ def test_track_rejects_bad_marker_ids(cell, capsys, tmp_path, change, message):
                 "--images", str(cell / "frames" / "0001.png")])
     assert code == 2
     assert capsys.readouterr().err == f"error: {scene}: {message}\n"
+
+
+def test_track_reads_16_bit_and_colour_frames_like_8_bit(cell, capsys, tmp_path):
+    grey = cv2.imread(str(cell / "frames" / "0001.png"), cv2.IMREAD_UNCHANGED)
+    cv2.imwrite(str(tmp_path / "a16.png"), grey.astype(np.uint16) * 257)
+    cv2.imwrite(str(tmp_path / "bgr.png"), cv2.cvtColor(grey, cv2.COLOR_GRAY2BGR))
+    code = run(["-q", "track", str(cell / "scene.toml"), "--calibration",
+                str(cell / "calibration.json"), "--images", str(tmp_path / "a16.png"),
+                str(tmp_path / "bgr.png"), "--reference", str(cell / "empty.png")])
+    a, b, summary = _lines(capsys.readouterr().out)
+    assert code == 0
+    assert a["objects"] == b["objects"]
+    assert summary["detected"] == 4 and summary["unknown"] == 0
