@@ -16,8 +16,9 @@ is protocol, not machine [S 4, 6.2-6.3]:
   ``GetErrStatusE``, ``GetPropE``, ``OnMoveReportE``) are executed as soon
   as they are read, overtaking the queue.  Every accepted command is
   acknowledged (``&``) on receipt; when ``max_pending`` commands are waiting
-  the server stops reading, which delays the next ``&`` (the flow control of
-  [S 6.2.3]).
+  the next ``&`` is delayed until the queue moves on (the flow control of
+  [S 6.2.3]), while the server goes on reading so that an ``AbortE`` is
+  never held up; only beyond twice that does it stop reading.
 * **Order.**  Lines of a later transaction never precede the ``%`` of an
   earlier one (the queue runs sequentially, and a queued parse error waits
   its turn); lines with an event tag may come at any time.
@@ -178,13 +179,14 @@ class Backend(Protocol):
     async def execute(self, cmd: Command, reply: Reply) -> None: ...
 
 
-@dataclass(frozen=True)
+@dataclass
 class _Job:
     """A queued transaction: a parsed command, or a line that failed to parse."""
 
     tag: str
     cmd: Command | None
     error: Error | None = None
+    acked: bool = False
 
 
 _DAEMON_ITEMS: Final = frozenset({"X", "Y", "Z", "R", "Tool.A", "Tool.B", "Tool.C"})
@@ -198,7 +200,14 @@ class _Connection:
         self.backend = server.backend
         self.stream = stream
         self.out: asyncio.Queue[str | None] = asyncio.Queue()
-        self.queue: asyncio.Queue[_Job] = asyncio.Queue(maxsize=server.max_pending)
+        # the normal queue: jobs beyond max_pending wait un-acknowledged (the flow
+        # control of [S 6.2.3]) while the reader goes on reading, so that an
+        # E-tagged AbortE is never held up behind them; beyond twice that the
+        # reader stops reading
+        self.queue: asyncio.Queue[_Job] = asyncio.Queue()
+        self.unacked: list[_Job] = []
+        self.room = asyncio.Event()
+        self.room.set()
         self.session = False
         self.error_state = False
         self.running: tuple[Command, asyncio.Task[None]] | None = None
@@ -264,8 +273,7 @@ class _Connection:
             self._maybe_error_state(error)
             self.done(tag)
             return
-        await self.queue.put(_Job(tag, None, error))
-        self.ack(tag)
+        await self._enqueue(_Job(tag, None, error))
 
     async def _line(self, line: str) -> None:
         try:
@@ -279,8 +287,29 @@ class _Connection:
         if cmd.is_event:
             await self._fast(cmd)
             return
-        await self.queue.put(_Job(cmd.tag, cmd))
-        self.ack(cmd.tag)
+        await self._enqueue(_Job(cmd.tag, cmd))
+
+    async def _enqueue(self, job: _Job) -> None:
+        """Queue a normal job; acknowledge it now, or once there is room for it."""
+        self.queue.put_nowait(job)
+        if self.queue.qsize() <= self.server.max_pending and not self.unacked:
+            job.acked = True
+            self.ack(job.tag)
+        else:
+            self.unacked.append(job)
+            if len(self.unacked) >= self.server.max_pending:
+                self.room.clear()
+                await self.room.wait()   # stop reading until the queue moves on
+
+    def _ack_waiting(self) -> None:
+        """Acknowledge waiting jobs as the queue makes room (oldest first)."""
+        while self.unacked and self.queue.qsize() - len(self.unacked) < \
+                self.server.max_pending:
+            job = self.unacked.pop(0)
+            job.acked = True
+            self.ack(job.tag)
+        if len(self.unacked) < self.server.max_pending:
+            self.room.set()
 
     # --------------------------------------------------------- fast queue
     async def _fast(self, cmd: Command) -> None:
@@ -341,10 +370,15 @@ class _Connection:
         jobs = []
         while not self.queue.empty():
             jobs.append(self.queue.get_nowait())
+        self.unacked.clear()
+        self.room.set()
         return jobs
 
     def _fail_pending(self, jobs: Sequence[_Job]) -> None:
         for job in jobs:
+            if not job.acked:
+                job.acked = True
+                self.ack(job.tag)
             name = job.cmd.name if job.cmd is not None else job.error.method if job.error \
                 else "?"
             self.send_error(job.tag, Error.from_code(6, name))
@@ -358,6 +392,10 @@ class _Connection:
     async def worker(self) -> None:
         while True:
             job = await self.queue.get()
+            self._ack_waiting()
+            if not job.acked:       # (cannot happen: acked oldest first) keep & before %
+                job.acked = True
+                self.ack(job.tag)
             if job.cmd is None:
                 assert job.error is not None
                 self.send_error(job.tag, job.error)

@@ -606,3 +606,25 @@ def test_any_traffic_gets_complete_ordered_answers(script: list[tuple[str, str]]
         got = await w.transact("99998 IsHomed()")
         assert got[0] == "99998 &" and got[-1] == "99998 %"
     run(body, cmm)
+
+
+def test_aborte_is_not_held_up_by_a_full_queue() -> None:
+    cmm = VirtualCMM(speed_factor=10.0)
+    server = IppServer(cmm, max_pending=2)
+
+    async def body(w: Wire) -> None:
+        await w.transact("00001 StartSession()")
+        await w.transact("00002 Home()")
+        await w.transact("00003 SetProp(Tool.GoToPar.Speed(20))")
+        await w.send("00004 GoTo(X(300))", "00005 Get(X())", "00006 Get(X())",
+                     "00007 Get(X())")
+        early = await w.quiet(0.1)
+        assert "00007 &" not in early                       # no room: not acknowledged
+        got = await w.transact("E0008 AbortE()")
+        assert cmm.tip_machine_mm()[0] < 300                 # stopped mid-move
+        assert got[-1] == "E0008 %"
+        for tag in ("00004", "00005", "00006", "00007"):
+            assert kinds(w.lines, tag) == ["&", "!", "%"]    # & first, even when late
+            assert error_codes(w.lines, tag) == [6]
+        assert_transaction_order(w.lines)
+    run(body, server=server)
