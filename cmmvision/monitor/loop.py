@@ -16,7 +16,9 @@ Per position (:meth:`Monitor.on_position`):
 3. the braking envelope is the straight path the tip still covers while
    braking, ``d = v t_r + v^2 / (2 a)`` along the velocity
    (:class:`~cmmvision.monitor.policy.BrakingModel`), checked as one exact
-   swept move (:meth:`Engine.check_move`);
+   swept move (:meth:`Engine.check_move`) unless the clearance now exceeds
+   ``d + clearance_mm`` (a translation by at most ``d`` cannot lower a
+   distance by more than ``d``, so the sweep could only say clear);
 4. :func:`~cmmvision.monitor.policy.judge_position` gives clear / warn / stop
    with the probe part, the object and the distance.  At or below
    ``probing_speed_mm_s`` the tip may touch (PtMeas); the other parts may not.
@@ -44,8 +46,9 @@ Rerun (through :class:`~cmmvision.viz.rerun_log.Recorder`, two timelines:
 objects at their tracked poses, unknown obstacles, machine parts, probe,
 braking ``envelope``), ``metrics/clearance_mm/{now,envelope}``,
 ``metrics/braking_mm``, ``metrics/speed_mm_s``, ``metrics/status_level`` and
-the ``events`` text log.  The 3D poses are logged at most every
-``pose_log_interval_s``; scalars at every position.  Paths are separate from
+the ``events`` text log.  The clearances are logged at every position; the 3D
+poses and the other scalars at most every ``pose_log_interval_s`` (and at
+every status change).  Paths are separate from
 the guard's (``world/objects``, ``world/probe/tip``) so both can share one
 recording.
 
@@ -68,7 +71,7 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 import trimesh
 
-from cmmvision.collision.engine import Engine
+from cmmvision.collision.engine import Engine, MoveCheck
 from cmmvision.collision.probe import head_rotation
 from cmmvision.exceptions import CollisionError
 from cmmvision.monitor.policy import (
@@ -427,7 +430,12 @@ class Monitor:
         try:
             now = self.engine.clearance(p, head)
             envelope = None
-            if moving and braking > 0:
+            if moving and braking > 0 and not cfg.exact_envelope \
+                    and now.min_clearance_mm - braking >= self.engine.safety.clearance_mm:
+                # a translation by at most d lowers any distance by at most d: the
+                # envelope stays beyond clearance_mm, no sweep needed
+                envelope = MoveCheck("clear", math.inf, None, None)
+            elif moving and braking > 0:
                 end = p + v * (braking / speed)
                 skip = (lambda obj, part: part == _TIP) if probing else None
                 envelope = self.engine.check_move(p, end, head, clearance=cfg.exact_envelope,
@@ -656,13 +664,13 @@ class Monitor:
         rec.scalar("metrics/clearance_mm/now", min(v.clearance_mm, 1e4))
         if v.envelope_clearance_mm is not None:
             rec.scalar("metrics/clearance_mm/envelope", min(v.envelope_clearance_mm, 1e4))
-        rec.scalar("metrics/braking_mm", v.braking_mm)
-        rec.scalar("metrics/speed_mm_s", v.speed_mm_s)
-        rec.scalar("metrics/status_level", STATUS_LEVEL[r.status])
         if r.t_s - self._pose_logged_t < self.config.pose_log_interval_s \
                 and r.status == self._status:
             return
         self._pose_logged_t = r.t_s
+        rec.scalar("metrics/braking_mm", v.braking_mm)
+        rec.scalar("metrics/speed_mm_s", v.speed_mm_s)
+        rec.scalar("metrics/status_level", STATUS_LEVEL[r.status])
         rec.transform("world/cell/probe", head_rotation(self.head_angles_deg), r.tip_mm)
         machine = self.world.machine
         if machine is not None:
@@ -683,7 +691,7 @@ class Monitor:
             return
         cfg = self.config
         if frame is not None and index % cfg.image_every == 0:
-            rec.image("world/camera/image", frame, jpeg_quality=cfg.jpeg_quality)
+            _log_jpeg(rec, "world/camera/image", frame, cfg.jpeg_quality)
         quads = [np.vstack([o.corners_px, o.corners_px[:1]]) for o in report.objects
                  if o.detected and o.corners_px is not None]
         rec.lines2d("world/camera/image/markers", quads, rgba=[color("marker")], radii=[1.5])
@@ -705,6 +713,20 @@ class Monitor:
     def close(self) -> None:
         """Close the recorder (flushes the .rrd)."""
         self.recorder.close()
+
+
+def _log_jpeg(rec: Recorder, entity: str, image: np.ndarray, quality: int) -> None:
+    """Log a frame as JPEG encoded by OpenCV (about twice as fast as the SDK's encoder)."""
+    import cv2
+
+    img = np.asarray(image)
+    if img.dtype != np.uint8:
+        img = (img / max(1, int(img.max())) * 255).astype(np.uint8)
+    ok, buf = cv2.imencode(".jpg", img, [cv2.IMWRITE_JPEG_QUALITY, int(quality)])
+    if not ok:  # pragma: no cover - OpenCV encodes any uint8 image
+        rec.image(entity, img, jpeg_quality=quality)
+        return
+    rec.log(entity, rec.rr.EncodedImage(contents=buf.tobytes(), media_type="image/jpeg"))
 
 
 def _max_dev(monitor: Monitor) -> float:
@@ -742,7 +764,8 @@ class RunStats:
 
 
 def replay(monitor: Monitor, frames: Any = (), positions: Any = (), *,
-           duration_s: float | None = None) -> RunStats:
+           duration_s: float | None = None,
+           timer: Callable[[], float] = time.perf_counter) -> RunStats:
     """Feed recorded frames and positions to the monitor in timestamp order, at full speed.
 
     Parameters
@@ -752,6 +775,9 @@ def replay(monitor: Monitor, frames: Any = (), positions: Any = (), *,
     positions : iterable of PositionSample or (t_s, xyz)
     duration_s : float, optional
         Stop after this much recorded time (from the first sample).
+    timer : callable returning seconds
+        Measures each event's processing time (``time.thread_time`` gives the
+        lag on an otherwise idle core).
 
     Returns
     -------
@@ -780,9 +806,11 @@ def replay(monitor: Monitor, frames: Any = (), positions: Any = (), *,
         t, payload = f if take_frame else p  # type: ignore[misc]
         if duration_s is not None and t - start > duration_s:
             break
-        t0 = time.perf_counter()
+        img = None
         if take_frame:
-            img = payload() if callable(payload) else payload
+            img = payload() if callable(payload) else payload  # rendering is not timed
+        t0 = timer()
+        if take_frame:
             monitor.on_frame(img, t)
             stats.frames += 1
             f = nxt(fi)
@@ -790,7 +818,7 @@ def replay(monitor: Monitor, frames: Any = (), positions: Any = (), *,
             monitor.on_position(payload, t)
             stats.positions += 1
             p = nxt(pi)
-        dt = time.perf_counter() - t0
+        dt = timer() - t0
         (stats.frame_ms if take_frame else stats.position_ms).append(1e3 * dt)
         begin = max(t, busy_until)
         busy_until = begin + dt
