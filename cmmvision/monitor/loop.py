@@ -806,7 +806,7 @@ def replay(monitor: Monitor, frames: Any = (), positions: Any = (), *,
         t, payload = f if take_frame else p  # type: ignore[misc]
         if duration_s is not None and t - start > duration_s:
             break
-        img = None
+        img: Any = None
         if take_frame:
             img = payload() if callable(payload) else payload  # rendering is not timed
         t0 = timer()
