@@ -35,7 +35,7 @@ the apex of the cone, the camera centre, replaces the top cut.)
 from __future__ import annotations
 
 from collections.abc import Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import Any
 
 import cv2
@@ -60,12 +60,16 @@ class UnknownRegion:
         Changed pixels (full resolution); for a point-cloud region, its points.
     bbox_px : tuple of int
         ``(x0, y0, x1, y1)`` of the region in the frame, px (exclusive max).
+    outline_px : ndarray, shape (M, 2), px
+        The convex outline whose rays bound the volume, in captured-image pixels (for
+        drawing); empty for point-cloud regions.
     """
 
     hull_vertices_mm: np.ndarray
     aabb_mm: np.ndarray
     pixels: int
     bbox_px: tuple[int, int, int, int]
+    outline_px: np.ndarray = field(default_factory=lambda: np.zeros((0, 2)), repr=False)
 
     def mesh(self) -> trimesh.Trimesh:
         """The obstacle as a closed convex mesh in CMM coordinates (for ``World.add_obstacle``)."""
@@ -405,16 +409,18 @@ class ObstacleDetector:
                 comp = comp | (near & known_mask[y : y + h, x : x + w])
             else:
                 comp = labels[y : y + h, x : x + w] == lab
-            region = self._volume(comp.astype(np.uint8), x, y)
-            if region is None:
+            vol = self._volume(comp.astype(np.uint8), x, y)
+            if vol is None:
                 continue
+            region, outline = vol
             bbox = (x * f, y * f, (x + w) * f, (y + h) * f)
             regions.append(UnknownRegion(region, np.vstack([region.min(0), region.max(0)]),
-                                         area, bbox))
+                                         area, bbox, outline))
         regions.sort(key=lambda r: -r.pixels)
         return regions
 
-    def _volume(self, comp: np.ndarray, x0: int, y0: int) -> np.ndarray | None:
+    def _volume(self, comp: np.ndarray, x0: int,
+                y0: int) -> tuple[np.ndarray, np.ndarray] | None:
         f = self.factor
         m = self.margin_blocks
         grown = cv2.dilate(np.pad(comp, m), np.ones((2 * m + 1, 2 * m + 1), np.uint8))
@@ -446,7 +452,7 @@ class ObstacleDetector:
                 out.append(origin[None, :])  # camera below the top cut: the apex
             else:
                 return None  # rays that never reach the table: not an obstacle on it
-        return np.vstack(out)
+        return np.vstack(out), self.camera.distort_normalized(hull2)
 
 
 def _open3d() -> Any:

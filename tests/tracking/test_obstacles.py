@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import itertools
 
+import cv2
 import numpy as np
 import pytest
 import trimesh
@@ -43,6 +44,11 @@ def test_unknown_box_becomes_obstacle_containing_it(workspace, empty_table, size
     low = r.hull_vertices_mm[r.hull_vertices_mm[:, 2] < 1e-6]
     assert np.linalg.norm(low[:, :2].mean(axis=0) - corners[:, :2].mean(axis=0)) < 40.0
     assert r.pixels > 500
+    # the drawn outline encloses the box's image
+    box_px = cam.project(cmm2camera.apply(corners)).astype(np.float32)
+    outline = r.outline_px.astype(np.float32).reshape(-1, 1, 2)
+    assert all(cv2.pointPolygonTest(outline, (float(u), float(v)), False) > 0
+               for u, v in box_px)
 
 
 def test_no_obstacle_on_empty_table_even_with_exposure_change(workspace, empty_table):
