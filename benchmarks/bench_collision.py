@@ -12,9 +12,10 @@ it prints, per scene:
 * median times of ``Engine.clearance`` (one position), ``Engine.check_move``
   without clearance (the verdict) and with the minimum clearance, for
   positions and 1-30 mm moves 0.5-10 mm off the surface;
-* beside each, the median time of the raw python-fcl ``collide`` /
-  ``distance`` calls that query made (recorded, then replayed on the same
-  objects), and their ratio (the wrapper's overhead);
+* beside each, the median time spent inside the raw python-fcl ``collide`` /
+  ``distance`` calls that query made (timed in the same run), and the ratio
+  of the two (the wrapper's overhead: broad phase, building swept shapes,
+  inside tests, Python);
 * beside the move check, dense sampling of the same moves (fcl distance of the
   probe at every 0.02 mm), extrapolated from a timed subset, and the speed-up;
 * in a separate process, the peak resident memory with the 1M-triangle scene
@@ -71,56 +72,49 @@ def near_positions(rng: np.random.Generator, n: int) -> np.ndarray:
 
 
 class Recorder:
-    """Records the raw fcl calls the engine makes (arguments and transforms)."""
+    """Stands in for the ``fcl`` module inside the engine and times its raw calls."""
 
     def __init__(self) -> None:
-        self.calls: list[tuple[str, Any, Any, Any, Any]] = []
+        self.seconds = 0.0
+        self.calls = 0
         self._fcl = engine_mod.fcl
 
     def __getattr__(self, name: str) -> Any:
         return getattr(self._fcl, name)
 
     def collide(self, o1: Any, o2: Any, req: Any, res: Any) -> Any:
-        self.calls.append(("c", o1, o2, o1.getTransform(), req))
-        return self._fcl.collide(o1, o2, req, res)
+        t0 = time.perf_counter()
+        out = self._fcl.collide(o1, o2, req, res)
+        self.seconds += time.perf_counter() - t0
+        self.calls += 1
+        return out
 
     def distance(self, o1: Any, o2: Any, req: Any, res: Any) -> Any:
-        self.calls.append(("d", o1, o2, o1.getTransform(), req))
-        return self._fcl.distance(o1, o2, req, res)
-
-
-def replay(calls: list[tuple[str, Any, Any, Any, Any]]) -> float:
-    """Time the recorded raw calls (setTransform of the moving object + the call)."""
-    fcl = engine_mod.fcl
-    t0 = time.perf_counter()
-    for kind, o1, o2, tf, req in calls:
-        o1.setTransform(tf)
-        if kind == "c":
-            fcl.collide(o1, o2, req, fcl.CollisionResult())
-        else:
-            fcl.distance(o1, o2, req, fcl.DistanceResult())
-    return time.perf_counter() - t0
+        t0 = time.perf_counter()
+        out = self._fcl.distance(o1, o2, req, res)
+        self.seconds += time.perf_counter() - t0
+        self.calls += 1
+        return out
 
 
 def timed(fn: Any, args_list: list[tuple[Any, ...]]) -> tuple[np.ndarray, np.ndarray]:
-    """Per-query wall time of ``fn`` and of the raw fcl calls it made."""
+    """Per-query wall time of ``fn`` and the time spent inside the raw fcl calls it made.
+
+    Both come from the same run (the recorder adds ~0.3 us per fcl call to the
+    wall time), so the caches are as warm for one as for the other.
+    """
     wall, raw = [], []
-    for args in args_list:
-        t0 = time.perf_counter()
-        fn(*args)
-        wall.append(time.perf_counter() - t0)
     rec = Recorder()
     engine_mod.fcl = rec  # type: ignore[assignment]
     try:
-        per_query = []
         for args in args_list:
-            rec.calls = []
+            rec.seconds = 0.0
+            t0 = time.perf_counter()
             fn(*args)
-            per_query.append(list(rec.calls))
+            wall.append(time.perf_counter() - t0)
+            raw.append(rec.seconds)
     finally:
         engine_mod.fcl = rec._fcl
-    for calls in per_query:
-        raw.append(min(replay(calls) for _ in range(3)))
     return np.array(wall), np.array(raw)
 
 

@@ -814,6 +814,13 @@ class Engine:
                 if ob.name in part.ignore or (skip and skip(ob.name, part.name)):
                     continue
                 if lb[i] <= 0.0:
+                    m0 = safety.clearance_mm
+                    if not clearance and m0 > 0.0 and \
+                            not _collide_any(self._inflated(part, c0, pd, m0), ob.fcl):
+                        # at least clearance_mm away: no contact, not even a warning
+                        # (but the inside test below still applies)
+                        overlap.append((part, ob, c0))
+                        continue
                     if self._pair_collides(part, ob, c0, pd, swept):
                         touches.append((ob.name, part, ob))
                         touched.add(ob.name)
