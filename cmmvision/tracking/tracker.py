@@ -12,7 +12,13 @@
 camera: markers are searched in regions of interest predicted from the last
 poses (with a full-frame search every ``full_frame_every`` frames and whenever
 a marker is missing), and the unknown-object comparison runs on a downsampled
-image with the known-world mask cached until a pose changes.
+image; the known-world mask is ray cast per item and only for what moved (a
+moving machine costs ~2 ms).  Pass ``machine_pivot_mm`` so the machine's moving
+parts are masked, and ``extra_meshes_cmm`` for anything else known (the probe).
+
+The objects' look is learned from the first frame after their poses change
+(``TrackerOptions.learn_known``), so an unknown object put on a fixture later is
+seen; one already there at that moment is taken for part of the fixture.
 
 State kept between frames: each object's :class:`~cmmvision.tracking.markers.PoseFilter`
 (hysteresis), the unknown obstacles with the number of frames each has been
