@@ -525,3 +525,41 @@ def test_ptmeas_on_a_sphere_reports_the_radial_normal(tmp_path: Path) -> None:
         assert np.array(res["IJK"], dtype=float) == pytest.approx(normal, abs=1e-5)
         assert normal[0] > 0.3                            # clearly not the probing direction
     run(body, cmm)
+
+
+@pytest.mark.parametrize(("command", "code"), [
+    ("PtMeas(X(1), IJK(0, 0, 0))", 1010),
+    ("GoTo(Tool.A(200))", 2505),
+    ("AlignTool(0, 0, 0, 10)", 1010),
+    ("AlignTool(0, 0, 2, 10)", 502),                 # NIST: unit vectors only
+    ('FindTool("Nope")', 1502),
+    ('ChangeTool("UnDefTool")', 1502),
+    ("SetCsyTransformation(MachineCsy, 0, 0, 0, 0, 0, 0)", 509),
+    ("GetProp(Tool.PtMeasPar.Speed())", None),       # fine with a probe ...
+    ("GetErrorInfo(9999)", 504),                     # a warning, no text
+])
+def test_bad_arguments_get_their_error(command: str, code: int | None) -> None:
+    cmm = VirtualCMM(speed_factor=200.0)
+
+    async def body(c: Client, cmm: VirtualCMM) -> None:
+        await c.home()
+        tr = await c.send_raw(f"00100 {command}")
+        try:
+            await tr.wait(10)
+            codes = [w.code for w in tr.warnings]
+        except IppError as exc:
+            codes = [exc.error.code]
+        assert codes == ([] if code is None else [code])
+    run(body, cmm)
+
+
+def test_notool_has_no_ptmeaspar() -> None:
+    cmm = VirtualCMM(speed_factor=200.0, tool="NoTool")
+
+    async def body(c: Client, cmm: VirtualCMM) -> None:
+        with pytest.raises(IppError) as exc:
+            await c.get_prop("Tool.PtMeasPar.Speed")
+        assert exc.value.error.code == 510
+        await c.clear_all_errors()
+        assert await c.get_prop("Tool.GoToPar.Speed") == 100.0
+    run(body, cmm)
