@@ -130,8 +130,9 @@ UNPREDICTABLE: Final = frozenset({
     "ScanInPlaneEndIsCyl", "ScanInCylEndIsSphere", "ScanInCylEndIsPlane", "AlignPart",
     "CenterPart", "TiltPart", "TiltCenterPart", "Step", "GoToOnCircle", "GoToOnSpiral",
     "PtMeasSelfCenter", "PtMeasSelfCenterLocked", "ScanOnHelix", "DataAcquire",
-    "ScanOnLine", "ScanOnCircle",
 })
+#: Largest chord error of the polyline that stands for a ScanOnCircle arc, mm.
+ARC_CHORD_MM: Final = 0.01
 #: Largest head-angle step between the clearance checks of a rotation, deg.
 ROTATION_STEP_DEG: Final = 1.0
 _PTMEAS_ITEMS: Final = ("Tool.PtMeasPar.Approach()", "Tool.PtMeasPar.Search()",
@@ -371,7 +372,80 @@ def plan_motion(cmd: Command, state: MachineState, *, probe_length_mm: float,
         pivot = start + probe_length_mm * head_direction(ab0)
         end = pivot - probe_length_mm * head_direction(ab1)
         return Plan((Rotation(pivot, ab0, ab1),), end, ab1)
+    if name in ("ScanOnLine", "ScanOnCircle"):
+        return _plan_scan(cmd, state, start, ab0, tip_radius_mm)
     raise ValueError(f"{name} is not planned by the guard")
+
+
+def _plan_scan(cmd: Command, state: MachineState, start: np.ndarray,
+               ab: tuple[float, float], r: float) -> Plan:
+    """ScanOnLine / ScanOnCircle [S 11.2.2, 11.2.4]: an implicit PtMeas at the start
+    point (retract 0), then the tip centre follows the nominal contour at the tip
+    radius off the surface (the tip touches: only the other parts are checked).
+
+    The retract at the end uses ``ScanPar`` values the guard does not follow; the
+    position is unknown after a scan until fresh data arrives.
+    """
+    nums = [a.value for a in cmd.args if isinstance(a, Number)]
+    if not state.probing.known:
+        raise _NeedData("probing", "the active tool's probing distances are unknown")
+    tf = state.transform()
+    if cmd.name == "ScanOnLine":
+        if len(nums) != 10:
+            raise ValueError("ScanOnLine needs 10 numbers")
+        s_pt = tf.to_machine(nums[0:3])
+        e_pt = tf.to_machine(nums[3:6])
+        n = tf.direction_to_machine(nums[6:9])
+        if float(np.linalg.norm(n)) < 1e-12:
+            raise ValueError("the approach direction has no norm")
+        n = n / float(np.linalg.norm(n))
+        d = ProbingDistances(state.probing.approach_mm, state.probing.search_mm, 0.0)
+        path = ptmeas_path(start, s_pt, n, d, r)
+        steps: list[Segment | Rotation] = [
+            Segment(start, path.approach_mm, ab, "ScanOnLine approach"),
+            Segment(path.approach_mm, path.contact_mm, ab, "ScanOnLine search", skip_tip=True),
+            Segment(path.contact_mm, e_pt + r * n, ab, "ScanOnLine scan", skip_tip=True)]
+        return Plan(tuple(steps), e_pt + r * n, ab)
+    if len(nums) != 12:
+        raise ValueError("ScanOnCircle needs 12 numbers")
+    c_pt = tf.to_machine(nums[0:3])
+    s_pt = tf.to_machine(nums[3:6])
+    axis = tf.direction_to_machine(nums[6:9])
+    delta, sfa = float(nums[9]), float(nums[10]) % 360.0
+    if float(np.linalg.norm(axis)) < 1e-12:
+        raise ValueError("the approach direction has no norm")
+    axis = axis / float(np.linalg.norm(axis))
+    radial = s_pt - c_pt
+    radial = radial - (radial @ axis) * axis
+    rad = float(np.linalg.norm(radial))
+    if rad < 1e-9:
+        raise ValueError("ScanOnCircle: the start point is on the axis")
+    u = radial / rad
+    if abs(sfa - 0.0) < 1e-9:
+        n, off = u, r            # outer cylinder: the tip is outside
+    elif abs(sfa - 180.0) < 1e-9:
+        n, off = -u, -r          # inner cylinder (a bore): the tip is inside
+    else:
+        n, off = axis if sfa < 180.0 else -axis, 0.0  # a plane: the tip above it
+    d = ProbingDistances(state.probing.approach_mm, state.probing.search_mm, 0.0)
+    path = ptmeas_path(start, s_pt, n, d, r)
+    steps = [Segment(start, path.approach_mm, ab, "ScanOnCircle approach"),
+             Segment(path.approach_mm, path.contact_mm, ab, "ScanOnCircle search",
+                     skip_tip=True)]
+    arc_r = rad + off
+    lift = (path.contact_mm - s_pt) @ axis * axis  # plane scans: the tip radius above
+    v = np.cross(axis, u)
+    span = math.radians(delta)
+    max_step = 2.0 * math.acos(max(-1.0, 1.0 - ARC_CHORD_MM / max(arc_r, 1e-9)))
+    k = min(720, max(1, int(math.ceil(abs(span) / max(max_step, 1e-6)))))
+    prev = path.contact_mm
+    for i in range(1, k + 1):
+        t = span * i / k
+        p = c_pt + (s_pt - c_pt) @ axis * axis + lift + arc_r * (
+            math.cos(t) * u + math.sin(t) * v)
+        steps.append(Segment(prev, p, ab, "ScanOnCircle scan", skip_tip=True))
+        prev = p
+    return Plan(tuple(steps), prev, ab)
 
 
 # -------------------------------------------------------------------- stats
@@ -992,7 +1066,8 @@ class Guard:
             return _refuse(CODE_STALE_WORLD, f"motion refused: {stale}")
         if name == "ChangeTool":
             return await self._change_tool(s, cmd)
-        if name in UNPREDICTABLE or name not in ("GoTo", "PtMeas", "Home", "AlignTool"):
+        if name in UNPREDICTABLE or name not in ("GoTo", "PtMeas", "Home", "AlignTool",
+                                                 "ScanOnLine", "ScanOnCircle"):
             return _refuse(CODE_UNCHECKABLE, f"{name} refused: its path cannot be predicted "
                                              "by the guard (allow it by name to pass it "
                                              "unchecked)")

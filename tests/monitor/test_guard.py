@@ -381,3 +381,31 @@ def test_parse_address() -> None:
         parse_address("host:x")
     with pytest.raises(ValueError, match="out of range"):
         parse_address("host:70000")
+
+
+def test_scans_are_checked_along_their_contour(tmp_path: Path) -> None:
+    async def main() -> None:
+        guard, fake, client, _ = await _setup(tmp_path)
+        await _session(client)
+        fake.position = (200.0, 200.0, 200.0)
+        await exchange(client, "00002 Get(X(), Y(), Z())")
+        # along the cube's top: the tip slides on it, nothing else comes close
+        assert await exchange(client, "00003 ScanOnLine(170,200,100,230,200,100,0,0,1,0.5)"
+                              ) == ["00003 &", "00003 %"]
+        await exchange(client, "00004 Get(X(), Y(), Z())")
+        assert await exchange(client, "00005 ScanOnCircle(200,200,100,220,200,100,0,0,1,360,"
+                                      "90,0.5)") == ["00005 &", "00005 %"]
+        await exchange(client, "00006 Get(X(), Y(), Z())")
+        # a "line" that dives into the cube: the stylus would enter it
+        got = await exchange(client, "00007 ScanOnLine(200,200,100,200,200,40,0,0,1,0.5)")
+        assert f"Error(3, {CODE_COLLISION}" in got[1] and "cube" in got[1], got
+        assert "00007 ScanOnLine(200,200,100,200,200,40,0,0,1,0.5)" not in fake.received
+        # a bore scan (inner cylinder) where the cube is solid: refused
+        await exchange(client, "00008 ClearAllErrors()")
+        got = await exchange(client, "00009 ScanOnCircle(200,200,50,210,200,50,0,0,1,90,180,"
+                                     "0.5)")
+        assert f"Error(3, {CODE_COLLISION}" in got[1]
+        records = [json.loads(x) for x in (tmp_path / "decisions.jsonl").read_text()
+                   .splitlines()]
+        assert [r["allowed"] for r in records] == [True, True, False, False]
+    run(main)
