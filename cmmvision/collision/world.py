@@ -210,6 +210,9 @@ class World:
             pts = as_points(points, "points")
             if len(pts) < 4:
                 raise ValueError(f"a convex hull needs at least 4 points, got {len(pts)}")
+            spread = np.linalg.svd(pts - pts.mean(axis=0), compute_uv=False)
+            if spread[2] <= 1e-9 * max(float(spread[0]), 1e-12):
+                raise ValueError("the points are coplanar: the hull has no volume")
             try:
                 hull = trimesh.convex.convex_hull(pts)
             except Exception as exc:  # qhull errors on degenerate input
