@@ -18,7 +18,8 @@ parts are masked, and ``extra_meshes_cmm`` for anything else known (the probe).
 
 The objects' look is learned from the first frame after their poses change
 (``TrackerOptions.learn_known``), so an unknown object put on a fixture later is
-seen; one already there at that moment is taken for part of the fixture.
+seen; one already there at that moment is taken for part of the fixture (and its
+spot shows as unknown once it is gone, until :meth:`WorkspaceTracker.relearn`).
 
 State kept between frames: each object's :class:`~cmmvision.tracking.markers.PoseFilter`
 (hysteresis), the unknown obstacles with the number of frames each has been
@@ -417,6 +418,14 @@ class WorkspaceTracker:
             table_z_mm=self.table_z_mm, hidden_blocks=2 * o.known_dilate_blocks + 1)
         if self._view is None:
             self._view = ExpectedView(self.camera, self.cmm2camera, o.factor)
+        self._learned_key = None
+
+    def relearn(self) -> None:
+        """Learn the known objects' look again from the next frame.
+
+        For when something lay on a fixture while its look was learned, and its
+        spot now shows as unknown (the safe way to be wrong) after it went away.
+        """
         self._learned_key = None
 
     @property

@@ -156,6 +156,12 @@ def test_unknown_object_on_a_known_fixture_is_seen(workspace, scene, empty_table
     report = tracker.process(after)
     (region,) = report.seen_unknown
     assert region.contains(corners).all()
+    # learned with the clamp on: its spot shows once it is gone, until relearn()
+    tracker.relearn()
+    assert tracker.process(after).seen_unknown == ()
+    assert len(tracker.process(before).seen_unknown) == 1
+    tracker.relearn()
+    assert tracker.process(before).seen_unknown == ()
     # without learning, the fixture's whole silhouette is skipped and the clamp is missed
     blind = WorkspaceTracker(scene, (cam, cmm2camera), reference_image=empty_table,
                              options=TrackerOptions(learn_known=False))
