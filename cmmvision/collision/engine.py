@@ -248,7 +248,7 @@ def _nearest_points(o1: Any, o2: Any, res: Any, d: float) -> tuple[np.ndarray, n
         a, b = (pm, ps) if mesh1 else (ps, pm)
     else:
         a, b = p, q
-    if abs(_norm(a - b) - d) > 1e-6 + 1e-6 * abs(d):
+    if d > 0.0 and abs(_norm(a - b) - d) > 1e-6 + 1e-6 * abs(d):  # touching: no check
         if abs(_norm(b - a) - d) > 1e-4 + 1e-4 * abs(d):
             raise CollisionError(f"fcl nearest points inconsistent with distance {d}")
     return a, b
