@@ -221,8 +221,9 @@ class Decision:
     """The guard's verdict on one command.
 
     ``status`` is ``'clear'``, ``'warn'``, ``'collision'`` (checked moves),
-    ``'refused'`` (not checkable: fail closed) or ``'passed'`` (forwarded
-    unchecked: allowed by policy, or mirrored server behaviour).
+    ``'refused'`` (not checkable: fail closed), ``'passed'`` (forwarded
+    unchecked: allowed by policy, or a command the CMM must refuse without
+    moving) or ``'mirrored'`` (answered locally exactly as the CMM would).
     """
 
     allowed: bool
@@ -270,8 +271,10 @@ def _server_refuses(reason: str) -> Decision:
 
 
 def _mirror(code: int, name: str) -> Decision:
+    """Answered as the server would (it refuses without moving)."""
     err = ERRORS[code]
-    return Decision(False, "passed", err[1], code, err[0], mirror=True)
+    return Decision(False, "mirrored", f"answered as the CMM would: {code:04d} {err[1]}",
+                    code, err[0], mirror=True)
 
 
 class _NeedData(Exception):
@@ -883,6 +886,14 @@ class Guard:
         Asked before every check; a reason (e.g. ``"camera blind"``) refuses motion.
     max_pending : int
         Commands read ahead of the one being decided before reading pauses.
+
+    Notes
+    -----
+    Checks run in one worker thread (so the event loop keeps reading and
+    ``AbortE`` is never delayed); the engine is used from that thread only.
+    The world may be updated from the event loop meanwhile (the live
+    monitor): the engine reads the objects once per query, under the GIL, and
+    sees either the old or the new pose of an object.
 
     Examples
     --------

@@ -409,3 +409,58 @@ def test_scans_are_checked_along_their_contour(tmp_path: Path) -> None:
                    .splitlines()]
         assert [r["allowed"] for r in records] == [True, True, False, False]
     run(main)
+
+
+def test_part_csy_moves_are_checked_in_machine_coordinates(tmp_path: Path) -> None:
+    async def main() -> None:
+        guard, fake, client, _ = await _setup(tmp_path)
+        await _session(client)
+        fake.position = (0.0, 0.0, 300.0)  # answered in the active system
+        # part = machine + (-100, -100, 0): the cube's centre (200, 200) is (100, 100)
+        await exchange(client, "00002 SetCsyTransformation(PartCsy, -100, -100, 0, 0, 0, 0)")
+        await exchange(client, "00003 SetCoordSystem(PartCsy)")
+        await exchange(client, "00004 Get(X(), Y(), Z())")
+        np.testing.assert_allclose(guard.state.position_mm, [100, 100, 300])  # type: ignore
+        assert await exchange(client, "00005 GoTo(X(0), Y(0), Z(50))") == ["00005 &",
+                                                                          "00005 %"]
+        got = await exchange(client, "00006 GoTo(X(100), Y(100), Z(50))")
+        assert f"Error(3, {CODE_COLLISION}" in got[1] and "cube" in got[1]
+        rec = [json.loads(x) for x in (tmp_path / "decisions.jsonl").read_text().splitlines()]
+        assert rec[-1]["from_mm"] == [100.0, 100.0, 50.0] and rec[-1]["to_mm"] == [200.0,
+                                                                                 200.0, 50.0]
+    run(main)
+
+
+def test_head_rotations_swing_the_probe_about_the_pivot(tmp_path: Path) -> None:
+    async def main() -> None:
+        guard, fake, client, _ = await _setup(tmp_path)
+        await _session(client)
+        # tip 28 mm beside the cube's +X face, low; the probe hangs above it
+        fake.position = (280.0, 200.0, 60.0)
+        await exchange(client, "00002 Get(X(), Y(), Z())")
+        # u = (-1, 0, 0): the tip swings round to +X, away from the cube: clear
+        assert await exchange(client, "00003 AlignTool(-1, 0, 0, 0)") == ["00003 &", "00003 %"]
+        st = guard.state
+        assert st is not None
+        # the tip swung round the fixed pivot (110 mm above it before, beside it after)
+        np.testing.assert_allclose(st.position_mm, [390.0, 200.0, 170.0], atol=1e-9)
+        await exchange(client, "00004 AlignTool(0, 0, 1, 0)")  # back to vertical
+        np.testing.assert_allclose(st.position_mm, [280.0, 200.0, 60.0], atol=1e-9)
+        # u = (1, 0, 0): the tip swings to -X, through the cube
+        got = await exchange(client, "00005 GoTo(Tool.A(90), Tool.B(90))")
+        assert f"Error(3, {CODE_COLLISION}" in got[1] and "head rotation" in got[1], got
+    run(main)
+
+
+def test_refuse_warn_policy_refuses_close_moves(tmp_path: Path) -> None:
+    async def main() -> None:
+        policy = GuardPolicy(refuse=frozenset({"collision", "warn"}))
+        guard, fake, client, _ = await _setup(tmp_path, policy=policy)
+        await _session(client)
+        fake.position = (200.0, 200.0, 200.0)
+        await exchange(client, "00002 Get(X(), Y(), Z())")
+        assert await exchange(client, "00003 GoTo(X(200), Y(200), Z(150))") == [
+            "00003 &", "00003 %"]
+        got = await exchange(client, "00004 GoTo(X(200), Y(200), Z(104))")  # 2 mm over
+        assert f"Error(3, {CODE_COLLISION}" in got[1] and "Refused (warn)" in got[1], got
+    run(main)
