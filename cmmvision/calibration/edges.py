@@ -47,7 +47,7 @@ Stages (all vectorised over the edge points; no Python loop per pixel)
       closed form (parabolic cylinder functions); this gives the PSF width
       ``sigma`` and the silhouette's offset ``delta`` from the Gaussian edge,
       applied to every point;
-   b. *shading-aware, per point* (when the sphere is at least ``15 sigma`` in
+   b. *shading-aware, per point* (when the sphere is at least ``10 sigma`` in
       radius, seen nearly all round, its inside obeys the model, and either
       ``focal_px`` is given or the radius is below ``max_radius_without_focal_px``):
       the inside is fitted with ``I = a + b max(0, n . l)`` (ambient + Lambert,
@@ -992,7 +992,7 @@ def _extract(grey: np.ndarray, cand: SphereCandidate, band_cand: SphereCandidate
         # (radius < 40 px, lean < ~0.04 rad for usual lenses) use the model with the
         # lean neglected, larger ones keep the pooled correction (fitting the lean
         # from the shading proved too noisy: it scatters the centre image)
-        use_model = opt.per_point_model and r >= 15.0 * blur
+        use_model = opt.per_point_model and r >= 10.0 * blur
         if opt.focal_px is None and r >= opt.max_radius_without_focal_px:
             use_model = False
         if use_model:
