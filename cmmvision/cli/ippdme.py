@@ -29,6 +29,8 @@ if TYPE_CHECKING:
 @click.option("--probing", type=click.Choice(["scene", "nominal"]), default="scene",
               show_default=True,
               help="PtMeas contact on the scene's geometry, or at the nominal point.")
+@click.option("--home-unchecked", is_flag=True,
+              help="Pass Home unchecked when the CMM reports no position (before homing).")
 @click.option("--home", "home", default=None, metavar="X,Y,Z",
               help="Head pivot at Home, machine mm (default: the machine file's home_mm).")
 @click.option("--tool", "tools", multiple=True, metavar="NAME=PROBE.toml",
@@ -143,6 +145,8 @@ def _command_names(text: str | None) -> frozenset[str]:
               help="Refuse moves closer than the scene's clearance_mm too.")
 @click.option("--allow-enable-user", is_flag=True,
               help="Pass EnableUser (the operator's moves cannot be checked).")
+@click.option("--home-unchecked", is_flag=True,
+              help="Pass Home unchecked when the CMM reports no position (before homing).")
 @click.option("--home", "home", default=None,
               help="Head pivot at Home, X,Y,Z in mm (when the scene has no machine model).")
 @click.option("--connections", default=0, show_default=True, type=int,
@@ -150,8 +154,8 @@ def _command_names(text: str | None) -> frozenset[str]:
 @pass_console
 def guard(console: Console, listen: str, cmm_address: str, scene_path: Path,
           rerun_path: Path | None, allow: str | None, log_path: Path | None,
-          refuse_warn: bool, allow_enable_user: bool, home: str | None,
-          connections: int) -> int:
+          refuse_warn: bool, allow_enable_user: bool, home_unchecked: bool,
+          home: str | None, connections: int) -> int:
     """Run the collision guard between measuring software and a CMM (I++ DME proxy).
 
     Every command that can move the machine is checked against the scene
@@ -182,7 +186,7 @@ def guard(console: Console, listen: str, cmm_address: str, scene_path: Path,
     policy = GuardPolicy(refuse=frozenset({"collision", "warn"} if refuse_warn
                                           else {"collision"}),
                          allow=_command_names(allow), allow_enable_user=allow_enable_user,
-                         home_pivot_mm=home_mm)
+                         home_pivot_mm=home_mm, home_unchecked=home_unchecked)
     scene = load_scene(scene_path)
     world = World.from_scene(scene)
     recorder = (Recorder("cmmvision-guard", rerun_path) if rerun_path is not None

@@ -171,6 +171,10 @@ class GuardPolicy:
         Head pivot at Home when the world has no machine model.
     query_timeout_s : float
         How long to wait for an answer to the guard's own query.
+    home_unchecked : bool
+        Pass ``Home`` unchecked when the position cannot be known (a controller
+        that reports no position before it is homed); otherwise it is refused
+        (8002) like any move from an unknown position.
     """
 
     refuse: frozenset[str] = frozenset({"collision"})
@@ -181,6 +185,7 @@ class GuardPolicy:
     clearance: bool = False
     home_pivot_mm: tuple[float, float, float] | None = None
     query_timeout_s: float = 30.0
+    home_unchecked: bool = False
 
 
 # ---------------------------------------------------------------- decisions
@@ -1097,6 +1102,10 @@ class Guard:
                 fetched = policy.query and await self._fetch(s, need.what)
                 if not fetched and st.server_error:
                     return _mirror(514, name)
+                if not fetched and name == "Home" and need.what == "position" \
+                        and policy.home_unchecked:
+                    return Decision(True, "passed", "Home passed unchecked by policy: the "
+                                                    "position is unknown")
                 if not fetched:
                     code = (CODE_PROBING_UNKNOWN if need.what == "probing"
                             else CODE_UNKNOWN_POSITION)

@@ -464,3 +464,19 @@ def test_refuse_warn_policy_refuses_close_moves(tmp_path: Path) -> None:
         got = await exchange(client, "00004 GoTo(X(200), Y(200), Z(104))")  # 2 mm over
         assert f"Error(3, {CODE_COLLISION}" in got[1] and "Refused (warn)" in got[1], got
     run(main)
+
+
+def test_home_from_an_unknown_position_needs_the_policy(tmp_path: Path) -> None:
+    async def main(policy: GuardPolicy) -> list[str]:
+        fake = FakeCMM()
+        fake.get_error = True  # a controller that reports no position before homing
+        guard, fake, client, _ = await _setup(tmp_path, fake=fake, policy=policy)
+        await _session(client)
+        got = await exchange(client, "00002 Home()")
+        guard.close()
+        return got
+
+    got = run(lambda: main(GuardPolicy(home_pivot_mm=(0.0, 0.0, 500.0))))
+    assert f"Error(3, {CODE_UNKNOWN_POSITION}" in got[1]
+    got = run(lambda: main(GuardPolicy(home_pivot_mm=(0.0, 0.0, 500.0), home_unchecked=True)))
+    assert got == ["00002 &", "00002 %"]
