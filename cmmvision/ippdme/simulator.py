@@ -88,6 +88,8 @@ _BACKOFF_MM: Final = 5e-4
 _CRASH_STOP_MM: Final = 0.005
 #: A move starting in contact may back out upward if it is free after this distance (mm).
 _BACK_OUT_MM: Final = 50.0
+#: Most points one ScanOnLine may measure.
+_SCAN_MAX_POINTS: Final = 10000
 _A_RANGE_DEG: Final = (0.0, 115.0)
 _B_RANGE_DEG: Final = (-180.0, 180.0)
 _INDEX_STEP_DEG: Final = 7.5
@@ -1181,6 +1183,83 @@ class VirtualCMM:
             target = a_pt
         await self.move_linear(target, cmd, speed=speed, accel=accel)
 
+    async def _scan_on_line(self, cmd: Command, reply: Reply) -> None:
+        """ScanOnLine(Sx, Sy, Sz, Ex, Ey, Ez, i, j, k, StepW) [S 11.2.4], simulated.
+
+        An implicit PtMeas at S along IJK (retract 0), then the tip follows the
+        surface in the plane of S->E and IJK: at every StepW along S->E (and at
+        E) the surface is found along IJK within the PtMeasPar approach and
+        search distances, and the tip slides there (the other parts and the
+        machine checked for collisions on the way); then the PtMeasPar retract.
+        Points are reported as bare numbers in the OnScanReport format, all on
+        one line.  Losing the surface is 1006.  ScanPar is not modelled:
+        PtMeasPar speed and distances are used.
+        """
+        self._need_homed(cmd)
+        self.user_enabled = False
+        if not self.tool.can_measure:
+            raise _err(1503, cmd)
+        try:
+            nums = [_num(a) for a in cmd.args]
+        except ValueError:
+            raise _err(509, cmd) from None
+        if len(nums) != 10:
+            raise _err(502, cmd)
+        s_p, e_p, ijk = np.array(nums[0:3]), np.array(nums[3:6]), np.array(nums[6:9])
+        step = nums[9]
+        n_p = _unit(ijk)
+        if n_p is None:
+            raise _err(1010, cmd)
+        along = e_p - s_p
+        length = float(np.linalg.norm(along))
+        if not step > 0 or length / step > _SCAN_MAX_POINTS:
+            raise _err(509, cmd)
+        stations = [s_p + min(k * step, length) / length * along if length > 0 else s_p
+                    for k in range(int(math.floor(length / step + 1e-9)) + 1)]
+        if length > 0 and np.linalg.norm(stations[-1] - e_p) > 1e-9:
+            stations.append(e_p)
+        tip, ang = self.state()
+        par = self.tool.params["PtMeasPar"]
+        approach, retract = par["Approach"].act, par["Retract"].act
+        r = self.tip_radius_mm
+        n = self.dir_to_machine(n_p)
+        speed, accel = self._gotopar()
+        first = self.to_machine(stations[0])
+        a_pt = first + (approach + r) * n
+        self._check_travel(a_pt, ang, cmd)
+        await self.move_linear(a_pt, cmd, speed=speed, accel=accel)
+        points: list[tuple[np.ndarray, np.ndarray]] = []
+        for q_p in stations:
+            q = self.to_machine(q_p)
+            centre, normal = self._surface_along(q, n, ang, par)
+            if centre is None:  # the surface is lost
+                raise _err(1006, cmd)
+            self._check_travel(centre, ang, cmd, code=2500)
+            await self._search_move(centre + _BACKOFF_MM * n, cmd, par)
+            points.append((centre, normal))
+        numbers: list[Arg] = []
+        for centre, normal in points:
+            for item in self._ptmeas_items(centre, ang, normal, self.scan_format):
+                numbers.extend(a for a in (item.args or ()) if isinstance(a, Number))
+        reply.data(*numbers)
+        last = points[-1][0] + _BACKOFF_MM * n
+        target = last + retract * n if retract >= 0 else points[-1][0] + (approach + r) * n
+        await self.move_linear(target, cmd, speed=speed, accel=accel)
+
+    def _surface_along(self, q: np.ndarray, n: np.ndarray, ang: np.ndarray,
+                       par: dict[str, Param]) -> tuple[np.ndarray | None, np.ndarray]:
+        """Tip centre touching the surface on the line through ``q`` along ``n`` (within the
+        PtMeasPar approach and search distances), and the surface normal there."""
+        r = self.tip_radius_mm
+        if self.probing == "nominal":
+            return q + r * n, n
+        a_pt = q + (par["Approach"].act + r) * n
+        s_pt = q - par["Search"].act * n
+        frac, normal = self._search(a_pt, s_pt, ang)
+        if frac is None:
+            return None, n
+        return a_pt + frac * (s_pt - a_pt), normal
+
     async def _search_move(self, target: np.ndarray, cmd: Command,
                            par: dict[str, Param]) -> None:
         await self.move_linear(target, cmd, speed=par["Speed"].act, accel=par["Accel"].act,
@@ -1268,10 +1347,11 @@ class VirtualCMM:
         return max(0.0, t)
 
     def _ptmeas_items(self, centre_mm: np.ndarray, ang: np.ndarray,
-                      normal_m: np.ndarray) -> tuple[Name, ...]:
+                      normal_m: np.ndarray, names: Sequence[str] | None = None
+                      ) -> tuple[Name, ...]:
         out: list[Name] = []
         base = {n.path: n for n in self.values(GET_ITEMS, centre_mm, ang)}
-        for name in self.ptmeas_format:
+        for name in self.ptmeas_format if names is None else names:
             if name == "IJK":
                 out.append(prop("IJK", *(float(x) for x in self.dir_from_machine(normal_m))))
             elif name == "ER":
@@ -1317,4 +1397,5 @@ _HANDLERS: Final[dict[str, Callable[..., Any]]] = {
     "GoTo": VirtualCMM._goto,
     "AlignTool": VirtualCMM._align_tool,
     "PtMeas": VirtualCMM._pt_meas,
+    "ScanOnLine": VirtualCMM._scan_on_line,
 }

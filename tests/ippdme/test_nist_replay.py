@@ -58,8 +58,7 @@ UNSUPPORTED: dict[str, str] = {
     "CenterPart": "form-tester command",
     "TiltPart": "form-tester command",
     "TiltCenterPart": "form-tester command",
-    "ScanOnLine": "scanning is not simulated",
-    "ScanOnCircle": "scanning is not simulated",
+    "ScanOnCircle": "scanning is not simulated (only ScanOnLine)",
     "ScanInPlaneEndIsSphere": "scanning is not simulated",
     "ScanInPlaneEndIsPlane": "scanning is not simulated",
     "ScanInPlaneEndIsCyl": "scanning is not simulated",
@@ -94,7 +93,12 @@ class Transaction:
         out = []
         for raw in self.lines:
             r = parse_response(raw)
-            if r.kind == "#":
+            if r.kind == "#" and all(isinstance(a, Number) for a in r.items):
+                # scan data: bare numbers, as many as the points measured, on as
+                # many lines as the server likes: one entry for the run of lines
+                if out[-1:] != [("#", ("<numbers>",))]:
+                    out.append(("#", ("<numbers>",)))
+            elif r.kind == "#":
                 # as a sorted tuple: NIST's server answers in its own fixed order
                 # (Get(X(), R()) -> "# R(..), X(..)"), the spec (and we) in the
                 # order asked [S 6.2.2.2]

@@ -563,3 +563,27 @@ def test_notool_has_no_ptmeaspar() -> None:
         await c.clear_all_errors()
         assert await c.get_prop("Tool.GoToPar.Speed") == 100.0
     run(body, cmm)
+
+
+def test_scan_on_line_follows_the_surface(tmp_path: Path) -> None:
+    cmm = VirtualCMM(box_scene(tmp_path), speed_factor=500.0)
+
+    async def body(c: Client, cmm: VirtualCMM) -> None:
+        await c.home()
+        await c.goto(170, 200, 130)
+        tr = await c.call("ScanOnLine", *[number(v) for v in
+                                           (170, 200, 100, 230, 200, 100, 0, 0, 1, 5)])
+        nums = [a.value for line in [tr.items] for a in line]  # type: ignore[union-attr]
+        pts = np.array(nums).reshape(-1, 4)                    # X, Y, Z, Q (default format)
+        assert len(pts) == 13                                  # 0, 5, ..., 60 mm
+        assert pts[:, 0] == pytest.approx(np.arange(170, 231, 5.0))
+        assert pts[:, 1] == pytest.approx(200.0)
+        assert pts[:, 2] == pytest.approx(102.0, abs=1e-5)     # tip centre r above the top
+        assert np.all(pts[:, 3] == 0)
+        assert await c.get_position() == pytest.approx((230, 200, 105.0), abs=1e-3)  # retract
+        with pytest.raises(IppError) as exc:                   # runs off the edge (x = 250)
+            await c.call("ScanOnLine", *[number(v) for v in
+                                         (230, 200, 100, 280, 200, 100, 0, 0, 1, 5)])
+        assert exc.value.error.code == 1006
+        await c.clear_all_errors()
+    run(body, cmm)
