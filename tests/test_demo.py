@@ -158,3 +158,20 @@ def test_demo_out_must_be_a_folder(tmp_path: Path, capsys: pytest.CaptureFixture
     f.write_text("x")
     assert run(["demo", "--out", str(f)]) == 2
     assert "not a folder" in capsys.readouterr().err
+
+
+def test_every_command_has_complete_help(capsys: pytest.CaptureFixture[str]) -> None:
+    from cmmvision.cli import COMMANDS
+
+    assert run(["--help"]) == 0
+    top = capsys.readouterr().out
+    assert "Examples (from the repository root):" in top and "cmmvision demo" in top
+    for name in COMMANDS:
+        assert run([name, "--help"]) == 0, name
+        text = capsys.readouterr().out
+        assert text.startswith(f"Usage: cmmvision {name} "), name
+        summary = text.split("\n\n")[1].strip()
+        assert len(summary) > 20, (name, summary)
+    for name in ("demo", "replay"):
+        assert run([name, "--help"]) == 0
+        assert "Examples:" in capsys.readouterr().out

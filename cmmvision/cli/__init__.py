@@ -59,7 +59,24 @@ class LazyGroup(click.Group):
         return cmd if isinstance(cmd, click.Command) else None
 
 
-@click.group(cls=LazyGroup, context_settings={"help_option_names": ["-h", "--help"]})
+EPILOG = """\b
+Examples (from the repository root):
+  cmmvision demo                                   # the whole system on a simulated cell
+  cmmvision simulate session --preset paper --out sessions/paper
+  cmmvision calibrate sessions/paper               # -> sessions/paper/calibration.json
+  cmmvision check sessions/paper --calibration sessions/paper/calibration.json
+  cmmvision check-path collision/demo/scene.toml collision/demo/inspection.prg --start 350,500,200
+  cmmvision serve --scene collision/demo --port 1295
+  cmmvision guard --cmm 127.0.0.1:1295 --scene collision/demo/scene.toml
+  cmmvision replay demo-out/demo.rrd --summary
+
+\b
+Exit codes: 0 success, 1 a failed check or a predicted collision, 2 bad input.
+"""
+
+
+@click.group(cls=LazyGroup, context_settings={"help_option_names": ["-h", "--help"]},
+             epilog=EPILOG)
 @click.version_option(__version__, "--version", prog_name="cmmvision")
 @click.option("-q", "--quiet", is_flag=True, help="No progress bars or messages; results only.")
 @click.option("-v", "--verbose", is_flag=True, help="Print debug messages to stderr.")
