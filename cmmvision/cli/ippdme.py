@@ -29,8 +29,6 @@ if TYPE_CHECKING:
 @click.option("--probing", type=click.Choice(["scene", "nominal"]), default="scene",
               show_default=True,
               help="PtMeas contact on the scene's geometry, or at the nominal point.")
-@click.option("--home-unchecked", is_flag=True,
-              help="Pass Home unchecked when the CMM reports no position (before homing).")
 @click.option("--home", "home", default=None, metavar="X,Y,Z",
               help="Head pivot at Home, machine mm (default: the machine file's home_mm).")
 @click.option("--tool", "tools", multiple=True, metavar="NAME=PROBE.toml",
