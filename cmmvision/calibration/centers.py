@@ -533,12 +533,34 @@ def estimate_center(points_px: Any, camera: Camera, method: str = DEFAULT_METHOD
     Returns
     -------
     CenterEstimate or FailedFit
+        A fit whose centre image lands outside the circle around the edge points'
+        mean that holds them all (a diverged fit on a short or contaminated arc)
+        is a FailedFit.
 
     Raises
     ------
     ValueError
         For an unknown method, or ``cone`` without ``diameter_mm``.
     """
+    est = _estimate(points_px, camera, method, diameter_mm=diameter_mm,
+                    edge_offset_px=edge_offset_px, distance_mm=distance_mm, robust=robust)
+    if isinstance(est, FailedFit):
+        return est
+    pts = np.asarray(points_px, dtype=np.float64)
+    pts = pts[np.all(np.isfinite(pts), axis=1)]
+    mean = pts.mean(axis=0)
+    reach = float(np.max(np.linalg.norm(pts - mean, axis=1)))
+    if not (np.all(np.isfinite(est.center_px))
+            and np.linalg.norm(est.center_px - mean) <= reach):
+        return FailedFit(f"{method} fit diverged (centre outside the edge points)")
+    return est
+
+
+def _estimate(points_px: Any, camera: Camera, method: str = DEFAULT_METHOD, *,
+                    diameter_mm: float | None = None, edge_offset_px: float = 0.0,
+                    distance_mm: float | None = None,
+                    robust: bool = True) -> CenterEstimate | FailedFit:
+    """The work of :func:`estimate_center` (without its final sanity check)."""
     if method not in METHODS:
         raise ValueError(f"unknown method {method!r}; expected one of {', '.join(METHODS)}")
     if method == "cone" and not (diameter_mm is not None and diameter_mm > 0):
