@@ -73,7 +73,11 @@ class TrackerOptions:
     full_frame_every : int
         Search the whole frame every this many frames (new markers, lost ones).
     move_mm, move_deg, consistent_frames : float, float, int
-        Pose hysteresis (:class:`~cmmvision.tracking.markers.PoseFilter`).
+        Pose hysteresis (:class:`~cmmvision.tracking.markers.PoseFilter`) of objects
+        that rest on the table.
+    move_free_mm, move_free_deg : float
+        The jump thresholds of free (6-DOF) objects, whose estimates jitter more
+        along the viewing ray.
     clear_frames : int
         An unknown obstacle is removed after this many frames without its region.
     unknown_update_mm : float
@@ -95,6 +99,8 @@ class TrackerOptions:
     full_frame_every: int = 15
     move_mm: float = 0.5
     move_deg: float = 0.3
+    move_free_mm: float = 1.5
+    move_free_deg: float = 0.5
     consistent_frames: int = 5
     clear_frames: int = 3
     unknown_update_mm: float = 2.0
@@ -399,8 +405,12 @@ class WorkspaceTracker:
     def reset(self) -> None:
         """Forget all state (poses, hysteresis, unknown obstacles)."""
         o = self.options
-        self._filters = {t.name: PoseFilter(o.move_mm, o.move_deg, o.consistent_frames)
-                         for t in self._tracked}
+        self._filters = {
+            t.name: PoseFilter(o.move_mm, o.move_deg, o.consistent_frames)
+            if t.marker.rests_on_table else
+            PoseFilter(o.move_free_mm, o.move_free_deg, o.consistent_frames, settle_mm=0.3,
+                       settle_deg=0.1)
+            for t in self._tracked}
         self._frame = 0
         self._unknown = UnknownBook(o.clear_frames, o.unknown_update_mm, bbox_iou)
         self._part_meshes: dict[str, trimesh.Trimesh] = {}
