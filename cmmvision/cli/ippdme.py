@@ -143,6 +143,10 @@ def _command_names(text: str | None) -> frozenset[str]:
               help="Refuse moves closer than the scene's clearance_mm too.")
 @click.option("--allow-enable-user", is_flag=True,
               help="Pass EnableUser (the operator's moves cannot be checked).")
+@click.option("--tool", "tools", multiple=True, metavar="NAME=PROBE.toml",
+              help="The geometry of a tool the CMM may mount (repeatable); with tools "
+                   "given, motion with another tool is refused.  Default: the scene's "
+                   "probe for every tool.")
 @click.option("--home-unchecked", is_flag=True,
               help="Pass Home unchecked when the CMM reports no position (before homing).")
 @click.option("--home", "home", default=None,
@@ -152,8 +156,8 @@ def _command_names(text: str | None) -> frozenset[str]:
 @pass_console
 def guard(console: Console, listen: str, cmm_address: str, scene_path: Path,
           rerun_path: Path | None, allow: str | None, log_path: Path | None,
-          refuse_warn: bool, allow_enable_user: bool, home_unchecked: bool,
-          home: str | None, connections: int) -> int:
+          refuse_warn: bool, allow_enable_user: bool, tools: tuple[str, ...],
+          home_unchecked: bool, home: str | None, connections: int) -> int:
     """Run the collision guard between measuring software and a CMM (I++ DME proxy).
 
     Every command that can move the machine is checked against the scene
@@ -189,7 +193,9 @@ def guard(console: Console, listen: str, cmm_address: str, scene_path: Path,
     world = World.from_scene(scene)
     recorder = (Recorder("cmmvision-guard", rerun_path) if rerun_path is not None
                 else Recorder.disabled())
-    g = Guard(world, Engine(world), cmm, policy=policy, recorder=recorder, log_path=log_path)
+    tool_table = _read_tools(tools) or None
+    g = Guard(world, Engine(world), cmm, policy=policy, recorder=recorder, log_path=log_path,
+              tools=tool_table)
 
     async def main() -> None:
         try:

@@ -61,7 +61,7 @@ import logging
 import math
 import time
 from collections import Counter, deque
-from collections.abc import Awaitable, Callable, Sequence
+from collections.abc import Awaitable, Callable, Mapping, Sequence
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -70,7 +70,7 @@ from typing import IO, Any, Final
 import numpy as np
 
 from cmmvision.collision.engine import Engine
-from cmmvision.collision.probe import head_direction
+from cmmvision.collision.probe import ProbeSpec, head_direction
 from cmmvision.collision.world import World
 from cmmvision.exceptions import ConnectionClosed
 from cmmvision.ippdme.errors import ERRORS
@@ -133,6 +133,9 @@ UNPREDICTABLE: Final = frozenset({
 })
 #: Largest chord error of the polyline that stands for a ScanOnCircle arc, mm.
 ARC_CHORD_MM: Final = 0.01
+#: The geometry of NoTool: a small stub at the head (as the virtual CMM has it).
+_NO_PROBE: Final = ProbeSpec(tip_diameter_mm=1.0, stylus_length_mm=0.5, stylus_diameter_mm=1.0,
+                             body_length_mm=0.0, body_diameter_mm=1.0, name="no-probe")
 #: Largest head-angle step between the clearance checks of a rotation, deg.
 ROTATION_STEP_DEG: Final = 1.0
 _PTMEAS_ITEMS: Final = ("Tool.PtMeasPar.Approach()", "Tool.PtMeasPar.Search()",
@@ -889,6 +892,13 @@ class Guard:
         JSON-lines decision log (appended, flushed after every line).
     world_ok : callable returning None or a reason, optional
         Asked before every check; a reason (e.g. ``"camera blind"``) refuses motion.
+    tools : mapping of str to ProbeSpec or None, optional
+        The geometry of each tool the CMM may mount (``None``: no probe).  The
+        active tool follows ChangeTool / SetTool (and is asked for with
+        ``GetProp(Tool.Name())`` when unknown); motion with a tool not in the
+        mapping is refused.  ``RefTool`` defaults to the first tool, ``NoTool``
+        to a stub at the head.  Without a mapping the scene's probe stands for
+        every tool.
     max_pending : int
         Commands read ahead of the one being decided before reading pauses.
 
@@ -911,7 +921,9 @@ class Guard:
                  policy: GuardPolicy | None = None, recorder: Recorder | None = None,
                  log_path: str | Path | None = None,
                  world_ok: Callable[[], str | None] | None = None,
+                 tools: Mapping[str, ProbeSpec | None] | None = None,
                  max_pending: int = 64) -> None:
+        self.tools = None if tools is None else dict(tools)
         self.world = world
         self.engine = engine if engine is not None or world is None else Engine(world)
         self.policy = policy or GuardPolicy()
@@ -1033,11 +1045,33 @@ class Guard:
             return np.asarray(self.world.machine.home_mm, dtype=np.float64)
         return None
 
-    def _probe_dims(self) -> tuple[float, float]:
-        probe = self.engine.probe if self.engine is not None else None
+    def _probe_dims(self, probe: ProbeSpec | None = None) -> tuple[float, float]:
+        probe = probe or (self.engine.probe if self.engine is not None else None)
         if probe is None:
             return 0.0, 0.0
         return probe.total_length_mm, probe.tip_radius_mm
+
+    def _tool_probe(self, tool: str | None) -> ProbeSpec | None:
+        """The geometry of a tool from :attr:`tools` (None: not known)."""
+        if self.tools is None:
+            return self.world.probe if self.world is not None else None
+        if tool in self.tools:
+            return self.tools[tool] or _NO_PROBE
+        if tool == "NoTool":
+            return _NO_PROBE
+        if tool == "RefTool" and self.tools:
+            return next(p for p in self.tools.values() if p is not None)
+        return None
+
+    async def _active_probe(self, s: _Session) -> ProbeSpec | None:
+        """The active tool's geometry; asks the CMM for the tool's name when unknown."""
+        if s.state.tool is None and self.policy.query:
+            with contextlib.suppress(TimeoutError, ConnectionClosed):
+                was_error = s.state.server_error
+                lines = await s.ask(f"{self.policy.query_tag} GetProp(Tool.Name())")
+                if not was_error:
+                    await self._undo_query_error(s, lines)
+        return self._tool_probe(s.state.tool)
 
     def _stale(self) -> str | None:
         if self.world is None or self.engine is None:
@@ -1087,7 +1121,14 @@ class Guard:
             return _refuse(CODE_UNCHECKABLE, f"{name} refused: its path cannot be predicted "
                                              "by the guard (allow it by name to pass it "
                                              "unchecked)")
-        length, radius = self._probe_dims()
+        probe = None  # without a tool table: the engine's own probe for every tool
+        if self.tools is not None:
+            probe = await self._active_probe(s)
+            if probe is None:
+                return _refuse(CODE_UNCHECKABLE, f"{name} refused: the geometry of the active "
+                                                 f"tool {st.tool or '(unknown)'} is not known")
+        length, radius = self._probe_dims(probe)
+        st.probe_length_mm = length
         for _ in range(4):
             try:
                 plan = plan_motion(cmd, st, probe_length_mm=length, tip_radius_mm=radius,
@@ -1120,7 +1161,7 @@ class Guard:
         else:  # pragma: no cover - every branch above returns or breaks
             return _refuse(CODE_UNKNOWN_POSITION, f"{name} refused: state unknown")
         loop = asyncio.get_running_loop()
-        return await loop.run_in_executor(self._executor, self._check, cmd, plan)
+        return await loop.run_in_executor(self._executor, self._check, cmd, plan, probe)
 
     async def _fetch(self, s: _Session, what: str) -> bool:
         """Ask the CMM for the position or the probing distances; True when now known."""
@@ -1191,11 +1232,14 @@ class Guard:
         return _refuse(CODE_UNCHECKABLE, f"ChangeTool refused: a {kind} change cannot be "
                                          "checked by the guard")
 
-    def _check(self, cmd: Command, plan: Plan) -> Decision:
+    def _check(self, cmd: Command, plan: Plan, probe: ProbeSpec | None = None) -> Decision:
         """Check every step of a plan with the engine (runs in the worker thread)."""
         assert self.engine is not None
         t0 = time.perf_counter()
         engine = self.engine
+        if probe is not None and probe.with_head_angles(engine.probe.head_angles_deg) \
+                != engine.probe:
+            engine.set_probe(probe.with_head_angles(engine.probe.head_angles_deg))
         safety = engine.safety
         statuses: list[str] = []
         best = math.inf

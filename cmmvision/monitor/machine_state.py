@@ -540,6 +540,9 @@ class MachineState:
 
     def _props(self, items: dict[str, Name]) -> None:
         probing = self.probing
+        name_item = items.get("Tool.Name")
+        if name_item is not None and name_item.args and isinstance(name_item.args[0], String):
+            self.tool = name_item.args[0].value
         for path, item in items.items():
             key = path[:-4] if path.endswith(".Act") else path
             if not key.startswith("Tool.PtMeasPar."):

@@ -480,3 +480,33 @@ def test_home_from_an_unknown_position_needs_the_policy(tmp_path: Path) -> None:
     assert f"Error(3, {CODE_UNKNOWN_POSITION}" in got[1]
     got = run(lambda: main(GuardPolicy(home_pivot_mm=(0.0, 0.0, 500.0), home_unchecked=True)))
     assert got == ["00002 &", "00002 %"]
+
+
+def test_tool_table_gives_each_tool_its_geometry(tmp_path: Path) -> None:
+    long = ProbeSpec(tip_diameter_mm=3.0, stylus_length_mm=150.0, stylus_diameter_mm=2.0,
+                     body_length_mm=60.0, body_diameter_mm=25.0)
+    tools = {"Short": PROBE, "Long": long}
+
+    async def main() -> None:
+        guard, fake, client, _ = await _setup(tmp_path, tools=tools)
+        await _session(client)
+        fake.position = (200.0, 200.0, 160.0)  # 60 mm above the cube's top
+        await exchange(client, "00002 Get(X(), Y(), Z())")
+        # unknown tool: the guard asks for its name; the fake does not say: refused
+        got = await exchange(client, "00003 GoTo(X(200), Y(200), Z(170))")
+        assert f"Error(3, {CODE_UNCHECKABLE}" in got[1] and "geometry" in got[1]
+        assert "99999 GetProp(Tool.Name())" in fake.received
+        await exchange(client, "00004 ClearAllErrors()")
+        # beside the cube's +X face, the tip 40 mm high: the short probe's body (from
+        # 50 mm above the tip) reaches below the cube's top, the long one's does not
+        await exchange(client, '00005 SetTool("Short")')
+        fake.position = (280.0, 200.0, 40.0)
+        await exchange(client, "00006 Get(X(), Y(), Z())")
+        got = await exchange(client, "00007 GoTo(X(258), Y(200), Z(40))")
+        assert f"Error(3, {CODE_COLLISION}" in got[1] and "body would hit cube" in got[1]
+        await exchange(client, "00008 ClearAllErrors()")
+        await exchange(client, '00009 SetTool("Long")')
+        await exchange(client, "00010 Get(X(), Y(), Z())")
+        assert await exchange(client, "00011 GoTo(X(258), Y(200), Z(40))") == [
+            "00011 &", "00011 %"]
+    run(main)
