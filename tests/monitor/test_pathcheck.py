@@ -147,3 +147,22 @@ def test_command_text_and_tool_angles():
     assert tool_angles("T1_A90B-90") == (90.0, -90.0)
     assert tool_angles("Probe_A_45_B_7.5") == (45.0, 7.5)
     assert tool_angles("Probe1") is None
+
+
+def test_check_program_travel_limits_and_home_without_machine(tmp_path):
+    scene = load_scene(DEMO / "scene.toml")
+    engine = Engine(World.from_scene(scene))
+    # the pivot (tip + 110 mm) may rise to z = 690: a tip at z = 600 is beyond
+    report = check_program(engine, parse_program("GoTo(X(100), Y(800), Z(600))\n"),
+                           [100.0, 800.0, 500.0])
+    move = report.moves[0]
+    assert move.status == "collision" and move.extra["reason"] == "outside the machine's travel"
+    assert move.contact.object == "travel-limits"
+    assert move.contact.fraction == pytest.approx(80.0 / 100.0, abs=1e-6)
+    bare = tmp_path / "scene.toml"
+    bare.write_text('[[object]]\nname = "b"\nbox_mm = [10.0, 10.0, 10.0]\n'
+                    'translation_mm = [0.0, 0.0, 5.0]\n')
+    e2 = Engine(World.from_scene(load_scene(bare)))
+    r2 = check_program(e2, parse_program("Home()\nGoTo(Z(5000))\n"), [0.0, 0.0, 100.0])
+    assert len(r2.moves) == 1 and r2.moves[0].status == "clear"
+    assert r2.notes and "Home() without a machine model" in r2.notes[0]
