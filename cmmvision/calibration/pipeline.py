@@ -78,7 +78,7 @@ def measure_image(image: np.ndarray, camera: Camera, method: str = DEFAULT_METHO
                   diameter_mm: float | None = None) -> ImageMeasurement:
     """Find the sphere, extract its edges and estimate the centre image in one image array."""
     from cmmvision.calibration.detect import find_sphere
-    from cmmvision.calibration.edges import extract_edges
+    from cmmvision.calibration.edges import EdgeOptions, extract_edges
 
     if image.shape[:2] != (camera.height, camera.width):
         return ImageMeasurement(np.zeros((0, 2)), None,
@@ -90,7 +90,9 @@ def measure_image(image: np.ndarray, camera: Camera, method: str = DEFAULT_METHO
         return ImageMeasurement(np.zeros((0, 2)), None, f"unusable image: {exc}")
     if not cand:
         return ImageMeasurement(np.zeros((0, 2)), None, str(getattr(cand, "reason", cand)))
-    edges = extract_edges(image, cand)
+    # The shading-aware edge model needs the focal length to place the limb of
+    # large spheres (the edge engineer's bias correction; see edges.EdgeOptions).
+    edges = extract_edges(image, cand, options=EdgeOptions(focal_px=camera.fx))
     if not edges.ok:
         return ImageMeasurement(np.zeros((0, 2)), None, edges.reason or "no usable edge")
     est = estimate_center(edges.points_px, camera, method, diameter_mm=diameter_mm)
