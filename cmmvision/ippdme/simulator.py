@@ -1195,10 +1195,6 @@ class VirtualCMM:
         one line.  Losing the surface is 1006.  ScanPar is not modelled:
         PtMeasPar speed and distances are used.
         """
-        self._need_homed(cmd)
-        self.user_enabled = False
-        if not self.tool.can_measure:
-            raise _err(1503, cmd)
         try:
             nums = [_num(a) for a in cmd.args]
         except ValueError:
@@ -1218,19 +1214,71 @@ class VirtualCMM:
                     for k in range(int(math.floor(length / step + 1e-9)) + 1)]
         if length > 0 and np.linalg.norm(stations[-1] - e_p) > 1e-9:
             stations.append(e_p)
+        await self._scan(cmd, reply, stations, [n_p] * len(stations))
+
+    async def _scan_on_circle(self, cmd: Command, reply: Reply) -> None:
+        """ScanOnCircle(Cx, Cy, Cz, Sx, Sy, Sz, i, j, k, delta, sfa, StepW) [S 11.2.2].
+
+        The arc starts at S and turns ``delta`` degrees about the axis through C
+        along IJK (right-handed); stations every StepW of arc length (and at
+        the end).  The simulator's reading of ``sfa``: the surface normal at a
+        station is the radial direction turned by ``sfa`` toward the axis,
+        ``n = cos(sfa) e_r + sin(sfa) IJK``: 0 an outer cylinder (probed from
+        outside), 180 an inner one (a bore), 90 / 270 a plane facing +IJK / -IJK.
+        Then as ScanOnLine: an implicit PtMeas at S, the surface found along n
+        at every station, 1006 when it is lost.
+        """
+        try:
+            nums = [_num(a) for a in cmd.args]
+        except ValueError:
+            raise _err(509, cmd) from None
+        if len(nums) != 12:
+            raise _err(502, cmd)
+        c_p, s_p, ijk = np.array(nums[0:3]), np.array(nums[3:6]), np.array(nums[6:9])
+        delta, sfa, step = nums[9], nums[10], nums[11]
+        axis = _unit(ijk)
+        if axis is None:
+            raise _err(1010, cmd)
+        radial = (s_p - c_p) - ((s_p - c_p) @ axis) * axis
+        radius = float(np.linalg.norm(radial))
+        if radius < 1e-9 or not step > 0:
+            raise _err(509, cmd)
+        arc = radius * math.radians(abs(delta))
+        if arc / step > _SCAN_MAX_POINTS:
+            raise _err(509, cmd)
+        angles = [math.copysign(min(k * step, arc) / radius, delta)
+                  for k in range(int(math.floor(arc / step + 1e-9)) + 1)]
+        if arc > 0 and abs(abs(angles[-1]) - math.radians(abs(delta))) > 1e-12:
+            angles.append(math.radians(delta))
+        foot = s_p - radial
+        stations, normals = [], []
+        c_sfa, s_sfa = math.cos(math.radians(sfa)), math.sin(math.radians(sfa))
+        for t in angles:
+            rot = Rotation.from_rotvec(t * axis).as_matrix()
+            e_r = rot @ radial / radius
+            stations.append(foot + radius * e_r)
+            normals.append(c_sfa * e_r + s_sfa * axis)
+        await self._scan(cmd, reply, stations, normals)
+
+    async def _scan(self, cmd: Command, reply: Reply, stations: list[np.ndarray],
+                    normals_p: list[np.ndarray]) -> None:
+        """Scan through ``stations`` (active csy) with surface normals ``normals_p``."""
+        self._need_homed(cmd)
+        self.user_enabled = False
+        if not self.tool.can_measure:
+            raise _err(1503, cmd)
         tip, ang = self.state()
         par = self.tool.params["PtMeasPar"]
         approach, retract = par["Approach"].act, par["Retract"].act
         r = self.tip_radius_mm
-        n = self.dir_to_machine(n_p)
         speed, accel = self._gotopar()
-        first = self.to_machine(stations[0])
-        a_pt = first + (approach + r) * n
+        n0 = self.dir_to_machine(normals_p[0])
+        a_pt = self.to_machine(stations[0]) + (approach + r) * n0
         self._check_travel(a_pt, ang, cmd)
         await self.move_linear(a_pt, cmd, speed=speed, accel=accel)
         points: list[tuple[np.ndarray, np.ndarray]] = []
-        for q_p in stations:
-            q = self.to_machine(q_p)
+        for q_p, nq_p in zip(stations, normals_p):
+            q, n = self.to_machine(q_p), self.dir_to_machine(nq_p)
             centre, normal = self._surface_along(q, n, ang, par)
             if centre is None:  # the surface is lost
                 raise _err(1006, cmd)
@@ -1242,8 +1290,10 @@ class VirtualCMM:
             for item in self._ptmeas_items(centre, ang, normal, self.scan_format):
                 numbers.extend(a for a in (item.args or ()) if isinstance(a, Number))
         reply.data(*numbers)
-        last = points[-1][0] + _BACKOFF_MM * n
-        target = last + retract * n if retract >= 0 else points[-1][0] + (approach + r) * n
+        n_last = self.dir_to_machine(normals_p[-1])
+        last = points[-1][0] + _BACKOFF_MM * n_last
+        target = last + retract * n_last if retract >= 0 else \
+            points[-1][0] + (approach + r) * n_last
         await self.move_linear(target, cmd, speed=speed, accel=accel)
 
     def _surface_along(self, q: np.ndarray, n: np.ndarray, ang: np.ndarray,
@@ -1398,4 +1448,5 @@ _HANDLERS: Final[dict[str, Callable[..., Any]]] = {
     "AlignTool": VirtualCMM._align_tool,
     "PtMeas": VirtualCMM._pt_meas,
     "ScanOnLine": VirtualCMM._scan_on_line,
+    "ScanOnCircle": VirtualCMM._scan_on_circle,
 }

@@ -22,7 +22,7 @@ Where the virtual CMM deliberately answers differently from NIST's server,
 the rule is written down in ``UNSUPPORTED`` / ``SPEC_OVER_NIST`` with the
 reason, and a differing transaction passes only when such a rule explains it:
 a command this machine does not have (a rotary table, form-tester moves,
-scanning) answered ``0501``, or a spec rule NIST's server does not follow.
+scans of unknown contours) answered ``0501``, or a spec rule NIST's server does not follow.
 After such a 0501, and after ``AbortE`` (the spec then wants
 ``ClearAllErrors()``, NIST's server does not), the replay sends
 ``ClearAllErrors()`` itself, as a client reading the answers would.
@@ -58,12 +58,11 @@ UNSUPPORTED: dict[str, str] = {
     "CenterPart": "form-tester command",
     "TiltPart": "form-tester command",
     "TiltCenterPart": "form-tester command",
-    "ScanOnCircle": "scanning is not simulated (only ScanOnLine)",
-    "ScanInPlaneEndIsSphere": "scanning is not simulated",
-    "ScanInPlaneEndIsPlane": "scanning is not simulated",
-    "ScanInPlaneEndIsCyl": "scanning is not simulated",
-    "ScanInCylEndIsSphere": "scanning is not simulated",
-    "ScanInCylEndIsPlane": "scanning is not simulated",
+    "ScanInPlaneEndIsSphere": "scanning of unknown contours is not simulated",
+    "ScanInPlaneEndIsPlane": "scanning of unknown contours is not simulated",
+    "ScanInPlaneEndIsCyl": "scanning of unknown contours is not simulated",
+    "ScanInCylEndIsSphere": "scanning of unknown contours is not simulated",
+    "ScanInCylEndIsPlane": "scanning of unknown contours is not simulated",
 }
 
 #: Command name -> (our structure, reason): the spec says so, NIST's server does otherwise.

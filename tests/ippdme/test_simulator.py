@@ -587,3 +587,37 @@ def test_scan_on_line_follows_the_surface(tmp_path: Path) -> None:
         assert exc.value.error.code == 1006
         await c.clear_all_errors()
     run(body, cmm)
+
+
+def test_scan_on_circle_outer_cylinder_and_plane(tmp_path: Path) -> None:
+    data = {"units": "mm", "probe": PROBE.to_dict(), "object": [
+        {"name": "cube", "box_mm": [100.0, 100.0, 100.0], "translation_mm": [200, 200, 50]},
+        {"name": "pin", "cylinder_mm": [20.0, 80.0], "translation_mm": [400, 400, 40]}]}
+    cmm = VirtualCMM(scene_from_dict(data, file=tmp_path / "scene.toml"), speed_factor=500.0)
+
+    def points(tr: Any) -> np.ndarray:
+        return np.array([a.value for a in tr.items]).reshape(-1, 4)
+
+    async def body(c: Client, cmm: VirtualCMM) -> None:
+        await c.home()
+        await c.goto(430, 400, 200)
+        await c.goto(430, 400, 50)
+        # outer cylinder (sfa 0): a quarter turn at z = 50, 5 mm steps
+        tr = await c.call("ScanOnCircle", *[number(v) for v in
+                                             (400, 400, 50, 420, 400, 50, 0, 0, 1, 90, 0, 5)])
+        pts = points(tr)
+        assert len(pts) == 8                                   # 0, 5, ..., 30, and the end
+        radial = np.linalg.norm(pts[:, :2] - [400, 400], axis=1)
+        assert radial == pytest.approx(22.0, abs=1e-5)         # cylinder radius + tip radius
+        assert pts[:, 2] == pytest.approx(50.0)
+        assert pts[-1, :2] == pytest.approx([400, 422], abs=1e-5)   # turned +90 deg about +Z
+        # plane (sfa 90): a half circle on the cube's top, radius 20
+        await c.goto(z=200)
+        await c.goto(220, 200, 200)
+        tr = await c.call("ScanOnCircle", *[number(v) for v in
+                                             (200, 200, 100, 220, 200, 100, 0, 0, 1, 180, 90,
+                                              10)])
+        pts = points(tr)
+        assert pts[:, 2] == pytest.approx(102.0, abs=1e-5)
+        assert np.linalg.norm(pts[:, :2] - [200, 200], axis=1) == pytest.approx(20.0)
+    run(body, cmm)
