@@ -26,6 +26,10 @@ motion commands over time:
   machine touching something on the way is a 2504.  With ``probing =
   "nominal"`` (no scene geometry, for protocol replays) the tip touches at
   the nominal point ``P + r n``.
+* **Scanning.**  ``ScanOnLine`` and ``ScanOnCircle``: an implicit PtMeas at
+  the start, then the surface found at every StepW along the line or arc
+  (the tip sliding on it, every other part checked), reported in the
+  ``OnScanReport`` format; scans of unknown contours (``ScanIn*``) are 0501.
 * **Limits.**  Targets outside the travel of the head pivot are refused
   before moving (1008, as NIST's server does); a search that runs into the
   travel limit stops there with 2500.
