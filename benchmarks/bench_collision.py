@@ -13,9 +13,9 @@ it prints, per scene:
   without clearance (the verdict) and with the minimum clearance, for
   positions and 1-30 mm moves 0.5-10 mm off the surface;
 * beside each, the median time spent inside the raw python-fcl ``collide`` /
-  ``distance`` calls that query made (timed in the same run), and the ratio
-  of the two (the wrapper's overhead: broad phase, building swept shapes,
-  inside tests, Python);
+  ``distance`` calls that query made (timed call by call in a second pass),
+  and the ratio of the two (the wrapper's overhead: broad phase, building
+  swept shapes, inside tests, Python);
 * beside the move check, dense sampling of the same moves (fcl distance of the
   probe at every 0.02 mm), extrapolated from a timed subset, and the speed-up;
 * in a separate process, the peak resident memory with the 1M-triangle scene
@@ -100,18 +100,22 @@ class Recorder:
 def timed(fn: Any, args_list: list[tuple[Any, ...]]) -> tuple[np.ndarray, np.ndarray]:
     """Per-query wall time of ``fn`` and the time spent inside the raw fcl calls it made.
 
-    Both come from the same run (the recorder adds ~0.3 us per fcl call to the
-    wall time), so the caches are as warm for one as for the other.
+    Two passes over the same queries: the wall time without instrumentation,
+    then the time inside each fcl ``collide`` / ``distance`` call with the
+    engine's ``fcl`` replaced by a timing stand-in (which slows the wrapper,
+    not the calls).
     """
     wall, raw = [], []
+    for args in args_list:
+        t0 = time.perf_counter()
+        fn(*args)
+        wall.append(time.perf_counter() - t0)
     rec = Recorder()
     engine_mod.fcl = rec  # type: ignore[assignment]
     try:
         for args in args_list:
             rec.seconds = 0.0
-            t0 = time.perf_counter()
             fn(*args)
-            wall.append(time.perf_counter() - t0)
             raw.append(rec.seconds)
     finally:
         engine_mod.fcl = rec._fcl

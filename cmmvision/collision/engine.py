@@ -329,7 +329,7 @@ def _mesh_contains(key: str, mesh: Any, p_local: np.ndarray) -> bool:
 
     tensor: Any = o3d.core.Tensor
     q = tensor(np.asarray(p_local, dtype=np.float32).reshape(1, 3))
-    return bool(scene.compute_occupancy(q, nsamples=3).numpy()[0] > 0.5)
+    return bool(scene.compute_occupancy(q, nthreads=1, nsamples=3).numpy()[0] > 0.5)
 
 
 # ------------------------------------------------------------ moving parts
