@@ -179,7 +179,7 @@ class ExpectedView:
             cx0, cx1, ry0, ry1 = self._ranges
             cols = np.nonzero((cx1 >= lo_xy[0]) & (cx0 <= hi_xy[0]))[0]
             rows = np.nonzero((ry1 >= lo_xy[1]) & (ry0 <= hi_xy[1]))[0]
-            if len(rows) == 0:
+            if len(rows) == 0 or len(cols) == 0:  # the item is outside the view
                 i0, j0, i1, j1 = 0, 0, 0, 0
             else:
                 i0, i1, j0, j1 = int(rows[0]), int(rows[-1]) + 1, int(cols[0]), int(cols[-1]) + 1
