@@ -35,8 +35,10 @@ marker, a bracket, a clamp and a pin)::
    machine's current position and processed by the
    :class:`~cmmvision.tracking.tracker.WorkspaceTracker`; the tracker's report
    updates the world (the fixture moves to where its marker says; the clamp
-   becomes the unknown obstacle ``unknown-1``).  Tracking runs only while no
-   guard check is in flight, so the world never changes under a check.
+   becomes the unknown obstacle ``unknown-1``), through the live
+   :class:`~cmmvision.monitor.loop.Monitor`, which also judges the CMM position
+   (sampled at 20 Hz) and logs the clearance.  World updates happen only while
+   no guard check is in flight, so the world never changes under a check.
 5. **On a refusal** the demo does what measuring software does with an error of
    class 3: it stops the program, then sends ``ClearAllErrors`` and
    ``EndSession``.  The refused move is the descent beside the plate that would
@@ -55,6 +57,7 @@ reference and the first camera frame), ``guard-log.jsonl``, ``summary.json``,
 from __future__ import annotations
 
 import asyncio
+import contextlib
 import json
 import math
 import shutil
@@ -490,7 +493,9 @@ async def _session(cell: DemoCell, calibration: Any, out: Path, *, recorder: Any
     from cmmvision.ippdme.simulator import VirtualCMM
     from cmmvision.ippdme.transport import server_address
     from cmmvision.monitor.guard import GUARD_CODES, Guard, GuardPolicy
-    from cmmvision.tracking.tracker import WorkspaceTracker, apply_report
+    from cmmvision.monitor.loop import Monitor, MonitorConfig
+    from cmmvision.monitor.policy import Watchdogs
+    from cmmvision.tracking.tracker import WorkspaceTracker
 
     steps = read_program(PROGRAM_FILE)
     camera = _Camera(cell, seed)
@@ -523,27 +528,40 @@ async def _session(cell: DemoCell, calibration: Any, out: Path, *, recorder: Any
     stopped_at: str | None = None
     moving = 0
 
-    def track(pivot: np.ndarray) -> tuple[np.ndarray, Any]:
-        img = camera.frame(pivot)
-        return img, tracker.process(img, machine_pivot_mm=pivot)
+    # the live monitor owns the tracker and the world updates (and logs frames,
+    # detections, the cell and the clearance time series); its watchdogs do not
+    # blind the guard here because frames come between commands, not at 30 Hz
+    monitor = Monitor(cell.scene, world, tracker=tracker, recorder=_no_close(recorder),
+                      config=MonitorConfig(watchdogs=Watchdogs(
+                          frame_timeout_s=3600.0, position_timeout_s=3600.0,
+                          blind_is_stop=False)),
+                      clock=lambda: time.monotonic() - guard._t0)
 
     async def take_frame() -> None:
         nonlocal frames, frame_s
         tf = time.perf_counter()
-        pivot = vcmm.pivot_mm()
-        img, report = await asyncio.to_thread(track, pivot)
-        changes = apply_report(report, world)  # no guard check is in flight here
+        monitor.on_position(vcmm.tip_machine_mm())  # where the machine is, to mask it
+        img = await asyncio.to_thread(camera.frame, vcmm.pivot_mm())
+        t_capture = monitor.clock()
+        report = await asyncio.to_thread(monitor.track, img)
+        monitor.apply_frame(report, t_capture, frame=img)  # no guard check is in flight
         frames += 1
         if frames == 1:  # one frame kept for `cmmvision track` (README)
             _write_png(frames_dir / "0001.png", img)
-        _record_frame(recorder, guard, frames, img, report, world, changes, tracker)
         frame_s += time.perf_counter() - tf
 
+    async def sample_positions() -> None:
+        while True:  # the CMM position at 20 Hz while the program runs (cancelled at the end)
+            monitor.on_position(vcmm.tip_machine_mm())
+            await asyncio.sleep(0.05)
+
     client = await Client.connect("127.0.0.1", guard_port, timeout=60.0)
+    sampler: asyncio.Task[None] | None = None
     try:
         # the camera watches before the program starts
         for _ in wrap(range(first_frames), total=first_frames, desc="first frames"):
             await take_frame()
+        sampler = asyncio.get_running_loop().create_task(sample_positions())
         for step in wrap(steps, total=len(steps), desc="program"):
             cmd = step.command
             if cmd.name in ("GoTo", "PtMeas", "Home"):
@@ -575,6 +593,10 @@ async def _session(cell: DemoCell, calibration: Any, out: Path, *, recorder: Any
                 commands += 1
             break
     finally:
+        if sampler is not None:
+            sampler.cancel()
+            with contextlib.suppress(asyncio.CancelledError):
+                await sampler
         await client.close()
         gserver.close()
         server.close()
@@ -584,6 +606,7 @@ async def _session(cell: DemoCell, calibration: Any, out: Path, *, recorder: Any
             await server.wait_closed()
         await asyncio.sleep(0)
         guard.close()
+        monitor.close()
     if vcmm.last_collision is not None:
         collisions = max(collisions, 1)
 
@@ -667,49 +690,6 @@ def _record_cell(recorder: Any, cell: DemoCell, calibration: Any) -> None:
                           rgba=(255, 255, 255, 60))
     recorder.text("events", f"true cell: {cell.fixture} shifted by {FIXTURE_SHIFT_MM} mm and "
                             f"{FIXTURE_YAW_DEG} deg; {EXTRA_CLAMP_NAME} not in the CAD scene")
-
-
-def _record_frame(recorder: Any, guard: Any, index: int, image: np.ndarray, report: Any,
-                  world: Any, changes: int, tracker: Any) -> None:
-    if not recorder.enabled:
-        return
-    from cmmvision.viz.rerun_log import color
-
-    recorder.set_time("cmm_time", seconds=time.monotonic() - guard._t0)
-    recorder.set_time("frame", sequence=index)
-    recorder.image("world/camera/image", image, jpeg_quality=70)
-    corners = [np.vstack([o.corners_px, o.corners_px[:1]]) for o in report.objects
-               if o.detected and o.corners_px is not None]
-    if corners:
-        recorder.lines2d("world/camera/image/markers", corners, rgba=color("marker"))
-    boxes = [np.array([[r.bbox_px[0], r.bbox_px[1]], [r.bbox_px[2], r.bbox_px[1]],
-                       [r.bbox_px[2], r.bbox_px[3]], [r.bbox_px[0], r.bbox_px[3]],
-                       [r.bbox_px[0], r.bbox_px[1]]], dtype=np.float64)
-             for r in report.seen_unknown]
-    if boxes:
-        recorder.lines2d("world/camera/image/unknown", boxes, rgba=color("unknown"))
-    if not changes:
-        return
-    for obs in report.objects:
-        if obs.changed and obs.pose is not None:
-            obj = world.get(obs.name)
-            recorder.mesh(f"world/tracked/{obs.name}", obs.pose.apply(obj.mesh.vertices),
-                          obj.mesh.faces, rgba=color("marker"), static=False)
-            recorder.text("events", f"frame {index}: {obs.name} at "
-                                    f"{np.round(obs.pose.translation, 2).tolist()} mm, "
-                                    f"{obs.deviation_mm:.2f} mm / {obs.deviation_deg:.2f} deg "
-                                    f"from nominal")
-    for u in report.unknown:
-        if u.changed and u.name in world:
-            obj = world.get(u.name)
-            recorder.mesh(f"world/unknown/{u.name}", obj.pose.apply(obj.mesh.vertices),
-                          obj.mesh.faces, rgba=color("unknown"), static=False)
-            lo, hi = u.region.aabb_mm
-            recorder.text("events", f"frame {index}: unknown obstacle {u.name} in "
-                                    f"[{lo[0]:.0f}, {lo[1]:.0f}, {lo[2]:.0f}]..[{hi[0]:.0f}, "
-                                    f"{hi[1]:.0f}, {hi[2]:.0f}] mm added to the world",
-                          level="WARN")
-    del tracker
 
 
 def _record_summary(recorder: Any, summary: DemoSummary) -> None:

@@ -101,17 +101,20 @@ def test_demo_recording_contents(demo_run: tuple[int, dict[str, Any], Path]) -> 
     rrd = out / "demo.rrd"
     assert summary["recording"] == str(rrd)
     rec = read_recording(rrd)
-    for entity in ("world/objects/fixture-plate", "world/objects/bracket",
-                   "world/objects/clamp", "world/probe/tip", "world/camera",
-                   "world/camera/image", "world/camera/image/markers",
-                   "world/unknown/unknown-1", "world/tracked/fixture-plate",
-                   "world/guard/moves", "calibration/image", "metrics/clearance_mm/move"):
+    for entity in ("world/objects/fixture-plate", "world/objects/bracket",  # the guard's
+                   "world/objects/clamp", "world/cell/objects/fixture-plate",   # the monitor's
+                   "world/cell/unknown/unknown-1", "world/cell/probe", "world/truth/clamp-extra",
+                   "world/probe/tip", "world/camera", "world/camera/image",
+                   "world/camera/image/markers", "world/camera/image/unknown",
+                   "world/guard/moves", "calibration/image", "metrics/clearance_mm/move",
+                   "metrics/clearance_mm/now"):
         assert rec.has(entity), entity
     assert {"cmm_time", "frame", "image"} <= rec.timelines
     events = [t for e, _, t in rec.texts if e == "/events"]
     refusals = [t for t in events if " refused: " in t]
     assert len(refusals) == 1 and "GoTo" in refusals[0] and "unknown-1" in refusals[0]
-    assert any("unknown obstacle unknown-1" in t for t in events)
+    assert any(t.startswith("unknown obstacle unknown-1 added") for t in events)
+    assert any(t.startswith("fixture-plate at (356.0, 496.0, 0.0) mm") for t in events)
     assert min(rec.scalars["/metrics/clearance_mm/move"]) > 0.5
     assert rec.scalars["/metrics/clearance_mm/refused"] == [0.0]
     assert '"ok": true' in rec.documents["/summary"]

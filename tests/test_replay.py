@@ -36,7 +36,8 @@ def _recording(path: Path, *, demo: bool = False) -> Path:
 
 def test_summarize_recording_events_refusals_clearance(tmp_path: Path) -> None:
     s = summarize_recording(_recording(tmp_path / "a.rrd"))
-    assert [t for _, t in s.events][0].startswith("calibration (cone)")
+    texts = sorted(t for _, t in s.events)
+    assert texts[0].startswith("00021 GoTo refused") and texts[1].startswith("calibration (cone)")
     assert len(s.events) == 3 and s.levels == {"INFO": 1, "WARN": 2}
     assert s.refused == ["00021 GoTo refused: Predicted collision: tip would hit unknown-1"]
     # refused moves and probing are not clearances kept
@@ -62,7 +63,9 @@ def test_replay_summary_text(tmp_path: Path, capsys: pytest.CaptureFixture[str])
     assert "calibration: F_RT 0.1234 um, RMS 0.015 px" in out
     assert "refused moves: 1" in out
     assert "minimum clearance: 3.250 mm" in out
-    assert out[-2:] == ["events (last 1):", "  [WARN] world stale: camera blind"]
+    assert out[-2] == "events (last 1):"
+    assert out[-1].startswith("  [")
+    assert sum(line.startswith("  [") for line in out) == 1
 
 
 def test_replay_json(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:

@@ -188,9 +188,11 @@ def summarize_recording(path: str | Path) -> SessionSummary:
                 demo = json.loads(m.group(1))
             except json.JSONDecodeError:
                 demo = None
-    if demo is not None:
+    if demo is not None:  # the demo's own figures: calibration, and the moves let through
         c = demo.get("calibration") or {}
         cal = {"f_rt_um": c.get("f_rt_um"), "rms_px": c.get("rms_px")}
+        if demo.get("min_clearance_mm") is not None:
+            finite = [float(demo["min_clearance_mm"])]
     return SessionSummary(
         path=Path(path), entities=len(rec.entities), timelines=sorted(rec.timelines),
         events=events, refused=refused, min_clearance_mm=min(finite) if finite else None,
