@@ -126,3 +126,13 @@ def test_expected_view_parts_match_a_full_render(workspace):
                                             items[0][2].translation + [30.0, 0.0, 0.0]))
     again = view.mask_items([moved, *items[1:]], dilate_blocks=0)
     assert np.count_nonzero(again != got) > 10
+
+
+def test_expected_view_item_outside_the_view_masks_nothing(workspace):
+    cam, cmm2camera, _ = workspace
+    view = ExpectedView(cam, cmm2camera, 4)
+    far_left = RigidTransform(np.eye(3), [-3000.0, 250.0, 0.0])  # in no column of the view
+    behind = RigidTransform(np.eye(3), cmm2camera.inverse().translation + [0.0, -800.0, 0.0])
+    box = trimesh.creation.box((50.0, 50.0, 50.0))
+    mask = view.mask_items([("left", box, far_left), ("behind", box, behind)])
+    assert not mask.any()
