@@ -4,8 +4,14 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+from hypothesis import settings
 
 from cmmvision.camera import Camera
+
+# Property tests are reproducible in CI: the same examples every run, no example
+# database carried between runs.
+settings.register_profile("cmmvision", derandomize=True, database=None)
+settings.load_profile("cmmvision")
 
 
 @pytest.fixture

@@ -8,6 +8,7 @@ records when the NIST folder is present) must only ever raise
 from __future__ import annotations
 
 import asyncio
+import math
 import os
 from pathlib import Path
 
@@ -160,7 +161,9 @@ def test_fuzz_strict_goto_accepts_every_axis_set(axes_mm: dict[str, float]) -> N
 def test_fuzz_number_format_parses_back_within_rounding(value: float) -> None:
     text = format_number(value)
     assert len(text) <= 16 and "e" not in text
-    assert parse_number(text) == pytest.approx(value, abs=5.01e-7)
+    # 6 decimals round by at most 5e-7; the float itself carries a few ulps more
+    # at large magnitudes (67108864.3984375 formats as ...398438).
+    assert parse_number(text) == pytest.approx(value, abs=5e-7 + 4 * math.ulp(value))
 
 
 @settings(max_examples=60, deadline=2000, suppress_health_check=[HealthCheck.too_slow])
