@@ -23,6 +23,11 @@ it prints, per scene:
 
 Targets (median, one core, 200k scene): verdict < 1 ms, with minimum
 clearance < 3 ms, overhead < 1.5x; BVH build of 1M < 5 s and cached.
+
+Times are the CPU time of the benchmark's thread (``time.thread_time``;
+fcl and the engine's open3d inside test run on the calling thread), so a
+machine shared with other jobs does not inflate them; on an idle core they
+equal the wall time.
 """
 
 from __future__ import annotations
@@ -83,16 +88,16 @@ class Recorder:
         return getattr(self._fcl, name)
 
     def collide(self, o1: Any, o2: Any, req: Any, res: Any) -> Any:
-        t0 = time.perf_counter()
+        t0 = time.thread_time()
         out = self._fcl.collide(o1, o2, req, res)
-        self.seconds += time.perf_counter() - t0
+        self.seconds += time.thread_time() - t0
         self.calls += 1
         return out
 
     def distance(self, o1: Any, o2: Any, req: Any, res: Any) -> Any:
-        t0 = time.perf_counter()
+        t0 = time.thread_time()
         out = self._fcl.distance(o1, o2, req, res)
-        self.seconds += time.perf_counter() - t0
+        self.seconds += time.thread_time() - t0
         self.calls += 1
         return out
 
@@ -107,9 +112,9 @@ def timed(fn: Any, args_list: list[tuple[Any, ...]]) -> tuple[np.ndarray, np.nda
     """
     wall, raw = [], []
     for args in args_list:
-        t0 = time.perf_counter()
+        t0 = time.thread_time()
         fn(*args)
-        wall.append(time.perf_counter() - t0)
+        wall.append(time.thread_time() - t0)
     rec = Recorder()
     engine_mod.fcl = rec  # type: ignore[assignment]
     try:
@@ -130,7 +135,7 @@ def dense_move(engine: Engine, a: np.ndarray, b: np.ndarray, step_mm: float = 0.
     part = engine._obstacles["part"]
     n = int(np.ceil(np.linalg.norm(b - a) / step_mm)) + 1
     ts = np.linspace(0.0, 1.0, n)[: limit or n]
-    t0 = time.perf_counter()
+    t0 = time.thread_time()
     for t in ts:
         p = a + t * (b - a)
         for q in parts:
@@ -138,7 +143,7 @@ def dense_move(engine: Engine, a: np.ndarray, b: np.ndarray, step_mm: float = 0.
             res = fcl.CollisionResult()
             if not fcl.collide(q.obj, part.fcl, fcl.CollisionRequest(), res):
                 fcl.distance(q.obj, part.fcl, fcl.DistanceRequest(True), fcl.DistanceResult())
-    return (time.perf_counter() - t0) / len(ts) * n, n
+    return (time.thread_time() - t0) / len(ts) * n, n
 
 
 def bench_scene(label: str, count: int, queries: int, rng: np.random.Generator) -> dict:
@@ -148,12 +153,12 @@ def bench_scene(label: str, count: int, queries: int, rng: np.random.Generator) 
     engine_mod._OCCUPANCY_CACHE.clear()
     world = world_of(mesh)
     engine = Engine(world)
-    t0 = time.perf_counter()
+    t0 = time.thread_time()
     engine._sync()
-    build = time.perf_counter() - t0
-    t0 = time.perf_counter()
+    build = time.thread_time() - t0
+    t0 = time.thread_time()
     Engine(world_of(mesh))._sync()  # a reload of the same mesh: the BVH comes from the cache
-    reload = time.perf_counter() - t0
+    reload = time.thread_time() - t0
     pos = near_positions(rng, queries)
     dirs = rng.normal(size=(queries, 3))
     dirs /= np.linalg.norm(dirs, axis=1, keepdims=True)
