@@ -37,7 +37,8 @@ marker, a bracket, a clamp and a pin)::
    updates the world (the fixture moves to where its marker says; the clamp
    becomes the unknown obstacle ``unknown-1``), through the live
    :class:`~cmmvision.monitor.loop.Monitor`, which also judges the CMM position
-   (sampled at 20 Hz) and logs the clearance.  World updates happen only while
+   (sampled at 50 Hz real time, on the
+   virtual CMM's simulated clock) and logs the clearance.  World updates happen only while
    no guard check is in flight, so the world never changes under a check.
 5. **On a refusal** the demo does what measuring software does with an error of
    class 3: it stops the program, then sends ``ClearAllErrors`` and
@@ -89,6 +90,8 @@ EXTRA_CLAMP_NAME = "clamp-extra"
 EXTRA_CLAMP_POSE = RigidTransform.from_euler_xyz_deg((0.0, 0.0, 0.0), (150.0, 520.0, 0.0))
 #: The program line (1-based, in demo.prg) of the descent that would hit the clamp.
 CLAMP_MOVE_LINE = 31
+#: Simulated seconds of the virtual CMM per real second.
+SPEED_FACTOR = 25.0
 #: Refusal codes of the guard are 8001..8007 (cmmvision.monitor.guard.GUARD_CODES).
 CMM_COLLISION_CODE = 2504
 
@@ -213,8 +216,9 @@ class DemoSummary:
             f"calibration: {c['usable']}/{c['images']} images, F_RT {c['f_rt_um']:.3f} um, "
             f"RMS {c['rms_px']:.4f} px; pose vs truth {c['rotation_error_deg']:.4f} deg, "
             f"{c['translation_error_mm']:.3f} mm",
-            f"tracking: {self.frames} frames; {f['name']} found {f['found_deviation_mm']:.2f} mm"
-            f" / {f['found_deviation_deg']:.2f} deg from nominal (true "
+            f"tracking: {self.frames} frames; {f['name']} origin found "
+            f"{f['found_deviation_mm']:.2f} mm / {f['found_deviation_deg']:.2f} deg from "
+            f"nominal (true "
             f"{f['true_deviation_mm']:.2f} mm / {f['true_deviation_deg']:.2f} deg, "
             f"error {f['error_mm']:.3f} mm)",
         ]
@@ -499,7 +503,7 @@ async def _session(cell: DemoCell, calibration: Any, out: Path, *, recorder: Any
 
     steps = read_program(PROGRAM_FILE)
     camera = _Camera(cell, seed)
-    vcmm = VirtualCMM(cell.true_scene, speed_factor=25.0)
+    vcmm = VirtualCMM(cell.true_scene, speed_factor=SPEED_FACTOR)
     say("tracking: the reference image of the empty table")
     home_pivot = vcmm.pivot_mm()
     reference = await asyncio.to_thread(camera.empty, home_pivot)
@@ -531,11 +535,16 @@ async def _session(cell: DemoCell, calibration: Any, out: Path, *, recorder: Any
     # the live monitor owns the tracker and the world updates (and logs frames,
     # detections, the cell and the clearance time series); its watchdogs do not
     # blind the guard here because frames come between commands, not at 30 Hz
-    monitor = Monitor(cell.scene, world, tracker=tracker, recorder=_no_close(recorder),
+    # The monitor runs on the virtual CMM's simulated clock (the machine moves
+    # SPEED_FACTOR times faster than real time), so speeds and braking distances are
+    # those of the machine; its cmm_time is logged in real seconds like the guard's.
+    sim_t0 = vcmm.now_s() - SPEED_FACTOR * (time.monotonic() - guard._t0)
+    monitor = Monitor(cell.scene, world, tracker=tracker,
+                      recorder=_no_close(recorder, time_scale=SPEED_FACTOR),
                       config=MonitorConfig(watchdogs=Watchdogs(
                           frame_timeout_s=3600.0, position_timeout_s=3600.0,
                           blind_is_stop=False)),
-                      clock=lambda: time.monotonic() - guard._t0)
+                      clock=lambda: vcmm.now_s() - sim_t0)
 
     async def take_frame() -> None:
         nonlocal frames, frame_s
@@ -551,9 +560,9 @@ async def _session(cell: DemoCell, calibration: Any, out: Path, *, recorder: Any
         frame_s += time.perf_counter() - tf
 
     async def sample_positions() -> None:
-        while True:  # the CMM position at 20 Hz while the program runs (cancelled at the end)
+        while True:  # the CMM position at 50 Hz real time while the program runs
             monitor.on_position(vcmm.tip_machine_mm())
-            await asyncio.sleep(0.05)
+            await asyncio.sleep(0.02)
 
     client = await Client.connect("127.0.0.1", guard_port, timeout=60.0)
     sampler: asyncio.Task[None] | None = None
@@ -662,9 +671,13 @@ def _write_png(path: Path, image: np.ndarray) -> None:
         raise CmmvisionError(f"could not write {path}")
 
 
-def _no_close(recorder: Any) -> Any:
-    """A view of ``recorder`` whose ``close`` does nothing (the guard closes its recorder;
-    the demo closes the file itself after the summary)."""
+def _no_close(recorder: Any, time_scale: float = 1.0) -> Any:
+    """A view of ``recorder`` whose ``close`` does nothing (the guard and the monitor close
+    their recorders; the demo closes the file itself after the summary).
+
+    ``time_scale`` divides the ``cmm_time`` seconds logged through the view: the
+    monitor runs on the virtual CMM's simulated clock, the recording on real time.
+    """
     from cmmvision.viz.rerun_log import Recorder
 
     class _Shared(Recorder):
@@ -673,6 +686,12 @@ def _no_close(recorder: Any) -> Any:
 
         def close(self) -> None:
             return None
+
+        def set_time(self, timeline: str, *, seconds: float | None = None,
+                     sequence: int | None = None) -> None:
+            if seconds is not None and timeline == "cmm_time":
+                seconds = seconds / time_scale
+            super().set_time(timeline, seconds=seconds, sequence=sequence)
 
     return _Shared(recorder)
 
