@@ -192,8 +192,8 @@ def _round(v: np.ndarray, nd: int = 4) -> list[float]:
 # ------------------------------------------------------------- fcl helpers
 def _tf(rotation: np.ndarray, translation: np.ndarray) -> Any:
     """An fcl.Transform from a 3x3 rotation matrix and a translation only [9]."""
-    return fcl.Transform(np.ascontiguousarray(rotation, dtype=np.float64),
-                         np.ascontiguousarray(translation, dtype=np.float64))
+    return fcl.Transform(np.asarray(rotation, dtype=np.float64),
+                         np.asarray(translation, dtype=np.float64))
 
 
 def bvh_model(vertices: np.ndarray, faces: np.ndarray) -> Any:
@@ -1298,12 +1298,16 @@ def _norm(v: np.ndarray) -> float:
 
 
 def _frame_z(z: np.ndarray) -> np.ndarray:
-    """A rotation whose third column is the unit vector ``z``."""
-    helper = np.array([1.0, 0.0, 0.0]) if abs(z[0]) < 0.9 else np.array([0.0, 1.0, 0.0])
-    x = _cross(helper, z)
-    x /= _norm(x)
-    y = _cross(z, x)
-    return np.column_stack([x, y, z])
+    """A rotation whose third column is the unit vector ``z`` (plain floats: it is hot)."""
+    z0, z1, z2 = float(z[0]), float(z[1]), float(z[2])
+    if abs(z0) < 0.9:  # x = e_x cross z
+        x0, x1, x2 = 0.0, -z2, z1
+    else:  # x = e_y cross z
+        x0, x1, x2 = z2, 0.0, -z0
+    n = math.sqrt(x0 * x0 + x1 * x1 + x2 * x2)
+    x0, x1, x2 = x0 / n, x1 / n, x2 / n
+    y0, y1, y2 = z1 * x2 - z2 * x1, z2 * x0 - z0 * x2, z0 * x1 - z1 * x0
+    return np.array([[x0, y0, z0], [x1, y1, z1], [x2, y2, z2]])
 
 
 def _point(value: Any, name: str) -> np.ndarray:
