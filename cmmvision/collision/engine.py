@@ -248,7 +248,9 @@ def _nearest_points(o1: Any, o2: Any, res: Any, d: float) -> tuple[np.ndarray, n
         a, b = (pm, ps) if mesh1 else (ps, pm)
     else:
         a, b = p, q
-    if d > 0.0 and abs(_norm(a - b) - d) > 1e-6 + 1e-6 * abs(d):  # touching: no check
+    # Touching (d = 0, or fcl's denormal "distance" of a penetrating primitive,
+    # FCL_NOTES pitfall 3): fcl's points are arbitrary there, so no check.
+    if d > 1e-12 and abs(_norm(a - b) - d) > 1e-6 + 1e-6 * abs(d):
         if abs(_norm(b - a) - d) > 1e-4 + 1e-4 * abs(d):
             raise CollisionError(f"fcl nearest points inconsistent with distance {d}")
     return a, b
@@ -1294,7 +1296,8 @@ def _cross(a: np.ndarray, b: np.ndarray) -> np.ndarray:
 
 
 def _norm(v: np.ndarray) -> float:
-    return math.sqrt(float(v[0]) ** 2 + float(v[1]) ** 2 + float(v[2]) ** 2)
+    # hypot does not overflow on fcl's occasional garbage points (~1e200).
+    return math.hypot(float(v[0]), float(v[1]), float(v[2]))
 
 
 def _frame_z(z: np.ndarray) -> np.ndarray:
