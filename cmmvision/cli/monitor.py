@@ -44,7 +44,7 @@ def _address(text: str) -> tuple[str, int]:
 @click.option("--camera", "camera_spec", default=None,
               help="A device index, a video file, an image folder, or 'sim'.")
 @click.option("--reference", type=click.Path(path_type=Path), default=None,
-              help="Image of the empty table (finds unknown obstacles; 'sim' renders one).")
+              help="Image of the empty table (finds unknown obstacles; --camera sim renders one).")
 @click.option("--cmm", "cmm", default=None, help="HOST:PORT of an I++ DME server.")
 @click.option("--positions", "positions_path", type=click.Path(path_type=Path), default=None,
               help="A recorded position log (CSV t_s,x,y,z or JSON lines).")
