@@ -527,6 +527,8 @@ class _Session:
         self.refusing: str | None = None
         self.swallow_ack: set[str] = set()
         self.acked: set[str] = set()
+        self.awaiting_ack: set[str] = set()  # forwarded; the CMM's & not seen yet
+        self.open_events: dict[str, str] = {}  # forwarded E-tag commands without %
         self.error_tag: str | None = None
         self.held: _Held | None = None
         self.query: tuple[str, asyncio.Future[list[Response]], list[Response]] | None = None
@@ -589,10 +591,14 @@ class _Session:
             return False
         self.state.command(cmd, **state_kw)
         self.guard.stats.forwarded += 1
-        if not cmd.is_event:
+        if cmd.is_event:
+            self.open_events[cmd.tag] = cmd.name
+        else:
             if cmd.tag in self.acked:
                 self.acked.discard(cmd.tag)
                 self.swallow_ack.add(cmd.tag)  # the client had its & from the guard
+            else:
+                self.awaiting_ack.add(cmd.tag)
             self.order.append(_Entry(cmd.tag, True))
             self.idle.clear()
         return True
@@ -622,11 +628,18 @@ class _Session:
         self.state.forget_position(f"CMM connection lost ({self.cmm_lost})")
         self.guard._event(f"CMM connection lost: {self.cmm_lost}", level="ERROR")
         err = Error.from_code(503, "Guard")
+        for tag in list(self.open_events):  # E-tag work open at the CMM
+            self.send(format_response(Response(tag, ERROR, err)))
+            self.send(f"{tag} {DONE}")
+        self.open_events.clear()
         for entry in list(self.order):
             if entry.forwarded:
                 entry.forwarded = False
                 entry.lines = [format_response(Response(entry.tag, ERROR, err)),
                                f"{entry.tag} {DONE}"]
+                if entry.tag in self.awaiting_ack:
+                    self.awaiting_ack.discard(entry.tag)
+                    self.send(f"{entry.tag} {ACK}")
         if self.query is not None and not self.query[1].done():
             self.query[1].set_exception(ConnectionClosed(self.cmm_lost))
         self._flush()
@@ -802,9 +815,11 @@ class _Session:
             except ParseError:
                 self.send(line)  # not ours to judge: pass it through untouched
                 continue
-            if resp.kind == ACK and resp.tag in self.swallow_ack:
-                self.swallow_ack.discard(resp.tag)
-                continue
+            if resp.kind == ACK:
+                if resp.tag in self.swallow_ack:
+                    self.swallow_ack.discard(resp.tag)
+                    continue
+                self.awaiting_ack.discard(resp.tag)
             q = self.query
             if q is not None and resp.tag == q[0]:
                 q[2].append(resp)
@@ -819,6 +834,8 @@ class _Session:
                 self.error_tag = resp.tag  # this transaction put the CMM in error state
             if resp.kind == DONE:
                 self.swallow_ack.discard(resp.tag)
+                self.awaiting_ack.discard(resp.tag)
+                self.open_events.pop(resp.tag, None)
                 if resp.tag[0] != "E":
                     self._completed(resp.tag)
                 if resp.tag == self.error_tag:

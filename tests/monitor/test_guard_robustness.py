@@ -222,3 +222,22 @@ def test_no_motion_reaches_the_cmm_without_an_allowed_verdict(tmp_path: Path,
                 assert cmd.tag in allowed, raw
         guard.close()
     run(main)
+
+
+def test_cmm_loss_completes_every_open_transaction(tmp_path: Path) -> None:
+    async def main() -> None:
+        guard, fake, client, _ = await _setup(tmp_path)
+        await _session(client)
+        await exchange(client, "00002 Get(X(), Y(), Z())")
+        fake.silent = {"GoTo", "GetPropE"}  # the CMM never even acknowledges these
+        await client.write_line("E0003 GetPropE(Tool.PtMeasPar.Speed())")
+        await client.write_line("00004 GoTo(X(0), Y(0), Z(310))")
+        await asyncio.sleep(0.1)
+        assert fake.received[-1] == "00004 GoTo(X(0), Y(0), Z(310))"
+        assert fake.stream is not None
+        fake.stream.abort()
+        got = await _read_until(client, "00004 %")
+        assert "E0003 %" in got and "00004 &" in got
+        assert got.index("00004 &") < got.index("00004 %")
+        assert sum("Error(9, 0503" in x for x in got) == 2
+    run(main)
