@@ -391,8 +391,8 @@ class MachineState:
         return None if self._position is None else self.from_machine(self._position)
 
     def goto_target(self, cmd: Command) -> tuple[np.ndarray | None, tuple[float, float]]:
-        """Machine-frame tip target and head angles of a ``GoTo`` (axes not named keep
-        their value).
+        """Machine-frame tip target and head angles of a ``GoTo`` (axes not named, and
+        axes locked by ``LockAxis``, keep their value).
 
         Returns ``(None, angles)`` when an axis is missing and the position is unknown.
         """
@@ -402,7 +402,9 @@ class MachineState:
             v = _num(items.get(key))
             if v is not None:
                 ab[k] = v
-        given = [_num(items.get(axis)) for axis in _POSITION_ITEMS]
+        # locked axes silently stay where they are [S 13.4]
+        given = [None if axis in self.locked_axes else _num(items.get(axis))
+                 for axis in _POSITION_ITEMS]
         cur = self.position_active_mm()
         if cur is None:
             if any(v is None for v in given):
@@ -634,6 +636,7 @@ class MachineState:
             self.ptmeas_report = ("X", "Y", "Z")
             self.scan_report = ("X", "Y", "Z", "Q")
             self.daemons.clear()
+            self.locked_axes = frozenset()
         elif name == "EndSession":
             self.in_session = False
             self.daemons.clear()

@@ -209,3 +209,16 @@ def test_head_angles_round_trip_and_aligntool_answer() -> None:
     np.testing.assert_allclose(head_direction((a, b)), [1, 0, 0], atol=1e-12)
     feed(s, "00002 GoTo(Tool.A(30), Tool.B(45))")
     assert s.head_angles_deg == (30.0, 45.0)
+
+
+def test_locked_axes_keep_their_value_in_goto() -> None:
+    s = MachineState()
+    feed(s, "00001 StartSession()")
+    feed(s, "00002 Get(X(), Y(), Z())", "# X(10), Y(20), Z(30)")
+    feed(s, "00003 LockAxis(X(), Phi())")
+    target, _ = s.goto_target(parse_command("00004 GoTo(X(100), Y(200), Z(300))"))
+    np.testing.assert_allclose(target, [10, 200, 300])
+    feed(s, "00005 EndSession()")
+    feed(s, "00006 StartSession()")
+    target, _ = s.goto_target(parse_command("00007 GoTo(X(100), Y(200), Z(300))"))
+    np.testing.assert_allclose(target, [100, 200, 300])
