@@ -425,7 +425,9 @@ def robust_ellipse(points: np.ndarray, *, threshold: float = 1.0, k_sigma: float
     """The general ellipse of edge points, with outlying points removed.
 
     Edge runs of an occluder or of clutter that survived the edge filter must
-    not bias any fit.  RANSAC first: ``n_hypotheses`` ellipses through 5 random
+    not bias any fit.  When no point of a plain direct fit is off by more than
+    the threshold, one trimming pass of that fit is all (the fast path).
+    Otherwise RANSAC first: ``n_hypotheses`` ellipses through 5 random
     points (vectorised SVD), scored by the number of points within ``threshold``
     (Sampson distance); then trimming: the ellipse is refitted (direct fit +
     orthogonal refinement) to the inliers, and points whose orthogonal residual
@@ -456,7 +458,7 @@ def robust_ellipse(points: np.ndarray, *, threshold: float = 1.0, k_sigma: float
     n = len(points)
     if n < 6:
         return FailedFit(f"{n} points, an ellipse fit needs at least 6")
-    plain = Ellipse.from_estimate(points)
+    plain = Ellipse.from_estimate(points, refine=False)
     if isinstance(plain, FailedFit):
         return plain
     everything = (plain, np.ones(n, dtype=bool))
@@ -468,6 +470,12 @@ def robust_ellipse(points: np.ndarray, *, threshold: float = 1.0, k_sigma: float
     # point-to-point noise along the outline: outlier runs are smooth, noise is not
     noise = 1.4826 * float(np.median(np.abs(np.diff(res0[order])))) / np.sqrt(2)
     thr = max(threshold, 3.0 * noise)
+    dev0 = np.abs(res0 - np.median(res0))
+    if float(dev0.max()) <= thr:
+        # fast path, no point off by more than the threshold: one trimming pass
+        sigma0 = 1.4826 * float(np.median(dev0))
+        keep0 = dev0 <= max(k_sigma * sigma0, floor)
+        return (plain, keep0) if keep0.sum() >= max(6, min_fraction * n) else everything
     cover_all = _coverage(ang0)
     check = None
     if focal_px is not None:
