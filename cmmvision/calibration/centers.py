@@ -58,9 +58,10 @@ falsy :class:`~cmmvision.calibration.conics.FailedFit` with the reason.
 
     A second fit adds a nuisance edge shift ``delta_2 cos(2 psi)`` around the
     outline and replaces the first when ``delta_2`` is significant (> 3 sigma)
-    on a well-sampled outline (>= 200 points): the rigid cone cannot absorb a residual edge bias that differs between the
-    radial and the tangential sides of the outline (large spheres in strongly
-    distorted corners), while the paper's free ``b / a`` does.
+    on a well-sampled outline (>= 200 points): the rigid cone cannot absorb a
+    residual edge bias that differs between the radial and the tangential sides
+    of the outline (large spheres in strongly distorted corners), while the
+    paper's free ``b / a`` does.
 
     With ``distance_mm`` given (the distance of the centre from the camera,
     e.g. from a first registration), the fit instead estimates the centre
