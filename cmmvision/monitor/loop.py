@@ -115,7 +115,9 @@ class MonitorConfig:
     jpeg_quality : int
         JPEG quality of the logged camera images (1..100).
     image_every : int
-        Log every n-th camera image (detections and regions are logged for all).
+        Log every n-th camera image (detections and regions are logged for all);
+        the default 2 keeps 15 of 30 frames per second, half the file and the
+        JPEG time.
     pose_log_interval_s : float
         Smallest interval between logged 3D poses of the probe and machine, s.
     """
@@ -126,7 +128,7 @@ class MonitorConfig:
     probing_speed_mm_s: float = 10.0
     exact_envelope: bool = False
     jpeg_quality: int = 70
-    image_every: int = 1
+    image_every: int = 2
     pose_log_interval_s: float = 1.0 / 30.0
 
     def __post_init__(self) -> None:
@@ -779,6 +781,8 @@ def replay(monitor: Monitor, frames: Any = (), positions: Any = (), *,
         Measures each event's processing time (``time.thread_time`` gives the
         lag on an otherwise idle core).
 
+    The run ends with the last position (or, without positions, the last frame).
+
     Returns
     -------
     RunStats
@@ -801,7 +805,10 @@ def replay(monitor: Monitor, frames: Any = (), positions: Any = (), *,
     start = min(x[0] for x in (f, p) if x is not None) if (f or p) else 0.0
     busy_until = -math.inf
     last_t = start
+    had_positions = p is not None
     while f is not None or p is not None:
+        if had_positions and p is None:
+            break  # the positions define the run (a simulated camera never ends)
         take_frame = p is None or (f is not None and f[0] < p[0])
         t, payload = f if take_frame else p  # type: ignore[misc]
         if duration_s is not None and t - start > duration_s:
@@ -831,7 +838,8 @@ def replay(monitor: Monitor, frames: Any = (), positions: Any = (), *,
 async def run_live(monitor: Monitor, camera: Any = None, positions: Any = None, *,
                    duration_s: float | None = None, tick_s: float = 0.02,
                    speed: float = 1.0) -> RunStats:
-    """Run the monitor on live (or paced recorded) sources until they end or time runs out.
+    """Run the monitor on live (or paced recorded) sources until the positions end
+    (or, without positions, the camera), or ``duration_s`` runs out.
 
     The camera is read in a worker thread (its ``read()`` blocks) and tracked
     there too (:meth:`Monitor.track`); the world update, the position checks
@@ -933,10 +941,12 @@ async def run_live(monitor: Monitor, camera: Any = None, positions: Any = None, 
     tick = asyncio.ensure_future(ticker())
     try:
         if tasks:
+            # the positions define the run (a live or simulated camera never ends)
+            main = tasks[-1:] if positions is not None else tasks
             done, pending = await asyncio.wait(
-                tasks, timeout=duration_s, return_when=asyncio.ALL_COMPLETED)
-            for d in done:
-                if d.exception() is not None:
+                main, timeout=duration_s, return_when=asyncio.ALL_COMPLETED)
+            for d in [*done, *(t for t in tasks if t.done())]:
+                if not d.cancelled() and d.exception() is not None:
                     raise d.exception()  # type: ignore[misc]
         elif duration_s is not None:
             await asyncio.sleep(duration_s)

@@ -77,6 +77,9 @@ def test_monitor_replay_writes_a_verified_rrd_with_entities_and_events(recorded,
         res = subprocess.run([str(RERUN), "rrd", "verify", str(rrd)], capture_output=True,
                              text=True, timeout=120)
         assert res.returncode == 0, res.stderr
+    from rerun.chunk import RrdReader  # the default blueprint is stored beside the data
+
+    assert [b.application_id for b in RrdReader(str(rrd)).blueprints()] == ["cmmvision-monitor"]
     rec = read_recording(rrd)
     assert {"cmm_time", "frame"} <= rec.timelines
     for entity in ("world/camera", "world/camera/image", "world/camera/image/markers",
@@ -86,7 +89,7 @@ def test_monitor_replay_writes_a_verified_rrd_with_entities_and_events(recorded,
                    "metrics/clearance_mm/now", "metrics/clearance_mm/envelope",
                    "metrics/speed_mm_s", "metrics/braking_mm", "events"):
         assert rec.has(entity), entity
-    assert rec.entities["/world/camera/image"] >= 4  # the pinhole and 3 JPEG frames
+    assert rec.entities["/world/camera/image"] == 3  # the pinhole and frames 0 and 2 as JPEG
     now = rec.scalars["/metrics/clearance_mm/now"]
     assert len(now) >= 200
     assert now[0] == pytest.approx(120.0 - 2.0 - 40.0) and min(now) == 0.0
@@ -143,3 +146,22 @@ def test_monitor_missing_camera_folder(recorded, tmp_path, capsys):
     args[args.index("--camera") + 1] = str(tmp_path / "nowhere")
     assert run(args) == 2
     assert "no such camera" in capsys.readouterr().err
+
+
+def test_monitor_with_the_simulated_camera(recorded, tmp_path, capsys):
+    # a standing machine: the simulator renders one frame (cached) and the empty table;
+    # the simulated camera never ends: the run ends with the positions
+    pos = write_position_log(tmp_path / "stand.jsonl",
+                             [(k / 200.0, (150.0, 450.0, 120.0)) for k in range(80)])
+    args = _args(recorded, "--json")
+    args[args.index("--camera") + 1] = "sim"
+    args[args.index("--fps") + 1] = "20"
+    args[args.index("--positions") + 1] = str(pos)
+    i = args.index("--reference")
+    del args[i:i + 2]
+    assert run(args) == 0
+    out = capsys.readouterr().out.strip().splitlines()
+    summary = json.loads(out[-1])
+    assert summary["frames"] == 8 and summary["positions"] == 80
+    rows = [json.loads(x) for x in out[:-1]]
+    assert rows[-1]["status"] == "clear" and rows[-1]["clearance_mm"] == pytest.approx(78.0)
