@@ -29,14 +29,13 @@ from __future__ import annotations
 
 import argparse
 import asyncio
-import os
 import random
 import statistics
 import sys
 import time
 from pathlib import Path
 
-from cmmvision.ippdme.program import read_nist_records
+from cmmvision.ippdme.program import nist_data_dir, read_nist_records
 from cmmvision.ippdme.protocol import (
     ParseError,
     format_command,
@@ -76,7 +75,7 @@ PARSERS = {
 
 
 def corpus() -> list[str]:
-    root = Path(os.environ.get("CMMVISION_NIST_DIR", "/work/shared/ippdme-nist"))
+    root = nist_data_dir() or Path("ippdme-nist-not-found")
     folder = root / "testSuiteUtilities" / "I++test_files"
     lines = list(SEEDS)
     if folder.is_dir():

@@ -188,6 +188,26 @@ def program_text(steps: Iterable[ProgramStep | Command]) -> str:
     return "\n".join(lines) + "\n"
 
 
+NIST_ENV = "CMMVISION_NIST_DIR"
+
+
+def nist_data_dir() -> Path | None:
+    """Where NIST's I++ DME test-suite data is, or None (it is never copied into the repo).
+
+    Looks at ``$CMMVISION_NIST_DIR``, then ``shared/ippdme-nist`` beside the
+    checkout (``../shared`` of the repository), then ``/work/shared/ippdme-nist``.
+    Tests and benchmarks that need the data skip, saying so, when this is None.
+    """
+    import os
+
+    repo = Path(__file__).resolve().parents[2]
+    for cand in (os.environ.get(NIST_ENV), repo.parent / "shared" / "ippdme-nist",
+                 "/work/shared/ippdme-nist"):
+        if cand and (Path(cand) / "testSuiteUtilities").is_dir():
+            return Path(cand)
+    return None
+
+
 def _records(data: bytes) -> Iterator[str]:
     i = 0
     while not data.startswith(b":\r\n", i):

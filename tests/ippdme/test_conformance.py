@@ -9,12 +9,11 @@ saying so, otherwise.  The data is read in place, never copied.
 from __future__ import annotations
 
 import csv
-import os
 from functools import cache
-from pathlib import Path
 
 import pytest
 
+from cmmvision.ippdme.program import nist_data_dir
 from cmmvision.ippdme.protocol import (
     Name,
     Number,
@@ -25,16 +24,7 @@ from cmmvision.ippdme.protocol import (
     parse_response,
 )
 
-
-def _nist_dir() -> Path | None:
-    for cand in (os.environ.get("CMMVISION_NIST_DIR"), "/work/shared/ippdme-nist",
-                 str(Path(__file__).resolve().parents[3] / "shared" / "ippdme-nist")):
-        if cand and (Path(cand) / "expected_verdicts.tsv").is_file():
-            return Path(cand)
-    return None
-
-
-NIST = _nist_dir()
+NIST = nist_data_dir()
 pytestmark = pytest.mark.skipif(
     NIST is None,
     reason="NIST I++ DME test data not found (set CMMVISION_NIST_DIR or provide "

@@ -9,7 +9,6 @@ from __future__ import annotations
 
 import asyncio
 import math
-import os
 from pathlib import Path
 
 import pytest
@@ -17,7 +16,7 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
 from cmmvision.exceptions import ConnectionClosed
-from cmmvision.ippdme.program import read_nist_records
+from cmmvision.ippdme.program import nist_data_dir, read_nist_records
 from cmmvision.ippdme.protocol import (
     Command,
     EventTag,
@@ -56,7 +55,7 @@ SEEDS = [
 
 
 def _nist_seeds() -> list[str]:
-    root = Path(os.environ.get("CMMVISION_NIST_DIR", "/work/shared/ippdme-nist"))
+    root = nist_data_dir() or Path("ippdme-nist-not-found")
     folder = root / "testSuiteUtilities" / "I++test_files"
     out: list[str] = []
     if folder.is_dir():

@@ -32,20 +32,19 @@ The test is skipped, saying so, when the NIST folder is absent.
 from __future__ import annotations
 
 import asyncio
-import os
 from collections.abc import Awaitable, Callable, Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
 
 import pytest
 
+from cmmvision.ippdme.program import nist_data_dir
 from cmmvision.ippdme.protocol import EVENT_TAG, Name, Number, String, parse_response
 from cmmvision.ippdme.server import IppServer
 from cmmvision.ippdme.simulator import VirtualCMM
 from cmmvision.ippdme.transport import LineStream, MemoryNetwork
 
-NIST = Path(os.environ.get("CMMVISION_NIST", Path(__file__).resolve().parents[3] / "shared"
-                           / "ippdme-nist"))
+NIST = nist_data_dir() or Path("ippdme-nist-not-found")
 LOGS = NIST / "testSuiteUtilities" / "I++test_files" / "ClientServerLogs"
 SPEED_FACTOR = 200.0
 

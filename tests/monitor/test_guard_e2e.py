@@ -26,6 +26,7 @@ from cmmvision.collision.probe import ProbeSpec
 from cmmvision.collision.scene import load_scene
 from cmmvision.collision.world import World
 from cmmvision.exceptions import ConnectionClosed
+from cmmvision.ippdme.program import nist_data_dir
 from cmmvision.ippdme.protocol import COMMANDS_14, ParseError, parse_command
 from cmmvision.ippdme.server import IppServer
 from cmmvision.ippdme.simulator import VirtualCMM
@@ -35,8 +36,8 @@ from cmmvision.viz.rerun_log import Recorder, read_recording
 
 REPO = Path(__file__).resolve().parents[2]
 SCENE = REPO / "collision" / "demo" / "scene.toml"
-LOGS = (REPO.parent / "shared" / "ippdme-nist" / "testSuiteUtilities" / "I++test_files"
-        / "ClientServerLogs")
+LOGS = ((nist_data_dir() or Path("ippdme-nist-not-found")) / "testSuiteUtilities"
+        / "I++test_files" / "ClientServerLogs")
 
 #: A short inspection on the demo cell; line 9 drives the probe into the pin's top.
 PROGRAM = """\

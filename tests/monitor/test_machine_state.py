@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 from cmmvision.collision.probe import head_direction
-from cmmvision.ippdme.program import read_nist_records
+from cmmvision.ippdme.program import nist_data_dir, read_nist_records
 from cmmvision.ippdme.protocol import parse_command, parse_response
 from cmmvision.monitor.machine_state import (
     CsyTransform,
@@ -18,7 +18,7 @@ from cmmvision.monitor.machine_state import (
     ptmeas_path,
 )
 
-NIST = Path(__file__).resolve().parents[3] / "shared" / "ippdme-nist"
+NIST = nist_data_dir() or Path("ippdme-nist-not-found")
 FILES = NIST / "testSuiteUtilities" / "I++test_files"
 
 
