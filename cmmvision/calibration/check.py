@@ -28,7 +28,6 @@ defaults above apply (the um limit only when the camera has a pixel size).
 from __future__ import annotations
 
 import itertools
-import tomllib
 from collections.abc import Callable, Iterable
 from dataclasses import dataclass, replace
 from pathlib import Path
@@ -41,6 +40,7 @@ from cmmvision.calibration.registration import MIN_OBSERVATIONS, register
 from cmmvision.calibration.result import Calibration
 from cmmvision.calibration.session import Session
 from cmmvision.exceptions import CalibrationError, InputError
+from cmmvision.fileio import read_toml
 
 CHECK_FORMAT = "cmmvision.check/1"
 _LIMIT_KEYS = ("max_reprojection_um", "max_reprojection_px", "max_pose_change_mm")
@@ -77,12 +77,7 @@ def load_limits(path: str | Path) -> CheckLimits:
         For a missing file, bad TOML, an unknown key or a non-positive number.
     """
     p = Path(path)
-    if not p.is_file():
-        raise InputError("file not found", file=p, expected="a check file (TOML)")
-    try:
-        data = tomllib.loads(p.read_text(errors="replace"))
-    except tomllib.TOMLDecodeError as exc:
-        raise InputError(f"not valid TOML: {exc}", file=p) from None
+    data = read_toml(p, expected="a check file (TOML)")
     lim = data.get("limits")
     if not isinstance(lim, dict):
         raise InputError("missing table", file=p, where="[limits]",

@@ -21,6 +21,7 @@ import numpy as np
 
 from cmmvision.camera import Camera
 from cmmvision.exceptions import InputError
+from cmmvision.fileio import read_json_object
 from cmmvision.frames import RigidTransform
 
 FORMAT = "cmmvision.calibration/1"
@@ -248,18 +249,7 @@ def load_calibration(path: str | Path) -> Calibration:
         Naming the file and key when the file, a key or the camera file is bad.
     """
     p = Path(path)
-    if not p.is_file():
-        raise InputError("file not found", file=p, expected="a calibration.json file")
-    try:
-        data = json.loads(p.read_text(errors="replace"))
-    except json.JSONDecodeError as exc:
-        raise InputError(f"not valid JSON: {exc.msg}", file=p, where=f"line {exc.lineno}") \
-            from None
-    if not isinstance(data, dict):
-        raise InputError("not an object", file=p, expected="a JSON object")
-    if data.get("format") != FORMAT:
-        raise InputError(f"format is {data.get('format')!r}", file=p, where="format",
-                         expected=repr(FORMAT))
+    data = read_json_object(p, expected="a calibration.json file", format_id=FORMAT)
     cam_rel = data.get("camera")
     if not isinstance(cam_rel, str) or not cam_rel:
         raise InputError("missing key", file=p, where="camera",

@@ -22,7 +22,6 @@ from __future__ import annotations
 import csv
 import json
 import math
-import tomllib
 from collections import Counter
 from collections.abc import Iterable
 from dataclasses import dataclass, field
@@ -33,6 +32,7 @@ import numpy as np
 
 from cmmvision.camera import Camera
 from cmmvision.exceptions import InputError
+from cmmvision.fileio import read_json_object, read_toml
 from cmmvision.frames import RigidTransform
 
 __all__ = [
@@ -141,13 +141,8 @@ def load_session(path: str | Path) -> Session:
         the key or ``line N`` of ``spheres.csv``, and what was expected.
     """
     root, toml_path = _session_toml(Path(path))
-    if not toml_path.is_file():
-        raise InputError("file not found", file=toml_path,
-                         expected="a session folder with session.toml (FORMATS.md section 2)")
-    try:
-        meta = tomllib.loads(toml_path.read_text(encoding="utf-8-sig", errors="replace"))
-    except tomllib.TOMLDecodeError as exc:
-        raise InputError(f"not valid TOML: {exc}", file=toml_path) from None
+    meta = read_toml(toml_path,
+                     expected="a session folder with session.toml (FORMATS.md section 2)")
 
     def text_key(key: str, default: str) -> str:
         value = meta.get(key, default)
@@ -400,18 +395,8 @@ def load_truth(path: str | Path) -> Truth:
     p = Path(path)
     if p.is_dir():
         p = p / "truth.json"
-    if not p.is_file():
-        raise InputError("file not found", file=p, expected="truth.json (FORMATS.md section 8)")
-    try:
-        data = json.loads(p.read_text(errors="replace"))
-    except json.JSONDecodeError as exc:
-        raise InputError(f"not valid JSON: {exc.msg}", file=p, where=f"line {exc.lineno}") \
-            from None
-    if not isinstance(data, dict):
-        raise InputError("not an object", file=p, expected="a JSON object")
-    if data.get("format") != TRUTH_FORMAT:
-        raise InputError(f"format is {data.get('format')!r}", file=p, where="format",
-                         expected=repr(TRUTH_FORMAT))
+    data = read_json_object(p, expected="truth.json (FORMATS.md section 8)",
+                            format_id=TRUTH_FORMAT)
     if not isinstance(data.get("camera"), dict):
         raise InputError("missing key", file=p, where="camera", expected="a camera object")
     camera = Camera._from_mapping(data["camera"], p)

@@ -11,6 +11,7 @@ import click
 from cmmvision.cli import pass_console
 from cmmvision.cli.console import Console
 from cmmvision.exceptions import InputError
+from cmmvision.fileio import read_toml
 
 if TYPE_CHECKING:
     from cmmvision.collision.probe import ProbeSpec
@@ -224,7 +225,6 @@ def guard(console: Console, listen: str, cmm_address: str, scene_path: Path,
 
 def _read_tools(specs: tuple[str, ...]) -> dict[str, ProbeSpec]:
     """``NAME=FILE`` options -> probes (InputError naming the option or file)."""
-    import tomllib
 
     from cmmvision.collision.probe import probe_from_table
 
@@ -237,12 +237,7 @@ def _read_tools(specs: tuple[str, ...]) -> dict[str, ProbeSpec]:
             raise InputError(f"--tool {spec!r}: the name {name!r} is reserved or repeated",
                              where="--tool", expected="a new tool name")
         path = Path(file)
-        if not path.is_file():
-            raise InputError("file not found", file=path, where="--tool",
-                             expected="a probe TOML file (models/probes/*.toml)")
-        try:
-            table = tomllib.loads(path.read_text(encoding="utf-8"))
-        except (tomllib.TOMLDecodeError, UnicodeDecodeError) as exc:
-            raise InputError(f"not valid TOML ({exc})", file=path) from None
+        table = read_toml(path, where="--tool",
+                          expected="a probe TOML file (models/probes/*.toml)")
         out[name] = probe_from_table(table, file=path, where="probe")
     return out

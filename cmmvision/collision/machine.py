@@ -40,7 +40,6 @@ pivot.  File format (``models/cmm/*.toml``)::
 
 from __future__ import annotations
 
-import tomllib
 from collections.abc import Mapping
 from dataclasses import dataclass
 from pathlib import Path
@@ -49,6 +48,7 @@ from typing import Any
 import numpy as np
 
 from cmmvision.exceptions import InputError
+from cmmvision.fileio import read_toml
 
 MACHINE_KEYS = {"name", "description", "table_z_mm", "travel_mm", "home_mm", "part"}
 PART_KEYS = {"name", "box_mm", "cylinder_mm", "center_mm", "follows", "ignore"}
@@ -133,12 +133,7 @@ def load_machine(path: str | Path) -> MachineModel:
         Missing file, TOML syntax, unknown keys or malformed values, naming the key.
     """
     p = Path(path)
-    if not p.is_file():
-        raise InputError("file not found", file=p, expected="a machine TOML file")
-    try:
-        data = tomllib.loads(p.read_text(encoding="utf-8"))
-    except (tomllib.TOMLDecodeError, UnicodeDecodeError) as exc:
-        raise InputError(f"not valid TOML ({exc})", file=p) from None
+    data = read_toml(p, expected="a machine TOML file")
     return machine_from_dict(data, file=p)
 
 

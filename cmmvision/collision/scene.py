@@ -12,7 +12,6 @@ cached in memory by (path, size, mtime), so a scene reloads fast.
 
 from __future__ import annotations
 
-import tomllib
 from collections.abc import Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -24,6 +23,7 @@ import trimesh
 from cmmvision.collision.machine import MachineModel, load_machine
 from cmmvision.collision.probe import ProbeSpec, probe_from_table
 from cmmvision.exceptions import InputError
+from cmmvision.fileio import read_toml
 from cmmvision.frames import RigidTransform
 
 SCENE_KEYS = {"units", "description", "machine", "probe", "safety", "tracking", "object"}
@@ -256,10 +256,7 @@ def _probe(table: Any, file: Path) -> ProbeSpec:
     ppath = (file.parent / ref).resolve()
     if not ppath.is_file():
         raise InputError(f"probe file not found: {ppath}", file=file, where="[probe].file")
-    try:
-        base = tomllib.loads(ppath.read_text(encoding="utf-8"))
-    except (tomllib.TOMLDecodeError, UnicodeDecodeError) as exc:
-        raise InputError(f"not valid TOML ({exc})", file=ppath) from None
+    base = read_toml(ppath, expected="a probe TOML file")
     probe_from_table(base, file=ppath, where="probe")
     merged = {**base, **{k: v for k, v in table.items() if k != "file"}}
     return probe_from_table(merged, file=file)
@@ -357,12 +354,7 @@ def load_scene(path: str | Path) -> Scene:
     p = Path(path)
     if p.is_dir():
         p = p / "scene.toml"
-    if not p.is_file():
-        raise InputError("file not found", file=p, expected="a scene.toml file")
-    try:
-        data = tomllib.loads(p.read_text(encoding="utf-8"))
-    except (tomllib.TOMLDecodeError, UnicodeDecodeError) as exc:
-        raise InputError(f"not valid TOML ({exc})", file=p) from None
+    data = read_toml(p, expected="a scene.toml file")
     return scene_from_dict(data, file=p)
 
 

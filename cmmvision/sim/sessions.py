@@ -24,7 +24,6 @@ a ``--groups`` override keeps the first groups of the full session unchanged
 from __future__ import annotations
 
 import re
-import tomllib
 from collections.abc import Callable, Iterable, Iterator
 from dataclasses import dataclass, replace
 from pathlib import Path
@@ -42,6 +41,7 @@ from cmmvision.calibration.session import (
 )
 from cmmvision.camera import Camera
 from cmmvision.exceptions import CmmvisionError, InputError
+from cmmvision.fileio import read_toml
 from cmmvision.frames import RigidTransform
 from cmmvision.sim.spheres import (
     Occluder,
@@ -218,10 +218,7 @@ def load_preset(name_or_path: str | Path) -> Preset:
         (the message names the file and key).
     """
     path = _resolve_preset(name_or_path)
-    try:
-        data = tomllib.loads(path.read_text(errors="replace"))
-    except tomllib.TOMLDecodeError as exc:
-        raise InputError(f"not valid TOML: {exc}", file=path) from None
+    data = read_toml(path, expected="a preset TOML file")
     r = _Reader(data, path)
     width = r.integer("camera.width", lo=1)
     height = r.integer("camera.height", lo=1)
