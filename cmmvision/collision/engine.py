@@ -59,6 +59,7 @@ from cmmvision.collision.scene import TABLE, Safety
 from cmmvision.collision.sweep import (
     DEFAULT_SAGITTA_MM,
     ConvexPolytope,
+    bisect_first,
     box_polytope,
     cylinder_prism,
     prism_sides,
@@ -918,7 +919,7 @@ class Engine:
 
             if best is not None and not hit(upper):
                 continue
-            t = _bisect(hit, upper, tol)
+            t = bisect_first(hit, tol, upper)
             t, point = self._contact_point(part, ob, c0, pd, t, tol)
             best = Contact(name, part.name, float(t), point)
         assert best is not None
@@ -970,7 +971,7 @@ class Engine:
             upper = 1.0 if best is None else best.fraction
             if best is not None and not within(upper):
                 continue
-            t = _bisect(within, upper, tol)
+            t = bisect_first(within, tol, upper)
             part.obj.setTranslation(c0 + t * pd)
             _, pa, pb = distance(part.obj, ob.fcl)
             best = Contact(ob.name, part.name, float(t), pb, False)
@@ -1272,20 +1273,6 @@ def _fraction_tol(d: np.ndarray) -> float:
     """Bisection tolerance on the fraction: 1e-4, finer for long moves (<= 1 um)."""
     length = _norm(d)
     return min(1e-4, 1e-3 / length) if length > 0 else 1e-4
-
-
-def _bisect(pred: Callable[[float], bool], upper: float, tol: float) -> float:
-    """Smallest t in [0, upper] with pred(t) (pred(upper) true), to within ``tol`` above."""
-    if pred(0.0):
-        return 0.0
-    lo, hi = 0.0, upper
-    while hi - lo > tol:
-        mid = 0.5 * (lo + hi)
-        if pred(mid):
-            hi = mid
-        else:
-            lo = mid
-    return hi
 
 
 def _cross(a: np.ndarray, b: np.ndarray) -> np.ndarray:

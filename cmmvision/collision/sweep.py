@@ -22,6 +22,7 @@ The tip sphere sweeps a capsule, which fcl represents exactly.
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 from dataclasses import dataclass
 
 import numpy as np
@@ -180,16 +181,17 @@ def _normals(v: np.ndarray, f: np.ndarray) -> np.ndarray:
     return n / np.where(length > 0, length, 1.0)
 
 
-def bisect_first(predicate, tol: float = 1e-5) -> float:  # type: ignore[no-untyped-def]
-    """Smallest ``t`` in [0, 1] with ``predicate(t)`` true, for a monotone predicate.
+def bisect_first(predicate: Callable[[float], bool], tol: float = 1e-5,
+                 upper: float = 1.0) -> float:
+    """Smallest ``t`` in [0, upper] with ``predicate(t)`` true, for a monotone predicate.
 
-    ``predicate(1)`` is assumed true; returns 0 when ``predicate(0)`` is true.
+    ``predicate(upper)`` is assumed true; returns 0 when ``predicate(0)`` is true.
     The answer is the upper end of the final bracket (within ``tol`` above the
     true first contact), so the probe at the returned fraction is in contact.
     """
     if predicate(0.0):
         return 0.0
-    lo, hi = 0.0, 1.0
+    lo, hi = 0.0, upper
     while hi - lo > tol:
         mid = 0.5 * (lo + hi)
         if predicate(mid):

@@ -415,24 +415,10 @@ class WorkspaceRenderer:
         value = first.value.reshape(h, w).copy()
         code = first.code.reshape(h, w)
         if self.supersample > 1:
-            edge = np.zeros((h, w), dtype=bool)
-            for arr, tol in ((code, 0), (value, 0.02)):
-                dv = np.abs(arr[1:, :] - arr[:-1, :]) > tol
-                dh = np.abs(arr[:, 1:] - arr[:, :-1]) > tol
-                edge[1:, :] |= dv
-                edge[:-1, :] |= dv
-                edge[:, 1:] |= dh
-                edge[:, :-1] |= dh
-            # An edge may cut a pixel's corner with every 4-neighbour centre on the same
-            # side: grow the set by one pixel so those are supersampled too.
-            edge = cv2.dilate(edge.astype(np.uint8), np.ones((3, 3), np.uint8)).astype(bool)
-            rows, cols = np.nonzero(edge)
+            rows, cols = _edge_pixels(((code, 0.0), (value, 0.02)))
             if len(rows):
                 ss = self.supersample
-                off = (np.arange(ss) + 0.5) / ss - 0.5
-                ou, ov = np.meshgrid(off, off)
-                su = (cols[:, None] + ou.ravel()[None, :]).ravel()
-                sv = (rows[:, None] + ov.ravel()[None, :]).ravel()
+                su, sv = _subsamples(rows, cols, ss)
                 sub = self._shade(self.rays_px(su, sv), setup)
                 value[rows, cols] = sub.value.reshape(-1, ss * ss).mean(axis=1)
         return WorkspaceFrame(
@@ -523,21 +509,10 @@ class WorkspaceRenderer:
             dep[ok2] = z.reshape(hh, ww)[ok2]
             if self.supersample > 1 and ok.any():
                 code = np.where(ok2, gid.reshape(hh, ww), -1)
-                edge = np.zeros((hh, ww), dtype=bool)
-                dv = code[1:, :] != code[:-1, :]
-                dh = code[:, 1:] != code[:, :-1]
-                edge[1:, :] |= dv
-                edge[:-1, :] |= dv
-                edge[:, 1:] |= dh
-                edge[:, :-1] |= dh
-                edge = cv2.dilate(edge.astype(np.uint8), np.ones((3, 3), np.uint8)).astype(bool)
-                rows, cols = np.nonzero(edge)
+                rows, cols = _edge_pixels(((code, 0.0),))
                 if len(rows):
                     ss = self.supersample
-                    off = (np.arange(ss) + 0.5) / ss - 0.5
-                    ou, ov = np.meshgrid(off, off)
-                    su = (cols[:, None] + j0 + ou.ravel()[None, :]).ravel()
-                    sv = (rows[:, None] + i0 + ov.ravel()[None, :]).ravel()
+                    su, sv = _subsamples(rows, cols, ss, i0, j0)
                     limit = np.repeat(base.depth_mm[i0:i1, j0:j1][rows, cols], ss * ss)
                     s_ok, s_shade, _, _ = cast(self.rays_px(su, sv), limit)
                     s_ok = s_ok.reshape(-1, ss * ss)
@@ -722,3 +697,34 @@ def _open3d() -> Any:
     import open3d
 
     return open3d
+
+
+def _edge_pixels(layers: Sequence[tuple[np.ndarray, float]]) -> tuple[np.ndarray, np.ndarray]:
+    """Rows and columns of pixels next to a jump in any layer (by more than its tolerance).
+
+    An edge may cut a pixel's corner with every 4-neighbour centre on the same
+    side: the set is grown by one pixel so those are supersampled too.
+    """
+    shape = layers[0][0].shape
+    edge = np.zeros(shape, dtype=bool)
+    for arr, tol in layers:
+        a = arr.astype(np.float64)
+        dv = np.abs(a[1:, :] - a[:-1, :]) > tol
+        dh = np.abs(a[:, 1:] - a[:, :-1]) > tol
+        edge[1:, :] |= dv
+        edge[:-1, :] |= dv
+        edge[:, 1:] |= dh
+        edge[:, :-1] |= dh
+    edge = cv2.dilate(edge.astype(np.uint8), np.ones((3, 3), np.uint8)).astype(bool)
+    rows, cols = np.nonzero(edge)
+    return rows, cols
+
+
+def _subsamples(rows: np.ndarray, cols: np.ndarray, ss: int, i0: int = 0,
+                j0: int = 0) -> tuple[np.ndarray, np.ndarray]:
+    """``ss x ss`` sub-sample centres (u, v) of each pixel, pixel by pixel (ss*ss per pixel)."""
+    off = (np.arange(ss) + 0.5) / ss - 0.5
+    ou, ov = np.meshgrid(off, off)
+    su = (cols[:, None] + j0 + ou.ravel()[None, :]).ravel()
+    sv = (rows[:, None] + i0 + ov.ravel()[None, :]).ravel()
+    return su, sv
