@@ -163,7 +163,7 @@ def bench_monte_carlo(presets: list[str], k: int, n_pos: int, tmp: Path,
                 cand = find_sphere(img)
                 if not cand:
                     continue
-                edges = extract_edges(img, cand, options=EdgeOptions(focal_px=p.camera.fx))
+                edges = extract_edges(img, cand, options=EdgeOptions(camera=p.camera))
                 if not edges.ok:
                     continue
                 for method in METHODS:
@@ -206,7 +206,7 @@ def bench_speed(tmp: Path, n_images: int) -> None:
         c1 = time.process_time()
         cand = find_sphere(img)
         c2 = time.process_time()
-        edges = extract_edges(img, cand, options=EdgeOptions(focal_px=sess.camera.fx))
+        edges = extract_edges(img, cand, options=EdgeOptions(camera=sess.camera))
         c3 = time.process_time()
         estimate_center(edges.points_px, sess.camera, DEFAULT_METHOD,
                         diameter_mm=sess.diameter_mm)

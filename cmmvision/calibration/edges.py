@@ -131,6 +131,17 @@ class EdgeOptions:
         shading model.  Recommended; without it the shading model is used only
         for spheres smaller than ``max_radius_without_focal_px`` (lean neglected)
         and larger ones get the pooled correction.
+    camera : cmmvision.camera.Camera or None
+        The camera (recommended; it implies ``focal_px``): makes the shading
+        model exact in perspective.  The sphere's tangent cone is recovered
+        from the outline ellipse (undistorted), and every sample's surface
+        normal is that of its ray (through the lens model) meeting the sphere.
+        Without it the normals are those of an orthographic sphere through the
+        ellipse with the limb leaning by the angular radius, which is symmetric
+        about the ellipse centre; an off-axis sphere's limb is not (its far side
+        is stretched by the projection), which left a first harmonic of about
+        0.01 px in the edge positions around the outline and the same error in
+        the centre image (noise-free renders of the ``paper`` preset).
     max_radius_without_focal_px : float
         See ``focal_px``, px.
     min_points : int
@@ -152,6 +163,7 @@ class EdgeOptions:
     per_point_model: bool = True
     profile_smoothing_px: float = 0.0
     focal_px: float | None = None
+    camera: Any = None
     max_radius_without_focal_px: float = 40.0
     min_points: int = 20
 
@@ -167,6 +179,8 @@ class EdgeOptions:
             raise ValueError("need profile_step_px > 0 and profile_half_px >= 2.5 px")
         if self.focal_px is not None and not self.focal_px > 0:
             raise ValueError(f"focal_px must be positive, got {self.focal_px}")
+        if self.camera is not None and not hasattr(self.camera, "undistort_points"):
+            raise ValueError("camera must be a cmmvision.camera.Camera")
         if abs(1.0 / self.profile_step_px - round(1.0 / self.profile_step_px)) > 1e-9:
             raise ValueError("profile_step_px must divide 1 px (0.5, 0.25, ...)")
 
@@ -407,6 +421,7 @@ class _Shading:
     b: float
     light: np.ndarray
     limb_tilt_rad: float = 0.0
+    sphere: _PerspectiveSphere | None = None
 
 
 def _cos_polar(rho: np.ndarray, tilt: float) -> np.ndarray:
@@ -436,12 +451,111 @@ def _disc_normals(xn: np.ndarray, yn: np.ndarray, ang: float, tilt: float = 0.0)
     return np.stack([nx, ny, -ca], axis=1)
 
 
+@dataclass(frozen=True)
+class _PerspectiveSphere:
+    """The sphere of unit radius whose tangent cone projects to an outline ellipse.
+
+    ``centre`` is the sphere centre in the camera frame (distance ``1 / sin(rho)``,
+    ``rho`` the cone's half angle); ``camera`` (a :class:`cmmvision.camera.Camera`)
+    turns captured pixels into rays (tightly converged undistortion).  The
+    ellipse, sampled and undistorted to normalised coordinates, is fitted with a
+    conic ``M`` (the cone ``x^T M x = 0``); for a circular cone
+    ``cos^2(rho) I - a a^T`` its eigenvalues are ``cos^2(rho)`` (twice) and
+    ``-sin^2(rho)`` (the axis ``a``), so ``tan^2(rho) = -mu / lambda``.
+    """
+
+    centre: np.ndarray
+    camera: Any
+
+    @classmethod
+    def from_ellipse(cls, c: np.ndarray, ax: np.ndarray, ang: float,
+                     camera: Any) -> _PerspectiveSphere | None:
+        from cmmvision.calibration.conics import direct_conic_fit
+
+        t = np.linspace(0.0, 2 * np.pi, 72, endpoint=False)
+        cs, sn = np.cos(ang), np.sin(ang)
+        lx, ly = ax[0] * np.cos(t), ax[1] * np.sin(t)
+        pts = np.column_stack([c[0] + cs * lx - sn * ly, c[1] + sn * lx + cs * ly])
+        xy = np.asarray(camera.undistort_points(pts))
+        if not np.all(np.isfinite(xy)):
+            return None
+        q = direct_conic_fit(xy)
+        if not isinstance(q, np.ndarray):
+            return None
+        cone = np.array([[q[0], q[1] / 2, q[3] / 2], [q[1] / 2, q[2], q[4] / 2],
+                         [q[3] / 2, q[4] / 2, q[5]]])
+        w, v = np.linalg.eigh(cone)
+        signs = np.sign(w)
+        odd = [i for i in range(3) if np.sum(signs == signs[i]) == 1]
+        if len(odd) != 1:
+            return None
+        i = odd[0]
+        lam = float(np.mean(np.delete(w, i)))
+        tan2 = -float(w[i]) / lam
+        if not tan2 > 0:
+            return None
+        a = v[:, i] * (1.0 if v[2, i] > 0 else -1.0)
+        sin_rho = float(np.sqrt(tan2 / (1.0 + tan2)))
+        return cls(a / sin_rho, camera)
+
+    def rays(self, pts_px: np.ndarray) -> np.ndarray:
+        xy = np.asarray(self.camera.undistort_points(pts_px))
+        d = np.column_stack([xy, np.ones(len(xy))])
+        return np.asarray(d / np.linalg.norm(d, axis=1, keepdims=True))
+
+    def discriminant(self, pts_px: np.ndarray) -> np.ndarray:
+        """``(d . C)^2 - |C|^2 + 1``: positive for rays meeting the sphere."""
+        b = self.rays(pts_px) @ self.centre
+        return np.asarray(b * b - float(self.centre @ self.centre) + 1.0)
+
+    def normals(self, pts_px: np.ndarray) -> np.ndarray:
+        """Unit surface normals (N, 3) where the rays through ``pts_px`` first meet the sphere.
+
+        Camera frame (x, y along the image axes, z away from the camera); rays that
+        miss are clamped to the limb (the tangent point).
+        """
+        d = self.rays(pts_px)
+        b = d @ self.centre
+        disc = np.clip(b * b - float(self.centre @ self.centre) + 1.0, 0.0, None)
+        t = b - np.sqrt(disc)
+        n = t[:, None] * d - self.centre[None, :]
+        return np.asarray(n / np.linalg.norm(n, axis=1, keepdims=True))
+
+    def limb_lambert(self, base: np.ndarray, dirs: np.ndarray, w: np.ndarray,
+                     light: np.ndarray) -> np.ndarray:
+        """``n . l`` at depths ``w`` (px, >= 0) inside this sphere's silhouette, (K, len(w)).
+
+        Along the line through ``base[k]`` in the outward image direction ``dirs[k]``
+        the silhouette is where the ray becomes tangent (the discriminant's root,
+        found by sampling and linear interpolation); depth ``w`` is measured from it.
+        """
+        u = np.column_stack([np.cos(dirs), np.sin(dirs)])
+        s = np.linspace(-4.0, 4.0, 161)
+        pts = base[:, None, :] + s[None, :, None] * u[:, None, :]
+        disc = self.discriminant(pts.reshape(-1, 2)).reshape(len(base), len(s))
+        s0 = np.zeros(len(base))
+        for k in range(len(base)):
+            neg = np.nonzero(disc[k] <= 0)[0]
+            j = int(neg[0]) if len(neg) else len(s) - 1
+            if j == 0:
+                s0[k] = s[0]
+                continue
+            d0, d1 = disc[k, j - 1], disc[k, j]
+            s0[k] = s[j - 1] + (s[j] - s[j - 1]) * d0 / (d0 - d1) if d0 != d1 else s[j]
+        q = (base[:, None, :] + (s0[:, None] - w[None, :])[..., None] * u[:, None, :])
+        n = self.normals(q.reshape(-1, 2))
+        return np.asarray((n @ light).reshape(len(base), len(w)))
+
+
 def _fit_shading(coeffs: np.ndarray, origin: np.ndarray, c: np.ndarray, ax: np.ndarray,
                  ang: float, seen_dirs: np.ndarray,
-                 tilt_rad: float | None = None, rho_max: float = 0.85) -> _Shading | None:
+                 tilt_rad: float | None = None, rho_max: float = 0.85,
+                 sphere: _PerspectiveSphere | None = None) -> _Shading | None:
     """Fit :class:`_Shading` to the grey levels inside the outline.
 
     ``tilt_rad`` (the sphere's angular radius) fixes the limb tilt; None fits it.
+    ``sphere``: the exact perspective normals of every sample instead (the tilt
+    is then unused).
 
     Samples on a polar grid (normalised radius 0.1 to ``rho_max``, kept 3 PSF
     widths inside the outline so the blur of the steep limb does not enter) in
@@ -462,6 +576,10 @@ def _fit_shading(coeffs: np.ndarray, origin: np.ndarray, c: np.ndarray, ax: np.n
     py = c[1] + sn * ax[0] * xn + cs * ax[1] * yn - origin[1]
     vals = ndimage.map_coordinates(coeffs, [py, px], order=3, mode="nearest", prefilter=False)
     normals = _disc_normals(xn, yn, ang)
+    exact_n = None
+    if sphere is not None:
+        exact_n = sphere.normals(np.column_stack([px + origin[0], py + origin[1]]))
+        normals = exact_n
     design = np.column_stack([np.ones(len(vals)), normals])
     sol = np.linalg.lstsq(design, vals, rcond=None)[0]
     m = sol[1:]
@@ -472,7 +590,7 @@ def _fit_shading(coeffs: np.ndarray, origin: np.ndarray, c: np.ndarray, ax: np.n
 
     use = np.ones(len(vals), dtype=bool)
 
-    fit_tilt = tilt_rad is None
+    fit_tilt = tilt_rad is None and exact_n is None
 
     def unpack(q: np.ndarray) -> tuple[float, float, np.ndarray, float]:
         th, ph = q[2], q[3]
@@ -492,10 +610,20 @@ def _fit_shading(coeffs: np.ndarray, origin: np.ndarray, c: np.ndarray, ax: np.n
     def model(q: np.ndarray, want_jac: bool) -> tuple[np.ndarray, np.ndarray | None]:
         a_q, b_q, light, tilt = unpack(q)
         r2, dxu, dyu = r2_all[use], dx_all[use], dy_all[use]
-        k = np.sin(tilt)
-        root = np.sqrt((1.0 - r2) * (1.0 - k * k * r2))
-        ca = k * r2 + root
-        sa = np.sqrt(np.clip(1.0 - ca * ca, 0.0, 1.0))
+        if exact_n is not None:
+            # exact normals: write n = (sa dxu, sa dyu, -ca) with the sample's own values
+            nn = exact_n[use]
+            sa = np.hypot(nn[:, 0], nn[:, 1])
+            ca = -nn[:, 2]
+            dxu = np.where(sa > 0, nn[:, 0] / np.maximum(sa, 1e-300), 0.0)
+            dyu = np.where(sa > 0, nn[:, 1] / np.maximum(sa, 1e-300), 0.0)
+            root = np.ones_like(sa)
+            k = 0.0
+        else:
+            k = np.sin(tilt)
+            root = np.sqrt((1.0 - r2) * (1.0 - k * k * r2))
+            ca = k * r2 + root
+            sa = np.sqrt(np.clip(1.0 - ca * ca, 0.0, 1.0))
         lam = sa * (dxu * light[0] + dyu * light[1]) - ca * light[2]
         lit = lam > 0
         f = (a_q + b_q * np.where(lit, lam, 0.0) - vals[use]) / spread
@@ -549,28 +677,35 @@ def _fit_shading(coeffs: np.ndarray, origin: np.ndarray, c: np.ndarray, ax: np.n
     v = vals[use]
     if float(np.sum(e ** 2)) > 0.05 * float(np.sum((v - v.mean()) ** 2)):
         return None
-    return _Shading(float(a_), float(b_), light, float(tilt))
+    return _Shading(float(a_), float(b_), light, float(tilt), sphere)
 
 
 _TAB_U0, _TAB_DU, _TAB_N = -10.0, 0.02, 1001
 
 
 def _profile_tables(shade: _Shading, background: float, sigma: float,
-                    radii: np.ndarray, dirs: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+                    radii: np.ndarray, dirs: np.ndarray,
+                    base_px: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
     """Blurred edge profiles ``P_k(u)`` (u outward from the silhouette, px) per direction.
 
     For each sector ``k`` (outward image direction ``dirs[k]``, rad; the outline's
     radius ``radii[k]`` px) the inside is ``shade`` along the depth ``w``
     (normalised radius ``1 - w / R_k``) minus ``background``, the outside 0;
     convolved with the Gaussian PSF.  Returns the table (K, _TAB_N) on the grid
-    ``_TAB_U0 + i _TAB_DU`` and its derivative in u.
+    ``_TAB_U0 + i _TAB_DU`` and its derivative in u.  With ``shade.sphere`` (exact
+    perspective normals) the sector's profile is that of the outline point
+    ``base_px[k]`` of the ellipse whose outward normal is ``dirs[k]``.
     """
     u = _TAB_U0 + _TAB_DU * np.arange(_TAB_N)
-    w = np.clip(-u[None, :], 0.0, None)
-    rho = np.clip(1.0 - w / radii[:, None], 0.0, 1.0)
-    lxy = shade.light[0] * np.cos(dirs) + shade.light[1] * np.sin(dirs)
-    cos_a = _cos_polar(rho, shade.limb_tilt_rad)
-    lam = lxy[:, None] * np.sqrt(np.clip(1.0 - cos_a ** 2, 0.0, 1.0)) + (-shade.light[2]) * cos_a
+    if shade.sphere is not None and base_px is not None:
+        lam = shade.sphere.limb_lambert(base_px, dirs, np.clip(-u, 0.0, None), shade.light)
+    else:
+        w = np.clip(-u[None, :], 0.0, None)
+        rho = np.clip(1.0 - w / radii[:, None], 0.0, 1.0)
+        lxy = shade.light[0] * np.cos(dirs) + shade.light[1] * np.sin(dirs)
+        cos_a = _cos_polar(rho, shade.limb_tilt_rad)
+        lam = (lxy[:, None] * np.sqrt(np.clip(1.0 - cos_a ** 2, 0.0, 1.0))
+               + (-shade.light[2]) * cos_a)
     f = np.where(u[None, :] <= 0, shade.a + shade.b * np.maximum(lam, 0.0) - background, 0.0)
     # the step sits on the node u = 0: half weight there keeps it centred
     f[:, int(round(-_TAB_U0 / _TAB_DU))] *= 0.5
@@ -670,7 +805,8 @@ def _fit_profile(u: np.ndarray, y: np.ndarray, radius: float, ref_in: float,
 def _model_shift(pr: np.ndarray, t: np.ndarray, tpk: np.ndarray, shift0: np.ndarray,
                  pts: np.ndarray, nrm: np.ndarray, coeffs: np.ndarray, origin: np.ndarray,
                  c: np.ndarray, ax: np.ndarray, ang: float, blur: float, ref_in: float,
-                 ref_out: float, tilt_rad: float | None) -> np.ndarray:
+                 ref_out: float, tilt_rad: float | None,
+                 camera: Any = None) -> np.ndarray:
     """Per-point silhouette offsets along the normals from the shading-aware edge model.
 
     The sphere's inside is fitted with a Lambertian + ambient model
@@ -690,7 +826,10 @@ def _model_shift(pr: np.ndarray, t: np.ndarray, tpk: np.ndarray, shift0: np.ndar
     if seen.sum() < 36:  # the outline must be seen nearly all round to map the shading
         return shift0
     rho_max = 1.0 - 3.0 * blur / float(np.sqrt(ax[0] * ax[1]))
-    shade = _fit_shading(coeffs, origin, c, ax, ang, seen, tilt_rad, rho_max)
+    sphere = None
+    if camera is not None:
+        sphere = _PerspectiveSphere.from_ellipse(c, ax, ang, camera)
+    shade = _fit_shading(coeffs, origin, c, ax, ang, seen, tilt_rad, rho_max, sphere)
     if shade is None:
         return shift0
     out_samples = t[None, :] >= (tpk[:, None] + ref_out - 0.5)
@@ -702,7 +841,12 @@ def _model_shift(pr: np.ndarray, t: np.ndarray, tpk: np.ndarray, shift0: np.ndar
     # the outline's radius in each direction (radial distance to the ellipse)
     cs, sn = np.cos(dirs - ang), np.sin(dirs - ang)
     radii = 1.0 / np.sqrt((cs / ax[0]) ** 2 + (sn / ax[1]) ** 2)
-    tab, dtab = _profile_tables(shade, bg, blur, radii, dirs)
+    # the outline point whose outward normal is dirs[k]: parameter atan2(b sin, a cos)
+    par = np.arctan2(ax[1] * sn, ax[0] * cs)
+    ca_, sa_ = np.cos(ang), np.sin(ang)
+    lx, ly = ax[0] * np.cos(par), ax[1] * np.sin(par)
+    base = np.column_stack([c[0] + ca_ * lx - sa_ * ly, c[1] + sa_ * lx + ca_ * ly])
+    tab, dtab = _profile_tables(shade, bg, blur, radii, dirs, base)
     win = ((t[None, :] >= (tpk[:, None] + ref_in - 0.5))
            & (t[None, :] <= (tpk[:, None] + ref_out)))
     cols = np.nonzero(win.any(axis=0))[0]  # only the samples some window uses
@@ -993,17 +1137,19 @@ def _extract(grey: np.ndarray, cand: SphereCandidate, band_cand: SphereCandidate
         # lean neglected, larger ones keep the pooled correction (fitting the lean
         # from the shading proved too noisy: it scatters the centre image)
         use_model = opt.per_point_model and r >= 10.0 * blur
-        if opt.focal_px is None and r >= opt.max_radius_without_focal_px:
+        focal = opt.focal_px if opt.focal_px is not None else (
+            float(opt.camera.fx) if opt.camera is not None else None)
+        if focal is None and r >= opt.max_radius_without_focal_px:
             use_model = False
         if use_model:
             # the silhouette ellipse: the Gaussian-edge ellipse grown by the pooled offset
             ax_sil = ax1 + offset + blur ** 2 / (2.0 * r)
             tilt = 0.0
-            if opt.focal_px is not None:
-                tilt = float(np.arctan(np.sqrt(ax_sil[0] * ax_sil[1]) / opt.focal_px))
+            if focal is not None:
+                tilt = float(np.arctan(np.sqrt(ax_sil[0] * ax_sil[1]) / focal))
             shift = _model_shift(pr, t, tpk[keep_idx], shift, sub[keep_idx], nrm[keep_idx],
                                  coeffs, origin, c1, ax_sil, ang1, blur, ref_in, ref_out,
-                                 tilt)
+                                 tilt, opt.camera)
         shift = shift + blur ** 2 / (2.0 * rc[keep_idx])
     pts_out = p[keep_idx] + shift[:, None] * nrm[keep_idx]
     amp_k = np.clip(amp[keep_idx] / max(med_amp, 1e-12), 0.0, 1.0)

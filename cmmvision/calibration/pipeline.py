@@ -90,9 +90,10 @@ def measure_image(image: np.ndarray, camera: Camera, method: str = DEFAULT_METHO
         return ImageMeasurement(np.zeros((0, 2)), None, f"unusable image: {exc}")
     if not cand:
         return ImageMeasurement(np.zeros((0, 2)), None, str(getattr(cand, "reason", cand)))
-    # The shading-aware edge model needs the focal length to place the limb of
-    # large spheres (the edge engineer's bias correction; see edges.EdgeOptions).
-    edges = extract_edges(image, cand, options=EdgeOptions(focal_px=camera.fx))
+    # The shading-aware edge model needs the camera: the limb's surface normals are
+    # those of the rays (through the lens model) meeting the sphere, exact in
+    # perspective for off-axis spheres (see edges.EdgeOptions.camera).
+    edges = extract_edges(image, cand, options=EdgeOptions(camera=camera))
     if not edges.ok:
         return ImageMeasurement(np.zeros((0, 2)), None, edges.reason or "no usable edge")
     est = estimate_center(edges.points_px, camera, method, diameter_mm=diameter_mm)
