@@ -256,20 +256,21 @@ def main() -> None:
                   f"{30.0 / r[3]:>12.2f}")
         print("\n3. simulated run: 30 fps frames + 200 Hz positions, pre-rendered frames, "
               "Rerun .rrd with JPEG frames")
-        print(f"{'run':<24}{'positions':>10}{'frames':>7}{'load':>6}{'lag med':>9}"
+        print(f"{'run':<24}{'positions':>10}{'frames':>7}{'drop':>6}{'load':>6}{'lag med':>9}"
               f"{'lag p99':>9}{'lag max':>9}{'wall s':>8}{'rrd MB':>8}")
         for label, st, load_, wall, size in run_table(scene, cal, ref, images, args.seconds,
                                                       tmp, args.live_seconds):
             s = st.summary()
-            print(f"{label:<24}{st.positions:>10}{st.frames:>7}{load_:>6.2f}"
+            print(f"{label:<24}{st.positions:>10}{st.frames:>7}{st.dropped:>6}{load_:>6.2f}"
                   f"{s['lag_ms_median']:>9.2f}{s['lag_ms_p99']:>9.2f}{s['lag_ms_max']:>9.2f}"
                   f"{wall:>8.1f}{size:>8.1f}")
         print("(replay: one thread, events in time order, load = processing / simulated time,"
               " < 1 keeps up; 'wall' times each event by the clock (includes other processes"
               " on a shared machine), 'thread cpu' by this thread's CPU time (an idle core).  "
               "A position arriving during a frame waits for it.\n live: run_live in real time,"
-              " camera read and tracked in a worker thread, lag by the clock; load = process "
-              "CPU / wall.)")
+              " camera read and tracked in a worker thread, lag by the clock; a frame more than "
+              "0.1 s late is dropped (the newest is taken, as from a live camera); load = "
+              "process CPU / wall.)")
 
 
 if __name__ == "__main__":

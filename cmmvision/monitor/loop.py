@@ -748,6 +748,7 @@ class RunStats:
 
     positions: int = 0
     frames: int = 0
+    dropped: int = 0
     position_ms: list[float] = field(default_factory=list)
     frame_ms: list[float] = field(default_factory=list)
     lag_ms: list[float] = field(default_factory=list)
@@ -757,7 +758,7 @@ class RunStats:
         def q(xs: list[float], p: float) -> float | None:
             return round(float(np.percentile(xs, p)), 3) if xs else None
 
-        return {"positions": self.positions, "frames": self.frames,
+        return {"positions": self.positions, "frames": self.frames, "dropped": self.dropped,
                 "duration_s": round(self.duration_s, 3),
                 "position_ms_median": q(self.position_ms, 50),
                 "frame_ms_median": q(self.frame_ms, 50),
@@ -837,7 +838,7 @@ def replay(monitor: Monitor, frames: Any = (), positions: Any = (), *,
 
 async def run_live(monitor: Monitor, camera: Any = None, positions: Any = None, *,
                    duration_s: float | None = None, tick_s: float = 0.02,
-                   speed: float = 1.0) -> RunStats:
+                   speed: float = 1.0, max_frame_lag_s: float = 0.1) -> RunStats:
     """Run the monitor on live (or paced recorded) sources until the positions end
     (or, without positions, the camera), or ``duration_s`` runs out.
 
@@ -860,6 +861,10 @@ async def run_live(monitor: Monitor, camera: Any = None, positions: Any = None, 
         Period of the watchdog tick, s.
     speed : float
         Pace of recorded timestamps (> 0).
+    max_frame_lag_s : float
+        A recorded frame older than this when its turn comes is dropped (counted
+        in ``RunStats.dropped``): the monitor works on the newest frame rather
+        than a backlog, as with a live camera.
     """
     if not speed > 0:
         raise ValueError(f"speed must be positive, got {speed}")
@@ -894,6 +899,9 @@ async def run_live(monitor: Monitor, camera: Any = None, positions: Any = None, 
                 return
             t_mon, due = stamp("frame", item[0])
             await wait_until(due)
+            if item[0] is not None and now_mon() - t_mon > max_frame_lag_s:
+                stats.dropped += 1  # behind: take the newest frame, as a live camera does
+                continue
             img = item[1]
             t0 = time.perf_counter()
             if callable(img):
