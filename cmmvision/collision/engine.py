@@ -261,6 +261,11 @@ def distance(o1: Any, o2: Any) -> tuple[float, np.ndarray, np.ndarray]:
     """Distance and nearest points (on o1, on o2) of two *separated* objects [3]."""
     res = fcl.DistanceResult()
     d = float(fcl.distance(o1, o2, _DREQ, res))
+    if not d > 0.0:
+        # fcl's answer for a pair it finds penetrating (-1 for convex shapes, a
+        # denormal for a primitive in a mesh, FCL_NOTES pitfall 3), even where
+        # collide() said separated: count it as touching, the safe side.
+        d = 0.0
     a, b = _nearest_points(o1, o2, res, d)
     return d, a, b
 

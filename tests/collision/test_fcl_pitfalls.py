@@ -129,3 +129,18 @@ def test_fcl_manager_misses_moves_without_update():  # pitfall 12
     fresh = fcl.CollisionData(request=fcl.CollisionRequest())
     mgr.collide(probe, fresh, fcl.defaultCollisionCallback)
     assert fresh.result.is_collision
+
+
+def test_engine_distance_counts_fcl_penetration_answers_as_touching():  # pitfall 3
+    from cmmvision.collision.engine import distance
+
+    v, f = _prism()
+    conv = fcl.CollisionObject(convex_geometry(v, f), _tf([0, 0, 0]))
+    inside = fcl.CollisionObject(fcl.Sphere(0.5), _tf([0.2, 0, 0]))
+    raw = fcl.distance(conv, inside, fcl.DistanceRequest(), fcl.DistanceResult())
+    assert raw < 0  # fcl's sentinel for a penetrating convex pair
+    d, _, _ = distance(conv, inside)
+    assert d == 0.0
+    mesh = fcl.CollisionObject(_box_bvh(), _tf([0, 0, 0]))
+    crossing = fcl.CollisionObject(fcl.Sphere(2.0), _tf([9.0, 0, 0]))
+    assert distance(crossing, mesh)[0] == pytest.approx(0.0, abs=1e-300)
