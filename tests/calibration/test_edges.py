@@ -260,3 +260,43 @@ def test_noisy_preset_conditions_oblique_lamp_occluder_clutter(paper_camera):
     assert abs(d.mean()) < 0.15 and np.abs(d).max() < 3.0
     n = np.asarray(occ.normal) / np.linalg.norm(occ.normal)
     assert ((res.points_px - np.asarray(occ.point_px)) @ n).max() < -1.0
+
+
+def test_camera_option_removes_the_off_axis_limb_bias(paper_camera):
+    """A sphere 26 deg off axis, lit from the camera (the simulator's default): with
+    ``camera=`` the shading model uses the exact perspective normals, so the edge
+    offsets have no first harmonic around the outline and the centre image is right
+    to a few thousandths of a pixel; the orthographic-disc model (``focal_px`` only)
+    leaves a first harmonic and a larger centre error."""
+    from cmmvision.calibration.centers import estimate_center
+    from cmmvision.sim.spheres import (
+        RenderOptions,
+        exact_outline_px,
+        render_sphere,
+        true_center_px,
+    )
+
+    cam = paper_camera
+    c = np.array([-99.04682874592568, -32.21551424500177, 217.60777905142209])
+    img = render_sphere(cam, c, 25.0, options=RenderOptions(full_well_e=None, bit_depth=16))
+    outline = exact_outline_px(cam, c, 25.0, n=4000)
+    truth = true_center_px(cam, c)
+    radial = truth - np.array([cam.cx, cam.cy])
+    errs, harmonics = [], []
+    for opts in (EdgeOptions(camera=cam), EdgeOptions(focal_px=cam.fx)):
+        res = extract_edges(img, options=opts)
+        assert res.ok
+        d = _signed_distance_to_polyline(res.points_px, outline)
+        v = res.points_px - outline.mean(axis=0)
+        ang = np.arctan2(v[:, 1], v[:, 0]) - np.arctan2(radial[1], radial[0])
+        design = np.column_stack([np.ones_like(ang), np.cos(ang), np.sin(ang)])
+        harmonics.append(float(np.hypot(*np.linalg.lstsq(design, d, rcond=None)[0][1:])))
+        est = estimate_center(res.points_px, cam, "cone", diameter_mm=25.0)
+        errs.append(float(np.linalg.norm(est.center_px - truth)))
+    assert harmonics[0] < 0.002 and errs[0] < 0.002
+    assert harmonics[1] > 2 * harmonics[0] and errs[1] > 2 * errs[0]
+
+
+def test_edge_options_camera_must_be_a_camera():
+    with pytest.raises(ValueError, match="camera"):
+        EdgeOptions(camera=object())
