@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import asyncio
 from pathlib import Path
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, Any
 
 import click
 
@@ -154,17 +154,39 @@ def _command_names(text: str | None) -> frozenset[str]:
               help="Head pivot at Home, X,Y,Z in mm (when the scene has no machine model).")
 @click.option("--connections", default=0, show_default=True, type=int,
               help="Exit after serving this many client connections (0: run until Ctrl-C).")
+@click.option("--calibration", "calibration_path", type=click.Path(path_type=Path),
+              default=None, help="calibration.json of a camera watching the table (with "
+                                 "--camera): the live world follows what it sees.")
+@click.option("--camera", "camera_spec", default=None,
+              help="The camera (with --calibration): a device index, a video file, an image "
+                   "folder, or 'sim' (frames rendered from the scene).")
+@click.option("--reference", type=click.Path(path_type=Path), default=None,
+              help="Image of the empty table from that camera (--camera sim renders one).")
+@click.option("--fps", type=float, default=10.0, show_default=True,
+              help="Frame rate of a video file, folder or simulated camera.")
+@click.option("--frame-timeout", "frame_timeout_s", type=float, default=2.0,
+              show_default=True,
+              help="With a camera: no tracked frame for this long makes the world stale and "
+                   "motion is refused (fail closed), s.")
+@click.option("--stale-wait", "stale_wait_s", type=float, default=None,
+              help="How long a move waits for a stale world to become fresh before it is "
+                   "refused, s (default: 2 x --frame-timeout with a camera, else 0).")
 @pass_console
 def guard(console: Console, listen: str, cmm_address: str, scene_path: Path,
           rerun_path: Path | None, allow: str | None, log_path: Path | None,
           refuse_warn: bool, allow_enable_user: bool, tools: tuple[str, ...],
-          home_unchecked: bool, home: str | None, connections: int) -> int:
+          home_unchecked: bool, home: str | None, connections: int,
+          calibration_path: Path | None, camera_spec: str | None, reference: Path | None,
+          fps: float, frame_timeout_s: float, stale_wait_s: float | None) -> int:
     """Run the collision guard between measuring software and a CMM (I++ DME proxy).
 
     Every command that can move the machine is checked against the scene
     before it is passed on; a predicted collision is refused with error 8001
-    and the guard then answers 0514 until ClearAllErrors.  Prints the guard's
-    statistics as JSON when it stops.
+    and the guard then answers 0514 until ClearAllErrors.  With --calibration
+    and --camera, a live monitor tracks the table and keeps the guard's world
+    true (moved fixtures, unknown obstacles); when it has no fresh frame the
+    world is stale and motion is refused.  Prints the guard's statistics as
+    JSON when it stops.
     """
     from cmmvision.collision.engine import Engine
     from cmmvision.collision.scene import load_scene
@@ -186,17 +208,32 @@ def guard(console: Console, listen: str, cmm_address: str, scene_path: Path,
         if len(vals) != 3:
             raise InputError(f"bad value {home!r}", where="--home", expected="X,Y,Z in mm")
         home_mm = (vals[0], vals[1], vals[2])
+    if (calibration_path is None) != (camera_spec is None):
+        raise InputError("--calibration and --camera go together",
+                         where="--calibration / --camera", expected="both or neither")
+    for name, val in (("--fps", fps), ("--frame-timeout", frame_timeout_s)):
+        if not val > 0:
+            raise InputError(f"{name} {val}", where=name, expected="a positive number")
+    if stale_wait_s is None:
+        stale_wait_s = 2.0 * frame_timeout_s if camera_spec is not None else 0.0
+    if stale_wait_s < 0:
+        raise InputError(f"--stale-wait {stale_wait_s}", where="--stale-wait",
+                         expected="0 or more seconds")
     policy = GuardPolicy(refuse=frozenset({"collision", "warn"} if refuse_warn
                                           else {"collision"}),
                          allow=_command_names(allow), allow_enable_user=allow_enable_user,
-                         home_pivot_mm=home_mm, home_unchecked=home_unchecked)
+                         home_pivot_mm=home_mm, home_unchecked=home_unchecked,
+                         stale_wait_s=stale_wait_s)
     scene = load_scene(scene_path)
     world = World.from_scene(scene)
     recorder = (Recorder("cmmvision-guard", rerun_path) if rerun_path is not None
                 else Recorder.disabled())
     tool_table = _read_tools(tools) or None
+    watcher = (_CameraWatch(scene, world, calibration_path, camera_spec, reference, fps,
+                            frame_timeout_s, recorder)
+               if calibration_path is not None and camera_spec is not None else None)
     g = Guard(world, Engine(world), cmm, policy=policy, recorder=recorder, log_path=log_path,
-              tools=tool_table)
+              tools=tool_table, world_ok=None if watcher is None else watcher.world_ok)
 
     async def main() -> None:
         try:
@@ -208,10 +245,17 @@ def guard(console: Console, listen: str, cmm_address: str, scene_path: Path,
 
         h, p = server_address(tcp)
         console.info(f"guard listening on {h}:{p}, CMM {cmm[0]}:{cmm[1]}, scene "
-                     f"{scene.path or scene_path} ({len(world)} objects)")
-        async with tcp:
-            while connections == 0 or g.stats.connections < connections or g.state is not None:
-                await asyncio.sleep(0.05)
+                     f"{scene.path or scene_path} ({len(world)} objects)"
+                     + ("" if watcher is None else f", camera {camera_spec}"))
+        tasks = [] if watcher is None else watcher.start(g)
+        try:
+            async with tcp:
+                while connections == 0 or g.stats.connections < connections \
+                        or g.state is not None:
+                    await asyncio.sleep(0.05)
+        finally:
+            for t in tasks:
+                t.cancel()
 
     try:
         asyncio.run(main())
@@ -219,6 +263,8 @@ def guard(console: Console, listen: str, cmm_address: str, scene_path: Path,
         console.info("stopped")
     finally:
         g.close()
+        if watcher is not None:
+            watcher.close()
     console.json(g.stats.to_json())
     return 0
 
@@ -241,3 +287,103 @@ def _read_tools(specs: tuple[str, ...]) -> dict[str, ProbeSpec]:
                           expected="a probe TOML file (models/probes/*.toml)")
         out[name] = probe_from_table(table, file=path, where="probe")
     return out
+
+
+class _CameraWatch:
+    """The live monitor inside the guard: a camera keeps the guard's world true.
+
+    Frames are tracked with the machine masked at the guard's last known
+    position, only while no motion is open at the CMM (a moving machine would be
+    masked in the wrong place); every change to the world, and every position
+    check of the monitor, runs in the guard's check thread
+    (:meth:`~cmmvision.monitor.guard.Guard.update_world`), so a move is never
+    checked against a half-updated world.  ``world_ok`` (the guard's hook)
+    reports the world stale until a frame has been tracked and whenever no frame
+    was tracked for ``frame_timeout_s``: the guard then refuses motion (after
+    its ``stale_wait_s``).
+    """
+
+    def __init__(self, scene: Any, world: Any, calibration_path: Path, camera_spec: str,
+                 reference: Path | None, fps: float, frame_timeout_s: float,
+                 recorder: Any) -> None:
+        from cmmvision.calibration.result import load_calibration
+        from cmmvision.monitor import sources as src
+        from cmmvision.monitor.loop import Monitor, MonitorConfig
+        from cmmvision.monitor.policy import Watchdogs
+        from cmmvision.tracking.tracker import WorkspaceTracker
+
+        cal = load_calibration(calibration_path)
+        cam = cal.camera
+        self._tip: Any = None
+        ref_img = None
+        if camera_spec.strip().lower() == "sim":
+            self.camera = src.SimulatedCamera(scene, cam, cal.cmm2camera, lambda: self._tip,
+                                              fps=fps, live=True)
+            ref_img = self.camera.empty_table() if reference is None else None
+        else:
+            self.camera = src.open_camera(camera_spec, fps=fps)
+        if reference is not None:
+            from cmmvision.cli.track import read_grey
+
+            ref_img = read_grey(reference, where="--reference")
+            if ref_img.shape != (cam.height, cam.width):
+                raise InputError(f"image is {ref_img.shape[1]}x{ref_img.shape[0]}",
+                                 file=reference, where="--reference",
+                                 expected=f"{cam.width}x{cam.height} like the camera")
+        tracker = WorkspaceTracker(scene, cal, reference_image=ref_img)
+        self.monitor = Monitor(scene, world, tracker=tracker, recorder=recorder,
+                               config=MonitorConfig(watchdogs=Watchdogs(
+                                   frame_timeout_s=frame_timeout_s, position_timeout_s=1.0,
+                                   watch_positions=False)))
+        self.frame_timeout_s = frame_timeout_s
+        self._last_tracked: float | None = None
+        self._period = 1.0 / fps
+
+    def world_ok(self) -> str | None:
+        """None when a frame was tracked within the frame timeout, else why not."""
+        import time
+
+        if self._last_tracked is None:
+            return "no camera frame tracked yet"
+        age = time.monotonic() - self._last_tracked
+        if age > self.frame_timeout_s:
+            return f"no camera frame tracked for {age:.2f} s (limit {self.frame_timeout_s:g} s)"
+        return None
+
+    def start(self, guard: Any) -> list[asyncio.Task[None]]:
+        loop = asyncio.get_running_loop()
+        return [loop.create_task(self._positions(guard)), loop.create_task(self._frames(guard))]
+
+    async def _positions(self, guard: Any) -> None:
+        while True:
+            st = guard.state
+            if st is not None and st.position_known:
+                self._tip = st.position_mm
+                await guard.update_world(self.monitor.on_position, self._tip)
+            await asyncio.sleep(0.05)
+
+    async def _frames(self, guard: Any) -> None:
+        import time
+
+        while True:
+            item = await asyncio.to_thread(self.camera.read)
+            if item is None:  # a video or a folder ran out: the world goes stale
+                return
+            st = guard.state
+            if self.monitor.last_position is None or st is None or st.moving \
+                    or not st.position_known:
+                await asyncio.sleep(self._period)
+                continue
+            _, img = item
+            if callable(img):
+                img = await asyncio.to_thread(img)
+            t = self.monitor.clock()
+            report = await asyncio.to_thread(self.monitor.track, img)
+            if guard.state is None or guard.state.moving:
+                continue  # the machine started moving meanwhile: the mask may be wrong
+            await guard.update_world(self.monitor.apply_frame, report, t)
+            self._last_tracked = time.monotonic()
+
+    def close(self) -> None:
+        self.camera.close()
+        self.monitor.close()

@@ -178,6 +178,12 @@ class GuardPolicy:
         Pass ``Home`` unchecked when the position cannot be known (a controller
         that reports no position before it is homed); otherwise it is refused
         (8002) like any move from an unknown position.
+    stale_wait_s : float
+        How long a moving command waits for a stale world (a blind monitor) to
+        become fresh before it is refused, s.  With a wait, an unknown position is
+        first asked of the CMM (a ``Get``, which moves nothing) so that a monitor
+        fed from the guard's position can mask the machine and track a frame.
+        0: refuse at once.
     """
 
     refuse: frozenset[str] = frozenset({"collision"})
@@ -189,6 +195,7 @@ class GuardPolicy:
     home_pivot_mm: tuple[float, float, float] | None = None
     query_timeout_s: float = 30.0
     home_unchecked: bool = False
+    stale_wait_s: float = 0.0
 
 
 # ---------------------------------------------------------------- decisions
@@ -969,6 +976,12 @@ class Guard:
         self._blind = str(reason) or "monitor blind"
         self._event(f"world stale: {self._blind}", level="WARN")
 
+    async def update_world(self, fn: Callable[..., Any], *args: Any) -> Any:
+        """Run ``fn(*args)`` (a change to the collision world) in the guard's check
+        thread, so that it never interleaves with a move check."""
+        loop = asyncio.get_running_loop()
+        return await loop.run_in_executor(self._executor, fn, *args)
+
     def clear_blind(self) -> None:
         """The world is live again."""
         if self._blind is not None:
@@ -1090,6 +1103,15 @@ class Guard:
                     await self._undo_query_error(s, lines)
         return self._tool_probe(s.state.tool)
 
+    async def _wait_fresh(self, wait_s: float) -> str | None:
+        """:meth:`_stale`, polled for up to ``wait_s`` until the world is fresh."""
+        why = self._stale()
+        deadline = time.monotonic() + wait_s
+        while why is not None and time.monotonic() < deadline:
+            await asyncio.sleep(0.02)
+            why = self._stale()
+        return why
+
     def _stale(self) -> str | None:
         if self.world is None or self.engine is None:
             return "no collision world (no scene loaded)"
@@ -1128,7 +1150,10 @@ class Guard:
                                                 "is unknown until reported")
             return _refuse(CODE_UNCHECKABLE, "EnableUser refused by policy: the guard cannot "
                                              "see the operator's moves")
-        stale = self._stale()
+        if policy.stale_wait_s > 0 and policy.query and not st.position_known \
+                and self._stale() is not None:
+            await self._fetch(s, "position")  # a Get moves nothing; a monitor needs it
+        stale = await self._wait_fresh(policy.stale_wait_s)
         if stale is not None:
             return _refuse(CODE_STALE_WORLD, f"motion refused: {stale}")
         if name == "ChangeTool":

@@ -56,6 +56,7 @@ from cmmvision.ippdme.protocol import (
     DATA,
     DONE,
     ERROR,
+    MOVING_COMMANDS,
     Arg,
     Command,
     EventTag,
@@ -347,6 +348,11 @@ class MachineState:
         self._open: dict[str, _Txn] = {}
 
     # ------------------------------------------------------------ position
+    @property
+    def moving(self) -> bool:
+        """Whether a command that can move the machine is still open at the CMM."""
+        return any(t.command.name in MOVING_COMMANDS for t in self._open.values())
+
     @property
     def position_known(self) -> bool:
         return self._position is not None

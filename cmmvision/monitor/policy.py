@@ -177,11 +177,16 @@ class Watchdogs:
     blind_is_stop : bool
         A blind monitor refuses motion through the guard (fail closed).  Set
         False only where another safeguard covers the cell.
+    watch_positions : bool
+        Whether stale positions make the monitor blind.  False where a guard
+        owns the position (it refuses motion from an unknown position itself)
+        and feeds the monitor only what it knows.
     """
 
     frame_timeout_s: float = 0.5
     position_timeout_s: float = 0.25
     blind_is_stop: bool = True
+    watch_positions: bool = True
 
     def __post_init__(self) -> None:
         for name in ("frame_timeout_s", "position_timeout_s"):
@@ -206,7 +211,9 @@ class Watchdogs:
         elif now_s - last_frame_s > self.frame_timeout_s:
             reasons.append(f"no camera frame for {now_s - last_frame_s:.2f} s "
                            f"(limit {self.frame_timeout_s:g} s)")
-        if last_position_s is None:
+        if not self.watch_positions:
+            pass
+        elif last_position_s is None:
             reasons.append("no CMM position yet")
         elif now_s - last_position_s > self.position_timeout_s:
             reasons.append(f"no CMM position for {now_s - last_position_s:.2f} s "
