@@ -458,8 +458,9 @@ class _PerspectiveSphere:
     ``centre`` is the sphere centre in the camera frame (distance ``1 / sin(rho)``,
     ``rho`` the cone's half angle); ``camera`` (a :class:`cmmvision.camera.Camera`)
     turns captured pixels into rays (tightly converged undistortion).  The
-    ellipse, sampled and undistorted to normalised coordinates, is fitted with a
-    conic ``M`` (the cone ``x^T M x = 0``); for a circular cone
+    outline points, undistorted to normalised coordinates (where a partial arc
+    too is an exact conic), are fitted with a conic ``M`` (the cone
+    ``x^T M x = 0``); for a circular cone
     ``cos^2(rho) I - a a^T`` its eigenvalues are ``cos^2(rho)`` (twice) and
     ``-sin^2(rho)`` (the axis ``a``), so ``tan^2(rho) = -mu / lambda``.
     """
@@ -468,16 +469,13 @@ class _PerspectiveSphere:
     camera: Any
 
     @classmethod
-    def from_ellipse(cls, c: np.ndarray, ax: np.ndarray, ang: float,
-                     camera: Any) -> _PerspectiveSphere | None:
+    def from_points(cls, pts_px: np.ndarray, camera: Any) -> _PerspectiveSphere | None:
+        """From outline points in captured pixels (undistorted, the outline is a conic)."""
         from cmmvision.calibration.conics import direct_conic_fit
 
-        t = np.linspace(0.0, 2 * np.pi, 72, endpoint=False)
-        cs, sn = np.cos(ang), np.sin(ang)
-        lx, ly = ax[0] * np.cos(t), ax[1] * np.sin(t)
-        pts = np.column_stack([c[0] + cs * lx - sn * ly, c[1] + sn * lx + cs * ly])
-        xy = np.asarray(camera.undistort_points(pts))
-        if not np.all(np.isfinite(xy)):
+        xy = np.asarray(camera.undistort_points(pts_px))
+        xy = xy[np.all(np.isfinite(xy), axis=1)]
+        if len(xy) < 6:
             return None
         q = direct_conic_fit(xy)
         if not isinstance(q, np.ndarray):
@@ -823,15 +821,14 @@ def _model_shift(pr: np.ndarray, t: np.ndarray, tpk: np.ndarray, shift0: np.ndar
     phi = np.arctan2(d[:, 1], d[:, 0])
     seen = np.zeros(48, dtype=bool)
     seen[((phi % (2 * np.pi)) / (2 * np.pi) * 48).astype(np.int64) % 48] = True
-    if seen.sum() < 36:  # the outline must be seen nearly all round to map the shading
+    # the outline must be seen nearly all round to map the shading; with the exact
+    # perspective normals the model is fixed by the light alone, so half the round
+    # will do (a lamp at the camera leaves the near side of a far off-axis sphere in
+    # attached shadow, whose weak limb Canny often misses: the pooled fallback then
+    # moved the centre image by up to 0.08 px on the wide preset's corners)
+    if seen.sum() < (24 if camera is not None else 36):
         return shift0
     rho_max = 1.0 - 3.0 * blur / float(np.sqrt(ax[0] * ax[1]))
-    sphere = None
-    if camera is not None:
-        sphere = _PerspectiveSphere.from_ellipse(c, ax, ang, camera)
-    shade = _fit_shading(coeffs, origin, c, ax, ang, seen, tilt_rad, rho_max, sphere)
-    if shade is None:
-        return shift0
     out_samples = t[None, :] >= (tpk[:, None] + ref_out - 0.5)
     bg = float(np.median(pr[out_samples])) if out_samples.any() else 0.0
     k = 36
@@ -846,13 +843,24 @@ def _model_shift(pr: np.ndarray, t: np.ndarray, tpk: np.ndarray, shift0: np.ndar
     ca_, sa_ = np.cos(ang), np.sin(ang)
     lx, ly = ax[0] * np.cos(par), ax[1] * np.sin(par)
     base = np.column_stack([c[0] + ca_ * lx - sa_ * ly, c[1] + sa_ * lx + ca_ * ly])
-    tab, dtab = _profile_tables(shade, bg, blur, radii, dirs, base)
     win = ((t[None, :] >= (tpk[:, None] + ref_in - 0.5))
            & (t[None, :] <= (tpk[:, None] + ref_out)))
     cols = np.nonzero(win.any(axis=0))[0]  # only the samples some window uses
     sl = slice(int(cols[0]), int(cols[-1]) + 1) if len(cols) else slice(0, len(t))
-    s_fit, ok = _fit_points_table(pr[:, sl], t[sl], win[:, sl], shift0, tab, dtab, sector)
-    return np.asarray(np.where(ok, s_fit, shift0))
+    shift = shift0
+    # with the camera: the silhouette points give the sphere's tangent cone (first from
+    # the pooled correction, then once more from the per-point one)
+    for _ in range(2 if camera is not None else 1):
+        sphere = None
+        if camera is not None:
+            sphere = _PerspectiveSphere.from_points(pts + shift[:, None] * nrm, camera)
+        shade = _fit_shading(coeffs, origin, c, ax, ang, seen, tilt_rad, rho_max, sphere)
+        if shade is None:
+            break
+        tab, dtab = _profile_tables(shade, bg, blur, radii, dirs, base)
+        s_fit, ok = _fit_points_table(pr[:, sl], t[sl], win[:, sl], shift0, tab, dtab, sector)
+        shift = np.asarray(np.where(ok, s_fit, shift0))
+    return shift
 
 
 # -------------------------------------------------------------------------- the stage
