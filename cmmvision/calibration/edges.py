@@ -57,7 +57,13 @@ Stages (all vectorised over the edge points; no Python loop per pixel)
       leaves one side of the limb lit and the other dark, which a single pooled
       profile cannot describe); blurred by the PSF (36 direction sectors) it is
       fitted to every profile for its own silhouette position (level and gain
-      free, vectorised Gauss-Newton).
+      free, vectorised Gauss-Newton).  With ``camera`` (recommended) the
+      normals are exact in perspective: the sphere's tangent cone comes from
+      the silhouette points undistorted (a conic there; refined once from the
+      per-point positions), and each sample's normal is where its ray meets
+      the sphere; the orthographic disc model without it is symmetric about
+      the ellipse centre, which an off-axis sphere's limb is not (a first
+      harmonic of ~0.01 px in the edge offsets, the same in the centre image).
 
    Every point then moves outward by its offset plus ``sigma^2 / (2 R_k)``
    (``R_k`` the outline's local radius of curvature).  The diagnostics keep the
