@@ -307,29 +307,15 @@ class _CameraWatch:
                  reference: Path | None, fps: float, frame_timeout_s: float,
                  recorder: Any) -> None:
         from cmmvision.calibration.result import load_calibration
-        from cmmvision.monitor import sources as src
+        from cmmvision.cli.monitor import open_camera_source
         from cmmvision.monitor.loop import Monitor, MonitorConfig
         from cmmvision.monitor.policy import Watchdogs
         from cmmvision.tracking.tracker import WorkspaceTracker
 
         cal = load_calibration(calibration_path)
-        cam = cal.camera
         self._tip: Any = None
-        ref_img = None
-        if camera_spec.strip().lower() == "sim":
-            self.camera = src.SimulatedCamera(scene, cam, cal.cmm2camera, lambda: self._tip,
-                                              fps=fps, live=True)
-            ref_img = self.camera.empty_table() if reference is None else None
-        else:
-            self.camera = src.open_camera(camera_spec, fps=fps)
-        if reference is not None:
-            from cmmvision.cli.track import read_grey
-
-            ref_img = read_grey(reference, where="--reference")
-            if ref_img.shape != (cam.height, cam.width):
-                raise InputError(f"image is {ref_img.shape[1]}x{ref_img.shape[0]}",
-                                 file=reference, where="--reference",
-                                 expected=f"{cam.width}x{cam.height} like the camera")
+        self.camera, ref_img = open_camera_source(camera_spec, scene, cal, lambda: self._tip,
+                                                  fps=fps, live=True, reference=reference)
         tracker = WorkspaceTracker(scene, cal, reference_image=ref_img)
         self.monitor = Monitor(scene, world, tracker=tracker, recorder=recorder,
                                config=MonitorConfig(watchdogs=Watchdogs(

@@ -110,7 +110,6 @@ def monitor(console: Console, scene_path: Path, calibration_path: Path, camera_s
     address = _address(cmm) if cmm is not None else None
     scene = load_scene(scene_path)
     cal = load_calibration(calibration_path)
-    cam = cal.camera
     samples = src.read_position_log(positions_path) if positions_path is not None else None
 
     monitor_ref: list[Any] = []
@@ -121,21 +120,10 @@ def monitor(console: Console, scene_path: Path, calibration_path: Path, camera_s
 
     camera: Any = None
     ref_img = None
-    if camera_spec is not None and camera_spec.strip().lower() == "sim":
+    if camera_spec is not None:
         live_sim = samples is None or (speed is not None and speed > 0)
-        camera = src.SimulatedCamera(scene, cam, cal.cmm2camera, current_tip, fps=fps,
-                                     live=live_sim)
-        ref_img = camera.empty_table() if reference is None else None
-    elif camera_spec is not None:
-        camera = src.open_camera(camera_spec, fps=fps)
-    if reference is not None:
-        from cmmvision.cli.track import read_grey
-
-        ref_img = read_grey(reference, where="--reference")
-        if ref_img.shape != (cam.height, cam.width):
-            raise InputError(f"image is {ref_img.shape[1]}x{ref_img.shape[0]}",
-                             file=reference, where="--reference",
-                             expected=f"{cam.width}x{cam.height} like the camera")
+        camera, ref_img = open_camera_source(camera_spec, scene, cal, current_tip, fps=fps,
+                                             live=live_sim, reference=reference)
     world = World.from_scene(scene)
     tracker = WorkspaceTracker(scene, cal, reference_image=ref_img) if camera is not None \
         else None
@@ -193,3 +181,37 @@ def monitor(console: Console, scene_path: Path, calibration_path: Path, camera_s
     if rerun_path is not None:
         console.info(f"recording: {rerun_path}")
     return 0 if stops == 0 else 1
+
+
+def open_camera_source(spec: str, scene: Any, calibration: Any, tip: Any, *, fps: float,
+                       live: bool, reference: Path | None) -> tuple[Any, Any]:
+    """The ``--camera`` source and the empty-table reference image (or None).
+
+    ``sim`` renders frames of ``scene`` with the machine where ``tip()`` says
+    (and renders its own reference unless ``--reference`` is given); anything
+    else is a device index, a video file or an image folder.
+
+    Raises
+    ------
+    InputError
+        For a source that cannot be opened or a reference of the wrong size.
+    """
+    from cmmvision.monitor import sources as src
+
+    cam = calibration.camera
+    ref_img = None
+    if spec.strip().lower() == "sim":
+        camera: Any = src.SimulatedCamera(scene, cam, calibration.cmm2camera, tip, fps=fps,
+                                          live=live)
+        ref_img = camera.empty_table() if reference is None else None
+    else:
+        camera = src.open_camera(spec, fps=fps)
+    if reference is not None:
+        from cmmvision.cli.track import read_grey
+
+        ref_img = read_grey(reference, where="--reference")
+        if ref_img.shape != (cam.height, cam.width):
+            raise InputError(f"image is {ref_img.shape[1]}x{ref_img.shape[0]}",
+                             file=reference, where="--reference",
+                             expected=f"{cam.width}x{cam.height} like the camera")
+    return camera, ref_img
