@@ -58,19 +58,14 @@ from cmmvision.tracking.tracker import WorkspaceTracker  # noqa: E402
 from cmmvision.viz.blueprint import monitor_blueprint  # noqa: E402
 from cmmvision.viz.rerun_log import Recorder  # noqa: E402
 
-DICT = "DICT_APRILTAG_36h11"
+sys.path.insert(0, str(REPO / "benchmarks"))
+from bench_tracking import five_object_scene  # noqa: E402
+
 
 
 def cell_scene():
-    objs = []
-    for i in range(5):
-        x = 120.0 + 90.0 * i
-        y = 200.0 + 60.0 * (i % 3)
-        objs.append({"name": f"fixture-{i}", "box_mm": [90.0, 70.0, 20.0],
-                     "translation_mm": [x, y, 10.0], "euler_xyz_deg": [0.0, 0.0, 20.0 * i],
-                     "marker": {"dictionary": DICT, "id": 10 + i, "size_mm": 40.0,
-                                "translation_mm": [0.0, 0.0, 10.0],
-                                "euler_xyz_deg": [0.0, 0.0, 0.0], "rests_on_table": True}})
+    """The tracking benchmark's five marker-tracked fixtures, with the bridge and a probe."""
+    objs = five_object_scene()["object"]
     data = {"units": "mm", "machine": {"file": "../models/cmm/bridge.toml"},
             "probe": {"file": "../models/probes/tp20-std.toml"},
             "safety": {"clearance_mm": 5.0, "stop_mm": 0.5}, "object": objs}
