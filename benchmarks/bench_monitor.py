@@ -62,7 +62,6 @@ sys.path.insert(0, str(REPO / "benchmarks"))
 from bench_tracking import five_object_scene  # noqa: E402
 
 
-
 def cell_scene():
     """The tracking benchmark's five marker-tracked fixtures, with the bridge and a probe."""
     objs = five_object_scene()["object"]
