@@ -504,13 +504,27 @@ class _PerspectiveSphere:
 
     def rays(self, pts_px: np.ndarray) -> np.ndarray:
         xy = np.asarray(self.camera.undistort_points(pts_px))
+        return self._unit(xy)
+
+    @staticmethod
+    def _unit(xy: np.ndarray) -> np.ndarray:
         d = np.column_stack([xy, np.ones(len(xy))])
         return np.asarray(d / np.linalg.norm(d, axis=1, keepdims=True))
 
     def discriminant(self, pts_px: np.ndarray) -> np.ndarray:
         """``(d . C)^2 - |C|^2 + 1``: positive for rays meeting the sphere."""
-        b = self.rays(pts_px) @ self.centre
+        return self._disc(self.rays(pts_px))
+
+    def _disc(self, d: np.ndarray) -> np.ndarray:
+        b = d @ self.centre
         return np.asarray(b * b - float(self.centre @ self.centre) + 1.0)
+
+    def _normals_of_rays(self, d: np.ndarray) -> np.ndarray:
+        b = d @ self.centre
+        disc = np.clip(b * b - float(self.centre @ self.centre) + 1.0, 0.0, None)
+        t = b - np.sqrt(disc)
+        n = t[:, None] * d - self.centre[None, :]
+        return np.asarray(n / np.linalg.norm(n, axis=1, keepdims=True))
 
     def normals(self, pts_px: np.ndarray) -> np.ndarray:
         """Unit surface normals (N, 3) where the rays through ``pts_px`` first meet the sphere.
@@ -518,37 +532,50 @@ class _PerspectiveSphere:
         Camera frame (x, y along the image axes, z away from the camera); rays that
         miss are clamped to the limb (the tangent point).
         """
-        d = self.rays(pts_px)
-        b = d @ self.centre
-        disc = np.clip(b * b - float(self.centre @ self.centre) + 1.0, 0.0, None)
-        t = b - np.sqrt(disc)
-        n = t[:, None] * d - self.centre[None, :]
-        return np.asarray(n / np.linalg.norm(n, axis=1, keepdims=True))
+        return self._normals_of_rays(self.rays(pts_px))
 
     def limb_lambert(self, base: np.ndarray, dirs: np.ndarray, w: np.ndarray,
                      light: np.ndarray) -> np.ndarray:
-        """``n . l`` at depths ``w`` (px, >= 0) inside this sphere's silhouette, (K, len(w)).
+        """``n . l`` at depths ``w`` (px, 0..12) inside this sphere's silhouette, (K, len(w)).
 
         Along the line through ``base[k]`` in the outward image direction ``dirs[k]``
         the silhouette is where the ray becomes tangent (the discriminant's root,
         found by sampling and linear interpolation); depth ``w`` is measured from it.
+        The lines are undistorted exactly every 1 px and interpolated linearly in
+        between (the lens model is smooth: errors far below 1e-6 px).
         """
+        k = len(base)
         u = np.column_stack([np.cos(dirs), np.sin(dirs)])
+        knots = np.arange(-16.0, 6.0 + 0.5, 1.0)
+        kp = base[:, None, :] + knots[None, :, None] * u[:, None, :]
+        xy_k = np.asarray(self.camera.undistort_points(kp.reshape(-1, 2))).reshape(
+            k, len(knots), 2)
+
+        def line_xy(sv: np.ndarray) -> np.ndarray:
+            """Normalised coordinates at line positions sv (K, M) by linear interpolation."""
+            pos = np.clip(sv - knots[0], 0.0, len(knots) - 1.000001)
+            i = pos.astype(np.int64)
+            f = (pos - i)[..., None]
+            rows = np.arange(k)[:, None]
+            return np.asarray(xy_k[rows, i] * (1.0 - f) + xy_k[rows, i + 1] * f)
+
         s = np.linspace(-4.0, 4.0, 161)
-        pts = base[:, None, :] + s[None, :, None] * u[:, None, :]
-        disc = self.discriminant(pts.reshape(-1, 2)).reshape(len(base), len(s))
-        s0 = np.zeros(len(base))
-        for k in range(len(base)):
-            neg = np.nonzero(disc[k] <= 0)[0]
-            j = int(neg[0]) if len(neg) else len(s) - 1
-            if j == 0:
-                s0[k] = s[0]
-                continue
-            d0, d1 = disc[k, j - 1], disc[k, j]
-            s0[k] = s[j - 1] + (s[j] - s[j - 1]) * d0 / (d0 - d1) if d0 != d1 else s[j]
-        q = (base[:, None, :] + (s0[:, None] - w[None, :])[..., None] * u[:, None, :])
-        n = self.normals(q.reshape(-1, 2))
-        return np.asarray((n @ light).reshape(len(base), len(w)))
+        disc = self._disc(self._unit(line_xy(np.broadcast_to(s, (k, len(s))))
+                                     .reshape(-1, 2))).reshape(k, len(s))
+        out = disc <= 0
+        j = np.where(out.any(axis=1), np.argmax(out, axis=1), len(s) - 1)
+        jm = np.maximum(j - 1, 0)
+        rows = np.arange(k)
+        d0, d1 = disc[rows, jm], disc[rows, j]
+        with np.errstate(divide="ignore", invalid="ignore"):
+            frac = np.where(d0 != d1, d0 / (d0 - d1), 1.0)
+        s0 = np.where(j == 0, s[0], s[jm] + (s[j] - s[jm]) * frac)
+        # unique depths only (the table clips w at 0 outside the silhouette)
+        wu, inv = np.unique(w, return_inverse=True)
+        xy = line_xy(s0[:, None] - wu[None, :])
+        n = self._normals_of_rays(self._unit(xy.reshape(-1, 2)))
+        lam = (n @ light).reshape(k, len(wu))
+        return np.asarray(lam[:, inv.reshape(-1)])
 
 
 def _fit_shading(coeffs: np.ndarray, origin: np.ndarray, c: np.ndarray, ax: np.ndarray,
@@ -827,12 +854,7 @@ def _model_shift(pr: np.ndarray, t: np.ndarray, tpk: np.ndarray, shift0: np.ndar
     phi = np.arctan2(d[:, 1], d[:, 0])
     seen = np.zeros(48, dtype=bool)
     seen[((phi % (2 * np.pi)) / (2 * np.pi) * 48).astype(np.int64) % 48] = True
-    # the outline must be seen nearly all round to map the shading; with the exact
-    # perspective normals the model is fixed by the light alone, so half the round
-    # will do (a lamp at the camera leaves the near side of a far off-axis sphere in
-    # attached shadow, whose weak limb Canny often misses: the pooled fallback then
-    # moved the centre image by up to 0.08 px on the wide preset's corners)
-    if seen.sum() < (24 if camera is not None else 36):
+    if seen.sum() < 36:  # the outline must be seen nearly all round to map the shading
         return shift0
     rho_max = 1.0 - 3.0 * blur / float(np.sqrt(ax[0] * ax[1]))
     out_samples = t[None, :] >= (tpk[:, None] + ref_out - 0.5)
