@@ -47,7 +47,7 @@ bisection on the swept prefix ``hull(start, start + t d)``.
 from __future__ import annotations
 
 import math
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Sequence, Set
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -623,18 +623,8 @@ class Engine:
                 pending.append((float(lb[i]), part, int(i)))
         # a part without surface contact is wholly inside or outside a solid; the
         # probe's parts are joined, so one point (the tip) decides for all of them
-        inside: dict[str, bool] = {}
-        for part, ob, c in overlap:
-            if ob.name in touched and part.reference == "tip":
-                continue
-            if part.reference == "tip":
-                if ob.name not in inside:
-                    inside[ob.name] = ob.contains(tip)
-                hit = inside[ob.name]
-            else:
-                hit = ob.contains(c)
-            if hit:
-                contacts.append(PairClearance(ob.name, part.name, 0.0, True))
+        for part, ob in _inside_pairs(overlap, tip, skip_tip_of=touched):
+            contacts.append(PairClearance(ob.name, part.name, 0.0, True))
         pending.sort(key=lambda x: x[0])
         best = min((p.distance_mm for p in table_pairs), default=math.inf)
         pairs: list[PairClearance] = list(p for p in table_pairs if p.distance_mm < within)
@@ -837,16 +827,8 @@ class Engine:
                 near.append((float(lb[i]), part, (c0, pd), ob))
         if not touches:
             # no surface contact: the (joined) probe is wholly inside or outside
-            inside: dict[str, bool] = {}
-            for part, ob, c0 in overlap:
-                if part.reference == "tip":
-                    if ob.name not in inside:
-                        inside[ob.name] = ob.contains(a)
-                    hit = inside[ob.name]
-                else:
-                    hit = ob.contains(c0)
-                if hit:
-                    touches.append((ob.name, part, ob))
+            for part, ob in _inside_pairs(overlap, a):
+                touches.append((ob.name, part, ob))
         if touches:
             first = self._first_contact(a, d, touches)
             return MoveCheck("collision", 0.0, first, None, a, b, ab_t)
@@ -1272,6 +1254,31 @@ def _distance_min(objs: list[Any], other: Any) -> tuple[float, np.ndarray, np.nd
             best = r
     assert best is not None
     return best
+
+
+def _inside_pairs(overlap: Sequence[tuple[Any, Any, np.ndarray]], tip_mm: np.ndarray, *,
+                  skip_tip_of: Set[str] = frozenset()) -> list[tuple[Any, Any]]:
+    """The (part, obstacle) pairs of ``overlap`` (no surface contact) where the part is
+    inside the solid.
+
+    The probe's parts are joined, so for every part that follows the tip one
+    point (the tip) decides, once per obstacle; other parts are tested at their
+    own point.  Obstacles in ``skip_tip_of`` are already in contact with the tip.
+    """
+    inside: dict[str, bool] = {}
+    hits = []
+    for part, ob, c in overlap:
+        if part.reference == "tip":
+            if ob.name in skip_tip_of:
+                continue
+            if ob.name not in inside:
+                inside[ob.name] = ob.contains(tip_mm)
+            hit = inside[ob.name]
+        else:
+            hit = ob.contains(c)
+        if hit:
+            hits.append((part, ob))
+    return hits
 
 
 def _fraction_tol(d: np.ndarray) -> float:
