@@ -49,10 +49,9 @@ from cmmvision.collision.scene import scene_from_dict  # noqa: E402
 from cmmvision.collision.world import World  # noqa: E402
 from cmmvision.monitor.loop import Monitor, MonitorConfig, replay  # noqa: E402
 from cmmvision.sim.workspace import (  # noqa: E402
-    Body,
-    MarkerDecal,
     WorkspaceRenderer,
     paper_workspace_camera,
+    scene_bodies,
 )
 from cmmvision.tracking.tracker import WorkspaceTracker  # noqa: E402
 from cmmvision.viz.blueprint import monitor_blueprint  # noqa: E402
@@ -89,11 +88,7 @@ def path_positions(seconds: float, rate_hz: float = 200.0, speed: float = 100.0)
 
 
 def render(renderer, scene, seed):
-    bodies, markers = [], []
-    for o in scene.objects:
-        bodies.append(Body(o.name, o.mesh, o.pose, albedo=0.35))
-        markers.append(MarkerDecal(o.marker.dictionary, o.marker.id, o.marker.size_mm,
-                                   o.pose @ o.marker.marker2object))
+    bodies, markers = scene_bodies(scene)
     return renderer.render(bodies, markers, rng=np.random.default_rng(seed)).image
 
 

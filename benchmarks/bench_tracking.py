@@ -42,6 +42,7 @@ from cmmvision.sim.workspace import (  # noqa: E402
     WorkspaceRenderer,
     machine_bodies,
     paper_workspace_camera,
+    scene_bodies,
 )
 from cmmvision.tracking.markers import (  # noqa: E402
     MarkerDetector,
@@ -70,12 +71,7 @@ def five_object_scene() -> dict:
 
 
 def render(renderer, scene, poses, seed, extra=()):
-    bodies, markers = [], []
-    for o in scene.objects:
-        pose = poses.get(o.name, o.pose)
-        bodies.append(Body(o.name, o.mesh, pose, albedo=0.35))
-        markers.append(MarkerDecal(o.marker.dictionary, o.marker.id, o.marker.size_mm,
-                                   pose @ o.marker.marker2object))
+    bodies, markers = scene_bodies(scene, poses)
     return renderer.render([*bodies, *extra], markers, rng=np.random.default_rng(seed)).image
 
 

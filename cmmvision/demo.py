@@ -335,19 +335,13 @@ class _Camera:
     """The synthetic workspace camera: frames of the true cell at a machine position."""
 
     def __init__(self, cell: DemoCell, seed: int) -> None:
-        from cmmvision.sim.workspace import Body, MarkerDecal, WorkspaceRenderer
+        from cmmvision.sim.workspace import Body, WorkspaceRenderer, scene_bodies
 
         self.cell = cell
         self.renderer = WorkspaceRenderer(cell.camera, cell.cmm2camera, supersample=4,
                                           ray_grid_px=16)
         self._body = Body
-        self.bodies = []
-        self.markers = []
-        for o in cell.true_scene.objects:
-            self.bodies.append(Body(o.name, o.mesh, o.pose, albedo=0.35))
-            if o.marker is not None:
-                self.markers.append(MarkerDecal(o.marker.dictionary, o.marker.id,
-                                                o.marker.size_mm, o.pose @ o.marker.marker2object))
+        self.bodies, self.markers = scene_bodies(cell.true_scene)
         self.rng = np.random.default_rng(seed)
 
     def _machine(self, pivot_mm: np.ndarray) -> list[Any]:

@@ -375,7 +375,7 @@ class SimulatedCamera:
 
     def render_at(self, tip_mm: Any) -> np.ndarray:
         """The frame with the tip at ``tip_mm`` (None: no machine drawn), cached."""
-        from cmmvision.sim.workspace import Body, MarkerDecal
+        from cmmvision.sim.workspace import Body, scene_bodies
         from cmmvision.tracking.tracker import machine_meshes
 
         key = None if tip_mm is None else tuple(
@@ -383,13 +383,7 @@ class SimulatedCamera:
         hit = self._cache.get(key)
         if hit is not None:
             return hit
-        bodies, markers = [], []
-        for o in self.scene.objects:
-            pose = self.truth.get(o.name, o.pose)
-            bodies.append(Body(o.name, o.mesh, pose, albedo=0.35))
-            if o.marker is not None:
-                markers.append(MarkerDecal(o.marker.dictionary, o.marker.id, o.marker.size_mm,
-                                           pose @ o.marker.marker2object))
+        bodies, markers = scene_bodies(self.scene, self.truth)
         if tip_mm is not None:
             from cmmvision.collision.probe import head_rotation
             from cmmvision.frames import RigidTransform

@@ -30,7 +30,7 @@ open3d is imported inside the functions that need it (its import is slow).
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -589,6 +589,27 @@ class _Setup:
     markers: list[MarkerDecal]
     textures: list[np.ndarray]
     marker_tolerance_mm: float = 0.5
+
+
+def scene_bodies(scene: Any, poses: Mapping[str, RigidTransform] | None = None, *,
+                 albedo: float = 0.35) -> tuple[list[Body], list[MarkerDecal]]:
+    """A scene's objects, and the markers printed on them, as bodies and decals to render.
+
+    Parameters
+    ----------
+    scene : cmmvision.collision.scene.Scene
+    poses : mapping of object name to RigidTransform, optional
+        True poses (object to CMM) that differ from the scene's nominal ones.
+    """
+    poses = poses or {}
+    bodies, markers = [], []
+    for o in scene.objects:
+        pose = poses.get(o.name, o.pose)
+        bodies.append(Body(o.name, o.mesh, pose, albedo=albedo))
+        if o.marker is not None:
+            markers.append(MarkerDecal(o.marker.dictionary, o.marker.id, o.marker.size_mm,
+                                       pose @ o.marker.marker2object))
+    return bodies, markers
 
 
 def machine_bodies(machine: Any, pivot_mm: Any, *, albedo: float = 0.75) -> list[Body]:

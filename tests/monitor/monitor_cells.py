@@ -67,16 +67,9 @@ def tracked_scene(folder: Path | None = None) -> Scene:
 def render(renderer: Any, scene: Scene, poses: Mapping[str, RigidTransform] | None = None,
            extra: Sequence[Any] = (), seed: int = 0) -> np.ndarray:
     """A frame of the scene with some objects at true poses other than nominal."""
-    from cmmvision.sim.workspace import Body, MarkerDecal
+    from cmmvision.sim.workspace import scene_bodies
 
-    poses = dict(poses or {})
-    bodies, markers = [], []
-    for o in scene.objects:
-        pose = poses.get(o.name, o.pose)
-        bodies.append(Body(o.name, o.mesh, pose, albedo=0.35))
-        if o.marker is not None:
-            markers.append(MarkerDecal(o.marker.dictionary, o.marker.id, o.marker.size_mm,
-                                       pose @ o.marker.marker2object))
+    bodies, markers = scene_bodies(scene, poses)
     return renderer.render([*bodies, *extra], markers, rng=np.random.default_rng(seed)).image
 
 

@@ -11,7 +11,12 @@ import pytest
 
 from cmmvision.collision.scene import Scene, scene_from_dict
 from cmmvision.frames import RigidTransform
-from cmmvision.sim.workspace import Body, MarkerDecal, WorkspaceRenderer, paper_workspace_camera
+from cmmvision.sim.workspace import (
+    Body,
+    WorkspaceRenderer,
+    paper_workspace_camera,
+    scene_bodies,
+)
 
 DICT = "DICT_APRILTAG_36h11"
 
@@ -46,14 +51,7 @@ def render_scene(renderer: WorkspaceRenderer, scene: Scene,
                  poses: Mapping[str, RigidTransform] | None = None,
                  extra: Sequence[Body] = (), seed: int = 0, **kwargs: Any) -> np.ndarray:
     """A frame of the scene with some objects at true poses other than nominal."""
-    poses = dict(poses or {})
-    bodies, markers = [], []
-    for o in scene.objects:
-        pose = poses.get(o.name, o.pose)
-        bodies.append(Body(o.name, o.mesh, pose, albedo=0.35))
-        if o.marker is not None:
-            markers.append(MarkerDecal(o.marker.dictionary, o.marker.id, o.marker.size_mm,
-                                       pose @ o.marker.marker2object))
+    bodies, markers = scene_bodies(scene, poses)
     frame = renderer.render([*bodies, *extra], markers, rng=np.random.default_rng(seed), **kwargs)
     return frame.image
 
