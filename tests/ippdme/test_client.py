@@ -4,8 +4,6 @@ from __future__ import annotations
 
 import asyncio
 import time
-from collections.abc import Awaitable, Callable
-from functools import wraps
 from typing import Any
 
 import pytest
@@ -28,15 +26,7 @@ from cmmvision.ippdme.transport import (
     start_server,
 )
 
-
-def run(fn: Callable[..., Awaitable[Any]]) -> Callable[..., Any]:
-    @wraps(fn)
-    def wrapper(*args: Any, **kwargs: Any) -> Any:
-        async def main() -> Any:
-            async with asyncio.timeout(10):
-                return await fn(*args, **kwargs)
-        return asyncio.run(main())
-    return wrapper
+from .aio import run
 
 
 def err(tag: str, code: int, method: str, **kw: Any) -> str:

@@ -4,9 +4,6 @@ from __future__ import annotations
 
 import asyncio
 import logging
-from collections.abc import Awaitable, Callable
-from functools import wraps
-from typing import Any
 
 import pytest
 
@@ -22,16 +19,7 @@ from cmmvision.ippdme.transport import (
     start_server,
 )
 
-
-def run(fn: Callable[..., Awaitable[Any]]) -> Callable[..., Any]:
-    """Run an async test on a fresh event loop with a 10 s guard against hangs."""
-    @wraps(fn)
-    def wrapper(*args: Any, **kwargs: Any) -> Any:
-        async def main() -> Any:
-            async with asyncio.timeout(10):
-                return await fn(*args, **kwargs)
-        return asyncio.run(main())
-    return wrapper
+from .aio import run
 
 
 @run
