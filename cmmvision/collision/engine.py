@@ -229,6 +229,120 @@ def contact_point(o1: Any, o2: Any) -> np.ndarray | None:
     return None
 
 
+def _quat_z(ux: float, uy: float, uz: float) -> tuple[float, float, float, float]:
+    """A unit quaternion ``(w, x, y, z)`` (fcl's order [9]) turning ``e_z`` to ``+-u``.
+
+    The shortest arc from ``e_z`` to ``u`` (``|u| = 1``) is
+    ``q = (1 + u_z, -u_y, u_x, 0) / sqrt(2 (1 + u_z))``; ``u`` is first flipped to
+    ``u_z >= 0`` (a capsule or cylinder is symmetric under that), so ``1 + u_z >= 1``
+    and the formula is well conditioned.
+    """
+    if uz < 0.0:
+        ux, uy, uz = -ux, -uy, -uz
+    w = 1.0 + uz
+    n = math.sqrt(2.0 * w)
+    return (w / n, -uy / n, ux / n, 0.0)
+
+
+class _Shapes:
+    """Reusable fcl objects for the shapes a query builds (capsules, spheres, cylinders, boxes).
+
+    Building a geometry, a transform and a ``CollisionObject`` costs several
+    microseconds of Python per shape, more than a ``collide`` that the AABBs
+    reject, and every dropped object leaks [13].  So each shape lives in a
+    *slot* ``(kind, role, part, index)``, built once and then re-sized in
+    place (``radius``, ``lz``, ``side`` are fcl properties; ``computeLocalAABB``
+    refreshes the bounding data the object's pose uses) and re-posed with
+    ``setQuatRotation`` / ``setRotation`` and ``setTranslation``.  A slot's
+    object is valid until that slot is filled again, so shapes that must live
+    together use different roles: ``'sweep'`` (a part's sweep over the whole
+    move), ``'prefix'`` (sweeps during the bisection), ``'inflate'``,
+    ``'bound'``.  Not thread-safe, like the Engine that owns it [8].
+    """
+
+    def __init__(self) -> None:
+        self._slots: dict[tuple[str, str, str, int], tuple[Any, Any]] = {}
+
+    def _slot(self, key: tuple[str, str, str, int]) -> tuple[Any, Any]:
+        s = self._slots.get(key)
+        if s is None:
+            kind = key[0]
+            geom = (fcl.Sphere(1.0) if kind == "sphere" else fcl.Capsule(1.0, 1.0)
+                    if kind == "capsule" else fcl.Cylinder(1.0, 1.0) if kind == "cylinder"
+                    else fcl.Box(1.0, 1.0, 1.0))
+            s = self._slots[key] = (geom, fcl.CollisionObject(geom))
+        return s
+
+    def sphere(self, role: str, name: str, k: int, c: np.ndarray, r: float) -> Any:
+        """The ball of radius ``r`` about ``c``."""
+        geom, obj = self._slot(("sphere", role, name, k))
+        geom.radius = r
+        geom.computeLocalAABB()
+        obj.setTranslation(c)
+        return obj
+
+    def capsule(self, role: str, name: str, k: int, p0: np.ndarray, p1: np.ndarray,
+                r: float) -> Any:
+        """The capsule ``[p0, p1] (+) ball(r)`` (a ball when ``p0 == p1``) [10]."""
+        x0, y0, z0 = float(p0[0]), float(p0[1]), float(p0[2])
+        ax, ay, az = float(p1[0]) - x0, float(p1[1]) - y0, float(p1[2]) - z0
+        length = math.sqrt(ax * ax + ay * ay + az * az)
+        if length == 0.0:
+            return self.sphere(role, name, k, p0, r)
+        geom, obj = self._slot(("capsule", role, name, k))
+        geom.radius = r
+        geom.lz = length
+        geom.computeLocalAABB()
+        obj.setQuatRotation(_quat_z(ax / length, ay / length, az / length))
+        obj.setTranslation(np.array([x0 + 0.5 * ax, y0 + 0.5 * ay, z0 + 0.5 * az]))
+        return obj
+
+    def cylinder(self, role: str, name: str, k: int, rotation: np.ndarray, c: np.ndarray,
+                 r: float, lz: float) -> Any:
+        """The cylinder of radius ``r``, length ``lz``, centre ``c``, axis ``rotation[:, 2]``."""
+        geom, obj = self._slot(("cylinder", role, name, k))
+        geom.radius = r
+        geom.lz = lz
+        geom.computeLocalAABB()
+        obj.setRotation(rotation)
+        obj.setTranslation(c)
+        return obj
+
+    def box(self, role: str, name: str, k: int, rotation: np.ndarray, c: np.ndarray,
+            size: np.ndarray) -> Any:
+        """The box of edge lengths ``size`` centred on ``c``, axes ``rotation``."""
+        geom, obj = self._slot(("box", role, name, k))
+        geom.side = size
+        geom.computeLocalAABB()
+        obj.setRotation(rotation)
+        obj.setTranslation(c)
+        return obj
+
+    def swept_capsule(self, role: str, name: str, p0: np.ndarray, p1: np.ndarray, r: float,
+                      d: np.ndarray, *, start_edge: bool = False) -> list[Any]:
+        """The capsule ``[p0, p1] (+) ball(r)`` swept by ``d``, exactly, as fcl objects.
+
+        The sweep is ``parallelogram (+) ball(r)``: the parallelogram thickened by
+        ``r`` on both sides (a parallelepiped, an fcl.Convex) together with capsules
+        on its edges.  The edge ``[p0, p0 + d]`` is left out unless ``start_edge``: for
+        a stylus it lies inside the tip's own sweep (the tip's radius is at least ``r``).
+        """
+        axis = p1 - p0
+        n = _cross(axis, d)
+        out = [self.capsule(role, name, 0, p0, p1, r),
+               self.capsule(role, name, 1, p0 + d, p1 + d, r),
+               self.capsule(role, name, 2, p1, p1 + d, r)]
+        if start_edge:
+            out.append(self.capsule(role, name, 3, p0, p0 + d, r))
+        nn = _norm(n)
+        if nn > 1e-12:
+            n = n / nn * r
+            c = _SLAB.vertices  # (8, 3) in {-1, 1}^3: x -> axis, y -> d, z -> normal
+            v = p0 + 0.5 * (c[:, :1] + 1.0) * axis + 0.5 * (c[:, 1:2] + 1.0) * d + c[:, 2:3] * n
+            out.append(fcl.CollisionObject(fcl.Convex(v, len(_SLAB.faces), _SLAB_FACES)))
+        return out
+
+
 def _nearest_points(o1: Any, o2: Any, res: Any, d: float) -> tuple[np.ndarray, np.ndarray]:
     """Nearest points of ``distance(o1, o2)`` as (on o1, on o2), world frame [4].
 
@@ -360,6 +474,7 @@ class _Part:
     reference: str = "tip"
     capsule: bool = False  # its end caps lie inside the neighbours: sweep it as a capsule
     bound: bool = False  # prism sweep (costly): pre-test on a bounding capsule sweep
+    _extent: np.ndarray | None = None
 
     def center(self, ref_mm: np.ndarray) -> np.ndarray:
         return ref_mm * self.follows + self.offset_mm
@@ -367,15 +482,27 @@ class _Part:
     def axis(self) -> np.ndarray:
         return self.rotation[:, 2]
 
+    def extent(self) -> np.ndarray:
+        """Half sizes (3,) of the part's CMM-axis-aligned bounding box (it only translates).
+
+        A cylinder of axis ``u``, half length ``h`` and radius ``r`` reaches
+        ``|u_i| h + r sqrt(1 - u_i^2)`` along axis ``i``; a box ``|R| half``.
+        """
+        e = self._extent
+        if e is None:
+            if self.kind == "sphere":
+                e = np.full(3, self.radius_mm)
+            elif self.kind == "cylinder":
+                u = self.axis()
+                half = 0.5 * (self.local_z1 - self.local_z0)
+                e = np.abs(u) * half + self.radius_mm * np.sqrt(np.clip(1.0 - u * u, 0.0, 1.0))
+            else:
+                e = np.abs(self.rotation) @ self.half_mm
+            self._extent = e
+        return e
+
     def aabb(self, center: np.ndarray) -> np.ndarray:
-        if self.kind == "sphere":
-            e = np.full(3, self.radius_mm)
-        elif self.kind == "cylinder":
-            u = self.axis()
-            half = 0.5 * (self.local_z1 - self.local_z0)
-            e = np.abs(u) * half + self.radius_mm * np.sqrt(np.clip(1.0 - u * u, 0.0, 1.0))
-        else:
-            e = np.abs(self.rotation) @ self.half_mm
+        e = self.extent()
         return np.vstack([center - e, center + e])
 
     def lowest_z(self, center: np.ndarray) -> float:
@@ -459,6 +586,7 @@ class Engine:
         self._hi = np.zeros((0, 3))
         self._synced = -1
         self._parts_cache: dict[tuple[float, float], list[_Part]] = {}
+        self._shapes = _Shapes()
 
     # ------------------------------------------------------------ settings
     @property
@@ -668,7 +796,8 @@ class Engine:
         return end + (w / n * part.radius_mm if n > 1e-12 else np.zeros(3))
 
     # ---------------------------------------------------------------- moves
-    def _swept(self, part: _Part, start_c: np.ndarray, d: np.ndarray) -> list[Any]:
+    def _swept(self, part: _Part, start_c: np.ndarray, d: np.ndarray,
+               role: str = "sweep") -> list[Any]:
         """fcl objects whose union is the part swept from centre ``start_c`` by ``d``.
 
         Exact for the tip (a capsule), for a cylinder moving along its axis (a
@@ -680,21 +809,20 @@ class Engine:
         if length == 0.0:
             part.obj.setTranslation(start_c)
             return [part.obj]
+        shapes = self._shapes
         if part.kind == "sphere":
-            rot = _frame_z(d / length)
-            return [fcl.CollisionObject(fcl.Capsule(part.radius_mm, length),
-                                        _tf(rot, start_c + 0.5 * d))]
+            return [shapes.capsule(role, part.name, 0, start_c, start_c + d, part.radius_mm)]
         if part.kind == "cylinder":
             u = part.axis()
             along = float(d @ u)
             across = d - along * u
             if _norm(across) <= 1e-9 * max(1.0, length):
                 total = (part.local_z1 - part.local_z0) + abs(along)
-                return [fcl.CollisionObject(fcl.Cylinder(part.radius_mm, total),
-                                            _tf(part.rotation, start_c + 0.5 * d))]
+                return [shapes.cylinder(role, part.name, 0, part.rotation, start_c + 0.5 * d,
+                                        part.radius_mm, total)]
             if part.capsule:
-                return _swept_capsule(start_c + part.local_z0 * u, start_c + part.local_z1 * u,
-                                      part.radius_mm, d)
+                return shapes.swept_capsule(role, part.name, start_c + part.local_z0 * u,
+                                            start_c + part.local_z1 * u, part.radius_mm, d)
         assert part.poly is not None
         d_local = part.rotation.T @ d
         poly = sweep_polytope(part.poly, d_local)
@@ -712,18 +840,20 @@ class Engine:
         a bounding capsule or box otherwise.
         """
         u = part.axis()
+        shapes = self._shapes
+        still = not (pd[0] or pd[1] or pd[2])
         if part.kind == "sphere":
-            if not np.any(pd):
-                return [fcl.CollisionObject(fcl.Sphere(part.radius_mm + m), _tf(np.eye(3), c0))]
-            return [_capsule(c0, c0 + pd, part.radius_mm + m)]
+            return [shapes.capsule("inflate", part.name, 0, c0, c0 if still else c0 + pd,
+                                   part.radius_mm + m)]
         if part.kind == "cylinder":
             p0, p1 = c0 + part.local_z0 * u, c0 + part.local_z1 * u
-            if not np.any(pd):
-                return [_capsule(p0, p1, part.radius_mm + m)]
-            return _swept_capsule(p0, p1, part.radius_mm + m, pd, start_edge=not part.capsule)
+            if still:
+                return [shapes.capsule("inflate", part.name, 0, p0, p1, part.radius_mm + m)]
+            return shapes.swept_capsule("inflate", part.name, p0, p1, part.radius_mm + m, pd,
+                                        start_edge=not part.capsule)
         size = 2.0 * part.half_mm + 2.0 * m
-        if not np.any(pd):
-            return [fcl.CollisionObject(fcl.Box(*size), _tf(part.rotation, c0))]
+        if still:
+            return [shapes.box("inflate", part.name, 0, part.rotation, c0, size)]
         poly = sweep_polytope(box_polytope(size), part.rotation.T @ pd)
         return [fcl.CollisionObject(convex_geometry(poly.vertices, poly.faces),
                                     _tf(part.rotation, c0))]
@@ -731,8 +861,9 @@ class Engine:
     def _bound_sweep(self, part: _Part, c0: np.ndarray, pd: np.ndarray) -> list[Any]:
         """A cheap superset of the part's sweep: its bounding capsule swept (exactly)."""
         u = part.axis()
-        return _swept_capsule(c0 + part.local_z0 * u, c0 + part.local_z1 * u, part.radius_mm,
-                              pd, start_edge=True)
+        return self._shapes.swept_capsule("bound", part.name, c0 + part.local_z0 * u,
+                                          c0 + part.local_z1 * u, part.radius_mm, pd,
+                                          start_edge=True)
 
     def _pair_collides(self, part: _Part, ob: Any, c0: np.ndarray, pd: np.ndarray,
                        swept: Callable[[_Part, np.ndarray, np.ndarray], list[Any]]) -> bool:
@@ -902,7 +1033,7 @@ class Engine:
                 if t == 0.0:
                     part.obj.setTranslation(c0)
                     return collide(part.obj, ob.fcl) or ob.contains(c0)
-                return _collide_any(self._swept(part, c0, t * pd), ob.fcl)
+                return _collide_any(self._swept(part, c0, t * pd, "prefix"), ob.fcl)
 
             if best is not None and not hit(upper):
                 continue
@@ -953,7 +1084,7 @@ class Engine:
 
             def within(t: float, part: _Part = part, ob: Any = ob, c0: np.ndarray = c0,
                        pd: np.ndarray = pd) -> bool:
-                return _distance_min(self._swept(part, c0, t * pd), ob.fcl)[0] < stop
+                return _distance_min(self._swept(part, c0, t * pd, "prefix"), ob.fcl)[0] < stop
 
             upper = 1.0 if best is None else best.fraction
             if best is not None and not within(upper):
@@ -1191,6 +1322,7 @@ class Engine:
 
 _PRISMS: dict[tuple[float, float, float, int], ConvexPolytope] = {}
 _SLAB = box_polytope(np.array([2.0, 2.0, 2.0]))  # topology of a hexahedron, corners (+-1)^3
+_SLAB_FACES = [int(x) for f in _SLAB.faces for x in (3, *f)]  # fcl.Convex's flat faces [11]
 
 
 def _prism(radius: float, z0: float, z1: float, sides: int) -> ConvexPolytope:
@@ -1206,39 +1338,6 @@ def _holds_cap(neighbour: Any, radius: float) -> bool:
     if neighbour.kind == "sphere":
         return bool(neighbour.radius_mm >= radius)
     return bool(neighbour.radius_mm >= radius and neighbour.length_mm >= radius)
-
-
-def _swept_capsule(p0: np.ndarray, p1: np.ndarray, r: float, d: np.ndarray, *,
-                   start_edge: bool = False) -> list[Any]:
-    """The capsule ``[p0, p1] (+) ball(r)`` swept by ``d``, exactly, as fcl objects.
-
-    The sweep is ``parallelogram (+) ball(r)``: the parallelogram thickened by
-    ``r`` on both sides (a parallelepiped) together with capsules on its
-    edges.  The edge ``[p0, p0 + d]`` is left out unless ``start_edge``: for
-    a stylus it lies inside the tip's own sweep (the tip's radius is at least ``r``).
-    """
-    axis = p1 - p0
-    n = _cross(axis, d)
-    out = [_capsule(p0, p1, r), _capsule(p0 + d, p1 + d, r), _capsule(p1, p1 + d, r)]
-    if start_edge:
-        out.append(_capsule(p0, p0 + d, r))
-    nn = _norm(n)
-    if nn > 1e-12:
-        n = n / nn * r
-        c = _SLAB.vertices  # (8, 3) in {-1, 1}^3: x -> axis, y -> d, z -> normal
-        v = p0 + 0.5 * (c[:, :1] + 1.0) * axis + 0.5 * (c[:, 1:2] + 1.0) * d + c[:, 2:3] * n
-        out.append(fcl.CollisionObject(convex_geometry(v, _SLAB.faces),
-                                       _tf(np.eye(3), np.zeros(3))))
-    return out
-
-
-def _capsule(p0: np.ndarray, p1: np.ndarray, r: float) -> Any:
-    axis = p1 - p0
-    length = _norm(axis)
-    if length == 0.0:
-        return fcl.CollisionObject(fcl.Sphere(r), _tf(np.eye(3), p0))
-    return fcl.CollisionObject(fcl.Capsule(r, length),
-                               _tf(_frame_z(axis / length), 0.5 * (p0 + p1)))
 
 
 def _collide_any(objs: list[Any], other: Any) -> bool:
@@ -1297,19 +1396,6 @@ def _cross(a: np.ndarray, b: np.ndarray) -> np.ndarray:
 def _norm(v: np.ndarray) -> float:
     # hypot does not overflow on fcl's occasional garbage points (~1e200).
     return math.hypot(float(v[0]), float(v[1]), float(v[2]))
-
-
-def _frame_z(z: np.ndarray) -> np.ndarray:
-    """A rotation whose third column is the unit vector ``z`` (plain floats: it is hot)."""
-    z0, z1, z2 = float(z[0]), float(z[1]), float(z[2])
-    if abs(z0) < 0.9:  # x = e_x cross z
-        x0, x1, x2 = 0.0, -z2, z1
-    else:  # x = e_y cross z
-        x0, x1, x2 = z2, 0.0, -z0
-    n = math.sqrt(x0 * x0 + x1 * x1 + x2 * x2)
-    x0, x1, x2 = x0 / n, x1 / n, x2 / n
-    y0, y1, y2 = z1 * x2 - z2 * x1, z2 * x0 - z0 * x2, z0 * x1 - z1 * x0
-    return np.array([[x0, y0, z0], [x1, y1, z1], [x2, y2, z2]])
 
 
 def _point(value: Any, name: str) -> np.ndarray:
