@@ -928,13 +928,58 @@ def extract_edges(
     return _extract(grey, cand, cand, opt, passes_left=2)
 
 
+def _guide_distance(guide: np.ndarray, origin: np.ndarray, shape: tuple[int, ...]
+                    ) -> np.ndarray:
+    """Signed distance (px, + outside) of every ROI pixel from a closed outline polyline.
+
+    The polyline (captured px, shape (M, 2)) is drawn with 1/16 px precision and
+    measured by OpenCV's exact Euclidean distance transform; good to about
+    0.5 px, which is all a search band needs.
+    """
+    poly = np.round((guide - origin) * 16.0).astype(np.int32)[None]
+    inside = np.zeros(shape[:2], np.uint8)
+    cv2.fillPoly(inside, poly, 1, cv2.LINE_8, 4)
+    line = np.full(shape[:2], 255, np.uint8)
+    cv2.polylines(line, poly, True, 0, 1, cv2.LINE_8, 4)
+    dist = cv2.distanceTransform(line, cv2.DIST_L2, cv2.DIST_MASK_PRECISE)
+    return np.asarray(np.where(inside > 0, -dist, dist))
+
+
+def _predicted_outline(points_px: np.ndarray, camera: Any) -> np.ndarray | None:
+    """The whole outline predicted from outline points (captured px) through the lens model.
+
+    The points, undistorted, give the sphere's tangent cone
+    (:meth:`_PerspectiveSphere.from_points`: exact for a partial arc too); its
+    generators projected with the distortion are the outline all round, however
+    far it is from an ellipse in the captured image (a large sphere in a strongly
+    distorted corner is egg-shaped).  Spacing below 1 px; None when no cone fits.
+    """
+    sphere = _PerspectiveSphere.from_points(points_px, camera)
+    if sphere is None:
+        return None
+    from cmmvision.calibration.centers import tangent_cone_rays
+
+    span = np.ptp(points_px, axis=0)
+    n = int(min(4096, max(360, 4.0 * np.pi * float(np.max(span)))))
+    try:
+        out = np.asarray(camera.project(tangent_cone_rays(sphere.centre, 1.0, n)))
+    except ValueError:
+        return None
+    return out if np.all(np.isfinite(out)) else None
+
+
 def _extract(grey: np.ndarray, cand: SphereCandidate, band_cand: SphereCandidate,
-             opt: EdgeOptions, passes_left: int) -> EdgeResult:
-    """:func:`extract_edges` with the band around ``band_cand``.
+             opt: EdgeOptions, passes_left: int,
+             guide: np.ndarray | None = None) -> EdgeResult:
+    """:func:`extract_edges` with the band around ``band_cand`` (or ``guide``).
 
     When the outline fitted to the edge points lies well off the band's centre
     line (a coarse candidate skewed by an occluder), the search is repeated
-    around the fitted outline (``passes_left`` more times at most).
+    around the fitted outline (``passes_left`` more times at most).  With the
+    camera, a band that left part of the outline unseen (a coarse ellipse on an
+    egg-shaped outline) is replaced by the outline predicted from the points
+    seen (``guide``, captured px, see :func:`_predicted_outline`), and the
+    search is repeated around it once.
     """
     h, w = grey.shape
     r = float(band_cand.radius_px)
@@ -942,11 +987,16 @@ def _extract(grey: np.ndarray, cand: SphereCandidate, band_cand: SphereCandidate
     c0, ax0, ang0 = band_cand.center_px, band_cand.semi_axes_px, float(band_cand.angle_rad)
     # ROI holding the band plus the profile half-length
     pad = band + opt.profile_half_px + 3.0
-    cs, sn = np.cos(ang0), np.sin(ang0)
-    hu = np.sqrt((ax0[0] * cs) ** 2 + (ax0[1] * sn) ** 2) + pad
-    hv = np.sqrt((ax0[0] * sn) ** 2 + (ax0[1] * cs) ** 2) + pad
-    u0, v0 = int(max(0, np.floor(c0[0] - hu))), int(max(0, np.floor(c0[1] - hv)))
-    u1, v1 = int(min(w, np.ceil(c0[0] + hu) + 1)), int(min(h, np.ceil(c0[1] + hv) + 1))
+    if guide is not None:
+        lo_g, hi_g = guide.min(axis=0) - pad, guide.max(axis=0) + pad
+        u0, v0 = int(max(0, np.floor(lo_g[0]))), int(max(0, np.floor(lo_g[1])))
+        u1, v1 = int(min(w, np.ceil(hi_g[0]) + 1)), int(min(h, np.ceil(hi_g[1]) + 1))
+    else:
+        cs, sn = np.cos(ang0), np.sin(ang0)
+        hu = np.sqrt((ax0[0] * cs) ** 2 + (ax0[1] * sn) ** 2) + pad
+        hv = np.sqrt((ax0[0] * sn) ** 2 + (ax0[1] * cs) ** 2) + pad
+        u0, v0 = int(max(0, np.floor(c0[0] - hu))), int(max(0, np.floor(c0[1] - hv)))
+        u1, v1 = int(min(w, np.ceil(c0[0] + hu) + 1)), int(min(h, np.ceil(c0[1] + hv) + 1))
     if u1 - u0 < 8 or v1 - v0 < 8:
         return _failed("sphere outline outside the image", cand)
     roi = grey[v0:v1, u0:u1]
@@ -962,8 +1012,12 @@ def _extract(grey: np.ndarray, cand: SphereCandidate, band_cand: SphereCandidate
     # edge-strength scale for Canny's thresholds: the gradient inside the band,
     # sampled on every other pixel (the band from the candidate ellipse)
     vv, uu = np.mgrid[0:roi.shape[0]:2, 0:roi.shape[1]:2]
-    pix = np.stack([uu.ravel() + u0, vv.ravel() + v0], axis=1).astype(np.float64)
-    near = np.abs(_radial_residual(pix, c0, ax0, ang0)) <= band
+    sdist = _guide_distance(guide, origin, roi.shape) if guide is not None else None
+    if sdist is not None:
+        near = np.abs(sdist[vv.ravel(), uu.ravel()]) <= band
+    else:
+        pix = np.stack([uu.ravel() + u0, vv.ravel() + v0], axis=1).astype(np.float64)
+        near = np.abs(_radial_residual(pix, c0, ax0, ang0)) <= band
     sel_v, sel_u = vv.ravel()[near], uu.ravel()[near]
     band_mag = np.hypot(dx16[sel_v, sel_u].astype(np.float32),
                         dy16[sel_v, sel_u].astype(np.float32))
@@ -974,8 +1028,11 @@ def _extract(grey: np.ndarray, cand: SphereCandidate, band_cand: SphereCandidate
         return _failed("no edge around the sphere", cand)
     canny = cv2.Canny(dx16, dy16, 0.2 * top, 0.45 * top, L2gradient=True)
     ev, eu = np.nonzero(canny)
-    dist_e = _radial_residual(np.stack([eu + u0, ev + v0], axis=1).astype(np.float64),
-                              c0, ax0, ang0)
+    if sdist is not None:
+        dist_e = sdist[ev, eu].astype(np.float64)
+    else:
+        dist_e = _radial_residual(np.stack([eu + u0, ev + v0], axis=1).astype(np.float64),
+                                  c0, ax0, ang0)
     keep_e = np.abs(dist_e) <= band + opt.guard_px + 1.0
     ev, eu, dist_e = ev[keep_e], eu[keep_e], dist_e[keep_e]
     if len(ev) == 0:
@@ -986,7 +1043,7 @@ def _extract(grey: np.ndarray, cand: SphereCandidate, band_cand: SphereCandidate
     g = np.stack([gx[ev, eu], gy[ev, eu]], axis=1).astype(np.float64)
     gn = np.linalg.norm(g, axis=1)
     p_all = np.stack([eu, ev], axis=1).astype(np.float64) + origin
-    n_model = cand.outward_normals(p_all)
+    n_model = band_cand.outward_normals(p_all)
     n_meas = -g / np.maximum(gn, 1e-12)[:, None]  # bright sphere: outward = -gradient
     cos_ok = np.cos(np.deg2rad(opt.max_normal_angle_deg))
     agrees = (np.sum(n_meas * n_model, axis=1) >= cos_ok) & (gn > 0)
@@ -1067,13 +1124,23 @@ def _extract(grey: np.ndarray, cand: SphereCandidate, band_cand: SphereCandidate
     if ok.sum() < opt.min_points:
         return _failed(f"too few sub-pixel edge points ({int(ok.sum())})", cand, raw_count, counts)
     sub = p + tpk[:, None] * nrm
+    # the outline filters work where a sphere's outline is an exact ellipse: in ideal
+    # (undistorted) pixels when the camera is known; a large sphere in a strongly
+    # distorted corner is egg-shaped in the captured image, several px from any ellipse
+    cam = opt.camera
+    sub_f = sub
+    if cam is not None:
+        sub_f = np.asarray(cam.undistort_to_ideal_px(sub), dtype=np.float64)
+        fin = np.all(np.isfinite(sub_f), axis=1)
+        ok &= fin
+        sub_f = np.where(fin[:, None], sub_f, sub)
 
     # ---- 4. RANSAC ellipse + smooth outline model + chains + curvature
     rng = np.random.default_rng(7)
     tol = max(1.0, 0.01 * r)
     sel = np.nonzero(ok)[0]
     inl = np.zeros(len(p), dtype=bool)
-    inl[sel] = _ransac_ellipse(sub[sel], tol, rng)
+    inl[sel] = _ransac_ellipse(sub_f[sel], tol, rng)
     if inl.sum() < opt.min_points:
         return _failed("no consistent outline among the edge points", cand, raw_count, counts)
     c1 = c0
@@ -1081,9 +1148,9 @@ def _extract(grey: np.ndarray, cand: SphereCandidate, band_cand: SphereCandidate
     res = np.zeros(len(p))
     sigma = 1.0
     for _ in range(2):
-        c1, ax1, ang1 = _ellipse_from_box(cv2.fitEllipse(sub[inl].astype(np.float32)))
-        res = _radial_residual(sub, c1, ax1, ang1)
-        d = sub - c1
+        c1, ax1, ang1 = _ellipse_from_box(cv2.fitEllipse(sub_f[inl].astype(np.float32)))
+        res = _radial_residual(sub_f, c1, ax1, ang1)
+        d = sub_f - c1
         phi = np.arctan2(d[:, 1], d[:, 0])
         smooth, sigma = _smooth_residual(res, phi, opt.harmonics, inl)
         res = res - smooth
@@ -1101,12 +1168,12 @@ def _extract(grey: np.ndarray, cand: SphereCandidate, band_cand: SphereCandidate
     lab2 = np.zeros(len(p), dtype=np.int64)
     lab2[inl] = labels2[pin[:, 1], pin[:, 0]]
     inl &= sizes2[lab2] >= opt.min_chain_px
-    rc = _curvature_radius(sub, c1, ax1, ang1)
+    rc = _curvature_radius(sub_f, c1, ax1, ang1)
     for lbl in np.unique(lab2[inl]):
         members = np.nonzero(inl & (lab2 == lbl))[0]
         if len(members) < opt.curvature_min_px:
             continue
-        pts = sub[members]
+        pts = sub_f[members]
         m = pts.mean(axis=0)
         a_mat = np.column_stack([2 * (pts - m), np.ones(len(pts))])
         b_vec = np.sum((pts - m) ** 2, axis=1)
@@ -1132,6 +1199,28 @@ def _extract(grey: np.ndarray, cand: SphereCandidate, band_cand: SphereCandidate
     if inl.sum() < opt.min_points:
         return _failed(f"too few edge points after filtering ({int(inl.sum())})", cand,
                        raw_count, counts)
+    if cam is not None:
+        # the outline seen in ideal pixels leaves gaps (more than 2 of 48 sectors): the
+        # band missed part of it; search again around the whole outline predicted from
+        # the points seen (the sphere's tangent cone through the lens model)
+        if passes_left > 0 and guide is None:
+            d_f = sub_f[inl] - c1
+            sec = ((np.arctan2(d_f[:, 1], d_f[:, 0]) % (2 * np.pi)) / (2 * np.pi) * 48)
+            if len(np.unique(sec.astype(np.int64) % 48)) < 46:
+                pred = _predicted_outline(sub[inl], cam)
+                if pred is not None:
+                    gc, gax, gang = _ellipse_from_box(cv2.fitEllipse(pred.astype(np.float32)))
+                    around = SphereCandidate(gc, np.asarray(gax, dtype=np.float64), float(gang),
+                                             float(np.sqrt(gax[0] * gax[1])), cand.roi_px,
+                                             cand.coverage, cand.score)
+                    guided = _extract(grey, cand, around, opt, passes_left - 1, pred)
+                    if guided.ok:
+                        return guided
+        # from here on the frame is the captured image's: the outline's ellipse there
+        # (the shading model's frame) and its local radius of curvature (the PSF's term)
+        c1, ax1, ang1 = _ellipse_from_box(cv2.fitEllipse(sub[inl].astype(np.float32)))
+        rc = _curvature_radius(sub, c1, ax1, ang1)
+        passes_left = 0
     # the fitted outline strays from the band's centre line: search again around it
     probe = c1 + np.array([[np.cos(q), np.sin(q)] for q in np.linspace(0, 2 * np.pi, 16,
                                                                         endpoint=False)])
