@@ -33,7 +33,15 @@ Stages (all vectorised over the edge points; no Python loop per pixel)
    dropped, and each run of at least ``curvature_min_px`` pixels must bend like
    the outline (its fitted-circle curvature within ``curvature_tol`` of the
    ellipse's, and towards the sphere centre): a straight fixture edge that
-   happens to touch the outline is rejected as a whole.
+   happens to touch the outline is rejected as a whole.  With ``camera`` these
+   filters work on the points undistorted to ideal pixels, where a sphere's
+   outline is an exact ellipse (in a strongly distorted corner the captured
+   outline is egg-shaped, several px from any ellipse, and an ellipse band or
+   RANSAC there keeps only part of it).  When the points kept still leave
+   part of the outline unseen (more than 2 of 48 sectors: the detector's coarse
+   ellipse missed the lit side of an egg-shaped outline by 10 px), the search
+   is repeated once in a band around the whole outline predicted from the
+   points seen (their tangent cone projected through the lens model).
 5. **Bias correction** (``bias_correction="model"``, the default): the
    maximum-gradient edge of a shaded, blurred sphere lies INSIDE the
    silhouette (the Lambertian shading falls toward the limb, so the blurred
