@@ -336,9 +336,7 @@ class _Shapes:
             out.append(self.capsule(role, name, 3, p0, p0 + d, r))
         nn = _norm(n)
         if nn > 1e-12:
-            n = n / nn * r
-            c = _SLAB.vertices  # (8, 3) in {-1, 1}^3: x -> axis, y -> d, z -> normal
-            v = p0 + 0.5 * (c[:, :1] + 1.0) * axis + 0.5 * (c[:, 1:2] + 1.0) * d + c[:, 2:3] * n
+            v = p0 + _SLAB_COEF @ np.array([axis, d, n * (r / nn)])
             out.append(fcl.CollisionObject(fcl.Convex(v, len(_SLAB.faces), _SLAB_FACES)))
         return out
 
@@ -722,10 +720,14 @@ class Engine:
         overlap: list[tuple[_Part, Any, np.ndarray]] = []
         touched: set[str] = set()
         table_pairs: list[PairClearance] = []
+        probe_lo, probe_hi = tip.copy(), tip.copy()
         for part in parts:
             c = part.center(tip)
             part.obj.setTranslation(c)
             box = part.aabb(c)
+            if part.reference == "tip":
+                np.minimum(probe_lo, box[0], out=probe_lo)
+                np.maximum(probe_hi, box[1], out=probe_hi)
             dz = self._table_distance(float(box[0, 2]))
             if TABLE not in part.ignore:
                 if dz <= 0:
@@ -751,7 +753,7 @@ class Engine:
                 pending.append((float(lb[i]), part, int(i)))
         # a part without surface contact is wholly inside or outside a solid; the
         # probe's parts are joined, so one point (the tip) decides for all of them
-        for part, ob in _inside_pairs(overlap, tip, skip_tip_of=touched):
+        for part, ob in _inside_pairs(overlap, tip, (probe_lo, probe_hi), skip_tip_of=touched):
             contacts.append(PairClearance(ob.name, part.name, 0.0, True))
         pending.sort(key=lambda x: x[0])
         best = min((p.distance_mm for p in table_pairs), default=math.inf)
@@ -766,8 +768,7 @@ class Engine:
                 break
             ob = self._obstacles[self._names[i]]
             c = part.center(tip)
-            if math.isfinite(bound) and not _collide_any(
-                    self._inflated(part, c, np.zeros(3), bound), ob.fcl):
+            if math.isfinite(bound) and self._apart(part, c, _ZERO3, bound, ob):
                 continue  # at least `bound` away
             part.obj.setTranslation(c)
             d, a, b = distance(part.obj, ob.fcl)
@@ -865,11 +866,21 @@ class Engine:
                                           c0 + part.local_z1 * u, part.radius_mm, pd,
                                           start_edge=True)
 
+    def _apart(self, part: _Part, c0: np.ndarray, pd: np.ndarray, m: float, ob: Any) -> bool:
+        """Whether the part swept from ``c0`` by ``pd`` stays at least ``m`` from ``ob``
+        (no contact of the :meth:`_inflated` shapes).
+
+        (A swept bounding ball as a cheaper first test was measured and rejected:
+        fcl's cost grows with the mesh area near a shape, and a loose ball near
+        the surface cost more than the several exact shapes it would save.)
+        """
+        return not _collide_any(self._inflated(part, c0, pd, m), ob.fcl)
+
     def _pair_collides(self, part: _Part, ob: Any, c0: np.ndarray, pd: np.ndarray,
                        swept: Callable[[_Part, np.ndarray, np.ndarray], list[Any]]) -> bool:
         """Surface contact of a swept part; parts with costly sweeps are pre-tested on a
         bounding capsule sweep (no contact there, no contact at all)."""
-        if part.bound and _norm(pd) > 0.0 and \
+        if part.bound and (pd[0] or pd[1] or pd[2]) and \
                 not _collide_any(self._bound_sweep(part, c0, pd), ob.fcl):
             return False
         return _collide_any(swept(part, c0, pd), ob.fcl)
@@ -909,9 +920,11 @@ class Engine:
         stop = safety.stop_mm
         parts = self._parts(ab_t)
         touches: list[tuple[str, _Part, Any]] = []  # (object, part, obstacle or None)
-        near: list[tuple[float, _Part, Any, Any]] = []  # (lower bound, part, swept, obstacle)
+        # (lower bound, part, (start centre, displacement), obstacle, known within clearance_mm)
+        near: list[tuple[float, _Part, Any, Any, bool]] = []
         table_best = (math.inf, None)  # type: tuple[float, _Part | None]
         limit = math.inf if clearance else safety.clearance_mm
+        m0 = safety.clearance_mm
         swept_cache: dict[str, list[Any]] = {}
         overlap: list[tuple[_Part, Any, np.ndarray]] = []
         touched: set[str] = set()
@@ -923,10 +936,15 @@ class Engine:
                 swept_cache[part.name] = sw
             return sw
 
+        probe_lo, probe_hi = a.copy(), a.copy()
+        unsure: set[str] = set()  # obstacles a probe part is allowed to touch
         for part in parts:
             pd = d * part.follows
             c0 = part.center(a)
             box0 = part.aabb(c0)
+            if part.reference == "tip":
+                np.minimum(probe_lo, box0[0], out=probe_lo)
+                np.maximum(probe_hi, box0[1], out=probe_hi)
             lo = np.minimum(box0[0], box0[0] + pd)
             hi = np.maximum(box0[1], box0[1] + pd)
             if TABLE not in part.ignore and not (skip and skip(TABLE, part.name)):
@@ -941,24 +959,27 @@ class Engine:
             for i in np.flatnonzero(lb < limit):
                 ob = self._obstacles[self._names[i]]
                 if ob.name in part.ignore or (skip and skip(ob.name, part.name)):
+                    if part.reference == "tip":
+                        unsure.add(ob.name)
                     continue
+                pre = False
                 if lb[i] <= 0.0:
-                    m0 = safety.clearance_mm
-                    if not clearance and m0 > 0.0 and \
-                            not _collide_any(self._inflated(part, c0, pd, m0), ob.fcl):
-                        # at least clearance_mm away: no contact, not even a warning
-                        # (but the inside test below still applies)
-                        overlap.append((part, ob, c0))
-                        continue
+                    if not clearance and m0 > 0.0:
+                        if self._apart(part, c0, pd, m0, ob):
+                            # at least clearance_mm away: no contact, not even a warning
+                            # (but the inside test below still applies)
+                            overlap.append((part, ob, c0))
+                            continue
+                        pre = True
                     if self._pair_collides(part, ob, c0, pd, swept):
                         touches.append((ob.name, part, ob))
                         touched.add(ob.name)
                         continue
                     overlap.append((part, ob, c0))
-                near.append((float(lb[i]), part, (c0, pd), ob))
+                near.append((float(lb[i]), part, (c0, pd), ob, pre))
         if not touches:
             # no surface contact: the (joined) probe is wholly inside or outside
-            for part, ob in _inside_pairs(overlap, a):
+            for part, ob in _inside_pairs(overlap, a, (probe_lo, probe_hi), unsure=unsure):
                 touches.append((ob.name, part, ob))
         if touches:
             first = self._first_contact(a, d, touches)
@@ -969,12 +990,13 @@ class Engine:
             closest = self._table_closest(table_best[1], a, d)
         near.sort(key=lambda x: x[0])
         measured: list[tuple[float, _Part, Any]] = []
-        for lb_i, part, (c0, pd), ob in near:
-            bound = best if clearance else min(best, safety.clearance_mm)
+        for lb_i, part, (c0, pd), ob, pre in near:
+            bound = best if clearance else min(best, m0)
             if lb_i >= bound:
                 break
-            if math.isfinite(bound) and not _collide_any(self._inflated(part, c0, pd, bound),
-                                                         ob.fcl):
+            # (pre: the same test with bound = clearance_mm came out positive above)
+            if math.isfinite(bound) and not (pre and bound >= m0) and \
+                    self._apart(part, c0, pd, bound, ob):
                 continue  # this pair is at least `bound` away
             dist, pa, pb = _distance_min(swept(part, c0, pd), ob.fcl)
             measured.append((dist, part, ob))
@@ -989,9 +1011,9 @@ class Engine:
         if status == "collision":
             done = {(id(m[1]), id(m[2])) for m in measured}
             within_pairs = [(m[1], m[2]) for m in measured if m[0] < stop]
-            for lb_i, part, (c0, pd), ob in near:
+            for lb_i, part, (c0, pd), ob, _ in near:
                 if lb_i < stop and (id(part), id(ob)) not in done and \
-                        _collide_any(self._inflated(part, c0, pd, stop), ob.fcl):
+                        not self._apart(part, c0, pd, stop, ob):
                     if _distance_min(swept(part, c0, pd), ob.fcl)[0] < stop:
                         within_pairs.append((part, ob))
             contact = self._first_within(a, d, within_pairs, table_best, stop)
@@ -1323,6 +1345,9 @@ class Engine:
 _PRISMS: dict[tuple[float, float, float, int], ConvexPolytope] = {}
 _SLAB = box_polytope(np.array([2.0, 2.0, 2.0]))  # topology of a hexahedron, corners (+-1)^3
 _SLAB_FACES = [int(x) for f in _SLAB.faces for x in (3, *f)]  # fcl.Convex's flat faces [11]
+# slab corner = p0 + _SLAB_COEF @ [axis, d, n]: coefficients (0/1, 0/1, -1/1) of its 8 corners
+_SLAB_COEF = np.column_stack([0.5 * (_SLAB.vertices[:, :2] + 1.0), _SLAB.vertices[:, 2]])
+_ZERO3 = np.zeros(3)
 
 
 def _prism(radius: float, z0: float, z1: float, sides: int) -> ConvexPolytope:
@@ -1355,14 +1380,23 @@ def _distance_min(objs: list[Any], other: Any) -> tuple[float, np.ndarray, np.nd
     return best
 
 
-def _inside_pairs(overlap: Sequence[tuple[Any, Any, np.ndarray]], tip_mm: np.ndarray, *,
-                  skip_tip_of: Set[str] = frozenset()) -> list[tuple[Any, Any]]:
+def _inside_pairs(overlap: Sequence[tuple[Any, Any, np.ndarray]], tip_mm: np.ndarray,
+                  probe_box: tuple[np.ndarray, np.ndarray] | None, *,
+                  skip_tip_of: Set[str] = frozenset(),
+                  unsure: Set[str] = frozenset()) -> list[tuple[Any, Any]]:
     """The (part, obstacle) pairs of ``overlap`` (no surface contact) where the part is
     inside the solid.
 
+    A part without surface contact is wholly inside or wholly outside a solid.
     The probe's parts are joined, so for every part that follows the tip one
-    point (the tip) decides, once per obstacle; other parts are tested at their
-    own point.  Obstacles in ``skip_tip_of`` are already in contact with the tip.
+    point decides, once per obstacle: if the probe's bounding box
+    ``probe_box`` (the union of its parts' tight boxes, so some point of the
+    probe lies on each of its faces) is not inside the obstacle's box, a point
+    of the probe is outside the solid and so is all of it (no point test);
+    otherwise the tip decides.  Other parts (machine) are decided the same way
+    by their own box and centre.  Obstacles in ``skip_tip_of`` are already in
+    contact with the tip; for obstacles in ``unsure`` some probe part was not
+    checked (an allowed contact), so the box rule does not apply and the tip decides.
     """
     inside: dict[str, bool] = {}
     hits = []
@@ -1370,14 +1404,25 @@ def _inside_pairs(overlap: Sequence[tuple[Any, Any, np.ndarray]], tip_mm: np.nda
         if part.reference == "tip":
             if ob.name in skip_tip_of:
                 continue
-            if ob.name not in inside:
-                inside[ob.name] = ob.contains(tip_mm)
-            hit = inside[ob.name]
+            hit = inside.get(ob.name)
+            if hit is None:
+                if probe_box is not None and ob.name not in unsure and \
+                        not _box_inside(probe_box[0], probe_box[1], ob.bounds):
+                    hit = False
+                else:
+                    hit = ob.contains(tip_mm)
+                inside[ob.name] = hit
         else:
-            hit = ob.contains(c)
+            e = part.extent()
+            hit = _box_inside(c - e, c + e, ob.bounds) and ob.contains(c)
         if hit:
             hits.append((part, ob))
     return hits
+
+
+def _box_inside(lo: np.ndarray, hi: np.ndarray, bounds: np.ndarray) -> bool:
+    """Whether the box ``[lo, hi]`` lies inside ``bounds`` (``[[min], [max]]``)."""
+    return bool(np.all(lo >= bounds[0]) and np.all(hi <= bounds[1]))
 
 
 def _fraction_tol(d: np.ndarray) -> float:
