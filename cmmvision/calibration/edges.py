@@ -589,12 +589,20 @@ class _PerspectiveSphere:
 def _fit_shading(coeffs: np.ndarray, origin: np.ndarray, c: np.ndarray, ax: np.ndarray,
                  ang: float, seen_dirs: np.ndarray,
                  tilt_rad: float | None = None, rho_max: float = 0.85,
-                 sphere: _PerspectiveSphere | None = None) -> _Shading | None:
+                 sphere: _PerspectiveSphere | None = None,
+                 blur_px: float = 0.0) -> _Shading | None:
     """Fit :class:`_Shading` to the grey levels inside the outline.
 
     ``tilt_rad`` (the sphere's angular radius) fixes the limb tilt; None fits it.
     ``sphere``: the exact perspective normals of every sample instead (the tilt
-    is then unused).
+    is then unused).  ``blur_px``: with ``sphere``, the image's PSF width (px):
+    the samples are blurred shading, and a Gaussian blur of ``sigma`` adds
+    ``sigma^2 / 2`` times the image Laplacian to a smooth field, so the model's
+    normals are ``n + sigma^2 / 2 * lap(n)`` (the shading is linear in ``n``
+    where lit; the Laplacian by central differences 1 px apart).  Without it
+    the shading falls faster toward the limb than the model (for a 46 px
+    sphere at a 0.75 px PSF the fit's ambient came out 0.01 low, which moved
+    the modelled edge outward by 0.05 px where the limb is dark).
 
     Samples on a polar grid (normalised radius 0.1 to ``rho_max``, kept 3 PSF
     widths inside the outline so the blur of the steep limb does not enter) in
@@ -617,7 +625,14 @@ def _fit_shading(coeffs: np.ndarray, origin: np.ndarray, c: np.ndarray, ax: np.n
     normals = _disc_normals(xn, yn, ang)
     exact_n = None
     if sphere is not None:
-        exact_n = sphere.normals(np.column_stack([px + origin[0], py + origin[1]]))
+        q = np.column_stack([px + origin[0], py + origin[1]])
+        if blur_px > 0:
+            steps = np.array([[0.0, 0.0], [1.0, 0.0], [-1.0, 0.0], [0.0, 1.0], [0.0, -1.0]])
+            n5 = sphere.normals((q[None, :, :] + steps[:, None, :]).reshape(-1, 2))
+            n5 = n5.reshape(5, len(q), 3)
+            exact_n = n5[0] + 0.5 * blur_px ** 2 * (n5[1:].sum(axis=0) - 4.0 * n5[0])
+        else:
+            exact_n = sphere.normals(q)
         normals = exact_n
     design = np.column_stack([np.ones(len(vals)), normals])
     sol = np.linalg.lstsq(design, vals, rcond=None)[0]
@@ -890,7 +905,7 @@ def _model_shift(pr: np.ndarray, t: np.ndarray, tpk: np.ndarray, shift0: np.ndar
         sphere = None
         if camera is not None:
             sphere = _PerspectiveSphere.from_points(pts + shift[:, None] * nrm, camera)
-        shade = _fit_shading(coeffs, origin, c, ax, ang, seen, tilt_rad, rho_max, sphere)
+        shade = _fit_shading(coeffs, origin, c, ax, ang, seen, tilt_rad, rho_max, sphere, blur)
         if shade is None:
             break
         tab, dtab = _profile_tables(shade, bg, blur, radii, dirs, base)
