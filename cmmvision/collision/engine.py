@@ -551,6 +551,20 @@ class PtMeasCheck:
 _RANK = {"clear": 0, "warn": 1, "collision": 2}
 
 
+@dataclass(frozen=True)
+class _Layout:
+    """The moving parts as arrays, for one vectorised broad phase per query.
+
+    Part ``k``'s centre is ``ref * follows[k] + offsets[k]`` and its CMM-axis
+    box ``centre -+ extents[k]``; ``tip[k]`` tells the parts of the joined probe.
+    """
+
+    follows: np.ndarray  # (P, 3)
+    offsets: np.ndarray  # (P, 3)
+    extents: np.ndarray  # (P, 3)
+    tip: np.ndarray  # (P,) bool
+
+
 
 class Engine:
     """Clearance and move checks of the probe (and machine) against a :class:`World`.
@@ -584,6 +598,7 @@ class Engine:
         self._hi = np.zeros((0, 3))
         self._synced = -1
         self._parts_cache: dict[tuple[float, float], list[_Part]] = {}
+        self._layouts: dict[tuple[float, float], _Layout] = {}
         self._shapes = _Shapes()
 
     # ------------------------------------------------------------ settings
@@ -599,6 +614,7 @@ class Engine:
         """Mount another probe (stylus, head angles); rebuilds the part templates."""
         self._probe = probe
         self._parts_cache.clear()
+        self._layouts.clear()
 
     def set_head_angles(self, head_angles_deg: Sequence[float]) -> None:
         """Index the head to ``(A, B)`` degrees (the default for later queries)."""
@@ -681,13 +697,25 @@ class Engine:
                 part.obj = fcl.CollisionObject(geom, _tf(np.eye(3), np.zeros(3)))
                 parts.append(part)
         self._parts_cache[key] = parts
+        self._layouts[key] = _Layout(
+            np.array([p.follows for p in parts]), np.array([p.offset_mm for p in parts]),
+            np.array([p.extent() for p in parts]),
+            np.array([p.reference == "tip" for p in parts]))
         return parts
+
+    def _layout(self, head_angles_deg: Sequence[float] | None) -> tuple[list[_Part], _Layout]:
+        """The parts and their :class:`_Layout` at head angles ``(A, B)``."""
+        parts = self._parts(head_angles_deg)
+        ab = self._probe.head_angles_deg if head_angles_deg is None else head_angles_deg
+        return parts, self._layouts[(float(ab[0]), float(ab[1]))]
 
     # ---------------------------------------------------------- primitives
     def _candidates(self, lo: np.ndarray, hi: np.ndarray) -> np.ndarray:
-        """Lower bounds (AABB distances) from a box to every obstacle, shape (N,)."""
-        gap = np.maximum(0.0, np.maximum(self._lo - hi, lo - self._hi))
-        return np.sqrt(np.einsum("ij,ij->i", gap, gap))
+        """Lower bounds (AABB distances) from P boxes ``lo, hi`` (P, 3) to every
+        obstacle, shape (P, N)."""
+        gap = np.maximum(0.0, np.maximum(self._lo[None] - hi[:, None],
+                                         lo[:, None] - self._hi[None]))
+        return np.sqrt(np.einsum("pij,pij->pi", gap, gap))
 
     def _table_distance(self, low_z: float) -> float:
         return low_z - self.world.table_z_mm
@@ -714,21 +742,22 @@ class Engine:
         tip = _point(tip_mm, "tip_mm")
         self._sync()
         within = self.safety.clearance_mm if within_mm is None else float(within_mm)
-        parts = self._parts(head_angles_deg)
+        parts, lay = self._layout(head_angles_deg)
         contacts: list[PairClearance] = []
-        pending: list[tuple[float, _Part, int]] = []
+        pending: list[tuple[float, int, int]] = []  # (lower bound, part, obstacle)
         overlap: list[tuple[_Part, Any, np.ndarray]] = []
         touched: set[str] = set()
         table_pairs: list[PairClearance] = []
-        probe_lo, probe_hi = tip.copy(), tip.copy()
-        for part in parts:
-            c = part.center(tip)
+        centres = tip * lay.follows + lay.offsets
+        los, his = centres - lay.extents, centres + lay.extents
+        probe_lo, probe_hi = los[lay.tip].min(axis=0), his[lay.tip].max(axis=0)
+        table_z = self.world.table_z_mm
+        dzs = (los[:, 2] - table_z).tolist()
+        lbs = self._candidates(los, his).tolist() if self._names else None
+        for k, part in enumerate(parts):
+            c = centres[k]
             part.obj.setTranslation(c)
-            box = part.aabb(c)
-            if part.reference == "tip":
-                np.minimum(probe_lo, box[0], out=probe_lo)
-                np.maximum(probe_hi, box[1], out=probe_hi)
-            dz = self._table_distance(float(box[0, 2]))
+            dz = dzs[k]
             if TABLE not in part.ignore:
                 if dz <= 0:
                     contacts.append(PairClearance(TABLE, part.name, 0.0, True))
@@ -736,21 +765,20 @@ class Engine:
                     lowest = self._lowest_point(part, c)
                     table_pairs.append(PairClearance(
                         TABLE, part.name, dz, False,
-                        np.array([lowest[0], lowest[1], self.world.table_z_mm]), lowest))
-            if not self._names:
+                        np.array([lowest[0], lowest[1], table_z]), lowest))
+            if lbs is None:
                 continue
-            lb = self._candidates(box[0], box[1])
-            for i in range(len(lb)):
+            for i, lb_i in enumerate(lbs[k]):
                 ob = self._obstacles[self._names[i]]
                 if ob.name in part.ignore:
                     continue
-                if lb[i] <= 0.0:
+                if lb_i <= 0.0:
                     if collide(part.obj, ob.fcl):
                         contacts.append(PairClearance(ob.name, part.name, 0.0, True))
                         touched.add(ob.name)
                         continue
                     overlap.append((part, ob, c))
-                pending.append((float(lb[i]), part, int(i)))
+                pending.append((lb_i, k, i))
         # a part without surface contact is wholly inside or outside a solid; the
         # probe's parts are joined, so one point (the tip) decides for all of them
         for part, ob in _inside_pairs(overlap, tip, (probe_lo, probe_hi), skip_tip_of=touched):
@@ -762,12 +790,13 @@ class Engine:
         for p in table_pairs:
             if p.distance_mm == best and p.point_mm is not None and p.probe_point_mm is not None:
                 closest = Closest(TABLE, p.probe_part, best, p.point_mm, p.probe_point_mm)
-        for lb_i, part, i in pending:
+        for lb_i, k, i in pending:
+            part = parts[k]
             bound = max(best, within)
             if lb_i >= bound:
                 break
             ob = self._obstacles[self._names[i]]
-            c = part.center(tip)
+            c = centres[k]
             if math.isfinite(bound) and self._apart(part, c, _ZERO3, bound, ob):
                 continue  # at least `bound` away
             part.obj.setTranslation(c)
@@ -918,7 +947,7 @@ class Engine:
         d = b - a
         safety = self.safety
         stop = safety.stop_mm
-        parts = self._parts(ab_t)
+        parts, lay = self._layout(ab_t)
         touches: list[tuple[str, _Part, Any]] = []  # (object, part, obstacle or None)
         # (lower bound, part, (start centre, displacement), obstacle, known within clearance_mm)
         near: list[tuple[float, _Part, Any, Any, bool]] = []
@@ -936,34 +965,35 @@ class Engine:
                 swept_cache[part.name] = sw
             return sw
 
-        probe_lo, probe_hi = a.copy(), a.copy()
+        starts = a * lay.follows + lay.offsets  # part centres at the start, (P, 3)
+        pds = d * lay.follows  # their displacements
+        lo0, hi0 = starts - lay.extents, starts + lay.extents
+        los, his = np.minimum(lo0, lo0 + pds), np.maximum(hi0, hi0 + pds)  # swept boxes
+        probe_lo, probe_hi = lo0[lay.tip].min(axis=0), hi0[lay.tip].max(axis=0)
+        dzs = (los[:, 2] - self.world.table_z_mm).tolist()
+        lbs = self._candidates(los, his).tolist() if self._names else None
         unsure: set[str] = set()  # obstacles a probe part is allowed to touch
-        for part in parts:
-            pd = d * part.follows
-            c0 = part.center(a)
-            box0 = part.aabb(c0)
-            if part.reference == "tip":
-                np.minimum(probe_lo, box0[0], out=probe_lo)
-                np.maximum(probe_hi, box0[1], out=probe_hi)
-            lo = np.minimum(box0[0], box0[0] + pd)
-            hi = np.maximum(box0[1], box0[1] + pd)
+        for k, part in enumerate(parts):
+            pd = pds[k]
+            c0 = starts[k]
             if TABLE not in part.ignore and not (skip and skip(TABLE, part.name)):
-                dz = self._table_distance(float(lo[2]))
+                dz = dzs[k]
                 if dz <= 0:
                     touches.append((TABLE, part, None))
                 elif dz < table_best[0]:
                     table_best = (dz, part)
-            if not self._names:
+            if lbs is None:
                 continue
-            lb = self._candidates(lo, hi)
-            for i in np.flatnonzero(lb < limit):
+            for i, lb_i in enumerate(lbs[k]):
+                if lb_i >= limit:
+                    continue
                 ob = self._obstacles[self._names[i]]
                 if ob.name in part.ignore or (skip and skip(ob.name, part.name)):
                     if part.reference == "tip":
                         unsure.add(ob.name)
                     continue
                 pre = False
-                if lb[i] <= 0.0:
+                if lb_i <= 0.0:
                     if not clearance and m0 > 0.0:
                         if self._apart(part, c0, pd, m0, ob):
                             # at least clearance_mm away: no contact, not even a warning
@@ -976,7 +1006,7 @@ class Engine:
                         touched.add(ob.name)
                         continue
                     overlap.append((part, ob, c0))
-                near.append((float(lb[i]), part, (c0, pd), ob, pre))
+                near.append((lb_i, part, (c0, pd), ob, pre))
         if not touches:
             # no surface contact: the (joined) probe is wholly inside or outside
             for part, ob in _inside_pairs(overlap, a, (probe_lo, probe_hi), unsure=unsure):
@@ -1445,6 +1475,6 @@ def _norm(v: np.ndarray) -> float:
 
 def _point(value: Any, name: str) -> np.ndarray:
     arr = np.asarray(value, dtype=np.float64).reshape(-1)
-    if arr.shape != (3,) or not np.all(np.isfinite(arr)):
+    if arr.shape != (3,) or not all(map(math.isfinite, arr.tolist())):
         raise ValueError(f"{name} must be 3 finite numbers, got {value!r}")
     return arr
