@@ -289,12 +289,19 @@ class _Shapes:
         length = math.sqrt(ax * ax + ay * ay + az * az)
         if length == 0.0:
             return self.sphere(role, name, k, p0, r)
+        return self._capsule_at(role, name, k, r, length,
+                                _quat_z(ax / length, ay / length, az / length),
+                                x0 + 0.5 * ax, y0 + 0.5 * ay, z0 + 0.5 * az)
+
+    def _capsule_at(self, role: str, name: str, k: int, r: float, length: float,
+                    q: tuple[float, float, float, float], x: float, y: float, z: float) -> Any:
+        """A capsule of radius ``r``, segment ``length``, rotation ``q``, centre (x, y, z)."""
         geom, obj = self._slot(("capsule", role, name, k))
         geom.radius = r
         geom.lz = length
         geom.computeLocalAABB()
-        obj.setQuatRotation(_quat_z(ax / length, ay / length, az / length))
-        obj.setTranslation(np.array([x0 + 0.5 * ax, y0 + 0.5 * ay, z0 + 0.5 * az]))
+        obj.setQuatRotation(q)
+        obj.setTranslation(np.array([x, y, z]))
         return obj
 
     def cylinder(self, role: str, name: str, k: int, rotation: np.ndarray, c: np.ndarray,
@@ -327,16 +334,32 @@ class _Shapes:
         on its edges.  The edge ``[p0, p0 + d]`` is left out unless ``start_edge``: for
         a stylus it lies inside the tip's own sweep (the tip's radius is at least ``r``).
         """
-        axis = p1 - p0
-        n = _cross(axis, d)
-        out = [self.capsule(role, name, 0, p0, p1, r),
-               self.capsule(role, name, 1, p0 + d, p1 + d, r),
-               self.capsule(role, name, 2, p1, p1 + d, r)]
+        x0, y0, z0 = p0.tolist()
+        x1, y1, z1 = p1.tolist()
+        dx, dy, dz = d.tolist()
+        ax, ay, az = x1 - x0, y1 - y0, z1 - z0
+        la = math.sqrt(ax * ax + ay * ay + az * az)
+        ld = math.sqrt(dx * dx + dy * dy + dz * dz)
+        if la == 0.0 or ld == 0.0:  # a ball, or no move: no parallelogram
+            out = [self.capsule(role, name, 0, p0, p1, r),
+                   self.capsule(role, name, 1, p0, p0 + d, r)]
+            return out
+        # plain floats: these are built several times per query
+        qa = _quat_z(ax / la, ay / la, az / la)
+        qd = _quat_z(dx / ld, dy / ld, dz / ld)
+        mx, my, mz = x0 + 0.5 * ax, y0 + 0.5 * ay, z0 + 0.5 * az
+        out = [self._capsule_at(role, name, 0, r, la, qa, mx, my, mz),
+               self._capsule_at(role, name, 1, r, la, qa, mx + dx, my + dy, mz + dz),
+               self._capsule_at(role, name, 2, r, ld, qd, x1 + 0.5 * dx, y1 + 0.5 * dy,
+                                z1 + 0.5 * dz)]
         if start_edge:
-            out.append(self.capsule(role, name, 3, p0, p0 + d, r))
-        nn = _norm(n)
+            out.append(self._capsule_at(role, name, 3, r, ld, qd, x0 + 0.5 * dx,
+                                        y0 + 0.5 * dy, z0 + 0.5 * dz))
+        nx, ny, nz = ay * dz - az * dy, az * dx - ax * dz, ax * dy - ay * dx  # axis x d
+        nn = math.sqrt(nx * nx + ny * ny + nz * nz)
         if nn > 1e-12:
-            v = p0 + _SLAB_COEF @ np.array([axis, d, n * (r / nn)])
+            f = r / nn
+            v = p0 + _SLAB_COEF @ np.array([[ax, ay, az], [dx, dy, dz], [nx * f, ny * f, nz * f]])
             out.append(fcl.CollisionObject(fcl.Convex(v, len(_SLAB.faces), _SLAB_FACES)))
         return out
 
