@@ -770,7 +770,7 @@ class Engine:
         pending: list[tuple[float, int, int]] = []  # (lower bound, part, obstacle)
         overlap: list[tuple[_Part, Any, np.ndarray]] = []
         touched: set[str] = set()
-        table_pairs: list[PairClearance] = []
+        table_parts: list[tuple[float, int]] = []  # (distance to the table, part)
         centres = tip * lay.follows + lay.offsets
         los, his = centres - lay.extents, centres + lay.extents
         probe_lo, probe_hi = los[lay.tip].min(axis=0), his[lay.tip].max(axis=0)
@@ -785,10 +785,7 @@ class Engine:
                 if dz <= 0:
                     contacts.append(PairClearance(TABLE, part.name, 0.0, True))
                 else:
-                    lowest = self._lowest_point(part, c)
-                    table_pairs.append(PairClearance(
-                        TABLE, part.name, dz, False,
-                        np.array([lowest[0], lowest[1], table_z]), lowest))
+                    table_parts.append((dz, k))
             if lbs is None:
                 continue
             for i, lb_i in enumerate(lbs[k]):
@@ -807,12 +804,17 @@ class Engine:
         for part, ob in _inside_pairs(overlap, tip, (probe_lo, probe_hi), skip_tip_of=touched):
             contacts.append(PairClearance(ob.name, part.name, 0.0, True))
         pending.sort(key=lambda x: x[0])
-        best = min((p.distance_mm for p in table_pairs), default=math.inf)
-        pairs: list[PairClearance] = list(p for p in table_pairs if p.distance_mm < within)
+        best = min((dz for dz, _ in table_parts), default=math.inf)
+        pairs: list[PairClearance] = []
         closest: Closest | None = None
-        for p in table_pairs:
-            if p.distance_mm == best and p.point_mm is not None and p.probe_point_mm is not None:
-                closest = Closest(TABLE, p.probe_part, best, p.point_mm, p.probe_point_mm)
+        for dz, k in table_parts:  # nearest points only where they are reported
+            if dz < within or dz == best:
+                lowest = self._lowest_point(parts[k], centres[k])
+                on_table = np.array([lowest[0], lowest[1], table_z])
+                if dz < within:
+                    pairs.append(PairClearance(TABLE, parts[k].name, dz, False, on_table, lowest))
+                if dz == best:
+                    closest = Closest(TABLE, parts[k].name, best, on_table, lowest)
         for lb_i, k, i in pending:
             part = parts[k]
             bound = max(best, within)
