@@ -7,10 +7,9 @@ camera with open3d's ``RaycastingScene`` by :class:`ExpectedView`).  Inside the
 known objects' silhouettes the reference may be replaced by their learned
 appearance (:meth:`ObstacleDetector.learn`, from a frame right after their
 poses changed), so that an unknown object put on a fixture is seen; only a
-band along their outlines (pose error) stays skipped, and a region next to
-skipped blocks is grown into them (what they hide cannot be ruled out).  The
-comparison runs on an image downsampled by ``factor`` (area averaging, which
-also averages the noise down):
+band along their outlines (pose error) stays skipped.  The comparison runs on
+an image downsampled by ``factor`` (area averaging, which also averages the
+noise down):
 
 1. gain-normalise (the ratio of the medians over unmasked pixels, so a global
    exposure change is not an obstacle), absolute difference;
@@ -21,19 +20,57 @@ also averages the noise down):
    threshold, at least 3 sigma: the partly covered blocks along an outline);
    connected components, small ones dropped.
 
-Each region becomes a conservative volume: everything on the rays through the
-region between the table plane and ``max_height_mm``.  The region is dilated by
-``margin_blocks`` blocks, the outer corners of its boundary blocks are undistorted through the
-camera model, their 2-D convex hull (in normalized coordinates, where the
-region's rays form a convex cone over it) is intersected with the two planes, and
-the convex hull of those points is the obstacle: the exact cone-slab
-intersection over a superset of the region, so it is never smaller than what
-the camera cannot rule out.  (When the camera is lower than ``max_height_mm``
-the apex of the cone, the camera centre, replaces the top cut.)
+The volume of a region
+----------------------
+Its *footprint* ``F`` is a set of blocks: the changed region, the masked blocks
+it may continue behind (the connected components of the known-world mask that
+touch it, limited to ``hidden_extent_mm`` from the region: what a mask hides
+cannot be ruled out, however far the mask reaches), grown by ``margin_blocks``
+(the partly covered blocks at a sharp corner differ too little to detect), with
+its holes filled.  Along the ray through each block corner (depth ``z`` = the
+camera-frame z, the ray ``z (x, y, 1)`` in normalized coordinates) the volume
+is one interval ``[near, far]``:
+
+* ``far`` is the nearest known surface: the table plane, or the first known
+  object the ray meets (:class:`KnownSurfaces` ``static``); the unknown thing
+  is in front of it, so the volume ends there.  The object's depth is the
+  maximum over the 3 x 3 corners around (infinite if one of them misses it),
+  which keeps this conservative at its silhouette (a block whose corners all
+  meet a fixture may still see past its edge);
+* ``near`` is where the ray comes down to ``max_height_mm`` (the camera centre
+  when the camera is lower), unless the ray meets a *moving* part (machine,
+  probe: ``KnownSurfaces.moving``) before ``far``: then ``near`` is the ray's
+  last exit from those parts, each grown by ``g = gap_mm + 1.5`` blocks (at
+  the part's depth).  Behind a part the camera rules out nothing down to the
+  far surface; the part's own space is known to be the part's; and in front of
+  a part nothing can be told from the part, so the space between the camera
+  and a part, along the rays that meet its grown shape, is not counted (an
+  unknown thing there that also shows beside the part is in the obstacle where
+  it shows).  The growth keeps the obstacle at least ``gap_mm`` from the part
+  wherever the corner sampling could cut across the part's outline (the part's
+  silhouette is 1.5 blocks inside the grown one, more than a block's diagonal),
+  so an obstacle next to the probe never swallows it: the probe is not
+  "in contact" with an obstacle built around it, and the monitor can let it
+  move away (see :class:`KnownSurfaces`).
+
+The obstacle is the union of those ray segments: a closed mesh made of the
+``near`` sheet, the ``far`` sheet (two triangles per footprint block on its
+four corner rays each) and walls along the footprint's outline
+(:func:`ray_interval_mesh`).  Between two corner rays the sheets are planar;
+no sheet crosses another (corner rays share the camera centre and
+``near <= far`` on each), so the mesh is watertight and not self-intersecting.
+Where ``near`` would pass ``far`` (a ray behind a part that rests on a known
+surface) the interval is empty and both sheets meet there.
+
+Without :class:`KnownSurfaces` the volume is every ray segment through the
+footprint between the table and ``max_height_mm``, as before, but no longer
+its convex hull: a region's footprint is kept as it is (an L-shaped region is an
+L-shaped obstacle).
 """
 
 from __future__ import annotations
 
+import hashlib
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 from typing import Any
@@ -45,6 +82,9 @@ import trimesh
 from cmmvision.camera import Camera
 from cmmvision.frames import RigidTransform
 
+Item = tuple[Any, trimesh.Trimesh, RigidTransform]
+"""A known item: a stable key, its mesh in its own frame, and its ``object2cmm``."""
+
 
 @dataclass(frozen=True)
 class UnknownRegion:
@@ -53,7 +93,9 @@ class UnknownRegion:
     Attributes
     ----------
     hull_vertices_mm : ndarray, shape (N, 3), mm
-        Vertices of the convex obstacle in CMM coordinates.
+        Vertices of the obstacle in CMM coordinates: of its closed mesh when
+        ``faces`` is given, otherwise points whose convex hull is the obstacle
+        (a point-cloud region).
     aabb_mm : ndarray, shape (2, 3), mm
         ``[min, max]`` corners of its axis-aligned box.
     pixels : int
@@ -61,8 +103,11 @@ class UnknownRegion:
     bbox_px : tuple of int
         ``(x0, y0, x1, y1)`` of the region in the frame, px (exclusive max).
     outline_px : ndarray, shape (M, 2), px
-        The convex outline whose rays bound the volume, in captured-image pixels (for
-        drawing); empty for point-cloud regions.
+        The convex outline of the footprint whose rays bound the volume, in
+        captured-image pixels (for drawing); empty for point-cloud regions.
+    faces : ndarray, shape (K, 3), int, optional
+        Triangles of the obstacle's closed (watertight, possibly non-convex)
+        mesh over ``hull_vertices_mm``; None for a convex hull.
     """
 
     hull_vertices_mm: np.ndarray
@@ -70,40 +115,141 @@ class UnknownRegion:
     pixels: int
     bbox_px: tuple[int, int, int, int]
     outline_px: np.ndarray = field(default_factory=lambda: np.zeros((0, 2)), repr=False)
+    faces: np.ndarray | None = field(default=None, repr=False)
 
     def mesh(self) -> trimesh.Trimesh:
-        """The obstacle as a closed convex mesh in CMM coordinates (for ``World.add_obstacle``)."""
-        return trimesh.convex.convex_hull(self.hull_vertices_mm)
+        """The obstacle as a closed mesh in CMM coordinates (for ``World.add_obstacle``)."""
+        if self.faces is None:
+            return trimesh.convex.convex_hull(self.hull_vertices_mm)
+        return trimesh.Trimesh(self.hull_vertices_mm, self.faces, process=False)
 
-    def contains(self, points_mm: Any, tol_mm: float = 1e-6) -> np.ndarray:
-        """Whether points lie inside the obstacle (within ``tol_mm``), shape (N,) bool."""
-        from scipy.spatial import ConvexHull
+    @property
+    def volume_mm3(self) -> float:
+        """Volume of the obstacle, mm^3."""
+        return float(self.mesh().volume)
 
+    def contains(self, points_mm: Any, tol_mm: float = 1e-3) -> np.ndarray:
+        """Whether points lie inside the obstacle (or within ``tol_mm`` of it), shape (N,) bool.
+
+        A convex hull is tested on its face planes; a mesh by open3d's signed
+        distance (float32: points on the surface are within ``tol_mm``).
+        """
         pts = np.asarray(points_mm, dtype=np.float64).reshape(-1, 3)
-        hull = ConvexHull(self.hull_vertices_mm)
-        eq = hull.equations  # a . x + b <= 0 inside, with |a| = 1
-        return np.all(pts @ eq[:, :3].T + eq[:, 3] <= tol_mm, axis=1)
+        if self.faces is None:
+            from scipy.spatial import ConvexHull
+
+            hull = ConvexHull(self.hull_vertices_mm)
+            eq = hull.equations  # a . x + b <= 0 inside, with |a| = 1
+            return np.all(pts @ eq[:, :3].T + eq[:, 3] <= tol_mm, axis=1)
+        o3d = _open3d()
+        scene = o3d.t.geometry.RaycastingScene()
+        # in float32 around the points' centre, to keep the rounding small
+        c = self.hull_vertices_mm.mean(axis=0)
+        scene.add_triangles(
+            o3d.core.Tensor((self.hull_vertices_mm - c).astype(np.float32)),
+            o3d.core.Tensor(np.asarray(self.faces, dtype=np.uint32)))
+        sd = scene.compute_signed_distance(o3d.core.Tensor((pts - c).astype(np.float32)))
+        return np.asarray(sd.numpy(), dtype=np.float64) <= tol_mm
 
     def to_json(self) -> dict[str, Any]:
         """The ``unknown`` entry of FORMATS.md section 9."""
         return {"aabb_mm": (np.round(self.aabb_mm, 3) + 0.0).tolist(), "pixels": int(self.pixels)}
 
 
-def _block_grid(camera: Camera, factor: int) -> tuple[np.ndarray, np.ndarray]:
-    hs, ws = camera.height // factor, camera.width // factor
-    v, u = np.mgrid[0:hs, 0:ws].astype(np.float64)
-    # Centre of a factor x factor block of full-resolution pixels.
-    return u * factor + (factor - 1) / 2.0, v * factor + (factor - 1) / 2.0
+def _grid_ranges(nxy: np.ndarray) -> tuple[np.ndarray, ...]:
+    """Per column the x range and per row the y range of a grid of normalized coordinates."""
+    return (nxy[..., 0].min(axis=0), nxy[..., 0].max(axis=0),
+            nxy[..., 1].min(axis=1), nxy[..., 1].max(axis=1))
+
+
+def _clip_box(cam_pts: np.ndarray, near: float = 1.0) -> np.ndarray:
+    """The part of a box (its 8 corners, camera frame) in front of ``z = near``: its
+    corners there plus its edges' crossings of the plane (convex, so its projection
+    is the hull of those points)."""
+    if not np.any(cam_pts[:, 2] <= near):
+        return cam_pts
+    idx = np.arange(8)
+    edges = [(a, b) for a in idx for b in idx if a < b and bin(a ^ b).count("1") == 1]
+    cross = []
+    for a, b in edges:
+        za, zb = cam_pts[a, 2], cam_pts[b, 2]
+        if (za - near) * (zb - near) < 0:
+            t = (near - za) / (zb - za)
+            cross.append(cam_pts[a] + t * (cam_pts[b] - cam_pts[a]))
+    return np.vstack([cam_pts[cam_pts[:, 2] > near], *cross])
+
+
+def _box_corners(lo: np.ndarray, hi: np.ndarray) -> np.ndarray:
+    return np.array([[x, y, z] for x in (lo[0], hi[0]) for y in (lo[1], hi[1])
+                     for z in (lo[2], hi[2])])
+
+
+_ICO = np.asarray(trimesh.creation.icosahedron().vertices, dtype=np.float64)
+_ICO /= np.linalg.norm(_ICO, axis=1, keepdims=True)
+_ICO_INRADIUS = 0.794654472291766  # inradius / circumradius of the icosahedron
+
+
+def grown_hull(mesh: trimesh.Trimesh, grow_mm: float) -> trimesh.Trimesh:
+    """A convex mesh containing every point within ``grow_mm`` of ``mesh``'s convex hull.
+
+    The Minkowski sum of the hull's vertices with an icosahedron whose inscribed
+    sphere has radius ``grow_mm`` (its vertices at ``grow_mm / 0.7947``) contains
+    the hull grown by a ball of that radius.
+    """
+    v = np.asarray(mesh.vertices, dtype=np.float64)
+    try:
+        v = np.asarray(mesh.convex_hull.vertices, dtype=np.float64)
+    except Exception:  # a flat mesh: its vertices will do
+        pass
+    pts = (v[:, None, :] + (grow_mm / _ICO_INRADIUS) * _ICO[None, :, :]).reshape(-1, 3)
+    return trimesh.convex.convex_hull(pts)
+
+
+class _RayGrid:
+    """The viewing rays through the block corners of a ``factor`` grid, filled on demand.
+
+    Corner ``(i, j)`` is the top-left corner of block ``(i, j)``: full-resolution
+    pixel ``(j f - 0.5, i f - 0.5)``.  Rays are in the camera frame with ``z = 1``
+    (normalized coordinates), so a point at depth ``z`` is ``z * ray``.
+    """
+
+    def __init__(self, camera: Camera, factor: int, *, full: bool = False) -> None:
+        self.camera = camera
+        self.factor = int(factor)
+        self.shape = (camera.height // self.factor + 1, camera.width // self.factor + 1)
+        self._xy = np.full((*self.shape, 2), np.nan)
+        self._done = np.zeros(self.shape, dtype=bool)
+        if full:
+            self._fill(0, 0, *self.shape)
+
+    def _fill(self, i0: int, j0: int, i1: int, j1: int) -> None:
+        todo = ~self._done[i0:i1, j0:j1]
+        if not todo.any():
+            return
+        ii, jj = np.nonzero(todo)
+        ii, jj = ii + i0, jj + j0
+        f = self.factor
+        px = np.column_stack([jj * f - 0.5, ii * f - 0.5]).astype(np.float64)
+        self._xy[ii, jj] = self.camera.undistort_points(px)
+        self._done[ii, jj] = True
+
+    def rays(self, i0: int, j0: int, i1: int, j1: int) -> np.ndarray:
+        """Rays of corners ``[i0, i1) x [j0, j1)``, shape (i1 - i0, j1 - j0, 3), z = 1."""
+        self._fill(i0, j0, i1, j1)
+        xy = self._xy[i0:i1, j0:j1]
+        return np.concatenate([xy, np.ones((*xy.shape[:2], 1))], axis=2)
 
 
 class ExpectedView:
-    """Which (downsampled) pixels the known world covers, by ray casting.
+    """Which (downsampled) pixels the known world covers, and how deep, by ray casting.
 
     Each known item (an object, a machine part) is ray cast on its own, in its
     own frame: its open3d ``RaycastingScene`` is built once, and when it moves only
     the rays inside its projected bounding box are transformed into its frame and
     cast again.  Items that did not move keep their last mask, so a moving
     machine costs a few hundred rays per part per frame, not a full re-render.
+    :meth:`spans` casts the rays through the block corners of a region against
+    items (for the near and far limits of an unknown obstacle).
 
     Parameters
     ----------
@@ -117,27 +263,92 @@ class ExpectedView:
         self.camera = camera
         self.cmm2camera = cmm2camera
         self.factor = int(factor)
-        u, v = _block_grid(camera, self.factor)
-        self.shape = u.shape
-        self._rays = camera.rays(np.column_stack([u.ravel(), v.ravel()])).reshape(
-            (*self.shape, 3))
-        nxy = self._rays[..., :2] / self._rays[..., 2:3]
-        self._ranges = (nxy[..., 0].min(axis=0), nxy[..., 0].max(axis=0),
-                        nxy[..., 1].min(axis=1), nxy[..., 1].max(axis=1))
+        self.shape = (camera.height // self.factor, camera.width // self.factor)
+        self.corners = _RayGrid(camera, self.factor, full=True)
+        hs, ws = self.shape
+        c = self.corners.rays(0, 0, hs + 1, ws + 1)
+        # A block's centre ray: the mean of its corners' normalized coordinates (the
+        # distortion is smooth over a block; the error is far below a pixel).
+        mid = 0.25 * (c[:-1, :-1] + c[:-1, 1:] + c[1:, :-1] + c[1:, 1:])
+        self._rays = mid / np.linalg.norm(mid, axis=2, keepdims=True)
+        self._ranges = _grid_ranges(mid[..., :2])
+        self._vranges = _grid_ranges(c[..., :2])
         self._camera2cmm = cmm2camera.inverse()
         self._scenes: dict[Any, tuple[Any, Any]] = {}  # key -> (mesh, RaycastingScene)
+        self._grown: dict[tuple[str, float], tuple[trimesh.Trimesh, Any]] = {}
         self._parts: dict[Any, tuple[bytes, tuple[int, int], np.ndarray]] = {}
+
+    @staticmethod
+    def _new_scene(mesh: trimesh.Trimesh) -> Any:
+        o3d = _open3d()
+        scene = o3d.t.geometry.RaycastingScene()
+        scene.add_triangles(o3d.core.Tensor(np.asarray(mesh.vertices, dtype=np.float32)),
+                            o3d.core.Tensor(np.asarray(mesh.faces, dtype=np.uint32)))
+        return scene
 
     def _scene(self, key: Any, mesh: trimesh.Trimesh) -> Any:
         held = self._scenes.get(key)
         if held is not None and held[0] is mesh:
             return held[1]
-        o3d = _open3d()
-        scene = o3d.t.geometry.RaycastingScene()
-        scene.add_triangles(o3d.core.Tensor(np.asarray(mesh.vertices, dtype=np.float32)),
-                            o3d.core.Tensor(np.asarray(mesh.faces, dtype=np.uint32)))
+        scene = self._new_scene(mesh)
         self._scenes[key] = (mesh, scene)
         return scene
+
+    def _grown_scene(self, mesh: trimesh.Trimesh, grow_mm: float
+                     ) -> tuple[trimesh.Trimesh, Any, np.ndarray]:
+        """The grown hull of ``mesh`` and its scene, in a frame at ``mesh``'s first vertex.
+
+        Cached by shape (the vertices relative to the first one, and the faces), so a
+        mesh that only moves by a translation (the probe, re-made at each position)
+        is grown once.  Returns the grown mesh, its scene and the anchor (the first
+        vertex, in the mesh's frame).
+        """
+        v = np.asarray(mesh.vertices, dtype=np.float64)
+        anchor = v[0].copy()
+        h = hashlib.blake2b(np.round(v - anchor, 6).tobytes(), digest_size=16)
+        h.update(np.asarray(mesh.faces, dtype=np.int64).tobytes())
+        key = (h.hexdigest(), grow_mm)
+        held = self._grown.get(key)
+        if held is None:
+            grown = grown_hull(trimesh.Trimesh(v - anchor, mesh.faces, process=False), grow_mm)
+            if len(self._grown) >= 64:
+                self._grown.clear()
+            held = (grown, self._new_scene(grown))
+            self._grown[key] = held
+        return held[0], held[1], anchor
+
+    def _rect(self, lo: np.ndarray, hi: np.ndarray, pose: RigidTransform,
+              ranges: tuple[np.ndarray, ...]) -> tuple[int, int, int, int]:
+        """Rows and columns ``(i0, i1, j0, j1)`` of a grid that a box may cover.
+
+        The (clipped, convex) box projects into the bounding rectangle of its
+        vertices in normalized coordinates: exact, whatever the distortion; grown
+        by 2 blocks, and taken as candidate columns by their x range and rows by
+        their y range (a superset).
+        """
+        cam_pts = (self.cmm2camera @ pose).apply(_box_corners(lo, hi))
+        if np.all(cam_pts[:, 2] <= 0):
+            return 0, 0, 0, 0
+        cam_pts = _clip_box(cam_pts)
+        if len(cam_pts) == 0:
+            return 0, 0, 0, 0
+        xy = cam_pts[:, :2] / cam_pts[:, 2:3]
+        grow = 2.0 * self.factor / self.camera.focal_px
+        lo_xy, hi_xy = xy.min(axis=0) - grow, xy.max(axis=0) + grow
+        cx0, cx1, ry0, ry1 = ranges
+        cols = np.nonzero((cx1 >= lo_xy[0]) & (cx0 <= hi_xy[0]))[0]
+        rows = np.nonzero((ry1 >= lo_xy[1]) & (ry0 <= hi_xy[1]))[0]
+        if len(rows) == 0 or len(cols) == 0:  # the item is outside the view
+            return 0, 0, 0, 0
+        return int(rows[0]), int(rows[-1]) + 1, int(cols[0]), int(cols[-1]) + 1
+
+    def _cast(self, scene: Any, origin: np.ndarray, dirs: np.ndarray) -> np.ndarray:
+        rays = np.empty((len(dirs), 6), dtype=np.float32)
+        rays[:, :3] = origin
+        rays[:, 3:] = dirs
+        o3d = _open3d()
+        return np.asarray(scene.cast_rays(o3d.core.Tensor(rays))["t_hit"].numpy(),
+                          dtype=np.float64)
 
     def _part(self, key: Any, mesh: trimesh.Trimesh,
               pose: RigidTransform) -> tuple[tuple[int, int], np.ndarray]:
@@ -145,61 +356,21 @@ class ExpectedView:
         held = self._parts.get(key)
         if held is not None and held[0] == stamp:
             return held[1], held[2]
-        f = self.factor
-        hs, ws = self.shape
         lo, hi = np.asarray(mesh.bounds[0], float), np.asarray(mesh.bounds[1], float)
-        corners = np.array([[x, y, z] for x in (lo[0], hi[0]) for y in (lo[1], hi[1])
-                            for z in (lo[2], hi[2])])
-        cam_pts = (self.cmm2camera @ pose).apply(corners)
-        if np.all(cam_pts[:, 2] <= 0):
-            origin, sub = (0, 0), np.zeros((0, 0), dtype=bool)
-            self._parts[key] = (stamp, origin, sub)
-            return origin, sub
-        near = 1.0  # mm: keep the part of the box in front of the camera
-        if np.any(cam_pts[:, 2] <= near):
-            # clip the box at z = near: its corners in front plus its edges' crossings
-            idx = np.arange(8)
-            edges = [(a, b) for a in idx for b in idx if a < b and bin(a ^ b).count("1") == 1]
-            cross = []
-            for a, b in edges:
-                za, zb = cam_pts[a, 2], cam_pts[b, 2]
-                if (za - near) * (zb - near) < 0:
-                    t = (near - za) / (zb - za)
-                    cross.append(cam_pts[a] + t * (cam_pts[b] - cam_pts[a]))
-            cam_pts = np.vstack([cam_pts[cam_pts[:, 2] > near], *cross])
-        if len(cam_pts) == 0:
-            i0, j0, i1, j1 = 0, 0, 0, 0
-        else:
-            # The (clipped, convex) box projects into the bounding rectangle of its
-            # vertices in normalized coordinates: exact, whatever the distortion.
-            xy = cam_pts[:, :2] / cam_pts[:, 2:3]
-            grow = 2.0 * f / self.camera.focal_px
-            lo_xy, hi_xy = xy.min(axis=0) - grow, xy.max(axis=0) + grow
-            # candidate columns by their x range, rows by their y range (a superset)
-            cx0, cx1, ry0, ry1 = self._ranges
-            cols = np.nonzero((cx1 >= lo_xy[0]) & (cx0 <= hi_xy[0]))[0]
-            rows = np.nonzero((ry1 >= lo_xy[1]) & (ry0 <= hi_xy[1]))[0]
-            if len(rows) == 0 or len(cols) == 0:  # the item is outside the view
-                i0, j0, i1, j1 = 0, 0, 0, 0
-            else:
-                i0, i1, j0, j1 = int(rows[0]), int(rows[-1]) + 1, int(cols[0]), int(cols[-1]) + 1
+        i0, i1, j0, j1 = self._rect(lo, hi, pose, self._ranges)
         if i1 <= i0 or j1 <= j0:
             origin, sub = (0, 0), np.zeros((0, 0), dtype=bool)
             self._parts[key] = (stamp, origin, sub)
             return origin, sub
         dirs = self._rays[i0:i1, j0:j1].reshape(-1, 3)
         cam2local = pose.inverse() @ self._camera2cmm
-        rays = np.empty((len(dirs), 6), dtype=np.float32)
-        rays[:, :3] = cam2local.translation
-        rays[:, 3:] = dirs @ cam2local.rotation.T
-        o3d = _open3d()
-        hit = self._scene(key, mesh).cast_rays(o3d.core.Tensor(rays))
-        sub = np.isfinite(hit["t_hit"].numpy()).reshape(i1 - i0, j1 - j0)
+        t = self._cast(self._scene(key, mesh), cam2local.translation,
+                       dirs @ cam2local.rotation.T)
+        sub = np.isfinite(t).reshape(i1 - i0, j1 - j0)
         self._parts[key] = (stamp, (i0, j0), sub)
         return (i0, j0), sub
 
-    def mask_items(self, items: Sequence[tuple[Any, trimesh.Trimesh, RigidTransform]], *,
-                   dilate_blocks: int = 1) -> np.ndarray:
+    def mask_items(self, items: Sequence[Item], *, dilate_blocks: int = 1) -> np.ndarray:
         """Blocks whose centre ray meets a known item, dilated; shape (H / f, W / f) bool.
 
         Parameters
@@ -219,18 +390,208 @@ class ExpectedView:
             out = cv2.dilate(out.astype(np.uint8), np.ones((k, k), np.uint8)).astype(bool)
         return out
 
+    def spans(self, items: Sequence[Item], rect: tuple[int, int, int, int], *,
+              gap_mm: float | None = None) -> tuple[np.ndarray, np.ndarray]:
+        """Where the rays through block corners enter and leave known items.
+
+        Parameters
+        ----------
+        items : sequence of (key, mesh, pose)
+        rect : (i0, j0, i1, j1)
+            Corners ``[i0, i1) x [j0, j1)`` of the corner grid (shape ``(H / f + 1,
+            W / f + 1)``).
+        gap_mm : float, optional
+            Grow each item first by ``g = gap_mm + 1.5 f z / focal_px`` (its
+            convex hull, :func:`grown_hull`; ``z`` the item's farthest depth, so
+            its outline moves out by 1.5 blocks at least), and find exits too.
+
+        Returns
+        -------
+        entry, exit : ndarray, shape (i1 - i0, j1 - j0)
+            Depth (camera z, mm) of the nearest entry into any item (inf where no
+            ray meets one) and of the farthest exit (-inf; only with ``gap_mm``:
+            reversed rays from beyond the item, so the last exit of each item).
+        """
+        i0, j0, i1, j1 = rect
+        entry = np.full((i1 - i0, j1 - j0), np.inf)
+        leave = np.full_like(entry, -np.inf)
+        if i1 <= i0 or j1 <= j0:
+            return entry, leave
+        f = self.factor
+        for key, mesh, pose in items:
+            if gap_mm is None:
+                scene = self._scene(key, mesh)
+                lo, hi = np.asarray(mesh.bounds[0], float), np.asarray(mesh.bounds[1], float)
+            else:
+                z = (self.cmm2camera @ pose).apply(
+                    _box_corners(*np.asarray(mesh.bounds, float)))[:, 2]
+                g = gap_mm + 1.5 * f * max(float(z.max()), 1.0) / self.camera.focal_px
+                g = float(np.ceil(2.0 * g) / 2.0)  # half-mm steps: cached while it stands
+                grown, scene, anchor = self._grown_scene(mesh, g)
+                pose = pose @ RigidTransform(np.eye(3), anchor)
+                lo, hi = np.asarray(grown.bounds[0], float), np.asarray(grown.bounds[1], float)
+            obj2cam = self.cmm2camera @ pose
+            r0, r1, c0, c1 = self._rect(lo, hi, pose, self._vranges)
+            a0, a1, b0, b1 = max(r0, i0), min(r1, i1), max(c0, j0), min(c1, j1)
+            if a1 <= a0 or b1 <= b0:
+                continue
+            cam = self.corners.rays(a0, b0, a1, b1).reshape(-1, 3)
+            cam2local = obj2cam.inverse()
+            d = cam @ cam2local.rotation.T
+            o = cam2local.translation
+            t_in = self._cast(scene, o, d)
+            sl = (slice(a0 - i0, a1 - i0), slice(b0 - j0, b1 - j0))
+            shape = (a1 - a0, b1 - b0)
+            entry[sl] = np.minimum(entry[sl], t_in.reshape(shape))
+            if gap_mm is not None:
+                far = obj2cam.apply(_box_corners(lo, hi))[:, 2].max() + 1.0
+                t_back = self._cast(scene, o + far * d, -d)
+                out = np.where(np.isfinite(t_in) & np.isfinite(t_back), far - t_back, -np.inf)
+                leave[sl] = np.maximum(leave[sl], out.reshape(shape))
+        return entry, leave
+
     def retain(self, keys: Any) -> None:
         """Forget the cached items whose keys are not in ``keys``."""
         keep = set(keys)
         for k in [k for k in self._parts if k not in keep]:
             del self._parts[k]
-            self._scenes.pop(k, None)
+        for k in [k for k in self._scenes if k not in keep]:
+            del self._scenes[k]
 
     def mask(self, meshes_cmm: Sequence[trimesh.Trimesh], *, dilate_blocks: int = 1) -> np.ndarray:
         """:meth:`mask_items` for meshes already in CMM coordinates."""
         ident = RigidTransform.identity()
         return self.mask_items([(("mesh", i), m, ident) for i, m in enumerate(meshes_cmm)],
                                dilate_blocks=dilate_blocks)
+
+
+@dataclass(frozen=True)
+class KnownSurfaces:
+    """The known world along the camera rays, which bounds an unknown obstacle.
+
+    Attributes
+    ----------
+    view : ExpectedView
+        Casts the rays (and caches the items' scenes).
+    static : sequence of (key, mesh, pose)
+        Known objects at their tracked poses: an obstacle on a ray ends at the
+        first of them the ray meets (or at the table).
+    moving : sequence of (key, mesh, pose)
+        The machine's moving parts and the probe at the current position: an
+        obstacle on a ray that meets one starts behind it (behind all of them),
+        each grown by ``gap_mm`` plus 1.5 blocks.
+    gap_mm : float
+        Least distance kept between an obstacle and a moving part.  It is kept
+        above the monitor's ``stop_mm`` (0.5 mm by default): an obstacle built
+        around the probe does not put the probe "in contact" (a stop that no
+        move away could clear, since every move would start in collision);
+        within ``clearance_mm`` the monitor warns, and the engine still refuses
+        moves toward the obstacle.
+    """
+
+    view: ExpectedView
+    static: Sequence[Item] = ()
+    moving: Sequence[Item] = ()
+    gap_mm: float = 1.0
+
+    def along(self, rect: tuple[int, int, int, int]) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """First static hit, first moving entry and last moving exit (camera z) over ``rect``.
+
+        See :meth:`ExpectedView.spans`.
+        """
+        s, _ = self.view.spans(self.static, rect)
+        m_in, m_out = self.view.spans(self.moving, rect, gap_mm=self.gap_mm)
+        return s, m_in, m_out
+
+
+def _fill_holes(foot: np.ndarray) -> np.ndarray:
+    """``foot`` with its enclosed holes filled (the outer contours drawn solid)."""
+    img = foot.astype(np.uint8)
+    contours, _ = cv2.findContours(img, cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_SIMPLE)
+    out = np.zeros_like(img)
+    cv2.drawContours(out, contours, -1, 1, thickness=cv2.FILLED)
+    return out.astype(bool) | foot
+
+
+def _no_pinches(foot: np.ndarray) -> np.ndarray:
+    """Fill one block of every 2 x 2 window whose two blocks touch only at a corner.
+
+    Such a corner would be shared by four walls (not a manifold mesh); filling a
+    block only grows the footprint (conservative).
+    """
+    f = foot.copy()
+    while True:
+        a, b, c, d = f[:-1, :-1], f[:-1, 1:], f[1:, :-1], f[1:, 1:]
+        p1 = a & d & ~b & ~c
+        p2 = b & c & ~a & ~d
+        if not (p1.any() or p2.any()):
+            return f
+        f[:-1, 1:] |= p1
+        f[:-1, :-1] |= p2
+
+
+def ray_interval_mesh(foot: np.ndarray, near: np.ndarray, far: np.ndarray,
+                      rays_cam: np.ndarray,
+                      camera2cmm: RigidTransform) -> tuple[np.ndarray, np.ndarray]:
+    """The closed mesh of the ray segments ``[near, far]`` over a footprint of blocks.
+
+    Corner ``(i, j)`` of the corner grid carries the ray ``rays_cam[i, j]``
+    (camera frame, z = 1) and an interval of depths; block ``(i, j)`` has corners
+    ``a = (i, j)``, ``b = (i, j + 1)``, ``c = (i + 1, j + 1)``, ``d = (i + 1, j)``.
+    Each footprint block gives two triangles of the near sheet (points
+    ``near * ray``) and two of the far sheet over the same rays, and each side of
+    a block whose neighbour is outside the footprint a wall quad (two
+    triangles) between the sheets along that side's two rays.  Every edge is
+    then shared by exactly two triangles (the footprint must have no blocks that
+    touch only at a corner: :func:`_no_pinches`), with one orientation, flipped
+    if needed so that the signed volume is positive.
+
+    Parameters
+    ----------
+    foot : ndarray, shape (h, w), bool
+    near, far : ndarray, shape (h + 1, w + 1), mm
+        Depths (camera z), ``near <= far``.
+    rays_cam : ndarray, shape (h + 1, w + 1, 3)
+    camera2cmm : RigidTransform
+
+    Returns
+    -------
+    vertices : ndarray, shape (N, 3), mm
+        CMM coordinates, only the vertices the faces use.
+    faces : ndarray, shape (K, 3), int64
+    """
+    h, w = foot.shape
+    width = w + 1
+    n = (h + 1) * width
+    ii, jj = np.nonzero(foot)
+    a = ii * width + jj
+    b, c, d = a + 1, a + width + 1, a + width
+    tris = [np.column_stack([a, b, c]), np.column_stack([a, c, d]),
+            np.column_stack([a, c, b]) + n, np.column_stack([a, d, c]) + n]
+    pad = np.pad(foot, 1)
+    outside = {  # neighbour across each directed side p -> q of the near sheet
+        (0, 1): ~pad[ii, jj + 1],      # a -> b, the block above
+        (1, 2): ~pad[ii + 1, jj + 2],  # b -> c, the block to the right
+        (2, 3): ~pad[ii + 2, jj + 1],  # c -> d, the block below
+        (3, 0): ~pad[ii + 1, jj],      # d -> a, the block to the left
+    }
+    corners = (a, b, c, d)
+    for (pi, qi), out in outside.items():
+        p, q = corners[pi][out], corners[qi][out]
+        tris += [np.column_stack([q, p, p + n]), np.column_stack([q, p + n, q + n])]
+    faces = np.vstack(tris).astype(np.int64)
+    pts = np.vstack([(near[..., None] * rays_cam).reshape(-1, 3),
+                     (far[..., None] * rays_cam).reshape(-1, 3)])
+    used, faces = np.unique(faces, return_inverse=True)
+    faces = faces.reshape(-1, 3)
+    verts = camera2cmm.apply(pts[used])
+    # signed volume (divergence theorem) fixes the orientation
+    v0, v1, v2 = verts[faces[:, 0]], verts[faces[:, 1]], verts[faces[:, 2]]
+    c0 = verts.mean(axis=0)
+    signed = np.einsum("ij,ij->i", v0 - c0, np.cross(v1 - c0, v2 - c0)).sum()
+    if signed < 0:
+        faces = faces[:, ::-1].copy()
+    return verts, faces
 
 
 def downsample(image: np.ndarray, factor: int) -> np.ndarray:
@@ -261,12 +622,13 @@ class ObstacleDetector:
     min_pixels : int
         Smallest region kept, full-resolution pixels.
     margin_blocks : int
-        The region is grown by this many blocks before its volume is taken (the
+        The footprint is grown by this many blocks before its volume is taken (the
         partly covered blocks at a sharp outline corner differ too little to detect).
-    hidden_blocks : int
-        A region next to skipped (known-world) blocks is grown into them by up to
-        this many blocks: an object partly behind a known outline band or a machine
-        part may continue there.
+    hidden_extent_mm : float
+        A region next to skipped (known-world) blocks continues into the connected
+        skipped area (an object partly behind a machine part or a known outline
+        band may continue there), up to this far from the region (measured in
+        blocks of the table at the region's centre); 0 turns the growth off.
     max_height_mm : float
         Top of the volume an obstacle may fill (the scene's ``[tracking] max_height_mm``).
     table_z_mm : float
@@ -284,7 +646,7 @@ class ObstacleDetector:
         noise_k: float = 6.0,
         min_pixels: int = 200,
         margin_blocks: int = 2,
-        hidden_blocks: int = 3,
+        hidden_extent_mm: float = 150.0,
         max_height_mm: float = 300.0,
         table_z_mm: float = 0.0,
     ) -> None:
@@ -294,6 +656,8 @@ class ObstacleDetector:
                 f"reference image is {ref.shape[1]}x{ref.shape[0]}, the camera "
                 f"{camera.width}x{camera.height}"
             )
+        if not hidden_extent_mm >= 0:
+            raise ValueError(f"hidden_extent_mm must be >= 0, got {hidden_extent_mm}")
         self.camera = camera
         self.cmm2camera = cmm2camera
         self.factor = int(factor)
@@ -301,13 +665,14 @@ class ObstacleDetector:
         self.noise_k = float(noise_k)
         self.min_pixels = int(min_pixels)
         self.margin_blocks = int(margin_blocks)
-        self.hidden_blocks = int(hidden_blocks)
+        self.hidden_extent_mm = float(hidden_extent_mm)
         self.max_height_mm = float(max_height_mm)
         self.table_z_mm = float(table_z_mm)
         self._base_ref = downsample(ref, self.factor)
         self._ref = self._base_ref.copy()
         self.learned = np.zeros(self._ref.shape, dtype=bool)
         self._camera2cmm = cmm2camera.inverse()
+        self._corners: _RayGrid | None = None
 
     def _gain(self, img: np.ndarray, sub: np.ndarray) -> float:
         return float(np.median(img[sub])) / max(float(np.median(self._ref[sub])), 1e-6)
@@ -370,8 +735,8 @@ class ObstacleDetector:
         keep[0] = False
         return keep[labels] & valid
 
-    def detect(self, image: np.ndarray,
-               known_mask: np.ndarray | None = None) -> list[UnknownRegion]:
+    def detect(self, image: np.ndarray, known_mask: np.ndarray | None = None,
+               surfaces: KnownSurfaces | None = None) -> list[UnknownRegion]:
         """Regions of ``image`` the reference and the known world do not explain.
 
         Parameters
@@ -379,6 +744,9 @@ class ObstacleDetector:
         image : ndarray, shape (H, W)
         known_mask : ndarray, shape (H / f, W / f), bool, optional
             Blocks covered by the known world (:meth:`ExpectedView.mask`).
+        surfaces : KnownSurfaces, optional
+            The known world's surfaces, which cut the volumes (see the module
+            docstring); without them a volume spans table to ``max_height_mm``.
 
         Returns
         -------
@@ -388,71 +756,155 @@ class ObstacleDetector:
         changed = self.changed_mask(image, known_mask)
         n, labels, stats, _ = cv2.connectedComponentsWithStats(changed.astype(np.uint8),
                                                                connectivity=8)
+        hidden_labels = None
+        if known_mask is not None and self.hidden_extent_mm > 0 and known_mask.any():
+            _, hidden_labels = cv2.connectedComponents(known_mask.astype(np.uint8),
+                                                       connectivity=8)
         f = self.factor
-        regions = []
+        # each region with the masked blocks it may continue behind; regions that
+        # share hidden blocks (an object split by a machine part) are one obstacle
+        groups: list[tuple[np.ndarray, int]] = []
         for lab in range(1, n):
             area = int(stats[lab, cv2.CC_STAT_AREA]) * f * f
             if area < self.min_pixels:
                 continue
             x, y, w, h = (int(stats[lab, k]) for k in (cv2.CC_STAT_LEFT, cv2.CC_STAT_TOP,
                                                         cv2.CC_STAT_WIDTH, cv2.CC_STAT_HEIGHT))
-            if known_mask is not None and self.hidden_blocks > 0:
-                # What the skipped blocks next to the region hide cannot be ruled out:
-                # grow the region into them, up to hidden_blocks.
-                g = self.hidden_blocks
-                hs, ws = changed.shape
-                x, y = max(x - g, 0), max(y - g, 0)
-                w, h = min(x + w + 2 * g, ws) - x, min(y + h + 2 * g, hs) - y
-                comp = labels[y : y + h, x : x + w] == lab
-                near = cv2.dilate(comp.astype(np.uint8),
-                                  np.ones((2 * g + 1, 2 * g + 1), np.uint8)).astype(bool)
-                comp = comp | (near & known_mask[y : y + h, x : x + w])
-            else:
-                comp = labels[y : y + h, x : x + w] == lab
-            vol = self._volume(comp.astype(np.uint8), x, y)
+            seen = self._seen(labels, lab, (y, x, y + h, x + w), known_mask, hidden_labels)
+            for k in range(len(groups) - 1, -1, -1):
+                if np.any(groups[k][0] & seen):
+                    other, other_area = groups.pop(k)
+                    seen, area = seen | other, area + other_area
+            groups.append((seen, area))
+        regions = []
+        for seen, area in groups:
+            ry, rx = np.nonzero(seen)
+            y0, x0, y1, x1 = int(ry.min()), int(rx.min()), int(ry.max()) + 1, int(rx.max()) + 1
+            vol = self._volume(*self._footprint(seen), surfaces)
             if vol is None:
                 continue
-            region, outline = vol
-            bbox = (x * f, y * f, (x + w) * f, (y + h) * f)
-            regions.append(UnknownRegion(region, np.vstack([region.min(0), region.max(0)]),
-                                         area, bbox, outline))
+            verts, faces, outline = vol
+            regions.append(UnknownRegion(verts, np.vstack([verts.min(0), verts.max(0)]), area,
+                                         (x0 * f, y0 * f, x1 * f, y1 * f), outline, faces))
         regions.sort(key=lambda r: -r.pixels)
         return regions
 
-    def _volume(self, comp: np.ndarray, x0: int,
-                y0: int) -> tuple[np.ndarray, np.ndarray] | None:
-        f = self.factor
-        m = self.margin_blocks
-        grown = cv2.dilate(np.pad(comp, m), np.ones((2 * m + 1, 2 * m + 1), np.uint8))
-        contours, _ = cv2.findContours(grown, cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_NONE)
-        if not contours:
-            return None
-        pts = np.vstack([c.reshape(-1, 2) for c in contours]).astype(np.float64)
-        pts += np.array([x0 - m, y0 - m], dtype=np.float64)  # undo the pad
-        # Each block (i, j) covers full-res pixels [j f - 0.5, (j + 1) f - 0.5].
-        lo = pts * f - 0.5
-        corners = np.vstack([lo, lo + [f, 0], lo + [0, f], lo + [f, f]])
-        norm = self.camera.undistort_points(corners)
-        norm = norm[np.all(np.isfinite(norm), axis=1)]
-        if len(norm) < 3:
-            return None
-        from scipy.spatial import ConvexHull
+    def _grid(self, surfaces: KnownSurfaces | None) -> _RayGrid:
+        if surfaces is not None and surfaces.view.factor == self.factor:
+            return surfaces.view.corners
+        if self._corners is None:
+            self._corners = _RayGrid(self.camera, self.factor)
+        return self._corners
 
-        hull2 = norm[ConvexHull(norm).vertices]
-        rays_cam = np.column_stack([hull2, np.ones(len(hull2))])
-        rays = self._camera2cmm.apply_vectors(rays_cam)
-        origin = self._camera2cmm.translation
-        out = []
-        for z in (self.table_z_mm, self.max_height_mm):
-            with np.errstate(divide="ignore", invalid="ignore"):
-                t = (z - origin[2]) / rays[:, 2]
-            if np.all(t > 0):
-                out.append(origin + t[:, None] * rays)
-            elif z == self.max_height_mm:
-                out.append(origin[None, :])  # camera below the top cut: the apex
-            else:
-                return None  # rays that never reach the table: not an obstacle on it
-        return np.vstack(out), self.camera.distort_normalized(hull2)
+    def _hidden_reach_blocks(self, box: tuple[int, int, int, int]) -> int:
+        """``hidden_extent_mm`` in blocks of the table seen at the region's centre."""
+        y0, x0, y1, x1 = box
+        i, j = (y0 + y1) // 2, (x0 + x1) // 2
+        ray = self._grid(None).rays(i, j, i + 1, j + 1).reshape(3)
+        d = self._camera2cmm.apply_vectors(ray[None, :])[0]
+        o = self._camera2cmm.translation
+        hs, ws = self._ref.shape
+        if d[2] >= 0 or o[2] <= self.table_z_mm:
+            return max(hs, ws)
+        depth = (self.table_z_mm - o[2]) / d[2]
+        block_mm = self.factor * depth / self.camera.focal_px
+        return int(np.ceil(self.hidden_extent_mm / block_mm))
+
+    def _seen(self, labels: np.ndarray, lab: int, box: tuple[int, int, int, int],
+              known_mask: np.ndarray | None, hidden_labels: np.ndarray | None) -> np.ndarray:
+        """A region and the masked blocks it may continue behind, shape (H / f, W / f) bool.
+
+        The hidden part: the connected components of the mask that the region
+        touches, within ``hidden_extent_mm`` of it.
+        """
+        hs, ws = labels.shape
+        y0, x0, y1, x1 = box
+        out = np.zeros((hs, ws), dtype=bool)
+        if hidden_labels is None or known_mask is None:
+            out[y0:y1, x0:x1] = labels[y0:y1, x0:x1] == lab
+            return out
+        reach = self._hidden_reach_blocks(box)
+        pad = reach + 1
+        wy0, wx0 = max(y0 - pad, 0), max(x0 - pad, 0)
+        wy1, wx1 = min(y1 + pad, hs), min(x1 + pad, ws)
+        comp = labels[wy0:wy1, wx0:wx1] == lab
+        win = out[wy0:wy1, wx0:wx1]
+        win |= comp
+        masked = known_mask[wy0:wy1, wx0:wx1]
+        touch = cv2.dilate(comp.astype(np.uint8), np.ones((3, 3), np.uint8)).astype(bool)
+        ids = np.unique(hidden_labels[wy0:wy1, wx0:wx1][touch & masked])
+        ids = ids[ids > 0]
+        if ids.size:
+            dist = cv2.distanceTransform((~comp).astype(np.uint8), cv2.DIST_L2, 5)
+            win |= np.isin(hidden_labels[wy0:wy1, wx0:wx1], ids) & masked & (dist <= reach)
+        return out
+
+    def _footprint(self, seen: np.ndarray) -> tuple[np.ndarray, tuple[int, int]]:
+        """``seen`` grown by ``margin_blocks``, holes filled, corner-only contacts filled;
+        cropped to its bounding box, with that box's top-left block."""
+        m = self.margin_blocks
+        foot = seen
+        if m > 0:
+            foot = cv2.dilate(seen.astype(np.uint8),
+                              np.ones((2 * m + 1, 2 * m + 1), np.uint8)).astype(bool)
+        ry, rx = np.nonzero(foot)
+        fy0, fx0, fy1, fx1 = int(ry.min()), int(rx.min()), int(ry.max()) + 1, int(rx.max()) + 1
+        foot = _no_pinches(_fill_holes(foot[fy0:fy1, fx0:fx1]))
+        return foot, (fy0, fx0)
+
+    def _volume(self, foot: np.ndarray, origin: tuple[int, int],
+                surfaces: KnownSurfaces | None
+                ) -> tuple[np.ndarray, np.ndarray, np.ndarray] | None:
+        """The footprint's ray-interval mesh (module docstring), or None off the table."""
+        gy, gx = origin
+        h, w = foot.shape
+        grid = self._grid(surfaces)
+        gh, gw = grid.shape
+        # corners of the footprint, plus one ring for the 3 x 3 maximum of far
+        r0, c0 = max(gy - 1, 0), max(gx - 1, 0)
+        r1, c1 = min(gy + h + 2, gh), min(gx + w + 2, gw)
+        rays = grid.rays(r0, c0, r1, c1)
+        d = rays @ self._camera2cmm.rotation.T  # CMM directions, camera z = 1
+        o = self._camera2cmm.translation
+        dz = d[..., 2]
+        with np.errstate(divide="ignore", invalid="ignore"):
+            z_table = np.where(dz < 0, (self.table_z_mm - o[2]) / dz, np.inf)
+            if o[2] > self.max_height_mm:
+                z_top = np.where(dz < 0, (self.max_height_mm - o[2]) / dz, np.inf)
+            else:  # the camera is below the top cut: the apex of the cone
+                z_top = np.full(dz.shape, 1e-3)
+        far = z_table
+        near = z_top
+        if surfaces is not None:
+            from scipy.ndimage import maximum_filter
+
+            s, m_in, m_out = surfaces.along((r0, c0, r1, c1))
+            # a known surface ends the ray only where the 3 x 3 corners around it all
+            # meet one (at the farthest of them): conservative at its silhouette
+            far = np.minimum(far, maximum_filter(s, size=3, mode="nearest"))
+            behind = m_in < far
+            near = np.where(behind, np.maximum(z_top, m_out), z_top)
+        sl = (slice(gy - r0, gy - r0 + h + 1), slice(gx - c0, gx - c0 + w + 1))
+        near, far, rays = near[sl], far[sl], rays[sl]
+        used = np.zeros((h + 1, w + 1), dtype=bool)
+        for di in (0, 1):
+            for dj in (0, 1):
+                used[di : di + h, dj : dj + w] |= foot
+        if not (np.all(np.isfinite(far[used])) and np.all(np.isfinite(near[used]))):
+            return None  # rays that never reach the table: not an obstacle on it
+        far = np.maximum(far, near)  # an empty interval: both sheets meet
+        near = np.where(used, near, 0.0)
+        far = np.where(used, far, 0.0)
+        verts, faces = ray_interval_mesh(foot, near, far, rays, self._camera2cmm)
+        # the footprint's outer block corners, in captured pixels (for drawing)
+        f = self.factor
+        ring = foot & ~cv2.erode(foot.astype(np.uint8), np.ones((3, 3), np.uint8),
+                                 borderType=cv2.BORDER_CONSTANT, borderValue=0).astype(bool)
+        bi, bj = np.nonzero(ring)
+        lo = np.column_stack([(bj + gx) * f - 0.5, (bi + gy) * f - 0.5])
+        pts = np.vstack([lo, lo + [f, 0], lo + [0, f], lo + [f, f]]).astype(np.float32)
+        outline = cv2.convexHull(pts).reshape(-1, 2).astype(np.float64)
+        return verts, faces, outline
 
 
 def _open3d() -> Any:

@@ -51,7 +51,12 @@ from cmmvision.tracking.markers import (
     object_pose,
     refine_many,
 )
-from cmmvision.tracking.obstacles import ExpectedView, ObstacleDetector, UnknownRegion
+from cmmvision.tracking.obstacles import (
+    ExpectedView,
+    KnownSurfaces,
+    ObstacleDetector,
+    UnknownRegion,
+)
 
 if TYPE_CHECKING:  # pragma: no cover
     from cmmvision.collision.scene import Scene
@@ -91,6 +96,13 @@ class TrackerOptions:
     learn_known : bool
         Learn the known objects' appearance so unknown objects on them are seen
         (otherwise the known objects' whole silhouettes are skipped).
+    hidden_extent_mm : float
+        How far an unknown region may continue behind the skipped (known-world)
+        blocks it touches (:class:`~cmmvision.tracking.obstacles.ObstacleDetector`).
+    gap_mm : float
+        Least distance between an unknown volume and the machine or probe
+        (:class:`~cmmvision.tracking.obstacles.KnownSurfaces`); keep it above the
+        scene's ``stop_mm``.
     """
 
     factor: int = 4
@@ -108,6 +120,8 @@ class TrackerOptions:
     threshold: float = 18.0
     min_pixels: int = 200
     learn_known: bool = True
+    hidden_extent_mm: float = 150.0
+    gap_mm: float = 1.0
 
 
 @dataclass(frozen=True)
@@ -425,7 +439,7 @@ class WorkspaceTracker:
         self._obstacles = ObstacleDetector(
             self.camera, self.cmm2camera, reference_image, factor=o.factor,
             threshold=o.threshold, min_pixels=o.min_pixels, max_height_mm=self.max_height_mm,
-            table_z_mm=self.table_z_mm, hidden_blocks=2 * o.known_dilate_blocks + 1)
+            table_z_mm=self.table_z_mm, hidden_extent_mm=o.hidden_extent_mm)
         if self._view is None:
             self._view = ExpectedView(self.camera, self.cmm2camera, o.factor)
         self._learned_key = None
@@ -514,8 +528,8 @@ class WorkspaceTracker:
         removed: list[str] = []
         checked = self._obstacles is not None
         if self._obstacles is not None:
-            mask = self._known_mask(img, machine_pivot_mm, extra_meshes_cmm)
-            seen = self._obstacles.detect(img, mask)
+            mask, surfaces = self._known_mask(img, machine_pivot_mm, extra_meshes_cmm)
+            seen = self._obstacles.detect(img, mask, surfaces)
             removed = self._unknown.update(seen)
         t2 = time.perf_counter()
         self._frame += 1
@@ -542,14 +556,17 @@ class WorkspaceTracker:
         return ObjectObservation(t.name, True, pose, est.object2cmm, d_mm, d_deg, changed, mid,
                                  est.rms_px, det.corners_px)
 
-    def _known_mask(self, img: np.ndarray, pivot: Any,
-                    extra: Sequence[trimesh.Trimesh]) -> np.ndarray:
-        """The blocks the unknown search must skip; learns the known objects' look.
+    def _known_mask(self, img: np.ndarray, pivot: Any, extra: Sequence[trimesh.Trimesh]
+                    ) -> tuple[np.ndarray, KnownSurfaces]:
+        """The blocks the unknown search must skip, and the known surfaces that cut
+        the unknown volumes; learns the known objects' look.
 
-        Machine parts and extra meshes are always skipped.  Known objects are
-        skipped only along their outline (a pose error band); inside it they are
-        compared with their own appearance, learned from the first frame after
-        their poses last changed, so an unknown object put on a fixture is found.
+        Machine parts and extra meshes are always skipped (and an unknown volume
+        starts behind them); known objects are skipped only along their outline
+        (a pose error band), and an unknown volume ends at their surfaces.  Inside
+        the band they are compared with their own appearance, learned from the
+        first frame after their poses last changed, so an unknown object put on a
+        fixture is found.
         """
         assert self._view is not None and self._obstacles is not None
         view, det = self._view, self._obstacles
@@ -577,7 +594,8 @@ class WorkspaceTracker:
             self._learned_key = key
         band = cv2.dilate(objects.astype(np.uint8),
                           np.ones((2 * d + 1, 2 * d + 1), np.uint8)).astype(bool)
-        return moving | (band & ~det.learned)
+        surfaces = KnownSurfaces(view, tuple(obj_items), tuple(other), self.options.gap_mm)
+        return moving | (band & ~det.learned), surfaces
 
     def _part_mesh(self, part: Any) -> trimesh.Trimesh:
         mesh = self._part_meshes.get(part.name)
@@ -596,7 +614,8 @@ def apply_report(report: FrameReport, world: World) -> int:
     """Bring a collision World up to date with a report; returns the number of changes.
 
     Tracked objects that moved get ``world.set_pose``; new or grown unknown
-    obstacles ``world.add_obstacle`` (as the convex hull of their volume); cleared
+    obstacles ``world.add_obstacle`` (their closed mesh, or the convex hull of a
+    point-cloud region's points); cleared
     ones ``world.remove``.  Used for camera and point-cloud reports alike.
     """
     changes = 0
@@ -606,7 +625,10 @@ def apply_report(report: FrameReport, world: World) -> int:
             changes += 1
     for u in report.unknown:
         if u.changed or u.name not in world:
-            world.add_obstacle(u.name, points=u.region.hull_vertices_mm)
+            if u.region.faces is None:
+                world.add_obstacle(u.name, points=u.region.hull_vertices_mm)
+            else:
+                world.add_obstacle(u.name, mesh=u.region.mesh())
             changes += 1
     for name in report.removed:
         if name in world:
