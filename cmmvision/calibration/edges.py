@@ -904,7 +904,8 @@ def _model_shift(pr: np.ndarray, t: np.ndarray, tpk: np.ndarray, shift0: np.ndar
     for _ in range(2 if camera is not None else 1):
         sphere = None
         if camera is not None:
-            sphere = _PerspectiveSphere.from_points(pts + shift[:, None] * nrm, camera)
+            # pts are the Gaussian edges (at tpk along the normals), shift is from the pixel
+            sphere = _PerspectiveSphere.from_points(pts + (shift - tpk)[:, None] * nrm, camera)
         shade = _fit_shading(coeffs, origin, c, ax, ang, seen, tilt_rad, rho_max, sphere, blur)
         if shade is None:
             break
