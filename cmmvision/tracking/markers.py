@@ -5,25 +5,33 @@ Pipeline for one frame:
 1. :class:`MarkerDetector` finds ``cv2.aruco`` markers (one detector per
    dictionary in use), on the full frame or on regions of interest predicted
    from the last poses.
-2. Corners are refined by :func:`refine_corners`: cv2.aruco's corner
-   refinement (``CORNER_REFINE_SUBPIX``) is biased toward the inside of a
-   blurred convex corner by 0.15-0.2 px on a ~50 px marker, so each side of
-   the black square is instead located by sub-pixel edge points (the area
-   estimator on the intensity profile across the edge, normalized between the
-   local black and white levels: neither blur nor pixel locking moves it),
-   undistorted
-   through the camera model, fitted with a straight line (the sides are straight
-   after undistortion), and adjacent lines intersected.  On simulated frames
-   this brings the corner error from ~0.2 px to a few hundredths.
+2. :func:`refine_many` measures the whole printed pattern.  A marker is a known
+   planar pattern: besides the black square's four sides, every boundary
+   between a black and a white cell is a known line segment of the marker plane
+   (:func:`pattern_runs`, from the decoded id's bits).  The homography from the
+   marker plane to the undistorted image (from cv2.aruco's corners, whose
+   ``CORNER_REFINE_SUBPIX`` refinement is biased 0.15-0.2 px toward the inside of a
+   blurred convex corner on a ~50 px marker) predicts each boundary; sub-pixel
+   edge points are measured across it (the area estimator on intensity profiles,
+   normalized between levels read symmetrically at the profile's two ends, so
+   that neither blur nor pixel locking moves it), taken to normalized (undistorted)
+   coordinates, and a new homography is fitted to all of them (points on known
+   lines); a second pass centres every profile on its edge.  The corners are the
+   homography's images of the square's corners (a few thousandths of a pixel
+   on simulated frames), and the ~300-500 edge points are kept for the pose.
 3. :func:`marker_pose` solves each marker's pose with ``cv2.solvePnP``
-   (``SOLVEPNP_IPPE_SQUARE``) on the undistorted (normalized) corners.
+   (``SOLVEPNP_IPPE_SQUARE``) on the undistorted (normalized) corners: the start.
 4. :func:`object_pose` turns that into the object's pose in CMM coordinates
    through the calibration (``object2cmm = camera2cmm @ marker2camera @
-   object2marker``).  An object that rests on the table may only slide and
-   turn on it: its pose is ``T(x, y, z0) Rz(yaw) R0`` about its nominal pose
-   (z0, R0), and (x, y, yaw) are solved by Gauss-Newton (analytic Jacobian)
-   on the corner reprojection errors (a single camera is weak along its viewing ray, the
-   table removes exactly that weakness).
+   object2marker``) and fits it by Gauss-Newton (analytic Jacobian) to all
+   edge points: the image distances of the points to their projected pattern
+   lines, weighted by the local contrast.  Many points on lines across the whole
+   marker pin its scale, hence its depth, far better than four corners.  An
+   object that rests on the table may only slide and turn on it: its pose is
+   ``T(x, y, z0) Rz(yaw) R0`` about its nominal pose (z0, R0), and only (x, y,
+   yaw) are fitted (a single camera is weak along its viewing ray, the table
+   removes exactly that weakness).  The estimate carries its covariance
+   (``sigma^2 (J^T W J)^-1``, sigma from the residuals).
 5. :class:`PoseFilter` holds the reported pose so noise does not flicker the
    world: a new estimate replaces it when it moves more than a threshold, or
    when N consecutive estimates agree on a smaller but real change.
@@ -31,8 +39,10 @@ Pipeline for one frame:
 
 from __future__ import annotations
 
+import functools
 from collections.abc import Iterable, Sequence
 from dataclasses import dataclass, field
+from typing import Any
 
 import cv2
 import numpy as np
@@ -105,12 +115,15 @@ class MarkerDetection:
         Captured-image corners in cv2.aruco order (refined when refinement succeeded).
     normalized : ndarray or None, shape (4, 2)
         The same corners undistorted to normalized coordinates (set by refinement).
+    edges : MarkerEdges or None
+        Sub-pixel edge points of the whole pattern (set by refinement).
     """
 
     dictionary: str
     marker_id: int
     corners_px: np.ndarray
     normalized: np.ndarray | None = None
+    edges: MarkerEdges | None = field(default=None, repr=False)
 
 
 class MarkerDetector:
@@ -188,80 +201,311 @@ def _as_grey(image: np.ndarray) -> np.ndarray:
     return img
 
 
-def refine_corners(
-    image: np.ndarray, detection: MarkerDetection, camera: Camera, *, cells: int = 8
-) -> MarkerDetection:
-    """Sub-pixel corners of one marker; see :func:`refine_many`."""
-    return refine_many(image, [detection], camera, cells=cells)[0]
+@functools.lru_cache(maxsize=512)
+def marker_cells(dictionary: str, marker_id: int) -> np.ndarray:
+    """The marker's cells, True where white, including the 1-cell black border.
+
+    Returns
+    -------
+    ndarray, shape (n, n), bool
+        ``n = markerSize + 2``; row 0 is the top of the printed marker (+y of the
+        marker frame), column 0 its left (-x).  Read-only (cached).
+
+    Raises
+    ------
+    ValueError
+        Unknown dictionary, or an id the dictionary does not have.
+    """
+    d = aruco_dictionary(dictionary)
+    if not 0 <= int(marker_id) < int(d.bytesList.shape[0]):
+        raise ValueError(f"marker id {marker_id} is not in {dictionary}")
+    n = int(d.markerSize) + 2
+    cells = cv2.aruco.generateImageMarker(d, int(marker_id), n, borderBits=1) > 127
+    cells.setflags(write=False)
+    return cells
 
 
-def _side_edges(img: np.ndarray, c: np.ndarray, cells: int) -> list[np.ndarray] | None:
-    """Sub-pixel edge points along the 4 sides of a marker with corners ``c`` (captured px)."""
-    h, w = img.shape
-    side_px = float(np.mean(np.linalg.norm(c - np.roll(c, -1, axis=0), axis=1)))
-    half = float(np.clip(0.45 * side_px / cells, 1.0, 4.0))
-    n_samp = int(np.clip(side_px * 0.7, 6, 120))
-    t = np.linspace(0.15, 0.85, n_samp)
-    offs = np.linspace(-half, half, int(np.ceil(2 * half / 0.25)) + 1)
-    # Work on a float crop around the marker (never convert the whole frame).
-    pad = int(np.ceil(half)) + 3
-    x0 = max(int(np.floor(c[:, 0].min())) - pad, 0)
-    y0 = max(int(np.floor(c[:, 1].min())) - pad, 0)
-    x1 = min(int(np.ceil(c[:, 0].max())) + pad + 1, w)
-    y1 = min(int(np.ceil(c[:, 1].max())) + pad + 1, h)
-    if x1 - x0 < 4 or y1 - y0 < 4:
-        return None
-    crop = img[y0:y1, x0:x1].astype(np.float32)
-    origin = np.array([x0, y0], dtype=np.float64)
-    center = c.mean(axis=0)
-    third = max(len(offs) // 3, 1)
-    edges = []
-    for k in range(4):
-        a, b = c[k], c[(k + 1) % 4]
-        d = (b - a) / np.linalg.norm(b - a)
-        n = np.array([d[1], -d[0]])
-        if n @ (a - center) < 0:
-            n = -n  # outward
-        base = a[None, :] + t[:, None] * (b - a)[None, :]
-        pts = base[:, None, :] + offs[None, :, None] * n[None, None, :] - origin
-        prof = cv2.remap(crop, pts[..., 0].astype(np.float32), pts[..., 1].astype(np.float32),
-                         cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE).astype(np.float64)
-        dark = prof[:, :third].mean(axis=1)
-        bright = prof[:, -third:].mean(axis=1)
-        contrast = bright - dark
-        rows = np.nonzero(contrast > 20)[0]
-        if len(rows) < 4:
-            return None
-        # Area estimator: for a monotone step, the edge lies where the normalized
-        # profile's integral says; unlike a threshold crossing of interpolated
-        # samples it has no pixel-locking bias (pixel values integrate the step).
-        q = np.clip((prof[rows] - dark[rows, None]) / contrast[rows, None], 0.0, 1.0)
-        step = offs[1] - offs[0]
-        s = offs[-1] - step * (q.sum(axis=1) - 0.5 * (q[:, 0] + q[:, -1]))
-        edges.append(base[rows] + s[:, None] * n[None, :])
-    return edges
+@dataclass(frozen=True)
+class PatternRuns:
+    """The straight black/white boundaries of a marker's printed pattern.
+
+    A marker of ``n x n`` cells (border included, a white quiet zone around it)
+    is a known planar pattern: every boundary between a black and a white cell
+    (and between the black border and the quiet zone) is a known line segment.
+    Collinear neighbouring unit boundaries of the same polarity are merged into
+    one run.  Coordinates are *unit* marker coordinates: the marker frame divided
+    by the black square's edge length, so the square is ``[-1/2, 1/2]^2``.
+
+    Attributes
+    ----------
+    start, end : ndarray, shape (K, 2)
+        Run end points, unit coordinates.
+    normal : ndarray, shape (K, 2)
+        Unit normal in the marker plane, from the black side to the white side.
+    outer : ndarray, shape (K,), int
+        Which side of the black square the run is (0..3: side k joins corner k and
+        k + 1 in cv2.aruco's order), -1 for an inner boundary.
+    cells : int
+        ``n``.
+    """
+
+    start: np.ndarray
+    end: np.ndarray
+    normal: np.ndarray
+    outer: np.ndarray
+    cells: int
+
+    @property
+    def lines(self) -> np.ndarray:
+        """Homogeneous lines ``(a, b, c)``, ``a x + b y + c = 0``, unit coords, shape (K, 3)."""
+        return np.column_stack([self.normal, -np.sum(self.normal * self.start, axis=1)])
 
 
-def _line(q: np.ndarray) -> np.ndarray:
-    q = q[np.all(np.isfinite(q), axis=1)]
-    mu = q.mean(axis=0)
-    _, _, vt = np.linalg.svd(q - mu, full_matrices=False)
-    nrm = vt[1]
-    return np.array([nrm[0], nrm[1], -nrm @ mu])
+@functools.lru_cache(maxsize=512)
+def pattern_runs(dictionary: str, marker_id: int) -> PatternRuns:
+    """The boundary runs of one marker (:class:`PatternRuns`; cached)."""
+    cells = marker_cells(dictionary, marker_id)
+    n = cells.shape[0]
+    ext = np.pad(cells, 1, constant_values=True)  # the white quiet zone around it
+    start, end, normal, outer = [], [], [], []
+
+    def runs(flags: np.ndarray, pol: np.ndarray) -> list[tuple[int, int, bool]]:
+        out, k = [], 0
+        while k < len(flags):
+            if not flags[k]:
+                k += 1
+                continue
+            j = k
+            while j + 1 < len(flags) and flags[j + 1] and pol[j + 1] == pol[k]:
+                j += 1
+            out.append((k, j, bool(pol[k])))
+            k = j + 1
+        return out
+
+    for i in range(1, n + 2):  # horizontal boundary between ext rows i-1 and i
+        y = 0.5 - (i - 1) / n
+        below = ext[i, 1 : n + 1]
+        for k, j, white_below in runs(ext[i - 1, 1 : n + 1] != below, below):
+            start.append((-0.5 + k / n, y))
+            end.append((-0.5 + (j + 1) / n, y))
+            normal.append((0.0, -1.0) if white_below else (0.0, 1.0))
+            outer.append(0 if i == 1 else 2 if i == n + 1 else -1)
+    for j in range(1, n + 2):  # vertical boundary between ext columns j-1 and j
+        x = -0.5 + (j - 1) / n
+        right = ext[1 : n + 1, j]
+        for k, i, white_right in runs(ext[1 : n + 1, j - 1] != right, right):
+            start.append((x, 0.5 - k / n))
+            end.append((x, 0.5 - (i + 1) / n))
+            normal.append((1.0, 0.0) if white_right else (-1.0, 0.0))
+            outer.append(3 if j == 1 else 1 if j == n + 1 else -1)
+    pr = PatternRuns(np.array(start), np.array(end), np.array(normal),
+                     np.array(outer, dtype=np.int64), n)
+    for a in (pr.start, pr.end, pr.normal, pr.outer):
+        a.setflags(write=False)
+    return pr
+
+
+@dataclass(frozen=True)
+class MarkerEdges:
+    """Sub-pixel edge points of a marker's pattern, each on a known run.
+
+    Attributes
+    ----------
+    normalized : ndarray, shape (N, 2)
+        Edge points undistorted to normalized coordinates.
+    run : ndarray, shape (N,), int
+        The run (index into ``runs``) each point lies on.
+    weight : ndarray, shape (N,)
+        Relative inverse variance (the square of the local black/white contrast,
+        normalized to mean 1): the area estimator's noise is inversely proportional
+        to the contrast.
+    runs : PatternRuns
+    """
+
+    normalized: np.ndarray
+    run: np.ndarray
+    weight: np.ndarray
+    runs: PatternRuns
+
+
+_UNIT_CORNERS = _HALF_CORNERS[:, :2] / 2.0
+
+
+def _homogeneous_apply(h: np.ndarray, unit: np.ndarray) -> np.ndarray:
+    """``h[i] @ (x, y, 1)`` dehomogenized, row by row: shapes (N, 3, 3), (N, 2) -> (N, 2)."""
+    q = np.einsum("nij,nj->ni", h[:, :, :2], unit) + h[:, :, 2]
+    return q[:, :2] / q[:, 2:3]
+
+
+@dataclass
+class _Samples:
+    """Profile positions of a batch of markers (all arrays per sample, grouped by marker)."""
+
+    marker: np.ndarray  # (N,) index into the batch
+    run: np.ndarray  # (N,) run of that marker's pattern
+    base_px: np.ndarray  # (N, 2) predicted edge point, captured px
+    base_n: np.ndarray  # (N, 2) the same, normalized
+    normal_px: np.ndarray  # (N, 2) unit image direction across the edge, black to white
+    dn_dpx: np.ndarray  # (N, 2) normalized displacement per px along normal_px
+    half_px: np.ndarray  # (N,) half window along normal_px, px
+
+
+def _sample_positions(homs: np.ndarray, runs: Sequence[PatternRuns], camera: Camera,
+                      spacing_px: float, margin_px: float) -> _Samples:
+    """Where to measure the edges of each marker of a batch (see :func:`_measure`).
+
+    Each sample's predicted edge point is projected exactly; the profile direction,
+    its normalized-coordinate scale and the window width come from the run's middle
+    (they vary slowly along a run, and a slightly oblique profile still crosses the
+    edge where it measures it).
+    """
+    marker, run, u, first_run = [], [], [], []
+    n_runs = 0
+    corners = camera.distort_normalized(_homogeneous_apply(
+        np.repeat(homs, 4, axis=0), np.tile(_UNIT_CORNERS, (len(homs), 1)))).reshape(-1, 4, 2)
+    for i, r in enumerate(runs):
+        first_run.append(n_runs)
+        n_runs += len(r.start)
+        side_px = float(np.mean(np.linalg.norm(corners[i] - np.roll(corners[i], -1, axis=0),
+                                               axis=1)))
+        if not np.isfinite(side_px) or side_px < 8:
+            continue
+        length = np.linalg.norm(r.end - r.start, axis=1)
+        usable = length * side_px - 2 * margin_px
+        count = np.where(usable >= 0, np.floor(usable / spacing_px).astype(np.int64) + 1, 0)
+        k_run = np.repeat(np.arange(len(length)), count)
+        first = np.cumsum(count) - count
+        k = np.arange(len(k_run)) - first[k_run]
+        along = 0.5 * length[k_run] + (k - 0.5 * (count[k_run] - 1)) * spacing_px / side_px
+        d = (r.end - r.start) / length[:, None]
+        marker.append(np.full(len(k_run), i))
+        run.append(k_run)
+        u.append(r.start[k_run] + along[:, None] * d[k_run])
+    if not marker:
+        z = np.zeros((0, 2))
+        return _Samples(np.zeros(0, np.int64), np.zeros(0, np.int64), z, z, z, z, np.zeros(0))
+    mk, k_run, uu = np.concatenate(marker), np.concatenate(run), np.concatenate(u)
+    # per run: its middle, a point just across it (toward white) and the cell centres
+    # on both sides (half a cell away): the window must stay inside the two cells
+    rm = np.repeat(np.arange(len(runs)), [len(r.start) for r in runs])
+    mid = np.concatenate([0.5 * (r.start + r.end) for r in runs])
+    nu = np.concatenate([r.normal for r in runs])
+    hc = np.concatenate([np.full(len(r.start), 0.5 / r.cells) for r in runs])[:, None]
+    m, k = len(mk), len(rm)
+    norm = _homogeneous_apply(
+        np.concatenate([homs[mk], homs[rm], homs[rm], homs[rm], homs[rm]]),
+        np.concatenate([uu, mid, mid + 0.02 * hc * nu, mid - hc * nu, mid + hc * nu]))
+    px = camera.distort_normalized(norm)
+    base = px[:m]
+    mid_px, ahead, black_c, white_c = (px[m + j * k : m + (j + 1) * k] for j in range(4))
+    step = ahead - mid_px
+    step_len = np.linalg.norm(step, axis=1)
+    nrm = step / step_len[:, None]
+    reach = np.minimum(np.abs(np.sum((black_c - mid_px) * nrm, axis=1)),
+                       np.abs(np.sum((white_c - mid_px) * nrm, axis=1)))
+    dn = (norm[m + k : m + 2 * k] - norm[m : m + k]) / step_len[:, None]
+    g = np.asarray(first_run)[mk] + k_run  # global run index of each sample
+    return _Samples(mk, k_run, base, norm[:m], nrm[g], dn[g], 0.9 * reach[g])
+
+
+def _measure(img: np.ndarray, s: _Samples, samples: int, levels: int
+             ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Edge offsets along the profiles of :func:`_sample_positions`.
+
+    Across each predicted edge point an intensity profile of ``samples`` values over
+    ``[-h, h]`` (``h`` = 0.45 cell along the image normal, so the profile stays inside
+    the two cells the edge separates) is sampled with ``cv2.remap`` (bilinear, on a
+    float crop around each marker), and the edge put where its integral says (the
+    area estimator): with the profile normalized between the black level ``b`` and
+    the white level ``w``, ``q(s) = (I(s) - b) / (w - b)``, an edge at ``e`` has
+    ``e = h - integral_{-h}^{h} q ds`` (trapezoid rule) whatever the blur, and none of
+    the pixel locking of a threshold crossing.  ``b`` and ``w`` are the means of the
+    ``levels`` outermost samples at each end: the blurred transition pulls them toward
+    each other by the same amount on both sides when the window is centred on the
+    edge, which cancels (a window off-centre by 0.2 px with levels averaged over its
+    outer thirds moved the edges inward by ~0.01 px: 0.3 mm of depth at 0.8 m; levels
+    from the cells' centres are pulled by neighbouring cells unevenly, which moved
+    them outward on small markers).  ``q`` is not clipped, so zero-mean noise stays
+    zero-mean.
+
+    Returns
+    -------
+    offset_px : ndarray, shape (N,)
+        Edge position along ``normal_px`` from ``base_px``.
+    contrast : ndarray, shape (N,)
+        ``w - b``, grey levels.
+    ok : ndarray, shape (N,), bool
+        Contrast above 20 grey levels and the edge inside the middle half of its window.
+    """
+    n_pts = len(s.marker)
+    offs = np.linspace(-1.0, 1.0, samples)[None, :] * s.half_px[:, None]
+    pts = s.base_px[:, None, :] + offs[:, :, None] * s.normal_px[:, None, :]
+    prof = np.full((n_pts, samples), np.nan)
+    hh, ww = img.shape
+    bounds = np.flatnonzero(np.diff(s.marker)) + 1
+    for lo, hi in zip(np.r_[0, bounds], np.r_[bounds, n_pts]):
+        p = pts[lo:hi].reshape(-1, 2)
+        if not np.all(np.isfinite(p)):
+            continue
+        x0 = max(int(np.floor(p[:, 0].min())) - 2, 0)
+        y0 = max(int(np.floor(p[:, 1].min())) - 2, 0)
+        x1 = min(int(np.ceil(p[:, 0].max())) + 3, ww)
+        y1 = min(int(np.ceil(p[:, 1].max())) + 3, hh)
+        if x1 - x0 < 4 or y1 - y0 < 4:
+            continue
+        crop = img[y0:y1, x0:x1].astype(np.float32)
+        rel = (p - (x0, y0)).astype(np.float32)
+        prof[lo:hi] = cv2.remap(crop, rel[:, 0:1], rel[:, 1:2], cv2.INTER_LINEAR,
+                                borderMode=cv2.BORDER_REPLICATE).reshape(hi - lo, samples)
+    dark = prof[:, :levels].mean(axis=1)
+    bright = prof[:, -levels:].mean(axis=1)
+    contrast = bright - dark
+    with np.errstate(divide="ignore", invalid="ignore"):
+        q = (prof - dark[:, None]) / contrast[:, None]
+        step = 2.0 * s.half_px / (samples - 1)
+        e = s.half_px - step * (q.sum(axis=1) - 0.5 * (q[:, 0] + q[:, -1]))
+        ok = (contrast > 20.0) & np.isfinite(e) & (np.abs(e) < 0.5 * s.half_px)
+    return e, contrast, ok
+
+
+def _fit_homography(points_n: np.ndarray, lines: np.ndarray, weight: np.ndarray) -> np.ndarray:
+    """Homography (unit marker coords -> normalized image) from points on known lines.
+
+    A point ``m`` (homogeneous, normalized image) on the model line ``L`` (homogeneous,
+    unit marker coordinates) satisfies ``L^T G m = 0`` with ``G = H^-1``: linear in
+    the nine entries of ``G`` (``kron(L, m) . vec(G) = 0``), solved by SVD with rows
+    weighted by ``sqrt(weight)``.  The algebraic residual is the point's distance to
+    the line in the marker plane (up to the local scale of ``G m``), a close stand-in
+    for the geometric one on a marker this small; it serves to centre the next
+    profile windows and to give the corners, the pose fit is geometric.
+    """
+    m = np.column_stack([points_n, np.ones(len(points_n))])
+    a = (lines[:, :, None] * m[:, None, :]).reshape(len(m), 9) * np.sqrt(weight)[:, None]
+    _, _, vt = np.linalg.svd(a, full_matrices=False)
+    hom = np.linalg.inv(vt[-1].reshape(3, 3))
+    return hom / hom[2, 2]
 
 
 def refine_many(
-    image: np.ndarray, detections: Sequence[MarkerDetection], camera: Camera, *, cells: int = 8
+    image: np.ndarray, detections: Sequence[MarkerDetection], camera: Camera, *,
+    passes: int = 2, spacing_px: float = 1.0, margin_px: float = 2.5, samples: int = 25,
+    levels: int = 3, min_side_points: int = 4,
 ) -> list[MarkerDetection]:
-    """Sub-pixel corners from straight-line fits to the black squares' sides.
+    """Sub-pixel edges of the markers' whole patterns, and corners from them.
 
-    For each side, edge points come from intensity profiles across the side over
-    its middle 70 %: the profile is normalized between the local black and white
-    levels (means of its outer thirds) and the edge put where its integral says (the
-    area estimator, free of the pixel-locking bias of a threshold crossing); they
-    are undistorted to normalized coordinates (one batched Newton solve for all
-    markers) and fitted with a total-least-squares line; adjacent lines meet at
-    the corners.
+    Every black/white boundary of a marker's known pattern (:func:`pattern_runs`) is
+    predicted in the image by the homography from the marker plane to the normalized
+    image (first from cv2.aruco's corners, then from the previous pass); edge points
+    are measured across it every ``spacing_px`` except ``margin_px`` at its ends,
+    where a crossing boundary's blur reaches in (``_measure``: the area estimator),
+    taken to normalized coordinates (the offset along the profile through the local
+    derivative of the undistortion, exact to second order in an offset of a tenth of
+    a pixel), and a new homography is fitted to all of them (points on known lines,
+    ``_fit_homography``).  The second pass centres each profile window on its edge,
+    which the level estimate needs.  The corners are the last homography's images of
+    the black square's corners; the edge points are kept (``MarkerDetection.edges``)
+    for the geometric pose fit of :func:`object_pose`.  All markers of a frame are
+    measured together (one projection call per pass).
 
     Parameters
     ----------
@@ -269,58 +513,73 @@ def refine_many(
     detections : sequence of MarkerDetection
         With approximate corners (a pixel or so).
     camera : Camera
-    cells : int
-        Cells across the marker including its border (sets the search width: half
-        a border cell).
+    passes : int
+        Measure-and-fit passes.
+    spacing_px, margin_px : float
+        Edge points every ``spacing_px`` along a run, none within ``margin_px`` of
+        its ends.
+    samples, levels : int
+        Samples per profile, and how many at each end give the black and white levels.
+    min_side_points : int
+        Fewest edge points on each side of the black square.
 
     Returns
     -------
     list of MarkerDetection
-        Refined ``corners_px`` and ``normalized``; a detection whose sides have too
-        few edge points, or whose corners would move by more than 3 px, comes back
-        with its own corners (and ``normalized`` from the plain undistortion).
+        Refined ``corners_px``, ``normalized`` and ``edges``; a detection with fewer
+        than ``min_side_points`` edge points on some side of its square, or whose
+        corners would move by more than 3 px, comes back with its own corners,
+        ``normalized`` from their plain undistortion and no ``edges``.
     """
     img = _as_grey(image)
-    per: list[list[np.ndarray] | None] = [_side_edges(img, d.corners_px, cells)
-                                          for d in detections]
-    chunks = [e for edges in per if edges is not None for e in edges]
-    plain = [d.corners_px for d in detections]
-    all_pts = np.vstack(chunks + plain) if chunks or plain else np.zeros((0, 2))
-    norm_all = camera.undistort_points(all_pts) if len(all_pts) else all_pts
-    out_n: list[np.ndarray | None] = []
-    start = 0
-    for edges in per:
-        if edges is None:
-            out_n.append(None)
-            continue
-        lines = []
-        for e in edges:
-            lines.append(_line(norm_all[start : start + len(e)]))
-            start += len(e)
-        corners = np.zeros((4, 2))
-        ok = True
-        for k in range(4):  # corner k joins side k-1 (corner k-1 to k) and side k
-            p = np.cross(lines[k - 1], lines[k])
-            if abs(p[2]) < 1e-15:
-                ok = False
-                break
-            corners[k] = p[:2] / p[2]
-        out_n.append(corners if ok else None)
-    plain_n = norm_all[start:].reshape(-1, 4, 2)
-    fine = [n for n in out_n if n is not None]
-    fine_px = (camera.distort_normalized(np.vstack(fine)).reshape(-1, 4, 2) if fine
-               else np.zeros((0, 4, 2)))
-    result = []
-    j = 0
-    for i, (d, n) in enumerate(zip(detections, out_n)):
-        if n is not None:
-            px = fine_px[j]
-            j += 1
-            if np.max(np.linalg.norm(px - d.corners_px, axis=1)) <= 3.0:
-                result.append(MarkerDetection(d.dictionary, d.marker_id, px, n))
+    plain = (camera.undistort_points(np.vstack([d.corners_px for d in detections]))
+             .reshape(-1, 4, 2) if detections else np.zeros((0, 4, 2)))
+    out = [MarkerDetection(d.dictionary, d.marker_id, d.corners_px, n)
+           for d, n in zip(detections, plain)]
+    live = [i for i, d in enumerate(out)
+            if d.normalized is not None and np.all(np.isfinite(d.normalized))]
+    homs = {i: cv2.getPerspectiveTransform(_UNIT_CORNERS.astype(np.float32),
+                                           np.asarray(out[i].normalized, dtype=np.float32)
+                                           ).astype(np.float64) for i in live}
+    runs = {i: pattern_runs(out[i].dictionary, out[i].marker_id) for i in live}
+    edges: dict[int, MarkerEdges] = {}
+    n_pass = max(1, int(passes))
+    for p in range(n_pass):
+        if not live:
+            break
+        # the passes before the last only centre the windows: half the points
+        s = _sample_positions(np.stack([homs[i] for i in live]), [runs[i] for i in live],
+                              camera, spacing_px * (1 if p == n_pass - 1 else 2), margin_px)
+        e, contrast, ok = _measure(img, s, samples, levels)
+        pts_n = s.base_n + e[:, None] * s.dn_dpx
+        still = []
+        for j, i in enumerate(live):
+            sel = ok & (s.marker == j)
+            r = runs[i]
+            side = r.outer[s.run[sel]]
+            if np.bincount(side[side >= 0], minlength=4).min() < min_side_points:
+                edges.pop(i, None)
                 continue
-        result.append(MarkerDetection(d.dictionary, d.marker_id, d.corners_px, plain_n[i]))
-    return result
+            w = contrast[sel] ** 2
+            edges[i] = MarkerEdges(pts_n[sel], s.run[sel], w / w.mean(), r)
+            homs[i] = _fit_homography(edges[i].normalized, r.lines[edges[i].run],
+                                      edges[i].weight)
+            still.append(i)
+        live = still
+    for i in live:
+        d = out[i]
+        q = np.column_stack([_UNIT_CORNERS, np.ones(4)]) @ homs[i].T
+        corners_n = q[:, :2] / q[:, 2:3]
+        px = camera.distort_normalized(corners_n)
+        if np.max(np.linalg.norm(px - d.corners_px, axis=1)) <= 3.0:
+            out[i] = MarkerDetection(d.dictionary, d.marker_id, px, corners_n, edges[i])
+    return out
+
+
+def refine_corners(image: np.ndarray, detection: MarkerDetection, camera: Camera,
+                   **kwargs: Any) -> MarkerDetection:
+    """Sub-pixel corners and pattern edges of one marker; see :func:`refine_many`."""
+    return refine_many(image, [detection], camera, **kwargs)[0]
 
 
 def _normalized(detection: MarkerDetection, camera: Camera) -> np.ndarray:
@@ -363,6 +622,87 @@ def _rms_px(marker2camera: RigidTransform, obj: np.ndarray, n: np.ndarray,
     return float(np.sqrt(np.mean(np.sum(r**2, axis=1))) * camera.focal_px)
 
 
+def _cross(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """``a x b`` over the last axis with broadcasting (np.cross without its axis shuffling)."""
+    a0, a1, a2 = a[..., 0], a[..., 1], a[..., 2]
+    b0, b1, b2 = b[..., 0], b[..., 1], b[..., 2]
+    return np.stack([a1 * b2 - a2 * b1, a2 * b0 - a0 * b2, a0 * b1 - a1 * b0], axis=-1)
+
+
+@dataclass(frozen=True)
+class _Observations:
+    """Image points on model lines: what the pose fit matches."""
+
+    points: np.ndarray  # (N, 2) normalized image coordinates
+    line: np.ndarray  # (N,) index of the model segment each point lies on
+    a_obj: np.ndarray  # (K, 3) segment end points in the object frame, mm
+    b_obj: np.ndarray  # (K, 3)
+    weight: np.ndarray  # (N,) relative inverse variance, mean 1
+
+
+def _observations(detection: MarkerDetection, spec: MarkerSpec,
+                  camera: Camera) -> _Observations:
+    """The pattern's edge points on their runs, or else the 4 corners each on its 2 sides."""
+    s = float(spec.size_mm)
+    e = detection.edges
+    if e is not None:
+        a = np.column_stack([e.runs.start * s, np.zeros(len(e.runs.start))])
+        b = np.column_stack([e.runs.end * s, np.zeros(len(e.runs.end))])
+        return _Observations(e.normalized, e.run, spec.marker2object.apply(a),
+                             spec.marker2object.apply(b), e.weight)
+    corners = spec.marker2object.apply(marker_corners_local(s))
+    n = _normalized(detection, camera)
+    # corner k is on side k-1 (corners k-1, k) and side k (corners k, k+1)
+    line = np.array([3, 0, 0, 1, 1, 2, 2, 3])
+    return _Observations(np.repeat(n, 2, axis=0), line, corners, np.roll(corners, -1, axis=0),
+                         np.ones(8))
+
+
+def _line_residuals(obs: _Observations, rot: np.ndarray, pos: np.ndarray,
+                    cmm2camera: RigidTransform, focal: float
+                    ) -> tuple[np.ndarray, np.ndarray]:
+    """Signed image distances (px) of the points to their projected segments, and Jacobian.
+
+    A segment with end points ``A, B`` (object frame) lies at ``a = R_c (R A + p) + T_c``
+    and ``b`` likewise in the camera frame; its image is the line ``l = a x b``
+    (homogeneous, normalized coordinates: a perspective camera maps the line
+    to a line, and undistorted points are in that ideal image).  A point ``m = (x, y, 1)``
+    is at ``d = l . m / |(l_0, l_1)|`` from it, ``f d`` pixels of the mean focal
+    length.  The pose is perturbed in the CMM frame about the object's origin,
+    ``R <- exp([w]_x) R``, ``p <- p + delta``, so ``da = R_c (delta - [R A]_x w)`` and
+    ``dl = -[b]_x da + [a]_x db``; the Jacobian columns are ``(delta, w)``.
+
+    Returns
+    -------
+    residual : ndarray, shape (N,), px
+    jacobian : ndarray, shape (N, 6), px per (mm, mm, mm, rad, rad, rad)
+    """
+    r_c, t_c = cmm2camera.rotation, cmm2camera.translation
+    ua = obs.a_obj @ rot.T
+    ub = obs.b_obj @ rot.T
+    a = (ua + pos) @ r_c.T + t_c
+    b = (ub + pos) @ r_c.T + t_c
+    # d(point)/d(param) as (K, 6, 3): rows delta_j -> R_c e_j, w_j -> R_c (e_j x R A)
+    eye = np.eye(3)
+    da = np.concatenate([np.broadcast_to(r_c.T, (len(a), 3, 3)),
+                         _cross(eye[None], ua[:, None, :]) @ r_c.T], axis=1)
+    db = np.concatenate([np.broadcast_to(r_c.T, (len(b), 3, 3)),
+                         _cross(eye[None], ub[:, None, :]) @ r_c.T], axis=1)
+    lines = _cross(a, b)
+    dl = _cross(da, b[:, None, :]) + _cross(a[:, None, :], db)  # (K, 6, 3)
+    k = obs.line
+    lk = lines[k]
+    dlk = dl[k]
+    m = np.column_stack([obs.points, np.ones(len(obs.points))])
+    num = np.sum(lk * m, axis=1)
+    den = np.hypot(lk[:, 0], lk[:, 1])
+    dnum = np.einsum("nji,ni->nj", dlk, m)
+    dden = (lk[:, 0, None] * dlk[:, :, 0] + lk[:, 1, None] * dlk[:, :, 1]) / den[:, None]
+    res = focal * num / den
+    jac = focal * (dnum / den[:, None] - (num / den**2)[:, None] * dden)
+    return res, jac
+
+
 @dataclass(frozen=True)
 class PoseEstimate:
     """An object's pose from one frame.
@@ -371,19 +711,50 @@ class PoseEstimate:
     ----------
     object2cmm : RigidTransform
     rms_px : float
-        RMS corner reprojection error, px.
+        RMS residual of the fit, px: edge points to their projected pattern lines
+        (or the corners to their sides when only the corners were available).
     dof : int
         6, or 3 for a table-constrained solve.
+    covariance : ndarray, shape (6, 6)
+        Of the pose's perturbation in the CMM frame about the object's origin,
+        ``(dx, dy, dz)`` mm and ``(wx, wy, wz)`` rad (``R <- exp([w]_x) R``):
+        ``sigma^2 (J^T W J)^-1`` from the fit's Jacobian, with the edge noise
+        ``sigma`` estimated from the weighted residuals.  Rows and columns of the
+        parameters a table-resting object does not have are zero.  It describes
+        the image noise only, not systematic errors (calibration, print, blur
+        asymmetry), and edge-point errors that are correlated along an edge
+        (aliasing) make it optimistic: see the README for its check against scatter.
+    sigma_px : float
+        The estimated edge-point noise (weighted RMS with the dof subtracted), px.
+    points : int
+        Edge points (or corner residual pairs) the fit used.
     """
 
     object2cmm: RigidTransform
     rms_px: float
     dof: int
+    covariance: np.ndarray = field(default_factory=lambda: np.zeros((6, 6)))
+    sigma_px: float = float("nan")
+    points: int = 0
+
+    @property
+    def std_mm(self) -> np.ndarray:
+        """Standard deviations of the object origin's x, y, z (CMM frame), mm."""
+        return np.sqrt(np.diag(self.covariance)[:3])
+
+    @property
+    def std_deg(self) -> np.ndarray:
+        """Standard deviations of the small rotations about the CMM axes, deg."""
+        return np.degrees(np.sqrt(np.diag(self.covariance)[3:]))
 
 
 def _rz(yaw: float) -> np.ndarray:
     c, s = np.cos(yaw), np.sin(yaw)
     return np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
+
+
+_TABLE_COLUMNS = np.array([0, 1, 5])  # dx, dy, wz
+_ALL_COLUMNS = np.arange(6)
 
 
 def object_pose(
@@ -393,14 +764,28 @@ def object_pose(
     cmm2camera: RigidTransform,
     nominal_object2cmm: RigidTransform,
     *,
-    iterations: int = 8,
+    iterations: int = 10,
+    outlier_sigma: float = 4.0,
 ) -> PoseEstimate:
     """The object's pose in CMM coordinates from its marker.
+
+    The start is IPPE on the corners (:func:`marker_pose`), through the calibration
+    (``object2cmm = camera2cmm @ marker2camera @ object2marker``).  The pose is then
+    fitted by Gauss-Newton to every edge point of the marker's pattern that
+    :func:`refine_many` measured (``MarkerDetection.edges``): the weighted sum of
+    squared image distances of the points to their projected pattern lines
+    (``_line_residuals``, analytic Jacobian), over all six parameters, or for an
+    object that rests on the table over (x, y, yaw) only: its pose is
+    ``T(x, y, z0) Rz(yaw) R0`` with the nominal pose's z0 and R0 (a single camera is
+    weak along its viewing ray; the table removes exactly that weakness).  Points
+    more than ``outlier_sigma`` estimated sigmas (and 0.3 px) off after the first
+    convergence are dropped and the fit repeated once.  A detection without edge
+    points uses its 4 corners, each as a point on its two sides.
 
     Parameters
     ----------
     detection : MarkerDetection
-        The object's marker, corners refined or not.
+        The object's marker, refined (with ``edges``) or not.
     spec : MarkerSpec
     camera : Camera
     cmm2camera : RigidTransform
@@ -409,53 +794,54 @@ def object_pose(
         The scene file's pose: it fixes z, roll and pitch of an object that rests on
         the table.
     iterations : int
-        Gauss-Newton iterations of the table-constrained solve.
+        Gauss-Newton iterations (per round).
+    outlier_sigma : float
+        Rejection threshold.
 
     Returns
     -------
     PoseEstimate
     """
-    n = _normalized(detection, camera)
-    m2c, rms = marker_pose(detection, spec.size_mm, camera)
-    object2marker = spec.marker2object.inverse()
-    free = cmm2camera.inverse() @ m2c @ object2marker
-    if not spec.rests_on_table:
-        return PoseEstimate(free, rms, 6)
-    r0 = nominal_object2cmm.rotation
-    z0 = float(nominal_object2cmm.translation[2])
-    # Start from the free solution projected onto the constraint.
-    m = free.rotation @ r0.T
-    params = np.array([free.translation[0], free.translation[1], np.arctan2(m[1, 0], m[0, 0])])
-    # Corners in the object frame, and the camera transform.
-    corners_obj = spec.marker2object.apply(marker_corners_local(spec.size_mm))
-    r_c, t_c = cmm2camera.rotation, cmm2camera.translation
+    m2c, _ = marker_pose(detection, spec.size_mm, camera)
+    free = cmm2camera.inverse() @ m2c @ spec.marker2object.inverse()
+    rot, pos = free.rotation, free.translation.copy()
+    cols = _ALL_COLUMNS
+    if spec.rests_on_table:
+        r0 = nominal_object2cmm.rotation
+        m = rot @ r0.T
+        rot = _rz(float(np.arctan2(m[1, 0], m[0, 0]))) @ r0
+        pos[2] = float(nominal_object2cmm.translation[2])
+        cols = _TABLE_COLUMNS
+    obs = _observations(detection, spec, camera)
     f = camera.focal_px
-
-    def residual_jacobian(p: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        off = corners_obj @ (_rz(p[2]) @ r0).T  # rotated corner offsets, (4, 3)
-        x_cam = (off + np.array([p[0], p[1], z0])) @ r_c.T + t_c
-        z = x_cam[:, 2:3]
-        proj = x_cam[:, :2] / z
-        res = ((proj - n) * f).ravel()
-        # d x_cam / d(x, y, yaw): columns of R_c times e_x, e_y and (-off_y, off_x, 0)
-        d_x = np.broadcast_to(r_c[:, 0], (4, 3))
-        d_y = np.broadcast_to(r_c[:, 1], (4, 3))
-        d_t = np.column_stack([-off[:, 1], off[:, 0], np.zeros(4)]) @ r_c.T
-        jac = np.empty((8, 3))
-        for k, dx in enumerate((d_x, d_y, d_t)):
-            jac[:, k] = (f * (dx[:, :2] - proj * dx[:, 2:3]) / z).ravel()
-        return res, jac
-
-    r, jac = residual_jacobian(params)
-    for _ in range(iterations):
-        delta, *_ = np.linalg.lstsq(jac, -r, rcond=None)
-        params = params + delta
-        r, jac = residual_jacobian(params)
-        if np.abs(delta[:2]).max() < 1e-7 and abs(delta[2]) < 1e-10:
+    keep = np.ones(len(obs.points), dtype=bool)
+    res, jac = _line_residuals(obs, rot, pos, cmm2camera, f)
+    for round_ in range(2):
+        w = obs.weight * keep
+        for _ in range(iterations):
+            jw = jac[:, cols] * w[:, None]
+            delta = np.linalg.solve(jw.T @ jac[:, cols], -jw.T @ res)
+            step = np.zeros(6)
+            step[cols] = delta
+            rot = rotvec_to_matrix(step[3:]) @ rot
+            pos = pos + step[:3]
+            res, jac = _line_residuals(obs, rot, pos, cmm2camera, f)
+            if np.abs(step[:3]).max() < 1e-4 and np.abs(step[3:]).max() < 1e-7:
+                break
+        dof_left = max(int(keep.sum()) - len(cols), 1)
+        sigma = float(np.sqrt(np.sum(w * res**2) / dof_left))
+        if round_ == 1 or detection.edges is None:
             break
-    pose = RigidTransform(_rz(params[2]) @ r0, np.array([params[0], params[1], z0]))
-    rms3 = float(np.sqrt(np.mean(r.reshape(-1, 2) ** 2 @ np.ones(2))))
-    return PoseEstimate(pose, rms3, 3)
+        bad = keep & (np.abs(res) * np.sqrt(obs.weight) > max(outlier_sigma * sigma, 0.3))
+        if not bad.any():
+            break
+        keep &= ~bad
+    jc = jac[:, cols]
+    info = (jc * w[:, None]).T @ jc
+    cov = np.zeros((6, 6))
+    cov[np.ix_(cols, cols)] = sigma**2 * np.linalg.pinv(info)
+    rms = float(np.sqrt(np.mean(res[keep] ** 2)))
+    return PoseEstimate(RigidTransform(rot, pos), rms, len(cols), cov, sigma, int(keep.sum()))
 
 
 def pose_deviation(a: RigidTransform, b: RigidTransform) -> tuple[float, float]:
