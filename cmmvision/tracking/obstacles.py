@@ -23,11 +23,15 @@ noise down):
 The volume of a region
 ----------------------
 Its *footprint* ``F`` is a set of blocks: the changed region, the masked blocks
-it may continue behind (the connected components of the known-world mask that
-touch it, limited to ``hidden_extent_mm`` from the region: what a mask hides
-cannot be ruled out, however far the mask reaches), grown by ``margin_blocks``
-(the partly covered blocks at a sharp corner differ too little to detect), with
-its holes filled.  Along the ray through each block corner (depth ``z`` = the
+it may continue behind, grown by ``margin_blocks`` (the partly covered blocks at
+a sharp corner differ too little to detect), with its holes filled.  Behind an
+occluding mask (a machine part, the probe, a known object whose look is not
+learned) the camera cannot rule anything out, however far the mask reaches:
+the footprint takes the connected components of the occluded blocks that touch
+the region, limited to ``hidden_extent_mm`` from it.  A known object's outline
+band (skipped for its pose error, but seen) is only crossed: ``band_blocks``.
+Regions that share hidden blocks (an object that a machine part splits in the
+image) are one obstacle.  Along the ray through each block corner (depth ``z`` = the
 camera-frame z, the ray ``z (x, y, 1)`` in normalized coordinates) the volume
 is one interval ``[near, far]``:
 
@@ -625,10 +629,13 @@ class ObstacleDetector:
         The footprint is grown by this many blocks before its volume is taken (the
         partly covered blocks at a sharp outline corner differ too little to detect).
     hidden_extent_mm : float
-        A region next to skipped (known-world) blocks continues into the connected
-        skipped area (an object partly behind a machine part or a known outline
-        band may continue there), up to this far from the region (measured in
-        blocks of the table at the region's centre); 0 turns the growth off.
+        A region next to occluded blocks (see :meth:`detect`) continues into the
+        connected occluded area (an object partly behind a machine part may
+        continue there), up to this far from the region (measured in blocks of
+        the table at the region's centre); 0 turns this growth off.
+    band_blocks : int
+        A region next to skipped blocks that are not occluded (a known outline
+        band) is grown into them by this many blocks (the band's width).
     max_height_mm : float
         Top of the volume an obstacle may fill (the scene's ``[tracking] max_height_mm``).
     table_z_mm : float
@@ -647,6 +654,7 @@ class ObstacleDetector:
         min_pixels: int = 200,
         margin_blocks: int = 2,
         hidden_extent_mm: float = 150.0,
+        band_blocks: int = 3,
         max_height_mm: float = 300.0,
         table_z_mm: float = 0.0,
     ) -> None:
@@ -666,6 +674,7 @@ class ObstacleDetector:
         self.min_pixels = int(min_pixels)
         self.margin_blocks = int(margin_blocks)
         self.hidden_extent_mm = float(hidden_extent_mm)
+        self.band_blocks = int(band_blocks)
         self.max_height_mm = float(max_height_mm)
         self.table_z_mm = float(table_z_mm)
         self._base_ref = downsample(ref, self.factor)
@@ -736,17 +745,26 @@ class ObstacleDetector:
         return keep[labels] & valid
 
     def detect(self, image: np.ndarray, known_mask: np.ndarray | None = None,
-               surfaces: KnownSurfaces | None = None) -> list[UnknownRegion]:
+               surfaces: KnownSurfaces | None = None, *,
+               occluded: np.ndarray | None = None) -> list[UnknownRegion]:
         """Regions of ``image`` the reference and the known world do not explain.
 
         Parameters
         ----------
         image : ndarray, shape (H, W)
         known_mask : ndarray, shape (H / f, W / f), bool, optional
-            Blocks covered by the known world (:meth:`ExpectedView.mask`).
+            Blocks covered by the known world (:meth:`ExpectedView.mask`), skipped
+            in the comparison.
         surfaces : KnownSurfaces, optional
             The known world's surfaces, which cut the volumes (see the module
             docstring); without them a volume spans table to ``max_height_mm``.
+        occluded : ndarray, shape (H / f, W / f), bool, optional
+            The part of ``known_mask`` that hides what is behind it (machine
+            parts, the probe, a known object whose look is not learned): a region
+            continues into the connected occluded blocks it touches, up to
+            ``hidden_extent_mm``.  The rest of the mask (the outline band of a
+            known object whose look is learned: seen, only not compared) is
+            crossed by ``band_blocks`` at most.  Default: all of ``known_mask``.
 
         Returns
         -------
@@ -756,9 +774,15 @@ class ObstacleDetector:
         changed = self.changed_mask(image, known_mask)
         n, labels, stats, _ = cv2.connectedComponentsWithStats(changed.astype(np.uint8),
                                                                connectivity=8)
+        if known_mask is None or not known_mask.any():
+            known_mask = occluded = None
+        elif occluded is None:
+            occluded = known_mask
+        else:
+            occluded = occluded & known_mask
         hidden_labels = None
-        if known_mask is not None and self.hidden_extent_mm > 0 and known_mask.any():
-            _, hidden_labels = cv2.connectedComponents(known_mask.astype(np.uint8),
+        if occluded is not None and self.hidden_extent_mm > 0 and occluded.any():
+            _, hidden_labels = cv2.connectedComponents(occluded.astype(np.uint8),
                                                        connectivity=8)
         f = self.factor
         # each region with the masked blocks it may continue behind; regions that
@@ -770,7 +794,8 @@ class ObstacleDetector:
                 continue
             x, y, w, h = (int(stats[lab, k]) for k in (cv2.CC_STAT_LEFT, cv2.CC_STAT_TOP,
                                                         cv2.CC_STAT_WIDTH, cv2.CC_STAT_HEIGHT))
-            seen = self._seen(labels, lab, (y, x, y + h, x + w), known_mask, hidden_labels)
+            seen = self._seen(labels, lab, (y, x, y + h, x + w), known_mask, occluded,
+                              hidden_labels)
             for k in range(len(groups) - 1, -1, -1):
                 if np.any(groups[k][0] & seen):
                     other, other_area = groups.pop(k)
@@ -811,32 +836,37 @@ class ObstacleDetector:
         return int(np.ceil(self.hidden_extent_mm / block_mm))
 
     def _seen(self, labels: np.ndarray, lab: int, box: tuple[int, int, int, int],
-              known_mask: np.ndarray | None, hidden_labels: np.ndarray | None) -> np.ndarray:
+              known_mask: np.ndarray | None, occluded: np.ndarray | None,
+              hidden_labels: np.ndarray | None) -> np.ndarray:
         """A region and the masked blocks it may continue behind, shape (H / f, W / f) bool.
 
-        The hidden part: the connected components of the mask that the region
-        touches, within ``hidden_extent_mm`` of it.
+        The hidden part: the connected components of ``occluded`` that the region
+        touches, within ``hidden_extent_mm`` of it, and the other masked blocks
+        within ``band_blocks``.
         """
         hs, ws = labels.shape
         y0, x0, y1, x1 = box
         out = np.zeros((hs, ws), dtype=bool)
-        if hidden_labels is None or known_mask is None:
+        if known_mask is None or occluded is None:
             out[y0:y1, x0:x1] = labels[y0:y1, x0:x1] == lab
             return out
-        reach = self._hidden_reach_blocks(box)
-        pad = reach + 1
+        reach = self._hidden_reach_blocks(box) if hidden_labels is not None else 0
+        pad = max(reach, self.band_blocks) + 1
         wy0, wx0 = max(y0 - pad, 0), max(x0 - pad, 0)
         wy1, wx1 = min(y1 + pad, hs), min(x1 + pad, ws)
         comp = labels[wy0:wy1, wx0:wx1] == lab
         win = out[wy0:wy1, wx0:wx1]
         win |= comp
-        masked = known_mask[wy0:wy1, wx0:wx1]
-        touch = cv2.dilate(comp.astype(np.uint8), np.ones((3, 3), np.uint8)).astype(bool)
-        ids = np.unique(hidden_labels[wy0:wy1, wx0:wx1][touch & masked])
-        ids = ids[ids > 0]
-        if ids.size:
-            dist = cv2.distanceTransform((~comp).astype(np.uint8), cv2.DIST_L2, 5)
-            win |= np.isin(hidden_labels[wy0:wy1, wx0:wx1], ids) & masked & (dist <= reach)
+        occ = occluded[wy0:wy1, wx0:wx1]
+        dist = cv2.distanceTransform((~comp).astype(np.uint8), cv2.DIST_L2, 5)
+        win |= known_mask[wy0:wy1, wx0:wx1] & ~occ & (dist <= self.band_blocks)
+        if hidden_labels is not None:
+            hl = hidden_labels[wy0:wy1, wx0:wx1]
+            touch = cv2.dilate(comp.astype(np.uint8), np.ones((3, 3), np.uint8)).astype(bool)
+            ids = np.unique(hl[touch & occ])
+            ids = ids[ids > 0]
+            if ids.size:
+                win |= np.isin(hl, ids) & occ & (dist <= reach)
         return out
 
     def _footprint(self, seen: np.ndarray) -> tuple[np.ndarray, tuple[int, int]]:

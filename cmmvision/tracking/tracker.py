@@ -439,7 +439,8 @@ class WorkspaceTracker:
         self._obstacles = ObstacleDetector(
             self.camera, self.cmm2camera, reference_image, factor=o.factor,
             threshold=o.threshold, min_pixels=o.min_pixels, max_height_mm=self.max_height_mm,
-            table_z_mm=self.table_z_mm, hidden_extent_mm=o.hidden_extent_mm)
+            table_z_mm=self.table_z_mm, hidden_extent_mm=o.hidden_extent_mm,
+            band_blocks=2 * o.known_dilate_blocks + 1)
         if self._view is None:
             self._view = ExpectedView(self.camera, self.cmm2camera, o.factor)
         self._learned_key = None
@@ -528,8 +529,9 @@ class WorkspaceTracker:
         removed: list[str] = []
         checked = self._obstacles is not None
         if self._obstacles is not None:
-            mask, surfaces = self._known_mask(img, machine_pivot_mm, extra_meshes_cmm)
-            seen = self._obstacles.detect(img, mask, surfaces)
+            mask, occluded, surfaces = self._known_mask(img, machine_pivot_mm,
+                                                        extra_meshes_cmm)
+            seen = self._obstacles.detect(img, mask, surfaces, occluded=occluded)
             removed = self._unknown.update(seen)
         t2 = time.perf_counter()
         self._frame += 1
@@ -557,9 +559,11 @@ class WorkspaceTracker:
                                  est.rms_px, det.corners_px)
 
     def _known_mask(self, img: np.ndarray, pivot: Any, extra: Sequence[trimesh.Trimesh]
-                    ) -> tuple[np.ndarray, KnownSurfaces]:
-        """The blocks the unknown search must skip, and the known surfaces that cut
-        the unknown volumes; learns the known objects' look.
+                    ) -> tuple[np.ndarray, np.ndarray, KnownSurfaces]:
+        """The blocks the unknown search must skip, the part of them that hides
+        what is behind (all but the outline bands around learned interiors), and
+        the known surfaces that cut the unknown volumes; learns the known objects'
+        look.
 
         Machine parts and extra meshes are always skipped (and an unknown volume
         starts behind them); known objects are skipped only along their outline
@@ -595,7 +599,11 @@ class WorkspaceTracker:
         band = cv2.dilate(objects.astype(np.uint8),
                           np.ones((2 * d + 1, 2 * d + 1), np.uint8)).astype(bool)
         surfaces = KnownSurfaces(view, tuple(obj_items), tuple(other), self.options.gap_mm)
-        return moving | (band & ~det.learned), surfaces
+        skipped = band & ~det.learned
+        k = 2 * (2 * d + 1) + 1
+        near_learned = cv2.dilate(det.learned.astype(np.uint8),
+                                  np.ones((k, k), np.uint8)).astype(bool)
+        return moving | skipped, moving | (skipped & ~near_learned), surfaces
 
     def _part_mesh(self, part: Any) -> trimesh.Trimesh:
         mesh = self._part_meshes.get(part.name)

@@ -101,3 +101,30 @@ def ideal_volume_mm3(camera: Any, cmm2camera: RigidTransform, box_cmm: trimesh.T
         far = np.minimum(far, t)
     sel = hit_box & (dz < 0) & (far > z_top)
     return float(np.sum((far[sel] ** 3 - z_top[sel] ** 3) / 3.0) * d * d)
+
+
+def points_hidden_by(camera_mm: Sequence[float], box_cmm: trimesh.Trimesh,
+                     points_mm: np.ndarray) -> np.ndarray:
+    """Which points the box hides from the camera (the segment camera -> point meets it)."""
+    import open3d as o3d
+
+    eye = np.asarray(camera_mm, dtype=np.float64)
+    d = np.asarray(points_mm, dtype=np.float64) - eye
+    rays = np.hstack([np.broadcast_to(eye, d.shape), d]).astype(np.float32)
+    t = _scene([box_cmm]).cast_rays(o3d.core.Tensor(rays))["t_hit"].numpy()
+    return t < 1.0
+
+
+def leaning_box() -> tuple[trimesh.Trimesh, RigidTransform]:
+    """A 40 x 20 x 90 mm board standing on its back bottom edge at y = 268, tilted 20
+    degrees toward +y so that its back face rests on the top front edge (y = 290,
+    z = 60) of :func:`lean_fixture`, on the camera's side of it."""
+    mesh = trimesh.creation.box(bounds=[[-20.0, -20.0, 0.0], [20.0, 0.0, 90.0]])
+    pose = RigidTransform(np.eye(3), [300.0, 268.0, 0.0]) \
+        @ RigidTransform.from_euler_xyz_deg((-20.0, 0.0, 0.0), (0.0, 0.0, 0.0))
+    return mesh, pose
+
+
+def lean_fixture() -> dict[str, Any]:
+    """A known 120 x 80 x 60 mm block, front face at y = 290 (scene object)."""
+    return {"name": "block", "box_mm": [120.0, 80.0, 60.0], "translation_mm": [300.0, 330.0, 30.0]}

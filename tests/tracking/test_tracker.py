@@ -167,3 +167,78 @@ def test_unknown_object_on_a_known_fixture_is_seen(workspace, scene, empty_table
                              options=TrackerOptions(learn_known=False))
     blind.process(before)
     assert blind.process(after).seen_unknown == ()
+
+
+def _known_cell(workspace, empty_table, fixture, unknown_body, clear_frames=2):
+    """A scene of one known fixture, the tracker after a frame without and one with the
+    unknown body (the fixture's look is learned from the first)."""
+    from .conftest import make_scene as _make
+
+    cam, cmm2camera, renderer = workspace
+    scene = _make({"units": "mm", "tracking": {"max_height_mm": 300.0}, "object": [fixture]})
+    before = render_scene(renderer, scene, seed=21)
+    after = render_scene(renderer, scene, extra=[unknown_body], seed=22)
+    tracker = WorkspaceTracker(scene, (cam, cmm2camera), reference_image=empty_table,
+                               options=TrackerOptions(clear_frames=clear_frames))
+    assert tracker.process(before).seen_unknown == ()
+    report = tracker.process(after)
+    known = [o.mesh.copy().apply_transform(o.pose.as_matrix()) for o in scene.objects]
+    return tracker, report, before, known
+
+
+def _fixture_grid(center, size, inset_mm):
+    """Points inside a box fixture, at least ``inset_mm`` from its faces."""
+    axes = [np.linspace(c - s / 2 + inset_mm, c + s / 2 - inset_mm, 12)
+            for c, s in zip(center, size, strict=True)]
+    return np.array(list(itertools.product(*axes)))
+
+
+def test_box_leaning_on_a_known_fixture_is_cut_at_its_face(workspace, empty_table):
+    """The board leans on the fixture's front edge, between it and the camera: its
+    volume ends at the fixture (and takes in the fixture's outline band it crosses)."""
+    from .obstacle_scenes import ideal_volume_mm3, lean_fixture, leaning_box, points_hidden_by
+
+    cam, cmm2camera, _ = workspace
+    mesh, pose = leaning_box()
+    board = mesh.copy().apply_transform(pose.as_matrix())
+    tracker, report, before, known = _known_cell(workspace, empty_table, lean_fixture(),
+                                                 Body("board", mesh, pose))
+    (r,) = report.seen_unknown
+    inside = trimesh.sample.volume_mesh(board, 400)
+    assert r.contains(np.vstack([board.vertices, inside])).all()
+    ideal = ideal_volume_mm3(cam, cmm2camera, board, known)
+    assert ideal < r.volume_mm3 < 2.0 * ideal
+    # the fixture behind the board (10 mm and more inside it) is not in the obstacle,
+    # though the board hides it: the volume stops at the fixture's surface
+    block = lean_fixture()
+    grid = _fixture_grid(block["translation_mm"], block["box_mm"], 10.0)
+    hidden = points_hidden_by(cmm2camera.inverse().translation, board, grid)
+    assert hidden.sum() > 100
+    assert not r.contains(grid[hidden]).any()
+    # the board is removed when it is gone
+    assert tracker.process(before).removed == ()
+    gone = tracker.process(before)
+    assert gone.unknown == () and gone.removed == ("unknown-1",)
+
+
+def test_box_on_a_known_fixture_stands_on_its_top(workspace, empty_table):
+    from .obstacle_scenes import box_mesh, box_points, ideal_volume_mm3
+
+    cam, cmm2camera, _ = workspace
+    fixture = {"name": "plate", "box_mm": [160.0, 120.0, 40.0],
+               "translation_mm": [250.0, 300.0, 20.0]}
+    size = (40.0, 30.0, 30.0)
+    pose = RigidTransform.from_euler_xyz_deg((0, 0, 20), (250.0, 300.0, 40.0))
+    box = box_mesh(size).apply_transform(pose.as_matrix())
+    tracker, report, _, known = _known_cell(workspace, empty_table, fixture,
+                                            Body("box", box_mesh(size), pose))
+    (r,) = report.seen_unknown
+    assert r.contains(box_points(size, pose)).all()
+    # cut at the plate's top (40 mm), within the corner sampling: not down to the table
+    assert 36.0 < r.aabb_mm[0, 2] <= 40.0
+    assert r.aabb_mm[1, 2] == pytest.approx(300.0)
+    ideal = ideal_volume_mm3(cam, cmm2camera, box, known)
+    assert ideal < r.volume_mm3 < 2.0 * ideal
+    world = World.from_scene(tracker.scene)
+    tracker.apply(report, world)
+    assert world.get("unknown-1").mesh.is_watertight
