@@ -774,18 +774,31 @@ def _profile_tables(shade: _Shading, background: float, sigma: float,
     return tab, dtab
 
 
-def _table_lookup(tab: np.ndarray, rows: np.ndarray, u: np.ndarray) -> np.ndarray:
+def _table_lookup(tab: np.ndarray, rows: np.ndarray, u: np.ndarray,
+                  rows_hi: np.ndarray | None = None,
+                  frac: np.ndarray | None = None) -> np.ndarray:
+    """Table rows ``rows`` (N,) at ``u`` (N, M), linear in u; with ``rows_hi`` and
+    ``frac`` (N,) also linear between the two rows (neighbouring direction sectors)."""
     pos = np.clip((u - _TAB_U0) / _TAB_DU, 0.0, _TAB_N - 1.000001)
     i = pos.astype(np.int64)
     f = pos - i
     r = rows[:, None]
-    return np.asarray(tab[r, i] * (1.0 - f) + tab[r, i + 1] * f)
+    out = tab[r, i] * (1.0 - f) + tab[r, i + 1] * f
+    if rows_hi is not None and frac is not None:
+        r2 = rows_hi[:, None]
+        w = frac[:, None]
+        out = out * (1.0 - w) + (tab[r2, i] * (1.0 - f) + tab[r2, i + 1] * f) * w
+    return np.asarray(out)
 
 
 def _fit_points_table(prof: np.ndarray, t: np.ndarray, mask: np.ndarray, s0: np.ndarray,
                       tab: np.ndarray, dtab: np.ndarray, rows: np.ndarray,
-                      iterations: int = 3) -> tuple[np.ndarray, np.ndarray]:
+                      iterations: int = 3, rows_hi: np.ndarray | None = None,
+                      frac: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
     """Per-profile silhouette positions: ``y = c0 + c1 P_row(t - s)``, Gauss-Newton.
+
+    With ``rows_hi`` and ``frac`` the profile is interpolated between two rows
+    (the point's direction between two sectors' centres).
 
     Returns ``s`` (px along the outward normal) and an ok mask (converged, positive
     contrast, within 1.5 px of the start).
@@ -796,12 +809,12 @@ def _fit_points_table(prof: np.ndarray, t: np.ndarray, mask: np.ndarray, s0: np.
     eye = 1e-12 * np.eye(3)[None]
     for it in range(iterations):
         u = t[None, :] - s[:, None]
-        pu = _table_lookup(tab, rows, u)
+        pu = _table_lookup(tab, rows, u, rows_hi, frac)
         cols = np.stack([np.ones_like(pu), pu], axis=2)
         if it == 0:
             cols_t = (cols * wgt[..., None]).transpose(0, 2, 1)
             lin = np.linalg.solve(cols_t @ cols + eye[:, :2, :2], cols_t @ prof[..., None])[..., 0]
-        dy = -lin[:, 1:2] * _table_lookup(dtab, rows, u)
+        dy = -lin[:, 1:2] * _table_lookup(dtab, rows, u, rows_hi, frac)
         r = prof - (cols @ lin[..., None])[..., 0]
         full = np.concatenate([cols, dy[..., None]], axis=2)
         full_t = (full * wgt[..., None]).transpose(0, 2, 1)
@@ -883,8 +896,14 @@ def _model_shift(pr: np.ndarray, t: np.ndarray, tpk: np.ndarray, shift0: np.ndar
     out_samples = t[None, :] >= (tpk[:, None] + ref_out - 0.5)
     bg = float(np.median(pr[out_samples])) if out_samples.any() else 0.0
     k = 36
-    sector = (((np.arctan2(nrm[:, 1], nrm[:, 0]) % (2 * np.pi)) / (2 * np.pi) * k)
-              .astype(np.int64) % k)
+    # each point's profile: interpolated between the two sectors whose centre
+    # directions bracket its normal (the limb's profile changes fast with the
+    # direction where the terminator meets the limb)
+    spos = (np.arctan2(nrm[:, 1], nrm[:, 0]) % (2 * np.pi)) / (2 * np.pi) * k - 0.5
+    sfloor = np.floor(spos)
+    sector = sfloor.astype(np.int64) % k
+    sector_hi = (sector + 1) % k
+    sfrac = spos - sfloor
     dirs = (np.arange(k) + 0.5) * (2 * np.pi / k)
     # the outline's radius in each direction (radial distance to the ellipse)
     cs, sn = np.cos(dirs - ang), np.sin(dirs - ang)
@@ -910,7 +929,8 @@ def _model_shift(pr: np.ndarray, t: np.ndarray, tpk: np.ndarray, shift0: np.ndar
         if shade is None:
             break
         tab, dtab = _profile_tables(shade, bg, blur, radii, dirs, base)
-        s_fit, ok = _fit_points_table(pr[:, sl], t[sl], win[:, sl], shift0, tab, dtab, sector)
+        s_fit, ok = _fit_points_table(pr[:, sl], t[sl], win[:, sl], shift0, tab, dtab, sector,
+                                      rows_hi=sector_hi, frac=sfrac)
         shift = np.asarray(np.where(ok, s_fit, shift0))
     return shift
 
