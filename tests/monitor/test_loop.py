@@ -124,6 +124,7 @@ def cell():
                                                                 for s in size]))))
     return {
         "camera": (cam, cmm2camera), "scene": scene, "moved": moved, "box_corners": corners,
+        "renderer": renderer, "box": box,
         "empty": renderer.render([], [], rng=np.random.default_rng(99)).image,
         "nominal": render(renderer, scene, seed=1),
         "moved_img": render(renderer, scene, {"fixture-plate": moved}, seed=2),
@@ -178,6 +179,53 @@ def test_frames_move_objects_add_and_remove_unknowns_and_change_the_verdict(cell
     assert any(x.startswith("unknown obstacle unknown-1 added: box") for x in texts)
     assert "unknown obstacle unknown-1 removed (region clear)" in texts
     assert any(x.startswith("clear -> stop:") and "unknown-1" in x for x in texts)
+
+
+def test_unknown_box_behind_the_probe_is_held_whole_and_the_probe_may_back_off(cell):
+    """The standing probe hides the near top of an unknown box (both in the frame).
+
+    The obstacle holds the whole box (it continues behind the probe's mask), but not
+    the probe: the obstacle keeps gap_mm (1 mm) off it, so the monitor does not see
+    the probe "in contact" (a stop that no move could clear, every move starting in
+    collision).  Moves toward the box are refused; backing off along the camera's
+    line of sight is clear.
+    """
+    from tests.tracking.obstacle_scenes import probe_bodies
+
+    scene = cell["scene"]
+    world = World.from_scene(scene)
+    engine = Engine(world)
+    tracker = WorkspaceTracker(scene, cell["camera"], reference_image=cell["empty"])
+    m = Monitor(scene, world, engine, tracker, clock=lambda: 0.0)
+    tip = np.array([325.0, 105.0, 110.0])  # 30 mm and more from the box, camera side
+    renderer = cell["renderer"]
+    with_probe = render(renderer, scene, extra=[*probe_bodies(tip)], seed=11)
+    both = render(renderer, scene, extra=[cell["box"], *probe_bodies(tip)], seed=12)
+    m.on_position(tip, 0.0)
+    assert m.on_frame(with_probe, 0.0).report.seen_unknown == ()  # the probe is masked
+    m.on_position(tip, 0.1)
+    fr = m.on_frame(both, 0.1)
+    (u,) = fr.report.unknown
+    assert "unknown-1" in world
+    # the whole box, including what the probe hides, is inside
+    assert u.region.contains(cell["box_corners"]).all()
+    box_pose = cell["box"].pose
+    grid = box_pose.apply(np.array(list(itertools.product(
+        *[np.linspace(-s / 2, s / 2, 6) for s in (50.0, 40.0, 70.0)]))))
+    assert u.region.contains(grid).all()
+    # the probe is not swallowed: a warning at most, the obstacle 1 mm or more away
+    v = m.last_position.verdict
+    assert v.status in ("clear", "warn") and m.status in ("clear", "warn")
+    assert engine.clearance(tip).min_clearance_mm >= 1.0
+    # toward the box: refused; back along the line of sight: clear
+    assert engine.check_move(tip, tip + [0.0, 60.0, 0.0]).status == "collision"
+    eye = cell["camera"][1].inverse().translation
+    mid = tip + [0.0, 0.0, 55.0]  # the probe's middle
+    back = 40.0 * (eye - mid) / np.linalg.norm(eye - mid)
+    assert engine.check_move(tip, tip + back).status == "warn"
+    # (sideways the probe would enter rays through which the camera sees the box, at
+    # a depth it cannot tell: those moves are refused too)
+    assert engine.check_move(tip, tip + [20.0, 0.0, 0.0]).status == "collision"
 
 
 def test_frames_before_the_first_position_are_not_tracked(cell):
