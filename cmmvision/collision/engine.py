@@ -62,6 +62,7 @@ from cmmvision.collision.sweep import (
     bisect_first,
     box_polytope,
     cylinder_prism,
+    edge_adjacency,
     prism_sides,
     sweep_polytope,
 )
@@ -70,6 +71,7 @@ from cmmvision.exceptions import CollisionError
 
 _BVH_CACHE: dict[str, Any] = {}
 _OCCUPANCY_CACHE: dict[str, Any] = {}
+_SIDE_CACHE: dict[str, Any] = {}
 _CREQ = fcl.CollisionRequest()
 _CREQ_CONTACT = fcl.CollisionRequest(num_max_contacts=1, enable_contact=True)
 _DREQ = fcl.DistanceRequest(enable_nearest_points=True)
@@ -230,18 +232,19 @@ def contact_point(o1: Any, o2: Any) -> np.ndarray | None:
 
 
 def _quat_z(ux: float, uy: float, uz: float) -> tuple[float, float, float, float]:
-    """A unit quaternion ``(w, x, y, z)`` (fcl's order [9]) turning ``e_z`` to ``+-u``.
+    """A unit quaternion ``(w, x, y, z)`` (fcl's order [9]) turning ``e_z`` onto ``u``.
 
-    The shortest arc from ``e_z`` to ``u`` (``|u| = 1``) is
-    ``q = (1 + u_z, -u_y, u_x, 0) / sqrt(2 (1 + u_z))``; ``u`` is first flipped to
-    ``u_z >= 0`` (a capsule or cylinder is symmetric under that), so ``1 + u_z >= 1``
-    and the formula is well conditioned.
+    The shortest arc: a turn by ``theta = atan2(s, u_z)`` (``s = |(u_x, u_y)|``)
+    about the axis ``e_z x u / s = (-u_y, u_x, 0) / s``, so
+    ``q = (cos(theta / 2), -u_y / s sin(theta / 2), u_x / s sin(theta / 2), 0)``;
+    accurate for every direction (``u = -e_z``: the half turn about x).
     """
-    if uz < 0.0:
-        ux, uy, uz = -ux, -uy, -uz
-    w = 1.0 + uz
-    n = math.sqrt(2.0 * w)
-    return (w / n, -uy / n, ux / n, 0.0)
+    s = math.hypot(ux, uy)
+    if s == 0.0:
+        return (1.0, 0.0, 0.0, 0.0) if uz >= 0.0 else (0.0, 1.0, 0.0, 0.0)
+    half = 0.5 * math.atan2(s, uz)
+    k = math.sin(half) / s
+    return (math.cos(half), -uy * k, ux * k, 0.0)
 
 
 class _Shapes:
@@ -394,6 +397,13 @@ def _nearest_points(o1: Any, o2: Any, res: Any, d: float) -> tuple[np.ndarray, n
 
 def distance(o1: Any, o2: Any) -> tuple[float, np.ndarray, np.ndarray]:
     """Distance and nearest points (on o1, on o2) of two *separated* objects [3]."""
+    return _distance_tri(o1, o2)[:3]
+
+
+def _distance_tri(o1: Any, o2: Any) -> tuple[float, np.ndarray, np.ndarray, int]:
+    """:func:`distance` and the index of the mesh triangle holding the nearest point
+    (-1 without a mesh operand).  Measured on python-fcl 0.7: the mesh's triangle
+    comes in ``b1`` whatever the argument order (``b2`` is -1 for a shape)."""
     res = fcl.DistanceResult()
     d = float(fcl.distance(o1, o2, _DREQ, res))
     if not d > 0.0:
@@ -402,7 +412,7 @@ def distance(o1: Any, o2: Any) -> tuple[float, np.ndarray, np.ndarray]:
         # collide() said separated: count it as touching, the safe side.
         d = 0.0
     a, b = _nearest_points(o1, o2, res, d)
-    return d, a, b
+    return d, a, b, int(res.b1)
 
 
 # --------------------------------------------------------------- obstacles
@@ -436,6 +446,20 @@ class _Obstacle:
         self.fcl = fcl.CollisionObject(geom, _tf(obj.pose.rotation, obj.pose.translation))
         self.bounds = obj.bounds_mm()
         self.local_bounds = np.asarray(obj.mesh.bounds, dtype=np.float64)
+
+    def inside_from(self, part_point_mm: np.ndarray, surface_point_mm: np.ndarray,
+                    tri: int) -> bool | None:
+        """Whether ``part_point_mm`` is inside this solid, given the nearest point on the
+        surface (``surface_point_mm``, on mesh triangle ``tri``) from a distance query;
+        None when undecided (see :class:`_MeshSide`).  Primitives answer exactly."""
+        if self.kind != "mesh":
+            return self.contains(part_point_mm)
+        side = _mesh_side(self.key, self.mesh)
+        if side is None:
+            return None
+        out = side.outside(self.world2object.apply(part_point_mm),
+                           self.world2object.apply(surface_point_mm), tri)
+        return None if out is None else not out
 
     def contains(self, point_mm: np.ndarray) -> bool:
         """Whether a CMM point is inside this solid."""
@@ -473,6 +497,95 @@ def _mesh_contains(key: str, mesh: Any, p_local: np.ndarray) -> bool:
     tensor: Any = o3d.core.Tensor
     q = tensor(np.asarray(p_local, dtype=np.float32).reshape(1, 3))
     return bool(scene.compute_occupancy(q, nthreads=1, nsamples=3).numpy()[0] > 0.5)
+
+
+class _MeshSide:
+    """Which side of a closed mesh a point is on, from its nearest surface point.
+
+    For a point ``p`` whose nearest point on a closed, consistently oriented
+    triangle mesh is ``q``, ``p`` is outside iff ``(p - q) . n(q) > 0`` where
+    ``n(q)`` is the angle-weighted pseudo-normal at ``q`` (Baerentzen & Aanaes
+    2005, "Signed distance computation using the angle weighted pseudonormal"):
+    the face normal inside a face, the normalised sum of the two face normals
+    on an edge, and the angle-weighted vertex normal at a vertex (trimesh's
+    ``weighted_vertex_normals``).  fcl's distance query gives ``p``, ``q`` and
+    the triangle of ``q``, so a pair whose distance is measured anyway needs
+    no ray casting.  Where the answer is not certain (``q`` not on the
+    triangle fcl named, or ``p - q`` nearly tangent) :meth:`outside` returns
+    None and the caller casts rays.  Built lazily (an edge sort and the vertex
+    normals: about a second and 60 MB for 1M triangles).
+    """
+
+    BARY_TOL = 1e-7  # barycentric coordinate counted as 0 (q on an edge / at a vertex)
+    PLANE_TOL = 1e-6  # q farther than this (relative) from fcl's triangle: not trusted
+    COS_TOL = 1e-6  # |cos(p - q, n)| below this: too tangent to decide
+
+    def __init__(self, mesh: Any) -> None:
+        import trimesh
+
+        self.vertices = np.asarray(mesh.vertices, dtype=np.float64)
+        self.faces = np.asarray(mesh.faces, dtype=np.int64)
+        self.face_normals = np.asarray(mesh.face_normals, dtype=np.float64)
+        self.adjacency = edge_adjacency(self.faces, len(self.vertices)).astype(np.int32)
+        self.vertex_normals = np.asarray(trimesh.geometry.weighted_vertex_normals(
+            len(self.vertices), self.faces, self.face_normals, mesh.face_angles))
+
+    def outside(self, p: np.ndarray, q: np.ndarray, tri: int) -> bool | None:
+        """Whether ``p`` (mesh frame) is outside, given its nearest mesh point ``q`` on
+        triangle ``tri``; None when undecided."""
+        if not 0 <= tri < len(self.faces):
+            return None
+        f = self.faces[tri]
+        (ax, ay, az), (bx, by, bz), (cx, cy, cz) = self.vertices[f].tolist()
+        qx, qy, qz = q.tolist()
+        e0 = (bx - ax, by - ay, bz - az)
+        e1 = (cx - ax, cy - ay, cz - az)
+        w = (qx - ax, qy - ay, qz - az)
+        d00 = e0[0] * e0[0] + e0[1] * e0[1] + e0[2] * e0[2]
+        d01 = e0[0] * e1[0] + e0[1] * e1[1] + e0[2] * e1[2]
+        d11 = e1[0] * e1[0] + e1[1] * e1[1] + e1[2] * e1[2]
+        d20 = w[0] * e0[0] + w[1] * e0[1] + w[2] * e0[2]
+        d21 = w[0] * e1[0] + w[1] * e1[1] + w[2] * e1[2]
+        den = d00 * d11 - d01 * d01
+        if not den > 0.0:
+            return None  # degenerate triangle
+        u1 = (d11 * d20 - d01 * d21) / den  # weight of B
+        u2 = (d00 * d21 - d01 * d20) / den  # weight of C
+        u0 = 1.0 - u1 - u2  # weight of A
+        fn = self.face_normals[tri].tolist()
+        scale = math.sqrt(max(d00, d11))
+        off_plane = abs(w[0] * fn[0] + w[1] * fn[1] + w[2] * fn[2])
+        tol = self.BARY_TOL
+        if off_plane > self.PLANE_TOL * scale or min(u0, u1, u2) < -1e3 * tol:
+            return None  # q is not on this triangle: do not trust the index
+        zero = (u0 <= tol, u1 <= tol, u2 <= tol)
+        nz = zero[0] + zero[1] + zero[2]
+        if nz == 0:
+            n = fn
+        elif nz == 1:  # on the edge opposite the zero weight; edge k runs f[k] -> f[k+1]
+            k = 1 if zero[0] else 2 if zero[1] else 0
+            gn = self.face_normals[int(self.adjacency[tri, k])].tolist()
+            n = [fn[0] + gn[0], fn[1] + gn[1], fn[2] + gn[2]]
+        else:  # at the vertex with the non-zero weight
+            v = int(f[0] if not zero[0] else f[1] if not zero[1] else f[2])
+            n = self.vertex_normals[v].tolist()
+        px, py, pz = p.tolist()
+        sx, sy, sz = px - qx, py - qy, pz - qz
+        dot = sx * n[0] + sy * n[1] + sz * n[2]
+        size = math.sqrt((sx * sx + sy * sy + sz * sz) * (n[0] ** 2 + n[1] ** 2 + n[2] ** 2))
+        if not abs(dot) > self.COS_TOL * size:
+            return None
+        return dot > 0.0
+
+
+def _mesh_side(key: str, mesh: Any) -> _MeshSide | None:
+    """The cached :class:`_MeshSide` of a mesh; None for a mesh that is not closed."""
+    if key not in _SIDE_CACHE:
+        try:
+            _SIDE_CACHE[key] = _MeshSide(mesh)
+        except ValueError:  # open or inconsistently oriented: rays decide
+            _SIDE_CACHE[key] = None
+    return _SIDE_CACHE[key]
 
 
 # ------------------------------------------------------------ moving parts
@@ -771,6 +884,7 @@ class Engine:
         overlap: list[tuple[_Part, Any, np.ndarray]] = []
         touched: set[str] = set()
         table_parts: list[tuple[float, int]] = []  # (distance to the table, part)
+        evidence: dict[tuple[str, str], tuple[np.ndarray, np.ndarray, int]] = {}
         centres = tip * lay.follows + lay.offsets
         los, his = centres - lay.extents, centres + lay.extents
         probe_lo, probe_hi = los[lay.tip].min(axis=0), his[lay.tip].max(axis=0)
@@ -799,10 +913,6 @@ class Engine:
                         continue
                     overlap.append((part, ob, c))
                 pending.append((lb_i, k, i))
-        # a part without surface contact is wholly inside or outside a solid; the
-        # probe's parts are joined, so one point (the tip) decides for all of them
-        for part, ob in _inside_pairs(overlap, tip, (probe_lo, probe_hi), skip_tip_of=touched):
-            contacts.append(PairClearance(ob.name, part.name, 0.0, True))
         pending.sort(key=lambda x: x[0])
         best = min((dz for dz, _ in table_parts), default=math.inf)
         pairs: list[PairClearance] = []
@@ -825,12 +935,19 @@ class Engine:
             if math.isfinite(bound) and self._apart(part, c, _ZERO3, bound, ob):
                 continue  # at least `bound` away
             part.obj.setTranslation(c)
-            d, a, b = distance(part.obj, ob.fcl)
+            d, a, b, tri = _distance_tri(part.obj, ob.fcl)
+            if d > _EVIDENCE_MM:
+                evidence.setdefault((_ref_key(part), ob.name), (a, b, tri))
             if d < within:
                 pairs.append(PairClearance(ob.name, part.name, d, False, b, a))
             if d < best:
                 best = d
                 closest = Closest(ob.name, part.name, d, b, a)
+        # a part without surface contact is wholly inside or outside a solid; the
+        # probe's parts are joined, so one point decides for all of them
+        for part, ob in _inside_pairs(overlap, tip, (probe_lo, probe_hi), skip_tip_of=touched,
+                                      evidence=evidence):
+            contacts.append(PairClearance(ob.name, part.name, 0.0, True))
         pairs.sort(key=lambda p: p.distance_mm)
         if contacts:
             return Clearance("collision", 0.0, True, None, tuple(contacts),
@@ -1032,32 +1149,40 @@ class Engine:
                         continue
                     overlap.append((part, ob, c0))
                 near.append((lb_i, part, (c0, pd), ob, pre))
+        best = table_best[0]
+        closest: Closest | None = None
+        measured: list[tuple[float, _Part, Any]] = []
         if not touches:
+            # distances (the minimum clearance), best first by lower bound
+            near.sort(key=lambda x: x[0])
+            evidence: dict[tuple[str, str], tuple[np.ndarray, np.ndarray, int]] = {}
+            for lb_i, part, (c0, pd), ob, pre in near:
+                bound = best if clearance else min(best, m0)
+                if lb_i >= bound:
+                    break
+                # (pre: the same test with bound = clearance_mm came out positive above)
+                if math.isfinite(bound) and not (pre and bound >= m0) and \
+                        self._apart(part, c0, pd, bound, ob):
+                    continue  # this pair is at least `bound` away
+                dist, pa, pb, tri = _distance_min(swept(part, c0, pd), ob.fcl)
+                measured.append((dist, part, ob))
+                if dist > _EVIDENCE_MM and (part.reference != "tip" or ob.name not in unsure):
+                    evidence.setdefault((_ref_key(part), ob.name), (pa, pb, tri))
+                if dist < best:
+                    best = dist
+                    closest = Closest(ob.name, part.name, dist, pb, pa)
             # no surface contact: the (joined) probe is wholly inside or outside
-            for part, ob in _inside_pairs(overlap, a, (probe_lo, probe_hi), unsure=unsure):
-                touches.append((ob.name, part, ob))
+            inside = _inside_pairs(overlap, a, (probe_lo, probe_hi), unsure=unsure,
+                                   evidence=evidence)
+            if inside:  # it starts inside a solid: contact at once
+                part, ob = inside[0]
+                first = Contact(ob.name, part.name, 0.0, part.center(a))
+                return MoveCheck("collision", 0.0, first, None, a, b, ab_t)
         if touches:
             first = self._first_contact(a, d, touches)
             return MoveCheck("collision", 0.0, first, None, a, b, ab_t)
-        best = table_best[0]
-        closest: Closest | None = None
-        if table_best[1] is not None:
+        if table_best[1] is not None and (closest is None or best == table_best[0]):
             closest = self._table_closest(table_best[1], a, d)
-        near.sort(key=lambda x: x[0])
-        measured: list[tuple[float, _Part, Any]] = []
-        for lb_i, part, (c0, pd), ob, pre in near:
-            bound = best if clearance else min(best, m0)
-            if lb_i >= bound:
-                break
-            # (pre: the same test with bound = clearance_mm came out positive above)
-            if math.isfinite(bound) and not (pre and bound >= m0) and \
-                    self._apart(part, c0, pd, bound, ob):
-                continue  # this pair is at least `bound` away
-            dist, pa, pb = _distance_min(swept(part, c0, pd), ob.fcl)
-            measured.append((dist, part, ob))
-            if dist < best:
-                best = dist
-                closest = Closest(ob.name, part.name, dist, pb, pa)
         if not clearance and best >= safety.clearance_mm:
             # pairs beyond clearance_mm were not measured: only a bound is known
             return MoveCheck("clear", math.inf, None, None, a, b, ab_t)
@@ -1424,11 +1549,12 @@ def _collide_any(objs: list[Any], other: Any) -> bool:
     return any(collide(o, other) for o in objs)
 
 
-def _distance_min(objs: list[Any], other: Any) -> tuple[float, np.ndarray, np.ndarray]:
-    """Smallest distance (and nearest points: on the swept part, on ``other``)."""
-    best: tuple[float, np.ndarray, np.ndarray] | None = None
+def _distance_min(objs: list[Any], other: Any) -> tuple[float, np.ndarray, np.ndarray, int]:
+    """Smallest distance (and nearest points: on the swept part, on ``other``; and the
+    mesh triangle of the latter, see :func:`_distance_tri`)."""
+    best: tuple[float, np.ndarray, np.ndarray, int] | None = None
     for o in objs:
-        r = distance(o, other)
+        r = _distance_tri(o, other)
         if best is None or r[0] < best[0]:
             best = r
     assert best is not None
@@ -1438,7 +1564,9 @@ def _distance_min(objs: list[Any], other: Any) -> tuple[float, np.ndarray, np.nd
 def _inside_pairs(overlap: Sequence[tuple[Any, Any, np.ndarray]], tip_mm: np.ndarray,
                   probe_box: tuple[np.ndarray, np.ndarray] | None, *,
                   skip_tip_of: Set[str] = frozenset(),
-                  unsure: Set[str] = frozenset()) -> list[tuple[Any, Any]]:
+                  unsure: Set[str] = frozenset(),
+                  evidence: dict[tuple[str, str], tuple[np.ndarray, np.ndarray, int]] | None
+                  = None) -> list[tuple[Any, Any]]:
     """The (part, obstacle) pairs of ``overlap`` (no surface contact) where the part is
     inside the solid.
 
@@ -1448,11 +1576,17 @@ def _inside_pairs(overlap: Sequence[tuple[Any, Any, np.ndarray]], tip_mm: np.nda
     ``probe_box`` (the union of its parts' tight boxes, so some point of the
     probe lies on each of its faces) is not inside the obstacle's box, a point
     of the probe is outside the solid and so is all of it (no point test);
-    otherwise the tip decides.  Other parts (machine) are decided the same way
-    by their own box and centre.  Obstacles in ``skip_tip_of`` are already in
+    otherwise any point of the probe decides: the part point of a measured
+    distance to the obstacle (``evidence[("tip", obstacle)]``: part point,
+    surface point, triangle) by the surface's pseudo-normal
+    (:meth:`_Obstacle.inside_from`), else the tip by a point test.  Other parts
+    (machine) are decided the same way by their own box, evidence (keyed by
+    the part's name) and centre.  Obstacles in ``skip_tip_of`` are already in
     contact with the tip; for obstacles in ``unsure`` some probe part was not
-    checked (an allowed contact), so the box rule does not apply and the tip decides.
+    checked (an allowed contact), so neither the box rule nor evidence from
+    another part applies and the tip decides.
     """
+    ev = evidence or {}
     inside: dict[str, bool] = {}
     hits = []
     for part, ob, c in overlap:
@@ -1461,18 +1595,34 @@ def _inside_pairs(overlap: Sequence[tuple[Any, Any, np.ndarray]], tip_mm: np.nda
                 continue
             hit = inside.get(ob.name)
             if hit is None:
-                if probe_box is not None and ob.name not in unsure and \
+                sure = ob.name not in unsure
+                if sure and probe_box is not None and \
                         not _box_inside(probe_box[0], probe_box[1], ob.bounds):
                     hit = False
                 else:
-                    hit = ob.contains(tip_mm)
+                    got = ev.get(("tip", ob.name)) if sure else None
+                    hit = ob.inside_from(*got) if got is not None else None
+                    if hit is None:
+                        hit = ob.contains(tip_mm)
                 inside[ob.name] = hit
         else:
             e = part.extent()
-            hit = _box_inside(c - e, c + e, ob.bounds) and ob.contains(c)
+            hit = _box_inside(c - e, c + e, ob.bounds)
+            if hit:
+                got = ev.get((part.name, ob.name))
+                known = ob.inside_from(*got) if got is not None else None
+                hit = ob.contains(c) if known is None else known
         if hit:
             hits.append((part, ob))
     return hits
+
+
+_EVIDENCE_MM = 1e-6  # a measured distance above this decides inside/outside by its points
+
+
+def _ref_key(part: Any) -> str:
+    """Evidence key: the joined probe (``'tip'``) or the machine part's name."""
+    return "tip" if part.reference == "tip" else str(part.name)
 
 
 def _box_inside(lo: np.ndarray, hi: np.ndarray, bounds: np.ndarray) -> bool:

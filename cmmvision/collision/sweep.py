@@ -56,20 +56,7 @@ class ConvexPolytope:
         """
         v = np.asarray(vertices, dtype=np.float64)
         f = np.asarray(faces, dtype=np.int64)
-        nf = len(f)
-        a = f.ravel()
-        b = f[:, [1, 2, 0]].ravel()
-        m = np.int64(len(v) + 1)
-        key = a * m + b
-        rev = b * m + a
-        order = np.argsort(key)
-        pos = np.searchsorted(key[order], rev)
-        pos = np.clip(pos, 0, len(key) - 1)
-        found = key[order][pos] == rev
-        if not np.all(found):
-            raise ValueError("mesh is not closed and consistently oriented")
-        adjacency = (order[pos] // 3).reshape(nf, 3)
-        return cls(v, f, _normals(v, f), adjacency)
+        return cls(v, f, _normals(v, f), edge_adjacency(f, len(v)))
 
     def bounds(self) -> np.ndarray:
         """Axis-aligned bounds ``[[min], [max]]``, shape (2, 3), mm."""
@@ -80,6 +67,32 @@ class ConvexPolytope:
         p = np.asarray(points, dtype=np.float64).reshape(-1, 3)
         offs = np.einsum("ij,ij->i", self.normals, self.vertices[self.faces[:, 0]])
         return np.all(p @ self.normals.T <= offs + tol_mm, axis=1)
+
+
+def edge_adjacency(faces: np.ndarray, vertex_count: int) -> np.ndarray:
+    """The face across each edge of a closed, consistently oriented triangle mesh.
+
+    ``adjacency[f, k]`` is the face that has the edge ``faces[f, k] -> faces[f, k+1]``
+    reversed (shape (F, 3)); one sort of the directed edges, O(F log F).
+
+    Raises
+    ------
+    ValueError
+        When an edge has no reversed twin (an open or inconsistently oriented mesh).
+    """
+    f = np.asarray(faces, dtype=np.int64)
+    a = f.ravel()
+    b = f[:, [1, 2, 0]].ravel()
+    m = np.int64(vertex_count + 1)
+    key = a * m + b
+    rev = b * m + a
+    order = np.argsort(key)
+    pos = np.searchsorted(key[order], rev)
+    pos = np.clip(pos, 0, len(key) - 1)
+    found = key[order][pos] == rev
+    if not np.all(found):
+        raise ValueError("mesh is not closed and consistently oriented")
+    return (order[pos] // 3).reshape(len(f), 3)
 
 
 def prism_sides(radius_mm: float, sagitta_mm: float = DEFAULT_SAGITTA_MM,

@@ -1,0 +1,170 @@
+"""Inside-the-solid decisions: pseudo-normal signs from fcl distances, the box rule,
+and the reusable query shapes they run on."""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Any
+
+import fcl
+import numpy as np
+import open3d as o3d
+import pytest
+import trimesh
+
+from cmmvision.collision import engine as engine_mod
+from cmmvision.collision.engine import Engine, _distance_tri, _MeshSide, _quat_z, _Shapes, bvh_model
+from cmmvision.collision.probe import ProbeSpec
+from cmmvision.collision.scene import Safety, load_mesh
+from cmmvision.collision.world import World, WorldObject
+from cmmvision.frames import RigidTransform
+
+ROOT = Path(__file__).resolve().parents[2]
+
+
+def _occupancy(mesh: trimesh.Trimesh, pts: np.ndarray) -> np.ndarray:
+    tensor: Any = o3d.core.Tensor  # (open3d's stubs do not know numpy arrays)
+    scene = o3d.t.geometry.RaycastingScene()
+    scene.add_triangles(tensor(mesh.vertices.astype(np.float32)),
+                        tensor(mesh.faces.astype(np.uint32)))
+    q = tensor(pts.astype(np.float32))
+    return scene.compute_occupancy(q, nsamples=7).numpy() > 0.5
+
+
+def _test_points(mesh: trimesh.Trimesh, rng: np.random.Generator) -> np.ndarray:
+    """Random points in the box, and points just off vertices and edge midpoints."""
+    lo, hi = mesh.bounds
+    box = rng.uniform(lo - 2.0, hi + 2.0, size=(1500, 3))
+    v = mesh.vertices[rng.integers(0, len(mesh.vertices), 800)]
+    e = mesh.edges_unique[rng.integers(0, len(mesh.edges_unique), 800)]
+    mid = mesh.vertices[e].mean(axis=1)
+    scale = rng.choice([0.02, 0.2, 1.0], size=(1600, 1))
+    near = np.vstack([v, mid]) + rng.normal(size=(1600, 3)) * scale
+    return np.vstack([box, near])
+
+
+@pytest.mark.parametrize("name", ["bracket", "thin-plate", "sphere"])
+def test_pseudo_normal_sign_agrees_with_open3d_occupancy(name):
+    if name == "sphere":
+        mesh = trimesh.creation.icosphere(subdivisions=3, radius=30.0)
+    else:
+        mesh = load_mesh(ROOT / "models" / "parts" / f"{name}.stl")
+    rng = np.random.default_rng(7)
+    pts = _test_points(mesh, rng)
+    bvh = fcl.CollisionObject(bvh_model(mesh.vertices, mesh.faces), fcl.Transform())
+    side = _MeshSide(mesh)
+    probe = fcl.CollisionObject(fcl.Sphere(1e-9))
+    decided: list[bool | None] = []
+    dists: list[float] = []
+    for p in pts:
+        probe.setTranslation(p)
+        d, a, b, tri = _distance_tri(probe, bvh)  # a on the (point) sphere, b on the mesh
+        decided.append(side.outside(p, b, tri))
+        dists.append(d)
+    truth = ~_occupancy(mesh, pts)
+    ok = np.array([x is not None for x in decided])
+    # float32 ray casting is unreliable within ~1e-3 mm of the surface: compare beyond
+    far = np.array(dists) > 1e-3
+    got = np.array([bool(x) for x in decided])
+    assert ok[far].mean() > 0.99  # undecided (tangent) points are rare
+    assert np.array_equal(got[ok & far], truth[ok & far])
+    # the near-feature points did exercise edges and vertices
+    assert far[1500:].sum() > 1000
+
+
+def test_fcl_distance_names_the_mesh_triangle_in_b1():
+    """The fact :func:`_distance_tri` relies on, for shapes in both argument orders."""
+    mesh = trimesh.creation.icosphere(subdivisions=2, radius=10.0)
+    rot = trimesh.transformations.rotation_matrix(0.3, [1, 2, 3])[:3, :3]
+    t = np.array([1.0, 2.0, 3.0])
+    mo = fcl.CollisionObject(bvh_model(mesh.vertices, mesh.faces), fcl.Transform(rot, t))
+    for geom in (fcl.Sphere(1.0), fcl.Capsule(1.0, 3.0), fcl.Cylinder(1.0, 3.0)):
+        shape = fcl.CollisionObject(geom, fcl.Transform(np.eye(3), np.array([16.0, 2.5, 3.5])))
+        for o1, o2 in ((shape, mo), (mo, shape)):
+            res = fcl.DistanceResult()
+            fcl.distance(o1, o2, fcl.DistanceRequest(enable_nearest_points=True), res)
+            assert res.b2 == -1
+            _, pa, pb, tri = _distance_tri(o1, o2)
+            q = (pb if o1 is shape else pa) - t
+            q = rot.T @ q
+            a, b, c = mesh.vertices[mesh.faces[tri]]
+            n = np.cross(b - a, c - a)
+            assert abs((q - a) @ n / np.linalg.norm(n)) < 1e-9  # q lies in that triangle's plane
+            _, dist, _ = trimesh.proximity.closest_point(trimesh.Trimesh([a, b, c], [[0, 1, 2]]),
+                                                         q[None])
+            assert dist[0] < 1e-9
+
+
+def test_quaternion_turns_z_onto_the_axis():
+    rng = np.random.default_rng(3)
+    o = fcl.CollisionObject(fcl.Capsule(1.0, 1.0))
+    specials = [[0, 0, -1.0], [0, 0, 1.0], [1e-9, 0, -1.0], [0, -3e-8, -1.0]]
+    for u in list(rng.normal(size=(50, 3))) + [np.array(x) for x in specials]:
+        u = u / np.linalg.norm(u)
+        q = _quat_z(*u)
+        assert np.isclose(np.linalg.norm(q), 1.0)
+        o.setQuatRotation(q)
+        r = o.getRotation()
+        np.testing.assert_allclose(r.T @ r, np.eye(3), atol=1e-12)
+        np.testing.assert_allclose(r[:, 2], u, atol=1e-12)
+
+
+def test_reused_shapes_answer_like_fresh_ones():
+    """Re-sized, re-posed slot objects give the same collide / distance as new ones."""
+    mesh = trimesh.creation.box([20.0, 20.0, 20.0])
+    mo = fcl.CollisionObject(bvh_model(mesh.vertices, mesh.faces), fcl.Transform())
+    shapes = _Shapes()
+    rng = np.random.default_rng(5)
+    for _ in range(200):
+        p0 = rng.uniform(-20, 20, 3)
+        p1 = p0 + rng.normal(size=3) * 5
+        r = float(rng.uniform(0.5, 4.0))
+        mine = shapes.capsule("t", "x", 0, p0, p1, r)
+        length = float(np.linalg.norm(p1 - p0))
+        z = (p1 - p0) / length
+        x = np.cross([1.0, 0, 0] if abs(z[0]) < 0.9 else [0, 1.0, 0], z)
+        x /= np.linalg.norm(x)
+        rot = np.column_stack([x, np.cross(z, x), z])
+        fresh = fcl.CollisionObject(fcl.Capsule(r, length),
+                                    fcl.Transform(rot, 0.5 * (p0 + p1)))
+        hit = engine_mod.collide(mine, mo)
+        assert hit == engine_mod.collide(fresh, mo)
+        if not hit:  # (libccd's GJK converges to ~1e-6 mm, differently per frame)
+            assert _distance_tri(mine, mo)[0] == pytest.approx(_distance_tri(fresh, mo)[0],
+                                                               abs=1e-5)
+        box = shapes.box("t", "x", 0, rot, p0, np.array([r, 2 * r, 3 * r]))
+        fresh_box = fcl.CollisionObject(fcl.Box(r, 2 * r, 3 * r), fcl.Transform(rot, p0))
+        assert engine_mod.collide(box, mo) == engine_mod.collide(fresh_box, mo)
+
+
+def _ring_world() -> World:
+    # a thick ring (closed mesh, 400 mm tall) whose hole and material both hold a whole probe
+    ring = trimesh.creation.annulus(r_min=50.0, r_max=200.0, height=400.0, sections=64)
+    assert ring.is_watertight
+    return World([WorldObject("ring", "mesh", ring, RigidTransform.identity())],
+                 probe=ProbeSpec(), safety=Safety(clearance_mm=5.0, stop_mm=0.5),
+                 table_z_mm=-1000.0)
+
+
+def test_probe_inside_a_large_solid_is_decided_by_the_measured_distance():
+    world = _ring_world()
+    engine_mod._OCCUPANCY_CACHE.clear()
+    e = Engine(world)
+    key = world.get("ring").key
+    # in the hole, inside the ring's box but outside the solid: clear
+    c = e.clearance([0.0, 0.0, -100.0])
+    assert c.status == "clear" and c.min_clearance_mm == pytest.approx(50.0 - 12.5, abs=0.2)
+    m = e.check_move([0.0, 0.0, -100.0], [10.0, 5.0, -90.0])
+    assert m.status == "clear"
+    # wholly inside the ring's material (the probe's box inside the ring's box): collision
+    c = e.clearance([125.0, 0.0, -100.0])
+    assert c.status == "collision" and {p.object for p in c.contacts} == {"ring"}
+    m = e.check_move([125.0, 0.0, -100.0], [126.0, 3.0, -95.0])
+    assert m.status == "collision" and m.contact is not None and m.contact.fraction == 0.0
+    # both decided from fcl's distance answers, without open3d's ray casting
+    assert key not in engine_mod._OCCUPANCY_CACHE
+    # the verdict alone measures no distance there: the point test decides, the same way
+    v = e.check_move([125.0, 0.0, -100.0], [126.0, 3.0, -95.0], clearance=False)
+    assert v.status == "collision"
+    v = e.check_move([0.0, 0.0, -100.0], [10.0, 5.0, -90.0], clearance=False)
+    assert v.status == "clear"
