@@ -362,8 +362,13 @@ class _Shapes:
         nn = math.sqrt(nx * nx + ny * ny + nz * nz)
         if nn > 1e-12:
             f = r / nn
-            v = p0 + _SLAB_COEF @ np.array([[ax, ay, az], [dx, dy, dz], [nx * f, ny * f, nz * f]])
-            out.append(fcl.CollisionObject(fcl.Convex(v, len(_SLAB.faces), _SLAB_FACES)))
+            frame = np.array([[ax, ay, az], [dx, dy, dz], [nx * f, ny * f, nz * f]])
+
+            def slab(p0: np.ndarray = p0, frame: np.ndarray = frame) -> Any:
+                v = p0 + _SLAB_COEF @ frame
+                return fcl.CollisionObject(fcl.Convex(v, len(_SLAB.faces), _SLAB_FACES))
+
+            out.append(_Deferred(slab))
         return out
 
 
@@ -404,6 +409,13 @@ def _distance_tri(o1: Any, o2: Any) -> tuple[float, np.ndarray, np.ndarray, int]
     """:func:`distance` and the index of the mesh triangle holding the nearest point
     (-1 without a mesh operand).  Measured on python-fcl 0.7: the mesh's triangle
     comes in ``b1`` whatever the argument order (``b2`` is -1 for a shape)."""
+    d, res = _distance_raw(o1, o2)
+    a, b = _nearest_points(o1, o2, res, d)
+    return d, a, b, int(res.b1)
+
+
+def _distance_raw(o1: Any, o2: Any) -> tuple[float, Any]:
+    """fcl's distance (0 for its penetration answers) and its raw DistanceResult."""
     res = fcl.DistanceResult()
     d = float(fcl.distance(o1, o2, _DREQ, res))
     if not d > 0.0:
@@ -411,8 +423,7 @@ def _distance_tri(o1: Any, o2: Any) -> tuple[float, np.ndarray, np.ndarray, int]
         # denormal for a primitive in a mesh, FCL_NOTES pitfall 3), even where
         # collide() said separated: count it as touching, the safe side.
         d = 0.0
-    a, b = _nearest_points(o1, o2, res, d)
-    return d, a, b, int(res.b1)
+    return d, res
 
 
 # --------------------------------------------------------------- obstacles
@@ -1546,19 +1557,46 @@ def _holds_cap(neighbour: Any, radius: float) -> bool:
 
 
 def _collide_any(objs: list[Any], other: Any) -> bool:
-    return any(collide(o, other) for o in objs)
+    """Whether any of the objects (or :class:`_Deferred` objects) touches ``other``."""
+    for o in objs:
+        if type(o) is _Deferred:
+            o = o.get()
+        if collide(o, other):
+            return True
+    return False
+
+
+class _Deferred:
+    """An fcl object built on first use: the slab of a swept capsule, which is not
+    needed when one of the capsules before it in the list already touches."""
+
+    __slots__ = ("_make", "_obj")
+
+    def __init__(self, make: Callable[[], Any]) -> None:
+        self._make: Callable[[], Any] | None = make
+        self._obj: Any = None
+
+    def get(self) -> Any:
+        if self._make is not None:
+            self._obj = self._make()
+            self._make = None
+        return self._obj
 
 
 def _distance_min(objs: list[Any], other: Any) -> tuple[float, np.ndarray, np.ndarray, int]:
     """Smallest distance (and nearest points: on the swept part, on ``other``; and the
     mesh triangle of the latter, see :func:`_distance_tri`)."""
-    best: tuple[float, np.ndarray, np.ndarray, int] | None = None
+    best: tuple[float, Any, Any] | None = None
     for o in objs:
-        r = _distance_tri(o, other)
-        if best is None or r[0] < best[0]:
-            best = r
+        if type(o) is _Deferred:
+            o = o.get()
+        d, res = _distance_raw(o, other)
+        if best is None or d < best[0]:
+            best = (d, o, res)
     assert best is not None
-    return best
+    d, o, res = best
+    a, b = _nearest_points(o, other, res, d)  # (only for the nearest shape)
+    return d, a, b, int(res.b1)
 
 
 def _inside_pairs(overlap: Sequence[tuple[Any, Any, np.ndarray]], tip_mm: np.ndarray,
