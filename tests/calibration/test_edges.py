@@ -300,3 +300,57 @@ def test_camera_option_removes_the_off_axis_limb_bias(paper_camera):
 def test_edge_options_camera_must_be_a_camera():
     with pytest.raises(ValueError, match="camera"):
         EdgeOptions(camera=object())
+
+
+def _sectors_seen(points, centre, n=48):
+    v = np.asarray(points) - centre
+    a = np.arctan2(v[:, 1], v[:, 0]) % (2 * np.pi)
+    return len(np.unique((a / (2 * np.pi) * n).astype(int) % n))
+
+
+def test_egg_shaped_outline_in_a_distorted_corner_is_seen_all_round():
+    """A 170 px sphere 50 deg off the axis of the ``wide`` preset's 3.5 mm lens: its
+    captured outline is egg-shaped (4 px from the best ellipse), the detector's coarse
+    ellipse misses the lit side by several px, and a band around it saw only half the
+    outline (centre image 0.04 px off).  With the camera, the filters work in ideal
+    pixels and a second search follows the outline predicted from the tangent cone:
+    the outline is seen all round and the centre image is right to 0.01 px."""
+    from cmmvision.calibration.centers import estimate_center
+    from cmmvision.sim.sessions import load_preset
+    from cmmvision.sim.spheres import exact_outline_px, render_sphere, true_center_px
+
+    preset = load_preset("wide")
+    cam = preset.camera
+    c = np.array([-72.43822193801853, -56.707659826029804, 76.9017571518974])
+    img = render_sphere(cam, c, 25.0, options=preset.render, rng=np.random.default_rng(3))
+    outline = exact_outline_px(cam, c, 25.0, n=4000)
+    cand = find_sphere(img)
+    assert cand
+    # the coarse ellipse is far from part of the outline (what made the band miss it)
+    assert np.abs(cand.radial_distance_px(outline)).max() > 5.0
+    res = extract_edges(img, cand, options=EdgeOptions(camera=cam))
+    assert res.ok
+    assert _sectors_seen(res.points_px, outline.mean(axis=0)) == 48
+    d = _signed_distance_to_polyline(res.points_px, outline)
+    assert abs(d.mean()) < 0.01 and np.abs(d).max() < 0.3
+    for method in ("paper", "cone"):
+        est = estimate_center(res.points_px, cam, method, diameter_mm=25.0)
+        assert np.linalg.norm(est.center_px - true_center_px(cam, c)) < 0.01
+
+
+def test_small_sphere_edge_model_is_unbiased(paper_camera):
+    """A 30 px sphere on the axis under the presets' shading (35 % ambient): the
+    samples of the inside are blurred shading, fitted with blurred normals (the PSF's
+    Laplacian term); with the unblurred normals the fitted ambient came out low and
+    the modelled edge 0.015 px outside the silhouette."""
+    from cmmvision.sim.spheres import RenderOptions, exact_outline_px, render_sphere
+
+    cam = paper_camera
+    c = np.array([0.0, 0.0, cam.fx * 25.0 / 30.0])
+    opts = RenderOptions(psf_sigma_px=0.7, full_well_e=None, bit_depth=16)
+    img = render_sphere(cam, c, 25.0, options=opts)
+    outline = exact_outline_px(cam, c, 25.0, n=4000)
+    res = extract_edges(img, options=EdgeOptions(camera=cam))
+    assert res.ok
+    d = _signed_distance_to_polyline(res.points_px, outline)
+    assert abs(d.mean()) < 0.006
