@@ -3,6 +3,7 @@
 Run from the repository root (takes about a minute; one core)::
 
     .venv/bin/python benchmarks/bench_collision.py [--sizes 1k,20k,200k,1M] [--queries 200]
+        [--repeats 3]
 
 For closed bumpy spheres of about 1k, 20k, 200k and 1M triangles (the part is
 a BVH mesh, the probe a 4 mm tip, a 50 x 2.5 mm stylus and a 60 x 25 mm body)
@@ -26,13 +27,18 @@ clearance < 3 ms, overhead < 1.5x; BVH build of 1M < 5 s and cached.
 
 Times are the CPU time of the benchmark's thread (``time.thread_time``;
 fcl and the engine's open3d inside test run on the calling thread), so a
-machine shared with other jobs does not inflate them; on an idle core they
-equal the wall time.
+machine shared with other jobs inflates them less; on an idle core they
+equal the wall time.  Each query is timed ``--repeats`` times (both the
+plain and the instrumented pass) and its smallest time kept, for the
+wrapper and for the raw calls alike, before the median over the queries:
+that filters the cache and frequency noise of a loaded machine out of both
+sides of the ratio.  The load average is printed with the table.
 """
 
 from __future__ import annotations
 
 import argparse
+import os
 import resource
 import subprocess
 import sys
@@ -63,7 +69,7 @@ def bumpy_sphere(count: int) -> trimesh.Trimesh:
 
 
 def world_of(mesh: trimesh.Trimesh) -> World:
-    pose = RigidTransform(np.eye(3), [0.0, 0.0, 0.0])
+    pose = RigidTransform(np.eye(3), np.zeros(3))
     return World([WorldObject("part", "mesh", mesh, pose)], probe=PROBE,
                  safety=Safety(clearance_mm=5.0, stop_mm=0.5), table_z_mm=-1000.0)
 
@@ -102,29 +108,35 @@ class Recorder:
         return out
 
 
-def timed(fn: Any, args_list: list[tuple[Any, ...]]) -> tuple[np.ndarray, np.ndarray]:
-    """Per-query wall time of ``fn`` and the time spent inside the raw fcl calls it made.
+def timed(fn: Any, args_list: list[tuple[Any, ...]],
+          repeats: int = 1) -> tuple[np.ndarray, np.ndarray]:
+    """Per-query time of ``fn`` and the time spent inside the raw fcl calls it made.
 
-    Two passes over the same queries: the wall time without instrumentation,
+    Two passes over the same queries: the time without instrumentation,
     then the time inside each fcl ``collide`` / ``distance`` call with the
     engine's ``fcl`` replaced by a timing stand-in (which slows the wrapper,
-    not the calls).
+    not the calls).  With ``repeats > 1`` both passes run that many times and
+    each query keeps its smallest time of each kind.
     """
-    wall, raw = [], []
-    for args in args_list:
-        t0 = time.thread_time()
-        fn(*args)
-        wall.append(time.thread_time() - t0)
-    rec = Recorder()
-    engine_mod.fcl = rec  # type: ignore[assignment]
-    try:
+    walls, raws = [], []
+    for _ in range(max(1, repeats)):
+        wall, raw = [], []
         for args in args_list:
-            rec.seconds = 0.0
+            t0 = time.thread_time()
             fn(*args)
-            raw.append(rec.seconds)
-    finally:
-        engine_mod.fcl = rec._fcl
-    return np.array(wall), np.array(raw)
+            wall.append(time.thread_time() - t0)
+        rec = Recorder()
+        engine_mod.fcl = rec  # type: ignore[assignment]
+        try:
+            for args in args_list:
+                rec.seconds = 0.0
+                fn(*args)
+                raw.append(rec.seconds)
+        finally:
+            engine_mod.fcl = rec._fcl
+        walls.append(wall)
+        raws.append(raw)
+    return np.min(walls, axis=0), np.min(raws, axis=0)
 
 
 def dense_move(engine: Engine, a: np.ndarray, b: np.ndarray, step_mm: float = 0.02,
@@ -146,7 +158,8 @@ def dense_move(engine: Engine, a: np.ndarray, b: np.ndarray, step_mm: float = 0.
     return (time.thread_time() - t0) / len(ts) * n, n
 
 
-def bench_scene(label: str, count: int, queries: int, rng: np.random.Generator) -> dict:
+def bench_scene(label: str, count: int, queries: int, rng: np.random.Generator,
+                repeats: int = 3) -> dict:
     mesh = bumpy_sphere(count)
     tri = len(mesh.faces)
     engine_mod._BVH_CACHE.clear()
@@ -165,10 +178,10 @@ def bench_scene(label: str, count: int, queries: int, rng: np.random.Generator) 
     ends = pos + dirs * rng.uniform(1.0, 30.0, size=(queries, 1))
     engine.clearance(pos[0])  # warm-up (part templates, occupancy scene)
     engine.check_move(pos[0], ends[0])
-    c_wall, c_raw = timed(lambda p: engine.clearance(p), [(p,) for p in pos])
+    c_wall, c_raw = timed(lambda p: engine.clearance(p), [(p,) for p in pos], repeats)
     v_wall, v_raw = timed(lambda a, b: engine.check_move(a, b, clearance=False),
-                          list(zip(pos, ends)))
-    m_wall, m_raw = timed(lambda a, b: engine.check_move(a, b), list(zip(pos, ends)))
+                          list(zip(pos, ends)), repeats)
+    m_wall, m_raw = timed(lambda a, b: engine.check_move(a, b), list(zip(pos, ends)), repeats)
     statuses = [engine.check_move(a, b).status for a, b in zip(pos, ends)]
     dense = [dense_move(engine, a, b, limit=40)[0] for a, b in zip(pos[:10], ends[:10])]
     return {"scene": label, "triangles": tri, "build_s": build, "reload_s": reload,
@@ -194,13 +207,17 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--sizes", default="1k,20k,200k,1M")
     ap.add_argument("--queries", type=int, default=200)
+    ap.add_argument("--repeats", type=int, default=3,
+                    help="time each query this often and keep its smallest time")
     ap.add_argument("--memory-child", action="store_true", help=argparse.SUPPRESS)
     args = ap.parse_args()
     if args.memory_child:
         memory_child()
         return
     rng = np.random.default_rng(2026)
-    rows = [bench_scene(s, SIZES[s], args.queries, rng) for s in args.sizes.split(",")]
+    load0 = os.getloadavg()[0]
+    rows = [bench_scene(s, SIZES[s], args.queries, rng, args.repeats)
+            for s in args.sizes.split(",")]
     head = ["scene", "triangles", "BVH build s", "reload s", "clearance ms", "raw ms", "ratio",
             "verdict ms", "raw ms", "ratio", "move+clear ms", "raw ms", "ratio",
             "dense 0.02 mm ms", "speed-up", "collisions"]
@@ -214,6 +231,8 @@ def main() -> None:
               f"{r['dense_ms']:.1f}", f"{r['dense_ms'] / r['move_ms']:.0f}x",
               f"{r['collisions']}/{r['queries']}"] for r in rows]
     widths = [max(len(h), *(len(row[i]) for row in table)) for i, h in enumerate(head)]
+    print(f"median CPU time per query, best of {args.repeats} per query; load average "
+          f"{load0:.1f} before, {os.getloadavg()[0]:.1f} after")
     print("  ".join(h.rjust(w) for h, w in zip(head, widths)))
     for row in table:
         print("  ".join(c.rjust(w) for c, w in zip(row, widths)))
