@@ -703,14 +703,25 @@ class _Layout:
     """The moving parts as arrays, for one vectorised broad phase per query.
 
     Part ``k``'s centre is ``ref * follows[k] + offsets[k]`` and its CMM-axis
-    box ``centre -+ extents[k]``; ``tip[k]`` tells the parts of the joined probe.
+    box ``centre -+ extents[k]``; ``tip[k]`` tells the parts of the joined probe,
+    which follow the tip fully, so their union box is ``tip + [probe_lo, probe_hi]``.
     """
 
     follows: np.ndarray  # (P, 3)
     offsets: np.ndarray  # (P, 3)
     extents: np.ndarray  # (P, 3)
     tip: np.ndarray  # (P,) bool
+    probe_lo: np.ndarray  # (3,)
+    probe_hi: np.ndarray  # (3,)
 
+    @classmethod
+    def of(cls, parts: Sequence[_Part]) -> _Layout:
+        follows = np.array([p.follows for p in parts])
+        offsets = np.array([p.offset_mm for p in parts])
+        extents = np.array([p.extent() for p in parts])
+        tip = np.array([p.reference == "tip" for p in parts])
+        return cls(follows, offsets, extents, tip, (offsets - extents)[tip].min(axis=0),
+                   (offsets + extents)[tip].max(axis=0))
 
 
 class Engine:
@@ -844,10 +855,7 @@ class Engine:
                 part.obj = fcl.CollisionObject(geom, _tf(np.eye(3), np.zeros(3)))
                 parts.append(part)
         self._parts_cache[key] = parts
-        self._layouts[key] = _Layout(
-            np.array([p.follows for p in parts]), np.array([p.offset_mm for p in parts]),
-            np.array([p.extent() for p in parts]),
-            np.array([p.reference == "tip" for p in parts]))
+        self._layouts[key] = _Layout.of(parts)
         return parts
 
     def _layout(self, head_angles_deg: Sequence[float] | None) -> tuple[list[_Part], _Layout]:
@@ -860,8 +868,8 @@ class Engine:
     def _candidates(self, lo: np.ndarray, hi: np.ndarray) -> np.ndarray:
         """Lower bounds (AABB distances) from P boxes ``lo, hi`` (P, 3) to every
         obstacle, shape (P, N)."""
-        gap = np.maximum(0.0, np.maximum(self._lo[None] - hi[:, None],
-                                         lo[:, None] - self._hi[None]))
+        gap = np.maximum(self._lo - hi[:, None], lo[:, None] - self._hi)
+        np.maximum(gap, 0.0, out=gap)
         return np.sqrt(np.einsum("pij,pij->pi", gap, gap))
 
     def _table_distance(self, low_z: float) -> float:
@@ -898,7 +906,7 @@ class Engine:
         evidence: dict[tuple[str, str], tuple[np.ndarray, np.ndarray, int]] = {}
         centres = tip * lay.follows + lay.offsets
         los, his = centres - lay.extents, centres + lay.extents
-        probe_lo, probe_hi = los[lay.tip].min(axis=0), his[lay.tip].max(axis=0)
+        probe_lo, probe_hi = tip + lay.probe_lo, tip + lay.probe_hi
         table_z = self.world.table_z_mm
         dzs = (los[:, 2] - table_z).tolist()
         lbs = self._candidates(los, his).tolist() if self._names else None
@@ -1122,7 +1130,7 @@ class Engine:
         pds = d * lay.follows  # their displacements
         lo0, hi0 = starts - lay.extents, starts + lay.extents
         los, his = np.minimum(lo0, lo0 + pds), np.maximum(hi0, hi0 + pds)  # swept boxes
-        probe_lo, probe_hi = lo0[lay.tip].min(axis=0), hi0[lay.tip].max(axis=0)
+        probe_lo, probe_hi = a + lay.probe_lo, a + lay.probe_hi
         dzs = (los[:, 2] - self.world.table_z_mm).tolist()
         lbs = self._candidates(los, his).tolist() if self._names else None
         unsure: set[str] = set()  # obstacles a probe part is allowed to touch
@@ -1193,7 +1201,8 @@ class Engine:
             first = self._first_contact(a, d, touches)
             return MoveCheck("collision", 0.0, first, None, a, b, ab_t)
         if table_best[1] is not None and (closest is None or best == table_best[0]):
-            closest = self._table_closest(table_best[1], a, d)
+            if clearance or best < safety.clearance_mm:
+                closest = self._table_closest(table_best[1], a, d)
         if not clearance and best >= safety.clearance_mm:
             # pairs beyond clearance_mm were not measured: only a bound is known
             return MoveCheck("clear", math.inf, None, None, a, b, ab_t)
@@ -1687,6 +1696,9 @@ def _norm(v: np.ndarray) -> float:
 
 
 def _point(value: Any, name: str) -> np.ndarray:
+    if type(value) is np.ndarray and value.shape == (3,) and value.dtype == np.float64:
+        if all(map(math.isfinite, value.tolist())):
+            return value
     arr = np.asarray(value, dtype=np.float64).reshape(-1)
     if arr.shape != (3,) or not all(map(math.isfinite, arr.tolist())):
         raise ValueError(f"{name} must be 3 finite numbers, got {value!r}")
