@@ -488,8 +488,8 @@ def _fit_homography(points_n: np.ndarray, lines: np.ndarray, weight: np.ndarray)
 
 def refine_many(
     image: np.ndarray, detections: Sequence[MarkerDetection], camera: Camera, *,
-    passes: int = 2, spacing_px: float = 1.0, margin_px: float = 2.5, samples: int = 25,
-    levels: int = 3, min_side_points: int = 4,
+    passes: int = 2, spacing_px: float = 1.0, margin_px: float = 2.0, samples: int = 13,
+    levels: int = 2, min_side_points: int = 4,
 ) -> list[MarkerDetection]:
     """Sub-pixel edges of the markers' whole patterns, and corners from them.
 
@@ -658,24 +658,25 @@ def _observations(detection: MarkerDetection, spec: MarkerSpec,
                          np.ones(8))
 
 
-def _line_residuals(obs: _Observations, rot: np.ndarray, pos: np.ndarray,
-                    cmm2camera: RigidTransform, focal: float
-                    ) -> tuple[np.ndarray, np.ndarray]:
-    """Signed image distances (px) of the points to their projected segments, and Jacobian.
+def _image_lines(obs: _Observations, rot: np.ndarray, pos: np.ndarray,
+                 cmm2camera: RigidTransform) -> tuple[np.ndarray, np.ndarray]:
+    """The model segments' image lines, scaled to give distances, and their Jacobian.
 
     A segment with end points ``A, B`` (object frame) lies at ``a = R_c (R A + p) + T_c``
     and ``b`` likewise in the camera frame; its image is the line ``l = a x b``
-    (homogeneous, normalized coordinates: a perspective camera maps the line
-    to a line, and undistorted points are in that ideal image).  A point ``m = (x, y, 1)``
-    is at ``d = l . m / |(l_0, l_1)|`` from it, ``f d`` pixels of the mean focal
-    length.  The pose is perturbed in the CMM frame about the object's origin,
-    ``R <- exp([w]_x) R``, ``p <- p + delta``, so ``da = R_c (delta - [R A]_x w)`` and
-    ``dl = -[b]_x da + [a]_x db``; the Jacobian columns are ``(delta, w)``.
+    (homogeneous, normalized coordinates: a perspective camera maps a line to a
+    line, and undistorted points are in that ideal image).  Scaled to
+    ``n = l / |(l_0, l_1)|``, a point ``m = (x, y, 1)`` is at ``d = n . m`` from it
+    (``f d`` pixels of the mean focal length).  The pose is perturbed in the CMM
+    frame about the object's origin, ``R <- exp([w]_x) R``, ``p <- p + delta``, so
+    ``da = R_c (delta + w x R A)``, ``dl = da x b + a x db`` and
+    ``dn = dl / |l_xy| - l (l_xy . dl_xy) / |l_xy|^3``.
 
     Returns
     -------
-    residual : ndarray, shape (N,), px
-    jacobian : ndarray, shape (N, 6), px per (mm, mm, mm, rad, rad, rad)
+    n : ndarray, shape (K, 3)
+    dn : ndarray, shape (K, 6, 3)
+        Derivatives along ``(delta_x, delta_y, delta_z, w_x, w_y, w_z)`` (mm, rad).
     """
     r_c, t_c = cmm2camera.rotation, cmm2camera.translation
     ua = obs.a_obj @ rot.T
@@ -690,17 +691,24 @@ def _line_residuals(obs: _Observations, rot: np.ndarray, pos: np.ndarray,
                          _cross(eye[None], ub[:, None, :]) @ r_c.T], axis=1)
     lines = _cross(a, b)
     dl = _cross(da, b[:, None, :]) + _cross(a[:, None, :], db)  # (K, 6, 3)
-    k = obs.line
-    lk = lines[k]
-    dlk = dl[k]
+    den = np.hypot(lines[:, 0], lines[:, 1])
+    dden = (lines[:, None, 0] * dl[:, :, 0] + lines[:, None, 1] * dl[:, :, 1]) / den[:, None]
+    n = lines / den[:, None]
+    dn = dl / den[:, None, None] - n[:, None, :] * (dden / den[:, None])[:, :, None]
+    return n, dn
+
+
+def _scatter(obs: _Observations, weight: np.ndarray) -> np.ndarray:
+    """Per segment ``S_k = sum_i w_i m_i m_i^T`` over its points, shape (K, 3, 3).
+
+    The weighted sum of squared distances of a segment's points to a line ``n`` is
+    ``n^T S_k n``, so Gauss-Newton needs only these 3 x 3 moments, not the points.
+    """
     m = np.column_stack([obs.points, np.ones(len(obs.points))])
-    num = np.sum(lk * m, axis=1)
-    den = np.hypot(lk[:, 0], lk[:, 1])
-    dnum = np.einsum("nji,ni->nj", dlk, m)
-    dden = (lk[:, 0, None] * dlk[:, :, 0] + lk[:, 1, None] * dlk[:, :, 1]) / den[:, None]
-    res = focal * num / den
-    jac = focal * (dnum / den[:, None] - (num / den**2)[:, None] * dden)
-    return res, jac
+    outer = (weight[:, None, None] * m[:, :, None] * m[:, None, :]).reshape(-1, 9)
+    k = len(obs.a_obj)
+    sums = np.stack([np.bincount(obs.line, outer[:, j], minlength=k) for j in range(9)], axis=1)
+    return sums.reshape(k, 3, 3)
 
 
 @dataclass(frozen=True)
@@ -774,7 +782,8 @@ def object_pose(
     fitted by Gauss-Newton to every edge point of the marker's pattern that
     :func:`refine_many` measured (``MarkerDetection.edges``): the weighted sum of
     squared image distances of the points to their projected pattern lines
-    (``_line_residuals``, analytic Jacobian), over all six parameters, or for an
+    (``_image_lines``, analytic Jacobian; the points enter through their per-segment
+    moments, ``_scatter``), over all six parameters, or for an
     object that rests on the table over (x, y, yaw) only: its pose is
     ``T(x, y, z0) Rz(yaw) R0`` with the nominal pose's z0 and R0 (a single camera is
     weak along its viewing ray; the table removes exactly that weakness).  Points
@@ -814,20 +823,26 @@ def object_pose(
         cols = _TABLE_COLUMNS
     obs = _observations(detection, spec, camera)
     f = camera.focal_px
+    m_pts = np.column_stack([obs.points, np.ones(len(obs.points))])
     keep = np.ones(len(obs.points), dtype=bool)
-    res, jac = _line_residuals(obs, rot, pos, cmm2camera, f)
     for round_ in range(2):
         w = obs.weight * keep
+        moments = _scatter(obs, w)
         for _ in range(iterations):
-            jw = jac[:, cols] * w[:, None]
-            delta = np.linalg.solve(jw.T @ jac[:, cols], -jw.T @ res)
+            n, dn = _image_lines(obs, rot, pos, cmm2camera)
+            dn = dn[:, cols]
+            sn = np.einsum("kij,kj->ki", moments, n)
+            grad = np.einsum("kcj,kj->c", dn, sn)
+            info = np.einsum("kcj,kji,kdi->cd", dn, moments, dn)
+            delta = np.linalg.solve(info, -grad)
             step = np.zeros(6)
             step[cols] = delta
             rot = rotvec_to_matrix(step[3:]) @ rot
             pos = pos + step[:3]
-            res, jac = _line_residuals(obs, rot, pos, cmm2camera, f)
             if np.abs(step[:3]).max() < 1e-4 and np.abs(step[3:]).max() < 1e-7:
                 break
+        n, dn = _image_lines(obs, rot, pos, cmm2camera)
+        res = f * np.sum(n[obs.line] * m_pts, axis=1)  # px
         dof_left = max(int(keep.sum()) - len(cols), 1)
         sigma = float(np.sqrt(np.sum(w * res**2) / dof_left))
         if round_ == 1 or detection.edges is None:
@@ -836,8 +851,8 @@ def object_pose(
         if not bad.any():
             break
         keep &= ~bad
-    jc = jac[:, cols]
-    info = (jc * w[:, None]).T @ jc
+    dn = dn[:, cols]
+    info = f**2 * np.einsum("kcj,kji,kdi->cd", dn, _scatter(obs, w), dn)
     cov = np.zeros((6, 6))
     cov[np.ix_(cols, cols)] = sigma**2 * np.linalg.pinv(info)
     rms = float(np.sqrt(np.mean(res[keep] ** 2)))
