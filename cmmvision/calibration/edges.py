@@ -543,21 +543,27 @@ class _PerspectiveSphere:
         return self._normals_of_rays(self.rays(pts_px))
 
     def limb_lambert(self, base: np.ndarray, dirs: np.ndarray, w: np.ndarray,
-                     light: np.ndarray) -> np.ndarray:
+                     light: np.ndarray,
+                     cache: dict[str, np.ndarray] | None = None) -> np.ndarray:
         """``n . l`` at depths ``w`` (px, 0..12) inside this sphere's silhouette, (K, len(w)).
 
         Along the line through ``base[k]`` in the outward image direction ``dirs[k]``
         the silhouette is where the ray becomes tangent (the discriminant's root,
         found by sampling and linear interpolation); depth ``w`` is measured from it.
         The lines are undistorted exactly every 1 px and interpolated linearly in
-        between (the lens model is smooth: errors far below 1e-6 px).
+        between (the lens model is smooth: errors far below 1e-6 px).  ``cache``
+        keeps those knots between calls with the same lines.
         """
         k = len(base)
         u = np.column_stack([np.cos(dirs), np.sin(dirs)])
         knots = np.arange(-16.0, 6.0 + 0.5, 1.0)
         kp = base[:, None, :] + knots[None, :, None] * u[:, None, :]
-        xy_k = np.asarray(self.camera.undistort_points(kp.reshape(-1, 2))).reshape(
-            k, len(knots), 2)
+        xy_k = cache.get("knots") if cache is not None else None
+        if xy_k is None or xy_k.shape != (k, len(knots), 2):
+            xy_k = np.asarray(self.camera.undistort_points(kp.reshape(-1, 2))).reshape(
+                k, len(knots), 2)
+            if cache is not None:
+                cache["knots"] = xy_k
 
         def line_xy(sv: np.ndarray) -> np.ndarray:
             """Normalised coordinates at line positions sv (K, M) by linear interpolation."""
@@ -590,7 +596,8 @@ def _fit_shading(coeffs: np.ndarray, origin: np.ndarray, c: np.ndarray, ax: np.n
                  ang: float, seen_dirs: np.ndarray,
                  tilt_rad: float | None = None, rho_max: float = 0.85,
                  sphere: _PerspectiveSphere | None = None,
-                 blur_px: float = 0.0) -> _Shading | None:
+                 blur_px: float = 0.0,
+                 ray_cache: dict[str, np.ndarray] | None = None) -> _Shading | None:
     """Fit :class:`_Shading` to the grey levels inside the outline.
 
     ``tilt_rad`` (the sphere's angular radius) fixes the limb tilt; None fits it.
@@ -602,7 +609,9 @@ def _fit_shading(coeffs: np.ndarray, origin: np.ndarray, c: np.ndarray, ax: np.n
     where lit; the Laplacian by central differences 1 px apart).  Without it
     the shading falls faster toward the limb than the model (for a 46 px
     sphere at a 0.75 px PSF the fit's ambient came out 0.01 low, which moved
-    the modelled edge outward by 0.05 px where the limb is dark).
+    the modelled edge outward by 0.05 px where the limb is dark).  ``ray_cache``:
+    a dict keeping the samples' rays between calls on the same outline (the
+    undistortion is most of the cost; only the sphere changes between passes).
 
     Samples on a polar grid (normalised radius 0.1 to ``rho_max``, kept 3 PSF
     widths inside the outline so the blur of the steep limb does not enter) in
@@ -628,8 +637,12 @@ def _fit_shading(coeffs: np.ndarray, origin: np.ndarray, c: np.ndarray, ax: np.n
         q = np.column_stack([px + origin[0], py + origin[1]])
         if blur_px > 0:
             steps = np.array([[0.0, 0.0], [1.0, 0.0], [-1.0, 0.0], [0.0, 1.0], [0.0, -1.0]])
-            n5 = sphere.normals((q[None, :, :] + steps[:, None, :]).reshape(-1, 2))
-            n5 = n5.reshape(5, len(q), 3)
+            rays5 = ray_cache.get("rays5") if ray_cache is not None else None
+            if rays5 is None or len(rays5) != 5 * len(q):
+                rays5 = sphere.rays((q[None, :, :] + steps[:, None, :]).reshape(-1, 2))
+                if ray_cache is not None:
+                    ray_cache["rays5"] = rays5
+            n5 = sphere._normals_of_rays(rays5).reshape(5, len(q), 3)
             exact_n = n5[0] + 0.5 * blur_px ** 2 * (n5[1:].sum(axis=0) - 4.0 * n5[0])
         else:
             exact_n = sphere.normals(q)
@@ -739,7 +752,8 @@ _TAB_U0, _TAB_DU, _TAB_N = -10.0, 0.02, 1001
 
 def _profile_tables(shade: _Shading, background: float, sigma: float,
                     radii: np.ndarray, dirs: np.ndarray,
-                    base_px: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+                    base_px: np.ndarray | None = None,
+                    cache: dict[str, np.ndarray] | None = None) -> tuple[np.ndarray, np.ndarray]:
     """Blurred edge profiles ``P_k(u)`` (u outward from the silhouette, px) per direction.
 
     For each sector ``k`` (outward image direction ``dirs[k]``, rad; the outline's
@@ -752,7 +766,8 @@ def _profile_tables(shade: _Shading, background: float, sigma: float,
     """
     u = _TAB_U0 + _TAB_DU * np.arange(_TAB_N)
     if shade.sphere is not None and base_px is not None:
-        lam = shade.sphere.limb_lambert(base_px, dirs, np.clip(-u, 0.0, None), shade.light)
+        lam = shade.sphere.limb_lambert(base_px, dirs, np.clip(-u, 0.0, None), shade.light,
+                                        cache)
     else:
         w = np.clip(-u[None, :], 0.0, None)
         rho = np.clip(1.0 - w / radii[:, None], 0.0, 1.0)
@@ -918,6 +933,7 @@ def _model_shift(pr: np.ndarray, t: np.ndarray, tpk: np.ndarray, shift0: np.ndar
     cols = np.nonzero(win.any(axis=0))[0]  # only the samples some window uses
     sl = slice(int(cols[0]), int(cols[-1]) + 1) if len(cols) else slice(0, len(t))
     shift = shift0
+    ray_cache: dict[str, np.ndarray] = {}
     # with the camera: the silhouette points give the sphere's tangent cone (first from
     # the pooled correction, then once more from the per-point one)
     for _ in range(2 if camera is not None else 1):
@@ -925,10 +941,11 @@ def _model_shift(pr: np.ndarray, t: np.ndarray, tpk: np.ndarray, shift0: np.ndar
         if camera is not None:
             # pts are the Gaussian edges (at tpk along the normals), shift is from the pixel
             sphere = _PerspectiveSphere.from_points(pts + (shift - tpk)[:, None] * nrm, camera)
-        shade = _fit_shading(coeffs, origin, c, ax, ang, seen, tilt_rad, rho_max, sphere, blur)
+        shade = _fit_shading(coeffs, origin, c, ax, ang, seen, tilt_rad, rho_max, sphere, blur,
+                             ray_cache)
         if shade is None:
             break
-        tab, dtab = _profile_tables(shade, bg, blur, radii, dirs, base)
+        tab, dtab = _profile_tables(shade, bg, blur, radii, dirs, base, ray_cache)
         s_fit, ok = _fit_points_table(pr[:, sl], t[sl], win[:, sl], shift0, tab, dtab, sector,
                                       rows_hi=sector_hi, frac=sfrac)
         shift = np.asarray(np.where(ok, s_fit, shift0))
