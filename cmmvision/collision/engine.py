@@ -754,6 +754,7 @@ class Engine:
         self._names: list[str] = []
         self._lo = np.zeros((0, 3))
         self._hi = np.zeros((0, 3))
+        self._diag: list[float] = []  # diagonal of each obstacle's box
         self._synced = -1
         self._parts_cache: dict[tuple[float, float], list[_Part]] = {}
         self._layouts: dict[tuple[float, float], _Layout] = {}
@@ -800,6 +801,7 @@ class Engine:
         obs = [self._obstacles[n] for n in self._names]
         self._lo = np.array([o.bounds[0] for o in obs]).reshape(-1, 3)
         self._hi = np.array([o.bounds[1] for o in obs]).reshape(-1, 3)
+        self._diag = np.linalg.norm(self._hi - self._lo, axis=1).tolist()
         self._synced = self.world.version
 
     def _parts(self, head_angles_deg: Sequence[float] | None) -> list[_Part]:
@@ -910,6 +912,7 @@ class Engine:
         table_z = self.world.table_z_mm
         dzs = (los[:, 2] - table_z).tolist()
         lbs = self._candidates(los, his).tolist() if self._names else None
+        diags = np.linalg.norm(his - los, axis=1).tolist()
         for k, part in enumerate(parts):
             c = centres[k]
             part.obj.setTranslation(c)
@@ -951,7 +954,9 @@ class Engine:
                 break
             ob = self._obstacles[self._names[i]]
             c = centres[k]
-            if math.isfinite(bound) and self._apart(part, c, _ZERO3, bound, ob):
+            # (no test when the boxes prove the pair closer than `bound` anyway)
+            if bound < lb_i + diags[k] + self._diag[i] and \
+                    self._apart(part, c, _ZERO3, bound, ob):
                 continue  # at least `bound` away
             part.obj.setTranslation(c)
             d, a, b, tri = _distance_tri(part.obj, ob.fcl)
@@ -1110,8 +1115,9 @@ class Engine:
         stop = safety.stop_mm
         parts, lay = self._layout(ab_t)
         touches: list[tuple[str, _Part, Any]] = []  # (object, part, obstacle or None)
-        # (lower bound, part, (start centre, displacement), obstacle, known within clearance_mm)
-        near: list[tuple[float, _Part, Any, Any, bool]] = []
+        # (lower bound, part, (start centre, displacement), obstacle, known within
+        # clearance_mm, upper bound)
+        near: list[tuple[float, _Part, Any, Any, bool, float]] = []
         table_best = (math.inf, None)  # type: tuple[float, _Part | None]
         limit = math.inf if clearance else safety.clearance_mm
         m0 = safety.clearance_mm
@@ -1133,6 +1139,7 @@ class Engine:
         probe_lo, probe_hi = a + lay.probe_lo, a + lay.probe_hi
         dzs = (los[:, 2] - self.world.table_z_mm).tolist()
         lbs = self._candidates(los, his).tolist() if self._names else None
+        diags = np.linalg.norm(his - los, axis=1).tolist()
         unsure: set[str] = set()  # obstacles a probe part is allowed to touch
         for k, part in enumerate(parts):
             pd = pds[k]
@@ -1153,8 +1160,13 @@ class Engine:
                     if part.reference == "tip":
                         unsure.add(ob.name)
                     continue
+                # any two points of the part's sweep and the obstacle are closer than ub
+                ub = lb_i + diags[k] + self._diag[i]
                 pre = False
                 if lb_i <= 0.0:
+                    # the verdict first asks whether the pair comes within clearance_mm
+                    # at all (for the minimum clearance that was measured to cost more
+                    # raw fcl time than it saves)
                     if not clearance and m0 > 0.0:
                         if self._apart(part, c0, pd, m0, ob):
                             # at least clearance_mm away: no contact, not even a warning
@@ -1167,7 +1179,7 @@ class Engine:
                         touched.add(ob.name)
                         continue
                     overlap.append((part, ob, c0))
-                near.append((lb_i, part, (c0, pd), ob, pre))
+                near.append((lb_i, part, (c0, pd), ob, pre, ub))
         best = table_best[0]
         closest: Closest | None = None
         measured: list[tuple[float, _Part, Any]] = []
@@ -1175,12 +1187,12 @@ class Engine:
             # distances (the minimum clearance), best first by lower bound
             near.sort(key=lambda x: x[0])
             evidence: dict[tuple[str, str], tuple[np.ndarray, np.ndarray, int]] = {}
-            for lb_i, part, (c0, pd), ob, pre in near:
+            for lb_i, part, (c0, pd), ob, pre, ub in near:
                 bound = best if clearance else min(best, m0)
                 if lb_i >= bound:
                     break
                 # (pre: the same test with bound = clearance_mm came out positive above)
-                if math.isfinite(bound) and not (pre and bound >= m0) and \
+                if bound < ub and not (pre and bound >= m0) and \
                         self._apart(part, c0, pd, bound, ob):
                     continue  # this pair is at least `bound` away
                 dist, pa, pb, tri = _distance_min(swept(part, c0, pd), ob.fcl)
@@ -1211,7 +1223,7 @@ class Engine:
         if status == "collision":
             done = {(id(m[1]), id(m[2])) for m in measured}
             within_pairs = [(m[1], m[2]) for m in measured if m[0] < stop]
-            for lb_i, part, (c0, pd), ob, _ in near:
+            for lb_i, part, (c0, pd), ob, _, _ in near:
                 if lb_i < stop and (id(part), id(ob)) not in done and \
                         not self._apart(part, c0, pd, stop, ob):
                     if _distance_min(swept(part, c0, pd), ob.fcl)[0] < stop:
