@@ -112,6 +112,10 @@ class UnknownRegion:
     faces : ndarray, shape (K, 3), int, optional
         Triangles of the obstacle's closed (watertight, possibly non-convex)
         mesh over ``hull_vertices_mm``; None for a convex hull.
+    moving_stamp : str
+        Digest of the moving parts (machine, probe) that shaped the volume, with
+        their poses: when it changes the volume must be replaced (its gap around
+        the parts moved with them), even if its box did not move.
     """
 
     hull_vertices_mm: np.ndarray
@@ -120,6 +124,7 @@ class UnknownRegion:
     bbox_px: tuple[int, int, int, int]
     outline_px: np.ndarray = field(default_factory=lambda: np.zeros((0, 2)), repr=False)
     faces: np.ndarray | None = field(default=None, repr=False)
+    moving_stamp: str = ""
 
     def mesh(self) -> trimesh.Trimesh:
         """The obstacle as a closed mesh in CMM coordinates (for ``World.add_obstacle``)."""
@@ -395,7 +400,7 @@ class ExpectedView:
         return out
 
     def spans(self, items: Sequence[Item], rect: tuple[int, int, int, int], *,
-              gap_mm: float | None = None) -> tuple[np.ndarray, np.ndarray]:
+              gap_mm: float | None = None) -> tuple[np.ndarray, np.ndarray, str]:
         """Where the rays through block corners enter and leave known items.
 
         Parameters
@@ -415,12 +420,16 @@ class ExpectedView:
             Depth (camera z, mm) of the nearest entry into any item (inf where no
             ray meets one) and of the farthest exit (-inf; only with ``gap_mm``:
             reversed rays from beyond the item, so the last exit of each item).
+        stamp : str
+            A digest of the items that some ray met and of their poses and bounds
+            (it changes when one of them moves).
         """
         i0, j0, i1, j1 = rect
         entry = np.full((i1 - i0, j1 - j0), np.inf)
         leave = np.full_like(entry, -np.inf)
+        digest = hashlib.blake2b(digest_size=12)
         if i1 <= i0 or j1 <= j0:
-            return entry, leave
+            return entry, leave, digest.hexdigest()
         f = self.factor
         for key, mesh, pose in items:
             if gap_mm is None:
@@ -444,6 +453,10 @@ class ExpectedView:
             d = cam @ cam2local.rotation.T
             o = cam2local.translation
             t_in = self._cast(scene, o, d)
+            if np.isfinite(t_in).any():
+                digest.update(repr(key).encode())
+                digest.update(pose.as_matrix().tobytes())
+                digest.update(np.asarray(mesh.bounds, dtype=np.float64).tobytes())
             sl = (slice(a0 - i0, a1 - i0), slice(b0 - j0, b1 - j0))
             shape = (a1 - a0, b1 - b0)
             entry[sl] = np.minimum(entry[sl], t_in.reshape(shape))
@@ -452,7 +465,7 @@ class ExpectedView:
                 t_back = self._cast(scene, o + far * d, -d)
                 out = np.where(np.isfinite(t_in) & np.isfinite(t_back), far - t_back, -np.inf)
                 leave[sl] = np.maximum(leave[sl], out.reshape(shape))
-        return entry, leave
+        return entry, leave, digest.hexdigest()
 
     def retain(self, keys: Any) -> None:
         """Forget the cached items whose keys are not in ``keys``."""
@@ -498,14 +511,14 @@ class KnownSurfaces:
     moving: Sequence[Item] = ()
     gap_mm: float = 1.0
 
-    def along(self, rect: tuple[int, int, int, int]) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """First static hit, first moving entry and last moving exit (camera z) over ``rect``.
-
-        See :meth:`ExpectedView.spans`.
+    def along(self, rect: tuple[int, int, int, int]
+              ) -> tuple[np.ndarray, np.ndarray, np.ndarray, str]:
+        """First static hit, first moving entry and last moving exit (camera z) over
+        ``rect``, and the stamp of the moving parts met (see :meth:`ExpectedView.spans`).
         """
-        s, _ = self.view.spans(self.static, rect)
-        m_in, m_out = self.view.spans(self.moving, rect, gap_mm=self.gap_mm)
-        return s, m_in, m_out
+        s, _, _ = self.view.spans(self.static, rect)
+        m_in, m_out, stamp = self.view.spans(self.moving, rect, gap_mm=self.gap_mm)
+        return s, m_in, m_out, stamp
 
 
 def _fill_holes(foot: np.ndarray) -> np.ndarray:
@@ -534,9 +547,86 @@ def _no_pinches(foot: np.ndarray) -> np.ndarray:
         f[:-1, :-1] |= p2
 
 
+def _perimeter(size: int) -> np.ndarray:
+    """Corner offsets ``(di, dj)`` around a ``size`` x ``size`` cell, in the sense
+    a -> b -> c -> d of a block (along the top to the right, down, back, up)."""
+    k = np.arange(size)
+    return np.vstack([np.column_stack([np.zeros(size), k]),
+                      np.column_stack([k, np.full(size, size)]),
+                      np.column_stack([np.full(size, size), size - k]),
+                      np.column_stack([size - k, np.zeros(size)])]).astype(np.int64)
+
+
+def _planar_cells(points: np.ndarray, foot: np.ndarray, tol_mm: float,
+                  sizes: Sequence[int] = (16, 8, 4, 2)) -> tuple[list[tuple[int, int, int]],
+                                                              np.ndarray]:
+    """Square cells of footprint blocks over which a sheet is one plane.
+
+    Cells are aligned to their size, largest first, and taken when all their
+    blocks are in the footprint and free and all their ``(s + 1)^2`` corner points
+    lie within ``tol_mm`` of the plane through three of its corners.
+
+    Returns
+    -------
+    cells : list of (i, j, size)
+    taken : ndarray, shape foot.shape, bool
+    """
+    from numpy.lib.stride_tricks import sliding_window_view
+
+    h, w = foot.shape
+    taken = np.zeros_like(foot)
+    cells: list[tuple[int, int, int]] = []
+    for size in sizes:
+        rows, cols = h // size, w // size
+        if rows == 0 or cols == 0:
+            continue
+        sub = (slice(0, rows * size), slice(0, cols * size))
+        blocks = (foot[sub] & ~taken[sub]).reshape(rows, size, cols, size).all(axis=(1, 3))
+        if not blocks.any():
+            continue
+        p = points[: rows * size + 1, : cols * size + 1]
+        a = p[0:-1:size, 0:-1:size]
+        n = np.cross(p[0:-1:size, size::size] - a, p[size::size, 0:-1:size] - a)
+        length = np.linalg.norm(n, axis=2)
+        n = n / np.maximum(length, 1e-300)[..., None]
+        win = sliding_window_view(p, (size + 1, size + 1), axis=(0, 1))[::size, ::size]
+        off = np.einsum("ijkab,ijk->ijab", win - a[..., None, None], n)
+        flat = np.abs(off).max(axis=(2, 3)) <= tol_mm
+        for i, j in np.argwhere(blocks & flat & (length > 0)):
+            cells.append((int(i) * size, int(j) * size, size))
+            taken[i * size : (i + 1) * size, j * size : (j + 1) * size] = True
+    return cells, taken
+
+
+def _sheet(points: np.ndarray, foot: np.ndarray, width: int, tol_mm: float) -> np.ndarray:
+    """Triangles of one sheet over the footprint, in the sense a -> b -> c.
+
+    Planar cells (:func:`_planar_cells`) are fans from their centre corner to every
+    corner along their sides (so that their sides are the same edges as their
+    neighbours'); the other blocks two triangles each.
+    """
+    cells, taken = _planar_cells(points, foot, tol_mm)
+    ii, jj = np.nonzero(foot & ~taken)
+    a = ii * width + jj
+    b, c, d = a + 1, a + width + 1, a + width
+    tris = [np.column_stack([a, b, c]), np.column_stack([a, c, d])]
+    by_size: dict[int, list[tuple[int, int]]] = {}
+    for i, j, size in cells:
+        by_size.setdefault(size, []).append((i, j))
+    for size, corners in by_size.items():
+        ring = _perimeter(size)
+        ij = np.asarray(corners, dtype=np.int64)
+        loop = (ij[:, None, 0] + ring[None, :, 0]) * width + ij[:, None, 1] + ring[None, :, 1]
+        centre = (ij[:, 0] + size // 2) * width + ij[:, 1] + size // 2
+        nxt = np.roll(loop, -1, axis=1)
+        tris.append(np.column_stack([np.repeat(centre, loop.shape[1]), loop.ravel(),
+                                     nxt.ravel()]))
+    return np.vstack(tris)
+
+
 def ray_interval_mesh(foot: np.ndarray, near: np.ndarray, far: np.ndarray,
-                      rays_cam: np.ndarray,
-                      camera2cmm: RigidTransform) -> tuple[np.ndarray, np.ndarray]:
+                      rays_cam: np.ndarray, camera2cmm: RigidTransform, *,
+                      planar_tol_mm: float = 0.01) -> tuple[np.ndarray, np.ndarray]:
     """The closed mesh of the ray segments ``[near, far]`` over a footprint of blocks.
 
     Corner ``(i, j)`` of the corner grid carries the ray ``rays_cam[i, j]``
@@ -545,10 +635,15 @@ def ray_interval_mesh(foot: np.ndarray, near: np.ndarray, far: np.ndarray,
     Each footprint block gives two triangles of the near sheet (points
     ``near * ray``) and two of the far sheet over the same rays, and each side of
     a block whose neighbour is outside the footprint a wall quad (two
-    triangles) between the sheets along that side's two rays.  Every edge is
-    then shared by exactly two triangles (the footprint must have no blocks that
-    touch only at a corner: :func:`_no_pinches`), with one orientation, flipped
-    if needed so that the signed volume is positive.
+    triangles) between the sheets along that side's two rays.  Where a sheet is
+    planar (within ``planar_tol_mm``: the table, the top cut, a fixture's top, the
+    back of a box-shaped machine part) over an aligned square of 2 to 16 blocks,
+    the square is one fan of triangles instead (the sheet moves by at most twice
+    the tolerance; a fan keeps every corner along its sides, so no edge ends in
+    the middle of another).  Every edge is then shared by exactly two triangles
+    (the footprint must have no blocks that touch only at a corner:
+    :func:`_no_pinches`), with one orientation, flipped if needed so that the
+    signed volume is positive.
 
     Parameters
     ----------
@@ -557,6 +652,7 @@ def ray_interval_mesh(foot: np.ndarray, near: np.ndarray, far: np.ndarray,
         Depths (camera z), ``near <= far``.
     rays_cam : ndarray, shape (h + 1, w + 1, 3)
     camera2cmm : RigidTransform
+    planar_tol_mm : float
 
     Returns
     -------
@@ -567,11 +663,12 @@ def ray_interval_mesh(foot: np.ndarray, near: np.ndarray, far: np.ndarray,
     h, w = foot.shape
     width = w + 1
     n = (h + 1) * width
+    near_pts = near[..., None] * rays_cam
+    far_pts = far[..., None] * rays_cam
+    tris = [_sheet(near_pts, foot, width, planar_tol_mm),
+            _sheet(far_pts, foot, width, planar_tol_mm)[:, ::-1] + n]
     ii, jj = np.nonzero(foot)
     a = ii * width + jj
-    b, c, d = a + 1, a + width + 1, a + width
-    tris = [np.column_stack([a, b, c]), np.column_stack([a, c, d]),
-            np.column_stack([a, c, b]) + n, np.column_stack([a, d, c]) + n]
     pad = np.pad(foot, 1)
     outside = {  # neighbour across each directed side p -> q of the near sheet
         (0, 1): ~pad[ii, jj + 1],      # a -> b, the block above
@@ -579,13 +676,12 @@ def ray_interval_mesh(foot: np.ndarray, near: np.ndarray, far: np.ndarray,
         (2, 3): ~pad[ii + 2, jj + 1],  # c -> d, the block below
         (3, 0): ~pad[ii + 1, jj],      # d -> a, the block to the left
     }
-    corners = (a, b, c, d)
+    corners = (a, a + 1, a + width + 1, a + width)
     for (pi, qi), out in outside.items():
         p, q = corners[pi][out], corners[qi][out]
         tris += [np.column_stack([q, p, p + n]), np.column_stack([q, p + n, q + n])]
     faces = np.vstack(tris).astype(np.int64)
-    pts = np.vstack([(near[..., None] * rays_cam).reshape(-1, 3),
-                     (far[..., None] * rays_cam).reshape(-1, 3)])
+    pts = np.vstack([near_pts.reshape(-1, 3), far_pts.reshape(-1, 3)])
     used, faces = np.unique(faces, return_inverse=True)
     faces = faces.reshape(-1, 3)
     verts = camera2cmm.apply(pts[used])
@@ -808,9 +904,10 @@ class ObstacleDetector:
             vol = self._volume(*self._footprint(seen), surfaces)
             if vol is None:
                 continue
-            verts, faces, outline = vol
+            verts, faces, outline, stamp = vol
             regions.append(UnknownRegion(verts, np.vstack([verts.min(0), verts.max(0)]), area,
-                                         (x0 * f, y0 * f, x1 * f, y1 * f), outline, faces))
+                                         (x0 * f, y0 * f, x1 * f, y1 * f), outline, faces,
+                                         stamp))
         regions.sort(key=lambda r: -r.pixels)
         return regions
 
@@ -884,7 +981,7 @@ class ObstacleDetector:
 
     def _volume(self, foot: np.ndarray, origin: tuple[int, int],
                 surfaces: KnownSurfaces | None
-                ) -> tuple[np.ndarray, np.ndarray, np.ndarray] | None:
+                ) -> tuple[np.ndarray, np.ndarray, np.ndarray, str] | None:
         """The footprint's ray-interval mesh (module docstring), or None off the table."""
         gy, gx = origin
         h, w = foot.shape
@@ -905,10 +1002,11 @@ class ObstacleDetector:
                 z_top = np.full(dz.shape, 1e-3)
         far = z_table
         near = z_top
+        stamp = ""
         if surfaces is not None:
             from scipy.ndimage import maximum_filter
 
-            s, m_in, m_out = surfaces.along((r0, c0, r1, c1))
+            s, m_in, m_out, stamp = surfaces.along((r0, c0, r1, c1))
             # a known surface ends the ray only where the 3 x 3 corners around it all
             # meet one (at the farthest of them): conservative at its silhouette
             far = np.minimum(far, maximum_filter(s, size=3, mode="nearest"))
@@ -934,7 +1032,7 @@ class ObstacleDetector:
         lo = np.column_stack([(bj + gx) * f - 0.5, (bi + gy) * f - 0.5])
         pts = np.vstack([lo, lo + [f, 0], lo + [0, f], lo + [f, f]]).astype(np.float32)
         outline = cv2.convexHull(pts).reshape(-1, 2).astype(np.float64)
-        return verts, faces, outline
+        return verts, faces, outline, stamp
 
 
 def _open3d() -> Any:

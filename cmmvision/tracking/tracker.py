@@ -287,7 +287,9 @@ class UnknownBook:
 
     A region seen in a frame is matched to a held obstacle by ``overlap`` (> 0.2);
     a held obstacle's volume is replaced when its box moves by more than
-    ``update_mm``; an obstacle not seen for ``clear_frames`` frames is removed.
+    ``update_mm``, or when the machine parts that shaped it moved (its gap around
+    the probe must follow the probe: ``UnknownRegion.moving_stamp``); an obstacle
+    not seen for ``clear_frames`` frames is removed.
 
     Parameters
     ----------
@@ -326,7 +328,7 @@ class UnknownBook:
             if best is not None and best_iou > 0.2:
                 held = self._held[best][0]
                 moved = float(np.abs(region.aabb_mm - held.region.aabb_mm).max())
-                if moved > self.update_mm:
+                if moved > self.update_mm or region.moving_stamp != held.region.moving_stamp:
                     item = TrackedUnknown(best, region, True, held.age_frames + 1)
                 else:
                     item = TrackedUnknown(best, held.region, False, held.age_frames + 1)
