@@ -1262,11 +1262,24 @@ class Engine:
                                np.array([low[0], low[1], self.world.table_z_mm]))
                 continue
 
+            ext = part.extent()
+            length = _norm(pd)
+            # the tip's prefix sweeps are capsules of one direction: only the length changes
+            q = _quat_z(*(pd / length).tolist()) if part.kind == "sphere" and length > 0 \
+                else None
+
             def hit(t: float, part: _Part = part, ob: Any = ob, c0: np.ndarray = c0,
-                    pd: np.ndarray = pd) -> bool:
+                    pd: np.ndarray = pd, ext: np.ndarray = ext, length: float = length,
+                    q: Any = q) -> bool:
                 if t == 0.0:
                     part.obj.setTranslation(c0)
-                    return collide(part.obj, ob.fcl) or ob.contains(c0)
+                    return collide(part.obj, ob.fcl) or (
+                        _box_inside(c0 - ext, c0 + ext, ob.bounds) and ob.contains(c0))
+                if q is not None:
+                    x, y, z = (c0 + (0.5 * t) * pd).tolist()
+                    cap = self._shapes._capsule_at("prefix", part.name, 0, part.radius_mm,
+                                                   t * length, q, x, y, z)
+                    return collide(cap, ob.fcl)
                 return _collide_any(self._swept(part, c0, t * pd, "prefix"), ob.fcl)
 
             if best is not None and not hit(upper):
