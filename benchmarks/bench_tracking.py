@@ -1,6 +1,7 @@
 """Workspace tracking: accuracy against simulator truth and per-frame processing time.
 
-Run:  OMP_NUM_THREADS=1 .venv/bin/python benchmarks/bench_tracking.py [--frames N] [--quick]
+Run:  OMP_NUM_THREADS=1 .venv/bin/python benchmarks/bench_tracking.py [--frames N]
+      [--accuracy-frames N] [--seeds N] [--cov-sets N]
 
 Camera: the seed paper's (1280x1024, 5.3 um pixels, 6 mm lens, mild distortion),
 ``cmmvision.sim.workspace.paper_workspace_camera``: 700 mm above the table, optical
@@ -8,7 +9,12 @@ axis tilted 25 degrees, 772 mm to the table centre.  Markers: 40 mm AprilTag 36h
 
 Tables printed:
 1. pose accuracy of marker-tracked objects (table-resting 3-DOF solve and free
-   6-DOF), errors against the rendered truth, with the 0.5 mm / 0.2 deg target;
+   6-DOF, the latter also on noise-free frames, the systematic part, and on
+   frames anti-aliased with 8 x 8 rays per edge pixel instead of 4 x 4), errors
+   against the rendered truth, with the 0.5 mm / 0.2 deg target, and the CPU
+   cost per marker of the pattern-edge measurement and of the pose fit;
+   then the pose covariance the fit reports against the scatter of free
+   markers over several noise seeds (along and across the viewing ray);
 2. frame processing time (5 markers + unknown-object diff), one core: full-frame
    detection (every frame a fresh search) and tracking mode (ROIs predicted from
    the last poses), and tracking while the machine moves (its parts' mask
@@ -49,7 +55,7 @@ from cmmvision.tracking.markers import (  # noqa: E402
     MarkerSpec,
     object_pose,
     pose_deviation,
-    refine_corners,
+    refine_many,
 )
 from cmmvision.tracking.tracker import WorkspaceTracker  # noqa: E402
 
@@ -75,43 +81,120 @@ def render(renderer, scene, poses, seed, extra=()):
     return renderer.render([*bodies, *extra], markers, rng=np.random.default_rng(seed)).image
 
 
-def accuracy(renderer, cam, cmm2camera, frames: int) -> list[list]:
-    rng = np.random.default_rng(2024)
+def random_truths(rng: np.random.Generator, mode: str, n: int = 5) -> list[RigidTransform]:
+    """``n`` random marker poses that do not overlap (markers with their quiet zones).
+
+    ``table``: flat on the table, any yaw.  ``free``: tilted up to 15 degrees about x
+    and y, any yaw, 0-100 mm high; lifted where needed so that the whole sticker
+    (the square and its quiet zone, 30 mm from the centre) clears the table by 1 mm
+    (a marker tilted at z = 0 would be half inside the table, whose plane hides
+    it: a cut quiet zone is an occlusion, not a pose error).
+    """
+    truths: list[RigidTransform] = []
+    quiet = np.array([[x, y, 0.0] for x in (-30.0, 30.0) for y in (-30.0, 30.0)])
+    while len(truths) < n:
+        if mode == "table":
+            t = RigidTransform.from_euler_xyz_deg(
+                (0, 0, rng.uniform(-180, 180)),
+                (rng.uniform(40, 560), rng.uniform(80, 520), 0.0))
+        else:
+            t = RigidTransform.from_euler_xyz_deg(
+                (rng.uniform(-15, 15), rng.uniform(-15, 15), rng.uniform(-180, 180)),
+                (rng.uniform(40, 560), rng.uniform(80, 520), rng.uniform(0, 100)))
+            low = float(t.apply(quiet)[:, 2].min())
+            if low < 1.0:
+                t = RigidTransform(t.rotation, t.translation + (0.0, 0.0, 1.0 - low))
+        if any(np.linalg.norm(t.translation[:2] - u.translation[:2]) < 90.0 for u in truths):
+            continue
+        truths.append(t)
+    return truths
+
+
+def _estimates(renderer, cam, cmm2camera, truths, mode, noise, seed):
+    """Render the markers, track them; (estimate, truth) per found marker, and CPU ms."""
     det = MarkerDetector([DICT])
+    decals = [MarkerDecal(DICT, 20 + i, 40.0, t) for i, t in enumerate(truths)]
+    img = renderer.render([], decals, noise_sigma=noise, rng=np.random.default_rng(seed)).image
+    out, cpu = [], []
+    found = det.detect(img)
+    c0 = time.process_time()
+    refined = refine_many(img, found, cam)
+    refine_ms = 1e3 * (time.process_time() - c0) / max(len(found), 1)
+    for d in refined:
+        spec = MarkerSpec(DICT, d.marker_id, 40.0, rests_on_table=mode == "table")
+        c0 = time.process_time()
+        est = object_pose(d, spec, cam, cmm2camera, RigidTransform.identity())
+        cpu.append(1e3 * (time.process_time() - c0))
+        out.append((d.marker_id - 20, est, truths[d.marker_id - 20]))
+    return out, refine_ms, cpu
+
+
+def _row(name: str, errs: list, found: int, total: int) -> list:
+    e = np.array(errs)
+    return [name, f"{found}/{total}", float(np.mean(e[:, 0])), float(np.percentile(e[:, 0], 95)),
+            float(np.max(e[:, 0])), float(np.mean(e[:, 1])), float(np.percentile(e[:, 1], 95)),
+            float(np.max(e[:, 1]))]
+
+
+def accuracy(renderer, fine, cam, cmm2camera, frames: int) -> tuple[list[list], dict]:
+    """Errors against the truth: table 3-DOF, free 6-DOF (also without noise, and rendered
+    with 8 x 8 instead of 4 x 4 rays per edge pixel: ``fine``)."""
+    rng = np.random.default_rng(2024)
     rows = []
-    for mode in ("table 3-DOF", "free 6-DOF"):
-        errs = []
-        for _ in range(frames):
-            truths: list[RigidTransform] = []
-            decals = []
-            while len(truths) < 5:
-                i = len(truths)
-                if mode == "table 3-DOF":
-                    t = RigidTransform.from_euler_xyz_deg(
-                        (0, 0, rng.uniform(-180, 180)),
-                        (rng.uniform(40, 560), rng.uniform(80, 520), 0.0))
-                else:
-                    t = RigidTransform.from_euler_xyz_deg(
-                        (rng.uniform(-15, 15), rng.uniform(-15, 15), rng.uniform(-180, 180)),
-                        (rng.uniform(40, 560), rng.uniform(80, 520), rng.uniform(0, 100)))
-                # markers (with their quiet zones) must not overlap
-                if any(np.linalg.norm(t.translation[:2] - u.translation[:2]) < 90.0
-                       for u in truths):
-                    continue
-                truths.append(t)
-                decals.append(MarkerDecal(DICT, 20 + i, 40.0, t))
-            img = renderer.render([], decals, rng=rng).image
-            for d in det.detect(img):
-                k = d.marker_id - 20
-                spec = MarkerSpec(DICT, d.marker_id, 40.0, rests_on_table=mode.startswith("t"))
-                nominal = RigidTransform(np.eye(3), np.zeros(3))
-                est = object_pose(refine_corners(img, d, cam), spec, cam, cmm2camera, nominal)
-                errs.append(pose_deviation(est.object2cmm, truths[k]))
-        e = np.array(errs)
-        rows.append([mode, f"{len(e)}/{5 * frames}", float(np.mean(e[:, 0])),
-                     float(np.percentile(e[:, 0], 95)), float(np.max(e[:, 0])),
-                     float(np.mean(e[:, 1])), float(np.percentile(e[:, 1], 95)),
-                     float(np.max(e[:, 1]))])
+    cost: dict[str, list[float]] = {"refine": [], "pose3": [], "pose6": []}
+    for mode in ("table", "free"):
+        sets = [random_truths(rng, mode) for _ in range(frames)]
+        cases = ([(renderer, 1.0, "")] if mode == "table" else
+                 [(renderer, 1.0, ""), (renderer, 0.0, ", no noise"),
+                  (fine, 1.0, ", 8x8 aa"), (fine, 0.0, ", 8x8 aa, no noise")])
+        for ren, noise, label in cases:
+            errs = []
+            for k, truths in enumerate(sets):
+                got, refine_ms, cpu = _estimates(ren, cam, cmm2camera, truths, mode, noise,
+                                                 seed=100 + k)
+                errs += [pose_deviation(est.object2cmm, t) for _, est, t in got]
+                if noise > 0 and ren is renderer:
+                    cost["refine"].append(refine_ms)
+                    cost["pose3" if mode == "table" else "pose6"] += cpu
+            name = ("table 3-DOF" if mode == "table" else "free 6-DOF") + label
+            rows.append(_row(name, errs, len(errs), 5 * frames))
+    return rows, {k: statistics.median(v) for k, v in cost.items()}
+
+
+def covariance_check(renderer, cam, cmm2camera, sets: int, seeds: int) -> list[list]:
+    """The pose covariance against the scatter over noise seeds (free 6-DOF).
+
+    Per marker: the position along the viewing ray and across it, over ``seeds``
+    renders with different noise; the observed standard deviation against the
+    predicted one (``PoseEstimate.covariance``, mean over the seeds); and the
+    error of the mean against the truth (what noise cannot explain: the bias).
+    """
+    rng = np.random.default_rng(77)
+    cam_pos = cmm2camera.inverse().translation
+    per: dict[tuple[int, int], list] = {}
+    for s in range(sets):
+        truths = random_truths(rng, "free")
+        for k in range(seeds):
+            got, _, _ = _estimates(renderer, cam, cmm2camera, truths, "free", 1.0, 1000 + k)
+            for i, est, t in got:
+                per.setdefault((s, i), []).append((est, t))
+    rows = []
+    for obs in per.values():
+        t = obs[0][1]
+        ray = t.translation - cam_pos
+        ray /= np.linalg.norm(ray)
+        p = np.array([e.object2cmm.translation for e, _ in obs])
+        along = (p - t.translation) @ ray
+        across = np.linalg.norm((p - t.translation) - along[:, None] * ray, axis=1)
+        pred_along = np.mean([np.sqrt(ray @ e.covariance[:3, :3] @ ray) for e, _ in obs])
+        cov_t = np.mean([e.covariance[:3, :3] for e, _ in obs], axis=0)
+        proj = np.eye(3) - np.outer(ray, ray)
+        pred_across = float(np.sqrt(np.trace(proj @ cov_t @ proj)))
+        obs_across = float(np.sqrt(np.mean(np.sum(((p - p.mean(axis=0)) @ proj) ** 2, axis=1))))
+        rows.append([float(np.std(along, ddof=1)), float(pred_along), obs_across, pred_across,
+                     float(np.mean(along)), float(np.mean(across)),
+                     float(np.mean([e.sigma_px for e, _ in obs])),
+                     float(np.sqrt(np.mean(along**2)) / pred_along)])
     return rows
 
 
@@ -157,16 +240,41 @@ def main() -> None:
     ap = argparse.ArgumentParser()
     ap.add_argument("--frames", type=int, default=60, help="timed frames per mode")
     ap.add_argument("--accuracy-frames", type=int, default=8, help="rendered frames per mode")
+    ap.add_argument("--seeds", type=int, default=5,
+                    help="noise seeds per pose set of the covariance check (1: skip it)")
+    ap.add_argument("--cov-sets", type=int, default=4,
+                    help="pose sets (5 free markers each) of the covariance check")
     args = ap.parse_args()
     cv2.setNumThreads(1)
     cam, cmm2camera = paper_workspace_camera()
     renderer = WorkspaceRenderer(cam, cmm2camera)
-    print("pose accuracy vs truth (5 markers of 40 mm per frame, random poses on the table)")
-    print(f"{'mode':<14}{'found':>7}{'mean mm':>9}{'p95 mm':>9}{'max mm':>9}{'mean deg':>10}"
+    print("pose accuracy vs truth (5 markers of 40 mm per frame, random poses; noise "
+          "sigma 1 grey level unless said)")
+    print(f"{'mode':<30}{'found':>7}{'mean mm':>9}{'p95 mm':>9}{'max mm':>9}{'mean deg':>10}"
           f"{'p95 deg':>9}{'max deg':>9}   target: 0.5 mm, 0.2 deg")
-    for r in accuracy(renderer, cam, cmm2camera, args.accuracy_frames):
-        print(f"{r[0]:<14}{r[1]:>7}{r[2]:>9.3f}{r[3]:>9.3f}{r[4]:>9.3f}{r[5]:>10.3f}"
+    fine = WorkspaceRenderer(cam, cmm2camera, supersample=8)
+    rows, cost = accuracy(renderer, fine, cam, cmm2camera, args.accuracy_frames)
+    for r in rows:
+        print(f"{r[0]:<30}{r[1]:>7}{r[2]:>9.3f}{r[3]:>9.3f}{r[4]:>9.3f}{r[5]:>10.3f}"
               f"{r[6]:>9.3f}{r[7]:>9.3f}")
+    print(f"CPU per marker (median): pattern edges {cost['refine']:.2f} ms (2 passes), "
+          f"pose fit {cost['pose6']:.2f} ms (6 DOF), {cost['pose3']:.2f} ms (3 DOF)")
+    if args.seeds > 1:
+        cov = np.array(covariance_check(renderer, cam, cmm2camera, args.cov_sets, args.seeds))
+        print()
+        print(f"pose covariance vs scatter over {args.seeds} noise seeds, free 6-DOF, "
+              f"{len(cov)} markers (mm; along / across the viewing ray)")
+        print(f"{'':<26}{'median':>9}{'max':>9}")
+        for name, col in (("observed std along", 0), ("predicted std along", 1),
+                          ("observed rms across", 2), ("predicted rms across", 3)):
+            print(f"{name:<26}{np.median(cov[:, col]):>9.4f}{np.max(cov[:, col]):>9.4f}")
+        ratio = cov[:, 0] / cov[:, 1]
+        print(f"{'observed/predicted along':<26}{np.median(ratio):>9.2f}{np.max(ratio):>9.2f}")
+        print(f"{'|bias| along (mean err)':<26}{np.median(np.abs(cov[:, 4])):>9.4f}"
+              f"{np.max(np.abs(cov[:, 4])):>9.4f}")
+        print(f"{'rms error along/predicted':<26}{np.median(cov[:, 7]):>9.2f}"
+              f"{np.max(cov[:, 7]):>9.2f}")
+        print(f"{'edge sigma px (fit)':<26}{np.median(cov[:, 6]):>9.4f}{np.max(cov[:, 6]):>9.4f}")
     rows, (render_s, moving_s) = timing(renderer, cam, cmm2camera, args.frames)
     print()
     load = os.getloadavg()[0]

@@ -831,9 +831,9 @@ def object_pose(
         for _ in range(iterations):
             n, dn = _image_lines(obs, rot, pos, cmm2camera)
             dn = dn[:, cols]
-            sn = np.einsum("kij,kj->ki", moments, n)
-            grad = np.einsum("kcj,kj->c", dn, sn)
-            info = np.einsum("kcj,kji,kdi->cd", dn, moments, dn)
+            dn_s = dn @ moments  # (K, c, 3)
+            grad = np.tensordot(dn_s, n, axes=([0, 2], [0, 1]))
+            info = np.tensordot(dn_s, dn, axes=([0, 2], [0, 2]))
             delta = np.linalg.solve(info, -grad)
             step = np.zeros(6)
             step[cols] = delta
@@ -852,7 +852,7 @@ def object_pose(
             break
         keep &= ~bad
     dn = dn[:, cols]
-    info = f**2 * np.einsum("kcj,kji,kdi->cd", dn, _scatter(obs, w), dn)
+    info = f**2 * np.tensordot(dn @ moments, dn, axes=([0, 2], [0, 2]))
     cov = np.zeros((6, 6))
     cov[np.ix_(cols, cols)] = sigma**2 * np.linalg.pinv(info)
     rms = float(np.sqrt(np.mean(res[keep] ** 2)))
