@@ -1124,6 +1124,7 @@ class Engine:
         swept_cache: dict[str, list[Any]] = {}
         overlap: list[tuple[_Part, Any, np.ndarray]] = []
         touched: set[str] = set()
+        unknown: set[tuple[str, str]] = set()  # (part, obstacle) pairs not yet contact-tested
 
         def swept(part: _Part, c0: np.ndarray, pd: np.ndarray) -> list[Any]:
             sw = swept_cache.get(part.name)
@@ -1174,27 +1175,50 @@ class Engine:
                             overlap.append((part, ob, c0))
                             continue
                         pre = True
-                    if self._pair_collides(part, ob, c0, pd, swept):
+                    if clearance and part.kind != "sphere":
+                        # contact test deferred to the branch and bound below: a pair
+                        # proven farther than the best distance so far cannot touch
+                        unknown.add((part.name, ob.name))
+                    elif self._pair_collides(part, ob, c0, pd, swept):
                         touches.append((ob.name, part, ob))
                         touched.add(ob.name)
                         continue
-                    overlap.append((part, ob, c0))
+                    else:
+                        overlap.append((part, ob, c0))
                 near.append((lb_i, part, (c0, pd), ob, pre, ub))
         best = table_best[0]
         closest: Closest | None = None
         measured: list[tuple[float, _Part, Any]] = []
+
+        def settle(part: _Part, c0: np.ndarray, pd: np.ndarray, ob: Any) -> bool:
+            """Contact test of a deferred pair; True when it touches."""
+            unknown.discard((part.name, ob.name))
+            if self._pair_collides(part, ob, c0, pd, swept):
+                touches.append((ob.name, part, ob))
+                return True
+            overlap.append((part, ob, c0))
+            return False
+
         if not touches:
             # distances (the minimum clearance), best first by lower bound
             near.sort(key=lambda x: x[0])
             evidence: dict[tuple[str, str], tuple[np.ndarray, np.ndarray, int]] = {}
             for lb_i, part, (c0, pd), ob, pre, ub in near:
                 bound = best if clearance else min(best, m0)
-                if lb_i >= bound:
+                deferred = (part.name, ob.name) in unknown
+                if lb_i >= bound and not deferred:
                     break
                 # (pre: the same test with bound = clearance_mm came out positive above)
                 if bound < ub and not (pre and bound >= m0) and \
                         self._apart(part, c0, pd, bound, ob):
+                    if deferred:  # at least `bound` > 0 away: no contact
+                        unknown.discard((part.name, ob.name))
+                        overlap.append((part, ob, c0))
                     continue  # this pair is at least `bound` away
+                if deferred and settle(part, c0, pd, ob):
+                    break  # a contact: the move is a collision
+                if lb_i >= bound:
+                    continue  # (a deferred pair, now settled)
                 dist, pa, pb, tri = _distance_min(swept(part, c0, pd), ob.fcl)
                 measured.append((dist, part, ob))
                 if dist > _EVIDENCE_MM and (part.reference != "tip" or ob.name not in unsure):
@@ -1202,6 +1226,12 @@ class Engine:
                 if dist < best:
                     best = dist
                     closest = Closest(ob.name, part.name, dist, pb, pa)
+        # deferred pairs the loop did not settle (after a contact, whose first contact
+        # may come later than theirs, or when a zero bound ended it)
+        for _lb, part, (c0, pd), ob, _, _ in near:
+            if (part.name, ob.name) in unknown:
+                settle(part, c0, pd, ob)
+        if not touches:
             # no surface contact: the (joined) probe is wholly inside or outside
             inside = _inside_pairs(overlap, a, (probe_lo, probe_hi), unsure=unsure,
                                    evidence=evidence)
