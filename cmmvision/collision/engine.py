@@ -1226,11 +1226,15 @@ class Engine:
                 if dist < best:
                     best = dist
                     closest = Closest(ob.name, part.name, dist, pb, pa)
-        # deferred pairs the loop did not settle (after a contact, whose first contact
-        # may come later than theirs, or when a zero bound ended it)
-        for _lb, part, (c0, pd), ob, _, _ in near:
-            if (part.name, ob.name) in unknown:
-                settle(part, c0, pd, ob)
+        # deferred pairs the loop did not settle: after a contact they only matter if
+        # they touch before it (the first-contact search tests them that far); when
+        # a zero bound ended the loop they are tested here
+        maybe = [(ob.name, part, ob) for _lb, part, _, ob, _, _ in near
+                 if (part.name, ob.name) in unknown]
+        if not touches:
+            for _name, part, ob in maybe:
+                settle(part, part.center(a), d * part.follows, ob)
+            maybe = []
         if not touches:
             # no surface contact: the (joined) probe is wholly inside or outside
             inside = _inside_pairs(overlap, a, (probe_lo, probe_hi), unsure=unsure,
@@ -1240,7 +1244,7 @@ class Engine:
                 first = Contact(ob.name, part.name, 0.0, part.center(a))
                 return MoveCheck("collision", 0.0, first, None, a, b, ab_t)
         if touches:
-            first = self._first_contact(a, d, touches)
+            first = self._first_contact(a, d, touches + maybe)
             return MoveCheck("collision", 0.0, first, None, a, b, ab_t)
         if table_best[1] is not None and (closest is None or best == table_best[0]):
             if clearance or best < safety.clearance_mm:
@@ -1270,8 +1274,16 @@ class Engine:
 
     def _first_contact(self, a: np.ndarray, d: np.ndarray,
                        touches: list[tuple[str, _Part, Any]]) -> Contact:
-        """The earliest touching pair's fraction by bisection on swept prefixes."""
+        """The earliest touching pair's fraction by bisection on swept prefixes.
+
+        The first entry must touch; later ones are searched only up to the
+        earliest contact found so far (so they need not touch at all).
+        """
         tol = _fraction_tol(d)
+
+        def prefix(part: _Part, c0: np.ndarray, pd: np.ndarray) -> list[Any]:
+            return self._swept(part, c0, pd, "prefix")
+
         best: Contact | None = None
         for name, part, ob in touches:
             if best is not None and best.fraction == 0.0:
@@ -1310,7 +1322,7 @@ class Engine:
                     cap = self._shapes._capsule_at("prefix", part.name, 0, part.radius_mm,
                                                    t * length, q, x, y, z)
                     return collide(cap, ob.fcl)
-                return _collide_any(self._swept(part, c0, t * pd, "prefix"), ob.fcl)
+                return self._pair_collides(part, ob, c0, t * pd, prefix)
 
             if best is not None and not hit(upper):
                 continue
