@@ -45,22 +45,24 @@ is one interval ``[near, far]``:
   when the camera is lower), unless the ray meets a *moving* part (machine,
   probe: ``KnownSurfaces.moving``) before ``far``: then ``near`` is the ray's
   last exit from those parts, each grown by ``g = gap_mm + 1.5`` blocks (at
-  the part's depth).  Behind a part the camera rules out nothing down to the
-  far surface; the part's own space is known to be the part's; and in front of
-  a part nothing can be told from the part, so the space between the camera
-  and a part, along the rays that meet its grown shape, is not counted (an
-  unknown thing there that also shows beside the part is in the obstacle where
-  it shows).  The growth keeps the obstacle at least ``gap_mm`` from the part
-  wherever the corner sampling could cut across the part's outline (the part's
-  silhouette is 1.5 blocks inside the grown one, more than a block's diagonal),
-  so an obstacle next to the probe never swallows it: the probe is not
-  "in contact" with an obstacle built around it, and the monitor can let it
-  move away (see :class:`KnownSurfaces`).
+  the part's depth; :func:`grown_polytope`, a 26-DOP around it). Behind a part
+  the camera rules out nothing down to the far surface; the part's own space
+  is known to be the part's; and in front of a part nothing can be told from
+  the part, so the space between the camera and a part, along the rays that
+  meet its grown shape, is not counted (an unknown thing there that also shows
+  beside the part is in the obstacle where it shows). The growth keeps the
+  obstacle at least ``gap_mm`` from the part wherever the corner sampling
+  could cut across the part's outline (the part's silhouette is 1.5 blocks
+  inside the grown one, more than a block's diagonal), so an obstacle next to
+  the probe never swallows it: the probe is not "in contact" with an obstacle
+  built around it, and the monitor can let it move away (see
+  :class:`KnownSurfaces`).
 
 The obstacle is the union of those ray segments: a closed mesh made of the
 ``near`` sheet, the ``far`` sheet (two triangles per footprint block on its
-four corner rays each) and walls along the footprint's outline
-(:func:`ray_interval_mesh`).  Between two corner rays the sheets are planar;
+four corner rays each, or one fan per square of blocks where the sheet is one
+plane: the top cut, the table, a facet of a grown part) and walls along the
+footprint's outline (:func:`ray_interval_mesh`).  Between two corner rays the sheets are planar;
 no sheet crosses another (corner rays share the camera centre and
 ``near <= far`` on each), so the mesh is watertight and not self-intersecting.
 Where ``near`` would pass ``far`` (a ray behind a part that rests on a known
@@ -74,6 +76,7 @@ L-shaped obstacle).
 
 from __future__ import annotations
 
+import functools
 import hashlib
 from collections.abc import Sequence
 from dataclasses import dataclass, field
@@ -193,25 +196,45 @@ def _box_corners(lo: np.ndarray, hi: np.ndarray) -> np.ndarray:
                      for z in (lo[2], hi[2])])
 
 
-_ICO = np.asarray(trimesh.creation.icosahedron().vertices, dtype=np.float64)
-_ICO /= np.linalg.norm(_ICO, axis=1, keepdims=True)
-_ICO_INRADIUS = 0.794654472291766  # inradius / circumradius of the icosahedron
+def _dop_directions() -> np.ndarray:
+    """The 26 directions of a 26-DOP: the axes, the face diagonals and the corner
+    diagonals (every nonzero vector of {-1, 0, 1}^3, normalized)."""
+    d = np.array([(x, y, z) for x in (-1, 0, 1) for y in (-1, 0, 1) for z in (-1, 0, 1)
+                  if (x, y, z) != (0, 0, 0)], dtype=np.float64)
+    return d / np.linalg.norm(d, axis=1, keepdims=True)
 
 
-def grown_hull(mesh: trimesh.Trimesh, grow_mm: float) -> trimesh.Trimesh:
-    """A convex mesh containing every point within ``grow_mm`` of ``mesh``'s convex hull.
+_DOP = _dop_directions()
 
-    The Minkowski sum of the hull's vertices with an icosahedron whose inscribed
-    sphere has radius ``grow_mm`` (its vertices at ``grow_mm / 0.7947``) contains
-    the hull grown by a ball of that radius.
+
+def grown_polytope(mesh: trimesh.Trimesh, grow_mm: float) -> tuple[trimesh.Trimesh, np.ndarray]:
+    """A convex polytope containing every point within ``grow_mm`` of ``mesh``.
+
+    The 26-DOP of the mesh's vertices pushed out by ``grow_mm``: the planes
+    ``u . x = max_v (u . v) + grow_mm`` for the 26 directions ``u`` of
+    :func:`_dop_directions`.  The support function of the mesh grown by a ball is
+    ``h(u) + grow_mm``, so each half-space, and their intersection, contains it.
+    In the mesh's frame: exact for a box along its axes (grown on its faces, its
+    edges and corners cut at 45 degrees), 8 % of the radius more for a cylinder
+    along an axis (an octagon around it).  At most 26 planar facets, so the
+    sheets behind it are few planes.
+
+    Returns
+    -------
+    mesh : trimesh.Trimesh
+        The polytope (its triangles).
+    facet : ndarray, shape (K,), int
+        For each triangle the index of its plane's direction (0..25).
     """
+    from scipy.spatial import HalfspaceIntersection
+
     v = np.asarray(mesh.vertices, dtype=np.float64)
-    try:
-        v = np.asarray(mesh.convex_hull.vertices, dtype=np.float64)
-    except Exception:  # a flat mesh: its vertices will do
-        pass
-    pts = (v[:, None, :] + (grow_mm / _ICO_INRADIUS) * _ICO[None, :, :]).reshape(-1, 3)
-    return trimesh.convex.convex_hull(pts)
+    offset = (v @ _DOP.T).max(axis=0) + float(grow_mm)
+    inner = v.mean(axis=0)
+    hs = HalfspaceIntersection(np.column_stack([_DOP, -offset]), inner)
+    poly = trimesh.convex.convex_hull(hs.intersections)
+    facet = np.argmax(np.asarray(poly.face_normals) @ _DOP.T, axis=1)
+    return poly, facet
 
 
 class _RayGrid:
@@ -284,8 +307,10 @@ class ExpectedView:
         self._vranges = _grid_ranges(c[..., :2])
         self._camera2cmm = cmm2camera.inverse()
         self._scenes: dict[Any, tuple[Any, Any]] = {}  # key -> (mesh, RaycastingScene)
-        self._grown: dict[tuple[str, float], tuple[trimesh.Trimesh, Any]] = {}
+        self._grown: dict[tuple[str, float], tuple[trimesh.Trimesh, Any, np.ndarray]] = {}
         self._parts: dict[Any, tuple[bytes, tuple[int, int], np.ndarray]] = {}
+        self._spans: dict[tuple[Any, bool], tuple[Any, np.ndarray, np.ndarray | None,
+                                                  np.ndarray | None]] = {}
 
     @staticmethod
     def _new_scene(mesh: trimesh.Trimesh) -> Any:
@@ -304,13 +329,14 @@ class ExpectedView:
         return scene
 
     def _grown_scene(self, mesh: trimesh.Trimesh, grow_mm: float
-                     ) -> tuple[trimesh.Trimesh, Any, np.ndarray]:
-        """The grown hull of ``mesh`` and its scene, in a frame at ``mesh``'s first vertex.
+                     ) -> tuple[trimesh.Trimesh, Any, np.ndarray, np.ndarray]:
+        """The grown polytope of ``mesh`` (:func:`grown_polytope`) and its scene, in a
+        frame at ``mesh``'s first vertex.
 
         Cached by shape (the vertices relative to the first one, and the faces), so a
         mesh that only moves by a translation (the probe, re-made at each position)
-        is grown once.  Returns the grown mesh, its scene and the anchor (the first
-        vertex, in the mesh's frame).
+        is grown once.  Returns the grown mesh, its scene, its triangles' facets
+        and the anchor (the first vertex, in the mesh's frame).
         """
         v = np.asarray(mesh.vertices, dtype=np.float64)
         anchor = v[0].copy()
@@ -319,12 +345,13 @@ class ExpectedView:
         key = (h.hexdigest(), grow_mm)
         held = self._grown.get(key)
         if held is None:
-            grown = grown_hull(trimesh.Trimesh(v - anchor, mesh.faces, process=False), grow_mm)
+            grown, facet = grown_polytope(
+                trimesh.Trimesh(v - anchor, mesh.faces, process=False), grow_mm)
             if len(self._grown) >= 64:
                 self._grown.clear()
-            held = (grown, self._new_scene(grown))
+            held = (grown, self._new_scene(grown), facet)
             self._grown[key] = held
-        return held[0], held[1], anchor
+        return held[0], held[1], held[2], anchor
 
     def _rect(self, lo: np.ndarray, hi: np.ndarray, pose: RigidTransform,
               ranges: tuple[np.ndarray, ...]) -> tuple[int, int, int, int]:
@@ -352,12 +379,19 @@ class ExpectedView:
         return int(rows[0]), int(rows[-1]) + 1, int(cols[0]), int(cols[-1]) + 1
 
     def _cast(self, scene: Any, origin: np.ndarray, dirs: np.ndarray) -> np.ndarray:
+        return self._cast_ids(scene, origin, dirs)[0]
+
+    @staticmethod
+    def _cast_ids(scene: Any, origin: np.ndarray,
+                  dirs: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Hit distances (in units of ``dirs``; inf for a miss) and triangle ids."""
         rays = np.empty((len(dirs), 6), dtype=np.float32)
         rays[:, :3] = origin
         rays[:, 3:] = dirs
         o3d = _open3d()
-        return np.asarray(scene.cast_rays(o3d.core.Tensor(rays))["t_hit"].numpy(),
-                          dtype=np.float64)
+        hit = scene.cast_rays(o3d.core.Tensor(rays))
+        return (np.asarray(hit["t_hit"].numpy(), dtype=np.float64),
+                hit["primitive_ids"].numpy().astype(np.int64))
 
     def _part(self, key: Any, mesh: trimesh.Trimesh,
               pose: RigidTransform) -> tuple[tuple[int, int], np.ndarray]:
@@ -400,7 +434,7 @@ class ExpectedView:
         return out
 
     def spans(self, items: Sequence[Item], rect: tuple[int, int, int, int], *,
-              gap_mm: float | None = None) -> tuple[np.ndarray, np.ndarray, str]:
+              gap_mm: float | None = None) -> tuple[np.ndarray, np.ndarray, np.ndarray, str]:
         """Where the rays through block corners enter and leave known items.
 
         Parameters
@@ -410,9 +444,9 @@ class ExpectedView:
             Corners ``[i0, i1) x [j0, j1)`` of the corner grid (shape ``(H / f + 1,
             W / f + 1)``).
         gap_mm : float, optional
-            Grow each item first by ``g = gap_mm + 1.5 f z / focal_px`` (its
-            convex hull, :func:`grown_hull`; ``z`` the item's farthest depth, so
-            its outline moves out by 1.5 blocks at least), and find exits too.
+            Grow each item first by ``g = gap_mm + 1.5 f z / focal_px``
+            (:func:`grown_polytope`; ``z`` the item's farthest depth, so its
+            outline moves out by 1.5 blocks at least), and find exits too.
 
         Returns
         -------
@@ -420,6 +454,9 @@ class ExpectedView:
             Depth (camera z, mm) of the nearest entry into any item (inf where no
             ray meets one) and of the farthest exit (-inf; only with ``gap_mm``:
             reversed rays from beyond the item, so the last exit of each item).
+        facet : ndarray, shape (i1 - i0, j1 - j0), int
+            Which plane the farthest exit lies on, ``32 * item + facet`` (-1: none);
+            rays with equal labels leave through one plane.
         stamp : str
             A digest of the items that some ray met and of their poses and bounds
             (it changes when one of them moves).
@@ -427,11 +464,13 @@ class ExpectedView:
         i0, j0, i1, j1 = rect
         entry = np.full((i1 - i0, j1 - j0), np.inf)
         leave = np.full_like(entry, -np.inf)
+        label = np.full(entry.shape, -1, dtype=np.int64)
         digest = hashlib.blake2b(digest_size=12)
         if i1 <= i0 or j1 <= j0:
-            return entry, leave, digest.hexdigest()
+            return entry, leave, label, digest.hexdigest()
         f = self.factor
-        for key, mesh, pose in items:
+        facet = np.zeros(0, dtype=np.int64)
+        for index, (key, mesh, pose) in enumerate(items):
             if gap_mm is None:
                 scene = self._scene(key, mesh)
                 lo, hi = np.asarray(mesh.bounds[0], float), np.asarray(mesh.bounds[1], float)
@@ -440,7 +479,7 @@ class ExpectedView:
                     _box_corners(*np.asarray(mesh.bounds, float)))[:, 2]
                 g = gap_mm + 1.5 * f * max(float(z.max()), 1.0) / self.camera.focal_px
                 g = float(np.ceil(2.0 * g) / 2.0)  # half-mm steps: cached while it stands
-                grown, scene, anchor = self._grown_scene(mesh, g)
+                grown, scene, facet, anchor = self._grown_scene(mesh, g)
                 pose = pose @ RigidTransform(np.eye(3), anchor)
                 lo, hi = np.asarray(grown.bounds[0], float), np.asarray(grown.bounds[1], float)
             obj2cam = self.cmm2camera @ pose
@@ -448,24 +487,38 @@ class ExpectedView:
             a0, a1, b0, b1 = max(r0, i0), min(r1, i1), max(c0, j0), min(c1, j1)
             if a1 <= a0 or b1 <= b0:
                 continue
-            cam = self.corners.rays(a0, b0, a1, b1).reshape(-1, 3)
-            cam2local = obj2cam.inverse()
-            d = cam @ cam2local.rotation.T
-            o = cam2local.translation
-            t_in = self._cast(scene, o, d)
+            shape = (a1 - a0, b1 - b0)
+            stamp = (pose.as_matrix().tobytes(), id(mesh), gap_mm, (a0, a1, b0, b1))
+            held = self._spans.get((key, gap_mm is None))
+            if held is not None and held[0] == stamp:
+                t_in, out, lab = held[1], held[2], held[3]
+            else:
+                cam = self.corners.rays(a0, b0, a1, b1).reshape(-1, 3)
+                cam2local = obj2cam.inverse()
+                d = cam @ cam2local.rotation.T
+                o = cam2local.translation
+                t_in = self._cast(scene, o, d).reshape(shape)
+                out, lab = None, None
+                if gap_mm is not None:
+                    far = obj2cam.apply(_box_corners(lo, hi))[:, 2].max() + 1.0
+                    t_back, ids = self._cast_ids(scene, o + far * d, -d)
+                    t_back = t_back.reshape(shape)
+                    ok = np.isfinite(t_in) & np.isfinite(t_back)
+                    out = np.where(ok, far - t_back, -np.inf)
+                    lab = np.where(ok, 32 * index + facet[np.clip(ids, 0, len(facet) - 1)]
+                                   .reshape(shape), -1)
+                self._spans[(key, gap_mm is None)] = (stamp, t_in, out, lab)
             if np.isfinite(t_in).any():
                 digest.update(repr(key).encode())
                 digest.update(pose.as_matrix().tobytes())
                 digest.update(np.asarray(mesh.bounds, dtype=np.float64).tobytes())
             sl = (slice(a0 - i0, a1 - i0), slice(b0 - j0, b1 - j0))
-            shape = (a1 - a0, b1 - b0)
-            entry[sl] = np.minimum(entry[sl], t_in.reshape(shape))
-            if gap_mm is not None:
-                far = obj2cam.apply(_box_corners(lo, hi))[:, 2].max() + 1.0
-                t_back = self._cast(scene, o + far * d, -d)
-                out = np.where(np.isfinite(t_in) & np.isfinite(t_back), far - t_back, -np.inf)
-                leave[sl] = np.maximum(leave[sl], out.reshape(shape))
-        return entry, leave, digest.hexdigest()
+            entry[sl] = np.minimum(entry[sl], t_in)
+            if out is not None and lab is not None:
+                later = out > leave[sl]
+                label[sl] = np.where(later, lab, label[sl])
+                leave[sl] = np.where(later, out, leave[sl])
+        return entry, leave, label, digest.hexdigest()
 
     def retain(self, keys: Any) -> None:
         """Forget the cached items whose keys are not in ``keys``."""
@@ -474,6 +527,8 @@ class ExpectedView:
             del self._parts[k]
         for k in [k for k in self._scenes if k not in keep]:
             del self._scenes[k]
+        for k2 in [k2 for k2 in self._spans if k2[0] not in keep]:
+            del self._spans[k2]
 
     def mask(self, meshes_cmm: Sequence[trimesh.Trimesh], *, dilate_blocks: int = 1) -> np.ndarray:
         """:meth:`mask_items` for meshes already in CMM coordinates."""
@@ -512,13 +567,14 @@ class KnownSurfaces:
     gap_mm: float = 1.0
 
     def along(self, rect: tuple[int, int, int, int]
-              ) -> tuple[np.ndarray, np.ndarray, np.ndarray, str]:
-        """First static hit, first moving entry and last moving exit (camera z) over
-        ``rect``, and the stamp of the moving parts met (see :meth:`ExpectedView.spans`).
+              ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, str]:
+        """First static hit, first moving entry, last moving exit (camera z) and the
+        plane it lies on over ``rect``, and the stamp of the moving parts met (see
+        :meth:`ExpectedView.spans`).
         """
-        s, _, _ = self.view.spans(self.static, rect)
-        m_in, m_out, stamp = self.view.spans(self.moving, rect, gap_mm=self.gap_mm)
-        return s, m_in, m_out, stamp
+        s, _, _, _ = self.view.spans(self.static, rect)
+        m_in, m_out, facet, stamp = self.view.spans(self.moving, rect, gap_mm=self.gap_mm)
+        return s, m_in, m_out, facet, stamp
 
 
 def _fill_holes(foot: np.ndarray) -> np.ndarray:
@@ -547,24 +603,26 @@ def _no_pinches(foot: np.ndarray) -> np.ndarray:
         f[:-1, :-1] |= p2
 
 
+@functools.lru_cache(maxsize=8)
 def _perimeter(size: int) -> np.ndarray:
     """Corner offsets ``(di, dj)`` around a ``size`` x ``size`` cell, in the sense
     a -> b -> c -> d of a block (along the top to the right, down, back, up)."""
     k = np.arange(size)
-    return np.vstack([np.column_stack([np.zeros(size), k]),
+    ring = np.vstack([np.column_stack([np.zeros(size), k]),
                       np.column_stack([k, np.full(size, size)]),
                       np.column_stack([np.full(size, size), size - k]),
                       np.column_stack([size - k, np.zeros(size)])]).astype(np.int64)
+    ring.setflags(write=False)
+    return ring
 
 
-def _planar_cells(points: np.ndarray, foot: np.ndarray, tol_mm: float,
-                  sizes: Sequence[int] = (16, 8, 4, 2)) -> tuple[list[tuple[int, int, int]],
-                                                              np.ndarray]:
+def _planar_cells(plane: np.ndarray, foot: np.ndarray, sizes: Sequence[int] = (16, 8, 4, 2)
+                  ) -> tuple[list[tuple[int, int, int]], np.ndarray]:
     """Square cells of footprint blocks over which a sheet is one plane.
 
     Cells are aligned to their size, largest first, and taken when all their
-    blocks are in the footprint and free and all their ``(s + 1)^2`` corner points
-    lie within ``tol_mm`` of the plane through three of its corners.
+    blocks are in the footprint and free and all their ``(s + 1)^2`` corners carry
+    the same plane label (>= 0).
 
     Returns
     -------
@@ -584,28 +642,23 @@ def _planar_cells(points: np.ndarray, foot: np.ndarray, tol_mm: float,
         blocks = (foot[sub] & ~taken[sub]).reshape(rows, size, cols, size).all(axis=(1, 3))
         if not blocks.any():
             continue
-        p = points[: rows * size + 1, : cols * size + 1]
-        a = p[0:-1:size, 0:-1:size]
-        n = np.cross(p[0:-1:size, size::size] - a, p[size::size, 0:-1:size] - a)
-        length = np.linalg.norm(n, axis=2)
-        n = n / np.maximum(length, 1e-300)[..., None]
-        win = sliding_window_view(p, (size + 1, size + 1), axis=(0, 1))[::size, ::size]
-        off = np.einsum("ijkab,ijk->ijab", win - a[..., None, None], n)
-        flat = np.abs(off).max(axis=(2, 3)) <= tol_mm
-        for i, j in np.argwhere(blocks & flat & (length > 0)):
+        win = sliding_window_view(plane[: rows * size + 1, : cols * size + 1],
+                                  (size + 1, size + 1))[::size, ::size]
+        lo, hi = win.min(axis=(2, 3)), win.max(axis=(2, 3))
+        for i, j in np.argwhere(blocks & (lo == hi) & (lo >= 0)):
             cells.append((int(i) * size, int(j) * size, size))
             taken[i * size : (i + 1) * size, j * size : (j + 1) * size] = True
     return cells, taken
 
 
-def _sheet(points: np.ndarray, foot: np.ndarray, width: int, tol_mm: float) -> np.ndarray:
+def _sheet(plane: np.ndarray, foot: np.ndarray, width: int) -> np.ndarray:
     """Triangles of one sheet over the footprint, in the sense a -> b -> c.
 
     Planar cells (:func:`_planar_cells`) are fans from their centre corner to every
     corner along their sides (so that their sides are the same edges as their
     neighbours'); the other blocks two triangles each.
     """
-    cells, taken = _planar_cells(points, foot, tol_mm)
+    cells, taken = _planar_cells(plane, foot)
     ii, jj = np.nonzero(foot & ~taken)
     a = ii * width + jj
     b, c, d = a + 1, a + width + 1, a + width
@@ -626,7 +679,8 @@ def _sheet(points: np.ndarray, foot: np.ndarray, width: int, tol_mm: float) -> n
 
 def ray_interval_mesh(foot: np.ndarray, near: np.ndarray, far: np.ndarray,
                       rays_cam: np.ndarray, camera2cmm: RigidTransform, *,
-                      planar_tol_mm: float = 0.01) -> tuple[np.ndarray, np.ndarray]:
+                      near_plane: np.ndarray | None = None,
+                      far_plane: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
     """The closed mesh of the ray segments ``[near, far]`` over a footprint of blocks.
 
     Corner ``(i, j)`` of the corner grid carries the ray ``rays_cam[i, j]``
@@ -636,11 +690,11 @@ def ray_interval_mesh(foot: np.ndarray, near: np.ndarray, far: np.ndarray,
     ``near * ray``) and two of the far sheet over the same rays, and each side of
     a block whose neighbour is outside the footprint a wall quad (two
     triangles) between the sheets along that side's two rays.  Where a sheet is
-    planar (within ``planar_tol_mm``: the table, the top cut, a fixture's top, the
-    back of a box-shaped machine part) over an aligned square of 2 to 16 blocks,
-    the square is one fan of triangles instead (the sheet moves by at most twice
-    the tolerance; a fan keeps every corner along its sides, so no edge ends in
-    the middle of another).  Every edge is then shared by exactly two triangles
+    one plane (its corners labelled alike in ``near_plane`` / ``far_plane``: the
+    top cut, the table, a facet of a grown machine part) over an aligned square
+    of 2 to 16 blocks, the square is one fan of triangles instead (exact; a fan
+    keeps every corner along its sides, so no edge ends in the middle of
+    another).  Every edge is then shared by exactly two triangles
     (the footprint must have no blocks that touch only at a corner:
     :func:`_no_pinches`), with one orientation, flipped if needed so that the
     signed volume is positive.
@@ -652,7 +706,9 @@ def ray_interval_mesh(foot: np.ndarray, near: np.ndarray, far: np.ndarray,
         Depths (camera z), ``near <= far``.
     rays_cam : ndarray, shape (h + 1, w + 1, 3)
     camera2cmm : RigidTransform
-    planar_tol_mm : float
+    near_plane, far_plane : ndarray, shape (h + 1, w + 1), int, optional
+        Which plane each corner's point lies on (equal labels: one plane; -1
+        none known; default: none known).
 
     Returns
     -------
@@ -665,8 +721,9 @@ def ray_interval_mesh(foot: np.ndarray, near: np.ndarray, far: np.ndarray,
     n = (h + 1) * width
     near_pts = near[..., None] * rays_cam
     far_pts = far[..., None] * rays_cam
-    tris = [_sheet(near_pts, foot, width, planar_tol_mm),
-            _sheet(far_pts, foot, width, planar_tol_mm)[:, ::-1] + n]
+    none = np.full((h + 1, width), -1, dtype=np.int64)
+    tris = [_sheet(none if near_plane is None else near_plane, foot, width),
+            _sheet(none if far_plane is None else far_plane, foot, width)[:, ::-1] + n]
     ii, jj = np.nonzero(foot)
     a = ii * width + jj
     pad = np.pad(foot, 1)
@@ -1003,27 +1060,35 @@ class ObstacleDetector:
         far = z_table
         near = z_top
         stamp = ""
+        # which plane each corner's sheet point lies on (0 the top cut or the table,
+        # 1 + the facet of a moving part's polytope, -1 not known): equal labels
+        # over a square make it one fan
+        near_plane = np.zeros(dz.shape, dtype=np.int64)
         if surfaces is not None:
             from scipy.ndimage import maximum_filter
 
-            s, m_in, m_out, stamp = surfaces.along((r0, c0, r1, c1))
+            s, m_in, m_out, facet, stamp = surfaces.along((r0, c0, r1, c1))
             # a known surface ends the ray only where the 3 x 3 corners around it all
             # meet one (at the farthest of them): conservative at its silhouette
             far = np.minimum(far, maximum_filter(s, size=3, mode="nearest"))
-            behind = m_in < far
-            near = np.where(behind, np.maximum(z_top, m_out), z_top)
+            behind = (m_in < far) & (m_out > z_top)
+            near = np.where(behind, m_out, z_top)
+            near_plane = np.where(behind, 1 + facet, 0)
         sl = (slice(gy - r0, gy - r0 + h + 1), slice(gx - c0, gx - c0 + w + 1))
-        near, far, rays = near[sl], far[sl], rays[sl]
+        near, far, rays, near_plane = near[sl], far[sl], rays[sl], near_plane[sl]
         used = np.zeros((h + 1, w + 1), dtype=bool)
         for di in (0, 1):
             for dj in (0, 1):
                 used[di : di + h, dj : dj + w] |= foot
         if not (np.all(np.isfinite(far[used])) and np.all(np.isfinite(near[used]))):
             return None  # rays that never reach the table: not an obstacle on it
+        far_plane = np.where(far == z_table[sl], 0, -1)
+        far_plane = np.where(far < near, -1, far_plane)
         far = np.maximum(far, near)  # an empty interval: both sheets meet
         near = np.where(used, near, 0.0)
         far = np.where(used, far, 0.0)
-        verts, faces = ray_interval_mesh(foot, near, far, rays, self._camera2cmm)
+        verts, faces = ray_interval_mesh(foot, near, far, rays, self._camera2cmm,
+                                         near_plane=near_plane, far_plane=far_plane)
         # the footprint's outer block corners, in captured pixels (for drawing)
         f = self.factor
         ring = foot & ~cv2.erode(foot.astype(np.uint8), np.ones((3, 3), np.uint8),
