@@ -56,13 +56,6 @@ falsy :class:`~cmmvision.calibration.conics.FailedFit` with the reason.
     removed it).  The fit gives ``C`` with its covariance
     ``sigma^2 (J^T J)^-1`` and the centre image ``project(C)``, exact.
 
-    A second fit adds a nuisance edge shift ``delta_2 cos(2 psi)`` around the
-    outline and replaces the first when ``delta_2`` is significant (> 3 sigma)
-    on a well-sampled outline (>= 200 points): the rigid cone cannot absorb a
-    residual edge bias that differs between the radial and the tangential sides
-    of the outline (large spheres in strongly distorted corners), while the
-    paper's free ``b / a`` does.
-
     With ``distance_mm`` given (the distance of the centre from the camera,
     e.g. from a first registration), the fit instead estimates the centre
     direction and ``delta``: the known radius and distance fix the cone's
@@ -87,10 +80,6 @@ from cmmvision.camera import Camera
 
 METHODS = ("conventional", "paper", "conic", "cone")
 DEFAULT_METHOD = "cone"
-#: The cone fit keeps its cos(2 psi) edge-shift nuisance above this significance.
-SHAPE_NUISANCE_SIGMA = 3.0
-#: ... and only on outlines with at least this many inlier edge points.
-SHAPE_NUISANCE_MIN_POINTS = 200
 
 
 @dataclass(frozen=True)
@@ -226,9 +215,6 @@ class ConeFit:
     edge_offset_sigma_px : float
         Its standard deviation when estimated, else 0.
     residuals_px : ndarray, shape (N,), px
-    shape_px, shape_sigma_px : float
-        With ``shape_nuisance``: the fitted ``cos(2 psi)`` edge-shift amplitude and
-        its standard deviation, px (0 otherwise).
     """
 
     center_cam_mm: np.ndarray
@@ -236,8 +222,6 @@ class ConeFit:
     edge_offset_px: float
     edge_offset_sigma_px: float
     residuals_px: np.ndarray
-    shape_px: float = 0.0
-    shape_sigma_px: float = 0.0
 
     def __bool__(self) -> bool:
         return True
@@ -249,8 +233,7 @@ class ConeFit:
 
 def fit_cone(xy: np.ndarray, camera: Camera, radius_mm: float, start_cam_mm: np.ndarray, *,
              edge_offset_px: float = 0.0, distance_mm: float | None = None,
-             loss: str = "linear", f_scale_px: float = 1.0,
-             shape_nuisance: bool = False) -> ConeFit | FailedFit:
+             loss: str = "linear", f_scale_px: float = 1.0) -> ConeFit | FailedFit:
     """Fit the tangent cone of a sphere of known radius to undistorted edge points.
 
     Parameters
@@ -269,11 +252,6 @@ def fit_cone(xy: np.ndarray, camera: Camera, radius_mm: float, start_cam_mm: np.
         Known ``|C|``: fit the direction and the edge shift instead.
     loss, f_scale_px
         Robust loss for ``scipy.optimize.least_squares`` (f_scale in px).
-    shape_nuisance : bool
-        Also fit an edge shift ``delta_2 cos(2 psi)`` (px), ``psi`` the angle around
-        the cone axis from the plane through the optical axis: a residual edge
-        bias that differs between the radial and tangential sides of the outline
-        (which the paper's free ``b / a`` absorbs), orthogonal to the direction.
 
     Returns
     -------
@@ -322,35 +300,6 @@ def fit_cone(xy: np.ndarray, camera: Camera, radius_mm: float, start_cam_mm: np.
     kw: dict[str, Any] = {"method": method, "loss": loss, "f_scale": f_scale_px,
                           "xtol": 1e-14, "ftol": 1e-14, "gtol": 1e-14, "max_nfev": 100}
     try:
-        if distance_mm is None and shape_nuisance:
-            a0 = c0 / np.linalg.norm(c0)
-            zr = np.array([0.0, 0.0, 1.0]) - a0[2] * a0
-            e1 = zr / np.linalg.norm(zr) if np.linalg.norm(zr) > 1e-9 else np.array([1.0, 0, 0])
-            e2 = np.cross(a0, e1)
-            px_, py_ = r @ e1, r @ e2
-            cos2 = (px_ * px_ - py_ * py_) / np.maximum(px_ * px_ + py_ * py_, 1e-300)
-            scale4 = np.linalg.norm(c0)
-
-            def fun4(p: np.ndarray) -> np.ndarray:
-                return core(p[:3] * scale4, w)[0] + edge_offset_px + p[3] * cos2
-
-            def jac4(p: np.ndarray) -> np.ndarray:
-                j = np.empty((n, 4))
-                j[:, :3] = core(p[:3] * scale4, w)[1] * scale4
-                j[:, 3] = cos2
-                return j
-
-            res = least_squares(fun4, np.r_[c0 / scale4, 0.0], jac=jac4, **kw)
-            c = res.x[:3] * scale4
-            e = fun4(res.x)
-            jac = jac4(res.x)
-            sigma2 = float(e @ e) / max(n - 4, 1)
-            try:
-                cov4 = sigma2 * np.linalg.inv(jac.T @ jac)
-            except np.linalg.LinAlgError:
-                return FailedFit("cone fit is singular")
-            return ConeFit(c, cov4[:3, :3], float(edge_offset_px), 0.0, e, float(res.x[3]),
-                           float(np.sqrt(cov4[3, 3])))
         if distance_mm is None:
             def fun3(c: np.ndarray) -> np.ndarray:
                 return core(c, w)[0] + edge_offset_px
@@ -689,15 +638,6 @@ def _estimate(points_px: Any, camera: Camera, method: str = DEFAULT_METHOD, *,
                    distance_mm=distance_mm)
     if isinstance(fit, FailedFit):
         return fit
-    if distance_mm is None and len(xy) >= SHAPE_NUISANCE_MIN_POINTS:
-        # model selection: keep the cos(2 psi) edge-shift nuisance only when the data
-        # show it (|delta_2| > 3 sigma, >= 200 points); on short or noisy outlines it
-        # only adds variance
-        alt = fit_cone(xy, camera, radius, fit.center_cam_mm, edge_offset_px=edge_offset_px,
-                       shape_nuisance=True)
-        if isinstance(alt, ConeFit) and \
-                abs(alt.shape_px) > SHAPE_NUISANCE_SIGMA * alt.shape_sigma_px:
-            fit = alt
     c3 = fit.center_cam_mm
     c_px, jp = _projection_jacobian(camera, c3)
     cov_px = jp @ fit.cov_cam_mm2 @ jp.T
