@@ -473,16 +473,19 @@ def _fit_homography(points_n: np.ndarray, lines: np.ndarray, weight: np.ndarray)
 
     A point ``m`` (homogeneous, normalized image) on the model line ``L`` (homogeneous,
     unit marker coordinates) satisfies ``L^T G m = 0`` with ``G = H^-1``: linear in
-    the nine entries of ``G`` (``kron(L, m) . vec(G) = 0``), solved by SVD with rows
-    weighted by ``sqrt(weight)``.  The algebraic residual is the point's distance to
-    the line in the marker plane (up to the local scale of ``G m``), a close stand-in
-    for the geometric one on a marker this small; it serves to centre the next
-    profile windows and to give the corners, the pose fit is geometric.
+    the nine entries of ``G`` (``kron(L, m) . vec(G) = 0``), solved in the weighted
+    least-squares sense (the least eigenvector of ``A^T W A``).  The algebraic residual
+    is the point's distance to the line in the marker plane (up to the local scale of
+    ``G m``), a close stand-in for the geometric one on a marker this small; it
+    serves to centre the next profile windows and to give the corners, the pose fit
+    is geometric.
     """
     m = np.column_stack([points_n, np.ones(len(points_n))])
-    a = (lines[:, :, None] * m[:, None, :]).reshape(len(m), 9) * np.sqrt(weight)[:, None]
-    _, _, vt = np.linalg.svd(a, full_matrices=False)
-    hom = np.linalg.inv(vt[-1].reshape(3, 3))
+    a = (lines[:, :, None] * m[:, None, :]).reshape(len(m), 9)
+    # the right singular vector of the smallest singular value of sqrt(w) a:
+    # the eigenvector of a^T W a with the smallest eigenvalue (entries are O(1))
+    _, vec = np.linalg.eigh((a * weight[:, None]).T @ a)
+    hom = np.linalg.inv(vec[:, 0].reshape(3, 3))
     return hom / hom[2, 2]
 
 
