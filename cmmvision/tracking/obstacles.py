@@ -191,6 +191,11 @@ def _clip_box(cam_pts: np.ndarray, near: float = 1.0) -> np.ndarray:
     return np.vstack([cam_pts[cam_pts[:, 2] > near], *cross])
 
 
+def _apply(matrix: np.ndarray, points: np.ndarray) -> np.ndarray:
+    """A 4 x 4 rigid transform applied to points, shape (N, 3)."""
+    return points @ matrix[:3, :3].T + matrix[:3, 3]
+
+
 def _box_corners(lo: np.ndarray, hi: np.ndarray) -> np.ndarray:
     return np.array([[x, y, z] for x in (lo[0], hi[0]) for y in (lo[1], hi[1])
                      for z in (lo[2], hi[2])])
@@ -311,6 +316,8 @@ class ExpectedView:
         self._parts: dict[Any, tuple[bytes, tuple[int, int], np.ndarray]] = {}
         self._spans: dict[tuple[Any, bool], tuple[Any, np.ndarray, np.ndarray | None,
                                                   np.ndarray | None]] = {}
+        self._span_geo: dict[tuple[Any, bool], tuple[Any, ...]] = {}
+        self._cmm2cam = cmm2camera.as_matrix()
 
     @staticmethod
     def _new_scene(mesh: trimesh.Trimesh) -> Any:
@@ -353,16 +360,17 @@ class ExpectedView:
             self._grown[key] = held
         return held[0], held[1], held[2], anchor
 
-    def _rect(self, lo: np.ndarray, hi: np.ndarray, pose: RigidTransform,
+    def _rect(self, box: np.ndarray, obj2cam: np.ndarray,
               ranges: tuple[np.ndarray, ...]) -> tuple[int, int, int, int]:
         """Rows and columns ``(i0, i1, j0, j1)`` of a grid that a box may cover.
 
+        ``box`` is its 8 corners in the object's frame, ``obj2cam`` a 4 x 4 matrix.
         The (clipped, convex) box projects into the bounding rectangle of its
         vertices in normalized coordinates: exact, whatever the distortion; grown
         by 2 blocks, and taken as candidate columns by their x range and rows by
         their y range (a superset).
         """
-        cam_pts = (self.cmm2camera @ pose).apply(_box_corners(lo, hi))
+        cam_pts = _apply(obj2cam, box)
         if np.all(cam_pts[:, 2] <= 0):
             return 0, 0, 0, 0
         cam_pts = _clip_box(cam_pts)
@@ -399,8 +407,8 @@ class ExpectedView:
         held = self._parts.get(key)
         if held is not None and held[0] == stamp:
             return held[1], held[2]
-        lo, hi = np.asarray(mesh.bounds[0], float), np.asarray(mesh.bounds[1], float)
-        i0, i1, j0, j1 = self._rect(lo, hi, pose, self._ranges)
+        box = _box_corners(*np.asarray(mesh.bounds, dtype=np.float64))
+        i0, i1, j0, j1 = self._rect(box, self._cmm2cam @ pose.as_matrix(), self._ranges)
         if i1 <= i0 or j1 <= j0:
             origin, sub = (0, 0), np.zeros((0, 0), dtype=bool)
             self._parts[key] = (stamp, origin, sub)
@@ -469,49 +477,58 @@ class ExpectedView:
         if i1 <= i0 or j1 <= j0:
             return entry, leave, label, digest.hexdigest()
         f = self.factor
-        facet = np.zeros(0, dtype=np.int64)
+        cmm2cam = self._cmm2cam
         for index, (key, mesh, pose) in enumerate(items):
-            if gap_mm is None:
-                scene = self._scene(key, mesh)
-                lo, hi = np.asarray(mesh.bounds[0], float), np.asarray(mesh.bounds[1], float)
-            else:
-                z = (self.cmm2camera @ pose).apply(
-                    _box_corners(*np.asarray(mesh.bounds, float)))[:, 2]
-                g = gap_mm + 1.5 * f * max(float(z.max()), 1.0) / self.camera.focal_px
-                g = float(np.ceil(2.0 * g) / 2.0)  # half-mm steps: cached while it stands
-                grown, scene, facet, anchor = self._grown_scene(mesh, g)
-                pose = pose @ RigidTransform(np.eye(3), anchor)
-                lo, hi = np.asarray(grown.bounds[0], float), np.asarray(grown.bounds[1], float)
-            obj2cam = self.cmm2camera @ pose
-            r0, r1, c0, c1 = self._rect(lo, hi, pose, self._vranges)
+            pm = pose.as_matrix()
+            base = (pm.tobytes(), id(mesh), gap_mm)
+            slot = (key, gap_mm is None)
+            geo = self._span_geo.get(slot)
+            if geo is None or geo[0] != base:
+                bounds = np.asarray(mesh.bounds, dtype=np.float64)
+                facet: np.ndarray | None = None
+                if gap_mm is None:
+                    scene = self._scene(key, mesh)
+                    m2c = cmm2cam @ pm
+                else:
+                    z = _apply(cmm2cam @ pm, _box_corners(*bounds))[:, 2]
+                    g = gap_mm + 1.5 * f * max(float(z.max()), 1.0) / self.camera.focal_px
+                    g = float(np.ceil(2.0 * g) / 2.0)  # half-mm steps: cached while it stands
+                    grown, scene, facet, anchor = self._grown_scene(mesh, g)
+                    shift = np.eye(4)
+                    shift[:3, 3] = anchor
+                    m2c = cmm2cam @ pm @ shift
+                    bounds = np.asarray(grown.bounds, dtype=np.float64)
+                box = _box_corners(*bounds)
+                far = float(_apply(m2c, box)[:, 2].max()) + 1.0
+                geo = (base, scene, facet, m2c, self._rect(box, m2c, self._vranges), far,
+                       repr(key).encode() + base[0] + bounds.tobytes())
+                self._span_geo[slot] = geo
+            _, scene, facet, m2c, (r0, r1, c0, c1), far, tag = geo
             a0, a1, b0, b1 = max(r0, i0), min(r1, i1), max(c0, j0), min(c1, j1)
             if a1 <= a0 or b1 <= b0:
                 continue
             shape = (a1 - a0, b1 - b0)
-            stamp = (pose.as_matrix().tobytes(), id(mesh), gap_mm, (a0, a1, b0, b1))
-            held = self._spans.get((key, gap_mm is None))
+            stamp = (base, (a0, a1, b0, b1))
+            held = self._spans.get(slot)
             if held is not None and held[0] == stamp:
                 t_in, out, lab = held[1], held[2], held[3]
             else:
                 cam = self.corners.rays(a0, b0, a1, b1).reshape(-1, 3)
-                cam2local = obj2cam.inverse()
-                d = cam @ cam2local.rotation.T
-                o = cam2local.translation
+                rot = m2c[:3, :3]
+                d = cam @ rot  # camera -> local: R^T x, row-wise
+                o = -(rot.T @ m2c[:3, 3])
                 t_in = self._cast(scene, o, d).reshape(shape)
                 out, lab = None, None
-                if gap_mm is not None:
-                    far = obj2cam.apply(_box_corners(lo, hi))[:, 2].max() + 1.0
+                if facet is not None:
                     t_back, ids = self._cast_ids(scene, o + far * d, -d)
                     t_back = t_back.reshape(shape)
                     ok = np.isfinite(t_in) & np.isfinite(t_back)
                     out = np.where(ok, far - t_back, -np.inf)
                     lab = np.where(ok, 32 * index + facet[np.clip(ids, 0, len(facet) - 1)]
                                    .reshape(shape), -1)
-                self._spans[(key, gap_mm is None)] = (stamp, t_in, out, lab)
+                self._spans[slot] = (stamp, t_in, out, lab)
             if np.isfinite(t_in).any():
-                digest.update(repr(key).encode())
-                digest.update(pose.as_matrix().tobytes())
-                digest.update(np.asarray(mesh.bounds, dtype=np.float64).tobytes())
+                digest.update(tag)
             sl = (slice(a0 - i0, a1 - i0), slice(b0 - j0, b1 - j0))
             entry[sl] = np.minimum(entry[sl], t_in)
             if out is not None and lab is not None:
@@ -527,8 +544,9 @@ class ExpectedView:
             del self._parts[k]
         for k in [k for k in self._scenes if k not in keep]:
             del self._scenes[k]
-        for k2 in [k2 for k2 in self._spans if k2[0] not in keep]:
-            del self._spans[k2]
+        for cache in (self._spans, self._span_geo):
+            for k2 in [k2 for k2 in cache if k2[0] not in keep]:
+                del cache[k2]
 
     def mask(self, meshes_cmm: Sequence[trimesh.Trimesh], *, dilate_blocks: int = 1) -> np.ndarray:
         """:meth:`mask_items` for meshes already in CMM coordinates."""
@@ -629,11 +647,10 @@ def _planar_cells(plane: np.ndarray, foot: np.ndarray, sizes: Sequence[int] = (1
     cells : list of (i, j, size)
     taken : ndarray, shape foot.shape, bool
     """
-    from numpy.lib.stride_tricks import sliding_window_view
-
     h, w = foot.shape
     taken = np.zeros_like(foot)
     cells: list[tuple[int, int, int]] = []
+    lab = plane.astype(np.float32)
     for size in sizes:
         rows, cols = h // size, w // size
         if rows == 0 or cols == 0:
@@ -642,9 +659,13 @@ def _planar_cells(plane: np.ndarray, foot: np.ndarray, sizes: Sequence[int] = (1
         blocks = (foot[sub] & ~taken[sub]).reshape(rows, size, cols, size).all(axis=(1, 3))
         if not blocks.any():
             continue
-        win = sliding_window_view(plane[: rows * size + 1, : cols * size + 1],
-                                  (size + 1, size + 1))[::size, ::size]
-        lo, hi = win.min(axis=(2, 3)), win.max(axis=(2, 3))
+        # min and max over each cell's (size + 1)^2 corners: erode / dilate with the
+        # kernel anchored at its top-left, sampled at the cells' first corners
+        kernel = np.ones((size + 1, size + 1), np.uint8)
+        src = lab[: rows * size + 1, : cols * size + 1]
+        lo = cv2.erode(src, kernel, anchor=(0, 0), borderType=cv2.BORDER_REPLICATE)
+        hi = cv2.dilate(src, kernel, anchor=(0, 0), borderType=cv2.BORDER_REPLICATE)
+        lo, hi = lo[:-1:size, :-1:size], hi[:-1:size, :-1:size]
         for i, j in np.argwhere(blocks & (lo == hi) & (lo >= 0)):
             cells.append((int(i) * size, int(j) * size, size))
             taken[i * size : (i + 1) * size, j * size : (j + 1) * size] = True
@@ -739,8 +760,10 @@ def ray_interval_mesh(foot: np.ndarray, near: np.ndarray, far: np.ndarray,
         tris += [np.column_stack([q, p, p + n]), np.column_stack([q, p + n, q + n])]
     faces = np.vstack(tris).astype(np.int64)
     pts = np.vstack([near_pts.reshape(-1, 3), far_pts.reshape(-1, 3)])
-    used, faces = np.unique(faces, return_inverse=True)
-    faces = faces.reshape(-1, 3)
+    used = np.zeros(len(pts), dtype=bool)
+    used[faces.ravel()] = True
+    remap = np.cumsum(used) - 1
+    faces = remap[faces]
     verts = camera2cmm.apply(pts[used])
     # signed volume (divergence theorem) fixes the orientation
     v0, v1, v2 = verts[faces[:, 0]], verts[faces[:, 1]], verts[faces[:, 2]]
