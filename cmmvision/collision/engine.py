@@ -6,15 +6,22 @@ of ``FCL_NOTES.md`` (pitfall numbers in brackets):
 * fresh ``CollisionResult`` / ``DistanceResult`` per query [2];
 * ``collide`` decides contact, ``distance`` is only asked of separated pairs [3];
 * nearest points are normalised in one place, :func:`_nearest_points` [4];
-* a BVH is a surface, so every solid also has an inside test [5]
-  (primitives and hulls analytically, meshes with open3d's ray-casting
-  occupancy, built lazily);
-* transforms only from (rotation matrix, translation) [9];
+* a BVH is a surface, so every solid also has an inside test [5]:
+  primitives and hulls analytically; a mesh by a box rule (a probe that
+  sticks out of the solid's bounding box is outside), else by the sign of a
+  distance fcl measured anyway (angle-weighted pseudo-normal at the nearest
+  triangle, :class:`_MeshSide`), else by open3d's ray-casting occupancy
+  (built lazily);
+* transforms only from (rotation matrix, translation), and capsule
+  rotations from unit quaternions in fcl's (w, x, y, z) order built by
+  :func:`_quat_z` (tested against ``getRotation``) [9];
 * cylinders and capsules are centred on their origin [10];
 * ``fcl.Convex`` faces are flattened with a count before each face [11];
 * ``fcl.continuousCollide`` is never called [1];
-* fcl objects are built once and moved with ``setTransform`` [13]; an Engine
-  is therefore not thread-safe [8]: give each thread its own.
+* fcl objects are built once and moved with ``setTransform`` [13]; the
+  shapes a query needs (swept capsules, inflated shapes) live in reusable
+  slots that are re-sized and re-posed (:class:`_Shapes`); an Engine is
+  therefore not thread-safe [8]: give each thread its own.
 
 Broad phase.  Every obstacle's world AABB is kept in one numpy array,
 refreshed only for objects whose revision changed (the World's version
@@ -22,10 +29,15 @@ counter tells when to look).  A query computes the moving parts' AABBs and
 the AABB-to-AABB distance to every obstacle in one vectorised step; only
 pairs whose AABBs overlap are given to ``collide``, and distances are
 computed best-first by that lower bound, stopping as soon as the bound
-exceeds the best distance found (branch and bound).  Far objects cost one
-row of a numpy comparison.  (fcl's ``DynamicAABBTreeCollisionManager`` gives
-the same pruning but needs a Python callback per candidate pair and an
-``update()`` after every move [12]; for tens of objects the array is faster.)
+exceeds the best distance found (branch and bound); a pair is first tested
+with shapes inflated by the bound, which costs a ``collide`` instead of a
+``distance``, unless the boxes already prove it closer.  For a move's
+minimum clearance the contact tests of the parts other than the tip wait
+for that branch and bound: a pair proven farther than the best distance so
+far cannot touch.  Far objects cost one row of a numpy comparison.  (fcl's
+``DynamicAABBTreeCollisionManager`` gives the same pruning but needs a
+Python callback per candidate pair and an ``update()`` after every move
+[12]; for tens of objects the array is faster.)
 
 The table is the solid half-space below ``table_z_mm``; its distance, contact
 and first-contact fraction are computed analytically from each part's lowest
@@ -1748,13 +1760,6 @@ def _fraction_tol(d: np.ndarray) -> float:
     """Bisection tolerance on the fraction: 1e-4, finer for long moves (<= 1 um)."""
     length = _norm(d)
     return min(1e-4, 1e-3 / length) if length > 0 else 1e-4
-
-
-def _cross(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    """Cross product of two 3-vectors (np.cross costs ~10 us of argument handling)."""
-    a0, a1, a2 = float(a[0]), float(a[1]), float(a[2])
-    b0, b1, b2 = float(b[0]), float(b[1]), float(b[2])
-    return np.array([a1 * b2 - a2 * b1, a2 * b0 - a0 * b2, a0 * b1 - a1 * b0])
 
 
 def _norm(v: np.ndarray) -> float:
