@@ -874,7 +874,13 @@ class Engine:
 
     def _layout(self, head_angles_deg: Sequence[float] | None) -> tuple[list[_Part], _Layout]:
         """The parts and their :class:`_Layout` at head angles ``(A, B)``."""
-        parts = self._parts(head_angles_deg)
+        ab = self._probe.head_angles_deg if head_angles_deg is None else head_angles_deg
+        if len(ab) == 2:
+            key = (float(ab[0]), float(ab[1]))
+            lay = self._layouts.get(key)
+            if lay is not None:
+                return self._parts_cache[key], lay
+        parts = self._parts(head_angles_deg)  # (builds, or raises on bad angles)
         ab = self._probe.head_angles_deg if head_angles_deg is None else head_angles_deg
         return parts, self._layouts[(float(ab[0]), float(ab[1]))]
 
@@ -924,7 +930,8 @@ class Engine:
         table_z = self.world.table_z_mm
         dzs = (los[:, 2] - table_z).tolist()
         lbs = self._candidates(los, his).tolist() if self._names else None
-        diags = np.linalg.norm(his - los, axis=1).tolist()
+        w = his - los
+        diags = np.sqrt(np.einsum("ij,ij->i", w, w)).tolist()
         for k, part in enumerate(parts):
             c = centres[k]
             part.obj.setTranslation(c)
@@ -1152,7 +1159,8 @@ class Engine:
         probe_lo, probe_hi = a + lay.probe_lo, a + lay.probe_hi
         dzs = (los[:, 2] - self.world.table_z_mm).tolist()
         lbs = self._candidates(los, his).tolist() if self._names else None
-        diags = np.linalg.norm(his - los, axis=1).tolist()
+        w = his - los
+        diags = np.sqrt(np.einsum("ij,ij->i", w, w)).tolist()  # box diagonals
         unsure: set[str] = set()  # obstacles a probe part is allowed to touch
         for k, part in enumerate(parts):
             pd = pds[k]
