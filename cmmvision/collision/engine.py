@@ -378,7 +378,7 @@ class _Shapes:
 
             def slab(p0: np.ndarray = p0, frame: np.ndarray = frame) -> Any:
                 v = p0 + _SLAB_COEF @ frame
-                return fcl.CollisionObject(fcl.Convex(v, len(_SLAB.faces), _SLAB_FACES))
+                return fcl.CollisionObject(fcl.Convex(v, len(_SLAB_QUADS), _SLAB_FACES))
 
             out.append(_Deferred(slab))
         return out
@@ -1631,7 +1631,10 @@ class Engine:
 
 _PRISMS: dict[tuple[float, float, float, int], ConvexPolytope] = {}
 _SLAB = box_polytope(np.array([2.0, 2.0, 2.0]))  # topology of a hexahedron, corners (+-1)^3
-_SLAB_FACES = [int(x) for f in _SLAB.faces for x in (3, *f)]  # fcl.Convex's flat faces [11]
+# its six faces as outward quads (corner index 4 x + 2 y + z for x, y, z in {0, 1}), flattened
+# for fcl.Convex with a count before each face [11]: fewer faces build faster than triangles
+_SLAB_QUADS = ((0, 1, 3, 2), (4, 6, 7, 5), (0, 4, 5, 1), (2, 3, 7, 6), (0, 2, 6, 4), (1, 5, 7, 3))
+_SLAB_FACES = [x for q in _SLAB_QUADS for x in (4, *q)]
 # slab corner = p0 + _SLAB_COEF @ [axis, d, n]: coefficients (0/1, 0/1, -1/1) of its 8 corners
 _SLAB_COEF = np.column_stack([0.5 * (_SLAB.vertices[:, :2] + 1.0), _SLAB.vertices[:, 2]])
 _ZERO3 = np.zeros(3)

@@ -168,3 +168,27 @@ def test_probe_inside_a_large_solid_is_decided_by_the_measured_distance():
     assert v.status == "collision"
     v = e.check_move([0.0, 0.0, -100.0], [10.0, 5.0, -90.0], clearance=False)
     assert v.status == "clear"
+
+
+def test_quad_faced_slab_answers_like_the_triangulated_one():
+    """fcl.Convex with four-sided faces (the swept capsule's slab) = its triangulation."""
+    mesh = trimesh.creation.icosphere(subdivisions=3, radius=20.0)
+    mo = fcl.CollisionObject(bvh_model(mesh.vertices, mesh.faces), fcl.Transform())
+    tri = [int(x) for f in engine_mod._SLAB.faces for x in (3, *f)]
+    rng = np.random.default_rng(11)
+    hits = 0
+    for _ in range(300):
+        a, d = rng.normal(size=(2, 3)) * 10.0
+        n = np.cross(a, d)
+        n *= rng.uniform(0.5, 3.0) / np.linalg.norm(n)
+        v = rng.normal(size=3) * 15.0 + engine_mod._SLAB_COEF @ np.array([a, d, n])
+        quad = fcl.CollisionObject(fcl.Convex(v, len(engine_mod._SLAB_QUADS),
+                                              engine_mod._SLAB_FACES))
+        ref = fcl.CollisionObject(fcl.Convex(v, len(engine_mod._SLAB.faces), tri))
+        hit = engine_mod.collide(quad, mo)
+        assert hit == engine_mod.collide(ref, mo)
+        hits += hit
+        if not hit:
+            assert _distance_tri(quad, mo)[0] == pytest.approx(_distance_tri(ref, mo)[0],
+                                                               abs=1e-5)
+    assert 30 < hits < 270  # both outcomes exercised
