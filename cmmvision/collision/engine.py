@@ -58,6 +58,7 @@ bisection on the swept prefix ``hull(start, start + t d)``.
 
 from __future__ import annotations
 
+import array
 import math
 from collections.abc import Callable, Sequence, Set
 from dataclasses import dataclass, field
@@ -377,11 +378,31 @@ class _Shapes:
             frame = np.array([[ax, ay, az], [dx, dy, dz], [nx * f, ny * f, nz * f]])
 
             def slab(p0: np.ndarray = p0, frame: np.ndarray = frame) -> Any:
-                v = p0 + _SLAB_COEF @ frame
-                return fcl.CollisionObject(fcl.Convex(v, len(_SLAB_QUADS), _SLAB_FACES))
+                return slab_object(p0 + _SLAB_COEF @ frame)
 
             out.append(_Deferred(slab))
         return out
+
+
+class _Vertex(array.array):
+    """A float64 3-vector that python-fcl's ``Convex`` takes without a copy.
+
+    python-fcl converts each vertex with ``vertex.astype(numpy.float64)`` into a
+    typed memoryview; an ``array.array('d')`` that returns itself skips that
+    numpy call (about 0.5 us a vertex, a third of a slab's construction).
+    """
+
+    __slots__ = ()
+
+    def astype(self, dtype: Any) -> _Vertex:
+        return self
+
+
+def slab_object(corners: np.ndarray) -> Any:
+    """An fcl object of the hexahedron with these 8 corners (``_SLAB`` corner order, right
+    handed), built from its six quad faces [11]."""
+    return fcl.CollisionObject(fcl.Convex([_Vertex("d", c) for c in corners.tolist()],
+                                          len(_SLAB_QUADS), _SLAB_FACES))
 
 
 def _nearest_points(o1: Any, o2: Any, res: Any, d: float) -> tuple[np.ndarray, np.ndarray]:

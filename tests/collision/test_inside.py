@@ -171,7 +171,7 @@ def test_probe_inside_a_large_solid_is_decided_by_the_measured_distance():
 
 
 def test_quad_faced_slab_answers_like_the_triangulated_one():
-    """fcl.Convex with four-sided faces (the swept capsule's slab) = its triangulation."""
+    """The swept capsule's slab (quad faces, vertices without numpy) = its triangulation."""
     mesh = trimesh.creation.icosphere(subdivisions=3, radius=20.0)
     mo = fcl.CollisionObject(bvh_model(mesh.vertices, mesh.faces), fcl.Transform())
     tri = [int(x) for f in engine_mod._SLAB.faces for x in (3, *f)]
@@ -182,8 +182,7 @@ def test_quad_faced_slab_answers_like_the_triangulated_one():
         n = np.cross(a, d)
         n *= rng.uniform(0.5, 3.0) / np.linalg.norm(n)
         v = rng.normal(size=3) * 15.0 + engine_mod._SLAB_COEF @ np.array([a, d, n])
-        quad = fcl.CollisionObject(fcl.Convex(v, len(engine_mod._SLAB_QUADS),
-                                              engine_mod._SLAB_FACES))
+        quad = engine_mod.slab_object(v)
         ref = fcl.CollisionObject(fcl.Convex(v, len(engine_mod._SLAB.faces), tri))
         hit = engine_mod.collide(quad, mo)
         assert hit == engine_mod.collide(ref, mo)
