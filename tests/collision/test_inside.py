@@ -191,3 +191,41 @@ def test_quad_faced_slab_answers_like_the_triangulated_one():
             assert _distance_tri(quad, mo)[0] == pytest.approx(_distance_tri(ref, mo)[0],
                                                                abs=1e-5)
     assert 30 < hits < 270  # both outcomes exercised
+
+
+def test_verdict_and_minimum_clearance_paths_agree_near_parts():
+    """The verdict (clearance_mm pre-tests) and the minimum clearance (contact tests of
+    stylus, body and machine deferred to the branch and bound) are two orders of the
+    same tests: same status, same first contact, same clearance below clearance_mm."""
+    bracket = load_mesh(ROOT / "models" / "parts" / "bracket.stl")
+    thin = load_mesh(ROOT / "models" / "parts" / "thin-plate.stl")
+    # a short stylus: the body (25 mm wide) reaches the parts too
+    probe = ProbeSpec(tip_diameter_mm=4.0, stylus_length_mm=20.0, stylus_diameter_mm=2.5,
+                      body_length_mm=60.0, body_diameter_mm=25.0)
+    world = World([WorldObject("bracket", "mesh", bracket, RigidTransform.identity()),
+                   WorldObject("thin", "mesh", thin,
+                               RigidTransform(np.eye(3), np.array([0.0, 60.0, 0.0])))],
+                  probe=probe, safety=Safety(clearance_mm=5.0, stop_mm=0.5),
+                  table_z_mm=-1000.0)
+    e = Engine(world)
+    rng = np.random.default_rng(99)
+    seen = {"clear": 0, "warn": 0, "collision": 0}
+    parts = set()
+    for _ in range(250):
+        a = rng.uniform([-75.0, -55.0, 5.0], [75.0, 75.0, 95.0])
+        u = rng.normal(size=3)
+        b = a + u / np.linalg.norm(u) * rng.uniform(0.5, 40.0)
+        head = (float(rng.uniform(0.0, 60.0)), float(rng.uniform(-180.0, 180.0)))
+        full = e.check_move(a, b, head)
+        verdict = e.check_move(a, b, head, clearance=False)
+        assert full.status == verdict.status
+        seen[full.status] += 1
+        if full.status == "collision":
+            assert full.contact is not None and verdict.contact is not None
+            assert full.contact.fraction == pytest.approx(verdict.contact.fraction, abs=1e-6)
+            assert full.contact.touching == verdict.contact.touching
+            parts.add(full.contact.probe_part)
+        elif full.status == "warn":
+            assert full.min_clearance_mm == pytest.approx(verdict.min_clearance_mm, abs=1e-6)
+    assert min(seen.values()) > 10
+    assert {"tip", "body"} <= parts  # the deferred parts did make first contacts
