@@ -1112,6 +1112,8 @@ class ObstacleDetector:
         far = np.where(used, far, 0.0)
         verts, faces = ray_interval_mesh(foot, near, far, rays, self._camera2cmm,
                                          near_plane=near_plane, far_plane=far_plane)
+        for z in (self.table_z_mm, self.max_height_mm):  # exactly on the cuts (no -0.0)
+            verts[np.abs(verts[:, 2] - z) < 1e-6, 2] = z
         # the footprint's outer block corners, in captured pixels (for drawing)
         f = self.factor
         ring = foot & ~cv2.erode(foot.astype(np.uint8), np.ones((3, 3), np.uint8),

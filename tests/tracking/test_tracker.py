@@ -242,3 +242,23 @@ def test_box_on_a_known_fixture_stands_on_its_top(workspace, empty_table):
     world = World.from_scene(tracker.scene)
     tracker.apply(report, world)
     assert world.get("unknown-1").mesh.is_watertight
+
+
+def test_held_obstacle_follows_the_machine_parts_that_shaped_it():
+    """Same box, but the probe it keeps its gap around moved: the volume is replaced."""
+    from cmmvision.tracking.obstacles import UnknownRegion
+    from cmmvision.tracking.tracker import UnknownBook
+
+    verts = np.array(list(itertools.product((0.0, 10.0), (0.0, 10.0), (0.0, 10.0))))
+    aabb = np.vstack([verts.min(0), verts.max(0)])
+    book = UnknownBook(clear_frames=2, update_mm=2.0)
+
+    def region(stamp):
+        return UnknownRegion(verts, aabb, 500, (0, 0, 40, 40), moving_stamp=stamp)
+
+    book.update([region("probe at A")])
+    book.update([region("probe at A")])
+    assert not book.held[0].changed
+    book.update([region("probe at B")])
+    (u,) = book.held
+    assert u.changed and u.region.moving_stamp == "probe at B"
