@@ -602,7 +602,8 @@ def _fit_shading(coeffs: np.ndarray, origin: np.ndarray, c: np.ndarray, ax: np.n
 
     ``tilt_rad`` (the sphere's angular radius) fixes the limb tilt; None fits it.
     ``sphere``: the exact perspective normals of every sample instead (the tilt
-    is then unused).  ``blur_px``: with ``sphere``, the image's PSF width (px):
+    is then unused).  ``blur_px``: with ``sphere`` (or a known ``tilt_rad``: the
+    disc's normals), the image's PSF width (px):
     the samples are blurred shading, and a Gaussian blur of ``sigma`` adds
     ``sigma^2 / 2`` times the image Laplacian to a smooth field, so the model's
     normals are ``n + sigma^2 / 2 * lap(n)`` (the shading is linear in ``n``
@@ -646,6 +647,16 @@ def _fit_shading(coeffs: np.ndarray, origin: np.ndarray, c: np.ndarray, ax: np.n
             exact_n = n5[0] + 0.5 * blur_px ** 2 * (n5[1:].sum(axis=0) - 4.0 * n5[0])
         else:
             exact_n = sphere.normals(q)
+        normals = exact_n
+    elif blur_px > 0 and tilt_rad is not None:
+        # the same blur term for the orthographic disc's normals (the limb leaning by
+        # the known tilt), from the samples' image offsets moved by 1 px
+        big_x = cs * ax[0] * xn - sn * ax[1] * yn
+        big_y = sn * ax[0] * xn + cs * ax[1] * yn
+        nd = [_disc_normals((cs * (big_x + dx) + sn * (big_y + dy)) / ax[0],
+                            (-sn * (big_x + dx) + cs * (big_y + dy)) / ax[1], ang, float(tilt_rad))
+              for dx, dy in ((0.0, 0.0), (1.0, 0.0), (-1.0, 0.0), (0.0, 1.0), (0.0, -1.0))]
+        exact_n = nd[0] + 0.5 * blur_px ** 2 * (nd[1] + nd[2] + nd[3] + nd[4] - 4.0 * nd[0])
         normals = exact_n
     design = np.column_stack([np.ones(len(vals)), normals])
     sol = np.linalg.lstsq(design, vals, rcond=None)[0]
