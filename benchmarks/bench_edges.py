@@ -16,7 +16,8 @@ several PSF widths and sizes, the sphere on the axis and 25 deg off it.  Signed
 distance of the edge points from the exact silhouette outline (negative =
 inside): ``gauss`` is the paper's Gaussian-interpolated gradient maximum,
 ``pooled`` the pooled profile-model offset alone, ``model`` the default without
-the camera, ``+focal`` the default given ``focal_px`` (the recommended call).
+the camera, ``+focal`` the default given ``focal_px``, ``+camera`` the default
+given the camera (exact perspective normals; what the calibration pipeline uses).
 Beside them, the error of the centre of the ellipse fitted to the points
 against the exact outline's ellipse centre: an inward edge shift that varies
 around the outline (an oblique light on an off-axis sphere) moves it.
@@ -108,7 +109,8 @@ def speed_table(reps: int) -> None:
     print("\nTable 1: speed on one core (CPU ms per image), 1280x1024 8-bit, paper preset noise")
     print(f"{'diam px':>8} {'points':>7} | {'find med':>8} {'p90':>6} | {'edges(gauss)':>12} "
           f"{'p90':>6} | {'find+edges med':>14} {'p90':>6} | {'find+edges +focal':>17} "
-          f"{'p90':>6}")
+          f"{'p90':>6} | {'find+edges +camera':>18} {'p90':>6}")
+    camera = EdgeOptions(camera=cam)
     for d_px in (30.0, 100.0, 300.0):
         c = sphere_at(cam, d_px, 20.0)
         img = render_sphere(cam, c, DIAMETER_MM, rng=np.random.default_rng(3))
@@ -117,11 +119,13 @@ def speed_table(reps: int) -> None:
         t_gauss = timed(lambda img=img, cand=cand: extract_edges(img, cand, options=GAUSS), reps)
         t_all = timed(lambda img=img: extract_edges(img), reps)
         t_foc = timed(lambda img=img: extract_edges(img, options=FOCAL), reps)
+        t_cam = timed(lambda img=img: extract_edges(img, options=camera), reps)
         n = extract_edges(img).kept_count
         print(f"{d_px:8.0f} {n:7d} | {np.median(t_find):8.2f} {np.percentile(t_find, 90):6.2f} | "
               f"{np.median(t_gauss):12.2f} {np.percentile(t_gauss, 90):6.2f} | "
               f"{np.median(t_all):14.2f} {np.percentile(t_all, 90):6.2f} | "
-              f"{np.median(t_foc):17.2f} {np.percentile(t_foc, 90):6.2f}")
+              f"{np.median(t_foc):17.2f} {np.percentile(t_foc, 90):6.2f} | "
+              f"{np.median(t_cam):18.2f} {np.percentile(t_cam, 90):6.2f}")
     print("target: find + edges (incl. the model fits) well under 50 ms median")
 
 
@@ -132,8 +136,9 @@ def bias_table(quick: bool) -> None:
     print("\nTable 2: edge offset from the exact silhouette, noise-free 16-bit (px; - = inside)")
     print(f"{'psf px':>6} {'diam px':>7} {'off deg':>7} | {'gauss mean':>10} {'std':>6} | "
           f"{'pooled':>7} {'std':>6} | {'model':>7} {'std':>6} | {'+focal':>7} {'std':>6} "
-          f"{'max|d|':>6} | {'blur est':>8} | {'ctr err gauss':>13} {'pooled':>7} "
-          f"{'model':>7} {'+focal':>7}")
+          f"{'max|d|':>6} | {'+camera':>7} {'std':>6} | {'blur est':>8} | "
+          f"{'ctr err gauss':>13} {'pooled':>7} {'model':>7} {'+focal':>7} {'+camera':>7}")
+    camera = EdgeOptions(camera=cam)
     worst = 0.0
     for psf in psfs:
         opts = RenderOptions(psf_sigma_px=psf, full_well_e=None, bit_depth=16)
@@ -145,19 +150,20 @@ def bias_table(quick: bool) -> None:
                 truth_ctr = exact_ellipse_center_px(cam, c, DIAMETER_MM)
                 centre = outline.mean(axis=0)
                 row = []
-                for o in (GAUSS, POOLED, MODEL, FOCAL):
+                for o in (GAUSS, POOLED, MODEL, FOCAL, camera):
                     e = extract_edges(img, options=o)
                     d = signed_outline_distance(e.points_px, outline, centre)
                     ctr = fit_ellipse_px(e.points_px).center_px
                     row.append((d.mean(), d.std(), np.abs(d).max(),
                                 float(np.linalg.norm(ctr - truth_ctr)), e.blur_sigma_px))
-                g, pl, m, f = row
+                g, pl, m, f, k = row
                 if off == 0.0:
                     worst = max(worst, abs(f[0]))
                 print(f"{psf:6.2f} {d_px:7.0f} {off:7.0f} | {g[0]:+10.4f} {g[1]:6.4f} | "
                       f"{pl[0]:+7.4f} {pl[1]:6.4f} | {m[0]:+7.4f} {m[1]:6.4f} | "
-                      f"{f[0]:+7.4f} {f[1]:6.4f} {f[2]:6.3f} | {f[4]:8.3f} | {g[3]:13.4f} "
-                      f"{pl[3]:7.4f} {m[3]:7.4f} {f[3]:7.4f}")
+                      f"{f[0]:+7.4f} {f[1]:6.4f} {f[2]:6.3f} | {k[0]:+7.4f} {k[1]:6.4f} | "
+                      f"{f[4]:8.3f} | {g[3]:13.4f} {pl[3]:7.4f} {m[3]:7.4f} {f[3]:7.4f} "
+                      f"{k[3]:7.4f}")
     print(f"worst |mean offset| on axis, model + focal: {worst:.4f} px (target < 0.02)")
 
 
@@ -171,7 +177,8 @@ def noise_table(quick: bool) -> None:
     centre = outline.mean(axis=0)
     print(f"{'estimator':>10} | {'bias (mean)':>11} {'sd of mean':>10} | {'per-point sd':>12} |"
           f" {'points':>6}")
-    for name, o in (("gauss", GAUSS), ("pooled", POOLED), ("model", MODEL), ("+focal", FOCAL)):
+    for name, o in (("gauss", GAUSS), ("pooled", POOLED), ("model", MODEL), ("+focal", FOCAL),
+                    ("+camera", EdgeOptions(camera=cam))):
         means, sds, counts = [], [], []
         for s in range(seeds):
             img = render_sphere(cam, c, DIAMETER_MM, rng=np.random.default_rng(100 + s))
