@@ -1785,7 +1785,9 @@ def _ref_key(part: Any) -> str:
 
 def _box_inside(lo: np.ndarray, hi: np.ndarray, bounds: np.ndarray) -> bool:
     """Whether the box ``[lo, hi]`` lies inside ``bounds`` (``[[min], [max]]``)."""
-    return bool(np.all(lo >= bounds[0]) and np.all(hi <= bounds[1]))
+    (x0, y0, z0), (x1, y1, z1) = lo.tolist(), hi.tolist()
+    (a0, b0, c0), (a1, b1, c1) = bounds.tolist()
+    return a0 <= x0 and b0 <= y0 and c0 <= z0 and x1 <= a1 and y1 <= b1 and z1 <= c1
 
 
 def _fraction_tol(d: np.ndarray) -> float:
