@@ -1109,7 +1109,43 @@ class Engine:
         fcl's cost grows with the mesh area near a shape, and a loose ball near
         the surface cost more than the several exact shapes it would save.)
         """
+        if part.bound and (pd[0] or pd[1] or pd[2]) and \
+                not collide(self._box_around(part, c0, pd, m), ob.fcl):
+            return True
         return not _collide_any(self._inflated(part, c0, pd, m), ob.fcl)
+
+    def _box_around(self, part: _Part, c0: np.ndarray, pd: np.ndarray, m: float) -> Any:
+        """One box holding the cylinder part's sweep inflated by ``m``: a cheap first test
+        for parts whose sweeps take several fcl objects (one pooled Box, no Convex).
+
+        With the part's axis ``a`` (unit), its segment ``[z0, z1]`` along it and the move
+        ``d = d_par a + d_perp e`` (``e`` a unit vector across ``a``), the segment sweeps
+        the parallelogram ``{(z0 + s (z1 - z0) + t d_par) a + t d_perp e}``, whose
+        bounding rectangle in (a, e), grown by ``rho = r + m`` on every side and
+        ``+-rho`` along ``a x e``, holds the swept capsule of radius ``rho``.
+        """
+        u = part.axis()
+        ux, uy, uz = u.tolist()
+        dx, dy, dz = pd.tolist()
+        par = dx * ux + dy * uy + dz * uz
+        ex, ey, ez = dx - par * ux, dy - par * uy, dz - par * uz
+        perp = math.sqrt(ex * ex + ey * ey + ez * ez)
+        if perp > 1e-9:
+            ex, ey, ez = ex / perp, ey / perp, ez / perp
+        else:  # a move along the axis: any direction across it
+            ex, ey, ez = (-uy, ux, 0.0) if abs(uz) < 0.9 else (0.0, -uz, uy)
+            n = math.sqrt(ex * ex + ey * ey + ez * ez)
+            ex, ey, ez = ex / n, ey / n, ez / n
+        nx, ny, nz = uy * ez - uz * ey, uz * ex - ux * ez, ux * ey - uy * ex
+        x0 = part.local_z0 + min(0.0, par)
+        x1 = part.local_z1 + max(0.0, par)
+        rho = part.radius_mm + m
+        xc, yc = 0.5 * (x0 + x1), 0.5 * perp
+        cx, cy, cz = c0.tolist()
+        centre = np.array([cx + xc * ux + yc * ex, cy + xc * uy + yc * ey, cz + xc * uz + yc * ez])
+        rot = np.array([[ux, ex, nx], [uy, ey, ny], [uz, ez, nz]])
+        size = np.array([x1 - x0 + 2.0 * rho, perp + 2.0 * rho, 2.0 * rho])
+        return self._shapes.box("around", part.name, 0, rot, centre, size)
 
     def _pair_collides(self, part: _Part, ob: Any, c0: np.ndarray, pd: np.ndarray,
                        swept: Callable[[_Part, np.ndarray, np.ndarray], list[Any]]) -> bool:

@@ -229,3 +229,37 @@ def test_verdict_and_minimum_clearance_paths_agree_near_parts():
             assert full.min_clearance_mm == pytest.approx(verdict.min_clearance_mm, abs=1e-6)
     assert min(seen.values()) > 10
     assert {"tip", "body"} <= parts  # the deferred parts did make first contacts
+
+
+def test_box_around_holds_the_inflated_sweep_of_a_cylinder_part():
+    """The one-box first test of costly parts holds every point within ``m`` of the sweep."""
+    world = World([], probe=ProbeSpec(), safety=Safety(5.0, 0.5), table_z_mm=-1000.0)
+    e = Engine(world)
+    rng = np.random.default_rng(17)
+    for head in [(0.0, 0.0), (35.0, 70.0), (90.0, -120.0)]:
+        body = next(p for p in e._parts(head) if p.name == "body")
+        u = body.axis()
+        for _ in range(40):
+            c0 = rng.normal(size=3) * 50.0
+            pd = rng.normal(size=3) * rng.choice([0.01, 5.0, 30.0])
+            if rng.random() < 0.2:
+                pd = u * rng.normal() * 20.0  # along the axis
+            m = float(rng.uniform(0.0, 6.0))
+            box = e._box_around(body, c0, pd, m)
+            rot, t = box.getRotation(), box.getTranslation()
+            geom, obj = e._shapes._slots[("box", "around", "body", 0)]
+            assert obj is box
+            half = 0.5 * np.asarray(geom.side)
+            # points of the cylinder's sweep, pushed out by up to m
+            s = rng.uniform(body.local_z0, body.local_z1, 400)
+            ang = rng.uniform(0.0, 2.0 * np.pi, 400)
+            x = np.cross(u, [1.0, 0, 0] if abs(u[0]) < 0.9 else [0, 1.0, 0])
+            x /= np.linalg.norm(x)
+            y = np.cross(u, x)
+            rad = body.radius_mm * np.sqrt(rng.uniform(0, 1, 400))
+            pts = (c0 + rng.uniform(0, 1, (400, 1)) * pd + s[:, None] * u
+                   + (rad * np.cos(ang))[:, None] * x + (rad * np.sin(ang))[:, None] * y)
+            off = rng.normal(size=(400, 3))
+            off *= (m * rng.uniform(0, 1, (400, 1))) / np.linalg.norm(off, axis=1, keepdims=True)
+            local = (pts + off - t) @ rot
+            assert np.all(np.abs(local) <= half + 1e-9)
