@@ -1150,9 +1150,10 @@ class Engine:
     def _pair_collides(self, part: _Part, ob: Any, c0: np.ndarray, pd: np.ndarray,
                        swept: Callable[[_Part, np.ndarray, np.ndarray], list[Any]]) -> bool:
         """Surface contact of a swept part; parts with costly sweeps are pre-tested on a
-        bounding capsule sweep (no contact there, no contact at all)."""
-        if part.bound and (pd[0] or pd[1] or pd[2]) and \
-                not _collide_any(self._bound_sweep(part, c0, pd), ob.fcl):
+        box and on a bounding capsule sweep (no contact there, no contact at all)."""
+        if part.bound and (pd[0] or pd[1] or pd[2]) and (
+                not collide(self._box_around(part, c0, pd, 0.0), ob.fcl) or
+                not _collide_any(self._bound_sweep(part, c0, pd), ob.fcl)):
             return False
         return _collide_any(swept(part, c0, pd), ob.fcl)
 
