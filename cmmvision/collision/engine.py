@@ -1193,8 +1193,8 @@ class Engine:
         parts, lay = self._layout(ab_t)
         touches: list[tuple[str, _Part, Any]] = []  # (object, part, obstacle or None)
         # (lower bound, part, (start centre, displacement), obstacle, known within
-        # clearance_mm, upper bound)
-        near: list[tuple[float, _Part, Any, Any, bool, float]] = []
+        # clearance_mm, (part index, obstacle index))
+        near: list[tuple[float, _Part, Any, Any, bool, tuple[int, int]]] = []
         table_best = (math.inf, None)  # type: tuple[float, _Part | None]
         limit = math.inf if clearance else safety.clearance_mm
         m0 = safety.clearance_mm
@@ -1214,11 +1214,8 @@ class Engine:
         pds = d * lay.follows  # their displacements
         lo0, hi0 = starts - lay.extents, starts + lay.extents
         los, his = np.minimum(lo0, lo0 + pds), np.maximum(hi0, hi0 + pds)  # swept boxes
-        probe_lo, probe_hi = a + lay.probe_lo, a + lay.probe_hi
         dzs = (los[:, 2] - self.world.table_z_mm).tolist()
         lbs = self._candidates(los, his).tolist() if self._names else None
-        w = his - los
-        diags = np.sqrt(np.einsum("ij,ij->i", w, w)).tolist()  # box diagonals
         unsure: set[str] = set()  # obstacles a probe part is allowed to touch
         for k, part in enumerate(parts):
             pd = pds[k]
@@ -1239,8 +1236,6 @@ class Engine:
                     if part.reference == "tip":
                         unsure.add(ob.name)
                     continue
-                # any two points of the part's sweep and the obstacle are closer than ub
-                ub = lb_i + diags[k] + self._diag[i]
                 pre = False
                 if lb_i <= 0.0:
                     # the verdict first asks whether the pair comes within clearance_mm
@@ -1263,7 +1258,7 @@ class Engine:
                         continue
                     else:
                         overlap.append((part, ob, c0))
-                near.append((lb_i, part, (c0, pd), ob, pre, ub))
+                near.append((lb_i, part, (c0, pd), ob, pre, (k, i)))
         best = table_best[0]
         closest: Closest | None = None
         measured: list[tuple[float, _Part, Any]] = []
@@ -1281,8 +1276,10 @@ class Engine:
             # distances (the minimum clearance), best first by lower bound
             near.sort(key=lambda x: x[0])
             evidence: dict[tuple[str, str], tuple[np.ndarray, np.ndarray, int]] = {}
-            for lb_i, part, (c0, pd), ob, pre, ub in near:
+            for lb_i, part, (c0, pd), ob, pre, (k, i) in near:
                 bound = best if clearance else min(best, m0)
+                # any two points of the part's sweep and the obstacle are closer than ub
+                ub = lb_i + _dist(his[k], los[k]) + self._diag[i]
                 deferred = (part.name, ob.name) in unknown
                 if lb_i >= bound and not deferred:
                     break
@@ -1315,8 +1312,8 @@ class Engine:
             maybe = []
         if not touches:
             # no surface contact: the (joined) probe is wholly inside or outside
-            inside = _inside_pairs(overlap, a, (probe_lo, probe_hi), unsure=unsure,
-                                   evidence=evidence)
+            inside = _inside_pairs(overlap, a, (a + lay.probe_lo, a + lay.probe_hi),
+                                   unsure=unsure, evidence=evidence) if overlap else []
             if inside:  # it starts inside a solid: contact at once
                 part, ob = inside[0]
                 first = Contact(ob.name, part.name, 0.0, part.center(a))
@@ -1831,6 +1828,11 @@ def _fraction_tol(d: np.ndarray) -> float:
     """Bisection tolerance on the fraction: 1e-4, finer for long moves (<= 1 um)."""
     length = _norm(d)
     return min(1e-4, 1e-3 / length) if length > 0 else 1e-4
+
+
+def _dist(p: np.ndarray, q: np.ndarray) -> float:
+    """Distance of two 3-vectors (plain floats)."""
+    return math.dist(p.tolist(), q.tolist())
 
 
 def _norm(v: np.ndarray) -> float:
