@@ -86,7 +86,8 @@ from typing import Any
 
 import cv2
 import numpy as np
-from scipy import ndimage, optimize, signal, special
+from scipy import fft as sfft
+from scipy import ndimage, optimize, special
 
 from cmmvision.calibration.detect import (
     DetectFailure,
@@ -542,40 +543,20 @@ class _PerspectiveSphere:
         """
         return self._normals_of_rays(self.rays(pts_px))
 
-    def limb_lambert(self, base: np.ndarray, dirs: np.ndarray, w: np.ndarray,
-                     light: np.ndarray,
-                     cache: dict[str, np.ndarray] | None = None) -> np.ndarray:
+    def limb_lambert(self, lines: _LimbLines, w: np.ndarray, light: np.ndarray) -> np.ndarray:
         """``n . l`` at depths ``w`` (px, 0..12) inside this sphere's silhouette, (K, len(w)).
 
-        Along the line through ``base[k]`` in the outward image direction ``dirs[k]``
-        the silhouette is where the ray becomes tangent (the discriminant's root,
-        found by sampling and linear interpolation); depth ``w`` is measured from it.
-        The lines are undistorted exactly every 1 px and interpolated linearly in
-        between (the lens model is smooth: errors far below 1e-6 px).  ``cache``
-        keeps those knots between calls with the same lines.
+        Along the line ``k`` of ``lines`` (through ``base[k]`` in the outward image
+        direction ``dirs[k]``) the silhouette is where the ray becomes tangent (the
+        discriminant's root, found on the lines' 161 samples and interpolated
+        linearly); depth ``w`` is measured from it.  With the unit ray ``d`` at depth
+        ``w``, ``b = d . C`` and ``t = b - sqrt(b^2 - |C|^2 + 1)`` (clamped to the limb
+        for a ray that misses), the normal is ``n = (t d - C) / |t d - C|`` with
+        ``|t d - C|^2 = t^2 - 2 t b + |C|^2``, so ``n . l`` needs no 3-vector per ray.
         """
-        k = len(base)
-        u = np.column_stack([np.cos(dirs), np.sin(dirs)])
-        knots = np.arange(-16.0, 6.0 + 0.5, 1.0)
-        kp = base[:, None, :] + knots[None, :, None] * u[:, None, :]
-        xy_k = cache.get("knots") if cache is not None else None
-        if xy_k is None or xy_k.shape != (k, len(knots), 2):
-            xy_k = np.asarray(self.camera.undistort_points(kp.reshape(-1, 2))).reshape(
-                k, len(knots), 2)
-            if cache is not None:
-                cache["knots"] = xy_k
-
-        def line_xy(sv: np.ndarray) -> np.ndarray:
-            """Normalised coordinates at line positions sv (K, M) by linear interpolation."""
-            pos = np.clip(sv - knots[0], 0.0, len(knots) - 1.000001)
-            i = pos.astype(np.int64)
-            f = (pos - i)[..., None]
-            rows = np.arange(k)[:, None]
-            return np.asarray(xy_k[rows, i] * (1.0 - f) + xy_k[rows, i + 1] * f)
-
-        s = np.linspace(-4.0, 4.0, 161)
-        disc = self._disc(self._unit(line_xy(np.broadcast_to(s, (k, len(s))))
-                                     .reshape(-1, 2))).reshape(k, len(s))
+        k = len(lines.dirs)
+        s = lines.s
+        disc = self._disc(lines.rays_s).reshape(k, len(s))
         out = disc <= 0
         j = np.where(out.any(axis=1), np.argmax(out, axis=1), len(s) - 1)
         jm = np.maximum(j - 1, 0)
@@ -586,71 +567,145 @@ class _PerspectiveSphere:
         s0 = np.where(j == 0, s[0], s[jm] + (s[j] - s[jm]) * frac)
         # unique depths only (the table clips w at 0 outside the silhouette)
         wu, inv = np.unique(w, return_inverse=True)
-        xy = line_xy(s0[:, None] - wu[None, :])
-        n = self._normals_of_rays(self._unit(xy.reshape(-1, 2)))
-        lam = (n @ light).reshape(k, len(wu))
+        x, y = lines.line_xy(s0[:, None] - wu[None, :])
+        cx, cy, cz = (float(v) for v in self.centre)
+        c2 = cx * cx + cy * cy + cz * cz
+        inv_n = 1.0 / np.sqrt(x * x + y * y + 1.0)
+        b = (x * cx + y * cy + cz) * inv_n
+        t = b - np.sqrt(np.clip(b * b - c2 + 1.0, 0.0, None))
+        dl = (x * float(light[0]) + y * float(light[1]) + float(light[2])) * inv_n
+        cl = float(self.centre @ light)
+        lam = (t * dl - cl) / np.sqrt(np.maximum(t * t - 2.0 * t * b + c2, 1e-300))
         return np.asarray(lam[:, inv.reshape(-1)])
 
 
-def _fit_shading(coeffs: np.ndarray, origin: np.ndarray, c: np.ndarray, ax: np.ndarray,
-                 ang: float, seen_dirs: np.ndarray,
-                 tilt_rad: float | None = None, rho_max: float = 0.85,
-                 sphere: _PerspectiveSphere | None = None,
-                 blur_px: float = 0.0,
-                 ray_cache: dict[str, np.ndarray] | None = None) -> _Shading | None:
-    """Fit :class:`_Shading` to the grey levels inside the outline.
+class _LimbLines:
+    """The lines across the limb of :meth:`_PerspectiveSphere.limb_lambert`, per image.
+
+    Line ``k`` runs through ``base[k]`` (captured px) in the outward image
+    direction ``dirs[k]``; it is undistorted exactly every 1 px from 16 px inside
+    to 6 px outside and interpolated linearly in between (the lens model is
+    smooth: errors far below 1e-6 px).  The unit rays of its 161 samples
+    ``s = -4 .. 4`` px (where the silhouette is searched) are kept too: none of
+    this depends on the sphere, so the two passes of the shading model share it.
+    """
+
+    def __init__(self, base: np.ndarray, dirs: np.ndarray, camera: Any) -> None:
+        self.dirs = dirs
+        k = len(base)
+        u = np.column_stack([np.cos(dirs), np.sin(dirs)])
+        self.knots = np.arange(-16.0, 6.0 + 0.5, 1.0)
+        kp = base[:, None, :] + self.knots[None, :, None] * u[:, None, :]
+        xy_k = np.asarray(camera.undistort_points(kp.reshape(-1, 2))).reshape(
+            k, len(self.knots), 2)
+        self.xk, self.yk = xy_k[..., 0], xy_k[..., 1]
+        self.dxk, self.dyk = np.diff(self.xk, axis=1), np.diff(self.yk, axis=1)
+        self.s = np.linspace(-4.0, 4.0, 161)
+        xs, ys = self.line_xy(np.broadcast_to(self.s, (k, len(self.s))))
+        self.rays_s = _PerspectiveSphere._unit(np.column_stack([xs.ravel(), ys.ravel()]))
+
+    def line_xy(self, sv: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Normalised coordinates (x, y) at line positions ``sv`` (K, M), linear interpolation."""
+        pos = np.clip(sv - self.knots[0], 0.0, len(self.knots) - 1.000001)
+        i = pos.astype(np.int64)
+        f = pos - i
+        rows = np.arange(len(self.dirs))[:, None]
+        return (self.xk[rows, i] + f * self.dxk[rows, i],
+                self.yk[rows, i] + f * self.dyk[rows, i])
+
+
+@dataclass(frozen=True)
+class _ShadingSamples:
+    """The grey levels inside the outline that :func:`_fit_shading` fits (one image).
+
+    A polar grid (normalised radius 0.1 to ``rho_max``, kept 3 PSF widths inside
+    the outline so the blur of the steep limb does not enter) in the directions
+    where the outline is seen; ``xn, yn`` normalised ellipse coordinates, ``vals``
+    the grey levels (cubic spline), ``spread`` their 5-95 % range, ``rays`` the
+    unit viewing rays of the samples (with a camera: the exact perspective normals
+    of every sphere the passes try are then cheap), ``ax`` the outline's semi-axes
+    (px) and ``blur_px`` the PSF width.
+    """
+
+    xn: np.ndarray
+    yn: np.ndarray
+    vals: np.ndarray
+    spread: float
+    ang: float
+    rays: np.ndarray | None
+    blur_px: float = 0.0
+    ax: np.ndarray = field(default_factory=lambda: np.ones(2))
+
+    @classmethod
+    def take(cls, coeffs: np.ndarray, origin: np.ndarray, c: np.ndarray, ax: np.ndarray,
+             ang: float, seen_dirs: np.ndarray, rho_max: float = 0.85,
+             camera: Any = None, blur_px: float = 0.0) -> _ShadingSamples | None:
+        """Sample the inside; None when the outline is seen in fewer than 12 of 48 directions.
+
+        With ``camera`` and ``blur_px > 0`` the rays are those of the 5-point stencil
+        (the sample, then 1 px right, left, down, up), shape (5 N, 3).
+        """
+        rho = np.linspace(0.1, max(0.3, min(0.85, rho_max)), 10)
+        psi = (np.arange(48) + 0.5) * (2 * np.pi / 48)
+        psi = psi[seen_dirs]
+        if len(psi) < 12:
+            return None
+        rr, pp = np.meshgrid(rho, psi)
+        xn, yn = (rr * np.cos(pp)).ravel(), (rr * np.sin(pp)).ravel()
+        cs, sn = np.cos(ang), np.sin(ang)
+        px = c[0] + cs * ax[0] * xn - sn * ax[1] * yn - origin[0]
+        py = c[1] + sn * ax[0] * xn + cs * ax[1] * yn - origin[1]
+        vals = ndimage.map_coordinates(coeffs, [py, px], order=3, mode="nearest",
+                                       prefilter=False)
+        spread = float(np.percentile(vals, 95) - np.percentile(vals, 5)) + 1e-6
+        rays = None
+        if camera is not None:
+            q = np.column_stack([px + origin[0], py + origin[1]])
+            if blur_px > 0:
+                steps = np.array([[0.0, 0.0], [1.0, 0.0], [-1.0, 0.0], [0.0, 1.0], [0.0, -1.0]])
+                q = (q[None, :, :] + steps[:, None, :]).reshape(-1, 2)
+            rays = _PerspectiveSphere._unit(np.asarray(camera.undistort_points(q)))
+        return cls(xn, yn, vals, spread, float(ang), rays, float(blur_px),
+                   np.asarray(ax, dtype=np.float64))
+
+
+def _fit_shading(samples: _ShadingSamples, tilt_rad: float | None = None,
+                 sphere: _PerspectiveSphere | None = None) -> _Shading | None:
+    """Fit :class:`_Shading` to the grey levels inside the outline (``samples``).
 
     ``tilt_rad`` (the sphere's angular radius) fixes the limb tilt; None fits it.
     ``sphere``: the exact perspective normals of every sample instead (the tilt
-    is then unused).  ``blur_px``: with ``sphere`` (or a known ``tilt_rad``: the
-    disc's normals), the image's PSF width (px):
-    the samples are blurred shading, and a Gaussian blur of ``sigma`` adds
-    ``sigma^2 / 2`` times the image Laplacian to a smooth field, so the model's
-    normals are ``n + sigma^2 / 2 * lap(n)`` (the shading is linear in ``n``
-    where lit; the Laplacian by central differences 1 px apart).  Without it
-    the shading falls faster toward the limb than the model (for a 46 px
-    sphere at a 0.75 px PSF the fit's ambient came out 0.01 low, which moved
-    the modelled edge outward by 0.05 px where the limb is dark).  ``ray_cache``:
-    a dict keeping the samples' rays between calls on the same outline (the
-    undistortion is most of the cost; only the sphere changes between passes).
+    is then unused; needs ``samples.rays``).  With ``samples.blur_px``, the
+    image's PSF width (px), and ``sphere`` (or a known ``tilt_rad``: the disc's
+    normals): the samples are blurred shading, and a Gaussian blur
+    of ``sigma`` adds ``sigma^2 / 2`` times the image Laplacian to a smooth field,
+    so the model's normals are ``n + sigma^2 / 2 * lap(n)`` (the shading is linear
+    in ``n`` where lit; the Laplacian by central differences 1 px apart, from the
+    rays of the 5-point stencil).  Without it the shading falls faster toward the
+    limb than the model (for a 46 px sphere at a 0.75 px PSF the fit's ambient
+    came out 0.01 low, which moved the modelled edge outward by 0.05 px where the
+    limb is dark).
 
-    Samples on a polar grid (normalised radius 0.1 to ``rho_max``, kept 3 PSF
-    widths inside the outline so the blur of the steep limb does not enter) in
-    the directions where the outline is seen (``seen_dirs``: 48 booleans), so an
+    The samples (:class:`_ShadingSamples`) lie where the outline is seen, so an
     occluder is mostly avoided; a linear start (no clipping), then
     Levenberg-Marquardt with the analytic Jacobian, trimmed twice at 3 robust
     sigma (an occluder, clutter, a highlight).
     """
-    rho = np.linspace(0.1, max(0.3, min(0.85, rho_max)), 10)
-    psi = (np.arange(48) + 0.5) * (2 * np.pi / 48)
-    psi = psi[seen_dirs]
-    if len(psi) < 12:
-        return None
-    rr, pp = np.meshgrid(rho, psi)
-    xn, yn = (rr * np.cos(pp)).ravel(), (rr * np.sin(pp)).ravel()
+    xn, yn, vals, ang = samples.xn, samples.yn, samples.vals, samples.ang
     cs, sn = np.cos(ang), np.sin(ang)
-    px = c[0] + cs * ax[0] * xn - sn * ax[1] * yn - origin[0]
-    py = c[1] + sn * ax[0] * xn + cs * ax[1] * yn - origin[1]
-    vals = ndimage.map_coordinates(coeffs, [py, px], order=3, mode="nearest", prefilter=False)
     normals = _disc_normals(xn, yn, ang)
     exact_n = None
-    if sphere is not None:
-        q = np.column_stack([px + origin[0], py + origin[1]])
-        if blur_px > 0:
-            steps = np.array([[0.0, 0.0], [1.0, 0.0], [-1.0, 0.0], [0.0, 1.0], [0.0, -1.0]])
-            rays5 = ray_cache.get("rays5") if ray_cache is not None else None
-            if rays5 is None or len(rays5) != 5 * len(q):
-                rays5 = sphere.rays((q[None, :, :] + steps[:, None, :]).reshape(-1, 2))
-                if ray_cache is not None:
-                    ray_cache["rays5"] = rays5
-            n5 = sphere._normals_of_rays(rays5).reshape(5, len(q), 3)
-            exact_n = n5[0] + 0.5 * blur_px ** 2 * (n5[1:].sum(axis=0) - 4.0 * n5[0])
+    if sphere is not None and samples.rays is not None:
+        if samples.blur_px > 0:
+            n5 = sphere._normals_of_rays(samples.rays).reshape(5, len(vals), 3)
+            exact_n = n5[0] + 0.5 * samples.blur_px ** 2 * (n5[1:].sum(axis=0) - 4.0 * n5[0])
         else:
-            exact_n = sphere.normals(q)
+            exact_n = sphere._normals_of_rays(samples.rays)
         normals = exact_n
-    elif blur_px > 0 and tilt_rad is not None:
+    elif samples.blur_px > 0 and tilt_rad is not None:
         # the same blur term for the orthographic disc's normals (the limb leaning by
         # the known tilt), from the samples' image offsets moved by 1 px
+        ax, blur_px = samples.ax, samples.blur_px
         big_x = cs * ax[0] * xn - sn * ax[1] * yn
         big_y = sn * ax[0] * xn + cs * ax[1] * yn
         nd = [_disc_normals((cs * (big_x + dx) + sn * (big_y + dy)) / ax[0],
@@ -664,7 +719,7 @@ def _fit_shading(coeffs: np.ndarray, origin: np.ndarray, c: np.ndarray, ax: np.n
     if not np.linalg.norm(m) > 0:
         return None
     l0 = m / np.linalg.norm(m)
-    spread = float(np.percentile(vals, 95) - np.percentile(vals, 5)) + 1e-6
+    spread = samples.spread
 
     use = np.ones(len(vals), dtype=bool)
 
@@ -684,17 +739,28 @@ def _fit_shading(coeffs: np.ndarray, origin: np.ndarray, c: np.ndarray, ax: np.n
     rn = np.sqrt(np.maximum(r2_all, 1e-24))
     dx_all = (cs * xn - sn * yn) / rn
     dy_all = (sn * xn + cs * yn) / rn
+    if exact_n is not None:
+        # exact normals: write n = (sa dxu, sa dyu, -ca) with the sample's own values
+        sa_all = np.hypot(exact_n[:, 0], exact_n[:, 1])
+        ca_all = -exact_n[:, 2]
+        dx_all = np.where(sa_all > 0, exact_n[:, 0] / np.maximum(sa_all, 1e-300), 0.0)
+        dy_all = np.where(sa_all > 0, exact_n[:, 1] / np.maximum(sa_all, 1e-300), 0.0)
+
+    # the samples in use (refreshed after each trim)
+    cur: dict[str, np.ndarray] = {}
+
+    def select() -> None:
+        cur.update(r2=r2_all[use], dxu=dx_all[use], dyu=dy_all[use], vals=vals[use])
+        if exact_n is not None:
+            cur.update(sa=sa_all[use], ca=ca_all[use])
+
+    select()
 
     def model(q: np.ndarray, want_jac: bool) -> tuple[np.ndarray, np.ndarray | None]:
         a_q, b_q, light, tilt = unpack(q)
-        r2, dxu, dyu = r2_all[use], dx_all[use], dy_all[use]
+        r2, dxu, dyu = cur["r2"], cur["dxu"], cur["dyu"]
         if exact_n is not None:
-            # exact normals: write n = (sa dxu, sa dyu, -ca) with the sample's own values
-            nn = exact_n[use]
-            sa = np.hypot(nn[:, 0], nn[:, 1])
-            ca = -nn[:, 2]
-            dxu = np.where(sa > 0, nn[:, 0] / np.maximum(sa, 1e-300), 0.0)
-            dyu = np.where(sa > 0, nn[:, 1] / np.maximum(sa, 1e-300), 0.0)
+            sa, ca = cur["sa"], cur["ca"]
             root = np.ones_like(sa)
             k = 0.0
         else:
@@ -704,7 +770,7 @@ def _fit_shading(coeffs: np.ndarray, origin: np.ndarray, c: np.ndarray, ax: np.n
             sa = np.sqrt(np.clip(1.0 - ca * ca, 0.0, 1.0))
         lam = sa * (dxu * light[0] + dyu * light[1]) - ca * light[2]
         lit = lam > 0
-        f = (a_q + b_q * np.where(lit, lam, 0.0) - vals[use]) / spread
+        f = (a_q + b_q * np.where(lit, lam, 0.0) - cur["vals"]) / spread
         if not want_jac:
             return f, None
         th, ph = q[2], q[3]
@@ -744,6 +810,7 @@ def _fit_shading(coeffs: np.ndarray, origin: np.ndarray, c: np.ndarray, ax: np.n
             if keep.all() or keep.sum() < 40:
                 break
             use[np.nonzero(use)[0][~keep]] = False
+            select()
             res = optimize.least_squares(fun, res.x, jac=jac, method="lm", max_nfev=100)
     except ValueError:
         return None
@@ -763,8 +830,7 @@ _TAB_U0, _TAB_DU, _TAB_N = -10.0, 0.02, 1001
 
 def _profile_tables(shade: _Shading, background: float, sigma: float,
                     radii: np.ndarray, dirs: np.ndarray,
-                    base_px: np.ndarray | None = None,
-                    cache: dict[str, np.ndarray] | None = None) -> tuple[np.ndarray, np.ndarray]:
+                    lines: _LimbLines | None = None) -> tuple[np.ndarray, np.ndarray]:
     """Blurred edge profiles ``P_k(u)`` (u outward from the silhouette, px) per direction.
 
     For each sector ``k`` (outward image direction ``dirs[k]``, rad; the outline's
@@ -772,13 +838,12 @@ def _profile_tables(shade: _Shading, background: float, sigma: float,
     (normalised radius ``1 - w / R_k``) minus ``background``, the outside 0;
     convolved with the Gaussian PSF.  Returns the table (K, _TAB_N) on the grid
     ``_TAB_U0 + i _TAB_DU`` and its derivative in u.  With ``shade.sphere`` (exact
-    perspective normals) the sector's profile is that of the outline point
-    ``base_px[k]`` of the ellipse whose outward normal is ``dirs[k]``.
+    perspective normals) the sector's profile is that of ``lines`` (the line across
+    the limb through the outline point whose outward normal is ``dirs[k]``).
     """
     u = _TAB_U0 + _TAB_DU * np.arange(_TAB_N)
-    if shade.sphere is not None and base_px is not None:
-        lam = shade.sphere.limb_lambert(base_px, dirs, np.clip(-u, 0.0, None), shade.light,
-                                        cache)
+    if shade.sphere is not None and lines is not None:
+        lam = shade.sphere.limb_lambert(lines, np.clip(-u, 0.0, None), shade.light)
     else:
         w = np.clip(-u[None, :], 0.0, None)
         rho = np.clip(1.0 - w / radii[:, None], 0.0, 1.0)
@@ -795,26 +860,69 @@ def _profile_tables(shade: _Shading, background: float, sigma: float,
     kernel /= kernel.sum()
     padded = np.concatenate([np.repeat(f[:, :1], half, axis=1), f,
                              np.repeat(f[:, -1:], half, axis=1)], axis=1)
-    tab = signal.fftconvolve(padded, kernel[None, :], mode="valid", axes=1)
+    # the 'valid' part of the linear convolution, by real FFTs (what
+    # scipy.signal.fftconvolve computes, without its per-call checks)
+    nfft = sfft.next_fast_len(padded.shape[1] + len(kernel) - 1, real=True)
+    spec = sfft.rfft(padded, nfft, axis=1) * sfft.rfft(kernel, nfft)[None, :]
+    tab = sfft.irfft(spec, nfft, axis=1)[:, len(kernel) - 1: padded.shape[1]]
     dtab = np.gradient(tab, _TAB_DU, axis=1)
     return tab, dtab
 
 
-def _table_lookup(tab: np.ndarray, rows: np.ndarray, u: np.ndarray,
-                  rows_hi: np.ndarray | None = None,
-                  frac: np.ndarray | None = None) -> np.ndarray:
-    """Table rows ``rows`` (N,) at ``u`` (N, M), linear in u; with ``rows_hi`` and
-    ``frac`` (N,) also linear between the two rows (neighbouring direction sectors)."""
-    pos = np.clip((u - _TAB_U0) / _TAB_DU, 0.0, _TAB_N - 1.000001)
+def _table_lookup(tab: np.ndarray, dtab: np.ndarray, rows: np.ndarray, u: np.ndarray,
+                  rows_hi: np.ndarray | None = None, frac: np.ndarray | None = None
+                  ) -> tuple[np.ndarray, np.ndarray]:
+    """The tables ``tab`` and ``dtab`` (K, _TAB_N) of rows ``rows`` (N,) at ``u`` (N, M).
+
+    Linear in u; with ``rows_hi`` and ``frac`` (N,) also linear between the two rows
+    (neighbouring direction sectors).  One index computation (flat indices)
+    serves both tables.
+    """
+    pos = (u - _TAB_U0) * (1.0 / _TAB_DU)
+    np.clip(pos, 0.0, _TAB_N - 1.000001, out=pos)
     i = pos.astype(np.int64)
     f = pos - i
-    r = rows[:, None]
-    out = tab[r, i] * (1.0 - f) + tab[r, i + 1] * f
+    i_lo = i + (rows * _TAB_N)[:, None]
+    i_hi = None
+    w = None
     if rows_hi is not None and frac is not None:
-        r2 = rows_hi[:, None]
+        i_hi = i + (rows_hi * _TAB_N)[:, None]
         w = frac[:, None]
-        out = out * (1.0 - w) + (tab[r2, i] * (1.0 - f) + tab[r2, i + 1] * f) * w
-    return np.asarray(out)
+    out = []
+    for tb in (tab, dtab):
+        fl = tb.reshape(-1)
+        lo = fl[i_lo]
+        v = fl[i_lo + 1]
+        v -= lo
+        v *= f
+        v += lo
+        if i_hi is not None and w is not None:
+            lo2 = fl[i_hi]
+            v2 = fl[i_hi + 1]
+            v2 -= lo2
+            v2 *= f
+            v2 += lo2
+            v2 -= v
+            v2 *= w
+            v += v2
+        out.append(v)
+    return out[0], out[1]
+
+
+def _solve_sym3(a00: np.ndarray, a01: np.ndarray, a02: np.ndarray, a11: np.ndarray,
+                a12: np.ndarray, a22: np.ndarray, b0: np.ndarray, b1: np.ndarray,
+                b2: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Many symmetric 3 x 3 systems ``A x = b`` at once (cofactors / Cramer's rule)."""
+    c00 = a11 * a22 - a12 * a12
+    c01 = a02 * a12 - a01 * a22
+    c02 = a01 * a12 - a02 * a11
+    c11 = a00 * a22 - a02 * a02
+    c12 = a01 * a02 - a00 * a12
+    c22 = a00 * a11 - a01 * a01
+    inv_det = 1.0 / (a00 * c00 + a01 * c01 + a02 * c02)
+    return ((c00 * b0 + c01 * b1 + c02 * b2) * inv_det,
+            (c01 * b0 + c11 * b1 + c12 * b2) * inv_det,
+            (c02 * b0 + c12 * b1 + c22 * b2) * inv_det)
 
 
 def _fit_points_table(prof: np.ndarray, t: np.ndarray, mask: np.ndarray, s0: np.ndarray,
@@ -826,28 +934,50 @@ def _fit_points_table(prof: np.ndarray, t: np.ndarray, mask: np.ndarray, s0: np.
     With ``rows_hi`` and ``frac`` the profile is interpolated between two rows
     (the point's direction between two sectors' centres).
 
+    The first iteration starts from the linear least-squares ``(c0, c1)`` at
+    ``s0``; every iteration solves the 3 x 3 normal equations of ``(c0, c1, s)``
+    per profile (weighted by ``mask``, regularised by ``1e-12 I``; the sums formed
+    directly and the systems solved in closed form, all profiles at once), the
+    step in ``s`` clipped to 0.5 px.
+
     Returns ``s`` (px along the outward normal) and an ok mask (converged, positive
     contrast, within 1.5 px of the start).
     """
     s = s0.astype(np.float64).copy()
     wgt = mask.astype(np.float64)
-    lin = np.zeros((len(prof), 2))
-    eye = 1e-12 * np.eye(3)[None]
+    c0 = np.zeros(len(prof))
+    c1 = np.zeros(len(prof))
+    eps = 1e-12
+    ones = np.ones(prof.shape[1])
+
+    def rdot(x: np.ndarray, y: np.ndarray) -> np.ndarray:
+        """Row-wise dot products (N, M), (N, M) -> (N,)."""
+        return np.asarray(np.einsum("ij,ij->i", x, y))
+
+    sw = wgt @ ones + eps
+    wy = wgt * prof
     for it in range(iterations):
-        u = t[None, :] - s[:, None]
-        pu = _table_lookup(tab, rows, u, rows_hi, frac)
-        cols = np.stack([np.ones_like(pu), pu], axis=2)
+        pu, dpu = _table_lookup(tab, dtab, rows, t[None, :] - s[:, None], rows_hi, frac)
+        wp = wgt * pu
+        sp = wp @ ones
+        spp = rdot(wp, pu) + eps
         if it == 0:
-            cols_t = (cols * wgt[..., None]).transpose(0, 2, 1)
-            lin = np.linalg.solve(cols_t @ cols + eye[:, :2, :2], cols_t @ prof[..., None])[..., 0]
-        dy = -lin[:, 1:2] * _table_lookup(dtab, rows, u, rows_hi, frac)
-        r = prof - (cols @ lin[..., None])[..., 0]
-        full = np.concatenate([cols, dy[..., None]], axis=2)
-        full_t = (full * wgt[..., None]).transpose(0, 2, 1)
-        step = np.linalg.solve(full_t @ full + eye, full_t @ r[..., None])[..., 0]
-        lin = lin + step[:, :2]
-        s = s + np.clip(step[:, 2], -0.5, 0.5)
-    ok = np.isfinite(s) & (lin[:, 1] > 0.3) & (lin[:, 1] < 3.0) & (np.abs(s - s0) < 1.5)
+            # linear least squares of (c0, c1) at s0 (2 x 2, closed form)
+            by0, by1 = wy @ ones, rdot(wy, pu)
+            inv_det = 1.0 / (sw * spp - sp * sp)
+            c0 = (spp * by0 - sp * by1) * inv_det
+            c1 = (sw * by1 - sp * by0) * inv_det
+        dy = dpu
+        dy *= -c1[:, None]
+        r = prof - c0[:, None] - c1[:, None] * pu
+        wd = wgt * dy
+        wr = wgt * r
+        d0, d1, d2 = _solve_sym3(sw, sp, wd @ ones, spp, rdot(wd, pu), rdot(wd, dy) + eps,
+                                 wr @ ones, rdot(wr, pu), rdot(wr, dy))
+        c0 = c0 + d0
+        c1 = c1 + d1
+        s = s + np.clip(d2, -0.5, 0.5)
+    ok = np.isfinite(s) & (c1 > 0.3) & (c1 < 3.0) & (np.abs(s - s0) < 1.5)
     return s, ok
 
 
@@ -944,7 +1074,10 @@ def _model_shift(pr: np.ndarray, t: np.ndarray, tpk: np.ndarray, shift0: np.ndar
     cols = np.nonzero(win.any(axis=0))[0]  # only the samples some window uses
     sl = slice(int(cols[0]), int(cols[-1]) + 1) if len(cols) else slice(0, len(t))
     shift = shift0
-    ray_cache: dict[str, np.ndarray] = {}
+    samples = _ShadingSamples.take(coeffs, origin, c, ax, ang, seen, rho_max, camera, blur)
+    if samples is None:
+        return shift0
+    lines = _LimbLines(base, dirs, camera) if camera is not None else None
     # with the camera: the silhouette points give the sphere's tangent cone (first from
     # the pooled correction, then once more from the per-point one)
     for _ in range(2 if camera is not None else 1):
@@ -952,11 +1085,10 @@ def _model_shift(pr: np.ndarray, t: np.ndarray, tpk: np.ndarray, shift0: np.ndar
         if camera is not None:
             # pts are the Gaussian edges (at tpk along the normals), shift is from the pixel
             sphere = _PerspectiveSphere.from_points(pts + (shift - tpk)[:, None] * nrm, camera)
-        shade = _fit_shading(coeffs, origin, c, ax, ang, seen, tilt_rad, rho_max, sphere, blur,
-                             ray_cache)
+        shade = _fit_shading(samples, tilt_rad, sphere)
         if shade is None:
             break
-        tab, dtab = _profile_tables(shade, bg, blur, radii, dirs, base, ray_cache)
+        tab, dtab = _profile_tables(shade, bg, blur, radii, dirs, lines)
         s_fit, ok = _fit_points_table(pr[:, sl], t[sl], win[:, sl], shift0, tab, dtab, sector,
                                       rows_hi=sector_hi, frac=sfrac)
         shift = np.asarray(np.where(ok, s_fit, shift0))
