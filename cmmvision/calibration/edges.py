@@ -81,6 +81,8 @@ Stages (all vectorised over the edge points; no Python loop per pixel)
 
 from __future__ import annotations
 
+import inspect
+import math
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -337,15 +339,30 @@ def _ransac_ellipse(p: np.ndarray, tol: float, rng: np.random.Generator,
 
 
 def _fourier_design(phi: np.ndarray, order: int) -> np.ndarray:
-    cols = [np.ones_like(phi)]
-    for k in range(1, order + 1):
-        cols += [np.cos(k * phi), np.sin(k * phi)]
-    return np.stack(cols, axis=1)
+    """Columns ``1, cos(k phi), sin(k phi)`` for k = 1..order, shape (N, 2 order + 1).
+
+    The harmonics by the angle-addition recurrence (one cos and one sin per point).
+    """
+    out = np.empty((len(phi), 2 * order + 1))
+    out[:, 0] = 1.0
+    if order == 0:
+        return out
+    c1, s1 = np.cos(phi), np.sin(phi)
+    out[:, 1], out[:, 2] = c1, s1
+    for k in range(2, order + 1):
+        ck, sk = out[:, 2 * k - 3], out[:, 2 * k - 2]
+        out[:, 2 * k - 1] = ck * c1 - sk * s1
+        out[:, 2 * k] = sk * c1 + ck * s1
+    return out
 
 
 def _fourier_fit(values: np.ndarray, phi: np.ndarray, order: int,
                  mask: np.ndarray) -> tuple[np.ndarray, int, float]:
     """Huber-IRLS Fourier series in the angle ``phi`` fitted to ``values[mask]``.
+
+    Each reweighted least-squares step solves the normal equations
+    ``D^T W D c = D^T W r`` (a small, well-conditioned system: the harmonics are
+    nearly orthogonal over the outline; SVD least squares if it is singular).
 
     Returns
     -------
@@ -362,8 +379,12 @@ def _fourier_fit(values: np.ndarray, phi: np.ndarray, order: int,
     coef = np.zeros(design.shape[1])
     sigma = 1.0
     for _ in range(4):
-        sw = np.sqrt(w)
-        coef = np.linalg.lstsq(design * sw[:, None], r * sw, rcond=None)[0]
+        dw = design * w[:, None]
+        try:
+            coef = np.linalg.solve(dw.T @ design, dw.T @ r)
+        except np.linalg.LinAlgError:
+            sw = np.sqrt(w)
+            coef = np.linalg.lstsq(design * sw[:, None], r * sw, rcond=None)[0]
         e = r - design @ coef
         sigma = 1.4826 * float(np.median(np.abs(e))) + 1e-6
         w = np.minimum(1.0, 1.5 * sigma / np.maximum(np.abs(e), 1e-12))
@@ -991,19 +1012,42 @@ def _profile_model(u: np.ndarray, s: float, sigma: float, beta: float, radius: f
     blurred by a Gaussian of ``sigma`` in closed form (:func:`_blurred_power`);
     normalised to 0 at ``ref_out`` and 1 at ``ref_in`` like the data.
     """
+    return _profile_model_rows(u, [(s, sigma, beta)], radius, ref_in, ref_out)[0]
+
+
+def _profile_model_rows(u: np.ndarray, params: list[tuple[float, float, float]],
+                        radius: float, ref_in: float, ref_out: float) -> np.ndarray:
+    """:func:`_profile_model` for several ``(s, sigma, beta)`` at once, shape (P, len(u)).
+
+    Every row is computed with exactly the operations of a single evaluation
+    (the per-row constants as scalars), so a row equals :func:`_profile_model` bit
+    for bit.
+    """
     uu = np.concatenate([u, [ref_in, ref_out]])
-    x = (s - uu) / sigma
-    c12 = np.sqrt(2.0 / radius) * np.sqrt(sigma)
-    c32 = np.sqrt(2.0) / (4.0 * radius ** 1.5) * sigma ** 1.5
-    val = ((1.0 - beta) * special.ndtr(x)
-           + beta * (c12 * _blurred_power(0.5, x) - c32 * _blurred_power(1.5, x)))
-    top, bottom = val[-2], val[-1]
-    return np.asarray((val[:-2] - bottom) / (top - bottom + 1e-12))
+    k12, k32 = math.sqrt(2.0 / radius), math.sqrt(2.0) / (4.0 * radius ** 1.5)
+    cols = np.array([(float(s), float(sg), float(b), k12 * math.sqrt(sg), k32 * sg ** 1.5)
+                     for s, sg, b in params])
+    s_col, sig_col, b_col, c12, c32 = (cols[:, i:i + 1] for i in range(5))
+    x = (s_col - uu[None, :]) / sig_col
+    val = ((1.0 - b_col) * special.ndtr(x)
+           + b_col * (c12 * _blurred_power(0.5, x) - c32 * _blurred_power(1.5, x)))
+    top, bottom = val[:, -2:-1], val[:, -1:]
+    return np.asarray((val[:, :-2] - bottom) / (top - bottom + 1e-12))
+
+
+#: ``least_squares`` takes ``workers`` (scipy >= 1.16): its finite differences are then
+#: evaluated in one vectorised call.
+_LSQ_WORKERS = "workers" in inspect.signature(optimize.least_squares).parameters
 
 
 def _fit_profile(u: np.ndarray, y: np.ndarray, radius: float, ref_in: float,
                  ref_out: float) -> tuple[float, float]:
-    """Fit (s, sigma) of the pooled normalised profiles; returns (s, sigma), px."""
+    """Fit (s, sigma) of the pooled normalised profiles; returns (s, sigma), px.
+
+    Levenberg-Marquardt over ``(s, log sigma, logit beta)`` with a forward-difference
+    Jacobian; its three evaluations are done in one vectorised call
+    (:func:`_profile_model_rows`, through ``least_squares``' ``workers``).
+    """
     # bin the pooled samples (mean per 0.1 px bin) to keep the fit small
     which = np.floor((u - (ref_in - 0.55)) / 0.1).astype(np.int64)
     which -= which.min()
@@ -1012,15 +1056,23 @@ def _fit_profile(u: np.ndarray, y: np.ndarray, radius: float, ref_in: float,
     ub_arr = (np.bincount(which, weights=u)[used] / cnt[used])
     yb_arr = (np.bincount(which, weights=y)[used] / cnt[used])
 
-    def fun(q: np.ndarray) -> np.ndarray:
+    def params(q: np.ndarray) -> tuple[float, float, float]:
         s, log_sigma, z_beta = q
         sigma = float(np.exp(np.clip(log_sigma, np.log(0.15), np.log(5.0))))
         beta = 1.0 / (1.0 + np.exp(-np.clip(z_beta, -30.0, 30.0)))
-        return _profile_model(ub_arr, s, sigma, beta, radius, ref_in, ref_out) - yb_arr
+        return s, sigma, beta
+
+    def fun(q: np.ndarray) -> np.ndarray:
+        return _profile_model_rows(ub_arr, [params(q)], radius, ref_in, ref_out)[0] - yb_arr
+
+    def many(_f: Any, qs: Any) -> np.ndarray:
+        rows = [params(q) for q in qs]
+        return _profile_model_rows(ub_arr, rows, radius, ref_in, ref_out) - yb_arr[None, :]
 
     # Levenberg-Marquardt (MINPACK); beta = logistic(z) keeps it in (0, 1)
+    kw: dict[str, Any] = {"workers": many} if _LSQ_WORKERS else {}
     sol = optimize.least_squares(fun, x0=np.array([0.3, 0.0, 0.0]), method="lm",
-                                 x_scale=np.array([0.1, 0.1, 0.5]), max_nfev=300)
+                                 x_scale=np.array([0.1, 0.1, 0.5]), max_nfev=300, **kw)
     sigma = float(np.exp(np.clip(sol.x[1], np.log(0.15), np.log(5.0))))
     return float(np.clip(sol.x[0], -2.0, 3.0)), sigma
 
