@@ -275,13 +275,30 @@ def fit_cone(xy: np.ndarray, camera: Camera, radius_mm: float, start_cam_mm: np.
         gu = np.einsum("nij,nj->ni", jinv_t, g3[:, :2])
         return 1.0 / np.linalg.norm(gu, axis=1)
 
+    last: dict[bytes, tuple[np.ndarray, np.ndarray]] = {}
+
     def core(c: np.ndarray, w: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """Residual without delta, and its Jacobian w.r.t. C, shapes (N,), (N, 3)."""
+        """Residual without delta, and its Jacobian w.r.t. C, shapes (N,), (N, 3).
+
+        The solver asks for the residuals, then the Jacobian at the same point: the
+        last point's values are kept (copies handed out) and ``w`` is always the same.
+        """
+        key = c.tobytes()
+        if key not in last:
+            last.clear()
+            last[key] = core_eval(c, w)
+        e, j = last[key]
+        return e.copy(), j.copy()
+
+    def core_eval(c: np.ndarray, w: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         dist = float(np.linalg.norm(c))
         a = c / dist
         cos_phi = r @ a
-        cr = np.cross(r, a)
-        sin_phi = np.linalg.norm(cr, axis=1)
+        # |r x a| by components (np.cross is slow on short rows)
+        cx_ = r[:, 1] * a[2] - r[:, 2] * a[1]
+        cy_ = r[:, 2] * a[0] - r[:, 0] * a[2]
+        cz_ = r[:, 0] * a[1] - r[:, 1] * a[0]
+        sin_phi = np.sqrt(cx_ * cx_ + cy_ * cy_ + cz_ * cz_)
         phi = np.arctan2(sin_phi, cos_phi)
         s_rho = radius_mm / dist
         rho = np.arcsin(min(s_rho, 1.0))

@@ -347,7 +347,22 @@ class Ellipse:
 
 def _refine(pts: np.ndarray, p0: np.ndarray, tie: str | None, loss: str,
             f_scale: float) -> np.ndarray | FailedFit:
-    """Orthogonal-distance refinement; ``tie='origin'`` ties the major axis to the origin."""
+    """Orthogonal-distance refinement; ``tie='origin'`` ties the major axis to the origin.
+
+    The solver asks for the residuals and then the Jacobian at the same point; both
+    come from one foot-point computation (:func:`_residuals_and_jacobian`, kept for
+    the last point asked).
+    """
+    last: dict[bytes, tuple[np.ndarray, np.ndarray]] = {}
+
+    def _residuals_cached(p: np.ndarray, pts_q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        key = p.tobytes()
+        if key not in last:
+            last.clear()
+            last[key] = _residuals_and_jacobian(p, pts_q)
+        d, j = last[key]
+        return d.copy(), j.copy()  # the solver may scale what it gets in place
+
     m = pts.mean(axis=0)
     s = float(np.sqrt(np.mean(np.sum((pts - m) ** 2, axis=1))))
     q = (pts - m) / s
@@ -359,10 +374,10 @@ def _refine(pts: np.ndarray, p0: np.ndarray, tie: str | None, loss: str,
         x0 = np.array([(p0[0] - m[0]) / s, (p0[1] - m[1]) / s, p0[2] / s, p0[3] / s, p0[4]])
 
         def fun(x: np.ndarray) -> np.ndarray:
-            return _residuals_and_jacobian(x, q)[0]
+            return _residuals_cached(x, q)[0]
 
         def jac(x: np.ndarray) -> np.ndarray:
-            return _residuals_and_jacobian(x, q)[1]
+            return _residuals_cached(x, q)[1]
     else:
         # x = (cx, cy, a, b) in scaled coordinates, theta = atan2(cy_abs, cx_abs)
         def to5(x: np.ndarray) -> np.ndarray:
@@ -372,10 +387,10 @@ def _refine(pts: np.ndarray, p0: np.ndarray, tie: str | None, loss: str,
         x0 = np.array([(p0[0] - m[0]) / s, (p0[1] - m[1]) / s, p0[2] / s, p0[3] / s])
 
         def fun(x: np.ndarray) -> np.ndarray:
-            return _residuals_and_jacobian(to5(x), q)[0]
+            return _residuals_cached(to5(x), q)[0]
 
         def jac(x: np.ndarray) -> np.ndarray:
-            j5 = _residuals_and_jacobian(to5(x), q)[1]
+            j5 = _residuals_cached(to5(x), q)[1]
             cxa, cya = x[0] * s + m[0], x[1] * s + m[1]
             d2 = cxa * cxa + cya * cya
             if d2 <= 0:
