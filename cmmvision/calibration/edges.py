@@ -769,8 +769,10 @@ def _fit_shading(samples: _ShadingSamples, tilt_rad: float | None = None,
 
     # the samples in use (refreshed after each trim)
     cur: dict[str, np.ndarray] = {}
+    last: dict[bytes, tuple[np.ndarray, np.ndarray]] = {}
 
     def select() -> None:
+        last.clear()
         cur.update(r2=r2_all[use], dxu=dx_all[use], dyu=dy_all[use], vals=vals[use])
         if exact_n is not None:
             cur.update(sa=sa_all[use], ca=ca_all[use])
@@ -810,13 +812,23 @@ def _fit_shading(samples: _ShadingSamples, tilt_rad: float | None = None,
             cols.append(gb * dlam * dk_dz)
         return f, np.stack(cols, axis=1)
 
+    # the solver asks for the residuals, then the Jacobian at the same point: both
+    # from one evaluation (forgotten when the samples in use change, see select)
+
+    def both(q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        key = q.tobytes()
+        if key not in last:
+            f, j = model(q, True)
+            assert j is not None
+            last.clear()
+            last[key] = (f, j)
+        return last[key]
+
     def fun(q: np.ndarray) -> np.ndarray:
-        return model(q, False)[0]
+        return both(q)[0].copy()
 
     def jac(q: np.ndarray) -> np.ndarray:
-        j = model(q, True)[1]
-        assert j is not None
-        return j
+        return both(q)[1].copy()
 
     th0 = float(np.arccos(np.clip(-l0[2], -1.0, 1.0)))
     ph0 = float(np.arctan2(l0[1], l0[0]))
