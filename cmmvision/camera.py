@@ -181,20 +181,24 @@ class Camera:
         return h[:, :2] / h[:, 2:3]
 
     def undistort_points(
-        self, points_px: Any, *, tol_px: float = 1e-9, max_iter: int = 50
+        self, points_px: Any, *, tol_px: float = 1e-9, max_iter: int = 50,
+        start: Any = None,
     ) -> np.ndarray:
         """Captured pixels -> normalized ideal coordinates, tightly converged.
 
         Newton's method on ``distort(x) = m`` starting from the distortion-free
-        guess; each step uses the exact Jacobian of OpenCV's model.  Points that
-        do not converge to ``tol_px`` (outside the model's monotonic region) come
-        back as NaN.
+        guess (or ``start``); each step uses the exact Jacobian of OpenCV's model.
+        Points that do not converge to ``tol_px`` (outside the model's monotonic
+        region) come back as NaN.
 
         Parameters
         ----------
         points_px : array_like, shape (N, 2), px
         tol_px : float
             Convergence threshold on the re-distorted point, px.
+        start : array_like, shape (N, 2), optional
+            Starting normalized coordinates (e.g. those of nearby points): fewer
+            Newton steps to the same tolerance.
 
         Returns
         -------
@@ -205,6 +209,11 @@ class Camera:
         x = self.ideal_px_to_normalized(m)
         if not self.has_distortion or len(m) == 0:
             return x
+        if start is not None:
+            x0 = np.asarray(start, dtype=np.float64).reshape(-1, 2)
+            if x0.shape != x.shape:
+                raise ValueError(f"start must have shape {x.shape}, got {x0.shape}")
+            x = np.where(np.isfinite(x0), x0, x)
         done = np.zeros(len(m), dtype=bool)
         for _ in range(max_iter):
             f, j = self._distort_with_jacobian(x)
