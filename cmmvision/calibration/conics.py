@@ -84,8 +84,13 @@ def _wrap_half_pi(theta: float) -> float:
 
 # ----------------------------------------------------------------- geometry
 def foot_points(points: np.ndarray, center: np.ndarray, a: float, b: float,
-                theta: float, iterations: int = 12) -> tuple[np.ndarray, np.ndarray]:
+                theta: float, iterations: int = 12,
+                t0: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
     """Nearest points on an ellipse: eccentric anomalies and signed distances.
+
+    Newton's method on the foot-point condition in the eccentric anomaly ``t``,
+    from ``atan2(a y, b x)`` in the ellipse's frame, or from ``t0`` (e.g. the
+    anomalies for a nearby ellipse: fewer steps to the same 1e-13 rad).
 
     Parameters
     ----------
@@ -105,7 +110,7 @@ def foot_points(points: np.ndarray, center: np.ndarray, a: float, b: float,
     """
     q = (points - center) @ _rot(theta)  # local frame: rows are R^T (p - c)
     qx, qy = q[:, 0], q[:, 1]
-    t = np.arctan2(a * qy, b * qx)
+    t = np.arctan2(a * qy, b * qx) if t0 is None else np.array(t0, dtype=np.float64)
     ab = a * a - b * b
     for _ in range(iterations):
         st, ct = np.sin(t), np.cos(t)
@@ -122,10 +127,12 @@ def foot_points(points: np.ndarray, center: np.ndarray, a: float, b: float,
     return t, dist
 
 
-def _residuals_and_jacobian(p: np.ndarray, pts: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Signed orthogonal distances and their Jacobian w.r.t. ``(cx, cy, a, b, theta)``."""
+def _residuals_and_jacobian(p: np.ndarray, pts: np.ndarray, t0: np.ndarray | None = None,
+                            ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Signed orthogonal distances, their Jacobian w.r.t. ``(cx, cy, a, b, theta)``, and
+    the foot points' eccentric anomalies (``t0``: their start, see :func:`foot_points`)."""
     cx, cy, a, b, th = p
-    t, d = foot_points(pts, np.array([cx, cy]), a, b, th)
+    t, d = foot_points(pts, np.array([cx, cy]), a, b, th, t0=t0)
     st, ct = np.sin(t), np.cos(t)
     cth, sth = np.cos(th), np.sin(th)
     nlx, nly = b * ct, a * st
@@ -141,7 +148,7 @@ def _residuals_and_jacobian(p: np.ndarray, pts: np.ndarray) -> tuple[np.ndarray,
     jac[:, 3] = -st * nly
     # dX/dtheta = R' (a cos t, b sin t); n . R' l = n_local . (R^T R') l, R^T R' = [[0,-1],[1,0]]
     jac[:, 4] = -(nlx * (-b * st) + nly * (a * ct))
-    return d, jac
+    return d, jac, t
 
 
 # ------------------------------------------------------------ direct fit
@@ -351,15 +358,20 @@ def _refine(pts: np.ndarray, p0: np.ndarray, tie: str | None, loss: str,
 
     The solver asks for the residuals and then the Jacobian at the same point; both
     come from one foot-point computation (:func:`_residuals_and_jacobian`, kept for
-    the last point asked).
+    the last point asked), whose Newton iteration starts from the foot points of
+    the previous point asked (the ellipses differ little between steps).
     """
     last: dict[bytes, tuple[np.ndarray, np.ndarray]] = {}
+    anomalies: list[np.ndarray] = []
 
     def _residuals_cached(p: np.ndarray, pts_q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         key = p.tobytes()
         if key not in last:
             last.clear()
-            last[key] = _residuals_and_jacobian(p, pts_q)
+            d, j, t = _residuals_and_jacobian(p, pts_q, anomalies[0] if anomalies else None)
+            if np.all(np.isfinite(t)):
+                anomalies[:] = [t]
+            last[key] = (d, j)
         d, j = last[key]
         return d.copy(), j.copy()  # the solver may scale what it gets in place
 

@@ -100,6 +100,9 @@ def as_grey(image: Any) -> np.ndarray:
     if np.issubdtype(arr.dtype, np.integer):
         info = np.iinfo(arr.dtype)
         scale = 1.0 / float(info.max)
+        if arr.ndim == 2 and arr.dtype in (np.uint8, np.uint16):
+            # one pass: the cast and the scaling (the same float32 product)
+            return np.ascontiguousarray(np.multiply(arr, np.float32(scale), dtype=np.float32))
         if arr.dtype in (np.uint8, np.uint16):
             grey = arr.astype(np.float32)
         else:
@@ -226,6 +229,16 @@ class DetectFailure:
     def ok(self) -> bool:
         """Always False."""
         return False
+
+
+def _median_u8(values: np.ndarray) -> float:
+    """``np.median`` of small non-negative integers (0..255), by counting: the same value."""
+    cnt = np.bincount(values.ravel(), minlength=256)
+    n = int(cnt.sum())
+    cum = np.cumsum(cnt)
+    lo = int(np.searchsorted(cum, (n - 1) // 2, side="right"))
+    hi = int(np.searchsorted(cum, n // 2, side="right"))
+    return 0.5 * (lo + hi)
 
 
 def _radial_distance(p: np.ndarray, c: np.ndarray, axes: np.ndarray, angle: float) -> np.ndarray:
@@ -464,8 +477,8 @@ def find_sphere(
     t_otsu, _ = cv2.threshold(u8, 0, 255, cv2.THRESH_BINARY + cv2.THRESH_OTSU)
     # just above the background first (the dark side of a sphere under an oblique lamp
     # is barely brighter than it), then half-way to Otsu's level, Otsu's, and above
-    bg = float(np.median(u8[::4, ::4]))
-    noise = 1.4826 * float(np.median(np.abs(np.diff(u8[::2, ::2].astype(np.float64), axis=1))))
+    bg = _median_u8(u8[::4, ::4])
+    noise = 1.4826 * _median_u8(np.abs(np.diff(u8[::2, ::2].astype(np.int16), axis=1)))
     noise /= np.sqrt(2.0)
     low = bg + max(6.0 * noise, 0.04 * (255.0 - bg), 3.0)
     levels = sorted({round(x, 1) for x in (low, 0.5 * t_otsu, t_otsu,
