@@ -591,7 +591,7 @@ class _PerspectiveSphere:
             frac = np.where(d0 != d1, d0 / (d0 - d1), 1.0)
         s0 = np.where(j == 0, s[0], s[jm] + (s[j] - s[jm]) * frac)
         # unique depths only (the table clips w at 0 outside the silhouette)
-        wu, inv = np.unique(w, return_inverse=True)
+        wu, inv = _unique_depths(w)
         x, y = lines.line_xy(s0[:, None] - wu[None, :])
         cx, cy, cz = (float(v) for v in self.centre)
         c2 = cx * cx + cy * cy + cz * cz
@@ -602,6 +602,19 @@ class _PerspectiveSphere:
         cl = float(self.centre @ light)
         lam = (t * dl - cl) / np.sqrt(np.maximum(t * t - 2.0 * t * b + c2, 1e-300))
         return np.asarray(lam[:, inv.reshape(-1)])
+
+
+_UNIQUE_DEPTHS: dict[bytes, tuple[np.ndarray, np.ndarray]] = {}
+
+
+def _unique_depths(w: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """``np.unique(w, return_inverse=True)``, kept for the depths asked again (the table's)."""
+    key = w.tobytes()
+    if key not in _UNIQUE_DEPTHS:
+        if len(_UNIQUE_DEPTHS) > 8:
+            _UNIQUE_DEPTHS.clear()
+        _UNIQUE_DEPTHS[key] = np.unique(w, return_inverse=True)
+    return _UNIQUE_DEPTHS[key]
 
 
 class _LimbLines:
@@ -623,20 +636,26 @@ class _LimbLines:
         kp = base[:, None, :] + self.knots[None, :, None] * u[:, None, :]
         xy_k = np.asarray(camera.undistort_points(kp.reshape(-1, 2))).reshape(
             k, len(self.knots), 2)
-        self.xk, self.yk = xy_k[..., 0], xy_k[..., 1]
-        self.dxk, self.dyk = np.diff(self.xk, axis=1), np.diff(self.yk, axis=1)
+        # per knot interval: (x, dx, y, dy), one gather per lookup
+        nk = len(self.knots)
+        seg = np.zeros((k, nk, 4))
+        seg[:, :, 0], seg[:, :, 2] = xy_k[..., 0], xy_k[..., 1]
+        seg[:, :-1, 1] = np.diff(xy_k[..., 0], axis=1)
+        seg[:, :-1, 3] = np.diff(xy_k[..., 1], axis=1)
+        self.seg = seg.reshape(-1, 4)
         self.s = np.linspace(-4.0, 4.0, 161)
         xs, ys = self.line_xy(np.broadcast_to(self.s, (k, len(self.s))))
         self.rays_s = _PerspectiveSphere._unit(np.column_stack([xs.ravel(), ys.ravel()]))
 
     def line_xy(self, sv: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Normalised coordinates (x, y) at line positions ``sv`` (K, M), linear interpolation."""
-        pos = np.clip(sv - self.knots[0], 0.0, len(self.knots) - 1.000001)
+        nk = len(self.knots)
+        pos = np.clip(sv - self.knots[0], 0.0, nk - 1.000001)
         i = pos.astype(np.int64)
         f = pos - i
-        rows = np.arange(len(self.dirs))[:, None]
-        return (self.xk[rows, i] + f * self.dxk[rows, i],
-                self.yk[rows, i] + f * self.dyk[rows, i])
+        i += (np.arange(len(self.dirs)) * nk)[:, None]
+        g = self.seg[i]
+        return g[..., 0] + f * g[..., 1], g[..., 2] + f * g[..., 3]
 
 
 @dataclass(frozen=True)
