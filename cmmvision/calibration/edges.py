@@ -918,18 +918,24 @@ def _profile_tables(shade: _Shading, background: float, sigma: float,
                + (-shade.light[2]) * cos_a)
     f = np.where(u[None, :] <= 0, shade.a + shade.b * np.maximum(lam, 0.0) - background, 0.0)
     # the step sits on the node u = 0: half weight there keeps it centred
-    f[:, int(round(-_TAB_U0 / _TAB_DU))] *= 0.5
+    i0 = int(round(-_TAB_U0 / _TAB_DU))
+    f[:, i0] *= 0.5
     half = int(np.ceil(5.0 * sigma / _TAB_DU))
     xk = np.arange(-half, half + 1) * _TAB_DU
     kernel = np.exp(-0.5 * (xk / sigma) ** 2)
     kernel /= kernel.sum()
-    padded = np.concatenate([np.repeat(f[:, :1], half, axis=1), f,
-                             np.repeat(f[:, -1:], half, axis=1)], axis=1)
-    # the 'valid' part of the linear convolution, by real FFTs (what
-    # scipy.signal.fftconvolve computes, without its per-call checks)
-    nfft = sfft.next_fast_len(padded.shape[1] + len(kernel) - 1, real=True)
+    # the profile continued by its end values (``half`` samples each side), blurred:
+    # the 'valid' part of the linear convolution, by real FFTs.  Outside (u > 0) the
+    # profile and its continuation are 0, so only the part up to u = 0 is transformed
+    # (the convolution is 0 past its support)
+    padded = np.concatenate([np.repeat(f[:, :1], half, axis=1), f[:, :i0 + 1]], axis=1)
+    n_full = padded.shape[1] + len(kernel) - 1
+    nfft = sfft.next_fast_len(n_full, real=True)
     spec = sfft.rfft(padded, nfft, axis=1) * sfft.rfft(kernel, nfft)[None, :]
-    tab = sfft.irfft(spec, nfft, axis=1)[:, len(kernel) - 1: padded.shape[1]]
+    full = sfft.irfft(spec, nfft, axis=1)
+    tab = np.zeros((len(f), _TAB_N))
+    m = min(_TAB_N, n_full - (len(kernel) - 1))
+    tab[:, :m] = full[:, len(kernel) - 1: len(kernel) - 1 + m]
     dtab = np.gradient(tab, _TAB_DU, axis=1)
     return tab, dtab
 
