@@ -936,7 +936,7 @@ def _profile_tables(shade: _Shading, background: float, sigma: float,
     tab = np.zeros((len(f), _TAB_N))
     m = min(_TAB_N, n_full - (len(kernel) - 1))
     tab[:, :m] = full[:, len(kernel) - 1: len(kernel) - 1 + m]
-    dtab = np.gradient(tab, _TAB_DU, axis=1)
+    dtab = np.asarray(np.gradient(tab, _TAB_DU, axis=1))
     return tab, dtab
 
 
