@@ -17,14 +17,16 @@ Run:  .venv/bin/python benchmarks/bench_calibration.py [--quick] [--seeds N] [--
    scatter is compared with the Cramer-Rao bound of the cone fit for the
    rendered edge (sigma^2 (J^T J)^-1 with sigma the measured edge-point noise,
    projected to pixels).
-3. Speed: median time to process one image (read, find, edges, fit, centre)
-   on one core, and the wall time of a whole session calibration incl. I/O.
+3. Speed: median CPU time per stage of one image (read, find, edges, fits and
+   centre; 30 images, one core, the machine's load average printed), and the
+   time of a whole session calibration incl. I/O.
 """
 
 from __future__ import annotations
 
 import argparse
 import dataclasses
+import os
 import statistics
 import sys
 import tempfile
@@ -77,7 +79,7 @@ def bench_sessions(presets: list[str], seeds: list[int], groups: int, positions:
             for method in METHODS:
                 meas = _remeasure(base, sess.camera, method, sess.diameter_mm)
                 errs = [np.linalg.norm(m.center.center_px - by[r.name].center_px)
-                        for r, m in zip(sess.rows, meas) if m.ok and r.name in by]
+                        for r, m in zip(sess.rows, meas) if m.center is not None and r.name in by]
                 cal = calibrate_measurements(sess, meas, method)
                 rot, tr = pose_error(cal.cmm2camera, truth.cmm2camera)
                 d = res[preset][method]
@@ -95,7 +97,7 @@ def bench_sessions(presets: list[str], seeds: list[int], groups: int, positions:
                 if method == DEFAULT_METHOD:
                     # the alternative the cone's 3D centres allow: 3D-3D (Kabsch) registration
                     pairs = [(r.cmm_mm, m.center.center_cam_mm) for r, m in zip(sess.rows, meas)
-                             if m.ok and m.center.center_cam_mm is not None]
+                             if m.center is not None and m.center.center_cam_mm is not None]
                     k3 = kabsch(np.array([p[0] for p in pairs]), np.array([p[1] for p in pairs]))
                     rot3, tr3 = pose_error(k3, truth.cmm2camera)
                     d.setdefault("kabsch_rot_urad", []).append(rot3 * 1e6)
@@ -191,53 +193,77 @@ def bench_monte_carlo(presets: list[str], k: int, n_pos: int, tmp: Path,
                   f"{ratio_crb:.2f} |")
 
 
-def bench_speed(tmp: Path, n_images: int) -> None:
-    """Wall time and CPU time (``time.process_time``: robust on a shared, loaded machine)."""
+def bench_speed(tmp: Path, n_images: int, reps: int = 3) -> None:
+    """CPU time (``time.process_time``: robust on a shared, loaded machine) per stage of
+    one image, medians over 30 images (at least), and the time of a whole session.
+
+    Every image is processed ``reps`` times: the first run's times (median over the
+    images), and each image's best run (median over the images: the load-robust
+    figure, as ``timeit`` takes the best of its repeats; other processes on the
+    shared cores slow a run down, never speed it up).  The load average of the
+    machine (``os.getloadavg``, 1 min) is printed before and after.
+    """
     from cmmvision.calibration.pipeline import read_image
 
     folder = tmp / "speed"
-    simulate_session("paper", folder, seed=7, groups=max(1, n_images // 10), positions=10)
+    n_sim = max(n_images, 30)
+    simulate_session("paper", folder, seed=7, groups=max(1, -(-n_sim // 10)), positions=10)
     sess = load_session(folder)
-    stages: dict[str, list[float]] = {k: [] for k in ("read", "find", "edges", "fit", "total")}
+    load0 = os.getloadavg()[0]
+    keys = ("read", "find", "edges", "fit", "process", "total")
+    first: dict[str, list[float]] = {k: [] for k in keys}
+    best: dict[str, list[float]] = {k: [] for k in keys}
     walls = []
-    for r in sess.rows[: min(30, len(sess.rows))]:
-        w0, c0 = time.perf_counter(), time.process_time()
-        img = read_image(r.image)
-        c1 = time.process_time()
-        cand = find_sphere(img)
-        c2 = time.process_time()
-        edges = extract_edges(img, cand, options=EdgeOptions(camera=sess.camera))
-        c3 = time.process_time()
-        estimate_center(edges.points_px, sess.camera, DEFAULT_METHOD,
-                        diameter_mm=sess.diameter_mm)
-        c4 = time.process_time()
-        walls.append(time.perf_counter() - w0)
-        for k, v in zip(("read", "find", "edges", "fit", "total"),
-                        (c1 - c0, c2 - c1, c3 - c2, c4 - c3, c4 - c0)):
-            stages[k].append(v)
+    opts = EdgeOptions(camera=sess.camera)
+    for r in sess.rows[:30]:
+        runs = []
+        for rep in range(reps):
+            w0, c0 = time.perf_counter(), time.process_time()
+            img = read_image(r.image)
+            c1 = time.process_time()
+            cand = find_sphere(img)
+            c2 = time.process_time()
+            edges = extract_edges(img, cand, options=opts)
+            c3 = time.process_time()
+            estimate_center(edges.points_px, sess.camera, DEFAULT_METHOD,
+                            diameter_mm=sess.diameter_mm)
+            c4 = time.process_time()
+            if rep == 0:
+                walls.append(time.perf_counter() - w0)
+            runs.append((c1 - c0, c2 - c1, c3 - c2, c4 - c3, c4 - c1, c4 - c0))
+        for i, k in enumerate(keys):
+            first[k].append(runs[0][i])
+            best[k].append(min(run[i] for run in runs))
+    rows = sess.rows[:n_images]
+    sess_n = dataclasses.replace(sess, rows=rows) if len(rows) < len(sess.rows) else sess
     t0, c0 = time.perf_counter(), time.process_time()
-    calibrate_session(sess, DEFAULT_METHOD)
+    calibrate_session(sess_n, DEFAULT_METHOD)
     wall1, cpu1 = time.perf_counter() - t0, time.process_time() - c0
     t0 = time.perf_counter()
-    calibrate_session(sess, DEFAULT_METHOD, processes=2)
+    calibrate_session(sess_n, DEFAULT_METHOD, processes=2)
     wall2 = time.perf_counter() - t0
-    n = len(sess.rows)
-    print("\n## Speed (1280x1024 images, paper preset; CPU = process time of this process)")
-    print("| measure | value | target | ratio |")
-    print("|---|---|---|---|")
-    for k in ("read", "find", "edges", "fit"):
-        print(f"| one image, {k}, median CPU | {statistics.median(stages[k]) * 1e3:.1f} ms | | |")
-    med = statistics.median(stages["total"]) * 1e3
-    print(f"| one image (read, find, edges, fit, centre), median CPU, 1 process | {med:.1f} ms "
-          f"| 50 ms | {med / 50:.2f} |")
+    load1 = os.getloadavg()[0]
+    n = len(sess_n.rows)
+    print(f"\n## Speed (1280x1024 images, paper preset; CPU = process time of this process, "
+          f"one core; medians over {len(first['total'])} images; load average {load0:.1f} "
+          f"before, {load1:.1f} after, on {os.cpu_count()} cores)")
+    print(f"| measure | first run | best of {reps} | target | ratio (first / best) |")
+    print("|---|---|---|---|---|")
+    names = {"read": "one image, read", "find": "one image, find",
+             "edges": "one image, edges", "fit": "one image, fits and centre",
+             "process": "one image processed (find, edges, fits, centre)",
+             "total": "one image incl. read"}
+    for k in keys:
+        m1, mb = statistics.median(first[k]) * 1e3, statistics.median(best[k]) * 1e3
+        tgt = k in ("process", "total")
+        print(f"| {names[k]}, median CPU | {m1:.1f} ms | {mb:.1f} ms | {'50 ms' if tgt else ''} | "
+              + (f"{m1 / 50:.2f} / {mb / 50:.2f} |" if tgt else "|"))
     medw = statistics.median(walls) * 1e3
-    print(f"| the same, median wall | {medw:.1f} ms | 50 ms | {medw / 50:.2f} |")
-    print(f"| {n}-image session incl. I/O, 1 process, CPU | {cpu1:.2f} s | {n / 10:.0f} s | "
-          f"{cpu1 / (n / 10):.2f} |")
-    print(f"| {n}-image session incl. I/O, 1 process, wall | {wall1:.2f} s | {n / 10:.0f} s | "
-          f"{wall1 / (n / 10):.2f} |")
-    print(f"| {n}-image session incl. I/O, 2 processes, wall | {wall2:.2f} s | {n / 10:.0f} s | "
-          f"{wall2 / (n / 10):.2f} |")
+    print(f"| one image incl. read, median wall | {medw:.1f} ms | | 50 ms | {medw / 50:.2f} |")
+    for label, v in ((f"{n}-image session incl. I/O, 1 process, CPU", cpu1),
+                     (f"{n}-image session incl. I/O, 1 process, wall", wall1),
+                     (f"{n}-image session incl. I/O, 2 processes, wall", wall2)):
+        print(f"| {label} | {v:.2f} s | | {n / 10:.0f} s | {v / (n / 10):.2f} |")
 
 
 def main(argv: list[str] | None = None) -> int:
