@@ -196,9 +196,13 @@ class Camera:
         points_px : array_like, shape (N, 2), px
         tol_px : float
             Convergence threshold on the re-distorted point, px.
-        start : array_like, shape (N, 2), optional
-            Starting normalized coordinates (e.g. those of nearby points): fewer
-            Newton steps to the same tolerance.
+        start : array_like, shape (N, 2), or "opencv", optional
+            Starting normalized coordinates (e.g. those of nearby points), or
+            ``"opencv"``: OpenCV's ``undistortPoints`` (a few fixed-point steps,
+            within about 1e-5 px on mild lenses): fewer Newton steps to the same
+            tolerance.  A start more than 1 px off (or not finite) is replaced by
+            the distortion-free guess, so a poor start costs one step, never the
+            result.
 
         Returns
         -------
@@ -206,19 +210,38 @@ class Camera:
             Normalized coordinates ``(x / z, y / z)``.
         """
         m = _as_px(points_px)
-        x = self.ideal_px_to_normalized(m)
+        x_free = self.ideal_px_to_normalized(m)
+        x = x_free
         if not self.has_distortion or len(m) == 0:
             return x
+        guarded = False
+        if isinstance(start, str):
+            if start != "opencv":
+                raise ValueError(f"start must be an array or 'opencv', got {start!r}")
+            try:
+                start = cv2.undistortPoints(m.reshape(-1, 1, 2), self.matrix,
+                                            self.distortion).reshape(-1, 2)
+            except cv2.error:
+                start = None
         if start is not None:
             x0 = np.asarray(start, dtype=np.float64).reshape(-1, 2)
             if x0.shape != x.shape:
                 raise ValueError(f"start must have shape {x.shape}, got {x0.shape}")
-            x = np.where(np.isfinite(x0), x0, x)
+            x = np.where(np.isfinite(x0), x0, x_free)
+            guarded = True
         done = np.zeros(len(m), dtype=bool)
-        for _ in range(max_iter):
+        # (with a start, one evaluation more: the check of the start itself)
+        for _ in range(max_iter + int(guarded)):
             f, j = self._distort_with_jacobian(x)
             r = f - m
             err = np.hypot(r[:, 0], r[:, 1])
+            if guarded:
+                # a start more than 1 px off: from the distortion-free guess instead
+                guarded = False
+                bad = ~(err <= 1.0)
+                if bad.any():
+                    x = np.where(bad[:, None], x_free, x)
+                    continue
             done = err < tol_px
             if done.all():
                 break

@@ -597,7 +597,8 @@ def _estimate(points_px: Any, camera: Camera, method: str = DEFAULT_METHOD, *,
     if len(pts) < 6:
         return FailedFit(f"{len(pts)} edge points, a fit needs at least 6")
     f = camera.focal_px
-    xy_all = camera.undistort_points(pts)
+    # (Newton from OpenCV's quick undistortion: the same tight result, fewer steps)
+    xy_all = camera.undistort_points(pts, start="opencv")
     good = np.all(np.isfinite(xy_all), axis=1)
     if good.sum() < 6:
         return FailedFit("edge points outside the distortion model's valid region")

@@ -507,13 +507,9 @@ class _PerspectiveSphere:
     @classmethod
     def from_points(cls, pts_px: np.ndarray, camera: Any) -> _PerspectiveSphere | None:
         """From outline points in captured pixels (undistorted, the outline is a conic)."""
-        return cls.from_normalized(np.asarray(camera.undistort_points(pts_px)), camera)
-
-    @classmethod
-    def from_normalized(cls, xy: np.ndarray, camera: Any) -> _PerspectiveSphere | None:
-        """From outline points already undistorted to normalized coordinates (N, 2)."""
         from cmmvision.calibration.conics import direct_conic_fit
 
+        xy = np.asarray(camera.undistort_points(pts_px, start="opencv"))
         xy = xy[np.all(np.isfinite(xy), axis=1)]
         if len(xy) < 6:
             return None
@@ -634,7 +630,7 @@ class _LimbLines:
         u = np.column_stack([np.cos(dirs), np.sin(dirs)])
         self.knots = np.arange(-16.0, 6.0 + 0.5, 1.0)
         kp = base[:, None, :] + self.knots[None, :, None] * u[:, None, :]
-        xy_k = np.asarray(camera.undistort_points(kp.reshape(-1, 2))).reshape(
+        xy_k = np.asarray(camera.undistort_points(kp.reshape(-1, 2), start="opencv")).reshape(
             k, len(self.knots), 2)
         # per knot interval: (x, dx, y, dy), one gather per lookup
         nk = len(self.knots)
@@ -705,18 +701,11 @@ class _ShadingSamples:
         rays = None
         if camera is not None:
             q = np.column_stack([px + origin[0], py + origin[1]])
-            xy = np.asarray(camera.undistort_points(q))
             if blur_px > 0:
-                # the stencil's points start from the sample's undistortion moved by the
-                # 1 px step through the inverse distortion Jacobian there (first order:
-                # one Newton step then meets the tolerance)
-                from cmmvision.calibration.centers import _distortion_jacobian
-
-                steps = np.array([[1.0, 0.0], [-1.0, 0.0], [0.0, 1.0], [0.0, -1.0]])
-                q4 = (q[None, :, :] + steps[:, None, :]).reshape(-1, 2)
-                jinv = np.linalg.inv(_distortion_jacobian(camera, xy))  # d(xy)/d(px)
-                start = (xy[None, :, :] + np.einsum("nij,kj->kni", jinv, steps)).reshape(-1, 2)
-                xy = np.concatenate([xy, np.asarray(camera.undistort_points(q4, start=start))])
+                steps = np.array([[0.0, 0.0], [1.0, 0.0], [-1.0, 0.0], [0.0, 1.0], [0.0, -1.0]])
+                q = (q[None, :, :] + steps[:, None, :]).reshape(-1, 2)
+            # (Newton from OpenCV's quick undistortion: the same tight result, fewer steps)
+            xy = np.asarray(camera.undistort_points(q, start="opencv"))
             rays = _PerspectiveSphere._unit(xy)
         return cls(xn, yn, vals, spread, float(ang), rays, float(blur_px),
                    np.asarray(ax, dtype=np.float64))
@@ -1131,11 +1120,8 @@ def _model_shift(pr: np.ndarray, t: np.ndarray, tpk: np.ndarray, shift0: np.ndar
                  pts: np.ndarray, nrm: np.ndarray, coeffs: np.ndarray, origin: np.ndarray,
                  c: np.ndarray, ax: np.ndarray, ang: float, blur: float, ref_in: float,
                  ref_out: float, tilt_rad: float | None,
-                 camera: Any = None, pts_ideal: np.ndarray | None = None) -> np.ndarray:
+                 camera: Any = None) -> np.ndarray:
     """Per-point silhouette offsets along the normals from the shading-aware edge model.
-
-    ``pts_ideal``: ``pts`` undistorted to ideal pixels (with ``camera``), the start of
-    the undistortion of the silhouette points (a fraction of a pixel away).
 
     The sphere's inside is fitted with a Lambertian + ambient model
     (:func:`_fit_shading`), which predicts the unblurred profile across the limb
@@ -1184,24 +1170,12 @@ def _model_shift(pr: np.ndarray, t: np.ndarray, tpk: np.ndarray, shift0: np.ndar
         return shift0
     lines = _LimbLines(base, dirs, camera) if camera is not None else None
     # with the camera: the silhouette points give the sphere's tangent cone (first from
-    # the pooled correction, then once more from the per-point one); each undistortion
-    # starts from the last one's, moved by the points' shift (ideal pixels, linear)
-    prev_px = pts
-    prev_xy = None
-    if camera is not None and pts_ideal is not None:
-        prev_xy = camera.ideal_px_to_normalized(pts_ideal)
+    # the pooled correction, then once more from the per-point one)
     for _ in range(2 if camera is not None else 1):
         sphere = None
         if camera is not None:
             # pts are the Gaussian edges (at tpk along the normals), shift is from the pixel
-            sil = pts + (shift - tpk)[:, None] * nrm
-            start = None
-            if prev_xy is not None:
-                start = prev_xy + (camera.ideal_px_to_normalized(sil)
-                                   - camera.ideal_px_to_normalized(prev_px))
-            prev_xy = np.asarray(camera.undistort_points(sil, start=start))
-            prev_px = sil
-            sphere = _PerspectiveSphere.from_normalized(prev_xy, camera)
+            sphere = _PerspectiveSphere.from_points(pts + (shift - tpk)[:, None] * nrm, camera)
         shade = _fit_shading(samples, tilt_rad, sphere)
         if shade is None:
             break
@@ -1451,7 +1425,7 @@ def _extract(grey: np.ndarray, cand: SphereCandidate, band_cand: SphereCandidate
     cam = opt.camera
     sub_f = sub
     if cam is not None:
-        sub_f = np.asarray(cam.undistort_to_ideal_px(sub), dtype=np.float64)
+        sub_f = np.asarray(cam.undistort_to_ideal_px(sub, start="opencv"), dtype=np.float64)
         fin = np.all(np.isfinite(sub_f), axis=1)
         ok &= fin
         sub_f = np.where(fin[:, None], sub_f, sub)
@@ -1595,8 +1569,7 @@ def _extract(grey: np.ndarray, cand: SphereCandidate, band_cand: SphereCandidate
                 tilt = float(np.arctan(np.sqrt(ax_sil[0] * ax_sil[1]) / focal))
             shift = _model_shift(pr, t, tpk[keep_idx], shift, sub[keep_idx], nrm[keep_idx],
                                  coeffs, origin, c1, ax_sil, ang1, blur, ref_in, ref_out,
-                                 tilt, opt.camera,
-                                 sub_f[keep_idx] if opt.camera is not None else None)
+                                 tilt, opt.camera)
         shift = shift + blur ** 2 / (2.0 * rc[keep_idx])
     pts_out = p[keep_idx] + shift[:, None] * nrm[keep_idx]
     amp_k = np.clip(amp[keep_idx] / max(med_amp, 1e-12), 0.0, 1.0)

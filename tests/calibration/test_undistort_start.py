@@ -17,12 +17,13 @@ def test_start_gives_the_same_tight_undistortion(request, cam_name):
     keep = np.all(np.isfinite(plain), axis=1)
     assert keep.sum() > 300
     pts, plain = pts[keep], plain[keep]
-    # starts of several qualities: exact, nearby (a point 1 px away), farther (10 px),
-    # and NaN (falls back to the distortion-free guess)
+    # starts of several qualities: exact, nearby (a point 1 px away), farther (10 px,
+    # replaced by the distortion-free guess: more than 1 px off), NaN (the same),
+    # and OpenCV's quick undistortion
     near = cam.undistort_points(pts + np.array([1.0, -1.0]))
     far = cam.undistort_points(pts + np.array([-10.0, 10.0]))
     nan = np.full_like(plain, np.nan)
-    for start in (plain, near, far, nan):
+    for start in (plain, near, far, nan, "opencv"):
         got = cam.undistort_points(pts, start=start)
         assert np.all(np.isfinite(got))
         # both meet the 1e-9 px tolerance on the re-distorted point
@@ -44,3 +45,21 @@ def test_start_is_where_newton_begins(wide_camera):
                                exact, atol=1e-12, rtol=0)
     cold = wide_camera.undistort_points(pts, max_iter=1)
     assert np.isnan(cold[0]).all() and np.isnan(cold[2]).all()
+
+
+@pytest.mark.parametrize("cam_name", ["paper_camera", "wide_camera"])
+def test_opencv_start_keeps_the_valid_region(request, cam_name):
+    """Beyond the image too: the points that do not converge are the same."""
+    cam = request.getfixturevalue(cam_name)
+    g = np.stack(np.meshgrid(np.linspace(-20, 1299, 67), np.linspace(-20, 1043, 55)),
+                 -1).reshape(-1, 2)
+    plain = cam.undistort_points(g)
+    fast = cam.undistort_points(g, start="opencv")
+    ok = np.all(np.isfinite(plain), axis=1)
+    np.testing.assert_array_equal(np.all(np.isfinite(fast), axis=1), ok)
+    np.testing.assert_allclose(fast[ok], plain[ok], atol=1e-11, rtol=0)
+
+
+def test_unknown_start_name_is_refused(paper_camera):
+    with pytest.raises(ValueError, match="'opencv'"):
+        paper_camera.undistort_points(np.zeros((3, 2)) + 500.0, start="cv")
