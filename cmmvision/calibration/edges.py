@@ -1215,7 +1215,13 @@ def extract_edges(
         For an unusable image array (empty, wrong shape or dtype, NaN).
     """
     opt = options if options is not None else EdgeOptions()
-    grey = as_grey(image)
+    arr = np.asarray(image) if image is not None else None
+    grey: np.ndarray | _GreyRegions
+    if (candidate is not None and arr is not None and arr.ndim == 2
+            and arr.dtype in (np.uint8, np.uint16) and min(arr.shape) >= 8):
+        grey = _GreyRegions(arr)  # only the regions searched are converted
+    else:
+        grey = as_grey(image)
     cand = find_sphere(grey) if candidate is None else candidate
     if not isinstance(cand, SphereCandidate):
         reason = cand.reason if isinstance(cand, DetectFailure) else "no sphere candidate"
@@ -1263,7 +1269,20 @@ def _predicted_outline(points_px: np.ndarray, camera: Any) -> np.ndarray | None:
     return out if np.all(np.isfinite(out)) else None
 
 
-def _extract(grey: np.ndarray, cand: SphereCandidate, band_cand: SphereCandidate,
+class _GreyRegions:
+    """An 8- or 16-bit grey image seen as :func:`as_grey`'s float image, converted only
+    where it is sliced: the edge search reads regions around the outline (the same
+    values as converting the whole frame, without converting it)."""
+
+    def __init__(self, arr: np.ndarray) -> None:
+        self.arr = arr
+        self.shape = arr.shape
+
+    def __getitem__(self, index: Any) -> np.ndarray:
+        return as_grey(self.arr[index])
+
+
+def _extract(grey: np.ndarray | _GreyRegions, cand: SphereCandidate, band_cand: SphereCandidate,
              opt: EdgeOptions, passes_left: int,
              guide: np.ndarray | None = None) -> EdgeResult:
     """:func:`extract_edges` with the band around ``band_cand`` (or ``guide``).
