@@ -81,12 +81,15 @@ Stages (all vectorised over the edge points; no Python loop per pixel)
 
 from __future__ import annotations
 
+import inspect
+import math
 from dataclasses import dataclass, field
 from typing import Any
 
 import cv2
 import numpy as np
-from scipy import ndimage, optimize, signal, special
+from scipy import fft as sfft
+from scipy import ndimage, optimize, special
 
 from cmmvision.calibration.detect import (
     DetectFailure,
@@ -336,15 +339,30 @@ def _ransac_ellipse(p: np.ndarray, tol: float, rng: np.random.Generator,
 
 
 def _fourier_design(phi: np.ndarray, order: int) -> np.ndarray:
-    cols = [np.ones_like(phi)]
-    for k in range(1, order + 1):
-        cols += [np.cos(k * phi), np.sin(k * phi)]
-    return np.stack(cols, axis=1)
+    """Columns ``1, cos(k phi), sin(k phi)`` for k = 1..order, shape (N, 2 order + 1).
+
+    The harmonics by the angle-addition recurrence (one cos and one sin per point).
+    """
+    out = np.empty((len(phi), 2 * order + 1))
+    out[:, 0] = 1.0
+    if order == 0:
+        return out
+    c1, s1 = np.cos(phi), np.sin(phi)
+    out[:, 1], out[:, 2] = c1, s1
+    for k in range(2, order + 1):
+        ck, sk = out[:, 2 * k - 3], out[:, 2 * k - 2]
+        out[:, 2 * k - 1] = ck * c1 - sk * s1
+        out[:, 2 * k] = sk * c1 + ck * s1
+    return out
 
 
 def _fourier_fit(values: np.ndarray, phi: np.ndarray, order: int,
                  mask: np.ndarray) -> tuple[np.ndarray, int, float]:
     """Huber-IRLS Fourier series in the angle ``phi`` fitted to ``values[mask]``.
+
+    Each reweighted least-squares step solves the normal equations
+    ``D^T W D c = D^T W r`` (a small, well-conditioned system: the harmonics are
+    nearly orthogonal over the outline; SVD least squares if it is singular).
 
     Returns
     -------
@@ -361,8 +379,12 @@ def _fourier_fit(values: np.ndarray, phi: np.ndarray, order: int,
     coef = np.zeros(design.shape[1])
     sigma = 1.0
     for _ in range(4):
-        sw = np.sqrt(w)
-        coef = np.linalg.lstsq(design * sw[:, None], r * sw, rcond=None)[0]
+        dw = design * w[:, None]
+        try:
+            coef = np.linalg.solve(dw.T @ design, dw.T @ r)
+        except np.linalg.LinAlgError:
+            sw = np.sqrt(w)
+            coef = np.linalg.lstsq(design * sw[:, None], r * sw, rcond=None)[0]
         e = r - design @ coef
         sigma = 1.4826 * float(np.median(np.abs(e))) + 1e-6
         w = np.minimum(1.0, 1.5 * sigma / np.maximum(np.abs(e), 1e-12))
@@ -487,7 +509,7 @@ class _PerspectiveSphere:
         """From outline points in captured pixels (undistorted, the outline is a conic)."""
         from cmmvision.calibration.conics import direct_conic_fit
 
-        xy = np.asarray(camera.undistort_points(pts_px))
+        xy = np.asarray(camera.undistort_points(pts_px, start="opencv"))
         xy = xy[np.all(np.isfinite(xy), axis=1)]
         if len(xy) < 6:
             return None
@@ -542,40 +564,20 @@ class _PerspectiveSphere:
         """
         return self._normals_of_rays(self.rays(pts_px))
 
-    def limb_lambert(self, base: np.ndarray, dirs: np.ndarray, w: np.ndarray,
-                     light: np.ndarray,
-                     cache: dict[str, np.ndarray] | None = None) -> np.ndarray:
+    def limb_lambert(self, lines: _LimbLines, w: np.ndarray, light: np.ndarray) -> np.ndarray:
         """``n . l`` at depths ``w`` (px, 0..12) inside this sphere's silhouette, (K, len(w)).
 
-        Along the line through ``base[k]`` in the outward image direction ``dirs[k]``
-        the silhouette is where the ray becomes tangent (the discriminant's root,
-        found by sampling and linear interpolation); depth ``w`` is measured from it.
-        The lines are undistorted exactly every 1 px and interpolated linearly in
-        between (the lens model is smooth: errors far below 1e-6 px).  ``cache``
-        keeps those knots between calls with the same lines.
+        Along the line ``k`` of ``lines`` (through ``base[k]`` in the outward image
+        direction ``dirs[k]``) the silhouette is where the ray becomes tangent (the
+        discriminant's root, found on the lines' 161 samples and interpolated
+        linearly); depth ``w`` is measured from it.  With the unit ray ``d`` at depth
+        ``w``, ``b = d . C`` and ``t = b - sqrt(b^2 - |C|^2 + 1)`` (clamped to the limb
+        for a ray that misses), the normal is ``n = (t d - C) / |t d - C|`` with
+        ``|t d - C|^2 = t^2 - 2 t b + |C|^2``, so ``n . l`` needs no 3-vector per ray.
         """
-        k = len(base)
-        u = np.column_stack([np.cos(dirs), np.sin(dirs)])
-        knots = np.arange(-16.0, 6.0 + 0.5, 1.0)
-        kp = base[:, None, :] + knots[None, :, None] * u[:, None, :]
-        xy_k = cache.get("knots") if cache is not None else None
-        if xy_k is None or xy_k.shape != (k, len(knots), 2):
-            xy_k = np.asarray(self.camera.undistort_points(kp.reshape(-1, 2))).reshape(
-                k, len(knots), 2)
-            if cache is not None:
-                cache["knots"] = xy_k
-
-        def line_xy(sv: np.ndarray) -> np.ndarray:
-            """Normalised coordinates at line positions sv (K, M) by linear interpolation."""
-            pos = np.clip(sv - knots[0], 0.0, len(knots) - 1.000001)
-            i = pos.astype(np.int64)
-            f = (pos - i)[..., None]
-            rows = np.arange(k)[:, None]
-            return np.asarray(xy_k[rows, i] * (1.0 - f) + xy_k[rows, i + 1] * f)
-
-        s = np.linspace(-4.0, 4.0, 161)
-        disc = self._disc(self._unit(line_xy(np.broadcast_to(s, (k, len(s))))
-                                     .reshape(-1, 2))).reshape(k, len(s))
+        k = len(lines.dirs)
+        s = lines.s
+        disc = self._disc(lines.rays_s).reshape(k, len(s))
         out = disc <= 0
         j = np.where(out.any(axis=1), np.argmax(out, axis=1), len(s) - 1)
         jm = np.maximum(j - 1, 0)
@@ -585,72 +587,167 @@ class _PerspectiveSphere:
             frac = np.where(d0 != d1, d0 / (d0 - d1), 1.0)
         s0 = np.where(j == 0, s[0], s[jm] + (s[j] - s[jm]) * frac)
         # unique depths only (the table clips w at 0 outside the silhouette)
-        wu, inv = np.unique(w, return_inverse=True)
-        xy = line_xy(s0[:, None] - wu[None, :])
-        n = self._normals_of_rays(self._unit(xy.reshape(-1, 2)))
-        lam = (n @ light).reshape(k, len(wu))
+        wu, inv = _unique_depths(w)
+        x, y = lines.line_xy(s0[:, None] - wu[None, :])
+        cx, cy, cz = (float(v) for v in self.centre)
+        c2 = cx * cx + cy * cy + cz * cz
+        inv_n = 1.0 / np.sqrt(x * x + y * y + 1.0)
+        b = (x * cx + y * cy + cz) * inv_n
+        t = b - np.sqrt(np.clip(b * b - c2 + 1.0, 0.0, None))
+        dl = (x * float(light[0]) + y * float(light[1]) + float(light[2])) * inv_n
+        cl = float(self.centre @ light)
+        lam = (t * dl - cl) / np.sqrt(np.maximum(t * t - 2.0 * t * b + c2, 1e-300))
         return np.asarray(lam[:, inv.reshape(-1)])
 
 
-def _fit_shading(coeffs: np.ndarray, origin: np.ndarray, c: np.ndarray, ax: np.ndarray,
-                 ang: float, seen_dirs: np.ndarray,
-                 tilt_rad: float | None = None, rho_max: float = 0.85,
-                 sphere: _PerspectiveSphere | None = None,
-                 blur_px: float = 0.0,
-                 ray_cache: dict[str, np.ndarray] | None = None) -> _Shading | None:
-    """Fit :class:`_Shading` to the grey levels inside the outline.
+_UNIQUE_DEPTHS: dict[bytes, tuple[np.ndarray, np.ndarray]] = {}
+
+
+def _unique_depths(w: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """``np.unique(w, return_inverse=True)``, kept for the depths asked again (the table's)."""
+    key = w.tobytes()
+    if key not in _UNIQUE_DEPTHS:
+        if len(_UNIQUE_DEPTHS) > 8:
+            _UNIQUE_DEPTHS.clear()
+        _UNIQUE_DEPTHS[key] = np.unique(w, return_inverse=True)
+    return _UNIQUE_DEPTHS[key]
+
+
+class _LimbLines:
+    """The lines across the limb of :meth:`_PerspectiveSphere.limb_lambert`, per image.
+
+    Line ``k`` runs through ``base[k]`` (captured px) in the outward image
+    direction ``dirs[k]``; it is undistorted exactly every 1 px from 16 px inside
+    to 6 px outside and interpolated linearly in between (the lens model is
+    smooth: errors far below 1e-6 px).  The unit rays of its 161 samples
+    ``s = -4 .. 4`` px (where the silhouette is searched) are kept too: none of
+    this depends on the sphere, so the two passes of the shading model share it.
+    """
+
+    def __init__(self, base: np.ndarray, dirs: np.ndarray, camera: Any) -> None:
+        self.dirs = dirs
+        k = len(base)
+        u = np.column_stack([np.cos(dirs), np.sin(dirs)])
+        self.knots = np.arange(-16.0, 6.0 + 0.5, 1.0)
+        kp = base[:, None, :] + self.knots[None, :, None] * u[:, None, :]
+        xy_k = np.asarray(camera.undistort_points(kp.reshape(-1, 2), start="opencv")).reshape(
+            k, len(self.knots), 2)
+        # per knot interval: (x, dx, y, dy), one gather per lookup
+        nk = len(self.knots)
+        seg = np.zeros((k, nk, 4))
+        seg[:, :, 0], seg[:, :, 2] = xy_k[..., 0], xy_k[..., 1]
+        seg[:, :-1, 1] = np.diff(xy_k[..., 0], axis=1)
+        seg[:, :-1, 3] = np.diff(xy_k[..., 1], axis=1)
+        self.seg = seg.reshape(-1, 4)
+        self.s = np.linspace(-4.0, 4.0, 161)
+        xs, ys = self.line_xy(np.broadcast_to(self.s, (k, len(self.s))))
+        self.rays_s = _PerspectiveSphere._unit(np.column_stack([xs.ravel(), ys.ravel()]))
+
+    def line_xy(self, sv: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Normalised coordinates (x, y) at line positions ``sv`` (K, M), linear interpolation."""
+        nk = len(self.knots)
+        pos = np.clip(sv - self.knots[0], 0.0, nk - 1.000001)
+        i = pos.astype(np.int64)
+        f = pos - i
+        i += (np.arange(len(self.dirs)) * nk)[:, None]
+        g = self.seg[i]
+        return g[..., 0] + f * g[..., 1], g[..., 2] + f * g[..., 3]
+
+
+@dataclass(frozen=True)
+class _ShadingSamples:
+    """The grey levels inside the outline that :func:`_fit_shading` fits (one image).
+
+    A polar grid (normalised radius 0.1 to ``rho_max``, kept 3 PSF widths inside
+    the outline so the blur of the steep limb does not enter) in the directions
+    where the outline is seen; ``xn, yn`` normalised ellipse coordinates, ``vals``
+    the grey levels (cubic spline), ``spread`` their 5-95 % range, ``rays`` the
+    unit viewing rays of the samples (with a camera: the exact perspective normals
+    of every sphere the passes try are then cheap), ``ax`` the outline's semi-axes
+    (px) and ``blur_px`` the PSF width.
+    """
+
+    xn: np.ndarray
+    yn: np.ndarray
+    vals: np.ndarray
+    spread: float
+    ang: float
+    rays: np.ndarray | None
+    blur_px: float = 0.0
+    ax: np.ndarray = field(default_factory=lambda: np.ones(2))
+
+    @classmethod
+    def take(cls, coeffs: np.ndarray, origin: np.ndarray, c: np.ndarray, ax: np.ndarray,
+             ang: float, seen_dirs: np.ndarray, rho_max: float = 0.85,
+             camera: Any = None, blur_px: float = 0.0) -> _ShadingSamples | None:
+        """Sample the inside; None when the outline is seen in fewer than 12 of 48 directions.
+
+        With ``camera`` and ``blur_px > 0`` the rays are those of the 5-point stencil
+        (the sample, then 1 px right, left, down, up), shape (5 N, 3).
+        """
+        rho = np.linspace(0.1, max(0.3, min(0.85, rho_max)), 10)
+        psi = (np.arange(48) + 0.5) * (2 * np.pi / 48)
+        psi = psi[seen_dirs]
+        if len(psi) < 12:
+            return None
+        rr, pp = np.meshgrid(rho, psi)
+        xn, yn = (rr * np.cos(pp)).ravel(), (rr * np.sin(pp)).ravel()
+        cs, sn = np.cos(ang), np.sin(ang)
+        px = c[0] + cs * ax[0] * xn - sn * ax[1] * yn - origin[0]
+        py = c[1] + sn * ax[0] * xn + cs * ax[1] * yn - origin[1]
+        vals = ndimage.map_coordinates(coeffs, [py, px], order=3, mode="nearest",
+                                       prefilter=False)
+        spread = float(np.percentile(vals, 95) - np.percentile(vals, 5)) + 1e-6
+        rays = None
+        if camera is not None:
+            q = np.column_stack([px + origin[0], py + origin[1]])
+            if blur_px > 0:
+                steps = np.array([[0.0, 0.0], [1.0, 0.0], [-1.0, 0.0], [0.0, 1.0], [0.0, -1.0]])
+                q = (q[None, :, :] + steps[:, None, :]).reshape(-1, 2)
+            # (Newton from OpenCV's quick undistortion: the same tight result, fewer steps)
+            xy = np.asarray(camera.undistort_points(q, start="opencv"))
+            rays = _PerspectiveSphere._unit(xy)
+        return cls(xn, yn, vals, spread, float(ang), rays, float(blur_px),
+                   np.asarray(ax, dtype=np.float64))
+
+
+def _fit_shading(samples: _ShadingSamples, tilt_rad: float | None = None,
+                 sphere: _PerspectiveSphere | None = None) -> _Shading | None:
+    """Fit :class:`_Shading` to the grey levels inside the outline (``samples``).
 
     ``tilt_rad`` (the sphere's angular radius) fixes the limb tilt; None fits it.
     ``sphere``: the exact perspective normals of every sample instead (the tilt
-    is then unused).  ``blur_px``: with ``sphere`` (or a known ``tilt_rad``: the
-    disc's normals), the image's PSF width (px):
-    the samples are blurred shading, and a Gaussian blur of ``sigma`` adds
-    ``sigma^2 / 2`` times the image Laplacian to a smooth field, so the model's
-    normals are ``n + sigma^2 / 2 * lap(n)`` (the shading is linear in ``n``
-    where lit; the Laplacian by central differences 1 px apart).  Without it
-    the shading falls faster toward the limb than the model (for a 46 px
-    sphere at a 0.75 px PSF the fit's ambient came out 0.01 low, which moved
-    the modelled edge outward by 0.05 px where the limb is dark).  ``ray_cache``:
-    a dict keeping the samples' rays between calls on the same outline (the
-    undistortion is most of the cost; only the sphere changes between passes).
+    is then unused; needs ``samples.rays``).  With ``samples.blur_px``, the
+    image's PSF width (px), and ``sphere`` (or a known ``tilt_rad``: the disc's
+    normals): the samples are blurred shading, and a Gaussian blur
+    of ``sigma`` adds ``sigma^2 / 2`` times the image Laplacian to a smooth field,
+    so the model's normals are ``n + sigma^2 / 2 * lap(n)`` (the shading is linear
+    in ``n`` where lit; the Laplacian by central differences 1 px apart, from the
+    rays of the 5-point stencil).  Without it the shading falls faster toward the
+    limb than the model (for a 46 px sphere at a 0.75 px PSF the fit's ambient
+    came out 0.01 low, which moved the modelled edge outward by 0.05 px where the
+    limb is dark).
 
-    Samples on a polar grid (normalised radius 0.1 to ``rho_max``, kept 3 PSF
-    widths inside the outline so the blur of the steep limb does not enter) in
-    the directions where the outline is seen (``seen_dirs``: 48 booleans), so an
+    The samples (:class:`_ShadingSamples`) lie where the outline is seen, so an
     occluder is mostly avoided; a linear start (no clipping), then
     Levenberg-Marquardt with the analytic Jacobian, trimmed twice at 3 robust
     sigma (an occluder, clutter, a highlight).
     """
-    rho = np.linspace(0.1, max(0.3, min(0.85, rho_max)), 10)
-    psi = (np.arange(48) + 0.5) * (2 * np.pi / 48)
-    psi = psi[seen_dirs]
-    if len(psi) < 12:
-        return None
-    rr, pp = np.meshgrid(rho, psi)
-    xn, yn = (rr * np.cos(pp)).ravel(), (rr * np.sin(pp)).ravel()
+    xn, yn, vals, ang = samples.xn, samples.yn, samples.vals, samples.ang
     cs, sn = np.cos(ang), np.sin(ang)
-    px = c[0] + cs * ax[0] * xn - sn * ax[1] * yn - origin[0]
-    py = c[1] + sn * ax[0] * xn + cs * ax[1] * yn - origin[1]
-    vals = ndimage.map_coordinates(coeffs, [py, px], order=3, mode="nearest", prefilter=False)
     normals = _disc_normals(xn, yn, ang)
     exact_n = None
-    if sphere is not None:
-        q = np.column_stack([px + origin[0], py + origin[1]])
-        if blur_px > 0:
-            steps = np.array([[0.0, 0.0], [1.0, 0.0], [-1.0, 0.0], [0.0, 1.0], [0.0, -1.0]])
-            rays5 = ray_cache.get("rays5") if ray_cache is not None else None
-            if rays5 is None or len(rays5) != 5 * len(q):
-                rays5 = sphere.rays((q[None, :, :] + steps[:, None, :]).reshape(-1, 2))
-                if ray_cache is not None:
-                    ray_cache["rays5"] = rays5
-            n5 = sphere._normals_of_rays(rays5).reshape(5, len(q), 3)
-            exact_n = n5[0] + 0.5 * blur_px ** 2 * (n5[1:].sum(axis=0) - 4.0 * n5[0])
+    if sphere is not None and samples.rays is not None:
+        if samples.blur_px > 0:
+            n5 = sphere._normals_of_rays(samples.rays).reshape(5, len(vals), 3)
+            exact_n = n5[0] + 0.5 * samples.blur_px ** 2 * (n5[1:].sum(axis=0) - 4.0 * n5[0])
         else:
-            exact_n = sphere.normals(q)
+            exact_n = sphere._normals_of_rays(samples.rays)
         normals = exact_n
-    elif blur_px > 0 and tilt_rad is not None:
+    elif samples.blur_px > 0 and tilt_rad is not None:
         # the same blur term for the orthographic disc's normals (the limb leaning by
         # the known tilt), from the samples' image offsets moved by 1 px
+        ax, blur_px = samples.ax, samples.blur_px
         big_x = cs * ax[0] * xn - sn * ax[1] * yn
         big_y = sn * ax[0] * xn + cs * ax[1] * yn
         nd = [_disc_normals((cs * (big_x + dx) + sn * (big_y + dy)) / ax[0],
@@ -664,7 +761,7 @@ def _fit_shading(coeffs: np.ndarray, origin: np.ndarray, c: np.ndarray, ax: np.n
     if not np.linalg.norm(m) > 0:
         return None
     l0 = m / np.linalg.norm(m)
-    spread = float(np.percentile(vals, 95) - np.percentile(vals, 5)) + 1e-6
+    spread = samples.spread
 
     use = np.ones(len(vals), dtype=bool)
 
@@ -684,17 +781,30 @@ def _fit_shading(coeffs: np.ndarray, origin: np.ndarray, c: np.ndarray, ax: np.n
     rn = np.sqrt(np.maximum(r2_all, 1e-24))
     dx_all = (cs * xn - sn * yn) / rn
     dy_all = (sn * xn + cs * yn) / rn
+    if exact_n is not None:
+        # exact normals: write n = (sa dxu, sa dyu, -ca) with the sample's own values
+        sa_all = np.hypot(exact_n[:, 0], exact_n[:, 1])
+        ca_all = -exact_n[:, 2]
+        dx_all = np.where(sa_all > 0, exact_n[:, 0] / np.maximum(sa_all, 1e-300), 0.0)
+        dy_all = np.where(sa_all > 0, exact_n[:, 1] / np.maximum(sa_all, 1e-300), 0.0)
+
+    # the samples in use (refreshed after each trim)
+    cur: dict[str, np.ndarray] = {}
+    last: dict[bytes, tuple[np.ndarray, np.ndarray]] = {}
+
+    def select() -> None:
+        last.clear()
+        cur.update(r2=r2_all[use], dxu=dx_all[use], dyu=dy_all[use], vals=vals[use])
+        if exact_n is not None:
+            cur.update(sa=sa_all[use], ca=ca_all[use])
+
+    select()
 
     def model(q: np.ndarray, want_jac: bool) -> tuple[np.ndarray, np.ndarray | None]:
         a_q, b_q, light, tilt = unpack(q)
-        r2, dxu, dyu = r2_all[use], dx_all[use], dy_all[use]
+        r2, dxu, dyu = cur["r2"], cur["dxu"], cur["dyu"]
         if exact_n is not None:
-            # exact normals: write n = (sa dxu, sa dyu, -ca) with the sample's own values
-            nn = exact_n[use]
-            sa = np.hypot(nn[:, 0], nn[:, 1])
-            ca = -nn[:, 2]
-            dxu = np.where(sa > 0, nn[:, 0] / np.maximum(sa, 1e-300), 0.0)
-            dyu = np.where(sa > 0, nn[:, 1] / np.maximum(sa, 1e-300), 0.0)
+            sa, ca = cur["sa"], cur["ca"]
             root = np.ones_like(sa)
             k = 0.0
         else:
@@ -704,7 +814,7 @@ def _fit_shading(coeffs: np.ndarray, origin: np.ndarray, c: np.ndarray, ax: np.n
             sa = np.sqrt(np.clip(1.0 - ca * ca, 0.0, 1.0))
         lam = sa * (dxu * light[0] + dyu * light[1]) - ca * light[2]
         lit = lam > 0
-        f = (a_q + b_q * np.where(lit, lam, 0.0) - vals[use]) / spread
+        f = (a_q + b_q * np.where(lit, lam, 0.0) - cur["vals"]) / spread
         if not want_jac:
             return f, None
         th, ph = q[2], q[3]
@@ -723,13 +833,23 @@ def _fit_shading(coeffs: np.ndarray, origin: np.ndarray, c: np.ndarray, ax: np.n
             cols.append(gb * dlam * dk_dz)
         return f, np.stack(cols, axis=1)
 
+    # the solver asks for the residuals, then the Jacobian at the same point: both
+    # from one evaluation (forgotten when the samples in use change, see select)
+
+    def both(q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        key = q.tobytes()
+        if key not in last:
+            f, j = model(q, True)
+            assert j is not None
+            last.clear()
+            last[key] = (f, j)
+        return last[key]
+
     def fun(q: np.ndarray) -> np.ndarray:
-        return model(q, False)[0]
+        return both(q)[0].copy()
 
     def jac(q: np.ndarray) -> np.ndarray:
-        j = model(q, True)[1]
-        assert j is not None
-        return j
+        return both(q)[1].copy()
 
     th0 = float(np.arccos(np.clip(-l0[2], -1.0, 1.0)))
     ph0 = float(np.arctan2(l0[1], l0[0]))
@@ -744,6 +864,7 @@ def _fit_shading(coeffs: np.ndarray, origin: np.ndarray, c: np.ndarray, ax: np.n
             if keep.all() or keep.sum() < 40:
                 break
             use[np.nonzero(use)[0][~keep]] = False
+            select()
             res = optimize.least_squares(fun, res.x, jac=jac, method="lm", max_nfev=100)
     except ValueError:
         return None
@@ -763,8 +884,7 @@ _TAB_U0, _TAB_DU, _TAB_N = -10.0, 0.02, 1001
 
 def _profile_tables(shade: _Shading, background: float, sigma: float,
                     radii: np.ndarray, dirs: np.ndarray,
-                    base_px: np.ndarray | None = None,
-                    cache: dict[str, np.ndarray] | None = None) -> tuple[np.ndarray, np.ndarray]:
+                    lines: _LimbLines | None = None) -> tuple[np.ndarray, np.ndarray]:
     """Blurred edge profiles ``P_k(u)`` (u outward from the silhouette, px) per direction.
 
     For each sector ``k`` (outward image direction ``dirs[k]``, rad; the outline's
@@ -772,13 +892,12 @@ def _profile_tables(shade: _Shading, background: float, sigma: float,
     (normalised radius ``1 - w / R_k``) minus ``background``, the outside 0;
     convolved with the Gaussian PSF.  Returns the table (K, _TAB_N) on the grid
     ``_TAB_U0 + i _TAB_DU`` and its derivative in u.  With ``shade.sphere`` (exact
-    perspective normals) the sector's profile is that of the outline point
-    ``base_px[k]`` of the ellipse whose outward normal is ``dirs[k]``.
+    perspective normals) the sector's profile is that of ``lines`` (the line across
+    the limb through the outline point whose outward normal is ``dirs[k]``).
     """
     u = _TAB_U0 + _TAB_DU * np.arange(_TAB_N)
-    if shade.sphere is not None and base_px is not None:
-        lam = shade.sphere.limb_lambert(base_px, dirs, np.clip(-u, 0.0, None), shade.light,
-                                        cache)
+    if shade.sphere is not None and lines is not None:
+        lam = shade.sphere.limb_lambert(lines, np.clip(-u, 0.0, None), shade.light)
     else:
         w = np.clip(-u[None, :], 0.0, None)
         rho = np.clip(1.0 - w / radii[:, None], 0.0, 1.0)
@@ -788,33 +907,82 @@ def _profile_tables(shade: _Shading, background: float, sigma: float,
                + (-shade.light[2]) * cos_a)
     f = np.where(u[None, :] <= 0, shade.a + shade.b * np.maximum(lam, 0.0) - background, 0.0)
     # the step sits on the node u = 0: half weight there keeps it centred
-    f[:, int(round(-_TAB_U0 / _TAB_DU))] *= 0.5
+    i0 = int(round(-_TAB_U0 / _TAB_DU))
+    f[:, i0] *= 0.5
     half = int(np.ceil(5.0 * sigma / _TAB_DU))
     xk = np.arange(-half, half + 1) * _TAB_DU
     kernel = np.exp(-0.5 * (xk / sigma) ** 2)
     kernel /= kernel.sum()
-    padded = np.concatenate([np.repeat(f[:, :1], half, axis=1), f,
-                             np.repeat(f[:, -1:], half, axis=1)], axis=1)
-    tab = signal.fftconvolve(padded, kernel[None, :], mode="valid", axes=1)
-    dtab = np.gradient(tab, _TAB_DU, axis=1)
+    # the profile continued by its end values (``half`` samples each side), blurred:
+    # the 'valid' part of the linear convolution, by real FFTs.  Outside (u > 0) the
+    # profile and its continuation are 0, so only the part up to u = 0 is transformed
+    # (the convolution is 0 past its support)
+    padded = np.concatenate([np.repeat(f[:, :1], half, axis=1), f[:, :i0 + 1]], axis=1)
+    n_full = padded.shape[1] + len(kernel) - 1
+    nfft = sfft.next_fast_len(n_full, real=True)
+    spec = sfft.rfft(padded, nfft, axis=1) * sfft.rfft(kernel, nfft)[None, :]
+    full = sfft.irfft(spec, nfft, axis=1)
+    tab = np.zeros((len(f), _TAB_N))
+    m = min(_TAB_N, n_full - (len(kernel) - 1))
+    tab[:, :m] = full[:, len(kernel) - 1: len(kernel) - 1 + m]
+    dtab = np.asarray(np.gradient(tab, _TAB_DU, axis=1))
     return tab, dtab
 
 
-def _table_lookup(tab: np.ndarray, rows: np.ndarray, u: np.ndarray,
-                  rows_hi: np.ndarray | None = None,
-                  frac: np.ndarray | None = None) -> np.ndarray:
-    """Table rows ``rows`` (N,) at ``u`` (N, M), linear in u; with ``rows_hi`` and
-    ``frac`` (N,) also linear between the two rows (neighbouring direction sectors)."""
-    pos = np.clip((u - _TAB_U0) / _TAB_DU, 0.0, _TAB_N - 1.000001)
+def _table_lookup(tab: np.ndarray, dtab: np.ndarray, rows: np.ndarray, u: np.ndarray,
+                  rows_hi: np.ndarray | None = None, frac: np.ndarray | None = None
+                  ) -> tuple[np.ndarray, np.ndarray]:
+    """The tables ``tab`` and ``dtab`` (K, _TAB_N) of rows ``rows`` (N,) at ``u`` (N, M).
+
+    Linear in u; with ``rows_hi`` and ``frac`` (N,) also linear between the two rows
+    (neighbouring direction sectors).  One index computation (flat indices)
+    serves both tables.
+    """
+    pos = (u - _TAB_U0) * (1.0 / _TAB_DU)
+    np.clip(pos, 0.0, _TAB_N - 1.000001, out=pos)
     i = pos.astype(np.int64)
     f = pos - i
-    r = rows[:, None]
-    out = tab[r, i] * (1.0 - f) + tab[r, i + 1] * f
+    i_lo = i + (rows * _TAB_N)[:, None]
+    i_hi = None
+    w = None
     if rows_hi is not None and frac is not None:
-        r2 = rows_hi[:, None]
+        i_hi = i + (rows_hi * _TAB_N)[:, None]
         w = frac[:, None]
-        out = out * (1.0 - w) + (tab[r2, i] * (1.0 - f) + tab[r2, i + 1] * f) * w
-    return np.asarray(out)
+    out = []
+    for tb in (tab, dtab):
+        fl = tb.reshape(-1)
+        lo = fl[i_lo]
+        v = fl[i_lo + 1]
+        v -= lo
+        v *= f
+        v += lo
+        if i_hi is not None and w is not None:
+            lo2 = fl[i_hi]
+            v2 = fl[i_hi + 1]
+            v2 -= lo2
+            v2 *= f
+            v2 += lo2
+            v2 -= v
+            v2 *= w
+            v += v2
+        out.append(v)
+    return out[0], out[1]
+
+
+def _solve_sym3(a00: np.ndarray, a01: np.ndarray, a02: np.ndarray, a11: np.ndarray,
+                a12: np.ndarray, a22: np.ndarray, b0: np.ndarray, b1: np.ndarray,
+                b2: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Many symmetric 3 x 3 systems ``A x = b`` at once (cofactors / Cramer's rule)."""
+    c00 = a11 * a22 - a12 * a12
+    c01 = a02 * a12 - a01 * a22
+    c02 = a01 * a12 - a02 * a11
+    c11 = a00 * a22 - a02 * a02
+    c12 = a01 * a02 - a00 * a12
+    c22 = a00 * a11 - a01 * a01
+    inv_det = 1.0 / (a00 * c00 + a01 * c01 + a02 * c02)
+    return ((c00 * b0 + c01 * b1 + c02 * b2) * inv_det,
+            (c01 * b0 + c11 * b1 + c12 * b2) * inv_det,
+            (c02 * b0 + c12 * b1 + c22 * b2) * inv_det)
 
 
 def _fit_points_table(prof: np.ndarray, t: np.ndarray, mask: np.ndarray, s0: np.ndarray,
@@ -826,28 +994,50 @@ def _fit_points_table(prof: np.ndarray, t: np.ndarray, mask: np.ndarray, s0: np.
     With ``rows_hi`` and ``frac`` the profile is interpolated between two rows
     (the point's direction between two sectors' centres).
 
+    The first iteration starts from the linear least-squares ``(c0, c1)`` at
+    ``s0``; every iteration solves the 3 x 3 normal equations of ``(c0, c1, s)``
+    per profile (weighted by ``mask``, regularised by ``1e-12 I``; the sums formed
+    directly and the systems solved in closed form, all profiles at once), the
+    step in ``s`` clipped to 0.5 px.
+
     Returns ``s`` (px along the outward normal) and an ok mask (converged, positive
     contrast, within 1.5 px of the start).
     """
     s = s0.astype(np.float64).copy()
     wgt = mask.astype(np.float64)
-    lin = np.zeros((len(prof), 2))
-    eye = 1e-12 * np.eye(3)[None]
+    c0 = np.zeros(len(prof))
+    c1 = np.zeros(len(prof))
+    eps = 1e-12
+    ones = np.ones(prof.shape[1])
+
+    def rdot(x: np.ndarray, y: np.ndarray) -> np.ndarray:
+        """Row-wise dot products (N, M), (N, M) -> (N,)."""
+        return np.asarray(np.einsum("ij,ij->i", x, y))
+
+    sw = wgt @ ones + eps
+    wy = wgt * prof
     for it in range(iterations):
-        u = t[None, :] - s[:, None]
-        pu = _table_lookup(tab, rows, u, rows_hi, frac)
-        cols = np.stack([np.ones_like(pu), pu], axis=2)
+        pu, dpu = _table_lookup(tab, dtab, rows, t[None, :] - s[:, None], rows_hi, frac)
+        wp = wgt * pu
+        sp = wp @ ones
+        spp = rdot(wp, pu) + eps
         if it == 0:
-            cols_t = (cols * wgt[..., None]).transpose(0, 2, 1)
-            lin = np.linalg.solve(cols_t @ cols + eye[:, :2, :2], cols_t @ prof[..., None])[..., 0]
-        dy = -lin[:, 1:2] * _table_lookup(dtab, rows, u, rows_hi, frac)
-        r = prof - (cols @ lin[..., None])[..., 0]
-        full = np.concatenate([cols, dy[..., None]], axis=2)
-        full_t = (full * wgt[..., None]).transpose(0, 2, 1)
-        step = np.linalg.solve(full_t @ full + eye, full_t @ r[..., None])[..., 0]
-        lin = lin + step[:, :2]
-        s = s + np.clip(step[:, 2], -0.5, 0.5)
-    ok = np.isfinite(s) & (lin[:, 1] > 0.3) & (lin[:, 1] < 3.0) & (np.abs(s - s0) < 1.5)
+            # linear least squares of (c0, c1) at s0 (2 x 2, closed form)
+            by0, by1 = wy @ ones, rdot(wy, pu)
+            inv_det = 1.0 / (sw * spp - sp * sp)
+            c0 = (spp * by0 - sp * by1) * inv_det
+            c1 = (sw * by1 - sp * by0) * inv_det
+        dy = dpu
+        dy *= -c1[:, None]
+        r = prof - c0[:, None] - c1[:, None] * pu
+        wd = wgt * dy
+        wr = wgt * r
+        d0, d1, d2 = _solve_sym3(sw, sp, wd @ ones, spp, rdot(wd, pu), rdot(wd, dy) + eps,
+                                 wr @ ones, rdot(wr, pu), rdot(wr, dy))
+        c0 = c0 + d0
+        c1 = c1 + d1
+        s = s + np.clip(d2, -0.5, 0.5)
+    ok = np.isfinite(s) & (c1 > 0.3) & (c1 < 3.0) & (np.abs(s - s0) < 1.5)
     return s, ok
 
 
@@ -861,19 +1051,42 @@ def _profile_model(u: np.ndarray, s: float, sigma: float, beta: float, radius: f
     blurred by a Gaussian of ``sigma`` in closed form (:func:`_blurred_power`);
     normalised to 0 at ``ref_out`` and 1 at ``ref_in`` like the data.
     """
+    return _profile_model_rows(u, [(s, sigma, beta)], radius, ref_in, ref_out)[0]
+
+
+def _profile_model_rows(u: np.ndarray, params: list[tuple[float, float, float]],
+                        radius: float, ref_in: float, ref_out: float) -> np.ndarray:
+    """:func:`_profile_model` for several ``(s, sigma, beta)`` at once, shape (P, len(u)).
+
+    Every row is computed with exactly the operations of a single evaluation
+    (the per-row constants as scalars), so a row equals :func:`_profile_model` bit
+    for bit.
+    """
     uu = np.concatenate([u, [ref_in, ref_out]])
-    x = (s - uu) / sigma
-    c12 = np.sqrt(2.0 / radius) * np.sqrt(sigma)
-    c32 = np.sqrt(2.0) / (4.0 * radius ** 1.5) * sigma ** 1.5
-    val = ((1.0 - beta) * special.ndtr(x)
-           + beta * (c12 * _blurred_power(0.5, x) - c32 * _blurred_power(1.5, x)))
-    top, bottom = val[-2], val[-1]
-    return np.asarray((val[:-2] - bottom) / (top - bottom + 1e-12))
+    k12, k32 = math.sqrt(2.0 / radius), math.sqrt(2.0) / (4.0 * radius ** 1.5)
+    cols = np.array([(float(s), float(sg), float(b), k12 * math.sqrt(sg), k32 * sg ** 1.5)
+                     for s, sg, b in params])
+    s_col, sig_col, b_col, c12, c32 = (cols[:, i:i + 1] for i in range(5))
+    x = (s_col - uu[None, :]) / sig_col
+    val = ((1.0 - b_col) * special.ndtr(x)
+           + b_col * (c12 * _blurred_power(0.5, x) - c32 * _blurred_power(1.5, x)))
+    top, bottom = val[:, -2:-1], val[:, -1:]
+    return np.asarray((val[:, :-2] - bottom) / (top - bottom + 1e-12))
+
+
+#: ``least_squares`` takes ``workers`` (scipy >= 1.16): its finite differences are then
+#: evaluated in one vectorised call.
+_LSQ_WORKERS = "workers" in inspect.signature(optimize.least_squares).parameters
 
 
 def _fit_profile(u: np.ndarray, y: np.ndarray, radius: float, ref_in: float,
                  ref_out: float) -> tuple[float, float]:
-    """Fit (s, sigma) of the pooled normalised profiles; returns (s, sigma), px."""
+    """Fit (s, sigma) of the pooled normalised profiles; returns (s, sigma), px.
+
+    Levenberg-Marquardt over ``(s, log sigma, logit beta)`` with a forward-difference
+    Jacobian; its three evaluations are done in one vectorised call
+    (:func:`_profile_model_rows`, through ``least_squares``' ``workers``).
+    """
     # bin the pooled samples (mean per 0.1 px bin) to keep the fit small
     which = np.floor((u - (ref_in - 0.55)) / 0.1).astype(np.int64)
     which -= which.min()
@@ -882,15 +1095,23 @@ def _fit_profile(u: np.ndarray, y: np.ndarray, radius: float, ref_in: float,
     ub_arr = (np.bincount(which, weights=u)[used] / cnt[used])
     yb_arr = (np.bincount(which, weights=y)[used] / cnt[used])
 
-    def fun(q: np.ndarray) -> np.ndarray:
+    def params(q: np.ndarray) -> tuple[float, float, float]:
         s, log_sigma, z_beta = q
         sigma = float(np.exp(np.clip(log_sigma, np.log(0.15), np.log(5.0))))
         beta = 1.0 / (1.0 + np.exp(-np.clip(z_beta, -30.0, 30.0)))
-        return _profile_model(ub_arr, s, sigma, beta, radius, ref_in, ref_out) - yb_arr
+        return s, sigma, beta
+
+    def fun(q: np.ndarray) -> np.ndarray:
+        return _profile_model_rows(ub_arr, [params(q)], radius, ref_in, ref_out)[0] - yb_arr
+
+    def many(_f: Any, qs: Any) -> np.ndarray:
+        rows = [params(q) for q in qs]
+        return _profile_model_rows(ub_arr, rows, radius, ref_in, ref_out) - yb_arr[None, :]
 
     # Levenberg-Marquardt (MINPACK); beta = logistic(z) keeps it in (0, 1)
+    kw: dict[str, Any] = {"workers": many} if _LSQ_WORKERS else {}
     sol = optimize.least_squares(fun, x0=np.array([0.3, 0.0, 0.0]), method="lm",
-                                 x_scale=np.array([0.1, 0.1, 0.5]), max_nfev=300)
+                                 x_scale=np.array([0.1, 0.1, 0.5]), max_nfev=300, **kw)
     sigma = float(np.exp(np.clip(sol.x[1], np.log(0.15), np.log(5.0))))
     return float(np.clip(sol.x[0], -2.0, 3.0)), sigma
 
@@ -944,7 +1165,10 @@ def _model_shift(pr: np.ndarray, t: np.ndarray, tpk: np.ndarray, shift0: np.ndar
     cols = np.nonzero(win.any(axis=0))[0]  # only the samples some window uses
     sl = slice(int(cols[0]), int(cols[-1]) + 1) if len(cols) else slice(0, len(t))
     shift = shift0
-    ray_cache: dict[str, np.ndarray] = {}
+    samples = _ShadingSamples.take(coeffs, origin, c, ax, ang, seen, rho_max, camera, blur)
+    if samples is None:
+        return shift0
+    lines = _LimbLines(base, dirs, camera) if camera is not None else None
     # with the camera: the silhouette points give the sphere's tangent cone (first from
     # the pooled correction, then once more from the per-point one)
     for _ in range(2 if camera is not None else 1):
@@ -952,11 +1176,10 @@ def _model_shift(pr: np.ndarray, t: np.ndarray, tpk: np.ndarray, shift0: np.ndar
         if camera is not None:
             # pts are the Gaussian edges (at tpk along the normals), shift is from the pixel
             sphere = _PerspectiveSphere.from_points(pts + (shift - tpk)[:, None] * nrm, camera)
-        shade = _fit_shading(coeffs, origin, c, ax, ang, seen, tilt_rad, rho_max, sphere, blur,
-                             ray_cache)
+        shade = _fit_shading(samples, tilt_rad, sphere)
         if shade is None:
             break
-        tab, dtab = _profile_tables(shade, bg, blur, radii, dirs, base, ray_cache)
+        tab, dtab = _profile_tables(shade, bg, blur, radii, dirs, lines)
         s_fit, ok = _fit_points_table(pr[:, sl], t[sl], win[:, sl], shift0, tab, dtab, sector,
                                       rows_hi=sector_hi, frac=sfrac)
         shift = np.asarray(np.where(ok, s_fit, shift0))
@@ -992,7 +1215,13 @@ def extract_edges(
         For an unusable image array (empty, wrong shape or dtype, NaN).
     """
     opt = options if options is not None else EdgeOptions()
-    grey = as_grey(image)
+    arr = np.asarray(image) if image is not None else None
+    grey: np.ndarray | _GreyRegions
+    if (candidate is not None and arr is not None and arr.ndim == 2
+            and arr.dtype in (np.uint8, np.uint16) and min(arr.shape) >= 8):
+        grey = _GreyRegions(arr)  # only the regions searched are converted
+    else:
+        grey = as_grey(image)
     cand = find_sphere(grey) if candidate is None else candidate
     if not isinstance(cand, SphereCandidate):
         reason = cand.reason if isinstance(cand, DetectFailure) else "no sphere candidate"
@@ -1040,7 +1269,20 @@ def _predicted_outline(points_px: np.ndarray, camera: Any) -> np.ndarray | None:
     return out if np.all(np.isfinite(out)) else None
 
 
-def _extract(grey: np.ndarray, cand: SphereCandidate, band_cand: SphereCandidate,
+class _GreyRegions:
+    """An 8- or 16-bit grey image seen as :func:`as_grey`'s float image, converted only
+    where it is sliced: the edge search reads regions around the outline (the same
+    values as converting the whole frame, without converting it)."""
+
+    def __init__(self, arr: np.ndarray) -> None:
+        self.arr = arr
+        self.shape = arr.shape
+
+    def __getitem__(self, index: Any) -> np.ndarray:
+        return as_grey(self.arr[index])
+
+
+def _extract(grey: np.ndarray | _GreyRegions, cand: SphereCandidate, band_cand: SphereCandidate,
              opt: EdgeOptions, passes_left: int,
              guide: np.ndarray | None = None) -> EdgeResult:
     """:func:`extract_edges` with the band around ``band_cand`` (or ``guide``).
@@ -1202,7 +1444,7 @@ def _extract(grey: np.ndarray, cand: SphereCandidate, band_cand: SphereCandidate
     cam = opt.camera
     sub_f = sub
     if cam is not None:
-        sub_f = np.asarray(cam.undistort_to_ideal_px(sub), dtype=np.float64)
+        sub_f = np.asarray(cam.undistort_to_ideal_px(sub, start="opencv"), dtype=np.float64)
         fin = np.all(np.isfinite(sub_f), axis=1)
         ok &= fin
         sub_f = np.where(fin[:, None], sub_f, sub)
