@@ -103,6 +103,12 @@ class TrackerOptions:
         Least distance between an unknown volume and the machine or probe
         (:class:`~cmmvision.tracking.obstacles.KnownSurfaces`); keep it above the
         scene's ``stop_mm``.
+    max_marker_rms_px : float
+        A marker pose whose pattern-edge fit leaves a larger RMS residual is not
+        used (the marker is partly hidden or smudged: a hidden corner of its black
+        square moved poses by tens of mm at an RMS of 1-2 px, where a clean marker
+        fits to about 0.05 px); the object keeps its last reported pose and the
+        observation says why.
     """
 
     factor: int = 4
@@ -122,6 +128,7 @@ class TrackerOptions:
     learn_known: bool = True
     hidden_extent_mm: float = 150.0
     gap_mm: float = 1.0
+    max_marker_rms_px: float = 0.5
 
 
 @dataclass(frozen=True)
@@ -145,7 +152,8 @@ class ObjectObservation:
         ``pose`` differs from the previously reported one (the world needs updating).
     marker_id : int
     rms_px : float or None
-        Corner reprojection RMS of the estimate, px.
+        RMS residual of the estimate's fit to the marker's pattern edges, px
+        (also when the estimate was rejected for it).
     corners_px : ndarray, shape (4, 2), or None
         The refined marker corners.
     why : str or None
@@ -555,6 +563,14 @@ class WorkspaceTracker:
             return ObjectObservation(t.name, False, pose, None, dev[0], dev[1], False, mid,
                                      why=f"marker {mid} not visible")
         est = object_pose(det, t.marker, self.camera, self.cmm2camera, t.nominal)
+        if not est.rms_px <= self.options.max_marker_rms_px:  # also NaN
+            pose = flt.reported
+            dev = object_deviation(pose, t.nominal, t.extreme_mm) if pose is not None \
+                else (None, None)
+            return ObjectObservation(
+                t.name, False, pose, est.object2cmm, dev[0], dev[1], False, mid, est.rms_px,
+                det.corners_px, why=f"marker {mid} fits its pattern to {est.rms_px:.2f} px RMS "
+                f"(> {self.options.max_marker_rms_px:g}): partly hidden?")
         pose, changed = flt.update(est.object2cmm)
         d_mm, d_deg = object_deviation(pose, t.nominal, t.extreme_mm)
         return ObjectObservation(t.name, True, pose, est.object2cmm, d_mm, d_deg, changed, mid,

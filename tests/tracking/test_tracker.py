@@ -73,6 +73,34 @@ def test_hidden_marker_is_reported_not_detected(workspace, scene):
     assert v.to_json() == {"name": "vise", "detected": False, "why": "marker 9 not visible"}
 
 
+@pytest.mark.parametrize(("dx", "dy", "side"), [(16.0, 16.0, 10.0), (-18.0, 18.0, 12.0)])
+def test_partly_hidden_marker_is_not_used(workspace, scene, dx, dy, side):
+    """A chip over a corner of the marker's black square: aruco still decodes the
+    marker, but its pose would be off by 0.7-2 mm; the pattern fit's residual
+    (1-3 px against ~0.04 px for a clean marker) rejects it."""
+    cam, cmm2camera, renderer = workspace
+    vise = scene.object("vise").pose
+    chip = trimesh.creation.box((side, side, 1.0))
+    chip_pose = RigidTransform(vise.rotation, vise.apply(np.array([dx, dy, 27.0])))
+    image = render_scene(renderer, scene, extra=[Body("chip", chip, chip_pose)], seed=3)
+    accept_all = TrackerOptions(max_marker_rms_px=float("inf"))
+    loose = WorkspaceTracker(scene, (cam, cmm2camera), options=accept_all).process(image)
+    assert loose.objects[1].detected
+    assert pose_deviation(loose.objects[1].pose, vise)[0] > 0.5  # what is avoided
+    report = WorkspaceTracker(scene, (cam, cmm2camera)).process(image)
+    plate, v = report.objects
+    assert plate.detected
+    assert not v.detected and v.pose is None and v.rms_px is not None and v.rms_px > 0.5
+    assert v.to_json()["why"].startswith("marker 9 fits its pattern to ")
+    assert "partly hidden" in v.to_json()["why"]
+    # a chip beside the marker's black square (on its white margin) changes nothing
+    beside = RigidTransform(vise.rotation, vise.apply(np.array([0.0, 20.0, 27.0])))
+    image = render_scene(renderer, scene, extra=[Body("chip", trimesh.creation.box(
+        (8.0, 8.0, 1.0)), beside)], seed=3)
+    v = WorkspaceTracker(scene, (cam, cmm2camera)).process(image).objects[1]
+    assert v.detected and v.rms_px < 0.1 and pose_deviation(v.pose, vise)[0] < 0.05
+
+
 def test_unknown_box_added_to_world_then_removed_when_clear(workspace, scene, empty_table):
     cam, cmm2camera, renderer = workspace
     size = (50.0, 40.0, 70.0)
