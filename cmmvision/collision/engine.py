@@ -342,7 +342,8 @@ class _Shapes:
         return obj
 
     def swept_capsule(self, role: str, name: str, p0: np.ndarray, p1: np.ndarray, r: float,
-                      d: np.ndarray, *, start_edge: bool = False) -> list[Any]:
+                      d: np.ndarray, *, start_edge: bool = False,
+                      qa: tuple[float, float, float, float] | None = None) -> list[Any]:
         """The capsule ``[p0, p1] (+) ball(r)`` swept by ``d``, exactly, as fcl objects.
 
         The sweep is ``parallelogram (+) ball(r)``: the parallelogram thickened by
@@ -361,7 +362,8 @@ class _Shapes:
                    self.capsule(role, name, 1, p0, p0 + d, r)]
             return out
         # plain floats: these are built several times per query
-        qa = _quat_z(ax / la, ay / la, az / la)
+        if qa is None:  # (``qa``: the rotation to the axis direction, when known)
+            qa = _quat_z(ax / la, ay / la, az / la)
         qd = _quat_z(dx / ld, dy / ld, dz / ld)
         mx, my, mz = x0 + 0.5 * ax, y0 + 0.5 * ay, z0 + 0.5 * az
         out = [self._capsule_at(role, name, 0, r, la, qa, mx, my, mz),
@@ -653,12 +655,27 @@ class _Part:
     capsule: bool = False  # its end caps lie inside the neighbours: sweep it as a capsule
     bound: bool = False  # prism sweep (costly): pre-test on a bounding capsule sweep
     _extent: np.ndarray | None = None
+    _ends: tuple[np.ndarray, np.ndarray] | None = None
+    _quat: tuple[float, float, float, float] | None = None
 
     def center(self, ref_mm: np.ndarray) -> np.ndarray:
         return ref_mm * self.follows + self.offset_mm
 
     def axis(self) -> np.ndarray:
         return self.rotation[:, 2]
+
+    def ends(self) -> tuple[np.ndarray, np.ndarray]:
+        """Offsets of the ends of the part's axis segment from its centre (cached)."""
+        if self._ends is None:
+            u = self.axis()
+            self._ends = (self.local_z0 * u, self.local_z1 * u)
+        return self._ends
+
+    def axis_quat(self) -> tuple[float, float, float, float]:
+        """The rotation taking ``e_z`` to the part's axis, as fcl's quaternion (cached)."""
+        if self._quat is None:
+            self._quat = _quat_z(*self.axis().tolist())
+        return self._quat
 
     def extent(self) -> np.ndarray:
         """Half sizes (3,) of the part's CMM-axis-aligned bounding box (it only translates).
@@ -1057,8 +1074,9 @@ class Engine:
                 return [shapes.cylinder(role, part.name, 0, part.rotation, start_c + 0.5 * d,
                                         part.radius_mm, total)]
             if part.capsule:
-                return shapes.swept_capsule(role, part.name, start_c + part.local_z0 * u,
-                                            start_c + part.local_z1 * u, part.radius_mm, d)
+                e0, e1 = part.ends()
+                return shapes.swept_capsule(role, part.name, start_c + e0, start_c + e1,
+                                            part.radius_mm, d, qa=part.axis_quat())
         assert part.poly is not None
         d_local = part.rotation.T @ d
         poly = sweep_polytope(part.poly, d_local)
@@ -1075,17 +1093,18 @@ class Engine:
         Exact (capsules of radius ``r + m``) for the tip and a capsule stylus,
         a bounding capsule or box otherwise.
         """
-        u = part.axis()
         shapes = self._shapes
         still = not (pd[0] or pd[1] or pd[2])
         if part.kind == "sphere":
             return [shapes.capsule("inflate", part.name, 0, c0, c0 if still else c0 + pd,
                                    part.radius_mm + m)]
         if part.kind == "cylinder":
-            p0, p1 = c0 + part.local_z0 * u, c0 + part.local_z1 * u
+            e0, e1 = part.ends()
+            p0, p1 = c0 + e0, c0 + e1
             if still:
                 return [shapes.capsule("inflate", part.name, 0, p0, p1, part.radius_mm + m)]
             return shapes.swept_capsule("inflate", part.name, p0, p1, part.radius_mm + m, pd,
+                                        qa=part.axis_quat(),
                                         start_edge=not part.capsule)
         size = 2.0 * part.half_mm + 2.0 * m
         if still:
@@ -1096,9 +1115,9 @@ class Engine:
 
     def _bound_sweep(self, part: _Part, c0: np.ndarray, pd: np.ndarray) -> list[Any]:
         """A cheap superset of the part's sweep: its bounding capsule swept (exactly)."""
-        u = part.axis()
-        return self._shapes.swept_capsule("bound", part.name, c0 + part.local_z0 * u,
-                                          c0 + part.local_z1 * u, part.radius_mm, pd,
+        e0, e1 = part.ends()
+        return self._shapes.swept_capsule("bound", part.name, c0 + e0, c0 + e1,
+                                          part.radius_mm, pd, qa=part.axis_quat(),
                                           start_edge=True)
 
     def _apart(self, part: _Part, c0: np.ndarray, pd: np.ndarray, m: float, ob: Any) -> bool:
