@@ -14,7 +14,9 @@ Pipeline for one frame:
    blurred convex corner on a ~50 px marker) predicts each boundary; sub-pixel
    edge points are measured across it (the area estimator on intensity profiles,
    normalized between levels read symmetrically at the profile's two ends, so
-   that neither blur nor pixel locking moves it), taken to normalized (undistorted)
+   that neither blur nor pixel locking moves it; on profiles too short for the
+   edge to settle at their ends, between the marker's black and white plateaus
+   read at its cell centres), taken to normalized (undistorted)
    coordinates, and a new homography is fitted to all of them (points on known
    lines); a second pass centres every profile on its edge.  The corners are the
    homography's images of the square's corners (a few thousandths of a pixel
@@ -408,7 +410,86 @@ def _sample_positions(homs: np.ndarray, runs: Sequence[PatternRuns], camera: Cam
     return _Samples(mk, k_run, base, norm[:m], nrm[g], dn[g], 0.9 * reach[g])
 
 
-def _measure(img: np.ndarray, s: _Samples, samples: int, levels: int
+def _cell_levels(img: np.ndarray, homs: np.ndarray, runs: Sequence[PatternRuns],
+                 cells: Sequence[np.ndarray], camera: Camera, need: np.ndarray) -> np.ndarray:
+    """Black and white levels of each marker of a batch, as affine functions of the pixel.
+
+    The printed pattern has two inks, so on a planar marker under smooth light the
+    black level and the white level are each a slowly varying function of the image
+    position.  Both are read at the centres of the marker's cells (half a cell from
+    every boundary, where the blurred edges have settled: the known pattern says
+    which are black and which are white) and fitted by least squares with
+    ``level(x, y) = c0 + c1 (x - x_m) + c2 (y - y_m)`` about the marker's centre
+    ``(x_m, y_m)`` (a constant when a colour has fewer than 6 cells); centres more
+    than 4 robust sigmas (and 8 grey levels) off the first fit (occluded cells) are
+    dropped and the fit repeated.  These are the plateaus themselves, which the
+    ends of a profile only ~2 px long are not (see :func:`_measure`).  Their noise
+    is common to all of a marker's edges, though (a level off by ``d`` of the
+    contrast moves every edge by ``~d h`` toward one colour: a scale change), so
+    :func:`_measure` uses them only where the profile is that short.
+
+    Parameters
+    ----------
+    need : ndarray, shape (M,), bool
+        The markers to measure (the others get NaN).
+
+    Returns
+    -------
+    ndarray, shape (M, 2, 5)
+        Per marker, for black (0) and white (1): ``(c0, c1, c2, x_m, y_m)``; NaN
+        when a colour has fewer than 3 usable cells or the marker is not in the image.
+    """
+    out = np.full((len(runs), 2, 5), np.nan)
+    hh, ww = img.shape
+    for i, (r, white) in enumerate(zip(runs, cells)):
+        if not need[i]:
+            continue
+        n = r.cells
+        c = (np.arange(n) + 0.5) / n
+        ux, uy = np.meshgrid(-0.5 + c, 0.5 - c)  # row 0 is +y, column 0 is -x
+        unit = np.column_stack([ux.ravel(), uy.ravel()])
+        px = camera.distort_normalized(_homogeneous_apply(
+            np.broadcast_to(homs[i], (len(unit), 3, 3)), unit))
+        inside = (np.all(np.isfinite(px), axis=1) & (px[:, 0] >= 0) & (px[:, 1] >= 0)
+                  & (px[:, 0] <= ww - 1) & (px[:, 1] <= hh - 1))
+        if inside.sum() < 6:
+            continue
+        x0, y0 = np.floor(px[inside].min(axis=0)).astype(int)
+        x1, y1 = np.ceil(px[inside].max(axis=0)).astype(int) + 2
+        rel = (px - (x0, y0)).astype(np.float32)
+        v = cv2.remap(img[y0:y1, x0:x1].astype(np.float32), rel[:, 0:1], rel[:, 1:2],
+                      cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE).ravel().astype(np.float64)
+        centre = px[inside].mean(axis=0)
+        for colour in (0, 1):
+            sel = inside & (white.ravel() == bool(colour))
+            if sel.sum() < 3:
+                continue
+            a = np.column_stack([np.ones(int(sel.sum())), px[sel] - centre])
+            if len(a) < 6:
+                a = a[:, :1]
+            y = v[sel]
+            keep = np.ones(len(y), dtype=bool)
+            for _ in range(2):
+                coef = np.linalg.lstsq(a[keep], y[keep], rcond=None)[0]
+                res = y - a @ coef
+                mad = 1.4826 * float(np.median(np.abs(res[keep])))
+                keep = np.abs(res) <= max(4.0 * mad, 8.0)
+                if keep.sum() < a.shape[1] + 2:
+                    break
+            out[i, colour, : len(coef)] = coef
+            out[i, colour, len(coef) : 3] = 0.0
+            out[i, colour, 3:] = centre
+    return out
+
+
+def _level_at(levels: np.ndarray, marker: np.ndarray, px: np.ndarray) -> np.ndarray:
+    """The affine levels of :func:`_cell_levels` (shape (M, 5)) at pixels ``px`` of markers."""
+    c = levels[marker]
+    return c[:, 0] + c[:, 1] * (px[:, 0] - c[:, 3]) + c[:, 2] * (px[:, 1] - c[:, 4])
+
+
+def _measure(img: np.ndarray, s: _Samples, samples: int, levels: int,
+             plateaus: np.ndarray | None = None, plateau_below_px: float = 0.0
              ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Edge offsets along the profiles of :func:`_sample_positions`.
 
@@ -425,7 +506,14 @@ def _measure(img: np.ndarray, s: _Samples, samples: int, levels: int
     edge, which cancels (a window off-centre by 0.2 px with levels averaged over its
     outer thirds moved the edges inward by ~0.01 px: 0.3 mm of depth at 0.8 m; levels
     from the cells' centres are pulled by neighbouring cells unevenly, which moved
-    them outward on small markers).  ``q`` is not clipped, so zero-mean noise stays
+    them outward on small markers).  That cancellation needs ends where the edge has
+    settled: on a short window (``h`` below ``plateau_below_px``: a far, foreshortened
+    marker whose cells are ~4.6 px tall has ``h`` ~2 px, against a blurred edge that
+    spans ~+-1.5 px) the ends are still in the transition, sampled at the edge's
+    sub-pixel phase, which moved whole axis-aligned edges by a phase-dependent
+    0.01-0.02 px (0.03 mm, 0.015 deg on the demo's sticker); there ``b`` and ``w``
+    are the marker's plateaus read at its cell centres (``plateaus``, from
+    :func:`_cell_levels`) instead.  ``q`` is not clipped, so zero-mean noise stays
     zero-mean.
 
     Returns
@@ -459,6 +547,12 @@ def _measure(img: np.ndarray, s: _Samples, samples: int, levels: int
                                 borderMode=cv2.BORDER_REPLICATE).reshape(hi - lo, samples)
     dark = prof[:, :levels].mean(axis=1)
     bright = prof[:, -levels:].mean(axis=1)
+    if plateaus is not None:
+        b = _level_at(plateaus[:, 0], s.marker, s.base_px)
+        w = _level_at(plateaus[:, 1], s.marker, s.base_px)
+        known = np.isfinite(b) & np.isfinite(w) & (s.half_px < plateau_below_px)
+        dark = np.where(known, b, dark)
+        bright = np.where(known, w, bright)
     contrast = bright - dark
     with np.errstate(divide="ignore", invalid="ignore"):
         q = (prof - dark[:, None]) / contrast[:, None]
@@ -492,7 +586,7 @@ def _fit_homography(points_n: np.ndarray, lines: np.ndarray, weight: np.ndarray)
 def refine_many(
     image: np.ndarray, detections: Sequence[MarkerDetection], camera: Camera, *,
     passes: int = 2, spacing_px: float = 1.0, margin_px: float = 2.0, samples: int = 13,
-    levels: int = 2, min_side_points: int = 4,
+    levels: int = 2, min_side_points: int = 4, plateau_below_px: float = 2.5,
 ) -> list[MarkerDetection]:
     """Sub-pixel edges of the markers' whole patterns, and corners from them.
 
@@ -523,6 +617,9 @@ def refine_many(
         its ends.
     samples, levels : int
         Samples per profile, and how many at each end give the black and white levels.
+    plateau_below_px : float
+        Profiles with a half window shorter than this take the marker's black and
+        white levels from its cell centres instead (``_measure``; 0: never).
     min_side_points : int
         Fewest edge points on each side of the black square.
 
@@ -553,7 +650,12 @@ def refine_many(
         # the passes before the last only centre the windows: half the points
         s = _sample_positions(np.stack([homs[i] for i in live]), [runs[i] for i in live],
                               camera, spacing_px * (1 if p == n_pass - 1 else 2), margin_px)
-        e, contrast, ok = _measure(img, s, samples, levels)
+        short = np.bincount(s.marker[s.half_px < plateau_below_px], minlength=len(live)) > 0
+        plateaus = (_cell_levels(img, np.stack([homs[i] for i in live]),
+                                 [runs[i] for i in live],
+                                 [marker_cells(out[i].dictionary, out[i].marker_id)
+                                  for i in live], camera, short) if short.any() else None)
+        e, contrast, ok = _measure(img, s, samples, levels, plateaus, plateau_below_px)
         pts_n = s.base_n + e[:, None] * s.dn_dpx
         still = []
         for j, i in enumerate(live):

@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from cmmvision.frames import RigidTransform
-from cmmvision.sim.workspace import MarkerDecal
+from cmmvision.sim.workspace import MarkerDecal, WorkspaceRenderer
 from cmmvision.tracking.markers import (
     MarkerDetection,
     MarkerDetector,
@@ -54,6 +54,7 @@ def test_refine_corners_beats_subpix_bias(workspace, rng):
         ref = refine_corners(image, det, cam)
         refined.append(np.linalg.norm(ref.corners_px - truth, axis=1))
         # normalized corners are the undistorted refined ones
+        assert ref.normalized is not None
         np.testing.assert_allclose(cam.undistort_points(ref.corners_px), ref.normalized,
                                    atol=1e-9)
         assert ref.edges is not None and len(ref.edges.normalized) > 200
@@ -242,4 +243,34 @@ def test_pose_filter_holds_noise_follows_moves_and_drift():
     drift = RigidTransform.from_euler_xyz_deg((0, 0, 10), (103.3, 50.0, 0.0))
     results = [flt.update(noisy(drift, 0.01)) for _ in range(5)]
     assert [c for _, c in results] == [False, False, False, False, True]
+    assert flt.reported is not None
     assert pose_deviation(flt.reported, drift)[0] < 0.02
+
+
+def test_table_marker_near_the_top_edge_foreshortened_and_axis_aligned(workspace):
+    """Far, foreshortened markers near the image's top edge (the demo's sticker: ~50 x 37 px,
+    cells ~4.6 px tall), nearly aligned with the pixel rows: (x, y, yaw) within 0.05 mm and
+    0.02 deg.  The profile windows there are only ~2 px each side of an edge, whose ends
+    are still in the blurred transition; the levels come from the cell centres instead.
+    Rendered with 16 x 16 rays per edge pixel: the default ordered 4 x 4 grid puts an
+    edge within a degree of a pixel axis up to 1/8 px off along its whole length, an
+    error of the frame itself (0.1-0.2 mm here, whatever measures it)."""
+    cam, cmm2camera, _ = workspace
+    fine = WorkspaceRenderer(cam, cmm2camera, supersample=16)
+    m2o = RigidTransform.from_euler_xyz_deg((0, 0, 0), (-90.0, 80.0, 0.0))
+    at = {7: ((0, 0, 0.3), (264.0, 576.0, 0.0)), 11: ((0, 0, 1.5), (150.0, 590.0, 0.0))}
+    truths = {i: RigidTransform.from_euler_xyz_deg(*a) @ m2o.inverse() for i, a in at.items()}
+    decals = [MarkerDecal(DICT, i, 40.0, t @ m2o) for i, t in truths.items()]
+    image = fine.render([], decals, rng=np.random.default_rng(4)).image
+    found = refine_many(image, MarkerDetector([DICT]).detect(image), cam)
+    assert sorted(d.marker_id for d in found) == [7, 11]
+    for d in found:
+        c = d.corners_px
+        assert c[:, 1].max() < 190 and np.ptp(c[:, 1]) < 0.8 * np.ptp(c[:, 0])  # top, squashed
+        truth = truths[d.marker_id]
+        nominal = RigidTransform.from_euler_xyz_deg((0, 0, 0), truth.translation + (-6.0, 4.0, 0.0))
+        spec = MarkerSpec(DICT, d.marker_id, 40.0, m2o, rests_on_table=True)
+        est = object_pose(d, spec, cam, cmm2camera, nominal)
+        d_mm, d_deg = pose_deviation(est.object2cmm, truth)
+        assert d_mm < 0.05, (d.marker_id, d_mm)
+        assert d_deg < 0.02, (d.marker_id, d_deg)
