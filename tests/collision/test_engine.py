@@ -37,6 +37,7 @@ def test_clearance_above_a_face_is_exact(name, x):
     c = e.clearance([x + 10.0, 190.0, 63.0])
     assert c.status == "clear" and not c.in_contact
     assert c.min_clearance_mm == pytest.approx(11.0, abs=1e-9)
+    assert c.closest is not None
     assert c.closest.object == name and c.closest.probe_part == "tip"
     np.testing.assert_allclose(c.closest.point_mm, [x + 10.0, 190.0, 50.0], atol=1e-9)
     np.testing.assert_allclose(c.closest.probe_point_mm, [x + 10.0, 190.0, 61.0], atol=1e-9)
@@ -51,6 +52,7 @@ def test_clearance_with_a_horizontal_stylus_finds_the_body():
     assert c.in_contact and {p.probe_part for p in c.contacts} == {"body"}
     c2 = e.clearance([35.0, 200.0, 40.0], (90.0, 90.0))
     assert c2.min_clearance_mm == pytest.approx(150.0 - 145.0, abs=1e-6)
+    assert c2.closest is not None
     assert c2.closest.probe_part == "body"
 
 
@@ -65,6 +67,7 @@ def test_world_updates_are_picked_up_by_version():
     w.add_obstacle("hull", points=[[210, 195, 55], [210, 205, 55], [210, 200, 65],
                                    [220, 200, 60]])
     c = e.clearance([200.0, 200.0, 60.0])
+    assert c.closest is not None
     assert c.closest.object == "hull" and c.min_clearance_mm == pytest.approx(8.0, abs=1e-6)
     assert e.check_move([200, 200, 60], [215, 200, 60]).status == "collision"
     w.remove("hull")
@@ -84,16 +87,19 @@ def test_probe_inside_a_solid_is_a_collision():
         c = e.clearance([x, 200.0, 10.0])
         assert c.status == "collision" and c.in_contact
         m = e.check_move([x, 200.0, 10.0], [x + 5.0, 205.0, 12.0])  # wholly inside
+        assert m.contact is not None
         assert m.status == "collision" and m.contact.fraction == 0.0
 
 
 def test_move_fraction_of_first_contact_and_table():
     e = Engine(_world())
     m = e.check_move([100.0, 200.0, 30.0], [200.0, 200.0, 30.0])
+    assert m.contact is not None
     assert m.status == "collision" and m.contact.object == "block"
     assert m.contact.fraction == pytest.approx((150.0 - 2.0 - 100.0) / 100.0, abs=1e-5)
     assert m.contact.point_mm[0] == pytest.approx(150.0, abs=1e-3)
     t = e.check_move([700.0, 700.0, 40.0], [700.0, 700.0, -10.0])
+    assert t.contact is not None
     assert t.contact.object == "table" and t.contact.fraction == pytest.approx(38.0 / 50.0)
 
 
@@ -137,6 +143,7 @@ def test_machine_ram_hits_a_tall_part_the_probe_clears():
     e = Engine(w)
     # tip 40 mm beside the tower; the 90 mm ram overhangs it by 5 mm
     m = e.check_move([520.0, 200.0, 550.0], [520.0, 200.0, 300.0])
+    assert m.contact is not None
     assert m.status == "collision" and m.contact.probe_part == "ram"
     # the ram's bottom (pivot + 70 = tip + 180) reaches z = 500 when the tip is at 320
     assert m.contact.fraction == pytest.approx((550.0 - 320.0) / 250.0, abs=1e-4)
@@ -160,6 +167,7 @@ def test_ptmeas_touch_is_clear_and_forbidden_contacts_are_not():
     bad = e.check_ptmeas([260.0, 200.0, 54.0], [215.0, 200.0, 50.0], [0, 0, 1],
                          approach_mm=3, search_mm=5, retract_mm=3)
     assert bad.status == "collision" and bad.segment == "approach"
+    assert bad.contact is not None
     assert bad.contact.object == "post"
     # nothing there: the search runs on to its end, no touch
     air = e.check_ptmeas([700.0, 700.0, 100.0], [700.0, 700.0, 60.0], [0, 0, 1],
@@ -169,6 +177,7 @@ def test_ptmeas_touch_is_clear_and_forbidden_contacts_are_not():
     body = e.check_ptmeas([221.0, 180.0, 100.0], [221.0, 200.0, 50.0], [0, 0, 1],
                           approach_mm=3, search_mm=5, retract_mm=3, head_angles_deg=(20, 90))
     assert body.status == "collision"
+    assert body.contact is not None
     assert body.contact.probe_part in {"stylus", "body"}
 
 
@@ -179,5 +188,6 @@ def test_rotation_check_cannot_miss_a_thin_obstacle():
     e = Engine(w)
     # pivot at (0, 0, 110): the tip swings in the xz plane from below the pivot to +X
     r = e.check_rotation([0.0, 0.0, 0.0], (0.0, -90.0), (90.0, -90.0), max_step_deg=30.0)
+    assert r.contact is not None
     assert r.status == "collision" and r.contact.object == "sheet"
     np.testing.assert_allclose(r.end_mm, [110.0, 0.0, 110.0], atol=1e-9)

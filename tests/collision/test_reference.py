@@ -22,6 +22,7 @@ and the table far below, so the tip and stylus are what the parts can reach.
 from __future__ import annotations
 
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import open3d as o3d
@@ -38,18 +39,20 @@ ROOT = Path(__file__).resolve().parents[2]
 PROBE = ProbeSpec(tip_diameter_mm=4.0, stylus_length_mm=120.0, stylus_diameter_mm=2.5,
                   body_length_mm=60.0, body_diameter_mm=25.0)
 THIN_Y_MM = 60.0
+_TENSOR: Any = o3d.core.Tensor  # (open3d's stubs do not know numpy arrays)
 
 
 def _parts_world() -> tuple[World, trimesh.Trimesh]:
     bracket = load_mesh(ROOT / "models" / "parts" / "bracket.stl")
     thin = load_mesh(ROOT / "models" / "parts" / "thin-plate.stl")
-    pose_thin = RigidTransform(np.eye(3), [0.0, THIN_Y_MM, 0.0])
+    pose_thin = RigidTransform(np.eye(3), np.array([0.0, THIN_Y_MM, 0.0]))
     world = World([WorldObject("bracket", "mesh", bracket, RigidTransform.identity()),
                    WorldObject("thin", "mesh", thin, pose_thin)],
                   probe=PROBE, safety=Safety(clearance_mm=5.0, stop_mm=0.0),
                   table_z_mm=-1000.0)
     combined = trimesh.util.concatenate([bracket, thin.copy().apply_translation(
         [0.0, THIN_Y_MM, 0.0])])
+    assert isinstance(combined, trimesh.Trimesh)
     return world, combined
 
 
@@ -58,15 +61,15 @@ class Reference:
 
     def __init__(self, mesh: trimesh.Trimesh) -> None:
         self.scene = o3d.t.geometry.RaycastingScene()
-        self.scene.add_triangles(o3d.core.Tensor(mesh.vertices.astype(np.float32)),
-                                 o3d.core.Tensor(mesh.faces.astype(np.uint32)))
+        self.scene.add_triangles(_TENSOR(mesh.vertices.astype(np.float32)),
+                                 _TENSOR(mesh.faces.astype(np.uint32)))
 
     def dist(self, pts: np.ndarray) -> np.ndarray:
-        q = o3d.core.Tensor(pts.astype(np.float32))
+        q = _TENSOR(pts.astype(np.float32))
         return self.scene.compute_distance(q).numpy().astype(np.float64)
 
     def inside(self, p: np.ndarray) -> bool:
-        q = o3d.core.Tensor(p.reshape(1, 3).astype(np.float32))
+        q = _TENSOR(p.reshape(1, 3).astype(np.float32))
         return bool(self.scene.compute_occupancy(q, nsamples=5).numpy()[0] > 0.5)
 
     def min_clearance(self, a: np.ndarray, b: np.ndarray, u: np.ndarray,
