@@ -502,17 +502,17 @@ def _measure(img: np.ndarray, s: _Samples, samples: int, levels: int,
     ``e = h - integral_{-h}^{h} q ds`` (trapezoid rule) whatever the blur, and none of
     the pixel locking of a threshold crossing.  ``b`` and ``w`` are the means of the
     ``levels`` outermost samples at each end: the blurred transition pulls them toward
-    each other by the same amount on both sides when the window is centred on the
-    edge, which cancels (a window off-centre by 0.2 px with levels averaged over its
-    outer thirds moved the edges inward by ~0.01 px: 0.3 mm of depth at 0.8 m; levels
-    from the cells' centres are pulled by neighbouring cells unevenly, which moved
-    them outward on small markers).  That cancellation needs ends where the edge has
-    settled: on a short window (``h`` below ``plateau_below_px``: a far, foreshortened
-    marker whose cells are ~4.6 px tall has ``h`` ~2 px, against a blurred edge that
-    spans ~+-1.5 px) the ends are still in the transition, sampled at the edge's
-    sub-pixel phase, which moved whole axis-aligned edges by a phase-dependent
-    0.01-0.02 px (0.03 mm, 0.015 deg on the demo's sticker); there ``b`` and ``w``
-    are the marker's plateaus read at its cell centres (``plateaus``, from
+    each other by the same amount on both sides when the window is centred on the edge,
+    which cancels (a window off-centre by 0.2 px with levels averaged over its outer
+    thirds moved the edges inward by ~0.01 px: 0.3 mm of depth at 0.8 m; levels from
+    each profile's own two cell centres are pulled by neighbouring cells unevenly, which
+    moved them outward on small markers).  That cancellation needs ends where the edge
+    has settled: on a short window (``h`` below ``plateau_below_px``: a far,
+    foreshortened marker whose cells are ~4.6 px tall has ``h`` ~2 px, against a blurred
+    edge that spans ~+-1.5 px) the ends are still in the transition, sampled at the
+    edge's sub-pixel phase, which moved whole axis-aligned edges by a phase-dependent
+    0.01-0.02 px (0.03 mm, 0.015 deg on the demo's sticker); there ``b`` and ``w`` are
+    the marker's plateaus read at its cell centres (``plateaus``, from
     :func:`_cell_levels`) instead.  ``q`` is not clipped, so zero-mean noise stays
     zero-mean.
 
