@@ -60,6 +60,7 @@ from __future__ import annotations
 
 import array
 import math
+import threading
 from collections.abc import Callable, Sequence, Set
 from dataclasses import dataclass, field
 from typing import Any
@@ -317,7 +318,7 @@ class _Shapes:
         geom.lz = length
         geom.computeLocalAABB()
         obj.setQuatRotation(q)
-        obj.setTranslation(np.array([x, y, z]))
+        obj.setTranslation(_Vertex("d", (x, y, z)))
         return obj
 
     def cylinder(self, role: str, name: str, k: int, rotation: np.ndarray, c: np.ndarray,
@@ -331,9 +332,10 @@ class _Shapes:
         obj.setTranslation(c)
         return obj
 
-    def box(self, role: str, name: str, k: int, rotation: np.ndarray, c: np.ndarray,
-            size: np.ndarray) -> Any:
-        """The box of edge lengths ``size`` centred on ``c``, axes ``rotation``."""
+    def box(self, role: str, name: str, k: int, rotation: np.ndarray,
+            c: np.ndarray | Sequence[float], size: np.ndarray | Sequence[float]) -> Any:
+        """The box of edge lengths ``size`` centred on ``c`` (an array or :class:`_Vertex`),
+        axes ``rotation``."""
         geom, obj = self._slot(("box", role, name, k))
         geom.side = size
         geom.computeLocalAABB()
@@ -377,12 +379,8 @@ class _Shapes:
         nn = math.sqrt(nx * nx + ny * ny + nz * nz)
         if nn > 1e-12:
             f = r / nn
-            frame = np.array([[ax, ay, az], [dx, dy, dz], [nx * f, ny * f, nz * f]])
-
-            def slab(p0: np.ndarray = p0, frame: np.ndarray = frame) -> Any:
-                return slab_object(p0 + _SLAB_COEF @ frame)
-
-            out.append(_Deferred(slab))
+            out.append(_Deferred(slab_object, (x0, y0, z0, ax, ay, az, dx, dy, dz,
+                                               nx * f, ny * f, nz * f)))
         return out
 
 
@@ -400,11 +398,32 @@ class _Vertex(array.array):
         return self
 
 
-def slab_object(corners: np.ndarray) -> Any:
-    """An fcl object of the hexahedron with these 8 corners (``_SLAB`` corner order, right
-    handed), built from its six quad faces [11]."""
-    return fcl.CollisionObject(fcl.Convex([_Vertex("d", c) for c in corners.tolist()],
-                                          len(_SLAB_QUADS), _SLAB_FACES))
+_LOCAL = threading.local()  # per thread: the slab's 8 reused vertices
+
+
+def slab_object(*g: float) -> Any:
+    """An fcl object of the hexahedron ``p0 + i a + j d + k n`` (``i, j`` in {0, 1},
+    ``k`` in {-1, 1}; ``g = (p0, a, d, n)`` as 12 floats, ``(a, d, n)`` right handed),
+    built from its six quad faces [11].
+
+    Its 8 corners (``_SLAB`` order: index ``4 i + 2 j + (k + 1) / 2``) are written
+    in plain floats into reused vertices (python-fcl's ``Convex`` copies them), no
+    numpy on the way.
+    """
+    x, y, z, ax, ay, az, dx, dy, dz, nx, ny, nz = g
+    vs = getattr(_LOCAL, "slab", None)
+    if vs is None:
+        vs = _LOCAL.slab = [_Vertex("d", (0.0, 0.0, 0.0)) for _ in range(8)]
+    k = 0
+    for i in (0.0, 1.0):
+        for j in (0.0, 1.0):
+            cx, cy, cz = x + i * ax + j * dx, y + i * ay + j * dy, z + i * az + j * dz
+            v = vs[k]
+            v[0], v[1], v[2] = cx - nx, cy - ny, cz - nz
+            v = vs[k + 1]
+            v[0], v[1], v[2] = cx + nx, cy + ny, cz + nz
+            k += 2
+    return fcl.CollisionObject(fcl.Convex(vs, _SLAB_QUAD_COUNT, _SLAB_FACES))
 
 
 def _nearest_points(o1: Any, o2: Any, res: Any, d: float) -> tuple[np.ndarray, np.ndarray]:
@@ -928,7 +947,8 @@ class Engine:
         obstacle, shape (P, N)."""
         gap = np.maximum(self._lo - hi[:, None], lo[:, None] - self._hi)
         np.maximum(gap, 0.0, out=gap)
-        return np.sqrt(np.einsum("pij,pij->pi", gap, gap))
+        gap *= gap
+        return np.sqrt(gap.sum(axis=2))
 
     def _table_distance(self, low_z: float) -> float:
         return low_z - self.world.table_z_mm
@@ -1161,9 +1181,10 @@ class Engine:
         rho = part.radius_mm + m
         xc, yc = 0.5 * (x0 + x1), 0.5 * perp
         cx, cy, cz = c0.tolist()
-        centre = np.array([cx + xc * ux + yc * ex, cy + xc * uy + yc * ey, cz + xc * uz + yc * ez])
+        centre = _Vertex("d", (cx + xc * ux + yc * ex, cy + xc * uy + yc * ey,
+                               cz + xc * uz + yc * ez))
         rot = np.array([[ux, ex, nx], [uy, ey, ny], [uz, ez, nz]])
-        size = np.array([x1 - x0 + 2.0 * rho, perp + 2.0 * rho, 2.0 * rho])
+        size = (x1 - x0 + 2.0 * rho, perp + 2.0 * rho, 2.0 * rho)
         return self._shapes.box("around", part.name, 0, rot, centre, size)
 
     def _pair_collides(self, part: _Part, ob: Any, c0: np.ndarray, pd: np.ndarray,
@@ -1709,6 +1730,7 @@ _SLAB = box_polytope(np.array([2.0, 2.0, 2.0]))  # topology of a hexahedron, cor
 # for fcl.Convex with a count before each face [11]: fewer faces build faster than triangles
 _SLAB_QUADS = ((0, 1, 3, 2), (4, 6, 7, 5), (0, 4, 5, 1), (2, 3, 7, 6), (0, 2, 6, 4), (1, 5, 7, 3))
 _SLAB_FACES = [x for q in _SLAB_QUADS for x in (4, *q)]
+_SLAB_QUAD_COUNT = len(_SLAB_QUADS)
 # slab corner = p0 + _SLAB_COEF @ [axis, d, n]: coefficients (0/1, 0/1, -1/1) of its 8 corners
 _SLAB_COEF = np.column_stack([0.5 * (_SLAB.vertices[:, :2] + 1.0), _SLAB.vertices[:, 2]])
 _ZERO3 = np.zeros(3)
@@ -1740,18 +1762,19 @@ def _collide_any(objs: list[Any], other: Any) -> bool:
 
 
 class _Deferred:
-    """An fcl object built on first use: the slab of a swept capsule, which is not
-    needed when one of the capsules before it in the list already touches."""
+    """An fcl object ``make(*args)`` built on first use: the slab of a swept capsule,
+    which is not needed when one of the capsules before it in the list already touches."""
 
-    __slots__ = ("_make", "_obj")
+    __slots__ = ("_make", "_args", "_obj")
 
-    def __init__(self, make: Callable[[], Any]) -> None:
-        self._make: Callable[[], Any] | None = make
+    def __init__(self, make: Callable[..., Any], args: tuple[Any, ...] = ()) -> None:
+        self._make: Callable[..., Any] | None = make
+        self._args = args
         self._obj: Any = None
 
     def get(self) -> Any:
         if self._make is not None:
-            self._obj = self._make()
+            self._obj = self._make(*self._args)
             self._make = None
         return self._obj
 

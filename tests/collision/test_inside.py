@@ -171,7 +171,7 @@ def test_probe_inside_a_large_solid_is_decided_by_the_measured_distance():
 
 
 def test_quad_faced_slab_answers_like_the_triangulated_one():
-    """The swept capsule's slab (quad faces, vertices without numpy) = its triangulation."""
+    """The swept capsule's slab (quad faces, corners in plain floats) = its triangulation."""
     mesh = trimesh.creation.icosphere(subdivisions=3, radius=20.0)
     mo = fcl.CollisionObject(bvh_model(mesh.vertices, mesh.faces), fcl.Transform())
     tri = [int(x) for f in engine_mod._SLAB.faces for x in (3, *f)]
@@ -181,8 +181,9 @@ def test_quad_faced_slab_answers_like_the_triangulated_one():
         a, d = rng.normal(size=(2, 3)) * 10.0
         n = np.cross(a, d)
         n *= rng.uniform(0.5, 3.0) / np.linalg.norm(n)
-        v = rng.normal(size=3) * 15.0 + engine_mod._SLAB_COEF @ np.array([a, d, n])
-        quad = engine_mod.slab_object(v)
+        p0 = rng.normal(size=3) * 15.0
+        v = p0 + engine_mod._SLAB_COEF @ np.array([a, d, n])
+        quad = engine_mod.slab_object(*p0.tolist(), *a.tolist(), *d.tolist(), *n.tolist())
         ref = fcl.CollisionObject(fcl.Convex(v, len(engine_mod._SLAB.faces), tri))
         hit = engine_mod.collide(quad, mo)
         assert hit == engine_mod.collide(ref, mo)
