@@ -45,6 +45,7 @@ from cmmvision.frames import RigidTransform
 from cmmvision.tracking.markers import (
     MarkerDetection,
     MarkerDetector,
+    PoseEstimate,
     PoseFilter,
     marker_corners_local,
     object_deviation,
@@ -109,6 +110,15 @@ class TrackerOptions:
         square moved poses by tens of mm at an RMS of 1-2 px, where a clean marker
         fits to about 0.05 px); the object keeps its last reported pose and the
         observation says why.
+    reuse_px : float
+        A marker whose coarse (aruco) corners are all within this many px of
+        those it had when it was last measured keeps that measurement (its
+        pattern edges and pose fit, about 3 ms per marker): a standing fixture
+        costs only its detection.  Aruco's corners jitter by up to 0.15 px with
+        the sensor noise at the paper's geometry; 0.3 px is 0.2 mm on the table,
+        below the pose hysteresis (``move_mm``), and a slow creep is caught
+        because the comparison is with the last measurement, not the last frame.
+        0 measures every frame.
     """
 
     factor: int = 4
@@ -129,6 +139,7 @@ class TrackerOptions:
     hidden_extent_mm: float = 150.0
     gap_mm: float = 1.0
     max_marker_rms_px: float = 0.5
+    reuse_px: float = 0.3
 
 
 @dataclass(frozen=True)
@@ -442,6 +453,10 @@ class WorkspaceTracker:
         if self._obstacles is not None:
             self._obstacles.forget()
         self._all_found_last = False
+        # per marker: its coarse corners when last measured, that refined detection,
+        # and the pose estimate made from it
+        self._measured: dict[tuple[str, int], tuple[np.ndarray, MarkerDetection,
+                                                    PoseEstimate | None]] = {}
 
     def set_reference(self, reference_image: np.ndarray) -> None:
         """Use a new empty-table reference image."""
@@ -525,8 +540,20 @@ class WorkspaceTracker:
             detections = self._detector.detect(img)
         wanted = {(t.marker.dictionary, int(t.marker.id)) for t in self._tracked}
         mine = [d for d in detections if (d.dictionary, d.marker_id) in wanted]
-        by_key: dict[tuple[str, int], MarkerDetection] = {
-            (d.dictionary, d.marker_id): d for d in refine_many(img, mine, self.camera)}
+        by_key: dict[tuple[str, int], MarkerDetection] = {}
+        fresh = []
+        for d in mine:
+            key = (d.dictionary, d.marker_id)
+            last = self._measured.get(key)
+            if last is not None and self.options.reuse_px > 0 and \
+                    np.max(np.abs(d.corners_px - last[0])) <= self.options.reuse_px:
+                by_key[key] = last[1]
+            else:
+                fresh.append(d)
+        for coarse, d in zip(fresh, refine_many(img, fresh, self.camera), strict=True):
+            key = (d.dictionary, d.marker_id)
+            by_key[key] = d
+            self._measured[key] = (np.array(coarse.corners_px, copy=True), d, None)
         observations = []
         found_all = True
         for t in self._tracked:
@@ -562,7 +589,14 @@ class WorkspaceTracker:
                 else (None, None)
             return ObjectObservation(t.name, False, pose, None, dev[0], dev[1], False, mid,
                                      why=f"marker {mid} not visible")
-        est = object_pose(det, t.marker, self.camera, self.cmm2camera, t.nominal)
+        key = (det.dictionary, det.marker_id)
+        last = self._measured.get(key)
+        if last is not None and last[1] is det and last[2] is not None:
+            est = last[2]
+        else:
+            est = object_pose(det, t.marker, self.camera, self.cmm2camera, t.nominal)
+            if last is not None and last[1] is det:
+                self._measured[key] = (last[0], det, est)
         if not est.rms_px <= self.options.max_marker_rms_px:  # also NaN
             pose = flt.reported
             dev = object_deviation(pose, t.nominal, t.extreme_mm) if pose is not None \

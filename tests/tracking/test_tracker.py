@@ -101,6 +101,28 @@ def test_partly_hidden_marker_is_not_used(workspace, scene, dx, dy, side):
     assert v.detected and v.rms_px < 0.1 and pose_deviation(v.pose, vise)[0] < 0.05
 
 
+def test_standing_marker_keeps_its_measurement_a_moved_one_is_measured_again(workspace, scene):
+    cam, cmm2camera, renderer = workspace
+    nominal = scene.object("fixture-plate").pose
+    frames = [render_scene(renderer, scene, seed=s) for s in (11, 12)]
+    tracker = WorkspaceTracker(scene, (cam, cmm2camera))
+    first = tracker.process(frames[0]).objects[0]
+    again = tracker.process(frames[1]).objects[0]
+    # new sensor noise moves aruco's corners by < 0.15 px: the measurement is kept
+    assert np.array_equal(again.estimate.as_matrix(), first.estimate.as_matrix())
+    every = WorkspaceTracker(scene, (cam, cmm2camera), options=TrackerOptions(reuse_px=0.0))
+    e0 = every.process(frames[0]).objects[0].estimate
+    e1 = every.process(frames[1]).objects[0].estimate
+    assert np.array_equal(e0.as_matrix(), first.estimate.as_matrix())
+    assert not np.array_equal(e1.as_matrix(), e0.as_matrix())  # measured again: other noise
+    assert pose_deviation(e1, nominal)[0] < 0.05
+    assert pose_deviation(first.estimate, nominal)[0] < 0.05
+    # moved by 1 mm (1.5 px): measured again, and found where it is
+    moved = RigidTransform(nominal.rotation, nominal.translation + [1.0, 0.0, 0.0])
+    third = tracker.process(render_scene(renderer, scene, {"fixture-plate": moved}, seed=13))
+    assert pose_deviation(third.objects[0].estimate, moved)[0] < 0.05
+
+
 def test_unknown_box_added_to_world_then_removed_when_clear(workspace, scene, empty_table):
     cam, cmm2camera, renderer = workspace
     size = (50.0, 40.0, 70.0)
