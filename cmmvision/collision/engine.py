@@ -343,24 +343,29 @@ class _Shapes:
         obj.setTranslation(c)
         return obj
 
-    def swept_capsule(self, role: str, name: str, p0: np.ndarray, p1: np.ndarray, r: float,
-                      d: np.ndarray, *, start_edge: bool = False,
+    def swept_capsule(self, role: str, name: str, c: np.ndarray,
+                      ends: tuple[tuple[float, float, float], tuple[float, float, float]],
+                      r: float, d: np.ndarray, *, start_edge: bool = False,
                       qa: tuple[float, float, float, float] | None = None) -> list[Any]:
-        """The capsule ``[p0, p1] (+) ball(r)`` swept by ``d``, exactly, as fcl objects.
+        """The capsule ``[p0, p1] (+) ball(r)`` swept by ``d``, exactly, as fcl objects,
+        with ``p0, p1 = c + ends`` (``ends``: offsets as floats, :meth:`_Part.end_offsets`).
 
         The sweep is ``parallelogram (+) ball(r)``: the parallelogram thickened by
         ``r`` on both sides (a parallelepiped, an fcl.Convex) together with capsules
         on its edges.  The edge ``[p0, p0 + d]`` is left out unless ``start_edge``: for
         a stylus it lies inside the tip's own sweep (the tip's radius is at least ``r``).
         """
-        x0, y0, z0 = p0.tolist()
-        x1, y1, z1 = p1.tolist()
+        cx, cy, cz = c.tolist()
+        (ux, uy, uz), (vx, vy, vz) = ends
+        x0, y0, z0 = cx + ux, cy + uy, cz + uz
+        x1, y1, z1 = cx + vx, cy + vy, cz + vz
         dx, dy, dz = d.tolist()
         ax, ay, az = x1 - x0, y1 - y0, z1 - z0
         la = math.sqrt(ax * ax + ay * ay + az * az)
         ld = math.sqrt(dx * dx + dy * dy + dz * dz)
         if la == 0.0 or ld == 0.0:  # a ball, or no move: no parallelogram
-            out = [self.capsule(role, name, 0, p0, p1, r),
+            p0 = np.array([x0, y0, z0])
+            out = [self.capsule(role, name, 0, p0, np.array([x1, y1, z1]), r),
                    self.capsule(role, name, 1, p0, p0 + d, r)]
             return out
         # plain floats: these are built several times per query
@@ -675,6 +680,7 @@ class _Part:
     bound: bool = False  # prism sweep (costly): pre-test on a bounding capsule sweep
     _extent: np.ndarray | None = None
     _ends: tuple[np.ndarray, np.ndarray] | None = None
+    _end_offsets: tuple[tuple[float, float, float], tuple[float, float, float]] | None = None
     _quat: tuple[float, float, float, float] | None = None
 
     def center(self, ref_mm: np.ndarray) -> np.ndarray:
@@ -689,6 +695,15 @@ class _Part:
             u = self.axis()
             self._ends = (self.local_z0 * u, self.local_z1 * u)
         return self._ends
+
+    def end_offsets(self) -> tuple[tuple[float, float, float], tuple[float, float, float]]:
+        """:meth:`ends` as plain floats (cached), for :meth:`_Shapes.swept_capsule`."""
+        if self._end_offsets is None:
+            e0, e1 = self.ends()
+            x0, y0, z0 = e0.tolist()
+            x1, y1, z1 = e1.tolist()
+            self._end_offsets = ((x0, y0, z0), (x1, y1, z1))
+        return self._end_offsets
 
     def axis_quat(self) -> tuple[float, float, float, float]:
         """The rotation taking ``e_z`` to the part's axis, as fcl's quaternion (cached)."""
@@ -1094,8 +1109,7 @@ class Engine:
                 return [shapes.cylinder(role, part.name, 0, part.rotation, start_c + 0.5 * d,
                                         part.radius_mm, total)]
             if part.capsule:
-                e0, e1 = part.ends()
-                return shapes.swept_capsule(role, part.name, start_c + e0, start_c + e1,
+                return shapes.swept_capsule(role, part.name, start_c, part.end_offsets(),
                                             part.radius_mm, d, qa=part.axis_quat())
         assert part.poly is not None
         d_local = part.rotation.T @ d
@@ -1119,11 +1133,12 @@ class Engine:
             return [shapes.capsule("inflate", part.name, 0, c0, c0 if still else c0 + pd,
                                    part.radius_mm + m)]
         if part.kind == "cylinder":
-            e0, e1 = part.ends()
-            p0, p1 = c0 + e0, c0 + e1
             if still:
-                return [shapes.capsule("inflate", part.name, 0, p0, p1, part.radius_mm + m)]
-            return shapes.swept_capsule("inflate", part.name, p0, p1, part.radius_mm + m, pd,
+                e0, e1 = part.ends()
+                return [shapes.capsule("inflate", part.name, 0, c0 + e0, c0 + e1,
+                                       part.radius_mm + m)]
+            return shapes.swept_capsule("inflate", part.name, c0, part.end_offsets(),
+                                        part.radius_mm + m, pd,
                                         qa=part.axis_quat(),
                                         start_edge=not part.capsule)
         size = 2.0 * part.half_mm + 2.0 * m
@@ -1135,8 +1150,7 @@ class Engine:
 
     def _bound_sweep(self, part: _Part, c0: np.ndarray, pd: np.ndarray) -> list[Any]:
         """A cheap superset of the part's sweep: its bounding capsule swept (exactly)."""
-        e0, e1 = part.ends()
-        return self._shapes.swept_capsule("bound", part.name, c0 + e0, c0 + e1,
+        return self._shapes.swept_capsule("bound", part.name, c0, part.end_offsets(),
                                           part.radius_mm, pd, qa=part.axis_quat(),
                                           start_edge=True)
 
