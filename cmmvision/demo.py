@@ -338,11 +338,11 @@ class _Camera:
         from cmmvision.sim.workspace import Body, WorkspaceRenderer, scene_bodies
 
         self.cell = cell
-        # 8 x 8 rays per edge pixel: the fixture's sticker is turned only 1.5 degrees, and
-        # the ordered 4 x 4 grid would put its nearly axis-aligned edges up to 1/8 px off
-        # (0.1 mm of the plate's position, an error of the frame, not of the tracking)
-        self.renderer = WorkspaceRenderer(cell.camera, cell.cmm2camera, supersample=8,
-                                          ray_grid_px=16)
+        # the default 4 x 4 rays per edge pixel in an n-rooks pattern: the fixture's
+        # sticker is turned only 1.5 degrees, and an ordered 4 x 4 grid put its nearly
+        # axis-aligned edges up to 1/8 px off (0.1 mm of the plate's position, an error
+        # of the frame, not of the tracking); the n-rooks pattern resolves 1/16 px
+        self.renderer = WorkspaceRenderer(cell.camera, cell.cmm2camera, ray_grid_px=16)
         self._body = Body
         self.bodies, self.markers = scene_bodies(cell.true_scene)
         self.rng = np.random.default_rng(seed)

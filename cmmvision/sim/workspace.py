@@ -17,7 +17,8 @@ rays re-project to their pixels within 1e-3 px.
 Anti-aliasing is adaptive: a first pass shades one ray per pixel; pixels whose
 surface, marker texel or shade differs from a neighbour (and their own
 neighbours, for edges that only clip a pixel's corner) are shaded again with
-``supersample x supersample`` rays and averaged, which gives the sub-pixel edge
+``supersample x supersample`` rays (an n-rooks pattern, :func:`subsample_offsets`)
+and averaged, which gives the sub-pixel edge
 positions a corner detector needs at a fraction of the cost of supersampling
 everything.  Rendering a 1280x1024 frame takes well under a second.
 
@@ -741,11 +742,28 @@ def _edge_pixels(layers: Sequence[tuple[np.ndarray, float]]) -> tuple[np.ndarray
     return rows, cols
 
 
+def subsample_offsets(ss: int) -> tuple[np.ndarray, np.ndarray]:
+    """The ``ss * ss`` sub-sample offsets (u, v) within a pixel, in ``(-0.5, 0.5)``.
+
+    An n-rooks ("sparse grid") pattern that is also stratified: with ``n = ss * ss``
+    and sample ``k = i * ss + j``, ``u = (i ss + j + 1/2) / n`` and
+    ``v = (j ss + i + 1/2) / n``, so every ``ss x ss`` cell of the pixel holds one
+    sample and every one of the ``n`` rows and columns too.  An ordered ``ss x ss``
+    grid resolves an edge along a pixel row or column only to ``1/ss`` px (a 4 x 4
+    grid put near-axis marker edges up to 1/8 px off along their whole length); this
+    pattern resolves it to ``1/n``, at the same number of rays.
+    """
+    k = np.arange(ss * ss)
+    i, j = np.divmod(k, ss)
+    n = float(ss * ss)
+    return (i * ss + j + 0.5) / n - 0.5, (j * ss + i + 0.5) / n - 0.5
+
+
 def _subsamples(rows: np.ndarray, cols: np.ndarray, ss: int, i0: int = 0,
                 j0: int = 0) -> tuple[np.ndarray, np.ndarray]:
-    """``ss x ss`` sub-sample centres (u, v) of each pixel, pixel by pixel (ss*ss per pixel)."""
-    off = (np.arange(ss) + 0.5) / ss - 0.5
-    ou, ov = np.meshgrid(off, off)
-    su = (cols[:, None] + j0 + ou.ravel()[None, :]).ravel()
-    sv = (rows[:, None] + i0 + ov.ravel()[None, :]).ravel()
+    """``ss * ss`` sub-sample centres (u, v) of each pixel (:func:`subsample_offsets`),
+    pixel by pixel."""
+    ou, ov = subsample_offsets(ss)
+    su = (cols[:, None] + j0 + ou[None, :]).ravel()
+    sv = (rows[:, None] + i0 + ov[None, :]).ravel()
     return su, sv

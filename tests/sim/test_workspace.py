@@ -144,3 +144,36 @@ def test_render_moving_matches_a_full_render(renderer):
     with pytest.raises(ValueError, match="no radiance"):
         renderer.render_moving(
             type(base)(base.image, base.body_index, base.depth_mm, base.names), parts)
+
+
+def test_subsample_pattern_resolves_near_axis_edges() -> None:
+    """The edge pixels' sub-samples: one per ss x ss stratum and per row and column
+    of n = ss^2, so a straight edge's coverage of a pixel is right to about 1/n for
+    every direction (an ordered grid is off by up to 1/(2 ss) along the axes)."""
+    from cmmvision.sim.workspace import subsample_offsets
+
+    ss = 4
+    u, v = subsample_offsets(ss)
+    n = ss * ss
+    assert len(u) == n and np.all(np.abs(u) < 0.5) and np.all(np.abs(v) < 0.5)
+    assert len(np.unique(np.floor((u + 0.5) * n))) == n  # n-rooks: every column
+    assert len(np.unique(np.floor((v + 0.5) * n))) == n  # and every row
+    strata = np.floor((u + 0.5) * ss) * ss + np.floor((v + 0.5) * ss)
+    assert len(np.unique(strata)) == n  # stratified
+    rng = np.random.default_rng(5)
+    worst_axis, worst = 0.0, 0.0
+    for _ in range(4000):
+        a = rng.uniform(-np.pi, np.pi)
+        c = rng.uniform(-0.5, 0.5)
+        nrm = np.array([np.cos(a), np.sin(a)])
+        # exact area of {p in pixel: p . nrm < c} by a fine grid
+        g = (np.arange(400) + 0.5) / 400 - 0.5
+        gu, gv = np.meshgrid(g, g)
+        exact = np.mean(gu * nrm[0] + gv * nrm[1] < c)
+        est = np.mean(u * nrm[0] + v * nrm[1] < c)
+        err = abs(est - exact)
+        worst = max(worst, err)
+        if min(abs(np.sin(a)), abs(np.cos(a))) < np.sin(np.radians(2.0)):
+            worst_axis = max(worst_axis, err)
+    assert worst_axis < 1.6 / n  # within 2 deg of an axis: ~1/16, the ordered grid 1/8
+    assert worst < 0.2
