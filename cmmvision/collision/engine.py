@@ -301,8 +301,9 @@ class _Shapes:
     def capsule(self, role: str, name: str, k: int, p0: np.ndarray, p1: np.ndarray,
                 r: float) -> Any:
         """The capsule ``[p0, p1] (+) ball(r)`` (a ball when ``p0 == p1``) [10]."""
-        x0, y0, z0 = float(p0[0]), float(p0[1]), float(p0[2])
-        ax, ay, az = float(p1[0]) - x0, float(p1[1]) - y0, float(p1[2]) - z0
+        x0, y0, z0 = p0.tolist()
+        x1, y1, z1 = p1.tolist()
+        ax, ay, az = x1 - x0, y1 - y0, z1 - z0
         length = math.sqrt(ax * ax + ay * ay + az * az)
         if length == 0.0:
             return self.sphere(role, name, k, p0, r)
@@ -419,15 +420,18 @@ def slab_object(*g: float) -> Any:
     vs = getattr(_LOCAL, "slab", None)
     if vs is None:
         vs = _LOCAL.slab = [_Vertex("d", (0.0, 0.0, 0.0)) for _ in range(8)]
-    k = 0
-    for i in (0.0, 1.0):
-        for j in (0.0, 1.0):
-            cx, cy, cz = x + i * ax + j * dx, y + i * ay + j * dy, z + i * az + j * dz
-            v = vs[k]
-            v[0], v[1], v[2] = cx - nx, cy - ny, cz - nz
-            v = vs[k + 1]
-            v[0], v[1], v[2] = cx + nx, cy + ny, cz + nz
-            k += 2
+    v0, v1, v2, v3, v4, v5, v6, v7 = vs
+    mx, my, mz = x - nx, y - ny, z - nz  # (i, j) = (0, 0), k = -1 and + 1
+    px, py, pz = x + nx, y + ny, z + nz
+    v0[0], v0[1], v0[2] = mx, my, mz
+    v1[0], v1[1], v1[2] = px, py, pz
+    v2[0], v2[1], v2[2] = mx + dx, my + dy, mz + dz  # (0, 1)
+    v3[0], v3[1], v3[2] = px + dx, py + dy, pz + dz
+    mx, my, mz, px, py, pz = mx + ax, my + ay, mz + az, px + ax, py + ay, pz + az  # (1, 0)
+    v4[0], v4[1], v4[2] = mx, my, mz
+    v5[0], v5[1], v5[2] = px, py, pz
+    v6[0], v6[1], v6[2] = mx + dx, my + dy, mz + dz  # (1, 1)
+    v7[0], v7[1], v7[2] = px + dx, py + dy, pz + dz
     return fcl.CollisionObject(fcl.Convex(vs, _SLAB_QUAD_COUNT, _SLAB_FACES))
 
 
@@ -789,6 +793,9 @@ class _Layout:
     Part ``k``'s centre is ``ref * follows[k] + offsets[k]`` and its CMM-axis
     box ``centre -+ extents[k]``; ``tip[k]`` tells the parts of the joined probe,
     which follow the tip fully, so their union box is ``tip + [probe_lo, probe_hi]``.
+    ``signs`` (``[follows, -follows]``, (P, 2, 3)) and ``signed_offsets``
+    (``[offsets - extents, -(offsets + extents)]``) give the boxes as ``[lo, -hi]``
+    in one product: ``ref * signs + signed_offsets``.
     """
 
     follows: np.ndarray  # (P, 3)
@@ -797,6 +804,8 @@ class _Layout:
     tip: np.ndarray  # (P,) bool
     probe_lo: np.ndarray  # (3,)
     probe_hi: np.ndarray  # (3,)
+    signs: np.ndarray  # (P, 2, 3)
+    signed_offsets: np.ndarray  # (P, 2, 3)
 
     @classmethod
     def of(cls, parts: Sequence[_Part]) -> _Layout:
@@ -805,7 +814,9 @@ class _Layout:
         extents = np.array([p.extent() for p in parts])
         tip = np.array([p.reference == "tip" for p in parts])
         return cls(follows, offsets, extents, tip, (offsets - extents)[tip].min(axis=0),
-                   (offsets + extents)[tip].max(axis=0))
+                   (offsets + extents)[tip].max(axis=0),
+                   np.stack([follows, -follows], axis=1),
+                   np.stack([offsets - extents, -(offsets + extents)], axis=1))
 
 
 class Engine:
@@ -838,6 +849,7 @@ class Engine:
         self._names: list[str] = []
         self._lo = np.zeros((0, 3))
         self._hi = np.zeros((0, 3))
+        self._box6 = np.zeros((0, 6))
         self._diag: list[float] = []  # diagonal of each obstacle's box
         self._synced = -1
         self._parts_cache: dict[tuple[float, float], list[_Part]] = {}
@@ -885,6 +897,7 @@ class Engine:
         obs = [self._obstacles[n] for n in self._names]
         self._lo = np.array([o.bounds[0] for o in obs]).reshape(-1, 3)
         self._hi = np.array([o.bounds[1] for o in obs]).reshape(-1, 3)
+        self._box6 = np.concatenate([-self._hi, self._lo], axis=1)  # [-hi, lo], (N, 6)
         self._diag = np.linalg.norm(self._hi - self._lo, axis=1).tolist()
         self._synced = self.world.version
 
@@ -957,10 +970,15 @@ class Engine:
         return parts, self._layouts[(float(ab[0]), float(ab[1]))]
 
     # ---------------------------------------------------------- primitives
-    def _candidates(self, lo: np.ndarray, hi: np.ndarray) -> np.ndarray:
-        """Lower bounds (AABB distances) from P boxes ``lo, hi`` (P, 3) to every
-        obstacle, shape (P, N)."""
-        gap = np.maximum(self._lo - hi[:, None], lo[:, None] - self._hi)
+    def _candidates(self, box: np.ndarray) -> np.ndarray:
+        """Lower bounds (AABB distances) from P boxes given as ``[lo, -hi]`` (P, 2, 3)
+        to every obstacle, shape (P, N).
+
+        Along each axis the gaps ``lo - hi_ob`` and ``lo_ob - hi`` cannot both be
+        positive (their sum is minus both widths), so the squared distance is the
+        sum of the six squared positive parts: one (P, N, 6) broadcast.
+        """
+        gap = box.reshape(len(box), 1, 6) + self._box6
         np.maximum(gap, 0.0, out=gap)
         gap *= gap
         return np.sqrt(gap.sum(axis=2))
@@ -998,11 +1016,12 @@ class Engine:
         table_parts: list[tuple[float, int]] = []  # (distance to the table, part)
         evidence: dict[tuple[str, str], tuple[np.ndarray, np.ndarray, int]] = {}
         centres = tip * lay.follows + lay.offsets
-        los, his = centres - lay.extents, centres + lay.extents
+        box = tip * lay.signs + lay.signed_offsets  # [lo, -hi] per part
+        los, his = box[:, 0], -box[:, 1]
         probe_lo, probe_hi = tip + lay.probe_lo, tip + lay.probe_hi
         table_z = self.world.table_z_mm
         dzs = (los[:, 2] - table_z).tolist()
-        lbs = self._candidates(los, his).tolist() if self._names else None
+        lbs = self._candidates(box).tolist() if self._names else None
         w = his - los
         diags = np.sqrt(np.einsum("ij,ij->i", w, w)).tolist()
         for k, part in enumerate(parts):
@@ -1266,16 +1285,21 @@ class Engine:
 
         starts = a * lay.follows + lay.offsets  # part centres at the start, (P, 3)
         pds = d * lay.follows  # their displacements
-        lo0, hi0 = starts - lay.extents, starts + lay.extents
-        los, his = np.minimum(lo0, lo0 + pds), np.maximum(hi0, hi0 + pds)  # swept boxes
-        dzs = (los[:, 2] - self.world.table_z_mm).tolist()
-        lbs = self._candidates(los, his).tolist() if self._names else None
+        # swept boxes as [lo, -hi]: the start boxes, lo lowered by min(pd, 0) and -hi
+        # by min(-pd, 0)
+        box = a * lay.signs + lay.signed_offsets
+        grow = d * lay.signs
+        np.minimum(grow, 0.0, out=grow)
+        box += grow
+        table_z = self.world.table_z_mm
+        dzs = box[:, 0, 2].tolist()
+        lbs = self._candidates(box).tolist() if self._names else None
         unsure: set[str] = set()  # obstacles a probe part is allowed to touch
         for k, part in enumerate(parts):
             pd = pds[k]
             c0 = starts[k]
             if TABLE not in part.ignore and not (skip and skip(TABLE, part.name)):
-                dz = dzs[k]
+                dz = dzs[k] - table_z
                 if dz <= 0:
                     touches.append((TABLE, part, None))
                 elif dz < table_best[0]:
@@ -1333,7 +1357,7 @@ class Engine:
             for lb_i, part, (c0, pd), ob, pre, (k, i) in near:
                 bound = best if clearance else min(best, m0)
                 # any two points of the part's sweep and the obstacle are closer than ub
-                ub = lb_i + _dist(his[k], los[k]) + self._diag[i]
+                ub = lb_i + _norm(box[k, 0] + box[k, 1]) + self._diag[i]  # (lo - hi)
                 deferred = (part.name, ob.name) in unknown
                 if lb_i >= bound and not deferred:
                     break
