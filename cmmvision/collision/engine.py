@@ -1149,8 +1149,9 @@ class Engine:
         shapes = self._shapes
         still = not (pd[0] or pd[1] or pd[2])
         if part.kind == "sphere":
-            return [shapes.capsule("inflate", part.name, 0, c0, c0 if still else c0 + pd,
-                                   part.radius_mm + m)]
+            if still:
+                return [shapes.sphere("inflate", part.name, 0, c0, part.radius_mm + m)]
+            return [shapes.capsule("inflate", part.name, 0, c0, c0 + pd, part.radius_mm + m)]
         if part.kind == "cylinder":
             if still:
                 e0, e1 = part.ends()
@@ -1790,11 +1791,13 @@ def _holds_cap(neighbour: Any, radius: float) -> bool:
 
 
 def _collide_any(objs: list[Any], other: Any) -> bool:
-    """Whether any of the objects (or :class:`_Deferred` objects) touches ``other``."""
+    """Whether any of the objects (or :class:`_Deferred` objects) touches ``other``
+    (:func:`collide` inlined: this loop runs for every swept part)."""
+    mod = fcl  # (looked up per call: the benchmark swaps the module for a timing stand-in)
     for o in objs:
         if type(o) is _Deferred:
             o = o.get()
-        if collide(o, other):
+        if mod.collide(o, other, _CREQ, mod.CollisionResult()) > 0:
             return True
     return False
 
