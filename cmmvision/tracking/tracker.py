@@ -456,7 +456,7 @@ class WorkspaceTracker:
         # per marker: its coarse corners when last measured, that refined detection,
         # and the pose estimate made from it
         self._measured: dict[tuple[str, int], tuple[np.ndarray, MarkerDetection,
-                                                    PoseEstimate | None]] = {}
+                                                    PoseEstimate]] = {}
 
     def set_reference(self, reference_image: np.ndarray) -> None:
         """Use a new empty-table reference image."""
@@ -538,27 +538,27 @@ class WorkspaceTracker:
         detections = self._detector.detect(img, rois)
         if rois is not None and len(detections) < len(self._tracked):
             detections = self._detector.detect(img)
-        wanted = {(t.marker.dictionary, int(t.marker.id)) for t in self._tracked}
-        mine = [d for d in detections if (d.dictionary, d.marker_id) in wanted]
-        by_key: dict[tuple[str, int], MarkerDetection] = {}
+        tracked = {(t.marker.dictionary, int(t.marker.id)): t for t in self._tracked}
         fresh = []
-        for d in mine:
+        for d in detections:
             key = (d.dictionary, d.marker_id)
             last = self._measured.get(key)
-            if last is not None and self.options.reuse_px > 0 and \
-                    np.max(np.abs(d.corners_px - last[0])) <= self.options.reuse_px:
-                by_key[key] = last[1]
-            else:
-                fresh.append(d)
+            if key not in tracked or (
+                    last is not None and self.options.reuse_px > 0
+                    and np.max(np.abs(d.corners_px - last[0])) <= self.options.reuse_px):
+                continue  # not ours, or standing still since it was measured
+            fresh.append(d)
         for coarse, d in zip(fresh, refine_many(img, fresh, self.camera), strict=True):
             key = (d.dictionary, d.marker_id)
-            by_key[key] = d
-            self._measured[key] = (np.array(coarse.corners_px, copy=True), d, None)
+            t = tracked[key]
+            est = object_pose(d, t.marker, self.camera, self.cmm2camera, t.nominal)
+            self._measured[key] = (np.array(coarse.corners_px, copy=True), d, est)
+        seen_now = {(d.dictionary, d.marker_id) for d in detections}
         observations = []
         found_all = True
-        for t in self._tracked:
-            observations.append(self._observe(img, t, by_key.get((t.marker.dictionary,
-                                                                   int(t.marker.id)))))
+        for key, t in tracked.items():
+            last = self._measured.get(key) if key in seen_now else None
+            observations.append(self._observe(t, None if last is None else last[1:]))
             found_all &= observations[-1].detected
         self._all_found_last = found_all
         t1 = time.perf_counter()
@@ -579,32 +579,26 @@ class WorkspaceTracker:
             timings_ms={"markers": 1e3 * (t1 - t0), "unknown": 1e3 * (t2 - t1),
                         "total": 1e3 * (t2 - t0)})
 
-    def _observe(self, img: np.ndarray, t: _Tracked,
-                 det: MarkerDetection | None) -> ObjectObservation:
+    def _observe(self, t: _Tracked, measured: tuple[MarkerDetection, PoseEstimate] | None
+                 ) -> ObjectObservation:
+        """This frame's observation of ``t`` from its marker's refined detection and
+        pose estimate (None: the marker is not in the frame)."""
         flt = self._filters[t.name]
         mid = int(t.marker.id)
-        if det is None:
+        if measured is None or not measured[1].rms_px <= self.options.max_marker_rms_px:
+            # not seen, or not usable (also a NaN residual): the last pose stays
             pose = flt.reported
             dev = object_deviation(pose, t.nominal, t.extreme_mm) if pose is not None \
                 else (None, None)
-            return ObjectObservation(t.name, False, pose, None, dev[0], dev[1], False, mid,
-                                     why=f"marker {mid} not visible")
-        key = (det.dictionary, det.marker_id)
-        last = self._measured.get(key)
-        if last is not None and last[1] is det and last[2] is not None:
-            est = last[2]
-        else:
-            est = object_pose(det, t.marker, self.camera, self.cmm2camera, t.nominal)
-            if last is not None and last[1] is det:
-                self._measured[key] = (last[0], det, est)
-        if not est.rms_px <= self.options.max_marker_rms_px:  # also NaN
-            pose = flt.reported
-            dev = object_deviation(pose, t.nominal, t.extreme_mm) if pose is not None \
-                else (None, None)
+            if measured is None:
+                return ObjectObservation(t.name, False, pose, None, dev[0], dev[1], False, mid,
+                                         why=f"marker {mid} not visible")
+            det, est = measured
             return ObjectObservation(
                 t.name, False, pose, est.object2cmm, dev[0], dev[1], False, mid, est.rms_px,
                 det.corners_px, why=f"marker {mid} fits its pattern to {est.rms_px:.2f} px RMS "
                 f"(> {self.options.max_marker_rms_px:g}): partly hidden?")
+        det, est = measured
         pose, changed = flt.update(est.object2cmm)
         d_mm, d_deg = object_deviation(pose, t.nominal, t.extreme_mm)
         return ObjectObservation(t.name, True, pose, est.object2cmm, d_mm, d_deg, changed, mid,
