@@ -89,11 +89,7 @@ def decide(min_clearance_mm: float, in_contact: bool, safety: Safety, *,
 
 def worst(statuses: Iterable[str]) -> str:
     """The most severe of some statuses (``'clear'`` for none)."""
-    out = "clear"
-    for s in statuses:
-        if _RANK[s] > _RANK[out]:
-            out = s
-    return out
+    return max(statuses, key=_RANK.__getitem__, default="clear")
 
 
 # ------------------------------------------------------------ live monitor
@@ -359,8 +355,4 @@ def judge_position(now: Any, envelope: Any, safety: Safety, *, braking_mm: float
 
 def monitor_worst(statuses: Iterable[str]) -> str:
     """The most severe of some monitor statuses (``'clear'`` for none)."""
-    out = "clear"
-    for s in statuses:
-        if _MONITOR_RANK[s] > _MONITOR_RANK[out]:
-            out = s
-    return out
+    return max(statuses, key=_MONITOR_RANK.__getitem__, default="clear")
