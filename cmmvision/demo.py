@@ -71,7 +71,7 @@ from typing import Any, TypeVar
 import numpy as np
 
 from cmmvision.exceptions import CmmvisionError, InputError
-from cmmvision.frames import RigidTransform
+from cmmvision.frames import RigidTransform, relative_angle
 
 T = TypeVar("T")
 ProgressFn = Callable[..., Iterator[Any]]
@@ -317,8 +317,7 @@ def calibration_preset(cell: DemoCell, *, quick: bool) -> Any:
 
 def pose_error(estimate: RigidTransform, truth: RigidTransform) -> tuple[float, float]:
     """Rotation (deg) and camera-centre position (mm) error of a ``cmm2camera`` estimate."""
-    d = estimate.rotation @ truth.rotation.T
-    ang = math.degrees(math.acos(max(-1.0, min(1.0, (float(np.trace(d)) - 1.0) / 2.0))))
+    ang = math.degrees(relative_angle(estimate.rotation, truth.rotation))
     c_est = estimate.inverse().translation
     c_true = truth.inverse().translation
     return ang, float(np.linalg.norm(c_est - c_true))

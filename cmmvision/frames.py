@@ -78,6 +78,41 @@ def matrix_to_rotvec(rotation: np.ndarray) -> np.ndarray:
     return Rotation.from_matrix(np.asarray(rotation, dtype=np.float64)).as_rotvec()
 
 
+def rotation_angle(rotation: np.ndarray) -> float:
+    """Angle (rad, in [0, pi]) of a rotation matrix, exact down to rounding noise.
+
+    ``atan2(|vee(R - R^T)| / 2, (trace(R) - 1) / 2)``: the sine comes from the
+    skew part, the cosine from the trace, so small angles keep full relative
+    precision (``arccos((trace - 1) / 2)`` cannot resolve angles below about
+    2e-8 rad: its argument rounds to 1).
+
+    Parameters
+    ----------
+    rotation : array_like, shape (3, 3)
+    """
+    r = np.asarray(rotation, dtype=np.float64)
+    if r.shape != (3, 3):
+        raise ValueError(f"rotation must have shape (3, 3), got {r.shape}")
+    s = 0.5 * float(np.linalg.norm([r[2, 1] - r[1, 2], r[0, 2] - r[2, 0], r[1, 0] - r[0, 1]]))
+    c = 0.5 * (float(np.trace(r)) - 1.0)
+    return float(np.arctan2(s, c))
+
+
+def relative_angle(a: np.ndarray, b: np.ndarray) -> float:
+    """Angle (rad) of ``a @ b.T``: how far rotation ``a`` is from rotation ``b``."""
+    return rotation_angle(np.asarray(a, dtype=np.float64) @ np.asarray(b, dtype=np.float64).T)
+
+
+def vector_angle(u: Sequence[float] | np.ndarray, v: Sequence[float] | np.ndarray) -> float:
+    """Angle (rad, in [0, pi]) between two non-zero 3-vectors, ``atan2(|u x v|, u . v)``.
+
+    Precise for nearly parallel vectors, where ``arccos`` of the dot product is not.
+    """
+    a = np.asarray(u, dtype=np.float64).reshape(3)
+    b = np.asarray(v, dtype=np.float64).reshape(3)
+    return float(np.arctan2(np.linalg.norm(np.cross(a, b)), float(a @ b)))
+
+
 @dataclass(frozen=True)
 class RigidTransform:
     """``x_B = rotation @ x_A + translation`` for a transform named ``A2B``.

@@ -1,10 +1,19 @@
 from __future__ import annotations
 
+import math
+
 import numpy as np
 import pytest
 
 from cmmvision.exceptions import InputError
-from cmmvision.frames import RigidTransform, euler_xyz_to_matrix, matrix_to_euler_xyz
+from cmmvision.frames import (
+    RigidTransform,
+    euler_xyz_to_matrix,
+    matrix_to_euler_xyz,
+    relative_angle,
+    rotation_angle,
+    vector_angle,
+)
 
 
 def _rx(a):
@@ -55,3 +64,23 @@ def test_transform_from_json_names_key():
 def test_transform_rejects_improper_rotation():
     with pytest.raises(ValueError, match="orthonormal"):
         RigidTransform(np.diag([1.0, 1.0, -1.0]), np.zeros(3))
+
+
+def test_rotation_angle_resolves_tiny_and_large_angles():
+    rng = np.random.default_rng(3)
+    for angle in (0.0, 1e-12, 3e-9, 2e-8, 1e-4, 1.0, 3.0, math.pi):
+        axis = rng.normal(size=3)
+        axis /= np.linalg.norm(axis)
+        from scipy.spatial.transform import Rotation
+
+        r = Rotation.from_rotvec(axis * angle).as_matrix()
+        # arccos((trace - 1) / 2) gives 0 below ~2e-8 rad; the atan2 form keeps it
+        assert abs(rotation_angle(r) - angle) <= 1e-15 + 1e-12 * angle
+        base = Rotation.random(random_state=int(rng.integers(1000))).as_matrix()
+        assert abs(relative_angle(r @ base, base) - angle) <= 1e-14 + 1e-12 * angle
+
+
+def test_vector_angle_is_precise_for_nearly_parallel_vectors():
+    assert vector_angle([0, 0, 1], [1e-10, 0, 1]) == pytest.approx(1e-10, rel=1e-9)
+    assert vector_angle([1, 0, 0], [-1, 0, 0]) == pytest.approx(math.pi)
+    assert vector_angle([1, 0, 0], [0, 5, 0]) == pytest.approx(math.pi / 2)

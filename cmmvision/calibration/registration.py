@@ -36,7 +36,13 @@ from scipy.optimize import least_squares
 
 from cmmvision.camera import Camera
 from cmmvision.exceptions import CalibrationError
-from cmmvision.frames import RigidTransform, as_points, matrix_to_euler_xyz, rotvec_to_matrix
+from cmmvision.frames import (
+    RigidTransform,
+    as_points,
+    matrix_to_euler_xyz,
+    relative_angle,
+    rotvec_to_matrix,
+)
 
 MIN_OBSERVATIONS = 6
 
@@ -293,6 +299,5 @@ def pose_error(estimate: RigidTransform, truth: RigidTransform) -> tuple[float, 
     The translation error is ``|T_est - T_true|``, of the ``translation_mm``
     parameter as calibration.json reports it.
     """
-    dr = estimate.rotation @ truth.rotation.T
-    ang = float(np.arccos(np.clip((np.trace(dr) - 1) / 2, -1.0, 1.0)))
+    ang = relative_angle(estimate.rotation, truth.rotation)
     return ang, float(np.linalg.norm(estimate.translation - truth.translation))

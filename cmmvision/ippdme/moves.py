@@ -21,6 +21,7 @@ from typing import Final
 import numpy as np
 
 from cmmvision.collision.probe import head_direction
+from cmmvision.frames import vector_angle
 from cmmvision.ippdme.cmm_state import cmd_error, number_value, unit_vector
 from cmmvision.ippdme.contact import ContactChecks
 from cmmvision.ippdme.motion import Motion
@@ -191,15 +192,16 @@ class MoveCommands(ContactChecks):
                 raise cmd_error(502, cmd)  # NIST: the vectors must be unit vectors
         alpha = nums[3] if len(nums) == 4 else nums[6]
         u = self.dir_to_machine(v1)
-        a_deg = math.degrees(math.acos(max(-1.0, min(1.0, u[2]))))
-        b_deg = math.degrees(math.atan2(u[0], -u[1])) if a_deg > 1e-9 else self.angles_deg[1]
+        a_deg = math.degrees(math.atan2(math.hypot(u[0], u[1]), u[2]))
+        # below 1e-6 deg the stylus is vertical and B is rounding noise: keep it
+        b_deg = math.degrees(math.atan2(u[0], -u[1])) if a_deg > 1e-6 else self.angles_deg[1]
         a_deg = min(max(round(a_deg / _INDEX_STEP_DEG) * _INDEX_STEP_DEG, _A_RANGE_DEG[0]),
                     _A_RANGE_DEG[1])
         b_deg = round(b_deg / _INDEX_STEP_DEG) * _INDEX_STEP_DEG
         if b_deg > 180.0:
             b_deg -= 360.0
         reached = head_direction((a_deg, b_deg))
-        off = math.degrees(math.acos(max(-1.0, min(1.0, float(reached @ u)))))
+        off = math.degrees(vector_angle(reached, u))
         if alpha > 0 and off > alpha:
             raise cmd_error(1502, cmd)
         new_ang = np.array([a_deg, b_deg, self.angles_deg[2]])

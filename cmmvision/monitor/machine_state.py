@@ -170,8 +170,8 @@ def head_angles_from_vector(u: Sequence[float] | np.ndarray) -> tuple[float, flo
     if not np.isfinite(n) or n == 0.0:
         raise ValueError(f"need a non-zero direction, got {v}")
     v = v / n
-    a = math.degrees(math.acos(max(-1.0, min(1.0, float(v[2])))))
-    b = 0.0 if abs(math.sin(math.radians(a))) < 1e-12 else math.degrees(
+    a = math.degrees(math.atan2(math.hypot(float(v[0]), float(v[1])), float(v[2])))
+    b = 0.0 if a < 1e-6 else math.degrees(
         math.atan2(float(v[0]), float(-v[1])))
     return a, b
 

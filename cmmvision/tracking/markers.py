@@ -42,6 +42,7 @@ Pipeline for one frame:
 from __future__ import annotations
 
 import functools
+import math
 from collections.abc import Iterable, Sequence
 from dataclasses import dataclass, field
 from typing import Any
@@ -50,7 +51,7 @@ import cv2
 import numpy as np
 
 from cmmvision.camera import Camera
-from cmmvision.frames import RigidTransform, rotvec_to_matrix
+from cmmvision.frames import RigidTransform, relative_angle, rotvec_to_matrix
 
 _HALF_CORNERS = np.array([[-1.0, 1.0, 0.0], [1.0, 1.0, 0.0], [1.0, -1.0, 0.0], [-1.0, -1.0, 0.0]])
 
@@ -967,9 +968,7 @@ def object_pose(
 def pose_deviation(a: RigidTransform, b: RigidTransform) -> tuple[float, float]:
     """Translation distance (mm) and rotation angle (deg) between two poses."""
     d_mm = float(np.linalg.norm(a.translation - b.translation))
-    rel = a.rotation @ b.rotation.T
-    cos = np.clip((np.trace(rel) - 1.0) / 2.0, -1.0, 1.0)
-    return d_mm, float(np.degrees(np.arccos(cos)))
+    return d_mm, math.degrees(relative_angle(a.rotation, b.rotation))
 
 
 def object_deviation(a: RigidTransform, b: RigidTransform,
