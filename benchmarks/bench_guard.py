@@ -11,14 +11,17 @@ the guard is checking a move.
     .venv/bin/python benchmarks/bench_guard.py [--n 300] [--triangles 200000]
 
 Targets (issue 5): median added latency < 0.2 ms per non-moving command and
-< 2 ms per checked move against a 200k-triangle scene.
+< 2 ms per checked move against a 200k-triangle scene; (issue 11) an AbortE
+reaches the CMM within 50 ms however many commands are piled up before it.
 """
 
 from __future__ import annotations
 
 import argparse
 import asyncio
+import socket
 import statistics
+import threading
 import time
 
 import numpy as np
@@ -94,6 +97,66 @@ async def roundtrip(stream: LineStream, line: str) -> float:
             raise RuntimeError(f"unexpected error: {got}")
 
 
+class ThreadCMM(threading.Thread):
+    """A CMM on a blocking socket in its own thread: answers & % (Get with a
+    position) to every line and notes when the bytes of each AbortE arrived."""
+
+    def __init__(self) -> None:
+        super().__init__(daemon=True)
+        self.listener = socket.create_server(("127.0.0.1", 0))
+        self.address = self.listener.getsockname()[:2]
+        self.abort_arrivals: list[float] = []
+
+    def run(self) -> None:
+        conn, _ = self.listener.accept()
+        buf = b""
+        while True:
+            chunk = conn.recv(1 << 16)
+            t = time.perf_counter()
+            if not chunk:
+                return
+            buf += chunk
+            *lines, buf = buf.split(b"\r\n")
+            out = []
+            for raw in lines:
+                tag = raw[:5].decode()
+                if b" AbortE(" in raw:
+                    self.abort_arrivals.append(t)
+                out.append(f"{tag} &")
+                if b" Get(" in raw:
+                    out.append(f"{tag} # X(0), Y(0), Z(400)")
+                out.append(f"{tag} %")
+            conn.sendall("".join(x + "\r\n" for x in out).encode())
+
+
+async def flood_abort(world: World, engine: Engine, rng: np.random.Generator) -> list[float]:
+    cmm = ThreadCMM()
+    cmm.start()
+    guard = Guard(world, engine, cmm.address)
+    gserver = await guard.start(("127.0.0.1", 0))
+    via = await open_connection(*server_address(gserver))
+    await roundtrip(via, "00001 StartSession()")
+    await roundtrip(via, "00002 Get(X(), Y(), Z())")
+    out = []
+    k = 3
+    for a, _ in moves(rng, 10):
+        await roundtrip(via, f"{k:05d} ClearAllErrors()")
+        lines = [f"{k + 1:05d} GoTo(X({a[0]:.3f}), Y({a[1]:.3f}), Z({a[2]:.3f}))"]
+        lines += [f"{k + 2 + i:05d} Get(X(), Y(), Z())" for i in range(1000)]
+        k += 1002
+        await via.write_lines(lines)
+        t0 = time.perf_counter()
+        await via.write_line(f"E{len(out) + 1:04d} AbortE()")
+        pending = {f"E{len(out) + 1:04d} %", f"{lines[-1][:5]} %"}
+        while pending:
+            pending.discard(await via.read_line())
+        out.append((cmm.abort_arrivals[-1] - t0) * 1e3)
+    await via.aclose()
+    guard.close()
+    gserver.close()
+    return out
+
+
 async def main(n: int, triangles: int) -> None:
     world = sphere_world(triangles)
     ntri = sum(len(o.mesh.faces) for o in world.objects)
@@ -143,6 +206,12 @@ async def main(n: int, triangles: int) -> None:
         abort_ms.append((cmm.arrivals[t_abort] - t0) * 1e3)
         await roundtrip(via, f"{tag()} Get(X(), Y(), Z())")
 
+    # AbortE behind a flood: a move and 1000 commands sent at once without waiting for
+    # any ack, then AbortE; time from sending the AbortE until its bytes reach the CMM
+    # (a CMM in its own thread that timestamps on receipt, so the fake CMM's own work
+    # on this event loop is not counted)
+    flood_ms = await flood_abort(world, engine, rng)
+
     def med(x: list[float]) -> float:
         return statistics.median(x)
 
@@ -163,6 +232,9 @@ async def main(n: int, triangles: int) -> None:
               f"{p90(added):10.3f} {target:10.3f} {med(added) / target:7.2f}")
     print(f"{'AbortE during a check: reaches CMM':36s} {'':10s} {'':10s} "
           f"{med(abort_ms):10.3f} {p90(abort_ms):10.3f}")
+    print(f"{'AbortE behind 1000 piled commands':36s} {'':10s} {'':10s} "
+          f"{med(flood_ms):10.3f} {max(flood_ms):10.3f} {50.0:10.3f} "
+          f"{med(flood_ms) / 50.0:7.2f}  (p90 column: max)")
     print(f"moves checked {guard.stats.moves_checked}, refused {guard.stats.refused}")
     for s in (direct, via):
         await s.aclose()

@@ -137,6 +137,13 @@ class LineStream:
         """Bytes received and not yet returned as lines."""
         return len(self._buf) - self._pos
 
+    def write_buffer_size(self) -> int:
+        """Bytes written and not yet taken by the peer (0 in memory: writes are direct)."""
+        try:
+            return int(self._writer.transport.get_write_buffer_size())
+        except (AttributeError, NotImplementedError, RuntimeError):
+            return 0
+
     # --------------------------------------------------------------- reading
 
     async def read_line(self, timeout: float | None = None) -> str:

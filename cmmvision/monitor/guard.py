@@ -59,6 +59,7 @@ import contextlib
 import json
 import logging
 import math
+import re
 import time
 from collections import Counter, deque
 from collections.abc import Awaitable, Callable, Mapping, Sequence
@@ -138,6 +139,10 @@ _NO_PROBE: Final = ProbeSpec(tip_diameter_mm=1.0, stylus_length_mm=0.5, stylus_d
                              body_length_mm=0.0, body_diameter_mm=1.0, name="no-probe")
 #: Largest head-angle step between the clearance checks of a rotation, deg.
 ROTATION_STEP_DEG: Final = 1.0
+#: Lines a task handles in a row before it lets the others (the client reader) run.
+_YIELD_EVERY: Final = 16
+#: The tag and command name of a line (read without parsing it: the flood path).
+_TAG_NAME: Final = re.compile(r"(\d{5}) (?:([A-Za-z][A-Za-z0-9.]*)\()?")
 _PTMEAS_ITEMS: Final = ("Tool.PtMeasPar.Approach()", "Tool.PtMeasPar.Search()",
                         "Tool.PtMeasPar.Retract()")
 
@@ -482,6 +487,7 @@ class GuardStats:
     aborts: int = 0
     queries: int = 0
     framing_errors: int = 0
+    overflows: int = 0
     reasons: Counter[str] = field(default_factory=Counter)
     check_ms: deque[float] = field(default_factory=lambda: deque(maxlen=1000))
 
@@ -491,6 +497,7 @@ class GuardStats:
                 "forwarded": self.forwarded, "moves_checked": self.moves_checked,
                 "refused": self.refused, "mirrored": self.mirrored, "aborts": self.aborts,
                 "queries": self.queries, "framing_errors": self.framing_errors,
+                "overflows": self.overflows,
                 "reasons": dict(self.reasons),
                 "median_check_ms": ms[len(ms) // 2] if ms else None}
 
@@ -529,8 +536,9 @@ class _Session:
         self.order: deque[_Entry] = deque()
         self.idle = asyncio.Event()
         self.idle.set()
-        self.inbox: asyncio.Queue[tuple[Command, str] | tuple[str, Error]] = asyncio.Queue(
-            maxsize=guard.max_pending)
+        # unbounded: the reader never waits for the worker (an AbortE behind a flood is
+        # read at once); past ``max_pending`` commands a line is answered "Buffer full"
+        self.inbox: asyncio.Queue[tuple[Command, str] | tuple[str, Error]] = asyncio.Queue()
         self.refusing: str | None = None
         self.swallow_ack: set[str] = set()
         self.acked: set[str] = set()
@@ -653,6 +661,19 @@ class _Session:
 
     # ------------------------------------------------------- client side
     async def client_reader(self) -> None:
+        """Read the client's lines; never waits for the worker, the CMM or the client.
+
+        E-tag commands (``AbortE``) are acted on the moment they are read.  A normal
+        command is queued for the worker, acknowledged on receipt while fewer than
+        ``max_pending`` wait; beyond that its ``&`` is delayed until its turn (the
+        flow control of a busy server [S 6.2.3]: a client that waits for each ``&``
+        stops there).  With twice ``max_pending`` waiting, a further command is not
+        even parsed: in its turn it gets ``&``,
+        ``! Error(2, 0000, ..., "Buffer full")`` and ``%`` (the guard is then in error state, so
+        the client cannot go on with a gap in its program).  A client that piles up
+        more than ``max_backlog`` unanswered lines, or leaves ``max_unsent`` bytes of
+        answers unread, is disconnected (its CMM connection closes with it).
+        """
         client = self.client
         guard = self.guard
         while True:
@@ -660,35 +681,64 @@ class _Session:
                 line = await client.read_line()
             except FramingError as exc:
                 guard.stats.framing_errors += 1
-                await self._bad_line(exc.tag, Error.from_code(7, "Framing"))
+                self._bad_line(exc.tag, Error.from_code(7, "Framing"))
                 continue
             except ConnectionClosed:
                 return
             guard.stats.commands += 1
+            if self._flooded():
+                return
+            waiting = self.inbox.qsize()
+            if line[:1] != "E" and waiting >= 2 * guard.max_pending:
+                self._overflow(line)
+                continue
             try:
                 cmd = parse_command(line, strict=False)
             except ParseError as exc:
                 # answered as a NIST-strict server answers (its error number)
                 strict_exc = _strict_error(line) or exc
                 code = strict_exc.code if strict_exc.code in ERRORS else 8
-                await self._bad_line(strict_exc.tag, Error.from_code(
+                self._bad_line(strict_exc.tag, Error.from_code(
                     code, strict_exc.name or "Parser", severity=2 if code == 1 else None))
                 continue
             if cmd.is_event:
                 self._fast(cmd, line)
-                with contextlib.suppress(ConnectionClosed):
-                    await client.drain()
                 continue
             # the CMM's own ack is passed on (so the client keeps the CMM's pace; a move
             # is acknowledged once checked and passed on: the flow control of a busy
             # server [S 6.2.3]); a command that arrives while the guard holds another
             # is acknowledged on receipt, as a server acknowledges what it queues
-            if self.held is not None or not self.inbox.empty():
+            if (self.held is not None or waiting) and waiting < guard.max_pending:
                 self.acked.add(cmd.tag)
                 self.send(f"{cmd.tag} {ACK}")
-            await self.inbox.put((cmd, line))
+            self.inbox.put_nowait((cmd, line))
 
-    async def _bad_line(self, tag: str | None, error: Error) -> None:
+    def _overflow(self, line: str) -> None:
+        """A normal command beyond ``2 max_pending`` waiting ones: "Buffer full" in its
+        turn (not parsed: a flood costs the reader a few microseconds a line)."""
+        self.guard.stats.overflows += 1
+        m = _TAG_NAME.match(line)
+        if m is None or m.group(1) == "00000":
+            self._bad_line(None, Error.from_code(1, "Parser", severity=2))
+            return
+        tag, name = m.group(1), m.group(2) or "Guard"
+        self.inbox.put_nowait((tag, Error.from_code(0, name, severity=2)))
+
+    def _flooded(self) -> bool:
+        """Disconnect a client that does not wait for answers at all (True: dropped)."""
+        guard = self.guard
+        backlog = self.inbox.qsize()
+        unsent = self.client.write_buffer_size()
+        if backlog <= guard.max_backlog and unsent <= guard.max_unsent:
+            return False
+        why = (f"{backlog} commands waiting" if backlog > guard.max_backlog
+               else f"{unsent} bytes of answers unread")
+        guard._event(f"client {self.client.peer} disconnected: it floods the guard ({why})",
+                     level="ERROR")
+        self.client.abort()
+        return True
+
+    def _bad_line(self, tag: str | None, error: Error) -> None:
         """A line that did not parse: answered as the server would; never forwarded."""
         if tag is None:
             self.send(format_response(Response(EVENT_TAG, ERROR, error)))
@@ -699,7 +749,7 @@ class _Session:
             return
         self.acked.add(tag)
         self.send(f"{tag} {ACK}")
-        await self.inbox.put((tag, error))
+        self.inbox.put_nowait((tag, error))
 
     def _fast(self, cmd: Command, line: str) -> None:
         """E-tag commands: never queued behind a move being decided."""
@@ -707,10 +757,12 @@ class _Session:
         name = cmd.name
         if name == "AbortE":
             guard.stats.aborts += 1
+            # to the CMM first: answering what the guard holds (0006 each) comes after
+            forwarded = self.forward(cmd, line)
             self._abort_pending()
             self.state.abort()
             guard._event("AbortE forwarded", level="WARN")
-            if not self.forward(cmd, line):
+            if not forwarded:
                 self.local_event(cmd.tag, None)
             return
         if name == "GetErrStatusE" and self.refusing is not None:
@@ -738,7 +790,11 @@ class _Session:
     # ------------------------------------------------------------ worker
     async def worker(self) -> None:
         guard = self.guard
+        n = 0
         while True:
+            n += 1
+            if n % _YIELD_EVERY == 0:
+                await asyncio.sleep(0)  # a burst never keeps the reader from an AbortE
             item = await self.inbox.get()
             if isinstance(item[1], Error):
                 tag, err = item[0], item[1]
@@ -808,7 +864,11 @@ class _Session:
     async def cmm_reader(self) -> None:
         assert self.cmm is not None
         cmm = self.cmm
+        n = 0
         while True:
+            n += 1
+            if n % _YIELD_EVERY == 0:
+                await asyncio.sleep(0)  # a burst never keeps the reader from an AbortE
             try:
                 line = await cmm.read_line()
             except FramingError as exc:
@@ -924,7 +984,15 @@ class Guard:
         to a stub at the head.  Without a mapping the scene's probe stands for
         every tool.
     max_pending : int
-        Commands read ahead of the one being decided before reading pauses.
+        Commands queued behind the one being decided and acknowledged on receipt;
+        up to as many again are queued with their ``&`` delayed, and a further one
+        is answered ``Error(2, 0000, ..., "Buffer full")`` in its turn (reading never
+        pauses, so an ``AbortE`` is never held up by a flood).
+    max_backlog : int
+        Unanswered lines (queued or "Buffer full") beyond which a flooding client is
+        disconnected.
+    max_unsent : int
+        Bytes of answers a client leaves unread before it is disconnected.
 
     Notes
     -----
@@ -946,7 +1014,8 @@ class Guard:
                  log_path: str | Path | None = None,
                  world_ok: Callable[[], str | None] | None = None,
                  tools: Mapping[str, ProbeSpec | None] | None = None,
-                 max_pending: int = 64) -> None:
+                 max_pending: int = 64, max_backlog: int = 100_000,
+                 max_unsent: int = 64 << 20) -> None:
         self.tools = None if tools is None else dict(tools)
         self.world = world
         self.engine = engine if engine is not None or world is None else Engine(world)
@@ -954,6 +1023,8 @@ class Guard:
         self.recorder = recorder or Recorder.disabled()
         self.world_ok = world_ok
         self.max_pending = int(max_pending)
+        self.max_backlog = int(max_backlog)
+        self.max_unsent = int(max_unsent)
         self.stats = GuardStats()
         self._blind: str | None = None
         self._cmm = cmm

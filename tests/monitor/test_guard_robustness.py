@@ -90,6 +90,8 @@ def test_binary_garbage_then_clean_state(tmp_path: Path) -> None:
 
 
 def test_flood_of_pipelined_commands_all_answered_in_order(tmp_path: Path) -> None:
+    """3000 lines at once: every one answered in order; what does not fit the queue
+    (twice ``max_pending``) gets "Buffer full" and puts the guard in error state."""
     async def main() -> None:
         guard, fake, client, _ = await _setup(tmp_path)
         await _session(client)
@@ -101,15 +103,68 @@ def test_flood_of_pipelined_commands_all_answered_in_order(tmp_path: Path) -> No
         # no waiting for acks at all: the client breaks flow control on purpose
         await client.write_lines(lines)
         done: list[str] = []
+        errors: dict[str, str] = {}
         async with asyncio.timeout(60):
             while len(done) < len(lines):
                 got = await client.read_line()
                 if got[6:7] == "%":
                     done.append(got[:5])
+                elif got[6:7] == "!":
+                    errors[got[:5]] = got
         assert done == [x[:5] for x in lines]  # every transaction, in order
+        # the queue holds 2 * max_pending (one more if the worker took the first early)
+        first = next(k for k, x in enumerate(lines) if x[:5] in errors)
+        assert first in (2 * guard.max_pending, 2 * guard.max_pending + 1)
+        full = [x[:5] for x in lines[first:]]
+        assert all(errors[t][6:].startswith("! Error(2, 0000, ") and "Buffer full" in errors[t]
+                   for t in full)
+        fit = first - 1
+        assert guard.stats.overflows == len(full)
         moves = [x for x in fake.received if "GoTo" in x]
-        assert len(moves) == 300 and guard.stats.moves_checked == 300
-        await _motion_works(client, "04000")
+        assert moves == [x for x in lines[:fit + 1] if "GoTo" in x]
+        assert "0514" in await _motion_refused(client, "04000")
+        await exchange(client, "04001 ClearAllErrors()")
+        await _motion_works(client, "04002")
+    run(main)
+
+
+def test_aborte_behind_a_flood_reaches_the_cmm_while_the_move_runs(tmp_path: Path) -> None:
+    """A move held at the CMM, 1000 commands piled behind it, then AbortE: the reader
+    never stops, so the AbortE is at the CMM while the move still runs, and every
+    piled command is answered (0006 or Buffer full) in order, AbortE's % last."""
+    async def main() -> None:
+        guard, fake, client, _ = await _setup(tmp_path)
+        await _session(client)
+        await exchange(client, "00002 Get(X(), Y(), Z())")
+        fake.hold = {"GoTo"}
+        fake.silent = {"AbortE"}
+        await client.write_line("00003 GoTo(X(0), Y(0), Z(310))")
+        assert await client.read_line() == "00003 &"
+        flood = [f"{k:05d} Get(X(), Y(), Z())" for k in range(4, 1004)]
+        await client.write_lines([*flood, "E1004 AbortE()"])
+        async with asyncio.timeout(5):
+            while "E1004 AbortE()" not in fake.received:
+                await asyncio.sleep(0.005)
+        assert fake.held == ["00003"]  # the move is still running at the CMM
+        assert not any(x.startswith(("00004 ", "01003 ")) for x in fake.received)
+        assert fake.stream is not None
+        aborted = '! Error(2, 0006, "GoTo", "Transaction aborted (Use ClearAllErrors To ' \
+                  'Continue)")'
+        await fake.stream.write_lines(["E1004 &", f"00003 {aborted}", "00003 %", "E1004 %"])
+        fake.held.clear()
+        done: list[str] = []
+        errors: dict[str, str] = {}
+        async with asyncio.timeout(30):
+            while "E1004" not in done:
+                got = await client.read_line()
+                if got[6:7] == "%":
+                    done.append(got[:5])
+                elif got[6:7] == "!":
+                    errors[got[:5]] = got[6:]
+        assert done == ["00003", *(x[:5] for x in flood), "E1004"]
+        assert all(errors[x[:5]].startswith(("! Error(2, 0006, ", "! Error(2, 0000, "))
+                   for x in flood)
+        assert not any(x.startswith("00004 ") for x in fake.received)
     run(main)
 
 
