@@ -1,7 +1,14 @@
 from __future__ import annotations
 
+import io
+import json
+
+import click
+import pytest
+
 from cmmvision import __version__
-from cmmvision.cli import run
+from cmmvision.cli import COMMANDS, LazyGroup, run
+from cmmvision.cli.console import Console
 
 
 def test_cli_version(capsys):
@@ -17,3 +24,100 @@ def test_cli_unknown_command_is_usage_error(capsys):
 def test_cli_help_lists_commands(capsys):
     assert run(["--help"]) == 0
     assert "Usage: cmmvision" in capsys.readouterr().out
+
+
+# ---------------------------------------------------------------- the convention
+
+
+def _all_commands() -> list[tuple[str, click.Command]]:
+    out: list[tuple[str, click.Command]] = []
+    for name in COMMANDS:
+        cmd = LazyGroup._load(name)
+        assert cmd is not None, name
+        out.append((name, cmd))
+        if isinstance(cmd, click.Group):
+            out += [(f"{name} {sub}", c) for sub, c in cmd.commands.items()]
+    return out
+
+
+@pytest.mark.parametrize("argv", [
+    ["--json", "simulate", "presets"],
+    ["simulate", "--json", "presets"],
+    ["simulate", "presets", "--json"],
+])
+def test_cli_json_is_accepted_before_or_after_the_command(argv, capsys):
+    assert run(argv) == 0
+    got = json.loads(capsys.readouterr().out)  # the whole of stdout is one JSON document
+    assert {p["name"] for p in got} >= {"paper", "wide", "noisy"}
+    paper = next(p for p in got if p["name"] == "paper")
+    assert paper["groups"] > 0 and paper["positions"] > 0 and paper["focal_mm"] > 0
+
+
+@pytest.mark.parametrize("argv", [["-q", "simulate", "presets"], ["simulate", "presets", "-q"],
+                                  ["simulate", "presets", "--quiet"]])
+def test_cli_quiet_anywhere_silences_messages(argv, capsys):
+    assert run(argv) == 0
+    cap = capsys.readouterr()
+    assert cap.err == "" and cap.out.startswith("preset")
+
+
+def test_cli_without_quiet_messages_go_to_stderr(capsys):
+    assert run(["simulate", "presets"]) == 0
+    cap = capsys.readouterr()
+    assert "--preset path/to/file.toml" in cap.err and "--preset" not in cap.out
+
+
+def test_cli_every_command_documents_its_exit_codes_and_global_options(capsys):
+    for name, cmd in _all_commands():
+        assert run([*name.split(), "--help"]) == 0, name
+        text = capsys.readouterr().out
+        assert "Exit codes:" in text, name
+        for code in ("  0  ", "  1  ", "  2  bad input or usage"):
+            assert code in text, (name, code)
+        for opt in ("-q, --quiet", "-v, --verbose", "--json"):
+            assert opt in text, (name, opt)
+        assert {"--json"} <= {o for p in cmd.params for o in p.opts}, name
+
+
+def test_cli_usage_errors_exit_2(capsys):
+    assert run(["check-path", "--no-such-option"]) == 2
+    assert "No such option" in capsys.readouterr().err
+    assert run(["check-path"]) == 2  # missing arguments
+    assert "Missing argument" in capsys.readouterr().err
+
+
+def test_cli_guard_and_monitor_share_camera_defaults():
+    from cmmvision.monitor.defaults import CAMERA_FPS, FRAME_TIMEOUT_S
+    from cmmvision.monitor.policy import Watchdogs
+
+    defaults = {}
+    for name in ("guard", "monitor"):
+        cmd = LazyGroup._load(name)
+        assert cmd is not None
+        defaults[name] = {p.name: p.default for p in cmd.params
+                          if p.name in ("frame_timeout_s", "fps")}
+    assert defaults["guard"] == defaults["monitor"] == {"frame_timeout_s": FRAME_TIMEOUT_S,
+                                                        "fps": CAMERA_FPS}
+    assert Watchdogs().frame_timeout_s == FRAME_TIMEOUT_S
+
+
+class _Tty(io.StringIO):
+    def isatty(self) -> bool:
+        return True
+
+
+def test_console_progress_bar_only_on_a_terminal(monkeypatch):
+    import sys
+
+    pipe = io.StringIO()
+    monkeypatch.setattr(sys, "stderr", pipe)
+    assert list(Console().progress(range(5), total=5, desc="items")) == [0, 1, 2, 3, 4]
+    assert pipe.getvalue() == ""
+    tty = _Tty()
+    monkeypatch.setattr(sys, "stderr", tty)
+    assert list(Console().progress(range(5), total=5, desc="items")) == [0, 1, 2, 3, 4]
+    assert "items:" in tty.getvalue() and "0/5" in tty.getvalue()
+    quiet = _Tty()
+    monkeypatch.setattr(sys, "stderr", quiet)
+    assert list(Console(quiet=True).progress(range(3), total=3)) == [0, 1, 2]
+    assert quiet.getvalue() == ""

@@ -9,8 +9,10 @@ from typing import Any
 import click
 
 from cmmvision.calibration.centers import DEFAULT_METHOD, METHODS
-from cmmvision.cli import pass_console
+from cmmvision.cli import exit_codes, pass_console
 from cmmvision.cli.console import Console
+from cmmvision.cli.options import deprecated_option, merge_alias
+from cmmvision.exceptions import InputError
 
 
 def _progress(console: Console, desc: str) -> Any:
@@ -24,23 +26,31 @@ def _fmt_px(v: Any) -> str:
     return "-" if v is None else f"{v[0]:.3f}, {v[1]:.3f}"
 
 
-@click.command()
+CALIBRATE_EPILOG = """\b
+--json prints calibration.json's content (the same object --out writes).
+
+""" + exit_codes("calibrated; calibration.json written",
+                 "a calibration error: the images could not be fitted (the message says why)")
+
+
+@click.command(epilog=CALIBRATE_EPILOG)
 @click.argument("session", type=click.Path(path_type=Path))
 @click.option("--out", "out", type=click.Path(path_type=Path), default=None,
-              help="Write calibration.json here (default SESSION/calibration.json).")
+              help="The main output: calibration.json (default SESSION/calibration.json).")
 @click.option("--method", type=click.Choice(METHODS), default=DEFAULT_METHOD, show_default=True,
               help="Centre-image method.")
 @click.option("--rerun", "rerun_path", type=click.Path(path_type=Path), default=None,
               help="Save a Rerun recording (.rrd) of images, fits and the 3D scene.")
 @click.option("--jobs", type=click.IntRange(1, 64), default=1, show_default=True,
               help="Processes measuring images in parallel.")
-@click.option("--json", "as_json", is_flag=True, help="Print the result as JSON instead.")
 @pass_console
 def calibrate(console: Console, session: Path, out: Path | None, method: str,
-              rerun_path: Path | None, jobs: int, as_json: bool) -> int:
-    """Calibrate the camera to the CMM from a session folder (FORMATS.md sections 2-3).
+              rerun_path: Path | None, jobs: int) -> int:
+    """Calibrate the camera to the CMM from a session folder (session.toml, camera.yaml,
+    spheres.csv, images/).
 
-    Exit 0 on success, 2 for bad input (including fewer than 6 usable images).
+    Prints a table per image and the calibrated pose (--json: the calibration
+    as JSON). Fewer than 6 usable images is bad input (exit 2).
     """
     from cmmvision.calibration.pipeline import calibrate_session, record_calibration
     from cmmvision.calibration.result import write_calibration
@@ -64,7 +74,7 @@ def calibrate(console: Console, session: Path, out: Path | None, method: str,
         with Recorder("cmmvision-calibrate", rerun_path) as rec:
             record_calibration(rec, sess, cal, meas)
         console.info(f"recording: {rerun_path}")
-    if as_json:
+    if console.as_json:
         console.out(json.dumps(cal.to_json(out_path.parent)))
         return 0
     rows = []
@@ -93,7 +103,15 @@ def calibrate(console: Console, session: Path, out: Path | None, method: str,
     return 0
 
 
-@click.command()
+CHECK_EPILOG = """\b
+Prints the verdict line (PASS/FAIL and the figures); --json prints the JSON
+report instead (the same object --out writes).
+
+""" + exit_codes("pass: every figure within its limit",
+                 "fail: a figure beyond its limit (the verdict names it)")
+
+
+@click.command(epilog=CHECK_EPILOG)
 @click.argument("session", type=click.Path(path_type=Path))
 @click.option("--calibration", "calibration_path", type=click.Path(path_type=Path),
               required=True, help="The calibration.json to check against.")
@@ -105,23 +123,23 @@ def calibrate(console: Console, session: Path, out: Path | None, method: str,
               help="Fail when a point of the working volume moves more than this, mm.")
 @click.option("--config", "config_path", type=click.Path(path_type=Path), default=None,
               help="A check file (TOML) with the thresholds (see calibration/checks/).")
-@click.option("--json-out", type=click.Path(path_type=Path), default=None,
-              help="Also write the JSON report to this file.")
+@click.option("--out", "out", type=click.Path(path_type=Path), default=None,
+              help="The main output: write the JSON report to this file.")
+@deprecated_option("--json-out", "json_out", "--out", type=click.Path(path_type=Path),
+                   default=None)
 @click.option("--method", type=click.Choice(METHODS), default=None,
               help="Centre-image method (default: the calibration's).")
 @pass_console
 def check(console: Console, session: Path, calibration_path: Path,
           max_reprojection_um: float | None, max_reprojection_px: float | None,
-          max_pose_change_mm: float | None, config_path: Path | None, json_out: Path | None,
-          method: str | None) -> int:
-    """Re-measure SESSION against an existing calibration: has the camera moved?
-
-    Prints a one-line verdict and the JSON report; exit 0 pass, 1 fail, 2 bad input.
-    """
+          max_pose_change_mm: float | None, config_path: Path | None, out: Path | None,
+          json_out: Path | None, method: str | None) -> int:
+    """Re-measure SESSION against an existing calibration: has the camera moved?"""
     from cmmvision.calibration.check import CheckLimits, load_limits, run_check
     from cmmvision.calibration.result import load_calibration
     from cmmvision.calibration.session import load_session
 
+    out = merge_alias(out, json_out, "--out", "--json-out")
     limits = load_limits(config_path) if config_path is not None else CheckLimits()
     limits = limits.override(max_reprojection_um=max_reprojection_um,
                              max_reprojection_px=max_reprojection_px,
@@ -130,10 +148,14 @@ def check(console: Console, session: Path, calibration_path: Path,
     sess = load_session(session)
     report = run_check(sess, cal, limits, method=method,
                        progress=_progress(console, "images"))
-    text = json.dumps(report.to_json(), indent=1)
-    if json_out is not None:
-        json_out.parent.mkdir(parents=True, exist_ok=True)
-        json_out.write_text(text + "\n")
-    console.out(report.verdict)
-    console.out(json.dumps(report.to_json()))
+    if out is not None:
+        try:
+            out.parent.mkdir(parents=True, exist_ok=True)
+            out.write_text(json.dumps(report.to_json(), indent=1) + "\n")
+        except OSError as exc:
+            raise InputError(f"cannot write: {exc.strerror}", file=out, where="--out") from None
+    if console.as_json:
+        console.json(report.to_json())
+    else:
+        console.out(report.verdict)
     return 0 if report.passed else 1

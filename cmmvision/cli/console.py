@@ -16,14 +16,20 @@ class Console:
     Parameters
     ----------
     quiet : bool
-        Suppress progress bars and informational messages (results still print).
+        Suppress progress bars and informational messages (results, warnings and
+        errors still print).
     verbose : bool
         Print debug messages too.
+    as_json : bool
+        The command prints its machine-readable result (JSON) on stdout instead
+        of text; nothing else goes to stdout.
     """
 
-    def __init__(self, quiet: bool = False, verbose: bool = False) -> None:
+    def __init__(self, quiet: bool = False, verbose: bool = False,
+                 as_json: bool = False) -> None:
         self.quiet = quiet
         self.verbose = verbose
+        self.as_json = as_json
 
     def out(self, text: str = "") -> None:
         """A result line on stdout."""
@@ -55,8 +61,12 @@ class Console:
     def progress(
         self, iterable: Iterable[T], *, total: int | None = None, desc: str = ""
     ) -> Iterator[T]:
-        """Wrap an iterable in a progress bar on stderr (none when quiet)."""
-        if self.quiet:
+        """Wrap an iterable in a progress bar on stderr.
+
+        The bar is drawn only when stderr is a terminal and the console is not
+        quiet; otherwise the items pass through untouched.
+        """
+        if self.quiet or not _is_terminal(sys.stderr):
             yield from iterable
             return
         from tqdm import tqdm
@@ -80,6 +90,13 @@ class Console:
                 self.out(line)
             else:
                 self.info(line)
+
+
+def _is_terminal(stream: Any) -> bool:
+    try:
+        return bool(stream.isatty())
+    except (AttributeError, ValueError):  # a replaced or closed stream
+        return False
 
 
 def _fmt(value: Any) -> str:

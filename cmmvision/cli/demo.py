@@ -16,7 +16,7 @@ from pathlib import Path
 
 import click
 
-from cmmvision.cli import pass_console
+from cmmvision.cli import exit_codes, pass_console
 from cmmvision.cli.console import Console
 from cmmvision.exceptions import InputError
 
@@ -31,14 +31,17 @@ Examples:
 Writes into --out: calibration-session/ (the simulated sphere images),
 calibration.json, guard-log.jsonl (one line per guard decision),
 summary.json and demo.rrd (unless --no-rrd).
-"""
+
+""" + exit_codes("the guard refused exactly the move into the clamp and the virtual CMM "
+                 "hit nothing", "the demo did not show that (the summary says what differed)")
 
 REPLAY_EPILOG = """\b
 Examples:
   cmmvision replay demo-out/demo.rrd            # the viewer, or a summary without a display
   cmmvision replay demo-out/demo.rrd --summary  # always the summary
   cmmvision replay demo-out/demo.rrd --json     # the summary as JSON
-"""
+
+""" + exit_codes("the viewer started, or the summary was printed")
 
 
 @click.command(epilog=DEMO_EPILOG)
@@ -46,15 +49,11 @@ Examples:
               show_default=True, help="Output folder (the demo's files in it are replaced).")
 @click.option("--quick", is_flag=True,
               help="A smaller calibration session and fewer camera frames (about half the time).")
-@click.option("--json", "as_json", is_flag=True, help="Print the summary as one JSON line.")
-@click.option("-q", "--quiet", is_flag=True, help="No progress bars or messages; results only.")
-@click.option("-v", "--verbose", is_flag=True, help="Print debug messages to stderr.")
 @click.option("--no-rrd", is_flag=True, help="Do not write the Rerun recording demo.rrd.")
 @click.option("--seed", type=int, default=7, show_default=True,
               help="Seed of the calibration session and the camera noise.")
 @pass_console
-def demo(console: Console, out_dir: Path, quick: bool, as_json: bool, quiet: bool,
-         verbose: bool, no_rrd: bool, seed: int) -> int:
+def demo(console: Console, out_dir: Path, quick: bool, no_rrd: bool, seed: int) -> int:
     """Run the whole system on a simulated cell and print what happened.
 
     Builds the demo cell (collision/demo/scene.toml: bridge CMM, probe, fixture
@@ -70,8 +69,6 @@ def demo(console: Console, out_dir: Path, quick: bool, as_json: bool, quiet: boo
     from cmmvision.demo import run_demo
     from cmmvision.viz.rerun_log import Recorder
 
-    console.quiet = console.quiet or quiet
-    console.verbose = console.verbose or verbose
     if out_dir.exists() and not out_dir.is_dir():
         raise InputError("not a folder", file=out_dir, where="--out", expected="a folder")
     t0 = time.perf_counter()
@@ -79,7 +76,7 @@ def demo(console: Console, out_dir: Path, quick: bool, as_json: bool, quiet: boo
                        recorder=Recorder.disabled() if no_rrd else None,
                        info=console.info, seed=seed)
     console.debug(f"demo: wall time {time.perf_counter() - t0:.2f} s")
-    if as_json:
+    if console.as_json:
         console.json(summary.to_json())
     else:
         for line in summary.lines():
@@ -91,12 +88,10 @@ def demo(console: Console, out_dir: Path, quick: bool, as_json: bool, quiet: boo
 @click.argument("recording", type=click.Path(path_type=Path))
 @click.option("--summary", "summary_only", is_flag=True,
               help="Print the summary even where a viewer could open.")
-@click.option("--json", "as_json", is_flag=True, help="Print the summary as JSON.")
 @click.option("--max-events", type=click.IntRange(min=0), default=40, show_default=True,
               help="Events listed in the text summary (the last ones).")
 @pass_console
-def replay(console: Console, recording: Path, summary_only: bool, as_json: bool,
-           max_events: int) -> int:
+def replay(console: Console, recording: Path, summary_only: bool, max_events: int) -> int:
     """Open RECORDING (.rrd) in the Rerun viewer, or summarise it.
 
     With a display (DISPLAY or WAYLAND_DISPLAY set, or macOS/Windows) and
@@ -109,7 +104,7 @@ def replay(console: Console, recording: Path, summary_only: bool, as_json: bool,
 
     if not recording.is_file():
         raise InputError("file not found", file=recording, expected="a .rrd recording")
-    if not (summary_only or as_json) and viewer_available():
+    if not (summary_only or console.as_json) and viewer_available():
         try:
             pid = open_viewer(recording)
         except FileNotFoundError as exc:
@@ -118,7 +113,7 @@ def replay(console: Console, recording: Path, summary_only: bool, as_json: bool,
             console.info(f"replay: Rerun viewer started (pid {pid}) on {recording}")
             return 0
     s = summarize_recording(recording)
-    if as_json:
+    if console.as_json:
         console.json(s.to_json())
     else:
         for line in s.lines(max_events=max_events):

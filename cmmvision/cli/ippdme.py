@@ -8,8 +8,9 @@ from typing import TYPE_CHECKING, Any
 
 import click
 
-from cmmvision.cli import pass_console
+from cmmvision.cli import exit_codes, pass_console
 from cmmvision.cli.console import Console
+from cmmvision.cli.options import IPP_PORT, fps_option, frame_timeout_option
 from cmmvision.exceptions import InputError
 from cmmvision.fileio import read_toml
 
@@ -17,13 +18,20 @@ if TYPE_CHECKING:
     from cmmvision.collision.probe import ProbeSpec
 
 
-@click.command()
+SERVE_EPILOG = """\b
+Messages go to stderr; --json prints one line {"listening": "HOST:PORT"} on
+stdout when the server is ready (useful with --port 0).
+
+""" + exit_codes("the server stopped (after --connections, or Ctrl-C)")
+
+
+@click.command(epilog=SERVE_EPILOG)
 @click.option("--scene", "scene_path", type=click.Path(path_type=Path), default=None,
               help="scene.toml (or its folder): objects to probe and to crash into, the "
                    "machine (travel, home) and the probe.  Without it: a bare machine.")
 @click.option("--host", default="127.0.0.1", show_default=True,
               help="Address to listen on (127.0.0.1: this computer only).")
-@click.option("--port", default=1294, show_default=True, type=int,
+@click.option("--port", default=IPP_PORT, show_default=True, type=int,
               help="TCP port (0 picks a free one).")
 @click.option("--speed-factor", default=1.0, show_default=True, type=float,
               help="Simulated seconds per real second (10: motion 10 times faster).")
@@ -85,6 +93,8 @@ def serve(console: Console, scene_path: Path | None, host: str, port: int,
 
         h, p = server_address(tcp)
         what = f"scene {scene.path}" if scene is not None and scene.path else "no scene"
+        if console.as_json:
+            console.json({"listening": f"{h}:{p}"})
         console.info(f"virtual CMM listening on {h}:{p} ({what}, machine "
                      f"{cmm.machine.name}, speed factor {speed_factor:g}, tools "
                      f"{', '.join(n for n in cmm.tools if n not in ('BaseTool', 'UnDefTool'))})")
@@ -127,8 +137,17 @@ def _command_names(text: str | None) -> frozenset[str]:
     return frozenset(names)
 
 
-@click.command()
-@click.option("--listen", default="127.0.0.1:1294", show_default=True,
+GUARD_EPILOG = """\b
+Messages go to stderr; when the guard stops it prints its statistics
+(commands, moves checked, refusals and why) as text, or as one JSON object
+with --json. Each decision is in the --log file.
+
+""" + exit_codes("the guard stopped (after --connections, or Ctrl-C); its refusals "
+                 "are in the statistics")
+
+
+@click.command(epilog=GUARD_EPILOG)
+@click.option("--listen", default=f"127.0.0.1:{IPP_PORT}", show_default=True,
               help="Address the measuring software connects to (127.0.0.1: this computer).")
 @click.option("--cmm", "cmm_address", required=True, help="The CMM controller, HOST:PORT.")
 @click.option("--scene", "scene_path", type=click.Path(path_type=Path), required=True,
@@ -162,12 +181,9 @@ def _command_names(text: str | None) -> frozenset[str]:
                    "folder, or 'sim' (frames rendered from the scene).")
 @click.option("--reference", type=click.Path(path_type=Path), default=None,
               help="Image of the empty table from that camera (--camera sim renders one).")
-@click.option("--fps", type=float, default=10.0, show_default=True,
-              help="Frame rate of a video file, folder or simulated camera.")
-@click.option("--frame-timeout", "frame_timeout_s", type=float, default=2.0,
-              show_default=True,
-              help="With a camera: no tracked frame for this long makes the world stale and "
-                   "motion is refused (fail closed), s.")
+@fps_option()
+@frame_timeout_option("tracked (with --camera) makes the world stale: motion is refused, "
+                      "fail closed")
 @click.option("--stale-wait", "stale_wait_s", type=float, default=None,
               help="How long a move waits for a stale world to become fresh before it is "
                    "refused, s (default: 2 x --frame-timeout with a camera, else 0).")
@@ -265,7 +281,16 @@ def guard(console: Console, listen: str, cmm_address: str, scene_path: Path,
         g.close()
         if watcher is not None:
             watcher.close()
-    console.json(g.stats.to_json())
+    stats = g.stats.to_json()
+    if console.as_json:
+        console.json(stats)
+    else:
+        reasons = ", ".join(f"{k} {v}" for k, v in stats["reasons"].items()) or "none"
+        median = stats["median_check_ms"]
+        console.out(f"guard: {stats['connections']} connection(s), {stats['commands']} "
+                    f"commands, {stats['moves_checked']} moves checked, {stats['refused']} "
+                    f"refused (reasons: {reasons}), median check "
+                    f"{'-' if median is None else f'{median:.2f} ms'}")
     return 0
 
 

@@ -4,9 +4,10 @@ Validates the inputs and delegates to :mod:`cmmvision.monitor.loop`.  With a
 recorded camera (image folder, video) and ``--positions LOG`` the run is a
 replay at full speed (``--speed 0``, the default for recordings) or paced at
 ``--speed`` times real time; a device camera, ``--cmm`` or ``--camera sim``
-with ``--speed`` > 0 run live.  Results: one JSON line per status change
-(``--json``: per position), then a summary line.  Exit 0 when the run ended
-without a ``stop``, 1 when some position was a ``stop``, 2 for bad input.
+with ``--speed`` > 0 run live.  Results: one line per status change (one per
+position with ``--each-position``), then a summary line; text, or JSON lines
+with ``--json``.  Exit 0 when the run ended without a ``stop``, 1 when some
+position was a ``stop``, 2 for bad input.
 """
 
 from __future__ import annotations
@@ -18,8 +19,9 @@ from typing import Any
 
 import click
 
-from cmmvision.cli import pass_console
+from cmmvision.cli import exit_codes, pass_console
 from cmmvision.cli.console import Console
+from cmmvision.cli.options import POSITION_TIMEOUT_S, fps_option, frame_timeout_option
 from cmmvision.exceptions import InputError
 
 
@@ -36,7 +38,15 @@ def _address(text: str) -> tuple[str, int]:
     return host or "127.0.0.1", num
 
 
-@click.command()
+MONITOR_EPILOG = """\b
+Prints one line per status change (clear, warn, stop, blind), then a summary
+line; --each-position prints one line per position instead; --json makes
+every line a JSON object (the summary: {"summary": true, ...}).
+
+""" + exit_codes("the run ended without a stop", "some position was a stop")
+
+
+@click.command(epilog=MONITOR_EPILOG)
 @click.option("--scene", "scene_path", type=click.Path(path_type=Path), required=True,
               help="The cell's scene.toml.")
 @click.option("--calibration", "calibration_path", type=click.Path(path_type=Path),
@@ -53,26 +63,26 @@ def _address(text: str) -> tuple[str, int]:
 @click.option("--rerun-connect", is_flag=True, help="Stream to a running Rerun viewer.")
 @click.option("--duration", "duration_s", type=float, default=None,
               help="Stop after this many seconds.")
-@click.option("--frame-timeout", "frame_timeout_s", type=float, default=0.5, show_default=True,
-              help="No camera frame for this long makes the monitor blind, s.")
-@click.option("--position-timeout", "position_timeout_s", type=float, default=0.25,
-              show_default=True, help="No CMM position for this long makes it blind, s.")
+@frame_timeout_option("makes the monitor blind (and a guard in front of it refuse motion)")
+@click.option("--position-timeout", "position_timeout_s", type=float,
+              default=POSITION_TIMEOUT_S, show_default=True,
+              help="No CMM position for this long makes it blind, s.")
 @click.option("--decel", "decel_mm_s2", type=float, default=500.0, show_default=True,
               help="Braking deceleration, mm/s^2.")
 @click.option("--reaction", "reaction_s", type=float, default=0.05, show_default=True,
               help="Reaction time before braking, s.")
-@click.option("--fps", type=float, default=30.0, show_default=True,
-              help="Frame rate of an image folder or of the simulator.")
+@fps_option()
 @click.option("--speed", type=float, default=None,
               help="Pace of recorded timestamps (1 = real time, 0 = as fast as possible; "
                    "default 0 for recordings, 1 otherwise).")
-@click.option("--json", "as_json", is_flag=True, help="One JSON line per position.")
+@click.option("--each-position", is_flag=True,
+              help="One line per CMM position (default: per status change).")
 @pass_console
 def monitor(console: Console, scene_path: Path, calibration_path: Path, camera_spec: str | None,
             reference: Path | None, cmm: str | None, positions_path: Path | None,
             rerun_path: Path | None, rerun_connect: bool, duration_s: float | None,
             frame_timeout_s: float, position_timeout_s: float, decel_mm_s2: float,
-            reaction_s: float, fps: float, speed: float | None, as_json: bool) -> int:
+            reaction_s: float, fps: float, speed: float | None, each_position: bool) -> int:
     """Watch a running CMM: clearance now and over the braking envelope, per position.
 
     Needs a position source (--cmm or --positions).  Prints one JSON line per
@@ -138,16 +148,16 @@ def monitor(console: Console, scene_path: Path, calibration_path: Path, camera_s
     min_clearance = float("inf")
 
     def on_status(report: Any) -> None:
-        if not as_json:
-            console.json({"event": "status", **report.to_json()})
+        if not each_position:
+            _print_position(console, {"event": "status", **report.to_json()})
 
     def on_report(r: Any) -> None:
         nonlocal stops, min_clearance
         counts[r.status] += 1
         stops += r.verdict.status == "stop"
         min_clearance = min(min_clearance, r.verdict.clearance_mm)
-        if as_json:
-            console.json(r.to_json())
+        if each_position:
+            _print_position(console, r.to_json())
 
     mon = Monitor(scene, world, tracker=tracker, recorder=recorder, config=config,
                   on_status=on_status, on_report=on_report)
@@ -177,10 +187,37 @@ def monitor(console: Console, scene_path: Path, calibration_path: Path, camera_s
                "min_clearance_mm": None if min_clearance == float("inf")
                else round(min_clearance, 4),
                "events": len(mon.events), "ok": stops == 0}
-    console.out(json.dumps(summary, separators=(", ", ": ")))
+    if console.as_json:
+        console.out(json.dumps(summary, separators=(", ", ": ")))
+    else:
+        mc = summary["min_clearance_mm"]
+        console.out(f"{summary.get('positions', 0)} positions, {summary.get('frames', 0)} "
+                    f"frames: {counts['clear']} clear, {counts['warn']} warn, "
+                    f"{counts['stop']} stop, {counts['blind']} blind; minimum clearance "
+                    f"{'-' if mc is None else f'{mc:.3f} mm'}"
+                    + ("" if stops == 0 else ": STOPPED"))
     if rerun_path is not None:
         console.info(f"recording: {rerun_path}")
     return 0 if stops == 0 else 1
+
+
+def _print_position(console: Console, row: dict[str, Any]) -> None:
+    """One line of the monitor's result: JSON with --json, else text."""
+    if console.as_json:
+        console.json(row)
+        return
+    clearance = row.get("clearance_mm")
+    tip = ", ".join(f"{v:.2f}" for v in row["tip_mm"])
+    text = (f"t {row['t_s']:.3f} s  {row['status']:<5}  tip ({tip}) mm  "
+            f"{row['speed_mm_s']:.1f} mm/s  clearance "
+            f"{'-' if clearance is None else f'{clearance:.3f} mm'}")
+    if row.get("object"):
+        text += f" to {row['object']} ({row.get('probe_part')})"
+    if row.get("blind"):
+        text += f"  blind: {row['blind']}"
+    elif row.get("reason"):
+        text += f"  {row['reason']}"
+    console.out(text)
 
 
 def open_camera_source(spec: str, scene: Any, calibration: Any, tip: Any, *, fps: float,

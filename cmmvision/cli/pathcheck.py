@@ -7,7 +7,7 @@ from pathlib import Path
 
 import click
 
-from cmmvision.cli import pass_console
+from cmmvision.cli import exit_codes, pass_console
 from cmmvision.cli.console import Console
 from cmmvision.exceptions import InputError
 
@@ -23,24 +23,27 @@ def _start(value: str) -> tuple[float, float, float]:
     return parts[0], parts[1], parts[2]
 
 
-@click.command("check-path")
+CHECK_PATH_EPILOG = """\b
+Prints a table of the moves and a summary line; --json prints the report
+instead: one JSON line per moving command, then a summary line (the same
+lines --out writes).
+
+""" + exit_codes("every move is clear or warn", "a move is a predicted collision")
+
+
+@click.command("check-path", epilog=CHECK_PATH_EPILOG)
 @click.argument("scene", type=click.Path(path_type=Path))
 @click.argument("program", type=click.Path(path_type=Path))
 @click.option("--start", "start", required=True, metavar="X,Y,Z",
               help="Tip centre before the first command, mm (CMM coordinates).")
 @click.option("--out", "out", type=click.Path(path_type=Path), default=None,
-              help="Also write the JSON lines to this file.")
+              help="The main output: write the report (JSON lines) to this file.")
 @click.option("--rerun", "rerun", type=click.Path(path_type=Path), default=None,
               help="Save a Rerun recording (.rrd) of the scene and the path.")
 @pass_console
 def check_path(console: Console, scene: Path, program: Path, start: str, out: Path | None,
                rerun: Path | None) -> int:
-    """Check every move of an I++ DME PROGRAM against SCENE (scene.toml).
-
-    Prints one JSON line per moving command (FORMATS.md section 6), then a
-    summary line.  Exit 0 when every move is clear or warn, 1 when any is a
-    collision, 2 for bad input.
-    """
+    """Check every move of an I++ DME PROGRAM against SCENE (scene.toml) offline."""
     from cmmvision.collision.engine import Engine
     from cmmvision.collision.scene import load_scene
     from cmmvision.collision.world import World
@@ -58,8 +61,11 @@ def check_path(console: Console, scene: Path, program: Path, start: str, out: Pa
     for note in report.notes:
         console.warn(note)
     rows = [m.to_json() for m in report.moves] + [report.summary()]
-    for row in rows:
-        console.json(row)
+    if console.as_json:
+        for row in rows:
+            console.json(row)
+    else:
+        _print_table(console, rows[:-1])
     if out is not None:
         try:
             out.parent.mkdir(parents=True, exist_ok=True)
@@ -72,6 +78,23 @@ def check_path(console: Console, scene: Path, program: Path, start: str, out: Pa
         with Recorder("cmmvision-check-path", rerun) as rec:
             log_report(rec, engine, report)
     s = report.summary()
-    console.info(f"{s['moves']} moves: {s['clear']} clear, {s['warn']} warn, "
-                 f"{s['collision']} collision")
+    text = f"{s['moves']} moves: {s['clear']} clear, {s['warn']} warn, {s['collision']} collision"
+    if console.as_json:
+        console.info(text)
+    else:
+        console.out(text)
     return report.exit_code
+
+
+def _print_table(console: Console, rows: list[dict[str, object]]) -> None:
+    """One line per move: program line, status, clearance, what is nearest, the command."""
+    table = []
+    for r in rows:
+        near = r.get("contact") or r.get("closest")
+        what = "-"
+        if isinstance(near, dict):
+            what = f"{near.get('object')} ({near.get('probe_part')})"
+        command = str(r["command"])
+        table.append([r["line"], r["status"], r["min_clearance_mm"], what,
+                      command if len(command) <= 48 else command[:45] + "..."])
+    console.table(["line", "status", "clearance_mm", "nearest", "command"], table)

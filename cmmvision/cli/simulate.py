@@ -7,17 +7,21 @@ from pathlib import Path
 
 import click
 
-from cmmvision.cli import pass_console
+from cmmvision.cli import exit_codes, pass_console
 from cmmvision.cli.console import Console
 from cmmvision.exceptions import InputError
 
 
-@click.group()
+@click.group(epilog=exit_codes("written"))
 def simulate() -> None:
     """Simulate sphere images, calibration sessions with truth, and error maps."""
 
 
-@simulate.command("session")
+@simulate.command("session", epilog="""\b
+Prints one line saying what was written; --json prints it as an object
+{"session", "images", "groups", "bad_rows", "preset", "seed"}.
+
+""" + exit_codes("the session was written"))
 @click.option("--preset", default="paper", show_default=True,
               help="Built-in preset (paper, wide, noisy) or a path to a preset .toml file.")
 @click.option("--out", "out_dir", required=True, type=click.Path(path_type=Path),
@@ -41,22 +45,37 @@ def session(console: Console, preset: str, out_dir: Path, seed: int | None,
 
     truth = load_truth(out)
     n_obs, n_bad = len(truth.observations), len(truth.bad_rows)
-    console.out(f"{out}: {n_obs + n_bad} images in {truth.extra['groups']} groups "
-                f"({n_bad} bad rows), preset {p.name}, seed {truth.extra['seed']}")
+    if console.as_json:
+        console.json({"session": str(out), "images": n_obs + n_bad,
+                      "groups": truth.extra["groups"], "bad_rows": n_bad, "preset": p.name,
+                      "seed": truth.extra["seed"]})
+    else:
+        console.out(f"{out}: {n_obs + n_bad} images in {truth.extra['groups']} groups "
+                    f"({n_bad} bad rows), preset {p.name}, seed {truth.extra['seed']}")
     return 0
 
 
-@simulate.command("presets")
+@simulate.command("presets", epilog="""\b
+Prints a table; --json prints a list of objects {"name", "groups",
+"positions", "focal_mm", "description"}.
+
+""" + exit_codes("listed"))
 @pass_console
 def presets(console: Console) -> int:
     """List the built-in presets (calibration/presets/*.toml)."""
     from cmmvision.sim.sessions import PRESETS_DIR, list_presets, load_preset
 
     rows = []
+    items = []
     for name in list_presets():
         p = load_preset(name)
         rows.append((name, f"{p.groups}x{p.positions}", f"{p.camera.focal_mm:g} mm",
                      p.description))
+        items.append({"name": name, "groups": p.groups, "positions": p.positions,
+                      "focal_mm": p.camera.focal_mm, "description": p.description})
+    if console.as_json:
+        console.json(items)
+        return 0
     console.table(["preset", "groups x positions", "lens", "description"], rows)
     console.info(f"(in {PRESETS_DIR}; pass --preset path/to/file.toml for your own)")
     return 0
@@ -72,7 +91,11 @@ def _triple(text: str, option: str) -> tuple[float, float, float]:
     return vals[0], vals[1], vals[2]
 
 
-@simulate.command("image")
+@simulate.command("image", epilog="""\b
+Prints the sphere's true image centre; --json prints the truth as an object
+{"image", "center_cam_mm", "center_px", "ellipse"}.
+
+""" + exit_codes("the image was written"))
 @click.option("--camera", "camera_path", required=True, type=click.Path(path_type=Path),
               help="camera.yaml of the camera.")
 @click.option("--center-mm", "center", required=True,
@@ -99,7 +122,7 @@ def _triple(text: str, option: str) -> tuple[float, float, float]:
 def image(console: Console, camera_path: Path, center: str, diameter_mm: float, out_path: Path,
           bits: str, noise: bool, psf_sigma_px: float, light: str, ambient: float, clutter: int,
           occlude: float, occlude_deg: float, seed: int) -> int:
-    """Render one sphere image and print its truth (JSON)."""
+    """Render one sphere image and print its truth."""
     import cv2
     import numpy as np
 
@@ -131,13 +154,23 @@ def image(console: Console, camera_path: Path, center: str, diameter_mm: float, 
                          expected=".png, .tif or .tiff")
     if not cv2.imwrite(str(out_path), img):
         raise InputError("could not write", file=out_path, where="--out")
-    console.json({"image": str(out_path), "center_cam_mm": list(c),
-                  "center_px": true_center_px(cam, c).tolist(),
-                  "ellipse": ell.to_json()})
+    truth = {"image": str(out_path), "center_cam_mm": list(c),
+             "center_px": true_center_px(cam, c).tolist(), "ellipse": ell.to_json()}
+    if console.as_json:
+        console.json(truth)
+    else:
+        u, v = truth["center_px"]
+        console.out(f"{out_path}: sphere centre's image at ({u:.4f}, {v:.4f}) px, "
+                    f"ellipse centre ({ell.center_px[0]:.4f}, {ell.center_px[1]:.4f}) px")
     return 0
 
 
-@simulate.command("distortion-map")
+@simulate.command("distortion-map", epilog="""\b
+Prints the mean and the largest error; --json prints them as an object
+{"mean_um", "max_um", "argmax_deg", "grid", "valid", "files"} (with
+"mean_px", "max_px" when the pixel size is known).
+
+""" + exit_codes("the map was written"))
 @click.option("--radius-mm", type=click.FloatRange(min=0, min_open=True), required=True,
               help="Sphere radius R, mm.")
 @click.option("--distance-mm", type=click.FloatRange(min=0, min_open=True), required=True,
@@ -225,8 +258,16 @@ def distortion_map_cmd(console: Console, radius_mm: float, distance_mm: float,
         where += f" ({n_valid} inside the image)"
     line = (f"projection error over {where}: "
             f"mean {m.mean_um:.4f} um, max {m.max_um:.4f} um at tx={tx:g}, ty={ty:g} deg")
+    result: dict[str, object] = {
+        "mean_um": float(m.mean_um), "max_um": float(m.max_um),
+        "argmax_deg": [float(tx), float(ty)], "grid": [len(m.tx_deg), len(m.ty_deg)],
+        "valid": n_valid, "files": [str(p) for p in written]}
     if pixel_size_mm is not None:
         px = 1e-3 / pixel_size_mm
         line += f" (mean {m.mean_um * px:.4f} px, max {m.max_um * px:.4f} px)"
-    console.out(line)
+        result.update(mean_px=float(m.mean_um * px), max_px=float(m.max_um * px))
+    if console.as_json:
+        console.json(result)
+    else:
+        console.out(line)
     return 0

@@ -18,7 +18,7 @@ from typing import Any
 import click
 import numpy as np
 
-from cmmvision.cli import pass_console
+from cmmvision.cli import exit_codes, pass_console
 from cmmvision.cli.console import Console
 from cmmvision.exceptions import InputError
 
@@ -72,7 +72,17 @@ def _image_list(items: tuple[Path, ...]) -> list[Path]:
     return out
 
 
-@click.command()
+TRACK_EPILOG = """\b
+Prints one text line per image and object, then a summary line; --json prints
+the report instead: one JSON line per image, then a summary line (the same
+lines --out writes).
+
+""" + exit_codes("every tracked object within [tracking] max_deviation_mm of "
+                 "nominal, nothing unknown seen",
+                 "an object missing or moved beyond max_deviation_mm, or an unknown object")
+
+
+@click.command(epilog=TRACK_EPILOG)
 @click.argument("scene", type=click.Path(path_type=Path))
 @click.argument("more_images", nargs=-1, type=click.Path(path_type=Path))
 @click.option("--calibration", "calibration_path", type=click.Path(path_type=Path),
@@ -82,18 +92,12 @@ def _image_list(items: tuple[Path, ...]) -> list[Path]:
 @click.option("--reference", "reference", type=click.Path(path_type=Path), default=None,
               help="An image of the empty table from the same camera (finds unknown objects).")
 @click.option("--out", "out", type=click.Path(path_type=Path), default=None,
-              help="Also write the JSON lines to this file.")
+              help="The main output: write the report (JSON lines) to this file.")
 @pass_console
 def track(console: Console, scene: Path, more_images: tuple[Path, ...],
           calibration_path: Path, images: tuple[Path, ...], reference: Path | None,
           out: Path | None) -> int:
-    """Find the scene's marker-tracked objects and unknown obstacles in still images.
-
-    Prints one JSON object per image (FORMATS.md section 9) and a summary line.
-    Exit 0 when every tracked object is within the scene's [tracking]
-    max_deviation_mm of nominal and nothing unknown was seen, 1 otherwise, 2 for
-    bad input.
-    """
+    """Find the scene's marker-tracked objects and unknown obstacles in still images."""
     from cmmvision.calibration.result import load_calibration
     from cmmvision.collision.scene import load_scene
     from cmmvision.tracking.tracker import WorkspaceTracker
@@ -136,17 +140,49 @@ def track(console: Console, scene: Path, more_images: tuple[Path, ...],
                     counts["missing"] += 1
             counts["unknown"] += len(report.seen_unknown)
             text = json.dumps(line, separators=(", ", ": "))
-            console.out(text)
+            if console.as_json:
+                console.out(text)
+            else:
+                _print_image(console, line, max_dev)
             if sink is not None:
                 sink.write(text + "\n")
         ok = counts["missing"] == 0 and counts["deviating"] == 0 and counts["unknown"] == 0
         summary = {"summary": True, **counts, "max_deviation_mm": max_dev,
                    "unknown_checked": ref_img is not None, "ok": ok}
         text = json.dumps(summary, separators=(", ", ": "))
-        console.out(text)
+        if console.as_json:
+            console.out(text)
+        else:
+            console.out(f"{counts['images']} image(s): {counts['detected']} detected, "
+                        f"{counts['missing']} missing, {counts['deviating']} beyond "
+                        f"{max_dev:g} mm, {counts['unknown']} unknown"
+                        + ("" if ref_img is not None else " (not looked for)")
+                        + (": ok" if ok else ": NOT OK"))
         if sink is not None:
             sink.write(text + "\n")
     finally:
         if sink is not None:
             sink.close()
     return 0 if ok else 1
+
+
+def _print_image(console: Console, line: dict[str, Any], max_dev_mm: float) -> None:
+    """The text lines of one image's report."""
+    name = line.get("image", "-")
+    for o in line["objects"]:
+        if not o["detected"]:
+            console.out(f"{name}: {o['name']}: not found ({o.get('why', 'not detected')})")
+            continue
+        t = o["translation_mm"]
+        flag = "  BEYOND LIMIT" if o["deviation_mm"] > max_dev_mm else ""
+        console.out(f"{name}: {o['name']}: at ({t[0]:.2f}, {t[1]:.2f}, {t[2]:.2f}) mm, "
+                    f"{o['deviation_mm']:.3f} mm / {o['deviation_deg']:.3f} deg from "
+                    f"nominal{flag}")
+    for u in line["unknown"]:
+        lo, hi = u["aabb_mm"]
+        console.out(f"{name}: unknown object ({u['pixels']} px) in the box "
+                    f"{_xyz(lo)} .. {_xyz(hi)} mm")
+
+
+def _xyz(v: list[float]) -> str:
+    return "(" + ", ".join(f"{x:.1f}" for x in v) + ")"

@@ -21,6 +21,7 @@ from dataclasses import dataclass
 from typing import Any
 
 from cmmvision.collision.scene import Safety
+from cmmvision.monitor.defaults import FRAME_TIMEOUT_S, POSITION_TIMEOUT_S
 
 STATUSES = ("clear", "warn", "collision")
 _RANK = {s: i for i, s in enumerate(STATUSES)}
@@ -179,8 +180,8 @@ class Watchdogs:
         and feeds the monitor only what it knows.
     """
 
-    frame_timeout_s: float = 0.5
-    position_timeout_s: float = 0.25
+    frame_timeout_s: float = FRAME_TIMEOUT_S
+    position_timeout_s: float = POSITION_TIMEOUT_S
     blind_is_stop: bool = True
     watch_positions: bool = True
 

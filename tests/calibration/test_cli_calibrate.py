@@ -113,10 +113,10 @@ def test_cli_corrupt_image_is_listed_and_rest_calibrated(sessions, tmp_path, cap
 def test_cli_check_passes_on_unmoved_camera(sessions, tmp_path, capsys):
     report = tmp_path / "r.json"
     code = run(["check", str(sessions / "b"), "--calibration", str(sessions / "out" / "cal.json"),
-                "--config", str(CHECKS / "nightly.toml"), "--json-out", str(report)])
+                "--config", str(CHECKS / "nightly.toml"), "--out", str(report)])
     out = capsys.readouterr().out.splitlines()
     assert code == 0, out
-    assert out[0].startswith("PASS: F_RT ")
+    assert len(out) == 1 and out[0].startswith("PASS: F_RT ")
     data = json.loads(report.read_text())
     assert data["passed"] is True and data["usable"] == 7
     assert data["pose_change_mm"] < 0.5 and data["reprojection_mean_um"] < 2.0
@@ -131,13 +131,28 @@ def test_cli_check_fails_on_moved_camera(sessions, tmp_path, capsys):
     moved = tmp_path / "moved.json"
     moved.write_text(json.dumps(data))
     code = run(["check", str(sessions / "b"), "--calibration", str(moved),
-                "--max-pose-change-mm", "0.3", "--max-reprojection-um", "2"])
+                "--max-pose-change-mm", "0.3", "--max-reprojection-um", "2", "--json"])
     out = capsys.readouterr().out.splitlines()
     assert code == 1
-    assert out[0].startswith("FAIL: F_RT ")
-    rep = json.loads(out[1])
+    assert len(out) == 1  # --json: the report and nothing else on stdout
+    rep = json.loads(out[0])
+    assert rep["verdict"].startswith("FAIL: F_RT ")
     assert rep["pose_change_mm"] == pytest.approx(1.0, abs=0.1)
     assert any("pose change" in f for f in rep["failures"])
+
+
+def test_cli_check_old_json_out_still_writes_with_a_deprecation(sessions, tmp_path, capsys):
+    report = tmp_path / "old.json"
+    code = run(["check", str(sessions / "b"), "--calibration", str(sessions / "out" / "cal.json"),
+                "--config", str(CHECKS / "nightly.toml"), "--json-out", str(report)])
+    cap = capsys.readouterr()
+    assert code == 0
+    assert "warning: --json-out is deprecated; use --out" in cap.err
+    assert json.loads(report.read_text())["passed"] is True
+    code = run(["check", str(sessions / "b"), "--calibration", str(sessions / "out" / "cal.json"),
+                "--out", str(tmp_path / "a.json"), "--json-out", str(report)])
+    assert code == 2
+    assert "--out: both --out and --json-out given" in capsys.readouterr().err
 
 
 def test_cli_check_bad_config_is_exit_2(sessions, tmp_path, capsys):

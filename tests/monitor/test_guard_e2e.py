@@ -323,7 +323,8 @@ def test_guard_command_proxies_and_refuses(tmp_path: Path, capsys: pytest.Captur
     async def main() -> dict[str, list[str]]:
         cmm, tcp, cport = await _virtual_cmm(scene)
         args = ["guard", "--listen", f"127.0.0.1:{port}", "--cmm", f"127.0.0.1:{cport}",
-                "--scene", str(SCENE), "--log", str(log), "--connections", "1"]
+                "--scene", str(SCENE), "--log", str(log), "--connections", "1",
+                "--json"]
         th = threading.Thread(target=lambda: codes.append(cli_run(args)), daemon=True)
         th.start()
         async with tcp:

@@ -57,7 +57,7 @@ def _args(folder: Path, *more: str) -> list[str]:
 def test_monitor_replay_writes_a_verified_rrd_with_entities_and_events(recorded, tmp_path,
                                                                         capsys):
     rrd = tmp_path / "monitor.rrd"
-    code = run(_args(recorded, "--rerun", str(rrd)))
+    code = run(_args(recorded, "--rerun", str(rrd), "--json"))
     out = capsys.readouterr().out.strip().splitlines()
     assert code == 1  # the probe is driven into the riser
     summary = json.loads(out[-1])
@@ -106,7 +106,7 @@ def test_monitor_replay_writes_a_verified_rrd_with_entities_and_events(recorded,
 
 
 def test_monitor_json_lines_per_position(recorded, capsys):
-    code = run(_args(recorded, "--json", "--duration", "0.2"))
+    code = run(_args(recorded, "--json", "--each-position", "--duration", "0.2"))
     out = capsys.readouterr().out.strip().splitlines()
     assert code == 0
     rows = [json.loads(x) for x in out[:-1]]
@@ -114,6 +114,16 @@ def test_monitor_json_lines_per_position(recorded, capsys):
     assert rows[0]["tip_mm"] == [150.0, 450.0, 120.0] and rows[0]["status"] == "blind"
     assert rows[-1]["status"] == "clear" and rows[-1]["speed_mm_s"] == pytest.approx(100.0)
     assert json.loads(out[-1])["ok"] is True
+
+
+def test_monitor_text_lines_by_default(recorded, capsys):
+    code = run(_args(recorded, "--duration", "0.2", "-q"))
+    out = capsys.readouterr().out.strip().splitlines()
+    assert code == 0
+    assert out[0].startswith("t 0.000 s  blind  tip (150.00, 450.00, 120.00) mm")
+    assert "blind: no camera frame yet" in out[0]
+    assert out[-1].startswith("41 positions, ") and out[-1].endswith(" mm")
+    assert not any(line.startswith("{") for line in out)
 
 
 @pytest.mark.parametrize("drop, add, message", [
@@ -153,7 +163,7 @@ def test_monitor_with_the_simulated_camera(recorded, tmp_path, capsys):
     # the simulated camera never ends: the run ends with the positions
     pos = write_position_log(tmp_path / "stand.jsonl",
                              [(k / 200.0, (150.0, 450.0, 120.0)) for k in range(80)])
-    args = _args(recorded, "--json")
+    args = _args(recorded, "--json", "--each-position")
     args[args.index("--camera") + 1] = "sim"
     args[args.index("--fps") + 1] = "20"
     args[args.index("--positions") + 1] = str(pos)

@@ -38,8 +38,8 @@ def _same(got: dict, want: dict) -> None:
 
 
 def test_check_path_demo_matches_expected_verdicts(capsys):
-    code = run(["-q", "check-path", str(DEMO / "scene.toml"), str(DEMO / "inspection.prg"),
-                "--start", "350,500,200"])
+    code = run(["-q", "check-path", "--json", str(DEMO / "scene.toml"),
+                str(DEMO / "inspection.prg"), "--start", "350,500,200"])
     assert code == 1
     got = _rows(capsys.readouterr().out)
     want = _rows((DEMO / "expected.jsonl").read_text())
@@ -63,7 +63,7 @@ def test_check_path_out_file_and_rerun_recording(tmp_path, capsys):
     rrd = tmp_path / "path.rrd"
     prg = tmp_path / "p.prg"
     prg.write_text("GoTo(X(350), Y(500), Z(150))\n00007 GoTo(X(150), Y(300), Z(60))\n")
-    code = run(["-q", "check-path", str(DEMO / "scene.toml"), str(prg), "--start",
+    code = run(["-q", "check-path", "--json", str(DEMO / "scene.toml"), str(prg), "--start",
                 "150,300,120", "--out", str(out), "--rerun", str(rrd)])
     assert code == 1
     printed = capsys.readouterr().out
@@ -77,11 +77,28 @@ def test_check_path_out_file_and_rerun_recording(tmp_path, capsys):
     assert any("collision" in t for _, _, t in rec.texts)
 
 
+def test_check_path_text_table_without_json_and_the_same_report_file(tmp_path, capsys):
+    prg = tmp_path / "p.prg"
+    prg.write_text("GoTo(X(350), Y(500), Z(150))\n00007 GoTo(X(150), Y(300), Z(60))\n")
+    out = tmp_path / "report.jsonl"
+    code = run(["check-path", str(DEMO / "scene.toml"), str(prg), "--start", "150,300,120",
+                "--out", str(out), "-q"])
+    assert code == 1
+    lines = capsys.readouterr().out.splitlines()
+    assert lines[0].split() == ["line", "status", "clearance_mm", "nearest", "command"]
+    assert lines[2].split()[:2] == ["1", "clear"]
+    assert lines[3].split()[:4] == ["2", "collision", "0.0000", "pin"]
+    assert lines[-1] == "2 moves: 1 clear, 0 warn, 1 collision"
+    rows = _rows(out.read_text())  # --out holds the JSON report whatever stdout shows
+    assert [r.get("status") for r in rows[:2]] == ["clear", "collision"]
+    assert rows[-1]["summary"] is True
+
+
 def test_check_path_clear_program_exits_zero(tmp_path, capsys):
     prg = tmp_path / "ok.prg"
     prg.write_text("// nothing near\nGoTo(X(100), Y(800), Z(300))\n"
                    "SetProp(Tool.GoToPar.Speed(50))\n")
-    code = run(["-q", "check-path", str(DEMO / "scene.toml"), str(prg), "--start",
+    code = run(["-q", "check-path", "--json", str(DEMO / "scene.toml"), str(prg), "--start",
                 "100,800,200"])
     assert code == 0
     rows = _rows(capsys.readouterr().out)

@@ -141,8 +141,8 @@ def test_cli_simulate_image_prints_truth(tmp_path, capsys, paper_camera):
     cam_path = tmp_path / "camera.yaml"
     paper_camera.save(cam_path)
     out = tmp_path / "sphere.png"
-    code = run(["-q", "simulate", "image", "--camera", str(cam_path), "--center-mm", "30,-20,300",
-                "--out", str(out), "--bits", "16", "--no-noise", "--occlude", "0.2"])
+    code = run(["-q", "--json", "simulate", "image", "--camera", str(cam_path), "--center-mm",
+                "30,-20,300", "--out", str(out), "--bits", "16", "--no-noise", "--occlude", "0.2"])
     assert code == 0
     rec = json.loads(capsys.readouterr().out)
     img = cv2.imread(str(out), cv2.IMREAD_UNCHANGED)

@@ -44,7 +44,7 @@ def _lines(text):
 
 def test_track_nominal_scene_exits_0(cell, capsys, monkeypatch):
     monkeypatch.chdir(cell)
-    code = run(["-q", "track", "scene.toml", "--calibration", "calibration.json",
+    code = run(["-q", "track", "--json", "scene.toml", "--calibration", "calibration.json",
                 "--images", "frames/0001.png", "--reference", "empty.png"])
     out = _lines(capsys.readouterr().out)
     assert code == 0
@@ -68,7 +68,7 @@ def test_track_folder_with_moved_fixture_and_intruder_exits_1(cell, capsys, monk
                                                               tmp_path):
     monkeypatch.chdir(cell)
     out_file = tmp_path / "track.jsonl"
-    code = run(["-q", "track", "scene.toml", "--calibration", "calibration.json",
+    code = run(["-q", "track", "--json", "scene.toml", "--calibration", "calibration.json",
                 "--images", "frames", "--reference", "empty.png", "--out", str(out_file)])
     text = capsys.readouterr().out
     assert code == 1
@@ -96,7 +96,7 @@ def test_track_without_reference_skips_unknown_and_accepts_trailing_files(cell, 
                                                                           monkeypatch):
     monkeypatch.chdir(cell)
     code = run(["track", "scene.toml", "--calibration", "calibration.json",
-                "--images", "frames/0001.png", "frames/0001.png"])
+                "--images", "frames/0001.png", "frames/0001.png", "--json"])
     cap = capsys.readouterr()
     assert code == 0
     assert "no --reference image: unknown objects are not looked for" in cap.err
@@ -114,7 +114,7 @@ def test_track_without_reference_skips_unknown_and_accepts_trailing_files(cell, 
 ])
 def test_track_bad_input_exits_2(cell, capsys, monkeypatch, args, message):
     monkeypatch.chdir(cell)
-    code = run(["-q", "track", "scene.toml", "--calibration", "calibration.json", *args])
+    code = run(["-q", "track", "--json", "scene.toml", "--calibration", "calibration.json", *args])
     err = capsys.readouterr().err
     assert code == 2
     assert err.startswith(message), err
@@ -146,8 +146,8 @@ def test_track_rejects_bad_marker_ids(cell, capsys, tmp_path, change, message):
     data["object"][1]["marker"].update(change)
     scene = tmp_path / "scene.toml"
     scene.write_text(tomli_w.dumps(data))
-    code = run(["-q", "track", str(scene), "--calibration", str(cell / "calibration.json"),
-                "--images", str(cell / "frames" / "0001.png")])
+    code = run(["-q", "track", "--json", str(scene), "--calibration",
+                str(cell / "calibration.json"), "--images", str(cell / "frames" / "0001.png")])
     assert code == 2
     assert capsys.readouterr().err == f"error: {scene}: {message}\n"
 
@@ -156,7 +156,7 @@ def test_track_reads_16_bit_and_colour_frames_like_8_bit(cell, capsys, tmp_path)
     grey = cv2.imread(str(cell / "frames" / "0001.png"), cv2.IMREAD_UNCHANGED)
     cv2.imwrite(str(tmp_path / "a16.png"), grey.astype(np.uint16) * 257)
     cv2.imwrite(str(tmp_path / "bgr.png"), cv2.cvtColor(grey, cv2.COLOR_GRAY2BGR))
-    code = run(["-q", "track", str(cell / "scene.toml"), "--calibration",
+    code = run(["-q", "track", "--json", str(cell / "scene.toml"), "--calibration",
                 str(cell / "calibration.json"), "--images", str(tmp_path / "a16.png"),
                 str(tmp_path / "bgr.png"), "--reference", str(cell / "empty.png")])
     a, b, summary = _lines(capsys.readouterr().out)
