@@ -1,0 +1,13 @@
+"""Test helpers shipped with the package, shared by ``tests/`` and ``benchmarks/``.
+
+``benchmarks/`` must not import from ``tests/`` (DESIGN.md: the package is the
+only code folder the two share), so the code both need lives here:
+
+* :mod:`cmmvision.testing.fuzz`: the differential fuzzer of the guard (random
+  I++ programs near the demo cell, played through the guard in front of the
+  virtual CMM, each refusal judged by the virtual CMM alone).
+
+Nothing else in :mod:`cmmvision` imports this package, and it needs no test
+dependency: the random choices come from a :class:`~cmmvision.testing.fuzz.Source`
+(a numpy generator in the benchmark, hypothesis draws in the test suite).
+"""

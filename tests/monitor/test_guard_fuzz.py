@@ -1,0 +1,101 @@
+"""Differential fuzzing of the guard (issue 11, deliverable 7): the short campaign.
+
+Programs from :mod:`cmmvision.testing.fuzz` are played through the guard in front
+of the virtual CMM of the demo's true cell, in memory.  The long campaign is
+``benchmarks/bench_fuzz.py``.  Here:
+
+* the oracle judges known refusals right (a move into the pin would crash; a
+  control move far from everything passes);
+* the demo's own program with real clients' habits: no crash, no hang, and the
+  only refusals are of moves the CMM would crash on (no false refusal);
+* random programs (hypothesis, derandomized): no 2504 ever, every command
+  answered, no control move refused.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Iterator
+
+import numpy as np
+import pytest
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
+
+from cmmvision.testing.fuzz import (
+    CONTROL_FAR_MM,
+    FuzzRunner,
+    Program,
+    RngSource,
+    Step,
+    demo_program,
+    generate_program,
+)
+
+
+@pytest.fixture(scope="module")
+def runner() -> Iterator[FuzzRunner]:
+    r = FuzzRunner()
+    yield r
+    r.close()
+
+
+class HypothesisSource:
+    """The generator's choices drawn by hypothesis (so a failing program shrinks)."""
+
+    def __init__(self, data: st.DataObject) -> None:
+        self.data = data
+
+    def integer(self, lo: int, hi: int) -> int:
+        return int(self.data.draw(st.integers(lo, hi)))
+
+    def real(self, lo: float, hi: float) -> float:
+        return float(self.data.draw(st.floats(lo, hi, allow_nan=False, allow_infinity=False)))
+
+
+def _steps(*bodies: str) -> tuple[Step, ...]:
+    return tuple(Step("cmd", b) for b in bodies)
+
+
+def test_fuzz_oracle_judges_a_crash_and_passes_a_control_move(runner: FuzzRunner) -> None:
+    # the pin stands at (150, 300), 80 mm high: the descent onto it is refused and the
+    # virtual CMM alone would crash; the control move afterwards goes far from everything
+    program = Program((), _steps("StartSession()", "Home()",
+                                 "GoTo(X(150), Y(300), Z(150))", "GoTo(X(150), Y(300), Z(60))",
+                                 "ClearAllErrors()")
+                      + (Step("control", "7"), Step("cmd", "EndSession()")))
+    r = runner.run(program)
+    assert not r.failures, r.report()
+    assert [x.command for x in r.refusals] == ["00004 GoTo(X(150), Y(300), Z(60))"], r.report()
+    refusal = r.refusals[0]
+    assert refusal.verdict == "crash" and "pin" in refusal.detail and not refusal.false
+    assert r.controls == 1 and not r.control_refusals
+    control = [ln for ln in r.transcript if ln.startswith("> ") and "GoTo" in ln][-1]
+    tag = control[2:7]
+    assert f"< {tag} %" in r.transcript and not any(
+        ln.startswith(f"< {tag} !") for ln in r.transcript), r.report()
+    assert CONTROL_FAR_MM > runner.cell.scene.safety.stop_mm
+
+
+@pytest.mark.parametrize("seed", range(6))
+def test_fuzz_demo_program_with_client_habits_has_no_false_refusal(runner: FuzzRunner,
+                                                                    seed: int) -> None:
+    r = runner.run(demo_program(RngSource(np.random.default_rng([7, seed]))), seed)
+    assert not r.failures, r.report()
+    # the true cell has a clamp the CAD lacks: the descent beside the plate is refused, and
+    # the virtual CMM alone would crash there; nothing else is refused
+    assert r.refusals, r.report()
+    assert all(x.verdict == "crash" for x in r.refusals), r.report()
+    assert all("clamp-extra" in x.detail for x in r.refusals), r.report()
+
+
+@settings(max_examples=40, derandomize=True, deadline=None, database=None,
+          suppress_health_check=[HealthCheck.too_slow, HealthCheck.function_scoped_fixture,
+                                 HealthCheck.data_too_large])
+@given(data=st.data())
+def test_fuzz_random_programs_never_crash_hang_or_refuse_a_control_move(
+        runner: FuzzRunner, data: st.DataObject) -> None:
+    program = generate_program(HypothesisSource(data), runner.cell, max_steps=12)
+    r = runner.run(program)
+    assert not r.crashes, r.report()
+    assert not r.hangs, r.report()
+    assert not r.control_refusals, r.report()
