@@ -144,7 +144,11 @@ class DemoSummary:
     fixture : dict
         ``name``, ``found_deviation_mm`` / ``found_deviation_deg`` (tracked pose vs
         nominal), ``true_deviation_mm`` / ``true_deviation_deg``, ``error_mm`` (tracked
-        vs true position).
+        vs true pose).  The ``_mm`` figures are the largest displacement of any point
+        of the fixture (over its convex hull), the definition of ``cmmvision track``'s
+        ``deviation_mm`` and of the monitor's events
+        (:func:`cmmvision.tracking.markers.object_deviation`); not the distance
+        between the origins, which a turn in place leaves at zero.
     unknown_obstacles : list of dict
         ``name`` and ``aabb_mm`` of each unknown obstacle in the world at the end.
     commands : int
@@ -216,9 +220,9 @@ class DemoSummary:
             f"calibration: {c['usable']}/{c['images']} images, F_RT {c['f_rt_um']:.3f} um, "
             f"RMS {c['rms_px']:.4f} px; pose vs truth {c['rotation_error_deg']:.4f} deg, "
             f"{c['translation_error_mm']:.3f} mm",
-            f"tracking: {self.frames} frames; {f['name']} origin found "
-            f"{f['found_deviation_mm']:.2f} mm / {f['found_deviation_deg']:.2f} deg from "
-            f"nominal (true "
+            f"tracking: {self.frames} frames; {f['name']} found moved up to "
+            f"{f['found_deviation_mm']:.2f} mm (farthest point) / "
+            f"{f['found_deviation_deg']:.2f} deg from nominal (true "
             f"{f['true_deviation_mm']:.2f} mm / {f['true_deviation_deg']:.2f} deg, "
             f"error {f['error_mm']:.3f} mm)",
         ]
@@ -540,7 +544,8 @@ async def _session(cell: DemoCell, calibration: Any, out: Path, *, recorder: Any
                       config=MonitorConfig(watchdogs=Watchdogs(
                           frame_timeout_s=3600.0, position_timeout_s=3600.0,
                           blind_is_stop=False)),
-                      clock=lambda: vcmm.now_s() - sim_t0)
+                      clock=lambda: vcmm.now_s() - sim_t0,
+                      commanded=guard.commanded_legs)
 
     async def take_frame() -> None:
         nonlocal frames, frame_s
@@ -629,18 +634,23 @@ async def _session(cell: DemoCell, calibration: Any, out: Path, *, recorder: Any
             recorder.set_time("cmm_time", seconds=float(r["time_s"]))
             recorder.scalar(f"metrics/clearance_mm/{kind}", float(r["min_clearance_mm"]))
 
+    # one definition of how far an object moved, as in `cmmvision track` and the
+    # events: the largest displacement of any point of the object (its hull's vertices)
     tracked = tracker.current_pose(cell.fixture)
-    nominal = cell.scene.object(cell.fixture).pose
-    from cmmvision.tracking.markers import pose_deviation
+    fixture_obj = cell.scene.object(cell.fixture)
+    nominal = fixture_obj.pose
+    from cmmvision.tracking.markers import object_deviation
+    from cmmvision.tracking.tracker import extreme_points
 
-    found_mm, found_deg = pose_deviation(tracked, nominal)
-    true_mm, true_deg = pose_deviation(cell.fixture_true_pose, nominal)
+    hull = extreme_points(fixture_obj.mesh)
+    found_mm, found_deg = object_deviation(tracked, nominal, hull)
+    true_mm, true_deg = object_deviation(cell.fixture_true_pose, nominal, hull)
+    error_mm, _ = object_deviation(tracked, cell.fixture_true_pose, hull)
     fixture = {"name": cell.fixture, "found_deviation_mm": round(float(found_mm), 4),
                "found_deviation_deg": round(float(found_deg), 4),
                "true_deviation_mm": round(float(true_mm), 4),
                "true_deviation_deg": round(float(true_deg), 4),
-               "error_mm": round(float(np.linalg.norm(tracked.translation
-                                                      - cell.fixture_true_pose.translation)), 4)}
+               "error_mm": round(float(error_mm), 4)}
     unknown = [{"name": o.name, "aabb_mm": [[round(float(v), 1) for v in row]
                                             for row in o.bounds_mm()]}
                for o in world.objects if o.origin == "obstacle"]

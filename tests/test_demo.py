@@ -72,7 +72,8 @@ def test_demo_finds_the_fixture_and_the_clamp(demo_run: tuple[int, dict[str, Any
     _, summary, _ = demo_run
     f = summary["fixture"]
     assert f["name"] == "fixture-plate"
-    assert f["true_deviation_mm"] == pytest.approx(7.21, abs=0.01)
+    # the farthest point of the plate moved 11.72 mm (its origin 7.21 mm): one definition
+    assert f["true_deviation_mm"] == pytest.approx(11.72, abs=0.01)
     assert f["error_mm"] < 0.5
     assert abs(f["found_deviation_deg"] - f["true_deviation_deg"]) < 0.3
     unknown = summary["unknown_obstacles"]

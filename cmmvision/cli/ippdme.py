@@ -362,6 +362,7 @@ class _CameraWatch:
         return None
 
     def start(self, guard: Any) -> list[asyncio.Task[None]]:
+        self.monitor.commanded = guard.commanded_legs  # the envelope ends where moves do
         loop = asyncio.get_running_loop()
         return [loop.create_task(self._positions(guard)), loop.create_task(self._frames(guard))]
 

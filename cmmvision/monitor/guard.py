@@ -95,7 +95,7 @@ from cmmvision.ippdme.protocol import (
 )
 from cmmvision.ippdme.transport import DEFAULT_PORT, FramingError, LineStream, open_connection
 from cmmvision.monitor.machine_state import MachineState, ProbingDistances, ptmeas_path
-from cmmvision.monitor.policy import decide, worst
+from cmmvision.monitor.policy import CommandedLegs, decide, worst
 from cmmvision.viz.rerun_log import Recorder, color
 
 __all__ = ["GuardPolicy", "Guard", "GuardStats", "Decision", "Segment", "plan_motion",
@@ -548,6 +548,8 @@ class _Session:
         self.held: _Held | None = None
         self.query: tuple[str, asyncio.Future[list[Response]], list[Response]] | None = None
         self.closed = False
+        # forwarded moves still open at the CMM: tag -> their straight legs (ends, probing)
+        self.commanded: dict[str, list[tuple[np.ndarray, bool]]] = {}
 
     # ---------------------------------------------------------- output
     def send(self, line: str) -> None:
@@ -640,6 +642,7 @@ class _Session:
         if self.cmm_lost is not None:
             return
         self.cmm_lost = why or "CMM connection lost"
+        self.commanded.clear()
         self.state.forget_position(f"CMM connection lost ({self.cmm_lost})")
         self.guard._event(f"CMM connection lost: {self.cmm_lost}", level="ERROR")
         err = Error.from_code(503, "Guard")
@@ -844,7 +847,11 @@ class _Session:
             if decision.allowed:
                 target = decision.plan.end_mm if decision.plan is not None else None
                 angles = decision.plan.end_angles_deg if decision.plan is not None else None
+                legs = _legs(decision.plan)
+                if legs:
+                    self.commanded[cmd.tag] = legs
                 if not self.forward(cmd, line, target_mm=target, head_angles_deg=angles):
+                    self.commanded.pop(cmd.tag, None)
                     self.local(cmd.tag, Error.from_code(503, cmd.name))
                 return
             if decision.mirror:
@@ -913,6 +920,7 @@ class _Session:
                 await self.client.drain()
 
     def _completed(self, tag: str) -> None:
+        self.commanded.pop(tag, None)
         for entry in self.order:
             if entry.forwarded and entry.tag == tag:
                 self.order.remove(entry)
@@ -949,6 +957,14 @@ def _strict_error(line: str) -> ParseError | None:
 def _cannot_measure(tool: str | None) -> bool:
     """Tools a server refuses to measure with (1503 / 0507) [S 6.3.2.14]."""
     return tool in ("NoTool", "UnDefTool", "BaseTool")
+
+
+def _legs(plan: Plan | None) -> list[tuple[np.ndarray, bool]]:
+    """A plan's straight legs in order: (end point, whether the tip may touch)."""
+    if plan is None:
+        return []
+    return [(np.asarray(st.end_mm, dtype=np.float64), bool(st.skip_tip)) for st in plan.steps
+            if isinstance(st, Segment)]
 
 
 def _short(text: str) -> str:
@@ -1063,6 +1079,18 @@ class Guard:
     def blind(self) -> str | None:
         """Why the world is stale, or None."""
         return self._blind
+
+    def commanded_legs(self) -> CommandedLegs | None:
+        """The straight legs of the moves passed on and still open at the CMM, in
+        command order: where each stands still (machine coordinates, mm) and
+        whether the tip may touch on it (None: no move open).  The live monitor
+        cuts its braking envelope at the end of the leg the machine is on
+        (:func:`cmmvision.monitor.policy.commanded_stop`)."""
+        s = self._session
+        if s is None or not s.commanded:
+            return None
+        legs = [leg for legs in s.commanded.values() for leg in legs]
+        return CommandedLegs(np.vstack([e for e, _ in legs]), tuple(t for _, t in legs))
 
     @property
     def state(self) -> MachineState | None:

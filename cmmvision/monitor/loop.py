@@ -15,8 +15,13 @@ Per position (:meth:`Monitor.on_position`):
 2. the clearance now is :meth:`Engine.clearance` at the tip;
 3. the braking envelope is the straight path the tip still covers while
    braking, ``d = v t_r + v^2 / (2 a)`` along the velocity
-   (:class:`~cmmvision.monitor.policy.BrakingModel`), checked as one exact
-   swept move (:meth:`Engine.check_move`) unless the clearance now exceeds
+   (:class:`~cmmvision.monitor.policy.BrakingModel`), cut at the end point
+   of the commanded move when the guard knows it (``commanded``, e.g.
+   :meth:`Guard.commanded_legs`; :func:`~cmmvision.monitor.policy.commanded_stop`:
+   a move decelerates to stand still at its end point, so it does not reach
+   what lies beyond; on a probing leg of a PtMeas or scan the tip may touch),
+   checked as one exact swept move
+   (:meth:`Engine.check_move`) unless the clearance now exceeds
    ``d + clearance_mm`` (a translation by at most ``d`` cannot lower a
    distance by more than ``d``, so the sweep could only say clear);
 4. :func:`~cmmvision.monitor.policy.judge_position` gives clear / warn / stop
@@ -77,8 +82,10 @@ from cmmvision.exceptions import CollisionError
 from cmmvision.monitor.policy import (
     MONITOR_STATUSES,
     BrakingModel,
+    CommandedLegs,
     PositionVerdict,
     Watchdogs,
+    commanded_stop,
     judge_position,
 )
 from cmmvision.viz.rerun_log import Recorder, color
@@ -158,6 +165,9 @@ class PositionReport:
         Why the monitor is blind.
     check_ms : float
         Time spent in the engine for this position, ms.
+    commanded_stop_mm : ndarray, shape (3,), or None
+        The commanded end point the braking envelope was cut at (None: the
+        full braking distance was swept).
     """
 
     t_s: float
@@ -167,6 +177,7 @@ class PositionReport:
     status: str
     blind: str | None
     check_ms: float
+    commanded_stop_mm: np.ndarray | None = None
 
     def to_json(self) -> dict[str, Any]:
         v = self.verdict
@@ -176,7 +187,11 @@ class PositionReport:
                 "verdict": v.status, "reason": v.reason, "probe_part": v.probe_part,
                 "object": v.object, "clearance_mm": _num(v.clearance_mm),
                 "envelope_clearance_mm": None if env is None else _num(env),
-                "braking_mm": round(v.braking_mm, 4), "blind": self.blind}
+                "braking_mm": round(v.braking_mm, 4),
+                "envelope_mm": None if v.envelope_mm is None else round(v.envelope_mm, 4),
+                "commanded_stop_mm": None if self.commanded_stop_mm is None
+                else [round(float(x), 4) for x in self.commanded_stop_mm],
+                "blind": self.blind}
 
 
 @dataclass(frozen=True)
@@ -259,6 +274,12 @@ class Monitor:
         Called when the status changes.
     on_report : callable (PositionReport) -> None, optional
         Called with every judged position (also the re-judgement after a world change).
+    commanded : callable returning CommandedLegs or None, optional
+        The legs of the commanded moves still open at the CMM
+        (:meth:`Guard.commanded_legs`): the braking envelope is cut at the end
+        of the leg the machine is on, and the tip may touch on a probing leg.
+        Default: the ``guard``'s, when one is given; without either, the full
+        braking distance is swept.  May be set later (``monitor.commanded = ...``).
     """
 
     def __init__(self, scene: Scene, world: World, engine: Engine | None = None,
@@ -266,7 +287,8 @@ class Monitor:
                  config: MonitorConfig | None = None, *, guard: Any = None,
                  clock: Callable[[], float] | None = None,
                  on_status: Callable[[PositionReport], Any] | None = None,
-                 on_report: Callable[[PositionReport], Any] | None = None) -> None:
+                 on_report: Callable[[PositionReport], Any] | None = None,
+                 commanded: Callable[[], Any] | None = None) -> None:
         self.scene = scene
         self.world = world
         self.engine = engine if engine is not None else Engine(world)
@@ -282,6 +304,9 @@ class Monitor:
         self.clock = clock
         self.on_status = on_status
         self.on_report = on_report
+        if commanded is None and guard is not None:
+            commanded = getattr(guard, "commanded_legs", None)
+        self.commanded = commanded
         self.events: deque[tuple[float, str, str]] = deque(maxlen=10000)
         self.positions = 0
         self.frames = 0
@@ -429,28 +454,36 @@ class Monitor:
         braking = cfg.braking.distance_mm(speed) if moving else 0.0
         probing = moving and speed <= cfg.probing_speed_mm_s or \
             (not moving and cfg.probing_speed_mm_s > 0)
+        stop = self._commanded_stop(p, v) if moving and braking > 0 else None
+        length = braking if stop is None else min(braking, stop[1])
+        if stop is not None and stop[2]:
+            probing = True  # a PtMeas search / retract or a scan: the tip may touch
         try:
             now = self.engine.clearance(p, head)
             envelope = None
             if moving and braking > 0 and not cfg.exact_envelope \
-                    and now.min_clearance_mm - braking >= self.engine.safety.clearance_mm:
+                    and now.min_clearance_mm - length >= self.engine.safety.clearance_mm:
                 # a translation by at most d lowers any distance by at most d: the
                 # envelope stays beyond clearance_mm, no sweep needed
                 envelope = MoveCheck("clear", math.inf, None, None)
             elif moving and braking > 0:
-                end = p + v * (braking / speed)
+                end = p + v * (braking / speed) if stop is None or stop[1] >= braking \
+                    else stop[0]
                 skip = (lambda obj, part: part == _TIP) if probing else None
                 envelope = self.engine.check_move(p, end, head, clearance=cfg.exact_envelope,
                                                   skip=skip)
             verdict = judge_position(now, envelope, self.engine.safety, braking_mm=braking,
-                                     speed_mm_s=speed, tip_may_touch=probing)
+                                     speed_mm_s=speed, tip_may_touch=probing,
+                                     envelope_mm=length if length < braking else None)
         except CollisionError as exc:  # fail closed: an engine failure is a stop
             verdict = PositionVerdict("stop", f"collision check failed: {exc}", None, None,
                                       0.0, None, braking, speed)
         check_ms = 1e3 * (time.perf_counter() - t0)
         self._update_blind(t)
         status = "blind" if self._blind is not None else verdict.status
-        report = PositionReport(t, p, v, verdict, status, self._blind, check_ms)
+        report = PositionReport(t, p, v, verdict, status, self._blind, check_ms,
+                                None if verdict.envelope_mm is None or stop is None
+                                else stop[0])
         self._last_position = report
         self._log_position(report)
         if status != self._status:
@@ -458,6 +491,25 @@ class Monitor:
         if self.on_report is not None:
             self.on_report(report)
         return report
+
+    def _commanded_stop(self, p: np.ndarray, v: np.ndarray
+                        ) -> tuple[np.ndarray, float, bool] | None:
+        """The end of the commanded leg ahead on the line of motion: (point, distance,
+        tip may touch), or None (fail closed: a failing ``commanded`` hook, or
+        anything but :class:`CommandedLegs`, leaves the full envelope)."""
+        if self.commanded is None:
+            return None
+        try:
+            legs = self.commanded()
+            if not isinstance(legs, CommandedLegs):
+                return None
+            found = commanded_stop(p, v, legs.ends_mm)
+        except Exception:  # noqa: BLE001 - any failure means: not known
+            return None
+        if found is None:
+            return None
+        i, dist = found
+        return legs.ends_mm[i].copy(), dist, legs.tip_may_touch[i]
 
     def _set_status(self, status: str, t: float | None, report: PositionReport | None = None
                     ) -> None:
@@ -592,8 +644,8 @@ class Monitor:
             if obs.changed and obs.pose is not None:
                 x, y, z = obs.pose.translation
                 out.append(("WARN" if (obs.deviation_mm or 0.0) > _max_dev(self) else "INFO",
-                            f"{obs.name} at ({x:.1f}, {y:.1f}, {z:.1f}) mm: "
-                            f"{obs.deviation_mm or 0.0:.2f} mm / "
+                            f"{obs.name} at ({x:.1f}, {y:.1f}, {z:.1f}) mm (origin): moved up to "
+                            f"{obs.deviation_mm or 0.0:.2f} mm (farthest point) / "
                             f"{obs.deviation_deg or 0.0:.2f} deg from nominal"))
         held = {u.name for u in report.unknown}
         for u in report.unknown:
@@ -680,7 +732,10 @@ class Monitor:
             for part in machine.parts:
                 rec.transform(f"world/cell/machine/{part.name}", None, part.center_at(pivot))
         speed = v.speed_mm_s
-        if v.braking_mm > 0 and speed > 0:
+        if r.commanded_stop_mm is not None:
+            rec.lines3d("world/cell/envelope", [np.array([r.tip_mm, r.commanded_stop_mm])],
+                        rgba=[color(r.status)], radii=[1.5])
+        elif v.braking_mm > 0 and speed > 0:
             end = r.tip_mm + r.velocity_mm_s * (v.braking_mm / speed)
             rec.lines3d("world/cell/envelope", [np.array([r.tip_mm, end])],
                         rgba=[color(r.status)], radii=[1.5])

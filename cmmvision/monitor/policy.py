@@ -8,8 +8,9 @@ refinements change every decision in one place.
 
 The live monitor judges positions rather than commanded moves: the braking
 envelope (:class:`BrakingModel`, ``d = v t_r + v^2 / (2 a)``) is swept along
-the current velocity and :func:`judge_position` gives ``clear`` / ``warn`` /
-``stop`` with the pair that decided; :class:`Watchdogs` say when the monitor
+the current velocity, cut at the commanded end point of the move when the
+guard knows it (:func:`commanded_stop`), and :func:`judge_position` gives
+``clear`` / ``warn`` / ``stop`` with the pair that decided; :class:`Watchdogs` say when the monitor
 is ``blind`` (no fresh frame or position), which the guard treats as stop.
 """
 
@@ -19,6 +20,8 @@ import math
 from collections.abc import Iterable
 from dataclasses import dataclass
 from typing import Any
+
+import numpy as np
 
 from cmmvision.collision.scene import Safety
 from cmmvision.monitor.defaults import FRAME_TIMEOUT_S, POSITION_TIMEOUT_S
@@ -161,6 +164,83 @@ def braking_distance_mm(speed_mm_s: float, decel_mm_s2: float, reaction_s: float
     return v * float(reaction_s) + v * v / (2.0 * float(decel_mm_s2))
 
 
+#: How far (mm) a commanded stop point may lie off the line of motion and still count
+#: as the end of the move the machine is making (see :func:`commanded_stop`).
+COMMANDED_ALIGN_MM = 0.5
+
+
+@dataclass(frozen=True)
+class CommandedLegs:
+    """The straight legs of the moves passed on to the CMM and still open there.
+
+    Attributes
+    ----------
+    ends_mm : ndarray, shape (K, 3)
+        Where each leg ends (the tip centre, machine coordinates, mm), in command order.
+    tip_may_touch : tuple of bool, length K
+        The leg is a probing leg (a PtMeas search or retract, a scan): the tip may
+        touch there, as the guard checked it.
+    """
+
+    ends_mm: np.ndarray
+    tip_may_touch: tuple[bool, ...]
+
+    def __post_init__(self) -> None:
+        ends = np.asarray(self.ends_mm, dtype=np.float64).reshape(-1, 3)
+        object.__setattr__(self, "ends_mm", ends)
+        if len(self.tip_may_touch) != len(ends):
+            raise ValueError(f"tip_may_touch has {len(self.tip_may_touch)} entries for "
+                             f"{len(ends)} legs")
+
+
+def commanded_stop(tip_mm: Any, velocity_mm_s: Any, ends_mm: Any, *,
+                   align_mm: float = COMMANDED_ALIGN_MM) -> tuple[int, float] | None:
+    """Where the move the machine is making ends, when the guard knows it.
+
+    A commanded straight move decelerates to stand still at its end point, so
+    the braking envelope never reaches beyond it: the envelope is cut there.
+    Only an end that lies ahead on the current line of motion counts (within
+    ``align_mm`` of the ray ``tip + s * v / |v|``, ``s > 0``); the first such
+    one, in command order, ends the leg the machine is on.  An end behind the
+    tip, off the line, or none at all leaves the full envelope (fail closed: a
+    machine that overshoots, turns or moves unguarded is judged as before).
+
+    Parameters
+    ----------
+    tip_mm : array_like, shape (3,)
+        Tip centre now, mm.
+    velocity_mm_s : array_like, shape (3,)
+        Current velocity, mm/s.
+    ends_mm : array_like, shape (K, 3), or None
+        The end points of the commanded legs still open at the CMM, in command
+        order (:attr:`CommandedLegs.ends_mm`).
+    align_mm : float
+        Largest distance of an end point from the line of motion, mm.
+
+    Returns
+    -------
+    (index, distance_mm) or None
+        Which end point, and its distance from the tip, mm.
+    """
+    if ends_mm is None:
+        return None
+    pts = np.asarray(ends_mm, dtype=np.float64).reshape(-1, 3)
+    p = np.asarray(tip_mm, dtype=np.float64).reshape(3)
+    v = np.asarray(velocity_mm_s, dtype=np.float64).reshape(3)
+    speed = float(np.linalg.norm(v))
+    if not (speed > 0 and math.isfinite(speed)):
+        return None
+    u = v / speed
+    for i, q in enumerate(pts):
+        d = q - p
+        s = float(d @ u)
+        if not (s > 0 and math.isfinite(s)):
+            continue
+        if float(np.linalg.norm(d - s * u)) <= align_mm:
+            return i, float(np.linalg.norm(d))
+    return None
+
+
 @dataclass(frozen=True)
 class Watchdogs:
     """When the monitor goes ``blind``, and what blind means for the guard.
@@ -237,8 +317,12 @@ class PositionVerdict:
         Smallest clearance over the braking envelope; ``None`` when it is only
         known to be at least ``clearance_mm`` (not measured further).
     braking_mm : float
-        Length of the braking envelope, mm.
+        Braking distance at this speed, mm.
     speed_mm_s : float
+    envelope_mm : float or None
+        Length of the envelope swept when it was cut at the commanded end point
+        of the move (:func:`commanded_stop`); None when the full braking
+        distance was swept.
     """
 
     status: str
@@ -249,6 +333,7 @@ class PositionVerdict:
     envelope_clearance_mm: float | None
     braking_mm: float
     speed_mm_s: float
+    envelope_mm: float | None = None
 
     @property
     def allowed(self) -> bool:
@@ -257,7 +342,8 @@ class PositionVerdict:
 
 
 def judge_position(now: Any, envelope: Any, safety: Safety, *, braking_mm: float,
-                   speed_mm_s: float, tip_may_touch: bool = False) -> PositionVerdict:
+                   speed_mm_s: float, tip_may_touch: bool = False,
+                   envelope_mm: float | None = None) -> PositionVerdict:
     """Verdict on a position from the clearance now and the braking-envelope sweep.
 
     Parameters
@@ -282,6 +368,9 @@ def judge_position(now: Any, envelope: Any, safety: Safety, *, braking_mm: float
         ``stop`` when touching now or when the envelope comes within
         ``stop_mm``; ``warn`` when either comes within ``clearance_mm`` (or
         the tip touches while probing).
+    envelope_mm : float, optional
+        The envelope was swept only this far, to the commanded end point of
+        the move (shorter than ``braking_mm``); the reasons say so.
     """
     d_now = float(now.min_clearance_mm)
     if envelope is None:
@@ -292,7 +381,12 @@ def judge_position(now: Any, envelope: Any, safety: Safety, *, braking_mm: float
 
     def verdict(status: str, reason: str, part: str | None, obj: str | None) -> PositionVerdict:
         return PositionVerdict(status, reason, part, obj, d_now, env, float(braking_mm),
-                               float(speed_mm_s))
+                               float(speed_mm_s), cut_mm)
+
+    cut_mm = None if envelope_mm is None or not envelope_mm < braking_mm else float(envelope_mm)
+    reach = (f"the {braking_mm:.1f} mm braking distance" if cut_mm is None else
+             f"the {cut_mm:.1f} mm to the commanded end point (braking distance "
+             f"{braking_mm:.1f} mm)")
 
     contacts = list(now.contacts)
     closest = now.closest
@@ -324,12 +418,13 @@ def judge_position(now: Any, envelope: Any, safety: Safety, *, braking_mm: float
     if envelope is not None and envelope.status == "collision":
         ct = envelope.contact
         part, obj = (ct.probe_part, ct.object) if ct is not None else (None, None)
-        at = f" {ct.fraction * braking_mm:.1f} mm ahead" if ct is not None else ""
+        swept = braking_mm if cut_mm is None else cut_mm
+        at = f" {ct.fraction * swept:.1f} mm ahead" if ct is not None else ""
         verb = "reaches" if ct is None or ct.touching else \
             f"comes within stop_mm {safety.stop_mm:g} of"
         return verdict(
             "stop", f"cannot stop in time: {part or 'probe'} {verb} {obj or 'an object'}{at} "
-                    f"within the {braking_mm:.1f} mm braking distance at {speed_mm_s:.0f} mm/s "
+                    f"within {reach} at {speed_mm_s:.0f} mm/s "
                     f"(clearance now {d_now:.2f} mm)", part, obj)
     part, obj = (closest.probe_part, closest.object) if closest is not None else (None, None)
     if d_judge < safety.stop_mm:
@@ -341,7 +436,7 @@ def judge_position(now: Any, envelope: Any, safety: Safety, *, braking_mm: float
                    and envelope.closest is not None)
         if use_env:
             part, obj = envelope.closest.probe_part, envelope.closest.object
-        where = f"within the {braking_mm:.1f} mm braking distance" if use_env else "now"
+        where = f"within {reach}" if use_env else "now"
         text = (f"{part} {worst_mm:.2f} mm from {obj} {where}, below clearance_mm "
                 f"{safety.clearance_mm:g}")
         return verdict("warn", f"{tip_note}; {text}" if tip_note else text,

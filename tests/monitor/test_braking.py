@@ -12,7 +12,13 @@ from cmmvision.collision.world import World
 from cmmvision.exceptions import CollisionError
 from cmmvision.ippdme.simulator import Trapezoid
 from cmmvision.monitor.loop import Monitor, MonitorConfig
-from cmmvision.monitor.policy import BrakingModel, Watchdogs, braking_distance_mm
+from cmmvision.monitor.policy import (
+    BrakingModel,
+    CommandedLegs,
+    Watchdogs,
+    braking_distance_mm,
+    commanded_stop,
+)
 
 from .monitor_cells import block_scene, straight
 
@@ -136,3 +142,97 @@ def test_watchdog_reasons():
     with pytest.raises(ValueError, match="frame_timeout_s"):
         Watchdogs(frame_timeout_s=0.0)
     assert math.isclose(Watchdogs().frame_timeout_s, 0.5)
+
+
+# ------------------------------------------- the envelope cut at the commanded end
+
+
+def _legs(*ends, touch=False):
+    return CommandedLegs(np.array(ends, dtype=float), (touch,) * len(ends))
+
+
+def _fast_descent(commanded=None):
+    """220 mm/s straight down onto the block's top (z = 50; tip radius 2): the tip's
+    surface 40 mm above it at the last sample, braking distance 59.4 mm."""
+    scene = block_scene()
+    world = World.from_scene(scene)
+    m = Monitor(scene, world, Engine(world),
+                config=MonitorConfig(braking=BrakingModel(500.0, 0.05)), commanded=commanded)
+    samples = straight((300.0, 250.0, 92.0 + 5 * 220.0 / 200.0), (0.0, 0.0, -220.0), 6)
+    return _run(m, samples)
+
+
+def test_fast_move_ending_20_mm_before_the_part_is_not_a_stop_when_its_end_is_known():
+    # the commanded GoTo ends with the tip's surface 20 mm above the block
+    r = _fast_descent(lambda: _legs([300.0, 250.0, 72.0]))
+    assert r.verdict.clearance_mm == pytest.approx(40.0, abs=1e-6)
+    assert r.verdict.braking_mm == pytest.approx(0.05 * 220 + 220 ** 2 / 1000.0)
+    assert r.status == "clear"
+    assert r.verdict.envelope_mm == pytest.approx(20.0, abs=1e-6)
+    assert r.commanded_stop_mm == pytest.approx([300.0, 250.0, 72.0])
+    assert r.to_json()["envelope_mm"] == pytest.approx(20.0, abs=1e-6)
+
+
+def test_the_same_fast_move_without_a_known_end_is_a_stop():
+    r = _fast_descent()
+    assert r.status == "stop" and "cannot stop in time" in r.verdict.reason
+    assert r.verdict.envelope_mm is None and r.commanded_stop_mm is None
+    assert "59.4 mm braking distance" in r.verdict.reason
+
+
+@pytest.mark.parametrize("stops", [
+    [[300.0, 250.0, 200.0]],            # behind the tip (it already passed it)
+    [[310.0, 250.0, 72.0]],             # 10 mm off the line of motion
+    [[300.0, 250.0, 20.0]],             # beyond the part: the cut would reach it anyway
+    None,
+])
+def test_a_commanded_end_off_the_line_or_behind_leaves_the_full_envelope(stops):
+    r = _fast_descent(lambda: None if stops is None else _legs(*stops))
+    assert r.status == "stop"
+
+
+def test_a_failing_commanded_hook_fails_closed():
+    def broken():
+        raise RuntimeError("guard gone")
+
+    assert _fast_descent(broken).status == "stop"
+    # anything but CommandedLegs (a bare array, say) is not trusted either
+    assert _fast_descent(lambda: np.array([[300.0, 250.0, 72.0]])).status == "stop"
+
+
+def test_the_commanded_path_into_an_obstacle_is_still_a_stop():
+    # the commanded end lies inside the block: the cut envelope reaches it
+    r = _fast_descent(lambda: _legs([300.0, 250.0, 40.0]))
+    assert r.status == "stop" and "to the commanded end point" in r.verdict.reason
+
+
+def test_on_a_probing_leg_the_tip_may_touch_at_the_commanded_speed():
+    # a PtMeas search at 30 mm/s (above probing_speed_mm_s 10) toward the block's top,
+    # its contact point the end of the leg: a warning, not a stop
+    scene = block_scene()
+    world = World.from_scene(scene)
+    contact = [300.0, 250.0, 52.0]
+
+    def run_search(touch):
+        m = Monitor(scene, world, Engine(world), config=MonitorConfig(
+            braking=BrakingModel(500.0, 0.05)), commanded=lambda: _legs(contact, touch=touch))
+        return _run(m, straight((300.0, 250.0, 52.9), (0.0, 0.0, -30.0), 6))
+
+    probing = run_search(True)
+    assert probing.status == "warn" and probing.verdict.reason.startswith("probing: tip")
+    assert run_search(False).status == "stop"
+
+
+def test_commanded_stop_picks_the_first_leg_end_ahead():
+    p = np.array([0.0, 0.0, 100.0])
+    v = np.array([0.0, 0.0, -200.0])
+    # a PtMeas: approach to A (behind: already done), search to S, retract to R
+    legs = np.array([[0.0, 0.0, 120.0], [0.0, 0.0, 60.0], [0.0, 0.0, 90.0]])
+    stop = commanded_stop(p, v, legs)
+    assert stop is not None
+    assert stop == (1, pytest.approx(40.0))
+    assert commanded_stop(p, v, legs[:1]) is None
+    assert commanded_stop(p, np.zeros(3), legs) is None
+    assert commanded_stop(p, v, [[0.4, 0.0, 50.0]]) is not None  # within align_mm 0.5
+    assert commanded_stop(p, v, [[0.6, 0.0, 50.0]]) is None
+    assert commanded_stop(p, v, [[np.nan, 0.0, 50.0]]) is None

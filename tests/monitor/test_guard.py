@@ -510,3 +510,27 @@ def test_tool_table_gives_each_tool_its_geometry(tmp_path: Path) -> None:
         assert await exchange(client, "00011 GoTo(X(258), Y(200), Z(40))") == [
             "00011 &", "00011 %"]
     run(main)
+
+
+def test_commanded_stops_are_the_open_moves_leg_ends(tmp_path: Path) -> None:
+    """What the live monitor cuts its braking envelope at: the end of a move passed on
+    and still open at the CMM; nothing once it completed."""
+    async def main() -> None:
+        guard, fake, client, _ = await _setup(tmp_path)
+        await _session(client)
+        assert guard.commanded_legs() is None
+        fake.position = (200.0, 200.0, 200.0)
+        await exchange(client, "00002 Get(X(), Y(), Z())")
+        fake.hold = {"GoTo"}
+        await client.write_line("00003 GoTo(X(200), Y(200), Z(400))")
+        assert await client.read_line() == "00003 &"
+        legs = guard.commanded_legs()
+        assert legs is not None and legs.tip_may_touch == (False,)
+        np.testing.assert_allclose(legs.ends_mm, [[200.0, 200.0, 400.0]])
+        await fake.release()
+        assert await client.read_line() == "00003 %"
+        assert guard.commanded_legs() is None
+        # a refused move is never a commanded one
+        await exchange(client, "00004 GoTo(X(200), Y(200), Z(40))")
+        assert guard.commanded_legs() is None
+    run(main)
