@@ -22,7 +22,7 @@ Run:  .venv/bin/python benchmarks/bench_protocol.py [--lines N] [--seed S]
 
 The seed corpus is a few hand-written lines plus, when present, NIST's
 command and response files (read in place from ``$CMMVISION_NIST_DIR`` or
-``/work/shared/ippdme-nist``; never copied).
+``../shared/ippdme-nist`` beside the checkout; never copied).
 """
 
 from __future__ import annotations

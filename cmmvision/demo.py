@@ -72,15 +72,16 @@ import numpy as np
 
 from cmmvision.exceptions import CmmvisionError, InputError
 from cmmvision.frames import RigidTransform, relative_angle
+from cmmvision.resources import data_path, require
 
 T = TypeVar("T")
 ProgressFn = Callable[..., Iterator[Any]]
 
-REPO_ROOT = Path(__file__).resolve().parents[1]
-DEMO_DIR = REPO_ROOT / "collision" / "demo"
+#: The demo cell's files: shipped data (the checkout's or the installed package's).
+DEMO_DIR = data_path("collision", "demo")
 SCENE_FILE = DEMO_DIR / "scene.toml"
 PROGRAM_FILE = DEMO_DIR / "demo.prg"
-CLAMP_MESH = REPO_ROOT / "models" / "fixtures" / "clamp.stl"
+CLAMP_MESH = data_path("models", "fixtures", "clamp.stl")
 
 #: The fixture plate's true pose relative to its nominal one: (dx, dy) mm and yaw deg.
 FIXTURE_SHIFT_MM: tuple[float, float] = (6.0, -4.0)
@@ -271,17 +272,15 @@ def demo_cell(scene_path: str | Path = SCENE_FILE) -> DemoCell:
     Raises
     ------
     InputError
-        When the demo's data files are missing (an installed package without the
-        repository's ``collision/`` and ``models/`` folders).
+        When the demo's data files are missing (a broken install).
     """
     from cmmvision.collision.scene import SceneObject, load_mesh, load_scene
     from cmmvision.sim.workspace import paper_workspace_camera
 
-    for p in (Path(scene_path), PROGRAM_FILE, CLAMP_MESH):
-        if not p.is_file():
-            raise InputError("demo data file not found", file=p,
-                             expected="a checkout of the cmmvision repository "
-                                      "(collision/demo and models/)")
+    shipped = (PROGRAM_FILE, CLAMP_MESH) + ((SCENE_FILE,) if Path(scene_path) == SCENE_FILE
+                                            else ())
+    for p in shipped:  # another scene is checked by load_scene
+        require(p)
     scene = load_scene(scene_path)
     fixture = next((o for o in scene.objects if o.marker is not None), None)
     if fixture is None:

@@ -194,15 +194,17 @@ NIST_ENV = "CMMVISION_NIST_DIR"
 def nist_data_dir() -> Path | None:
     """Where NIST's I++ DME test-suite data is, or None (it is never copied into the repo).
 
-    Looks at ``$CMMVISION_NIST_DIR``, then ``shared/ippdme-nist`` beside the
-    checkout (``../shared`` of the repository), then ``/work/shared/ippdme-nist``.
-    Tests and benchmarks that need the data skip, saying so, when this is None.
+    Looks at ``$CMMVISION_NIST_DIR``, then, when the package is imported from a
+    checkout, at ``shared/ippdme-nist`` beside it.  Tests and benchmarks that
+    need the data skip, saying so, when this is None.
     """
     import os
 
-    repo = Path(__file__).resolve().parents[2]
-    for cand in (os.environ.get(NIST_ENV), repo.parent / "shared" / "ippdme-nist",
-                 "/work/shared/ippdme-nist"):
+    from cmmvision.resources import checkout_root
+
+    repo = checkout_root()
+    beside = None if repo is None else repo.parent / "shared" / "ippdme-nist"
+    for cand in (os.environ.get(NIST_ENV), beside):
         if cand and (Path(cand) / "testSuiteUtilities").is_dir():
             return Path(cand)
     return None

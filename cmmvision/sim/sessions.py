@@ -43,6 +43,7 @@ from cmmvision.camera import Camera
 from cmmvision.exceptions import CmmvisionError, InputError
 from cmmvision.fileio import read_toml
 from cmmvision.frames import RigidTransform
+from cmmvision.resources import data_path
 from cmmvision.sim.spheres import (
     Occluder,
     RenderOptions,
@@ -60,8 +61,9 @@ __all__ = ["Preset", "PRESETS_DIR", "list_presets", "load_preset", "sample_cut_p
 T = TypeVar("T")
 ProgressFn = Callable[..., Iterator[Any]]
 
-#: The built-in presets: the top-level ``calibration/presets/`` folder of the checkout.
-PRESETS_DIR = Path(__file__).resolve().parents[2] / "calibration" / "presets"
+#: The built-in presets: ``calibration/presets/`` of the checkout or of the installed
+#: package data (:func:`cmmvision.resources.data_path`).
+PRESETS_DIR = data_path("calibration", "presets")
 
 
 @dataclass(frozen=True)

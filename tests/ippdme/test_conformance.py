@@ -2,7 +2,8 @@
 
 Runs over every record of the NIST ``.prg`` and ``.res`` files listed in
 ``expected_verdicts.tsv`` when the NIST data folder is present
-(``/work/shared/ippdme-nist`` or ``$CMMVISION_NIST_DIR``); it is skipped,
+(``$CMMVISION_NIST_DIR``, or ``shared/ippdme-nist`` beside the checkout:
+``../shared/ippdme-nist`` from the repository root); it is skipped,
 saying so, otherwise.  The data is read in place, never copied.
 """
 
@@ -27,8 +28,8 @@ from cmmvision.ippdme.protocol import (
 NIST = nist_data_dir()
 pytestmark = pytest.mark.skipif(
     NIST is None,
-    reason="NIST I++ DME test data not found (set CMMVISION_NIST_DIR or provide "
-           "/work/shared/ippdme-nist); conformance test skipped",
+    reason="NIST I++ DME test data not found (set CMMVISION_NIST_DIR, or put it at "
+           "../shared/ippdme-nist beside the checkout); conformance test skipped",
 )
 
 
