@@ -224,10 +224,11 @@ def demo_fuzz_cell() -> FuzzCell:
     (``Probe1`` the scene's probe, ``Short`` the 20 mm stylus, ``Long`` the 100 mm
     one) of which the guard knows the first two."""
     from cmmvision.collision.world import World
-    from cmmvision.demo import REPO_ROOT, demo_cell
+    from cmmvision.demo import demo_cell
+    from cmmvision.resources import data_path
 
     scene = demo_cell().true_scene
-    probes = REPO_ROOT / "models" / "probes"
+    probes = data_path("models", "probes")
     short = _probe_file(probes / "tp20-m2-20.toml")
     long = _probe_file(probes / "long-m3-100.toml")
     cmm_tools = {"Probe1": scene.probe, "Short": short, "Long": long}
