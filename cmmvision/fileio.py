@@ -1,4 +1,4 @@
-"""Reading the project's TOML and JSON files, with one error wording for all of them.
+"""Reading the project's TOML, JSON and image files, with one error wording for all of them.
 
 Every reader of a user file (scene, machine, probe, preset, session, check,
 calibration, truth) opens it here, so a missing file or a syntax error gives
@@ -12,9 +12,12 @@ from __future__ import annotations
 import json
 import tomllib
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 from cmmvision.exceptions import InputError
+
+if TYPE_CHECKING:
+    import numpy as np
 
 
 def _require_file(path: str | Path, expected: str, where: str | None) -> Path:
@@ -79,3 +82,32 @@ def read_json_object(
         raise InputError(f"format is {data.get('format')!r}", file=p, where="format",
                          expected=repr(format_id))
     return data
+
+
+def read_grey(path: Path, *, where: str | None = None) -> np.ndarray:
+    """An 8- or 16-bit image file as 8-bit grey, shape (H, W).
+
+    Raises
+    ------
+    InputError
+        If the file is missing or not a readable image.
+    """
+    import cv2
+    import numpy as np
+
+    if not path.is_file():
+        raise InputError("file not found", file=path, where=where, expected="an image file")
+    raw = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
+    if raw is None:
+        raise InputError("not a readable image", file=path, where=where,
+                         expected="an 8- or 16-bit PNG/TIFF/JPEG image")
+    img = np.asarray(raw)
+    if img.ndim == 3:
+        code = cv2.COLOR_BGRA2GRAY if img.shape[2] == 4 else cv2.COLOR_BGR2GRAY
+        img = np.asarray(cv2.cvtColor(img, code))
+    if img.dtype == np.uint16:
+        img = np.right_shift(img.astype(np.uint16), 8).astype(np.uint8)
+    elif img.dtype != np.uint8:
+        raise InputError(f"pixel type {img.dtype}", file=path, where=where,
+                         expected="an 8- or 16-bit image")
+    return np.ascontiguousarray(img)

@@ -16,41 +16,13 @@ from pathlib import Path
 from typing import Any
 
 import click
-import numpy as np
 
 from cmmvision.cli import exit_codes, pass_console
 from cmmvision.cli.console import Console
 from cmmvision.exceptions import InputError
+from cmmvision.fileio import read_grey
 
 IMAGE_SUFFIXES = {".png", ".tif", ".tiff", ".jpg", ".jpeg", ".bmp", ".pgm"}
-
-
-def read_grey(path: Path, *, where: str | None = None) -> np.ndarray:
-    """An 8- or 16-bit image file as 8-bit grey, shape (H, W).
-
-    Raises
-    ------
-    InputError
-        If the file is missing or not a readable image.
-    """
-    import cv2
-
-    if not path.is_file():
-        raise InputError("file not found", file=path, where=where, expected="an image file")
-    raw = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
-    if raw is None:
-        raise InputError("not a readable image", file=path, where=where,
-                         expected="an 8- or 16-bit PNG/TIFF/JPEG image")
-    img = np.asarray(raw)
-    if img.ndim == 3:
-        code = cv2.COLOR_BGRA2GRAY if img.shape[2] == 4 else cv2.COLOR_BGR2GRAY
-        img = np.asarray(cv2.cvtColor(img, code))
-    if img.dtype == np.uint16:
-        img = np.right_shift(img.astype(np.uint16), 8).astype(np.uint8)
-    elif img.dtype != np.uint8:
-        raise InputError(f"pixel type {img.dtype}", file=path, where=where,
-                         expected="an 8- or 16-bit image")
-    return np.ascontiguousarray(img)
 
 
 def _image_list(items: tuple[Path, ...]) -> list[Path]:
