@@ -39,6 +39,11 @@ CENTER = np.array([300.0, 300.0, 100.0])
 RADIUS = 80.0
 
 
+#: Answers to the guard's session-start queries (machine csy, one tool).
+SYNC_ANSWERS = {"GetCoordSystem": "CoordSystem(MachineCsy)",
+                "GetProp": 'Tool.Name("Probe1")'}
+
+
 class FastCMM:
     """Answers every command at once (& then %, Get with its position)."""
 
@@ -53,7 +58,11 @@ class FastCMM:
             self.arrivals[cmd.tag] = time.perf_counter()
             tag = cmd.tag
             if cmd.name == "Get":
-                await stream.write_lines([f"{tag} &", f"{tag} # {pos}", f"{tag} %"])
+                head = ", Tool.A(0), Tool.B(0)" if "Tool.A" in line else ""
+                await stream.write_lines([f"{tag} &", f"{tag} # {pos}{head}", f"{tag} %"])
+            elif cmd.name in SYNC_ANSWERS:  # what the guard asks at session start
+                await stream.write_lines([f"{tag} &", f"{tag} # {SYNC_ANSWERS[cmd.name]}",
+                                          f"{tag} %"])
             else:
                 if cmd.name == "GoTo":
                     pos = ", ".join(f"{a.path}({a.args[0].value:g})" for a in cmd.args
@@ -124,7 +133,11 @@ class ThreadCMM(threading.Thread):
                     self.abort_arrivals.append(t)
                 out.append(f"{tag} &")
                 if b" Get(" in raw:
-                    out.append(f"{tag} # X(0), Y(0), Z(400)")
+                    out.append(f"{tag} # X(0), Y(0), Z(400)"
+                               + (", Tool.A(0), Tool.B(0)" if b"Tool.A" in raw else ""))
+                for name, answer in SYNC_ANSWERS.items():
+                    if f" {name}(".encode() in raw:
+                        out.append(f"{tag} # {answer}")
                 out.append(f"{tag} %")
             conn.sendall("".join(x + "\r\n" for x in out).encode())
 

@@ -100,7 +100,8 @@ from cmmvision.viz.rerun_log import Recorder, color
 
 __all__ = ["GuardPolicy", "Guard", "GuardStats", "Decision", "Segment", "plan_motion",
            "CODE_COLLISION", "CODE_UNKNOWN_POSITION", "CODE_STALE_WORLD", "CODE_UNCHECKABLE",
-           "CODE_PROBING_UNKNOWN", "CODE_HOME_UNKNOWN", "CODE_UNKNOWN_COMMAND", "GUARD_CODES"]
+           "CODE_PROBING_UNKNOWN", "CODE_HOME_UNKNOWN", "CODE_UNKNOWN_COMMAND",
+           "CODE_STATE_UNKNOWN", "GUARD_CODES"]
 
 log = logging.getLogger(__name__)
 
@@ -112,6 +113,7 @@ CODE_UNCHECKABLE: Final = 8004
 CODE_PROBING_UNKNOWN: Final = 8005
 CODE_HOME_UNKNOWN: Final = 8006
 CODE_UNKNOWN_COMMAND: Final = 8007
+CODE_STATE_UNKNOWN: Final = 8008
 GUARD_CODES: Final = {
     CODE_COLLISION: "predicted collision",
     CODE_UNKNOWN_POSITION: "position unknown",
@@ -120,6 +122,7 @@ GUARD_CODES: Final = {
     CODE_PROBING_UNKNOWN: "probing distances unknown",
     CODE_HOME_UNKNOWN: "home position unknown",
     CODE_UNKNOWN_COMMAND: "unknown command",
+    CODE_STATE_UNKNOWN: "machine state unknown",
 }
 
 #: Commands answered in error state (the others get 0514), as the server does.
@@ -550,6 +553,8 @@ class _Session:
         self.closed = False
         # forwarded moves still open at the CMM: tag -> their straight legs (ends, probing)
         self.commanded: dict[str, list[tuple[np.ndarray, bool]]] = {}
+        #: whether this CMM reports Tool.A/B in Get (None: not tried yet)
+        self.head_items: bool | None = None
 
     # ---------------------------------------------------------- output
     def send(self, line: str) -> None:
@@ -1165,7 +1170,8 @@ class Guard:
     def _new_state(self) -> MachineState:
         ab = self.world.probe.head_angles_deg if self.world is not None else (0.0, 0.0)
         length = self.engine.probe.total_length_mm if self.engine is not None else None
-        return MachineState(home_tip_mm=None, head_angles_deg=ab, probe_length_mm=length)
+        return MachineState(home_tip_mm=None, head_angles_deg=ab, probe_length_mm=length,
+                            known=False)
 
     def _home_pivot(self) -> np.ndarray | None:
         if self.policy.home_pivot_mm is not None:
@@ -1241,7 +1247,11 @@ class Guard:
                 code = exc.code if exc.code in ERRORS else 8
                 return _mirror(code, name)
         if name in policy.allow:
-            st.forget_position(f"{name} passed unchecked (allowed by policy)")
+            why = f"{name} passed unchecked (allowed by policy)"
+            if name in COMMANDS_14:
+                st.forget_position(why)
+            else:  # a vendor command may change anything
+                st.forget_machine(why)
             return Decision(True, "passed", f"{name} allowed unchecked by policy")
         if name == "EnableUser":
             if policy.allow_enable_user:
@@ -1249,12 +1259,21 @@ class Guard:
                                                 "is unknown until reported")
             return _refuse(CODE_UNCHECKABLE, "EnableUser refused by policy: the guard cannot "
                                              "see the operator's moves")
-        if policy.stale_wait_s > 0 and policy.query and not st.position_known \
-                and self._stale() is not None:
+        if policy.stale_wait_s > 0 and policy.query and self._stale() is not None \
+                and (not st.missing() or await self._sync(s) is None) \
+                and not st.position_known:
             await self._fetch(s, "position")  # a Get moves nothing; a monitor needs it
         stale = await self._wait_fresh(policy.stale_wait_s)
         if stale is not None:
             return _refuse(CODE_STALE_WORLD, f"motion refused: {stale}")
+        unknown = await self._sync(s) if st.missing() else None
+        if unknown is not None:
+            if st.server_error:
+                return _mirror(514, name)
+            if name == "Home" and policy.home_unchecked:
+                return Decision(True, "passed", f"Home passed unchecked by policy: {unknown}")
+            return _refuse(CODE_STATE_UNKNOWN, f"{name} refused: {unknown}; the guard checks "
+                                               "no move before it knows them")
         if name == "ChangeTool":
             return await self._change_tool(s, cmd)
         if name in UNPREDICTABLE or name not in ("GoTo", "PtMeas", "Home", "AlignTool",
@@ -1304,11 +1323,86 @@ class Guard:
         loop = asyncio.get_running_loop()
         return await loop.run_in_executor(self._executor, self._check, cmd, plan, probe)
 
+    async def _sync(self, s: _Session) -> str | None:
+        """Ask the CMM for the state a check needs and the guard does not know: the
+        active coordinate system, its transformation, the tool, the head angles
+        (with the position).  None when all are known now, else what is missing.
+
+        Runs at the head of the queue (nothing of the client's is open at the CMM), on
+        the guard's own tag; the answers are swallowed.  At session start, after a
+        reconnect (a new connection starts with nothing known) and whenever the
+        state was lost (a vendor command passed by policy, a tool change for the
+        head angles).
+        """
+        st = s.state
+        if not self.policy.query:
+            return f"the machine state is not known ({', '.join(st.missing())}) and the " \
+                   "guard may not ask the CMM (query off)"
+        tag = self.policy.query_tag
+        failed: dict[str, str] = {}
+        for _ in range(6):
+            need = [w for w in st.missing() if w not in failed]
+            if not need:
+                break
+            what = need[0]
+            if what == "csy":
+                lines = [f"{tag} GetCoordSystem()"]
+            elif what == "transform":
+                lines = [f"{tag} GetCsyTransformation({st.csy})"]
+            elif what == "tool":
+                lines = [f"{tag} GetProp(Tool.Name())"]
+            else:  # head angles, with the position when the CMM reports them together
+                lines = [f"{tag} Get(X(), Y(), Z(), Tool.A(), Tool.B())",
+                         f"{tag} GetProp(Tool.Alignment())"]
+            why = ""
+            for line in lines:
+                why = await self._query(s, line)
+                if what == "head" and "Get(" in line:
+                    s.head_items = not why  # False: this CMM reports no Tool.A/B in Get
+                if why == "in error state" or (not why and what not in st.missing()):
+                    break
+            if why == "in error state":
+                return "the CMM is in error state"
+            if why or what in st.missing():
+                failed[what] = why or "no usable answer"
+                break  # the rest depends on it (a position needs its csy) or can wait
+        if not failed:
+            self._event(f"machine state read from the CMM: csy {st.csy}, tool {st.tool}, "
+                        f"head {st.head_angles_deg[0]:g}/{st.head_angles_deg[1]:g} deg")
+            return None
+        names = {"csy": "the active coordinate system", "transform":
+                 f"the transformation of {st.csy}", "tool": "the active tool",
+                 "head": "the head angles"}
+        return "; ".join(f"{names[w]} could not be read from the CMM ({why})"
+                         for w, why in failed.items())
+
+    async def _query(self, s: _Session, line: str) -> str:
+        """One query of the guard's own; '' when answered, else why not (a failed
+        query's error state is cleared at the CMM again)."""
+        was_error = s.state.server_error
+        try:
+            lines = await s.ask(line)
+        except TimeoutError:
+            return "no answer"
+        except ConnectionClosed:
+            return "CMM connection lost"
+        errors = [r.error for r in lines if r.kind == ERROR and r.error is not None]
+        if any(e.code == 514 for e in errors):
+            s.state.server_error = True  # the CMM is in error state: it says so
+            return "in error state"
+        if not was_error:
+            await self._undo_query_error(s, lines)
+        if errors:
+            e = errors[0]
+            return f"{e.code:04d} {e.text}"
+        return ""
+
     async def _fetch(self, s: _Session, what: str) -> bool:
         """Ask the CMM for the position or the probing distances; True when now known."""
         tag = self.policy.query_tag
         if what == "position":
-            line = f"{tag} Get(X(), Y(), Z())"
+            line = (f"{tag} Get(X(), Y(), Z(), Tool.A(), Tool.B())" if s.head_items
+                    else f"{tag} Get(X(), Y(), Z())")
         elif what == "probing":
             line = f"{tag} GetProp({', '.join(_PTMEAS_ITEMS)})"
         else:

@@ -301,12 +301,25 @@ class MachineState:
         Tip centre to head pivot: a head rotation (``AlignTool``) swings the tip
         about the pivot.  Without it the position after a rotation is the
         guard's prediction, or unknown.
+    known : bool
+        Start from the defaults (``MachineCsy``, unseen transformations the
+        identity, the given head angles).  ``False`` (the guard): nothing about
+        the machine is assumed; the active coordinate system, its
+        transformation, the tool and the head angles are unknown
+        (:meth:`missing`) until the traffic (or the guard's own queries) tells
+        them, and again after each ``StartSession`` (which restores the
+        previous session's tool and coordinate system [S 6.3.1.1]).  A
+        position answer while the coordinate system or its transformation is
+        unknown cannot be converted and is ignored.
 
     Attributes
     ----------
-    csy : str
-        The active coordinate system.
+    csy : str or None
+        The active coordinate system (None: not known).
     transforms : dict of str to CsyTransform
+        The transformations seen (with ``known=False`` the others are unknown).
+    head_known : bool
+        Whether :attr:`head_angles_deg` are the machine's (not an assumption).
     tool : str or None
         The active tool's name (``None``: not known).
     head_angles_deg : tuple of float
@@ -321,15 +334,17 @@ class MachineState:
 
     def __init__(self, *, home_tip_mm: Sequence[float] | np.ndarray | None = None,
                  head_angles_deg: Sequence[float] = (0.0, 0.0),
-                 probe_length_mm: float | None = None) -> None:
+                 probe_length_mm: float | None = None, known: bool = True) -> None:
+        self.assume_defaults = bool(known)
         self.probe_length_mm = None if probe_length_mm is None else float(probe_length_mm)
         self.home_tip_mm = None if home_tip_mm is None else np.asarray(
             home_tip_mm, dtype=np.float64).reshape(3).copy()
         self._position: np.ndarray | None = None
         self.position_source = ""
         self.unknown_reason = "no position seen yet on this connection"
-        self.csy = "MachineCsy"
+        self.csy: str | None = "MachineCsy" if known else None
         self.transforms: dict[str, CsyTransform] = {}
+        self.head_known = bool(known)
         self.tool: str | None = None
         self.found_tool: str | None = None
         self.head_angles_deg: tuple[float, float] = (float(head_angles_deg[0]),
@@ -378,11 +393,59 @@ class MachineState:
         self.unknown_reason = reason
 
     def transform(self, csy: str | None = None) -> CsyTransform:
-        """The transformation of ``csy`` (default the active one); identity for MachineCsy."""
+        """The transformation of ``csy`` (default the active one); identity for MachineCsy.
+
+        Raises
+        ------
+        ValueError
+            When the coordinate system or its transformation is not known
+            (``known=False`` and not yet seen).
+        """
         name = self.csy if csy is None else csy
         if name == "MachineCsy":
             return _IDENTITY
-        return self.transforms.get(name, _IDENTITY)
+        if name is None:
+            raise ValueError("the active coordinate system is not known")
+        t = self.transforms.get(name)
+        if t is None:
+            if not self.assume_defaults:
+                raise ValueError(f"the transformation of {name} is not known")
+            return _IDENTITY
+        return t
+
+    def frame_known(self) -> bool:
+        """Whether the active coordinate system and its transformation are known."""
+        return self.csy is not None and (self.csy == "MachineCsy" or self.assume_defaults
+                                         or self.csy in self.transforms)
+
+    def missing(self) -> list[str]:
+        """What a move's check needs and the state does not know, in the order to ask:
+        ``'csy'`` (the active system), ``'transform'`` (its transformation),
+        ``'tool'`` (the active tool's name), ``'head'`` (the head angles).  The
+        position is followed separately (:attr:`position_known`)."""
+        out = []
+        if self.csy is None:
+            out.append("csy")
+        elif not self.frame_known():
+            out.append("transform")
+        if self.tool is None and not self.assume_defaults:
+            out.append("tool")
+        if not self.head_known:
+            out.append("head")
+        return out
+
+    def forget_machine(self, reason: str) -> None:
+        """Forget everything the guard must read from the machine (a new session, a
+        new CMM connection): csy, transformations, tool, head angles, position."""
+        if self.assume_defaults:
+            self.forget_position(reason)
+            return
+        self.csy = None
+        self.transforms = {}
+        self.tool = None
+        self.head_known = False
+        self.probing = ProbingDistances()
+        self.forget_position(reason)
 
     def to_machine(self, p_mm: Sequence[float] | np.ndarray) -> np.ndarray:
         """Active-system point to machine coordinates."""
@@ -481,10 +544,21 @@ class MachineState:
             return
         if resp.kind == DONE and txn is not None:
             del self._open[resp.tag]
-            self._done(txn)
+            try:
+                self._done(txn)
+            except ValueError as exc:  # coordinates in a system not known (yet)
+                self.forget_position(f"{txn.command.name} completed: {exc}")
 
     # --------------------------------------------------------- data lines
     def _update_from_items(self, items: dict[str, Name], source: str) -> None:
+        a, b = _num(items.get("Tool.A")), _num(items.get("Tool.B"))
+        if a is not None or b is not None:
+            self.head_angles_deg = (self.head_angles_deg[0] if a is None else a,
+                                    self.head_angles_deg[1] if b is None else b)
+            if a is not None and b is not None:
+                self.head_known = True
+        if not self.frame_known():
+            return  # coordinates in a system the guard does not know: not usable
         vals = [_num(items.get(axis)) for axis in _POSITION_ITEMS]
         if all(v is not None for v in vals):
             self.set_position(self.to_machine(np.array(vals, dtype=np.float64)), source)
@@ -492,10 +566,6 @@ class MachineState:
             cur = self.from_machine(self._position)
             p = np.array([cur[i] if v is None else v for i, v in enumerate(vals)])
             self.set_position(self.to_machine(p), source)
-        a, b = _num(items.get("Tool.A")), _num(items.get("Tool.B"))
-        if a is not None or b is not None:
-            self.head_angles_deg = (self.head_angles_deg[0] if a is None else a,
-                                    self.head_angles_deg[1] if b is None else b)
 
     def _report(self, resp: Response) -> None:
         if self.user_enabled:
@@ -551,6 +621,15 @@ class MachineState:
         name_item = items.get("Tool.Name")
         if name_item is not None and name_item.args and isinstance(name_item.args[0], String):
             self.tool = name_item.args[0].value
+        align = items.get("Tool.Alignment")
+        if align is not None and self.frame_known():
+            try:
+                u = self.transform().direction_to_machine(np.array(align.numbers()[:3]))
+                if len(align.numbers()) == 3:
+                    self.head_angles_deg = head_angles_from_vector(u)
+                    self.head_known = True
+            except ValueError:
+                pass
         for path, item in items.items():
             key = path[:-4] if path.endswith(".Act") else path
             if not key.startswith("Tool.PtMeasPar."):
@@ -588,7 +667,7 @@ class MachineState:
         sub = _items(act.args[1:])
         xyz = [_num(sub.get(axis)) for axis in _POSITION_ITEMS]
         point = None
-        if all(v is not None for v in xyz):
+        if all(v is not None for v in xyz) and self.frame_known():
             point = self.to_machine(np.array(xyz, dtype=np.float64))
         self.change_tool_actions[tool] = (kind, point)
 
@@ -619,6 +698,8 @@ class MachineState:
     def _tool_changed(self, name: str | None, why: str) -> None:
         self.tool = name
         self.probing = ProbingDistances()
+        if not self.assume_defaults:
+            self.head_known = False  # a change may turn the head (ChangeToolAction Rotate)
         self.forget_position(f"{why}: the reference point is another tip")
 
     def _done(self, txn: _Txn) -> None:
@@ -637,6 +718,9 @@ class MachineState:
                 self.forget_position(f"{name} ended with error {severe[0]:04d}")
             return
         if name == "StartSession":
+            # the server restores the previous session's tool and csy [S 6.3.1.1]
+            self.forget_machine("StartSession: tool and coordinate system as the CMM has "
+                                "them")
             self.in_session = True
             self.server_error = False
             self.ptmeas_report = ("X", "Y", "Z")
@@ -719,9 +803,15 @@ class MachineState:
         """The head turned about its pivot to ``angles``: the tip swung round."""
         if angles is None:
             self.forget_position("head rotated to unknown angles")
+            self.head_known = self.assume_defaults
             return
         old = self.head_angles_deg
+        was_known = self.head_known
         self.head_angles_deg = angles
+        self.head_known = True
+        if not was_known:
+            self.forget_position("head rotated from unknown angles")
+            return
         if self._position is not None and self.probe_length_mm is not None:
             from cmmvision.collision.probe import head_direction
 
@@ -793,6 +883,7 @@ class MachineState:
             "csy": self.csy,
             "tool": self.tool,
             "head_angles_deg": [round(x, 4) for x in self.head_angles_deg],
+            "head_known": self.head_known,
             "probing_mm": [self.probing.approach_mm, self.probing.search_mm,
                            self.probing.retract_mm],
             "in_session": self.in_session,

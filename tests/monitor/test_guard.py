@@ -11,11 +11,11 @@ from typing import Any
 import numpy as np
 import pytest
 
-from cmmvision.collision.probe import ProbeSpec
+from cmmvision.collision.probe import ProbeSpec, head_direction
 from cmmvision.collision.scene import scene_from_dict
 from cmmvision.collision.world import World
 from cmmvision.exceptions import ConnectionClosed
-from cmmvision.ippdme.protocol import parse_command
+from cmmvision.ippdme.protocol import Name, parse_command
 from cmmvision.ippdme.transport import LineStream, MemoryNetwork
 from cmmvision.monitor.guard import (
     CODE_COLLISION,
@@ -40,21 +40,41 @@ def cube_world(tmp_path: Path) -> World:
     return World.from_scene(scene_from_dict(data, file=tmp_path / "scene.toml"))
 
 
+#: The guard's queries before the first move of a session on a machine-csy CMM.
+SYNC = ["99999 GetCoordSystem()", "99999 GetProp(Tool.Name())",
+        "99999 Get(X(), Y(), Z(), Tool.A(), Tool.B())"]
+
+
 class FakeCMM:
     """A scripted CMM: records every raw line; answers ``&`` and ``%`` (plus scripted
     data), holding the ``%`` of commands whose name is in ``hold`` until released.
 
-    Position answers: ``Get`` gives ``position``.
+    Answers: ``Get`` the asked items of ``position`` / ``head``; ``GetProp`` the asked
+    items (tool name, probing distances, alignment); ``GetCoordSystem`` /
+    ``GetCsyTransformation`` from ``csy`` / ``transform``.
     """
 
     def __init__(self) -> None:
         self.received: list[str] = []
         self.position = (0.0, 0.0, 300.0)
+        self.head = (0.0, 0.0)
+        self.csy = "MachineCsy"
+        self.transform = (0.0, 0.0, 0.0, 0.0, 0.0, 0.0)
+        self.tool = "Probe1"
         self.hold: set[str] = set()
         self.held: list[str] = []
         self.stream: LineStream | None = None
         self.get_error = False
         self.silent: set[str] = set()
+        self.fail: set[str] = set()  # command names answered 0501
+
+    def props(self) -> dict[str, str]:
+        return {"Tool.Name": f'"{self.tool}"', "Tool.PtMeasPar.Approach": "3",
+                "Tool.PtMeasPar.Search": "5", "Tool.PtMeasPar.Retract": "3",
+                "X": f"{self.position[0]:g}", "Y": f"{self.position[1]:g}",
+                "Z": f"{self.position[2]:g}", "Tool.A": f"{self.head[0]:g}",
+                "Tool.B": f"{self.head[1]:g}",
+                "Tool.Alignment": ", ".join(f"{v:g}" for v in head_direction(self.head))}
 
     async def handler(self, stream: LineStream) -> None:
         self.stream = stream
@@ -73,17 +93,27 @@ class FakeCMM:
                 self.held.append(tag)
                 await stream.write_lines(out)
                 continue
-            if cmd.name == "Get":
-                if self.get_error:
+            vals = self.props()
+            asked = [a.path for a in cmd.args if isinstance(a, Name)]
+            if cmd.name in self.fail:
+                out.append(f'{tag} ! Error(3, 0501, "{cmd.name}", "Unsupported command")')
+            elif cmd.name == "Get":
+                if self.get_error or any(p not in vals for p in asked):
                     out.append(f'{tag} ! Error(3, 0511, "Get", "Error processing method")')
                 else:
-                    x, y, z = self.position
-                    out.append(f"{tag} # X({x:g}), Y({y:g}), Z({z:g})")
+                    out.append(f"{tag} # " + ", ".join(f"{p}({vals[p]})" for p in asked))
             elif cmd.name == "GetErrStatusE":
                 out.append(f"{tag} # ErrStatus(0)")
             elif cmd.name == "GetProp":
-                out.append(f"{tag} # Tool.PtMeasPar.Approach(3), Tool.PtMeasPar.Search(5), "
-                           "Tool.PtMeasPar.Retract(3)")
+                if all(p in vals for p in asked):
+                    out.append(f"{tag} # " + ", ".join(f"{p}({vals[p]})" for p in asked))
+                else:
+                    out.append(f'{tag} ! Error(3, 0510, "GetProp", "Bad property")')
+            elif cmd.name == "GetCoordSystem":
+                out.append(f"{tag} # CoordSystem({self.csy})")
+            elif cmd.name == "GetCsyTransformation":
+                out.append(f"{tag} # GetCsyTransformation("
+                           + ", ".join(f"{v:g}" for v in self.transform) + ")")
             out.append(f"{tag} %")
             await stream.write_lines(out)
 
@@ -144,7 +174,8 @@ def test_guard_forwards_non_moving_lines_unchanged(tmp_path: Path) -> None:
         assert got == ["E0006 &", "E0006 # ErrStatus(0)", "E0006 %"]
         assert fake.received == ["00001 StartSession()", *lines, "E0006 GetErrStatusE()"]
         assert guard.state is not None and guard.state.probing.approach_mm == 5.0
-        np.testing.assert_allclose(guard.state.position_mm, [0, 0, 300])
+        # the Get answer is in a coordinate system the guard has not read yet: unused
+        assert guard.state.position_mm is None and guard.state.csy is None
         assert guard.stats.forwarded == 6 and guard.stats.refused == 0
     run(main)
 
@@ -258,7 +289,8 @@ def test_aborte_is_forwarded_at_once_while_a_move_is_held(tmp_path: Path) -> Non
         await exchange(client, "00006 ClearAllErrors()")
         n = len(fake.received)
         assert await exchange(client, "00007 GoTo(X(250))") == ["00007 &", "00007 %"]
-        assert fake.received[n:] == ["99999 Get(X(), Y(), Z())", "00007 GoTo(X(250))"]
+        assert fake.received[n:] == ["99999 Get(X(), Y(), Z(), Tool.A(), Tool.B())",
+                                     "00007 GoTo(X(250))"]
     run(main)
 
 
@@ -280,6 +312,8 @@ def test_fail_closed_blind_no_world_unknown_position_enable_user(tmp_path: Path)
         got = await exchange(client, "00007 GoTo(X(10))")
         assert f"Error(3, {CODE_UNKNOWN_POSITION}" in got[1]
         # the guard's failed query was cleared at the CMM, the move never sent
+        # (the session's first query, Get with the head angles, failed the same way:
+        # the head angles came from Tool.Alignment, the position is asked with X, Y, Z)
         assert fake.received[-2:] == ["99999 Get(X(), Y(), Z())", "99999 ClearAllErrors()"]
         await exchange(client, "00008 ClearAllErrors()")
         got = await exchange(client, "00009 ScanInPlaneEndIsSphere(0,0,0,0,0,1,2,0,0,0.5,9,"
@@ -337,7 +371,7 @@ def test_ptmeas_reads_probing_distances_and_checks_the_path(tmp_path: Path) -> N
         assert await exchange(client, "00003 PtMeas(X(200), Y(200), Z(100), IJK(0, 0, 1))") \
             == ["00003 &", "00003 %"]
         assert fake.received[n:] == [
-            "99999 GetProp(Tool.PtMeasPar.Approach(), Tool.PtMeasPar.Search(), "
+            *SYNC, "99999 GetProp(Tool.PtMeasPar.Approach(), Tool.PtMeasPar.Search(), "
             "Tool.PtMeasPar.Retract())", "00003 PtMeas(X(200), Y(200), Z(100), IJK(0, 0, 1))"]
         # the fake reported no point: the guard predicts the retract point (contact + 3)
         np.testing.assert_allclose(guard.state.position_mm, [200, 200, 105])  # type: ignore

@@ -38,8 +38,8 @@ def calibration_file(tmp_path_factory) -> Path:
 
 
 async def _session(calibration: Path, camera: str, *, frame_timeout_s: float,
-                   stale_wait_s: float, moves: list[tuple[float, float, float]]
-                   ) -> tuple[list[object], Guard]:
+                   stale_wait_s: float, moves: list[tuple[float, float, float]],
+                   settle_s: float = 0.0) -> tuple[list[object], Guard]:
     scene = load_scene(SCENE)
     world = World.from_scene(scene)
     server = await IppServer(VirtualCMM(scene, speed_factor=50.0)).serve_tcp("127.0.0.1", 0)
@@ -49,6 +49,7 @@ async def _session(calibration: Path, camera: str, *, frame_timeout_s: float,
                   policy=GuardPolicy(stale_wait_s=stale_wait_s), world_ok=watch.world_ok)
     gserver = await guard.start(("127.0.0.1", 0))
     tasks = watch.start(guard)
+    await asyncio.sleep(settle_s)  # the camera may read (and drop) frames meanwhile
     outcomes: list[object] = []
     try:
         client = await Client.connect("127.0.0.1", server_address(gserver)[1])
@@ -86,13 +87,15 @@ def test_guard_with_simulated_camera_checks_moves_on_the_tracked_world(calibrati
 
 
 def test_guard_refuses_motion_while_no_frame_is_tracked(calibration_file, tmp_path):
-    # one frame in a folder: it arrives before the guard knows the position (so it
-    # cannot be tracked with the machine masked), then the camera runs out.
+    # one frame in a folder: it arrives before any client connected, so before the
+    # guard knows the position (it cannot be tracked with the machine masked), then
+    # the camera runs out.
     frames = tmp_path / "frames"
     frames.mkdir()
     cv2.imwrite(str(frames / "0001.png"), (cv2.UMat(1024, 1280, cv2.CV_8UC1, 0)).get())
     outcomes, guard = asyncio.run(_session(
-        calibration_file, str(frames), frame_timeout_s=1.0, stale_wait_s=0.3, moves=[]))
+        calibration_file, str(frames), frame_timeout_s=1.0, stale_wait_s=0.3, moves=[],
+        settle_s=0.5))
     assert len(outcomes) == 1 and isinstance(outcomes[0], IppError)
     assert outcomes[0].code == CODE_STALE_WORLD
     assert "no camera frame tracked yet" in outcomes[0].text

@@ -22,7 +22,7 @@ from cmmvision.exceptions import ConnectionClosed
 from cmmvision.ippdme.protocol import MOVING_COMMANDS, ParseError, parse_command
 from cmmvision.ippdme.transport import LineStream
 
-from .test_guard import FakeCMM, _session, _setup, exchange, run
+from .test_guard import SYNC, FakeCMM, _session, _setup, exchange, run
 
 
 async def _read_until(client: LineStream, line: str, timeout: float = 10.0) -> list[str]:
@@ -181,15 +181,15 @@ def test_abrupt_disconnects_leave_the_guard_serving(tmp_path: Path) -> None:
         client.write_raw(b"00005 GetDMEV")  # half a line
         client.abort()  # reset in the middle of everything
         await asyncio.sleep(0.1)
-        # a new client: fresh CMM connection, no position known, motion refused until
-        # the position is read (the guard asks for it)
+        # a new client: fresh CMM connection, nothing known, motion refused until the
+        # state is read (the guard asks for it)
         fake.hold = set()
         c2 = await net.open_connection("guard")
         await _session(c2)
         assert guard.state is not None and not guard.state.position_known
         got = await exchange(c2, "00002 GoTo(X(0), Y(0), Z(310))")
         assert got == ["00002 &", "00002 %"]
-        assert fake.received[-2:] == ["99999 Get(X(), Y(), Z())", "00002 GoTo(X(0), Y(0), Z(310))"]
+        assert fake.received[-4:] == [*SYNC, "00002 GoTo(X(0), Y(0), Z(310))"]
         # the CMM resets the connection: open work fails with 0503, motion refused
         fake.hold = {"GoTo"}
         await c2.write_line("00003 GoTo(X(0), Y(0), Z(320))")
@@ -271,7 +271,8 @@ def test_no_motion_reaches_the_cmm_without_an_allowed_verdict(tmp_path: Path,
                 pytest.fail(f"the guard forwarded an unparseable line {raw!r}")
             if cmd.tag == "99999":
                 assert cmd.name in ("Get", "GetProp", "GetChangeToolAction",
-                                    "ClearAllErrors")
+                                    "ClearAllErrors", "GetCoordSystem",
+                                    "GetCsyTransformation")
                 continue
             if cmd.name in MOVING_COMMANDS or cmd.name == "EnableUser":
                 assert cmd.tag in allowed, raw
