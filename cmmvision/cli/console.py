@@ -76,15 +76,25 @@ class Console:
 
     def table(self, headers: Sequence[str], rows: Iterable[Sequence[Any]],
               *, stream: str = "out") -> None:
-        """Print an aligned text table (stdout by default, or ``stream='err'``)."""
-        cells = [[_fmt(c) for c in r] for r in rows]
+        """Print an aligned text table (stdout by default, or ``stream='err'``).
+
+        Numbers are right-aligned, text left-aligned; trailing blanks are cut.
+        """
+        raw = [list(r) for r in rows]
+        cells = [[_fmt(c) for c in r] for r in raw]
         widths = [len(h) for h in headers]
         for r in cells:
             for i, c in enumerate(r):
                 widths[i] = max(widths[i], len(c))
-        lines = ["  ".join(h.ljust(w) for h, w in zip(headers, widths)),
+
+        def cell(value: Any, text: str, w: int) -> str:
+            number = isinstance(value, int | float) and not isinstance(value, bool)
+            return text.rjust(w) if number or value is None else text.ljust(w)
+
+        lines = ["  ".join(h.ljust(w) for h, w in zip(headers, widths)).rstrip(),
                  "  ".join("-" * w for w in widths)]
-        lines += ["  ".join(c.rjust(w) for c, w in zip(r, widths)) for r in cells]
+        lines += ["  ".join(cell(v, c, w) for v, c, w in zip(rv, r, widths)).rstrip()
+                  for rv, r in zip(raw, cells)]
         for line in lines:
             if stream == "out":
                 self.out(line)
