@@ -95,7 +95,14 @@ from cmmvision.ippdme.protocol import (
 )
 from cmmvision.ippdme.transport import DEFAULT_PORT, FramingError, LineStream, open_connection
 from cmmvision.monitor.machine_state import MachineState, ProbingDistances, ptmeas_path
-from cmmvision.monitor.policy import CommandedLegs, decide, worst
+from cmmvision.monitor.policy import (
+    RECOVERY_STEP_MM,
+    CommandedLegs,
+    Verdict,
+    decide,
+    recovery_verdict,
+    worst,
+)
 from cmmvision.viz.rerun_log import Recorder, color
 
 __all__ = ["GuardPolicy", "Guard", "GuardStats", "Decision", "Segment", "plan_motion",
@@ -244,6 +251,8 @@ class Decision:
     """The guard's verdict on one command.
 
     ``status`` is ``'clear'``, ``'warn'``, ``'collision'`` (checked moves),
+    ``'recovery'`` (a move out of a position within ``stop_mm`` that backs out,
+    allowed: :func:`~cmmvision.monitor.policy.recovery_verdict`),
     ``'refused'`` (not checkable: fail closed), ``'passed'`` (forwarded
     unchecked: allowed by policy, or a command the CMM must refuse without
     moving) or ``'mirrored'`` (answered locally exactly as the CMM would).
@@ -488,6 +497,7 @@ class GuardStats:
     refused: int = 0
     mirrored: int = 0
     aborts: int = 0
+    recoveries: int = 0
     queries: int = 0
     framing_errors: int = 0
     overflows: int = 0
@@ -499,6 +509,7 @@ class GuardStats:
         return {"connections": self.connections, "commands": self.commands,
                 "forwarded": self.forwarded, "moves_checked": self.moves_checked,
                 "refused": self.refused, "mirrored": self.mirrored, "aborts": self.aborts,
+                "recoveries": self.recoveries,
                 "queries": self.queries, "framing_errors": self.framing_errors,
                 "overflows": self.overflows,
                 "reasons": dict(self.reasons),
@@ -1504,6 +1515,13 @@ class Guard:
                 first_bad = (label, where[0], where[1], clr)
         status = worst(statuses) if statuses else "clear"
         ms = (time.perf_counter() - t0) * 1e3
+        if first_bad is not None and cmd.name in ("GoTo", "Home"):
+            back = self._recovery(plan)
+            if back is not None and back.allowed:
+                ms = (time.perf_counter() - t0) * 1e3
+                label, part, obj, clr = first_bad
+                return Decision(True, "recovery", f"{back.reason}: {part} / {obj}", 0, 0,
+                                clr, part, obj, plan, ms)
         if first_bad is not None:
             label, part, obj, clr = first_bad
             verdict = decide(clr, clr <= 0.0, safety, what=f"{part} / {obj}")
@@ -1516,6 +1534,42 @@ class Guard:
         reason = "clear" if status == "clear" else (
             f"warn: {pair[0]} {best:.3f} mm from {pair[1]}")
         return Decision(True, status, reason, 0, 0, best, pair[0], pair[1], plan, ms)
+
+    def _recovery(self, plan: Plan) -> Verdict | None:
+        """:func:`~cmmvision.monitor.policy.recovery_verdict` for a refused plan of
+        straight segments (GoTo, Home) that starts within ``stop_mm``: the clearance at
+        the start, one small step along, and its minimum over the rest of the path."""
+        assert self.engine is not None
+        steps = plan.steps
+        if not steps or not all(isinstance(st, Segment) and not st.skip_tip for st in steps):
+            return None  # head rotations and probing are not recoveries
+        engine = self.engine
+        within = engine.safety.clearance_mm
+        first = steps[0]
+        assert isinstance(first, Segment)
+
+        def at(p: np.ndarray, ab: tuple[float, float]) -> float:
+            c = engine.clearance(p, ab, within_mm=within)
+            return 0.0 if c.in_contact else float(c.min_clearance_mm)
+
+        start = at(first.start_mm, first.head_angles_deg)
+        if not start < engine.safety.stop_mm:
+            return None
+        d = first.end_mm - first.start_mm
+        length = float(np.linalg.norm(d))
+        if not length > 0.0:
+            return None
+        step = min(RECOVERY_STEP_MM, 0.5 * length)
+        p1 = first.start_mm + d * (step / length)
+        rest = math.inf
+        legs = [(p1, first.end_mm, first.head_angles_deg)] + [
+            (st.start_mm, st.end_mm, st.head_angles_deg) for st in steps[1:]
+            if isinstance(st, Segment)]
+        for a, b, ab in legs:
+            mc = engine.check_move(a, b, ab, clearance=False)
+            rest = min(rest, 0.0 if mc.contact is not None and mc.contact.touching
+                       else float(mc.min_clearance_mm))
+        return recovery_verdict(start, at(p1, first.head_angles_deg), rest, engine.safety)
 
     def _check_rotation(self, rot: Rotation) -> tuple[str, float, tuple[str | None, str | None]]:
         """A head rotation about the pivot, checked at steps of at most 1 degree.
@@ -1558,9 +1612,11 @@ class Guard:
     # ---------------------------------------------------------- outputs
     def _decided(self, s: _Session, cmd: Command, d: Decision) -> None:
         stats = self.stats
-        if d.plan is not None or d.status in ("collision", "warn", "clear"):
+        if d.plan is not None or d.status in ("collision", "warn", "clear", "recovery"):
             stats.moves_checked += 1
             stats.check_ms.append(d.check_ms)
+        if d.status == "recovery":
+            stats.recoveries += 1
         if d.mirror:
             stats.mirrored += 1
         elif not d.allowed:
@@ -1592,8 +1648,11 @@ class Guard:
             if len(pts) >= 2:
                 self._moves += 1
                 rec.lines3d(f"world/guard/moves/{self._moves:05d}", [np.array(pts)],
-                            rgba=[color(d.status if d.status in ("clear", "warn", "collision")
+                            rgba=[color("warn" if d.status == "recovery" else d.status
+                                        if d.status in ("clear", "warn", "collision")
                                         else "blind")], radii=[0.5])
+        if d.status == "recovery":
+            rec.text("events", f"{cmd.tag} {cmd.name} allowed as a {d.reason}", level="WARN")
         if not d.allowed and not d.mirror:
             rec.text("events", f"{cmd.tag} {cmd.name} refused: {d.reason}", level="WARN")
 

@@ -4,7 +4,9 @@ Pure functions over the engine's results and the scene's thresholds
 (:class:`~cmmvision.collision.scene.Safety`): below ``clearance_mm`` a move is
 a warning, below ``stop_mm`` or touching it is a (predicted) collision.  The
 path check and the guard decide through :func:`decide`, so that later
-refinements change every decision in one place.
+refinements change every decision in one place.  A move that starts within
+``stop_mm`` (after a crash or a jog) and backs out is a recovery
+(:func:`recovery_verdict`).
 
 The live monitor judges positions rather than commanded moves: the braking
 envelope (:class:`BrakingModel`, ``d = v t_r + v^2 / (2 a)``) is swept along
@@ -39,7 +41,7 @@ class Verdict:
 
     @property
     def allowed(self) -> bool:
-        """Whether the move may run (clear or warn)."""
+        """Whether the move may run (clear, warn or recovery)."""
         return self.status != "collision"
 
 
@@ -89,6 +91,55 @@ def decide(min_clearance_mm: float, in_contact: bool, safety: Safety, *,
         return Verdict(status, f"clearance {min_clearance_mm:.3f} mm below clearance_mm "
                                f"{safety.clearance_mm:g}{pair}")
     return Verdict(status, "clear")
+
+
+#: How far along a recovery move the clearance is first measured again (mm): the
+#: start may be a contact (clearance 0), where only the next step shows the direction.
+RECOVERY_STEP_MM = 0.01
+#: Rounding allowance when comparing the clearances of a recovery move, mm.
+RECOVERY_TOLERANCE_MM = 1e-6
+
+
+def recovery_verdict(start_mm: float, step_mm: float, rest_mm: float,
+                     safety: Safety) -> Verdict | None:
+    """Whether a move that starts within ``stop_mm`` backs out (a recovery).
+
+    After a crash or a jog the probe may be left within ``stop_mm`` of an
+    object (or touching it); every move from there comes within ``stop_mm``
+    and would be refused, the move out too.  A move is a recovery when the
+    clearance along it never falls below where it started: it is allowed
+    (status ``'recovery'``), everything else stays a collision.
+
+    Parameters
+    ----------
+    start_mm : float
+        Clearance at the start of the move, mm (0 in contact).
+    step_mm : float
+        Clearance :data:`RECOVERY_STEP_MM` along the move, mm (0 in contact).
+    rest_mm : float
+        Smallest clearance over the rest of the move from that point on, mm
+        (0 where it touches).
+    safety : Safety
+
+    Returns
+    -------
+    Verdict or None
+        None when the move does not start within ``stop_mm`` (the ordinary
+        rules apply); else ``'recovery'`` or ``'collision'`` with the reason.
+    """
+    if not start_mm < safety.stop_mm:
+        return None
+    # from a contact, what counts is the clearance once the move has begun
+    ref = start_mm if start_mm > 0.0 else step_mm
+    if not ref > 0.0:
+        return Verdict("collision", f"starts in contact and stays in contact "
+                                    f"({RECOVERY_STEP_MM:g} mm along the move)")
+    if not rest_mm >= ref - RECOVERY_TOLERANCE_MM:
+        return Verdict("collision", f"starts {start_mm:.3f} mm from an object (within stop_mm "
+                                    f"{safety.stop_mm:g}) and comes closer ({rest_mm:.3f} mm)")
+    return Verdict("recovery", f"recovery: starts {start_mm:.3f} mm from an object (within "
+                               f"stop_mm {safety.stop_mm:g}) and backs out (never below "
+                               f"{ref:.3f} mm)")
 
 
 def worst(statuses: Iterable[str]) -> str:
