@@ -66,13 +66,19 @@ import time
 from collections.abc import Callable, Iterable, Iterator
 from dataclasses import dataclass, field, replace
 from pathlib import Path
-from typing import Any, TypeVar
+from typing import TYPE_CHECKING, Any, TypeVar
 
 import numpy as np
 
 from cmmvision.exceptions import CmmvisionError, InputError
 from cmmvision.frames import RigidTransform, relative_angle
 from cmmvision.resources import data_path, require
+
+if TYPE_CHECKING:
+    from cmmvision.camera import Camera
+    from cmmvision.collision.scene import Scene
+    from cmmvision.sim.sessions import Preset
+    from cmmvision.viz.rerun_log import Recorder
 
 T = TypeVar("T")
 ProgressFn = Callable[..., Iterator[Any]]
@@ -258,9 +264,9 @@ class DemoSummary:
 class DemoCell:
     """The demo cell: the CAD scene, the true cell, the camera and its true pose."""
 
-    scene: Any  # cmmvision.collision.scene.Scene (the CAD)
-    true_scene: Any  # the same with the fixture moved and the extra clamp
-    camera: Any  # cmmvision.camera.Camera
+    scene: Scene  # the CAD
+    true_scene: Scene  # the same with the fixture moved and the extra clamp
+    camera: Camera
     cmm2camera: RigidTransform  # the true pose
     fixture: str
     fixture_true_pose: RigidTransform
@@ -300,7 +306,7 @@ def demo_cell(scene_path: str | Path = SCENE_FILE) -> DemoCell:
                     fixture.name, true_pose)
 
 
-def calibration_preset(cell: DemoCell, *, quick: bool) -> Any:
+def calibration_preset(cell: DemoCell, *, quick: bool) -> Preset:
     """A simulation preset for the workspace camera: the paper's optics at the tracking pose.
 
     The sphere is carried over the table (x 20..680, y 20..980, z 60..450 mm,
@@ -373,7 +379,7 @@ class _Camera:
 
 
 def run_demo(out_dir: str | Path = "demo-out", *, quick: bool = False,
-             progress: ProgressFn | None = None, recorder: Any = None,
+             progress: ProgressFn | None = None, recorder: Recorder | None = None,
              info: Callable[[str], None] | None = None, seed: int = 7,
              frame_every: int | None = None) -> DemoSummary:
     """Run the demo (see the module docstring) and return its summary.
@@ -417,7 +423,7 @@ def run_demo(out_dir: str | Path = "demo-out", *, quick: bool = False,
     say = info or (lambda _text: None)
     wrap = progress or _identity
     own_recorder = recorder is None
-    if own_recorder:
+    if recorder is None:
         from cmmvision.viz.replay import demo_blueprint
 
         recorder = Recorder("cmmvision-demo", out / "demo.rrd", blueprint=demo_blueprint())

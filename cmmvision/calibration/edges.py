@@ -84,7 +84,7 @@ from __future__ import annotations
 import inspect
 import math
 from dataclasses import dataclass, field
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import cv2
 import numpy as np
@@ -98,6 +98,9 @@ from cmmvision.calibration.detect import (
     as_grey,
     find_sphere,
 )
+
+if TYPE_CHECKING:
+    from cmmvision.camera import Camera
 
 __all__ = ["EdgeOptions", "EdgeResult", "extract_edges"]
 
@@ -180,7 +183,7 @@ class EdgeOptions:
     per_point_model: bool = True
     profile_smoothing_px: float = 0.0
     focal_px: float | None = None
-    camera: Any = None
+    camera: Camera | None = None
     max_radius_without_focal_px: float = 40.0
     min_points: int = 20
 
@@ -254,7 +257,7 @@ class EdgeResult:
     def __bool__(self) -> bool:
         return self.ok
 
-    def edges_undistorted(self, camera: Any) -> np.ndarray:
+    def edges_undistorted(self, camera: Camera) -> np.ndarray:
         """The edge points undistorted to IDEAL pixels of ``camera`` (tight Newton).
 
         Parameters

@@ -15,7 +15,7 @@ from __future__ import annotations
 import asyncio
 import json
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import click
 
@@ -23,6 +23,12 @@ from cmmvision.cli import exit_codes, pass_console
 from cmmvision.cli.console import Console
 from cmmvision.cli.options import POSITION_TIMEOUT_S, fps_option, frame_timeout_option
 from cmmvision.exceptions import InputError
+
+if TYPE_CHECKING:
+    from collections.abc import Callable
+
+    from cmmvision.calibration.result import Calibration
+    from cmmvision.collision.scene import Scene
 
 
 def _address(text: str) -> tuple[str, int]:
@@ -220,7 +226,8 @@ def _print_position(console: Console, row: dict[str, Any]) -> None:
     console.out(text)
 
 
-def open_camera_source(spec: str, scene: Any, calibration: Any, tip: Any, *, fps: float,
+def open_camera_source(spec: str, scene: Scene, calibration: Calibration,
+                       tip: Callable[[], Any], *, fps: float,
                        live: bool, reference: Path | None) -> tuple[Any, Any]:
     """The ``--camera`` source and the empty-table reference image (or None).
 

@@ -42,11 +42,17 @@ import math
 from collections.abc import AsyncIterator, Callable, Iterable, Iterator
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
 from cmmvision.exceptions import InputError
+from cmmvision.monitor.defaults import CAMERA_FPS
+
+if TYPE_CHECKING:
+    from cmmvision.camera import Camera
+    from cmmvision.collision.scene import Scene
+    from cmmvision.frames import RigidTransform
 
 IMAGE_SUFFIXES = {".png", ".tif", ".tiff", ".jpg", ".jpeg", ".bmp", ".pgm"}
 VIDEO_SUFFIXES = {".mp4", ".avi", ".mkv", ".mov", ".m4v", ".webm", ".mjpg", ".mjpeg"}
@@ -350,8 +356,8 @@ class SimulatedCamera:
         Stamp frames with the driver's clock instead of ``i / fps``.
     """
 
-    def __init__(self, scene: Any, camera: Any, cmm2camera: Any,
-                 position: Callable[[], Any], *, fps: float = 30.0,
+    def __init__(self, scene: Scene, camera: Camera, cmm2camera: RigidTransform,
+                 position: Callable[[], Any], *, fps: float = CAMERA_FPS,
                  truth: dict[str, Any] | None = None, extra: Iterable[Any] = (),
                  cache_mm: float = 1.0, live: bool = False, noise_sigma: float = 1.0) -> None:
         from cmmvision.sim.workspace import WorkspaceRenderer

@@ -35,9 +35,12 @@ from __future__ import annotations
 import csv
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
+
+if TYPE_CHECKING:
+    from cmmvision.camera import Camera
 
 __all__ = [
     "DistortionMap",
@@ -158,7 +161,7 @@ def distortion_map(radius_mm: float, distance_mm: float, focal_mm: float,
                          angles.copy(), angles.copy(), err)
 
 
-def camera_distortion_map(camera: Any, radius_mm: float, distance_mm: float,
+def camera_distortion_map(camera: Camera, radius_mm: float, distance_mm: float,
                           fov_deg: float = 45.0, step_deg: float = 5.0,
                           progress: Any = None) -> DistortionMap:
     """The projection error of a real camera (distortion included) over the field.
@@ -180,9 +183,10 @@ def camera_distortion_map(camera: Any, radius_mm: float, distance_mm: float,
     """
     from cmmvision.sim.spheres import exact_ellipse_px, exact_outline_px, true_center_px
 
-    if camera.pixel_size_mm is None:
+    focal_mm = camera.focal_mm
+    if camera.pixel_size_mm is None or focal_mm is None:
         raise ValueError("the camera needs pixel_size_mm for a map in micrometres")
-    base = distortion_map(radius_mm, distance_mm, float(camera.focal_mm), fov_deg, step_deg)
+    base = distortion_map(radius_mm, distance_mm, float(focal_mm), fov_deg, step_deg)
     err = np.full(base.error_um.shape, np.nan)
     rows = range(len(base.ty_deg))
     wrap = progress or (lambda it, **_: it)

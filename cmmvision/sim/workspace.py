@@ -33,7 +33,7 @@ from __future__ import annotations
 
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import cv2
 import numpy as np
@@ -42,6 +42,10 @@ import trimesh
 from cmmvision.camera import Camera
 from cmmvision.frames import RigidTransform
 from cmmvision.tracking.markers import aruco_dictionary
+
+if TYPE_CHECKING:
+    from cmmvision.collision.machine import MachineModel
+    from cmmvision.collision.scene import Scene
 
 TABLE_INDEX = 0
 """Value of :attr:`WorkspaceFrame.body_index` for pixels that see the table."""
@@ -592,7 +596,7 @@ class _Setup:
     marker_tolerance_mm: float = 0.5
 
 
-def scene_bodies(scene: Any, poses: Mapping[str, RigidTransform] | None = None, *,
+def scene_bodies(scene: Scene, poses: Mapping[str, RigidTransform] | None = None, *,
                  albedo: float = 0.35) -> tuple[list[Body], list[MarkerDecal]]:
     """A scene's objects, and the markers printed on them, as bodies and decals to render.
 
@@ -613,7 +617,7 @@ def scene_bodies(scene: Any, poses: Mapping[str, RigidTransform] | None = None, 
     return bodies, markers
 
 
-def machine_bodies(machine: Any, pivot_mm: Any, *, albedo: float = 0.75) -> list[Body]:
+def machine_bodies(machine: MachineModel, pivot_mm: Any, *, albedo: float = 0.75) -> list[Body]:
     """The machine's moving parts at a pivot position, as bodies to render.
 
     Parameters

@@ -60,6 +60,8 @@ from cmmvision.tracking.obstacles import (
 )
 
 if TYPE_CHECKING:  # pragma: no cover
+    from cmmvision.calibration.result import Calibration
+    from cmmvision.collision.machine import MachineModel
     from cmmvision.collision.scene import Scene
     from cmmvision.collision.world import World
 
@@ -378,7 +380,7 @@ def _part_mesh(part: Any) -> trimesh.Trimesh:
                                      height=float(part.size_mm[2]), sections=32)
 
 
-def machine_meshes(machine: Any, pivot_mm: Any) -> list[trimesh.Trimesh]:
+def machine_meshes(machine: MachineModel, pivot_mm: Any) -> list[trimesh.Trimesh]:
     """The machine's parts as meshes in CMM coordinates for a pivot position.
 
     Parameters
@@ -408,8 +410,9 @@ class WorkspaceTracker:
     options : TrackerOptions, optional
     """
 
-    def __init__(self, scene: Scene, calibration: Any, reference_image: np.ndarray | None = None,
-                 *, options: TrackerOptions | None = None) -> None:
+    def __init__(self, scene: Scene, calibration: Calibration | tuple[Camera, RigidTransform],
+                 reference_image: np.ndarray | None = None, *,
+                 options: TrackerOptions | None = None) -> None:
         if isinstance(calibration, tuple):
             camera, cmm2camera = calibration
         else:
