@@ -17,7 +17,19 @@ Run:  .venv/bin/python benchmarks/bench_calibration.py [--quick] [--seeds N] [--
    scatter is compared with the Cramer-Rao bound of the cone fit for the
    rendered edge (sigma^2 (J^T J)^-1 with sigma the measured edge-point noise,
    projected to pixels).
-3. Speed: median CPU time per stage of one image (read, find, edges, fits and
+3. Edges: the edge estimators on simulated sessions whose image formation the
+   edge model was not tuned to (``defocus``: a disc PSF of 1.5 px standard
+   deviation and ~4 DN of noise; ``blur``: a 2 px Gaussian PSF, a camera tone
+   curve and ~4 DN) beside ``paper``, ``wide`` and ``noisy``: the whole pipeline
+   (the session-level sphere finding) with the paper's Gaussian edge (``none``),
+   the edge model always (``model``) and the default per-image choice (``auto``),
+   all with the default centre method; centre RMS against truth, pose error,
+   images used and the share where the model was used; ratio auto / the better
+   of the other two.
+4. The real photographs (``../shared/real/spherecalib-va`` beside the checkout,
+   or ``$CMMVISION_REAL_SESSION``): images found, reprojection RMS with all
+   eight and with S5 (the LiDAR outlier) left out, per edge estimator.
+5. Speed: median CPU time per stage of one image (read, find, edges, fits and
    centre; 30 images, one core, the machine's load average printed), and the
    time of a whole session calibration incl. I/O.
 """
@@ -193,6 +205,95 @@ def bench_monte_carlo(presets: list[str], k: int, n_pos: int, tmp: Path,
                   f"{ratio_crb:.2f} |")
 
 
+EDGE_VARIANTS = ("none", "model", "auto")
+
+
+def bench_edges(presets: list[str], seeds: list[int], groups: int, positions: int,
+                tmp: Path) -> None:
+    """Table 3: the edge estimators through the whole pipeline, against truth."""
+    print(f"\n## Edge estimators: whole pipeline, {DEFAULT_METHOD} centres, mean over "
+          f"{len(seeds)} seed(s) x {groups * positions} positions per preset")
+    print("| preset | edges | ctr RMS px | ctr max px | rot urad | trans mm | images used | "
+          "model used |")
+    print("|---|---|---|---|---|---|---|---|")
+    for preset in presets:
+        acc: dict[str, dict[str, list[float]]] = {v: {} for v in EDGE_VARIANTS}
+        for seed in seeds:
+            folder = tmp / f"edges_{preset}_{seed}"
+            if not (folder / "truth.json").is_file():
+                simulate_session(preset, folder, seed=seed, groups=groups, positions=positions)
+            sess = load_session(folder)
+            truth = load_truth(folder)
+            by = truth.by_image()
+            for variant in EDGE_VARIANTS:
+                meas = measure_session(sess, DEFAULT_METHOD, edges=variant)
+                e = np.array([np.linalg.norm(m.center.center_px - by[r.name].center_px)
+                              for r, m in zip(sess.rows, meas)
+                              if m.center is not None and r.name in by])
+                cal = calibrate_measurements(sess, meas, DEFAULT_METHOD)
+                rot, tr = pose_error(cal.cmm2camera, truth.cmm2camera)
+                d = acc[variant]
+                d.setdefault("rms", []).append(float(np.sqrt(np.mean(e * e))))
+                d.setdefault("max", []).append(float(e.max()))
+                d.setdefault("rot", []).append(rot * 1e6)
+                d.setdefault("tr", []).append(tr)
+                d.setdefault("used", []).append(float(sum(m.ok for m in meas)))
+                d.setdefault("n", []).append(float(len(by)))
+                d.setdefault("model", []).append(float(np.mean(
+                    [m.edge_model.get("edge") == "model" for m in meas if m.ok])))
+            print(f"  edges {preset} seed {seed} done", file=sys.stderr)
+        for variant in EDGE_VARIANTS:
+            d = acc[variant]
+            print(f"| {preset} | {variant} | {_mean(d, 'rms'):.4f} | {_mean(d, 'max'):.4f} | "
+                  f"{_mean(d, 'rot'):.1f} | {_mean(d, 'tr'):.4f} | "
+                  f"{sum(d['used']):.0f} / {sum(d['n']):.0f} | {100 * _mean(d, 'model'):.0f} % |")
+        best = min(_mean(acc["none"], "rms"), _mean(acc["model"], "rms"))
+        print(f"| {preset} | ratio auto / better of none, model | "
+              f"{_mean(acc['auto'], 'rms') / best:.3f} | | | | | |")
+
+
+def real_session_dir() -> Path | None:
+    """The real photographs' session: ``$CMMVISION_REAL_SESSION`` or ``../shared/real/...``."""
+    from cmmvision.resources import checkout_root
+
+    repo = checkout_root()
+    beside = None if repo is None else repo.parent / "shared" / "real" / "spherecalib-va"
+    for cand in (os.environ.get("CMMVISION_REAL_SESSION"), beside):
+        if cand and (Path(cand) / "session.toml").is_file():
+            return Path(cand)
+    return None
+
+
+def bench_real() -> None:
+    """Table 4: the real photographs (no ground truth: the LiDAR's points)."""
+    from cmmvision.calibration.registration import register
+
+    folder = real_session_dir()
+    print("\n## Real photographs (spherecalib-va: a 600 mm ball, 8 LiDAR-measured positions)")
+    if folder is None:
+        print("(not found: set CMMVISION_REAL_SESSION or put it at ../shared/real/"
+              "spherecalib-va beside the checkout)")
+        return
+    sess = load_session(folder)
+    print("| edges | found | how | reprojection RMS px, all 8 | without S5 (LiDAR outlier) | "
+          "edge points | model used |")
+    print("|---|---|---|---|---|---|---|")
+    for variant in EDGE_VARIANTS:
+        meas = measure_session(sess, DEFAULT_METHOD, edges=variant)
+        ok = [i for i, m in enumerate(meas) if m.ok]
+        uv = np.array([meas[i].center.center_px for i in ok])  # type: ignore[union-attr]
+        cmm = sess.cmm_mm[ok]
+        rms_all = register(cmm, uv, sess.camera).rms_px if len(ok) >= 6 else float("nan")
+        keep = [k for k, i in enumerate(ok) if "S5" not in sess.rows[i].name]
+        rms_5 = (register(cmm[keep], uv[keep], sess.camera).rms_px if len(keep) >= 6
+                 else float("nan"))
+        hows = sorted({m.found_by for m in meas if m.ok})
+        npts = [len(m.edges_px) for m in meas if m.ok]
+        model = np.mean([m.edge_model.get("edge") == "model" for m in meas if m.ok])
+        print(f"| {variant} | {len(ok)} / {len(meas)} | {', '.join(hows)} | {rms_all:.3f} | "
+              f"{rms_5:.3f} | {min(npts)}-{max(npts)} | {100 * model:.0f} % |")
+
+
 def bench_speed(tmp: Path, n_images: int, reps: int = 3) -> None:
     """CPU time (``time.process_time``: robust on a shared, loaded machine) per stage of
     one image, medians over 30 images (at least), and the time of a whole session.
@@ -272,10 +373,13 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--seeds", type=int, default=3)
     ap.add_argument("--mc", type=int, default=20, help="noise seeds of the Monte Carlo")
     ap.add_argument("--positions", type=int, default=6, help="positions of the Monte Carlo")
-    ap.add_argument("--presets", default="paper,wide,noisy",
-                    help="presets of the session part (the Monte Carlo uses paper and wide)")
+    ap.add_argument("--presets", default="paper,wide,noisy,defocus,blur",
+                    help="presets of the session and edge parts (the Monte Carlo uses paper "
+                         "and wide)")
+    ap.add_argument("--edge-groups", type=int, default=2,
+                    help="groups of 10 positions per seed in the edge part")
     ap.add_argument("--skip", default="",
-                    help="comma list of parts to skip: sessions,mc,mcview,speed")
+                    help="comma list of parts to skip: sessions,mc,mcview,edges,real,speed")
     args = ap.parse_args(argv)
     skip = set(filter(None, args.skip.split(",")))
     presets = [p for p in args.presets.split(",") if p]
@@ -289,6 +393,10 @@ def main(argv: list[str] | None = None) -> int:
         if "sessions" not in skip:
             res = bench_sessions(presets, seeds, groups, positions, tmp)
             print_session_table(res, len(seeds))
+        if "edges" not in skip:
+            bench_edges(presets, seeds[:2], 1 if args.quick else args.edge_groups, 10, tmp)
+        if "real" not in skip:
+            bench_real()
         if "mc" not in skip:
             bench_monte_carlo(["paper", "wide"], mc, npos, tmp)
         if "mcview" not in skip:

@@ -60,4 +60,5 @@ def test_installed_layout_finds_presets_and_demo_cell_from_any_folder(tmp_path):
     got = json.loads(first)
     assert got["root"] == str(site / "cmmvision" / "_data") and got["checkout"] is None
     assert {"fixture-plate", "bracket", "clamp-extra"} <= set(got["objects"])
-    assert {p["name"] for p in json.loads(presets)} == {"paper", "wide", "noisy"}
+    assert {p["name"] for p in json.loads(presets)} == {"paper", "wide", "noisy", "defocus",
+                                                        "blur"}

@@ -56,6 +56,8 @@ _N_HYPOTHESES = 64
 _BATCH = 8
 #: Least interior grey spread (over the edge contrast) of a shaded sphere, see _shading_ratio.
 _MIN_SHADING = 0.2
+#: Contours tried per grey level (the longest; a cluttered photograph has hundreds).
+_MAX_CONTOURS = 40
 #: Fixed pseudo-random generator seed: detection is deterministic.
 _SEED = 20240611
 
@@ -431,42 +433,13 @@ def _fill_fraction(mask: np.ndarray, c: np.ndarray, ax: np.ndarray, t: float) ->
     return float(np.count_nonzero(mask[v[ok], u[ok]])) / len(u)
 
 
-def find_sphere(
-    image: Any,
-    *,
-    min_diameter_px: float = 24.0,
-    max_diameter_px: float = 360.0,
-    min_coverage: float = 0.55,
-    margin_px: float = 8.0,
-) -> SphereCandidate | DetectFailure:
-    """Find the one bright sphere in an image.
+def _blob_candidates(grey: np.ndarray, r_min: float, r_max: float, min_coverage: float
+                     ) -> tuple[list[_Blob], int] | DetectFailure:
+    """Every distinct shaded blob that fits a sphere's outline (coarse px) and the factor ``ds``.
 
-    Parameters
-    ----------
-    image : array_like, shape (H, W) or (H, W, C)
-        8- or 16-bit or float image (colour converted to grey), see :func:`as_grey`.
-    min_diameter_px, max_diameter_px : float
-        Accepted size of the sphere's image (``2 sqrt(a b)``), px.
-    min_coverage : float
-        Least fraction of the outline that must be visible (0-1).
-    margin_px : float
-        Added around the outline's bounding box for :attr:`SphereCandidate.roi_px`, px.
-
-    Returns
-    -------
-    SphereCandidate or DetectFailure
-        The candidate (truthy), or a falsy failure whose ``reason`` is one of
-        ``"blank image (no contrast)"``, ``"no sphere found"`` or
-        ``"two spheres (ambiguous): ..."``.
-
-    Raises
-    ------
-    ValueError
-        For an unusable array (see :func:`as_grey`).
+    Steps 1-6 of the module docstring, without the choice between candidates.
     """
-    grey = as_grey(image)
     h, w = grey.shape
-    r_min, r_max = 0.5 * float(min_diameter_px), 0.5 * float(max_diameter_px)
     ds = max(1, min(int(r_min // 5), int(np.ceil(max(h, w) / _MAX_COARSE_SIDE_PX))))
     small = grey if ds == 1 else cv2.resize(grey, (w // ds, h // ds), interpolation=cv2.INTER_AREA)
     small = cv2.GaussianBlur(small, (5, 5), 1.0)
@@ -489,9 +462,12 @@ def find_sphere(
     for li, level in enumerate(levels):
         _, mask = cv2.threshold(u8, level, 255, cv2.THRESH_BINARY)
         contours, _ = cv2.findContours(mask, cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_NONE)
-        for cont in contours:
-            if len(cont) < np.pi * rs_min:  # shorter than half a minimal circle
-                continue
+        # shorter than half a minimal circle: no sphere; in clutter, only the longest
+        # _MAX_CONTOURS (a sphere's outline is among the longest contours)
+        long_ = [c for c in contours if len(c) >= np.pi * rs_min]
+        if len(long_) > _MAX_CONTOURS:
+            long_ = sorted(long_, key=len, reverse=True)[:_MAX_CONTOURS]
+        for cont in long_:
             x, y, bw, bh = cv2.boundingRect(cont)
             if max(bw, bh) < 1.4 * rs_min:
                 continue
@@ -500,8 +476,6 @@ def find_sphere(
                 found.append((blob, li))
         if any(b.coverage >= 0.9 and b.shading >= _MIN_SHADING for b, _ in found):
             break  # a complete outline: the higher levels cannot do better
-    if not found:
-        return DetectFailure("no sphere found")
     # merge the same sphere seen at several levels: keep the lowest level's outline
     found.sort(key=lambda bl: (bl[1], -bl[0].score))
     distinct: list[_Blob] = []
@@ -515,6 +489,77 @@ def find_sphere(
                 break
         if not same:
             distinct.append(blob)
+    return distinct, ds
+
+
+def _candidate(center: np.ndarray, axes: np.ndarray, angle: float, coverage: float,
+               score: float, shape: tuple[int, ...], margin_px: float,
+               pad_px: float = 0.0) -> SphereCandidate:
+    """A :class:`SphereCandidate` (full px) with its region of interest."""
+    h, w = shape[:2]
+    cs, sn = np.cos(angle), np.sin(angle)
+    half_u = np.sqrt((axes[0] * cs) ** 2 + (axes[1] * sn) ** 2) + margin_px + pad_px
+    half_v = np.sqrt((axes[0] * sn) ** 2 + (axes[1] * cs) ** 2) + margin_px + pad_px
+    u0 = int(max(0, np.floor(center[0] - half_u)))
+    v0 = int(max(0, np.floor(center[1] - half_v)))
+    u1 = int(min(w, np.ceil(center[0] + half_u) + 1))
+    v1 = int(min(h, np.ceil(center[1] + half_v) + 1))
+    return SphereCandidate(
+        center_px=np.asarray(center, dtype=np.float64),
+        semi_axes_px=np.asarray(axes, dtype=np.float64),
+        angle_rad=float(angle),
+        radius_px=float(np.sqrt(axes[0] * axes[1])),
+        roi_px=(u0, v0, u1, v1),
+        coverage=float(coverage),
+        score=float(score),
+    )
+
+
+def find_sphere(
+    image: Any,
+    *,
+    min_diameter_px: float = 24.0,
+    max_diameter_px: float | None = None,
+    min_coverage: float = 0.55,
+    margin_px: float = 8.0,
+) -> SphereCandidate | DetectFailure:
+    """Find the one bright sphere in an image.
+
+    Parameters
+    ----------
+    image : array_like, shape (H, W) or (H, W, C)
+        8- or 16-bit or float image (colour converted to grey), see :func:`as_grey`.
+    min_diameter_px, max_diameter_px : float
+        Accepted size of the sphere's image (``2 sqrt(a b)``), px; None: up to
+        the image's short side.
+    min_coverage : float
+        Least fraction of the outline that must be visible (0-1).
+    margin_px : float
+        Added around the outline's bounding box for :attr:`SphereCandidate.roi_px`, px.
+
+    Returns
+    -------
+    SphereCandidate or DetectFailure
+        The candidate (truthy), or a falsy failure whose ``reason`` is one of
+        ``"blank image (no contrast)"``, ``"no sphere found"`` or
+        ``"two spheres (ambiguous): ..."``.
+
+    Raises
+    ------
+    ValueError
+        For an unusable array (see :func:`as_grey`).
+    """
+    grey = as_grey(image)
+    h, w = grey.shape
+    if max_diameter_px is None:
+        max_diameter_px = float(min(h, w))
+    r_min, r_max = 0.5 * float(min_diameter_px), 0.5 * float(max_diameter_px)
+    got = _blob_candidates(grey, r_min, r_max, min_coverage)
+    if isinstance(got, DetectFailure):
+        return got
+    distinct, ds = got
+    if not distinct:
+        return DetectFailure("no sphere found")
     # a shaded blob is a sphere, a flat one clutter (a hole, a washer): drop the flat ones
     distinct = [b for b in distinct if b.shading >= _MIN_SHADING]
     if not distinct:
@@ -530,21 +575,217 @@ def find_sphere(
         distinct = [a]
     blob = distinct[0]
     # coarse px -> full px: pixel centres of an INTER_AREA downsample sit at ds*i + (ds-1)/2
-    center = blob.center * ds + (ds - 1) / 2.0
-    axes = blob.axes * ds
-    cs, sn = np.cos(blob.angle), np.sin(blob.angle)
-    half_u = np.sqrt((axes[0] * cs) ** 2 + (axes[1] * sn) ** 2) + margin_px + ds
-    half_v = np.sqrt((axes[0] * sn) ** 2 + (axes[1] * cs) ** 2) + margin_px + ds
-    u0 = int(max(0, np.floor(center[0] - half_u)))
-    v0 = int(max(0, np.floor(center[1] - half_v)))
-    u1 = int(min(w, np.ceil(center[0] + half_u) + 1))
-    v1 = int(min(h, np.ceil(center[1] + half_v) + 1))
-    return SphereCandidate(
-        center_px=center,
-        semi_axes_px=axes,
-        angle_rad=blob.angle,
-        radius_px=float(np.sqrt(axes[0] * axes[1])),
-        roi_px=(u0, v0, u1, v1),
-        coverage=blob.coverage,
-        score=blob.score,
-    )
+    return _candidate(blob.center * ds + (ds - 1) / 2.0, blob.axes * ds, blob.angle,
+                      blob.coverage, blob.score, grey.shape, margin_px, ds)
+
+
+#: Hough circles are searched on an image downsampled so that the largest radius is at most
+#: this many coarse px (and the smallest kept radius at least _HOUGH_MIN_R).
+_HOUGH_MAX_R = 160.0
+_HOUGH_MIN_R = 6.0
+#: Edge coverage above which a shaded blob's own ellipse is kept as the candidate outline.
+_FULL_OUTLINE = 0.8
+
+
+def _radial_edges(gx: np.ndarray, gy: np.ndarray, noise: float, center: np.ndarray,
+                  radius: float, half: float, n_dir: int = 72) -> tuple[np.ndarray, np.ndarray]:
+    """Strongest radial grey-level change near a circle (coarse px), per direction.
+
+    Returns the points (M, 2) of the directions whose strongest change within
+    ``+-half`` of the circle exceeds 4 noise widths of the gradient (either
+    polarity: the shaded side of a sphere may be darker than its background), and
+    the mask (n_dir,) of those directions.
+    """
+    h, w = gx.shape
+    phi = np.arange(n_dir) * (2 * np.pi / n_dir)
+    steps = np.linspace(-half, half, max(5, int(np.ceil(2 * half / 0.5)) + 1))
+    cs, sn = np.cos(phi)[:, None], np.sin(phi)[:, None]
+    rr = radius + steps[None, :]
+    u = np.rint(center[0] + cs * rr).astype(np.int64)
+    v = np.rint(center[1] + sn * rr).astype(np.int64)
+    inside = (u >= 0) & (v >= 0) & (u < w) & (v < h)
+    uc, vc = np.clip(u, 0, w - 1), np.clip(v, 0, h - 1)
+    g = np.where(inside, np.abs(gx[vc, uc] * cs + gy[vc, uc] * sn), 0.0)
+    k = np.argmax(g, axis=1)
+    strong = g[np.arange(n_dir), k] > 4.0 * noise
+    rk = radius + steps[k]
+    pts = np.stack([center[0] + np.cos(phi) * rk, center[1] + np.sin(phi) * rk], axis=1)
+    return pts[strong], strong
+
+
+def _fit_circle(pts: np.ndarray) -> tuple[np.ndarray, float] | None:
+    """Algebraic (Kasa) circle through points (N, 2), trimmed twice at 3 robust sigma."""
+    use = np.ones(len(pts), dtype=bool)
+    c, r = np.zeros(2), 0.0
+    for _ in range(3):
+        if use.sum() < 8:
+            return None
+        q = pts[use]
+        m = q.mean(axis=0)
+        a = np.column_stack([2 * (q - m), np.ones(len(q))])
+        sol = np.linalg.lstsq(a, np.sum((q - m) ** 2, axis=1), rcond=None)[0]
+        r2 = sol[2] + sol[:2] @ sol[:2]
+        if not r2 > 0:
+            return None
+        c, r = sol[:2] + m, float(np.sqrt(r2))
+        e = np.abs(np.linalg.norm(pts - c, axis=1) - r)
+        use = e <= max(3.0 * 1.4826 * float(np.median(e[use])), 1.0)
+    return c, r
+
+
+def _refine_and_score(gx: np.ndarray, gy: np.ndarray, noise: float, center: np.ndarray,
+                      radius: float) -> tuple[np.ndarray, float, float]:
+    """A rough circle (coarse px) refined on its edges; (centre, radius, edge coverage).
+
+    Twice: the strongest radial change in each of 72 directions within a window
+    around the circle (``+-0.1 r``, then ``+-0.04 r``), and a trimmed circle fit
+    to them.  The coverage is the fraction of the 72 directions whose strongest
+    change lies within ``+-max(1, 0.015 r)`` of the final circle: arcs of a true
+    outline, not texture that happens to be near it.
+    """
+    c, r = np.asarray(center, dtype=np.float64), float(radius)
+    for frac in (0.1, 0.04):
+        pts, _ = _radial_edges(gx, gy, noise, c, r, max(2.0, frac * r))
+        fit = _fit_circle(pts) if len(pts) >= 8 else None
+        if fit is None:
+            return c, r, 0.0
+        c_new, r_new = fit
+        if not (0.7 * r <= r_new <= 1.3 * r) or np.linalg.norm(c_new - c) > 0.3 * r:
+            return c, r, 0.0
+        c, r = c_new, r_new
+    pts, strong = _radial_edges(gx, gy, noise, c, r, max(2.0, 0.04 * r))
+    if not len(pts):
+        return c, r, 0.0
+    near = np.abs(np.linalg.norm(pts - c, axis=1) - r) <= max(1.0, 0.015 * r)
+    return c, r, float(near.sum()) / 72.0
+
+
+def sphere_candidates(
+    image: Any,
+    *,
+    min_radius_px: float = 12.0,
+    max_radius_px: float | None = None,
+    roi_px: tuple[int, int, int, int] | None = None,
+    max_candidates: int = 6,
+    margin_px: float = 8.0,
+) -> list[SphereCandidate]:
+    """Every plausible sphere outline in an image, best first (the session picks among them).
+
+    Two sources: the shaded blobs of :func:`find_sphere` (a bright sphere on a
+    darker background, found at several grey levels) and circles voted by edge
+    pixels (OpenCV's ``HOUGH_GRADIENT_ALT`` on Canny edges of a downsampled
+    copy: a sphere partly darker than its background, partly saturated or
+    partly hidden still leaves arcs of its outline).  Every candidate is scored
+    by its edge support (:func:`_edge_support`: the fraction of 72 directions
+    with a strong radial grey-level change on the outline, discounted by the
+    scatter of those changes about the circle); the same outline found twice
+    is kept once.
+
+    Parameters
+    ----------
+    image : array_like, shape (H, W) or (H, W, C)
+    min_radius_px, max_radius_px : float
+        Radii searched, px; ``max_radius_px`` None: half the short side of the
+        image (or of ``roi_px``).
+    roi_px : tuple of int, optional
+        ``(u0, v0, u1, v1)``: search only ``image[v0:v1, u0:u1]`` (results in
+        full-image px).
+    max_candidates : int
+    margin_px : float
+        See :func:`find_sphere`.
+
+    Returns
+    -------
+    list of SphereCandidate
+        Best first (``score``: edge coverage times circularity), possibly empty.
+
+    Raises
+    ------
+    ValueError
+        For an unusable array (see :func:`as_grey`), or a radius range that is
+        empty or not positive.
+    """
+    grey_full = as_grey(image)
+    full_shape = grey_full.shape
+    off = np.zeros(2)
+    grey = grey_full
+    if roi_px is not None:
+        u0, v0, u1, v1 = (int(x) for x in roi_px)
+        u0, v0 = max(0, u0), max(0, v0)
+        u1, v1 = min(full_shape[1], u1), min(full_shape[0], v1)
+        if u1 - u0 < 8 or v1 - v0 < 8:
+            return []
+        grey = grey_full[v0:v1, u0:u1]
+        off = np.array([u0, v0], dtype=np.float64)
+    h, w = grey.shape
+    r_max = 0.5 * min(h, w) if max_radius_px is None else float(max_radius_px)
+    r_min = float(min_radius_px)
+    if not (r_min > 0 and r_max >= r_min):
+        raise ValueError(f"need 0 < min_radius_px <= max_radius_px, got {r_min}, {r_max}")
+    # (centre, axes, angle, from a shaded blob), full px
+    raw: list[tuple[np.ndarray, np.ndarray, float, bool]] = []
+    got = _blob_candidates(grey, r_min, r_max, 0.3)
+    if not isinstance(got, DetectFailure):
+        blobs, ds_b = got
+        for b in blobs:
+            raw.append((b.center * ds_b + (ds_b - 1) / 2.0, b.axes * ds_b, b.angle,
+                        b.shading >= _MIN_SHADING))
+    # circles from edges, on a copy where the largest radius is _HOUGH_MAX_R px
+    ds = max(1, int(np.ceil(r_max / _HOUGH_MAX_R)))
+    small = grey if ds == 1 else cv2.resize(grey, (w // ds, h // ds), interpolation=cv2.INTER_AREA)
+    small = cv2.GaussianBlur(small, (5, 5), 1.0)
+    lo, hi, _, _ = cv2.minMaxLoc(small)
+    if not hi - lo > 1e-6 * max(1.0, abs(hi)):
+        return []
+    u8 = np.clip((small - lo) * (255.0 / (hi - lo)), 0, 255).astype(np.uint8)
+    gx = cv2.Sobel(u8, cv2.CV_32F, 1, 0, ksize=3) / 8.0
+    gy = cv2.Sobel(u8, cv2.CV_32F, 0, 1, ksize=3) / 8.0
+    # the gradient's noise: robust scale of the horizontal grey differences
+    noise = max(0.5, 1.4826 * _median_u8(np.abs(np.diff(u8[::2, ::2].astype(np.int16),
+                                                        axis=1))) / np.sqrt(2.0))
+    rs_min = max(_HOUGH_MIN_R, r_min / ds)
+    rs_max = r_max / ds
+    if rs_max >= rs_min:
+        circles = cv2.HoughCircles(u8, cv2.HOUGH_GRADIENT_ALT, 1.5, max(4.0, rs_min),
+                                   param1=60, param2=0.5, minRadius=int(np.floor(rs_min)),
+                                   maxRadius=int(np.ceil(rs_max)))
+        if circles is not None:
+            for cu, cv_, cr in circles[0][: 4 * max_candidates]:
+                c = np.array([cu, cv_], dtype=np.float64) * ds + (ds - 1) / 2.0
+                raw.append((c, np.array([cr, cr], dtype=np.float64) * ds, 0.0, False))
+    scored: list[tuple[float, bool, np.ndarray, np.ndarray, float]] = []
+    for c, ax, ang, shaded in raw:
+        r = float(np.sqrt(ax[0] * ax[1]))
+        if not (0.8 * r_min <= r <= 1.2 * r_max):
+            continue
+        cs_, rs_, cov = _refine_and_score(gx, gy, noise, (c - (ds - 1) / 2.0) / ds, r / ds)
+        if cov <= 0.0:
+            continue
+        # a circle from edges, a flat blob, or a shaded blob seen only in part (its
+        # ellipse then describes the lit part, not the outline): the refined circle
+        shaded = shaded and cov >= _FULL_OUTLINE
+        if not shaded:
+            c = cs_ * ds + (ds - 1) / 2.0
+            ax = np.array([rs_, rs_]) * ds
+            ang = 0.0
+        scored.append((cov, shaded, c, ax, ang))
+    # a shaded blob's ellipse describes its outline best: first among equal scores, and
+    # it replaces a circle found for the same outline
+    scored.sort(key=lambda x: (-x[0], not x[1]))
+    kept: list[tuple[float, bool, np.ndarray, np.ndarray, float]] = []
+    for item in scored:
+        cov, shaded, c, ax, ang = item
+        r = float(np.sqrt(ax[0] * ax[1]))
+        dup = None
+        for j, (_, _, c2, ax2, _) in enumerate(kept):
+            r2 = float(np.sqrt(ax2[0] * ax2[1]))
+            if (np.linalg.norm(c - c2) < 0.25 * max(r, r2)
+                    and abs(r - r2) < 0.2 * max(r, r2)):
+                dup = j
+                break
+        if dup is None:
+            kept.append(item)
+        elif shaded and not kept[dup][1]:
+            kept[dup] = (kept[dup][0], True, c, ax, ang)
+    return [_candidate(c + off, ax, ang, cov, cov, full_shape, margin_px, ds)
+            for cov, _, c, ax, ang in kept[:max_candidates]]

@@ -42,7 +42,7 @@ Stages (all vectorised over the edge points; no Python loop per pixel)
    ellipse missed the lit side of an egg-shaped outline by 10 px), the search
    is repeated once in a band around the whole outline predicted from the
    points seen (their tangent cone projected through the lens model).
-5. **Bias correction** (``bias_correction="model"``, the default): the
+5. **Bias correction** (``bias_correction="auto"``, the default, or ``"model"``): the
    maximum-gradient edge of a shaded, blurred sphere lies INSIDE the
    silhouette (the Lambertian shading falls toward the limb, so the blurred
    profile's steepest point moves inward; a curved edge blurred in 2-D moves
@@ -134,15 +134,18 @@ class EdgeOptions:
     curvature_tol : float
         Allowed relative difference between a chain's curvature and the outline's.
     bias_correction : str
-        ``"model"`` (fit the edge profile, move points to the silhouette) or
-        ``"none"`` (the paper's Gaussian-interpolated gradient maximum).
+        ``"auto"`` (the default: the edge model where this image's edges fit it,
+        else the paper's Gaussian edge; see :attr:`EdgeResult.model_report`),
+        ``"model"`` (always fit the edge profile and move the points to the
+        silhouette) or ``"none"`` (the paper's Gaussian-interpolated gradient
+        maximum).
     per_point_model : bool
-        With ``bias_correction="model"``: where it applies (see ``focal_px``),
-        fit the shading-aware edge model to every profile (the silhouette
-        position per point) rather than shifting all Gaussian edges by the
-        pooled offset.
+        With the edge model (``bias_correction`` "auto" or "model"): where it
+        applies (see ``focal_px``), fit the shading-aware edge model to every
+        profile (the silhouette position per point) rather than shifting all
+        Gaussian edges by the pooled offset.
     profile_smoothing_px : float
-        With ``bias_correction="model"``: Gaussian smoothing (px) of the profiles
+        With the edge model: Gaussian smoothing (px) of the profiles
         before the gradient peak is located (the peak only aligns the profiles
         for the model fit, which measures its shift); 0: none.
     focal_px : float or None
@@ -179,7 +182,7 @@ class EdgeOptions:
     harmonics: int = 6
     curvature_min_px: int = 12
     curvature_tol: float = 0.5
-    bias_correction: str = "model"
+    bias_correction: str = "auto"
     per_point_model: bool = True
     profile_smoothing_px: float = 0.0
     focal_px: float | None = None
@@ -188,9 +191,10 @@ class EdgeOptions:
     min_points: int = 20
 
     def __post_init__(self) -> None:
-        if self.bias_correction not in ("model", "none"):
+        if self.bias_correction not in ("auto", "model", "none"):
             raise ValueError(
-                f"bias_correction must be 'model' or 'none', got {self.bias_correction!r}"
+                "bias_correction must be 'auto', 'model' or 'none', got "
+                f"{self.bias_correction!r}"
             )
         if self.band_px is not None and not self.band_px > 0:
             raise ValueError(f"band_px must be positive, got {self.band_px}")
@@ -213,7 +217,7 @@ class EdgeResult:
     ----------
     points_px : ndarray, shape (N, 2)
         Edge points in captured pixel coordinates (OpenCV convention), px.
-        With ``bias_correction="model"`` they estimate the silhouette itself.
+        With the edge model they estimate the silhouette itself.
     normals : ndarray, shape (N, 2)
         Outward unit normals (from the grey-level gradient).
     weights : ndarray, shape (N,)
@@ -239,6 +243,19 @@ class EdgeResult:
         ``ransac``, ``curvature``.
     residual_rms_px : float
         RMS distance of the kept points from the smooth outline model, px.
+    model_report : dict
+        This image's formation as the edge step estimated it, and the estimator
+        used (calibration.json's ``edge_model``): ``edge`` (``"model"``,
+        ``"gaussian"``, or ``"gaussian (edge model did not fit)"``: the
+        fallback), ``blur_sigma_px`` (the PSF width fitted to the pooled
+        profiles), ``limb_darkening`` (0: a flat disc .. 1: a Lambertian limb),
+        ``contrast`` (the edge step, fraction of full scale), ``profile_misfit``
+        (the model's RMS misfit to the pooled profile beyond their scatter,
+        fraction of the edge step; the model is used up to 0.08),
+        ``shading_model`` (the per-point shading model applied), ``offset_px``
+        (the pooled outward shift applied), and, when part of the sphere is
+        clipped at the image's top level, ``saturated_fraction`` (the share of
+        edge points whose profile reached it; they are dropped).
     """
 
     points_px: np.ndarray
@@ -253,6 +270,7 @@ class EdgeResult:
     blur_sigma_px: float = float("nan")
     counts: dict[str, int] = field(default_factory=dict)
     residual_rms_px: float = float("nan")
+    model_report: dict[str, Any] = field(default_factory=dict)
 
     def __bool__(self) -> bool:
         return self.ok
@@ -413,6 +431,47 @@ def _interp_rows(prof: np.ndarray, t: np.ndarray, at: np.ndarray) -> np.ndarray:
     i = np.clip(np.floor(x).astype(np.int64), 0, len(t) - 2)
     f = np.clip(x - i, 0.0, 1.0)
     rows = np.arange(len(prof))
+    return np.asarray(prof[rows, i] * (1 - f) + prof[rows, i + 1] * f)
+
+
+#: Largest RMS misfit of the pooled edge-profile model (fraction of the edge step) for
+#: which the model's correction is used; above it the plain Gaussian edge is kept.
+_MAX_MISFIT = 0.08
+
+
+def _saturation_level(roi: np.ndarray) -> float | None:
+    """The grey level at which the region is clipped, or None (not saturated).
+
+    Saturated when at least 0.2 % of the region's pixels (and 20) share its
+    maximum and the maximum is the top of the value range seen (a clipped
+    highlight is a plateau at one level, an unclipped one is not).
+    """
+    top = float(roi.max())
+    n_top = int(np.count_nonzero(roi >= top - 1e-6))
+    if n_top >= max(20, 0.002 * roi.size):
+        return top
+    return None
+
+
+def _quick_blur(prof: np.ndarray, t: np.ndarray, tpk: np.ndarray) -> float:
+    """Rough PSF width (px) from the 25-75 % rise of the median profile about the edges."""
+    grid = np.arange(-4.0, 4.01, 0.25)
+    med = np.median(_interp_rows_many(prof, t, tpk[:, None] + grid[None, :]), axis=0)
+    lo, hi = med[-1], med[0]
+    if not hi > lo:
+        return 1.0
+    yn = (med - lo) / (hi - lo)
+    u25 = float(np.interp(0.25, yn[::-1], grid[::-1]))
+    u75 = float(np.interp(0.75, yn[::-1], grid[::-1]))
+    return float(np.clip(abs(u25 - u75) / 1.349, 0.3, 4.0))
+
+
+def _interp_rows_many(prof: np.ndarray, t: np.ndarray, at: np.ndarray) -> np.ndarray:
+    """:func:`_interp_rows` at several positions per row, ``at`` shape (N, M)."""
+    x = (at - t[0]) / (t[1] - t[0])
+    i = np.clip(np.floor(x).astype(np.int64), 0, len(t) - 2)
+    f = np.clip(x - i, 0.0, 1.0)
+    rows = np.arange(len(prof))[:, None]
     return np.asarray(prof[rows, i] * (1 - f) + prof[rows, i + 1] * f)
 
 
@@ -1083,8 +1142,13 @@ _LSQ_WORKERS = "workers" in inspect.signature(optimize.least_squares).parameters
 
 
 def _fit_profile(u: np.ndarray, y: np.ndarray, radius: float, ref_in: float,
-                 ref_out: float) -> tuple[float, float]:
-    """Fit (s, sigma) of the pooled normalised profiles; returns (s, sigma), px.
+                 ref_out: float) -> tuple[float, float, float, float]:
+    """Fit (s, sigma) of the pooled normalised profiles; returns (s, sigma, beta, misfit).
+
+    ``s`` and ``sigma`` in px; ``beta`` the limb-darkening share of the profile
+    (0: a flat disc, 1: a pure Lambertian limb); ``misfit`` the RMS of the
+    fit's residuals over the binned profile, in units of the edge step (how well
+    the model describes this image's edges).
 
     Levenberg-Marquardt over ``(s, log sigma, logit beta)`` with a forward-difference
     Jacobian; its three evaluations are done in one vectorised call
@@ -1097,6 +1161,10 @@ def _fit_profile(u: np.ndarray, y: np.ndarray, radius: float, ref_in: float,
     used = cnt >= 3
     ub_arr = (np.bincount(which, weights=u)[used] / cnt[used])
     yb_arr = (np.bincount(which, weights=y)[used] / cnt[used])
+    # the scatter of the bin means from the samples' spread in each bin (noise, and the
+    # profile's real change around the outline): the part of the misfit it explains
+    y2 = np.bincount(which, weights=y * y)[used] / cnt[used]
+    var_mean = np.maximum(y2 - yb_arr ** 2, 0.0) / np.maximum(cnt[used] - 1, 1)
 
     def params(q: np.ndarray) -> tuple[float, float, float]:
         s, log_sigma, z_beta = q
@@ -1115,8 +1183,12 @@ def _fit_profile(u: np.ndarray, y: np.ndarray, radius: float, ref_in: float,
     kw: dict[str, Any] = {"workers": many} if _LSQ_WORKERS else {}
     sol = optimize.least_squares(fun, x0=np.array([0.3, 0.0, 0.0]), method="lm",
                                  x_scale=np.array([0.1, 0.1, 0.5]), max_nfev=300, **kw)
-    sigma = float(np.exp(np.clip(sol.x[1], np.log(0.15), np.log(5.0))))
-    return float(np.clip(sol.x[0], -2.0, 3.0)), sigma
+    s_fit, sigma, beta = params(sol.x)
+    misfit = float("nan")
+    if len(ub_arr):
+        excess = float(np.mean(fun(sol.x) ** 2) - np.mean(var_mean))
+        misfit = float(np.sqrt(max(excess, 0.0)))
+    return float(np.clip(s_fit, -2.0, 3.0)), sigma, float(beta), misfit
 
 
 def _model_shift(pr: np.ndarray, t: np.ndarray, tpk: np.ndarray, shift0: np.ndarray,
@@ -1412,7 +1484,7 @@ def _extract(grey: np.ndarray | _GreyRegions, cand: SphereCandidate, band_cand: 
     # may be found on a smoothed profile (less noise; its systematic shift is measured
     # by the pooled model fit like the rest); the paper's estimator uses the raw one
     pk = prof
-    if opt.bias_correction == "model" and opt.profile_smoothing_px > 0:
+    if opt.bias_correction != "none" and opt.profile_smoothing_px > 0:
         pk = ndimage.gaussian_filter1d(prof, opt.profile_smoothing_px / step, axis=1,
                                        mode="nearest")
     gprof = pk[:, : len(t) - 2 * half] - pk[:, 2 * half:]
@@ -1557,8 +1629,23 @@ def _extract(grey: np.ndarray | _GreyRegions, cand: SphereCandidate, band_cand: 
     # ---- 5. bias correction from the pooled edge profile
     offset, blur = 0.0, float("nan")
     keep_idx = np.nonzero(inl)[0]
+    report: dict[str, Any] = {"edge": "gaussian"}
+    # saturation: where the inside of a profile reaches the image's top level near the
+    # edge, the clipped profile's gradient peak (and any model of it) is biased; such
+    # points are dropped while enough of the outline remains
+    sat_level = _saturation_level(roi)
+    if sat_level is not None:
+        depth = 1.5 + 2.0 * _quick_blur(prof[keep_idx], t, tpk[keep_idx])
+        y_in2 = _interp_rows(prof[keep_idx], t, tpk[keep_idx] - depth)
+        y_out2 = _interp_rows(prof[keep_idx], t, tpk[keep_idx] + depth)
+        clipped = y_in2 >= y_out2 + 0.95 * (sat_level - y_out2)
+        report["saturated_fraction"] = round(float(np.mean(clipped)), 4)
+        if clipped.any() and (~clipped).sum() >= max(opt.min_points, 0.3 * len(keep_idx)):
+            inl[keep_idx[clipped]] = False
+            keep_idx = keep_idx[~clipped]
+        counts["saturation"] = len(keep_idx)
     shift = tpk[keep_idx].copy()
-    if opt.bias_correction == "model":
+    if opt.bias_correction != "none":
         ref_out = min(4.0, opt.profile_half_px - 1.0)
         ref_in = -min(4.0, opt.profile_half_px - 1.5, 0.3 * r)
         u_all = t[None, :] - tpk[keep_idx, None]
@@ -1571,28 +1658,44 @@ def _extract(grey: np.ndarray | _GreyRegions, cand: SphereCandidate, band_cand: 
         yn = (pr[good] - y_out[good, None]) / span[good, None]
         uu_pool = u_all[good]
         inside = (uu_pool >= ref_in - 0.5) & (uu_pool <= ref_out)
-        offset, blur = _fit_profile(uu_pool[inside], yn[inside], r, ref_in, ref_out)
-        shift = shift + offset
-        # the shading model needs the limb's lean toward the camera (the sphere's
-        # angular radius): from the focal length; without it, only small spheres
-        # (radius < 40 px, lean < ~0.04 rad for usual lenses) use the model with the
-        # lean neglected, larger ones keep the pooled correction (fitting the lean
-        # from the shading proved too noisy: it scatters the centre image)
-        use_model = opt.per_point_model and r >= 10.0 * blur
-        focal = opt.focal_px if opt.focal_px is not None else (
-            float(opt.camera.fx) if opt.camera is not None else None)
-        if focal is None and r >= opt.max_radius_without_focal_px:
-            use_model = False
-        if use_model:
-            # the silhouette ellipse: the Gaussian-edge ellipse grown by the pooled offset
-            ax_sil = ax1 + offset + blur ** 2 / (2.0 * r)
-            tilt = 0.0
-            if focal is not None:
-                tilt = float(np.arctan(np.sqrt(ax_sil[0] * ax_sil[1]) / focal))
-            shift = _model_shift(pr, t, tpk[keep_idx], shift, sub[keep_idx], nrm[keep_idx],
-                                 coeffs, origin, c1, ax_sil, ang1, blur, ref_in, ref_out,
-                                 tilt, opt.camera)
-        shift = shift + blur ** 2 / (2.0 * rc[keep_idx])
+        offset, blur, beta, misfit = _fit_profile(uu_pool[inside], yn[inside], r, ref_in,
+                                                  ref_out)
+        report.update(blur_sigma_px=round(blur, 4), limb_darkening=round(beta, 4),
+                      contrast=round(float(np.median(span)), 5),
+                      profile_misfit=round(misfit, 5))
+        # the model is trusted where it describes the image's edges: a profile it fits
+        # (misfit below _MAX_MISFIT of the edge step) and a blur inside its range; else
+        # the plain Gaussian edge (the seed paper's) is kept
+        fits = (np.isfinite(misfit) and misfit <= _MAX_MISFIT and 0.16 < blur < 4.9)
+        if not fits and opt.bias_correction == "auto":
+            offset, blur = 0.0, float("nan")
+            report["edge"] = "gaussian (edge model did not fit)"
+        else:
+            report["edge"] = "model"
+            shift = shift + offset
+            # the shading model needs the limb's lean toward the camera (the sphere's
+            # angular radius): from the focal length; without it, only small spheres
+            # (radius < 40 px, lean < ~0.04 rad for usual lenses) use the model with the
+            # lean neglected, larger ones keep the pooled correction (fitting the lean
+            # from the shading proved too noisy: it scatters the centre image)
+            use_model = opt.per_point_model and r >= 10.0 * blur
+            focal = opt.focal_px if opt.focal_px is not None else (
+                float(opt.camera.fx) if opt.camera is not None else None)
+            if focal is None and r >= opt.max_radius_without_focal_px:
+                use_model = False
+            if use_model:
+                # the silhouette ellipse: the Gaussian-edge ellipse grown by the pooled offset
+                ax_sil = ax1 + offset + blur ** 2 / (2.0 * r)
+                tilt = 0.0
+                if focal is not None:
+                    tilt = float(np.arctan(np.sqrt(ax_sil[0] * ax_sil[1]) / focal))
+                pooled = shift
+                shift = _model_shift(pr, t, tpk[keep_idx], shift, sub[keep_idx],
+                                     nrm[keep_idx], coeffs, origin, c1, ax_sil, ang1, blur,
+                                     ref_in, ref_out, tilt, opt.camera)
+                report["shading_model"] = bool(np.any(shift != pooled))
+            shift = shift + blur ** 2 / (2.0 * rc[keep_idx])
+    report["offset_px"] = round(float(offset), 5)
     pts_out = p[keep_idx] + shift[:, None] * nrm[keep_idx]
     amp_k = np.clip(amp[keep_idx] / max(med_amp, 1e-12), 0.0, 1.0)
     thr = max(opt.outlier_sigma * sigma, opt.outlier_floor_px)
@@ -1614,4 +1717,5 @@ def _extract(grey: np.ndarray | _GreyRegions, cand: SphereCandidate, band_cand: 
         blur_sigma_px=float(blur),
         counts=counts,
         residual_rms_px=rms,
+        model_report=report,
     )

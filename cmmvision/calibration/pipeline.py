@@ -1,7 +1,12 @@
 """The calibration pipeline: a session folder -> observations -> fits -> :class:`Calibration`.
 
-Per image (independent, optionally in a process pool): read, find the sphere
-(:func:`~cmmvision.calibration.detect.find_sphere`), sub-pixel edges
+Finding the sphere is a session-level step (:mod:`~cmmvision.calibration.locate`):
+every image's candidate outlines
+(:func:`~cmmvision.calibration.detect.sphere_candidates`, optionally in a
+process pool), then the one candidate per image that agrees with a rough pose
+of the camera (the CMM put the sphere at known points), and a local search
+where the pose predicts a sphere that no candidate matched.  Then per image
+(independent, optionally in a process pool): sub-pixel edges
 (:func:`~cmmvision.calibration.edges.extract_edges`), the centre image by the
 chosen method (:func:`~cmmvision.calibration.centers.estimate_center`).  An
 image that fails at any step becomes an observation with ``center_px`` None
@@ -17,7 +22,7 @@ The I/O (reading images, the Rerun recording) is in :func:`measure_file`,
 from __future__ import annotations
 
 from collections.abc import Callable, Iterable, Iterator
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
@@ -31,6 +36,7 @@ from cmmvision.calibration.centers import (
     estimate_center,
 )
 from cmmvision.calibration.conics import FailedFit
+from cmmvision.calibration.detect import SphereCandidate
 from cmmvision.calibration.registration import MIN_OBSERVATIONS, register, stability
 from cmmvision.calibration.result import Calibration, GroupResult, ObservationResult
 from cmmvision.calibration.session import Session
@@ -49,11 +55,22 @@ class ImageMeasurement:
         Sub-pixel edge points, captured pixels (empty on failure).
     center : CenterEstimate or None
     error : str or None
+    found_by : str
+        How the sphere was found: ``"seed"`` (the row's seed columns),
+        ``"detected"`` (a candidate of the whole image that agrees with the
+        session's rough pose), ``"predicted"`` (found by a local search where the
+        rough pose put it), ``"detected, no rough pose"`` (the best candidate of
+        the image, unchecked: too few images agreed on a pose), or ``""``.
+    edge_model : dict
+        The per-image report of the edge estimator (see
+        :attr:`cmmvision.calibration.edges.EdgeResult.model_report`).
     """
 
     edges_px: np.ndarray
     center: CenterEstimate | None
     error: str | None = None
+    found_by: str = ""
+    edge_model: dict[str, Any] = field(default_factory=dict)
 
     @property
     def ok(self) -> bool:
@@ -74,32 +91,72 @@ def read_image(path: str | Path) -> np.ndarray | str:
     return np.asarray(img)
 
 
+def _size_error(image: np.ndarray, camera: Camera) -> str | None:
+    if image.shape[:2] != (camera.height, camera.width):
+        return (f"image is {image.shape[1]}x{image.shape[0]} px, the camera "
+                f"{camera.width}x{camera.height}")
+    return None
+
+
 def measure_image(image: np.ndarray, camera: Camera, method: str = DEFAULT_METHOD, *,
-                  diameter_mm: float | None = None) -> ImageMeasurement:
-    """Find the sphere, extract its edges and estimate the centre image in one image array."""
-    from cmmvision.calibration.detect import find_sphere
+                  diameter_mm: float | None = None,
+                  candidate: SphereCandidate | None = None,
+                  found_by: str = "", edges: str = "auto") -> ImageMeasurement:
+    """Extract the sphere's edges and estimate the centre image in one image array.
+
+    Parameters
+    ----------
+    image : ndarray
+    camera : Camera
+    method : str
+    diameter_mm : float, optional
+    candidate : SphereCandidate, optional
+        The sphere's approximate outline (from the session's search,
+        :func:`measure_session`); None: the single-image detector
+        (:func:`~cmmvision.calibration.detect.find_sphere`, else the best of
+        :func:`~cmmvision.calibration.detect.sphere_candidates`).
+    found_by : str
+        Kept in the result (see :class:`ImageMeasurement`).
+    edges : str
+        The edge estimator (:class:`~cmmvision.calibration.edges.EdgeOptions`
+        ``bias_correction``): ``"auto"`` (the edge model where the image fits it,
+        else the paper's Gaussian edge), ``"model"`` or ``"none"``.
+    """
+    from cmmvision.calibration.detect import find_sphere, sphere_candidates
     from cmmvision.calibration.edges import EdgeOptions, extract_edges
 
-    if image.shape[:2] != (camera.height, camera.width):
-        return ImageMeasurement(np.zeros((0, 2)), None,
-                                f"image is {image.shape[1]}x{image.shape[0]} px, the camera "
-                                f"{camera.width}x{camera.height}")
-    try:
-        cand = find_sphere(image)
-    except ValueError as exc:
-        return ImageMeasurement(np.zeros((0, 2)), None, f"unusable image: {exc}")
+    bad = _size_error(image, camera)
+    if bad:
+        return ImageMeasurement(np.zeros((0, 2)), None, bad)
+    cand: Any = candidate
+    if cand is None:
+        try:
+            cand = find_sphere(image)
+            if not cand:
+                best = sphere_candidates(image)
+                cand = best[0] if best else cand
+            found_by = found_by or "detected, no rough pose"
+        except ValueError as exc:
+            return ImageMeasurement(np.zeros((0, 2)), None, f"unusable image: {exc}")
     if not cand:
         return ImageMeasurement(np.zeros((0, 2)), None, str(getattr(cand, "reason", cand)))
     # The shading-aware edge model needs the camera: the limb's surface normals are
     # those of the rays (through the lens model) meeting the sphere, exact in
     # perspective for off-axis spheres (see edges.EdgeOptions.camera).
-    edges = extract_edges(image, cand, options=EdgeOptions(camera=camera))
-    if not edges.ok:
-        return ImageMeasurement(np.zeros((0, 2)), None, edges.reason or "no usable edge")
-    est = estimate_center(edges.points_px, camera, method, diameter_mm=diameter_mm)
+    try:
+        res = extract_edges(image, cand, options=EdgeOptions(camera=camera,
+                                                             bias_correction=edges))
+    except ValueError as exc:
+        return ImageMeasurement(np.zeros((0, 2)), None, f"unusable image: {exc}", found_by)
+    report = res.model_report
+    if not res.ok:
+        return ImageMeasurement(np.zeros((0, 2)), None, res.reason or "no usable edge",
+                                found_by, report)
+    est = estimate_center(res.points_px, camera, method, diameter_mm=diameter_mm)
     if isinstance(est, FailedFit):
-        return ImageMeasurement(edges.points_px, None, f"fit failed: {est.reason}")
-    return ImageMeasurement(edges.points_px, est)
+        return ImageMeasurement(res.points_px, None, f"fit failed: {est.reason}", found_by,
+                                report)
+    return ImageMeasurement(res.points_px, est, None, found_by, report)
 
 
 def measure_file(path: str | Path, camera: Camera, method: str = DEFAULT_METHOD, *,
@@ -111,27 +168,162 @@ def measure_file(path: str | Path, camera: Camera, method: str = DEFAULT_METHOD,
     return measure_image(img, camera, method, diameter_mm=diameter_mm)
 
 
-def _measure_job(args: tuple[str, Camera, str, float]) -> ImageMeasurement:
-    path, camera, method, dia = args
-    return measure_file(path, camera, method, diameter_mm=dia)
+# -------------------------------------------------------------- finding, per session
+def _seed_candidate(seed: Any, shape: tuple[int, ...]) -> SphereCandidate:
+    from cmmvision.calibration.detect import _candidate
+
+    u, v, r = (float(x) for x in seed)
+    return _candidate(np.array([u, v]), np.array([r, r]), 0.0, 1.0, 1.0, shape, 8.0)
+
+
+def _candidates_job(args: tuple[str, Any]) -> list[SphereCandidate] | str:
+    """A row's candidates (or why its image cannot be used): the seed, or the whole image."""
+    from cmmvision.calibration.detect import sphere_candidates
+
+    path, seed = args
+    img = read_image(path)
+    if isinstance(img, str):
+        return img
+    try:
+        if seed is None:
+            return sphere_candidates(img)
+        cand = _seed_candidate(seed, img.shape)
+        # the outline near the seed (a person's seed is rough), else the seed itself
+        from cmmvision.calibration.locate import Prediction, match
+
+        pred = Prediction(cand.center_px, cand.radius_px, max(0.2 * cand.radius_px, 6.0))
+        near = sphere_candidates(img, roi_px=pred.roi_px(img.shape[1], img.shape[0]),
+                                 min_radius_px=0.75 * cand.radius_px,
+                                 max_radius_px=1.3 * cand.radius_px)
+        k = match(near, pred)
+        return [near[k] if k is not None else cand]
+    except ValueError as exc:
+        return f"unusable image: {exc}"
+
+
+def _measure_job(args: tuple[str, Camera, str, float, Any, Any, str, str]
+                 ) -> ImageMeasurement:
+    """Measure one row: with its chosen candidate, or after a local search at a prediction."""
+    from cmmvision.calibration.detect import sphere_candidates
+    from cmmvision.calibration.locate import match
+
+    path, camera, method, dia, cand, pred, found_by, edges = args
+    img = read_image(path)
+    if isinstance(img, str):
+        return ImageMeasurement(np.zeros((0, 2)), None, img)
+    bad = _size_error(img, camera)
+    if bad:
+        return ImageMeasurement(np.zeros((0, 2)), None, bad)
+    if pred is not None and not pred.inside(img.shape[1], img.shape[0]):
+        u, v = pred.center_px
+        return ImageMeasurement(
+            np.zeros((0, 2)), None,
+            f"sphere cut by the image border (about ({u:.0f}, {v:.0f}), radius "
+            f"{pred.radius_px:.0f} px, from the other images' rough pose)", found_by)
+    if cand is None and pred is not None:
+        try:
+            near = sphere_candidates(img, roi_px=pred.roi_px(img.shape[1], img.shape[0]),
+                                     min_radius_px=max(2.0, 0.75 * pred.radius_px),
+                                     max_radius_px=1.3 * pred.radius_px)
+        except ValueError as exc:
+            return ImageMeasurement(np.zeros((0, 2)), None, f"unusable image: {exc}")
+        k = match(near, pred)
+        if k is None:
+            u, v = pred.center_px
+            return ImageMeasurement(
+                np.zeros((0, 2)), None,
+                f"no sphere where the CMM point puts it (about ({u:.0f}, {v:.0f}), "
+                f"radius {pred.radius_px:.0f} px, from the other images' rough pose)")
+        cand, found_by = near[k], "predicted"
+    if cand is None:
+        return ImageMeasurement(np.zeros((0, 2)), None, "no sphere found")
+    meas = measure_image(img, camera, method, diameter_mm=dia, candidate=cand,
+                         found_by=found_by, edges=edges)
+    if pred is None or _agrees(meas, pred):
+        return meas
+    # the outline measured strays from where the sphere must be (its edges followed an
+    # occluder or clutter): once more around the predicted outline, else a bad row
+    from cmmvision.calibration.detect import _candidate
+
+    guided = _candidate(pred.center_px, np.array([pred.radius_px] * 2), 0.0, 0.0, 0.0,
+                        img.shape, 8.0)
+    again = measure_image(img, camera, method, diameter_mm=dia, candidate=guided,
+                          found_by=f"{found_by}, re-measured at the prediction", edges=edges)
+    if _agrees(again, pred):
+        return again
+    worst = again if again.ok else meas
+    u, v = pred.center_px
+    where = ("" if worst.center is None else
+             f" at ({worst.center.center_px[0]:.0f}, {worst.center.center_px[1]:.0f})")
+    return ImageMeasurement(
+        worst.edges_px, None,
+        f"the outline measured{where} is not where the CMM point puts the sphere "
+        f"(about ({u:.0f}, {v:.0f}), radius {pred.radius_px:.0f} px, from the other "
+        "images' rough pose): occluded or confused by clutter?", found_by, worst.edge_model)
+
+
+def _agrees(meas: ImageMeasurement, pred: Any) -> bool:
+    """Whether a measured centre image lies where the rough pose puts the sphere.
+
+    Within ``max(6 px, 0.08 r)``: the rough pose predicts to a few px (its own
+    candidates' centres are coarse), an outline that followed an occluder's edge
+    is off by a good part of the radius.
+    """
+    if meas.center is None:
+        return True  # a failure speaks for itself
+    tol = max(_CHECK_PX, _CHECK_FRACTION * pred.radius_px)
+    return bool(np.linalg.norm(meas.center.center_px - pred.center_px) <= tol)
+
+
+#: :func:`_agrees`: tolerance of a measured centre image around the rough pose's prediction.
+_CHECK_PX = 6.0
+_CHECK_FRACTION = 0.08
+
+
+def _pool_map(fn: Callable[[Any], Any], jobs: list[Any], processes: int,
+              wrap: Callable[[Iterable[Any], int], Iterable[Any]]) -> list[Any]:
+    if processes <= 1 or len(jobs) < 4:
+        return list(wrap((fn(j) for j in jobs), len(jobs)))
+    from concurrent.futures import ProcessPoolExecutor
+
+    with ProcessPoolExecutor(max_workers=processes) as pool:
+        it: Iterator[Any] = pool.map(fn, jobs, chunksize=4)
+        return list(wrap(it, len(jobs)))
 
 
 def measure_session(session: Session, method: str = DEFAULT_METHOD, *, processes: int = 1,
                     progress: Callable[[Iterable[Any], int], Iterable[Any]] | None = None,
-                    ) -> list[ImageMeasurement]:
-    """Measure every image of a session, in order (a pool of ``processes`` when > 1)."""
+                    edges: str = "auto") -> list[ImageMeasurement]:
+    """Measure every image of a session, in order (a pool of ``processes`` when > 1).
+
+    First every image's candidate outlines (a seeded row: the outline at its
+    seed), then the session's choice among them
+    (:func:`~cmmvision.calibration.locate.choose`: the candidates that agree with
+    a rough pose of the camera; a local search where the pose predicts a sphere
+    no candidate matched), then the edges and centre of each image.
+    ``progress`` wraps the second, longer pass; ``edges`` is the edge estimator
+    (see :func:`measure_image`).
+    """
+    from cmmvision.calibration.locate import choose
+
     if method not in METHODS:
         raise InputError(f"unknown method {method!r}", where="--method",
                          expected=", ".join(METHODS))
-    jobs = [(str(r.image), session.camera, method, session.diameter_mm) for r in session.rows]
-    wrap = progress or (lambda it, n: it)
-    if processes <= 1 or len(jobs) < 4:
-        return list(wrap((_measure_job(j) for j in jobs), len(jobs)))
-    from concurrent.futures import ProcessPoolExecutor
-
-    with ProcessPoolExecutor(max_workers=processes) as pool:
-        it: Iterator[ImageMeasurement] = pool.map(_measure_job, jobs, chunksize=4)
-        return list(wrap(it, len(jobs)))
+    rows = session.rows
+    seeds = [getattr(r, "seed_px", None) for r in rows]
+    found = _pool_map(_candidates_job, [(str(r.image), s) for r, s in zip(rows, seeds)],
+                      processes, lambda it, n: it)
+    cands = [f if isinstance(f, list) else [] for f in found]
+    choice = choose(cands, session.cmm_mm, session.camera, session.diameter_mm)
+    jobs = []
+    for i, r in enumerate(rows):
+        k, pred = choice.index[i], choice.predictions[i]
+        cand = cands[i][k] if k is not None else None
+        how = ("seed" if seeds[i] is not None else
+               "detected" if choice.pose is not None else "detected, no rough pose")
+        jobs.append((str(r.image), session.camera, method, session.diameter_mm, cand, pred,
+                     how, edges))
+    return _pool_map(_measure_job, jobs, processes, progress or (lambda it, n: it))
 
 
 def _group_fit(cmm: np.ndarray, uv: np.ndarray, camera: Camera) -> Any:
@@ -194,13 +386,14 @@ def calibrate_measurements(session: Session, measurements: list[ImageMeasurement
     for i, (row, m) in enumerate(zip(rows, measurements)):
         if m.center is None:
             obs.append(ObservationResult(row.name, row.group, None, None, len(m.edges_px),
-                                         None, m.error or "unusable", row.cmm_mm, row.line))
+                                         None, m.error or "unusable", row.cmm_mm, row.line,
+                                         found_by=m.found_by, edge_model=m.edge_model))
             continue
         c = m.center
         obs.append(ObservationResult(
             row.name, row.group, c.center_px, c.ellipse_px.to_json(), len(m.edges_px),
             reg.residuals_px[pos[i]], None, row.cmm_mm, row.line, i in outlier_rows,
-            c.center_cam_mm))
+            c.center_cam_mm, found_by=m.found_by, edge_model=m.edge_model))
     return Calibration(
         cmm2camera=reg.cmm2camera, camera=camera, method=method,
         reprojection_mean_um=reg.mean_um, reprojection_rms_px=reg.rms_px, groups=groups,

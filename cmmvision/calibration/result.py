@@ -51,6 +51,12 @@ class ObservationResult:
     outlier : bool
         Left out of the fit by the registration's outlier test.
     center_cam_mm : ndarray, shape (3,), or None
+    found_by : str
+        How the sphere was found (``seed``, ``detected``, ``predicted``, ...; see
+        :class:`cmmvision.calibration.pipeline.ImageMeasurement`); "" unknown.
+    edge_model : dict
+        The edge estimator used and how well the image fitted it (see
+        :attr:`cmmvision.calibration.edges.EdgeResult.model_report`).
     """
 
     image: str
@@ -64,6 +70,8 @@ class ObservationResult:
     line: int | None = None
     outlier: bool = False
     center_cam_mm: np.ndarray | None = None
+    found_by: str = ""
+    edge_model: dict[str, Any] = field(default_factory=dict)
 
     @property
     def usable(self) -> bool:
@@ -88,6 +96,10 @@ class ObservationResult:
             out["outlier"] = True
         if self.center_cam_mm is not None:
             out["center_cam_mm"] = [float(v) for v in self.center_cam_mm]
+        if self.found_by:
+            out["found_by"] = self.found_by
+        if self.edge_model:
+            out["edge_model"] = dict(self.edge_model)
         return out
 
 
@@ -294,7 +306,9 @@ def load_calibration(path: str | Path) -> Calibration:
             error=o.get("error"),
             cmm_mm=None if cm is None else _vec(cm, 3, p, f"{w}.cmm_mm"),
             line=o.get("line"), outlier=bool(o.get("outlier", False)),
-            center_cam_mm=None if cc is None else _vec(cc, 3, p, f"{w}.center_cam_mm")))
+            center_cam_mm=None if cc is None else _vec(cc, 3, p, f"{w}.center_cam_mm"),
+            found_by=str(o.get("found_by", "") or ""),
+            edge_model=dict(o["edge_model"]) if isinstance(o.get("edge_model"), dict) else {}))
     cov = data.get("covariance")
     cov_arr = None
     if cov is not None:

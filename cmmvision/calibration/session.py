@@ -68,6 +68,10 @@ class SessionRow:
         Line number in ``spheres.csv`` (the header is line 1).
     name : str
         The image path as written in the CSV (relative to the session folder).
+    seed_px : tuple of float or None
+        ``(u, v, r)``: the optional seed columns ``seed_u_px, seed_v_px, seed_r_px``,
+        an approximate centre and radius of the sphere's image (px) for an image
+        where a person has to point at it; None when the row has none.
     """
 
     image: Path
@@ -75,6 +79,7 @@ class SessionRow:
     cmm_mm: np.ndarray
     line: int
     name: str = ""
+    seed_px: tuple[float, float, float] | None = None
 
 
 @dataclass(frozen=True)
@@ -188,8 +193,14 @@ def _read_points(path: Path, root: Path) -> list[SessionRow]:
             raise InputError(f"missing column{'s' if len(missing) > 1 else ''} "
                              f"{', '.join(missing)}", file=path, where="line 1",
                              expected="a header image,group,x_mm,y_mm,z_mm (group optional)")
-        col = {n: names.index(n) for n in ("image", "group", "x_mm", "y_mm", "z_mm")
+        col = {n: names.index(n) for n in ("image", "group", "x_mm", "y_mm", "z_mm", *_SEED_COLS)
                if n in names}
+        seeds_given = [c for c in _SEED_COLS if c in col]
+        if seeds_given and len(seeds_given) != len(_SEED_COLS):
+            raise InputError(f"seed columns {', '.join(seeds_given)} without "
+                             f"{', '.join(c for c in _SEED_COLS if c not in col)}",
+                             file=path, where="line 1",
+                             expected="all three of seed_u_px,seed_v_px,seed_r_px or none")
         rows: list[SessionRow] = []
         for lineno, rec in enumerate(reader, start=2):
             if not rec or all(not f.strip() for f in rec):
@@ -232,7 +243,7 @@ def _read_points(path: Path, root: Path) -> list[SessionRow]:
                                  expected="an existing image file relative to the session "
                                           "folder")
             rows.append(SessionRow(image=image, group=group, cmm_mm=np.array(xyz), line=lineno,
-                                   name=name))
+                                   name=name, seed_px=_seed(rec, col, path, lineno)))
     if not rows:
         raise InputError("no rows", file=path, expected="one row per image")
     counts = Counter(r.group for r in rows)
@@ -243,6 +254,32 @@ def _read_points(path: Path, root: Path) -> list[SessionRow]:
                              where=f"line {first}",
                              expected=f"at least {MIN_ROWS_PER_GROUP} rows per group")
     return rows
+
+
+_SEED_COLS = ("seed_u_px", "seed_v_px", "seed_r_px")
+
+
+def _seed(rec: list[str], col: dict[str, int], path: Path, lineno: int
+          ) -> tuple[float, float, float] | None:
+    """The row's seed ``(u, v, r)`` px, None when its seed fields are empty (or absent)."""
+    if _SEED_COLS[0] not in col:
+        return None
+    raw = [rec[col[c]].strip() if col[c] < len(rec) else "" for c in _SEED_COLS]
+    if not any(raw):
+        return None
+    vals = []
+    for key, text in zip(_SEED_COLS, raw):
+        try:
+            v = float(text)
+        except ValueError:
+            v = math.nan
+        if not math.isfinite(v) or (key == "seed_r_px" and not v > 0):
+            raise InputError(f"{key} is not {'a positive' if key == 'seed_r_px' else 'a'} "
+                             f"number: {text!r}", file=path, where=f"line {lineno}",
+                             expected="the three seed columns empty, or an approximate "
+                                      "centre (px) and radius (px, > 0) of the sphere's image")
+        vals.append(v)
+    return vals[0], vals[1], vals[2]
 
 
 def write_session(

@@ -23,7 +23,8 @@ Prints one line saying what was written; --json prints it as an object
 
 """ + exit_codes("the session was written"))
 @click.option("--preset", default="paper", show_default=True,
-              help="Built-in preset (paper, wide, noisy) or a path to a preset .toml file.")
+              help="Built-in preset (paper, wide, noisy, defocus, blur) or a path to a "
+                   "preset .toml file.")
 @click.option("--out", "out_dir", required=True, type=click.Path(path_type=Path),
               help="Session folder to write (new, empty, or an earlier simulated session).")
 @click.option("--seed", type=int, default=None, help="Random seed (default: the preset's).")

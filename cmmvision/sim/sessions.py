@@ -249,6 +249,10 @@ def load_preset(name_or_path: str | Path) -> Preset:
         raise InputError(f"bit_depth is {bits}", file=path, where="image.bit_depth",
                          expected="8 or 16")
     full_well = r.number("image.full_well_e", 10000.0, lo=0.0)
+    psf_shape = r.text("image.psf_shape", "gaussian")
+    if psf_shape not in ("gaussian", "disc"):
+        raise InputError(f"psf_shape is {psf_shape!r}", file=path, where="image.psf_shape",
+                         expected='"gaussian" or "disc"')
     render = RenderOptions(
         supersample=r.integer("image.supersample", 8, lo=1),
         light_dir_cam=(float(light[0]), float(light[1]), float(light[2])),
@@ -256,6 +260,8 @@ def load_preset(name_or_path: str | Path) -> Preset:
         albedo=r.number("image.albedo", 0.85, lo=0.0, hi=1.0),
         background=r.number("image.background", 0.04, lo=0.0, hi=1.0),
         psf_sigma_px=r.number("image.psf_sigma_px", 0.7, lo=0.0),
+        psf_shape=psf_shape,
+        tone_exponent=r.number("image.tone_exponent", 1.0, lo=0.05, hi=4.0),
         full_well_e=full_well if full_well > 0 else None,
         read_noise_e=r.number("image.read_noise_e", 12.0, lo=0.0),
         bit_depth=bits,

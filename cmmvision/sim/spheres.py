@@ -491,7 +491,13 @@ class RenderOptions:
     background : float
         Background level.
     psf_sigma_px : float
-        Gaussian PSF standard deviation, px (0: none).
+        PSF standard deviation per axis, px (0: none).
+    psf_shape : str
+        ``"gaussian"``, or ``"disc"``: the uniform disc of a defocused lens, of
+        radius ``2 psf_sigma_px`` (the same per-axis standard deviation).
+    tone_exponent : float
+        The sensor's tone curve: the recorded level is ``intensity ** tone_exponent``
+        before the noise (1: linear; a camera's gamma curve is about 0.45-0.7).
     full_well_e : float or None
         Electrons at full scale for shot noise; None: no noise at all.
     read_noise_e : float
@@ -511,6 +517,8 @@ class RenderOptions:
     albedo: float = 0.85
     background: float = 0.04
     psf_sigma_px: float = 0.7
+    psf_shape: str = "gaussian"
+    tone_exponent: float = 1.0
     full_well_e: float | None = 10000.0
     read_noise_e: float = 12.0
     bit_depth: int = 8
@@ -526,6 +534,10 @@ class RenderOptions:
             raise ValueError("light_dir_cam must be a non-zero vector")
         if self.psf_sigma_px < 0:
             raise ValueError(f"psf_sigma_px must be >= 0, got {self.psf_sigma_px}")
+        if self.psf_shape not in ("gaussian", "disc"):
+            raise ValueError(f"psf_shape must be 'gaussian' or 'disc', got {self.psf_shape!r}")
+        if not 0 < self.tone_exponent <= 4:
+            raise ValueError(f"tone_exponent must be in (0, 4], got {self.tone_exponent}")
 
 
 # ---------------------------------------------------------------- rendering
@@ -703,6 +715,7 @@ def render_frame_intensity(
     rng = rng if rng is not None else np.random.default_rng(0)
     frame = np.full((camera.height, camera.width), float(opts.background), dtype=np.float64)
     pad = int(np.ceil(4.0 * opts.psf_sigma_px)) + 2
+    kernel = _psf_kernel(opts)
     keep_out: list[tuple[int, int, int, int]] = []
     for s in spheres:
         roi = sphere_roi_px(camera, s.center_cam_mm, s.diameter_mm, pad + 8)
@@ -714,8 +727,8 @@ def render_frame_intensity(
             if (roi := _render_sphere_into(frame, camera, s, opts, pad)) is not None]
     if opts.occluder is not None:
         _draw_occluder(frame, opts.occluder)
-    if opts.psf_sigma_px > 0:
-        k = 2 * int(np.ceil(4.0 * opts.psf_sigma_px)) + 1
+    if kernel is not None:
+        k = kernel.shape[0]
         whole = opts.clutter > 0 or opts.occluder is not None
         if whole:
             boxes = [(0, 0, camera.width, camera.height)]
@@ -729,9 +742,35 @@ def render_frame_intensity(
             bu0, bv0 = max(u0 - k, 0), max(v0 - k, 0)
             bu1, bv1 = min(u1 + k, camera.width), min(v1 + k, camera.height)
             sub = np.ascontiguousarray(frame[bv0:bv1, bu0:bu1])
-            frame[bv0:bv1, bu0:bu1] = cv2.GaussianBlur(
-                sub, (k, k), opts.psf_sigma_px, borderType=cv2.BORDER_REPLICATE)
+            if opts.psf_shape == "gaussian":
+                frame[bv0:bv1, bu0:bu1] = cv2.GaussianBlur(
+                    sub, (k, k), opts.psf_sigma_px, borderType=cv2.BORDER_REPLICATE)
+            else:
+                frame[bv0:bv1, bu0:bu1] = cv2.filter2D(sub, -1, kernel,
+                                                       borderType=cv2.BORDER_REPLICATE)
+    if opts.tone_exponent != 1.0:
+        np.power(np.clip(frame, 0.0, None), opts.tone_exponent, out=frame)
     return frame
+
+
+def _psf_kernel(opts: RenderOptions) -> np.ndarray | None:
+    """The PSF as a normalised kernel (odd size), or None for no blur.
+
+    The disc (a defocused lens) of radius ``a = 2 sigma`` is integrated over each
+    kernel pixel on a 16 x 16 sub-grid.
+    """
+    if not opts.psf_sigma_px > 0:
+        return None
+    k = 2 * int(np.ceil(4.0 * opts.psf_sigma_px)) + 1
+    if opts.psf_shape == "gaussian":
+        g = cv2.getGaussianKernel(k, opts.psf_sigma_px)
+        return np.asarray(g @ g.T)
+    a = 2.0 * opts.psf_sigma_px
+    sub = (np.arange(k * 16) + 0.5) / 16.0 - k / 2.0
+    x, y = np.meshgrid(sub, sub)
+    inside = (x * x + y * y <= a * a).astype(np.float64)
+    ker = inside.reshape(k, 16, k, 16).sum(axis=(1, 3))
+    return np.asarray(ker / ker.sum())
 
 
 def add_sensor_noise(intensity: np.ndarray, options: RenderOptions,

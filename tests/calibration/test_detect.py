@@ -143,3 +143,40 @@ def test_as_grey_scales_integer_images():
     u8 = np.full((10, 10, 3), 255, np.uint8)
     assert as_grey(u16).dtype == np.float32
     assert np.allclose(as_grey(u16), 1.0) and np.allclose(as_grey(u8), 1.0)
+
+
+def test_sphere_candidates_find_a_sphere_partly_darker_than_its_background():
+    from cmmvision.calibration.detect import sphere_candidates
+    from cmmvision.sim.sessions import load_preset
+    from cmmvision.sim.spheres import RenderOptions, render_sphere, true_center_px
+
+    cam = load_preset("paper").camera
+    centre = np.array([30.0, 10.0, 160.0])
+    # a side light, no ambient, a mid-grey background: the shaded half is darker than it
+    opts = RenderOptions(light_dir_cam=(-0.85, -0.1, -0.5), ambient=0.0, background=0.3,
+                         albedo=0.9, clutter=6)
+    img = render_sphere(cam, centre, 25.0, options=opts, rng=np.random.default_rng(3))
+    true_uv, true_r = true_center_px(cam, centre), cam.fx * 12.5 / 160.0
+    blob = find_sphere(img)
+    assert blob and np.linalg.norm(blob.center_px - true_uv) > 10.0  # the lit half only
+    cands = sphere_candidates(img)
+    near = [c for c in cands if np.linalg.norm(c.center_px - true_uv) < 3.0
+            and abs(c.radius_px - true_r) < 0.05 * true_r]
+    assert len(near) == 1 and near[0].score > 0.8
+    assert all(0.0 < c.score <= 1.0 for c in cands)
+    assert [c.score for c in cands] == sorted((c.score for c in cands), reverse=True)
+
+
+def test_sphere_candidates_in_a_region_and_radius_range():
+    from cmmvision.calibration.detect import sphere_candidates
+
+    img = er.render((400, 500), (300.4, 200.2), (60.0, 60.0), blur_sigma_px=0.8)
+    got = sphere_candidates(img, roi_px=(200, 100, 420, 320), min_radius_px=40,
+                            max_radius_px=80)
+    assert got and np.linalg.norm(got[0].center_px - (300.4, 200.2)) < 1.0
+    assert abs(got[0].radius_px - 60.0) < 1.5
+    assert sphere_candidates(img, min_radius_px=90, max_radius_px=150) == [] or all(
+        np.linalg.norm(c.center_px - (300.4, 200.2)) > 5 or c.radius_px > 85
+        for c in sphere_candidates(img, min_radius_px=90, max_radius_px=150))
+    with pytest.raises(ValueError, match="min_radius_px"):
+        sphere_candidates(img, min_radius_px=50, max_radius_px=10)

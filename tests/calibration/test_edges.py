@@ -5,6 +5,7 @@ from __future__ import annotations
 import importlib.util
 from pathlib import Path
 
+import cv2
 import numpy as np
 import pytest
 
@@ -354,3 +355,63 @@ def test_small_sphere_edge_model_is_unbiased(paper_camera):
     assert res.ok
     d = _signed_distance_to_polyline(res.points_px, outline)
     assert abs(d.mean()) < 0.006
+
+
+def _paper_sphere_intensity(psf_sigma_px: float):
+    from cmmvision.sim.sessions import load_preset
+    from cmmvision.sim.spheres import RenderOptions, SphereSpec, render_frame_intensity
+
+    p = load_preset("paper")
+    spec = SphereSpec((20.0, -15.0, 200.0), 25.0)
+    return p.camera, render_frame_intensity(p.camera, [spec],
+                                            RenderOptions(psf_sigma_px=psf_sigma_px))
+
+
+def test_edges_report_the_image_formation_they_estimated():
+    from cmmvision.sim.spheres import RenderOptions, add_sensor_noise
+
+    cam, inten = _paper_sphere_intensity(1.2)
+    img = add_sensor_noise(inten, RenderOptions(), np.random.default_rng(1))
+    res = extract_edges(img, find_sphere(img), options=EdgeOptions(camera=cam))
+    rep = res.model_report
+    assert res.ok and rep["edge"] == "model" and rep["shading_model"] is True
+    assert abs(rep["blur_sigma_px"] - 1.2) < 0.15
+    assert rep["profile_misfit"] < 0.02 and 0.3 < rep["limb_darkening"] <= 1.0
+    assert rep["offset_px"] == pytest.approx(res.offset_px, abs=1e-4)
+    assert "saturated_fraction" not in rep  # nothing clipped
+    plain = extract_edges(img, find_sphere(img), options=NONE)
+    assert plain.model_report == {"edge": "gaussian", "offset_px": 0.0}
+
+
+def test_edges_fall_back_to_the_gaussian_edge_where_the_model_does_not_fit():
+    from cmmvision.sim.spheres import RenderOptions, add_sensor_noise
+
+    cam, inten = _paper_sphere_intensity(1.0)
+    # a camera's strong sharpening: overshoot and ringing the edge model has no term for
+    sharp = np.clip(inten + 6.0 * (inten - cv2.GaussianBlur(inten, (0, 0), 1.5)), 0.0, 1.0)
+    img = add_sensor_noise(sharp, RenderOptions(), np.random.default_rng(1))
+    cand = find_sphere(img)
+    auto = extract_edges(img, cand, options=EdgeOptions(camera=cam))
+    plain = extract_edges(img, cand, options=EdgeOptions(camera=cam, bias_correction="none"))
+    forced = extract_edges(img, cand, options=EdgeOptions(camera=cam, bias_correction="model"))
+    assert auto.model_report["edge"] == "gaussian (edge model did not fit)"
+    assert auto.model_report["profile_misfit"] > 0.08
+    np.testing.assert_array_equal(auto.points_px, plain.points_px)
+    assert auto.offset_px == 0.0
+    assert forced.model_report["edge"] == "model" and forced.offset_px != 0.0
+
+
+def test_edges_drop_profiles_clipped_at_saturation():
+    from cmmvision.sim.spheres import RenderOptions, add_sensor_noise
+
+    cam, inten = _paper_sphere_intensity(0.8)
+    img = add_sensor_noise(np.clip(1.7 * inten, 0.0, 1.0), RenderOptions(),
+                           np.random.default_rng(1))
+    from cmmvision.calibration.detect import sphere_candidates
+
+    assert not find_sphere(img)  # the clipped inside looks flat to the blob detector
+    res = extract_edges(img, sphere_candidates(img)[0], options=EdgeOptions(camera=cam))
+    frac = res.model_report["saturated_fraction"]
+    assert res.ok and 0.05 < frac < 0.9
+    assert res.counts["saturation"] == res.kept_count
+    assert res.counts["saturation"] < res.counts["curvature"]

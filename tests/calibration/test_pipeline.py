@@ -62,7 +62,9 @@ def test_pipeline_unusable_images_are_listed_and_the_rest_calibrated(small_sessi
     assert all(o.center_px is None for o in cal.observations[:3])
     assert "corrupt" in errs[0]
     assert "no sphere" in errs[1] or "blank" in errs[1] or "contrast" in errs[1]
-    assert "two spheres" in errs[2]
+    # two spheres, neither where the CMM put this row's sphere: the session's rough
+    # pose rejects both (a single-image detector could only call it ambiguous)
+    assert "no sphere where the CMM point puts it" in errs[2]
     assert all(o.center_px is not None for o in cal.observations[3:])
     assert len(cal.usable) == len(rows) - 3
 

@@ -172,3 +172,20 @@ def test_cli_simulate_session_out_is_a_file(tmp_path, capsys):
     assert run(["simulate", "session", "--out", str(target), "--groups", "1"]) == 2
     assert capsys.readouterr().err.strip() == (
         f"error: {target}: --out: exists and is not a folder")
+
+
+def test_defocus_and_blur_presets_and_their_image_keys(tmp_path):
+    d, b = load_preset("defocus"), load_preset("blur")
+    assert d.render.psf_shape == "disc" and d.render.psf_sigma_px == 1.5
+    assert b.render.psf_shape == "gaussian" and b.render.psf_sigma_px == 2.0
+    assert b.render.tone_exponent == 0.7 and d.render.tone_exponent == 1.0
+    # about 4 DN of noise at the limb (~1/3 of full scale), 8 bit
+    for p in (d, b):
+        fw, read = p.render.full_well_e, p.render.read_noise_e
+        dn = np.sqrt(0.33 * fw + read ** 2) / fw * 255
+        assert 3.5 < dn < 4.5
+    src = (PRESETS_DIR / "paper.toml").read_text()
+    bad = tmp_path / "bad.toml"
+    bad.write_text(src.replace("[image]\n", '[image]\npsf_shape = "box"\n'))
+    with pytest.raises(InputError, match=r"bad.toml.*image.psf_shape"):
+        load_preset(bad)

@@ -245,3 +245,30 @@ def test_render_silhouette_matches_exact_outline_polygon(paper_camera, center):
     poly_centroid = np.array([((x + xn) * cross).sum(), ((y + yn) * cross).sum()]) / (6 * area)
     assert w.sum() == pytest.approx(abs(area), rel=3e-4)
     assert np.hypot(*(centroid - poly_centroid)) < 0.005
+
+
+def test_disc_psf_has_the_stated_width_and_the_tone_curve_applies():
+    from cmmvision.sim.spheres import (
+        RenderOptions,
+        SphereSpec,
+        _psf_kernel,
+        render_frame_intensity,
+    )
+
+    disc = _psf_kernel(RenderOptions(psf_sigma_px=1.5, psf_shape="disc"))
+    assert disc is not None and disc.sum() == pytest.approx(1.0)
+    k = disc.shape[0] // 2
+    x = np.arange(-k, k + 1)
+    var_x = float(np.sum(disc.sum(axis=0) * x ** 2))
+    assert var_x == pytest.approx(1.5 ** 2 + 1.0 / 12.0, rel=0.03)  # + the pixel's own
+    assert disc[k, k] == pytest.approx(disc[k, k + 1])  # flat inside, not a Gaussian
+    cam = Camera.from_focal(320, 240, 6.0, 0.0053)
+    spec = [SphereSpec((0.0, 0.0, 150.0), 25.0)]
+    lin = render_frame_intensity(cam, spec, RenderOptions(psf_sigma_px=1.0))
+    toned = render_frame_intensity(cam, spec, RenderOptions(psf_sigma_px=1.0,
+                                                            tone_exponent=0.5))
+    np.testing.assert_allclose(toned, np.sqrt(lin), rtol=1e-12, atol=1e-12)
+    with pytest.raises(ValueError, match="psf_shape"):
+        RenderOptions(psf_shape="box")
+    with pytest.raises(ValueError, match="tone_exponent"):
+        RenderOptions(tone_exponent=0.0)
