@@ -35,6 +35,15 @@ from cmmvision.ippdme.motion import Motion
 from cmmvision.ippdme.protocol import Arg, Command, Name, Number, prop
 from cmmvision.ippdme.server import CommandError
 from cmmvision.ippdme.tools import NO_PROBE, RESERVED_TOOLS, ToolState, new_params
+from cmmvision.motion import (
+    DEFAULT_PTMEAS,
+    CsyTransform,
+    Head,
+    MachineState,
+    MoveSpeed,
+    ProbingPar,
+    Travel,
+)
 
 __all__ = ["CMMState", "default_machine", "cmd_error", "number_value", "unit_vector",
            "GET_ITEMS", "SETTABLE_CSYS", "ALL_CSYS"]
@@ -102,7 +111,7 @@ class CMMState:
                  speed_factor: float = 1.0, probing: str = "scene",
                  tools: dict[str, ProbeSpec] | None = None,
                  home_mm: Sequence[float] | None = None, collisions: bool | None = None,
-                 tool: str | None = None,
+                 tool: str | None = None, head_index_deg: float | None = None,
                  clock: Callable[[], float] = time.monotonic) -> None:
         if not (speed_factor > 0 and math.isfinite(speed_factor)):
             raise ValueError(f"speed_factor must be a positive number, got {speed_factor}")
@@ -134,6 +143,8 @@ class CMMState:
         self.tool = self.tools[start_tool]
         self.found_tool = self.tool
         self.angles_deg = np.zeros(3)  # A, B, C
+        #: The indexing head (steps and ranges), as the motion model has it.
+        self.head = Head(7.5 if head_index_deg is None else float(head_index_deg))
         self.homed = False
         self.user_enabled = False
         self.csy = "MachineCsy"
@@ -193,6 +204,35 @@ class CMMState:
     def tip_radius_mm(self) -> float:
         """Radius of the mounted tip sphere, mm (0 without a probe)."""
         return self.tool.probe.tip_radius_mm if self.tool.probe is not None else 0.0
+
+    # -------------------------------------------------------------- model
+    def motion_state(self) -> MachineState:
+        """The machine at rest as :func:`cmmvision.motion.plan` sees it (the one model of
+        what a command does, which this machine executes)."""
+        tool = self.tool
+        ptm = tool.params.get("PtMeasPar")
+        ptmeas = ProbingPar() if ptm is None else ProbingPar(
+            ptm["Approach"].act, ptm["Search"].act, ptm["Retract"].act, ptm["Speed"].act,
+            ptm["Accel"].act)
+        g = tool.params["GoToPar"]
+        transforms = tuple((c, CsyTransform((v[0], v[1], v[2]), v[3], v[4], v[5]))
+                           for c, v in self.csy_params.items() if c != "MachineCsy")
+        tip = self._tip_mm
+        return MachineState(
+            tip_mm=(float(tip[0]), float(tip[1]), float(tip[2])), head_deg=self._head_ab(),
+            head=self.head, tool=tool.name, probe=self._probe_geometry(), csy=self.csy,
+            transforms=transforms, ptmeas=ptmeas, gotopar=MoveSpeed(g["Speed"].act,
+                                                                    g["Accel"].act),
+            travel=Travel.from_array(self.machine.travel_mm, "pivot"),
+            home_pivot_mm=(float(self.home_pivot_mm[0]), float(self.home_pivot_mm[1]),
+                           float(self.home_pivot_mm[2])),
+            locked_axes=frozenset(a for a in self.locked if a in ("X", "Y", "Z")),
+            tool_defaults=DEFAULT_PTMEAS, change_actions=(("*", "Switch", None),))
+
+    def tool_table(self) -> dict[str, ProbeSpec]:
+        """The geometry of every tool this machine can mount (for the model)."""
+        return {name: self._probe_geometry(t) for name, t in self.tools.items()
+                if name != "UnDefTool"}
 
     # --------------------------------------------------------------- time
     def now_s(self) -> float:

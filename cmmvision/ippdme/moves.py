@@ -1,32 +1,34 @@
 """Motion commands of the virtual CMM: ``Home``, ``GoTo``, ``AlignTool``, and jogging.
 
-Every move is checked for contacts before it starts
-(:class:`~cmmvision.ippdme.contact.ContactChecks`); a move that hits the
-scene runs up to just before the first contact (``_CRASH_STOP_MM``), stops
-there and fails with **2504 Collision**, so an unguarded program visibly
-crashes the machine.  Straight moves follow the ``Tool.GoToPar`` trapezoid
-(:class:`~cmmvision.ippdme.motion.Trapezoid`); a head rotation
-(``GoTo(Tool.A/B)``, ``AlignTool``) turns the probe about the fixed head
-pivot in ``_ROTATE_S`` simulated seconds, the tip swinging round.  ``Home``
-raises Z to the home height, then moves in X/Y.  Targets whose pivot is
-outside the travel are refused before moving (1008, as NIST's server does).
+What a command sweeps comes from the one motion model,
+:func:`cmmvision.motion.plan` (the path check and the guard check the same
+plan): its refusals are this machine's I++ errors (1008 outside the travel,
+2505 head angles out of range, 1010 a zero direction, 0509 bad numbers ...),
+and its steps are executed here.  Every move is checked for contacts before
+it starts (:class:`~cmmvision.ippdme.contact.ContactChecks`); a move that
+hits the scene runs up to just before the first contact (``_CRASH_STOP_MM``),
+stops there and fails with **2504 Collision**, so an unguarded program
+visibly crashes the machine.  Straight moves follow the ``Tool.GoToPar``
+trapezoid (:class:`~cmmvision.ippdme.motion.Trapezoid`); a head rotation
+turns the probe about the fixed head pivot in ``_ROTATE_S`` simulated
+seconds, the tip swinging round.
 """
 
 from __future__ import annotations
 
-import math
 from collections.abc import Callable, Sequence
 from typing import Final
 
 import numpy as np
 
 from cmmvision.collision.probe import head_direction
-from cmmvision.frames import vector_angle
-from cmmvision.ippdme.cmm_state import cmd_error, number_value, unit_vector
+from cmmvision.ippdme.cmm_state import cmd_error, number_value
 from cmmvision.ippdme.contact import ContactChecks
+from cmmvision.ippdme.errors import ERRORS
 from cmmvision.ippdme.motion import Motion
 from cmmvision.ippdme.protocol import Command, Name, Number
 from cmmvision.ippdme.server import CommandError, Reply
+from cmmvision.motion import Plan, Rotation, Unpredictable, plan
 
 __all__ = ["MoveCommands"]
 
@@ -34,10 +36,6 @@ __all__ = ["MoveCommands"]
 _ROTATE_S: Final = 1.0
 #: A crashed move stops this far before the first contact (mm), where it is still clear.
 _CRASH_STOP_MM: Final = 0.005
-#: Head angle ranges (A, B) and the indexing step of the head, deg.
-_A_RANGE_DEG: Final = (0.0, 115.0)
-_B_RANGE_DEG: Final = (-180.0, 180.0)
-_INDEX_STEP_DEG: Final = 7.5
 
 
 class MoveCommands(ContactChecks):
@@ -101,116 +99,67 @@ class MoveCommands(ContactChecks):
         p = self.tool.params["GoToPar"]
         return p["Speed"].act, p["Accel"].act
 
-    def _check_angles(self, angles: np.ndarray, cmd: Command) -> None:
-        """Refuse (2505) head angles outside the head's A and B ranges."""
-        a, b = angles[0], angles[1]
-        if not (_A_RANGE_DEG[0] - 1e-9 <= a <= _A_RANGE_DEG[1] + 1e-9
-                and _B_RANGE_DEG[0] - 1e-9 <= b <= _B_RANGE_DEG[1] + 1e-9):
-            raise cmd_error(2505, cmd)
+    def _plan(self, cmd: Command) -> Plan:
+        """The motion model's plan of ``cmd`` from here; its refusal as the I++ error."""
+        p = plan(self.motion_state(), cmd, tools=self.tool_table())
+        if not p:
+            assert isinstance(p, Unpredictable)
+            raise cmd_error(p.code if p.code in ERRORS else 511, cmd,
+                            severity=3 if p.code == 1002 else None)
+        assert isinstance(p, Plan)
+        return p
 
     async def _home(self, cmd: Command, reply: Reply) -> None:
-        """Home(): up to the home height (or stay higher), then across to the home pivot."""
+        """Home(): the model's path (up to the home height, then across to the home pivot)."""
         if self.moving:
             raise cmd_error(508, cmd)
         self.user_enabled = False
-        speed, accel = self._gotopar()
-        tip, ang = self.state()
-        home_tip = self.home_pivot_mm - self._probe_length() * head_direction(ang[:2])
-        up = np.array([tip[0], tip[1], max(tip[2], home_tip[2])])
+        p = self._plan(cmd)
         self.homed = False
-        await self.move_linear(up, cmd, speed=speed, accel=accel)
-        await self.move_linear(home_tip, cmd, speed=speed, accel=accel)
+        await self.run_steps(p, cmd)
         self.homed = True
 
+    async def run_steps(self, p: Plan, cmd: Command, c_deg: float | None = None) -> None:
+        """Execute the straight moves and head rotations of a plan in order (2504 on a
+        collision, the machine stopping just before it)."""
+        c = self.angles_deg[2] if c_deg is None else c_deg
+        for step in p.steps:
+            if isinstance(step, Rotation):
+                await self.rotate_to(np.array([*step.end_deg, c]), cmd)
+            elif step.kind == "move":
+                speed, accel = self._gotopar()
+                await self.move_linear(step.end_mm, cmd,
+                                       speed=step.speed_mm_s or speed,
+                                       accel=step.accel_mm_s2 or accel)
+            else:  # pragma: no cover - probing steps are run by their commands
+                raise AssertionError(f"{step.kind} step outside a probing command")
+
     async def _goto(self, cmd: Command, reply: Reply) -> None:
-        """GoTo(X(), Y(), Z(), Tool.A(), Tool.B(), Tool.C()) in the active csy [S 6.3.2.12]."""
+        """GoTo(X(), Y(), Z(), Tool.A(), Tool.B(), Tool.C()) in the active csy
+        [S 6.3.2.12], as :func:`cmmvision.motion.plan` has it: the head turns first
+        (to the indexed angles it reaches) about the fixed pivot, then the straight move."""
         self._need_homed(cmd)
         self.user_enabled = False
-        tip, ang = self.state()
-        new_ang = ang.copy()
-        named: dict[int, float] = {}
-        seen: set[str] = set()
-        for a in cmd.args:
-            if not isinstance(a, Name) or a.path in seen:
-                raise cmd_error(509, cmd)
-            seen.add(a.path)
-            try:
-                v = a.value()
-            except ValueError:
-                raise cmd_error(509, cmd) from None
-            if a.path in ("X", "Y", "Z"):
-                if a.path not in self.locked:  # locked axes silently stay [S 13.4]
-                    named["XYZ".index(a.path)] = v
-            elif a.path in ("Tool.A", "Tool.B", "Tool.C"):
-                new_ang["ABC".index(a.path[-1])] = v
-            elif a.path == "R":
-                if v != 0.0:
-                    raise cmd_error(1002, cmd, severity=3)
-            else:
-                raise cmd_error(509, cmd)
-        if not seen:
-            raise cmd_error(502, cmd)
-        self._check_angles(new_ang, cmd)
-        # the head turns first about the fixed pivot (the axes do not move, so the
-        # tool point swings round); then the straight move to the named axes, the
-        # others keeping their values after the rotation
-        pivot = tip + self._probe_length() * head_direction(ang[:2])
-        turned = pivot - self._probe_length() * head_direction(new_ang[:2])
-        target = self.from_machine(turned)
-        for k, v in named.items():
-            target[k] = v
-        target_m = self.to_machine(target)
-        if not np.allclose(new_ang, ang):
-            self._check_travel(turned, new_ang, cmd)
-        self._check_travel(target_m, new_ang, cmd)
-        await self.rotate_to(new_ang, cmd)
-        speed, accel = self._gotopar()
-        await self.move_linear(target_m, cmd, speed=speed, accel=accel)
+        p = self._plan(cmd)
+        c_arg = cmd.arg("Tool.C")
+        await self.run_steps(p, cmd, None if c_arg is None else c_arg.value())
 
     async def _align_tool(self, cmd: Command, reply: Reply) -> None:
         """AlignTool(i, j, k, alpha) or (i1, j1, k1, i2, j2, k2, alpha, beta).
 
-        Turns the head to the indexed position (``_INDEX_STEP_DEG``) nearest to
-        the wanted probe direction; 1502 when that is more than ``alpha``
-        degrees off (``alpha`` 0: no check).  Answers the direction reached
-        (and the second vector as given) as a bare vector list.
+        Turns the head to the indexed position nearest to the wanted probe
+        direction (the model's); 1502 when that is more than ``alpha`` degrees
+        off (``alpha`` 0: no check).  Answers the direction reached (and the
+        second vector as given) as a bare vector list.
         """
         self._need_homed(cmd)
         self.user_enabled = False
-        try:
-            nums = [number_value(a) for a in cmd.args]
-        except ValueError:
-            raise cmd_error(509, cmd) from None
-        if len(nums) not in (4, 8):
-            raise cmd_error(502, cmd)
-        v1 = unit_vector(np.array(nums[:3]))
-        v2 = unit_vector(np.array(nums[3:6])) if len(nums) == 8 else None
-        if v1 is None or (len(nums) == 8 and v2 is None):
-            raise cmd_error(1010, cmd)
-        for vec in (nums[:3], nums[3:6] if len(nums) == 8 else None):
-            if vec is not None and abs(math.sqrt(sum(x * x for x in vec)) - 1.0) > 1e-6:
-                raise cmd_error(502, cmd)  # NIST: the vectors must be unit vectors
-        alpha = nums[3] if len(nums) == 4 else nums[6]
-        u = self.dir_to_machine(v1)
-        a_deg = math.degrees(math.atan2(math.hypot(u[0], u[1]), u[2]))
-        # below 1e-6 deg the stylus is vertical and B is rounding noise: keep it
-        b_deg = math.degrees(math.atan2(u[0], -u[1])) if a_deg > 1e-6 else self.angles_deg[1]
-        a_deg = min(max(round(a_deg / _INDEX_STEP_DEG) * _INDEX_STEP_DEG, _A_RANGE_DEG[0]),
-                    _A_RANGE_DEG[1])
-        b_deg = round(b_deg / _INDEX_STEP_DEG) * _INDEX_STEP_DEG
-        if b_deg > 180.0:
-            b_deg -= 360.0
-        reached = head_direction((a_deg, b_deg))
-        off = math.degrees(vector_angle(reached, u))
-        if alpha > 0 and off > alpha:
-            raise cmd_error(1502, cmd)
-        new_ang = np.array([a_deg, b_deg, self.angles_deg[2]])
-        tip, ang = self.state()
-        pivot = tip + self._probe_length() * head_direction(ang[:2])
-        self._check_travel(pivot - self._probe_length() * reached, new_ang, cmd)
-        await self.rotate_to(new_ang, cmd)
+        p = self._plan(cmd)
+        await self.run_steps(p, cmd)
+        reached = head_direction(p.after.head_deg)
         out = [float(x) for x in self.dir_from_machine(reached)]
-        if v2 is not None:
-            out += [float(x) for x in v2]
+        nums = [number_value(a) for a in cmd.args]
+        if len(nums) == 8:
+            v2 = np.array(nums[3:6])
+            out += [float(x) for x in v2 / float(np.linalg.norm(v2))]
         reply.data(Name("", tuple(Number(x) for x in out)))
-

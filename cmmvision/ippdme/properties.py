@@ -16,15 +16,16 @@ from __future__ import annotations
 import numpy as np
 
 from cmmvision.ippdme.cmm_state import cmd_error, number_value
-from cmmvision.ippdme.contact import ContactChecks
+from cmmvision.ippdme.moves import MoveCommands
 from cmmvision.ippdme.protocol import Arg, Command, Name, Number, String, enum, prop
 from cmmvision.ippdme.server import Reply
 from cmmvision.ippdme.tools import PARAM_SUFFIXES, ToolState
+from cmmvision.motion import Plan, Rotation
 
 __all__ = ["ToolCommands"]
 
 
-class ToolCommands(ContactChecks):
+class ToolCommands(MoveCommands):
     """Tool selection and tool properties (a mixin)."""
 
     # ----------------------------------------------------------- tools
@@ -47,8 +48,8 @@ class ToolCommands(ContactChecks):
     def _find_tool(self, cmd: Command, reply: Reply) -> None:
         self.found_tool = self._tool_arg(cmd)
 
-    def _set_tool(self, cmd: Command, reply: Reply) -> None:
-        self._mount(self._tool_arg(cmd))
+    async def _set_tool(self, cmd: Command, reply: Reply) -> None:
+        await self._tool_change(cmd)
 
     def _get_change_tool_action(self, cmd: Command, reply: Reply) -> None:
         """GetChangeToolAction(name): always ``Switch`` at the current position."""
@@ -56,9 +57,21 @@ class ToolCommands(ContactChecks):
         p = self.values(("X", "Y", "Z"))
         reply.data(prop("ChangeToolAction", enum("Switch"), *p))
 
-    def _change_tool(self, cmd: Command, reply: Reply) -> None:
-        # a "Switch" change: no motion; the tip moves to the new tool's point
-        self._mount(self._tool_arg(cmd))
+    async def _change_tool(self, cmd: Command, reply: Reply) -> None:
+        await self._tool_change(cmd)
+
+    async def _tool_change(self, cmd: Command) -> None:
+        """A ``Switch`` change (the model's): no motion, the tip moves to the new tool's
+        point about the fixed pivot; a tool whose name carries head angles
+        (``"T1_A90B0"``) is then turned to them."""
+        tool = self._tool_arg(cmd)
+        if self.moving:
+            raise cmd_error(508, cmd.name)
+        p = self._plan(cmd)
+        self._mount(tool)
+        turns = tuple(s for s in p.steps if isinstance(s, Rotation))
+        if turns:
+            await self.run_steps(Plan(p.command, turns, p.after), cmd)
 
     def _mount(self, tool: ToolState) -> None:
         """Mount ``tool`` at the current pivot (its parameters back to their defaults)."""

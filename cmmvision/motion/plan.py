@@ -596,8 +596,6 @@ def _tool(state: MachineState, cmd: Command, tools: Mapping[str, ProbeSpec] | No
     if not isinstance(a, String):
         raise _stop(cmd, f"{cmd.name} needs one tool name", 509)
     name = a.value
-    if name in ("BaseTool", "UnDefTool"):
-        raise _stop(cmd, f"{cmd.name}({name!r}): not a tool that can be mounted", 1502)
     if tools is None:
         new_probe = state.probe  # one geometry for every tool
     else:
