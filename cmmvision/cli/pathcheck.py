@@ -28,7 +28,9 @@ Prints a table of the moves and a summary line; --json prints the report
 instead: one JSON line per moving command, then a summary line (the same
 lines --out writes).
 
-""" + exit_codes("every move is clear or warn", "a move is a predicted collision")
+""" + exit_codes("every move is clear or warn",
+                "a move is a predicted collision, or a command whose path cannot be "
+                "predicted (unpredictable: the guard refuses it)")
 
 
 @click.command("check-path", epilog=CHECK_PATH_EPILOG)
@@ -55,7 +57,7 @@ def check_path(console: Console, scene: Path, program: Path, start: str, out: Pa
     steps = read_program(program)
     lines = program.read_text(encoding="ascii").splitlines()
     engine = Engine(World.from_scene(sc))
-    report = check_program(engine, steps, start_mm, lines=lines, source=str(program),
+    report = check_program(engine, steps, start_mm, lines=lines, source=str(program), scene=sc,
                            progress=lambda s: console.progress(s, total=len(s),
                                                                desc="check-path"))
     for note in report.notes:
@@ -78,7 +80,9 @@ def check_path(console: Console, scene: Path, program: Path, start: str, out: Pa
         with Recorder("cmmvision-check-path", rerun) as rec:
             log_report(rec, engine, report)
     s = report.summary()
-    text = f"{s['moves']} moves: {s['clear']} clear, {s['warn']} warn, {s['collision']} collision"
+    unpredictable = f", {s['unpredictable']} unpredictable" if "unpredictable" in s else ""
+    text = (f"{s['moves']} moves: {s['clear']} clear, {s['warn']} warn, "
+            f"{s['collision']} collision{unpredictable}")
     if console.as_json:
         console.info(text)
     else:

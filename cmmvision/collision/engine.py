@@ -1923,11 +1923,21 @@ def _norm(v: np.ndarray) -> float:
     return math.hypot(float(v[0]), float(v[1]), float(v[2]))
 
 
+#: Coordinates beyond this (mm) are absurd: the engine raises instead of answering (fcl
+#: loses all precision there and would call a move through a part clear).
+ABSURD_MM = 1e7
+
+
 def _point(value: Any, name: str) -> np.ndarray:
     if type(value) is np.ndarray and value.shape == (3,) and value.dtype == np.float64:
-        if all(map(math.isfinite, value.tolist())):
+        x, y, z = value.tolist()
+        if -ABSURD_MM <= x <= ABSURD_MM and -ABSURD_MM <= y <= ABSURD_MM and \
+                -ABSURD_MM <= z <= ABSURD_MM:
             return value
     arr = np.asarray(value, dtype=np.float64).reshape(-1)
     if arr.shape != (3,) or not all(map(math.isfinite, arr.tolist())):
         raise ValueError(f"{name} must be 3 finite numbers, got {value!r}")
+    if not all(abs(v) <= ABSURD_MM for v in arr.tolist()):
+        raise ValueError(f"{name} must be within {ABSURD_MM:g} mm of the origin, got "
+                         f"{value!r}")
     return arr

@@ -26,7 +26,8 @@ from cmmvision.exceptions import InputError
 from cmmvision.fileio import read_toml
 from cmmvision.frames import RigidTransform
 
-SCENE_KEYS = {"units", "description", "machine", "probe", "safety", "tracking", "object"}
+SCENE_KEYS = {"units", "description", "machine", "probe", "safety", "tracking", "object", "tool"}
+MACHINE_KEYS = {"file", "travel_mm", "home_mm", "head_index_deg"}
 OBJECT_KEYS = {"name", "mesh", "box_mm", "cylinder_mm", "sphere_mm", "translation_mm",
                "euler_xyz_deg", "marker"}
 SHAPE_KEYS = ("mesh", "box_mm", "cylinder_mm", "sphere_mm")
@@ -129,6 +130,16 @@ class Scene:
     tracking: Tracking = field(default_factory=Tracking)
     machine: MachineModel | None = None
     table_z_mm: float = 0.0
+    #: ``[machine] travel_mm``: tip-centre limits per axis (a scene without a machine
+    #: file), shape (3, 2), or None.
+    travel_mm: np.ndarray | None = None
+    #: ``[machine] home_mm``: the head pivot at Home (overrides the machine file's).
+    home_mm: np.ndarray | None = None
+    #: ``[machine] head_index_deg``: the head reaches multiples of this (0: any angle).
+    head_index_deg: float = 7.5
+    #: ``[[tool]]``: named tools the CMM may mount, in file order (empty: the
+    #: ``[probe]`` stands for every tool).
+    tools: tuple[tuple[str, ProbeSpec], ...] = ()
 
     def object(self, name: str) -> SceneObject:
         """The object called ``name`` (KeyError if none)."""
@@ -242,24 +253,25 @@ def primitive_mesh(kind: str, params: tuple[float, ...]) -> trimesh.Trimesh:
     raise ValueError(f"unknown primitive {kind!r}")
 
 
-def _probe(table: Any, file: Path) -> ProbeSpec:
-    """``[probe]``, optionally based on a probe file (``file = "../models/probes/x.toml"``,
-    an optional key: the probe file's keys, overridden by the scene's)."""
+def _probe(table: Any, file: Path, where: str = "[probe]") -> ProbeSpec:
+    """``[probe]`` (or a ``[[tool]]``), optionally based on a probe file (``file =
+    "../models/probes/x.toml"``, an optional key: the probe file's keys, overridden by
+    the scene's)."""
     if not isinstance(table, Mapping):
-        raise InputError("not a table", file=file, where="[probe]", expected="a TOML table")
+        raise InputError("not a table", file=file, where=where, expected="a TOML table")
     if "file" not in table:
-        return probe_from_table(table, file=file)
+        return probe_from_table(table, file=file, where=where)
     ref = table["file"]
     if not isinstance(ref, str):
-        raise InputError(f"bad value {ref!r}", file=file, where="[probe].file",
+        raise InputError(f"bad value {ref!r}", file=file, where=f"{where}.file",
                          expected="a path to a probe TOML file")
     ppath = (file.parent / ref).resolve()
     if not ppath.is_file():
-        raise InputError(f"probe file not found: {ppath}", file=file, where="[probe].file")
+        raise InputError(f"probe file not found: {ppath}", file=file, where=f"{where}.file")
     base = read_toml(ppath, expected="a probe TOML file")
     probe_from_table(base, file=ppath, where="probe")
     merged = {**base, **{k: v for k, v in table.items() if k != "file"}}
-    return probe_from_table(merged, file=file)
+    return probe_from_table(merged, file=file, where=where)
 
 
 def _marker(table: Any, file: Path, where: str) -> Marker:
@@ -365,17 +377,47 @@ def scene_from_dict(data: Mapping[str, Any], *, file: Path) -> Scene:
     if units != "mm":
         raise InputError(f"bad value {units!r}", file=file, where="units", expected='"mm"')
     machine = None
+    travel = home = None
+    head_index = 7.5
     if "machine" in data:
-        _check_keys(data["machine"], {"file"}, file, "[machine]")
-        mfile = data["machine"].get("file")
-        if not isinstance(mfile, str):
-            raise InputError("missing or bad key", file=file, where="[machine].file",
-                             expected="a path to a machine TOML file")
-        mpath = (file.parent / mfile).resolve()
-        if not mpath.is_file():
-            raise InputError(f"machine file not found: {mpath}", file=file,
-                             where="[machine].file")
-        machine = load_machine(mpath)
+        mt = data["machine"]
+        _check_keys(mt, MACHINE_KEYS, file, "[machine]")
+        if "file" in mt:
+            mfile = mt["file"]
+            if not isinstance(mfile, str):
+                raise InputError("bad key", file=file, where="[machine].file",
+                                 expected="a path to a machine TOML file")
+            mpath = (file.parent / mfile).resolve()
+            if not mpath.is_file():
+                raise InputError(f"machine file not found: {mpath}", file=file,
+                                 where="[machine].file")
+            machine = load_machine(mpath)
+        if "travel_mm" in mt:
+            if machine is not None:
+                raise InputError("travel_mm with a machine file", file=file,
+                                 where="[machine].travel_mm",
+                                 expected="travel_mm only without [machine].file (the "
+                                          "machine file's travel_mm bounds the head pivot)")
+            raw = mt["travel_mm"]
+            rows = raw if isinstance(raw, list) and len(raw) == 3 else None
+            if rows is None:
+                raise InputError(f"bad value {raw!r}", file=file, where="[machine].travel_mm",
+                                 expected="[[xmin, xmax], [ymin, ymax], [zmin, zmax]] in mm")
+            travel = np.array([_vector(r, 2, file, "[machine].travel_mm",
+                                       "[[xmin, xmax], [ymin, ymax], [zmin, zmax]] in mm")
+                               for r in rows])
+            if not np.all(travel[:, 0] < travel[:, 1]):
+                raise InputError(f"bad value {raw!r}", file=file, where="[machine].travel_mm",
+                                 expected="min < max on every axis")
+        if "home_mm" in mt:
+            home = _vector(mt["home_mm"], 3, file, "[machine].home_mm", "[x, y, z] in mm")
+        if "head_index_deg" in mt:
+            head_index = _number(mt["head_index_deg"], file, "[machine].head_index_deg",
+                                 "an angle step in degrees (0: any angle)")
+            if not 0.0 <= head_index <= 90.0:
+                raise InputError(f"bad value {head_index!r}", file=file,
+                                 where="[machine].head_index_deg",
+                                 expected="0 <= head_index_deg <= 90")
     probe = _probe(data.get("probe", {}), file)
     safety_t = data.get("safety", {})
     _check_keys(safety_t, {"clearance_mm", "stop_mm"}, file, "[safety]")
@@ -405,6 +447,29 @@ def scene_from_dict(data: Mapping[str, Any], *, file: Path) -> Scene:
                              where=f"object[{i}].name", expected="unique names")
         seen.add(obj.name)
         objects.append(obj)
+    tools = _tools(data.get("tool", []), file)
     table_z = machine.table_z_mm if machine is not None else 0.0
     return Scene(file, tuple(objects), probe, Safety(clearance, stop), tracking, machine,
-                 table_z)
+                 table_z, travel, home, head_index, tools)
+
+
+def _tools(raw: Any, file: Path) -> tuple[tuple[str, ProbeSpec], ...]:
+    """``[[tool]]``: ``name`` and ``file =`` a probe TOML or the [probe] keys inline."""
+    if not isinstance(raw, list):
+        raise InputError("not an array of tables", file=file, where="tool",
+                         expected="[[tool]] tables")
+    out: list[tuple[str, ProbeSpec]] = []
+    for i, table in enumerate(raw):
+        where = f"tool[{i}]"
+        if not isinstance(table, Mapping):
+            raise InputError("not a table", file=file, where=where, expected="a TOML table")
+        name = table.get("name")
+        if not isinstance(name, str) or not name or any(name == n for n, _ in out):
+            raise InputError(f"bad or duplicate name {name!r}", file=file,
+                             where=f"{where}.name", expected="a unique non-empty string")
+        if name in ("BaseTool", "UnDefTool", "NoTool", "RefTool"):
+            raise InputError(f"tool name {name!r} is reserved", file=file,
+                             where=f"{where}.name", expected="a name of your own")
+        rest = {k: v for k, v in table.items() if k != "name"}
+        out.append((name, _probe(rest, file, f"tool {name!r}")))
+    return tuple(out)

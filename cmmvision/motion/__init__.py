@@ -33,11 +33,15 @@ from cmmvision.motion.state import (
     MoveSpeed,
     ProbingPar,
     Travel,
+    scene_limits,
+    scene_state,
+    scene_tools,
     tools_table,
 )
 
 __all__ = ["MachineState", "CsyTransform", "Head", "Travel", "ProbingPar", "MoveSpeed",
-           "NO_PROBE", "DEFAULT_PTMEAS", "DEFAULT_GOTO", "tools_table", "plan", "Plan",
+           "NO_PROBE", "DEFAULT_PTMEAS", "DEFAULT_GOTO", "tools_table", "scene_limits",
+           "scene_tools", "scene_state", "plan", "Plan",
            "Unpredictable", "Segment", "Rotation", "Probing", "ScanPath", "head_direction",
            "head_angles_from_vector", "tool_angles", "MAX_COORD_MM", "MIN_NORM",
            "CODE_UNPREDICTABLE"]

@@ -35,6 +35,7 @@ import numpy as np
 from cmmvision.collision.probe import ProbeSpec, head_direction
 
 __all__ = ["CsyTransform", "ProbingPar", "MoveSpeed", "Travel", "Head", "MachineState",
+           "scene_limits", "scene_tools", "scene_state", "tools_table",
            "MACHINE_CSY", "SELECTABLE_CSY", "DEFINABLE_CSY", "NO_PROBE",
            "DEFAULT_PTMEAS", "DEFAULT_GOTO"]
 
@@ -435,3 +436,53 @@ def tools_table(tools: Mapping[str, ProbeSpec | None] | None) -> dict[str, Probe
     if first is not None:
         out.setdefault("RefTool", first)
     return out
+
+
+def scene_limits(scene: Any) -> tuple[Travel | None, tuple[float, float, float] | None, Head]:
+    """The travel, home pivot and head of a :class:`~cmmvision.collision.scene.Scene`.
+
+    The machine file's ``travel_mm`` bounds the head pivot; a scene's own
+    ``[machine] travel_mm`` the tip centre (FORMATS.md section 4); the scene's
+    ``home_mm`` overrides the machine file's.
+    """
+    machine = getattr(scene, "machine", None)
+    travel = None
+    if machine is not None:
+        travel = Travel.from_array(machine.travel_mm, "pivot")
+    elif getattr(scene, "travel_mm", None) is not None:
+        travel = Travel.from_array(scene.travel_mm, "tip")
+    home_raw = getattr(scene, "home_mm", None)
+    if home_raw is None and machine is not None:
+        home_raw = machine.home_mm
+    home = None if home_raw is None else _finite3(home_raw, "home_mm")
+    return travel, home, Head(float(getattr(scene, "head_index_deg", 7.5)))
+
+
+def scene_tools(scene: Any, extra: Mapping[str, ProbeSpec | None] | None = None,
+                start_tool: str | None = None) -> dict[str, ProbeSpec]:
+    """The geometry of every tool that may be mounted: the scene's ``[[tool]]`` tables and
+    ``extra`` (``--tool``), ``NoTool`` (a stub), ``RefTool`` (the first), and the tool
+    mounted at the start (``start_tool``, when named): the scene's ``[probe]`` unless
+    declared.  A tool not in it has no known geometry: moving with it is refused."""
+    named: dict[str, ProbeSpec | None] = dict(getattr(scene, "tools", ()) or ())
+    if extra:
+        named.update(extra)
+    table = tools_table(named) or {}
+    table.setdefault("NoTool", NO_PROBE)
+    if start_tool is not None and start_tool not in table:
+        table[start_tool] = scene.probe
+    return table
+
+
+def scene_state(scene: Any, tip_mm: Sequence[float] | None = None, *,
+                tool: str | None = None, **changes: Any) -> MachineState:
+    """A :class:`MachineState` of a scene's machine: its travel, home, head, the
+    ``[probe]`` mounted at its ``head_angles_deg`` (as ``tool``), in ``MachineCsy``."""
+    travel, home, head = scene_limits(scene)
+    probe = scene.probe
+    base: dict[str, Any] = dict(
+        tip_mm=None if tip_mm is None else _finite3(tip_mm, "tip_mm"),
+        head_deg=tuple(probe.head_angles_deg), head=head, tool=tool, probe=probe,
+        csy=MACHINE_CSY, travel=travel, home_pivot_mm=home)
+    base.update(changes)
+    return MachineState(**base)

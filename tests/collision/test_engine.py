@@ -191,3 +191,17 @@ def test_rotation_check_cannot_miss_a_thin_obstacle():
     assert r.contact is not None
     assert r.status == "collision" and r.contact.object == "sheet"
     np.testing.assert_allclose(r.end_mm, [110.0, 0.0, 110.0], atol=1e-9)
+
+
+@pytest.mark.parametrize("bad", [1e200, -1e300, 1.1e7, float("nan"), float("inf")])
+def test_engine_raises_on_non_finite_or_absurd_input_instead_of_answering(bad):
+    # a move from far away straight through the part was answered "clear" from 1e200 up
+    eng = Engine(_world())
+    with pytest.raises(ValueError, match="start_mm"):
+        eng.check_move([bad, 0.0, 50.0], [0.0, 0.0, 50.0])
+    with pytest.raises(ValueError, match="tip_mm"):
+        eng.clearance([0.0, bad, 50.0])
+    with pytest.raises(ValueError, match="surface_mm"):
+        eng.check_ptmeas([0.0, 0.0, 200.0], [0.0, 0.0, bad], [0.0, 0.0, 1.0])
+    # 1e6 mm is still answered (the motion model's own bound for absurd targets)
+    assert eng.check_move([1e6, 0.0, 50.0], [1e6, 10.0, 50.0]).status == "clear"

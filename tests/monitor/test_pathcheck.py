@@ -181,5 +181,60 @@ def test_check_program_travel_limits_and_home_without_machine(tmp_path):
                     'translation_mm = [0.0, 0.0, 5.0]\n')
     e2 = Engine(World.from_scene(load_scene(bare)))
     r2 = check_program(e2, parse_program("Home()\nGoTo(Z(5000))\n"), [0.0, 0.0, 100.0])
-    assert len(r2.moves) == 1 and r2.moves[0].status == "clear"
-    assert r2.notes and "Home() without a machine model" in r2.notes[0]
+    # no home position known: Home is unpredictable (the guard refuses it, 8006); no travel
+    home, far = r2.moves
+    assert home.status == "unpredictable" and home.extra["code"] == 8006
+    assert far.status == "clear" and r2.exit_code == 1
+    # absurd coordinates are travel errors, answered at once (no hang)
+    r3 = check_program(e2, parse_program("GoTo(X(1E+300),Y(300),Z(50))\n"), [0.0, 0.0, 100.0])
+    assert r3.moves[0].status == "collision"
+    assert r3.moves[0].extra["reason"] == "outside the machine's travel"
+
+
+def test_check_path_reports_unpredictable_commands_and_exits_one(tmp_path, capsys):
+    prg = tmp_path / "p.prg"
+    prg.write_text("GoTo(X(100), Y(800), Z(300))\nAlignPart(1, 0, 0, 0, 0, 1, 0)\n"
+                   "XX.Spin(3)\nPtMeas(X(100), Y(800), Z(250), IJK(1E-12, 0, 0))\n"
+                   "GoTo(X(110), Y(800), Z(300))\n")
+    code = run(["-q", "check-path", str(DEMO / "scene.toml"), str(prg), "--start",
+                "100,800,200"])
+    assert code == 1
+    rows = _rows(capsys.readouterr().out)
+    assert [r.get("status") for r in rows[:-1]] == ["clear", "unpredictable", "unpredictable",
+                                                    "unpredictable", "clear"]
+    assert [r.get("code") for r in rows[1:4]] == [8004, 8004, 1010]
+    assert "AlignPart" in rows[1]["reason"] and rows[1]["to_mm"] is None
+    assert rows[-1] == {"summary": True, "moves": 5, "clear": 2, "warn": 0, "collision": 0,
+                        "unpredictable": 3}
+
+
+def test_check_program_scene_travel_and_declared_tools(tmp_path):
+    probe = tmp_path / "short.toml"
+    probe.write_text("tip_diameter_mm = 2.0\nstylus_length_mm = 20.0\n"
+                     "stylus_diameter_mm = 1.5\nbody_length_mm = 40.0\n"
+                     "body_diameter_mm = 20.0\n")
+    scene_file = tmp_path / "scene.toml"
+    scene_file.write_text(
+        "[machine]\ntravel_mm = [[-50, 750], [-50, 1050], [-700, 400]]\n"
+        "home_mm = [0.0, 0.0, 500.0]\nhead_index_deg = 15.0\n"
+        '[[tool]]\nname = "Short"\nfile = "short.toml"\n'
+        '[[tool]]\nname = "Inline"\ntip_diameter_mm = 3.0\nstylus_length_mm = 30.0\n'
+        '[[object]]\nname = "b"\nbox_mm = [10.0, 10.0, 10.0]\n'
+        "translation_mm = [0.0, 0.0, 5.0]\n")
+    scene = load_scene(scene_file)
+    assert [n for n, _ in scene.tools] == ["Short", "Inline"]
+    engine = Engine(World.from_scene(scene))
+    report = check_program(engine, parse_program(
+        'GoTo(Z(450))\nChangeTool("Short")\nGoTo(X(100))\nChangeTool("Other")\n'
+        "GoTo(Tool.A(20))\nHome()\n"), [0.0, 0.0, 300.0], scene=scene)
+    up, change, goto, other, turn, home = report.moves
+    assert up.status == "collision" and up.extra["reason"] == "outside the machine's travel"
+    assert change.status == "clear"  # mounted at the same pivot: a pose check
+    # the short tool's tip hangs 50 mm higher at the same pivot (110 - 60)
+    np.testing.assert_allclose(change.to_mm, [0.0, 0.0, 350.0])
+    assert goto.status == "clear"
+    assert other.status == "unpredictable" and "no known geometry" in other.extra["reason"]
+    assert turn.extra["head_angles_deg"] == [15.0, 0.0]  # 20 deg indexes to 15
+    a = np.radians(15.0)  # the tip below the home pivot at A = 15: u = (0, -sin A, cos A)
+    np.testing.assert_allclose(home.to_mm, [0.0, 60.0 * np.sin(a), 500.0 - 60.0 * np.cos(a)],
+                               atol=1e-9)
