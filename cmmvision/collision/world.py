@@ -106,6 +106,12 @@ class World:
         self.safety = safety or Safety()
         self.machine = machine
         self.table_z_mm = float(table_z_mm)
+        #: A scene's ``[machine] travel_mm`` (tip limits), ``home_mm`` and
+        #: ``head_index_deg``, and its ``[[tool]]`` tables (see :class:`Scene`).
+        self.travel_mm: np.ndarray | None = None
+        self.home_mm: np.ndarray | None = None
+        self.head_index_deg = 7.5
+        self.tools: tuple[tuple[str, ProbeSpec], ...] = ()
         for obj in objects:
             self._put(obj)
 
@@ -114,8 +120,14 @@ class World:
         """A world holding the scene's objects at their nominal poses."""
         objs = [WorldObject(o.name, o.kind, o.mesh, o.pose, o.params, "scene", o.marker,
                             _key(o.kind, o.mesh, o.params)) for o in scene.objects]
-        return cls(objs, probe=scene.probe, safety=scene.safety, machine=scene.machine,
-                   table_z_mm=scene.table_z_mm)
+        world = cls(objs, probe=scene.probe, safety=scene.safety, machine=scene.machine,
+                    table_z_mm=scene.table_z_mm)
+        # the scene's own machine limits and named tools, for the motion model
+        world.travel_mm = scene.travel_mm
+        world.home_mm = scene.home_mm
+        world.head_index_deg = scene.head_index_deg
+        world.tools = scene.tools
+        return world
 
     # ------------------------------------------------------------------ access
     @property

@@ -18,12 +18,23 @@ server).  It is a server to the one and a client to the other
   CenterPart, TiltPart, TiltCenterPart, the 2.x motion commands, and
   EnableUser by policy) are held until every earlier transaction still open
   at the CMM has completed (so the start position is the real one), then
-  planned (:func:`plan_motion`: GoTo a straight segment, after a head
-  rotation about the pivot when Tool.A/B change; PtMeas approach, search and
-  retract [S 6.3.2.13]; Home Z up first, then to the home point, as the
-  virtual CMM does) and checked with the :class:`~cmmvision.collision.engine.Engine`
-  in a worker thread, so ``AbortE`` is never delayed: it is forwarded the
-  moment it is read.
+  planned by the one motion model, :func:`cmmvision.motion.plan` (the path
+  check's and the virtual CMM's too: head rotations to the indexed angles
+  the head reaches, PtMeas approach, search to the end of the search
+  distance and retract, Home, tool changes with the new tool's geometry,
+  scans with their retract, all in the active coordinate system), and the
+  plan checked by :func:`cmmvision.monitor.plancheck.check_plan` in a worker
+  thread, so ``AbortE`` is never delayed: it is forwarded the moment it is
+  read.  ``SetTool`` is checked too (the new tool is at the pivot).
+* **Numbers and tools.**  What the model refuses is answered by the guard
+  itself and never forwarded: a non-finite or absurd number (0509), a
+  direction whose norm overflows (0509) or is below ``1e-9`` (1010), a target
+  outside the machine's travel (1008), head angles outside the head's range
+  (2505), an unreachable AlignTool (1502).  With named tools (the scene's
+  ``[[tool]]``, ``tools``) motion with a tool not among them is refused; without,
+  the scene's ``[probe]`` is the tool mounted at the session's start, and a
+  change to any other tool is refused.  An exception in a check is a refusal
+  (logged), so no command can wedge a session.
 * **Refusals.**  A refused command is not forwarded; it is answered with its
   own tag: ``&``, ``! Error(3, 80xx, "Name", "...")`` (the text names the
   probe part, the object and the clearance), ``%``, in transaction order.
@@ -71,7 +82,7 @@ from typing import IO, Any, Final
 import numpy as np
 
 from cmmvision.collision.engine import Engine
-from cmmvision.collision.probe import ProbeSpec, head_direction
+from cmmvision.collision.probe import ProbeSpec
 from cmmvision.collision.world import World
 from cmmvision.exceptions import ConnectionClosed
 from cmmvision.ippdme.errors import ERRORS
@@ -85,7 +96,6 @@ from cmmvision.ippdme.protocol import (
     MOVING_COMMANDS,
     Command,
     Error,
-    Number,
     ParseError,
     Response,
     String,
@@ -94,18 +104,23 @@ from cmmvision.ippdme.protocol import (
     parse_response,
 )
 from cmmvision.ippdme.transport import DEFAULT_PORT, FramingError, LineStream, open_connection
-from cmmvision.monitor.machine_state import MachineState, ProbingDistances, ptmeas_path
-from cmmvision.monitor.policy import (
-    RECOVERY_STEP_MM,
-    CommandedLegs,
-    Verdict,
-    decide,
-    recovery_verdict,
-    worst,
+from cmmvision.monitor.machine_state import MachineState
+from cmmvision.monitor.plancheck import check_plan
+from cmmvision.monitor.policy import RECOVERY_STEP_MM, CommandedLegs, Verdict, recovery_verdict
+from cmmvision.motion import (
+    NO_PROBE,
+    Head,
+    Plan,
+    Segment,
+    Unpredictable,
+    plan,
+    scene_limits,
+    tools_table,
 )
+from cmmvision.motion import MachineState as MotionState
 from cmmvision.viz.rerun_log import Recorder, color
 
-__all__ = ["GuardPolicy", "Guard", "GuardStats", "Decision", "Segment", "plan_motion",
+__all__ = ["GuardPolicy", "Guard", "GuardStats", "Decision", "Segment",
            "CODE_COLLISION", "CODE_UNKNOWN_POSITION", "CODE_STALE_WORLD", "CODE_UNCHECKABLE",
            "CODE_PROBING_UNKNOWN", "CODE_HOME_UNKNOWN", "CODE_UNKNOWN_COMMAND",
            "CODE_STATE_UNKNOWN", "GUARD_CODES"]
@@ -135,20 +150,14 @@ GUARD_CODES: Final = {
 #: Commands answered in error state (the others get 0514), as the server does.
 ERROR_STATE_ALLOWED: Final = frozenset({"GetErrStatusE", "GetXtdErrStatus", "ClearAllErrors",
                                         "EndSession", "StartSession", "AbortE"})
-#: Motion whose path the guard cannot predict: refused unless allowed by name.
+#: Motion whose path cannot be predicted (the motion model says so): refused unless
+#: allowed by name.
 UNPREDICTABLE: Final = frozenset({
     "ReQualify", "ScanOnCurve", "ScanInPlaneEndIsSphere", "ScanInPlaneEndIsPlane",
     "ScanInPlaneEndIsCyl", "ScanInCylEndIsSphere", "ScanInCylEndIsPlane", "AlignPart",
     "CenterPart", "TiltPart", "TiltCenterPart", "Step", "GoToOnCircle", "GoToOnSpiral",
     "PtMeasSelfCenter", "PtMeasSelfCenterLocked", "ScanOnHelix", "DataAcquire",
 })
-#: Largest chord error of the polyline that stands for a ScanOnCircle arc, mm.
-ARC_CHORD_MM: Final = 0.01
-#: The geometry of NoTool: a small stub at the head (as the virtual CMM has it).
-_NO_PROBE: Final = ProbeSpec(tip_diameter_mm=1.0, stylus_length_mm=0.5, stylus_diameter_mm=1.0,
-                             body_length_mm=0.0, body_diameter_mm=1.0, name="no-probe")
-#: Largest head-angle step between the clearance checks of a rotation, deg.
-ROTATION_STEP_DEG: Final = 1.0
 #: Lines a task handles in a row before it lets the others (the client reader) run.
 _YIELD_EVERY: Final = 16
 #: The tag and command name of a line (read without parsing it: the flood path).
@@ -217,36 +226,6 @@ class GuardPolicy:
 
 
 @dataclass(frozen=True)
-class Segment:
-    """One straight piece of a planned motion, machine coordinates (mm)."""
-
-    start_mm: np.ndarray
-    end_mm: np.ndarray
-    head_angles_deg: tuple[float, float]
-    label: str
-    skip_tip: bool = False
-
-
-@dataclass(frozen=True)
-class Rotation:
-    """A head rotation about a fixed pivot from ``start_deg`` to ``end_deg`` (A, B)."""
-
-    pivot_mm: np.ndarray
-    start_deg: tuple[float, float]
-    end_deg: tuple[float, float]
-    label: str = "head rotation"
-
-
-@dataclass(frozen=True)
-class Plan:
-    """The motion of one command: rotations and segments in order, and where it ends."""
-
-    steps: tuple[Segment | Rotation, ...]
-    end_mm: np.ndarray | None
-    end_angles_deg: tuple[float, float]
-
-
-@dataclass(frozen=True)
 class Decision:
     """The guard's verdict on one command.
 
@@ -302,185 +281,16 @@ def _server_refuses(reason: str) -> Decision:
     return Decision(True, "passed", reason)
 
 
-def _mirror(code: int, name: str) -> Decision:
-    """Answered as the server would (it refuses without moving)."""
+def _mirror(code: int, name: str, *, reason: str | None = None) -> Decision:
+    """Answered as the server would (it refuses without moving); with a ``reason``: a
+    command the motion model refuses with that server's code (a bad number, a zero
+    direction, a target outside the travel ...), status ``refused``."""
     err = ERRORS[code]
+    if reason is not None:
+        return Decision(False, "refused", f"{reason} (answered {code:04d} {err[1]})", code,
+                        err[0], mirror=True)
     return Decision(False, "mirrored", f"answered as the CMM would: {code:04d} {err[1]}",
                     code, err[0], mirror=True)
-
-
-class _NeedData(Exception):
-    """Planning needs state the guard does not have (``what``: position, probing)."""
-
-    def __init__(self, what: str, reason: str) -> None:
-        self.what = what
-        self.reason = reason
-        super().__init__(reason)
-
-
-def _item(cmd: Command, path: str) -> float | None:
-    a = cmd.arg(path)
-    if a is None:
-        return None
-    try:
-        return a.value()
-    except ValueError:
-        return None
-
-
-def plan_motion(cmd: Command, state: MachineState, *, probe_length_mm: float,
-                tip_radius_mm: float, home_pivot_mm: np.ndarray | None) -> Plan:
-    """The predicted motion of a checkable command, in machine coordinates.
-
-    Parameters
-    ----------
-    cmd : Command
-        ``GoTo``, ``PtMeas``, ``Home`` or ``AlignTool``.
-    state : MachineState
-        Position, active coordinate system, head angles, probing distances.
-    probe_length_mm : float
-        Tip centre to head pivot (head rotations turn the probe about the pivot).
-    tip_radius_mm : float
-    home_pivot_mm : ndarray, shape (3,), optional
-        Head pivot at Home.
-
-    Raises
-    ------
-    _NeedData
-        When the position, the probing distances or the home position is unknown.
-    ValueError
-        For a command that is not planned here or malformed values.
-    """
-    start = state.position_mm
-    if start is None:
-        raise _NeedData("position", state.unknown_reason or "position unknown")
-    ab0 = state.head_angles_deg
-    name = cmd.name
-    if name == "GoTo":
-        target, ab1 = state.goto_target(cmd)
-        assert target is not None
-        steps: list[Segment | Rotation] = []
-        cur = start
-        if ab1 != ab0:
-            pivot = start + probe_length_mm * head_direction(ab0)
-            steps.append(Rotation(pivot, ab0, ab1))
-            cur = pivot - probe_length_mm * head_direction(ab1)
-        if not np.allclose(cur, target, atol=1e-9):
-            steps.append(Segment(cur, target, ab1, "GoTo"))
-        return Plan(tuple(steps), target, ab1)
-    if name == "PtMeas":
-        point, ijk = state.ptmeas_point(cmd)
-        assert point is not None
-        if not state.probing.known:
-            raise _NeedData("probing", "the active tool's probing distances are unknown")
-        path = ptmeas_path(start, point, ijk, state.probing, tip_radius_mm)
-        d = state.probing
-        assert d.retract_mm is not None
-        # the tip may touch during the search (that is the measurement); only it
-        steps = [Segment(start, path.approach_mm, ab0, "PtMeas approach"),
-                 Segment(path.approach_mm, path.contact_mm, ab0, "PtMeas search",
-                         skip_tip=True)]
-        back = path.retract_mm
-        steps.append(Segment(path.contact_mm, back, ab0, "PtMeas retract", skip_tip=True))
-        return Plan(tuple(steps), back, ab0)
-    if name == "Home":
-        if home_pivot_mm is None:
-            raise _NeedData("home", "the home position is not known (no machine model "
-                                    "in the scene and no home given)")
-        home_tip = np.asarray(home_pivot_mm, dtype=np.float64) - probe_length_mm * \
-            head_direction(ab0)
-        up = np.array([start[0], start[1], max(start[2], home_tip[2])])
-        steps = []
-        if not np.allclose(up, start):
-            steps.append(Segment(start, up, ab0, "Home: Z up"))
-        if not np.allclose(up, home_tip):
-            steps.append(Segment(up, home_tip, ab0, "Home: to the home point"))
-        return Plan(tuple(steps), home_tip, ab0)
-    if name == "AlignTool":
-        nums = [a.value for a in cmd.args if isinstance(a, Number)]
-        if len(nums) not in (4, 8):
-            raise ValueError("AlignTool needs 4 or 8 numbers")
-        from cmmvision.monitor.machine_state import head_angles_from_vector
-
-        u = state.transform().direction_to_machine(np.array(nums[:3]))
-        ab1 = head_angles_from_vector(u)
-        pivot = start + probe_length_mm * head_direction(ab0)
-        end = pivot - probe_length_mm * head_direction(ab1)
-        return Plan((Rotation(pivot, ab0, ab1),), end, ab1)
-    if name in ("ScanOnLine", "ScanOnCircle"):
-        return _plan_scan(cmd, state, start, ab0, tip_radius_mm)
-    raise ValueError(f"{name} is not planned by the guard")
-
-
-def _plan_scan(cmd: Command, state: MachineState, start: np.ndarray,
-               ab: tuple[float, float], r: float) -> Plan:
-    """ScanOnLine / ScanOnCircle [S 11.2.2, 11.2.4]: an implicit PtMeas at the start
-    point (retract 0), then the tip centre follows the nominal contour at the tip
-    radius off the surface (the tip touches: only the other parts are checked).
-
-    The retract at the end uses ``ScanPar`` values the guard does not follow; the
-    position is unknown after a scan until fresh data arrives.
-    """
-    nums = [a.value for a in cmd.args if isinstance(a, Number)]
-    if not state.probing.known:
-        raise _NeedData("probing", "the active tool's probing distances are unknown")
-    tf = state.transform()
-    if cmd.name == "ScanOnLine":
-        if len(nums) != 10:
-            raise ValueError("ScanOnLine needs 10 numbers")
-        s_pt = tf.to_machine(nums[0:3])
-        e_pt = tf.to_machine(nums[3:6])
-        n = tf.direction_to_machine(nums[6:9])
-        if float(np.linalg.norm(n)) < 1e-12:
-            raise ValueError("the approach direction has no norm")
-        n = n / float(np.linalg.norm(n))
-        d = ProbingDistances(state.probing.approach_mm, state.probing.search_mm, 0.0)
-        path = ptmeas_path(start, s_pt, n, d, r)
-        steps: list[Segment | Rotation] = [
-            Segment(start, path.approach_mm, ab, "ScanOnLine approach"),
-            Segment(path.approach_mm, path.contact_mm, ab, "ScanOnLine search", skip_tip=True),
-            Segment(path.contact_mm, e_pt + r * n, ab, "ScanOnLine scan", skip_tip=True)]
-        return Plan(tuple(steps), e_pt + r * n, ab)
-    if len(nums) != 12:
-        raise ValueError("ScanOnCircle needs 12 numbers")
-    c_pt = tf.to_machine(nums[0:3])
-    s_pt = tf.to_machine(nums[3:6])
-    axis = tf.direction_to_machine(nums[6:9])
-    delta, sfa = float(nums[9]), float(nums[10]) % 360.0
-    if float(np.linalg.norm(axis)) < 1e-12:
-        raise ValueError("the approach direction has no norm")
-    axis = axis / float(np.linalg.norm(axis))
-    radial = s_pt - c_pt
-    radial = radial - (radial @ axis) * axis
-    rad = float(np.linalg.norm(radial))
-    if rad < 1e-9:
-        raise ValueError("ScanOnCircle: the start point is on the axis")
-    u = radial / rad
-    if abs(sfa - 0.0) < 1e-9:
-        n, off = u, r            # outer cylinder: the tip is outside
-    elif abs(sfa - 180.0) < 1e-9:
-        n, off = -u, -r          # inner cylinder (a bore): the tip is inside
-    else:
-        n, off = axis if sfa < 180.0 else -axis, 0.0  # a plane: the tip above it
-    d = ProbingDistances(state.probing.approach_mm, state.probing.search_mm, 0.0)
-    path = ptmeas_path(start, s_pt, n, d, r)
-    steps = [Segment(start, path.approach_mm, ab, "ScanOnCircle approach"),
-             Segment(path.approach_mm, path.contact_mm, ab, "ScanOnCircle search",
-                     skip_tip=True)]
-    arc_r = rad + off
-    lift = (path.contact_mm - s_pt) @ axis * axis  # plane scans: the tip radius above
-    v = np.cross(axis, u)
-    span = math.radians(delta)
-    max_step = 2.0 * math.acos(max(-1.0, 1.0 - ARC_CHORD_MM / max(arc_r, 1e-9)))
-    k = min(720, max(1, int(math.ceil(abs(span) / max(max_step, 1e-6)))))
-    prev = path.contact_mm
-    for i in range(1, k + 1):
-        t = span * i / k
-        p = c_pt + (s_pt - c_pt) @ axis * axis + lift + arc_r * (
-            math.cos(t) * u + math.sin(t) * v)
-        steps.append(Segment(prev, p, ab, "ScanOnCircle scan", skip_tip=True))
-        prev = p
-    return Plan(tuple(steps), prev, ab)
 
 
 # -------------------------------------------------------------------- stats
@@ -562,6 +372,9 @@ class _Session:
         self.held: _Held | None = None
         self.query: tuple[str, asyncio.Future[list[Response]], list[Response]] | None = None
         self.closed = False
+        #: The tool mounted when the session started (the scene's [probe] without named
+        #: tools); "" when a change passed before its name was known.
+        self.start_tool: str | None = None
         # forwarded moves still open at the CMM: tag -> their straight legs (ends, probing)
         self.commanded: dict[str, list[tuple[np.ndarray, bool]]] = {}
         #: whether this CMM reports Tool.A/B in Get (None: not tried yet)
@@ -831,7 +644,7 @@ class _Session:
             if self.cmm_lost is not None:
                 self.local(cmd.tag, Error.from_code(503, name))
                 continue
-            if name in MOVING_COMMANDS or name == "EnableUser":
+            if name in MOVING_COMMANDS or name in ("EnableUser", "SetTool"):
                 await self._move(cmd, line)
                 continue
             if name not in COMMANDS_14 and name not in guard.policy.allow:
@@ -855,14 +668,22 @@ class _Session:
             await self.idle.wait()  # the head of the queue: the start position is real
             if held.aborted:
                 return
-            decision = await guard._decide(self, cmd, line)
+            try:
+                decision = await guard._decide(self, cmd, line)
+            except Exception as exc:  # no command can wedge a session: fail closed
+                log.exception("guard: the check of %s failed", cmd.name)
+                decision = _refuse(CODE_UNCHECKABLE, f"{cmd.name} refused: the check failed "
+                                                     f"({type(exc).__name__}: {exc})")
             if held.aborted:
                 return
             self.held = None  # decided: from here on answered below, not by fail_pending
             guard._decided(self, cmd, decision)
             if decision.allowed:
                 target = decision.plan.end_mm if decision.plan is not None else None
-                angles = decision.plan.end_angles_deg if decision.plan is not None else None
+                angles = decision.plan.after.head_deg if decision.plan is not None else None
+                if cmd.name in ("ChangeTool", "SetTool") and self.start_tool is None:
+                    # a change before the start tool's name was known: no later name is it
+                    self.start_tool = self.state.tool or ""
                 legs = _legs(decision.plan)
                 if legs:
                     self.commanded[cmd.tag] = legs
@@ -979,8 +800,8 @@ def _legs(plan: Plan | None) -> list[tuple[np.ndarray, bool]]:
     """A plan's straight legs in order: (end point, whether the tip may touch)."""
     if plan is None:
         return []
-    return [(np.asarray(st.end_mm, dtype=np.float64), bool(st.skip_tip)) for st in plan.steps
-            if isinstance(st, Segment)]
+    return [(np.asarray(st.end_mm, dtype=np.float64), st.kind in ("search", "slide", "retract"))
+            for st in plan.steps if isinstance(st, Segment) and st.kind != "place"]
 
 
 def _short(text: str) -> str:
@@ -1048,7 +869,12 @@ class Guard:
                  tools: Mapping[str, ProbeSpec | None] | None = None,
                  max_pending: int = 64, max_backlog: int = 100_000,
                  max_unsent: int = 64 << 20) -> None:
-        self.tools = None if tools is None else dict(tools)
+        declared: dict[str, ProbeSpec | None] = dict(world.tools) if world is not None else {}
+        if tools is not None:
+            declared.update(tools)
+        #: Named tool geometries (scene ``[[tool]]`` and ``tools``), None without any.
+        self.tools = tools_table(declared) if declared else None
+        self._limits = scene_limits(world) if world is not None else (None, None, Head())
         self.world = world
         self.engine = engine if engine is not None or world is None else Engine(world)
         self.policy = policy or GuardPolicy()
@@ -1184,40 +1010,43 @@ class Guard:
         return MachineState(home_tip_mm=None, head_angles_deg=ab, probe_length_mm=length,
                             known=False)
 
-    def _home_pivot(self) -> np.ndarray | None:
-        if self.policy.home_pivot_mm is not None:
-            return np.asarray(self.policy.home_pivot_mm, dtype=np.float64)
-        if self.world is not None and self.world.machine is not None:
-            return np.asarray(self.world.machine.home_mm, dtype=np.float64)
-        return None
+    def _tool_table(self, s: _Session) -> dict[str, ProbeSpec]:
+        """The geometry of every tool that may be mounted now (see :meth:`_active_probe`)."""
+        if self.tools is not None:
+            return self.tools
+        table = {"NoTool": NO_PROBE, "BaseTool": NO_PROBE}
+        start = s.start_tool if s.start_tool is not None else s.state.tool
+        if self.world is not None:
+            table["RefTool"] = self.world.probe
+            if start:
+                table[start] = self.world.probe
+        return table
 
-    def _probe_dims(self, probe: ProbeSpec | None = None) -> tuple[float, float]:
-        probe = probe or (self.engine.probe if self.engine is not None else None)
-        if probe is None:
-            return 0.0, 0.0
-        return probe.total_length_mm, probe.tip_radius_mm
+    def _active_probe(self, s: _Session) -> ProbeSpec | None:
+        """The active tool's geometry, None when not known.
 
-    def _tool_probe(self, tool: str | None) -> ProbeSpec | None:
-        """The geometry of a tool from :attr:`tools` (None: not known)."""
-        if self.tools is None:
+        With named tools (the scene's ``[[tool]]``, ``--tool``) the active tool must
+        be one of them (its name known).  Without, the scene's ``[probe]`` is the tool
+        mounted when the session started, whatever its name; a change to another tool
+        leaves no known geometry (motion refused).
+        """
+        st = s.state
+        if s.start_tool is None and st.tool is not None:
+            s.start_tool = st.tool
+        if self.tools is not None:
+            return None if st.tool is None else self.tools.get(st.tool)
+        if s.start_tool is None or st.tool == s.start_tool:
             return self.world.probe if self.world is not None else None
-        if tool in self.tools:
-            return self.tools[tool] or _NO_PROBE
-        if tool == "NoTool":
-            return _NO_PROBE
-        if tool == "RefTool" and self.tools:
-            return next(p for p in self.tools.values() if p is not None)
-        return None
+        return self._tool_table(s).get(st.tool) if st.tool is not None else None
 
-    async def _active_probe(self, s: _Session) -> ProbeSpec | None:
-        """The active tool's geometry; asks the CMM for the tool's name when unknown."""
-        if s.state.tool is None and self.policy.query:
-            with contextlib.suppress(TimeoutError, ConnectionClosed):
-                was_error = s.state.server_error
-                lines = await s.ask(f"{self.policy.query_tag} GetProp(Tool.Name())")
-                if not was_error:
-                    await self._undo_query_error(s, lines)
-        return self._tool_probe(s.state.tool)
+    def _motion_state(self, s: _Session) -> MotionState:
+        """The frozen state the motion model plans from (the tracker's, and the scene's
+        travel, home and head)."""
+        travel, home, head = self._limits
+        if self.policy.home_pivot_mm is not None:
+            home = tuple(float(v) for v in self.policy.home_pivot_mm)  # type: ignore[assignment]
+        return s.state.motion_state(probe=self._active_probe(s), travel=travel,
+                                    home_pivot_mm=home, head=head)
 
     async def _wait_fresh(self, wait_s: float) -> str | None:
         """:meth:`_stale`, polled for up to ``wait_s`` until the world is fresh."""
@@ -1278,6 +1107,7 @@ class Guard:
         if stale is not None:
             return _refuse(CODE_STALE_WORLD, f"motion refused: {stale}")
         unknown = await self._sync(s) if st.missing() else None
+        self._active_probe(s)  # the first tool name seen is the session's start tool
         if unknown is not None:
             if st.server_error:
                 return _mirror(514, name)
@@ -1285,54 +1115,60 @@ class Guard:
                 return Decision(True, "passed", f"Home passed unchecked by policy: {unknown}")
             return _refuse(CODE_STATE_UNKNOWN, f"{name} refused: {unknown}; the guard checks "
                                                "no move before it knows them")
-        if name == "ChangeTool":
-            return await self._change_tool(s, cmd)
-        if name in UNPREDICTABLE or name not in ("GoTo", "PtMeas", "Home", "AlignTool",
-                                                 "ScanOnLine", "ScanOnCircle"):
-            return _refuse(CODE_UNCHECKABLE, f"{name} refused: its path cannot be predicted "
-                                             "by the guard (allow it by name to pass it "
-                                             "unchecked)")
-        probe = None  # without a tool table: the engine's own probe for every tool
-        if self.tools is not None:
-            probe = await self._active_probe(s)
-            if probe is None:
-                return _refuse(CODE_UNCHECKABLE, f"{name} refused: the geometry of the active "
-                                                 f"tool {st.tool or '(unknown)'} is not known")
-        length, radius = self._probe_dims(probe)
-        st.probe_length_mm = length
-        for _ in range(4):
-            try:
-                plan = plan_motion(cmd, st, probe_length_mm=length, tip_radius_mm=radius,
-                                   home_pivot_mm=self._home_pivot())
+        if name in ("ChangeTool", "SetTool") and policy.query:
+            if self.tools is None and s.start_tool is None and st.tool is None:
+                await self._fetch(s, "tool")  # which tool the [probe] stands for
+                self._active_probe(s)
+            passed = await self._change_tool(s, cmd)
+            if passed is not None:
+                return passed
+        # what the CMM checks before the arguments (its answer comes first): measuring
+        # with a tool that cannot measure, motion before Home
+        measures = name == "PtMeas" or (name.startswith("Scan") and not name.endswith("Hint"))
+        if measures and _cannot_measure(st.tool):
+            return _mirror(1503, name)
+        if st.homed is False and name in ("GoTo", "PtMeas", "AlignTool") or (
+                st.homed is False and measures):
+            return _mirror(508, name)
+        p: Plan | Unpredictable = Unpredictable(name, "not planned")
+        for _ in range(6):
+            p = plan(self._motion_state(s), cmd, tools=self._tool_table(s))
+            if p:
                 break
-            except _NeedData as need:
-                if need.what == "home":
-                    return _refuse(CODE_HOME_UNKNOWN, f"Home refused: {need.reason}")
-                if need.what == "probing" and _cannot_measure(st.tool):
-                    return _server_refuses(f"{name} with {st.tool}: the CMM cannot "
-                                           "measure with it and refuses without moving")
-                fetched = policy.query and await self._fetch(s, need.what)
-                if not fetched and st.server_error:
-                    return _mirror(514, name)
-                if not fetched and name == "Home" and need.what == "position" \
-                        and policy.home_unchecked:
-                    return Decision(True, "passed", "Home passed unchecked by policy: the "
-                                                    "position is unknown")
-                if not fetched:
-                    code = (CODE_PROBING_UNKNOWN if need.what == "probing"
-                            else CODE_UNKNOWN_POSITION)
-                    return _refuse(code, f"{name} refused: {need.reason}")
-            except ValueError as exc:
-                if "no norm" in str(exc):
-                    # a zero direction is refused by every server (1010), after its own
-                    # preconditions (homed, tool): pass it on for the CMM's own answer
-                    return _server_refuses(f"{name}: zero approach direction, the CMM "
-                                           "refuses it without moving (1010)")
-                return _refuse(CODE_UNCHECKABLE, f"{name} refused: {exc}")
-        else:  # pragma: no cover - every branch above returns or breaks
-            return _refuse(CODE_UNKNOWN_POSITION, f"{name} refused: state unknown")
+            assert isinstance(p, Unpredictable)
+            need = p.need
+            if need == "home":
+                return _refuse(CODE_HOME_UNKNOWN, f"Home refused: {p.reason}")
+            if need == "probing" and _cannot_measure(st.tool):
+                return _mirror(1503, name)  # the CMM refuses it without moving
+            if need is None:
+                if st.homed is None and policy.query and name != "Home" and \
+                        await self._fetch(s, "homed") and st.homed is False:
+                    return _mirror(508, name)  # before its arguments, the CMM says this
+                if p.code in ERRORS:  # what the CMM itself answers, without moving
+                    return _mirror(p.code, name, reason=p.reason)
+                return _refuse(p.code, f"{name} refused: {p.reason} (allow it by name to "
+                                       "pass it unchecked)" if p.code == CODE_UNCHECKABLE
+                               else f"{name} refused: {p.reason}")
+            fetched = policy.query and await self._fetch(s, need)
+            if fetched:
+                continue
+            if st.server_error:
+                return _mirror(514, name)
+            if name == "Home" and need == "position" and policy.home_unchecked:
+                return Decision(True, "passed", "Home passed unchecked by policy: the "
+                                                "position is unknown")
+            code = {"position": CODE_UNKNOWN_POSITION, "probing": CODE_PROBING_UNKNOWN}.get(
+                need, CODE_UNCHECKABLE)
+            return _refuse(code, f"{name} refused: {p.reason}")
+        if not p:
+            assert isinstance(p, Unpredictable)
+            return _refuse(CODE_UNCHECKABLE, f"{name} refused: {p.reason}")
+        assert isinstance(p, Plan)
+        if not p.moves:
+            return Decision(True, "clear", f"{name}: no motion", plan=p)
         loop = asyncio.get_running_loop()
-        return await loop.run_in_executor(self._executor, self._check, cmd, plan, probe)
+        return await loop.run_in_executor(self._executor, self._check, cmd, p)
 
     async def _sync(self, s: _Session) -> str | None:
         """Ask the CMM for the state a check needs and the guard does not know: the
@@ -1416,6 +1252,16 @@ class Guard:
                     else f"{tag} Get(X(), Y(), Z())")
         elif what == "probing":
             line = f"{tag} GetProp({', '.join(_PTMEAS_ITEMS)})"
+        elif what == "csy":
+            csy = s.state.csy
+            line = (f"{tag} GetCoordSystem()" if csy is None
+                    else f"{tag} GetCsyTransformation({csy})")
+        elif what == "homed":
+            line = f"{tag} IsHomed()"
+        elif what == "tool":
+            if s.state.tool is not None:
+                return False  # known, and its geometry is not: asking again changes nothing
+            line = f"{tag} GetProp(Tool.Name())"
         else:
             return False
         was_error = s.state.server_error
@@ -1431,6 +1277,13 @@ class Guard:
             await self._undo_query_error(s, lines)
         if what == "position":
             return s.state.position_known
+        if what == "csy":
+            return s.state.csy is not None and (
+                s.state.csy == "MachineCsy" or s.state.csy in s.state.transforms)
+        if what == "tool":
+            return s.state.tool is not None
+        if what == "homed":
+            return s.state.homed is not None
         return s.state.probing.known
 
     async def _undo_query_error(self, s: _Session, lines: list[Response]) -> None:
@@ -1441,99 +1294,54 @@ class Guard:
             with contextlib.suppress(TimeoutError, ConnectionClosed):
                 await s.ask(f"{self.policy.query_tag} ClearAllErrors()")
 
-    async def _change_tool(self, s: _Session, cmd: Command) -> Decision:
-        tool = next((a.value for a in cmd.args if isinstance(a, String)), None)
-        if tool is None:
-            return _mirror(502, cmd.name)
-        if self.policy.query:
-            was_error = s.state.server_error
-            try:
-                lines = await s.ask(f'{self.policy.query_tag} GetChangeToolAction("{tool}")')
-            except (TimeoutError, ConnectionClosed):
-                lines = []
-            failed = any(r.kind == ERROR for r in lines)
-            if not was_error:
-                await self._undo_query_error(s, lines)
-            if failed:
-                # an unknown tool: the CMM refuses the change without moving
-                return Decision(True, "passed", f"ChangeTool: the CMM does not know {tool!r} "
-                                                "(it will refuse without moving)")
-        action = s.state.change_tool_actions.get(tool)
-        if action is None:
-            return _refuse(CODE_UNCHECKABLE, f"ChangeTool refused: how the change of {tool} "
-                                             "moves the machine is unknown")
-        kind, point = action
-        if kind == "Switch":
-            return Decision(True, "clear", f"ChangeTool to {tool}: Switch (no motion)")
-        if kind in ("MoveAuto", "MoveMan") and point is not None:
-            start = s.state.position_mm
-            if start is None and await self._fetch(s, "position"):
-                start = s.state.position_mm
-            if start is None:
-                return _refuse(CODE_UNKNOWN_POSITION, "ChangeTool refused: position unknown")
-            seg = Segment(start, point, s.state.head_angles_deg, f"ChangeTool to {tool}")
-            plan = Plan((seg,), None, s.state.head_angles_deg)
-            loop = asyncio.get_running_loop()
-            return await loop.run_in_executor(self._executor, self._check, cmd, plan)
-        return _refuse(CODE_UNCHECKABLE, f"ChangeTool refused: a {kind} change cannot be "
-                                         "checked by the guard")
+    async def _change_tool(self, s: _Session, cmd: Command) -> Decision | None:
+        """Ask the CMM how a ``ChangeTool`` moves (``GetChangeToolAction``), for the model.
 
-    def _check(self, cmd: Command, plan: Plan, probe: ProbeSpec | None = None) -> Decision:
-        """Check every step of a plan with the engine (runs in the worker thread)."""
+        Returns a decision only when the CMM does not know the tool (it refuses the
+        change without moving: passed on for its own answer); None to plan it.
+        """
+        tool = next((a.value for a in cmd.args if isinstance(a, String)), None)
+        if tool is None or tool in s.state.change_tool_actions:
+            return None
+        was_error = s.state.server_error
+        try:
+            lines = await s.ask(f'{self.policy.query_tag} GetChangeToolAction("{tool}")')
+        except (TimeoutError, ConnectionClosed):
+            lines = []
+        failed = any(r.kind == ERROR for r in lines)
+        if not was_error:
+            await self._undo_query_error(s, lines)
+        if failed:
+            return Decision(True, "passed", f"{cmd.name}: the CMM does not know {tool!r} "
+                                            "(it will refuse without moving)")
+        return None
+
+    def _check(self, cmd: Command, p: Plan) -> Decision:
+        """Check a plan with the engine (runs in the worker thread): the verdict of
+        :func:`cmmvision.monitor.plancheck.check_plan`, refused when the policy says so."""
         assert self.engine is not None
-        t0 = time.perf_counter()
-        engine = self.engine
-        if probe is not None and probe.with_head_angles(engine.probe.head_angles_deg) \
-                != engine.probe:
-            engine.set_probe(probe.with_head_angles(engine.probe.head_angles_deg))
-        safety = engine.safety
-        statuses: list[str] = []
-        best = math.inf
-        pair: tuple[str | None, str | None] = (None, None)
-        first_bad: tuple[str, str | None, str | None, float] | None = None
-        for step in plan.steps:
-            if isinstance(step, Segment):
-                skip = (lambda obj, part: part == "tip") if step.skip_tip else None
-                mc = engine.check_move(step.start_mm, step.end_mm, step.head_angles_deg,
-                                       clearance=self.policy.clearance, skip=skip)
-                status = mc.status
-                clr = mc.min_clearance_mm
-                where: tuple[str | None, str | None]
-                if mc.contact is not None:
-                    where = (mc.contact.probe_part, mc.contact.object)
-                elif mc.closest is not None:
-                    where = (mc.closest.probe_part, mc.closest.object)
-                else:
-                    where = (None, None)
-            else:
-                status, clr, where = self._check_rotation(step)
-            statuses.append(status)
-            if clr < best:
-                best, pair = clr, where
-            if status in self.policy.refuse and first_bad is None:
-                label = step.label
-                first_bad = (label, where[0], where[1], clr)
-        status = worst(statuses) if statuses else "clear"
-        ms = (time.perf_counter() - t0) * 1e3
-        if first_bad is not None and cmd.name in ("GoTo", "Home"):
-            back = self._recovery(plan)
+        res = check_plan(self.engine, p, clearance=self.policy.clearance)
+        safety = self.engine.safety
+        part, obj = res.pair
+        clr = res.min_clearance_mm
+        if res.status in self.policy.refuse and cmd.name in ("GoTo", "Home"):
+            back = self._recovery(p)
             if back is not None and back.allowed:
-                ms = (time.perf_counter() - t0) * 1e3
-                label, part, obj, clr = first_bad
                 return Decision(True, "recovery", f"{back.reason}: {part} / {obj}", 0, 0,
-                                clr, part, obj, plan, ms)
-        if first_bad is not None:
-            label, part, obj, clr = first_bad
-            verdict = decide(clr, clr <= 0.0, safety, what=f"{part} / {obj}")
+                                clr, part, obj, p, res.check_ms)
+        if res.status in self.policy.refuse:
+            label = res.label or cmd.name
             text = (f"Predicted collision: {part or 'probe'} would hit {obj or 'an object'} "
                     f"({label}, clearance {max(clr, 0.0):.3f} mm < stop "
-                    f"{safety.stop_mm:g} mm)" if status == "collision" else
-                    f"Refused ({status}): {part} near {obj} ({label}, clearance "
-                    f"{clr:.3f} mm; {verdict.reason})")
-            return Decision(False, status, text, CODE_COLLISION, 3, clr, part, obj, plan, ms)
-        reason = "clear" if status == "clear" else (
-            f"warn: {pair[0]} {best:.3f} mm from {pair[1]}")
-        return Decision(True, status, reason, 0, 0, best, pair[0], pair[1], plan, ms)
+                    f"{safety.stop_mm:g} mm)" if res.status == "collision" else
+                    f"Refused ({res.status}): {part} near {obj} ({label}, clearance "
+                    f"{clr:.3f} mm; {res.reason})")
+            return Decision(False, res.status, text, CODE_COLLISION, 3,
+                            0.0 if res.status == "collision" and clr > 0 and
+                            res.contact is not None and res.contact.touching else clr,
+                            part, obj, p, res.check_ms)
+        reason = "clear" if res.status == "clear" else f"warn: {part} {clr:.3f} mm from {obj}"
+        return Decision(True, res.status, reason, 0, 0, clr, part, obj, p, res.check_ms)
 
     def _recovery(self, plan: Plan) -> Verdict | None:
         """:func:`~cmmvision.monitor.policy.recovery_verdict` for a refused plan of
@@ -1541,7 +1349,7 @@ class Guard:
         the start, one small step along, and its minimum over the rest of the path."""
         assert self.engine is not None
         steps = plan.steps
-        if not steps or not all(isinstance(st, Segment) and not st.skip_tip for st in steps):
+        if not steps or not all(isinstance(st, Segment) and st.kind == "move" for st in steps):
             return None  # head rotations and probing are not recoveries
         engine = self.engine
         within = engine.safety.clearance_mm
@@ -1552,7 +1360,7 @@ class Guard:
             c = engine.clearance(p, ab, within_mm=within)
             return 0.0 if c.in_contact else float(c.min_clearance_mm)
 
-        start = at(first.start_mm, first.head_angles_deg)
+        start = at(first.start_mm, first.head_deg)
         if not start < engine.safety.stop_mm:
             return None
         d = first.end_mm - first.start_mm
@@ -1562,49 +1370,14 @@ class Guard:
         step = min(RECOVERY_STEP_MM, 0.5 * length)
         p1 = first.start_mm + d * (step / length)
         rest = math.inf
-        legs = [(p1, first.end_mm, first.head_angles_deg)] + [
-            (st.start_mm, st.end_mm, st.head_angles_deg) for st in steps[1:]
+        legs = [(p1, first.end_mm, first.head_deg)] + [
+            (st.start_mm, st.end_mm, st.head_deg) for st in steps[1:]
             if isinstance(st, Segment)]
         for a, b, ab in legs:
             mc = engine.check_move(a, b, ab, clearance=False)
             rest = min(rest, 0.0 if mc.contact is not None and mc.contact.touching
                        else float(mc.min_clearance_mm))
-        return recovery_verdict(start, at(p1, first.head_angles_deg), rest, engine.safety)
-
-    def _check_rotation(self, rot: Rotation) -> tuple[str, float, tuple[str | None, str | None]]:
-        """A head rotation about the pivot, checked at steps of at most 1 degree.
-
-        Between two checked angles the probe moves at most ``L * step / 2``
-        (``L`` the probe length) from the nearer checked pose, so every pose
-        must clear ``stop_mm`` by that margin too (conservative).
-        """
-        assert self.engine is not None
-        engine = self.engine
-        safety = engine.safety
-        length = engine.probe.total_length_mm + engine.probe.tip_radius_mm
-        a0, a1 = np.asarray(rot.start_deg), np.asarray(rot.end_deg)
-        span = float(np.max(np.abs(a1 - a0)))
-        steps = max(1, int(math.ceil(span / ROTATION_STEP_DEG)))
-        margin = length * math.radians(span / steps) / 2.0
-        best = math.inf
-        where: tuple[str | None, str | None] = (None, None)
-        status = "clear"
-        for k in range(steps + 1):
-            ab = a0 + (k / steps) * (a1 - a0)
-            tip = rot.pivot_mm - engine.probe.total_length_mm * head_direction(ab)
-            c = engine.clearance(tip, (float(ab[0]), float(ab[1])),
-                                 within_mm=safety.clearance_mm + margin)
-            clr = c.min_clearance_mm - margin
-            if c.in_contact:
-                hit = c.contacts[0]
-                return "collision", 0.0, (hit.probe_part, hit.object)
-            if clr < best:
-                best = clr
-                if c.closest is not None:
-                    where = (c.closest.probe_part, c.closest.object)
-            s = safety.classify(max(clr, 0.0))
-            status = worst((status, s))
-        return status, best, where
+        return recovery_verdict(start, at(p1, first.head_deg), rest, engine.safety)
 
     def _error(self, cmd: Command, code: int, text: str, *, severity: int = 3) -> Error:
         return Error(severity, code, cmd.name, _short(text))
@@ -1707,4 +1480,4 @@ def parse_address(text: str, *, default_host: str = "127.0.0.1") -> tuple[str, i
     return (host.strip("[]") or default_host), p
 
 
-__all__ += ["parse_address", "ProbingDistances"]
+__all__ += ["parse_address"]

@@ -45,12 +45,10 @@ from __future__ import annotations
 import math
 from collections.abc import Iterable, Sequence
 from dataclasses import dataclass, field
-from functools import cached_property
 from typing import Any
 
 import numpy as np
 
-from cmmvision.frames import RigidTransform
 from cmmvision.ippdme.protocol import (
     ACK,
     DATA,
@@ -65,6 +63,8 @@ from cmmvision.ippdme.protocol import (
     Response,
     String,
 )
+from cmmvision.motion import state as motion
+from cmmvision.motion.state import CsyTransform
 
 __all__ = ["CsyTransform", "ProbingDistances", "MachineState", "SELECTABLE_CSY",
            "DEFINABLE_CSY", "NO_MOTION_ERRORS", "head_angles_from_vector",
@@ -86,68 +86,6 @@ _POSITION_ITEMS = ("X", "Y", "Z")
 
 
 # ------------------------------------------------------------------ transforms
-
-
-@dataclass(frozen=True)
-class CsyTransform:
-    """A coordinate system defined by ``SetCsyTransformation(csy, X0, Y0, Z0, Theta, Psi, Phi)``.
-
-    Parameters
-    ----------
-    origin_mm : tuple of 3 float, mm
-        ``(X0, Y0, Z0)``: the machine origin in this system's coordinates.
-    theta_deg, psi_deg, phi_deg : float, deg
-        z-x-z Euler angles (spec Appendix A's matrix; see the module docstring).
-    """
-
-    origin_mm: tuple[float, float, float] = (0.0, 0.0, 0.0)
-    theta_deg: float = 0.0
-    psi_deg: float = 0.0
-    phi_deg: float = 0.0
-
-    @classmethod
-    def identity(cls) -> CsyTransform:
-        return cls()
-
-    @cached_property
-    def matrix(self) -> np.ndarray:
-        """``M``, shape (3, 3): machine directions to this system's directions."""
-        t, p, f = (math.radians(a) for a in (self.theta_deg, self.psi_deg, self.phi_deg))
-        c1, s1, c2, s2, c3, s3 = (math.cos(t), math.sin(t), math.cos(p), math.sin(p),
-                                  math.cos(f), math.sin(f))
-        return np.array([
-            [c2 * c3 - c1 * s2 * s3, s2 * c3 + c1 * c2 * s3, s1 * s3],
-            [-c2 * s3 - c1 * s2 * c3, -s2 * s3 + c1 * c2 * c3, s1 * c3],
-            [s1 * s2, -s1 * c2, c1],
-        ])
-
-    @property
-    def machine2csy(self) -> RigidTransform:
-        """The rigid transform ``p_csy = R @ p_machine + t``."""
-        return RigidTransform(self.matrix, np.asarray(self.origin_mm, dtype=np.float64))
-
-    @cached_property
-    def is_identity(self) -> bool:
-        return (self.origin_mm == (0.0, 0.0, 0.0) and self.theta_deg == 0.0
-                and self.psi_deg % 360.0 == 0.0 and self.phi_deg % 360.0 == 0.0)
-
-    def from_machine(self, p_mm: Sequence[float] | np.ndarray) -> np.ndarray:
-        """A machine point in this system, shape (3,), mm."""
-        if self.is_identity:
-            return np.array(p_mm, dtype=np.float64)
-        return self.matrix @ np.asarray(p_mm, dtype=np.float64) + np.asarray(self.origin_mm)
-
-    def to_machine(self, p_mm: Sequence[float] | np.ndarray) -> np.ndarray:
-        """A point of this system in machine coordinates, shape (3,), mm."""
-        if self.is_identity:
-            return np.array(p_mm, dtype=np.float64)
-        return self.matrix.T @ (np.asarray(p_mm, dtype=np.float64) - np.asarray(self.origin_mm))
-
-    def direction_to_machine(self, v: Sequence[float] | np.ndarray) -> np.ndarray:
-        """A direction of this system in machine coordinates (no translation), shape (3,)."""
-        if self.is_identity:
-            return np.array(v, dtype=np.float64)
-        return self.matrix.T @ np.asarray(v, dtype=np.float64)
 
 
 _IDENTITY = CsyTransform()
@@ -871,6 +809,43 @@ class MachineState:
             self.set_position(contact, "PtMeas contact")
         else:
             self.forget_position("PtMeas result without a position")
+
+    # --------------------------------------------------------------- model
+    def motion_state(self, *, probe: Any, travel: motion.Travel | None = None,
+                     home_pivot_mm: Sequence[float] | None = None,
+                     head: motion.Head | None = None) -> motion.MachineState:
+        """The frozen state :func:`cmmvision.motion.plan` plans from, as far as the traffic
+        has told it: what is not known stays None (the plan then says what it needs).
+
+        Parameters
+        ----------
+        probe : ProbeSpec or None
+            The active tool's geometry (None: not known).
+        travel, home_pivot_mm, head
+            The machine's (from the scene).
+        """
+        p = self._position
+        d = self.probing
+        actions = tuple((tool, kind, None if pt is None else (float(pt[0]), float(pt[1]),
+                                                               float(pt[2])))
+                        for tool, (kind, pt) in self.change_tool_actions.items())
+        return motion.MachineState(
+            tip_mm=None if p is None else (float(p[0]), float(p[1]), float(p[2])),
+            head_deg=self.head_angles_deg, head=head or motion.Head(), tool=self.tool,
+            probe=probe, csy=self.csy, transforms=self._known_transforms(),
+            ptmeas=motion.ProbingPar(d.approach_mm, d.search_mm, d.retract_mm),
+            travel=travel, home_pivot_mm=None if home_pivot_mm is None else tuple(
+                float(v) for v in home_pivot_mm),  # type: ignore[arg-type]
+            locked_axes=frozenset(a for a in self.locked_axes if a in ("X", "Y", "Z")),
+            change_actions=actions)
+
+    def _known_transforms(self) -> tuple[tuple[str, CsyTransform], ...]:
+        out = tuple(self.transforms.items())
+        csy = self.csy
+        if self.assume_defaults and csy is not None and csy != "MachineCsy" \
+                and csy not in self.transforms:
+            out = (*out, (csy, _IDENTITY))  # the old default: not seen is identity
+        return out
 
     # ---------------------------------------------------------------- info
     def snapshot(self) -> dict[str, Any]:

@@ -600,10 +600,6 @@ def _tool(state: MachineState, cmd: Command, tools: Mapping[str, ProbeSpec] | No
         new_probe = state.probe  # one geometry for every tool
     else:
         new_probe = tools.get(name)
-        if new_probe is None and cmd.name == "SetTool":
-            # no motion; what is mounted has no known geometry: later moves are refused
-            return Plan(cmd.name, (), replace(state, tool=name, probe=None, ptmeas=ProbingPar(),
-                                              scan=ProbingPar()))
         if new_probe is None:
             raise _stop(cmd, f"{cmd.name}: tool {name!r} has no known geometry (declare it "
                              "in the scene's [[tool]] or with --tool)", need="tool")
@@ -639,6 +635,10 @@ def _tool(state: MachineState, cmd: Command, tools: Mapping[str, ProbeSpec] | No
         return Plan(cmd.name, (seg,), replace(after, tip_mm=None))
     if kind not in ("Switch", "Rotate"):
         raise _stop(cmd, f"ChangeTool: a {kind!r} change cannot be predicted")
+    if old is None and cmd.name == "SetTool" and angles is None:
+        # which tool was mounted is not known (so neither is the pivot): SetTool moves
+        # no axis; the new tool's tip is somewhere unknown until a position is read
+        return Plan(cmd.name, (), replace(after, tip_mm=None))
     if old is None:
         raise _stop(cmd, f"{cmd.name}: the geometry of the active tool is not known",
                     need="tool")

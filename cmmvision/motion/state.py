@@ -432,6 +432,7 @@ def tools_table(tools: Mapping[str, ProbeSpec | None] | None) -> dict[str, Probe
         return None
     out: dict[str, ProbeSpec] = {k: (v if v is not None else NO_PROBE) for k, v in tools.items()}
     out.setdefault("NoTool", NO_PROBE)
+    out.setdefault("BaseTool", NO_PROBE)  # the template tool: no stylus of its own
     first = next((v for k, v in tools.items() if v is not None and k != "NoTool"), None)
     if first is not None:
         out.setdefault("RefTool", first)

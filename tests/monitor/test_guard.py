@@ -478,10 +478,14 @@ def test_head_rotations_swing_the_probe_about_the_pivot(tmp_path: Path) -> None:
         assert st is not None
         # the tip swung round the fixed pivot (110 mm above it before, beside it after)
         np.testing.assert_allclose(st.position_mm, [390.0, 200.0, 170.0], atol=1e-9)
-        await exchange(client, "00004 AlignTool(0, 0, 1, 0)")  # back to vertical
+        # back to vertical: B stays where it was (-90, rounding noise for a vertical
+        # stylus), as the head does; then B to 0 (the vertical probe turns on its axis)
+        await exchange(client, "00004 AlignTool(0, 0, 1, 0)")
         np.testing.assert_allclose(st.position_mm, [280.0, 200.0, 60.0], atol=1e-9)
+        assert st.head_angles_deg == (0.0, -90.0)
+        await exchange(client, "00005 GoTo(Tool.B(0))")
         # u = (1, 0, 0): the tip swings to -X, through the cube
-        got = await exchange(client, "00005 GoTo(Tool.A(90), Tool.B(90))")
+        got = await exchange(client, "00006 GoTo(Tool.A(90), Tool.B(90))")
         assert f"Error(3, {CODE_COLLISION}" in got[1] and "head rotation" in got[1], got
     run(main)
 
@@ -539,7 +543,15 @@ def test_tool_table_gives_each_tool_its_geometry(tmp_path: Path) -> None:
         got = await exchange(client, "00007 GoTo(X(258), Y(200), Z(40))")
         assert f"Error(3, {CODE_COLLISION}" in got[1] and "body would hit cube" in got[1]
         await exchange(client, "00008 ClearAllErrors()")
-        await exchange(client, '00009 SetTool("Long")')
+        # a tool change keeps the head pivot: the long stylus's tip hangs 100 mm lower, so
+        # changing at the tip 40 mm high puts it into the table (refused); from 140 mm not
+        got = await exchange(client, '00009 SetTool("Long")')
+        assert f"Error(3, {CODE_COLLISION}" in got[1] and "table" in got[1], got
+        await exchange(client, "00010 ClearAllErrors()")
+        fake.position = (280.0, 200.0, 140.0)
+        await exchange(client, "00011 Get(X(), Y(), Z())")
+        assert await exchange(client, '00012 SetTool("Long")') == ["00012 &", "00012 %"]
+        fake.position = (280.0, 200.0, 40.0)
         await exchange(client, "00010 Get(X(), Y(), Z())")
         assert await exchange(client, "00011 GoTo(X(258), Y(200), Z(40))") == [
             "00011 &", "00011 %"]

@@ -270,9 +270,10 @@ def test_no_motion_reaches_the_cmm_without_an_allowed_verdict(tmp_path: Path,
             except ParseError:
                 pytest.fail(f"the guard forwarded an unparseable line {raw!r}")
             if cmd.tag == "99999":
-                assert cmd.name in ("Get", "GetProp", "GetChangeToolAction",
-                                    "ClearAllErrors", "GetCoordSystem",
-                                    "GetCsyTransformation")
+                assert cmd.name in ("Get", "GetProp", "GetChangeToolAction", "GetCoordSystem",
+                                    "IsHomed",
+                                    "GetCsyTransformation",
+                                    "ClearAllErrors")
                 continue
             if cmd.name in MOVING_COMMANDS or cmd.name == "EnableUser":
                 assert cmd.tag in allowed, raw

@@ -196,7 +196,7 @@ def test_check_path_reports_unpredictable_commands_and_exits_one(tmp_path, capsy
     prg.write_text("GoTo(X(100), Y(800), Z(300))\nAlignPart(1, 0, 0, 0, 0, 1, 0)\n"
                    "XX.Spin(3)\nPtMeas(X(100), Y(800), Z(250), IJK(1E-12, 0, 0))\n"
                    "GoTo(X(110), Y(800), Z(300))\n")
-    code = run(["-q", "check-path", str(DEMO / "scene.toml"), str(prg), "--start",
+    code = run(["-q", "check-path", "--json", str(DEMO / "scene.toml"), str(prg), "--start",
                 "100,800,200"])
     assert code == 1
     rows = _rows(capsys.readouterr().out)

@@ -216,9 +216,9 @@ def test_tool_changes_use_the_declared_geometry():
     assert p.after.probe == SHORT and p.after.ptmeas == DEFAULT_PTMEAS
     r = refused(state(), 'ChangeTool("Long")', tools=tools)
     assert r.need == "tool" and "no known geometry" in r.reason
-    # SetTool moves nothing; later moves with an undeclared tool are refused
-    s = ok(state(), 'SetTool("Long")', tools=tools).after
-    assert s.probe is None and refused(s, "GoTo(X(1))").need == "tool"
+    # SetTool moves no axis, but the tip is now another tool's: undeclared, refused too
+    assert refused(state(), 'SetTool("Long")', tools=tools).need == "tool"
+    assert refused(state(probe=None), "GoTo(X(1))").need == "tool"
     assert refused(state(change_actions=()), 'ChangeTool("Short")',
                    tools=tools).need == "change-action"
     auto = ok(state(change_actions=(("Short", "MoveAuto", (10.0, 20.0, 400.0)),)),
