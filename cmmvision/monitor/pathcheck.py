@@ -28,7 +28,7 @@ the engine's verdicts:
   ``"status": "unpredictable"`` with ``reason`` and the I++ ``code`` the guard
   refuses it with; the state stays as before it (the guard does not pass it).
 
-Malformed arguments (a wrong count, a non-finite number) are bad input:
+Malformed commands (a wrong argument count or kind) are bad input:
 :class:`~cmmvision.exceptions.InputError` naming the line.  Work per move is
 bounded (the model refuses absurd numbers; scans are capped), so the check
 never hangs.  Optional extra keys of a row: ``reason``, ``code``, ``segment``
@@ -70,8 +70,6 @@ __all__ = ["PathMove", "PathReport", "check_program", "command_text", "tool_angl
 
 #: Statuses of a row: the policy's, and a path the model cannot predict.
 STATUSES = (*policy.STATUSES, "unpredictable")
-#: Refusals that are malformed commands (bad input, exit 2) rather than verdicts.
-_MALFORMED = frozenset({502, 509})
 _TAG = re.compile(r"^\s*[0-9E][0-9]{4} ")
 
 
@@ -223,7 +221,7 @@ def check_program(engine: Engine, steps: Sequence[ProgramStep], start_mm: Sequen
         result = plan(state, cmd, tools=table)
         if not result:
             assert isinstance(result, Unpredictable)
-            if result.code in _MALFORMED:
+            if result.malformed:
                 raise InputError(result.reason, file=source, where=f"line {step.line}",
                                  expected="a well-formed motion command")
             moves.append(_refused(state, result, step.line, text))

@@ -247,6 +247,9 @@ class Unpredictable:
         The path that was refused (a target outside the travel), for reports.
     travel : bool
         The refusal is the machine's travel (or an absurd coordinate).
+    malformed : bool
+        The command itself is malformed (argument count or kind): bad input to
+        an offline check, rather than a verdict.
     """
 
     command: str
@@ -255,6 +258,7 @@ class Unpredictable:
     need: str | None = None
     attempt: tuple[Segment, ...] = ()
     travel: bool = False
+    malformed: bool = False
 
     def __bool__(self) -> bool:
         return False
@@ -297,8 +301,9 @@ def tool_angles(name: str) -> tuple[float, float] | None:
 
 def _stop(cmd: Command, reason: str, code: int = CODE_UNPREDICTABLE, *,
           need: str | None = None, attempt: tuple[Segment, ...] = (),
-          travel: bool = False) -> _Stop:
-    return _Stop(Unpredictable(cmd.name, reason, code, need, attempt, travel))
+          travel: bool = False, malformed: bool | None = None) -> _Stop:
+    return _Stop(Unpredictable(cmd.name, reason, code, need, attempt, travel,
+                               code == 502 if malformed is None else malformed))
 
 
 def _coord(cmd: Command, a: Name) -> float:
@@ -307,7 +312,7 @@ def _coord(cmd: Command, a: Name) -> float:
     try:
         v = a.value()
     except ValueError:
-        raise _stop(cmd, f"{a.path} needs one number", 509) from None
+        raise _stop(cmd, f"{a.path} needs one number", 509, malformed=True) from None
     if not math.isfinite(v):
         raise _stop(cmd, f"{a.path}({v}) is not a finite number", 509)
     if abs(v) > MAX_COORD_MM:
@@ -320,7 +325,7 @@ def _numbers(cmd: Command) -> list[float]:
     out: list[float] = []
     for a in cmd.args:
         if not isinstance(a, Number):
-            raise _stop(cmd, f"{cmd.name} takes numbers only", 509)
+            raise _stop(cmd, f"{cmd.name} takes numbers only", 509, malformed=True)
         v = a.value
         if not math.isfinite(v):
             raise _stop(cmd, f"{cmd.name}: {v} is not a finite number", 509)
@@ -399,7 +404,7 @@ def _items(cmd: Command) -> dict[str, Name]:
     out: dict[str, Name] = {}
     for a in cmd.args:
         if not isinstance(a, Name) or a.path in out:
-            raise _stop(cmd, f"{cmd.name}: bad or repeated argument", 509)
+            raise _stop(cmd, f"{cmd.name}: bad or repeated argument", 509, malformed=True)
         out[a.path] = a
     return out
 
@@ -434,7 +439,7 @@ def _goto(state: MachineState, cmd: Command, tools: Mapping[str, ProbeSpec] | No
             if _coord(cmd, a) != 0.0:
                 raise _stop(cmd, "GoTo(R(...)): no rotary table", 1002)
         else:
-            raise _stop(cmd, f"GoTo: unknown axis {path}", 509)
+            raise _stop(cmd, f"GoTo: unknown axis {path}", 509, malformed=True)
     probe = _probe(state, cmd)
     start = _start(state, cmd)
     tf = _transform(state, cmd)
@@ -472,12 +477,12 @@ def _ptmeas_args(state: MachineState, cmd: Command) -> tuple[np.ndarray, np.ndar
             try:
                 nums = a.numbers()
             except ValueError:
-                raise _stop(cmd, "IJK needs 3 numbers", 509) from None
+                raise _stop(cmd, "IJK needs 3 numbers", 509, malformed=True) from None
             if len(nums) != 3:
                 raise _stop(cmd, "IJK needs 3 numbers", 502)
             ijk = nums
         else:
-            raise _stop(cmd, f"PtMeas: unknown argument {path}", 509)
+            raise _stop(cmd, f"PtMeas: unknown argument {path}", 509, malformed=True)
     if not given:
         raise _stop(cmd, "PtMeas needs at least one of X, Y, Z", 502)
     tf = _transform(state, cmd)
@@ -594,7 +599,7 @@ def _align_tool(state: MachineState, cmd: Command,
 def _tool(state: MachineState, cmd: Command, tools: Mapping[str, ProbeSpec] | None) -> Plan:
     a = cmd.args[0] if len(cmd.args) == 1 else None
     if not isinstance(a, String):
-        raise _stop(cmd, f"{cmd.name} needs one tool name", 509)
+        raise _stop(cmd, f"{cmd.name} needs one tool name", 509, malformed=True)
     name = a.value
     if tools is None:
         new_probe = state.probe  # one geometry for every tool
@@ -786,7 +791,7 @@ def _set_coord_system(state: MachineState, cmd: Command,
     a = cmd.args[0] if len(cmd.args) == 1 else None
     if not isinstance(a, Name) or a.args is not None or a.path not in SELECTABLE_CSY:
         raise _stop(cmd, "SetCoordSystem needs MachineCsy, MoveableMachineCsy, "
-                         "MultipleArmCsy or PartCsy", 509)
+                         "MultipleArmCsy or PartCsy", 509, malformed=True)
     return Plan(cmd.name, (), replace(state, csy=a.path))
 
 
@@ -794,7 +799,8 @@ def _set_csy_transformation(state: MachineState, cmd: Command,
                             tools: Mapping[str, ProbeSpec] | None) -> Plan:
     a = cmd.args
     if len(a) != 7 or not isinstance(a[0], Name) or a[0].path not in DEFINABLE_CSY:
-        raise _stop(cmd, "SetCsyTransformation(csy, X0, Y0, Z0, Theta, Psi, Phi)", 509)
+        raise _stop(cmd, "SetCsyTransformation(csy, X0, Y0, Z0, Theta, Psi, Phi)", 509,
+                    malformed=True)
     vals = []
     for v in a[1:]:
         if not isinstance(v, Number) or not math.isfinite(v.value):
@@ -827,7 +833,7 @@ def _set_prop(state: MachineState, cmd: Command,
         try:
             v = a.value()
         except ValueError:
-            raise _stop(cmd, f"SetProp: {a.path} needs one number", 509) from None
+            raise _stop(cmd, f"SetProp: {a.path} needs one number", 509, malformed=True) from None
         if not math.isfinite(v) or abs(v) > MAX_COORD_MM:
             raise _stop(cmd, f"SetProp: {a.path}({v:g}) is not a usable number", 509)
         block, name = key[1], key[2]
@@ -848,7 +854,7 @@ def _lock_axis(state: MachineState, cmd: Command,
     names = []
     for a in cmd.args:
         if not isinstance(a, Name) or a.args or a.path not in ("X", "Y", "Z", "R", "C", "Phi"):
-            raise _stop(cmd, "LockAxis takes axis names", 509)
+            raise _stop(cmd, "LockAxis takes axis names", 509, malformed=True)
         names.append(a.path)
     return Plan(cmd.name, (), replace(state, locked_axes=frozenset(names)))
 
