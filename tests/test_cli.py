@@ -2,6 +2,7 @@ from __future__ import annotations
 
 import io
 import json
+from pathlib import Path
 
 import click
 import pytest
@@ -121,3 +122,30 @@ def test_console_progress_bar_only_on_a_terminal(monkeypatch):
     monkeypatch.setattr(sys, "stderr", quiet)
     assert list(Console(quiet=True).progress(range(3), total=3)) == [0, 1, 2]
     assert quiet.getvalue() == ""
+
+
+DEMO = Path(__file__).resolve().parents[1] / "collision" / "demo"
+
+
+@pytest.mark.parametrize("args,code", [
+    (["simulate", "presets", "--json"], 0),
+    (["check-path", str(DEMO / "scene.toml"), str(DEMO / "inspection.prg"), "--start",
+      "350,500,200", "-q"], 1),
+    (["check-path", str(DEMO / "scene.toml"), str(DEMO / "inspection.prg"), "--start",
+      "1,2"], 2),
+    (["check-path", str(DEMO / "nope.toml"), str(DEMO / "inspection.prg"), "--start",
+      "0,0,300"], 2),
+    (["check-path", "--bogus"], 2),
+    (["no-such-command"], 2),
+])
+def test_cli_click_runner_gives_the_same_exit_codes(args, code):
+    from click.testing import CliRunner
+
+    from cmmvision.cli import cli
+
+    result = CliRunner().invoke(cli, args)
+    assert result.exit_code == code, (result.stdout, result.stderr)
+    if code == 2 and args[0] == "check-path" and args[-1] != "--bogus":
+        assert result.stderr.startswith("error: ") and result.stdout == ""
+    if code == 1:
+        assert result.stdout.splitlines()[-1] == "26 moves: 20 clear, 3 warn, 3 collision"

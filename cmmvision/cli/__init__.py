@@ -114,6 +114,26 @@ class LazyGroup(click.Group):
         cmd = super().get_command(ctx, cmd_name)
         return cmd if cmd is not None else self._load(cmd_name)
 
+    def invoke(self, ctx: click.Context) -> Any:
+        """Run the command; its int result and cmmvision's errors become the exit code.
+
+        A command returns 0 or 1; :class:`InputError` is printed as one line and
+        exits 2, another :class:`CmmvisionError` exits 1.  Done here (not only in
+        :func:`run`) so that click's own runner (``click.testing.CliRunner``) and
+        the console script give the same exit codes.
+        """
+        try:
+            result = super().invoke(ctx)
+        except InputError as exc:
+            ctx.ensure_object(Console).error(exc.describe())
+            raise click.exceptions.Exit(2) from None
+        except CmmvisionError as exc:
+            ctx.ensure_object(Console).error(str(exc))
+            raise click.exceptions.Exit(1) from None
+        if isinstance(result, int) and not isinstance(result, bool) and result != 0:
+            raise click.exceptions.Exit(result)
+        return result
+
     @staticmethod
     def _load(name: str) -> click.Command | None:
         if name not in COMMANDS:
