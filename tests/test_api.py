@@ -115,15 +115,21 @@ def test_api_connect_to_a_virtual_cmm_and_move():
     from cmmvision.ippdme.transport import server_address
 
     scene = cv.load_scene(cv.data_path("collision", "demo", "scene.toml"))
-    loop = asyncio.new_event_loop()
+    ready, stop = threading.Event(), threading.Event()
+    ports: list[int] = []
 
-    async def serve() -> asyncio.Server:
-        return await IppServer(VirtualCMM(scene, speed_factor=500.0)).serve_tcp("127.0.0.1", 0)
+    async def serve() -> None:
+        tcp = await IppServer(VirtualCMM(scene, speed_factor=500.0)).serve_tcp("127.0.0.1", 0)
+        ports.append(server_address(tcp)[1])
+        ready.set()
+        async with tcp:
+            while not stop.is_set():
+                await asyncio.sleep(0.02)
 
-    th = threading.Thread(target=loop.run_forever, daemon=True)
+    th = threading.Thread(target=lambda: asyncio.run(serve()), daemon=True)
     th.start()
-    tcp = asyncio.run_coroutine_threadsafe(serve(), loop).result(30)
-    port = server_address(tcp)[1]
+    assert ready.wait(60)
+    port = ports[0]
     try:
         cmm = cv.connect("127.0.0.1", port, timeout_s=30)
         assert isinstance(cmm, cv.SyncClient)
@@ -132,12 +138,12 @@ def test_api_connect_to_a_virtual_cmm_and_move():
             cmm.home()
             cmm.goto(x=350.0, y=500.0, z=250.0)
             pos = cmm.get_position()
+            cmm.end_session()
         finally:
             cmm.close()
         assert pos == pytest.approx((350.0, 500.0, 250.0), abs=1e-3)
     finally:
-        loop.call_soon_threadsafe(tcp.close)
-        loop.call_soon_threadsafe(loop.stop)
-        th.join(10)
+        stop.set()
+        th.join(30)
     with pytest.raises(OSError):  # nothing listens there any more
         cv.connect("127.0.0.1", port, timeout_s=5)
