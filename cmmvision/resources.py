@@ -10,7 +10,9 @@ the relative paths inside the files (``collision/demo/scene.toml`` names
 :func:`data_path` is the one way to reach them: in a checkout (an editable
 install, or ``PYTHONPATH`` pointing at the repository) the repository's
 folders, otherwise the installed package data, read through
-:mod:`importlib.resources`.
+:mod:`importlib.resources`.  (An editable install also gets a copy under
+``site-packages/cmmvision/_data``, since hatchling copies force-included files
+into editable wheels too; the checkout's folders win, so edits show at once.)
 """
 
 from __future__ import annotations

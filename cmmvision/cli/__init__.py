@@ -159,6 +159,8 @@ Examples (from the repository root):
   cmmvision serve --scene collision/demo --port 1295
   cmmvision guard --cmm 127.0.0.1:1295 --scene collision/demo/scene.toml
   cmmvision replay demo-out/demo.rrd --summary
+(from a wheel install the example files are under the folder printed by
+  python -c "import cmmvision; print(cmmvision.data_path('collision').parent)")
 
 \b
 Global options (-q, -v, --json) go before or after the command name.
