@@ -11,6 +11,7 @@ import click
 from cmmvision.cli import exit_codes, pass_console
 from cmmvision.cli.console import Console
 from cmmvision.cli.options import IPP_PORT, fps_option, frame_timeout_option
+from cmmvision.cli.signals import sigterm_as_interrupt
 from cmmvision.exceptions import InputError
 from cmmvision.fileio import read_toml
 
@@ -103,9 +104,11 @@ def serve(console: Console, scene_path: Path | None, host: str, port: int,
                 await asyncio.sleep(0.05)
 
     try:
-        asyncio.run(main())
+        with sigterm_as_interrupt():
+            asyncio.run(main())
     except KeyboardInterrupt:
         console.info("stopped")
+    console.info(f"virtual CMM: {server.connections} connection(s) served")
     return 0
 
 
@@ -274,7 +277,8 @@ def guard(console: Console, listen: str, cmm_address: str, scene_path: Path,
                 t.cancel()
 
     try:
-        asyncio.run(main())
+        with sigterm_as_interrupt():
+            asyncio.run(main())
     except KeyboardInterrupt:
         console.info("stopped")
     finally:

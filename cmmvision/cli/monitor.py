@@ -22,6 +22,7 @@ import click
 from cmmvision.cli import exit_codes, pass_console
 from cmmvision.cli.console import Console
 from cmmvision.cli.options import POSITION_TIMEOUT_S, fps_option, frame_timeout_option
+from cmmvision.cli.signals import sigterm_as_interrupt
 from cmmvision.exceptions import InputError
 
 if TYPE_CHECKING:
@@ -99,7 +100,7 @@ def monitor(console: Console, scene_path: Path, calibration_path: Path, camera_s
     from cmmvision.collision.scene import load_scene
     from cmmvision.collision.world import World
     from cmmvision.monitor import sources as src
-    from cmmvision.monitor.loop import Monitor, MonitorConfig, replay, run_live
+    from cmmvision.monitor.loop import Monitor, MonitorConfig, RunStats, replay, run_live
     from cmmvision.monitor.policy import BrakingModel, Watchdogs
     from cmmvision.tracking.tracker import WorkspaceTracker
     from cmmvision.viz.blueprint import monitor_blueprint
@@ -168,20 +169,26 @@ def monitor(console: Console, scene_path: Path, calibration_path: Path, camera_s
     mon = Monitor(scene, world, tracker=tracker, recorder=recorder, config=config,
                   on_status=on_status, on_report=on_report)
     monitor_ref.append(mon)
+    stats = RunStats()
+    interrupted = False
     try:
         recorded = (samples is not None and (camera is None or not getattr(camera, "live", True)))
         pace = (0.0 if recorded else 1.0) if speed is None else speed
-        if recorded and pace == 0:
-            frames = src.frames_of(camera) if camera is not None else ()
-            stats = replay(mon, frames, samples or (), duration_s=duration_s)
-        else:
-            positions: Any
-            if address is not None:
-                positions = src.IppPositions(*address)
+        with sigterm_as_interrupt():  # SIGTERM stops as Ctrl-C: summary, recording closed
+            if recorded and pace == 0:
+                frames = src.frames_of(camera) if camera is not None else ()
+                replay(mon, frames, samples or (), duration_s=duration_s, stats=stats)
             else:
-                positions = samples
-            stats = asyncio.run(run_live(mon, camera, positions, duration_s=duration_s,
-                                         speed=pace or 1.0))
+                positions: Any
+                if address is not None:
+                    positions = src.IppPositions(*address)
+                else:
+                    positions = samples
+                asyncio.run(run_live(mon, camera, positions, duration_s=duration_s,
+                                     speed=pace or 1.0, stats=stats))
+    except KeyboardInterrupt:
+        interrupted = True
+        console.info("stopped")
     except OSError as exc:
         raise InputError(f"cannot connect: {exc}", where="--cmm", expected="a reachable "
                          "I++ DME server") from None
@@ -193,6 +200,8 @@ def monitor(console: Console, scene_path: Path, calibration_path: Path, camera_s
                "min_clearance_mm": None if min_clearance == float("inf")
                else round(min_clearance, 4),
                "events": len(mon.events), "ok": stops == 0}
+    if interrupted:
+        summary["interrupted"] = True
     if console.as_json:
         console.out(json.dumps(summary, separators=(", ", ": ")))
     else:
@@ -201,7 +210,8 @@ def monitor(console: Console, scene_path: Path, calibration_path: Path, camera_s
                     f"frames: {counts['clear']} clear, {counts['warn']} warn, "
                     f"{counts['stop']} stop, {counts['blind']} blind; minimum clearance "
                     f"{'-' if mc is None else f'{mc:.3f} mm'}"
-                    + ("" if stops == 0 else ": STOPPED"))
+                    + ("" if stops == 0 else ": STOPPED")
+                    + (" (interrupted)" if interrupted else ""))
     if rerun_path is not None:
         console.info(f"recording: {rerun_path}")
     return 0 if stops == 0 else 1

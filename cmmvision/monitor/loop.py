@@ -823,7 +823,8 @@ class RunStats:
 
 def replay(monitor: Monitor, frames: Any = (), positions: Any = (), *,
            duration_s: float | None = None,
-           timer: Callable[[], float] = time.perf_counter) -> RunStats:
+           timer: Callable[[], float] = time.perf_counter,
+           stats: RunStats | None = None) -> RunStats:
     """Feed recorded frames and positions to the monitor in timestamp order, at full speed.
 
     Parameters
@@ -836,6 +837,8 @@ def replay(monitor: Monitor, frames: Any = (), positions: Any = (), *,
     timer : callable returning seconds
         Measures each event's processing time (``time.thread_time`` gives the
         lag on an otherwise idle core).
+    stats : RunStats, optional
+        Filled in as the run goes (so an interrupted run keeps what it counted).
 
     The run ends with the last position (or, without positions, the last frame).
 
@@ -846,7 +849,7 @@ def replay(monitor: Monitor, frames: Any = (), positions: Any = (), *,
         ``max(its time, the previous event's end)``, so a lag that stays small
         means the monitor keeps up.
     """
-    stats = RunStats()
+    stats = RunStats() if stats is None else stats
     fi = iter(frames)
     pi = iter(positions)
 
@@ -893,7 +896,8 @@ def replay(monitor: Monitor, frames: Any = (), positions: Any = (), *,
 
 async def run_live(monitor: Monitor, camera: Any = None, positions: Any = None, *,
                    duration_s: float | None = None, tick_s: float = 0.02,
-                   speed: float = 1.0, max_frame_lag_s: float = 0.1) -> RunStats:
+                   speed: float = 1.0, max_frame_lag_s: float = 0.1,
+                   stats: RunStats | None = None) -> RunStats:
     """Run the monitor on live (or paced recorded) sources until the positions end
     (or, without positions, the camera), or ``duration_s`` runs out.
 
@@ -920,10 +924,12 @@ async def run_live(monitor: Monitor, camera: Any = None, positions: Any = None, 
         A recorded frame older than this when its turn comes is dropped (counted
         in ``RunStats.dropped``): the monitor works on the newest frame rather
         than a backlog, as with a live camera.
+    stats : RunStats, optional
+        Filled in as the run goes (a cancelled run keeps what it counted).
     """
     if not speed > 0:
         raise ValueError(f"speed must be positive, got {speed}")
-    stats = RunStats()
+    stats = RunStats() if stats is None else stats
     clock = monitor.clock
     t_start = clock()
     offsets: dict[str, float] = {}
@@ -1019,5 +1025,5 @@ async def run_live(monitor: Monitor, camera: Any = None, positions: Any = None, 
         for task in [*tasks, tick]:
             with contextlib.suppress(asyncio.CancelledError, Exception):
                 await task
-    stats.duration_s = clock() - t_start
+        stats.duration_s = clock() - t_start
     return stats

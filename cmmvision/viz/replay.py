@@ -85,6 +85,9 @@ class SessionSummary:
         Whether the recording holds workspace camera frames.
     demo : dict or None
         The demo's own summary (``summary`` document), when present.
+    complete : bool
+        False when the file has no footer (its writer was killed): what it had
+        flushed (every 0.2 s) is read.
     """
 
     path: Path
@@ -97,6 +100,7 @@ class SessionSummary:
     camera_frames: bool
     demo: dict[str, Any] | None = None
     levels: dict[str, int] = field(default_factory=dict)
+    complete: bool = True
 
     def to_json(self) -> dict[str, Any]:
         return {"recording": str(self.path), "entities": self.entities,
@@ -104,7 +108,8 @@ class SessionSummary:
                 "events": [{"level": lv, "text": t} for lv, t in self.events],
                 "event_levels": self.levels, "refused": self.refused,
                 "min_clearance_mm": self.min_clearance_mm, "calibration": self.calibration,
-                "camera_frames": self.camera_frames, "demo": self.demo}
+                "camera_frames": self.camera_frames, "demo": self.demo,
+                "complete": self.complete}
 
     def lines(self, *, max_events: int = 40) -> list[str]:
         """Readable lines: counts, calibration, refusals, minimum clearance, events."""
@@ -113,6 +118,9 @@ class SessionSummary:
         out = [f"recording {self.path}: {self.entities} entities, timelines "
                f"{', '.join(self.timelines) or '-'}",
                f"events: {len(self.events)} ({lv})"]
+        if not self.complete:
+            out.insert(1, "incomplete: the file has no footer (the program was killed); "
+                          "this is what it had flushed")
         if cal.get("f_rt_um") is not None or cal.get("rms_px") is not None:
             out.append(f"calibration: F_RT {_fmt(cal.get('f_rt_um'))} um, RMS "
                        f"{_fmt(cal.get('rms_px'))} px")
@@ -197,7 +205,7 @@ def summarize_recording(path: str | Path) -> SessionSummary:
         path=Path(path), entities=len(rec.entities), timelines=sorted(rec.timelines),
         events=events, refused=refused, min_clearance_mm=min(finite) if finite else None,
         calibration=cal, camera_frames="/world/camera/image" in rec.entities,
-        demo=demo, levels=levels)
+        demo=demo, levels=levels, complete=rec.complete)
 
 
 def viewer_available(env: dict[str, str] | None = None, platform: str | None = None) -> bool:

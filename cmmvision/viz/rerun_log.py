@@ -44,6 +44,10 @@ COLORS: dict[str, tuple[int, int, int, int]] = {
 }
 
 
+#: How often logged data is flushed to the file or viewer, s.
+FLUSH_S = 0.2
+
+
 def color(name: str) -> tuple[int, int, int, int]:
     """RGBA of a named status or role (``'clear'``, ``'warn'``, ``'collision'`` ...)."""
     return COLORS.get(name, (255, 255, 255, 255))
@@ -81,7 +85,10 @@ class Recorder:
         import rerun as rr
 
         self._rr = rr
-        self._rec = rr.RecordingStream(application_id)
+        # batches go out every FLUSH_S whatever RERUN_FLUSH_TICK_SECS says: a killed
+        # program leaves a file (without its footer) that holds all but the last moment
+        self._rec = rr.RecordingStream(application_id, batcher_config=rr.ChunkBatcherConfig(
+            flush_tick=FLUSH_S))
         if self.path is not None:
             self.path.parent.mkdir(parents=True, exist_ok=True)
             self._rec.save(str(self.path), default_blueprint=blueprint)
@@ -250,6 +257,9 @@ class RecordingContents:
     scalars: dict[str, list[float]] = field(default_factory=dict)
     timelines: set[str] = field(default_factory=set)
     documents: dict[str, str] = field(default_factory=dict)
+    #: False for a file without its footer: the writer never closed it (killed),
+    #: so what is here is what it had flushed
+    complete: bool = True
 
     def has(self, prefix: str) -> bool:
         """Whether some entity path starts with ``prefix`` (leading '/' optional)."""
@@ -270,14 +280,23 @@ def read_recording(path: str | Path) -> RecordingContents:
     p = Path(path)
     if not p.is_file():
         raise InputError("file not found", file=p, expected="a .rrd recording")
+    import warnings
+
     from rerun.chunk import RrdReader
 
+    complete = True
     try:
-        store = RrdReader(str(p)).store()
-        chunks = list(store.stream())
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")  # "no footer": answered below
+            reader = RrdReader(str(p))
+        try:
+            chunks = list(reader.store().stream())
+        except Exception:  # no footer (a killed writer): read what was flushed
+            complete = False
+            chunks = list(reader.stream())
     except Exception as exc:  # the SDK raises its own error types
         raise InputError(f"not a readable rerun recording ({exc})", file=p) from None
-    out = RecordingContents()
+    out = RecordingContents(complete=complete)
     for ch in chunks:
         ent = ch.entity_path
         out.entities[ent] = out.entities.get(ent, 0) + ch.num_rows
