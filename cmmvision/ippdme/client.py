@@ -808,6 +808,35 @@ class SyncClient:
         call.__doc__ = attr.__doc__
         return call
 
+    # the common commands, typed (the rest pass through __getattr__)
+    def start_session(self) -> None:
+        """``StartSession()`` (see :meth:`Client.start_session`)."""
+        self._run(self.client.start_session())
+
+    def end_session(self) -> None:
+        """``EndSession()``."""
+        self._run(self.client.end_session())
+
+    def home(self, timeout: float | None = None) -> None:
+        """``Home()``."""
+        self._run(self.client.home(timeout=timeout))
+
+    def goto(self, x: float | None = None, y: float | None = None, z: float | None = None, *,
+             a: float | None = None, b: float | None = None, c: float | None = None,
+             r: float | None = None, timeout: float | None = None) -> None:
+        """``GoTo(X(x), Y(y), Z(z), ...)`` with the given axes (mm, degrees)."""
+        self._run(self.client.goto(x, y, z, a=a, b=b, c=c, r=r, timeout=timeout))
+
+    def ptmeas(self, x: float | None = None, y: float | None = None, z: float | None = None,
+               ijk: tuple[float, float, float] | None = None, *,
+               timeout: float | None = None) -> dict[str, Value]:
+        """``PtMeas(X(x), Y(y), Z(z), IJK(i, j, k))``: the measured point's reported items."""
+        return self._run(self.client.ptmeas(x, y, z, ijk, timeout=timeout))
+
+    def get_position(self, *paths: str) -> tuple[float, ...]:
+        """The current position, ``Get(X(), Y(), Z())`` by default, as floats."""
+        return self._run(self.client.get_position(*paths))
+
     def on_move_report(self, *items: str, time_s: float | None = None,
                        dis_mm: float | None = None,
                        callback: Callable[[dict[str, Value]], Any] | None = None) -> Daemon:
