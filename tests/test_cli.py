@@ -149,3 +149,30 @@ def test_cli_click_runner_gives_the_same_exit_codes(args, code):
         assert result.stderr.startswith("error: ") and result.stdout == ""
     if code == 1:
         assert result.stdout.splitlines()[-1] == "26 moves: 20 clear, 3 warn, 3 collision"
+
+
+def test_cli_serve_json_prints_where_it_listens(capsys):
+    import threading
+    import time
+
+    import cmmvision as cv
+
+    codes: list[int] = []
+    th = threading.Thread(target=lambda: codes.append(run(
+        ["serve", "--port", "0", "--connections", "1", "--speed-factor", "100", "--json",
+         "-q"])), daemon=True)
+    th.start()
+    out = ""
+    for _ in range(600):
+        out += capsys.readouterr().out
+        if out.endswith("\n"):
+            break
+        time.sleep(0.05)
+    listening = json.loads(out)["listening"]
+    host, port = listening.rsplit(":", 1)
+    assert host == "127.0.0.1" and int(port) > 0
+    with cv.connect(host, int(port), timeout_s=30) as cmm:
+        cmm.start_session()
+        cmm.end_session()
+    th.join(30)
+    assert codes == [0] and capsys.readouterr().out == ""
