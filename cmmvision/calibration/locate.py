@@ -69,15 +69,25 @@ class Prediction:
         Image radius, px.
     tol_px : float
         Centre tolerance of a match, px.
+    outline_center_px : ndarray, shape (2,), or None
+        The centroid of the predicted outline, captured px (what a candidate's
+        centre estimates: off the axis and in a distorted corner it is several px
+        from ``center_px``); None: ``center_px``.
     """
 
     center_px: np.ndarray
     radius_px: float
     tol_px: float
+    outline_center_px: np.ndarray | None = None
+
+    @property
+    def outline_px(self) -> np.ndarray:
+        """The outline's centroid (``outline_center_px``, else ``center_px``), px."""
+        return self.center_px if self.outline_center_px is None else self.outline_center_px
 
     def inside(self, width: int, height: int, margin_px: float = 1.0) -> bool:
         """Whether the predicted outline (a circle) lies inside the image."""
-        u, v = self.center_px
+        u, v = self.outline_px
         r = self.radius_px + margin_px
         return bool(u - r >= -0.5 and v - r >= -0.5 and u + r <= width - 0.5
                     and v + r <= height - 0.5)
@@ -85,7 +95,7 @@ class Prediction:
     def roi_px(self, width: int, height: int) -> tuple[int, int, int, int]:
         """Region holding the predicted outline with the tolerance and a margin, px."""
         half = 1.3 * self.radius_px + self.tol_px + 8.0
-        u, v = self.center_px
+        u, v = self.outline_px
         return (int(max(0, np.floor(u - half))), int(max(0, np.floor(v - half))),
                 int(min(width, np.ceil(u + half) + 1)), int(min(height, np.ceil(v + half) + 1)))
 
@@ -119,7 +129,7 @@ def _rough_centre(camera: Camera, cand: SphereCandidate, radius_mm: float) -> np
 
 
 def predict(pose: RigidTransform, cmm_mm: np.ndarray, camera: Camera,
-            diameter_mm: float) -> list[Prediction | None]:
+            diameter_mm: float, *, exact: bool = False) -> list[Prediction | None]:
     """The centre image and image radius of the sphere at each CMM point, under ``pose``.
 
     Parameters
@@ -129,6 +139,12 @@ def predict(pose: RigidTransform, cmm_mm: np.ndarray, camera: Camera,
     cmm_mm : ndarray, shape (N, 3), mm
     camera : Camera
     diameter_mm : float
+    exact : bool
+        The radius of the outline as the lens images it (``sqrt(area / pi)`` of the
+        tangent cone's 36 generators projected with the distortion: off the axis
+        and in a distorted corner the outline is larger than ``f tan(rho)``);
+        False: ``f tan(rho)`` (``rho`` the sphere's angular radius), for screening
+        many poses quickly.
 
     Returns
     -------
@@ -148,8 +164,34 @@ def predict(pose: RigidTransform, cmm_mm: np.ndarray, camera: Camera,
             out.append(None)
             continue
         r = float(camera.focal_px * np.tan(np.arcsin(radius_mm / dist[i])))
-        out.append(Prediction(uv[i], r, max(_TOL_CENTER * r, _TOL_CENTER_PX)))
+        centroid = None
+        if exact:
+            got = _imaged_outline(camera, c[i], radius_mm)
+            if got is not None:
+                r, centroid = got
+        out.append(Prediction(uv[i], r, max(_TOL_CENTER * r, _TOL_CENTER_PX), centroid))
     return out
+
+
+def _imaged_outline(camera: Camera, centre_mm: np.ndarray, radius_mm: float
+                    ) -> tuple[float, np.ndarray] | None:
+    """``sqrt(area / pi)`` and the centroid of the outline the lens images (36 generators)."""
+    from cmmvision.calibration.centers import sphere_outline_px
+
+    try:
+        pts = np.asarray(sphere_outline_px(camera, centre_mm, radius_mm, 36))
+    except ValueError:
+        return None
+    if not np.all(np.isfinite(pts)):
+        return None
+    x, y = pts[:, 0], pts[:, 1]
+    xn, yn = np.roll(x, -1), np.roll(y, -1)
+    cross = x * yn - xn * y
+    area = 0.5 * float(cross.sum())
+    if not abs(area) > 0:
+        return None
+    cen = np.array([float(np.sum((x + xn) * cross)), float(np.sum((y + yn) * cross))])
+    return float(np.sqrt(abs(area) / np.pi)), cen / (6.0 * area)
 
 
 def _fits(cand: SphereCandidate, pred: Prediction, loose: float = 1.0) -> float | None:
@@ -157,7 +199,7 @@ def _fits(cand: SphereCandidate, pred: Prediction, loose: float = 1.0) -> float 
 
     ``loose`` widens both tolerances (a first, rough pose).
     """
-    dc = float(np.linalg.norm(cand.center_px - pred.center_px)) / (loose * pred.tol_px)
+    dc = float(np.linalg.norm(cand.center_px - pred.outline_px)) / (loose * pred.tol_px)
     dr = abs(cand.radius_px / pred.radius_px - 1.0) / (loose * _TOL_RADIUS)
     if dc > 1.0 or dr > 1.0:
         return None
@@ -209,17 +251,23 @@ def _refine(pose: RigidTransform, idx: list[int | None], cands: list[list[Sphere
             cmm: np.ndarray, camera: Camera, diameter_mm: float
             ) -> tuple[RigidTransform, list[Prediction | None], int, float, list[int | None]]:
     """PnP on the matched candidates' centres, then the tight match (twice)."""
-    preds = predict(pose, cmm, camera, diameter_mm)
+    preds = predict(pose, cmm, camera, diameter_mm, exact=True)
     n, score, cur = _support(preds, cands)
     for _ in range(3):
         rows = [i for i, k in enumerate(idx) if k is not None]
         if len(rows) < 4:
             break
-        uv = np.array([cands[i][idx[i]].center_px for i in rows])  # type: ignore[index]
-        new = _pnp(pose, cmm[rows], uv, camera)
+        # a candidate's centre is its outline's: move it by the current pose's offset
+        # between the outline's centroid and the centre image
+        uv = []
+        for i in rows:
+            pr = preds[i]
+            shift = np.zeros(2) if pr is None else pr.center_px - pr.outline_px
+            uv.append(cands[i][idx[i]].center_px + shift)  # type: ignore[index]
+        new = _pnp(pose, cmm[rows], np.array(uv), camera)
         if new is None:
             break
-        p_new = predict(new, cmm, camera, diameter_mm)
+        p_new = predict(new, cmm, camera, diameter_mm, exact=True)
         n_new, s_new, i_new = _support(p_new, cands)
         if n_new < n:
             break

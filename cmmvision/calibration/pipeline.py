@@ -215,7 +215,7 @@ def _measure_job(args: tuple[str, Camera, str, float, Any, Any, str, str]
     if bad:
         return ImageMeasurement(np.zeros((0, 2)), None, bad)
     if pred is not None and not pred.inside(img.shape[1], img.shape[0]):
-        u, v = pred.center_px
+        u, v = pred.outline_px
         return ImageMeasurement(
             np.zeros((0, 2)), None,
             f"sphere cut by the image border (about ({u:.0f}, {v:.0f}), radius "
@@ -229,7 +229,7 @@ def _measure_job(args: tuple[str, Camera, str, float, Any, Any, str, str]
             return ImageMeasurement(np.zeros((0, 2)), None, f"unusable image: {exc}")
         k = match(near, pred)
         if k is None:
-            u, v = pred.center_px
+            u, v = pred.outline_px
             return ImageMeasurement(
                 np.zeros((0, 2)), None,
                 f"no sphere where the CMM point puts it (about ({u:.0f}, {v:.0f}), "
@@ -245,16 +245,16 @@ def _measure_job(args: tuple[str, Camera, str, float, Any, Any, str, str]
     # occluder or clutter): once more around the predicted outline, else a bad row
     from cmmvision.calibration.detect import _candidate
 
-    guided = _candidate(pred.center_px, np.array([pred.radius_px] * 2), 0.0, 0.0, 0.0,
+    guided = _candidate(pred.outline_px, np.array([pred.radius_px] * 2), 0.0, 0.0, 0.0,
                         img.shape, 8.0)
     again = measure_image(img, camera, method, diameter_mm=dia, candidate=guided,
                           found_by=f"{found_by}, re-measured at the prediction", edges=edges)
     if _agrees(again, pred):
         return again
     worst = again if again.ok else meas
-    u, v = pred.center_px
+    u, v = pred.outline_px
     where = ("" if worst.center is None else
-             f" at ({worst.center.center_px[0]:.0f}, {worst.center.center_px[1]:.0f})")
+             " at ({:.0f}, {:.0f})".format(*worst.center.ellipse_px.center))
     return ImageMeasurement(
         worst.edges_px, None,
         f"the outline measured{where} is not where the CMM point puts the sphere "
@@ -272,7 +272,10 @@ def _agrees(meas: ImageMeasurement, pred: Any) -> bool:
     if meas.center is None:
         return True  # a failure speaks for itself
     tol = max(_CHECK_PX, _CHECK_FRACTION * pred.radius_px)
-    return bool(np.linalg.norm(meas.center.center_px - pred.center_px) <= tol)
+    # the fitted outline's centre against the predicted outline's centroid (both
+    # outlines: in a distorted corner they are several px from the centre image)
+    measured = np.asarray(meas.center.ellipse_px.center, dtype=np.float64)
+    return bool(np.linalg.norm(measured - pred.outline_px) <= tol)
 
 
 #: :func:`_agrees`: tolerance of a measured centre image around the rough pose's prediction.
