@@ -79,8 +79,13 @@ def serve(console: Console, scene_path: Path | None, host: str, port: int,
             home_mm = []
         if len(home_mm) != 3 or not all(abs(v) < 1e6 for v in home_mm):
             raise InputError(f"--home {home!r}", where="--home", expected="X,Y,Z in mm")
+    named = _read_tools(tools)
+    if not named and scene is not None and scene.tools:
+        # the scene's [probe] mounted at start, and its [[tool]] tables in the changer
+        named = {"Probe1": scene.probe, **dict(scene.tools)}
+    head_index = scene.head_index_deg if scene is not None else None
     cmm = VirtualCMM(scene, speed_factor=speed_factor, probing=probing,
-                     tools=_read_tools(tools) or None, home_mm=home_mm)
+                     tools=named or None, home_mm=home_mm, head_index_deg=head_index)
     cmm.warm_up()
     server = IppServer(cmm)
 
@@ -167,9 +172,10 @@ with --json. Each decision is in the --log file.
 @click.option("--allow-enable-user", is_flag=True,
               help="Pass EnableUser (the operator's moves cannot be checked).")
 @click.option("--tool", "tools", multiple=True, metavar="NAME=PROBE.toml",
-              help="The geometry of a tool the CMM may mount (repeatable); with tools "
-                   "given, motion with another tool is refused.  Default: the scene's "
-                   "probe for every tool.")
+              help="The geometry of a tool the CMM may mount (repeatable), added to the "
+                   "scene's [[tool]] tables; motion with a tool not among them is refused.  "
+                   "Without any, the scene's [probe] is the tool mounted when the session "
+                   "starts and a change to another tool is refused.")
 @click.option("--home-unchecked", is_flag=True,
               help="Pass Home unchecked when the CMM reports no position (before homing).")
 @click.option("--home", "home", default=None,

@@ -123,8 +123,17 @@ class CMMState:
         self.speed_factor = float(speed_factor)
         self.probing = probing
         self._clock = clock
-        self.home_pivot_mm = np.asarray(self.machine.home_mm if home_mm is None else home_mm,
+        home_src: Any = home_mm
+        if home_src is None and scene is not None and scene.home_mm is not None:
+            home_src = scene.home_mm  # the scene's [machine] home_mm
+        self.home_pivot_mm = np.asarray(self.machine.home_mm if home_src is None else home_src,
                                         dtype=np.float64).reshape(3)
+        #: The travel the model checks: the machine file's (of the pivot), or a scene's
+        #: own ``[machine] travel_mm`` (of the tip) when it has no machine file.
+        self.travel = Travel.from_array(self.machine.travel_mm, "pivot")
+        if machine is None and scene is not None and scene.machine is None \
+                and scene.travel_mm is not None:
+            self.travel = Travel.from_array(scene.travel_mm, "tip")
         probe0 = scene.probe if scene is not None else ProbeSpec()
         named = dict(tools) if tools else {"Probe1": probe0}
         first = next(iter(named.values()))
@@ -223,7 +232,7 @@ class CMMState:
             head=self.head, tool=tool.name, probe=self._probe_geometry(), csy=self.csy,
             transforms=transforms, ptmeas=ptmeas, gotopar=MoveSpeed(g["Speed"].act,
                                                                     g["Accel"].act),
-            travel=Travel.from_array(self.machine.travel_mm, "pivot"),
+            travel=self.travel,
             home_pivot_mm=(float(self.home_pivot_mm[0]), float(self.home_pivot_mm[1]),
                            float(self.home_pivot_mm[2])),
             locked_axes=frozenset(a for a in self.locked if a in ("X", "Y", "Z")),

@@ -213,20 +213,13 @@ class ContactChecks(CMMState):
     def _travel_fraction(self, a: np.ndarray, b: np.ndarray, ang: np.ndarray) -> float:
         """How far along ``a -> b`` (0..1) the pivot stays within the travel."""
         off = self._probe_length() * head_direction(ang[:2])
-        pa, pb = a + off, b + off
-        lo, hi = self.machine.travel_mm[:, 0], self.machine.travel_mm[:, 1]
-        t = 1.0
-        d = pb - pa
-        for k in range(3):
-            if d[k] > 0 and pb[k] > hi[k]:
-                t = min(t, (hi[k] - pa[k]) / d[k])
-            elif d[k] < 0 and pb[k] < lo[k]:
-                t = min(t, (lo[k] - pa[k]) / d[k])
-        return max(0.0, t)
+        tr = self.travel
+        return tr.exit_fraction(tr.point(a, off), tr.point(b, off))
 
     def _check_travel(self, tip_mm: np.ndarray, angles: np.ndarray, cmd: Command,
                       code: int = 1008) -> None:
-        """Refuse (``code``) a tip position whose head pivot is outside the travel."""
-        pivot = tip_mm + self._probe_length() * head_direction(angles[:2])
-        if not self.machine.within_travel(pivot):
+        """Refuse (``code``) a tip position whose head pivot (or tip, for a scene's own
+        travel) is outside the travel."""
+        off = self._probe_length() * head_direction(angles[:2])
+        if not self.travel.contains(self.travel.point(tip_mm, off)):
             raise cmd_error(code, cmd)

@@ -375,7 +375,8 @@ def _check_travel(state: MachineState, cmd: Command, tip: np.ndarray,
                   head_deg: tuple[float, float], probe: ProbeSpec,
                   attempt: tuple[Segment, ...] = ()) -> None:
     """1008 for a tip whose bounded point (pivot or tip) is outside the travel."""
-    if any(abs(float(v)) > MAX_COORD_MM for v in tip):
+    x, y, z = tip.tolist()
+    if not (abs(x) <= MAX_COORD_MM and abs(y) <= MAX_COORD_MM and abs(z) <= MAX_COORD_MM):
         raise _stop(cmd, f"{cmd.name}: target outside any machine's volume", 1008,
                     attempt=attempt, travel=True)
     tr = state.travel
@@ -452,10 +453,10 @@ def _goto(state: MachineState, cmd: Command, tools: Mapping[str, ProbeSpec] | No
         steps.append(rot)
         _check_travel(state, cmd, tip, ab1, probe)
     if named:
-        target_a = tf.from_machine(tip)
+        target_a = tip.copy() if tf.is_identity else tf.from_machine(tip)
         for k, v in named.items():
             target_a[k] = v
-        target = tf.to_machine(target_a)
+        target = target_a if tf.is_identity else tf.to_machine(target_a)
     else:
         target = tip
     seg = Segment(tip, target, ab1, probe, "GoTo", "move", state.gotopar.speed_mm_s,
@@ -463,7 +464,8 @@ def _goto(state: MachineState, cmd: Command, tools: Mapping[str, ProbeSpec] | No
     _check_travel(state, cmd, target, ab1, probe, (seg,))
     if not steps or not np.array_equal(tip, target):
         steps.append(seg)
-    return Plan(cmd.name, tuple(steps), replace(state, tip_mm=tuple(target), head_deg=ab1))
+    x, y, z = target.tolist()
+    return Plan(cmd.name, tuple(steps), replace(state, tip_mm=(x, y, z), head_deg=ab1))
 
 
 def _ptmeas_args(state: MachineState, cmd: Command) -> tuple[np.ndarray, np.ndarray | None]:

@@ -51,6 +51,11 @@ NO_PROBE: Final = ProbeSpec(tip_diameter_mm=1.0, stylus_length_mm=0.5, stylus_di
 
 
 def _finite3(v: Sequence[float] | np.ndarray, what: str) -> tuple[float, float, float]:
+    if type(v) is tuple and len(v) == 3:
+        x, y, z = v
+        if type(x) is float and type(y) is float and type(z) is float and \
+                math.isfinite(x) and math.isfinite(y) and math.isfinite(z):
+            return v  # type: ignore[return-value]
     t = tuple(float(x) for x in np.asarray(v, dtype=np.float64).reshape(-1))
     if len(t) != 3 or not all(map(math.isfinite, t)):
         raise ValueError(f"{what} must be 3 finite numbers, got {v!r}")
@@ -222,7 +227,7 @@ class Travel:
 
     def contains(self, p_mm: np.ndarray, tol_mm: float = 1e-6) -> bool:
         """Whether a bounded point lies inside (within ``tol_mm``)."""
-        x, y, z = (float(v) for v in p_mm)
+        x, y, z = p_mm.tolist() if isinstance(p_mm, np.ndarray) else p_mm
         (a, b, c), (d, e, f) = self.lo_mm, self.hi_mm
         return (a - tol_mm <= x <= d + tol_mm and b - tol_mm <= y <= e + tol_mm
                 and c - tol_mm <= z <= f + tol_mm)
@@ -345,8 +350,11 @@ class MachineState:
         if self.home_pivot_mm is not None:
             object.__setattr__(self, "home_pivot_mm",
                                _finite3(self.home_pivot_mm, "home_pivot_mm"))
-        ab = tuple(float(x) for x in self.head_deg)
-        if len(ab) != 2 or not all(map(math.isfinite, ab)):
+        ab = self.head_deg
+        if not (type(ab) is tuple and len(ab) == 2 and type(ab[0]) is float
+                and type(ab[1]) is float):
+            ab = tuple(float(x) for x in ab)  # type: ignore[assignment]
+        if len(ab) != 2 or not (math.isfinite(ab[0]) and math.isfinite(ab[1])):
             raise ValueError(f"head_deg must be 2 finite numbers, got {self.head_deg!r}")
         object.__setattr__(self, "head_deg", ab)
 
