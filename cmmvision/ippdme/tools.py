@@ -18,6 +18,7 @@ from dataclasses import dataclass, field
 from typing import Final
 
 from cmmvision.collision.probe import ProbeSpec
+from cmmvision.motion.state import NO_PROBE  # a head with no probe (NoTool): a stub
 
 __all__ = ["Param", "ToolState", "PARAM_BLOCKS", "PARAM_SUFFIXES", "RESERVED_TOOLS",
            "NO_PROBE", "new_params"]
@@ -123,6 +124,3 @@ class ToolState:
         return lines
 
 
-#: Geometry used for a head with no probe (NoTool): a stub at the pivot.
-NO_PROBE: Final = ProbeSpec(tip_diameter_mm=1.0, stylus_length_mm=0.5, stylus_diameter_mm=1.0,
-                            body_length_mm=0.0, body_diameter_mm=1.0, name="no-probe")

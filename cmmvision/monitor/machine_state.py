@@ -42,7 +42,6 @@ home position is known) from a known position.
 
 from __future__ import annotations
 
-import math
 from collections.abc import Iterable, Sequence
 from dataclasses import dataclass, field
 from typing import Any
@@ -64,17 +63,11 @@ from cmmvision.ippdme.protocol import (
     String,
 )
 from cmmvision.motion import state as motion
-from cmmvision.motion.state import CsyTransform
+from cmmvision.motion.plan import head_angles_from_vector as _angles_of_unit
+from cmmvision.motion.state import DEFINABLE_CSY, SELECTABLE_CSY, CsyTransform
 
 __all__ = ["CsyTransform", "ProbingDistances", "MachineState", "SELECTABLE_CSY",
-           "DEFINABLE_CSY", "NO_MOTION_ERRORS", "head_angles_from_vector",
-           "ptmeas_path", "PtMeasPath"]
-
-#: Systems ``SetCoordSystem`` may select [S 6.3.3.1].
-SELECTABLE_CSY = ("MachineCsy", "MoveableMachineCsy", "MultipleArmCsy", "PartCsy")
-#: Systems ``SetCsyTransformation`` may define [S 6.3.3.3].
-DEFINABLE_CSY = ("PartCsy", "JogDisplayCsy", "JogMoveCsy", "SensorCsy",
-                 "MoveableMachineCsy", "MultipleArmCsy")
+           "DEFINABLE_CSY", "NO_MOTION_ERRORS", "head_angles_from_vector"]
 
 #: Errors a server raises before any motion starts: the machine is where it was.
 NO_MOTION_ERRORS = frozenset({
@@ -91,12 +84,14 @@ _POSITION_ITEMS = ("X", "Y", "Z")
 _IDENTITY = CsyTransform()
 
 
-def head_angles_from_vector(u: Sequence[float] | np.ndarray) -> tuple[float, float]:
-    """Head angles ``(A, B)`` (deg) whose tip-to-body direction is ``u``.
+def head_angles_from_vector(u: Sequence[float] | np.ndarray,
+                            b_keep_deg: float = 0.0) -> tuple[float, float]:
+    """Head angles ``(A, B)`` (deg) whose tip-to-body direction is ``u`` (normalised
+    here); B is ``b_keep_deg`` for a vertical stylus (the head does not turn B there).
 
-    Inverse of :func:`cmmvision.collision.probe.head_direction`:
-    ``u = (sin A sin B, -sin A cos B, cos A)``.  ``AlignTool(i, j, k, ...)``
-    points the stylus opposite to ``(i, j, k)``, so ``u = (i, j, k)`` normalised.
+    :func:`cmmvision.motion.head_angles_from_vector`, for any non-zero vector.
+    ``AlignTool(i, j, k, ...)`` points the stylus opposite to ``(i, j, k)``, so
+    ``u = (i, j, k)`` normalised.
 
     Raises
     ------
@@ -107,11 +102,7 @@ def head_angles_from_vector(u: Sequence[float] | np.ndarray) -> tuple[float, flo
     n = float(np.linalg.norm(v))
     if not np.isfinite(n) or n == 0.0:
         raise ValueError(f"need a non-zero direction, got {v}")
-    v = v / n
-    a = math.degrees(math.atan2(math.hypot(float(v[0]), float(v[1])), float(v[2])))
-    b = 0.0 if a < 1e-6 else math.degrees(
-        math.atan2(float(v[0]), float(-v[1])))
-    return a, b
+    return _angles_of_unit(v / n, b_keep_deg)
 
 
 # ------------------------------------------------------------------- probing
@@ -128,64 +119,6 @@ class ProbingDistances:
     @property
     def known(self) -> bool:
         return None not in (self.approach_mm, self.search_mm, self.retract_mm)
-
-
-@dataclass(frozen=True)
-class PtMeasPath:
-    """The path of one ``PtMeas`` in machine coordinates (spec 6.3.2.13).
-
-    ``approach_mm`` A (where the search starts), ``contact_mm`` the tip centre
-    at the nominal contact ``P + r n``, ``search_end_mm`` S (end of search),
-    ``retract_mm`` where the tip ends when contact happens at the nominal
-    point, and ``normal`` the unit approach direction n (out of the material).
-    """
-
-    start_mm: np.ndarray
-    point_mm: np.ndarray
-    normal: np.ndarray
-    approach_mm: np.ndarray
-    contact_mm: np.ndarray
-    search_end_mm: np.ndarray
-    retract_mm: np.ndarray
-
-
-def ptmeas_path(start_mm: np.ndarray, point_mm: np.ndarray, normal: np.ndarray | None,
-                distances: ProbingDistances, tip_radius_mm: float) -> PtMeasPath:
-    """The approach, search and retract points of a ``PtMeas``.
-
-    Parameters
-    ----------
-    start_mm : ndarray, shape (3,), mm
-        Tip centre before the command (machine coordinates).
-    point_mm : ndarray, shape (3,), mm
-        The nominal surface point P.
-    normal : ndarray, shape (3,), or None
-        ``IJK`` in machine coordinates; ``None``: from P toward the start.
-    distances : ProbingDistances
-        Must be known.
-    tip_radius_mm : float
-
-    Raises
-    ------
-    ValueError
-        For a zero direction (I++ error 1010) or unknown distances.
-    """
-    if not distances.known:
-        raise ValueError("probing distances unknown")
-    assert distances.approach_mm is not None and distances.search_mm is not None
-    assert distances.retract_mm is not None
-    p = np.asarray(point_mm, dtype=np.float64)
-    s0 = np.asarray(start_mm, dtype=np.float64)
-    n = (s0 - p) if normal is None else np.asarray(normal, dtype=np.float64)
-    norm = float(np.linalg.norm(n))
-    if not np.isfinite(norm) or norm < 1e-12:
-        raise ValueError("the approach direction has no norm")
-    n = n / norm
-    approach = p + (distances.approach_mm + tip_radius_mm) * n
-    contact = p + tip_radius_mm * n
-    search_end = p - distances.search_mm * n
-    retract = contact + distances.retract_mm * n if distances.retract_mm >= 0 else approach
-    return PtMeasPath(s0, p, n, approach, contact, search_end, retract)
 
 
 # ---------------------------------------------------------------- the state
@@ -548,7 +481,8 @@ class MachineState:
             if len(nums) >= 3:
                 try:
                     uvec = self.transform().direction_to_machine(np.array(nums[:3]))
-                    txn.head_angles_deg = head_angles_from_vector(uvec)
+                    keep = (txn.head_angles_deg or self.head_angles_deg)[1]
+                    txn.head_angles_deg = head_angles_from_vector(uvec, keep)
                 except ValueError:
                     pass
         elif name == "OnMoveReportE":
@@ -564,7 +498,7 @@ class MachineState:
             try:
                 u = self.transform().direction_to_machine(np.array(align.numbers()[:3]))
                 if len(align.numbers()) == 3:
-                    self.head_angles_deg = head_angles_from_vector(u)
+                    self.head_angles_deg = head_angles_from_vector(u, self.head_angles_deg[1])
                     self.head_known = True
             except ValueError:
                 pass

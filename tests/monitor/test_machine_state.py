@@ -15,7 +15,6 @@ from cmmvision.monitor.machine_state import (
     MachineState,
     ProbingDistances,
     head_angles_from_vector,
-    ptmeas_path,
 )
 
 NIST = nist_data_dir() or Path("ippdme-nist-not-found")
@@ -137,21 +136,7 @@ def test_probing_distances_from_setprop_getprop_and_reset_on_tool_change() -> No
     assert not s.probing.known
 
 
-def test_ptmeas_path_and_position_after_ptmeas() -> None:
-    d = ProbingDistances(5.0, 9.0, 2.0)
-    path = ptmeas_path(np.array([0.0, 0.0, 100.0]), np.array([0.0, 0.0, 10.0]),
-                       np.array([0.0, 0.0, 2.0]), d, 1.5)
-    np.testing.assert_allclose(path.approach_mm, [0, 0, 16.5])
-    np.testing.assert_allclose(path.contact_mm, [0, 0, 11.5])
-    np.testing.assert_allclose(path.search_end_mm, [0, 0, 1.0])
-    np.testing.assert_allclose(path.retract_mm, [0, 0, 13.5])
-    back = ptmeas_path(np.zeros(3), np.array([0.0, 0.0, 10.0]), None,
-                       ProbingDistances(5.0, 9.0, -1.0), 1.5)
-    np.testing.assert_allclose(back.normal, [0, 0, -1])
-    np.testing.assert_allclose(back.retract_mm, back.approach_mm)
-    with pytest.raises(ValueError, match="no norm"):
-        ptmeas_path(np.zeros(3), np.ones(3), np.zeros(3), d, 1.0)
-
+def test_position_after_ptmeas_is_the_retract_from_the_result() -> None:
     s = MachineState()
     feed(s, "00001 SetProp(Tool.PtMeasPar.Approach(5), Tool.PtMeasPar.Search(9), "
             "Tool.PtMeasPar.Retract(2))")
@@ -222,3 +207,14 @@ def test_locked_axes_keep_their_value_in_goto() -> None:
     feed(s, "00006 StartSession()")
     target, _ = s.goto_target(parse_command("00007 GoTo(X(100), Y(200), Z(300))"))
     np.testing.assert_allclose(target, [100, 200, 300])
+
+
+def test_align_tool_answer_of_a_vertical_stylus_keeps_b() -> None:
+    # the head does not turn B when the stylus points straight down: the model's reading
+    s = MachineState()
+    feed(s, "00001 GoTo(Tool.A(90), Tool.B(-90))")
+    assert s.head_angles_deg == (90.0, -90.0)
+    feed(s, "00002 AlignTool(0, 0, 1, 0)", "# (0, 0, 1)")
+    assert s.head_angles_deg == (0.0, -90.0)
+    feed(s, "00003 AlignTool(0, -1, 0, 0)", "# (0, -1, 0)")
+    assert s.head_angles_deg == pytest.approx((90.0, 0.0))
