@@ -42,9 +42,10 @@ that state is exact), executes the command.  The verdicts:
     it runs with at least :data:`FAR_MM` clearance: a **false refusal**,
     reported with the guard's reason;
 ``by-design``
-    a command the guard refuses by design whatever the state (the motion of
+    a command the guard refuses by design whatever the state: the motion of
     ``ReQualify``, ``AlignPart`` ... cannot be predicted; ``EnableUser`` hands
-    the machine to the operator), which the virtual CMM does not model.
+    the machine to the operator; the mounted tool is not declared to the guard
+    (FORMATS.md section 4: motion with it is refused).
 
 The random choices come from a :class:`Source`: :class:`RngSource` (a seeded
 numpy generator) in ``benchmarks/bench_fuzz.py``, hypothesis draws in the
@@ -81,7 +82,8 @@ from cmmvision.ippdme.protocol import (
 
 __all__ = ["Source", "RngSource", "Step", "Program", "FuzzCell", "demo_fuzz_cell",
            "generate_program", "demo_program", "FuzzHarness", "FuzzRunner", "ProgramResult",
-           "Refusal", "Failure", "Campaign", "FAR_MM", "CONTROL_FAR_MM", "STEP_TIMEOUT_S"]
+           "Refusal", "Failure", "Campaign", "FAR_MM", "CONTROL_FAR_MM", "REALISTIC_FAR_MM",
+           "STEP_TIMEOUT_S"]
 
 T = TypeVar("T")
 
@@ -89,6 +91,8 @@ T = TypeVar("T")
 FAR_MM: Final = 2.0
 #: Clearance of the probe and the machine along a control move, mm.
 CONTROL_FAR_MM: Final = 5.0
+#: Clearance of every move of a realistic program except the PtMeas searches, mm.
+REALISTIC_FAR_MM: Final = 2.0
 #: Longest wait for one answer (ack or ``%``) before the program counts as hung, s.
 STEP_TIMEOUT_S: Final = 10.0
 #: Simulated seconds per real second of the virtual CMM (moves take microseconds).
@@ -159,8 +163,9 @@ class Step:
     ``kind``: ``'cmd'`` (a command line; ``body`` without its tag; E-tagged when
     ``event``), ``'raw'`` (``body`` sent as it is, after a tag unless
     ``event``), ``'control'`` (a safe GoTo computed at play time; ``body`` is
-    its seed), ``'reconnect'`` (wait for every answer, close, connect again)
-    or ``'drop'`` (reset the connection at once, connect again).  ``wait``:
+    its seed), ``'reconnect'`` (wait for every answer, close, connect again),
+    ``'drop'`` (reset the connection at once, connect again) or ``'restart'``
+    (close, restart the guard, connect again; the CMM keeps its state).  ``wait``:
     ``'done'`` (the ``%``), ``'ack'`` (the ``&``) or ``'none'`` (pipelined).
     """
 
@@ -182,7 +187,7 @@ class Program:
         """The program as text (a reproducer)."""
         out = [f"prelude (straight to the CMM): {p}" for p in self.prelude]
         for s in self.steps:
-            if s.kind in ("reconnect", "drop"):
+            if s.kind in ("reconnect", "drop", "restart"):
                 out.append(f"-- {s.kind}")
             elif s.kind == "control":
                 out.append(f"-- control move (seed {s.body})")
@@ -255,10 +260,13 @@ class _Gen:
         self.part: tuple[float, float, float, float] | None = None  # origin, psi (deg)
         self.odd_part = False  # PartCsy with a tilt the generator does not follow
         self.active = "MachineCsy"
+        self.clean = False  # realistic programs: no extreme numbers, at most 16 digits
 
     # ------------------------------------------------------------ numbers
     def num(self, v: float) -> str:
         src = self.src
+        if self.clean:
+            return str(round(float(v), 4)) if chance(src, 0.5) else f"{v:.4f}"
         if chance(src, 0.03):
             return pick(src, _SPECIAL_NUMBERS)
         style = src.integer(0, 3)
@@ -506,7 +514,7 @@ def generate_program(src: Source, cell: FuzzCell, *, max_steps: int = 25) -> Pro
         (26, "goto"), (5, "angles"), (18, "ptmeas"), (5, "setprop"), (6, "align"),
         (5, "csy"), (4, "tool"), (3, "home"), (3, "scan"), (8, "query"), (4, "garbage"),
         (2, "abort"), (2, "reconnect"), (2, "drop"), (8, "control"), (1, "odd"),
-        (1, "report")]
+        (1, "report"), (1, "flood"), (1, "restart")]
     for _ in range(src.integer(3, max_steps)):
         kind = weighted(src, table)
         wait = weighted(src, [(60, "done"), (25, "ack"), (15, "none")])
@@ -544,7 +552,18 @@ def generate_program(src: Source, cell: FuzzCell, *, max_steps: int = 25) -> Pro
             steps.append(Step("cmd", "AbortE()", "done", event=True))
             if chance(src, 0.8):
                 steps.append(Step("cmd", "ClearAllErrors()"))
-        elif kind in ("reconnect", "drop"):
+        elif kind == "flood":
+            # more than the guard's 64 pending commands behind a long move, none waited for
+            far = gen.xyz(np.array([src.real(0, 700), src.real(0, 1000), src.real(300, 580)]),
+                          all_axes=True)
+            steps.append(Step("cmd", f"GoTo({', '.join(far)})", "none"))
+            for _ in range(src.integer(65, 140)):
+                steps.append(Step("cmd", pick(src, ("GetDMEVersion()", "Get(X(), Y(), Z())",
+                                                    "GoTo(Z(500))", "IsHomed()")), "none"))
+            if chance(src, 0.5):
+                steps.append(Step("cmd", "AbortE()", "done", event=True))
+                steps.append(Step("cmd", "ClearAllErrors()"))
+        elif kind in ("reconnect", "drop", "restart"):
             steps.append(Step(kind))
             steps.extend(_session_start(src))
         elif kind == "control":
@@ -649,6 +668,7 @@ class ProgramResult:
     failures: list[Failure] = field(default_factory=list)
     refusals: list[Refusal] = field(default_factory=list)
     controls: int = 0
+    abort_ms: list[float] = field(default_factory=list)
     transcript: list[str] = field(default_factory=list)
 
     @property
@@ -688,7 +708,14 @@ class Campaign:
     failures: list[Failure] = field(default_factory=list)
     refusals: list[Refusal] = field(default_factory=list)
     seconds: float = 0.0
+    abort_ms: list[float] = field(default_factory=list)
     examples: dict[str, ProgramResult] = field(default_factory=dict)
+    #: Realistic programs (they run clean alone): every refusal but a 'crash' is false.
+    realistic: bool = False
+
+    def is_false(self, r: Refusal) -> bool:
+        """Whether a refusal counts as false in this campaign (control moves included)."""
+        return r.control or (r.verdict != "crash" if self.realistic else r.false)
 
     def add(self, r: ProgramResult) -> None:
         self.programs += 1
@@ -697,10 +724,11 @@ class Campaign:
         self.controls += r.controls
         self.failures += r.failures
         self.refusals += r.refusals
+        self.abort_ms += r.abort_ms
         for f in r.failures:
             self.examples.setdefault(f"{f.kind}: {f.command.split('(')[0]}", r)
         for x in r.refusals:
-            if x.false or x.control:
+            if self.is_false(x):
                 self.examples.setdefault(f"false: {x.reason_key}", r)
 
     def table(self) -> str:
@@ -718,12 +746,18 @@ class Campaign:
                 ("  clear, but within stop_mm", verdicts.get("within-stop", 0)),
                 (f"  clear, within {FAR_MM:g} mm", verdicts.get("marginal", 0)),
                 (f"  false (clear by >= {FAR_MM:g} mm)", verdicts.get("clear", 0)),
+                ("false refusals in all" + (" (every refusal but 'crash')"
+                                            if self.realistic else ""),
+                 sum(self.is_false(r) for r in self.refusals)),
                 ("control moves", self.controls),
                 ("  refused (false)", sum(r.control for r in self.refusals)),
+                ("AbortE client -> CMM, median / max ms",
+                 f"{np.median(self.abort_ms):.1f} / {max(self.abort_ms):.1f} "
+                 f"({len(self.abort_ms)})" if self.abort_ms else "-"),
                 ("time (s)", round(self.seconds, 1))]
         w = max(len(k) for k, _ in rows)
         out = [f"{k:<{w}}  {v}" for k, v in rows]
-        false = Counter(r.reason_key for r in self.refusals if r.false or r.control)
+        false = Counter(r.reason_key for r in self.refusals if self.is_false(r))
         if false:
             out += ["", "false refusals by reason:"]
             out += [f"  {n:6d}  {k}" for k, n in false.most_common()]
@@ -732,7 +766,7 @@ class Campaign:
             out += ["", "crashes and hangs (first commands):"]
             out += [f"  {n:6d}  {k}" for k, n in crash.most_common(15)]
         other = Counter(f"{r.verdict:11s} {r.reason_key}" for r in self.refusals
-                        if not (r.false or r.control))
+                        if not self.is_false(r))
         if other:
             out += ["", "justified refusals by verdict and reason (top 12):"]
             out += [f"  {n:6d}  {k}" for k, n in other.most_common(12)]
@@ -912,7 +946,6 @@ class FuzzHarness:
         from cmmvision.ippdme.server import IppServer
         from cmmvision.ippdme.simulator import VirtualCMM
         from cmmvision.ippdme.transport import MemoryNetwork
-        from cmmvision.monitor.guard import Guard
 
         if self.guard is not None:
             self.guard.close()
@@ -932,12 +965,23 @@ class FuzzHarness:
             await self.guard.handle(_Tap(stream, self._guard_read, self._guard_wrote))
 
         await net.start_server(cmm_handler, "cmm")
-        self.guard = Guard(World.from_scene(self.cell.scene),
-                           cmm=lambda: net.open_connection("cmm"),
-                           tools=dict(self.cell.guard_tools))
+        self.guard = None
+        await self._new_guard()
         await net.start_server(guard_handler, "guard")
         if self._measure is None:
             self._measure = Engine(World.from_scene(self.cell.scene))
+
+    async def _new_guard(self) -> None:
+        """A fresh guard (a guard restart: it knows nothing of the CMM's state)."""
+        from cmmvision.collision.world import World
+        from cmmvision.monitor.guard import Guard
+
+        if self.guard is not None:
+            self.guard.close()
+        net = self.net
+        self.guard = Guard(World.from_scene(self.cell.scene),
+                           cmm=lambda: net.open_connection("cmm"),
+                           tools=dict(self.cell.guard_tools))
 
     def close(self) -> None:
         if self.guard is not None:
@@ -951,18 +995,26 @@ class FuzzHarness:
         self._pending: list[_Pending] = []
         self._control_tag: str | None = None
         self._forwarded = 0
+        self._abort_sent: dict[str, float] = {}  # E tag -> when the client sent AbortE
+        self._abort_ms: list[float] = []         # AbortE from the client to the CMM, ms
+        self._crashes: list[tuple[str, str]] = []  # (command the CMM ran, its 2504 line)
 
     def _guard_read(self, line: str) -> None:
         self._read[line[:5]] = line
 
     def _cmm_read(self, line: str) -> None:
         self._cmm_got[line[:5]] = line
+        sent = self._abort_sent.pop(line[:5], None) if "AbortE" in line else None
+        if sent is not None:
+            self._abort_ms.append((time.monotonic() - sent) * 1e3)
         if line[:5] != "99999":
             self._forwarded += 1
 
     def _cmm_wrote(self, line: str) -> None:
         if line[6:7] == "!":
             self._cmm_errors[(line[:5], line)] += 1
+            if ", 2504," in line:
+                self._crashes.append((self._cmm_got.get(line[:5], line[:5]), line))
 
     def _guard_wrote(self, line: str) -> None:
         if line[6:7] != "!":
@@ -1017,15 +1069,18 @@ class FuzzHarness:
         stop = False
         try:
             for step in program.steps:
-                if step.kind in ("reconnect", "drop"):
-                    if step.kind == "reconnect" and not await client.wait(None, "done"):
-                        self._hang(result, client, "before a reconnect")
+                if step.kind in ("reconnect", "drop", "restart"):
+                    if step.kind != "drop" and not await client.wait(None, "done"):
+                        self._hang(result, client, f"before a {step.kind}")
                         stop = True
                         break
                     transcript.append(f"-- {step.kind}")
                     await client.close(abrupt=step.kind == "drop")
                     n_conn += 1
                     await asyncio.sleep(0.01 if step.kind == "drop" else 0)
+                    if step.kind == "restart":
+                        await self._wait_disconnected()
+                        await self._new_guard()
                     client = _Client(await self.net.open_connection("guard"), transcript,
                                      n_conn)
                     tags = _Tags()
@@ -1047,6 +1102,8 @@ class FuzzHarness:
                                 counted=False)
                     continue
                 line = f"{tag} {step.body}"
+                if step.body == "AbortE()":
+                    self._abort_sent[tag] = time.monotonic()
                 client.send(line)
                 if step.body == "StartSession()":
                     session = True
@@ -1066,12 +1123,13 @@ class FuzzHarness:
             await client.close(abrupt=stop)
         await self._wait_disconnected()
         result.forwarded = self._forwarded
-        if cmm.last_collision is not None:
-            crashed = [ln for ln in client.lines if ", 2504," in ln]
-            what = crashed[0] if crashed else "(seen at the CMM)"
-            cmd = self._cmm_got.get(what[:5], what) if crashed else "(unknown)"
-            result.failures.append(Failure(result.index, "crash", cmd,
-                                           f"hit {cmm.last_collision}: {what}"))
+        result.abort_ms = list(self._abort_ms)
+        for cmd_line, err in self._crashes:
+            result.failures.append(Failure(result.index, "crash", cmd_line,
+                                           f"hit {cmm.last_collision}: {err}"))
+        if cmm.last_collision is not None and not self._crashes:
+            result.failures.append(Failure(result.index, "crash", "(unknown)",
+                                           f"hit {cmm.last_collision} (seen at the CMM)"))
         for p in self._pending:
             result.refusals.append(await self._judge(p, result.index))
 
@@ -1106,8 +1164,9 @@ class FuzzHarness:
                        result: ProgramResult) -> bool | None:
         """A safe GoTo from the CMM's true state (skipped when none can be found)."""
         cmm = self.cmm
-        if not session or not cmm.homed or cmm.moving or cmm.tool.probe is None:
-            return None
+        if not session or not cmm.homed or cmm.moving or cmm.tool.probe is None \
+                or not self._declared(cmm.tool.name):
+            return None  # (an undeclared tool: the guard refuses its motion by design)
         tag = tags.next(False)
         client.send(f"{tag} ClearAllErrors()")
         if not await client.wait(tag, "done"):
@@ -1159,6 +1218,182 @@ class FuzzHarness:
                 return np.asarray(target, dtype=np.float64)
         return None
 
+    def _declared(self, tool: str) -> bool:
+        """Whether the guard knows the geometry of ``tool`` (RefTool: the first tool's)."""
+        return tool in self.cell.guard_tools or tool in ("RefTool", "NoTool")
+
+    # ------------------------------------------------------------ realistic programs
+    async def realistic(self, src: Source, *, features: int = 6) -> Program:
+        """A plausible inspection that the virtual CMM alone runs without any error,
+        every move at least :data:`REALISTIC_FAR_MM` from everything (a PtMeas: no
+        contact but the tip's), played with real clients' habits.
+
+        Built by dry runs on the virtual CMM from its pristine state: a tool change,
+        an indexed horizontal stylus or a part coordinate system now and then, then
+        ``features`` blocks (above the feature at the transit height, down to a
+        standoff, ``PtMeas`` along the face normal at the surface found by the engine,
+        back up), each kept only when every command of it runs clean.  Habits: moves
+        sent as soon as acknowledged, a PtMeas right behind an unfinished move,
+        ``Tool.A/B`` in a GoTo, ``EndSession()`` first, a reconnect between blocks
+        (the CMM keeps its state), tags restarted after ``EndSession``.  Any refusal of
+        such a program is a false refusal.
+        """
+        await self._wait_disconnected()
+        cmm = self.cmm
+        restore_cmm(cmm, self._pristine)
+        cmm.start_session()
+        gen = _Gen(src, self.cell)
+        gen.clean = True
+        ack_moves = chance(src, 0.5)
+        bodies: list[tuple[str, str]] = []   # (body, wait)
+
+        async def keep(block: list[str]) -> bool:
+            snap = snapshot_cmm(cmm)
+            for body in block:
+                code, clr = await self._dry(body)
+                # a probing search may bring the stylus close to the wall (a 2 mm ball on
+                # a 1.5 mm shank: 0.25 mm): normal measuring, as long as nothing else touches
+                far = 0.0 if body.startswith("PtMeas") else REALISTIC_FAR_MM
+                if code or clr < far:
+                    restore_cmm(cmm, snap)
+                    return False
+            return True
+
+        setup = ["Home()"]
+        a, se, r = pick(src, (2.0, 3.0, 5.0)), pick(src, (4.0, 6.0, 10.0)), \
+            pick(src, (2.0, 3.0, 5.0))
+        setup.append(f"SetProp(Tool.PtMeasPar.Approach({a:g}), Tool.PtMeasPar.Search({se:g}), "
+                     f"Tool.PtMeasPar.Retract({r:g}))")
+        if chance(src, 0.25):
+            setup.append('ChangeTool("Short")')
+            setup.append(setup[1])  # a tool change resets PtMeasPar
+        head = (0.0, 0.0)
+        if chance(src, 0.3):
+            head = (90.0, float(pick(src, (0.0, 90.0, 180.0, -90.0))))
+            setup.append(f"GoTo(Tool.A(90), Tool.B({head[1]:g}))")
+        if chance(src, 0.35):
+            o = (src.real(-200, 200), src.real(-200, 200), src.real(-20, 20))
+            psi = float(pick(src, (0.0, 90.0, 30.0, 180.0)))
+            setup.append(f"SetCsyTransformation(PartCsy, {o[0]:.3f}, {o[1]:.3f}, {o[2]:.3f}, "
+                         f"0, {psi:g}, 0)")
+            setup.append("SetCoordSystem(PartCsy)")
+            gen.part, gen.active = (*o, psi), "PartCsy"
+        if not await keep(setup):
+            setup = ["Home()"]
+            gen = _Gen(src, self.cell)
+            gen.clean = True
+            head = (0.0, 0.0)
+            restore_cmm(cmm, self._pristine)
+            await keep(setup)
+        bodies += [(b, "done") for b in setup]
+        u = head_direction(head)
+        transit = 560.0 if head == (0.0, 0.0) else 520.0
+        blocks = 0
+        for _ in range(features * 4):
+            if blocks >= features:
+                break
+            block = self._feature(gen, u, transit, a)
+            if block is None or not await keep(block):
+                continue
+            blocks += 1
+            if blocks > 1 and chance(src, 0.15):
+                bodies.append(("-- reconnect", ""))
+            for k, body in enumerate(block):
+                wait = "ack" if ack_moves and body.startswith("GoTo") else "done"
+                if k == 1 and chance(src, 0.5):
+                    wait = "none"   # PtMeas right behind an unfinished move
+                if body.startswith("GoTo(X") and chance(src, 0.1):
+                    body = body.replace("GoTo(", f"GoTo(Tool.A({head[0]:g}), "
+                                                 f"Tool.B({head[1]:g}), ")
+                bodies.append((body, wait))
+        if await keep(["Home()"]):
+            bodies.append(("Home()", "done"))
+        steps: list[Step] = []
+        if chance(src, 0.5):
+            steps.append(Step("cmd", "EndSession()"))
+        steps.append(Step("cmd", "StartSession()"))
+        for body, wait in bodies:
+            if body == "-- reconnect":
+                steps += [Step("reconnect"), Step("cmd", "StartSession()")]
+            else:
+                steps.append(Step("cmd", body, wait))
+        steps.append(Step("cmd", "EndSession()"))
+        return Program((), tuple(steps), restart_tags=True)
+
+    def _feature(self, gen: _Gen, u: np.ndarray, transit_z: float, approach_mm: float
+                 ) -> list[str] | None:
+        """Commands that measure one point on a part face reachable with the stylus
+        direction ``u`` (None when the face is not found)."""
+        src = gen.src
+        cmm = self.cmm
+        probe = cmm.tool.probe
+        rad = probe.tip_radius_mm
+        horizontal = abs(u[2]) < 0.5
+        box = pick(src, self.cell.boxes)
+        if horizontal:
+            n = np.array([u[0], u[1], 0.0])
+            n = n / float(np.linalg.norm(n))
+        else:
+            n = pick(src, (np.array([0.0, 0.0, 1.0]), np.array([1.0, 0.0, 0.0]),
+                           np.array([-1.0, 0.0, 0.0]), np.array([0.0, 1.0, 0.0]),
+                           np.array([0.0, -1.0, 0.0])))
+        lo, hi = box[0], box[1]
+        p = np.array([src.real(lo[k] + 0.2 * (hi[k] - lo[k]), hi[k] - 0.2 * (hi[k] - lo[k]))
+                      for k in range(3)])
+        axis = int(np.argmax(np.abs(n)))
+        p[axis] = hi[axis] if n[axis] > 0 else lo[axis]
+        if axis != 2 and not horizontal:  # beside a wall with a vertical stylus: not too deep
+            p[2] = max(lo[2] + 2.0, hi[2] - src.real(3.0, 0.5 * probe.stylus_length_mm))
+        ab = cmm._head_ab()
+        eng = self._measure
+        eng.set_probe(probe.with_head_angles(ab))
+        s0, s1 = p + 60.0 * n, p - 40.0 * n
+        mc = eng.check_move(s0, s1, ab, clearance=False, skip=lambda obj, part: part != "tip")
+        if mc.contact is None:
+            return None
+        centre = s0 + float(mc.contact.fraction) * (s1 - s0)
+        nominal = centre - rad * n
+        standoff = nominal + (approach_mm + rad + src.real(4.0, 15.0)) * n
+        above = standoff.copy()
+        above[2] = transit_z
+        if n[2] > 0.9:  # a top face: straight down from the transit height
+            standoff = nominal + (approach_mm + rad + src.real(8.0, 40.0)) * n
+
+        def xyz(q: np.ndarray) -> str:
+            return ", ".join(f"{a}({gen.num(float(v))})" for a, v in zip("XYZ", gen.to_csy(q)))
+
+        ijk = ", ".join(gen.num(float(v)) for v in gen.dir_to_csy(n))
+        return [f"GoTo({xyz(above)})", f"GoTo({xyz(standoff)})",
+                f"PtMeas({xyz(nominal)}, IJK({ijk}))", f"GoTo({xyz(standoff)})",
+                f"GoTo({xyz(above)})"]
+
+    async def _dry(self, body: str) -> tuple[int, float]:
+        """Run one command on the virtual CMM directly: its error code (0: none) and the
+        least clearance of what it executed."""
+        from cmmvision.ippdme.server import CommandError, Reply
+
+        cmm = self.cmm
+        try:
+            cmd = parse_command(f"00001 {body}", strict=True)
+        except ParseError as exc:
+            return exc.code or 1, 0.0
+        legs: list[tuple[Any, ProbeSpec | None, str]] = []
+        run = cmm.run
+
+        async def recording_run(motion: Any) -> None:
+            legs.append((motion, cmm.tool.probe, cmm.tool.name))
+            await run(motion)
+
+        setattr(cmm, "run", recording_run)  # noqa: B010 - an instance attribute, undone below
+        try:
+            await asyncio.wait_for(cmm.execute(cmd, Reply(lambda s: None, cmd.tag, cmd.name)),
+                                   30.0)
+        except CommandError as exc:
+            return exc.error.code, 0.0
+        finally:
+            delattr(cmm, "run")
+        return 0, self._legs_clearance(cmd.name, legs)
+
     # ------------------------------------------------------------ oracle
     async def _judge(self, p: _Pending, index: int) -> Refusal:
         m = _ERROR_RE.search(p.error_line)
@@ -1184,6 +1419,8 @@ class FuzzHarness:
             return "by-design", f"{cmd.name} is refused unless allowed by name", None
         cmm = self.cmm
         restore_cmm(cmm, p.snap)
+        if not self._declared(cmm.tool.name):
+            return "by-design", f"the mounted tool {cmm.tool.name} is not declared", None
         cmm.last_collision = None
         legs: list[tuple[Any, ProbeSpec | None, str]] = []
         run = cmm.run
@@ -1281,6 +1518,10 @@ class FuzzRunner:
     def run(self, program: Program, index: int = 0) -> ProgramResult:
         """Play ``program`` (blocks until it is judged)."""
         return self._call(self.harness.play(program, index))
+
+    def realistic(self, src: Source, *, features: int = 6) -> Program:
+        """A realistic inspection program (:meth:`FuzzHarness.realistic`)."""
+        return self._call(self.harness.realistic(src, features=features))
 
     def close(self) -> None:
         """Stop the loop and release the guard."""
