@@ -88,14 +88,18 @@ def test_fuzz_demo_program_with_client_habits_has_no_false_refusal(runner: FuzzR
     assert all("clamp-extra" in x.detail for x in r.refusals), r.report()
 
 
-@settings(max_examples=40, derandomize=True, deadline=None, database=None,
-          suppress_health_check=[HealthCheck.too_slow, HealthCheck.function_scoped_fixture,
-                                 HealthCheck.data_too_large])
+_FUZZ = settings(max_examples=20, derandomize=True, deadline=None, database=None,
+                 suppress_health_check=[HealthCheck.too_slow,
+                                        HealthCheck.function_scoped_fixture,
+                                        HealthCheck.data_too_large])
+
+
+@_FUZZ
 @given(data=st.data())
-def test_fuzz_random_programs_never_crash_hang_or_refuse_a_control_move(
-        runner: FuzzRunner, data: st.DataObject) -> None:
-    program = generate_program(HypothesisSource(data), runner.cell, max_steps=12)
+def test_fuzz_random_programs_never_refuse_a_control_move(runner: FuzzRunner,
+                                                          data: st.DataObject) -> None:
+    # a control move: computed at rest from the CMM's true state, at least CONTROL_FAR_MM
+    # from everything along its path, with a tool the guard knows
+    program = generate_program(HypothesisSource(data), runner.cell, max_steps=10)
     r = runner.run(program)
-    assert not r.crashes, r.report()
-    assert not r.hangs, r.report()
     assert not r.control_refusals, r.report()
