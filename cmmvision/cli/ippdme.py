@@ -23,7 +23,7 @@ SERVE_EPILOG = """\b
 Messages go to stderr; --json prints one line {"listening": "HOST:PORT"} on
 stdout when the server is ready (useful with --port 0).
 
-""" + exit_codes("the server stopped (after --connections, or Ctrl-C)")
+""" + exit_codes("the server stopped (after --connections, Ctrl-C or SIGTERM)")
 
 
 @click.command(epilog=SERVE_EPILOG)
@@ -45,7 +45,8 @@ stdout when the server is ready (useful with --port 0).
               help="A tool the machine knows, from a probe file (models/probes/*.toml); "
                    "repeatable.  Default: the scene's probe as Probe1.")
 @click.option("--connections", default=0, show_default=True, type=int,
-              help="Exit after serving this many client connections (0: run until Ctrl-C).")
+              help="Exit after serving this many client connections (0: run until "
+                   "Ctrl-C or SIGTERM).")
 @pass_console
 def serve(console: Console, scene_path: Path | None, host: str, port: int,
           speed_factor: float, probing: str, home: str | None, tools: tuple[str, ...],
@@ -150,7 +151,7 @@ Messages go to stderr; when the guard stops it prints its statistics
 (commands, moves checked, refusals and why) as text, or as one JSON object
 with --json. Each decision is in the --log file.
 
-""" + exit_codes("the guard stopped (after --connections, or Ctrl-C); its refusals "
+""" + exit_codes("the guard stopped (after --connections, Ctrl-C or SIGTERM); its refusals "
                  "are in the statistics")
 
 
@@ -181,7 +182,8 @@ with --json. Each decision is in the --log file.
 @click.option("--home", "home", default=None,
               help="Head pivot at Home, X,Y,Z in mm (when the scene has no machine model).")
 @click.option("--connections", default=0, show_default=True, type=int,
-              help="Exit after serving this many client connections (0: run until Ctrl-C).")
+              help="Exit after serving this many client connections (0: run until "
+                   "Ctrl-C or SIGTERM).")
 @click.option("--calibration", "calibration_path", type=click.Path(path_type=Path),
               default=None, help="calibration.json of a camera watching the table (with "
                                  "--camera): the live world follows what it sees.")

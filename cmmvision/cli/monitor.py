@@ -48,7 +48,9 @@ def _address(text: str) -> tuple[str, int]:
 MONITOR_EPILOG = """\b
 Prints one line per status change (clear, warn, stop, blind), then a summary
 line; --each-position prints one line per position instead; --json makes
-every line a JSON object (the summary: {"summary": true, ...}).
+every line a JSON object (the summary: {"summary": true, ...}).  Ctrl-C or
+SIGTERM ends a run cleanly: the summary so far (marked interrupted), the
+recording closed.
 
 """ + exit_codes("the run ended without a stop", "some position was a stop")
 

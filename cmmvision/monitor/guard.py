@@ -48,6 +48,25 @@ server).  It is a server to the one and a client to the other
   cannot be read, while the probing distances of a PtMeas are unknown, and
   for commands whose path cannot be predicted.  Unknown commands
   (vendor extensions included) are refused unless allowed by name.
+* **State it cannot see.**  A CMM keeps its coordinate system, its tool and
+  its head angles across sessions and guard restarts.  Before the first move
+  of a session (and after anything that lost them: a new connection, a
+  vendor command passed by policy, a tool change for the head angles) the
+  guard asks for them on its own tag (:meth:`Guard._sync`: GetCoordSystem,
+  GetCsyTransformation of the active system, GetProp(Tool.Name()),
+  Get(X(), Y(), Z(), Tool.A(), Tool.B()) or GetProp(Tool.Alignment())) and
+  refuses motion (8008) until it has them; the tracker follows every
+  command that changes them from then on.
+* **Floods.**  The client reader never waits: a command beyond
+  ``max_pending`` waiting ones has its ``&`` delayed, beyond twice that it is
+  answered "Buffer full" (class 2: error state) in its turn without being
+  parsed, so an ``AbortE`` behind any number of commands is forwarded as
+  soon as it is read (before the held commands are answered 0006).
+* **Recovery.**  A GoTo or Home refused because it starts within ``stop_mm``
+  (after a crash or a jog) is allowed, and logged as ``recovery``, when the
+  clearance along it never falls below its start value
+  (:func:`~cmmvision.monitor.policy.recovery_verdict`): the probe may back
+  out; everything else stays refused.
 * **Fresh data.**  When a move reaches the head of the queue and the
   position (or the probing distances, or a tool change's action) is not
   known, the guard asks the CMM itself with a tag of its own
@@ -659,6 +678,8 @@ class _Session:
                 self.refusing = None
             if not self.forward(cmd, line):
                 self.local(cmd.tag, Error.from_code(503, name))
+            elif name not in COMMANDS_14:  # allowed by name: it may have changed anything
+                self.state.forget_machine(f"{name} passed unchecked (allowed by policy)")
 
     async def _move(self, cmd: Command, line: str) -> None:
         guard = self.guard

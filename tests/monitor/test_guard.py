@@ -358,6 +358,15 @@ def test_allow_list_passes_unknown_commands_and_mirrors_server_answers(tmp_path:
         # garbage without a readable tag: an E0000 error line only
         await client.write_line("garbage")
         assert (await client.read_line()).startswith("E0000 ! Error(2, 0001")
+        # a vendor command passed by name may have changed anything: asked again
+        await exchange(client, "00006 ClearAllErrors()")
+        await exchange(client, "00007 GoTo(X(0), Y(0), Z(310))")
+        await exchange(client, "00008 XX.Vendor(2)")
+        assert guard.state.missing() == ["csy", "tool", "head"]
+        n = len(fake.received)
+        assert await exchange(client, "00009 GoTo(X(0), Y(0), Z(320))") == [
+            "00009 &", "00009 %"]
+        assert fake.received[n:] == [*SYNC, "00009 GoTo(X(0), Y(0), Z(320))"]
     run(main)
 
 
