@@ -285,8 +285,11 @@ def check_move(scene: Scene | Engine, start_mm: Sequence[float] | np.ndarray,
     ------
     ValueError
         A point that is not three finite numbers.
-    InputError
-        A start position inside an object.
+
+    Notes
+    -----
+    A start inside an object, or a move beyond the machine's travel, is a
+    ``collision`` (fail closed), not an error.
     """
     from cmmvision.ippdme.program import ProgramStep
     from cmmvision.ippdme.protocol import parse_command
@@ -325,7 +328,7 @@ def check_program(scene: Scene | Engine, program: PathLike | Sequence[ProgramSte
     ------
     InputError
         A program file that cannot be read or a moving command with bad
-        arguments (naming the file and line), or a start inside an object.
+        arguments (naming the file and line).
     """
     from cmmvision.ippdme.program import read_program
     from cmmvision.monitor.pathcheck import check_program as _check
