@@ -86,17 +86,19 @@ recording closed.
                    "default 0 for recordings, 1 otherwise).")
 @click.option("--each-position", is_flag=True,
               help="One line per CMM position (default: per status change).")
+@click.option("--out", "out", type=click.Path(path_type=Path), default=None,
+              help="The main output: write the lines (as JSON lines, with the summary) "
+                   "to this file.")
 @pass_console
 def monitor(console: Console, scene_path: Path, calibration_path: Path, camera_spec: str | None,
             reference: Path | None, cmm: str | None, positions_path: Path | None,
             rerun_path: Path | None, rerun_connect: bool, duration_s: float | None,
             frame_timeout_s: float, position_timeout_s: float, decel_mm_s2: float,
-            reaction_s: float, fps: float, speed: float | None, each_position: bool) -> int:
+            reaction_s: float, fps: float, speed: float | None, each_position: bool,
+            out: Path | None) -> int:
     """Watch a running CMM: clearance now and over the braking envelope, per position.
 
-    Needs a position source (--cmm or --positions).  Prints one JSON line per
-    status change (every position with --json) and a summary line.  Exit 0
-    without a stop, 1 when a position was a stop, 2 for bad input.
+    Needs a position source (--cmm or --positions).
     """
     from cmmvision.calibration.result import load_calibration
     from cmmvision.collision.scene import load_scene
@@ -156,9 +158,19 @@ def monitor(console: Console, scene_path: Path, calibration_path: Path, camera_s
     counts = {"clear": 0, "warn": 0, "stop": 0, "blind": 0}
     min_clearance = float("inf")
 
+    try:
+        sink = None if out is None else out.open("w", encoding="utf-8")
+    except OSError as exc:
+        raise InputError(f"cannot write: {exc.strerror}", file=out, where="--out") from None
+
+    def emit(row: dict[str, Any]) -> None:
+        _print_position(console, row)
+        if sink is not None:
+            sink.write(json.dumps(row, separators=(", ", ": ")) + "\n")
+
     def on_status(report: Any) -> None:
         if not each_position:
-            _print_position(console, {"event": "status", **report.to_json()})
+            emit({"event": "status", **report.to_json()})
 
     def on_report(r: Any) -> None:
         nonlocal stops, min_clearance
@@ -166,7 +178,7 @@ def monitor(console: Console, scene_path: Path, calibration_path: Path, camera_s
         stops += r.verdict.status == "stop"
         min_clearance = min(min_clearance, r.verdict.clearance_mm)
         if each_position:
-            _print_position(console, r.to_json())
+            emit(r.to_json())
 
     mon = Monitor(scene, world, tracker=tracker, recorder=recorder, config=config,
                   on_status=on_status, on_report=on_report)
@@ -204,6 +216,9 @@ def monitor(console: Console, scene_path: Path, calibration_path: Path, camera_s
                "events": len(mon.events), "ok": stops == 0}
     if interrupted:
         summary["interrupted"] = True
+    if sink is not None:
+        sink.write(json.dumps(summary, separators=(", ", ": ")) + "\n")
+        sink.close()
     if console.as_json:
         console.out(json.dumps(summary, separators=(", ", ": ")))
     else:

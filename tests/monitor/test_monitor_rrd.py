@@ -116,10 +116,18 @@ def test_monitor_json_lines_per_position(recorded, capsys):
     assert json.loads(out[-1])["ok"] is True
 
 
-def test_monitor_text_lines_by_default(recorded, capsys):
-    code = run(_args(recorded, "--duration", "0.2", "-q"))
+def test_monitor_text_lines_by_default(recorded, capsys, tmp_path):
+    report = tmp_path / "monitor.jsonl"
+    code = run(_args(recorded, "--duration", "0.2", "-q", "--out", str(report)))
     out = capsys.readouterr().out.strip().splitlines()
     assert code == 0
+    rows = [json.loads(x) for x in report.read_text().splitlines()]  # --out: JSON lines
+    assert len(rows) == len(out) and rows[-1]["summary"] is True and rows[-1]["ok"] is True
+    assert rows[0]["event"] == "status" and rows[0]["status"] == "blind"
+    assert run(_args(recorded, "--duration", "0.2", "-q", "--json")) == 0
+    printed = capsys.readouterr().out.splitlines()
+    assert printed[:-1] == report.read_text().splitlines()[:-1]  # the summary holds timings
+    assert json.loads(printed[-1])["statuses"] == rows[-1]["statuses"]
     assert out[0].startswith("t 0.000 s  blind  tip (150.00, 450.00, 120.00) mm")
     assert "blind: no camera frame yet" in out[0]
     assert out[-1].startswith("41 positions, ") and out[-1].endswith(" mm")
