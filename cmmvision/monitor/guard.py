@@ -398,6 +398,8 @@ class _Session:
         self.commanded: dict[str, list[tuple[np.ndarray, bool]]] = {}
         #: whether this CMM reports Tool.A/B in Get (None: not tried yet)
         self.head_items: bool | None = None
+        #: the CMM reader and the worker (cancelled when the client goes)
+        self.tasks: list[asyncio.Task[None]] = []
 
     # ---------------------------------------------------------- output
     def send(self, line: str) -> None:
@@ -660,7 +662,8 @@ class _Session:
             if self.refusing is not None and name not in ERROR_STATE_ALLOWED:
                 self.local(cmd.tag, Error.from_code(514, name))
                 continue
-            if self.cmm_lost is not None:
+            if self.cmm_lost is not None and not (name == "StartSession"
+                                                  and await self.reconnect()):
                 self.local(cmd.tag, Error.from_code(503, name))
                 continue
             if name in MOVING_COMMANDS or name in ("EnableUser", "SetTool"):
@@ -786,6 +789,34 @@ class _Session:
         self._flush()
         if self.state.position_known:
             self.guard._position(self.state.position_mm)
+
+    async def reconnect(self) -> bool:
+        """Connect to the CMM again after the connection was lost (on the client's
+        ``StartSession``: a new CMM connection has no session).  Nothing is known
+        about the machine on the new connection: the state is read again before
+        the next move.  False when the CMM cannot be reached (the client gets 0503)."""
+        guard = self.guard
+        try:
+            async with asyncio.timeout(guard.policy.query_timeout_s):
+                cmm = await guard._connect_cmm()
+        except (OSError, TimeoutError, ConnectionClosed) as exc:
+            guard._event(f"CMM reconnect failed: {exc}", level="ERROR")
+            return False
+        old, self.cmm = self.cmm, cmm
+        self.cmm_lost = None
+        self.state = guard._new_state()
+        self.swallow_ack.clear()
+        self.awaiting_ack.clear()
+        self.open_events.clear()
+        self.error_tag = None
+        self.head_items = None
+        self.tasks.append(asyncio.get_running_loop().create_task(self.cmm_reader()))
+        if old is not None:
+            with contextlib.suppress(Exception):
+                await old.aclose()
+        guard._event("CMM connection re-established: the machine state is read again "
+                     "before the next move")
+        return True
 
     async def ask(self, line: str) -> list[Response]:
         """Send the guard's own query (nothing else is open) and wait for its lines."""
@@ -991,7 +1022,7 @@ class Guard:
             session = _Session(self, client)
             self._session = session
             loop = asyncio.get_running_loop()
-            tasks: list[asyncio.Task[None]] = []
+            tasks = session.tasks
             try:
                 try:
                     session.cmm = await self._connect_cmm()

@@ -160,3 +160,32 @@ def test_motion_refused_while_the_state_cannot_be_read(tmp_path: Path) -> None:
         assert await exchange(client, "00004 GoTo(X(0), Y(0), Z(310))") == [
             "00004 &", "00004 %"]
     run(main)
+
+
+def test_cmm_reconnect_on_start_session_reads_the_state_again(tmp_path: Path) -> None:
+    """The CMM connection drops in a session: 0503 until the client starts a new
+    session, which reconnects; the machine state is then read again (the CMM may
+    have been changed meanwhile) before the next move."""
+    async def main() -> None:
+        guard, fake, client, _ = await _setup(tmp_path)
+        await _session(client)
+        assert await exchange(client, "00002 GoTo(X(0), Y(0), Z(310))") == [
+            "00002 &", "00002 %"]
+        assert fake.stream is not None
+        fake.stream.abort()
+        await asyncio.sleep(0.05)
+        got = await exchange(client, "00003 GoTo(X(0), Y(0), Z(320))")
+        assert "Error(9, 0503" in got[1]
+        # meanwhile someone activated a part coordinate system at the controller
+        fake.csy, fake.transform = "PartCsy", (-100.0, -200.0, 0.0, 0.0, 0.0, 0.0)
+        fake.position = (100.0, 0.0, 300.0)  # machine (200, 200, 300), over the cube
+        assert await exchange(client, "00001 StartSession()") == ["00001 &", "00001 %"]
+        st = guard.state
+        assert st is not None and st.missing() == ["csy", "tool", "head"]
+        n = len(fake.received)
+        got = await exchange(client, "00002 GoTo(X(100), Y(0), Z(60))")  # into the cube
+        assert "8001" in got[1] and "cube" in got[1]
+        assert fake.received[n:n + 2] == ["99999 GetCoordSystem()",
+                                          "99999 GetCsyTransformation(PartCsy)"]
+        assert guard.stats.connections == 1  # the same client all along
+    run(main)
