@@ -1644,12 +1644,15 @@ class Engine:
 
         Allowed contact, by pair and region: only the tip may touch, only the
         object it first touches on the search line (the *target*), and only
-        if that first contact lies within ``touch_tolerance_mm`` of ``P``.
-        The tip's approach to its target is exempt from the warn and stop
-        thresholds (it is meant to come close) but a contact with the target
-        anywhere else (on the approach, on the retract) is a collision.  The
-        stylus, body and machine are checked against everything, the tip
-        against every other object, all with the normal thresholds.  When the
+        if that first contact lies within ``touch_tolerance_mm`` of ``P``
+        (the path check and the guard pass ``inf``: the machine stops at the
+        first touch wherever it is on the search).  The tip's approach to its
+        target is exempt from the warn and stop thresholds (it is meant to come
+        close) but a contact with the target anywhere else (on the approach, on
+        the retract) is a collision.  The stylus, body and machine are checked
+        against everything with the normal thresholds, the tip against every
+        other object; against the target, on the search and the retract (at
+        the surface), only their contact counts.  When the
         search finds no surface the tip runs on to ``S`` (a real CMM answers
         "surface not found") and the whole search is checked like a move.
 
@@ -1731,7 +1734,11 @@ class Engine:
                                     ("search", approach, touch, approach),
                                     ("retract", touch, ret, start)):
                 segs.append((seg, self.check_move(a0, a1, ha, skip=others), "full"))
-                segs.append((seg, self.check_move(a0, a1, ha, skip=shank), "stop"))
+                # the stylus of a thin probe is closer to the target than stop_mm when the
+                # tip touches a flat face (r_tip - r_stylus): at the surface, only a real
+                # contact of the shank with the target counts
+                segs.append((seg, self.check_move(a0, a1, ha, skip=shank),
+                             "stop" if seg == "approach" else "contact"))
                 if seg != "search" and float(np.linalg.norm(a1 - b0)) > 0:
                     segs.append((seg, self.check_move(b0, a1, ha, skip=pair,
                                                       clearance=False), "contact"))

@@ -137,7 +137,8 @@ def _probing(engine: Engine, p: Plan, first: int, retract: float | None
     res = engine.check_ptmeas(approach.start_mm, pr.point_mm, n, approach_mm=approach_mm,
                               search_mm=search_mm,
                               retract_mm=pr.retract if retract is None else retract,
-                              head_angles_deg=approach.head_deg)
+                              head_angles_deg=approach.head_deg,
+                              touch_tolerance_mm=policy.PROBE_TOUCH_TOLERANCE_MM)
     length = float(np.linalg.norm(approach.end_mm - approach.start_mm)) + float(
         np.linalg.norm(res.touch_mm - pr.approach_mm))
     return res, length

@@ -29,6 +29,10 @@ from cmmvision.collision.scene import Safety
 from cmmvision.monitor.defaults import FRAME_TIMEOUT_S, POSITION_TIMEOUT_S
 
 STATUSES = ("clear", "warn", "collision")
+#: How far from the nominal point a PtMeas's first touch may lie and still be the
+#: intended measurement: anywhere on the search (the machine stops at the first touch
+#: of the tip, so nothing beyond it is swept).
+PROBE_TOUCH_TOLERANCE_MM = math.inf
 _RANK = {s: i for i, s in enumerate(STATUSES)}
 
 

@@ -38,9 +38,9 @@ A40 = math.radians(40.0)
 PROGRAMS = {
     "demo": DEMO_PROGRAM,
     # the blind hole's bottom (8 mm deep, the stylus down the hole: clear, not warn), the
-    # pocket floor behind the 1 mm wall, a search that reaches past the nominal point
-    # into the bottom (the contact is 5 mm from the nominal point: not the intended
-    # touch), a close pass above the bracket (warn)
+    # pocket floor behind the 1 mm wall, a close pass above the bracket (warn), a search
+    # that reaches past the nominal point to the bottom (the machine stops at the touch,
+    # 5 mm beyond), and last a move straight through the 1 mm wall (collision)
     "probing": """\
 StartSession()
 Home()
@@ -55,6 +55,10 @@ GoTo(X(320), Y(535), Z(120))
 GoTo(Z(78.5))
 GoTo(X(395), Y(500), Z(120))
 PtMeas(X(395), Y(500), Z(50), IJK(0, 0, 1))
+GoTo(X(395), Y(500), Z(120))
+GoTo(X(270), Y(500), Z(120))
+GoTo(X(270), Y(500), Z(50))
+GoTo(X(310), Y(500), Z(50))
 EndSession()
 """,
     # AlignTool and GoTo(Tool.A/B) to angles the head cannot reach: it indexes to 7.5 deg
