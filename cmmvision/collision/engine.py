@@ -937,7 +937,7 @@ class Engine:
             for mp in machine.parts:
                 if mp.kind == "box":
                     geom = fcl.Box(*mp.size_mm)
-                    poly = box_polytope(mp.size_mm)
+                    poly = _box(mp.size_mm)
                     half_mm = 0.5 * mp.size_mm
                 else:
                     geom = fcl.Cylinder(mp.size_mm[0], mp.size_mm[2])
@@ -1787,6 +1787,19 @@ def _prism(radius: float, z0: float, z1: float, sides: int) -> ConvexPolytope:
     poly = _PRISMS.get(key)
     if poly is None:
         poly = _PRISMS[key] = cylinder_prism(radius, z0, z1, sides)
+    return poly
+
+
+_BOXES: dict[tuple[float, float, float], ConvexPolytope] = {}
+
+
+def _box(size_mm: np.ndarray) -> ConvexPolytope:
+    """:func:`box_polytope` of a size, built once (a machine part's box is rebuilt for
+    every new head-angle pair otherwise: most of a head rotation's check)."""
+    x, y, z = (float(v) for v in size_mm)
+    poly = _BOXES.get((x, y, z))
+    if poly is None:
+        poly = _BOXES[(x, y, z)] = box_polytope(np.array([x, y, z]))
     return poly
 
 
