@@ -263,6 +263,14 @@ class MachineState:
         self.position_source = ""
         self.unknown_reason = reason
 
+    def forget_pose(self, reason: str) -> None:
+        """The machine may have stopped or been moved anywhere (AbortE, a motion
+        error, an emergency stop, the operator): the position and (``known=False``)
+        the head angles are unknown, a head rotation may have stopped half-way."""
+        self.forget_position(reason)
+        if not self.assume_defaults:
+            self.head_known = False
+
     def transform(self, csy: str | None = None) -> CsyTransform:
         """The transformation of ``csy`` (default the active one); identity for MachineCsy.
 
@@ -380,12 +388,12 @@ class MachineState:
                                    head_angles_deg=head_angles_deg)
         if cmd.name == "EnableUser":
             # the operator may move the machine as soon as the server accepts it
-            self.forget_position("EnableUser: the operator may move the machine")
+            self.forget_pose("EnableUser: the operator may move the machine")
 
     def abort(self) -> None:
         """An ``AbortE`` was passed on: motion stops somewhere unknown, and the server
         is in its error state at once (until ``ClearAllErrors``)."""
-        self.forget_position("AbortE: the machine stopped somewhere unknown")
+        self.forget_pose("AbortE: the machine stopped somewhere unknown")
         if self.in_session:
             self.server_error = True
 
@@ -550,7 +558,7 @@ class MachineState:
                 self.last_error = (err.severity, err.code, err.text)
                 if err.severity >= 2:
                     self.server_error = True
-                    self.forget_position(f"unsolicited error {err.code:04d} ({err.text})")
+                    self.forget_pose(f"unsolicited error {err.code:04d} ({err.text})")
             return
         if resp.kind != DATA or not resp.items or not isinstance(resp.items[0], Name):
             return
@@ -587,7 +595,7 @@ class MachineState:
             if name == "StartSession" or name == "EndSession":
                 return
             if any(code not in NO_MOTION_ERRORS for code in severe) and _moves(name):
-                self.forget_position(f"{name} ended with error {severe[0]:04d}")
+                self.forget_pose(f"{name} ended with error {severe[0]:04d}")
             return
         if name == "StartSession":
             # the server restores the previous session's tool and csy [S 6.3.1.1]
@@ -659,14 +667,14 @@ class MachineState:
             self.daemons.clear()
         elif name == "EnableUser":
             self.user_enabled = True
-            self.forget_position("EnableUser: the operator may move the machine")
+            self.forget_pose("EnableUser: the operator may move the machine")
         elif name == "DisableUser":
             self.user_enabled = False
         elif name == "LockAxis":
             self.locked_axes = frozenset(a.path for a in cmd.args if isinstance(a, Name))
         elif name == "AbortE":
             self.server_error = True
-            self.forget_position("AbortE: the machine stopped somewhere unknown")
+            self.forget_pose("AbortE: the machine stopped somewhere unknown")
         elif _moves(name) and name not in ("Home", "GoTo", "PtMeas"):
             # scans, ReQualify, part moves: the end position is not predictable
             self.forget_position(f"{name} moved the machine to an unreported position")

@@ -284,13 +284,16 @@ def test_aborte_is_forwarded_at_once_while_a_move_is_held(tmp_path: Path) -> Non
         assert "00004 GoTo(X(400))" not in fake.received
         st = guard.state
         assert st is not None and not st.position_known and "AbortE" in st.unknown_reason
-        # after ClearAllErrors the next move first reads a fresh position
+        # after ClearAllErrors the next move first reads a fresh position and the head
+        # angles (a rotation may have stopped half-way)
         fake.hold = set()
+        fake.head = (15.0, 0.0)
         await exchange(client, "00006 ClearAllErrors()")
         n = len(fake.received)
         assert await exchange(client, "00007 GoTo(X(250))") == ["00007 &", "00007 %"]
         assert fake.received[n:] == ["99999 Get(X(), Y(), Z(), Tool.A(), Tool.B())",
                                      "00007 GoTo(X(250))"]
+        assert guard.state.head_angles_deg == (15.0, 0.0)  # type: ignore[union-attr]
     run(main)
 
 
