@@ -1,6 +1,6 @@
 # The user's documents: `./run docs` (or `mkdocs build --strict`) builds them into site/.
 site_name: cmmvision
-site_description: Keep coordinate measuring machines from crashing: camera-to-CMM calibration, collision checks, an I++ DME guard.
+site_description: "Keep coordinate measuring machines from crashing: camera-to-CMM calibration, collision checks, an I++ DME guard."
 docs_dir: docs
 site_dir: site
 strict: true
@@ -40,7 +40,6 @@ nav:
       - The guard in front of a CMM: guard.md
       - Track the workspace: track.md
       - Monitor a running machine: monitor.md
-      - Recordings and replay: recordings.md
   - File formats:
       - Conventions: formats/index.md
       - camera.yaml: formats/camera.md
@@ -56,8 +55,6 @@ nav:
       - Guard decision log: formats/guard-log.md
       - Simulator files: formats/simulator.md
   - Reference:
-      - Command line: cli.md
-      - Python API: python-api.md
       - I++ DME support: ippdme.md
   - Benchmarks: benchmarks.md
   - Development: development.md

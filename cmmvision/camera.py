@@ -1,6 +1,6 @@
 """The camera model: OpenCV pinhole plus lens distortion, and ``camera.yaml`` I/O.
 
-Image coordinates follow OpenCV (FORMATS.md): ``u`` right, ``v`` down, (0, 0)
+Image coordinates follow OpenCV (docs/formats/index.md): ``u`` right, ``v`` down, (0, 0)
 the centre of the top-left pixel.  "Normalized" coordinates are the ideal
 (undistorted) ``(x / z, y / z)`` of a camera-frame point; "ideal pixels" are
 those mapped through the camera matrix without distortion.
@@ -280,7 +280,7 @@ class Camera:
         }
 
     def to_yaml(self) -> str:
-        """The text of ``camera.yaml`` exactly as FORMATS.md section 1 shows it.
+        """The text of ``camera.yaml`` exactly as docs/formats/camera.md shows it.
 
         Written by hand rather than by ``cv2.FileStorage`` because OpenCV 5 writes a
         ``%YAML 1.2`` header, while the format (and OpenCV 4 readers) use ``%YAML:1.0``;
@@ -301,7 +301,7 @@ class Camera:
         return text
 
     def save(self, path: str | Path) -> None:
-        """Write ``camera.yaml`` (OpenCV FileStorage YAML), FORMATS.md section 1."""
+        """Write ``camera.yaml`` (OpenCV FileStorage YAML), docs/formats/camera.md."""
         Path(path).write_text(self.to_yaml())
 
     @classmethod

@@ -210,7 +210,7 @@ class RigidTransform:
         )
 
     def to_json(self) -> dict[str, Any]:
-        """The ``cmm_to_camera`` object of FORMATS.md section 3."""
+        """The ``cmm_to_camera`` object of docs/formats/calibration.md."""
         return {
             "rotation": self.rotation.tolist(),
             "translation_mm": self.translation.tolist(),

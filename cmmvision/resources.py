@@ -1,7 +1,7 @@
 """Where the data cmmvision ships is: presets, the demo cell, models, example checks.
 
 The repository's top-level ``calibration/``, ``collision/`` and ``models/``
-folders are the source of truth (DESIGN.md: data, no Python).  The wheel
+folders are the source of truth (docs/development.md: data, no Python).  The wheel
 carries copies of them as package data under ``cmmvision/_data/`` (the
 ``force-include`` table of pyproject.toml), laid out as in the repository, so
 the relative paths inside the files (``collision/demo/scene.toml`` names

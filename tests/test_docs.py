@@ -22,10 +22,12 @@ from __future__ import annotations
 
 import os
 import re
+import time
 import shlex
 import signal
 import subprocess
 import sys
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -61,7 +63,15 @@ class Block:
 
     @property
     def where(self) -> str:
-        return f"{self.page.relative_to(ROOT)}:{self.line}"
+        return f"{_rel(self.page)}:{self.line}"
+
+
+def _rel(path: Path) -> str:
+    """A page's name for messages: relative to the checkout when it is in it."""
+    try:
+        return str(path.relative_to(ROOT))
+    except ValueError:
+        return str(path)
 
 
 def read_blocks(page: Path) -> list[Block]:
@@ -87,7 +97,7 @@ def read_blocks(page: Path) -> list[Block]:
             body.append(text[len(indent):] if text.startswith(indent) else text.lstrip())
             j += 1
         else:
-            raise AssertionError(f"{page.relative_to(ROOT)}:{i + 1}: unclosed code fence")
+            raise AssertionError(f"{_rel(page)}:{i + 1}: unclosed code fence")
         blocks.append(Block(page, i + 1, lang, "\n".join(body) + "\n"))
         i = j + 1
     return blocks
@@ -114,7 +124,7 @@ def shell_script(block: Block) -> str:
         if m and line[:m.start()].strip():
             code = int(m["code"])
             command = line[:m.start()]
-            where = f"{block.page.relative_to(ROOT)}:{lineno}"
+            where = f"{_rel(block.page)}:{lineno}"
             out.append(f"__rc=0; {command} || __rc=$?; if [ \"$__rc\" -ne {code} ]; then "
                        f"echo {shlex.quote(where)}\": expected exit {code}, got $__rc\" >&2; "
                        f"exit 99; fi")
@@ -143,8 +153,12 @@ def _tools(tmp: Path) -> dict[str, str]:
     return env
 
 
+class BlockFailed(Exception):
+    """A block exited with the wrong code, or ran too long (the message says which)."""
+
+
 def run_block(block: Block, cwd: Path, env: dict[str, str]) -> None:
-    """Run one block in ``cwd``; fail with its output when it fails."""
+    """Run one block in ``cwd``; raise :class:`BlockFailed` with its output when it fails."""
     if block.lang == "sh":
         cmd = ["bash", "-c", shell_script(block)]
     else:
@@ -158,15 +172,16 @@ def run_block(block: Block, cwd: Path, env: dict[str, str]) -> None:
     except subprocess.TimeoutExpired:
         os.killpg(proc.pid, signal.SIGKILL)
         out, _ = proc.communicate()
-        pytest.fail(f"{block.where}: still running after {BLOCK_TIMEOUT_S} s\n{out[-4000:]}")
+        raise BlockFailed(f"{block.where}: still running after {BLOCK_TIMEOUT_S} s\n"
+                          f"{out[-4000:]}") from None
     finally:
         try:                                   # whatever the block left in the background
             os.killpg(proc.pid, signal.SIGKILL)
         except ProcessLookupError:
             pass
     if proc.returncode != 0:
-        pytest.fail(f"{block.where}: exit {proc.returncode}\n--- block ---\n{block.text}"
-                    f"--- output (last 4000 characters) ---\n{out[-4000:]}")
+        raise BlockFailed(f"{block.where}: exit {proc.returncode}\n--- block ---\n{block.text}"
+                          f"--- output (last 4000 characters) ---\n{out[-4000:]}")
 
 
 def _page_dir(tmp: Path, demo_out: Path | None) -> Path:
@@ -194,7 +209,10 @@ def run_page(page: Path, tmp: Path, demo_out: Path | None) -> int:
 def demo_out(tmp_path_factory: pytest.TempPathFactory) -> Path:
     """``docs/demo.md``'s blocks, run once; their ``demo-out/`` serves every other page."""
     tmp = tmp_path_factory.mktemp("doc-demo")
-    ran = run_page(DEMO_PAGE, tmp, None)
+    try:
+        ran = run_page(DEMO_PAGE, tmp, None)
+    except BlockFailed as exc:
+        pytest.fail(str(exc))
     out = tmp / "demo-out"
     assert ran > 0 and (out / "calibration.json").is_file(), (
         "docs/demo.md must run `cmmvision demo ... --out demo-out`: the other pages use it")
@@ -206,6 +224,23 @@ def _page_id(page: Path) -> str:
 
 
 RUN_PAGES = [p for p in PAGES if p != DEMO_PAGE and any(b.runs for b in read_blocks(p))]
+#: Pages run side by side (their commands are separate processes; the machine has 2 cores).
+WORKERS = 2
+
+
+@pytest.fixture(scope="module")
+def page_results(demo_out: Path, tmp_path_factory: pytest.TempPathFactory
+                 ) -> dict[Path, tuple[int, str | None, float]]:
+    """Every page's blocks, run WORKERS pages at a time: (blocks run, failure, seconds)."""
+    def one(page: Path) -> tuple[int, str | None, float]:
+        tmp = tmp_path_factory.mktemp("doc-" + page.stem)
+        t0 = time.monotonic()
+        try:
+            return run_page(page, tmp, demo_out), None, time.monotonic() - t0
+        except BlockFailed as exc:
+            return 0, str(exc), time.monotonic() - t0
+    with ThreadPoolExecutor(WORKERS) as pool:
+        return dict(zip(RUN_PAGES, pool.map(one, RUN_PAGES)))
 
 
 def test_docs_demo_page_runs(demo_out: Path) -> None:
@@ -214,8 +249,12 @@ def test_docs_demo_page_runs(demo_out: Path) -> None:
 
 
 @pytest.mark.parametrize("page", RUN_PAGES, ids=_page_id)
-def test_docs_page_examples_run(page: Path, demo_out: Path, tmp_path: Path) -> None:
-    assert run_page(page, tmp_path, demo_out) > 0
+def test_docs_page_examples_run(page: Path, page_results: dict[Path, tuple[int, str | None, float]]
+                                ) -> None:
+    ran, failure, _ = page_results[page]
+    if failure is not None:
+        pytest.fail(failure)
+    assert ran > 0
 
 
 def test_docs_not_run_blocks_are_few_and_say_why() -> None:
@@ -240,9 +279,10 @@ def test_docs_shell_exit_lines_are_checked(tmp_path: Path) -> None:
     good, wrong_code, fails = read_blocks(page)
     env = _tools(tmp_path)
     run_block(good, tmp_path, env)
-    for bad in (wrong_code, fails):
-        with pytest.raises(pytest.fail.Exception):
-            run_block(bad, tmp_path, env)
+    with pytest.raises(BlockFailed, match=r"p.md:6: expected exit 1, got 0"):
+        run_block(wrong_code, tmp_path, env)
+    with pytest.raises(BlockFailed, match=r"p.md:8: exit 1"):
+        run_block(fails, tmp_path, env)
 
 
 def test_docs_fences_parse_nested_and_indented(tmp_path: Path) -> None:

@@ -2,7 +2,7 @@
 
 Every method takes the sub-pixel edge points of one sphere in captured
 (distorted) pixels and returns the image of the sphere centre in the same
-captured pixels (FORMATS.md section 3), as a :class:`CenterEstimate`, or a
+captured pixels (docs/formats/calibration.md), as a :class:`CenterEstimate`, or a
 falsy :class:`~cmmvision.calibration.conics.FailedFit` with the reason.
 
 ``conventional``

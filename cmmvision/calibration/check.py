@@ -1,6 +1,6 @@
 """Scripted checks: has the camera moved since it was calibrated?
 
-A new session (a few sphere positions, FORMATS.md section 2) is measured with
+A new session (a few sphere positions, docs/formats/session.md) is measured with
 the calibration's centre-image method and compared with an existing
 calibration in two ways:
 

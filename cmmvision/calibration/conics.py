@@ -311,7 +311,7 @@ class Ellipse:
         return local @ _rot(self.theta).T + self.center
 
     def to_json(self) -> dict[str, Any]:
-        """The ``ellipse`` object of FORMATS.md section 3 (coordinates in px)."""
+        """The ``ellipse`` object of docs/formats/calibration.md (coordinates in px)."""
         return {"center_px": self.center.tolist(), "semi_axes_px": [self.a, self.b],
                 "angle_rad": self.theta}
 

@@ -264,7 +264,7 @@ def _unwrap(angles: np.ndarray) -> np.ndarray:
 
 
 def stability(poses: Sequence[RigidTransform]) -> tuple[dict[str, float], dict[str, float]]:
-    """The paper's sigma_RT over per-group poses, both ways FORMATS.md section 3 defines it.
+    """The paper's sigma_RT over per-group poses, both ways docs/formats/calibration.md defines it.
 
     Returns
     -------

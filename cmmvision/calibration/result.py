@@ -1,9 +1,9 @@
-"""The calibration result and ``calibration.json`` (FORMATS.md section 3).
+"""The calibration result and ``calibration.json`` (docs/formats/calibration.md).
 
 :class:`Calibration` is what :func:`cmmvision.calibration.pipeline.calibrate`
 returns and :func:`load_calibration` reads back (the tracking side uses its
 ``cmm2camera`` and ``camera``).  :func:`write_calibration` writes exactly the
-keys of FORMATS.md section 3, plus optional keys: per observation ``line``,
+keys of docs/formats/calibration.md, plus optional keys: per observation ``line``,
 ``cmm_mm``, ``outlier`` and ``center_cam_mm`` (methods with a 3D centre);
 at the top level ``covariance`` (of ``(alpha, beta, gamma, tx, ty, tz)``,
 rad and mm), ``std`` (their standard deviations) and ``outliers``.
@@ -105,7 +105,7 @@ class ObservationResult:
 
 @dataclass(frozen=True)
 class GroupResult:
-    """The fit of one group (FORMATS.md section 3 ``groups``)."""
+    """The fit of one group (docs/formats/calibration.md ``groups``)."""
 
     group: int
     cmm2camera: RigidTransform
@@ -136,7 +136,7 @@ class Calibration:
     reprojection_rms_px : float
     groups : list of GroupResult
     stability, stability_paper : dict or None
-        Present with 2 or more groups (FORMATS.md section 3).
+        Present with 2 or more groups (docs/formats/calibration.md).
     observations : list of ObservationResult
     covariance : ndarray, shape (6, 6), or None
         Of ``(alpha, beta, gamma, tx, ty, tz)``, rad and mm.

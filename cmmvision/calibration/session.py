@@ -1,4 +1,4 @@
-"""Calibration sessions (FORMATS.md section 2) and simulator truth (section 8).
+"""Calibration sessions (docs/formats/session.md) and simulator truth (docs/formats/simulator.md).
 
 A session is a folder::
 
@@ -147,7 +147,7 @@ def load_session(path: str | Path) -> Session:
     """
     root, toml_path = _session_toml(Path(path))
     meta = read_toml(toml_path,
-                     expected="a session folder with session.toml (FORMATS.md section 2)")
+                     expected="a session folder with session.toml (docs/formats/session.md)")
 
     def text_key(key: str, default: str) -> str:
         value = meta.get(key, default)
@@ -320,7 +320,7 @@ def write_session(
 # -------------------------------------------------------------------- truth
 @dataclass(frozen=True)
 class TruthObservation:
-    """One image's ground truth (FORMATS.md section 8 ``observations``).
+    """One image's ground truth (docs/formats/simulator.md ``observations``).
 
     ``extra`` holds the optional keys (e.g. ``diameter_px``, ``occluded_fraction``,
     ``clutter``).
@@ -392,7 +392,7 @@ class Truth:
 
 
 def write_truth(path: str | Path, truth: Truth) -> Path:
-    """Write ``truth.json`` (FORMATS.md section 8), one observation per line."""
+    """Write ``truth.json`` (docs/formats/simulator.md), one observation per line."""
     p = Path(path)
     data = truth.to_json()
     lines = []
@@ -432,7 +432,7 @@ def load_truth(path: str | Path) -> Truth:
     p = Path(path)
     if p.is_dir():
         p = p / "truth.json"
-    data = read_json_object(p, expected="truth.json (FORMATS.md section 8)",
+    data = read_json_object(p, expected="truth.json (docs/formats/simulator.md)",
                             format_id=TRUTH_FORMAT)
     if not isinstance(data.get("camera"), dict):
         raise InputError("missing key", file=p, where="camera", expected="a camera object")
@@ -474,5 +474,5 @@ def load_truth(path: str | Path) -> Truth:
 
 
 def image_suffix_ok(name: str) -> bool:
-    """Whether a file name has one of the image suffixes FORMATS.md allows."""
+    """Whether a file name has one of the image suffixes docs/formats/session.md allows."""
     return Path(name).suffix.lower() in _IMAGE_SUFFIXES

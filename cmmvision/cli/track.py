@@ -1,6 +1,6 @@
 """``cmmvision track``: where the scene's objects really are, and what else is there.
 
-FORMATS.md section 9: one JSON line per image, then a summary line; exit 0 when
+docs/formats/track-report.md: one JSON line per image, then a summary line; exit 0 when
 every marker-tracked object was found within ``[tracking] max_deviation_mm`` of
 its nominal pose and nothing unknown was seen, 1 otherwise, 2 for bad input.
 

@@ -1633,7 +1633,7 @@ class Engine:
                      touch_tolerance_mm: float = 1.0) -> PtMeasCheck:
         """Check one I++ ``PtMeas``: approach, search (touch) and retract.
 
-        The motions (IPPDME.md section 9; ``n`` the unit normal, ``r`` the
+        The motions (docs/ippdme.md; ``n`` the unit normal, ``r`` the
         tip radius, ``P`` the nominal surface point):
 
         1. approach from ``current_mm`` to ``A = P + (approach_mm + r) n``;

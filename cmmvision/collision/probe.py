@@ -18,7 +18,7 @@ The probe is a stack of solids along one axis, starting at the tip centre
 
         u (unit vector from the tip toward the body) points up the stack.
 
-Head angles (FORMATS.md section 4): ``u = Rz(B) @ Rx(A) @ (0, 0, 1)`` in CMM
+Head angles (docs/formats/scene.md): ``u = Rz(B) @ Rx(A) @ (0, 0, 1)`` in CMM
 coordinates.  A tilts the stylus away from straight down, B turns it about
 the vertical axis::
 
@@ -192,7 +192,7 @@ class ProbeSpec:
 
 def probe_from_table(table: Mapping[str, Any], *, file: str | Path | None = None,
                      where: str = "[probe]") -> ProbeSpec:
-    """Read a ``[probe]`` table (FORMATS.md section 4) into a :class:`ProbeSpec`.
+    """Read a ``[probe]`` table (docs/formats/scene.md) into a :class:`ProbeSpec`.
 
     Raises
     ------

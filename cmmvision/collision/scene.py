@@ -1,4 +1,4 @@
-"""The workspace scene: ``scene.toml`` (FORMATS.md section 4) -> :class:`Scene`.
+"""The workspace scene: ``scene.toml`` (docs/formats/scene.md) -> :class:`Scene`.
 
 A scene lists solid objects (meshes or primitives) with their poses in CMM
 coordinates, the probe, the safety thresholds, the optional machine model and
@@ -346,7 +346,7 @@ def _object(raw: Any, index: int, file: Path) -> SceneObject:
 
 
 def load_scene(path: str | Path) -> Scene:
-    """Read ``scene.toml`` (FORMATS.md section 4).
+    """Read ``scene.toml`` (docs/formats/scene.md).
 
     Parameters
     ----------

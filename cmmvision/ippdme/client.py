@@ -11,7 +11,7 @@ guard over a :class:`~cmmvision.ippdme.transport.LineStream`::
         async with cmm.on_move_report(time_s=0.2) as daemon:
             async for pos in daemon: ...
 
-Rules it follows [S 6.2.1-6.2.5, IPPDME.md 2 and 5]:
+Rules it follows [S 6.2.1-6.2.5, docs/ippdme.md]:
 
 * tags: command tags ``00001``.. and event tags ``E0001``.. from separate
   counters, never one still in use (pending transaction or live daemon);

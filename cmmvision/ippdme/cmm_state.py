@@ -12,7 +12,7 @@ assembled in :class:`~cmmvision.ippdme.simulator.VirtualCMM`.
 Coordinate systems follow NIST's reading of spec 1.4.3 section 6.3.3.3 and
 its Appendix A: ``p_csy = M @ p_machine + (X0, Y0, Z0)`` with ``M = R.T`` and
 ``R = Rz(Psi) Rx(Theta) Rz(Phi)`` (z-x-z Euler angles, degrees).  Head angles
-follow FORMATS.md section 4: ``u = Rz(B) Rx(A) (0, 0, 1)`` is the direction
+follow docs/formats/scene.md: ``u = Rz(B) Rx(A) (0, 0, 1)`` is the direction
 from the tip toward the probe body, and the tip is ``pivot - L u`` for a probe
 of length ``L``.
 """

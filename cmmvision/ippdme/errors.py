@@ -1,6 +1,6 @@
 """The I++ DME error table: number -> (default severity class, exact text).
 
-Source: I++ DME specification 1.4.3, section 8.2 (see ``IPPDME.md`` section 6),
+Source: I++ DME specification 1.4.3, section 8.2 (see ``docs/ippdme.md``),
 plus the additions of 2.x as implemented by pyippdme (``ERRORS_2X``).  Peers
 compare the texts literally, so they are kept exactly as the table has them.
 

@@ -1,4 +1,4 @@
-"""I++ DME program files (FORMATS.md section 5) and NIST command files.
+"""I++ DME program files (docs/formats/programs.md) and NIST command files.
 
 A program is a text file of I++ DME commands, one per line, with or without
 the tag prefix::

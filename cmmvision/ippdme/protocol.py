@@ -10,7 +10,7 @@ A line is one of
   with ``#`` or ``!`` only.
 
 Lines are given without their CR LF (one trailing CR LF is tolerated and
-stripped).  See ``IPPDME.md`` sections 2-6 and the 1.4.3 grammar [S 6.1.4.2].
+stripped).  See ``docs/ippdme.md`` and the 1.4.3 grammar [S 6.1.4.2].
 
 Two modes
 ---------
@@ -272,7 +272,7 @@ COMMANDS_14: Final[frozenset[str]] = frozenset({
     "StopDaemon", "TiltCenterPart", "TiltPart",
 })
 
-#: Commands that can move the machine (IPPDME.md section 10), 1.4 and 2.x names.
+#: Commands that can move the machine (docs/guard.md), 1.4 and 2.x names.
 MOVING_COMMANDS: Final[frozenset[str]] = frozenset({
     "GoTo", "PtMeas", "Home", "ChangeTool", "AlignTool", "ReQualify", "ScanOnLine",
     "ScanOnCircle", "ScanOnCurve", "ScanInPlaneEndIsSphere", "ScanInPlaneEndIsPlane",

@@ -41,7 +41,7 @@ server, ``SetCsyTransformation.res``, and the guard's
 :mod:`cmmvision.monitor.machine_state` agree): ``p_csy = M @ p_machine + (X0,
 Y0, Z0)`` with ``M = R.T`` and ``R = Rz(Psi) Rx(Theta) Rz(Phi)`` (z-x-z Euler
 angles, degrees), so ``(X0, Y0, Z0)`` is the machine origin in that system.
-Head angles follow FORMATS.md section 4: ``u = Rz(B) Rx(A) (0, 0, 1)`` is the
+Head angles follow docs/formats/scene.md: ``u = Rz(B) Rx(A) (0, 0, 1)`` is the
 direction from the tip toward the probe body; Tool.C turns the stylus about
 its own axis (no geometric effect for the straight styli modelled here).
 

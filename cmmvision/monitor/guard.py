@@ -2,7 +2,7 @@
 
 The guard sits between the measuring software (its client) and the CMM (its
 server).  It is a server to the one and a client to the other
-(IPPDME.md section 10)::
+(docs/guard.md)::
 
     measuring software  --I++-->  Guard  --I++-->  CMM controller
                          <------         <------

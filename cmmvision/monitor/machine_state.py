@@ -1,7 +1,7 @@
 """What the guard knows about the machine, tracked from the I++ DME traffic alone.
 
 The collision checks of a move depend on state that the measuring software
-changes with ordinary commands (IPPDME.md section 10): where the probe is,
+changes with ordinary commands (docs/guard.md): where the probe is,
 which coordinate system its coordinates are in, which tool is mounted at
 which head angles, and the probing distances of ``PtMeas``.  A
 :class:`MachineState` follows that state from the lines a proxy sees:

@@ -15,7 +15,7 @@ carrying angles, ``"A90B-90"``, turn the head); ScanOnLine / ScanOnCircle;
 coordinate-system changes.  Tool changes are assumed to be ``Switch``
 changes (no motion).
 
-A row per moving command (FORMATS.md section 6).  Two kinds of row besides
+A row per moving command (docs/formats/check-path-report.md).  Two kinds of row besides
 the engine's verdicts:
 
 * a target outside the machine's travel (or an absurd coordinate such as
@@ -75,7 +75,7 @@ _TAG = re.compile(r"^\s*[0-9E][0-9]{4} ")
 
 @dataclass(frozen=True)
 class PathMove:
-    """One checked moving command (a row of FORMATS.md section 6)."""
+    """One checked moving command (a row of docs/formats/check-path-report.md)."""
 
     line: int
     command: str
@@ -88,7 +88,7 @@ class PathMove:
     extra: dict[str, Any] = field(default_factory=dict)
 
     def to_json(self) -> dict[str, Any]:
-        """The JSON object of FORMATS.md section 6."""
+        """The JSON object of docs/formats/check-path-report.md."""
         out: dict[str, Any] = {"line": self.line, "command": self.command,
                                "from_mm": _r(self.from_mm),
                                "to_mm": None if self.to_mm is None else _r(self.to_mm),

@@ -17,7 +17,7 @@ z-x-z Euler angles::
     p_csy = M(theta, psi, phi) @ p_machine + (X0, Y0, Z0)
     p_machine = M.T @ (p_csy - (X0, Y0, Z0))
 
-Head angles follow FORMATS.md section 4: ``u = Rz(B) Rx(A) (0, 0, 1)`` from
+Head angles follow docs/formats/scene.md: ``u = Rz(B) Rx(A) (0, 0, 1)`` from
 the tip toward the probe body; the head pivot is ``tip + L u`` for a probe of
 length ``L`` (tip centre to pivot).
 """
@@ -199,7 +199,7 @@ class Travel:
     lo_mm, hi_mm : tuple of 3 float, mm
     of : str
         ``'pivot'`` (a machine file's ``travel_mm``) or ``'tip'`` (a scene's
-        ``[machine] travel_mm``, FORMATS.md section 4).
+        ``[machine] travel_mm``, docs/formats/scene.md).
     """
 
     lo_mm: tuple[float, float, float]

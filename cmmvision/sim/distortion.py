@@ -206,7 +206,7 @@ def camera_distortion_map(camera: Camera, radius_mm: float, distance_mm: float,
 
 
 def write_map_csv(path: str | Path, m: DistortionMap) -> Path:
-    """FORMATS.md section 7: ``tx_deg,ty_deg,error_um``, one row per grid point.
+    """docs/formats/simulator.md: ``tx_deg,ty_deg,error_um``, one row per grid point.
 
     Grid points without a value (NaN: outside a camera's image) are left out.
     """

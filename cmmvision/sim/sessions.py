@@ -7,9 +7,9 @@ image, the image formation (shading, PSF, sensor noise, bit depth) and the
 nuisances (clutter, a fixture edge occluding the outline, extra rows whose image
 shows no sphere or a sphere cut by the image border, listed in ``bad_rows``).
 
-:func:`simulate_session` writes the session folder of FORMATS.md section 2 plus
-``truth.json`` (section 8).  Positions of one group are drawn as a Latin
-hypercube over (u, v, log image diameter): each of the ``positions`` strata of
+:func:`simulate_session` writes the session folder of docs/formats/session.md
+plus ``truth.json`` (docs/formats/simulator.md).  Positions of one group are
+drawn as a Latin hypercube over (u, v, log image diameter): each of the ``positions`` strata of
 the image width, height and diameter range holds one sphere, so every group
 spreads over the whole field and over near and far.  A position is kept only if
 the whole silhouette (plus ``margin_px``) lies inside the image and the CMM

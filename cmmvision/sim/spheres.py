@@ -42,7 +42,7 @@ Truth:
   (720 points), i.e. what an ideal edge detector followed by a geometric
   ellipse fit would find.
 - :func:`true_center_px`: the image of the centre, ``cv2.projectPoints`` with
-  distortion (FORMATS.md section 8, ``center_px``).
+  distortion (docs/formats/simulator.md, ``center_px``).
 """
 
 from __future__ import annotations
@@ -404,7 +404,7 @@ def exact_ellipse_center_px(
 ) -> np.ndarray:
     """Centre of the exact silhouette outline as captured, shape (2,), px.
 
-    FORMATS.md section 8 ``ellipse_center_px``: the centre of
+    docs/formats/simulator.md ``ellipse_center_px``: the centre of
     :func:`exact_ellipse_px` (exactly the conic's centre without distortion).
     """
     return exact_ellipse_px(camera, center_cam_mm, diameter_mm, n).center_px

@@ -1,6 +1,6 @@
 """Synthetic workspace camera frames: a scene ray-cast with open3d.
 
-The camera sits at the calibration's pose (``X_cam = R @ X_cmm + T``, FORMATS.md
+The camera sits at the calibration's pose (``X_cam = R @ X_cmm + T``, docs/formats/index.md
 section 3) and looks at the CMM table (the plane ``z = 0``, lightly textured), at
 solid objects with matte (Lambert) shading, at the machine's moving parts (any
 extra bodies) and at printed fiducial markers: the ``cv2.aruco`` marker image is

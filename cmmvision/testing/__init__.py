@@ -1,6 +1,6 @@
 """Test helpers shipped with the package, shared by ``tests/`` and ``benchmarks/``.
 
-``benchmarks/`` must not import from ``tests/`` (DESIGN.md: the package is the
+``benchmarks/`` must not import from ``tests/`` (docs/development.md: the package is the
 only code folder the two share), so the code both need lives here:
 
 * :mod:`cmmvision.testing.fuzz`: the differential fuzzer of the guard (random

@@ -73,7 +73,7 @@ def aruco_dictionary(name: str) -> cv2.aruco.Dictionary:
 def marker_corners_local(size_mm: float) -> np.ndarray:
     """The black square's corners in the marker frame, cv2.aruco order, shape (4, 3), mm.
 
-    ``(-s/2, s/2, 0), (s/2, s/2, 0), (s/2, -s/2, 0), (-s/2, -s/2, 0)`` (FORMATS.md section 4).
+    ``(-s/2, s/2, 0), (s/2, s/2, 0), (s/2, -s/2, 0), (-s/2, -s/2, 0)`` (docs/formats/scene.md).
     """
     return _HALF_CORNERS * (float(size_mm) / 2.0)
 

@@ -164,7 +164,7 @@ class UnknownRegion:
         return np.asarray(sd.numpy(), dtype=np.float64) <= tol_mm
 
     def to_json(self) -> dict[str, Any]:
-        """The ``unknown`` entry of FORMATS.md section 9."""
+        """The ``unknown`` entry of docs/formats/track-report.md."""
         return {"aabb_mm": (np.round(self.aabb_mm, 3) + 0.0).tolist(), "pixels": int(self.pixels)}
 
 

@@ -186,7 +186,7 @@ class ObjectObservation:
     why: str | None = None
 
     def to_json(self) -> dict[str, Any]:
-        """The ``objects`` entry of FORMATS.md section 9."""
+        """The ``objects`` entry of docs/formats/track-report.md."""
         if not self.detected or self.pose is None:
             return {"name": self.name, "detected": False, "why": self.why or "not detected"}
         return {
@@ -240,7 +240,7 @@ class FrameReport:
     timings_ms: dict[str, float] = field(default_factory=dict)
 
     def to_json(self, image: str | None = None) -> dict[str, Any]:
-        """One line of the ``track`` report (FORMATS.md section 9)."""
+        """One line of the ``track`` report (docs/formats/track-report.md)."""
         out: dict[str, Any] = {}
         if image is not None:
             out["image"] = image

@@ -1,4 +1,4 @@
-"""Default Rerun blueprints, built in code (DESIGN.md: viz/ may import rerun).
+"""Default Rerun blueprints, built in code (docs/development.md: viz/ may import rerun).
 
 :func:`monitor_blueprint` lays out a live-monitor recording for a person who
 opens it for the first time::

@@ -1,4 +1,5 @@
-"""The session folder reader/writer (FORMATS.md section 2) and truth.json (section 8)."""
+"""The session folder reader/writer (docs/formats/session.md) and truth.json
+(docs/formats/simulator.md)."""
 
 from __future__ import annotations
 

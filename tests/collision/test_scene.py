@@ -1,4 +1,4 @@
-"""scene.toml loading (FORMATS.md section 4), probe and machine files."""
+"""scene.toml loading (docs/formats/scene.md), probe and machine files."""
 
 from __future__ import annotations
 

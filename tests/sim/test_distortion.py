@@ -80,7 +80,7 @@ def test_map_reproduces_paper_conclusions():
     assert np.all(b[off] > a[off])        # larger sphere, same distance
     assert np.all(b[off] > c[off])        # nearer sphere, same size
     assert maps["B"].mean_um > maps["A"].mean_um and maps["B"].mean_um > maps["C"].mean_um
-    # numbers: R = 20 mm at 1 m, f = 8 mm reaches 4.527 um in the corners (FORMATS.md example)
+    # R = 20 mm at 1 m, f = 8 mm reaches 4.527 um in the corners (docs/formats/simulator.md)
     assert maps["B"].max_um == pytest.approx(4.5273, abs=5e-5)
 
 

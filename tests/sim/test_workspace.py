@@ -74,7 +74,7 @@ def test_rendered_marker_is_detected_where_it_is(renderer):
     corners, ids, _ = det.detectMarkers(image)
     assert ids is not None and ids.ravel().tolist() == [23]
     truth = cam.project(cmm2camera.apply(decal.corners_mm()))
-    # corner order and orientation follow FORMATS section 4 (cv2.aruco's order)
+    # corner order and orientation follow docs/formats/scene.md (cv2.aruco's order)
     assert np.abs(corners[0].reshape(4, 2) - truth).max() < 1.5  # unrefined: integer px
 
 

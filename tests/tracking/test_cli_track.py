@@ -1,4 +1,4 @@
-"""``cmmvision track`` end to end on ray-cast frames (FORMATS.md section 9)."""
+"""``cmmvision track`` end to end on ray-cast frames (docs/formats/track-report.md)."""
 
 from __future__ import annotations
 
