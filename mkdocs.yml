@@ -55,6 +55,8 @@ nav:
       - Guard decision log: formats/guard-log.md
       - Simulator files: formats/simulator.md
   - Reference:
+      - Command line: cli.md
+      - Python API: python-api.md
       - I++ DME support: ippdme.md
   - Benchmarks: benchmarks.md
   - Development: development.md

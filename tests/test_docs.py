@@ -22,11 +22,11 @@ from __future__ import annotations
 
 import os
 import re
-import time
 import shlex
 import signal
 import subprocess
 import sys
+import time
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 from pathlib import Path

@@ -451,7 +451,7 @@ def scene_limits(scene: Any) -> tuple[Travel | None, tuple[float, float, float] 
     """The travel, home pivot and head of a :class:`~cmmvision.collision.scene.Scene`.
 
     The machine file's ``travel_mm`` bounds the head pivot; a scene's own
-    ``[machine] travel_mm`` the tip centre (FORMATS.md section 4); the scene's
+    ``[machine] travel_mm`` the tip centre (docs/formats/scene.md); the scene's
     ``home_mm`` overrides the machine file's.
     """
     machine = getattr(scene, "machine", None)
