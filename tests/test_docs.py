@@ -229,9 +229,13 @@ WORKERS = 2
 
 
 @pytest.fixture(scope="module")
-def page_results(demo_out: Path, tmp_path_factory: pytest.TempPathFactory
+def page_results(request: pytest.FixtureRequest, demo_out: Path,
+                 tmp_path_factory: pytest.TempPathFactory
                  ) -> dict[Path, tuple[int, str | None, float]]:
-    """Every page's blocks, run WORKERS pages at a time: (blocks run, failure, seconds)."""
+    """The selected pages' blocks, WORKERS pages at a time: (blocks run, failure, seconds)."""
+    selected = [item.callspec.params["page"] for item in request.session.items
+                if getattr(item, "originalname", "") == "test_docs_page_examples_run"]
+
     def one(page: Path) -> tuple[int, str | None, float]:
         tmp = tmp_path_factory.mktemp("doc-" + page.stem)
         t0 = time.monotonic()
@@ -240,7 +244,7 @@ def page_results(demo_out: Path, tmp_path_factory: pytest.TempPathFactory
         except BlockFailed as exc:
             return 0, str(exc), time.monotonic() - t0
     with ThreadPoolExecutor(WORKERS) as pool:
-        return dict(zip(RUN_PAGES, pool.map(one, RUN_PAGES)))
+        return dict(zip(selected, pool.map(one, selected)))
 
 
 def test_docs_demo_page_runs(demo_out: Path) -> None:

@@ -45,7 +45,7 @@ that state is exact), executes the command.  The verdicts:
     a command the guard refuses by design whatever the state: the motion of
     ``ReQualify``, ``AlignPart`` ... cannot be predicted; ``EnableUser`` hands
     the machine to the operator; the mounted tool is not declared to the guard
-    (FORMATS.md section 4: motion with it is refused).
+    (docs/formats/scene.md: motion with it is refused).
 
 The random choices come from a :class:`Source`: :class:`RngSource` (a seeded
 numpy generator) in ``benchmarks/bench_fuzz.py``, hypothesis draws in the
