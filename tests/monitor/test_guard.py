@@ -592,3 +592,34 @@ def test_commanded_stops_are_the_open_moves_leg_ends(tmp_path: Path) -> None:
         await exchange(client, "00004 GoTo(X(200), Y(200), Z(40))")
         assert guard.commanded_legs() is None
     run(main)
+
+
+def test_an_exception_in_a_check_is_a_logged_refusal_not_a_wedged_session(
+        tmp_path: Path, caplog: pytest.LogCaptureFixture) -> None:
+    async def main() -> None:
+        guard, fake, client, _ = await _setup(tmp_path)
+        await _session(client)
+        fake.position = (0.0, 0.0, 300.0)
+        await exchange(client, "00002 Get(X(), Y(), Z())")
+        assert guard.engine is not None
+
+        def broken(*args: Any, **kw: Any) -> Any:
+            raise RuntimeError("engine exploded")
+
+        guard.engine.check_move = broken  # type: ignore[method-assign]
+        got = await exchange(client, "00003 GoTo(X(10), Y(0), Z(300))")
+        assert f"Error(3, {CODE_UNCHECKABLE}" in got[1] and "the check failed" in got[1]
+        assert not any(r.startswith("00003") for r in fake.received)  # never forwarded
+        # the guard's error state, as a server's: 0514 until ClearAllErrors, then on
+        got = await exchange(client, "00004 GoTo(X(20), Y(0), Z(300))")
+        assert "0514" in got[1]
+        assert await exchange(client, "00005 ClearAllErrors()") == ["00005 &", "00005 %"]
+        assert await exchange(client, "00006 Get(X(), Y(), Z())") == [
+            "00006 &", "00006 # X(0), Y(0), Z(300)", "00006 %"]
+        guard.close()
+        entry = [json.loads(x) for x in (tmp_path / "decisions.jsonl").read_text().splitlines()
+                 if json.loads(x)["tag"] == "00003"][0]
+        assert entry["status"] == "refused" and "engine exploded" in entry["reason"]
+    with caplog.at_level("ERROR"):
+        run(main)
+    assert any("the check of GoTo failed" in r.getMessage() for r in caplog.records)
