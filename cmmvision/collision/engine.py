@@ -1595,6 +1595,12 @@ class Engine:
         first_contact: float | None = None
         while stack:
             t0, t1 = stack.pop()
+            if len(cache) >= MAX_ROTATION_SAMPLES and (t0 not in cache or t1 not in cache):
+                # bounded work: a rotation that skims a surface for its whole span (e.g.
+                # with stop_mm = 0) cannot be certified clear here; where it stopped
+                # being certified counts as its first approach within stop_mm
+                first_contact = t0 if first_contact is None else min(first_contact, t0)
+                continue
             c0, c1 = clear_at(t0), clear_at(t1)
             for t, c in ((t0, c0), (t1, c1)):
                 if c.in_contact or c.min_clearance_mm < self.safety.stop_mm:
@@ -1617,7 +1623,10 @@ class Engine:
             if where is not None:
                 contact = Contact(where.object, where.probe_part, first_contact, p)
                 return MoveCheck("collision", 0.0, contact, None, tip, end_tip, ab_end)
-            assert c.closest is not None
+            if c.closest is None:  # not certified (MAX_ROTATION_SAMPLES) and nothing near
+                contact = Contact("", "probe", first_contact, p, False)
+                return MoveCheck("collision", c.min_clearance_mm, contact, None, tip, end_tip,
+                                 ab_end)
             contact = Contact(c.closest.object, c.closest.probe_part, first_contact,
                               c.closest.point_mm, False)
             return MoveCheck("collision", c.min_clearance_mm, contact, None, tip, end_tip,
@@ -1943,6 +1952,8 @@ def _norm(v: np.ndarray) -> float:
     return math.hypot(float(v[0]), float(v[1]), float(v[2]))
 
 
+#: Most clearance evaluations of one head rotation's check (bounded work per move).
+MAX_ROTATION_SAMPLES = 4000
 #: Coordinates beyond this (mm) are absurd: the engine raises instead of answering (fcl
 #: loses all precision there and would call a move through a part clear).
 ABSURD_MM = 1e7

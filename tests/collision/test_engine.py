@@ -205,3 +205,28 @@ def test_engine_raises_on_non_finite_or_absurd_input_instead_of_answering(bad):
         eng.check_ptmeas([0.0, 0.0, 200.0], [0.0, 0.0, bad], [0.0, 0.0, 1.0])
     # 1e6 mm is still answered (the motion model's own bound for absurd targets)
     assert eng.check_move([1e6, 0.0, 50.0], [1e6, 10.0, 50.0]).status == "clear"
+
+
+def test_rotation_check_is_bounded_work_and_fails_closed(monkeypatch):
+    import cmmvision.collision.engine as engine_mod
+
+    w = World(probe=PROBE, safety=Safety(1.0, 0.0), table_z_mm=-1000.0)
+    # a sheet the swinging tip passes 0.2 mm from (stop_mm 0: only contact stops it),
+    # which needs fine angle steps to certify
+    w.add_box("sheet", [0.5, 40.0, 40.0], _at(110.0 + 2.0 + 0.25 + 0.2, 0.0, 110.0))
+    calls = []
+    e = Engine(w)
+    real = e.clearance
+
+    def counted(*a, **kw):
+        calls.append(1)
+        return real(*a, **kw)
+
+    e.clearance = counted  # type: ignore[method-assign]
+    free = e.check_rotation([0.0, 0.0, 0.0], (0.0, -90.0), (90.0, -90.0))
+    assert free.status != "collision" and len(calls) > 20
+    monkeypatch.setattr(engine_mod, "MAX_ROTATION_SAMPLES", 20)
+    calls.clear()
+    capped = e.check_rotation([0.0, 0.0, 0.0], (0.0, -90.0), (90.0, -90.0))
+    assert capped.status == "collision" and capped.contact is not None
+    assert not capped.contact.touching and len(calls) <= 22
