@@ -1,9 +1,19 @@
 """Find the standard sphere in a grey image (pipeline step 1).
 
-The sphere is a bright, nearly elliptical blob (a ceramic ball lit from the
-camera side) 30-300 px across, anywhere in the image, on a dark or cluttered
-background; a fixture edge may hide part of its outline.  The search is coarse
-and fast; the sub-pixel work is done by :mod:`cmmvision.calibration.edges`.
+The sphere is a nearly elliptical outline (a ceramic ball lit from the camera
+side, or a large ball in a hall: partly darker than its background, partly
+saturated, partly hidden) of any size, anywhere in the image.  Two entry points:
+
+- :func:`find_sphere`: the one bright, shaded blob of an image (steps 1-6
+  below), or why there is none; for a single image.
+- :func:`sphere_candidates`: every plausible outline of an image, from the
+  shaded blobs and from circles voted by edges (OpenCV's ``HOUGH_GRADIENT_ALT``
+  on Canny edges), each refined on its outline and scored by its edge coverage;
+  the calibration picks among them by the session's geometry
+  (:mod:`cmmvision.calibration.locate`).
+
+The search is coarse and fast; the sub-pixel work is done by
+:mod:`cmmvision.calibration.edges`.
 
 Method
 ------
@@ -46,6 +56,7 @@ __all__ = [
     "SphereCandidate",
     "as_grey",
     "find_sphere",
+    "sphere_candidates",
 ]
 
 #: Downsampled images are kept at most this many pixels on their long side.

@@ -77,6 +77,16 @@ Stages (all vectorised over the edge points; no Python loop per pixel)
    (``R_k`` the outline's local radius of curvature).  The diagnostics keep the
    pooled ``delta`` (``offset_px``) and ``sigma`` (``blur_sigma_px``).
    Measured against the exact silhouette in ``benchmarks/bench_edges.py``.
+
+   With ``"auto"`` (the default) the model is used only where this image's
+   edges fit it: the pooled fit's misfit beyond the profiles' own scatter at
+   most ``_MAX_MISFIT`` of the edge step and a blur inside the fit's range;
+   elsewhere the paper's Gaussian edge is kept (a camera's strong sharpening,
+   a profile the model has no term for).  Before all this, where the sphere is
+   clipped at the image's top level, the points whose profile reaches it near
+   the edge are dropped (a clipped profile's gradient peak and any model of it
+   are biased).  :attr:`EdgeResult.model_report` says what was estimated and
+   used.
 """
 
 from __future__ import annotations
