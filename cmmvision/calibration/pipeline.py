@@ -252,12 +252,12 @@ def _measure_job(args: tuple[str, Camera, str, float, Any, Any, str, str]
     if _agrees(again, pred):
         return again
     worst = again if again.ok else meas
-    u, v = pred.outline_px
+    u, v = pred.center_px
     where = ("" if worst.center is None else
-             " at ({:.0f}, {:.0f})".format(*worst.center.ellipse_px.center))
+             " at ({:.0f}, {:.0f})".format(*worst.center.center_px))
     return ImageMeasurement(
         worst.edges_px, None,
-        f"the outline measured{where} is not where the CMM point puts the sphere "
+        f"the sphere's centre measured{where} is not where the CMM point puts it "
         f"(about ({u:.0f}, {v:.0f}), radius {pred.radius_px:.0f} px, from the other "
         "images' rough pose): occluded or confused by clutter?", found_by, worst.edge_model)
 
@@ -272,10 +272,10 @@ def _agrees(meas: ImageMeasurement, pred: Any) -> bool:
     if meas.center is None:
         return True  # a failure speaks for itself
     tol = max(_CHECK_PX, _CHECK_FRACTION * pred.radius_px)
-    # the fitted outline's centre against the predicted outline's centroid (both
-    # outlines: in a distorted corner they are several px from the centre image)
-    measured = np.asarray(meas.center.ellipse_px.center, dtype=np.float64)
-    return bool(np.linalg.norm(measured - pred.outline_px) <= tol)
+    # centre image against centre image (the rough pose's PnP is on the candidates'
+    # outline centres moved to centre images, see locate._refine; an ellipse's centre
+    # is no measure of an egg-shaped outline in a distorted corner)
+    return bool(np.linalg.norm(meas.center.center_px - pred.center_px) <= tol)
 
 
 #: :func:`_agrees`: tolerance of a measured centre image around the rough pose's prediction.
