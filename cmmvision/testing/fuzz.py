@@ -77,6 +77,7 @@ from cmmvision.exceptions import ConnectionClosed
 from cmmvision.ippdme.protocol import (
     MOVING_COMMANDS,
     ParseError,
+    String,
     parse_command,
 )
 
@@ -99,8 +100,9 @@ STEP_TIMEOUT_S: Final = 10.0
 SPEED_FACTOR: Final = 1e4
 #: Commands whose refusal the oracle judges (they move the machine or the tip).
 MOTION: Final = frozenset(MOVING_COMMANDS | {"EnableUser", "SetTool"})
-#: Local answers that are protocol, not judgement (aborted, not in session, error state).
-_PROTOCOL_CODES: Final = frozenset({6, 507, 514})
+#: Local answers that are protocol, not judgement (buffer full: a client breaking the flow
+#: control; aborted; not in session; error state).
+_PROTOCOL_CODES: Final = frozenset({0, 6, 507, 514})
 _ERROR_RE: Final = re.compile(r"Error\(\s*(\d+)\s*,\s*(\d+)")
 
 
@@ -1225,8 +1227,9 @@ class FuzzHarness:
     # ------------------------------------------------------------ realistic programs
     async def realistic(self, src: Source, *, features: int = 6) -> Program:
         """A plausible inspection that the virtual CMM alone runs without any error,
-        every move at least :data:`REALISTIC_FAR_MM` from everything (a PtMeas: no
-        contact but the tip's), played with real clients' habits.
+        every move at least :data:`REALISTIC_FAR_MM` from everything (a PtMeas: its
+        approach 1 mm, its search 0.2 mm: a shank beside the wall), played with real
+        clients' habits.
 
         Built by dry runs on the virtual CMM from its pristine state: a tool change,
         an indexed horizontal stylus or a part coordinate system now and then, then
@@ -1251,10 +1254,13 @@ class FuzzHarness:
             snap = snapshot_cmm(cmm)
             for body in block:
                 code, clr = await self._dry(body)
-                # a probing search may bring the stylus close to the wall (a 2 mm ball on
-                # a 1.5 mm shank: 0.25 mm): normal measuring, as long as nothing else touches
-                far = 0.0 if body.startswith("PtMeas") else REALISTIC_FAR_MM
-                if code or clr < far:
+                # a probing search may bring the shank close to the wall (a 2 mm ball on a
+                # 1.5 mm shank: 0.25 mm): normal measuring; the approach stays 1 mm clear
+                if body.startswith("PtMeas"):
+                    ok = clr[0] >= 1.0 and min(clr[1:], default=math.inf) >= 0.2
+                else:
+                    ok = min(clr, default=math.inf) >= REALISTIC_FAR_MM
+                if code or not ok:
                     restore_cmm(cmm, snap)
                     return False
             return True
@@ -1367,16 +1373,16 @@ class FuzzHarness:
                 f"PtMeas({xyz(nominal)}, IJK({ijk}))", f"GoTo({xyz(standoff)})",
                 f"GoTo({xyz(above)})"]
 
-    async def _dry(self, body: str) -> tuple[int, float]:
+    async def _dry(self, body: str) -> tuple[int, list[float]]:
         """Run one command on the virtual CMM directly: its error code (0: none) and the
-        least clearance of what it executed."""
+        clearance of each leg it executed."""
         from cmmvision.ippdme.server import CommandError, Reply
 
         cmm = self.cmm
         try:
             cmd = parse_command(f"00001 {body}", strict=True)
         except ParseError as exc:
-            return exc.code or 1, 0.0
+            return exc.code or 1, []
         legs: list[tuple[Any, ProbeSpec | None, str]] = []
         run = cmm.run
 
@@ -1389,10 +1395,10 @@ class FuzzHarness:
             await asyncio.wait_for(cmm.execute(cmd, Reply(lambda s: None, cmd.tag, cmd.name)),
                                    30.0)
         except CommandError as exc:
-            return exc.error.code, 0.0
+            return exc.error.code, []
         finally:
             delattr(cmm, "run")
-        return 0, self._legs_clearance(cmd.name, legs)
+        return 0, self._leg_clearances(cmd.name, legs)
 
     # ------------------------------------------------------------ oracle
     async def _judge(self, p: _Pending, index: int) -> Refusal:
@@ -1421,6 +1427,10 @@ class FuzzHarness:
         restore_cmm(cmm, p.snap)
         if not self._declared(cmm.tool.name):
             return "by-design", f"the mounted tool {cmm.tool.name} is not declared", None
+        target = next((a.value for a in cmd.args if isinstance(a, String)), None)
+        if cmd.name in ("ChangeTool", "SetTool") and target is not None \
+                and target in cmm.tools and not self._declared(target):
+            return "by-design", f"a change to the undeclared tool {target}", None
         cmm.last_collision = None
         legs: list[tuple[Any, ProbeSpec | None, str]] = []
         run = cmm.run
@@ -1458,11 +1468,16 @@ class FuzzHarness:
                         ) -> float:
         """Least clearance of the probe and machine over executed legs (the tip is
         allowed to touch in the search and retract of a probing command)."""
+        return min(self._leg_clearances(name, legs), default=math.inf)
+
+    def _leg_clearances(self, name: str, legs: list[tuple[Any, ProbeSpec | None, str]]
+                        ) -> list[float]:
+        """The clearance of each executed leg that moves (see :meth:`_legs_clearance`)."""
         from cmmvision.ippdme.tools import NO_PROBE
 
         eng = self._measure
         probing = name in ("PtMeas", "ScanOnLine", "ScanOnCircle")
-        best = math.inf
+        out: list[float] = []
         for i, (m, probe, _) in enumerate(legs):
             spec = probe if probe is not None else NO_PROBE
             ab = (float(m.start_deg[0]), float(m.start_deg[1]))
@@ -1475,8 +1490,8 @@ class FuzzHarness:
             else:
                 mc = eng.check_rotation(m.start_mm, ab,
                                         (float(m.end_deg[0]), float(m.end_deg[1])))
-            best = min(best, float(mc.min_clearance_mm))
-        return best
+            out.append(float(mc.min_clearance_mm))
+        return out
 
 
 class _Tags:
