@@ -1207,6 +1207,8 @@ class FuzzHarness:
         for k in range(8):
             if k == 0:
                 pivot = tip + length * u
+                if pivot[2] >= hi[2]:
+                    continue
                 pivot[2] = rng.uniform(max(pivot[2], lo[2]), hi[2])
             else:
                 pivot = np.array([rng.uniform(lo[0] + 20, hi[0] - 20),
@@ -1257,7 +1259,8 @@ class FuzzHarness:
                 # a probing search may bring the shank close to the wall (a 2 mm ball on a
                 # 1.5 mm shank: 0.25 mm): normal measuring; the approach stays 1 mm clear
                 if body.startswith("PtMeas"):
-                    ok = clr[0] >= 1.0 and min(clr[1:], default=math.inf) >= 0.2
+                    ok = bool(clr) and clr[0] >= 1.0 \
+                        and min(clr[1:], default=math.inf) >= 0.2
                 else:
                     ok = min(clr, default=math.inf) >= REALISTIC_FAR_MM
                 if code or not ok:

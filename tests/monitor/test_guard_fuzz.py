@@ -10,6 +10,9 @@ of the virtual CMM of the demo's true cell, in memory.  The long campaign is
   only refusals are of moves the CMM would crash on (no false refusal);
 * random programs (hypothesis, derandomized): no 2504 ever, every command
   answered, no control move refused.
+
+Realistic generated inspections (``FuzzRunner.realistic``) run in the benchmark;
+their property (never refused) waits for notes/fuzz-findings.md F9 and F10.
 """
 
 from __future__ import annotations
@@ -103,3 +106,13 @@ def test_fuzz_random_programs_never_refuse_a_control_move(runner: FuzzRunner,
     program = generate_program(HypothesisSource(data), runner.cell, max_steps=10)
     r = runner.run(program)
     assert not r.control_refusals, r.report()
+
+
+@_FUZZ
+@given(data=st.data())
+def test_fuzz_random_programs_never_crash_or_hang(runner: FuzzRunner,
+                                                  data: st.DataObject) -> None:
+    program = generate_program(HypothesisSource(data), runner.cell, max_steps=10)
+    r = runner.run(program)
+    assert not r.crashes, r.report()
+    assert not r.hangs, r.report()
