@@ -68,15 +68,15 @@ class ToolCommands(MoveCommands):
         if self.moving:
             raise cmd_error(508, cmd.name)
         p = self._plan(cmd)
-        self._mount(tool)
+        self._mount(tool, cmd.name)
         turns = tuple(s for s in p.steps if isinstance(s, Rotation))
         if turns:
             await self.run_steps(Plan(p.command, turns, p.after), cmd)
 
-    def _mount(self, tool: ToolState) -> None:
+    def _mount(self, tool: ToolState, method: str = "ChangeTool") -> None:
         """Mount ``tool`` at the current pivot (its parameters back to their defaults)."""
         if self.moving:
-            raise cmd_error(508, "ChangeTool")
+            raise cmd_error(508, method)
         pivot = self.pivot_mm()
         tool.reset()
         self.tool = tool
@@ -86,7 +86,7 @@ class ToolCommands(MoveCommands):
         self.version += 1
         hit = self.in_contact()
         if hit is not None:  # the new stylus is in the part: mounted, and a crash
-            self._collided(hit, Command("00001", "ChangeTool"))
+            self._collided(hit, Command("00001", method))
 
     def _requalify(self, cmd: Command, reply: Reply) -> None:
         """ReQualify: a simulated tool is always qualified (no reference sphere is probed)."""
