@@ -38,6 +38,9 @@ DOCS = ROOT / "docs"
 PAGES = sorted(DOCS.rglob("*.md")) + [ROOT / "README.md"]
 RUN_LANGS = {"sh", "python"}
 NOT_RUN = "# not run:"
+#: An HTML comment (invisible on the page) before a block of printed output: each of
+#: its lines (but "...") must be in what the last run block before it printed.
+OUTPUT_MARK = "<!-- output -->"
 #: Blocks shown but not run (a real CMM or camera); the docs keep these few.
 MAX_NOT_RUN = 10
 DATA_FOLDERS = ("collision", "models", "calibration")
@@ -56,6 +59,7 @@ class Block:
     line: int          # 1-based line of the opening fence
     lang: str
     text: str
+    is_output: bool = False   # preceded by OUTPUT_MARK: what the run block before it prints
 
     @property
     def runs(self) -> bool:
@@ -98,7 +102,9 @@ def read_blocks(page: Path) -> list[Block]:
             j += 1
         else:
             raise AssertionError(f"{_rel(page)}:{i + 1}: unclosed code fence")
-        blocks.append(Block(page, i + 1, lang, "\n".join(body) + "\n"))
+        before = next((t.strip() for t in reversed(lines[:i]) if t.strip()), "")
+        blocks.append(Block(page, i + 1, lang, "\n".join(body) + "\n",
+                            before == OUTPUT_MARK))
         i = j + 1
     return blocks
 
@@ -157,8 +163,8 @@ class BlockFailed(Exception):
     """A block exited with the wrong code, or ran too long (the message says which)."""
 
 
-def run_block(block: Block, cwd: Path, env: dict[str, str]) -> None:
-    """Run one block in ``cwd``; raise :class:`BlockFailed` with its output when it fails."""
+def run_block(block: Block, cwd: Path, env: dict[str, str]) -> str:
+    """Run one block in ``cwd``; its output, or :class:`BlockFailed` when it fails."""
     if block.lang == "sh":
         cmd = ["bash", "-c", shell_script(block)]
     else:
@@ -182,6 +188,24 @@ def run_block(block: Block, cwd: Path, env: dict[str, str]) -> None:
     if proc.returncode != 0:
         raise BlockFailed(f"{block.where}: exit {proc.returncode}\n--- block ---\n{block.text}"
                           f"--- output (last 4000 characters) ---\n{out[-4000:]}")
+    return out
+
+
+def _squeeze(text: str) -> str:
+    return " ".join(text.split())
+
+
+def check_output(shown: Block, printed: str | None) -> None:
+    """Every line of a marked output block (but "...") is in what its run block printed."""
+    if printed is None:
+        raise BlockFailed(f"{shown.where}: an output block with no run block before it")
+    have = _squeeze(printed)
+    missing = [t for t in shown.text.splitlines()
+               if t.strip() and t.strip() != "..." and _squeeze(t) not in have]
+    if missing:
+        raise BlockFailed(f"{shown.where}: the page shows output the command no longer "
+                          f"prints:\n" + "\n".join(missing) + f"\n--- it printed ---\n"
+                          f"{printed[-4000:]}")
 
 
 def _page_dir(tmp: Path, demo_out: Path | None) -> Path:
@@ -198,10 +222,13 @@ def run_page(page: Path, tmp: Path, demo_out: Path | None) -> int:
     cwd = _page_dir(tmp, demo_out)
     env = _tools(tmp)
     ran = 0
+    printed: str | None = None
     for block in read_blocks(page):
         if block.runs:
-            run_block(block, cwd, env)
+            printed = run_block(block, cwd, env)
             ran += 1
+        elif block.is_output:
+            check_output(block, printed)
     return ran
 
 
@@ -287,6 +314,18 @@ def test_docs_shell_exit_lines_are_checked(tmp_path: Path) -> None:
         run_block(wrong_code, tmp_path, env)
     with pytest.raises(BlockFailed, match=r"p.md:8: exit 1"):
         run_block(fails, tmp_path, env)
+
+
+def test_docs_output_blocks_are_compared(tmp_path: Path) -> None:
+    page = tmp_path / "p.md"
+    page.write_text("```sh\nprintf 'a  b\\nc\\n'\n```\n\n<!-- output -->\n```text\na b\n...\n```\n"
+                    "<!-- output -->\n```text\nd\n```\n")
+    run, good, bad = read_blocks(page)
+    assert good.is_output and bad.is_output and not run.is_output
+    printed = run_block(run, tmp_path, _tools(tmp_path))
+    check_output(good, printed)
+    with pytest.raises(BlockFailed, match="no longer prints:\nd\n"):
+        check_output(bad, printed)
 
 
 def test_docs_fences_parse_nested_and_indented(tmp_path: Path) -> None:
