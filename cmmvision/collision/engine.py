@@ -910,6 +910,12 @@ class Engine:
         parts = self._parts_cache.get(key)
         if parts is not None:
             return parts
+        if len(self._parts_cache) >= MAX_ANGLE_LAYOUTS:
+            # a long-running guard sees new head angles at every rotation it checks:
+            # keep the caches bounded (a dropped fcl object leaks ~32 bytes, a kept one
+            # its whole geometry)
+            self._parts_cache.clear()
+            self._layouts.clear()
         rot = head_rotation(key)
         parts = []
         specs = self._probe.parts()
@@ -1952,6 +1958,9 @@ def _norm(v: np.ndarray) -> float:
     return math.hypot(float(v[0]), float(v[1]), float(v[2]))
 
 
+#: Head-angle pairs whose probe parts the engine keeps built (a rotation's check adds
+#: one per sampled angle).
+MAX_ANGLE_LAYOUTS = 1024
 #: Most clearance evaluations of one head rotation's check (bounded work per move).
 MAX_ROTATION_SAMPLES = 4000
 #: Coordinates beyond this (mm) are absurd: the engine raises instead of answering (fcl

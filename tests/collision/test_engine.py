@@ -230,3 +230,17 @@ def test_rotation_check_is_bounded_work_and_fails_closed(monkeypatch):
     capped = e.check_rotation([0.0, 0.0, 0.0], (0.0, -90.0), (90.0, -90.0))
     assert capped.status == "collision" and capped.contact is not None
     assert not capped.contact.touching and len(calls) <= 22
+
+
+def test_probe_layouts_per_head_angle_stay_bounded(monkeypatch):
+    import cmmvision.collision.engine as engine_mod
+
+    monkeypatch.setattr(engine_mod, "MAX_ANGLE_LAYOUTS", 8)
+    e = Engine(_world())
+    tip = np.array([200.0, 200.0, 200.0])
+    for k in range(30):
+        e.clearance(tip, (float(k), 0.0))
+        assert len(e._parts_cache) <= 8 and len(e._layouts) <= 8
+    # answers are unchanged by the eviction: the same pose, built again
+    assert e.clearance(tip, (3.0, 0.0)).min_clearance_mm == pytest.approx(
+        Engine(_world()).clearance(tip, (3.0, 0.0)).min_clearance_mm)
