@@ -56,7 +56,8 @@ def main(argv: list[str] | None = None) -> int:
 
     runner = FuzzRunner()
     fuzz, demo, real = Campaign(), Campaign(realistic=True), Campaign(realistic=True)
-    t0 = time.perf_counter()
+    t0 = t1 = time.perf_counter()
+    interrupted = False
     try:
         for i in tqdm(range(args.demo), desc="demo", file=sys.stderr):
             src = RngSource(np.random.default_rng([args.seed, 1, i]))
@@ -72,9 +73,13 @@ def main(argv: list[str] | None = None) -> int:
             src = RngSource(np.random.default_rng([args.seed, 0, i]))
             fuzz.add(runner.run(generate_program(src, runner.cell, max_steps=args.max_steps),
                                 i))
-        fuzz.seconds = time.perf_counter() - t1
+    except KeyboardInterrupt:  # Ctrl-C: the table of what was played so far
+        interrupted = True
     finally:
+        fuzz.seconds = time.perf_counter() - t1
         runner.close()
+    if interrupted:
+        print("(interrupted: the tables count the programs played so far)")
 
     print(f"== the demo's program with client habits (collision/demo/demo.prg, seed "
           f"{args.seed})")

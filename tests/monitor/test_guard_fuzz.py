@@ -9,10 +9,9 @@ of the virtual CMM of the demo's true cell, in memory.  The long campaign is
 * the demo's own program with real clients' habits: no crash, no hang, and the
   only refusals are of moves the CMM would crash on (no false refusal);
 * random programs (hypothesis, derandomized): no 2504 ever, every command
-  answered, no control move refused.
-
-Realistic generated inspections (``FuzzRunner.realistic``) run in the benchmark;
-their property (never refused) waits for notes/fuzz-findings.md F9 and F10.
+  answered, no control move refused;
+* realistic generated inspections (``FuzzRunner.realistic``: clean when the
+  virtual CMM runs them alone) are never refused.
 """
 
 from __future__ import annotations
@@ -116,3 +115,14 @@ def test_fuzz_random_programs_never_crash_or_hang(runner: FuzzRunner,
     r = runner.run(program)
     assert not r.crashes, r.report()
     assert not r.hangs, r.report()
+
+
+@pytest.mark.parametrize("seed", range(3))
+def test_fuzz_realistic_inspections_are_never_refused(runner: FuzzRunner, seed: int) -> None:
+    # programs the virtual CMM alone runs without any error, every move 2 mm from
+    # everything (a PtMeas: its shank may pass a wall at 0.25 mm), with clients' habits
+    program = runner.realistic(RngSource(np.random.default_rng([11, seed])), features=4)
+    assert sum(s.body.startswith("PtMeas") for s in program.steps) >= 2, program.listing()
+    r = runner.run(program, seed)
+    assert not r.failures, r.report()
+    assert not r.refusals, r.report()
