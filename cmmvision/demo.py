@@ -73,6 +73,8 @@ import numpy as np
 from cmmvision.exceptions import CmmvisionError, InputError
 from cmmvision.frames import RigidTransform, relative_angle
 from cmmvision.resources import data_path, require
+from cmmvision.viz import paths
+from cmmvision.viz.rerun_log import log_event
 
 if TYPE_CHECKING:
     from cmmvision.camera import Camera
@@ -424,9 +426,7 @@ def run_demo(out_dir: str | Path = "demo-out", *, quick: bool = False,
     wrap = progress or _identity
     own_recorder = recorder is None
     if recorder is None:
-        from cmmvision.viz.replay import demo_blueprint
-
-        recorder = Recorder("cmmvision-demo", out / "demo.rrd", blueprint=demo_blueprint())
+        recorder = Recorder.for_command("demo", out / "demo.rrd")
     stages: dict[str, float] = {}
     try:
         cell = demo_cell()
@@ -485,8 +485,7 @@ def _calibrate(cell: DemoCell, out: Path, *, quick: bool, seed: int, wrap: Progr
             "rms_px": round(float(calibration.reprojection_rms_px), 5),
             "rotation_error_deg": round(rot, 5), "translation_error_mm": round(trans, 4)}
     record_calibration(recorder, session, calibration, measurements, jpeg_quality=60)
-    recorder.scalar("metrics/calibration/f_rt_um", info["f_rt_um"])
-    recorder.text("events", f"calibration: F_RT {info['f_rt_um']} um, RMS {info['rms_px']} px, "
+    log_event(recorder, f"calibration: F_RT {info['f_rt_um']} um, RMS {info['rms_px']} px, "
                             f"pose error {info['rotation_error_deg']} deg / "
                             f"{info['translation_error_mm']} mm vs truth")
     return info, calibration
@@ -586,9 +585,6 @@ async def _session(cell: DemoCell, calibration: Any, out: Path, *, recorder: Any
             tr = await client.send_command(cmd)
             await asyncio.wait_for(asyncio.shield(tr.done), 60.0)
             commands += 1
-            recorder.set_time("cmm_time", seconds=time.monotonic() - guard._t0)
-            recorder.points3d("world/probe/tip", vcmm.tip_machine_mm(),
-                              rgba=[(70, 130, 230, 255)], radii=[2.0])
             collisions += sum(1 for e in tr.errors if e.code == CMM_COLLISION_CODE)
             fail = tr.failure()
             if fail is None:
@@ -625,19 +621,13 @@ async def _session(cell: DemoCell, calibration: Any, out: Path, *, recorder: Any
     if vcmm.last_collision is not None:
         collisions = max(collisions, 1)
 
-    # the decisions: moves checked, minimum clearance, the clearance time series
+    # the decisions: moves checked, minimum clearance (the guard recorded each clearance)
     records = [json.loads(x) for x in log_path.read_text(encoding="utf-8").splitlines() if x]
     checked = [r for r in records if r.get("status") in ("clear", "warn", "collision")]
     # probing moves touch the part by design: the minimum is over the other moves
     passed = [r for r in checked if r["allowed"] and r.get("min_clearance_mm") is not None
               and "PtMeas" not in str(r.get("command"))]
     best = min(passed, key=lambda r: r["min_clearance_mm"]) if passed else None
-    for r in checked:
-        if r.get("min_clearance_mm") is not None:
-            kind = ("refused" if not r["allowed"] else
-                    "probing" if "PtMeas" in str(r.get("command")) else "move")
-            recorder.set_time("cmm_time", seconds=float(r["time_s"]))
-            recorder.scalar(f"metrics/clearance_mm/{kind}", float(r["min_clearance_mm"]))
 
     # one definition of how far an object moved, as in `cmmvision track` and the
     # events: the largest displacement of any point of the object (its hull's vertices)
@@ -716,9 +706,9 @@ def _record_cell(recorder: Any, cell: DemoCell, calibration: Any) -> None:
         return
     for o in cell.true_scene.objects:
         if o.name in (EXTRA_CLAMP_NAME, cell.fixture):
-            recorder.mesh(f"world/truth/{o.name}", o.pose.apply(o.mesh.vertices), o.mesh.faces,
+            recorder.mesh(paths.truth_path(o.name), o.pose.apply(o.mesh.vertices), o.mesh.faces,
                           rgba=(255, 255, 255, 60))
-    recorder.text("events", f"true cell: {cell.fixture} shifted by {FIXTURE_SHIFT_MM} mm and "
+    log_event(recorder, f"true cell: {cell.fixture} shifted by {FIXTURE_SHIFT_MM} mm and "
                             f"{FIXTURE_YAW_DEG} deg; {EXTRA_CLAMP_NAME} not in the CAD scene")
 
 
@@ -727,7 +717,8 @@ def _record_summary(recorder: Any, summary: DemoSummary) -> None:
         return
     text = "\n".join(["# cmmvision demo", "", *[f"- {line}" for line in summary.lines()], "",
                       "```json", json.dumps(summary.to_json(), indent=1), "```", ""])
-    recorder.document("summary", text)
+    recorder.document(paths.SUMMARY, text)
+    recorder.values(paths.SUMMARY, **{paths.SUMMARY_JSON_FIELD: json.dumps(summary.to_json())})
 
 
 __all__ = ["run_demo", "DemoSummary", "RefusedMove", "DemoCell", "demo_cell",

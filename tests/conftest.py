@@ -33,3 +33,27 @@ def wide_camera() -> Camera:
 @pytest.fixture
 def rng() -> np.random.Generator:
     return np.random.default_rng(12345)
+
+
+def _check_recording(path, command):
+    """A command's recording: its default blueprint is in the file, its application is
+    ``cmmvision-<command>``, and every entity path is one of docs/recordings.md's
+    (:data:`cmmvision.viz.paths.DOCUMENTED`).  Returns the read-back contents."""
+    from rerun.chunk import RrdReader
+
+    from cmmvision.viz.paths import is_documented
+    from cmmvision.viz.rerun_log import read_recording
+
+    app = f"cmmvision-{command}"
+    assert [b.application_id for b in RrdReader(str(path)).blueprints()] == [app]
+    rec = read_recording(path)
+    assert rec.application_id == app and rec.complete
+    undocumented = sorted(e for e in rec.entities if not is_documented(e))
+    assert undocumented == [], undocumented
+    return rec
+
+
+@pytest.fixture
+def check_recording():
+    """:func:`_check_recording` (blueprint, application, documented paths)."""
+    return _check_recording

@@ -21,7 +21,6 @@ from cmmvision.calibration.result import load_calibration
 from cmmvision.cli import run
 from cmmvision.demo import CLAMP_MOVE_LINE, PROGRAM_FILE, demo_cell, pose_error
 from cmmvision.frames import RigidTransform
-from cmmvision.viz.rerun_log import read_recording
 
 
 @pytest.fixture(scope="module")
@@ -97,28 +96,36 @@ def test_demo_calibration_quality(demo_run: tuple[int, dict[str, Any], Path]) ->
     assert trans == pytest.approx(c["translation_error_mm"], abs=1e-3)
 
 
-def test_demo_recording_contents(demo_run: tuple[int, dict[str, Any], Path]) -> None:
+def test_demo_recording_contents(demo_run: tuple[int, dict[str, Any], Path],
+                                 check_recording: Any) -> None:
     _, summary, out = demo_run
     rrd = out / "demo.rrd"
     assert summary["recording"] == str(rrd)
-    rec = read_recording(rrd)
-    for entity in ("world/objects/fixture-plate", "world/objects/bracket",  # the guard's
-                   "world/objects/clamp", "world/cell/objects/fixture-plate",   # the monitor's
-                   "world/cell/unknown/unknown-1", "world/cell/probe", "world/truth/clamp-extra",
-                   "world/probe/tip", "world/camera", "world/camera/image",
+    # the demo's blueprint is in the file; guard, monitor and calibration share one scheme
+    rec = check_recording(rrd, "demo")
+    for entity in ("world/objects/fixture-plate", "world/objects/bracket",
+                   "world/objects/clamp", "world/table", "world/machine",
+                   "world/unknown/unknown-1", "world/probe", "world/probe/tip",
+                   "world/truth/clamp-extra", "world/camera", "world/camera/image",
                    "world/camera/image/markers", "world/camera/image/unknown",
-                   "world/guard/moves", "calibration/image", "metrics/clearance_mm/move",
-                   "metrics/clearance_mm/now"):
+                   "world/moves", "world/envelope", "calibration/image",
+                   "metrics/clearance_mm/move", "metrics/clearance_mm/now",
+                   "metrics/calibration/f_rt_um", "events/refused", "summary"):
         assert rec.has(entity), entity
     assert {"cmm_time", "frame", "image"} <= rec.timelines
     events = [t for e, _, t in rec.texts if e == "/events"]
-    refusals = [t for t in events if " refused: " in t]
+    refusals = [t for e, _, t in rec.texts if e == "/events/refused"]
     assert len(refusals) == 1 and "GoTo" in refusals[0] and "unknown-1" in refusals[0]
     assert any(t.startswith("unknown obstacle unknown-1 added") for t in events)
     assert any(t.startswith("fixture-plate at (356.0, 496.0, 0.0) mm") for t in events)
     assert min(rec.scalars["/metrics/clearance_mm/move"]) > 0.5
     assert rec.scalars["/metrics/clearance_mm/refused"] == [0.0]
     assert '"ok": true' in rec.documents["/summary"]
+    assert json.loads(rec.values["/summary:summary_json"])["ok"] is True
+    # the monitor, told the commanded moves by the guard, never judged a position a stop
+    # (status level 2): no false alarms on the fast moves far from anything
+    levels = rec.scalars["/metrics/status_level"]
+    assert levels and 2.0 not in levels
 
 
 def test_demo_replay_summary_of_the_recording(demo_run: tuple[int, dict[str, Any], Path],

@@ -423,18 +423,20 @@ def record_calibration(recorder: Any, session: Session, calibration: Calibration
     ellipse centre and centre image, under ``calibration/image``; the 3D scene
     in CMM coordinates under ``world/``: sphere positions, the camera as a
     pinhole frustum at its calibrated pose (``world/camera``), and residual
-    segments from each CMM point to the back-projected centre image ray.
+    segments from each CMM point to the back-projected centre image ray; F_RT and
+    the RMS as scalars (``metrics/calibration/...``).  Paths: :mod:`cmmvision.viz.paths`.
     """
-    from cmmvision.viz.rerun_log import color
+    from cmmvision.viz import paths
+    from cmmvision.viz.rerun_log import color, log_event
 
     cam = calibration.camera
     cal2 = calibration.cmm2camera.inverse()  # camera2cmm
-    recorder.transform("world/camera", cal2.rotation, cal2.translation, static=True)
-    recorder.pinhole("world/camera/image", cam.matrix, cam.width, cam.height,
+    recorder.transform(paths.CAMERA, cal2.rotation, cal2.translation, static=True)
+    recorder.pinhole(paths.CAMERA_IMAGE, cam.matrix, cam.width, cam.height,
                      image_plane_distance=50.0)
     pts = np.array([r.cmm_mm for r in session.rows])
     labels = [r.name for r in session.rows]
-    recorder.points3d("world/spheres", pts, rgba=color("cmm_point"),
+    recorder.points3d(paths.SPHERES, pts, rgba=color("cmm_point"),
                       radii=0.5 * session.diameter_mm, labels=labels, static=True)
     segs = []
     for row, obs in zip(session.rows, calibration.observations):
@@ -445,31 +447,35 @@ def record_calibration(recorder: Any, session: Session, calibration: Calibration
         foot = ray_cam * float(ray_cam @ x_cam)  # closest point of the ray to the CMM point
         segs.append(np.array([row.cmm_mm, cal2.apply(foot)]))
     if segs:
-        recorder.lines3d("world/residuals", segs, rgba=color("residual"), static=True)
-    recorder.text("events", f"calibration ({calibration.method}): "
-                            f"F_RT {calibration.reprojection_mean_um} um, "
-                            f"RMS {calibration.reprojection_rms_px:.4f} px")
+        recorder.lines3d(paths.RESIDUALS, segs, rgba=color("residual"), static=True)
+    if calibration.reprojection_mean_um is not None:
+        recorder.scalar(paths.F_RT, float(calibration.reprojection_mean_um))
+    recorder.scalar(paths.RMS, float(calibration.reprojection_rms_px))
+    fr = calibration.reprojection_mean_um
+    log_event(recorder, f"calibration ({calibration.method}): "
+                        f"F_RT {'-' if fr is None else f'{fr:.4f}'} um, "
+                        f"RMS {calibration.reprojection_rms_px:.4f} px")
     for k, (row, m, obs) in enumerate(zip(session.rows, measurements,
                                           calibration.observations)):
-        recorder.set_time("image", sequence=k)
+        recorder.set_time(paths.IMAGE, sequence=k)
         img = read_image(row.image)
         if not isinstance(img, str):
-            recorder.image("calibration/image", img, jpeg_quality=jpeg_quality)
+            recorder.image(paths.calibration_path(), img, jpeg_quality=jpeg_quality)
         if len(m.edges_px):
-            recorder.points2d("calibration/image/edges", m.edges_px, rgba=color("edge"),
+            recorder.points2d(paths.calibration_path("edges"), m.edges_px, rgba=color("edge"),
                               radii=0.5)
         if m.center is not None:
             e = m.center.ellipse_px
             curve = e.sample(180)
-            recorder.lines2d("calibration/image/ellipse", [np.vstack([curve, curve[:1]])],
+            recorder.lines2d(paths.calibration_path("ellipse"), [np.vstack([curve, curve[:1]])],
                              rgba=color("ellipse"))
-            recorder.points2d("calibration/image/ellipse_center", e.center,
+            recorder.points2d(paths.calibration_path("ellipse_center"), e.center,
                               rgba=color("ellipse_center"), radii=2.0)
-            recorder.points2d("calibration/image/center", m.center.center_px,
+            recorder.points2d(paths.calibration_path("center"), m.center.center_px,
                               rgba=color("center"), radii=2.0)
             if obs.residual_px is not None:
                 proj = m.center.center_px - obs.residual_px
-                recorder.points2d("calibration/image/projected_cmm", proj,
+                recorder.points2d(paths.calibration_path("projected_cmm"), proj,
                                   rgba=color("cmm_point"), radii=1.5)
         else:
-            recorder.text("events", f"{row.name}: {m.error}", level="WARN")
+            log_event(recorder, f"{row.name}: {m.error}", level="WARN")

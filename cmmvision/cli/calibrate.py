@@ -71,7 +71,7 @@ def calibrate(console: Console, session: Path, out: Path | None, method: str,
     if rerun_path is not None:
         from cmmvision.viz.rerun_log import Recorder
 
-        with Recorder("cmmvision-calibrate", rerun_path) as rec:
+        with Recorder.for_command("calibrate", rerun_path) as rec:
             record_calibration(rec, sess, cal, meas)
         console.info(f"recording: {rerun_path}")
     if console.as_json:

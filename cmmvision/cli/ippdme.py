@@ -253,8 +253,7 @@ def guard(console: Console, listen: str, cmm_address: str, scene_path: Path,
                          stale_wait_s=stale_wait_s)
     scene = load_scene(scene_path)
     world = World.from_scene(scene)
-    recorder = (Recorder("cmmvision-guard", rerun_path) if rerun_path is not None
-                else Recorder.disabled())
+    recorder = Recorder.for_command("guard", rerun_path)
     tool_table = _read_tools(tools) or None
     watcher = (_CameraWatch(scene, world, calibration_path, camera_spec, reference, fps,
                             frame_timeout_s, recorder)

@@ -107,7 +107,6 @@ def monitor(console: Console, scene_path: Path, calibration_path: Path, camera_s
     from cmmvision.monitor.loop import Monitor, MonitorConfig, RunStats, replay, run_live
     from cmmvision.monitor.policy import BrakingModel, Watchdogs
     from cmmvision.tracking.tracker import WorkspaceTracker
-    from cmmvision.viz.blueprint import monitor_blueprint
     from cmmvision.viz.rerun_log import Recorder
 
     if (cmm is None) == (positions_path is None):
@@ -150,8 +149,7 @@ def monitor(console: Console, scene_path: Path, calibration_path: Path, camera_s
         else None
     if camera is None:
         console.info("no --camera: the world stays as the scene file says")
-    recorder = Recorder("cmmvision-monitor", rerun_path, connect=rerun_connect,
-                        blueprint=monitor_blueprint())
+    recorder = Recorder.for_command("monitor", rerun_path, connect=rerun_connect)
     config = MonitorConfig(braking=BrakingModel(decel_mm_s2, reaction_s),
                            watchdogs=Watchdogs(frame_timeout_s, position_timeout_s))
     stops = 0

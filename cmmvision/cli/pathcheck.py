@@ -77,7 +77,7 @@ def check_path(console: Console, scene: Path, program: Path, start: str, out: Pa
     if rerun is not None:
         from cmmvision.viz.rerun_log import Recorder
 
-        with Recorder("cmmvision-check-path", rerun) as rec:
+        with Recorder.for_command("check-path", rerun) as rec:
             log_report(rec, engine, report)
     s = report.summary()
     unpredictable = f", {s['unpredictable']} unpredictable" if "unpredictable" in s else ""

@@ -42,12 +42,15 @@ from __future__ import annotations
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, replace
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 from scipy.spatial.transform import Rotation
 
 from cmmvision.exceptions import InputError
+
+if TYPE_CHECKING:  # pragma: no cover
+    import trimesh
 
 PROBE_KEYS = {
     "tip_diameter_mm", "stylus_length_mm", "stylus_diameter_mm", "body_length_mm",
@@ -228,3 +231,28 @@ def probe_from_table(table: Mapping[str, Any], *, file: str | Path | None = None
         return ProbeSpec(**kwargs)
     except ValueError as exc:
         raise InputError(str(exc), file=file, where=where) from None
+
+
+def probe_meshes(probe: Any) -> list[tuple[str, trimesh.Trimesh]]:
+    """The probe's solids in the tip frame (local +Z toward the body), for display and masks.
+
+    Parameters
+    ----------
+    probe : ProbeSpec
+
+    Returns
+    -------
+    list of (name, trimesh.Trimesh)
+    """
+    import trimesh
+
+    out = []
+    for part in probe.parts():
+        if part.kind == "sphere":
+            m = trimesh.creation.icosphere(subdivisions=2, radius=part.radius_mm)
+        else:
+            m = trimesh.creation.cylinder(radius=part.radius_mm, height=part.length_mm,
+                                          sections=24)
+            m.apply_translation([0.0, 0.0, 0.5 * (part.start_mm + part.end_mm)])
+        out.append((part.name, m))
+    return out

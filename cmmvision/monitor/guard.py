@@ -137,7 +137,17 @@ from cmmvision.motion import (
     tools_table,
 )
 from cmmvision.motion import MachineState as MotionState
-from cmmvision.viz.rerun_log import Recorder, color
+from cmmvision.viz import paths
+from cmmvision.viz.rerun_log import (
+    Recorder,
+    log_event,
+    log_move,
+    log_objects,
+    log_probe,
+    log_probe_pose,
+    log_refused,
+    log_table,
+)
 
 __all__ = ["GuardPolicy", "Guard", "GuardStats", "Decision", "Segment",
            "CODE_COLLISION", "CODE_UNKNOWN_POSITION", "CODE_STALE_WORLD", "CODE_UNCHECKABLE",
@@ -788,7 +798,7 @@ class _Session:
                 break
         self._flush()
         if self.state.position_known:
-            self.guard._position(self.state.position_mm)
+            self.guard._position(self.state.position_mm, self.state.head_angles_deg)
 
     async def reconnect(self) -> bool:
         """Connect to the CMM again after the connection was lost (on the client's
@@ -1459,10 +1469,13 @@ class Guard:
         self._record(cmd, d)
 
     def _record(self, cmd: Command, d: Decision) -> None:
+        """A decision to the recording: the checked path under ``world/moves``, its
+        clearance under ``metrics/clearance_mm/{move,probing,refused}``, a refusal
+        under ``events/refused`` (paths: :mod:`cmmvision.viz.paths`)."""
         rec = self.recorder
         if not rec.enabled:
             return
-        rec.set_time("cmm_time", seconds=time.monotonic() - self._t0)
+        rec.set_time(paths.CMM_TIME, seconds=time.monotonic() - self._t0)
         if d.plan is not None:
             pts: list[np.ndarray] = []
             for step in d.plan.steps:
@@ -1470,38 +1483,45 @@ class Guard:
                     if not pts:
                         pts.append(step.start_mm)
                     pts.append(step.end_mm)
-            if len(pts) >= 2:
+            checked = d.status in ("clear", "warn", "collision", "recovery")
+            if len(pts) >= 2 or checked:
                 self._moves += 1
-                rec.lines3d(f"world/guard/moves/{self._moves:05d}", [np.array(pts)],
-                            rgba=[color("warn" if d.status == "recovery" else d.status
-                                        if d.status in ("clear", "warn", "collision")
-                                        else "blind")], radii=[0.5])
+                probing = d.plan.probing is not None or d.plan.scan is not None
+                clear = "-" if d.clearance_mm is None else f"{d.clearance_mm:.3f} mm"
+                log_move(rec, self._moves, pts,
+                         status="warn" if d.status == "recovery" else d.status,
+                         label=f"{cmd.tag} {cmd.name}: {d.status}, clearance {clear}",
+                         clearance_mm=d.clearance_mm if checked else None,
+                         allowed=d.allowed, probing=probing)
         if d.status == "recovery":
-            rec.text("events", f"{cmd.tag} {cmd.name} allowed as a {d.reason}", level="WARN")
+            log_event(rec, f"{cmd.tag} {cmd.name} allowed as a {d.reason}", level="WARN")
         if not d.allowed and not d.mirror:
-            rec.text("events", f"{cmd.tag} {cmd.name} refused: {d.reason}", level="WARN")
+            log_refused(rec, f"{cmd.tag} {cmd.name} refused: {d.reason}")
 
-    def _position(self, p_mm: np.ndarray | None) -> None:
+    def _position(self, p_mm: np.ndarray | None,
+                  head_angles_deg: Sequence[float] = (0.0, 0.0)) -> None:
         rec = self.recorder
         if not rec.enabled or p_mm is None:
             return
-        rec.set_time("cmm_time", seconds=time.monotonic() - self._t0)
-        rec.points3d("world/probe/tip", p_mm, rgba=[color("probe")], radii=[2.0])
+        rec.set_time(paths.CMM_TIME, seconds=time.monotonic() - self._t0)
+        log_probe_pose(rec, p_mm, head_angles_deg)
 
     def _event(self, text: str, *, level: str = "INFO") -> None:
         log.info("guard: %s", text)
         rec = self.recorder
         if rec.enabled:
-            rec.set_time("cmm_time", seconds=time.monotonic() - self._t0)
-            rec.text("events", text, level=level)
+            rec.set_time(paths.CMM_TIME, seconds=time.monotonic() - self._t0)
+            log_event(rec, text, level=level)
 
     def _log_scene(self, world: World) -> None:
         rec = self.recorder
         if not rec.enabled:
             return
-        for obj in world.objects:
-            mesh = obj.mesh
-            rec.mesh(f"world/objects/{obj.name}", obj.pose.apply(mesh.vertices), mesh.faces)
+        rec.set_time(paths.CMM_TIME, seconds=0.0)
+        log_table(rec, world)
+        log_objects(rec, world.objects)
+        if self.engine is not None:
+            log_probe(rec, self.engine.probe)
 
 
 def _formats(cmd: Command) -> bool:

@@ -77,7 +77,7 @@ import numpy as np
 import trimesh
 
 from cmmvision.collision.engine import Engine, MoveCheck
-from cmmvision.collision.probe import head_rotation
+from cmmvision.collision.probe import head_rotation, probe_meshes
 from cmmvision.exceptions import CollisionError
 from cmmvision.monitor.policy import (
     MONITOR_STATUSES,
@@ -88,7 +88,19 @@ from cmmvision.monitor.policy import (
     commanded_stop,
     judge_position,
 )
-from cmmvision.viz.rerun_log import Recorder, color
+from cmmvision.viz import paths
+from cmmvision.viz.rerun_log import (
+    Recorder,
+    color,
+    log_detections,
+    log_event,
+    log_machine,
+    log_machine_pose,
+    log_objects,
+    log_probe,
+    log_probe_pose,
+    log_table,
+)
 
 if TYPE_CHECKING:  # pragma: no cover
     from cmmvision.collision.scene import Scene
@@ -220,29 +232,6 @@ class FrameResult:
     events: tuple[str, ...]
     track_ms: float
     total_ms: float
-
-
-def probe_meshes(probe: Any) -> list[tuple[str, trimesh.Trimesh]]:
-    """The probe's solids in the tip frame (local +Z toward the body), for display and masks.
-
-    Parameters
-    ----------
-    probe : ProbeSpec
-
-    Returns
-    -------
-    list of (name, trimesh.Trimesh)
-    """
-    out = []
-    for part in probe.parts():
-        if part.kind == "sphere":
-            m = trimesh.creation.icosphere(subdivisions=2, radius=part.radius_mm)
-        else:
-            m = trimesh.creation.cylinder(radius=part.radius_mm, height=part.length_mm,
-                                          sections=24)
-            m.apply_translation([0.0, 0.0, 0.5 * (part.start_mm + part.end_mm)])
-        out.append((part.name, m))
-    return out
 
 
 def _num(x: float) -> float | None:
@@ -616,8 +605,8 @@ class Monitor:
         index = self.frames
         self.frames += 1
         rec = self.recorder
-        rec.set_time("frame", sequence=index)
-        rec.set_time("cmm_time", seconds=t)
+        rec.set_time(paths.FRAME, sequence=index)
+        rec.set_time(paths.CMM_TIME, seconds=t)
         changes = apply_report(report, self.world)
         events = self._frame_events(report, t)
         self._last_frame_t = t
@@ -629,10 +618,12 @@ class Monitor:
         result = FrameResult(t, index, report, changes, tuple(events), track_ms,
                              1e3 * (time.perf_counter() - t0))
         self._last_frame = result
-        rec.scalar("metrics/frame_ms", result.total_ms)
+        rec.scalar(paths.FRAME_MS, result.total_ms)
         return result
 
     def _frame_events(self, report: FrameReport, t: float) -> list[str]:
+        from cmmvision.tracking.markers import deviation_text
+
         out: list[tuple[str, str]] = []
         for obs in report.objects:
             before = self._detected.get(obs.name)
@@ -642,11 +633,9 @@ class Monitor:
                 out.append(("INFO", f"{obs.name}: marker {obs.marker_id} seen again"))
             self._detected[obs.name] = obs.detected
             if obs.changed and obs.pose is not None:
-                x, y, z = obs.pose.translation
                 out.append(("WARN" if (obs.deviation_mm or 0.0) > _max_dev(self) else "INFO",
-                            f"{obs.name} at ({x:.1f}, {y:.1f}, {z:.1f}) mm (origin): moved up to "
-                            f"{obs.deviation_mm or 0.0:.2f} mm (farthest point) / "
-                            f"{obs.deviation_deg or 0.0:.2f} deg from nominal"))
+                            deviation_text(obs.name, obs.pose.translation, obs.deviation_mm,
+                                           obs.deviation_deg)))
         held = {u.name for u in report.unknown}
         for u in report.unknown:
             if u.name not in self._held_unknown:
@@ -667,80 +656,59 @@ class Monitor:
         self.events.append((tt, level, text))
         rec = self.recorder
         if rec.enabled:
-            rec.set_time("cmm_time", seconds=tt)
-            rec.text("events", text, level=level)
+            rec.set_time(paths.CMM_TIME, seconds=tt)
+            log_event(rec, text, level=level)
 
     def _log_static(self) -> None:
         rec = self.recorder
         if not rec.enabled:
             return
-        rec.set_time("cmm_time", seconds=0.0)
-        rec.set_time("frame", sequence=0)
-        lo = np.array([-100.0, -100.0])
-        hi = np.array([1000.0, 1000.0])
-        machine = self.world.machine
-        if machine is not None:
-            lo = machine.travel_mm[:2, 0] - 100.0
-            hi = machine.travel_mm[:2, 1] + 100.0
-        z = self.world.table_z_mm
-        table = trimesh.creation.box(bounds=[[lo[0], lo[1], z - 40.0], [hi[0], hi[1], z]])
-        rec.mesh("world/cell/table", table.vertices, table.faces, rgba=(90, 90, 100, 255))
-        for obj in self.world.objects:
-            rec.mesh(f"world/cell/objects/{obj.name}", obj.mesh.vertices, obj.mesh.faces,
-                     rgba=color("object"))
-            rec.transform(f"world/cell/objects/{obj.name}", obj.pose.rotation,
-                          obj.pose.translation)
-        for name, mesh in self._probe_local:
-            rec.mesh(f"world/cell/probe/{name}", mesh.vertices, mesh.faces, rgba=color("probe"))
-        if machine is not None:
-            for part in machine.parts:
-                if part.kind == "box":
-                    m = trimesh.creation.box(np.asarray(part.size_mm, dtype=np.float64))
-                else:
-                    m = trimesh.creation.cylinder(radius=float(part.size_mm[0]),
-                                                  height=float(part.size_mm[2]), sections=32)
-                rec.mesh(f"world/cell/machine/{part.name}", m.vertices, m.faces,
-                         rgba=color("machine"))
+        rec.set_time(paths.CMM_TIME, seconds=0.0)
+        rec.set_time(paths.FRAME, sequence=0)
+        log_table(rec, self.world)
+        log_objects(rec, self.world.objects)
+        log_probe(rec, self.engine.probe)
+        log_machine(rec, self.world.machine)
         tr = self.tracker
         if tr is not None:
             cam = tr.camera
             c2w = tr.cmm2camera.inverse()
-            rec.transform("world/camera", c2w.rotation, c2w.translation, static=True)
-            rec.pinhole("world/camera/image", cam.matrix, cam.width, cam.height,
+            rec.transform(paths.CAMERA, c2w.rotation, c2w.translation, static=True)
+            rec.pinhole(paths.CAMERA_IMAGE, cam.matrix, cam.width, cam.height,
                         image_plane_distance=150.0)
 
     def _log_position(self, r: PositionReport) -> None:
         rec = self.recorder
         if not rec.enabled:
             return
-        rec.set_time("cmm_time", seconds=r.t_s)
+        rec.set_time(paths.CMM_TIME, seconds=r.t_s)
         v = r.verdict
-        rec.scalar("metrics/clearance_mm/now", min(v.clearance_mm, 1e4))
+        cap = paths.CLEARANCE_CAP_MM
+        rec.scalar(paths.clearance_path("now"), min(v.clearance_mm, cap))
         if v.envelope_clearance_mm is not None:
-            rec.scalar("metrics/clearance_mm/envelope", min(v.envelope_clearance_mm, 1e4))
+            rec.scalar(paths.clearance_path("envelope"), min(v.envelope_clearance_mm, cap))
         if r.t_s - self._pose_logged_t < self.config.pose_log_interval_s \
                 and r.status == self._status:
             return
         self._pose_logged_t = r.t_s
-        rec.scalar("metrics/braking_mm", v.braking_mm)
-        rec.scalar("metrics/speed_mm_s", v.speed_mm_s)
-        rec.scalar("metrics/status_level", STATUS_LEVEL[r.status])
-        rec.transform("world/cell/probe", head_rotation(self.head_angles_deg), r.tip_mm)
+        rec.scalar(paths.BRAKING, v.braking_mm)
+        rec.scalar(paths.SPEED, v.speed_mm_s)
+        rec.scalar(paths.STATUS_LEVEL, STATUS_LEVEL[r.status])
+        log_probe_pose(rec, r.tip_mm, self.head_angles_deg)
         machine = self.world.machine
         if machine is not None:
-            pivot = self.engine.probe.pivot_mm(r.tip_mm, self.head_angles_deg)
-            for part in machine.parts:
-                rec.transform(f"world/cell/machine/{part.name}", None, part.center_at(pivot))
+            log_machine_pose(rec, machine, self.engine.probe.pivot_mm(r.tip_mm,
+                                                                     self.head_angles_deg))
         speed = v.speed_mm_s
         if r.commanded_stop_mm is not None:
-            rec.lines3d("world/cell/envelope", [np.array([r.tip_mm, r.commanded_stop_mm])],
+            rec.lines3d(paths.ENVELOPE, [np.array([r.tip_mm, r.commanded_stop_mm])],
                         rgba=[color(r.status)], radii=[1.5])
         elif v.braking_mm > 0 and speed > 0:
             end = r.tip_mm + r.velocity_mm_s * (v.braking_mm / speed)
-            rec.lines3d("world/cell/envelope", [np.array([r.tip_mm, end])],
+            rec.lines3d(paths.ENVELOPE, [np.array([r.tip_mm, end])],
                         rgba=[color(r.status)], radii=[1.5])
         else:
-            rec.points3d("world/cell/envelope", r.tip_mm, rgba=[color(r.status)], radii=[3.0])
+            rec.points3d(paths.ENVELOPE, r.tip_mm, rgba=[color(r.status)], radii=[3.0])
 
     def _log_frame(self, report: FrameReport, frame: np.ndarray | None, index: int) -> None:
         rec = self.recorder
@@ -748,24 +716,15 @@ class Monitor:
             return
         cfg = self.config
         if frame is not None and index % cfg.image_every == 0:
-            _log_jpeg(rec, "world/camera/image", frame, cfg.jpeg_quality)
-        quads = [np.vstack([o.corners_px, o.corners_px[:1]]) for o in report.objects
-                 if o.detected and o.corners_px is not None]
-        rec.lines2d("world/camera/image/markers", quads, rgba=[color("marker")], radii=[1.5])
-        boxes = [np.array([[x0, y0], [x1, y0], [x1, y1], [x0, y1], [x0, y0]], dtype=np.float64)
-                 for (x0, y0, x1, y1) in (r.bbox_px for r in report.seen_unknown)]
-        rec.lines2d("world/camera/image/unknown", boxes, rgba=[color("unknown")], radii=[2.0])
-        for obs in report.objects:
-            if obs.changed and obs.pose is not None:
-                rec.transform(f"world/cell/objects/{obs.name}", obs.pose.rotation,
-                              obs.pose.translation)
+            _log_jpeg(rec, paths.CAMERA_IMAGE, frame, cfg.jpeg_quality)
+        log_detections(rec, report)
         for u in report.unknown:
             if u.changed and u.name in self.world:
                 hull = self.world.get(u.name).mesh
-                rec.mesh(f"world/cell/unknown/{u.name}", hull.vertices, hull.faces,
+                rec.mesh(paths.unknown_path(u.name), hull.vertices, hull.faces,
                          rgba=color("unknown"), static=False)
         for name in report.removed:
-            rec.log(f"world/cell/unknown/{name}", rec.rr.Clear(recursive=True))
+            rec.log(paths.unknown_path(name), rec.rr.Clear(recursive=True))
 
     def close(self) -> None:
         """Close the recorder (flushes the .rrd)."""

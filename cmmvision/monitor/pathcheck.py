@@ -295,49 +295,52 @@ def _row(engine: Engine, state: MachineState, p: Plan, line: int, text: str) -> 
 def log_report(recorder: Any, engine: Engine, report: PathReport) -> None:
     """Log the scene, the probe along the path, moves coloured by status, and contacts.
 
+    On the ``move`` timeline (one step per checked move): the table and the
+    objects, the probe at each move's end, each move under ``world/moves``
+    (labelled with its line, command and status), its clearance under
+    ``metrics/clearance_mm/{move,probing,refused}`` (``refused``: a predicted
+    collision), predicted contacts and one event per move.  Paths:
+    :mod:`cmmvision.viz.paths`.
+
     Parameters
     ----------
     recorder : cmmvision.viz.rerun_log.Recorder
     engine : Engine
     report : PathReport
     """
-    from cmmvision.viz.rerun_log import color
+    from cmmvision.viz import paths
+    from cmmvision.viz.rerun_log import (
+        color,
+        log_event,
+        log_move,
+        log_objects,
+        log_probe,
+        log_probe_pose,
+        log_table,
+    )
 
     world = engine.world
-    for obj in world.objects:
-        ent = f"world/objects/{obj.name}"
-        recorder.transform(ent, obj.pose.rotation, obj.pose.translation, static=True)
-        recorder.mesh(ent, obj.mesh.vertices, obj.mesh.faces, rgba=color("object"))
-    recorder.boxes3d("world/table", [[-100.0, -100.0, world.table_z_mm - 20.0]],
-                     [[900.0, 1200.0, world.table_z_mm]], rgba=[(90, 90, 100, 255)],
-                     static=True)
-    probe = engine.probe
+    recorder.set_time(paths.MOVE, sequence=0)
+    log_table(recorder, world)
+    log_objects(recorder, world.objects)
+    log_probe(recorder, engine.probe)
     for i, move in enumerate(report.moves):
-        recorder.set_time("move", sequence=i)
-        rgba = color(move.status)
+        recorder.set_time(paths.MOVE, sequence=i)
         if move.to_mm is None or not np.all(np.isfinite(move.from_mm)):
-            recorder.text("events", f"line {move.line}: {move.command}: {move.status}",
-                          level="ERROR")
+            log_event(recorder, f"line {move.line}: {move.command}: {move.status}",
+                      level="ERROR")
             continue
-        recorder.lines3d("world/path/move", [np.vstack([move.from_mm, move.to_mm])],
-                         rgba=[rgba], radii=[0.8], labels=[f"line {move.line}: {move.status}"])
-        recorder.lines3d(f"world/path/all/{i:04d}", [np.vstack([move.from_mm, move.to_mm])],
-                         rgba=[rgba], radii=[0.4], static=True)
         angles = move.extra.get("head_angles_deg", [0.0, 0.0])
-        u = head_direction((float(angles[0]), float(angles[1])))
-        tip = move.to_mm
-        top = tip + probe.stylus_length_mm * u
-        recorder.points3d("world/probe/tip", tip, rgba=[color("probe")],
-                          radii=[probe.tip_radius_mm])
-        recorder.lines3d("world/probe/stylus", [np.vstack([tip, top])], rgba=[color("probe")],
-                         radii=[0.5 * probe.stylus_diameter_mm])
-        recorder.lines3d("world/probe/body", [np.vstack([top, tip + probe.total_length_mm * u])],
-                         rgba=[color("probe")], radii=[0.5 * probe.body_diameter_mm])
+        log_probe_pose(recorder, move.to_mm, (float(angles[0]), float(angles[1])))
+        checked = move.status in ("clear", "warn", "collision")
+        log_move(recorder, i, [move.from_mm, move.to_mm], status=move.status,
+                 label=f"line {move.line}: {move.command}: {move.status}",
+                 clearance_mm=move.min_clearance_mm if checked else None,
+                 allowed=move.status in ("clear", "warn"), probing="touch_mm" in move.extra)
         if move.status == "collision" and move.contact is not None:
-            recorder.points3d("world/contacts", move.contact.point_mm, rgba=[rgba], radii=[2.0],
+            recorder.points3d(paths.CONTACTS, move.contact.point_mm, rgba=[color("collision")],
+                              radii=[2.0],
                               labels=[f"{move.contact.probe_part} / {move.contact.object}"])
-        recorder.scalar("metrics/min_clearance_mm",
-                        move.min_clearance_mm if math.isfinite(move.min_clearance_mm) else -1.0)
         level = {"clear": "INFO", "warn": "WARN", "collision": "ERROR",
                  "unpredictable": "ERROR"}[move.status]
-        recorder.text("events", f"line {move.line}: {move.command}: {move.status}", level=level)
+        log_event(recorder, f"line {move.line}: {move.command}: {move.status}", level=level)

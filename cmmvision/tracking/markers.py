@@ -999,6 +999,17 @@ def object_deviation(a: RigidTransform, b: RigidTransform,
     return d_mm, pose_deviation(a, b)[1]
 
 
+def deviation_text(name: str, translation_mm: Any, deviation_mm: float | None,
+                   deviation_deg: float | None) -> str:
+    """The one sentence for where a tracked object is and how far it moved (events of
+    the monitor and of ``track --rerun``): its origin, then the largest displacement of
+    any of its points (:func:`object_deviation`) and the angle it turned."""
+    x, y, z = (float(v) for v in translation_mm)
+    return (f"{name} at ({x:.1f}, {y:.1f}, {z:.1f}) mm (origin): moved up to "
+            f"{deviation_mm or 0.0:.2f} mm (farthest point) / {deviation_deg or 0.0:.2f} deg "
+            "from nominal")
+
+
 class PoseFilter:
     """Hysteresis on one object's pose, so noise does not flicker the world.
 

@@ -1,15 +1,17 @@
-"""Replaying a recording: the demo's blueprint, a session summary read back, the viewer.
+"""Replaying a recording: a session summary read back, the viewer.
 
-* :func:`demo_blueprint` lays out a demo recording (camera frames, 3D cell,
-  clearance, events, calibration images); rerun is imported inside it (viz/
-  is where rerun may be imported).
 * :func:`summarize_recording` reads an ``.rrd`` back through
   :func:`cmmvision.viz.rerun_log.read_recording` and condenses it into a
-  :class:`SessionSummary`: the events by level, the refused moves, the minimum
-  clearance, the calibration figures and, for a demo recording, the demo's own
-  summary document.  It works on any cmmvision recording (``calibrate --rerun``,
-  ``guard --rerun``, ``monitor``, ``demo``): what is not in the file is reported
-  as absent.
+  :class:`SessionSummary` from the recorded values (the paths of
+  :mod:`cmmvision.viz.paths`), never from the wording of the events: the
+  events by level, the refused moves (``events/refused``), the clearance of
+  the checked moves (``metrics/clearance_mm/{move,probing,refused}``: guard,
+  check-path, demo) and of the monitored positions (``now``, ``envelope``),
+  the calibration figures (``metrics/calibration/...``) and, for a demo
+  recording, the demo's own summary (``summary``, JSON).  It works on any
+  cmmvision recording; what is not in the file is reported as absent, and a
+  file without its footer (the recording process was killed) is summarized
+  as far as it goes, with a note saying so.
 * :func:`viewer_available` and :func:`open_viewer` start the Rerun viewer
   (the ``rerun`` executable installed with rerun-sdk) where a display exists.
 """
@@ -18,7 +20,6 @@ from __future__ import annotations
 
 import json
 import os
-import re
 import shutil
 import subprocess
 import sys
@@ -26,41 +27,32 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+from cmmvision.viz import paths
 from cmmvision.viz.rerun_log import read_recording
 
-_FRT = re.compile(r"F_RT\s+([-+\d.eE]+|nan|None)\s*um")
-_RMS = re.compile(r"RMS\s+([-+\d.eE]+)\s*px")
-_JSON_BLOCK = re.compile(r"```json\n(.*?)\n```", re.S)
 
+@dataclass(frozen=True)
+class ClearanceSeries:
+    """One clearance series of a recording (``metrics/clearance_mm/<kind>``).
 
-def demo_blueprint() -> Any:
-    """The default blueprint of a demo recording.
-
-    Top: the workspace camera (frames, marker outlines, changed regions) and the
-    3D cell (CAD objects, true cell ghosts, tracked fixture, unknown obstacles,
-    the guard's checked moves coloured by status, the probe, the camera frustum).
-    Bottom: clearance per checked move, the events, the calibration images.
-
-    Returns
-    -------
-    rerun.blueprint.Blueprint
+    Attributes
+    ----------
+    kind : str
+        ``move``, ``probing``, ``refused`` (per checked move) or ``now``,
+        ``envelope`` (per monitored position).
+    count : int
+        Values logged.
+    min_mm : float
+        The smallest, mm (:data:`~cmmvision.viz.paths.CLEARANCE_CAP_MM` stands for
+        nothing within reach).
     """
-    import rerun.blueprint as rrb
 
-    camera = rrb.Spatial2DView(name="workspace camera", origin="world/camera/image")
-    cell = rrb.Spatial3DView(name="cell", origin="world")
-    clearance = rrb.TimeSeriesView(name="clearance of each checked move (mm)",
-                                   origin="metrics/clearance_mm")
-    events = rrb.TextLogView(name="events", origin="events")
-    calib = rrb.Spatial2DView(name="calibration images", origin="calibration/image")
-    summary = rrb.TextDocumentView(name="summary", origin="summary")
-    layout = rrb.Vertical(
-        rrb.Horizontal(camera, cell, column_shares=[1, 1]),
-        rrb.Horizontal(rrb.Vertical(clearance, summary, row_shares=[1, 1]), events,
-                       rrb.Tabs(calib), column_shares=[2, 2, 1]),
-        row_shares=[3, 2],
-    )
-    return rrb.Blueprint(layout, rrb.TimePanel(timeline="cmm_time"), collapse_panels=False)
+    kind: str
+    count: int
+    min_mm: float
+
+    def to_json(self) -> dict[str, Any]:
+        return {"count": self.count, "min_mm": self.min_mm}
 
 
 @dataclass(frozen=True)
@@ -74,20 +66,29 @@ class SessionSummary:
         Entity paths in the file.
     timelines : list of str
     events : list of (level, text)
-        The ``events`` text log, in file order.
+        The ``events`` text log (refusals included), in file order.
     refused : list of str
-        Event lines of refused moves.
+        The ``events/refused`` entries: one per refused move.
     min_clearance_mm : float or None
-        Smallest value of the ``metrics/clearance_mm/...`` series.
+        Smallest clearance of the checked moves let through (probing excluded),
+        or, in a monitor recording without checked moves, of the positions.
     calibration : dict
-        ``f_rt_um`` and ``rms_px`` found in the events (None when absent).
+        ``f_rt_um`` and ``rms_px`` (None when absent).
     camera_frames : bool
         Whether the recording holds workspace camera frames.
     demo : dict or None
-        The demo's own summary (``summary`` document), when present.
+        The demo's own summary, when present.
+    levels : dict of str to int
+        Events per level.
+    clearances : dict of str to ClearanceSeries
+        Per clearance kind present.
+    application : str or None
+        Which command recorded it (``cmmvision-guard`` ...).
     complete : bool
-        False when the file has no footer (its writer was killed): what it had
-        flushed (every 0.2 s) is read.
+        False when the file lacks its footer (its writer was killed): what it had
+        flushed is read.
+    notes : list of str
+        What was wrong with the file.
     """
 
     path: Path
@@ -100,45 +101,59 @@ class SessionSummary:
     camera_frames: bool
     demo: dict[str, Any] | None = None
     levels: dict[str, int] = field(default_factory=dict)
+    clearances: dict[str, ClearanceSeries] = field(default_factory=dict)
+    application: str | None = None
     complete: bool = True
+    notes: list[str] = field(default_factory=list)
 
     def to_json(self) -> dict[str, Any]:
-        return {"recording": str(self.path), "entities": self.entities,
+        return {"recording": str(self.path), "application": self.application,
+                "complete": self.complete, "notes": list(self.notes), "entities": self.entities,
                 "timelines": self.timelines,
                 "events": [{"level": lv, "text": t} for lv, t in self.events],
                 "event_levels": self.levels, "refused": self.refused,
-                "min_clearance_mm": self.min_clearance_mm, "calibration": self.calibration,
-                "camera_frames": self.camera_frames, "demo": self.demo,
-                "complete": self.complete}
+                "min_clearance_mm": self.min_clearance_mm,
+                "clearances": {k: c.to_json() for k, c in self.clearances.items()},
+                "calibration": self.calibration,
+                "camera_frames": self.camera_frames, "demo": self.demo}
 
     def lines(self, *, max_events: int = 40) -> list[str]:
-        """Readable lines: counts, calibration, refusals, minimum clearance, events."""
+        """Readable lines: counts, notes, calibration, clearances, refusals, events."""
         lv = ", ".join(f"{n} {k}" for k, n in sorted(self.levels.items())) or "none"
         cal = self.calibration
-        out = [f"recording {self.path}: {self.entities} entities, timelines "
-               f"{', '.join(self.timelines) or '-'}",
-               f"events: {len(self.events)} ({lv})"]
-        if not self.complete:
-            out.insert(1, "incomplete: the file has no footer (the program was killed); "
-                          "this is what it had flushed")
+        app = f" ({self.application})" if self.application else ""
+        out = [f"recording {self.path}{app}: {self.entities} entities, timelines "
+               f"{', '.join(self.timelines) or '-'}"]
+        out += list(self.notes)
+        out.append(f"events: {len(self.events)} ({lv})")
         if cal.get("f_rt_um") is not None or cal.get("rms_px") is not None:
             out.append(f"calibration: F_RT {_fmt(cal.get('f_rt_um'))} um, RMS "
                        f"{_fmt(cal.get('rms_px'))} px")
         else:
             out.append("calibration: not in this recording")
+        moves = [self.clearances[k] for k in paths.MOVE_KINDS if k in self.clearances]
+        if moves:
+            names = {"move": "let through", "probing": "probing", "refused": "refused"}
+            out.append("checked moves: " + "; ".join(
+                f"{c.count} {names[c.kind]} (min clearance {_mm(c.min_mm)})" for c in moves))
+        positions = [self.clearances[k] for k in paths.POSITION_KINDS if k in self.clearances]
+        if positions:
+            names = {"now": "now", "envelope": "over the braking envelope"}
+            out.append(f"monitored positions: {positions[0].count}; min clearance " + ", ".join(
+                f"{names[c.kind]} {_mm(c.min_mm)}" for c in positions))
         out.append(f"refused moves: {len(self.refused)}")
         out += [f"  {r}" for r in self.refused]
         out.append("minimum clearance: " + ("-" if self.min_clearance_mm is None
-                                            else f"{self.min_clearance_mm:.3f} mm"))
+                                            else _mm(self.min_clearance_mm)))
         out.append(f"camera frames: {'yes' if self.camera_frames else 'no'}")
         if self.demo is not None:
             f = self.demo.get("fixture") or {}
             out.append(f"demo: ok={self.demo.get('ok')}, {self.demo.get('moves_checked')} moves "
-                       f"checked, fixture {f.get('name')} found "
-                       f"{_fmt(f.get('found_deviation_mm'))} mm from nominal, "
+                       f"checked, fixture {f.get('name')} moved up to "
+                       f"{_fmt(f.get('found_deviation_mm'))} mm (farthest point) from nominal, "
                        f"{len(self.demo.get('unknown_obstacles') or [])} unknown obstacle(s), "
                        f"{self.demo.get('cmm_collisions')} CMM collisions")
-        shown = self.events[-max_events:]
+        shown = self.events[-max_events:] if max_events > 0 else []
         if shown:
             out.append("events" + (f" (last {len(shown)})" if len(shown) < len(self.events)
                                    else "") + ":")
@@ -152,13 +167,14 @@ def _fmt(v: Any) -> str:
     return "-" if v is None else str(v)
 
 
-def _number(text: str | None) -> float | None:
-    if text is None or text in ("nan", "None"):
-        return None
-    try:
-        return float(text)
-    except ValueError:
-        return None
+def _mm(v: float) -> str:
+    if v >= paths.CLEARANCE_CAP_MM:
+        return f"nothing within {paths.CLEARANCE_CAP_MM:g} mm"
+    return f"{v:.3f} mm"
+
+
+def _finite(values: list[float]) -> list[float]:
+    return [v for v in values if v == v and abs(v) != float("inf")]
 
 
 def summarize_recording(path: str | Path) -> SessionSummary:
@@ -170,42 +186,44 @@ def summarize_recording(path: str | Path) -> SessionSummary:
         When the file is missing or not a rerun recording.
     """
     rec = read_recording(path)
-    events = [(lvl, text) for ent, lvl, text in rec.texts if ent.lstrip("/") == "events"]
+    events_path = "/" + paths.EVENTS
+    events = [(lvl, text) for ent, lvl, text in rec.texts
+              if ent == events_path or ent.startswith(events_path + "/")]
     levels: dict[str, int] = {}
     for lvl, _ in events:
         levels[lvl or "INFO"] = levels.get(lvl or "INFO", 0) + 1
-    refused = [t for _, t in events if " refused: " in t]
-    # refused moves and probing (the tip touches by design) are not clearances kept
-    clear = [v for ent, vals in rec.scalars.items()
-             if ent.lstrip("/").startswith("metrics/clearance_mm")
-             and not ent.rstrip("/").endswith(("/refused", "/probing")) for v in vals]
-    finite = [v for v in clear if v == v and abs(v) != float("inf")]
-    cal: dict[str, float | None] = {"f_rt_um": None, "rms_px": None}
-    for _, t in events:
-        if "F_RT" in t and cal["f_rt_um"] is None:
-            m = _FRT.search(t)
-            cal["f_rt_um"] = _number(m.group(1)) if m else None
-            r = _RMS.search(t)
-            cal["rms_px"] = _number(r.group(1)) if r else None
+    refused = [text for ent, _, text in rec.texts if ent == "/" + paths.REFUSED]
+    clearances: dict[str, ClearanceSeries] = {}
+    for kind in paths.MOVE_KINDS + paths.POSITION_KINDS:
+        vals = _finite(rec.scalar_series(paths.clearance_path(kind)))
+        if vals:
+            clearances[kind] = ClearanceSeries(kind, len(vals), min(vals))
+    kept = clearances.get("move") or clearances.get("now")
+    min_clear = None if kept is None else kept.min_mm
+    last = {k: rec.scalar_series(e) for k, e in (("f_rt_um", paths.F_RT),
+                                                  ("rms_px", paths.RMS))}
+    cal: dict[str, float | None] = {k: (v[-1] if v else None) for k, v in last.items()}
     demo = None
-    doc = rec.documents.get("/summary") or rec.documents.get("summary")
-    if doc:
-        m = _JSON_BLOCK.search(doc)
-        if m:
-            try:
-                demo = json.loads(m.group(1))
-            except json.JSONDecodeError:
-                demo = None
-    if demo is not None:  # the demo's own figures: calibration, and the moves let through
+    raw = rec.values.get(f"/{paths.SUMMARY}:{paths.SUMMARY_JSON_FIELD}")
+    if raw:
+        try:
+            demo = json.loads(raw)
+        except json.JSONDecodeError:
+            demo = None
+    if isinstance(demo, dict):  # the demo's own figures: calibration, the moves let through
         c = demo.get("calibration") or {}
         cal = {"f_rt_um": c.get("f_rt_um"), "rms_px": c.get("rms_px")}
         if demo.get("min_clearance_mm") is not None:
-            finite = [float(demo["min_clearance_mm"])]
+            min_clear = float(demo["min_clearance_mm"])
+    else:
+        demo = None
+    frames = rec.components.get("/" + paths.CAMERA_IMAGE, set())
     return SessionSummary(
         path=Path(path), entities=len(rec.entities), timelines=sorted(rec.timelines),
-        events=events, refused=refused, min_clearance_mm=min(finite) if finite else None,
-        calibration=cal, camera_frames="/world/camera/image" in rec.entities,
-        demo=demo, levels=levels, complete=rec.complete)
+        events=events, refused=refused, min_clearance_mm=min_clear, calibration=cal,
+        camera_frames=any(c.split(":")[0] in ("EncodedImage", "Image") for c in frames),
+        demo=demo, levels=levels, clearances=clearances, application=rec.application_id,
+        complete=rec.complete, notes=list(rec.notes))
 
 
 def viewer_available(env: dict[str, str] | None = None, platform: str | None = None) -> bool:

@@ -48,19 +48,25 @@ def test_cli_calibrate_json_output(sessions, tmp_path, capsys):
     assert data["method"] == "cone" and data["reprojection_rms_px"] < 0.2
 
 
-def test_cli_calibrate_rerun_recording(sessions, tmp_path):
-    from cmmvision.viz.rerun_log import read_recording
-
+def test_cli_calibrate_rerun_recording(sessions, tmp_path, check_recording):
     rrd = tmp_path / "cal.rrd"
     code = run(["-q", "calibrate", str(sessions / "b"), "--out", str(tmp_path / "c.json"),
                 "--rerun", str(rrd)])
     assert code == 0
-    rec = read_recording(rrd)
+    rec = check_recording(rrd, "calibrate")
     for ent in ("world/camera", "world/camera/image", "world/spheres", "world/residuals",
                 "calibration/image", "calibration/image/edges", "calibration/image/ellipse",
-                "calibration/image/ellipse_center", "calibration/image/center"):
+                "calibration/image/ellipse_center", "calibration/image/center",
+                "metrics/calibration/rms_px"):
         assert rec.has(ent), ent
     assert "image" in rec.timelines
+    # the figures as values, what replay --summary reports
+    from cmmvision.calibration.result import load_calibration
+    from cmmvision.viz.replay import summarize_recording
+
+    cal = load_calibration(tmp_path / "c.json")
+    s = summarize_recording(rrd)
+    assert s.calibration["rms_px"] == pytest.approx(cal.reprojection_rms_px)
 
 
 def test_cli_bad_input_exit_2_with_file_and_row(sessions, tmp_path, capsys):

@@ -32,7 +32,9 @@ from cmmvision.ippdme.server import IppServer
 from cmmvision.ippdme.simulator import VirtualCMM
 from cmmvision.ippdme.transport import LineStream, open_connection, server_address
 from cmmvision.monitor.guard import CODE_COLLISION, UNPREDICTABLE, Guard, GuardPolicy
-from cmmvision.viz.rerun_log import Recorder, read_recording
+from cmmvision.viz.paths import CLEARANCE_CAP_MM
+from cmmvision.viz.replay import summarize_recording
+from cmmvision.viz.rerun_log import Recorder
 
 REPO = Path(__file__).resolve().parents[2]
 SCENE = REPO / "collision" / "demo" / "scene.toml"
@@ -128,7 +130,8 @@ async def _virtual_cmm(scene: Any, **kw: Any) -> tuple[VirtualCMM, asyncio.Serve
     return cmm, tcp, server_address(tcp)[1]
 
 
-def test_program_with_a_colliding_move_guarded_and_unguarded(tmp_path: Path) -> None:
+def test_program_with_a_colliding_move_guarded_and_unguarded(tmp_path: Path,
+                                                             check_recording: Any) -> None:
     lines = PROGRAM.splitlines()
     scene = load_scene(SCENE)
 
@@ -144,7 +147,7 @@ def test_program_with_a_colliding_move_guarded_and_unguarded(tmp_path: Path) -> 
         cmm, tcp, port = await _virtual_cmm(scene)
         world = World.from_scene(scene)
         guard = Guard(world, cmm=("127.0.0.1", port), log_path=tmp_path / "log.jsonl",
-                      recorder=Recorder("cmmvision-guard-test", tmp_path / "guard.rrd"))
+                      recorder=Recorder.for_command("guard", tmp_path / "guard.rrd"))
         gtcp = await guard.start(("127.0.0.1", 0))
         async with tcp, gtcp:
             stream = await open_connection("127.0.0.1", server_address(gtcp)[1])
@@ -180,11 +183,20 @@ def test_program_with_a_colliding_move_guarded_and_unguarded(tmp_path: Path) -> 
     assert [r["tag"] for r in refused] == [COLLIDING]
     assert refused[0]["object"] == "pin" and refused[0]["status"] == "collision"
     assert {r["tag"] for r in records if r["allowed"]} >= {"00002", "00004", "00005", "00008"}
-    rec = read_recording(tmp_path / "guard.rrd")
+    rec = check_recording(tmp_path / "guard.rrd", "guard")
     assert rec.has("world/objects/pin") and rec.has("world/probe/tip")
-    assert rec.has("world/guard/moves") and "cmm_time" in rec.timelines
-    refusals = [t for _, level, t in rec.texts if "refused" in t]
+    assert rec.has("world/moves") and "cmm_time" in rec.timelines
+    refusals = [t for e, level, t in rec.texts if e == "/events/refused"]
     assert len(refusals) == 1 and refusals[0].startswith(f"{COLLIDING} GoTo refused")
+    # replay --summary shows the clearances of the guard's checked moves
+    s = summarize_recording(tmp_path / "guard.rrd")
+    # (nothing within reach is logged as CLEARANCE_CAP_MM; the log says None)
+    allowed = [r["min_clearance_mm"] if r["min_clearance_mm"] is not None else CLEARANCE_CAP_MM
+               for r in records if r["allowed"] and "min_clearance_mm" in r
+               and "PtMeas" not in r["command"]]
+    assert s.clearances["refused"].count == 1 and s.clearances["refused"].min_mm == 0.0
+    assert s.clearances["move"].count == len(allowed)
+    assert s.min_clearance_mm == pytest.approx(min(allowed), abs=1e-3)
 
 
 # ------------------------------------------------------------- NIST replay

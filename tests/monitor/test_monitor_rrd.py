@@ -15,7 +15,6 @@ import pytest
 from cmmvision.calibration.result import Calibration, write_calibration
 from cmmvision.cli import run
 from cmmvision.monitor.sources import write_position_log
-from cmmvision.viz.rerun_log import read_recording
 
 from .monitor_cells import render, straight, tracked_scene
 
@@ -55,7 +54,7 @@ def _args(folder: Path, *more: str) -> list[str]:
 
 
 def test_monitor_replay_writes_a_verified_rrd_with_entities_and_events(recorded, tmp_path,
-                                                                        capsys):
+                                                                        capsys, check_recording):
     rrd = tmp_path / "monitor.rrd"
     code = run(_args(recorded, "--rerun", str(rrd), "--json"))
     out = capsys.readouterr().out.strip().splitlines()
@@ -77,15 +76,13 @@ def test_monitor_replay_writes_a_verified_rrd_with_entities_and_events(recorded,
         res = subprocess.run([str(RERUN), "rrd", "verify", str(rrd)], capture_output=True,
                              text=True, timeout=120)
         assert res.returncode == 0, res.stderr
-    from rerun.chunk import RrdReader  # the default blueprint is stored beside the data
-
-    assert [b.application_id for b in RrdReader(str(rrd)).blueprints()] == ["cmmvision-monitor"]
-    rec = read_recording(rrd)
+    # the default blueprint is stored beside the data; only documented paths
+    rec = check_recording(rrd, "monitor")
     assert {"cmm_time", "frame"} <= rec.timelines
     for entity in ("world/camera", "world/camera/image", "world/camera/image/markers",
-                   "world/camera/image/unknown", "world/cell/table",
-                   "world/cell/objects/fixture-plate", "world/cell/objects/riser",
-                   "world/cell/probe", "world/cell/probe/tip", "world/cell/envelope",
+                   "world/camera/image/unknown", "world/table",
+                   "world/objects/fixture-plate", "world/objects/riser",
+                   "world/probe", "world/probe/tip", "world/envelope",
                    "metrics/clearance_mm/now", "metrics/clearance_mm/envelope",
                    "metrics/speed_mm_s", "metrics/braking_mm", "events"):
         assert rec.has(entity), entity

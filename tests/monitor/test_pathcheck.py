@@ -14,7 +14,6 @@ from cmmvision.collision.scene import load_scene
 from cmmvision.collision.world import World
 from cmmvision.ippdme.program import parse_program
 from cmmvision.monitor.pathcheck import check_program, command_text, tool_angles
-from cmmvision.viz.rerun_log import read_recording
 
 ROOT = Path(__file__).resolve().parents[2]
 DEMO = ROOT / "collision" / "demo"
@@ -58,7 +57,7 @@ def test_check_path_demo_matches_expected_verdicts(capsys):
     np.testing.assert_allclose(probe["touch_mm"], [315.0, 500.0, 37.0], atol=1e-3)
 
 
-def test_check_path_out_file_and_rerun_recording(tmp_path, capsys):
+def test_check_path_out_file_and_rerun_recording(tmp_path, capsys, check_recording):
     out = tmp_path / "report.jsonl"
     rrd = tmp_path / "path.rrd"
     prg = tmp_path / "p.prg"
@@ -71,10 +70,18 @@ def test_check_path_out_file_and_rerun_recording(tmp_path, capsys):
     rows = _rows(printed)
     assert [r.get("status") for r in rows[:2]] == ["clear", "collision"]
     assert rows[1]["line"] == 2 and rows[1]["command"] == "GoTo(X(150), Y(300), Z(60))"
-    rec = read_recording(rrd)
+    rec = check_recording(rrd, "check-path")
     assert rec.has("world/objects/bracket") and rec.has("world/probe/tip")
+    assert rec.has("world/moves/00000") and rec.has("world/moves/00001")
     assert rec.has("world/contacts") and "move" in rec.timelines
     assert any("collision" in t for _, _, t in rec.texts)
+    # replay --summary: the clearance of the move let through and the collision
+    from cmmvision.viz.replay import summarize_recording
+
+    s = summarize_recording(rrd)
+    assert s.clearances["move"].count == 1 and s.clearances["refused"].count == 1
+    assert s.min_clearance_mm == pytest.approx(rows[0]["min_clearance_mm"], abs=1e-4)
+    assert s.clearances["refused"].min_mm == pytest.approx(rows[1]["min_clearance_mm"] or 0.0)
 
 
 def test_check_path_text_table_without_json_and_the_same_report_file(tmp_path, capsys):
