@@ -405,7 +405,7 @@ class _Session:
         #: tools); "" when a change passed before its name was known.
         self.start_tool: str | None = None
         # forwarded moves still open at the CMM: tag -> their straight legs (ends, probing)
-        self.commanded: dict[str, list[tuple[np.ndarray, bool]]] = {}
+        self.commanded: dict[str, list[tuple[np.ndarray, np.ndarray, bool]]] = {}
         #: whether this CMM reports Tool.A/B in Get (None: not tried yet)
         self.head_items: bool | None = None
         #: the CMM reader and the worker (cancelled when the client goes)
@@ -858,11 +858,12 @@ def _cannot_measure(tool: str | None) -> bool:
     return tool in ("NoTool", "UnDefTool", "BaseTool")
 
 
-def _legs(plan: Plan | None) -> list[tuple[np.ndarray, bool]]:
-    """A plan's straight legs in order: (end point, whether the tip may touch)."""
+def _legs(plan: Plan | None) -> list[tuple[np.ndarray, np.ndarray, bool]]:
+    """A plan's straight legs in order: (start, end, whether the tip may touch)."""
     if plan is None:
         return []
-    return [(np.asarray(st.end_mm, dtype=np.float64), st.kind in ("search", "slide", "retract"))
+    return [(np.asarray(st.start_mm, dtype=np.float64), np.asarray(st.end_mm, dtype=np.float64),
+             st.kind in ("search", "slide", "retract"))
             for st in plan.steps if isinstance(st, Segment) and st.kind != "place"]
 
 
@@ -994,7 +995,8 @@ class Guard:
         if s is None or not s.commanded:
             return None
         legs = [leg for legs in s.commanded.values() for leg in legs]
-        return CommandedLegs(np.vstack([e for e, _ in legs]), tuple(t for _, t in legs))
+        return CommandedLegs(np.vstack([a for a, _, _ in legs]),
+                             np.vstack([b for _, b, _ in legs]), tuple(t for _, _, t in legs))
 
     @property
     def state(self) -> MachineState | None:

@@ -456,8 +456,12 @@ class Monitor:
                 # envelope stays beyond clearance_mm, no sweep needed
                 envelope = MoveCheck("clear", math.inf, None, None)
             elif moving and braking > 0:
-                end = p + v * (braking / speed) if stop is None or stop[1] >= braking \
-                    else stop[0]
+                if stop is None:
+                    end = p + v * (braking / speed)
+                elif stop[1] < braking:
+                    end = stop[0]  # the leg's end: the machine stands still there
+                else:
+                    end = p + stop[3] * braking  # along the commanded leg
                 skip = (lambda obj, part: part == _TIP) if probing else None
                 envelope = self.engine.check_move(p, end, head, clearance=cfg.exact_envelope,
                                                   skip=skip)
@@ -482,23 +486,24 @@ class Monitor:
         return report
 
     def _commanded_stop(self, p: np.ndarray, v: np.ndarray
-                        ) -> tuple[np.ndarray, float, bool] | None:
-        """The end of the commanded leg ahead on the line of motion: (point, distance,
-        tip may touch), or None (fail closed: a failing ``commanded`` hook, or
-        anything but :class:`CommandedLegs`, leaves the full envelope)."""
+                        ) -> tuple[np.ndarray, float, bool, np.ndarray] | None:
+        """The commanded leg the machine is on: (its end, the distance to it, whether
+        the tip may touch, the direction to sweep), or None (fail closed: a failing
+        ``commanded`` hook, or anything but :class:`CommandedLegs`, leaves the full
+        envelope along the velocity)."""
         if self.commanded is None:
             return None
         try:
             legs = self.commanded()
             if not isinstance(legs, CommandedLegs):
                 return None
-            found = commanded_stop(p, v, legs.ends_mm)
+            found = commanded_stop(p, v, legs)
         except Exception:  # noqa: BLE001 - any failure means: not known
             return None
         if found is None:
             return None
-        i, dist = found
-        return legs.ends_mm[i].copy(), dist, legs.tip_may_touch[i]
+        i, dist, direction = found
+        return legs.ends_mm[i].copy(), dist, legs.tip_may_touch[i], direction
 
     def _set_status(self, status: str, t: float | None, report: PositionReport | None = None
                     ) -> None:

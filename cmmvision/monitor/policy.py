@@ -219,8 +219,8 @@ def braking_distance_mm(speed_mm_s: float, decel_mm_s2: float, reaction_s: float
     return v * float(reaction_s) + v * v / (2.0 * float(decel_mm_s2))
 
 
-#: How far (mm) a commanded stop point may lie off the line of motion and still count
-#: as the end of the move the machine is making (see :func:`commanded_stop`).
+#: How far (mm) the tip may lie off a commanded leg and still count as moving along it
+#: (see :func:`commanded_stop`).
 COMMANDED_ALIGN_MM = 0.5
 
 
@@ -230,35 +230,44 @@ class CommandedLegs:
 
     Attributes
     ----------
-    ends_mm : ndarray, shape (K, 3)
-        Where each leg ends (the tip centre, machine coordinates, mm), in command order.
+    starts_mm, ends_mm : ndarray, shape (K, 3)
+        Where each leg starts and ends (the tip centre, machine coordinates, mm),
+        in command order.
     tip_may_touch : tuple of bool, length K
         The leg is a probing leg (a PtMeas search or retract, a scan): the tip may
         touch there, as the guard checked it.
     """
 
+    starts_mm: np.ndarray
     ends_mm: np.ndarray
     tip_may_touch: tuple[bool, ...]
 
     def __post_init__(self) -> None:
+        starts = np.asarray(self.starts_mm, dtype=np.float64).reshape(-1, 3)
         ends = np.asarray(self.ends_mm, dtype=np.float64).reshape(-1, 3)
+        object.__setattr__(self, "starts_mm", starts)
         object.__setattr__(self, "ends_mm", ends)
-        if len(self.tip_may_touch) != len(ends):
-            raise ValueError(f"tip_may_touch has {len(self.tip_may_touch)} entries for "
-                             f"{len(ends)} legs")
+        if len(starts) != len(ends) or len(self.tip_may_touch) != len(ends):
+            raise ValueError(f"{len(starts)} starts, {len(ends)} ends and "
+                             f"{len(self.tip_may_touch)} tip_may_touch flags: one per leg")
 
 
-def commanded_stop(tip_mm: Any, velocity_mm_s: Any, ends_mm: Any, *,
-                   align_mm: float = COMMANDED_ALIGN_MM) -> tuple[int, float] | None:
-    """Where the move the machine is making ends, when the guard knows it.
+def commanded_stop(tip_mm: Any, velocity_mm_s: Any, legs: CommandedLegs | None, *,
+                   align_mm: float = COMMANDED_ALIGN_MM
+                   ) -> tuple[int, float, np.ndarray] | None:
+    """The commanded leg the machine is on, and how far it still goes along it.
 
     A commanded straight move decelerates to stand still at its end point, so
-    the braking envelope never reaches beyond it: the envelope is cut there.
-    Only an end that lies ahead on the current line of motion counts (within
-    ``align_mm`` of the ray ``tip + s * v / |v|``, ``s > 0``); the first such
-    one, in command order, ends the leg the machine is on.  An end behind the
-    tip, off the line, or none at all leaves the full envelope (fail closed: a
-    machine that overshoots, turns or moves unguarded is judged as before).
+    the braking envelope never reaches beyond it: it is swept along the leg and
+    cut at its end.  The leg is the first one, in command order, that the tip
+    lies on (within ``align_mm`` of the segment, before its end) while the
+    velocity has a component along it.  A tip off every leg (past its end
+    included), a machine moving backward along it, or no legs at all leave the
+    full envelope along the velocity (fail closed: a machine that overshoots,
+    turns off its path or moves unguarded is judged as before; the end of a
+    leg already done never cuts anything).  The leg, not the velocity, gives
+    the direction: where positions come seldom, a velocity from two samples
+    on either side of a corner points along the chord.
 
     Parameters
     ----------
@@ -266,33 +275,36 @@ def commanded_stop(tip_mm: Any, velocity_mm_s: Any, ends_mm: Any, *,
         Tip centre now, mm.
     velocity_mm_s : array_like, shape (3,)
         Current velocity, mm/s.
-    ends_mm : array_like, shape (K, 3), or None
-        The end points of the commanded legs still open at the CMM, in command
-        order (:attr:`CommandedLegs.ends_mm`).
+    legs : CommandedLegs or None
     align_mm : float
-        Largest distance of an end point from the line of motion, mm.
+        Largest distance of the tip from the leg, mm.
 
     Returns
     -------
-    (index, distance_mm) or None
-        Which end point, and its distance from the tip, mm.
+    (index, distance_mm, direction) or None
+        Which leg, the distance from the tip to its end (mm), and the unit
+        direction to sweep the envelope along.
     """
-    if ends_mm is None:
+    if legs is None or not len(legs.ends_mm):
         return None
-    pts = np.asarray(ends_mm, dtype=np.float64).reshape(-1, 3)
     p = np.asarray(tip_mm, dtype=np.float64).reshape(3)
     v = np.asarray(velocity_mm_s, dtype=np.float64).reshape(3)
     speed = float(np.linalg.norm(v))
-    if not (speed > 0 and math.isfinite(speed)):
+    if not (speed > 0 and math.isfinite(speed)) or not np.all(np.isfinite(p)):
         return None
-    u = v / speed
-    for i, q in enumerate(pts):
-        d = q - p
-        s = float(d @ u)
-        if not (s > 0 and math.isfinite(s)):
+    for i, (a, b) in enumerate(zip(legs.starts_mm, legs.ends_mm)):
+        seg = b - a
+        length = float(np.linalg.norm(seg))
+        if not (length > 0 and math.isfinite(length)):
             continue
-        if float(np.linalg.norm(d - s * u)) <= align_mm:
-            return i, float(np.linalg.norm(d))
+        w = seg / length
+        along = float((p - a) @ w)
+        if not (-align_mm <= along < length) or not float(v @ w) > 0:
+            continue
+        if float(np.linalg.norm(p - a - along * w)) <= align_mm:
+            d = b - p
+            dist = float(np.linalg.norm(d))
+            return i, dist, d / dist if dist > 0 else w
     return None
 
 

@@ -147,8 +147,11 @@ def test_watchdog_reasons():
 # ------------------------------------------- the envelope cut at the commanded end
 
 
-def _legs(*ends, touch=False):
-    return CommandedLegs(np.array(ends, dtype=float), (touch,) * len(ends))
+def _legs(*ends, touch=False, start=(300.0, 250.0, 300.0)):
+    """One leg per end, each from ``start`` (default straight above the block)."""
+    starts = [[end[0], end[1], start[2]] if start is None else list(start) for end in ends]
+    return CommandedLegs(np.array(starts, dtype=float), np.array(ends, dtype=float),
+                         (touch,) * len(ends))
 
 
 def _fast_descent(commanded=None):
@@ -182,12 +185,12 @@ def test_the_same_fast_move_without_a_known_end_is_a_stop():
 
 @pytest.mark.parametrize("stops", [
     [[300.0, 250.0, 200.0]],            # behind the tip (it already passed it)
-    [[310.0, 250.0, 72.0]],             # 10 mm off the line of motion
+    [[310.0, 250.0, 72.0]],             # 10 mm off the line of motion (a leg beside it)
     [[300.0, 250.0, 20.0]],             # beyond the part: the cut would reach it anyway
     None,
 ])
 def test_a_commanded_end_off_the_line_or_behind_leaves_the_full_envelope(stops):
-    r = _fast_descent(lambda: None if stops is None else _legs(*stops))
+    r = _fast_descent(lambda: None if stops is None else _legs(*stops, start=None))
     assert r.status == "stop"
 
 
@@ -223,16 +226,32 @@ def test_on_a_probing_leg_the_tip_may_touch_at_the_commanded_speed():
     assert run_search(False).status == "stop"
 
 
-def test_commanded_stop_picks_the_first_leg_end_ahead():
+def test_commanded_stop_picks_the_leg_the_tip_is_on():
     p = np.array([0.0, 0.0, 100.0])
     v = np.array([0.0, 0.0, -200.0])
-    # a PtMeas: approach to A (behind: already done), search to S, retract to R
-    legs = np.array([[0.0, 0.0, 120.0], [0.0, 0.0, 60.0], [0.0, 0.0, 90.0]])
-    stop = commanded_stop(p, v, legs)
-    assert stop is not None
-    assert stop == (1, pytest.approx(40.0))
-    assert commanded_stop(p, v, legs[:1]) is None
+    # a PtMeas: approach to A (done), search from A to S, retract from S up to R
+    legs = CommandedLegs([[0.0, 0.0, 200.0], [0.0, 0.0, 120.0], [0.0, 0.0, 60.0]],
+                         [[0.0, 0.0, 120.0], [0.0, 0.0, 60.0], [0.0, 0.0, 90.0]],
+                         (False, True, True))
+    i, dist, u = commanded_stop(p, v, legs)
+    assert (i, dist) == (1, pytest.approx(40.0)) and u == pytest.approx([0.0, 0.0, -1.0])
+    # moving back up along the search leg, above the retract leg: not the commanded
+    # motion, and the approach leg's end (already done) must not cut the envelope
+    assert commanded_stop(p, -v, legs) is None
+    assert commanded_stop([0.0, 0.0, 70.0], -v, legs)[:2] == (2, pytest.approx(20.0))
     assert commanded_stop(p, np.zeros(3), legs) is None
-    assert commanded_stop(p, v, [[0.4, 0.0, 50.0]]) is not None  # within align_mm 0.5
-    assert commanded_stop(p, v, [[0.6, 0.0, 50.0]]) is None
-    assert commanded_stop(p, v, [[np.nan, 0.0, 50.0]]) is None
+    assert commanded_stop(p, v, None) is None
+    # a velocity from samples on either side of a corner points along the chord: the
+    # leg the tip is on still decides (its direction, its end)
+    chord = np.array([150.0, 0.0, -150.0])
+    i3, dist3, u3 = commanded_stop(p, chord, legs)
+    assert (i3, dist3) == (1, pytest.approx(40.0)) and u3 == pytest.approx([0.0, 0.0, -1.0])
+    # off the leg by more than align_mm, with no end ahead on the line: unknown
+    assert commanded_stop(p + [0.6, 0.0, 0.0], chord, legs) is None
+    assert commanded_stop(p + [0.4, 0.0, 0.0], v, legs) is not None
+    assert commanded_stop([np.nan, 0.0, 100.0], v, legs) is None
+
+
+def test_commanded_legs_must_match_in_length():
+    with pytest.raises(ValueError, match="one per leg"):
+        CommandedLegs(np.zeros((2, 3)), np.zeros((1, 3)), (False,))

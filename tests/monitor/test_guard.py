@@ -585,6 +585,7 @@ def test_commanded_stops_are_the_open_moves_leg_ends(tmp_path: Path) -> None:
         legs = guard.commanded_legs()
         assert legs is not None and legs.tip_may_touch == (False,)
         np.testing.assert_allclose(legs.ends_mm, [[200.0, 200.0, 400.0]])
+        np.testing.assert_allclose(legs.starts_mm, [[200.0, 200.0, 200.0]])
         await fake.release()
         assert await client.read_line() == "00003 %"
         assert guard.commanded_legs() is None
