@@ -554,7 +554,8 @@ async def _session(cell: DemoCell, calibration: Any, out: Path, *, recorder: Any
     async def take_frame() -> None:
         nonlocal frames, frame_s
         tf = time.perf_counter()
-        monitor.on_position(vcmm.tip_machine_mm())  # where the machine is, to mask it
+        monitor.on_position(vcmm.tip_machine_mm(),  # where the machine is, to mask it
+                            velocity_mm_s=vcmm.tip_velocity_mm_s())
         img = await asyncio.to_thread(camera.frame, vcmm.pivot_mm())
         t_capture = monitor.clock()
         report = await asyncio.to_thread(monitor.track, img)
@@ -566,7 +567,9 @@ async def _session(cell: DemoCell, calibration: Any, out: Path, *, recorder: Any
 
     async def sample_positions() -> None:
         while True:  # the CMM position at 50 Hz real time while the program runs
-            monitor.on_position(vcmm.tip_machine_mm())
+            # with its velocity from the virtual CMM's motion profile: at 50 Hz real time
+            # (2 Hz simulated) a finite difference would span corners and stops
+            monitor.on_position(vcmm.tip_machine_mm(), velocity_mm_s=vcmm.tip_velocity_mm_s())
             await asyncio.sleep(0.02)
 
     client = await Client.connect("127.0.0.1", guard_port, timeout=60.0)

@@ -264,6 +264,18 @@ class CMMState:
         """Current tip centre in machine coordinates, shape (3,), mm."""
         return self.state()[0]
 
+    def tip_velocity_mm_s(self) -> np.ndarray:
+        """Current tip velocity in machine coordinates, shape (3,), mm/s (simulated time;
+        zero when standing): the motion's own profile, over its last millisecond."""
+        m = self._motion
+        if m is None:
+            return np.zeros(3)
+        t = min(self.now_s() - self._motion_t0, m.stop_s)
+        dt = min(1e-3, t)
+        if dt <= 0:
+            return np.zeros(3)
+        return (m.state_at(t)[0] - m.state_at(t - dt)[0]) / dt
+
     def pivot_mm(self) -> np.ndarray:
         """Current head pivot in machine coordinates, shape (3,), mm."""
         tip, ang = self.state()

@@ -406,6 +406,7 @@ class _Session:
         self.start_tool: str | None = None
         # forwarded moves still open at the CMM: tag -> their straight legs (ends, probing)
         self.commanded: dict[str, list[tuple[np.ndarray, np.ndarray, bool]]] = {}
+        self.standing_mm: np.ndarray | None = None  # where the last move was reported done
         #: whether this CMM reports Tool.A/B in Get (None: not tried yet)
         self.head_items: bool | None = None
         #: the CMM reader and the worker (cancelled when the client goes)
@@ -503,6 +504,7 @@ class _Session:
             return
         self.cmm_lost = why or "CMM connection lost"
         self.commanded.clear()
+        self.standing_mm = None
         self.state.forget_position(f"CMM connection lost ({self.cmm_lost})")
         self.guard._event(f"CMM connection lost: {self.cmm_lost}", level="ERROR")
         err = Error.from_code(503, "Guard")
@@ -721,6 +723,7 @@ class _Session:
                 legs = _legs(decision.plan)
                 if legs:
                     self.commanded[cmd.tag] = legs
+                    self.standing_mm = None
                 if not self.forward(cmd, line, target_mm=target, head_angles_deg=angles):
                     self.commanded.pop(cmd.tag, None)
                     self.local(cmd.tag, Error.from_code(503, cmd.name))
@@ -791,7 +794,10 @@ class _Session:
                 await self.client.drain()
 
     def _completed(self, tag: str) -> None:
-        self.commanded.pop(tag, None)
+        legs = self.commanded.pop(tag, None)
+        if legs and not self.commanded and self.state.position_known:
+            # the CMM reported the move done: the machine stands at its position
+            self.standing_mm = np.asarray(self.state.position_mm, dtype=np.float64).copy()
         for entry in self.order:
             if entry.forwarded and entry.tag == tag:
                 self.order.remove(entry)
@@ -987,13 +993,19 @@ class Guard:
 
     def commanded_legs(self) -> CommandedLegs | None:
         """The straight legs of the moves passed on and still open at the CMM, in
-        command order: where each stands still (machine coordinates, mm) and
-        whether the tip may touch on it (None: no move open).  The live monitor
+        command order: where each starts and stands still (machine coordinates,
+        mm) and whether the tip may touch on it; with none open, where the CMM
+        reported the last one done (None: nothing known).  The live monitor
         cuts its braking envelope at the end of the leg the machine is on
         (:func:`cmmvision.monitor.policy.commanded_stop`)."""
         s = self._session
-        if s is None or not s.commanded:
+        if s is None:
             return None
+        if not s.commanded:
+            if s.standing_mm is None:
+                return None
+            empty = np.zeros((0, 3))
+            return CommandedLegs(empty, empty, (), standing_mm=s.standing_mm.copy())
         legs = [leg for legs in s.commanded.values() for leg in legs]
         return CommandedLegs(np.vstack([a for a, _, _ in legs]),
                              np.vstack([b for _, b, _ in legs]), tuple(t for _, _, t in legs))

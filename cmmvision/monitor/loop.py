@@ -87,6 +87,7 @@ from cmmvision.monitor.policy import (
     Watchdogs,
     commanded_stop,
     judge_position,
+    stands_where_commanded,
 )
 from cmmvision.viz import paths
 from cmmvision.viz.rerun_log import (
@@ -407,7 +408,9 @@ class Monitor:
         return self._velocity
 
     def on_position(self, tip_mm: Sequence[float] | np.ndarray, t: float | None = None, *,
-                    head_angles_deg: Sequence[float] | None = None) -> PositionReport:
+                    head_angles_deg: Sequence[float] | None = None,
+                    velocity_mm_s: Sequence[float] | np.ndarray | None = None
+                    ) -> PositionReport:
         """Judge a new CMM position.
 
         Parameters
@@ -418,6 +421,9 @@ class Monitor:
             Sample time, s (default: the clock).
         head_angles_deg : (A, B), optional
             The head angles, when they changed.
+        velocity_mm_s : array_like, shape (3,), optional
+            The tip's velocity, from a source that knows it (the virtual CMM);
+            otherwise the finite difference over ``velocity_window_s``.
 
         Returns
         -------
@@ -430,6 +436,11 @@ class Monitor:
         if head_angles_deg is not None:
             self.set_head_angles(head_angles_deg)
         v = self._velocity_at(t, p).copy()
+        if velocity_mm_s is not None:
+            given = np.asarray(velocity_mm_s, dtype=np.float64).reshape(3)
+            if not np.all(np.isfinite(given)):
+                raise ValueError(f"velocity_mm_s must be finite, got {given}")
+            v = given.copy()
         self._last_position_t = t
         self.positions += 1
         return self._judge(p, v, t)
@@ -438,12 +449,15 @@ class Monitor:
         cfg = self.config
         head = self.head_angles_deg
         t0 = time.perf_counter()
+        legs = self._commanded_legs()
+        if stands_where_commanded(p, legs):
+            v = np.zeros(3)  # the CMM reported the move done here: the machine stands
         speed = float(np.linalg.norm(v))
         moving = speed >= cfg.braking.min_speed_mm_s and speed > 0
         braking = cfg.braking.distance_mm(speed) if moving else 0.0
         probing = moving and speed <= cfg.probing_speed_mm_s or \
             (not moving and cfg.probing_speed_mm_s > 0)
-        stop = self._commanded_stop(p, v) if moving and braking > 0 else None
+        stop = self._commanded_stop(p, v, legs) if moving and braking > 0 else None
         length = braking if stop is None else min(braking, stop[1])
         if stop is not None and stop[2]:
             probing = True  # a PtMeas search / retract or a scan: the tip may touch
@@ -485,22 +499,25 @@ class Monitor:
             self.on_report(report)
         return report
 
-    def _commanded_stop(self, p: np.ndarray, v: np.ndarray
-                        ) -> tuple[np.ndarray, float, bool, np.ndarray] | None:
-        """The commanded leg the machine is on: (its end, the distance to it, whether
-        the tip may touch, the direction to sweep), or None (fail closed: a failing
-        ``commanded`` hook, or anything but :class:`CommandedLegs`, leaves the full
-        envelope along the velocity)."""
+    def _commanded_legs(self) -> CommandedLegs | None:
+        """The guard's commanded legs, or None (fail closed: a failing ``commanded``
+        hook, or anything but :class:`CommandedLegs`, counts as not known)."""
         if self.commanded is None:
             return None
         try:
             legs = self.commanded()
-            if not isinstance(legs, CommandedLegs):
-                return None
-            found = commanded_stop(p, v, legs)
         except Exception:  # noqa: BLE001 - any failure means: not known
             return None
-        if found is None:
+        return legs if isinstance(legs, CommandedLegs) else None
+
+    @staticmethod
+    def _commanded_stop(p: np.ndarray, v: np.ndarray, legs: CommandedLegs | None
+                        ) -> tuple[np.ndarray, float, bool, np.ndarray] | None:
+        """The commanded leg the machine is on: (its end, the distance to it, whether
+        the tip may touch, the direction to sweep), or None (the full envelope along
+        the velocity)."""
+        found = commanded_stop(p, v, legs)
+        if found is None or legs is None:
             return None
         i, dist, direction = found
         return legs.ends_mm[i].copy(), dist, legs.tip_may_touch[i], direction

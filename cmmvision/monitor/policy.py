@@ -236,11 +236,15 @@ class CommandedLegs:
     tip_may_touch : tuple of bool, length K
         The leg is a probing leg (a PtMeas search or retract, a scan): the tip may
         touch there, as the guard checked it.
+    standing_mm : ndarray, shape (3,), or None
+        With no leg open: where the CMM reported the last move done (its ``%``:
+        the target reached, the machine standing there).
     """
 
     starts_mm: np.ndarray
     ends_mm: np.ndarray
     tip_may_touch: tuple[bool, ...]
+    standing_mm: np.ndarray | None = None
 
     def __post_init__(self) -> None:
         starts = np.asarray(self.starts_mm, dtype=np.float64).reshape(-1, 3)
@@ -250,6 +254,24 @@ class CommandedLegs:
         if len(starts) != len(ends) or len(self.tip_may_touch) != len(ends):
             raise ValueError(f"{len(starts)} starts, {len(ends)} ends and "
                              f"{len(self.tip_may_touch)} tip_may_touch flags: one per leg")
+
+
+def stands_where_commanded(tip_mm: Any, legs: CommandedLegs | None, *,
+                           align_mm: float = COMMANDED_ALIGN_MM) -> bool:
+    """Whether the machine stands where the CMM reported its last move done.
+
+    With no commanded leg open and the tip within ``align_mm`` of the point the
+    CMM reported reached (its ``%``), the machine stands: a velocity then seen
+    is that of samples taken before it stopped (positions that come seldom),
+    and no braking envelope is swept.  Anywhere else, or with a leg open, the
+    velocity counts (fail closed: a machine that moves on without a command
+    leaves that point at once).
+    """
+    if legs is None or legs.standing_mm is None or len(legs.ends_mm):
+        return False
+    p = np.asarray(tip_mm, dtype=np.float64).reshape(3)
+    d = float(np.linalg.norm(p - np.asarray(legs.standing_mm, dtype=np.float64)))
+    return math.isfinite(d) and d <= align_mm
 
 
 def commanded_stop(tip_mm: Any, velocity_mm_s: Any, legs: CommandedLegs | None, *,

@@ -18,6 +18,7 @@ from cmmvision.monitor.policy import (
     Watchdogs,
     braking_distance_mm,
     commanded_stop,
+    stands_where_commanded,
 )
 
 from .monitor_cells import block_scene, straight
@@ -255,3 +256,39 @@ def test_commanded_stop_picks_the_leg_the_tip_is_on():
 def test_commanded_legs_must_match_in_length():
     with pytest.raises(ValueError, match="one per leg"):
         CommandedLegs(np.zeros((2, 3)), np.zeros((1, 3)), (False,))
+
+
+def test_standing_where_the_cmm_reported_the_move_done_sweeps_no_envelope():
+    # positions that come seldom: the last two samples straddle the move's end, so the
+    # velocity says 220 mm/s while the CMM already reported the target reached
+    empty = np.zeros((0, 3))
+    at = np.array([300.0, 250.0, 92.0])
+    legs = CommandedLegs(empty, empty, (), standing_mm=at)
+    assert stands_where_commanded(at + [0.3, 0.0, 0.0], legs)
+    assert not stands_where_commanded(at + [0.0, 0.0, 0.6], legs)
+    open_leg = _legs([300.0, 250.0, 72.0])
+    assert not stands_where_commanded(at, CommandedLegs(
+        open_leg.starts_mm, open_leg.ends_mm, open_leg.tip_may_touch, standing_mm=at))
+    scene = block_scene()
+    world = World.from_scene(scene)
+
+    def last(commanded):
+        m = Monitor(scene, world, Engine(world),
+                    config=MonitorConfig(braking=BrakingModel(500.0, 0.05)), commanded=commanded)
+        m.on_position(at + [0.0, 0.0, 44.0], 0.3)
+        return m.on_position(at, 0.5)  # 220 mm/s over the gap
+
+    standing = last(lambda: legs)
+    assert standing.verdict.speed_mm_s == 0.0 and standing.status == "clear"
+    # a machine that went on past the reported point is judged on its velocity
+    moved = CommandedLegs(empty, empty, (), standing_mm=at + [0.0, 0.0, 5.0])
+    assert last(lambda: moved).status == "stop"
+
+
+def test_a_velocity_given_with_the_position_replaces_the_finite_difference():
+    m = _monitor()
+    r = m.on_position((100.0, 100.0, 200.0), 0.0, velocity_mm_s=(0.0, 0.0, -100.0))
+    assert r.verdict.speed_mm_s == pytest.approx(100.0)
+    assert r.verdict.braking_mm == pytest.approx(0.05 * 100 + 100 ** 2 / 1000.0)
+    with pytest.raises(ValueError, match="velocity_mm_s must be finite"):
+        m.on_position((100.0, 100.0, 200.0), 0.1, velocity_mm_s=(np.inf, 0.0, 0.0))

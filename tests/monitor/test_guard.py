@@ -588,10 +588,14 @@ def test_commanded_stops_are_the_open_moves_leg_ends(tmp_path: Path) -> None:
         np.testing.assert_allclose(legs.starts_mm, [[200.0, 200.0, 200.0]])
         await fake.release()
         assert await client.read_line() == "00003 %"
-        assert guard.commanded_legs() is None
+        # done: no leg open, the machine stands where the CMM reported it
+        done = guard.commanded_legs()
+        assert done is not None and len(done.ends_mm) == 0
+        np.testing.assert_allclose(done.standing_mm, [200.0, 200.0, 400.0])
         # a refused move is never a commanded one
         await exchange(client, "00004 GoTo(X(200), Y(200), Z(40))")
-        assert guard.commanded_legs() is None
+        after = guard.commanded_legs()
+        assert after is not None and len(after.ends_mm) == 0
     run(main)
 
 
