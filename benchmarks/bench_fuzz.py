@@ -99,7 +99,7 @@ def main(argv: list[str] | None = None) -> int:
         print(f"\nreproducers: {args.report}")
     bad_real = [r for c in (demo, real) for r in c.refusals if r.verdict != "crash"]
     bad = (fuzz.failures or demo.failures or real.failures or bad_real
-           or any(r.control for r in fuzz.refusals))
+           or any(r.control and r.runs for r in fuzz.refusals))
     return 1 if bad else 0
 
 

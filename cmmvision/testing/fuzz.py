@@ -642,6 +642,11 @@ class Refusal:
         return self.verdict == "clear"
 
     @property
+    def runs(self) -> bool:
+        """Whether the CMM alone would have run it without contact."""
+        return self.verdict in ("clear", "marginal", "within-stop")
+
+    @property
     def reason_key(self) -> str:
         """The guard's reason with numbers masked (for grouping)."""
         name = self.command.split(" ", 1)[-1].split("(", 1)[0]
@@ -687,7 +692,9 @@ class ProgramResult:
 
     @property
     def control_refusals(self) -> list[Refusal]:
-        return [r for r in self.refusals if r.control]
+        """Refused control moves the CMM alone runs (one it refuses too, e.g. 1008 where
+        its travel check is stricter than the control's, is not the guard's fault)."""
+        return [r for r in self.refusals if r.control and r.runs]
 
     def report(self) -> str:
         """The program, what went wrong, and the wire transcript."""
@@ -717,7 +724,7 @@ class Campaign:
 
     def is_false(self, r: Refusal) -> bool:
         """Whether a refusal counts as false in this campaign (control moves included)."""
-        return r.control or (r.verdict != "crash" if self.realistic else r.false)
+        return (r.control and r.runs) or (r.verdict != "crash" if self.realistic else r.false)
 
     def add(self, r: ProgramResult) -> None:
         self.programs += 1
@@ -752,7 +759,9 @@ class Campaign:
                                             if self.realistic else ""),
                  sum(self.is_false(r) for r in self.refusals)),
                 ("control moves", self.controls),
-                ("  refused (false)", sum(r.control for r in self.refusals)),
+                ("  refused (false)", sum(r.control and r.runs for r in self.refusals)),
+                ("  refused by the CMM too (not runnable)",
+                 sum(r.control and not r.runs for r in self.refusals)),
                 ("AbortE client -> CMM, median / max ms",
                  f"{np.median(self.abort_ms):.1f} / {max(self.abort_ms):.1f} "
                  f"({len(self.abort_ms)})" if self.abort_ms else "-"),
