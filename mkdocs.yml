@@ -40,6 +40,7 @@ nav:
       - The guard in front of a CMM: guard.md
       - Track the workspace: track.md
       - Monitor a running machine: monitor.md
+      - Recordings and replay: recordings.md
   - File formats:
       - Conventions: formats/index.md
       - camera.yaml: formats/camera.md
