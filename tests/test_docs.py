@@ -253,6 +253,8 @@ def _page_id(page: Path) -> str:
 RUN_PAGES = [p for p in PAGES if p != DEMO_PAGE and any(b.runs for b in read_blocks(p))]
 #: Pages run side by side (their commands are separate processes; the machine has 2 cores).
 WORKERS = 2
+#: A page whose examples listen on a fixed port (they would clash if run side by side).
+_FIXED_PORT = re.compile(r"--port \d|--listen \S+:\d")
 
 
 @pytest.fixture(scope="module")
@@ -270,8 +272,14 @@ def page_results(request: pytest.FixtureRequest, demo_out: Path,
             return run_page(page, tmp, demo_out), None, time.monotonic() - t0
         except BlockFailed as exc:
             return 0, str(exc), time.monotonic() - t0
+    # pages that listen on fixed ports run one after another, the rest side by side
+    fixed = [p for p in selected if _FIXED_PORT.search(p.read_text(encoding="utf-8"))]
+    rest = [p for p in selected if p not in fixed]
     with ThreadPoolExecutor(WORKERS) as pool:
-        return dict(zip(selected, pool.map(one, selected)))
+        in_turn = pool.submit(lambda: [one(p) for p in fixed])
+        results = dict(zip(rest, pool.map(one, rest)))
+        results.update(zip(fixed, in_turn.result()))
+    return results
 
 
 def test_docs_demo_page_runs(demo_out: Path) -> None:
