@@ -596,6 +596,8 @@ _HOUGH_MAX_R = 160.0
 _HOUGH_MIN_R = 6.0
 #: Edge coverage above which a shaded blob's own ellipse is kept as the candidate outline.
 _FULL_OUTLINE = 0.8
+#: Contour coverage (of its RANSAC ellipse) above which a shaded blob's ellipse is kept.
+_FULL_CONTOUR = 0.8
 
 
 def _radial_edges(gx: np.ndarray, gy: np.ndarray, noise: float, center: np.ndarray,
@@ -733,14 +735,17 @@ def sphere_candidates(
     r_min = float(min_radius_px)
     if not (r_min > 0 and r_max >= r_min):
         raise ValueError(f"need 0 < min_radius_px <= max_radius_px, got {r_min}, {r_max}")
-    # (centre, axes, angle, from a shaded blob), full px
-    raw: list[tuple[np.ndarray, np.ndarray, float, bool]] = []
+    # (centre, axes, angle, from a shaded blob, its contour complete), full px
+    raw: list[tuple[np.ndarray, np.ndarray, float, bool, bool]] = []
     got = _blob_candidates(grey, r_min, r_max, 0.3)
     if not isinstance(got, DetectFailure):
         blobs, ds_b = got
         for b in blobs:
+            # a shaded blob whose contour follows its ellipse all round: that ellipse
+            # is the outline (an egg or a long ellipse in a distorted corner too)
+            shaded = b.shading >= _MIN_SHADING
             raw.append((b.center * ds_b + (ds_b - 1) / 2.0, b.axes * ds_b, b.angle,
-                        b.shading >= _MIN_SHADING))
+                        shaded, shaded and b.coverage >= _FULL_CONTOUR))
     # circles from edges, on a copy where the largest radius is _HOUGH_MAX_R px
     ds = max(1, int(np.ceil(r_max / _HOUGH_MAX_R)))
     small = grey if ds == 1 else cv2.resize(grey, (w // ds, h // ds), interpolation=cv2.INTER_AREA)
@@ -763,18 +768,22 @@ def sphere_candidates(
         if circles is not None:
             for cu, cv_, cr in circles[0][: 4 * max_candidates]:
                 c = np.array([cu, cv_], dtype=np.float64) * ds + (ds - 1) / 2.0
-                raw.append((c, np.array([cr, cr], dtype=np.float64) * ds, 0.0, False))
+                raw.append((c, np.array([cr, cr], dtype=np.float64) * ds, 0.0, False, False))
     scored: list[tuple[float, bool, np.ndarray, np.ndarray, float]] = []
-    for c, ax, ang, shaded in raw:
+    for c, ax, ang, shaded, complete in raw:
         r = float(np.sqrt(ax[0] * ax[1]))
         if not (0.8 * r_min <= r <= 1.2 * r_max):
             continue
         cs_, rs_, cov = _refine_and_score(gx, gy, noise, (c - (ds - 1) / 2.0) / ds, r / ds)
+        if complete:
+            # its own ellipse is the outline (no circle: a long ellipse in a distorted
+            # corner fails a circle's refinement), scored by its contour's coverage
+            cov = max(cov, 0.95)
         if cov <= 0.0:
             continue
         # a circle from edges, a flat blob, or a shaded blob seen only in part (its
         # ellipse then describes the lit part, not the outline): the refined circle
-        shaded = shaded and cov >= _FULL_OUTLINE
+        shaded = complete or (shaded and cov >= _FULL_OUTLINE)
         if not shaded:
             c = cs_ * ds + (ds - 1) / 2.0
             ax = np.array([rs_, rs_]) * ds
