@@ -133,13 +133,16 @@ def calibrate(session: Session | PathLike, *, method: str | None = None, process
     Raises
     ------
     InputError
-        Bad session files or fewer than 6 usable images.
+        Bad session files.
     CalibrationError
-        The pose could not be computed from the observations.
+        Fewer than 6 usable images, or the pose could not be computed from the
+        observations (``out`` is written all the same, with ``"status": "failed"``
+        and every row with its error).
     """
     from cmmvision.calibration.centers import DEFAULT_METHOD
     from cmmvision.calibration.pipeline import calibrate_session
-    from cmmvision.calibration.result import write_calibration
+    from cmmvision.calibration.result import FailedCalibration, write_calibration
+    from cmmvision.exceptions import CalibrationError
 
     sess = load_session(session) if isinstance(session, str | Path) else session
     if not isinstance(processes, int) or processes < 1:
@@ -147,6 +150,8 @@ def calibrate(session: Session | PathLike, *, method: str | None = None, process
     cal, _ = calibrate_session(sess, method or DEFAULT_METHOD, processes=processes)
     if out is not None:
         write_calibration(cal, out)
+    if isinstance(cal, FailedCalibration):
+        raise CalibrationError(f"calibration failed: {cal.reason}")
     return cal
 
 

@@ -302,7 +302,9 @@ class Camera:
 
     def save(self, path: str | Path) -> None:
         """Write ``camera.yaml`` (OpenCV FileStorage YAML), docs/formats/camera.md."""
-        Path(path).write_text(self.to_yaml())
+        from cmmvision.fileio import atomic_write
+
+        atomic_write(path, self.to_yaml())
 
     @classmethod
     def load(cls, path: str | Path) -> Camera:

@@ -70,7 +70,8 @@ from typing import TYPE_CHECKING, Any, TypeVar
 
 import numpy as np
 
-from cmmvision.exceptions import CmmvisionError, InputError
+from cmmvision.exceptions import CalibrationError, InputError
+from cmmvision.fileio import atomic_write, atomic_write_image
 from cmmvision.frames import RigidTransform, relative_angle
 from cmmvision.resources import data_path, require
 from cmmvision.viz import paths
@@ -450,8 +451,7 @@ def run_demo(out_dir: str | Path = "demo-out", *, quick: bool = False,
             out_dir=out, recording=recorder.path if recorder.enabled else None,
             wall_time_s=time.perf_counter() - t_start, stages_s=stages, calibration=cal_info,
             quick=quick, **result)
-        (out / "summary.json").write_text(json.dumps(summary.to_json(), indent=2) + "\n",
-                                          encoding="utf-8")
+        atomic_write(out / "summary.json", json.dumps(summary.to_json(), indent=2) + "\n")
         _record_summary(recorder, summary)
     finally:
         if own_recorder:
@@ -462,7 +462,7 @@ def run_demo(out_dir: str | Path = "demo-out", *, quick: bool = False,
 def _calibrate(cell: DemoCell, out: Path, *, quick: bool, seed: int, wrap: ProgressFn,
                recorder: Any) -> tuple[dict[str, Any], Any]:
     from cmmvision.calibration.pipeline import calibrate_session, record_calibration
-    from cmmvision.calibration.result import write_calibration
+    from cmmvision.calibration.result import Calibration, write_calibration
     from cmmvision.calibration.session import load_session
     from cmmvision.sim.sessions import simulate_session
 
@@ -478,6 +478,8 @@ def _calibrate(cell: DemoCell, out: Path, *, quick: bool, seed: int, wrap: Progr
 
     calibration, measurements = calibrate_session(session, progress=measure_progress)
     write_calibration(calibration, out / "calibration.json")
+    if not isinstance(calibration, Calibration):
+        raise CalibrationError(f"demo calibration failed: {calibration.reason}")
     rot, trans = pose_error(calibration.cmm2camera, cell.cmm2camera)
     info = {"images": len(session.rows), "usable": len(calibration.usable),
             "method": calibration.method,
@@ -669,10 +671,7 @@ class _suppress:
 
 
 def _write_png(path: Path, image: np.ndarray) -> None:
-    import cv2
-
-    if not cv2.imwrite(str(path), image):
-        raise CmmvisionError(f"could not write {path}")
+    atomic_write_image(path, image)
 
 
 def _no_close(recorder: Any, time_scale: float = 1.0) -> Any:

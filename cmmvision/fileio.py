@@ -1,18 +1,30 @@
-"""Reading the project's TOML, JSON and image files, with one error wording for all of them.
+"""Reading and writing the project's files, with one error wording for all of them.
 
 Every reader of a user file (scene, machine, probe, preset, session, check,
 calibration, truth) opens it here, so a missing file or a syntax error gives
 the same one-line :class:`~cmmvision.exceptions.InputError` everywhere:
 ``FILE: file not found (expected ...)``, ``FILE: not valid TOML: ...`` or
 ``FILE: line N: not valid JSON: ...``.
+
+Writing: every output file goes through :func:`atomic_open` /
+:func:`atomic_write` / :func:`atomic_write_image` (a temporary file in the
+same folder, then ``os.replace``), so a reader never sees half a file and a
+failed write leaves the old one; a file that cannot be written is one
+``FILE: cannot write: REASON`` :class:`~cmmvision.exceptions.InputError`
+(exit 2).  Logs appended while a process runs are opened by
+:func:`open_live_log` (flushed per line) instead.
 """
 
 from __future__ import annotations
 
 import json
+import os
+import secrets
 import tomllib
+from collections.abc import Iterator
+from contextlib import contextmanager
 from pathlib import Path
-from typing import TYPE_CHECKING, Any
+from typing import IO, TYPE_CHECKING, Any
 
 from cmmvision.exceptions import InputError
 
@@ -111,3 +123,171 @@ def read_grey(path: Path, *, where: str | None = None) -> np.ndarray:
         raise InputError(f"pixel type {img.dtype}", file=path, where=where,
                          expected="an 8- or 16-bit image")
     return np.ascontiguousarray(img)
+
+
+# ------------------------------------------------------------------ writing
+def write_error(path: str | Path, exc: OSError, where: str | None = None) -> InputError:
+    """The one-line error for a file that cannot be written (read-only folder, ...)."""
+    reason = exc.strerror or str(exc) or type(exc).__name__
+    return InputError(f"cannot write: {reason}", file=path, where=where)
+
+
+def _temp_path(p: Path) -> Path:
+    # Same folder (os.replace is atomic only within one file system), a hidden name
+    # unique per process and call, and the target's suffix (cv2 and rerun choose the
+    # format by it).
+    return p.with_name(f".{p.stem}.{os.getpid()}.{secrets.token_hex(4)}.tmp{p.suffix}")
+
+
+def make_parent(path: str | Path, *, where: str | None = None) -> Path:
+    """Create the folder of an output file if needed; a failure is one :class:`InputError`."""
+    p = Path(path)
+    try:
+        p.parent.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        raise write_error(p, exc, where) from None
+    return p
+
+
+@contextmanager
+def atomic_open(path: str | Path, mode: str = "w", *, encoding: str | None = "utf-8",
+                newline: str | None = None, where: str | None = None,
+                parents: bool = True) -> Iterator[IO[Any]]:
+    """Open an output file that appears whole or not at all.
+
+    The data go to a temporary file in the same folder, which replaces ``path``
+    (``os.replace``, atomic on POSIX and Windows) when the ``with`` block ends
+    without an exception; on an exception the temporary file is removed and an
+    existing ``path`` is left as it was.  Every output file of every command is
+    written through this (or :func:`atomic_write`); streams appended live (the
+    guard's decision log) are line-buffered instead, see :func:`open_live_log`.
+
+    Parameters
+    ----------
+    path : str or Path
+    mode : {'w', 'wb'}
+    encoding, newline : as for :func:`open` (text mode only)
+    where : str, optional
+        The option that named the file (``"--out"``), for the error message.
+    parents : bool
+        Create missing parent folders.
+
+    Raises
+    ------
+    InputError
+        When the file cannot be written (read-only folder, a parent that is a
+        file, disk full): ``FILE: cannot write: REASON``.
+    """
+    if mode not in ("w", "wb"):
+        raise ValueError(f"mode must be 'w' or 'wb', got {mode!r}")
+    p = Path(path)
+    if parents:
+        make_parent(p, where=where)
+    if p.is_dir():
+        raise InputError("cannot write: is a folder", file=p, where=where,
+                         expected="a file name")
+    tmp = _temp_path(p)
+    try:
+        if mode == "wb":
+            fh: IO[Any] = open(tmp, "wb")  # noqa: SIM115 - closed below
+        else:
+            fh = open(tmp, "w", encoding=encoding, newline=newline)  # noqa: SIM115
+    except OSError as exc:
+        raise write_error(p, exc, where) from None
+    done = False
+    try:
+        with fh:
+            yield fh
+            fh.flush()
+            os.fsync(fh.fileno())
+        os.replace(tmp, p)
+        done = True
+    except OSError as exc:
+        raise write_error(p, exc, where) from None
+    finally:
+        if not done:
+            tmp.unlink(missing_ok=True)
+
+
+def atomic_write(path: str | Path, data: str | bytes, *, where: str | None = None,
+                 parents: bool = True) -> Path:
+    """Write ``data`` (text as UTF-8, or bytes) to ``path`` atomically (see :func:`atomic_open`).
+
+    Returns
+    -------
+    Path
+    """
+    p = Path(path)
+    if isinstance(data, bytes):
+        with atomic_open(p, "wb", where=where, parents=parents) as fh:
+            fh.write(data)
+    else:
+        with atomic_open(p, "w", where=where, parents=parents, newline="") as fh:
+            fh.write(data)
+    return p
+
+
+def atomic_write_image(path: str | Path, image: Any, *, where: str | None = None,
+                       parents: bool = True) -> Path:
+    """Encode an image by its suffix (``cv2.imencode``) and write it atomically.
+
+    Raises
+    ------
+    InputError
+        For a suffix OpenCV cannot encode, or a file that cannot be written.
+    """
+    import cv2
+
+    p = Path(path)
+    try:
+        ok, buf = cv2.imencode(p.suffix or ".png", image)
+    except cv2.error:
+        ok, buf = False, None
+    if not ok or buf is None:
+        raise InputError(f"cannot encode an image as {p.suffix or '(no suffix)'}", file=p,
+                         where=where, expected="a .png, .tif, .jpg or .bmp file name")
+    return atomic_write(p, buf.tobytes(), where=where, parents=parents)
+
+
+def open_live_log(path: str | Path, *, where: str | None = None) -> IO[str]:
+    """Open a log that is appended while a process runs (line-buffered: each line is on
+    disk when written, a crash loses at most the line being written).
+
+    Raises
+    ------
+    InputError
+        When the file cannot be opened for appending.
+    """
+    p = make_parent(path, where=where)
+    try:
+        return p.open("a", encoding="utf-8", buffering=1)
+    except OSError as exc:
+        raise write_error(p, exc, where) from None
+
+
+def reserve_temp(path: str | Path, *, where: str | None = None) -> Path:
+    """Create (empty) the temporary file that :func:`commit_temp` will rename to ``path``.
+
+    For writers that take a file name rather than a handle (the Rerun SDK's
+    ``save``); a folder that cannot be written fails here, as one :class:`InputError`.
+    """
+    p = make_parent(path, where=where)
+    if p.is_dir():
+        raise InputError("cannot write: is a folder", file=p, where=where,
+                         expected="a file name")
+    tmp = _temp_path(p)
+    try:
+        tmp.open("wb").close()
+    except OSError as exc:
+        raise write_error(p, exc, where) from None
+    return tmp
+
+
+def commit_temp(tmp: str | Path, path: str | Path, *, where: str | None = None) -> Path:
+    """Rename a finished temporary file (:func:`reserve_temp`) onto ``path``, atomically."""
+    try:
+        os.replace(tmp, path)
+    except OSError as exc:
+        Path(tmp).unlink(missing_ok=True)
+        raise write_error(path, exc, where) from None
+    return Path(path)

@@ -38,10 +38,15 @@ from cmmvision.calibration.centers import (
 from cmmvision.calibration.conics import FailedFit
 from cmmvision.calibration.detect import SphereCandidate
 from cmmvision.calibration.registration import MIN_OBSERVATIONS, register, stability
-from cmmvision.calibration.result import Calibration, GroupResult, ObservationResult
+from cmmvision.calibration.result import (
+    Calibration,
+    FailedCalibration,
+    GroupResult,
+    ObservationResult,
+)
 from cmmvision.calibration.session import Session
 from cmmvision.camera import Camera
-from cmmvision.exceptions import InputError
+from cmmvision.exceptions import CalibrationError, InputError
 from cmmvision.frames import RigidTransform
 
 
@@ -176,11 +181,13 @@ def _seed_candidate(seed: Any, shape: tuple[int, ...]) -> SphereCandidate:
     return _candidate(np.array([u, v]), np.array([r, r]), 0.0, 1.0, 1.0, shape, 8.0)
 
 
-def _candidates_job(args: tuple[str, Any]) -> list[SphereCandidate] | str:
+def _candidates_job(args: tuple[str, Any, str | None]) -> list[SphereCandidate] | str:
     """A row's candidates (or why its image cannot be used): the seed, or the whole image."""
     from cmmvision.calibration.detect import sphere_candidates
 
-    path, seed = args
+    path, seed, problem = args
+    if problem is not None:  # known bad before reading (session.SessionRow.problem)
+        return problem
     img = read_image(path)
     if isinstance(img, str):
         return img
@@ -201,13 +208,15 @@ def _candidates_job(args: tuple[str, Any]) -> list[SphereCandidate] | str:
         return f"unusable image: {exc}"
 
 
-def _measure_job(args: tuple[str, Camera, str, float, Any, Any, str, str]
+def _measure_job(args: tuple[str, Camera, str, float, Any, Any, str, str, str | None]
                  ) -> ImageMeasurement:
     """Measure one row: with its chosen candidate, or after a local search at a prediction."""
     from cmmvision.calibration.detect import sphere_candidates
     from cmmvision.calibration.locate import match
 
-    path, camera, method, dia, cand, pred, found_by, edges = args
+    path, camera, method, dia, cand, pred, found_by, edges, problem = args
+    if problem is not None:  # known bad before reading (session.SessionRow.problem)
+        return ImageMeasurement(np.zeros((0, 2)), None, problem)
     img = read_image(path)
     if isinstance(img, str):
         return ImageMeasurement(np.zeros((0, 2)), None, img)
@@ -314,7 +323,8 @@ def measure_session(session: Session, method: str = DEFAULT_METHOD, *, processes
                          expected=", ".join(METHODS))
     rows = session.rows
     seeds = [getattr(r, "seed_px", None) for r in rows]
-    found = _pool_map(_candidates_job, [(str(r.image), s) for r, s in zip(rows, seeds)],
+    found = _pool_map(_candidates_job,
+                      [(str(r.image), s, r.problem) for r, s in zip(rows, seeds)],
                       processes, lambda it, n: it)
     cands = [f if isinstance(f, list) else [] for f in found]
     choice = choose(cands, session.cmm_mm, session.camera, session.diameter_mm)
@@ -325,16 +335,17 @@ def measure_session(session: Session, method: str = DEFAULT_METHOD, *, processes
         how = ("seed" if seeds[i] is not None else
                "detected" if choice.pose is not None else "detected, no rough pose")
         jobs.append((str(r.image), session.camera, method, session.diameter_mm, cand, pred,
-                     how, edges))
+                     how, edges, r.problem))
     return _pool_map(_measure_job, jobs, processes, progress or (lambda it, n: it))
 
 
-def _group_fit(cmm: np.ndarray, uv: np.ndarray, camera: Camera) -> Any:
-    return register(cmm, uv, camera)
+def _warn_few(rows: int, what: str) -> str:
+    return (f"{what}: only {rows} good rows carry the fit (at least {MIN_OBSERVATIONS} "
+            "are needed for a trustworthy calibration)")
 
 
 def calibrate_measurements(session: Session, measurements: list[ImageMeasurement],
-                           method: str = DEFAULT_METHOD) -> Calibration:
+                           method: str = DEFAULT_METHOD) -> Calibration | FailedCalibration:
     """Register the camera from measured centre images (no I/O).
 
     Parameters
@@ -346,39 +357,71 @@ def calibrate_measurements(session: Session, measurements: list[ImageMeasurement
 
     Returns
     -------
-    Calibration
-
-    Raises
-    ------
-    InputError
-        When fewer than 6 observations are usable (naming the unusable rows).
+    Calibration or FailedCalibration
+        A :class:`FailedCalibration` (falsy, every row with its error) when fewer
+        than 6 observations are usable or no pose is found.  The warnings
+        (:attr:`Calibration.warnings`) start with the session's own (a cut-off last
+        line, duplicate rows), then outliers and rows too few to carry a fit.
     """
     rows = session.rows
     if len(measurements) != len(rows):
         raise ValueError(f"{len(measurements)} measurements for {len(rows)} rows")
     camera = session.camera
+    warnings = [f"{session.points_path or 'spheres.csv'}: {w}" for w in session.warnings]
     usable = [i for i, m in enumerate(measurements) if m.ok]
+
+    def failed(reason: str) -> FailedCalibration:
+        obs = [ObservationResult(
+            row.name, row.group, None if m.center is None else m.center.center_px,
+            None if m.center is None else m.center.ellipse_px.to_json(), len(m.edges_px),
+            None, m.error or (None if m.ok else "unusable"), row.cmm_mm, row.line,
+            center_cam_mm=None if m.center is None else m.center.center_cam_mm,
+            center_cov_px2=None if m.center is None else m.center.cov_px,
+            found_by=m.found_by, edge_model=m.edge_model)
+            for row, m in zip(rows, measurements)]
+        return FailedCalibration(reason, camera, method, obs, session.camera_path.resolve(),
+                                 session.root.resolve(), warnings)
+
     if len(usable) < MIN_OBSERVATIONS:
-        bad = [f"line {rows[i].line} ({rows[i].name}: {measurements[i].error})"
-               for i in range(len(rows)) if not measurements[i].ok]
-        raise InputError(
-            f"only {len(usable)} usable observation{'s' if len(usable) != 1 else ''}; "
-            f"unusable: {'; '.join(bad[:5])}{' ...' if len(bad) > 5 else ''}",
-            file=session.points_path, expected=f"at least {MIN_OBSERVATIONS} usable rows")
+        return failed(f"only {len(usable)} usable observation{'s' if len(usable) != 1 else ''}"
+                      f" of {len(rows)}; a calibration needs at least {MIN_OBSERVATIONS}")
     cmm = np.array([rows[i].cmm_mm for i in usable])
     uv = np.array([measurements[i].center.center_px for i in usable])  # type: ignore[union-attr]
-    reg = register(cmm, uv, camera)
+    cov = _center_covariances([measurements[i] for i in usable])
+    try:
+        reg = register(cmm, uv, camera, center_cov_px2=cov)
+    except CalibrationError as exc:
+        return failed(str(exc))
     outlier_rows = {usable[k] for k in reg.outliers}
+    for k in reg.outliers:
+        row = rows[usable[k]]
+        r = reg.residuals_px[k]
+        warnings.append(f"{session.points_path}: line {row.line}: {row.name}: outlier "
+                        f"(residual {r[0]:+.3f}, {r[1]:+.3f} px, "
+                        f"{reg.normalized_residuals[k]:.1f} sigma), left out of the fit")
+    if reg.good_rows < MIN_OBSERVATIONS:
+        warnings.append(_warn_few(reg.good_rows, "the calibration"))
 
     groups: list[GroupResult] = []
     poses: list[RigidTransform] = []
     for g in session.groups:
         sel = [k for k, i in enumerate(usable) if rows[i].group == g and i not in outlier_rows]
         if len(sel) < MIN_OBSERVATIONS:
+            if len(session.groups) > 1:
+                warnings.append(f"group {g}: {len(sel)} good rows, no group fit (at least "
+                                f"{MIN_OBSERVATIONS} needed)")
             continue
-        gr = register(cmm[sel], uv[sel], camera)
-        groups.append(GroupResult(g, gr.cmm2camera, gr.mean_um, gr.rms_px,
-                                  int(gr.inliers.sum())))
+        try:
+            gr = register(cmm[sel], uv[sel], camera,
+                          center_cov_px2=None if cov is None else cov[sel])
+        except CalibrationError as exc:
+            warnings.append(f"group {g}: no group fit: {exc}")
+            continue
+        if gr.outliers and len(session.groups) > 1:
+            lines = ", ".join(str(rows[usable[sel[k]]].line) for k in gr.outliers)
+            warnings.append(f"group {g}: line {lines} left out of the group fit as outlier")
+        groups.append(GroupResult(g, gr.cmm2camera, gr.mean_um, gr.rms_px, gr.good_rows,
+                                  gr.covariance))
         poses.append(gr.cmm2camera)
     stab = stab_paper = None
     if len(poses) >= 2:
@@ -396,25 +439,41 @@ def calibrate_measurements(session: Session, measurements: list[ImageMeasurement
         obs.append(ObservationResult(
             row.name, row.group, c.center_px, c.ellipse_px.to_json(), len(m.edges_px),
             reg.residuals_px[pos[i]], None, row.cmm_mm, row.line, i in outlier_rows,
-            c.center_cam_mm, found_by=m.found_by, edge_model=m.edge_model))
+            c.center_cam_mm, found_by=m.found_by, edge_model=m.edge_model,
+            center_cov_px2=c.cov_px))
+    registration = {
+        "weighting": "centre covariance + extra_sigma_px" if reg.weighted
+        else "uniform (the method gives no centre covariance)",
+        "extra_sigma_px": reg.extra_sigma_px, "outlier_sigma": 5.0,
+        "good_rows": reg.good_rows, "usable_rows": len(usable), "rows": len(rows)}
     return Calibration(
         cmm2camera=reg.cmm2camera, camera=camera, method=method,
         reprojection_mean_um=reg.mean_um, reprojection_rms_px=reg.rms_px, groups=groups,
         stability=stab, stability_paper=stab_paper, observations=obs,
         covariance=reg.covariance, camera_path=session.camera_path.resolve(),
-        session=session.root.resolve())
+        session=session.root.resolve(), registration=registration, warnings=warnings)
+
+
+def _center_covariances(measurements: list[ImageMeasurement]) -> np.ndarray | None:
+    """(N, 2, 2) centre covariances of the measurements (NaN where one has none), or None."""
+    covs = [None if m.center is None else m.center.cov_px for m in measurements]
+    if all(c is None for c in covs):
+        return None
+    return np.array([np.full((2, 2), np.nan) if c is None else np.asarray(c, dtype=float)
+                     for c in covs])
 
 
 def calibrate_session(session: Session, method: str = DEFAULT_METHOD, *, processes: int = 1,
                       progress: Callable[[Iterable[Any], int], Iterable[Any]] | None = None,
-                      ) -> tuple[Calibration, list[ImageMeasurement]]:
+                      ) -> tuple[Calibration | FailedCalibration, list[ImageMeasurement]]:
     """Measure every image and register: the whole pipeline (see the module docstring)."""
     meas = measure_session(session, method, processes=processes, progress=progress)
     return calibrate_measurements(session, meas, method), meas
 
 
 # ------------------------------------------------------------------- rerun
-def record_calibration(recorder: Any, session: Session, calibration: Calibration,
+def record_calibration(recorder: Any, session: Session,
+                       calibration: Calibration | FailedCalibration,
                        measurements: list[ImageMeasurement], *,
                        jpeg_quality: int | None = 75) -> None:
     """Log a calibration to a :class:`~cmmvision.viz.rerun_log.Recorder`.
@@ -425,36 +484,41 @@ def record_calibration(recorder: Any, session: Session, calibration: Calibration
     pinhole frustum at its calibrated pose (``world/camera``), and residual
     segments from each CMM point to the back-projected centre image ray; F_RT and
     the RMS as scalars (``metrics/calibration/...``).  Paths: :mod:`cmmvision.viz.paths`.
+    A failed calibration (no pose) logs the images, their fits and the reason.
     """
     from cmmvision.viz import paths
     from cmmvision.viz.rerun_log import color, log_event
 
     cam = calibration.camera
-    cal2 = calibration.cmm2camera.inverse()  # camera2cmm
-    recorder.transform(paths.CAMERA, cal2.rotation, cal2.translation, static=True)
-    recorder.pinhole(paths.CAMERA_IMAGE, cam.matrix, cam.width, cam.height,
-                     image_plane_distance=50.0)
     pts = np.array([r.cmm_mm for r in session.rows])
     labels = [r.name for r in session.rows]
     recorder.points3d(paths.SPHERES, pts, rgba=color("cmm_point"),
                       radii=0.5 * session.diameter_mm, labels=labels, static=True)
-    segs = []
-    for row, obs in zip(session.rows, calibration.observations):
-        if obs.center_px is None:
-            continue
-        ray_cam = cam.rays(obs.center_px)[0]
-        x_cam = calibration.cmm2camera.apply(row.cmm_mm)
-        foot = ray_cam * float(ray_cam @ x_cam)  # closest point of the ray to the CMM point
-        segs.append(np.array([row.cmm_mm, cal2.apply(foot)]))
-    if segs:
-        recorder.lines3d(paths.RESIDUALS, segs, rgba=color("residual"), static=True)
-    if calibration.reprojection_mean_um is not None:
-        recorder.scalar(paths.F_RT, float(calibration.reprojection_mean_um))
-    recorder.scalar(paths.RMS, float(calibration.reprojection_rms_px))
-    fr = calibration.reprojection_mean_um
-    log_event(recorder, f"calibration ({calibration.method}): "
-                        f"F_RT {'-' if fr is None else f'{fr:.4f}'} um, "
-                        f"RMS {calibration.reprojection_rms_px:.4f} px")
+    if isinstance(calibration, FailedCalibration):
+        log_event(recorder, f"calibration ({calibration.method}) failed: "
+                            f"{calibration.reason}", level="ERROR")
+    else:
+        cal2 = calibration.cmm2camera.inverse()  # camera2cmm
+        recorder.transform(paths.CAMERA, cal2.rotation, cal2.translation, static=True)
+        recorder.pinhole(paths.CAMERA_IMAGE, cam.matrix, cam.width, cam.height,
+                         image_plane_distance=50.0)
+        segs = []
+        for row, obs in zip(session.rows, calibration.observations):
+            if obs.center_px is None:
+                continue
+            ray_cam = cam.rays(obs.center_px)[0]
+            x_cam = calibration.cmm2camera.apply(row.cmm_mm)
+            foot = ray_cam * float(ray_cam @ x_cam)  # closest point of the ray to the CMM point
+            segs.append(np.array([row.cmm_mm, cal2.apply(foot)]))
+        if segs:
+            recorder.lines3d(paths.RESIDUALS, segs, rgba=color("residual"), static=True)
+        if calibration.reprojection_mean_um is not None:
+            recorder.scalar(paths.F_RT, float(calibration.reprojection_mean_um))
+        recorder.scalar(paths.RMS, float(calibration.reprojection_rms_px))
+        fr = calibration.reprojection_mean_um
+        log_event(recorder, f"calibration ({calibration.method}): "
+                            f"F_RT {'-' if fr is None else f'{fr:.4f}'} um, "
+                            f"RMS {calibration.reprojection_rms_px:.4f} px")
     for k, (row, m, obs) in enumerate(zip(session.rows, measurements,
                                           calibration.observations)):
         recorder.set_time(paths.IMAGE, sequence=k)

@@ -6,19 +6,31 @@ sphere centre and the images of those centres:
 
 1. a start from OpenCV's SQPnP (a globally optimal PnP solver) on the
    tightly undistorted centre images, in normalized coordinates;
-2. Levenberg-Marquardt on the reprojection error in captured pixels
+2. weighted Levenberg-Marquardt on the reprojection error in captured pixels
    (``scipy.optimize.least_squares``, exact Jacobians from
    ``cv2.projectPoints``), over a rotation increment ``R = exp([w]x) R0``
-   and ``T``;
-3. robustness to bad observations by leave-one-out: the observation with
-   the largest residual is left out, the pose refitted, and the left-out
-   point is an outlier when its residual against that pose exceeds
-   ``outlier_sigma`` robust standard deviations (from the median residual of
-   the others) and ``min_outlier_px``; repeated for up to ``max_outliers``;
-4. the covariance of the six parameters ``(alpha, beta, gamma, tx, ty, tz)``
-   from the Jacobian: ``sigma^2 (J^T J)^-1`` with ``sigma^2`` the residual
-   variance (``2N - 6`` degrees of freedom), propagated from the increment
-   to the Euler angles by their (numerical) Jacobian.
+   and ``T``.  Observation ``i`` has the residual covariance
+   ``V_i = C_i + s^2 I``: ``C_i`` the covariance of its centre image from the
+   centre fit (the ``cone`` method's; zero for methods without one) and ``s``
+   (``extra_sigma_px``) an isotropic term for what ``C_i`` does not model (CMM
+   noise, edge-model errors), estimated from the residuals so that their
+   chi-square equals its degrees of freedom (``s = 0`` when the ``C_i`` already
+   explain the scatter).  Each residual is whitened by ``V_i^(-1/2)``.  Without
+   any ``C_i`` this is the plain unweighted fit, ``s`` its residual standard
+   deviation;
+3. an outlier test on normalized residuals: the row most inconsistent with
+   the others (for up to 12 rows every row is tried, beyond that the three
+   largest standardized residuals) is left out and the pose refitted; its
+   residual against that pose, normalized by its predicted covariance
+   ``V_k + J_k Sigma J_k^T``, is compared with ``outlier_sigma`` on a robust
+   scale (``s`` re-estimated from the median of the other rows' standardized
+   residuals, so one more bad row cannot hide it) and with ``min_outlier_px``.
+   Beyond both, the row is an outlier and the test repeats on the rest, while
+   at least ``min_inliers`` (5) rows and a majority remain.  With 6 usable rows
+   one wild row (a CMM coordinate cut short) is still found;
+4. the covariance of the six parameters ``(alpha, beta, gamma, tx, ty, tz)``:
+   ``(J^T V^-1 J)^-1`` at the final ``s``, propagated from the increment to the
+   Euler angles by their (numerical) Jacobian.
 
 :func:`kabsch` gives the 3D-3D least-squares pose (no scale) for methods that
 yield 3D centres; :func:`stability` the paper's sigma_RT over group fits.
@@ -32,7 +44,7 @@ from typing import Any
 
 import cv2
 import numpy as np
-from scipy.optimize import least_squares
+from scipy.optimize import brentq, least_squares
 
 from cmmvision.camera import Camera
 from cmmvision.exceptions import CalibrationError
@@ -45,6 +57,10 @@ from cmmvision.frames import (
 )
 
 MIN_OBSERVATIONS = 6
+#: The outlier test never leaves fewer rows than this carrying the fit.
+MIN_INLIERS = 5
+_RAYLEIGH_MEDIAN2 = 2.0 * np.log(2.0)  # median of a chi-square with 2 degrees of freedom
+_VAR_FLOOR_PX2 = 1e-12                 # keeps V_i invertible when s = 0 and C_i is tiny
 
 
 @dataclass(frozen=True)
@@ -61,7 +77,19 @@ class Registration:
         (outliers included, against the final pose).
     inliers : ndarray of bool, shape (N,)
     sigma_px : float
-        Residual standard deviation per coordinate (inliers), px.
+        Residual standard deviation per coordinate (inliers, unweighted), px.
+    pixel_size_mm : float or None
+    outliers : tuple of int
+        Indices of the rows the outlier test left out, in the order found.
+    extra_sigma_px : float
+        ``s`` of the module docstring: the isotropic error added to every
+        centre covariance, px.
+    normalized_residuals : ndarray, shape (N,)
+        ``sqrt(r^T W r)`` with ``W`` the inverse of the residual's covariance
+        (inliers: ``V - J Sigma J^T``; outliers: the prediction ``V + J Sigma J^T``);
+        about 1.2 (the median of a Rayleigh variable) for good rows.
+    weighted : bool
+        Whether centre covariances weighted the fit.
     """
 
     cmm2camera: RigidTransform
@@ -71,11 +99,19 @@ class Registration:
     sigma_px: float
     pixel_size_mm: float | None = None
     outliers: tuple[int, ...] = field(default=())
+    extra_sigma_px: float = 0.0
+    normalized_residuals: np.ndarray = field(default_factory=lambda: np.zeros(0))
+    weighted: bool = False
 
     @property
     def distances_px(self) -> np.ndarray:
         """Per-observation reprojection distance, px, shape (N,)."""
         return np.hypot(self.residuals_px[:, 0], self.residuals_px[:, 1])
+
+    @property
+    def good_rows(self) -> int:
+        """Rows carrying the fit (the inliers)."""
+        return int(self.inliers.sum())
 
     @property
     def rms_px(self) -> float:
@@ -111,18 +147,26 @@ def _pnp_start(cmm: np.ndarray, xy: np.ndarray) -> tuple[np.ndarray, np.ndarray]
     return rotvec_to_matrix(rvec.reshape(3)), tvec.reshape(3)
 
 
-def _lm(camera: Camera, cmm: np.ndarray, uv: np.ndarray, r0: np.ndarray,
-        t0: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """LM on captured-pixel reprojection; returns R, T and the Jacobian (2N, 6) at the optimum."""
+def _whitening(cov: np.ndarray, s2: float) -> np.ndarray:
+    """``L_i^-1`` with ``L_i L_i^T = C_i + s2 I``, shape (N, 2, 2)."""
+    v = cov + (max(s2, 0.0) + _VAR_FLOOR_PX2) * np.eye(2)
+    return np.linalg.inv(np.linalg.cholesky(v))
+
+
+def _lm(camera: Camera, cmm: np.ndarray, uv: np.ndarray, r0: np.ndarray, t0: np.ndarray,
+        white: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Whitened LM on captured-pixel reprojection; R, T and the raw Jacobian (2N, 6)."""
     pts = cmm @ r0.T
+    n = len(cmm)
 
     def fun(p: np.ndarray) -> np.ndarray:
-        return (_project(camera, pts, p[:3], p[3:], jac=False)[0] - uv).ravel()
+        res = _project(camera, pts, p[:3], p[3:], jac=False)[0] - uv
+        return np.einsum("nij,nj->ni", white, res).ravel()
 
     def jac(p: np.ndarray) -> np.ndarray:
         j = _project(camera, pts, p[:3], p[3:])[1]
         assert j is not None
-        return j
+        return np.einsum("nij,njk->nik", white, j.reshape(n, 2, 6)).reshape(2 * n, 6)
 
     res = least_squares(fun, np.concatenate([np.zeros(3), t0]), jac=jac, method="lm",
                         xtol=1e-15, ftol=1e-15, gtol=1e-15, max_nfev=200)
@@ -134,34 +178,100 @@ def _lm(camera: Camera, cmm: np.ndarray, uv: np.ndarray, r0: np.ndarray,
     return r, t, j
 
 
-def _fit(camera: Camera, cmm: np.ndarray, uv: np.ndarray) -> tuple[np.ndarray, np.ndarray,
-                                                                   np.ndarray]:
-    xy = camera.undistort_points(uv)
-    if not np.all(np.isfinite(xy)):
-        raise CalibrationError("a centre image lies outside the distortion model's valid region")
-    r0, t0 = _pnp_start(cmm, xy)
-    return _lm(camera, cmm, uv, r0, t0)
+@dataclass(frozen=True)
+class _Fit:
+    r: np.ndarray
+    t: np.ndarray
+    jac: np.ndarray          # raw (2N, 6) over the rows fitted
+    res: np.ndarray          # (N_all, 2): uv - project, every row
+    s2: float
+    sigma_cov: np.ndarray    # (6, 6) in the increment parameters
 
 
-def _euler_jacobian(r: np.ndarray) -> np.ndarray:
-    """d(alpha, beta, gamma)/d(w) for ``R(w) = exp([w]x) R`` at w = 0, shape (3, 3)."""
-    e0 = matrix_to_euler_xyz(r)
-    h = 1e-7
-    g = np.empty((3, 3))
-    for k in range(3):
-        dw = np.zeros(3)
-        dw[k] = h
-        ep = matrix_to_euler_xyz(rotvec_to_matrix(dw) @ r)
-        em = matrix_to_euler_xyz(rotvec_to_matrix(-dw) @ r)
-        d = (ep - em + np.pi) % (2 * np.pi) - np.pi
-        g[:, k] = d / (2 * h)
-    del e0
-    return g
+def _residuals(camera: Camera, cmm: np.ndarray, uv: np.ndarray, r: np.ndarray,
+               t: np.ndarray) -> np.ndarray:
+    return uv - _project(camera, cmm @ r.T, np.zeros(3), t, jac=False)[0]
 
 
-def register(cmm_mm: Any, center_px: Any, camera: Camera, *, outlier_sigma: float = 5.0,
-             min_outlier_px: float = 0.2, max_outliers: int | None = None) -> Registration:
-    """Fit ``cmm2camera`` to CMM points and their centre images.
+def _chi2(res: np.ndarray, cov: np.ndarray, s2: float) -> np.ndarray:
+    """Per row ``r^T (C + s2 I)^-1 r``."""
+    v = cov + (max(s2, 0.0) + _VAR_FLOOR_PX2) * np.eye(2)
+    return np.einsum("ni,nij,nj->n", res, np.linalg.inv(v), res)
+
+
+def _solve_s2(res: np.ndarray, cov: np.ndarray, target: float, robust: bool) -> float:
+    """The extra variance ``s^2`` that brings the (median or summed) chi-square to ``target``."""
+    def stat(s2: float) -> float:
+        c = _chi2(res, cov, s2)
+        return float(np.median(c) if robust else np.sum(c)) - target
+
+    if stat(0.0) <= 0.0:
+        return 0.0
+    hi = max(float(np.max(np.sum(res * res, axis=1))), 1e-12)
+    while stat(hi) > 0.0:
+        hi *= 4.0
+    return float(brentq(stat, 0.0, hi, xtol=1e-15, rtol=1e-10))
+
+
+def _fit(camera: Camera, cmm: np.ndarray, uv: np.ndarray, cov: np.ndarray, sel: np.ndarray,
+         *, robust: bool = False, start: tuple[np.ndarray, np.ndarray] | None = None) -> _Fit:
+    """Weighted fit over the rows ``sel``; ``s^2`` re-estimated until it settles."""
+    c, u, cv = cmm[sel], uv[sel], cov[sel]
+    n = len(c)
+    if start is None:
+        xy = camera.undistort_points(u)
+        if not np.all(np.isfinite(xy)):
+            raise CalibrationError(
+                "a centre image lies outside the distortion model's valid region")
+        r, t = _pnp_start(c, xy)
+    else:
+        r, t = start
+    weighted = bool(np.any(cv))
+    dof = max(2 * n - 6, 1)
+    s2 = 0.0 if weighted else 1.0
+    for _ in range(12):
+        r, t, j = _lm(camera, c, u, r, t, _whitening(cv, s2))
+        res = _residuals(camera, c, u, r, t)
+        if robust:
+            # median of the leverage-corrected chi-squares at the chi2(2) median
+            new = _solve_s2(res * np.sqrt(2 * n / dof), cv, _RAYLEIGH_MEDIAN2, True)
+        else:
+            new = _solve_s2(res, cv, float(dof), False)
+        done = abs(new - s2) <= 1e-6 * max(new, s2) + 1e-18 or not weighted
+        s2 = new
+        if done:
+            break
+    white = _whitening(cv, s2)
+    jw = np.einsum("nij,njk->nik", white, j.reshape(n, 2, 6)).reshape(2 * n, 6)
+    try:
+        sigma = np.linalg.inv(jw.T @ jw)
+    except np.linalg.LinAlgError:
+        raise CalibrationError("the observations do not determine the pose "
+                               "(degenerate point layout)") from None
+    return _Fit(r, t, j, _residuals(camera, cmm, uv, r, t), s2, sigma)
+
+
+def _normalized(fit: _Fit, cov: np.ndarray, sel: np.ndarray, camera: Camera,
+                cmm: np.ndarray) -> np.ndarray:
+    """``sqrt(r^T W r)`` per row: standardized (fitted rows) or predicted (the others)."""
+    j_all = _project(camera, cmm @ fit.r.T, np.zeros(3), fit.t)[1]
+    assert j_all is not None
+    j3 = j_all.reshape(-1, 2, 6)
+    lev = np.einsum("nik,kl,njl->nij", j3, fit.sigma_cov, j3)
+    v = cov + (fit.s2 + _VAR_FLOOR_PX2) * np.eye(2)
+    v = np.where(sel[:, None, None], v - lev, v + lev)
+    # a fitted row with leverage near 1 has no residual freedom; keep it finite
+    w, q = np.linalg.eigh(v)
+    w = np.maximum(w, 1e-6 * np.maximum(w.max(axis=1, keepdims=True), 1e-300))
+    proj = np.einsum("nji,nj->ni", q, fit.res)
+    return np.sqrt(np.sum(proj * proj / w, axis=1))
+
+
+def register(cmm_mm: Any, center_px: Any, camera: Camera, *,
+             center_cov_px2: Any = None, outlier_sigma: float = 5.0,
+             min_outlier_px: float = 0.2, max_outliers: int | None = None,
+             min_inliers: int = MIN_INLIERS) -> Registration:
+    """Fit ``cmm2camera`` to CMM points and their centre images (see the module docstring).
 
     Parameters
     ----------
@@ -170,12 +280,19 @@ def register(cmm_mm: Any, center_px: Any, camera: Camera, *, outlier_sigma: floa
     center_px : array_like, shape (N, 2), px
         Images of the sphere centres in captured pixels.
     camera : Camera
+    center_cov_px2 : array_like, shape (N, 2, 2), px^2, optional
+        Covariance of each centre image (None, or a row of NaN: none known; such
+        rows get the median covariance of the others).  Without any, the fit is
+        unweighted.
     outlier_sigma : float
-        Outlier threshold in robust standard deviations of the 2D residual.
+        Outlier threshold on the normalized residual (robust scale).
     min_outlier_px : float
         Never call a residual below this an outlier, px.
     max_outliers : int, optional
-        At most this many outliers (default ``max(1, N // 10)``, keeping >= 6 inliers).
+        At most this many outliers (default: as many as the test finds while at
+        least ``min_inliers`` rows and a majority remain).
+    min_inliers : int
+        The outlier test never leaves fewer rows (at least 4).
 
     Returns
     -------
@@ -185,6 +302,8 @@ def register(cmm_mm: Any, center_px: Any, camera: Camera, *, outlier_sigma: floa
     ------
     CalibrationError
         With fewer than 6 observations, or when no pose is found.
+    ValueError
+        For arrays of the wrong shape or non-finite centre images.
     """
     cmm = as_points(cmm_mm, "cmm_mm")
     uv = np.asarray(center_px, dtype=np.float64)
@@ -193,47 +312,81 @@ def register(cmm_mm: Any, center_px: Any, camera: Camera, *, outlier_sigma: floa
     if not np.all(np.isfinite(uv)):
         raise ValueError("center_px holds non-finite values")
     n = len(cmm)
+    cov = _covariances(center_cov_px2, n)
     if n < MIN_OBSERVATIONS:
         raise CalibrationError(
             f"{n} usable observations; a registration needs at least {MIN_OBSERVATIONS}")
-    if max_outliers is None:
-        max_outliers = max(1, n // 10)
-    max_outliers = min(max_outliers, n - MIN_OBSERVATIONS)
+    min_inliers = max(int(min_inliers), 4)
+    limit = n - max(min_inliers, n // 2 + 1)
+    if max_outliers is not None:
+        limit = min(limit, int(max_outliers))
     inl = np.ones(n, dtype=bool)
-    r, t, _ = _fit(camera, cmm, uv)
+    fit = _fit(camera, cmm, uv, cov, inl)
     outliers: list[int] = []
-    while len(outliers) < max_outliers:
-        res = _project(camera, cmm @ r.T, np.zeros(3), t, jac=False)[0] - uv
-        d = np.hypot(res[:, 0], res[:, 1])
-        d[~inl] = -1.0
-        k = int(np.argmax(d))
-        trial = inl.copy()
-        trial[k] = False
-        r2, t2, _ = _fit(camera, cmm[trial], uv[trial])
-        res2 = _project(camera, cmm @ r2.T, np.zeros(3), t2, jac=False)[0] - uv
-        d2 = np.hypot(res2[:, 0], res2[:, 1])
-        sigma = float(np.median(d2[trial])) / np.sqrt(2 * np.log(2))  # Rayleigh median
-        if d2[k] > max(outlier_sigma * sigma, min_outlier_px):
-            inl = trial
+    while len(outliers) < limit:
+        z = _normalized(fit, cov, inl, camera, cmm)
+        idx = np.flatnonzero(inl)
+        cands = idx if len(idx) <= 12 else idx[np.argsort(-z[idx])[:3]]
+        best: tuple[float, int, _Fit] | None = None
+        for k in cands:
+            trial = inl.copy()
+            trial[k] = False
+            try:
+                tf = _fit(camera, cmm, uv, cov, trial, robust=True)
+            except CalibrationError:
+                continue
+            zk = float(_normalized(tf, cov, trial, camera, cmm)[k])
+            if best is None or zk > best[0]:
+                best = (zk, int(k), tf)
+        if best is None:
+            break
+        zk, k, tf = best
+        if zk > outlier_sigma and float(np.hypot(*tf.res[k])) > min_outlier_px:
+            inl[k] = False
             outliers.append(k)
-            r, t = r2, t2
+            fit = _fit(camera, cmm, uv, cov, inl, start=(tf.r, tf.t))
         else:
             break
-    r, t, j = _lm(camera, cmm[inl], uv[inl], r, t)
-    res_all = uv - _project(camera, cmm @ r.T, np.zeros(3), t, jac=False)[0]
-    e = res_all[inl].ravel()
-    dof = max(2 * int(inl.sum()) - 6, 1)
-    sigma2 = float(e @ e) / dof
-    try:
-        cov_wt = sigma2 * np.linalg.inv(j.T @ j)
-    except np.linalg.LinAlgError:
-        raise CalibrationError("the observations do not determine the pose "
-                               "(degenerate point layout)") from None
+    z = _normalized(fit, cov, inl, camera, cmm)
     g = np.eye(6)
-    g[:3, :3] = _euler_jacobian(r)
-    cov = g @ cov_wt @ g.T
-    return Registration(RigidTransform(r, t), cov, res_all, inl, float(np.sqrt(sigma2)),
-                        camera.pixel_size_mm, tuple(outliers))
+    g[:3, :3] = _euler_jacobian(fit.r)
+    e = fit.res[inl].ravel()
+    sigma_px = float(np.sqrt(float(e @ e) / max(2 * int(inl.sum()) - 6, 1)))
+    return Registration(RigidTransform(fit.r, fit.t), g @ fit.sigma_cov @ g.T, fit.res, inl,
+                        sigma_px, camera.pixel_size_mm, tuple(outliers),
+                        float(np.sqrt(fit.s2)), z, bool(np.any(cov)))
+
+
+def _covariances(value: Any, n: int) -> np.ndarray:
+    """Centre covariances as (N, 2, 2); zeros without any, the median for missing rows."""
+    if value is None:
+        return np.zeros((n, 2, 2))
+    cov = np.asarray(value, dtype=np.float64)
+    if cov.shape != (n, 2, 2):
+        raise ValueError(f"center_cov_px2 must have shape ({n}, 2, 2), got {cov.shape}")
+    cov = 0.5 * (cov + np.swapaxes(cov, 1, 2))
+    ok = np.all(np.isfinite(cov), axis=(1, 2))
+    ok[ok] &= np.all(np.linalg.eigvalsh(cov[ok]) >= 0.0, axis=1)
+    if not ok.any():
+        return np.zeros((n, 2, 2))
+    if not ok.all():
+        cov = cov.copy()
+        cov[~ok] = np.median(cov[ok], axis=0)
+    return cov
+
+
+def _euler_jacobian(r: np.ndarray) -> np.ndarray:
+    """d(alpha, beta, gamma)/d(w) for ``R(w) = exp([w]x) R`` at w = 0, shape (3, 3)."""
+    h = 1e-7
+    g = np.empty((3, 3))
+    for k in range(3):
+        dw = np.zeros(3)
+        dw[k] = h
+        ep = matrix_to_euler_xyz(rotvec_to_matrix(dw) @ r)
+        em = matrix_to_euler_xyz(rotvec_to_matrix(-dw) @ r)
+        d = (ep - em + np.pi) % (2 * np.pi) - np.pi
+        g[:, k] = d / (2 * h)
+    return g
 
 
 def kabsch(cmm_mm: Any, cam_mm: Any, weights: Any = None) -> RigidTransform:

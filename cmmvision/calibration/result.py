@@ -4,16 +4,23 @@
 returns and :func:`load_calibration` reads back (the tracking side uses its
 ``cmm2camera`` and ``camera``).  :func:`write_calibration` writes exactly the
 keys of docs/formats/calibration.md, plus optional keys: per observation ``line``,
-``cmm_mm``, ``outlier`` and ``center_cam_mm`` (methods with a 3D centre);
-at the top level ``covariance`` (of ``(alpha, beta, gamma, tx, ty, tz)``,
-rad and mm), ``std`` (their standard deviations) and ``outliers``.
+``cmm_mm``, ``outlier``, ``center_cam_mm`` (methods with a 3D centre) and
+``center_cov_px2`` (the 2x2 covariance of ``center_px`` from the centre fit, px^2,
+which weighted the observation in the registration); at the top level
+``covariance`` (of ``(alpha, beta, gamma, tx, ty, tz)``, rad and mm; also per
+group), ``std`` (their standard deviations), ``outliers``, ``registration`` (how
+the fit weighted and tested the rows) and ``warnings``.
+
+A calibration that could not be made (fewer than 6 usable rows, or no pose) is a
+:class:`FailedCalibration`: falsy, with the reason and every row, written with
+``"status": "failed"`` and no pose; :func:`load_calibration` refuses it.
 """
 
 from __future__ import annotations
 
 import json
 import os
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any
 
@@ -21,7 +28,7 @@ import numpy as np
 
 from cmmvision.camera import Camera
 from cmmvision.exceptions import InputError
-from cmmvision.fileio import read_json_object
+from cmmvision.fileio import atomic_write, make_parent, read_json_object
 from cmmvision.frames import RigidTransform
 
 FORMAT = "cmmvision.calibration/1"
@@ -57,6 +64,8 @@ class ObservationResult:
     edge_model : dict
         The edge estimator used and how well the image fitted it (see
         :attr:`cmmvision.calibration.edges.EdgeResult.model_report`).
+    center_cov_px2 : ndarray, shape (2, 2), or None
+        Covariance of ``center_px`` from the centre fit, px^2.
     """
 
     image: str
@@ -72,6 +81,7 @@ class ObservationResult:
     center_cam_mm: np.ndarray | None = None
     found_by: str = ""
     edge_model: dict[str, Any] = field(default_factory=dict)
+    center_cov_px2: np.ndarray | None = None
 
     @property
     def usable(self) -> bool:
@@ -100,6 +110,8 @@ class ObservationResult:
             out["found_by"] = self.found_by
         if self.edge_model:
             out["edge_model"] = dict(self.edge_model)
+        if self.center_cov_px2 is not None:
+            out["center_cov_px2"] = np.asarray(self.center_cov_px2, dtype=float).tolist()
         return out
 
 
@@ -112,12 +124,16 @@ class GroupResult:
     reprojection_mean_um: float | None
     reprojection_rms_px: float
     observations: int = 0
+    covariance: np.ndarray | None = None
 
     def to_json(self) -> dict[str, Any]:
-        return {"group": int(self.group), "cmm_to_camera": self.cmm2camera.to_json(),
-                "reprojection_mean_um": self.reprojection_mean_um,
-                "reprojection_rms_px": self.reprojection_rms_px,
-                "observations": int(self.observations)}
+        out = {"group": int(self.group), "cmm_to_camera": self.cmm2camera.to_json(),
+               "reprojection_mean_um": self.reprojection_mean_um,
+               "reprojection_rms_px": self.reprojection_rms_px,
+               "observations": int(self.observations)}
+        if self.covariance is not None:
+            out["covariance"] = np.asarray(self.covariance, dtype=float).tolist()
+        return out
 
 
 @dataclass(frozen=True)
@@ -144,6 +160,13 @@ class Calibration:
         Where the camera file is (absolute).
     session : Path or None
         The session folder (absolute).
+    registration : dict
+        How the fit weighted and tested the rows (``calibration.json``
+        ``registration``): ``weighting``, ``extra_sigma_px``, ``outlier_sigma``,
+        ``good_rows``.
+    warnings : list of str
+        About the input and the fit (a cut-off last line, duplicate rows, outliers,
+        fewer than 6 good rows carrying the fit ...).
     """
 
     cmm2camera: RigidTransform
@@ -158,6 +181,13 @@ class Calibration:
     covariance: np.ndarray | None = None
     camera_path: Path | None = None
     session: Path | None = None
+    registration: dict[str, Any] = field(default_factory=dict)
+    warnings: list[str] = field(default_factory=list)
+
+    status = "ok"
+
+    def __bool__(self) -> bool:
+        return True
 
     @property
     def camera2cmm(self) -> RigidTransform:
@@ -173,15 +203,10 @@ class Calibration:
 
     def to_json(self, folder: str | Path | None = None) -> dict[str, Any]:
         """The calibration.json object; paths relative to ``folder`` (the output's folder)."""
-        def rel(p: Path | None) -> str | None:
-            if p is None:
-                return None
-            if folder is None:
-                return str(p)
-            return Path(os.path.relpath(Path(p).resolve(), Path(folder).resolve())).as_posix()
-
+        rel = _relative_to(folder)
         out: dict[str, Any] = {
             "format": FORMAT,
+            "status": "ok",
             "method": self.method,
             "session": rel(self.session),
             "camera": rel(self.camera_path),
@@ -199,24 +224,84 @@ class Calibration:
                 ("alpha_rad", "beta_rad", "gamma_rad", "tx_mm", "ty_mm", "tz_mm"),
                 np.sqrt(np.diag(self.covariance)))}
         out["outliers"] = self.outliers
+        if self.registration:
+            out["registration"] = self.registration
+        if self.warnings:
+            out["warnings"] = list(self.warnings)
         out["observations"] = [o.to_json() for o in self.observations]
         return out
 
 
-def write_calibration(calibration: Calibration, path: str | Path) -> Path:
-    """Write ``calibration.json``; camera and session paths relative to its folder.
+def _relative_to(folder: str | Path | None) -> Any:
+    def rel(p: Path | None) -> str | None:
+        if p is None:
+            return None
+        if folder is None:
+            return str(p)
+        return Path(os.path.relpath(Path(p).resolve(), Path(folder).resolve())).as_posix()
+
+    return rel
+
+
+@dataclass(frozen=True)
+class FailedCalibration:
+    """A calibration that could not be made; falsy, with the reason and every row.
+
+    Parameters
+    ----------
+    reason : str
+        Why (``"only 4 usable observations; a calibration needs at least 6"``).
+    camera, method, observations, camera_path, session, warnings
+        As in :class:`Calibration`; every unusable observation has its ``error``.
+    """
+
+    reason: str
+    camera: Camera
+    method: str
+    observations: list[ObservationResult] = field(default_factory=list)
+    camera_path: Path | None = None
+    session: Path | None = None
+    warnings: list[str] = field(default_factory=list)
+
+    status = "failed"
+
+    def __bool__(self) -> bool:
+        return False
+
+    @property
+    def usable(self) -> list[ObservationResult]:
+        return [o for o in self.observations if o.usable]
+
+    def to_json(self, folder: str | Path | None = None) -> dict[str, Any]:
+        """The calibration.json object of a failed calibration (no pose, docs/formats/calibration.md)."""
+        rel = _relative_to(folder)
+        out: dict[str, Any] = {"format": FORMAT, "status": "failed", "error": self.reason,
+                               "method": self.method, "session": rel(self.session),
+                               "camera": rel(self.camera_path)}
+        if self.warnings:
+            out["warnings"] = list(self.warnings)
+        out["observations"] = [o.to_json() for o in self.observations]
+        return out
+
+
+def write_calibration(calibration: Calibration | FailedCalibration, path: str | Path) -> Path:
+    """Write ``calibration.json`` (atomically); camera and session paths relative to its folder.
 
     If the calibration has no camera file (built in memory), ``camera.yaml`` is
     written beside the output and referenced.
+
+    Raises
+    ------
+    InputError
+        When the file cannot be written.
     """
-    p = Path(path)
-    p.parent.mkdir(parents=True, exist_ok=True)
+    p = make_parent(path)
     cal = calibration
     if cal.camera_path is None:
         cam_path = p.parent / "camera.yaml"
         cal.camera.save(cam_path)
-        cal = Calibration(**{**cal.__dict__, "camera_path": cam_path})
-    p.write_text(json.dumps(cal.to_json(p.parent), indent=1) + "\n")
+        cal = replace(cal, camera_path=cam_path)
+    atomic_write(p, json.dumps(cal.to_json(p.parent), indent=1) + "\n")
     return p
 
 
@@ -244,6 +329,20 @@ def _vec(v: Any, n: int, file: Path, where: str) -> np.ndarray:
     return arr
 
 
+def _matrix(v: Any, n: int, file: Path, where: str) -> np.ndarray | None:
+    """An optional n x n covariance (symmetric, finite); None when absent."""
+    if v is None:
+        return None
+    try:
+        arr = np.asarray(v, dtype=np.float64).reshape(n, n)
+    except (TypeError, ValueError):
+        raise InputError(f"not a {n}x{n} matrix", file=file, where=where) from None
+    if not np.all(np.isfinite(arr)) or not np.allclose(arr, arr.T, rtol=1e-6, atol=0.0):
+        raise InputError(f"not a symmetric {n}x{n} matrix of finite numbers", file=file,
+                         where=where, expected="a covariance")
+    return arr
+
+
 def load_calibration(path: str | Path) -> Calibration:
     """Read ``calibration.json``; the camera is loaded from its path relative to the file.
 
@@ -262,6 +361,11 @@ def load_calibration(path: str | Path) -> Calibration:
     """
     p = Path(path)
     data = read_json_object(p, expected="a calibration.json file", format_id=FORMAT)
+    status = data.get("status", "ok")
+    if status != "ok":
+        raise InputError(f"status is {status!r}: {data.get('error', 'no reason given')}",
+                         file=p, where="status",
+                         expected="a successful calibration (\"status\": \"ok\")")
     cam_rel = data.get("camera")
     if not isinstance(cam_rel, str) or not cam_rel:
         raise InputError("missing key", file=p, where="camera",
@@ -287,7 +391,8 @@ def load_calibration(path: str | Path) -> Calibration:
                                            where=f"{w}cmm_to_camera"),
             _num(g, "reprojection_mean_um", p, w, optional=True),
             _num(g, "reprojection_rms_px", p, w, optional=True) or float("nan"),
-            int(g.get("observations", 0) or 0)))
+            int(g.get("observations", 0) or 0),
+            _matrix(g.get("covariance"), 6, p, f"{w}covariance")))
     obs = []
     for i, o in enumerate(data.get("observations") or []):
         w = f"observations[{i}]"
@@ -298,6 +403,7 @@ def load_calibration(path: str | Path) -> Calibration:
         r = o.get("residual_px")
         cm = o.get("cmm_mm")
         cc = o.get("center_cam_mm")
+        cv = o.get("center_cov_px2")
         obs.append(ObservationResult(
             image=o["image"], group=int(o.get("group", 0) or 0),
             center_px=None if c is None else _vec(c, 2, p, f"{w}.center_px"),
@@ -308,18 +414,17 @@ def load_calibration(path: str | Path) -> Calibration:
             line=o.get("line"), outlier=bool(o.get("outlier", False)),
             center_cam_mm=None if cc is None else _vec(cc, 3, p, f"{w}.center_cam_mm"),
             found_by=str(o.get("found_by", "") or ""),
-            edge_model=dict(o["edge_model"]) if isinstance(o.get("edge_model"), dict) else {}))
-    cov = data.get("covariance")
-    cov_arr = None
-    if cov is not None:
-        try:
-            cov_arr = np.asarray(cov, dtype=np.float64).reshape(6, 6)
-        except (TypeError, ValueError):
-            raise InputError("not a 6x6 matrix", file=p, where="covariance") from None
+            edge_model=dict(o["edge_model"]) if isinstance(o.get("edge_model"), dict) else {},
+            center_cov_px2=_matrix(cv, 2, p, f"{w}.center_cov_px2")))
+    cov_arr = _matrix(data.get("covariance"), 6, p, "covariance")
     sess = data.get("session")
+    reg = data.get("registration")
+    warn = data.get("warnings")
     return Calibration(
         cmm2camera=pose, camera=camera, method=method, reprojection_mean_um=mean_um,
         reprojection_rms_px=float("nan") if rms is None else rms, groups=groups,
         stability=data.get("stability"), stability_paper=data.get("stability_paper"),
         observations=obs, covariance=cov_arr, camera_path=cam_path.resolve(),
-        session=(p.parent / sess).resolve() if isinstance(sess, str) else None)
+        session=(p.parent / sess).resolve() if isinstance(sess, str) else None,
+        registration=reg if isinstance(reg, dict) else {},
+        warnings=[str(x) for x in warn] if isinstance(warn, list) else [])

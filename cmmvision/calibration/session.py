@@ -8,10 +8,15 @@ A session is a folder::
       spheres.csv       image,group,x_mm,y_mm,z_mm  (group optional, default 0)
       images/...
 
-:func:`load_session` reads and checks it completely (every image exists, every
-coordinate is a number, every group has at least 6 rows) and raises one
+:func:`load_session` reads and checks it completely (every coordinate is a
+number, every group has at least 6 rows) and raises one
 :class:`~cmmvision.exceptions.InputError` naming the file, the key or CSV line,
-and what was expected.  :func:`write_session` writes the three text files.
+and what was expected.  Following docs/formats/session.md, a row whose image is
+missing or not an image file is kept (the pipeline reports it as a bad row with
+its error, :attr:`SessionRow.problem`), and a last line without a line end or an
+exact duplicate row is a warning naming the lines (:attr:`Session.warnings`; a
+duplicate row is reported once more as a bad row, never used twice).
+:func:`write_session` writes the three text files.
 
 ``truth.json`` sits beside a simulated session; :func:`load_truth` reads it
 into a :class:`Truth`, :func:`write_truth` writes it.
@@ -20,6 +25,7 @@ into a :class:`Truth`, :func:`write_truth` writes it.
 from __future__ import annotations
 
 import csv
+import io
 import json
 import math
 from collections import Counter
@@ -32,7 +38,7 @@ import numpy as np
 
 from cmmvision.camera import Camera
 from cmmvision.exceptions import InputError
-from cmmvision.fileio import read_json_object, read_toml
+from cmmvision.fileio import atomic_open, atomic_write, read_json_object, read_toml
 from cmmvision.frames import RigidTransform
 
 __all__ = [
@@ -72,6 +78,9 @@ class SessionRow:
         ``(u, v, r)``: the optional seed columns ``seed_u_px, seed_v_px, seed_r_px``,
         an approximate centre and radius of the sphere's image (px) for an image
         where a person has to point at it; None when the row has none.
+    problem : str or None
+        Why the row is bad before its image is read: the image file is missing
+        or not an image file name, or the row duplicates an earlier one.
     """
 
     image: Path
@@ -80,6 +89,12 @@ class SessionRow:
     line: int
     name: str = ""
     seed_px: tuple[float, float, float] | None = None
+    problem: str | None = None
+
+    @property
+    def usable(self) -> bool:
+        """False for a row known to be bad before its image is read (see ``problem``)."""
+        return self.problem is None
 
 
 @dataclass(frozen=True)
@@ -97,6 +112,9 @@ class Session:
     rows : list of SessionRow
     points_path : Path
         The ``spheres.csv`` file.
+    warnings : tuple of str
+        About ``spheres.csv``, each starting with ``line N:`` (a last line without
+        a line end, exact duplicate rows).
     """
 
     root: Path
@@ -105,6 +123,7 @@ class Session:
     diameter_mm: float
     rows: list[SessionRow]
     points_path: Path | None = None
+    warnings: tuple[str, ...] = ()
 
     @property
     def groups(self) -> list[int]:
@@ -171,82 +190,123 @@ def load_session(path: str | Path) -> Session:
         raise InputError(f"must be positive, got {dia}", file=toml_path,
                          where="target.diameter_mm", expected="a positive diameter in mm")
     camera = Camera.load(camera_path)
-    rows = _read_points(points_path, root)
+    rows, warnings = _read_points(points_path, root)
     return Session(root=root, camera=camera, camera_path=camera_path, diameter_mm=float(dia),
-                   rows=rows, points_path=points_path)
+                   rows=rows, points_path=points_path, warnings=tuple(warnings))
 
 
-def _read_points(path: Path, root: Path) -> list[SessionRow]:
+def _read_points(path: Path, root: Path) -> tuple[list[SessionRow], list[str]]:
     if not path.is_file():
         raise InputError("file not found", file=path,
                          expected="spheres.csv with columns image,group,x_mm,y_mm,z_mm")
-    with path.open(newline="", encoding="utf-8-sig", errors="replace") as fh:
-        reader = csv.reader(fh)
+    try:
+        raw_text = path.read_bytes()
+    except OSError as exc:
+        raise InputError(f"cannot read: {exc.strerror or exc}", file=path) from None
+    text = raw_text.decode("utf-8-sig", errors="replace")
+    warnings: list[str] = []
+    lines = text.splitlines()
+    cut_line = None
+    if text and not text.endswith(("\n", "\r")):
+        cut_line = len(lines)
+    reader = csv.reader(io.StringIO(text, newline=""))
+    try:
+        rows = _parse_points(reader, path, root, cut_line, warnings)
+        if cut_line is not None:  # (after the rows' own warnings: in line order)
+            warnings.append(f"line {cut_line}: no line end at the end of the file (cut off "
+                            "while being written?); its row is used as read")
+        return rows, warnings
+    except csv.Error as exc:
+        # oversized fields (beyond csv.field_size_limit), NUL bytes, a stray quote
+        raise InputError(f"not valid CSV: {exc}", file=path, where=f"line {reader.line_num}",
+                         expected="one row per image: image,group,x_mm,y_mm,z_mm") from None
+
+
+def _parse_points(reader: Any, path: Path, root: Path, cut_line: int | None,
+                  warnings: list[str]) -> list[SessionRow]:
+    try:
+        header = next(reader)
+    except StopIteration:
+        raise InputError("empty file", file=path, where="line 1",
+                         expected="a header image,group,x_mm,y_mm,z_mm") from None
+    names = [h.strip() for h in header]
+    missing = [c for c in ("image", "x_mm", "y_mm", "z_mm") if c not in names]
+    if missing:
+        raise InputError(f"missing column{'s' if len(missing) > 1 else ''} "
+                         f"{', '.join(missing)}", file=path, where="line 1",
+                         expected="a header image,group,x_mm,y_mm,z_mm (group optional)")
+    col = {n: names.index(n) for n in ("image", "group", "x_mm", "y_mm", "z_mm", *_SEED_COLS)
+           if n in names}
+    seeds_given = [c for c in _SEED_COLS if c in col]
+    if seeds_given and len(seeds_given) != len(_SEED_COLS):
+        raise InputError(f"seed columns {', '.join(seeds_given)} without "
+                         f"{', '.join(c for c in _SEED_COLS if c not in col)}",
+                         file=path, where="line 1",
+                         expected="all three of seed_u_px,seed_v_px,seed_r_px or none")
+    rows: list[SessionRow] = []
+    seen: dict[tuple[str, ...], int] = {}
+    duplicates: set[int] = set()
+
+    def bad(message: str, lineno: int, expected: str) -> InputError:
+        if lineno == cut_line:
+            message += " (the last line has no line end: cut off while being written?)"
+        return InputError(message, file=path, where=f"line {lineno}", expected=expected)
+
+    while True:
         try:
-            header = next(reader)
+            rec = next(reader)
         except StopIteration:
-            raise InputError("empty file", file=path, where="line 1",
-                             expected="a header image,group,x_mm,y_mm,z_mm") from None
-        names = [h.strip() for h in header]
-        missing = [c for c in ("image", "x_mm", "y_mm", "z_mm") if c not in names]
-        if missing:
-            raise InputError(f"missing column{'s' if len(missing) > 1 else ''} "
-                             f"{', '.join(missing)}", file=path, where="line 1",
-                             expected="a header image,group,x_mm,y_mm,z_mm (group optional)")
-        col = {n: names.index(n) for n in ("image", "group", "x_mm", "y_mm", "z_mm", *_SEED_COLS)
-               if n in names}
-        seeds_given = [c for c in _SEED_COLS if c in col]
-        if seeds_given and len(seeds_given) != len(_SEED_COLS):
-            raise InputError(f"seed columns {', '.join(seeds_given)} without "
-                             f"{', '.join(c for c in _SEED_COLS if c not in col)}",
-                             file=path, where="line 1",
-                             expected="all three of seed_u_px,seed_v_px,seed_r_px or none")
-        rows: list[SessionRow] = []
-        for lineno, rec in enumerate(reader, start=2):
-            if not rec or all(not f.strip() for f in rec):
-                continue
-            if len(rec) < len(names):
-                raise InputError(f"has {len(rec)} fields", file=path, where=f"line {lineno}",
-                                 expected=f"{len(names)} fields ({','.join(names)})")
-            name = rec[col["image"]].strip()
-            if not name:
-                raise InputError("empty image path", file=path, where=f"line {lineno}",
-                                 expected="an image file relative to the session folder")
-            xyz = []
-            for key in ("x_mm", "y_mm", "z_mm"):
-                raw = rec[col[key]].strip()
+            break
+        lineno = reader.line_num
+        if not rec or all(not f.strip() for f in rec):
+            continue
+        if len(rec) < len(names):
+            raise bad(f"has {len(rec)} fields", lineno,
+                      f"{len(names)} fields ({','.join(names)})")
+        name = rec[col["image"]].strip()
+        if not name:
+            raise bad("empty image path", lineno,
+                      "an image file relative to the session folder")
+        xyz = []
+        for key in ("x_mm", "y_mm", "z_mm"):
+            raw = rec[col[key]].strip()
+            try:
+                value = float(raw)
+            except ValueError:
+                value = math.nan
+            if not math.isfinite(value):
+                raise bad(f"{key} is not a number: {raw!r}", lineno, "a coordinate in mm")
+            xyz.append(value)
+        group = 0
+        if "group" in col:
+            raw = rec[col["group"]].strip()
+            if raw:
                 try:
-                    value = float(raw)
+                    group = int(raw)
                 except ValueError:
-                    value = math.nan
-                if not math.isfinite(value):
-                    raise InputError(f"{key} is not a number: {raw!r}", file=path,
-                                     where=f"line {lineno}", expected="a coordinate in mm")
-                xyz.append(value)
-            group = 0
-            if "group" in col:
-                raw = rec[col["group"]].strip()
-                if raw:
-                    try:
-                        group = int(raw)
-                    except ValueError:
-                        raise InputError(f"group is not an integer: {raw!r}", file=path,
-                                         where=f"line {lineno}",
-                                         expected="an integer group number") from None
+                    raise bad(f"group is not an integer: {raw!r}", lineno,
+                              "an integer group number") from None
+        image = root / name
+        problem = None
+        fields = tuple(f.strip() for f in rec)
+        if fields in seen:
+            duplicates.add(lineno)
+            problem = f"exact duplicate of line {seen[fields]} (used once)"
+            warnings.append(f"line {lineno}: an exact duplicate of line {seen[fields]}; "
+                            "the row is used once")
+        else:
+            seen[fields] = lineno
             if not image_suffix_ok(name):
-                raise InputError(f"not an image file name: {name}", file=path,
-                                 where=f"line {lineno}",
-                                 expected="a .png, .tif, .tiff, .jpg, .jpeg, .pgm or .bmp file")
-            image = root / name
-            if not image.is_file():
-                raise InputError(f"image not found: {name}", file=path, where=f"line {lineno}",
-                                 expected="an existing image file relative to the session "
-                                          "folder")
-            rows.append(SessionRow(image=image, group=group, cmm_mm=np.array(xyz), line=lineno,
-                                   name=name, seed_px=_seed(rec, col, path, lineno)))
+                problem = ("not an image file name (expected .png, .tif, .tiff, .jpg, "
+                           ".jpeg, .pgm or .bmp)")
+            elif not image.is_file():
+                problem = "image not found"
+        rows.append(SessionRow(image=image, group=group, cmm_mm=np.array(xyz), line=lineno,
+                               name=name, seed_px=_seed(rec, col, path, lineno),
+                               problem=problem))
     if not rows:
         raise InputError("no rows", file=path, expected="one row per image")
-    counts = Counter(r.group for r in rows)
+    counts = Counter(r.group for r in rows if r.line not in duplicates)
     for g, k in sorted(counts.items()):
         if k < MIN_ROWS_PER_GROUP:
             first = next(r.line for r in rows if r.group == g)
@@ -304,12 +364,11 @@ def write_session(
         The folder.
     """
     root = Path(root)
-    root.mkdir(parents=True, exist_ok=True)
-    (root / "session.toml").write_text(
-        f'camera = "{camera_name}"\npoints = "{points_name}"\n\n'
-        f"[target]\ndiameter_mm = {float(diameter_mm)!r}   # the standard sphere\n")
+    atomic_write(root / "session.toml",
+                 f'camera = "{camera_name}"\npoints = "{points_name}"\n\n'
+                 f"[target]\ndiameter_mm = {float(diameter_mm)!r}   # the standard sphere\n")
     camera.save(root / camera_name)
-    with (root / points_name).open("w", newline="") as fh:
+    with atomic_open(root / points_name, "w", newline="") as fh:
         w = csv.writer(fh, lineterminator="\n")
         w.writerow(["image", "group", "x_mm", "y_mm", "z_mm"])
         for image, group, xyz in rows:
@@ -402,7 +461,7 @@ def write_truth(path: str | Path, truth: Truth) -> Path:
             lines.append(f"{json.dumps(key)}: [\n{body}\n ]")
         else:
             lines.append(f"{json.dumps(key)}: {json.dumps(value)}")
-    p.write_text("{\n " + ",\n ".join(lines) + "\n}\n")
+    atomic_write(p, "{\n " + ",\n ".join(lines) + "\n}\n")
     return p
 
 

@@ -12,7 +12,6 @@ from cmmvision.calibration.centers import DEFAULT_METHOD, METHODS
 from cmmvision.cli import exit_codes, pass_console
 from cmmvision.cli.console import Console
 from cmmvision.cli.options import deprecated_option, merge_alias
-from cmmvision.exceptions import InputError
 
 
 def _progress(console: Console, desc: str) -> Any:
@@ -29,8 +28,9 @@ def _fmt_px(v: Any) -> str:
 CALIBRATE_EPILOG = """\b
 --json prints calibration.json's content (the same object --out writes).
 
-""" + exit_codes("calibrated; calibration.json written",
-                 "a calibration error: the images could not be fitted (the message says why)")
+""" + exit_codes("calibrated; calibration.json written (\"status\": \"ok\")",
+                 "calibration failed: fewer than 6 usable images or no pose; calibration.json "
+                 "is written all the same (\"status\": \"failed\", every row with its error)")
 
 
 @click.command(epilog=CALIBRATE_EPILOG)
@@ -50,10 +50,13 @@ def calibrate(console: Console, session: Path, out: Path | None, method: str,
     spheres.csv, images/).
 
     Prints a table per image and the calibrated pose (--json: the calibration
-    as JSON). Fewer than 6 usable images is bad input (exit 2).
+    as JSON).  Bad rows (a missing or unreadable image, no sphere found) are
+    listed, every one, and the rest calibrated; with fewer than 6 usable rows
+    calibration.json (and the --rerun recording) is still written, with
+    "status": "failed" (exit 1).
     """
     from cmmvision.calibration.pipeline import calibrate_session, record_calibration
-    from cmmvision.calibration.result import write_calibration
+    from cmmvision.calibration.result import FailedCalibration, write_calibration
     from cmmvision.calibration.session import load_session
 
     sess = load_session(session)
@@ -61,13 +64,11 @@ def calibrate(console: Console, session: Path, out: Path | None, method: str,
                                   progress=_progress(console, "images"))
     out_path = out if out is not None else sess.root / "calibration.json"
     write_calibration(cal, out_path)
-    for o in cal.observations:
+    for o in cal.observations:  # every bad row, none left out
         if o.error:
             console.warn(f"{sess.points_path}: line {o.line}: {o.image}: {o.error}")
-        elif o.outlier and o.residual_px is not None:
-            console.warn(f"{sess.points_path}: line {o.line}: {o.image}: outlier "
-                         f"(residual {o.residual_px[0]:+.3f}, {o.residual_px[1]:+.3f} px), "
-                         "left out of the fit")
+    for w in cal.warnings:
+        console.warn(w)
     if rerun_path is not None:
         from cmmvision.viz.rerun_log import Recorder
 
@@ -76,6 +77,9 @@ def calibrate(console: Console, session: Path, out: Path | None, method: str,
         console.info(f"recording: {rerun_path}")
     if console.as_json:
         console.out(json.dumps(cal.to_json(out_path.parent)))
+        if isinstance(cal, FailedCalibration):
+            console.error(f"calibration failed: {cal.reason}")
+            return 1
         return 0
     rows = []
     for o in cal.observations:
@@ -83,6 +87,13 @@ def calibrate(console: Console, session: Path, out: Path | None, method: str,
         rows.append([o.image, o.group, _fmt_px(o.center_px), res,
                      o.error or ("outlier" if o.outlier else "")])
     console.table(["image", "group", "center_px", "residual_px", "note"], rows)
+    if isinstance(cal, FailedCalibration):
+        console.out("")
+        console.out(f"method {cal.method}: {len(cal.usable)}/{len(cal.observations)} images "
+                    "usable; no calibration")
+        console.out(f"wrote {out_path} (status failed)")
+        console.error(f"calibration failed: {cal.reason}")
+        return 1
     e = cal.cmm2camera.euler_xyz_rad
     t = cal.cmm2camera.translation
     usable = len(cal.usable)
@@ -149,11 +160,9 @@ def check(console: Console, session: Path, calibration_path: Path,
     report = run_check(sess, cal, limits, method=method,
                        progress=_progress(console, "images"))
     if out is not None:
-        try:
-            out.parent.mkdir(parents=True, exist_ok=True)
-            out.write_text(json.dumps(report.to_json(), indent=1) + "\n")
-        except OSError as exc:
-            raise InputError(f"cannot write: {exc.strerror}", file=out, where="--out") from None
+        from cmmvision.fileio import atomic_write
+
+        atomic_write(out, json.dumps(report.to_json(), indent=1) + "\n", where="--out")
     if console.as_json:
         console.json(report.to_json())
     else:

@@ -10,6 +10,7 @@ import click
 from cmmvision.cli import exit_codes, pass_console
 from cmmvision.cli.console import Console
 from cmmvision.exceptions import InputError
+from cmmvision.fileio import atomic_write
 
 
 def _start(value: str) -> tuple[float, float, float]:
@@ -69,11 +70,8 @@ def check_path(console: Console, scene: Path, program: Path, start: str, out: Pa
     else:
         _print_table(console, rows[:-1])
     if out is not None:
-        try:
-            out.parent.mkdir(parents=True, exist_ok=True)
-            out.write_text("".join(json.dumps(r, separators=(", ", ": ")) + "\n" for r in rows))
-        except OSError as exc:
-            raise InputError(f"cannot write: {exc.strerror}", file=out) from None
+        atomic_write(out, "".join(json.dumps(r, separators=(", ", ": ")) + "\n" for r in rows),
+                     where="--out")
     if rerun is not None:
         from cmmvision.viz.rerun_log import Recorder
 

@@ -10,6 +10,7 @@ import click
 from cmmvision.cli import exit_codes, pass_console
 from cmmvision.cli.console import Console
 from cmmvision.exceptions import InputError
+from cmmvision.fileio import atomic_write_image
 
 
 @click.group(epilog=exit_codes("written"))
@@ -124,7 +125,6 @@ def image(console: Console, camera_path: Path, center: str, diameter_mm: float, 
           bits: str, noise: bool, psf_sigma_px: float, light: str, ambient: float, clutter: int,
           occlude: float, occlude_deg: float, seed: int) -> int:
     """Render one sphere image and print its truth."""
-    import cv2
     import numpy as np
 
     from cmmvision.camera import Camera
@@ -153,8 +153,7 @@ def image(console: Console, camera_path: Path, center: str, diameter_mm: float, 
     if out_path.suffix.lower() not in (".png", ".tif", ".tiff"):
         raise InputError(f"unsupported suffix {out_path.suffix!r}", where="--out",
                          expected=".png, .tif or .tiff")
-    if not cv2.imwrite(str(out_path), img):
-        raise InputError("could not write", file=out_path, where="--out")
+    atomic_write_image(out_path, img, where="--out")
     truth = {"image": str(out_path), "center_cam_mm": list(c),
              "center_px": true_center_px(cam, c).tolist(), "ellipse": ell.to_json()}
     if console.as_json:
@@ -199,7 +198,6 @@ def distortion_map_cmd(console: Console, radius_mm: float, distance_mm: float,
                        pixel_size_mm: float | None) -> int:
     """Exact sensor distance between a sphere's ellipse centre and its centre's image over the
     field (the paper's figure 7); prints mean and max in micrometres."""
-    import cv2
     import numpy as np
 
     from cmmvision.sim.distortion import (
@@ -245,8 +243,7 @@ def distortion_map_cmd(console: Console, radius_mm: float, distance_mm: float,
         m = distortion_map(radius_mm, distance_mm, focal_mm, fov_deg, step)
     written = []
     if out_path is not None:
-        if not cv2.imwrite(str(out_path), draw_map_png(m)):
-            raise InputError("could not write", file=out_path, where="--out")
+        atomic_write_image(out_path, draw_map_png(m), where="--out")
         written += [out_path, write_map_csv(out_path.with_suffix(".csv"), m)]
     if csv_path is not None:
         written.append(write_map_csv(csv_path, m))

@@ -11,6 +11,7 @@ vertices of its convex hull; ``deviation_deg`` the angle it turned.
 
 from __future__ import annotations
 
+import contextlib
 import json
 from pathlib import Path
 from typing import Any
@@ -20,7 +21,7 @@ import click
 from cmmvision.cli import exit_codes, pass_console
 from cmmvision.cli.console import Console
 from cmmvision.exceptions import InputError
-from cmmvision.fileio import read_grey
+from cmmvision.fileio import atomic_open, read_grey
 
 IMAGE_SUFFIXES = {".png", ".tif", ".tiff", ".jpg", ".jpeg", ".bmp", ".pgm"}
 
@@ -90,10 +91,11 @@ def track(console: Console, scene: Path, more_images: tuple[Path, ...],
         console.info("the scene has no marker-tracked objects")
     if ref_img is None:
         console.info("no --reference image: unknown objects are not looked for")
-    sink = None if out is None else out.open("w")
     max_dev = tracker.max_deviation_mm
     counts = {"images": 0, "detected": 0, "missing": 0, "deviating": 0, "unknown": 0}
-    try:
+    with contextlib.ExitStack() as stack:
+        # the report file appears whole when the run ends (fileio.atomic_open)
+        sink = None if out is None else stack.enter_context(atomic_open(out, where="--out"))
         for path in console.progress(files, total=len(files), desc="images"):
             img = read_grey(path)
             if img.shape != (cam.height, cam.width):
@@ -132,9 +134,6 @@ def track(console: Console, scene: Path, more_images: tuple[Path, ...],
                         + (": ok" if ok else ": NOT OK"))
         if sink is not None:
             sink.write(text + "\n")
-    finally:
-        if sink is not None:
-            sink.close()
     return 0 if ok else 1
 
 

@@ -104,6 +104,7 @@ from cmmvision.collision.engine import Engine
 from cmmvision.collision.probe import ProbeSpec
 from cmmvision.collision.world import World
 from cmmvision.exceptions import ConnectionClosed
+from cmmvision.fileio import open_live_log
 from cmmvision.ippdme.errors import ERRORS
 from cmmvision.ippdme.protocol import (
     ACK,
@@ -963,8 +964,7 @@ class Guard:
         self._log: IO[str] | None = None
         self.log_path = None if log_path is None else Path(log_path)
         if self.log_path is not None:
-            self.log_path.parent.mkdir(parents=True, exist_ok=True)
-            self._log = self.log_path.open("a", encoding="utf-8", buffering=1)
+            self._log = open_live_log(self.log_path)
         if world is not None:
             self._log_scene(world)
 

@@ -53,6 +53,7 @@ if TYPE_CHECKING:
     from cmmvision.camera import Camera
     from cmmvision.collision.scene import Scene
     from cmmvision.frames import RigidTransform
+from cmmvision.fileio import atomic_open
 
 IMAGE_SUFFIXES = {".png", ".tif", ".tiff", ".jpg", ".jpeg", ".bmp", ".pgm"}
 VIDEO_SUFFIXES = {".mp4", ".avi", ".mkv", ".mov", ".m4v", ".webm", ".mjpg", ".mjpeg"}
@@ -147,9 +148,8 @@ def write_position_log(path: str | Path, samples: Iterable[PositionSample | tupl
                        ) -> Path:
     """Write a position log (CSV, or JSON lines for a ``.jsonl`` suffix)."""
     p = Path(path)
-    p.parent.mkdir(parents=True, exist_ok=True)
     jsonl = p.suffix.lower() in (".jsonl", ".ndjson")
-    with p.open("w", encoding="utf-8", newline="") as fh:
+    with atomic_open(p, "w", newline="") as fh:
         if not jsonl:
             fh.write("t_s,x,y,z\n")
         for s in samples:

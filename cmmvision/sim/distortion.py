@@ -41,6 +41,7 @@ import numpy as np
 
 if TYPE_CHECKING:
     from cmmvision.camera import Camera
+from cmmvision.fileio import atomic_open
 
 __all__ = [
     "DistortionMap",
@@ -211,7 +212,7 @@ def write_map_csv(path: str | Path, m: DistortionMap) -> Path:
     Grid points without a value (NaN: outside a camera's image) are left out.
     """
     p = Path(path)
-    with p.open("w", newline="") as fh:
+    with atomic_open(p, "w", newline="") as fh:
         w = csv.writer(fh, lineterminator="\n")
         w.writerow(["tx_deg", "ty_deg", "error_um"])
         for j, ty in enumerate(m.ty_deg):

@@ -29,7 +29,6 @@ from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Any, TypeVar
 
-import cv2
 import numpy as np
 
 from cmmvision.calibration.session import (
@@ -41,7 +40,7 @@ from cmmvision.calibration.session import (
 )
 from cmmvision.camera import Camera
 from cmmvision.exceptions import CmmvisionError, InputError
-from cmmvision.fileio import read_toml
+from cmmvision.fileio import atomic_write_image, read_toml
 from cmmvision.frames import RigidTransform
 from cmmvision.resources import data_path
 from cmmvision.sim.spheres import (
@@ -516,8 +515,7 @@ def simulate_session(
                 image=name, group=g, cmm_mm=cmm_true, center_cam_mm=c,
                 center_px=true_center_px(cam, c), ellipse_center_px=ell.center_px,
                 extra={"ellipse": ell.to_json(), **extra}))
-        if not cv2.imwrite(str(out / name), img):
-            raise CmmvisionError(f"could not write {out / name}")
+        atomic_write_image(out / name, img)
         rows.append((name, g, cmm_noisy))
 
     write_session(out, cam, p.diameter_mm, rows)

@@ -4,6 +4,7 @@ import json
 import shutil
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 from cmmvision.calibration.result import load_calibration
@@ -70,14 +71,6 @@ def test_cli_calibrate_rerun_recording(sessions, tmp_path, check_recording):
 
 
 def test_cli_bad_input_exit_2_with_file_and_row(sessions, tmp_path, capsys):
-    s = _copy(sessions / "b", tmp_path / "s1")
-    csv = (s / "spheres.csv").read_text().splitlines()
-    csv[3] = csv[3].replace("images/g00_p02.png", "images/missing.png")
-    (s / "spheres.csv").write_text("\n".join(csv) + "\n")
-    assert run(["calibrate", str(s)]) == 2
-    err = capsys.readouterr().err
-    assert "spheres.csv: line 4: image not found: images/missing.png" in err
-
     s = _copy(sessions / "b", tmp_path / "s2")
     csv = (s / "spheres.csv").read_text().splitlines()
     parts = csv[2].split(",")
@@ -95,12 +88,133 @@ def test_cli_bad_input_exit_2_with_file_and_row(sessions, tmp_path, capsys):
     assert run(["calibrate", str(s)]) == 2
     assert "camera.yaml: camera_matrix: missing key" in capsys.readouterr().err
 
+
+def test_cli_missing_image_is_a_bad_row_and_the_rest_calibrated(sessions, tmp_path, capsys):
+    s = _copy(sessions / "b", tmp_path / "s1")
+    csv = (s / "spheres.csv").read_text().splitlines()
+    csv[3] = csv[3].replace("images/g00_p02.png", "images/missing.png")
+    (s / "spheres.csv").write_text("\n".join(csv) + "\n")
+    assert run(["-q", "calibrate", str(s)]) == 0
+    err = capsys.readouterr().err
+    assert f"warning: {s / 'spheres.csv'}: line 4: images/missing.png: image not found\n" in err
+    data = json.loads((s / "calibration.json").read_text())
+    assert data["status"] == "ok"
+    bad = [o for o in data["observations"] if o["center_px"] is None]
+    assert bad == [{"image": "images/missing.png", "group": 0, "center_px": None,
+                    "ellipse": None, "edge_points": 0, "residual_px": None,
+                    "error": "image not found", "line": 4, "cmm_mm": bad[0]["cmm_mm"]}]
+    assert data["registration"]["good_rows"] == 6
+
+
+def test_cli_too_few_usable_rows_writes_failed_file_and_recording(sessions, tmp_path, capsys):
+    from cmmvision.viz.rerun_log import read_recording
+
     s = _copy(sessions / "b", tmp_path / "s4")
-    for p in sorted((s / "images").glob("*.png"))[:2]:
+    images = sorted((s / "images").glob("*.png"))
+    for p in images[:6]:  # six of seven unreadable: more than five failures, all listed
         p.write_bytes(b"not an image")
+    out, rrd = tmp_path / "o" / "cal.json", tmp_path / "o" / "cal.rrd"
+    assert run(["-q", "calibrate", str(s), "--out", str(out), "--rerun", str(rrd)]) == 1
+    captured = capsys.readouterr()
+    for line in range(2, 8):
+        assert f"spheres.csv: line {line}: images/g00_p0{line - 2}.png: corrupt or " \
+               "unreadable image" in captured.err
+    assert captured.err.rstrip().endswith(
+        "error: calibration failed: only 1 usable observation of 7; a calibration needs at "
+        "least 6")
+    assert f"wrote {out} (status failed)" in captured.out
+    data = json.loads(out.read_text())
+    assert data["status"] == "failed" and "cmm_to_camera" not in data
+    assert data["error"] == "only 1 usable observation of 7; a calibration needs at least 6"
+    assert [o.get("error") for o in data["observations"]] == \
+        ["corrupt or unreadable image"] * 6 + [None]
+    assert data["observations"][6]["center_px"] is not None
+    rec = read_recording(rrd)
+    assert rec.has("calibration/image") and rec.has("world/spheres")
+    assert not rec.has("world/camera")
+    # a failed calibration is not usable downstream
+    from cmmvision.calibration.result import load_calibration
+    from cmmvision.exceptions import InputError
+
+    with pytest.raises(InputError, match="status: status is 'failed': only 1 usable"):
+        load_calibration(out)
+
+
+def test_cli_failed_json_output_exit_1(sessions, tmp_path, capsys):
+    s = _copy(sessions / "b", tmp_path / "s5")
+    for p in sorted((s / "images").glob("*.png"))[:2]:
+        p.unlink()
+    assert run(["-q", "calibrate", str(s), "--json"]) == 1
+    captured = capsys.readouterr()
+    data = json.loads(captured.out)
+    assert data["status"] == "failed" and data["error"].startswith("only 5 usable")
+    assert [o.get("error") for o in data["observations"][:2]] == ["image not found"] * 2
+
+
+def test_cli_cut_last_line_is_an_outlier_with_warnings(tmp_path, capsys):
+    # A spheres.csv cut inside its last number (what an interrupted copy leaves): the
+    # row's z is wrong by ~400 mm.  With 6 rows the fit cannot afford to drop it under
+    # the old rule (6 inliers needed); now it is flagged and both problems are warned.
+    s = tmp_path / "cut"
+    simulate_session("paper", s, seed=3, groups=1, positions=6)
+    text = (s / "spheres.csv").read_text()
+    (s / "spheres.csv").write_text(text[:-10])
+    assert (s / "spheres.csv").read_text().endswith(",-4")
+    out = tmp_path / "cal.json"
+    assert run(["-q", "calibrate", str(s), "--out", str(out)]) == 0
+    captured = capsys.readouterr()
+    pts = s / "spheres.csv"
+    assert f"warning: {pts}: line 7: no line end at the end of the file (cut off while " \
+           "being written?); its row is used as read" in captured.err
+    assert f"warning: {pts}: line 7: images/g00_p05.png: outlier (residual " in captured.err
+    assert "warning: the calibration: only 5 good rows carry the fit (at least 6 are " \
+           "needed for a trustworthy calibration)" in captured.err
+    assert "6/6 images used, 1 outlier(s)" in captured.out
+    data = json.loads(out.read_text())
+    assert data["outliers"] == ["images/g00_p05.png"]
+    assert data["registration"]["good_rows"] == 5
+    truth = json.loads((s / "truth.json").read_text())["cmm_to_camera"]
+    assert np.allclose(data["cmm_to_camera"]["translation_mm"], truth["translation_mm"],
+                       atol=0.05)
+    assert data["reprojection_mean_um"] < 0.5
+    assert len(data["warnings"]) == 3
+
+
+def test_cli_duplicate_rows_are_warned_and_used_once(sessions, tmp_path, capsys):
+    s = _copy(sessions / "b", tmp_path / "dup")
+    lines = (s / "spheres.csv").read_text().splitlines()
+    lines.insert(4, lines[2])  # line 5 repeats line 3
+    (s / "spheres.csv").write_text("\n".join(lines) + "\n")
+    out = tmp_path / "cal.json"
+    assert run(["-q", "calibrate", str(s), "--out", str(out)]) == 0
+    err = capsys.readouterr().err
+    assert f"warning: {s / 'spheres.csv'}: line 5: an exact duplicate of line 3; the row " \
+           "is used once" in err
+    data = json.loads(out.read_text())
+    assert data["observations"][3]["error"] == "exact duplicate of line 3 (used once)"
+    assert data["registration"]["good_rows"] == 7 and data["registration"]["rows"] == 8
+
+
+def test_cli_oversized_csv_field_is_exit_2(sessions, tmp_path, capsys):
+    s = _copy(sessions / "b", tmp_path / "big")
+    lines = (s / "spheres.csv").read_text().splitlines()
+    lines[3] = '"' + "x" * 200_000 + '",0,1,2,3'
+    (s / "spheres.csv").write_text("\n".join(lines) + "\n")
     assert run(["calibrate", str(s)]) == 2
     err = capsys.readouterr().err
-    assert "spheres.csv" in err and "only 5 usable observations" in err and "line 2" in err
+    assert err.strip().splitlines()[-1].startswith(
+        f"error: {s / 'spheres.csv'}: line 4: not valid CSV: field larger than field limit")
+    assert "Traceback" not in err
+
+
+def test_cli_unwritable_output_is_exit_2(sessions, tmp_path, capsys):
+    blocker = tmp_path / "file"
+    blocker.write_text("a file, not a folder")
+    assert run(["-q", "calibrate", str(sessions / "b"), "--out",
+                str(blocker / "sub" / "cal.json")]) == 2
+    err = capsys.readouterr().err
+    assert err.startswith(f"error: {blocker / 'sub' / 'cal.json'}: cannot write: ")
+    assert len(err.strip().splitlines()) == 1
 
 
 def test_cli_corrupt_image_is_listed_and_rest_calibrated(sessions, tmp_path, capsys):

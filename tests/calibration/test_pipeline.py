@@ -8,8 +8,8 @@ import pytest
 
 from cmmvision.calibration.pipeline import calibrate_session, measure_file
 from cmmvision.calibration.registration import pose_error
+from cmmvision.calibration.result import FailedCalibration
 from cmmvision.calibration.session import load_session, load_truth
-from cmmvision.exceptions import InputError
 from cmmvision.sim.sessions import load_preset, simulate_session
 from cmmvision.sim.spheres import SphereSpec, render_frame
 
@@ -69,13 +69,18 @@ def test_pipeline_unusable_images_are_listed_and_the_rest_calibrated(small_sessi
     assert len(cal.usable) == len(rows) - 3
 
 
-def test_pipeline_fewer_than_six_usable_is_input_error(small_session, tmp_path):
+def test_pipeline_fewer_than_six_usable_is_a_failed_calibration(small_session, tmp_path):
     folder = _copy(small_session, tmp_path / "s")
     sess = load_session(folder)
     for r in sess.rows[:7]:
         r.image.write_bytes(b"garbage")
-    with pytest.raises(InputError, match=r"only 5 usable observations.*line 2"):
-        calibrate_session(sess, "paper")
+    cal, _ = calibrate_session(sess, "paper")
+    assert isinstance(cal, FailedCalibration) and not cal
+    assert cal.reason == (f"only 5 usable observations of {len(sess.rows)}; a calibration "
+                          "needs at least 6")
+    assert [o.error for o in cal.observations[:7]] == ["corrupt or unreadable image"] * 7
+    assert all(o.error is None and o.center_px is not None for o in cal.observations[7:])
+    assert cal.to_json()["status"] == "failed"
 
 
 def test_pipeline_measure_file_reports_missing_and_wrong_size(small_session, tmp_path,

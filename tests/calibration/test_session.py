@@ -97,12 +97,12 @@ def test_session_group_column_is_optional(tmp_path, paper_camera):
     assert load_session(root).groups == [0]
 
 
-def test_session_missing_image_names_row(tmp_path, paper_camera):
+def test_session_missing_image_is_a_bad_row(tmp_path, paper_camera):
     root = _hand_session(tmp_path, paper_camera)
     (root / "images" / "g0_3.png").unlink()
-    with pytest.raises(InputError, match=r"spheres\.csv: line 5: image not found: "
-                                         r"images/g0_3\.png"):
-        load_session(root)
+    rows = load_session(root).rows
+    assert [(r.line, r.problem) for r in rows if not r.usable] == [(5, "image not found")]
+    assert rows[3].name == "images/g0_3.png" and rows[3].image == root / "images/g0_3.png"
 
 
 def test_session_non_numeric_coordinate_names_row(tmp_path, paper_camera):
@@ -120,9 +120,44 @@ def test_session_row_that_is_not_an_image(tmp_path, paper_camera):
     (root / "notes.txt").write_text("x")
     text = (root / "spheres.csv").read_text().replace("images/g0_4.png", "notes.txt")
     (root / "spheres.csv").write_text(text)
-    with pytest.raises(InputError, match=r"spheres\.csv: line 6: not an image file name: "
-                                         r"notes\.txt"):
+    bad = [r for r in load_session(root).rows if not r.usable]
+    assert [(r.line, r.name) for r in bad] == [(6, "notes.txt")]
+    assert bad[0].problem == ("not an image file name (expected .png, .tif, .tiff, .jpg, "
+                              ".jpeg, .pgm or .bmp)")
+
+
+def test_session_cut_last_line_and_duplicates_are_warnings(tmp_path, paper_camera):
+    root = _hand_session(tmp_path, paper_camera)
+    lines = (root / "spheres.csv").read_text().splitlines()
+    lines.insert(3, lines[1])  # line 4 repeats line 2
+    (root / "spheres.csv").write_text("\n".join(lines)[:-5])  # cut inside the last number
+    s = load_session(root)
+    assert s.warnings == (
+        "line 4: an exact duplicate of line 2; the row is used once",
+        "line 8: no line end at the end of the file (cut off while being written?); its "
+        "row is used as read")
+    assert [r.problem for r in s.rows].count("exact duplicate of line 2 (used once)") == 1
+    assert s.rows[-1].cmm_mm[2] == 1.2  # 1.250000 cut to 1.2
+    (tmp_path / "clean").mkdir()
+    assert load_session(_hand_session(tmp_path / "clean", paper_camera)).warnings == ()
+
+
+def test_session_cut_last_line_that_does_not_parse_says_so(tmp_path, paper_camera):
+    root = _hand_session(tmp_path, paper_camera)
+    text = (root / "spheres.csv").read_text()
+    (root / "spheres.csv").write_text(text[:text.rindex(",") + 1])
+    with pytest.raises(InputError, match=r"spheres\.csv: line 7: z_mm is not a number: '' "
+                                         r"\(the last line has no line end: cut off while "
+                                         r"being written\?\) \(expected a coordinate in mm\)"):
         load_session(root)
+
+
+def test_session_nul_byte_in_image_name_is_a_bad_row(tmp_path, paper_camera):
+    root = _hand_session(tmp_path, paper_camera)
+    text = (root / "spheres.csv").read_text().replace("images/g0_2.png", "images/g0\x002.png")
+    (root / "spheres.csv").write_text(text)
+    bad = [(r.line, r.problem) for r in load_session(root).rows if not r.usable]
+    assert bad == [(4, "image not found")]
 
 
 def test_session_missing_columns(tmp_path, paper_camera):
