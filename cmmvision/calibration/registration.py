@@ -18,16 +18,21 @@ sphere centre and the images of those centres:
    explain the scatter).  Each residual is whitened by ``V_i^(-1/2)``.  Without
    any ``C_i`` this is the plain unweighted fit, ``s`` its residual standard
    deviation;
-3. an outlier test on normalized residuals: the row most inconsistent with
-   the others (for up to 12 rows every row is tried, beyond that the three
-   largest standardized residuals) is left out and the pose refitted; its
-   residual against that pose, normalized by its predicted covariance
-   ``V_k + J_k Sigma J_k^T``, is compared with ``outlier_sigma`` on a robust
-   scale (``s`` re-estimated from the median of the other rows' standardized
-   residuals, so one more bad row cannot hide it) and with ``min_outlier_px``.
-   Beyond both, the row is an outlier and the test repeats on the rest, while
-   at least ``min_inliers`` (5) rows and a majority remain.  With 6 usable rows
-   one wild row (a CMM coordinate cut short) is still found;
+3. an outlier test on normalized residuals, in two passes.  *Suspects*: the
+   row most inconsistent with the others (for up to 12 rows every row is
+   tried, beyond that the three largest standardized residuals) is left out
+   and the pose refitted (with more than 12 rows, robustly: a Cauchy loss
+   and ``s`` from the median of the rows' standardized residuals, so a second
+   bad row cannot hide the first); its residual against that pose, normalized
+   by its predicted covariance ``V_k + J_k Sigma J_k^T``, beyond ``outlier_sigma`` and
+   ``min_outlier_px`` makes it a suspect, and the search repeats on the rest
+   while at least ``min_inliers`` (5) rows and a majority remain.
+   *Confirmation*: against the fit of the remaining rows and their own scale,
+   a suspect stays an outlier only if its tail probability (F(2, 2n - 6) for
+   an estimated scale, :func:`_tail`) is below that of ``outlier_sigma``
+   sigma; otherwise it is re-admitted.  The median of a few rows is a noisy
+   scale, the confirmation keeps it from flagging good rows in small sessions;
+   a wild row (a CMM coordinate cut short) is found even among 6;
 4. the covariance of the six parameters ``(alpha, beta, gamma, tx, ty, tz)``:
    ``(J^T V^-1 J)^-1`` at the final ``s``, propagated from the increment to the
    Euler angles by their (numerical) Jacobian.
@@ -39,7 +44,7 @@ yield 3D centres; :func:`stability` the paper's sigma_RT over group fits.
 from __future__ import annotations
 
 from collections.abc import Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from typing import Any
 
 import cv2
@@ -154,8 +159,13 @@ def _whitening(cov: np.ndarray, s2: float) -> np.ndarray:
 
 
 def _lm(camera: Camera, cmm: np.ndarray, uv: np.ndarray, r0: np.ndarray, t0: np.ndarray,
-        white: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Whitened LM on captured-pixel reprojection; R, T and the raw Jacobian (2N, 6)."""
+        white: np.ndarray, robust: bool = False) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Whitened LM on captured-pixel reprojection; R, T and the raw Jacobian (2N, 6).
+
+    ``robust``: a Cauchy loss at one (whitened) sigma instead of least squares
+    (trust-region reflective; for the outlier search, where another bad row must
+    not drag the fit).
+    """
     pts = cmm @ r0.T
     n = len(cmm)
 
@@ -168,8 +178,13 @@ def _lm(camera: Camera, cmm: np.ndarray, uv: np.ndarray, r0: np.ndarray, t0: np.
         assert j is not None
         return np.einsum("nij,njk->nik", white, j.reshape(n, 2, 6)).reshape(2 * n, 6)
 
-    res = least_squares(fun, np.concatenate([np.zeros(3), t0]), jac=jac, method="lm",
-                        xtol=1e-15, ftol=1e-15, gtol=1e-15, max_nfev=200)
+    if robust:
+        res = least_squares(fun, np.concatenate([np.zeros(3), t0]), jac=jac, method="trf",
+                            loss="cauchy", f_scale=1.0, xtol=1e-10, ftol=1e-10, gtol=1e-10,
+                            max_nfev=100)
+    else:
+        res = least_squares(fun, np.concatenate([np.zeros(3), t0]), jac=jac, method="lm",
+                            xtol=1e-15, ftol=1e-15, gtol=1e-15, max_nfev=200)
     w, t = res.x[:3], res.x[3:]
     r = rotvec_to_matrix(w) @ r0
     # Jacobian about the optimum itself (increment 0 on the final rotation)
@@ -201,6 +216,10 @@ def _chi2(res: np.ndarray, cov: np.ndarray, s2: float) -> np.ndarray:
 
 def _solve_s2(res: np.ndarray, cov: np.ndarray, target: float, robust: bool) -> float:
     """The extra variance ``s^2`` that brings the (median or summed) chi-square to ``target``."""
+    if not np.any(cov):  # no centre covariances: closed form
+        r2 = np.sum(res * res, axis=1)
+        return float(np.median(r2) if robust else np.sum(r2)) / target
+
     def stat(s2: float) -> float:
         c = _chi2(res, cov, s2)
         return float(np.median(c) if robust else np.sum(c)) - target
@@ -210,7 +229,7 @@ def _solve_s2(res: np.ndarray, cov: np.ndarray, target: float, robust: bool) -> 
     hi = max(float(np.max(np.sum(res * res, axis=1))), 1e-12)
     while stat(hi) > 0.0:
         hi *= 4.0
-    return float(brentq(stat, 0.0, hi, xtol=1e-15, rtol=1e-10))
+    return float(brentq(stat, 0.0, hi, xtol=1e-18, rtol=1e-6))
 
 
 def _fit(camera: Camera, cmm: np.ndarray, uv: np.ndarray, cov: np.ndarray, sel: np.ndarray,
@@ -229,15 +248,21 @@ def _fit(camera: Camera, cmm: np.ndarray, uv: np.ndarray, cov: np.ndarray, sel: 
     weighted = bool(np.any(cv))
     dof = max(2 * n - 6, 1)
     s2 = 0.0 if weighted else 1.0
-    for _ in range(12):
+    if robust:
+        # start the scale from the least-squares fit's median residual
         r, t, j = _lm(camera, c, u, r, t, _whitening(cv, s2))
+        s2 = _solve_s2(_residuals(camera, c, u, r, t) * np.sqrt(2 * n / dof), cv,
+                       _RAYLEIGH_MEDIAN2, True)
+    for _ in range(5 if robust else 12):
+        r, t, j = _lm(camera, c, u, r, t, _whitening(cv, s2), robust)
         res = _residuals(camera, c, u, r, t)
         if robust:
             # median of the leverage-corrected chi-squares at the chi2(2) median
             new = _solve_s2(res * np.sqrt(2 * n / dof), cv, _RAYLEIGH_MEDIAN2, True)
         else:
             new = _solve_s2(res, cv, float(dof), False)
-        done = abs(new - s2) <= 1e-6 * max(new, s2) + 1e-18 or not weighted
+        done = abs(new - s2) <= (3e-2 if robust else 1e-3) * max(new, s2) + 1e-18 \
+            or (not weighted and not robust)
         s2 = new
         if done:
             break
@@ -322,17 +347,27 @@ def register(cmm_mm: Any, center_px: Any, camera: Camera, *,
         limit = min(limit, int(max_outliers))
     inl = np.ones(n, dtype=bool)
     fit = _fit(camera, cmm, uv, cov, inl)
-    outliers: list[int] = []
-    while len(outliers) < limit:
+    # 1. suspects: rows far beyond the others on a robust scale, by deletion
+    suspects: list[int] = []
+    while len(suspects) < limit:
         z = _normalized(fit, cov, inl, camera, cmm)
         idx = np.flatnonzero(inl)
+        if len(idx) > 12:
+            # screening: nothing to search when even on a robust scale every
+            # standardized residual is well inside the threshold
+            rob = _solve_s2(fit.res[idx] * np.sqrt(2 * len(idx) / (2 * len(idx) - 6)),
+                            cov[idx], _RAYLEIGH_MEDIAN2, True)
+            z_rob = _normalized(replace(fit, s2=max(rob, 0.0)), cov, inl, camera, cmm)
+            if float(np.max(z_rob[idx])) < 0.7 * outlier_sigma:
+                break
         cands = idx if len(idx) <= 12 else idx[np.argsort(-z[idx])[:3]]
         best: tuple[float, int, _Fit] | None = None
         for k in cands:
             trial = inl.copy()
             trial[k] = False
             try:
-                tf = _fit(camera, cmm, uv, cov, trial, robust=True)
+                # (a robust fit needs rows to spare: with few, it fits a subset exactly)
+                tf = _fit(camera, cmm, uv, cov, trial, robust=len(idx) > 12)
             except CalibrationError:
                 continue
             zk = float(_normalized(tf, cov, trial, camera, cmm)[k])
@@ -341,12 +376,26 @@ def register(cmm_mm: Any, center_px: Any, camera: Camera, *,
         if best is None:
             break
         zk, k, tf = best
-        if zk > outlier_sigma and float(np.hypot(*tf.res[k])) > min_outlier_px:
-            inl[k] = False
-            outliers.append(k)
-            fit = _fit(camera, cmm, uv, cov, inl, start=(tf.r, tf.t))
-        else:
+        if not (zk > outlier_sigma and float(np.hypot(*tf.res[k])) > min_outlier_px):
             break
+        inl[k] = False
+        suspects.append(k)
+        fit = _fit(camera, cmm, uv, cov, inl, start=(tf.r, tf.t))
+    # 2. confirmation against the clean rows' own scale (small-sample exact tail):
+    #    a suspect whose tail probability is not below that of outlier_sigma is re-admitted
+    alpha = float(np.exp(-0.5 * outlier_sigma ** 2))
+    while suspects:
+        z = _normalized(fit, cov, inl, camera, cmm)
+        p = _tail(z, fit, int(inl.sum()), bool(np.any(cov)))
+        weak = [k for k in suspects if p[k] >= alpha
+                or float(np.hypot(*fit.res[k])) <= min_outlier_px]
+        if not weak:
+            break
+        k = max(weak, key=lambda i: p[i])
+        suspects.remove(k)
+        inl[k] = True
+        fit = _fit(camera, cmm, uv, cov, inl, start=(fit.r, fit.t))
+    outliers = sorted(suspects, key=lambda i: -float(np.hypot(*fit.res[i])))
     z = _normalized(fit, cov, inl, camera, cmm)
     g = np.eye(6)
     g[:3, :3] = _euler_jacobian(fit.r)
@@ -355,6 +404,22 @@ def register(cmm_mm: Any, center_px: Any, camera: Camera, *,
     return Registration(RigidTransform(fit.r, fit.t), g @ fit.sigma_cov @ g.T, fit.res, inl,
                         sigma_px, camera.pixel_size_mm, tuple(outliers),
                         float(np.sqrt(fit.s2)), z, bool(np.any(cov)))
+
+
+def _tail(z: np.ndarray, fit: _Fit, n_fit: int, weighted: bool) -> np.ndarray:
+    """Tail probability of each normalized residual as a deletion residual.
+
+    With the scale estimated from the ``2 n - 6`` residual degrees of freedom
+    (``s > 0``, or no centre covariances) ``z^2 / 2`` follows F(2, dof), whose
+    tail is ``(1 + z^2 / dof)^(-dof / 2)``; with the centre covariances alone
+    (``s = 0``) ``z^2`` is chi-square(2), tail ``exp(-z^2 / 2)``.  Both equal
+    ``exp(-k^2 / 2)`` at ``z = k`` for many rows; for few, F's heavier tail asks
+    more (6 rows: ``z`` about 45 for the 5-sigma level).
+    """
+    if weighted and fit.s2 == 0.0:
+        return np.exp(-0.5 * z * z)
+    dof = max(2 * n_fit - 6, 1)
+    return np.power(1.0 + z * z / dof, -0.5 * dof)
 
 
 def _covariances(value: Any, n: int) -> np.ndarray:

@@ -76,3 +76,68 @@ def test_registration_stability_follows_formats_definition():
     assert paper["translation"] == pytest.approx(4 * v, rel=1e-6)
     with pytest.raises(ValueError, match="at least 2"):
         stability(poses[:1])
+
+
+def _hetero(camera, rng, n):
+    """Points whose centre images have very different noise (0.02-0.6 px), and the covs."""
+    cmm, uv = _data(camera, rng, n)
+    sd = np.exp(rng.uniform(np.log(0.02), np.log(0.6), n))
+    cov = (sd ** 2)[:, None, None] * np.eye(2)
+    return cmm, uv, sd, cov
+
+
+def test_registration_weighted_by_centre_covariance(paper_camera, rng):
+    cmm, uv, sd, cov = _hetero(paper_camera, rng, 16)
+    err_w, err_u, std_w = [], [], []
+    for _ in range(30):
+        noisy = uv + rng.normal(0, 1, uv.shape) * sd[:, None]
+        w = register(cmm, noisy, paper_camera, center_cov_px2=cov)
+        u = register(cmm, noisy, paper_camera)
+        # (equal weights may call the noisiest rows outliers; the weighted fit must not)
+        assert w.weighted and not u.weighted and w.outliers == ()
+        err_w.append(w.cmm2camera.translation - TRUTH.translation)
+        err_u.append(u.cmm2camera.translation - TRUTH.translation)
+        std_w.append(w.std_params[3:])
+    scatter_w, scatter_u = np.std(err_w, axis=0), np.std(err_u, axis=0)
+    # weighting by the known covariances beats equal weights clearly ...
+    assert np.all(scatter_w < 0.8 * scatter_u), (scatter_w, scatter_u)
+    # ... and its covariance predicts its own scatter
+    ratio = scatter_w / np.mean(std_w, axis=0)
+    assert np.all((ratio > 0.65) & (ratio < 1.4)), ratio
+
+
+def test_registration_extra_sigma_covers_underestimated_covariances(paper_camera, rng):
+    cmm, uv = _data(paper_camera, rng, 40)
+    cov = np.tile(np.eye(2) * 0.01 ** 2, (40, 1, 1))  # claims 0.01 px, truth is 0.1 px
+    reg = register(cmm, uv + rng.normal(0, 0.1, uv.shape), paper_camera, center_cov_px2=cov)
+    assert reg.extra_sigma_px == pytest.approx(0.1, rel=0.25)
+    exact = register(cmm, uv + rng.normal(0, 0.01, uv.shape), paper_camera,
+                     center_cov_px2=cov * 4.0)  # over-estimated: no extra term
+    assert exact.extra_sigma_px == 0.0
+
+
+def test_registration_wild_row_among_six_is_flagged(paper_camera, rng):
+    cmm, uv = _data(paper_camera, rng, 6)
+    uv = uv + rng.normal(0, 0.05, uv.shape)
+    bad = cmm.copy()
+    bad[5, 2] = 4.0 if bad[5, 2] > 100 else bad[5, 2] + 400.0  # a coordinate cut short
+    reg = register(bad, uv, paper_camera)
+    assert reg.outliers == (5,) and reg.good_rows == 5
+    assert pose_error(reg.cmm2camera, TRUTH)[1] < 0.5
+    assert reg.normalized_residuals[5] > 100 and np.all(reg.normalized_residuals[:5] < 5)
+    # without the outlier test, the pose is far off
+    assert pose_error(register(bad, uv, paper_camera, max_outliers=0).cmm2camera,
+                      TRUTH)[1] > 5.0
+
+
+def test_registration_two_outliers_and_no_false_ones(paper_camera, rng):
+    cmm, uv = _data(paper_camera, rng, 20)
+    flagged = 0
+    for _ in range(12):
+        noisy = uv + rng.normal(0, 0.1, uv.shape)
+        flagged += len(register(cmm, noisy, paper_camera).outliers)
+        assert len(register(cmm[:6], noisy[:6], paper_camera).outliers) == 0
+    assert flagged == 0
+    noisy[3] += [3.0, -2.0]
+    noisy[8] += [-2.5, -2.5]
+    assert sorted(register(cmm, noisy, paper_camera).outliers) == [3, 8]
