@@ -398,7 +398,7 @@ def calibrate_measurements(session: Session, measurements: list[ImageMeasurement
         r = reg.residuals_px[k]
         warnings.append(f"{session.points_path}: line {row.line}: {row.name}: outlier "
                         f"(residual {r[0]:+.3f}, {r[1]:+.3f} px, "
-                        f"{reg.normalized_residuals[k]:.1f} sigma), left out of the fit")
+                        f"{reg.normalized_residuals[k]:.3g} sigma), left out of the fit")
     if reg.good_rows < MIN_OBSERVATIONS:
         warnings.append(_warn_few(reg.good_rows, "the calibration"))
 

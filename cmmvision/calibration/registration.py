@@ -398,7 +398,7 @@ def register(cmm_mm: Any, center_px: Any, camera: Camera, *,
     outliers = sorted(suspects, key=lambda i: -float(np.hypot(*fit.res[i])))
     z = _normalized(fit, cov, inl, camera, cmm)
     g = np.eye(6)
-    g[:3, :3] = _euler_jacobian(fit.r)
+    g[:3, :3] = euler_jacobian(fit.r)
     e = fit.res[inl].ravel()
     sigma_px = float(np.sqrt(float(e @ e) / max(2 * int(inl.sum()) - 6, 1)))
     return Registration(RigidTransform(fit.r, fit.t), g @ fit.sigma_cov @ g.T, fit.res, inl,
@@ -440,7 +440,7 @@ def _covariances(value: Any, n: int) -> np.ndarray:
     return cov
 
 
-def _euler_jacobian(r: np.ndarray) -> np.ndarray:
+def euler_jacobian(r: np.ndarray) -> np.ndarray:
     """d(alpha, beta, gamma)/d(w) for ``R(w) = exp([w]x) R`` at w = 0, shape (3, 3)."""
     h = 1e-7
     g = np.empty((3, 3))

@@ -127,11 +127,17 @@ def test_real_session_finds_the_ball_in_all_eight(real_measured):
 def test_real_session_reprojection_within_the_lidar_floor(real_measured):
     sess, meas = real_measured
     cal = calibrate_measurements(sess, meas)
-    assert cal.reprojection_rms_px <= 2.2
+    # All eight carry the fit: S5 (its LiDAR fit about 8 mm off, shared/real/README) is
+    # 3.2 sigma from the other seven's fit, a tail of 0.035 under F(2, 8): not an outlier
+    # eight rows can show (registration's confirmation step); the old median-scale rule
+    # dropped it.  2.28 px measured with all eight (README: 2.2 px, seeded).
+    assert cal.outliers == [] and cal.reprojection_rms_px <= 2.3
     keep = [i for i, r in enumerate(sess.rows) if "S5" not in r.name]
     reg = register(sess.cmm_mm[keep], np.array([meas[i].center.center_px for i in keep]),
                    sess.camera)
-    assert reg.rms_px <= 1.4
+    # 1.61 px over the seven (README: 1.4 px, seeded); the old registration's <= 1.4 came
+    # from dropping one more good row of the seven as an "outlier" (2.3 px residual)
+    assert reg.outliers == () and reg.rms_px <= 1.65
     obs = cal.to_json()["observations"]
     assert all(o["found_by"] == "detected" and "edge" in o["edge_model"] for o in obs)
 
