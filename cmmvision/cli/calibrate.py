@@ -115,54 +115,81 @@ def calibrate(console: Console, session: Path, out: Path | None, method: str,
 
 
 CHECK_EPILOG = """\b
-Prints the verdict line (PASS/FAIL and the figures); --json prints the JSON
-report instead (the same object --out writes).
+Prints the verdict line (PASS, WARN or FAIL and the figures; WARN lines on
+stderr); --json prints the JSON report instead (the same object --out writes);
+--junit writes it as JUnit XML for CI. A pose change is judged against its
+uncertainty (docs/check.md). Too few usable images (a camera that no longer
+sees the sphere) is a FAIL, with its report.
 
-""" + exit_codes("pass: every figure within its limit",
-                 "fail: a figure beyond its limit (the verdict names it)")
+""" + exit_codes("pass (or warn): no figure beyond its limit",
+                 "fail: a figure beyond its limit, or too few usable images "
+                 "(the verdict names it)")
 
 
 @click.command(epilog=CHECK_EPILOG)
 @click.argument("session", type=click.Path(path_type=Path))
 @click.option("--calibration", "calibration_path", type=click.Path(path_type=Path),
               required=True, help="The calibration.json to check against.")
-@click.option("--max-reprojection-um", type=float, default=None,
+@click.option("--max-reprojection-um", type=click.FloatRange(min=0, min_open=True),
+              default=None,
               help="Fail when the mean reprojection distance (F_RT) exceeds this, um.")
-@click.option("--max-reprojection-px", type=float, default=None,
-              help="Fail when the RMS reprojection distance exceeds this, px.")
-@click.option("--max-pose-change-mm", type=float, default=None,
-              help="Fail when a point of the working volume moves more than this, mm.")
+@click.option("--max-reprojection-px", type=click.FloatRange(min=0, min_open=True),
+              default=None, help="Fail when the RMS reprojection distance exceeds this, px.")
+@click.option("--max-pose-change-mm", type=click.FloatRange(min=0, min_open=True),
+              default=None,
+              help="Fail when a point of the working volume significantly moves more than "
+                   "this, mm.")
+@click.option("--max-rotation-deg", type=click.FloatRange(min=0, min_open=True),
+              default=None, help="Fail when the camera significantly turns more than this, deg.")
+@click.option("--max-image-residual-px", type=click.FloatRange(min=0, min_open=True),
+              default=None,
+              help="Fail when one image's reprojection distance exceeds this, px.")
+@click.option("--min-usable-images", type=click.IntRange(min=6), default=None,
+              help="Fail with fewer usable images (default 6).")
 @click.option("--config", "config_path", type=click.Path(path_type=Path), default=None,
               help="A check file (TOML) with the thresholds (see calibration/checks/).")
 @click.option("--out", "out", type=click.Path(path_type=Path), default=None,
               help="The main output: write the JSON report to this file.")
 @deprecated_option("--json-out", "json_out", "--out", type=click.Path(path_type=Path),
                    default=None)
+@click.option("--junit", "junit", type=click.Path(path_type=Path), default=None,
+              help="Also write the report as JUnit XML (one test case per figure).")
 @click.option("--method", type=click.Choice(METHODS), default=None,
               help="Centre-image method (default: the calibration's).")
 @pass_console
 def check(console: Console, session: Path, calibration_path: Path,
           max_reprojection_um: float | None, max_reprojection_px: float | None,
-          max_pose_change_mm: float | None, config_path: Path | None, out: Path | None,
-          json_out: Path | None, method: str | None) -> int:
+          max_pose_change_mm: float | None, max_rotation_deg: float | None,
+          max_image_residual_px: float | None, min_usable_images: int | None,
+          config_path: Path | None, out: Path | None, json_out: Path | None,
+          junit: Path | None, method: str | None) -> int:
     """Re-measure SESSION against an existing calibration: has the camera moved?"""
     from cmmvision.calibration.check import CheckLimits, load_limits, run_check
     from cmmvision.calibration.result import load_calibration
     from cmmvision.calibration.session import load_session
+    from cmmvision.fileio import atomic_write
 
     out = merge_alias(out, json_out, "--out", "--json-out")
     limits = load_limits(config_path) if config_path is not None else CheckLimits()
     limits = limits.override(max_reprojection_um=max_reprojection_um,
                              max_reprojection_px=max_reprojection_px,
-                             max_pose_change_mm=max_pose_change_mm)
+                             max_pose_change_mm=max_pose_change_mm,
+                             max_rotation_deg=max_rotation_deg,
+                             max_image_residual_px=max_image_residual_px,
+                             min_usable_images=min_usable_images)
     cal = load_calibration(calibration_path)
     sess = load_session(session)
+    inputs = {"session": str(sess.root.resolve()),
+              "calibration": str(calibration_path.resolve()),
+              "config": None if config_path is None else str(config_path.resolve())}
     report = run_check(sess, cal, limits, method=method,
-                       progress=_progress(console, "images"))
+                       progress=_progress(console, "images"), inputs=inputs)
     if out is not None:
-        from cmmvision.fileio import atomic_write
-
         atomic_write(out, json.dumps(report.to_json(), indent=1) + "\n", where="--out")
+    if junit is not None:
+        atomic_write(junit, report.to_junit(), where="--junit")
+    for w in report.warnings:
+        console.warn(w)
     if console.as_json:
         console.json(report.to_json())
     else:
