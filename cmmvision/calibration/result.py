@@ -273,7 +273,7 @@ class FailedCalibration:
         return [o for o in self.observations if o.usable]
 
     def to_json(self, folder: str | Path | None = None) -> dict[str, Any]:
-        """The calibration.json object of a failed calibration (no pose, docs/formats/calibration.md)."""
+        """The calibration.json object of a failed calibration (no pose; see docs/formats)."""
         rel = _relative_to(folder)
         out: dict[str, Any] = {"format": FORMAT, "status": "failed", "error": self.reason,
                                "method": self.method, "session": rel(self.session),
