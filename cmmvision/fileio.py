@@ -12,7 +12,8 @@ same folder, then ``os.replace``), so a reader never sees half a file and a
 failed write leaves the old one; a file that cannot be written is one
 ``FILE: cannot write: REASON`` :class:`~cmmvision.exceptions.InputError`
 (exit 2).  Logs appended while a process runs are opened by
-:func:`open_live_log` (flushed per line) instead.
+:func:`open_live_log` (flushed per line) instead; Rerun recordings are streamed
+by the SDK as logged (readable after a crash, see ``viz/rerun_log.py``).
 """
 
 from __future__ import annotations
@@ -263,31 +264,3 @@ def open_live_log(path: str | Path, *, where: str | None = None) -> IO[str]:
         return p.open("a", encoding="utf-8", buffering=1)
     except OSError as exc:
         raise write_error(p, exc, where) from None
-
-
-def reserve_temp(path: str | Path, *, where: str | None = None) -> Path:
-    """Create (empty) the temporary file that :func:`commit_temp` will rename to ``path``.
-
-    For writers that take a file name rather than a handle (the Rerun SDK's
-    ``save``); a folder that cannot be written fails here, as one :class:`InputError`.
-    """
-    p = make_parent(path, where=where)
-    if p.is_dir():
-        raise InputError("cannot write: is a folder", file=p, where=where,
-                         expected="a file name")
-    tmp = _temp_path(p)
-    try:
-        tmp.open("wb").close()
-    except OSError as exc:
-        raise write_error(p, exc, where) from None
-    return tmp
-
-
-def commit_temp(tmp: str | Path, path: str | Path, *, where: str | None = None) -> Path:
-    """Rename a finished temporary file (:func:`reserve_temp`) onto ``path``, atomically."""
-    try:
-        os.replace(tmp, path)
-    except OSError as exc:
-        Path(tmp).unlink(missing_ok=True)
-        raise write_error(path, exc, where) from None
-    return Path(path)

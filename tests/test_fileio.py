@@ -10,9 +10,7 @@ from cmmvision.fileio import (
     atomic_open,
     atomic_write,
     atomic_write_image,
-    commit_temp,
     open_live_log,
-    reserve_temp,
 )
 
 
@@ -57,15 +55,6 @@ def test_fileio_image_by_suffix_and_bad_suffix(tmp_path):
     with pytest.raises(InputError, match=r"i\.xyz: cannot encode an image as \.xyz"):
         atomic_write_image(tmp_path / "i.xyz", img)
     assert sorted(x.name for x in tmp_path.iterdir()) == ["i.png"]
-
-
-def test_fileio_reserved_temp_appears_only_on_commit(tmp_path):
-    p = tmp_path / "rec.rrd"
-    tmp = reserve_temp(p)
-    assert tmp.parent == tmp_path and tmp.suffix == ".rrd" and not p.exists()
-    tmp.write_bytes(b"data")
-    commit_temp(tmp, p)
-    assert p.read_bytes() == b"data" and not tmp.exists()
 
 
 def test_fileio_live_log_is_flushed_per_line(tmp_path):

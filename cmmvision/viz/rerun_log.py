@@ -82,7 +82,6 @@ class Recorder:
         self.enabled = enabled and (path is not None or connect)
         self.path = None if path is None else Path(path)
         self._rec: Any = None
-        self._tmp: Path | None = None
         if not self.enabled:
             return
         import rerun as rr
@@ -93,12 +92,8 @@ class Recorder:
         self._rec = rr.RecordingStream(application_id, batcher_config=rr.ChunkBatcherConfig(
             flush_tick=FLUSH_S))
         if self.path is not None:
-            # Written to a temporary file beside it and renamed on close(), so the
-            # .rrd appears whole (fileio.atomic_open's rule for every output file).
-            from cmmvision.fileio import reserve_temp
-
-            self._tmp = reserve_temp(self.path, where="--rerun")
-            self._rec.save(str(self._tmp), default_blueprint=blueprint)
+            self.path.parent.mkdir(parents=True, exist_ok=True)
+            self._rec.save(str(self.path), default_blueprint=blueprint)
         else:
             self._rec.connect_grpc()
             if blueprint is not None:
@@ -139,11 +134,6 @@ class Recorder:
             self._rec.flush()
             self._rec.disconnect()
             self._rec = None
-        if self._tmp is not None and self.path is not None:
-            from cmmvision.fileio import commit_temp
-
-            tmp, self._tmp = self._tmp, None
-            commit_temp(tmp, self.path, where="--rerun")
 
     # ------------------------------------------------------------------ time
     def set_time(self, timeline: str, *, seconds: float | None = None,
