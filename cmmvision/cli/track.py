@@ -66,10 +66,13 @@ lines --out writes).
               help="An image of the empty table from the same camera (finds unknown objects).")
 @click.option("--out", "out", type=click.Path(path_type=Path), default=None,
               help="The main output: write the report (JSON lines) to this file.")
+@click.option("--rerun", "rerun", type=click.Path(path_type=Path), default=None,
+              help="Save a Rerun recording (.rrd): each image with its marker outlines and "
+                   "unknown regions, the scene with the objects where their markers put them.")
 @pass_console
 def track(console: Console, scene: Path, more_images: tuple[Path, ...],
           calibration_path: Path, images: tuple[Path, ...], reference: Path | None,
-          out: Path | None) -> int:
+          out: Path | None, rerun: Path | None) -> int:
     """Find the scene's marker-tracked objects and unknown obstacles in still images."""
     from cmmvision.calibration.result import load_calibration
     from cmmvision.collision.scene import load_scene
@@ -96,7 +99,8 @@ def track(console: Console, scene: Path, more_images: tuple[Path, ...],
     with contextlib.ExitStack() as stack:
         # the report file appears whole when the run ends (fileio.atomic_open)
         sink = None if out is None else stack.enter_context(atomic_open(out, where="--out"))
-        for path in console.progress(files, total=len(files), desc="images"):
+        rec = stack.enter_context(_recorder(rerun, sc, cal))
+        for index, path in enumerate(console.progress(files, total=len(files), desc="images")):
             img = read_grey(path)
             if img.shape != (cam.height, cam.width):
                 raise InputError(f"image is {img.shape[1]}x{img.shape[0]}", file=path,
@@ -104,6 +108,7 @@ def track(console: Console, scene: Path, more_images: tuple[Path, ...],
             tracker.reset()  # still images are independent: no hysteresis between them
             report = tracker.process(img)
             line: dict[str, Any] = report.to_json(path.as_posix())
+            _record_image(rec, index, img, report, line)
             counts["images"] += 1
             for o in report.objects:
                 if o.detected:
@@ -135,6 +140,53 @@ def track(console: Console, scene: Path, more_images: tuple[Path, ...],
         if sink is not None:
             sink.write(text + "\n")
     return 0 if ok else 1
+
+
+def _recorder(rerun: Path | None, scene: Any, cal: Any) -> Any:
+    """The track recording (disabled without --rerun): the table, the scene's objects at
+    their nominal poses and the calibrated camera, all static."""
+    from cmmvision.viz.rerun_log import Recorder
+
+    rec = Recorder.for_command("track", rerun)
+    if rec.enabled:
+        from cmmvision.collision.world import World
+        from cmmvision.viz import paths
+        from cmmvision.viz.rerun_log import log_objects, log_table
+
+        world = World.from_scene(scene)
+        log_table(rec, world)
+        log_objects(rec, world.objects)
+        cam = cal.camera
+        c2w = cal.cmm2camera.inverse()
+        rec.transform(paths.CAMERA, c2w.rotation, c2w.translation, static=True)
+        rec.pinhole(paths.CAMERA_IMAGE, cam.matrix, cam.width, cam.height,
+                    image_plane_distance=150.0)
+    return rec
+
+
+def _record_image(rec: Any, index: int, img: Any, report: Any, line: dict[str, Any]) -> None:
+    """One image on the ``frame`` timeline: the image, what the tracker saw on it, the
+    moved objects, and one event per object and unknown region."""
+    if not rec.enabled:
+        return
+    from cmmvision.viz import paths
+    from cmmvision.viz.rerun_log import log_detections, log_event
+
+    rec.set_time(paths.FRAME, sequence=index)
+    rec.image(paths.CAMERA_IMAGE, img, jpeg_quality=85)
+    log_detections(rec, report)
+    name = line.get("image", "-")
+    for o in line["objects"]:
+        if o["detected"]:
+            log_event(rec, f"{name}: {o['name']}: {o['deviation_mm']:.3f} mm / "
+                           f"{o['deviation_deg']:.3f} deg from nominal")
+        else:
+            log_event(rec, f"{name}: {o['name']}: not found ({o.get('why', 'not detected')})",
+                      level="WARN")
+    for u in line["unknown"]:
+        lo, hi = u["aabb_mm"]
+        log_event(rec, f"{name}: unknown object in the box {_xyz(lo)} .. {_xyz(hi)} mm",
+                  level="WARN")
 
 
 def _print_image(console: Console, line: dict[str, Any], max_dev_mm: float) -> None:

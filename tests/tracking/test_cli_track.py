@@ -163,3 +163,24 @@ def test_track_reads_16_bit_and_colour_frames_like_8_bit(cell, capsys, tmp_path)
     assert code == 0
     assert a["objects"] == b["objects"]
     assert summary["detected"] == 4 and summary["unknown"] == 0
+
+
+def test_track_rerun_records_each_image_with_its_findings(cell, capsys, monkeypatch, tmp_path,
+                                                          check_recording):
+    monkeypatch.chdir(cell)
+    rrd = tmp_path / "track.rrd"
+    code = run(["-q", "track", "scene.toml", "--calibration", "calibration.json",
+                "--images", "frames", "--reference", "empty.png", "--rerun", str(rrd)])
+    capsys.readouterr()
+    assert code == 1
+    rec = check_recording(rrd, "track")
+    for path in ("/world/table", "/world/objects/fixture-plate", "/world/camera",
+                 "/world/camera/image", "/world/camera/image/markers",
+                 "/world/camera/image/unknown", "/events"):
+        assert rec.has(path), path
+    assert "frame" in rec.timelines
+    warns = [text for entity, level, text in rec.texts if entity == "/events" and level == "WARN"]
+    # the second image: the intruder is an unknown region (the first image has none)
+    assert len(warns) == 1 and warns[0].startswith("frames/0002.png: unknown object in the box")
+    infos = [text for entity, level, text in rec.texts if level == "INFO"]
+    assert any(t.startswith("frames/0002.png: fixture-plate: ") for t in infos)
