@@ -1388,28 +1388,15 @@ class FuzzHarness:
     async def _dry(self, body: str) -> tuple[int, list[float]]:
         """Run one command on the virtual CMM directly: its error code (0: none) and the
         clearance of each leg it executed."""
-        from cmmvision.ippdme.server import CommandError, Reply
 
         cmm = self.cmm
         try:
             cmd = parse_command(f"00001 {body}", strict=True)
         except ParseError as exc:
             return exc.code or 1, []
-        legs: list[tuple[Any, ProbeSpec | None, str]] = []
-        run = cmm.run
-
-        async def recording_run(motion: Any) -> None:
-            legs.append((motion, cmm.tool.probe, cmm.tool.name))
-            await run(motion)
-
-        setattr(cmm, "run", recording_run)  # noqa: B010 - an instance attribute, undone below
-        try:
-            await asyncio.wait_for(cmm.execute(cmd, Reply(lambda s: None, cmd.tag, cmd.name)),
-                                   30.0)
-        except CommandError as exc:
-            return exc.error.code, []
-        finally:
-            delattr(cmm, "run")
+        code, legs = await _execute_recorded(cmm, cmd)
+        if code:
+            return code, []
         return 0, self._leg_clearances(cmd.name, legs)
 
     # ------------------------------------------------------------ oracle
@@ -1423,7 +1410,6 @@ class FuzzHarness:
 
     async def _oracle(self, p: _Pending) -> tuple[str, str, float | None]:
         """What the virtual CMM alone does with the command from the refusal's state."""
-        from cmmvision.ippdme.server import CommandError, Reply
 
         try:
             cmd = parse_command(p.command, strict=True)
@@ -1444,24 +1430,10 @@ class FuzzHarness:
                 and target in cmm.tools and not self._declared(target):
             return "by-design", f"a change to the undeclared tool {target}", None
         cmm.last_collision = None
-        legs: list[tuple[Any, ProbeSpec | None, str]] = []
-        run = cmm.run
-
-        async def recording_run(motion: Any) -> None:
-            legs.append((motion, cmm.tool.probe, cmm.tool.name))
-            await run(motion)
-
-        setattr(cmm, "run", recording_run)  # noqa: B010 - an instance attribute, undone below
-        code = 0
         try:
-            await asyncio.wait_for(cmm.execute(cmd, Reply(lambda s: None, cmd.tag, cmd.name)),
-                                   30.0)
-        except CommandError as exc:
-            code = exc.error.code
+            code, legs = await _execute_recorded(cmm, cmd)
         except TimeoutError:
             return "cmm-refuses", "the virtual CMM did not finish it in 30 s", None
-        finally:
-            delattr(cmm, "run")
         moved = any(float(np.linalg.norm(m.end_mm - m.start_mm)) > 1e-9 for m, _, _ in legs)
         if code == 2504:
             return "crash", f"2504, hit {cmm.last_collision}", 0.0
@@ -1555,3 +1527,26 @@ class FuzzRunner:
         self.harness.close()
         self._loop.call_soon_threadsafe(self._loop.stop)
         self._thread.join(timeout=5)
+
+
+async def _execute_recorded(cmm: Any,
+                            cmd: Any) -> tuple[int, list[tuple[Any, ProbeSpec | None, str]]]:
+    """Execute one command on the virtual CMM, recording each leg it runs with the tool that
+    ran it: (its error code, 0 for none; the legs).  TimeoutError after 30 s."""
+    from cmmvision.ippdme.server import CommandError, Reply
+
+    legs: list[tuple[Any, ProbeSpec | None, str]] = []
+    run = cmm.run
+
+    async def recording_run(motion: Any) -> None:
+        legs.append((motion, cmm.tool.probe, cmm.tool.name))
+        await run(motion)
+
+    setattr(cmm, "run", recording_run)  # noqa: B010 - an instance attribute, undone below
+    try:
+        await asyncio.wait_for(cmm.execute(cmd, Reply(lambda s: None, cmd.tag, cmd.name)), 30.0)
+    except CommandError as exc:
+        return exc.error.code, legs
+    finally:
+        delattr(cmm, "run")
+    return 0, legs
