@@ -12,6 +12,7 @@ cached in memory by (path, size, mtime), so a scene reloads fast.
 
 from __future__ import annotations
 
+import re
 from collections.abc import Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -26,13 +27,17 @@ from cmmvision.exceptions import InputError
 from cmmvision.fileio import read_toml
 from cmmvision.frames import RigidTransform
 
-SCENE_KEYS = {"units", "description", "machine", "probe", "safety", "tracking", "object", "tool"}
+SCENE_KEYS = {"units", "description", "machine", "probe", "safety", "tracking", "object", "tool",
+              "camera"}
 MACHINE_KEYS = {"file", "travel_mm", "home_mm", "head_index_deg"}
 OBJECT_KEYS = {"name", "mesh", "box_mm", "cylinder_mm", "sphere_mm", "translation_mm",
                "euler_xyz_deg", "marker"}
 SHAPE_KEYS = ("mesh", "box_mm", "cylinder_mm", "sphere_mm")
 MARKER_KEYS = {"dictionary", "id", "size_mm", "translation_mm", "euler_xyz_deg",
                "rests_on_table"}
+CAMERA_KEYS = {"name", "calibration", "source", "reference"}
+#: A camera's name: also a file-name part and a recording's entity-path part.
+CAMERA_NAME = re.compile(r"^[A-Za-z0-9][A-Za-z0-9_.-]*$")
 MESH_SUFFIXES = {".stl", ".obj", ".ply", ".glb", ".gltf", ".off"}
 TABLE = "table"
 
@@ -120,6 +125,43 @@ class SceneObject:
 
 
 @dataclass(frozen=True)
+class SceneCamera:
+    """``[[camera]]``: one camera that watches the cell (docs/formats/scene.md).
+
+    Only the declaration: the calibration is read by
+    :func:`cmmvision.calibration.cameras.load_scene_cameras` (the collision package
+    knows nothing of cameras).
+
+    Parameters
+    ----------
+    name : str
+        Unique in the scene; letters, digits, ``_``, ``.`` and ``-``.
+    calibration : Path
+        The camera's ``calibration.json``, absolute (the file says it relative to
+        the scene's folder).
+    source : str or None
+        A device index (``"0"``), ``"sim"``, or a video file or image folder as an
+        absolute path (resolved against the scene's folder); None: not given (a
+        command line gives it).
+    reference : Path or None
+        Image of the empty table from this camera, absolute.
+    index : int
+        Position in the file (``camera[index]``), for messages.
+    """
+
+    name: str
+    calibration: Path
+    source: str | None = None
+    reference: Path | None = None
+    index: int = 0
+
+    @property
+    def where(self) -> str:
+        """The camera's key prefix in messages: ``camera 'top'``."""
+        return f"camera {self.name!r}"
+
+
+@dataclass(frozen=True)
 class Scene:
     """A parsed ``scene.toml``."""
 
@@ -140,6 +182,16 @@ class Scene:
     #: ``[[tool]]``: named tools the CMM may mount, in file order (empty: the
     #: ``[probe]`` stands for every tool).
     tools: tuple[tuple[str, ProbeSpec], ...] = ()
+    #: ``[[camera]]``: the cameras that watch the cell, in file order (empty: the
+    #: command line gives the camera).
+    cameras: tuple[SceneCamera, ...] = ()
+
+    def camera(self, name: str) -> SceneCamera:
+        """The ``[[camera]]`` called ``name`` (KeyError if none)."""
+        for cam in self.cameras:
+            if cam.name == name:
+                return cam
+        raise KeyError(name)
 
     def object(self, name: str) -> SceneObject:
         """The object called ``name`` (KeyError if none)."""
@@ -448,9 +500,74 @@ def scene_from_dict(data: Mapping[str, Any], *, file: Path) -> Scene:
         seen.add(obj.name)
         objects.append(obj)
     tools = _tools(data.get("tool", []), file)
+    cameras = _cameras(data.get("camera", []), file)
     table_z = machine.table_z_mm if machine is not None else 0.0
     return Scene(file, tuple(objects), probe, Safety(clearance, stop), tracking, machine,
-                 table_z, travel, home, head_index, tools)
+                 table_z, travel, home, head_index, tools, cameras)
+
+
+def _path_value(table: Mapping[str, Any], key: str, file: Path, where: str,
+                expected: str) -> Path | None:
+    if key not in table:
+        return None
+    value = table[key]
+    if not isinstance(value, str) or not value.strip():
+        raise InputError(f"bad value {value!r}", file=file, where=f"{where}.{key}",
+                         expected=expected)
+    return (file.parent / value).resolve()
+
+
+def _cameras(raw: Any, file: Path) -> tuple[SceneCamera, ...]:
+    """``[[camera]]``: ``name``, ``calibration`` (required), ``source``, ``reference``."""
+    if not isinstance(raw, list):
+        raise InputError("not an array of tables", file=file, where="camera",
+                         expected="[[camera]] tables")
+    out: list[SceneCamera] = []
+    for i, table in enumerate(raw):
+        where = f"camera[{i}]"
+        _check_keys(table, CAMERA_KEYS, file, where)
+        name = table.get("name")
+        if name is None:
+            raise InputError("missing key", file=file, where=f"{where}.name",
+                             expected="the camera's name, e.g. \"top\"")
+        if not isinstance(name, str) or not CAMERA_NAME.match(name):
+            raise InputError(f"bad value {name!r}", file=file, where=f"{where}.name",
+                             expected="a name of letters, digits, '_', '.' and '-' "
+                                      "(it names files and recordings)")
+        if any(c.name == name for c in out):
+            raise InputError(f"duplicate camera name {name!r}", file=file,
+                             where=f"{where}.name", expected="unique names")
+        where = f"camera {name!r}"
+        if "calibration" not in table:
+            raise InputError("missing key", file=file, where=f"{where}.calibration",
+                             expected="the camera's calibration.json, relative to the "
+                                      "scene file")
+        calibration = _path_value(table, "calibration", file, where,
+                                  "a path to the camera's calibration.json, relative to "
+                                  "the scene file") or file.parent
+        source: str | None = None
+        if "source" in table:
+            value = table["source"]
+            if isinstance(value, bool) or not isinstance(value, str | int) \
+                    or not str(value).strip():
+                raise InputError(f"bad value {value!r}", file=file, where=f"{where}.source",
+                                 expected="a device index (\"0\"), \"sim\", or a video file "
+                                          "or image folder relative to the scene file")
+            text = str(value).strip()
+            if isinstance(value, int):
+                if value < 0:
+                    raise InputError(f"bad value {value!r}", file=file,
+                                     where=f"{where}.source",
+                                     expected="a device index >= 0")
+                source = text
+            elif text == "sim" or text.isdigit():
+                source = text
+            else:
+                source = str((file.parent / text).resolve())
+        reference = _path_value(table, "reference", file, where,
+                                "an image of the empty table, relative to the scene file")
+        out.append(SceneCamera(name, calibration, source, reference, i))
+    return tuple(out)
 
 
 def _tools(raw: Any, file: Path) -> tuple[tuple[str, ProbeSpec], ...]:

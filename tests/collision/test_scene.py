@@ -159,3 +159,61 @@ def test_machine_file_errors(tmp_path):
                          '[[part]]\nname = "r"\nbox_mm = [1, 1, 1]\nfollows = "xw"\n', "m.toml")
     with pytest.raises(InputError, match=r"part 'r'\.follows"):
         load_machine(p)
+
+
+def test_scene_cameras_parsed_with_paths_relative_to_the_scene(tmp_path):
+    sub = tmp_path / "cell"
+    sub.mkdir()
+    (sub / "frames").mkdir()
+    p = _write(sub, '[[camera]]\nname = "top"\ncalibration = "cal/top.json"\nsource = "0"\n'
+                    'reference = "empty_top.png"\n'
+                    '[[camera]]\nname = "side"\ncalibration = "../side.json"\nsource = "frames"\n'
+                    '[[camera]]\nname = "sim-3"\ncalibration = "c3.json"\nsource = "sim"\n'
+                    '[[camera]]\nname = "bare"\ncalibration = "c4.json"\n')
+    scene = load_scene(p)
+    assert [c.name for c in scene.cameras] == ["top", "side", "sim-3", "bare"]
+    top, side, sim, bare = scene.cameras
+    assert top.calibration == (sub / "cal" / "top.json").resolve()
+    assert top.source == "0" and top.reference == (sub / "empty_top.png").resolve()
+    assert side.calibration == (tmp_path / "side.json").resolve()
+    assert side.source == str((sub / "frames").resolve()) and side.reference is None
+    assert sim.source == "sim" and bare.source is None and bare.index == 3
+    assert scene.camera("side") is side
+    with pytest.raises(KeyError):
+        scene.camera("front")
+    assert load_scene(DEMO).cameras == ()
+
+
+@pytest.mark.parametrize(("text", "match"), [
+    ('[[camera]]\ncalibration = "a.json"\n', r"camera\[0\]\.name: missing key \(expected"),
+    ('[[camera]]\nname = "a b"\ncalibration = "a.json"\n',
+     r"camera\[0\]\.name: bad value 'a b' \(expected a name of letters"),
+    ('[[camera]]\nname = 3\ncalibration = "a.json"\n', r"camera\[0\]\.name: bad value 3"),
+    ('[[camera]]\nname = "top"\n',
+     r"camera 'top'\.calibration: missing key \(expected the camera's calibration\.json"),
+    ('[[camera]]\nname = "top"\ncalibration = 5\n',
+     r"camera 'top'\.calibration: bad value 5 \(expected a path"),
+    ('[[camera]]\nname = "top"\ncalibration = "a.json"\nsource = true\n',
+     r"camera 'top'\.source: bad value True \(expected a device index"),
+    ('[[camera]]\nname = "top"\ncalibration = "a.json"\nsource = -1\n',
+     r"camera 'top'\.source: bad value -1"),
+    ('[[camera]]\nname = "top"\ncalibration = "a.json"\nreference = ""\n',
+     r"camera 'top'\.reference: bad value ''"),
+    ('[[camera]]\nname = "top"\ncalibration = "a.json"\nlens = "x"\n',
+     r"camera\[0\]\.lens: unknown key 'lens' \(expected one of calibration, name, reference, "
+     r"source\)"),
+    ('[[camera]]\nname = "top"\ncalibration = "a.json"\n'
+     '[[camera]]\nname = "top"\ncalibration = "b.json"\n',
+     r"camera\[1\]\.name: duplicate camera name 'top' \(expected unique names\)"),
+    ('camera = "top"\n', r"camera: not an array of tables \(expected \[\[camera\]\] tables\)"),
+])
+def test_scene_cameras_reject_bad_input_naming_the_key(tmp_path, text, match):
+    p = _write(tmp_path, text)
+    with pytest.raises(InputError, match=match) as info:
+        load_scene(p)
+    assert str(p) in str(info.value)
+
+
+def test_scene_camera_source_as_integer_is_a_device_index(tmp_path):
+    p = _write(tmp_path, '[[camera]]\nname = "top"\ncalibration = "a.json"\nsource = 1\n')
+    assert load_scene(p).cameras[0].source == "1"
