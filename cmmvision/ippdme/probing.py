@@ -29,7 +29,7 @@ from cmmvision.ippdme.moves import MoveCommands
 from cmmvision.ippdme.protocol import Arg, Command, Name, Number, prop
 from cmmvision.ippdme.server import Reply
 from cmmvision.ippdme.tools import Param
-from cmmvision.motion import Plan
+from cmmvision.motion import Plan, Probing
 
 __all__ = ["ProbeCommands"]
 
@@ -121,8 +121,10 @@ class ProbeCommands(MoveCommands):
         r = self.tip_radius_mm
         await self.run_steps(Plan(p.command, p.steps[:1], p.after), cmd)
         points: list[tuple[np.ndarray, np.ndarray]] = []
-        for q, n in zip(p.scan.stations_mm, p.scan.normals):
+        for k, (q, n) in enumerate(zip(p.scan.stations_mm, p.scan.normals)):
             centre, normal = self._surface_along(q, n, ang, par)
+            if k == 0 and (centre is None or p.probing.clipped):
+                await self._first_search(p.probing, centre, cmd, par)
             if centre is None:  # the surface is lost
                 raise cmd_error(1006, cmd)
             self._check_travel(centre, ang, cmd, code=2500)
@@ -140,6 +142,25 @@ class ProbeCommands(MoveCommands):
             points[-1][0] + (approach + r) * n_last
         speed, accel = self._gotopar()
         await self.move_linear(target, cmd, speed=speed, accel=accel)
+
+    async def _first_search(self, pr: Probing, centre: np.ndarray | None, cmd: Command,
+                            par: dict[str, Param]) -> None:
+        """The scan's implicit PtMeas when it finds no surface before its end: like a
+        ``PtMeas``, the machine searches on to ``S`` (every part but the tip checked: the
+        model's ``search`` step, as the guard and check-path check it) and answers 1006,
+        or stops at the travel limit with 2500.  (Answering 1006 without the search let
+        a stylus lying over a clamp pass here while the model refuses it: F11.)"""
+        a_pt, s_pt = pr.approach_mm, pr.search_end_mm
+        seg = float(np.linalg.norm(s_pt - a_pt))
+        if pr.clipped:
+            stop_frac = float(np.linalg.norm(pr.stop_mm - a_pt)) / seg if seg > 0 else 1.0
+            frac = None if centre is None or seg <= 0 else \
+                float(np.linalg.norm(centre - a_pt)) / seg
+            if frac is None or frac > stop_frac:
+                await self._search_move(pr.stop_mm, cmd, par)
+                raise cmd_error(2500, cmd)
+        if centre is None:
+            await self._search_move(s_pt, cmd, par)
 
     def _surface_along(self, q: np.ndarray, n: np.ndarray, ang: np.ndarray,
                        par: dict[str, Param]) -> tuple[np.ndarray | None, np.ndarray]:

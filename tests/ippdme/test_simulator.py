@@ -589,6 +589,35 @@ def test_scan_on_line_follows_the_surface(tmp_path: Path) -> None:
     run(body, cmm)
 
 
+def test_scan_without_surface_searches_to_the_end_like_ptmeas(tmp_path: Path) -> None:
+    """The scan's implicit PtMeas finding nothing runs on to S = P - Search n, then 1006
+    (the model's search step), with every part but the tip checked on the way: a
+    horizontal stylus lying over a bar the tip misses is a crash, not 1006 (F11)."""
+    data = {"units": "mm", "probe": PROBE.to_dict(),
+            "object": [{"name": "bar", "box_mm": [10.0, 100.0, 100.0],
+                        "translation_mm": [155.0, 200.0, 50.0]}]}
+    cmm = VirtualCMM(scene_from_dict(data, file=tmp_path / "scene.toml"), speed_factor=500.0)
+    line = (400, 200, 100, 400, 230, 100, 0, 0, 1, 5)
+
+    async def body(c: Client, cmm: VirtualCMM) -> None:
+        await c.home()
+        await c.goto(400, 200, 130)
+        with pytest.raises(IppError) as exc:             # nothing below: searched to S
+            await c.call("ScanOnLine", *[number(v) for v in line])
+        assert exc.value.error.code == 1006
+        await c.clear_all_errors()
+        assert await c.get_position() == pytest.approx((400, 200, 95.0), abs=1e-3)
+        await c.goto(140, 200, 300)
+        await c.goto(a=90.0, b=90.0)                     # the stylus points along +X
+        await c.goto(140, 200, 130)                      # over the bar, the body beyond it
+        with pytest.raises(IppError) as exc:
+            await c.call("ScanOnLine", *[number(v) for v in
+                                         (140, 200, 100, 140, 230, 100, 0, 0, 1, 5)])
+        assert exc.value.error.code == 2504
+        assert cmm.last_collision == ("bar", "stylus")
+    run(body, cmm)
+
+
 def test_scan_on_circle_outer_cylinder_and_plane(tmp_path: Path) -> None:
     data = {"units": "mm", "probe": PROBE.to_dict(), "object": [
         {"name": "cube", "box_mm": [100.0, 100.0, 100.0], "translation_mm": [200, 200, 50]},

@@ -78,6 +78,27 @@ def test_fuzz_oracle_judges_a_crash_and_passes_a_control_move(runner: FuzzRunner
     assert CONTROL_FAR_MM > runner.cell.scene.safety.stop_mm
 
 
+def test_fuzz_scan_whose_stylus_lands_on_a_clamp_is_refused_and_would_crash(
+        runner: FuzzRunner) -> None:
+    # F11: a horizontal stylus, a ScanOnLine whose tip misses the clamp's edge while the
+    # stylus lies over its top.  The implicit PtMeas finds no surface and searches on to
+    # S: the stylus lands on the clamp.  The guard refuses it, and the virtual CMM alone
+    # crashes on it (it once answered 1006 without the search: a "false refusal")
+    program = Program(("StartSession()", "Home()", 'ChangeTool("Probe1")',
+                       "GoTo(X(184.783), Y(654.008), Z(439.146))", "EndSession()"),
+                      _steps("StartSession()", "ClearAllErrors()",
+                             "OnPtMeasReport(X(), Y(), Z(), IJK())",
+                             "GoTo(Tool.A(90), Tool.B(84))",
+                             "ScanOnLine(459, 557.278, 75.0, 458.760, 578.835543747648, 75,"
+                             " 0, 0, 1, 9.851)"))
+    r = runner.run(program)
+    assert not r.failures, r.report()
+    assert [x.code for x in r.refusals] == [8001], r.report()
+    refusal = r.refusals[0]
+    assert "stylus would hit clamp" in refusal.reason, r.report()
+    assert refusal.verdict == "crash" and "clamp" in refusal.detail, r.report()
+
+
 @pytest.mark.parametrize("seed", range(6))
 def test_fuzz_demo_program_with_client_habits_has_no_false_refusal(runner: FuzzRunner,
                                                                     seed: int) -> None:
