@@ -35,8 +35,8 @@ from pathlib import Path
 from cmmvision.collision.scene import Scene, load_scene
 from cmmvision.ippdme.protocol import prop
 from cmmvision.ippdme.server import IppServer
-from cmmvision.ippdme.simulator import VirtualCMM
 from cmmvision.ippdme.transport import LineStream, MemoryNetwork, open_connection, server_address
+from cmmvision.virtualcmm import VirtualCMM
 
 REPO = Path(__file__).resolve().parents[1]
 

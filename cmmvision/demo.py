@@ -23,7 +23,7 @@ marker, a bracket, a clamp and a pin)::
    plate where the CAD has nothing.
 3. **Virtual CMM and guard** run in this process on loopback TCP (127.0.0.1,
    ephemeral ports, so parallel runs do not clash): the
-   :class:`~cmmvision.ippdme.simulator.VirtualCMM` simulates the *true* cell (it
+   :class:`~cmmvision.virtualcmm.cmm.VirtualCMM` simulates the *true* cell (it
    would report 2504 if the probe hit the clamp); the
    :class:`~cmmvision.monitor.guard.Guard` checks every move against the
    collision :class:`~cmmvision.collision.world.World` that the tracker keeps up
@@ -500,12 +500,12 @@ async def _session(cell: DemoCell, calibration: Any, out: Path, *, recorder: Any
     from cmmvision.ippdme.client import Client
     from cmmvision.ippdme.program import read_program
     from cmmvision.ippdme.server import IppServer
-    from cmmvision.ippdme.simulator import VirtualCMM
     from cmmvision.ippdme.transport import server_address
     from cmmvision.monitor.guard import GUARD_CODES, Guard, GuardPolicy
     from cmmvision.monitor.loop import Monitor, MonitorConfig
     from cmmvision.monitor.policy import Watchdogs
     from cmmvision.tracking.tracker import WorkspaceTracker
+    from cmmvision.virtualcmm import VirtualCMM
 
     steps = read_program(PROGRAM_FILE)
     camera = _Camera(cell, seed)

@@ -111,8 +111,8 @@ def test_api_check_program_matches_the_expected_verdicts(demo_engine):
 
 def test_api_connect_to_a_virtual_cmm_and_move():
     from cmmvision.ippdme.server import IppServer
-    from cmmvision.ippdme.simulator import VirtualCMM
     from cmmvision.ippdme.transport import server_address
+    from cmmvision.virtualcmm import VirtualCMM
 
     scene = cv.load_scene(cv.data_path("collision", "demo", "scene.toml"))
     ready, stop = threading.Event(), threading.Event()

@@ -57,7 +57,7 @@ def serve(console: Console, scene_path: Path | None, host: str, port: int,
     move that hits the scene stops at the contact with error 2504 Collision.
     """
     from cmmvision.ippdme.server import IppServer
-    from cmmvision.ippdme.simulator import VirtualCMM
+    from cmmvision.virtualcmm import VirtualCMM
 
     if not (speed_factor > 0 and speed_factor < 1e6):
         raise InputError(f"--speed-factor {speed_factor}", where="--speed-factor",

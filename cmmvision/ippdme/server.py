@@ -3,7 +3,7 @@
 :class:`IppServer` speaks the protocol to one client at a time (a CMM
 accepts one connection; a second one waits until the first has gone) and
 hands every well-formed command to a :class:`Backend` (the machine, e.g.
-:class:`~cmmvision.ippdme.simulator.VirtualCMM`).  It owns everything that
+:class:`~cmmvision.virtualcmm.cmm.VirtualCMM`).  It owns everything that
 is protocol, not machine [S 4, 6.2-6.3]:
 
 * **Framing and parsing** through :mod:`~cmmvision.ippdme.transport` and
@@ -154,7 +154,7 @@ class Reply:
 
 
 class Backend(Protocol):
-    """The machine behind the server (see :class:`~cmmvision.ippdme.simulator.VirtualCMM`)."""
+    """The machine behind the server (see :class:`~cmmvision.virtualcmm.cmm.VirtualCMM`)."""
 
     speed_factor: float
     version: int
@@ -553,7 +553,7 @@ class IppServer:
     Parameters
     ----------
     backend : Backend
-        The machine (a :class:`~cmmvision.ippdme.simulator.VirtualCMM`).
+        The machine (a :class:`~cmmvision.virtualcmm.cmm.VirtualCMM`).
     strict : bool
         Parse commands with NIST's 1.4 rules (default); ``False`` accepts any
         well-formed name (the backend then answers 0501 for what it does not know).

@@ -3,7 +3,7 @@
 :func:`plan` is the one model of what a command does to the machine.  The
 path check (:mod:`cmmvision.monitor.pathcheck`) and the guard
 (:mod:`cmmvision.monitor.guard`) check the steps it returns; the virtual CMM
-(:mod:`cmmvision.ippdme.simulator`) executes them.  It is pure: no I/O, no
+(:mod:`cmmvision.virtualcmm.cmm`) executes them.  It is pure: no I/O, no
 collision geometry, no clock.
 
 What each command sweeps (machine coordinates, tip centre of the active tool):

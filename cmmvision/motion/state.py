@@ -182,7 +182,7 @@ class MoveSpeed:
     accel_mm_s2: float | None = None
 
 
-#: The virtual CMM's defaults (``cmmvision.ippdme.tools``), also check-path's.
+#: The virtual CMM's defaults (``cmmvision.virtualcmm.tools``), also check-path's.
 DEFAULT_PTMEAS: Final = ProbingPar(3.0, 5.0, 3.0, 5.0, 100.0)
 DEFAULT_GOTO: Final = MoveSpeed(100.0, 500.0)
 

@@ -12,7 +12,7 @@ and a *prelude*: the state an earlier, unguarded session left at the CMM
 
 :class:`FuzzHarness` plays a program through the
 :class:`~cmmvision.monitor.guard.Guard` in front of the
-:class:`~cmmvision.ippdme.simulator.VirtualCMM` of the same cell, all in
+:class:`~cmmvision.virtualcmm.cmm.VirtualCMM` of the same cell, all in
 memory (:class:`~cmmvision.ippdme.transport.MemoryNetwork`, no ports), and
 checks:
 
@@ -955,8 +955,8 @@ class FuzzHarness:
         from cmmvision.collision.engine import Engine
         from cmmvision.collision.world import World
         from cmmvision.ippdme.server import IppServer
-        from cmmvision.ippdme.simulator import VirtualCMM
         from cmmvision.ippdme.transport import MemoryNetwork
+        from cmmvision.virtualcmm import VirtualCMM
 
         if self.guard is not None:
             self.guard.close()
@@ -1457,7 +1457,7 @@ class FuzzHarness:
     def _leg_clearances(self, name: str, legs: list[tuple[Any, ProbeSpec | None, str]]
                         ) -> list[float]:
         """The clearance of each executed leg that moves (see :meth:`_legs_clearance`)."""
-        from cmmvision.ippdme.tools import NO_PROBE
+        from cmmvision.virtualcmm.tools import NO_PROBE
 
         eng = self._measure
         probing = name in ("PtMeas", "ScanOnLine", "ScanOnCircle")

@@ -41,8 +41,8 @@ import pytest
 from cmmvision.ippdme.program import nist_data_dir
 from cmmvision.ippdme.protocol import EVENT_TAG, Name, Number, String, parse_response
 from cmmvision.ippdme.server import IppServer
-from cmmvision.ippdme.simulator import VirtualCMM
 from cmmvision.ippdme.transport import LineStream, MemoryNetwork
+from cmmvision.virtualcmm import VirtualCMM
 
 NIST = nist_data_dir() or Path("ippdme-nist-not-found")
 LOGS = NIST / "testSuiteUtilities" / "I++test_files" / "ClientServerLogs"

@@ -23,8 +23,8 @@ from cmmvision.exceptions import ConnectionClosed
 from cmmvision.ippdme.client import Client
 from cmmvision.ippdme.protocol import Response, parse_response, prop
 from cmmvision.ippdme.server import IppServer
-from cmmvision.ippdme.simulator import VirtualCMM
 from cmmvision.ippdme.transport import LineStream, MemoryNetwork, open_connection
+from cmmvision.virtualcmm import VirtualCMM
 
 
 class Wire:

@@ -10,7 +10,6 @@ import pytest
 from cmmvision.collision.engine import Engine
 from cmmvision.collision.world import World
 from cmmvision.exceptions import CollisionError
-from cmmvision.ippdme.simulator import Trapezoid
 from cmmvision.monitor.loop import Monitor, MonitorConfig
 from cmmvision.monitor.policy import (
     BrakingModel,
@@ -20,6 +19,7 @@ from cmmvision.monitor.policy import (
     commanded_stop,
     stands_where_commanded,
 )
+from cmmvision.virtualcmm.legs import Trapezoid
 
 from .monitor_cells import block_scene, straight
 

@@ -20,10 +20,10 @@ from cmmvision.collision.scene import load_scene
 from cmmvision.collision.world import World
 from cmmvision.ippdme.client import Client, IppError
 from cmmvision.ippdme.server import IppServer
-from cmmvision.ippdme.simulator import VirtualCMM
 from cmmvision.ippdme.transport import server_address
 from cmmvision.monitor.guard import CODE_STALE_WORLD, Guard, GuardPolicy
 from cmmvision.sim.workspace import paper_workspace_camera
+from cmmvision.virtualcmm import VirtualCMM
 from cmmvision.viz.rerun_log import Recorder
 
 SCENE = Path(__file__).resolve().parents[2] / "collision" / "demo" / "scene.toml"

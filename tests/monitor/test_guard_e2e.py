@@ -29,9 +29,9 @@ from cmmvision.exceptions import ConnectionClosed
 from cmmvision.ippdme.program import nist_data_dir
 from cmmvision.ippdme.protocol import COMMANDS_14, ParseError, parse_command
 from cmmvision.ippdme.server import IppServer
-from cmmvision.ippdme.simulator import VirtualCMM
 from cmmvision.ippdme.transport import LineStream, open_connection, server_address
 from cmmvision.monitor.guard import CODE_COLLISION, UNPREDICTABLE, Guard, GuardPolicy
+from cmmvision.virtualcmm import VirtualCMM
 from cmmvision.viz.paths import CLEARANCE_CAP_MM
 from cmmvision.viz.replay import summarize_recording
 from cmmvision.viz.rerun_log import Recorder

@@ -13,10 +13,10 @@ from cmmvision.collision.scene import Safety, load_scene
 from cmmvision.collision.world import World
 from cmmvision.ippdme.client import Client, IppError
 from cmmvision.ippdme.server import IppServer
-from cmmvision.ippdme.simulator import VirtualCMM
 from cmmvision.ippdme.transport import MemoryNetwork
 from cmmvision.monitor.guard import CODE_COLLISION, Guard
 from cmmvision.monitor.policy import recovery_verdict
+from cmmvision.virtualcmm import VirtualCMM
 
 from .test_guard import _session, _setup, exchange, run
 

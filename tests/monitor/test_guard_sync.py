@@ -20,9 +20,9 @@ from cmmvision.collision.world import World
 from cmmvision.fileio import read_toml
 from cmmvision.ippdme.client import Client, IppError
 from cmmvision.ippdme.server import IppServer
-from cmmvision.ippdme.simulator import VirtualCMM
 from cmmvision.ippdme.transport import MemoryNetwork
 from cmmvision.monitor.guard import CODE_COLLISION, CODE_STATE_UNKNOWN, Guard
+from cmmvision.virtualcmm import VirtualCMM
 
 from .test_guard import SYNC, FakeCMM, _session, _setup, exchange, run
 

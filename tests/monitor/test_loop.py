@@ -15,7 +15,6 @@ from cmmvision.collision.world import World
 from cmmvision.exceptions import InputError
 from cmmvision.frames import RigidTransform
 from cmmvision.ippdme.server import IppServer
-from cmmvision.ippdme.simulator import VirtualCMM
 from cmmvision.ippdme.transport import MemoryNetwork
 from cmmvision.monitor.guard import Guard
 from cmmvision.monitor.loop import Monitor, MonitorConfig, replay, run_live
@@ -27,6 +26,7 @@ from cmmvision.monitor.sources import (
     write_position_log,
 )
 from cmmvision.tracking.tracker import FrameReport, TrackerOptions, WorkspaceTracker
+from cmmvision.virtualcmm import VirtualCMM
 
 from .monitor_cells import FakeGuard, block_scene, render, straight, tracked_scene
 

@@ -25,10 +25,10 @@ from cmmvision.collision.scene import load_scene
 from cmmvision.collision.world import World
 from cmmvision.ippdme.program import parse_program
 from cmmvision.ippdme.server import IppServer
-from cmmvision.ippdme.simulator import VirtualCMM
 from cmmvision.ippdme.transport import MemoryNetwork
 from cmmvision.monitor.guard import Guard
 from cmmvision.monitor.pathcheck import check_program
+from cmmvision.virtualcmm import VirtualCMM
 
 REPO = Path(__file__).resolve().parents[2]
 SCENE = REPO / "collision" / "demo" / "scene.toml"

@@ -5,11 +5,11 @@ What a command sweeps comes from the one motion model,
 plan): its refusals are this machine's I++ errors (1008 outside the travel,
 2505 head angles out of range, 1010 a zero direction, 0509 bad numbers ...),
 and its steps are executed here.  Every move is checked for contacts before
-it starts (:class:`~cmmvision.ippdme.contact.ContactChecks`); a move that
+it starts (:class:`~cmmvision.virtualcmm.contact.ContactChecks`); a move that
 hits the scene runs up to just before the first contact (``_CRASH_STOP_MM``),
 stops there and fails with **2504 Collision**, so an unguarded program
 visibly crashes the machine.  Straight moves follow the ``Tool.GoToPar``
-trapezoid (:class:`~cmmvision.ippdme.motion.Trapezoid`); a head rotation
+trapezoid (:class:`~cmmvision.virtualcmm.legs.Trapezoid`); a head rotation
 turns the probe about the fixed head pivot in ``_ROTATE_S`` simulated
 seconds, the tip swinging round.
 """
@@ -22,13 +22,13 @@ from typing import Final
 import numpy as np
 
 from cmmvision.collision.probe import head_direction
-from cmmvision.ippdme.cmm_state import cmd_error, number_value
-from cmmvision.ippdme.contact import ContactChecks
 from cmmvision.ippdme.errors import ERRORS
-from cmmvision.ippdme.motion import Motion
 from cmmvision.ippdme.protocol import Command, Name, Number
 from cmmvision.ippdme.server import CommandError, Reply
 from cmmvision.motion import Plan, Rotation, Unpredictable, plan
+from cmmvision.virtualcmm.contact import ContactChecks
+from cmmvision.virtualcmm.legs import Motion
+from cmmvision.virtualcmm.state import cmd_error, number_value
 
 __all__ = ["MoveCommands"]
 

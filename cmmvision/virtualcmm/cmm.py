@@ -49,13 +49,13 @@ The class is assembled from one module per concern; this module keeps the
 session, information, coordinate-system and report-format commands and the
 command table:
 
-* :mod:`~cmmvision.ippdme.motion`: the trapezoid profile and motion legs;
-* :mod:`~cmmvision.ippdme.tools`: tools and their parameter blocks;
-* :mod:`~cmmvision.ippdme.cmm_state`: machine state, time, coordinate systems;
-* :mod:`~cmmvision.ippdme.contact`: collision geometry and travel limits;
-* :mod:`~cmmvision.ippdme.moves`: Home, GoTo, AlignTool, jogging;
-* :mod:`~cmmvision.ippdme.probing`: PtMeas and the scans;
-* :mod:`~cmmvision.ippdme.properties`: tool selection and tool properties.
+* :mod:`~cmmvision.virtualcmm.legs`: the trapezoid profile and motion legs;
+* :mod:`~cmmvision.virtualcmm.tools`: tools and their parameter blocks;
+* :mod:`~cmmvision.virtualcmm.state`: machine state, time, coordinate systems;
+* :mod:`~cmmvision.virtualcmm.contact`: collision geometry and travel limits;
+* :mod:`~cmmvision.virtualcmm.moves`: Home, GoTo, AlignTool, jogging;
+* :mod:`~cmmvision.virtualcmm.probing`: PtMeas and the scans;
+* :mod:`~cmmvision.virtualcmm.properties`: tool selection and tool properties.
 """
 
 from __future__ import annotations
@@ -64,7 +64,13 @@ import asyncio
 from collections.abc import Callable
 from typing import Any, Final
 
-from cmmvision.ippdme.cmm_state import (
+from cmmvision.ippdme.protocol import Command, Name, String, enum, prop
+from cmmvision.ippdme.server import Reply
+from cmmvision.virtualcmm.contact import ROTATION_STEP_DEG
+from cmmvision.virtualcmm.legs import Motion, Trapezoid
+from cmmvision.virtualcmm.probing import ProbeCommands
+from cmmvision.virtualcmm.properties import ToolCommands
+from cmmvision.virtualcmm.state import (
     ALL_CSYS,
     GET_ITEMS,
     SETTABLE_CSYS,
@@ -72,13 +78,7 @@ from cmmvision.ippdme.cmm_state import (
     default_machine,
     number_value,
 )
-from cmmvision.ippdme.contact import ROTATION_STEP_DEG
-from cmmvision.ippdme.motion import Motion, Trapezoid
-from cmmvision.ippdme.probing import ProbeCommands
-from cmmvision.ippdme.properties import ToolCommands
-from cmmvision.ippdme.protocol import Command, Name, String, enum, prop
-from cmmvision.ippdme.server import Reply
-from cmmvision.ippdme.tools import Param, ToolState
+from cmmvision.virtualcmm.tools import Param, ToolState
 
 __all__ = ["Trapezoid", "Motion", "Param", "ToolState", "VirtualCMM", "default_machine",
            "ROTATION_STEP_DEG", "GET_ITEMS"]

@@ -6,7 +6,7 @@ stylus that lands in the part is mounted and fails with 2504),
 ``GetChangeToolAction``, ``ReQualify``, and the property commands
 ``GetProp`` / ``GetPropE`` / ``SetProp`` / ``EnumProp`` / ``EnumAllProp``
 on ``Tool`` and ``FoundTool`` [S 6.3.1.9-13, 6.3.10-6.3.14]: the parameter
-blocks of :class:`~cmmvision.ippdme.tools.ToolState` plus the geometry
+blocks of :class:`~cmmvision.virtualcmm.tools.ToolState` plus the geometry
 items ``Name``, ``Id``, ``AvrRadius``, ``Alignment``, ``CollisionVolume``
 and ``AlignmentVolume`` (directions and boxes in the active csy).
 """
@@ -15,12 +15,12 @@ from __future__ import annotations
 
 import numpy as np
 
-from cmmvision.ippdme.cmm_state import cmd_error, number_value
-from cmmvision.ippdme.moves import MoveCommands
 from cmmvision.ippdme.protocol import Arg, Command, Name, Number, String, enum, prop
 from cmmvision.ippdme.server import Reply
-from cmmvision.ippdme.tools import PARAM_SUFFIXES, ToolState
 from cmmvision.motion import Plan, Rotation
+from cmmvision.virtualcmm.moves import MoveCommands
+from cmmvision.virtualcmm.state import cmd_error, number_value
+from cmmvision.virtualcmm.tools import PARAM_SUFFIXES, ToolState
 
 __all__ = ["ToolCommands"]
 

@@ -17,8 +17,8 @@ from cmmvision.collision.scene import Scene, scene_from_dict
 from cmmvision.ippdme.client import Client, IppError
 from cmmvision.ippdme.protocol import String, enum, number, prop
 from cmmvision.ippdme.server import IppServer
-from cmmvision.ippdme.simulator import Motion, Trapezoid, VirtualCMM, default_machine
 from cmmvision.ippdme.transport import MemoryNetwork
+from cmmvision.virtualcmm.cmm import Motion, Trapezoid, VirtualCMM, default_machine
 
 REPO = Path(__file__).resolve().parents[2]
 PROBE = ProbeSpec(tip_diameter_mm=4.0, stylus_length_mm=50.0, stylus_diameter_mm=2.5,

@@ -5,9 +5,9 @@ collision engine over the scene) and where it is (tip, head angles, homed,
 active coordinate system, report formats), runs a :class:`Motion` leg in
 (scaled) real time and converts between machine coordinates and the active
 coordinate system.  The command handlers are mixins over it
-(:mod:`~cmmvision.ippdme.contact`, :mod:`~cmmvision.ippdme.moves`,
-:mod:`~cmmvision.ippdme.probing`, :mod:`~cmmvision.ippdme.properties`),
-assembled in :class:`~cmmvision.ippdme.simulator.VirtualCMM`.
+(:mod:`~cmmvision.virtualcmm.contact`, :mod:`~cmmvision.virtualcmm.moves`,
+:mod:`~cmmvision.virtualcmm.probing`, :mod:`~cmmvision.virtualcmm.properties`),
+assembled in :class:`~cmmvision.virtualcmm.cmm.VirtualCMM`.
 
 Coordinate systems follow NIST's reading of spec 1.4.3 section 6.3.3.3 and
 its Appendix A: ``p_csy = M @ p_machine + (X0, Y0, Z0)`` with ``M = R.T`` and
@@ -31,10 +31,8 @@ from scipy.spatial.transform import Rotation
 from cmmvision.collision.machine import MachineModel
 from cmmvision.collision.probe import ProbeSpec, head_direction
 from cmmvision.collision.scene import Safety, Scene
-from cmmvision.ippdme.motion import Motion
 from cmmvision.ippdme.protocol import Arg, Command, Name, Number, prop
 from cmmvision.ippdme.server import CommandError
-from cmmvision.ippdme.tools import NO_PROBE, RESERVED_TOOLS, ToolState, new_params
 from cmmvision.motion import (
     DEFAULT_PTMEAS,
     CsyTransform,
@@ -44,6 +42,8 @@ from cmmvision.motion import (
     ProbingPar,
     Travel,
 )
+from cmmvision.virtualcmm.legs import Motion
+from cmmvision.virtualcmm.tools import NO_PROBE, RESERVED_TOOLS, ToolState, new_params
 
 __all__ = ["CMMState", "default_machine", "cmd_error", "number_value", "unit_vector",
            "GET_ITEMS", "SETTABLE_CSYS", "ALL_CSYS"]
@@ -103,7 +103,7 @@ def _csy_rotation(theta: float, psi: float, phi: float) -> np.ndarray:
 class CMMState:
     """Machine state, time and coordinates of the virtual CMM.
 
-    Built through :class:`~cmmvision.ippdme.simulator.VirtualCMM`, whose
+    Built through :class:`~cmmvision.virtualcmm.cmm.VirtualCMM`, whose
     docstring describes the parameters.
     """
 

@@ -5,7 +5,7 @@ cruise, decelerate; a triangle when the move is too short to reach the
 cruise speed); :class:`Motion` is one leg the machine executes, a straight
 tip move along such a profile or a head rotation about the fixed pivot, and
 answers where the tip and the head angles are at any time of the leg.  Pure
-arithmetic, no state: :class:`~cmmvision.ippdme.simulator.VirtualCMM` runs
+arithmetic, no state: :class:`~cmmvision.virtualcmm.cmm.VirtualCMM` runs
 the legs in (scaled) real time.
 """
 

@@ -1,6 +1,6 @@
 """Collision geometry of the virtual CMM: contacts along moves, and travel limits.
 
-The queries every motion of :class:`~cmmvision.ippdme.simulator.VirtualCMM`
+The queries every motion of :class:`~cmmvision.virtualcmm.cmm.VirtualCMM`
 runs before it starts, over the collision
 :class:`~cmmvision.collision.engine.Engine` of the scene (physical contact
 only, ``stop_mm = 0``):
@@ -28,8 +28,8 @@ import numpy as np
 
 from cmmvision.collision.probe import head_direction
 from cmmvision.exceptions import CollisionError
-from cmmvision.ippdme.cmm_state import CMMState, cmd_error, unit_vector
 from cmmvision.ippdme.protocol import Command
+from cmmvision.virtualcmm.state import CMMState, cmd_error, unit_vector
 
 __all__ = ["ContactChecks", "ROTATION_STEP_DEG"]
 

@@ -7,7 +7,7 @@ blocks ``GoToPar`` and ``PtMeasPar``, each a set of :class:`Param` with the
 (``Tool.GoToPar.Speed.Max``) read [S 6.3.6, 6.3.7, 7.6-7.8].  The path logic
 that needs no machine state (which paths exist, the ``EnumProp`` listing)
 lives here; the command handlers that use it are in
-:mod:`cmmvision.ippdme.properties`.
+:mod:`cmmvision.virtualcmm.properties`.
 """
 
 from __future__ import annotations

@@ -3,7 +3,7 @@
 ``PtMeas`` follows the spec [S 6.3.2.13]: approach point ``A = P + (Approach
 + r) n``, search toward ``S = P - Search n`` at ``PtMeasPar`` speed, contact
 where the tip sphere first touches a surface (the tip alone:
-:meth:`~cmmvision.ippdme.contact.ContactChecks._search`), the tip centre at
+:meth:`~cmmvision.virtualcmm.contact.ContactChecks._search`), the tip centre at
 contact reported in the ``OnPtMeasReport`` format, retract; no contact by
 ``S`` is **1006 Surface not found**, a search that runs into the travel limit
 stops there with **2500**.  Any other part of the probe or the machine
@@ -24,12 +24,12 @@ from typing import Final
 
 import numpy as np
 
-from cmmvision.ippdme.cmm_state import GET_ITEMS, cmd_error
-from cmmvision.ippdme.moves import MoveCommands
 from cmmvision.ippdme.protocol import Arg, Command, Name, Number, prop
 from cmmvision.ippdme.server import Reply
-from cmmvision.ippdme.tools import Param
 from cmmvision.motion import Plan, Probing
+from cmmvision.virtualcmm.moves import MoveCommands
+from cmmvision.virtualcmm.state import GET_ITEMS, cmd_error
+from cmmvision.virtualcmm.tools import Param
 
 __all__ = ["ProbeCommands"]
 
