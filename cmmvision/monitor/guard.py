@@ -114,6 +114,7 @@ from cmmvision.ippdme.protocol import (
     ERROR,
     EVENT_TAG,
     MOVING_COMMANDS,
+    Arg,
     Command,
     Error,
     ParseError,
@@ -188,12 +189,67 @@ UNPREDICTABLE: Final = frozenset({
     "CenterPart", "TiltPart", "TiltCenterPart", "Step", "GoToOnCircle", "GoToOnSpiral",
     "PtMeasSelfCenter", "PtMeasSelfCenterLocked", "ScanOnHelix", "DataAcquire",
 })
+#: Commands held for a decision in their turn (the rest are relayed).
+_HELD: Final = MOVING_COMMANDS | {"EnableUser", "SetTool"}
 #: Lines a task handles in a row before it lets the others (the client reader) run.
 _YIELD_EVERY: Final = 16
 #: The tag and command name of a line (read without parsing it: the flood path).
 _TAG_NAME: Final = re.compile(r"(\d{5}) (?:([A-Za-z][A-Za-z0-9.]*)\()?")
 _PTMEAS_ITEMS: Final = ("Tool.PtMeasPar.Approach()", "Tool.PtMeasPar.Search()",
                         "Tool.PtMeasPar.Retract()")
+
+
+_TAG_SPACE: Final = re.compile(r"(?:\d{5}|E\d{4}) ", re.ASCII)
+
+
+class _Parsed:
+    """The guard's parser of the lines it relays, with the bodies of recent lines kept.
+
+    A client repeats its queries (``Get(X(), Y(), Z())``, ``GetErrStatusE()``) and a
+    CMM standing still answers them alike, so the text after the tag decides the
+    parse: a line seen before costs a dict lookup instead of the grammar (most of
+    the guard's pass-through latency).  ``&`` and ``%`` need no grammar at all.  Only
+    lines that parsed are kept (an error is raised by the grammar each time); the
+    tag is validated on every line; at most ``size`` bodies, then it starts afresh.
+    """
+
+    __slots__ = ("size", "_commands", "_data")
+
+    def __init__(self, size: int = 1024) -> None:
+        self.size = size
+        self._commands: dict[str, tuple[bool, str, tuple[Arg, ...]]] = {}
+        self._data: dict[str, Response] = {}
+
+    def command(self, line: str) -> Command:
+        """:func:`parse_command` (not strict)."""
+        tag = line[:5]
+        event = tag[:1] == "E"
+        if _TAG_SPACE.match(line) is not None and tag not in ("00000", EVENT_TAG):
+            hit = self._commands.get(line[5:])
+            if hit is not None and hit[0] == event:
+                return Command(tag, hit[1], hit[2])
+        cmd = parse_command(line, strict=False)
+        if len(self._commands) >= self.size:
+            self._commands.clear()
+        self._commands[line[5:]] = (event, cmd.name, cmd.args)
+        return cmd
+
+    def response(self, line: str) -> Response:
+        """:func:`parse_response` (not strict)."""
+        if _TAG_SPACE.match(line) is not None:
+            kind = line[6:7]
+            if len(line) == 7 and kind in (ACK, DONE):
+                return Response(line[:5], kind)
+            if kind == DATA:
+                hit = self._data.get(line[5:])
+                if hit is not None:
+                    return Response(line[:5], DATA, hit.payload)
+        resp = parse_response(line, strict=False)
+        if resp.kind == DATA:
+            if len(self._data) >= self.size:
+                self._data.clear()
+            self._data[line[5:]] = resp
+        return resp
 
 
 # ------------------------------------------------------------------- policy
@@ -400,6 +456,7 @@ class _Session:
         self.open_events: dict[str, str] = {}  # forwarded E-tag commands without %
         self.error_tag: str | None = None
         self.held: _Held | None = None
+        self.waiting = False  # the worker waits for the next command (none is queued)
         self.query: tuple[str, asyncio.Future[list[Response]], list[Response]] | None = None
         self.closed = False
         #: The tool mounted when the session started (the scene's [probe] without named
@@ -559,7 +616,7 @@ class _Session:
                 self._overflow(line)
                 continue
             try:
-                cmd = parse_command(line, strict=False)
+                cmd = guard.parsed.command(line)
             except ParseError as exc:
                 # answered as a NIST-strict server answers (its error number)
                 strict_exc = _strict_error(line) or exc
@@ -574,6 +631,13 @@ class _Session:
             # is acknowledged once checked and passed on: the flow control of a busy
             # server [S 6.2.3]); a command that arrives while the guard holds another
             # is acknowledged on receipt, as a server acknowledges what it queues
+            if self.waiting and self.idle.is_set() and not waiting and \
+                    cmd.name not in _HELD and self.refusing is None and self.cmm_lost is None:
+                # its turn is now (nothing queued or open, the worker idle): relayed at
+                # once, which saves the hop through the worker (the pass-through latency);
+                # in a burst the next lines queue behind it as before
+                self._relay(cmd, line)
+                continue
             if (self.held is not None or waiting) and waiting < guard.max_pending:
                 self.acked.add(cmd.tag)
                 self.send(f"{cmd.tag} {ACK}")
@@ -655,13 +719,16 @@ class _Session:
 
     # ------------------------------------------------------------ worker
     async def worker(self) -> None:
-        guard = self.guard
         n = 0
         while True:
             n += 1
             if n % _YIELD_EVERY == 0:
                 await asyncio.sleep(0)  # a burst never keeps the reader from an AbortE
-            item = await self.inbox.get()
+            self.waiting = True
+            try:
+                item = await self.inbox.get()
+            finally:
+                self.waiting = False
             if isinstance(item[1], Error):
                 tag, err = item[0], item[1]
                 assert isinstance(tag, str)
@@ -679,23 +746,29 @@ class _Session:
                                                   and await self.reconnect()):
                 self.local(cmd.tag, Error.from_code(503, name))
                 continue
-            if name in MOVING_COMMANDS or name in ("EnableUser", "SetTool"):
+            if name in _HELD:
                 await self._move(cmd, line)
                 continue
-            if name not in COMMANDS_14 and name not in guard.policy.allow:
-                d = _refuse(CODE_UNKNOWN_COMMAND,
-                            f"unknown command {name} refused by the guard (it cannot know "
-                            "whether it moves the machine)")
-                guard._decided(self, cmd, d)
-                self.local(cmd.tag, guard._error(cmd, d.code, _short(d.reason)))
-                self.enter_error_state(d.reason)
-                continue
-            if name in ("ClearAllErrors", "StartSession", "EndSession"):
-                self.refusing = None
-            if not self.forward(cmd, line):
-                self.local(cmd.tag, Error.from_code(503, name))
-            elif name not in COMMANDS_14:  # allowed by name: it may have changed anything
-                self.state.forget_machine(f"{name} passed unchecked (allowed by policy)")
+            self._relay(cmd, line)
+
+    def _relay(self, cmd: Command, line: str) -> None:
+        """A command that moves nothing, in its turn: passed on (an unknown one refused)."""
+        guard = self.guard
+        name = cmd.name
+        if name not in COMMANDS_14 and name not in guard.policy.allow:
+            d = _refuse(CODE_UNKNOWN_COMMAND,
+                        f"unknown command {name} refused by the guard (it cannot know "
+                        "whether it moves the machine)")
+            guard._decided(self, cmd, d)
+            self.local(cmd.tag, guard._error(cmd, d.code, _short(d.reason)))
+            self.enter_error_state(d.reason)
+            return
+        if name in ("ClearAllErrors", "StartSession", "EndSession"):
+            self.refusing = None
+        if not self.forward(cmd, line):
+            self.local(cmd.tag, Error.from_code(503, name))
+        elif name not in COMMANDS_14:  # allowed by name: it may have changed anything
+            self.state.forget_machine(f"{name} passed unchecked (allowed by policy)")
 
     async def _move(self, cmd: Command, line: str) -> None:
         guard = self.guard
@@ -760,7 +833,7 @@ class _Session:
                 self._lose_cmm(str(exc))
                 return
             try:
-                resp = parse_response(line, strict=False)
+                resp = self.guard.parsed.response(line)
             except ParseError:
                 self.send(line)  # not ours to judge: pass it through untouched
                 continue
@@ -954,6 +1027,8 @@ class Guard:
         self.max_backlog = int(max_backlog)
         self.max_unsent = int(max_unsent)
         self.stats = GuardStats()
+        #: The parser of relayed lines (recent bodies kept: the pass-through latency).
+        self.parsed = _Parsed()
         self._blind: str | None = None
         self._cmm = cmm
         self._lock = asyncio.Lock()

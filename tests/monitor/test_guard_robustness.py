@@ -112,9 +112,10 @@ def test_flood_of_pipelined_commands_all_answered_in_order(tmp_path: Path) -> No
                 elif got[6:7] == "!":
                     errors[got[:5]] = got
         assert done == [x[:5] for x in lines]  # every transaction, in order
-        # the queue holds 2 * max_pending (one more if the worker took the first early)
+        # the queue holds 2 * max_pending, behind the first line (relayed at once: nothing
+        # was open) and one more if the worker took the next one early
         first = next(k for k, x in enumerate(lines) if x[:5] in errors)
-        assert first in (2 * guard.max_pending, 2 * guard.max_pending + 1)
+        assert 2 * guard.max_pending <= first <= 2 * guard.max_pending + 2
         full = [x[:5] for x in lines[first:]]
         assert all(errors[t][6:].startswith("! Error(2, 0000, ") and "Buffer full" in errors[t]
                    for t in full)
