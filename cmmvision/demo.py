@@ -544,7 +544,7 @@ async def _session(cell: DemoCell, calibration: Any, out: Path, *, recorder: Any
     # The monitor runs on the virtual CMM's simulated clock (the machine moves
     # SPEED_FACTOR times faster than real time), so speeds and braking distances are
     # those of the machine; its cmm_time is logged in real seconds like the guard's.
-    sim_t0 = vcmm.now_s() - SPEED_FACTOR * (time.monotonic() - guard._t0)
+    sim_t0 = vcmm.now_s() - SPEED_FACTOR * (time.monotonic() - guard.started_s)
     monitor = Monitor(cell.scene, world, tracker=tracker,
                       recorder=_no_close(recorder, time_scale=SPEED_FACTOR),
                       config=MonitorConfig(watchdogs=Watchdogs(

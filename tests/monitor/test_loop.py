@@ -96,10 +96,10 @@ def test_a_real_guard_refuses_while_the_monitor_is_blind():
         m = Monitor(scene, world, tracker=_EmptyTracker(), guard=guard, clock=lambda: now[0],
                     config=MonitorConfig(watchdogs=Watchdogs(0.5, 0.2)))
         assert guard.blind == "no camera frame yet; no CMM position yet"
-        assert guard._stale() == "monitor blind: no camera frame yet; no CMM position yet"
+        assert guard.stale() == "monitor blind: no camera frame yet; no CMM position yet"
         m.on_position((0.0, 0.0, 300.0), 0.0)
         m.on_frame(np.zeros((2, 2), np.uint8), 0.0)
-        assert guard.blind is None and guard._stale() is None
+        assert guard.blind is None and guard.stale() is None
         # the world_ok hook runs the watchdogs at the clock's time
         now[0] = 0.3
         assert m.world_ok() == "no CMM position for 0.30 s (limit 0.2 s)"
