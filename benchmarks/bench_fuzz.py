@@ -10,7 +10,11 @@ runs without any error, at least 2 mm from everything (:meth:`FuzzHarness.realis
 there, any refusal other than one that saves the machine is a false one.
 
     .venv/bin/python benchmarks/bench_fuzz.py [--programs 10000] [--seed 0]
-        [--demo 20] [--realistic 100] [--report fuzz-report.txt]
+        [--demo 20] [--realistic 100] [--report fuzz-report.txt] [--save chunk.pickle]
+    .venv/bin/python benchmarks/bench_fuzz.py --merge chunk1.pickle chunk2.pickle ...
+
+A long campaign runs in chunks (different seeds, side by side); ``--save`` keeps a
+chunk's totals, ``--merge`` prints the tables of all chunks together.
 
 Prints: programs, commands, crashes (2504), hangs, refusals by the oracle's
 verdict, false refusals grouped by the guard's reason, time.  ``--report``
@@ -23,6 +27,7 @@ hang or a false refusal of a control or realistic program was seen.
 from __future__ import annotations
 
 import argparse
+import pickle
 import sys
 import time
 from pathlib import Path
@@ -50,7 +55,13 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--max-steps", type=int, default=25, help="most steps per program (25)")
     ap.add_argument("--report", type=Path, default=None,
                     help="write reproducers of the failures here")
+    ap.add_argument("--save", type=Path, default=None,
+                    help="keep this run's totals (a pickle) for --merge")
+    ap.add_argument("--merge", type=Path, nargs="+", default=None,
+                    help="print the tables of saved chunks together (plays nothing)")
     args = ap.parse_args(argv)
+    if args.merge:
+        return _merge(args.merge, args.report)
     if min(args.programs, args.demo, args.realistic) < 0 or args.max_steps < 1:
         ap.error("--programs, --demo and --realistic must be >= 0, --max-steps >= 1")
 
@@ -81,26 +92,50 @@ def main(argv: list[str] | None = None) -> int:
     if interrupted:
         print("(interrupted: the tables count the programs played so far)")
 
-    print(f"== the demo's program with client habits (collision/demo/demo.prg, seed "
-          f"{args.seed})")
+    if args.save is not None:
+        with args.save.open("wb") as fh:
+            pickle.dump({"seed": args.seed, "max_steps": args.max_steps, "demo": demo,
+                         "realistic": real, "random": fuzz}, fh)
+    return _report(demo, real, fuzz, f"seed {args.seed}", args.max_steps, args.report)
+
+
+def _report(demo: Campaign, real: Campaign, fuzz: Campaign, seeds: str, max_steps: int,
+            report: Path | None) -> int:
+    print(f"== the demo's program with client habits (collision/demo/demo.prg, {seeds})")
     print(demo.table())
     print()
-    print(f"== realistic inspections (generated, clean when run alone; seed {args.seed}; "
+    print(f"== realistic inspections (generated, clean when run alone; {seeds}; "
           "every refusal but 'crash' is false)")
     print(real.table())
     print()
-    print(f"== random programs (seed {args.seed}, at most {args.max_steps} steps)")
+    print(f"== random programs ({seeds}, at most {max_steps} steps)")
     print(fuzz.table())
-    if args.report is not None:
+    if report is not None:
         parts = [f"### {name}: {kind}\n{res.report()}\n"
                  for name, camp in (("demo", demo), ("realistic", real), ("random", fuzz))
                  for kind, res in camp.examples.items()]
-        args.report.write_text("\n".join(parts) or "nothing to report\n", encoding="utf-8")
-        print(f"\nreproducers: {args.report}")
+        report.write_text("\n".join(parts) or "nothing to report\n", encoding="utf-8")
+        print(f"\nreproducers: {report}")
     bad_real = [r for c in (demo, real) for r in c.refusals if r.verdict != "crash"]
     bad = (fuzz.failures or demo.failures or real.failures or bad_real
            or any(r.control and r.runs for r in fuzz.refusals))
     return 1 if bad else 0
+
+
+def _merge(files: list[Path], report: Path | None) -> int:
+    """The tables of saved chunks together (``--save`` of each chunk)."""
+    fuzz, demo, real = Campaign(), Campaign(realistic=True), Campaign(realistic=True)
+    seeds, steps = [], set()
+    for path in files:
+        with path.open("rb") as fh:
+            chunk = pickle.load(fh)  # noqa: S301 - our own chunk files
+        seeds.append(str(chunk["seed"]))
+        steps.add(chunk["max_steps"])
+        demo.merge(chunk["demo"])
+        real.merge(chunk["realistic"])
+        fuzz.merge(chunk["random"])
+    print(f"(merged {len(files)} chunks; times are summed over the chunks)")
+    return _report(demo, real, fuzz, f"seeds {', '.join(seeds)}", max(steps), report)
 
 
 if __name__ == "__main__":

@@ -740,6 +740,21 @@ class Campaign:
             if self.is_false(x):
                 self.examples.setdefault(f"false: {x.reason_key}", r)
 
+    def merge(self, other: Campaign) -> None:
+        """Add another campaign's totals (a chunk of a long campaign, run apart)."""
+        if other.realistic != self.realistic:
+            raise ValueError("cannot merge a realistic campaign with a random one")
+        self.programs += other.programs
+        self.commands += other.commands
+        self.forwarded += other.forwarded
+        self.controls += other.controls
+        self.failures += other.failures
+        self.refusals += other.refusals
+        self.seconds += other.seconds
+        self.abort_ms += other.abort_ms
+        for k, r in other.examples.items():
+            self.examples.setdefault(k, r)
+
     def table(self) -> str:
         verdicts = Counter(r.verdict for r in self.refusals)
         kinds = Counter(f.kind for f in self.failures)
