@@ -493,17 +493,31 @@ def _calibrate(cell: DemoCell, out: Path, *, quick: bool, seed: int, wrap: Progr
     return info, calibration
 
 
+@dataclass
+class _Run:
+    """What playing the program counted (filled by :func:`_play`)."""
+
+    frames: int = 0
+    frame_s: float = 0.0
+    commands: int = 0
+    moving: int = 0
+    collisions: int = 0
+    refused: list[RefusedMove] = field(default_factory=list)
+    stopped_at: str | None = None
+
+
 async def _session(cell: DemoCell, calibration: Any, out: Path, *, recorder: Any,
                    say: Callable[[str], None], wrap: ProgressFn, seed: int,
                    frame_every: int, first_frames: int) -> dict[str, Any]:
+    """The cell live: the virtual CMM of the true cell behind the guard, the monitor
+    tracking camera frames into the guard's world, the program played to its end or
+    to the first refusal; the session part of the summary."""
     from cmmvision.collision.world import World
     from cmmvision.ippdme.client import Client
     from cmmvision.ippdme.program import read_program
     from cmmvision.ippdme.server import IppServer
     from cmmvision.ippdme.transport import server_address
-    from cmmvision.monitor.guard import GUARD_CODES, Guard, GuardPolicy
-    from cmmvision.monitor.loop import Monitor, MonitorConfig
-    from cmmvision.monitor.policy import Watchdogs
+    from cmmvision.monitor.guard import Guard, GuardPolicy
     from cmmvision.tracking.tracker import WorkspaceTracker
     from cmmvision.virtualcmm import VirtualCMM
 
@@ -511,8 +525,7 @@ async def _session(cell: DemoCell, calibration: Any, out: Path, *, recorder: Any
     camera = _Camera(cell, seed)
     vcmm = VirtualCMM(cell.true_scene, speed_factor=SPEED_FACTOR)
     say("tracking: the reference image of the empty table")
-    home_pivot = vcmm.pivot_mm()
-    reference = await asyncio.to_thread(camera.empty, home_pivot)
+    reference = await asyncio.to_thread(camera.empty, vcmm.pivot_mm())
     frames_dir = out / "frames"
     frames_dir.mkdir(exist_ok=True)
     _write_png(frames_dir / "reference.png", reference)
@@ -525,94 +538,18 @@ async def _session(cell: DemoCell, calibration: Any, out: Path, *, recorder: Any
     server = await IppServer(vcmm).serve_tcp("127.0.0.1", 0)
     cmm_port = server_address(server)[1]
     guard = Guard(world, cmm=("127.0.0.1", cmm_port), policy=GuardPolicy(clearance=True),
-                  recorder=_no_close(recorder), log_path=log_path)
+                  recorder=recorder.shared(), log_path=log_path)
     gserver = await guard.start(("127.0.0.1", 0))
     guard_port = server_address(gserver)[1]
     say(f"virtual CMM on 127.0.0.1:{cmm_port}, guard on 127.0.0.1:{guard_port}")
-
-    frames = 0
-    frame_s = 0.0
-    collisions = 0
-    refused: list[RefusedMove] = []
-    commands = 0
-    stopped_at: str | None = None
-    moving = 0
-
-    # the live monitor owns the tracker and the world updates (and logs frames,
-    # detections, the cell and the clearance time series); its watchdogs do not
-    # blind the guard here because frames come between commands, not at 30 Hz
-    # The monitor runs on the virtual CMM's simulated clock (the machine moves
-    # SPEED_FACTOR times faster than real time), so speeds and braking distances are
-    # those of the machine; its cmm_time is logged in real seconds like the guard's.
-    sim_t0 = vcmm.now_s() - SPEED_FACTOR * (time.monotonic() - guard.started_s)
-    monitor = Monitor(cell.scene, world, tracker=tracker,
-                      recorder=_no_close(recorder, time_scale=SPEED_FACTOR),
-                      config=MonitorConfig(watchdogs=Watchdogs(
-                          frame_timeout_s=3600.0, position_timeout_s=3600.0,
-                          blind_is_stop=False)),
-                      clock=lambda: vcmm.now_s() - sim_t0,
-                      commanded=guard.commanded_legs)
-
-    async def take_frame() -> None:
-        nonlocal frames, frame_s
-        tf = time.perf_counter()
-        monitor.on_position(vcmm.tip_machine_mm(),  # where the machine is, to mask it
-                            velocity_mm_s=vcmm.tip_velocity_mm_s())
-        img = await asyncio.to_thread(camera.frame, vcmm.pivot_mm())
-        t_capture = monitor.clock()
-        report = await asyncio.to_thread(monitor.track, img)
-        monitor.apply_frame(report, t_capture, frame=img)  # no guard check is in flight
-        frames += 1
-        if frames == 1:  # one frame kept for `cmmvision track` (README)
-            _write_png(frames_dir / "0001.png", img)
-        frame_s += time.perf_counter() - tf
-
-    async def sample_positions() -> None:
-        while True:  # the CMM position at 50 Hz real time while the program runs
-            # with its velocity from the virtual CMM's motion profile: at 50 Hz real time
-            # (2 Hz simulated) a finite difference would span corners and stops
-            monitor.on_position(vcmm.tip_machine_mm(), velocity_mm_s=vcmm.tip_velocity_mm_s())
-            await asyncio.sleep(0.02)
-
+    monitor = _monitor(cell, world, tracker, recorder, vcmm, guard)
+    run = _Run()
     client = await Client.connect("127.0.0.1", guard_port, timeout=60.0)
-    sampler: asyncio.Task[None] | None = None
     try:
-        # the camera watches before the program starts
-        for _ in wrap(range(first_frames), total=first_frames, desc="first frames"):
-            await take_frame()
-        sampler = asyncio.get_running_loop().create_task(sample_positions())
-        for step in wrap(steps, total=len(steps), desc="program"):
-            cmd = step.command
-            if cmd.name in ("GoTo", "PtMeas", "Home"):
-                moving += 1
-                if moving % frame_every == 0:
-                    await take_frame()
-            tr = await client.send_command(cmd)
-            await asyncio.wait_for(asyncio.shield(tr.done), 60.0)
-            commands += 1
-            collisions += sum(1 for e in tr.errors if e.code == CMM_COLLISION_CODE)
-            fail = tr.failure()
-            if fail is None:
-                continue
-            err = fail.error
-            if err.code in GUARD_CODES:
-                refused.append(RefusedMove(cmd.tag, step.line, cmd.format(), err.code,
-                                           err.text))
-                say(f"guard refused line {step.line}: {cmd.format()}: {err.text}")
-            else:
-                say(f"line {step.line} {cmd.format()} failed: {err.code} {err.text}")
-            stopped_at = f"line {step.line} ({cmd.tag} {cmd.name})"
-            # what measuring software does after an error of class 3: clear, end
-            for name in ("ClearAllErrors", "EndSession"):
-                t2 = await client.send(name)
-                await asyncio.wait_for(asyncio.shield(t2.done), 60.0)
-                commands += 1
-            break
+        await _play(steps, client, _FrameTaker(camera, vcmm, monitor, frames_dir, run),
+                    vcmm, monitor, run, say=say, wrap=wrap, frame_every=frame_every,
+                    first_frames=first_frames)
     finally:
-        if sampler is not None:
-            sampler.cancel()
-            with contextlib.suppress(asyncio.CancelledError):
-                await sampler
         await client.close()
         gserver.close()
         server.close()
@@ -624,42 +561,144 @@ async def _session(cell: DemoCell, calibration: Any, out: Path, *, recorder: Any
         guard.close()
         monitor.close()
     if vcmm.last_collision is not None:
-        collisions = max(collisions, 1)
+        run.collisions = max(run.collisions, 1)
+    # the decisions: moves checked, and the closest allowed move (probing moves touch
+    # the part by design: the guard's closest move is over the other moves)
+    closest = guard.stats.closest_move
+    unknown = [{"name": o.name, "aabb_mm": [[round(float(v), 1) for v in row]
+                                            for row in o.bounds_mm()]}
+               for o in world.objects if o.origin == "obstacle"]
+    return {"frames": run.frames, "frame_s": run.frame_s, "fixture": _fixture_report(cell, tracker),
+            "unknown_obstacles": unknown,
+            "commands": run.commands, "moves_checked": guard.stats.moves_checked,
+            "moves_refused": run.refused,
+            "min_clearance_mm": None if closest is None else closest[0],
+            "min_clearance_command": None if closest is None else closest[1],
+            "cmm_collisions": run.collisions, "stopped_at": run.stopped_at}
 
-    # the decisions: moves checked, minimum clearance (the guard recorded each clearance)
-    records = [json.loads(x) for x in log_path.read_text(encoding="utf-8").splitlines() if x]
-    checked = [r for r in records if r.get("status") in ("clear", "warn", "collision")]
-    # probing moves touch the part by design: the minimum is over the other moves
-    passed = [r for r in checked if r["allowed"] and r.get("min_clearance_mm") is not None
-              and "PtMeas" not in str(r.get("command"))]
-    best = min(passed, key=lambda r: r["min_clearance_mm"]) if passed else None
 
-    # one definition of how far an object moved, as in `cmmvision track` and the
-    # events: the largest displacement of any point of the object (its hull's vertices)
-    tracked = tracker.current_pose(cell.fixture)
-    fixture_obj = cell.scene.object(cell.fixture)
-    nominal = fixture_obj.pose
+def _monitor(cell: DemoCell, world: Any, tracker: Any, recorder: Any, vcmm: Any,
+             guard: Any) -> Any:
+    """The live monitor of the demo: it owns the tracker and the world updates (and logs
+    frames, detections, the cell and the clearance time series).
+
+    Its watchdogs do not blind the guard here because frames come between commands,
+    not at 30 Hz.  It runs on the virtual CMM's simulated clock (the machine moves
+    SPEED_FACTOR times faster than real time), so speeds and braking distances are the
+    machine's; its cmm_time is logged in real seconds like the guard's.
+    """
+    from cmmvision.monitor.loop import Monitor, MonitorConfig
+    from cmmvision.monitor.policy import Watchdogs
+
+    sim_t0 = vcmm.now_s() - SPEED_FACTOR * (time.monotonic() - guard.started_s)
+    return Monitor(cell.scene, world, tracker=tracker,
+                   recorder=recorder.shared(time_scale=SPEED_FACTOR),
+                   config=MonitorConfig(watchdogs=Watchdogs(
+                       frame_timeout_s=3600.0, position_timeout_s=3600.0,
+                       blind_is_stop=False)),
+                   clock=lambda: vcmm.now_s() - sim_t0,
+                   commanded=guard.commanded_legs)
+
+
+class _FrameTaker:
+    """One camera frame at the machine's current position, through the monitor."""
+
+    def __init__(self, camera: _Camera, vcmm: Any, monitor: Any, frames_dir: Path,
+                 run: _Run) -> None:
+        self.camera, self.vcmm, self.monitor = camera, vcmm, monitor
+        self.frames_dir, self.run = frames_dir, run
+
+    async def __call__(self) -> None:
+        run, monitor, vcmm = self.run, self.monitor, self.vcmm
+        tf = time.perf_counter()
+        monitor.on_position(vcmm.tip_machine_mm(),  # where the machine is, to mask it
+                            velocity_mm_s=vcmm.tip_velocity_mm_s())
+        img = await asyncio.to_thread(self.camera.frame, vcmm.pivot_mm())
+        t_capture = monitor.clock()
+        report = await asyncio.to_thread(monitor.track, img)
+        monitor.apply_frame(report, t_capture, frame=img)  # no guard check is in flight
+        run.frames += 1
+        if run.frames == 1:  # one frame kept for `cmmvision track` (README)
+            _write_png(self.frames_dir / "0001.png", img)
+        run.frame_s += time.perf_counter() - tf
+
+
+async def _play(steps: list[Any], client: Any, take_frame: _FrameTaker, vcmm: Any,
+                monitor: Any, run: _Run, *, say: Callable[[str], None], wrap: ProgressFn,
+                frame_every: int, first_frames: int) -> None:
+    """The program line by line, each command sent when the previous one completed, a
+    frame every ``frame_every`` moves; the CMM position sampled meanwhile.  At the
+    first failure: ``ClearAllErrors``, ``EndSession``, stop (as measuring software
+    does after an error of class 3)."""
+    from cmmvision.monitor.guard import GUARD_CODES
+
+    async def sample_positions() -> None:
+        while True:  # the CMM position at 50 Hz real time while the program runs
+            # with its velocity from the virtual CMM's motion profile: at 50 Hz real time
+            # (2 Hz simulated) a finite difference would span corners and stops
+            monitor.on_position(vcmm.tip_machine_mm(), velocity_mm_s=vcmm.tip_velocity_mm_s())
+            await asyncio.sleep(0.02)
+
+    sampler: asyncio.Task[None] | None = None
+    try:
+        # the camera watches before the program starts
+        for _ in wrap(range(first_frames), total=first_frames, desc="first frames"):
+            await take_frame()
+        sampler = asyncio.get_running_loop().create_task(sample_positions())
+        for step in wrap(steps, total=len(steps), desc="program"):
+            cmd = step.command
+            if cmd.name in ("GoTo", "PtMeas", "Home"):
+                run.moving += 1
+                if run.moving % frame_every == 0:
+                    await take_frame()
+            tr = await client.send_command(cmd)
+            await asyncio.wait_for(asyncio.shield(tr.done), 60.0)
+            run.commands += 1
+            run.collisions += sum(1 for e in tr.errors if e.code == CMM_COLLISION_CODE)
+            fail = tr.failure()
+            if fail is None:
+                continue
+            err = fail.error
+            if err.code in GUARD_CODES:
+                run.refused.append(RefusedMove(cmd.tag, step.line, cmd.format(), err.code,
+                                               err.text))
+                say(f"guard refused line {step.line}: {cmd.format()}: {err.text}")
+            else:
+                say(f"line {step.line} {cmd.format()} failed: {err.code} {err.text}")
+            run.stopped_at = f"line {step.line} ({cmd.tag} {cmd.name})"
+            for name in ("ClearAllErrors", "EndSession"):
+                t2 = await client.send(name)
+                await asyncio.wait_for(asyncio.shield(t2.done), 60.0)
+                run.commands += 1
+            break
+    finally:
+        if sampler is not None:
+            sampler.cancel()
+            with contextlib.suppress(asyncio.CancelledError):
+                await sampler
+
+
+def _fixture_report(cell: DemoCell, tracker: Any) -> dict[str, Any]:
+    """Where the tracker found the fixture against its nominal and true poses.
+
+    One definition of how far an object moved, as in `cmmvision track` and the
+    events: the largest displacement of any point of the object (its hull's vertices).
+    """
     from cmmvision.tracking.markers import object_deviation
     from cmmvision.tracking.tracker import extreme_points
 
+    tracked = tracker.current_pose(cell.fixture)
+    fixture_obj = cell.scene.object(cell.fixture)
+    nominal = fixture_obj.pose
     hull = extreme_points(fixture_obj.mesh)
     found_mm, found_deg = object_deviation(tracked, nominal, hull)
     true_mm, true_deg = object_deviation(cell.fixture_true_pose, nominal, hull)
     error_mm, _ = object_deviation(tracked, cell.fixture_true_pose, hull)
-    fixture = {"name": cell.fixture, "found_deviation_mm": round(float(found_mm), 4),
-               "found_deviation_deg": round(float(found_deg), 4),
-               "true_deviation_mm": round(float(true_mm), 4),
-               "true_deviation_deg": round(float(true_deg), 4),
-               "error_mm": round(float(error_mm), 4)}
-    unknown = [{"name": o.name, "aabb_mm": [[round(float(v), 1) for v in row]
-                                            for row in o.bounds_mm()]}
-               for o in world.objects if o.origin == "obstacle"]
-    return {"frames": frames, "frame_s": frame_s, "fixture": fixture, "unknown_obstacles": unknown,
-            "commands": commands, "moves_checked": guard.stats.moves_checked,
-            "moves_refused": refused,
-            "min_clearance_mm": None if best is None else float(best["min_clearance_mm"]),
-            "min_clearance_command": None if best is None else str(best["command"]),
-            "cmm_collisions": collisions, "stopped_at": stopped_at}
+    return {"name": cell.fixture, "found_deviation_mm": round(float(found_mm), 4),
+            "found_deviation_deg": round(float(found_deg), 4),
+            "true_deviation_mm": round(float(true_mm), 4),
+            "true_deviation_deg": round(float(true_deg), 4),
+            "error_mm": round(float(error_mm), 4)}
 
 
 class _suppress:
@@ -672,31 +711,6 @@ class _suppress:
 
 def _write_png(path: Path, image: np.ndarray) -> None:
     atomic_write_image(path, image)
-
-
-def _no_close(recorder: Any, time_scale: float = 1.0) -> Any:
-    """A view of ``recorder`` whose ``close`` does nothing (the guard and the monitor close
-    their recorders; the demo closes the file itself after the summary).
-
-    ``time_scale`` divides the ``cmm_time`` seconds logged through the view: the
-    monitor runs on the virtual CMM's simulated clock, the recording on real time.
-    """
-    from cmmvision.viz.rerun_log import Recorder
-
-    class _Shared(Recorder):
-        def __init__(self, inner: Recorder) -> None:  # share the stream, do not open one
-            self.__dict__.update(inner.__dict__)
-
-        def close(self) -> None:
-            return None
-
-        def set_time(self, timeline: str, *, seconds: float | None = None,
-                     sequence: int | None = None) -> None:
-            if seconds is not None and timeline == "cmm_time":
-                seconds = seconds / time_scale
-            super().set_time(timeline, seconds=seconds, sequence=sequence)
-
-    return _Shared(recorder)
 
 
 # ------------------------------------------------------------------ rerun

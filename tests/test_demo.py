@@ -59,12 +59,19 @@ def test_demo_refuses_exactly_the_clamp_move(demo_run: tuple[int, dict[str, Any]
 
 
 def test_demo_guard_log_has_one_refusal(demo_run: tuple[int, dict[str, Any], Path]) -> None:
-    _, _, out = demo_run
+    _, summary, out = demo_run
     records = [json.loads(x) for x in (out / "guard-log.jsonl").read_text().splitlines()]
     refused = [r for r in records if not r["allowed"]]
     assert len(refused) == 1
     assert refused[0]["object"] == "unknown-1" and refused[0]["status"] == "collision"
     assert {r["status"] for r in records if r["allowed"]} <= {"clear", "warn"}
+    # the summary's closest move (the guard's own statistic) is the log's closest
+    # allowed move that does not probe
+    passed = [r for r in records if r["allowed"] and r.get("min_clearance_mm") is not None
+              and "PtMeas" not in r["command"]]
+    best = min(passed, key=lambda r: r["min_clearance_mm"])
+    assert summary["min_clearance_mm"] == best["min_clearance_mm"]
+    assert summary["min_clearance_command"] == best["command"]
 
 
 def test_demo_finds_the_fixture_and_the_clamp(demo_run: tuple[int, dict[str, Any], Path]) -> None:

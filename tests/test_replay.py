@@ -203,3 +203,35 @@ def test_replay_summary_of_a_recording_cut_inside_a_message(tmp_path: Path) -> N
     # what was read is what the whole file holds up to the cut, never more
     for kind, c in s.clearances.items():
         assert c.count <= full.clearances[kind].count
+
+
+def _cmm_times(path: Path, entity: str) -> list[float]:
+    """The cmm_time seconds of the rows logged to ``entity`` (rerun's own reader)."""
+    from rerun.chunk import RrdReader
+
+    times: list[float] = []
+    for ch in RrdReader(str(path)).store().stream():
+        if ch.entity_path.lstrip("/") == entity and "cmm_time" in ch.timeline_names:
+            col = ch.to_record_batch().column("cmm_time").to_pylist()
+            times += [t.total_seconds() if hasattr(t, "total_seconds") else t / 1e9
+                      for t in col]
+    return sorted(times)
+
+
+def test_recorder_shared_view_leaves_the_stream_open_and_scales_cmm_time(
+        tmp_path: Path) -> None:
+    path = tmp_path / "s.rrd"
+    rec = Recorder.for_command("demo", path)
+    view = rec.shared(time_scale=10.0)
+    view.set_time(paths.CMM_TIME, seconds=50.0)  # a clock 10x faster: 5 s of the recording
+    view.scalar(paths.F_RT, 1.0)
+    view.close()  # the view's owner closes the stream, not the view
+    rec.set_time(paths.CMM_TIME, seconds=7.0)
+    rec.scalar(paths.F_RT, 2.0)
+    rec.close()
+    s = summarize_recording(path)
+    assert s.complete is True
+    assert s.calibration["f_rt_um"] == pytest.approx(2.0)  # logged after the view closed
+    assert _cmm_times(path, paths.F_RT) == pytest.approx([5.0, 7.0])
+    with pytest.raises(ValueError, match="time_scale"):
+        rec.shared(time_scale=0.0)

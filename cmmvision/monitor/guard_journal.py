@@ -59,6 +59,9 @@ class GuardStats:
     overflows: int = 0
     reasons: Counter[str] = field(default_factory=Counter)
     check_ms: deque[float] = field(default_factory=lambda: deque(maxlen=1000))
+    #: The allowed checked move (not a probing one) that came closest to the cell:
+    #: its clearance in mm (as in the decision log) and its command; None before one.
+    closest_move: tuple[float, str] | None = None
 
     def to_json(self) -> dict[str, Any]:
         ms = sorted(self.check_ms)
@@ -117,6 +120,11 @@ class Journal:
         entry = {"time_s": round(time.monotonic() - self.t0, 6), "tag": cmd.tag,
                  "command": cmd.format() if _formats(cmd) else cmd.name, **d.to_json()}
         entry["position_known"] = position_known
+        clearance = entry.get("min_clearance_mm")
+        if (d.allowed and d.status in ("clear", "warn", "collision") and clearance is not None
+                and (d.plan is None or (d.plan.probing is None and d.plan.scan is None))
+                and (stats.closest_move is None or clearance < stats.closest_move[0])):
+            stats.closest_move = (float(clearance), str(entry["command"]))
         if self._log is not None:
             try:
                 self._log.write(json.dumps(entry) + "\n")

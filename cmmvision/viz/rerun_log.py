@@ -17,6 +17,8 @@ also one without its footer (a process killed while recording).
 
 from __future__ import annotations
 
+import copy
+import math
 from collections.abc import Iterable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -82,6 +84,8 @@ class Recorder:
         self.enabled = enabled and (path is not None or connect)
         self.path = None if path is None else Path(path)
         self._rec: Any = None
+        self._owner = True  # close() closes the stream (False for a shared() view)
+        self._time_scale = 1.0  # divides cmm_time seconds (see shared())
         if not self.enabled:
             return
         import rerun as rr
@@ -128,8 +132,36 @@ class Recorder:
         if self._rec is not None:
             self._rec.flush()
 
+    def shared(self, *, time_scale: float = 1.0) -> Recorder:
+        """A recorder on this one's stream whose :meth:`close` leaves the stream open.
+
+        For a part that closes its recorder when it stops (the guard, the monitor)
+        inside a program that closes the recording itself (the demo).
+
+        Parameters
+        ----------
+        time_scale : float
+            Divides the seconds set on the ``cmm_time`` timeline through the view:
+            a part running on a clock ``time_scale`` times faster than real time
+            (the virtual CMM's simulated clock) logs on the recording's real time.
+
+        Raises
+        ------
+        ValueError
+            If ``time_scale`` is not a finite positive number.
+        """
+        if not (math.isfinite(time_scale) and time_scale > 0):
+            raise ValueError(f"time_scale must be finite and > 0, got {time_scale!r}")
+        view = copy.copy(self)
+        view._owner = False
+        view._time_scale = self._time_scale * float(time_scale)
+        return view
+
     def close(self) -> None:
-        """Flush and close the file, writing its footer (idempotent)."""
+        """Flush and close the file, writing its footer (idempotent; nothing for a
+        :meth:`shared` view: the stream's owner closes it)."""
+        if not self._owner:
+            return
         if self._rec is not None:
             self._rec.flush()
             self._rec.disconnect()
@@ -142,6 +174,8 @@ class Recorder:
         if self._rec is None:
             return
         if seconds is not None:
+            if timeline == paths.CMM_TIME:
+                seconds = seconds / self._time_scale
             self._rec.set_time(timeline, duration=float(seconds))
         elif sequence is not None:
             self._rec.set_time(timeline, sequence=int(sequence))
