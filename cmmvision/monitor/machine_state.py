@@ -692,14 +692,16 @@ class MachineState:
         if not was_known:
             self.forget_position("head rotated from unknown angles")
             return
-        if self._position is not None and self.probe_length_mm is not None:
+        if target_mm is not None:
+            # the motion model's end, with the active tool's length (the tracker's own
+            # probe_length_mm is the scene probe's: wrong after a tool change)
+            self.set_position(target_mm, "head rotation (predicted)")
+        elif self._position is not None and self.probe_length_mm is not None:
             from cmmvision.collision.probe import head_direction
 
             pivot = self._position + self.probe_length_mm * head_direction(old)
             self.set_position(pivot - self.probe_length_mm * head_direction(angles),
                               "head rotation")
-        elif target_mm is not None:
-            self.set_position(target_mm, "head rotation (predicted)")
         else:
             self.forget_position("head rotated: the tip moved")
 

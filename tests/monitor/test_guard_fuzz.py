@@ -99,6 +99,20 @@ def test_fuzz_scan_whose_stylus_lands_on_a_clamp_is_refused_and_would_crash(
     assert refusal.verdict == "crash" and "clamp" in refusal.detail, r.report()
 
 
+def test_fuzz_head_rotation_after_a_tool_change_is_planned_with_the_new_tool(
+        runner: FuzzRunner) -> None:
+    # found by the long campaign: after SetTool("NoTool") an AlignTool's end was tracked
+    # with the scene probe's length (the tip 110 mm off), so the next head rotation was
+    # refused as outside the travel (1008) although the virtual CMM runs it
+    program = Program((), _steps("StartSession()", "Home()",
+                                 "GoTo(X(580.5515), Y(158.2427), Z(563.1922))",
+                                 'SetTool("NoTool")', "AlignTool(0, -1, 0.0, 180)",
+                                 "GoTo(Tool.A(52), Tool.B(-127.5))", "EndSession()"))
+    r = runner.run(program)
+    assert not r.failures, r.report()
+    assert not r.refusals, r.report()
+
+
 @pytest.mark.parametrize("seed", range(6))
 def test_fuzz_demo_program_with_client_habits_has_no_false_refusal(runner: FuzzRunner,
                                                                     seed: int) -> None:
