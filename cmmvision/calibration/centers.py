@@ -215,6 +215,9 @@ class ConeFit:
     edge_offset_sigma_px : float
         Its standard deviation when estimated, else 0.
     residuals_px : ndarray, shape (N,), px
+    correlation_lag : float
+        The bandwidth of :func:`correlated_covariance` (neighbouring edge points
+        whose errors the covariance counts as correlated; 0: independent).
     """
 
     center_cam_mm: np.ndarray
@@ -222,6 +225,7 @@ class ConeFit:
     edge_offset_px: float
     edge_offset_sigma_px: float
     residuals_px: np.ndarray
+    correlation_lag: float = 0.0
 
     def __bool__(self) -> bool:
         return True
@@ -229,6 +233,72 @@ class ConeFit:
     @property
     def rms_px(self) -> float:
         return float(np.sqrt(np.mean(self.residuals_px**2)))
+
+
+#: Bandwidth cap of :func:`correlated_covariance`, as a fraction of the points.
+_MAX_LAG_FRACTION = 0.25
+
+
+def correlated_covariance(jac: np.ndarray, residuals: np.ndarray, xy: np.ndarray
+                          ) -> tuple[np.ndarray, float]:
+    """Covariance of a least-squares fit to edge points whose errors are correlated.
+
+    The errors of neighbouring edge points are not independent: the blur and
+    the edge operator spread one pixel's noise over several points, and on a
+    real object the outline departs from the model over whole arcs.  The
+    textbook ``sigma^2 (J^T J)^-1`` then claims too much (about 1.3-1.4 x too
+    small a standard deviation on the simulator's renders).  This is the
+    heteroskedasticity-and-autocorrelation-consistent (Newey-West) estimate::
+
+        B = (J^T J)^-1,   S = sum_i g_i g_i^T
+                              + sum_(k=1..L) w_k sum_i (g_i g_(i+k)^T + g_(i+k) g_i^T),
+        cov = n / (n - p) B S B,   g_i = e_i J_i,   w_k = 1 - k / (L + 1)
+
+    over the points in their order along the outline (by angle about their
+    mean, starting after the largest gap so an occluded arc is not bridged),
+    with the Bartlett weights ``w_k`` and the bandwidth ``L`` chosen from the
+    data by Andrews' (1991) AR(1) plug-in rule: ``rho`` the lag-one
+    autocorrelation of the ordered residuals,
+    ``L = 1.1447 (4 rho^2 / ((1 - rho)^2 (1 + rho)^2) n)^(1/3)``, at most a
+    quarter of the points.  Independent errors (``rho = 0``) give ``L = 0``:
+    the plain estimate, with the residuals' own scale.
+
+    Parameters
+    ----------
+    jac : ndarray, shape (N, P)
+        Jacobian of the residuals at the optimum.
+    residuals : ndarray, shape (N,)
+    xy : ndarray, shape (N, 2)
+        The points (any planar coordinates), for their order along the outline.
+
+    Returns
+    -------
+    (ndarray of shape (P, P), float)
+        The covariance and the bandwidth ``L`` used.
+
+    Raises
+    ------
+    numpy.linalg.LinAlgError
+        When ``J^T J`` is singular.
+    """
+    n, p = jac.shape
+    bread = np.linalg.inv(jac.T @ jac)
+    ang = np.arctan2(*(xy - xy.mean(axis=0)).T[::-1])
+    order = np.argsort(ang)
+    gaps = np.diff(np.concatenate([ang[order], ang[order[:1]] + 2 * np.pi]))
+    order = np.roll(order, -(int(np.argmax(gaps)) + 1))
+    e = residuals[order]
+    g = jac[order] * e[:, None]
+    den = float(e @ e)
+    rho = float(e[:-1] @ e[1:]) / den if den > 0 else 0.0
+    rho = min(max(rho, 0.0), 0.97)
+    alpha = 4.0 * rho * rho / ((1.0 - rho) ** 2 * (1.0 + rho) ** 2)
+    lag = min(1.1447 * (alpha * n) ** (1.0 / 3.0), _MAX_LAG_FRACTION * n)
+    meat = g.T @ g
+    for k in range(1, int(np.floor(lag)) + 1):
+        c = g[:-k].T @ g[k:]
+        meat += (1.0 - k / (lag + 1.0)) * (c + c.T)
+    return n / max(n - p, 1) * bread @ meat @ bread, float(lag)
 
 
 def fit_cone(xy: np.ndarray, camera: Camera, radius_mm: float, start_cam_mm: np.ndarray, *,
@@ -330,13 +400,11 @@ def fit_cone(xy: np.ndarray, camera: Camera, radius_mm: float, start_cam_mm: np.
             c = res.x * scale
             e = fun3(c)
             jac = jac3(c)
-            dof = max(n - 3, 1)
-            sigma2 = float(e @ e) / dof
             try:
-                cov = sigma2 * np.linalg.inv(jac.T @ jac)
+                cov, lag = correlated_covariance(jac, e, xy)
             except np.linalg.LinAlgError:
                 return FailedFit("cone fit is singular")
-            return ConeFit(c, cov, float(edge_offset_px), 0.0, e)
+            return ConeFit(c, cov, float(edge_offset_px), 0.0, e, lag)
         dist = float(distance_mm)
 
         def centre(p: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -362,13 +430,12 @@ def fit_cone(xy: np.ndarray, camera: Camera, radius_mm: float, start_cam_mm: np.
         c, dc = centre(p)
         e = fun_d(p)
         jac = jac_d(p)
-        sigma2 = float(e @ e) / max(n - 3, 1)
         try:
-            cov_p = sigma2 * np.linalg.inv(jac.T @ jac)
+            cov_p, lag = correlated_covariance(jac, e, xy)
         except np.linalg.LinAlgError:
             return FailedFit("cone fit is singular")
         cov = dc @ cov_p[:2, :2] @ dc.T
-        return ConeFit(c, cov, float(p[2]), float(np.sqrt(cov_p[2, 2])), e)
+        return ConeFit(c, cov, float(p[2]), float(np.sqrt(cov_p[2, 2])), e, lag)
     except (ValueError, np.linalg.LinAlgError) as exc:
         return FailedFit(f"cone fit failed: {exc}")
 

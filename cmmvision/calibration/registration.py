@@ -10,14 +10,19 @@ sphere centre and the images of those centres:
    (``scipy.optimize.least_squares``, exact Jacobians from
    ``cv2.projectPoints``), over a rotation increment ``R = exp([w]x) R0``
    and ``T``.  Observation ``i`` has the residual covariance
-   ``V_i = C_i + s^2 I``: ``C_i`` the covariance of its centre image from the
-   centre fit (the ``cone`` method's; zero for methods without one) and ``s``
-   (``extra_sigma_px``) an isotropic term for what ``C_i`` does not model (CMM
-   noise, edge-model errors), estimated from the residuals so that their
-   chi-square equals its degrees of freedom (``s = 0`` when the ``C_i`` already
-   explain the scatter).  Each residual is whitened by ``V_i^(-1/2)``.  Without
-   any ``C_i`` this is the plain unweighted fit, ``s`` its residual standard
-   deviation;
+   ``V_i = C_i + P_i + s^2 I``: ``C_i`` the covariance of its centre image from
+   the centre fit (the ``cone`` method's; zero for methods without one),
+   ``P_i = G_i Sigma_i G_i^T`` the uncertainty of its CMM point ``Sigma_i``
+   (``point_cov_mm2``; zero when not given) propagated into the image through
+   ``G_i = d(px)/d(X_cmm)`` at the current pose (errors in variables, the
+   effective-variance form: a point far from the camera moves its image less,
+   and an error along the viewing ray not at all), and ``s``
+   (``extra_sigma_px``) an isotropic term for what neither models (edge-model
+   errors, unmodelled point noise), estimated from the residuals so that their
+   chi-square equals its degrees of freedom (``s = 0`` when ``C_i + P_i``
+   already explain the scatter).  Each residual is whitened by
+   ``V_i^(-1/2)``.  Without any ``C_i`` or ``P_i`` this is the plain
+   unweighted fit, ``s`` its residual standard deviation;
 3. an outlier test on normalized residuals, in two passes.  *Suspects*: the
    row most inconsistent with the others (for up to 12 rows every row is
    tried, beyond that the three largest standardized residuals) is left out
@@ -94,7 +99,7 @@ class Registration:
         (inliers: ``V - J Sigma J^T``; outliers: the prediction ``V + J Sigma J^T``);
         about 1.2 (the median of a Rayleigh variable) for good rows.
     weighted : bool
-        Whether centre covariances weighted the fit.
+        Whether centre covariances (or point covariances) weighted the fit.
     """
 
     cmm2camera: RigidTransform
@@ -201,6 +206,7 @@ class _Fit:
     res: np.ndarray          # (N_all, 2): uv - project, every row
     s2: float
     sigma_cov: np.ndarray    # (6, 6) in the increment parameters
+    cov: np.ndarray          # (N_all, 2, 2): C_i + P_i at this pose, every row
 
 
 def _residuals(camera: Camera, cmm: np.ndarray, uv: np.ndarray, r: np.ndarray,
@@ -232,10 +238,24 @@ def _solve_s2(res: np.ndarray, cov: np.ndarray, target: float, robust: bool) -> 
     return float(brentq(stat, 0.0, hi, xtol=1e-18, rtol=1e-6))
 
 
+def _point_term(camera: Camera, cmm: np.ndarray, r: np.ndarray, t: np.ndarray,
+                pcov: np.ndarray | None) -> np.ndarray:
+    """``P_i = G_i Sigma_i G_i^T``: the CMM points' covariance in the image, (N, 2, 2)."""
+    if pcov is None:
+        return np.zeros((len(cmm), 2, 2))
+    j = _project(camera, cmm @ r.T, np.zeros(3), t)[1]
+    assert j is not None
+    # d(px)/d(X_cam) is the tvec block; X_cam = R X_cmm + T
+    g = j[:, 3:6].reshape(-1, 2, 3) @ r
+    return np.asarray(np.einsum("nij,njk,nlk->nil", g, pcov, g))
+
+
 def _fit(camera: Camera, cmm: np.ndarray, uv: np.ndarray, cov: np.ndarray, sel: np.ndarray,
-         *, robust: bool = False, start: tuple[np.ndarray, np.ndarray] | None = None) -> _Fit:
-    """Weighted fit over the rows ``sel``; ``s^2`` re-estimated until it settles."""
-    c, u, cv = cmm[sel], uv[sel], cov[sel]
+         *, robust: bool = False, start: tuple[np.ndarray, np.ndarray] | None = None,
+         pcov: np.ndarray | None = None) -> _Fit:
+    """Weighted fit over the rows ``sel``; ``s^2`` (and ``P_i``) re-estimated until settled."""
+    c, u = cmm[sel], uv[sel]
+    ps = None if pcov is None else pcov[sel]
     n = len(c)
     if start is None:
         xy = camera.undistort_points(u)
@@ -245,6 +265,7 @@ def _fit(camera: Camera, cmm: np.ndarray, uv: np.ndarray, cov: np.ndarray, sel: 
         r, t = _pnp_start(c, xy)
     else:
         r, t = start
+    cv = cov[sel] + _point_term(camera, c, r, t, ps)
     weighted = bool(np.any(cv))
     dof = max(2 * n - 6, 1)
     s2 = 0.0 if weighted else 1.0
@@ -255,6 +276,8 @@ def _fit(camera: Camera, cmm: np.ndarray, uv: np.ndarray, cov: np.ndarray, sel: 
                        _RAYLEIGH_MEDIAN2, True)
     for _ in range(5 if robust else 12):
         r, t, j = _lm(camera, c, u, r, t, _whitening(cv, s2), robust)
+        if ps is not None:
+            cv = cov[sel] + _point_term(camera, c, r, t, ps)
         res = _residuals(camera, c, u, r, t)
         if robust:
             # median of the leverage-corrected chi-squares at the chi2(2) median
@@ -273,17 +296,17 @@ def _fit(camera: Camera, cmm: np.ndarray, uv: np.ndarray, cov: np.ndarray, sel: 
     except np.linalg.LinAlgError:
         raise CalibrationError("the observations do not determine the pose "
                                "(degenerate point layout)") from None
-    return _Fit(r, t, j, _residuals(camera, cmm, uv, r, t), s2, sigma)
+    return _Fit(r, t, j, _residuals(camera, cmm, uv, r, t), s2, sigma,
+                cov + _point_term(camera, cmm, r, t, pcov))
 
 
-def _normalized(fit: _Fit, cov: np.ndarray, sel: np.ndarray, camera: Camera,
-                cmm: np.ndarray) -> np.ndarray:
+def _normalized(fit: _Fit, sel: np.ndarray, camera: Camera, cmm: np.ndarray) -> np.ndarray:
     """``sqrt(r^T W r)`` per row: standardized (fitted rows) or predicted (the others)."""
     j_all = _project(camera, cmm @ fit.r.T, np.zeros(3), fit.t)[1]
     assert j_all is not None
     j3 = j_all.reshape(-1, 2, 6)
     lev = np.einsum("nik,kl,njl->nij", j3, fit.sigma_cov, j3)
-    v = cov + (fit.s2 + _VAR_FLOOR_PX2) * np.eye(2)
+    v = fit.cov + (fit.s2 + _VAR_FLOOR_PX2) * np.eye(2)
     v = np.where(sel[:, None, None], v - lev, v + lev)
     # a fitted row with leverage near 1 has no residual freedom; keep it finite
     w, q = np.linalg.eigh(v)
@@ -293,7 +316,8 @@ def _normalized(fit: _Fit, cov: np.ndarray, sel: np.ndarray, camera: Camera,
 
 
 def register(cmm_mm: Any, center_px: Any, camera: Camera, *,
-             center_cov_px2: Any = None, outlier_sigma: float = 5.0,
+             center_cov_px2: Any = None, point_cov_mm2: Any = None,
+             outlier_sigma: float = 5.0,
              min_outlier_px: float = 0.2, max_outliers: int | None = None,
              min_inliers: int = MIN_INLIERS) -> Registration:
     """Fit ``cmm2camera`` to CMM points and their centre images (see the module docstring).
@@ -307,8 +331,11 @@ def register(cmm_mm: Any, center_px: Any, camera: Camera, *,
     camera : Camera
     center_cov_px2 : array_like, shape (N, 2, 2), px^2, optional
         Covariance of each centre image (None, or a row of NaN: none known; such
-        rows get the median covariance of the others).  Without any, the fit is
-        unweighted.
+        rows get the median covariance of the others).  Without any (and without
+        ``point_cov_mm2``), the fit is unweighted.
+    point_cov_mm2 : float, or array_like of shape (3, 3) or (N, 3, 3), mm^2, optional
+        Covariance of the CMM points (a float: ``sigma^2 I`` with that variance),
+        propagated into the image (``P_i`` of the module docstring).
     outlier_sigma : float
         Outlier threshold on the normalized residual (robust scale).
     min_outlier_px : float
@@ -338,6 +365,7 @@ def register(cmm_mm: Any, center_px: Any, camera: Camera, *,
         raise ValueError("center_px holds non-finite values")
     n = len(cmm)
     cov = _covariances(center_cov_px2, n)
+    pcov = _point_covariances(point_cov_mm2, n)
     if n < MIN_OBSERVATIONS:
         raise CalibrationError(
             f"{n} usable observations; a registration needs at least {MIN_OBSERVATIONS}")
@@ -346,18 +374,18 @@ def register(cmm_mm: Any, center_px: Any, camera: Camera, *,
     if max_outliers is not None:
         limit = min(limit, int(max_outliers))
     inl = np.ones(n, dtype=bool)
-    fit = _fit(camera, cmm, uv, cov, inl)
+    fit = _fit(camera, cmm, uv, cov, inl, pcov=pcov)
     # 1. suspects: rows far beyond the others on a robust scale, by deletion
     suspects: list[int] = []
     while len(suspects) < limit:
-        z = _normalized(fit, cov, inl, camera, cmm)
+        z = _normalized(fit, inl, camera, cmm)
         idx = np.flatnonzero(inl)
         if len(idx) > 12:
             # screening: nothing to search when even on a robust scale every
             # standardized residual is well inside the threshold
             rob = _solve_s2(fit.res[idx] * np.sqrt(2 * len(idx) / (2 * len(idx) - 6)),
-                            cov[idx], _RAYLEIGH_MEDIAN2, True)
-            z_rob = _normalized(replace(fit, s2=max(rob, 0.0)), cov, inl, camera, cmm)
+                            fit.cov[idx], _RAYLEIGH_MEDIAN2, True)
+            z_rob = _normalized(replace(fit, s2=max(rob, 0.0)), inl, camera, cmm)
             if float(np.max(z_rob[idx])) < 0.7 * outlier_sigma:
                 break
         cands = idx if len(idx) <= 12 else idx[np.argsort(-z[idx])[:3]]
@@ -367,10 +395,10 @@ def register(cmm_mm: Any, center_px: Any, camera: Camera, *,
             trial[k] = False
             try:
                 # (a robust fit needs rows to spare: with few, it fits a subset exactly)
-                tf = _fit(camera, cmm, uv, cov, trial, robust=len(idx) > 12)
+                tf = _fit(camera, cmm, uv, cov, trial, robust=len(idx) > 12, pcov=pcov)
             except CalibrationError:
                 continue
-            zk = float(_normalized(tf, cov, trial, camera, cmm)[k])
+            zk = float(_normalized(tf, trial, camera, cmm)[k])
             if best is None or zk > best[0]:
                 best = (zk, int(k), tf)
         if best is None:
@@ -380,13 +408,13 @@ def register(cmm_mm: Any, center_px: Any, camera: Camera, *,
             break
         inl[k] = False
         suspects.append(k)
-        fit = _fit(camera, cmm, uv, cov, inl, start=(tf.r, tf.t))
+        fit = _fit(camera, cmm, uv, cov, inl, start=(tf.r, tf.t), pcov=pcov)
     # 2. confirmation against the clean rows' own scale (small-sample exact tail):
     #    a suspect whose tail probability is not below that of outlier_sigma is re-admitted
     alpha = float(np.exp(-0.5 * outlier_sigma ** 2))
     while suspects:
-        z = _normalized(fit, cov, inl, camera, cmm)
-        p = _tail(z, fit, int(inl.sum()), bool(np.any(cov)))
+        z = _normalized(fit, inl, camera, cmm)
+        p = _tail(z, fit, int(inl.sum()), bool(np.any(fit.cov)))
         weak = [k for k in suspects if p[k] >= alpha
                 or float(np.hypot(*fit.res[k])) <= min_outlier_px]
         if not weak:
@@ -394,16 +422,16 @@ def register(cmm_mm: Any, center_px: Any, camera: Camera, *,
         k = max(weak, key=lambda i: p[i])
         suspects.remove(k)
         inl[k] = True
-        fit = _fit(camera, cmm, uv, cov, inl, start=(fit.r, fit.t))
+        fit = _fit(camera, cmm, uv, cov, inl, start=(fit.r, fit.t), pcov=pcov)
     outliers = sorted(suspects, key=lambda i: -float(np.hypot(*fit.res[i])))
-    z = _normalized(fit, cov, inl, camera, cmm)
+    z = _normalized(fit, inl, camera, cmm)
     g = np.eye(6)
     g[:3, :3] = euler_jacobian(fit.r)
     e = fit.res[inl].ravel()
     sigma_px = float(np.sqrt(float(e @ e) / max(2 * int(inl.sum()) - 6, 1)))
     return Registration(RigidTransform(fit.r, fit.t), g @ fit.sigma_cov @ g.T, fit.res, inl,
                         sigma_px, camera.pixel_size_mm, tuple(outliers),
-                        float(np.sqrt(fit.s2)), z, bool(np.any(cov)))
+                        float(np.sqrt(fit.s2)), z, bool(np.any(fit.cov)))
 
 
 def _tail(z: np.ndarray, fit: _Fit, n_fit: int, weighted: bool) -> np.ndarray:
@@ -438,6 +466,24 @@ def _covariances(value: Any, n: int) -> np.ndarray:
         cov = cov.copy()
         cov[~ok] = np.median(cov[ok], axis=0)
     return cov
+
+
+def _point_covariances(value: Any, n: int) -> np.ndarray | None:
+    """CMM point covariances as (N, 3, 3), or None without any."""
+    if value is None:
+        return None
+    v = np.asarray(value, dtype=np.float64)
+    if v.ndim == 0:
+        v = float(v) * np.eye(3)
+    if v.shape == (3, 3):
+        v = np.broadcast_to(v, (n, 3, 3))
+    if v.shape != (n, 3, 3):
+        raise ValueError(f"point_cov_mm2 must be a variance, a (3, 3) or an ({n}, 3, 3) "
+                         f"covariance, got shape {v.shape}")
+    v = 0.5 * (v + np.swapaxes(v, 1, 2))
+    if not (np.all(np.isfinite(v)) and np.all(np.linalg.eigvalsh(v) >= 0.0)):
+        raise ValueError("point_cov_mm2 must be finite and positive semi-definite")
+    return np.array(v)
 
 
 def euler_jacobian(r: np.ndarray) -> np.ndarray:

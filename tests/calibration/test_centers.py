@@ -108,3 +108,44 @@ def test_centers_occluder_run_does_not_bias_the_fit(paper_camera, rng):
         assert est.n_points < 330
         plain = estimate_center(pts, paper_camera, method, diameter_mm=2 * RADIUS, robust=False)
         assert np.linalg.norm(plain.center_px - truth) > 0.5
+
+
+def test_centers_cone_covariance_counts_correlated_edge_noise(paper_camera, rng):
+    # edge errors correlated over neighbouring points (a blurred image spreads one
+    # pixel's noise over several): the independent-points formula claims too much
+    from scipy.ndimage import gaussian_filter1d
+
+    c, truth, outline = _case(paper_camera, [60.0, 40.0, 420.0])
+    outline = sphere_outline_px(paper_camera, c, RADIUS, 700)
+    inward = outline.mean(axis=0) - outline
+    inward /= np.linalg.norm(inward, axis=1)[:, None]
+    errs, sig, naive = [], [], []
+    for _ in range(120):
+        e = gaussian_filter1d(rng.normal(0, 1, len(outline)), 2.0, mode="wrap")
+        pts = outline + 0.1 * (e / e.std())[:, None] * inward
+        est = estimate_center(pts, paper_camera, "cone", diameter_mm=2 * RADIUS, robust=False)
+        errs.append(est.center_px - truth)
+        sig.append(np.trace(est.cov_px))
+        naive.append(0.1 ** 2 * 2 / len(pts))  # sigma^2 (J^T J)^-1 of the centre, roughly
+    observed = np.trace(np.cov(np.array(errs).T))
+    ratio = np.sqrt(observed / np.mean(sig))
+    assert 0.8 < ratio < 1.3, ratio
+    # the formula for independent points would be off by far more
+    assert np.sqrt(observed / np.mean(naive)) > 2.0
+
+
+def test_correlated_covariance_is_the_plain_one_for_independent_errors(rng):
+    from cmmvision.calibration.centers import correlated_covariance
+
+    ang = np.linspace(0, 2 * np.pi, 400, endpoint=False)
+    xy = np.column_stack([np.cos(ang), np.sin(ang)])
+    jac = np.column_stack([np.cos(ang), np.sin(ang), np.ones_like(ang)])
+    e = rng.normal(0, 0.3, 400)
+    e -= jac @ np.linalg.lstsq(jac, e, rcond=None)[0]  # a fit's residuals
+    cov, lag = correlated_covariance(jac, e, xy)
+    plain = float(e @ e) / (400 - 3) * np.linalg.inv(jac.T @ jac)
+    assert lag < 3.0
+    np.testing.assert_allclose(np.diag(cov), np.diag(plain), rtol=0.35)
+    # a smooth error pattern (a whole arc off the model) gets a long bandwidth
+    e2 = e + 0.5 * np.sin(3 * ang)
+    assert correlated_covariance(jac, e2, xy)[1] > 10.0

@@ -141,3 +141,36 @@ def test_registration_two_outliers_and_no_false_ones(paper_camera, rng):
     noisy[3] += [3.0, -2.0]
     noisy[8] += [-2.5, -2.5]
     assert sorted(register(cmm, noisy, paper_camera).outliers) == [3, 8]
+
+
+def test_registration_point_uncertainty_propagated_into_the_image(paper_camera, rng):
+    # CMM points with 3D noise (a LiDAR's, mm): near rows move their images more than far
+    # ones; the point covariance through the pose weights them (errors in variables)
+    truth = RigidTransform.from_euler_xyz([0.05, -0.03, 0.1], [10.0, 20.0, 0.0])
+    depth = np.where(np.arange(12) % 2 == 0, 90.0, 700.0)
+    cam = np.column_stack([rng.uniform(-0.35, 0.35, (12, 2)) * depth[:, None], depth])
+    cmm = truth.inverse().apply(cam)
+    uv = paper_camera.project(cam)
+    err_w, err_u, z, std_w = [], [], [], []
+    for _ in range(40):
+        noisy = cmm + rng.normal(0, 0.5, cmm.shape)
+        w = register(noisy, uv, paper_camera, point_cov_mm2=0.5 ** 2)
+        u = register(noisy, uv, paper_camera)
+        assert w.weighted and not u.weighted
+        err_w.append(pose_error(w.cmm2camera, truth)[0])
+        err_u.append(pose_error(u.cmm2camera, truth)[0])
+        z.append(w.normalized_residuals)
+        std_w.append(w.extra_sigma_px)
+    # (rotation: about a third of the equal-weight fit's error on this layout)
+    assert np.sqrt(np.mean(np.square(err_w))) < 0.6 * np.sqrt(np.mean(np.square(err_u)))
+    # the propagated covariance explains the scatter: little extra term needed
+    assert np.median(std_w) < 0.3 * 0.5 * paper_camera.fx / 700.0
+    assert 0.8 < np.median(np.concatenate(z)) < 1.6  # about the Rayleigh median 1.18
+
+
+def test_registration_point_covariance_shape_is_checked(paper_camera, rng):
+    cmm, uv = _data(paper_camera, rng, 8)
+    with pytest.raises(ValueError, match="point_cov_mm2"):
+        register(cmm, uv, paper_camera, point_cov_mm2=np.eye(2))
+    with pytest.raises(ValueError, match="positive semi-definite"):
+        register(cmm, uv, paper_camera, point_cov_mm2=-1.0)
