@@ -14,7 +14,8 @@ there, any refusal other than one that saves the machine is a false one.
     .venv/bin/python benchmarks/bench_fuzz.py --merge chunk1.pickle chunk2.pickle ...
 
 A long campaign runs in chunks (different seeds, side by side); ``--save`` keeps a
-chunk's totals, ``--merge`` prints the tables of all chunks together.
+chunk's totals, ``--merge`` prints the tables of all chunks together.  Ctrl-C or
+SIGTERM ends a run early with the tables (and ``--save``) of what was played.
 
 Prints: programs, commands, crashes (2504), hangs, refusals by the oracle's
 verdict, false refusals grouped by the guard's reason, time.  ``--report``
@@ -28,6 +29,7 @@ from __future__ import annotations
 
 import argparse
 import pickle
+import signal
 import sys
 import time
 from pathlib import Path
@@ -65,6 +67,10 @@ def main(argv: list[str] | None = None) -> int:
     if min(args.programs, args.demo, args.realistic) < 0 or args.max_steps < 1:
         ap.error("--programs, --demo and --realistic must be >= 0, --max-steps >= 1")
 
+    def stop(signum: int, frame: object) -> None:
+        raise KeyboardInterrupt
+
+    signal.signal(signal.SIGTERM, stop)  # like Ctrl-C: the tables of what was played
     runner = FuzzRunner()
     fuzz, demo, real = Campaign(), Campaign(realistic=True), Campaign(realistic=True)
     t0 = t1 = time.perf_counter()
