@@ -54,6 +54,7 @@ from cmmvision.collision.probe import ProbeSpec
 from cmmvision.collision.scene import Safety
 from cmmvision.collision.world import World, WorldObject
 from cmmvision.frames import RigidTransform
+from cmmvision.monitor.policy import status_of
 
 SIZES = {"1k": 16, "20k": 71, "200k": 224, "1M": 500}
 PROBE = ProbeSpec()
@@ -182,7 +183,7 @@ def bench_scene(label: str, count: int, queries: int, rng: np.random.Generator,
     v_wall, v_raw = timed(lambda a, b: engine.check_move(a, b, clearance=False),
                           list(zip(pos, ends)), repeats)
     m_wall, m_raw = timed(lambda a, b: engine.check_move(a, b), list(zip(pos, ends)), repeats)
-    statuses = [engine.check_move(a, b).status for a, b in zip(pos, ends)]
+    statuses = [status_of(engine.check_move(a, b), engine.safety) for a, b in zip(pos, ends)]
     dense = [dense_move(engine, a, b, limit=40)[0] for a, b in zip(pos[:10], ends[:10])]
     return {"scene": label, "triangles": tri, "build_s": build, "reload_s": reload,
             "clear_ms": np.median(c_wall) * 1e3, "clear_raw_ms": np.median(c_raw) * 1e3,

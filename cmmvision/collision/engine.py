@@ -146,10 +146,11 @@ class PairClearance:
 class Clearance:
     """Result of :meth:`Engine.clearance` at one probe position.
 
+    Geometry only: :func:`cmmvision.monitor.policy.position_status` makes the
+    verdict.
+
     Parameters
     ----------
-    status : str
-        ``'clear'``, ``'warn'`` or ``'collision'`` under the world's :class:`Safety`.
     min_clearance_mm : float
         Smallest distance from any probe/machine part to any object or the table; 0 in contact.
     in_contact : bool
@@ -161,7 +162,6 @@ class Clearance:
         Every pair within ``within_mm`` (default the warn threshold), nearest first.
     """
 
-    status: str
     min_clearance_mm: float
     in_contact: bool
     closest: Closest | None
@@ -173,22 +173,23 @@ class Clearance:
 class MoveCheck:
     """Result of :meth:`Engine.check_move` for a linear move.
 
+    Geometry only: :func:`cmmvision.monitor.policy.move_status` makes the
+    verdict.
+
     Parameters
     ----------
-    status : str
-        ``'clear'``, ``'warn'`` or ``'collision'``.
     min_clearance_mm : float
         Minimum clearance over the whole move (0 when touching); ``inf`` when
         not computed (``clearance=False`` and nothing within ``clearance_mm``).
     contact : Contact or None
-        The first contact (or first approach within ``stop_mm``), collisions only.
+        The first contact (``touching``), or else the first approach within
+        ``stop_mm`` (``touching`` False); None when the move never comes that close.
     closest : Closest or None
         Where the minimum clearance is attained, when separated.
     start_mm, end_mm : ndarray, shape (3,)
     head_angles_deg : tuple of float
     """
 
-    status: str
     min_clearance_mm: float
     contact: Contact | None
     closest: Closest | None
@@ -197,9 +198,9 @@ class MoveCheck:
     head_angles_deg: tuple[float, float] = (0.0, 0.0)
 
     @property
-    def ok(self) -> bool:
-        """True unless the move is a collision."""
-        return self.status != "collision"
+    def touching(self) -> bool:
+        """Whether some part touches an object (or starts inside a solid) on the move."""
+        return self.contact is not None and self.contact.touching
 
 
 def _round(v: np.ndarray, nd: int = 4) -> list[float]:
@@ -742,48 +743,6 @@ class _Part:
         return float(self.aabb(center)[0, 2])
 
 
-# ------------------------------------------------------------------ PtMeas
-@dataclass(frozen=True)
-class PtMeasCheck:
-    """Result of :meth:`Engine.check_ptmeas`: the three motions of one probing.
-
-    Parameters
-    ----------
-    status : str
-        Worst status of the three segments, where the tip's intended touch of
-        the target surface at the nominal point does not count.
-    min_clearance_mm : float
-        Over all segments, without the allowed tip-target contact.
-    contact : Contact or None
-        The first forbidden contact (``segment`` tells in which motion).
-    segment : str or None
-        ``'approach'``, ``'search'`` or ``'retract'`` of ``contact`` / ``closest``.
-    closest : Closest or None
-    approach_mm, touch_mm, retract_mm : ndarray, shape (3,)
-        Tip centre at the approach point, at the touch, and after the retract.
-    target : str or None
-        The object the tip touches as intended (None: no allowed touch).
-    surface_found : bool
-        Whether the search touches a surface (else the tip runs on to the end
-        of the search, and a real CMM reports "surface not found").
-    moves : tuple of MoveCheck
-        The underlying move checks (approach, search parts, retract parts).
-    """
-
-    status: str
-    min_clearance_mm: float
-    contact: Contact | None
-    segment: str | None
-    closest: Closest | None
-    approach_mm: np.ndarray
-    touch_mm: np.ndarray
-    retract_mm: np.ndarray
-    target: str | None
-    surface_found: bool
-    moves: tuple[MoveCheck, ...] = ()
-
-
-_RANK = {"clear": 0, "warn": 1, "collision": 2}
 
 
 @dataclass(frozen=True)
@@ -1011,7 +970,7 @@ class Engine:
         -------
         Clearance
         """
-        tip = _point(tip_mm, "tip_mm")
+        tip = as_point(tip_mm, "tip_mm")
         self._sync()
         within = self.safety.clearance_mm if within_mm is None else float(within_mm)
         parts, lay = self._layout(head_angles_deg)
@@ -1091,10 +1050,8 @@ class Engine:
             contacts.append(PairClearance(ob.name, part.name, 0.0, True))
         pairs.sort(key=lambda p: p.distance_mm)
         if contacts:
-            return Clearance("collision", 0.0, True, None, tuple(contacts),
-                             tuple(contacts) + tuple(pairs))
-        status = self.safety.classify(best, False)
-        return Clearance(status, best, False, closest, (), tuple(pairs))
+            return Clearance(0.0, True, None, tuple(contacts), tuple(contacts) + tuple(pairs))
+        return Clearance(best, False, closest, (), tuple(pairs))
 
     def _lowest_point(self, part: _Part, c: np.ndarray) -> np.ndarray:
         if part.kind == "sphere":
@@ -1262,8 +1219,8 @@ class Engine:
         -------
         MoveCheck
         """
-        a = _point(start_mm, "start_mm")
-        b = _point(end_mm, "end_mm")
+        a = as_point(start_mm, "start_mm")
+        b = as_point(end_mm, "end_mm")
         self._sync()
         ab = self._probe.head_angles_deg if head_angles_deg is None else head_angles_deg
         ab_t = (float(ab[0]), float(ab[1]))
@@ -1402,19 +1359,18 @@ class Engine:
             if inside:  # it starts inside a solid: contact at once
                 part, ob = inside[0]
                 first = Contact(ob.name, part.name, 0.0, part.center(a))
-                return MoveCheck("collision", 0.0, first, None, a, b, ab_t)
+                return MoveCheck(0.0, first, None, a, b, ab_t)
         if touches:
             first = self._first_contact(a, d, touches + maybe)
-            return MoveCheck("collision", 0.0, first, None, a, b, ab_t)
+            return MoveCheck(0.0, first, None, a, b, ab_t)
         if table_best[1] is not None and (closest is None or best == table_best[0]):
             if clearance or best < safety.clearance_mm:
                 closest = self._table_closest(table_best[1], a, d)
         if not clearance and best >= safety.clearance_mm:
             # pairs beyond clearance_mm were not measured: only a bound is known
-            return MoveCheck("clear", math.inf, None, None, a, b, ab_t)
-        status = safety.classify(best, False)
+            return MoveCheck(math.inf, None, None, a, b, ab_t)
         contact: Contact | None = None
-        if status == "collision":
+        if best < stop:  # the first approach within stop_mm
             done = {(id(m[1]), id(m[2])) for m in measured}
             within_pairs = [(m[1], m[2]) for m in measured if m[0] < stop]
             for lb_i, part, (c0, pd), ob, _, _ in near:
@@ -1423,7 +1379,7 @@ class Engine:
                     if _distance_min(swept(part, c0, pd), ob.fcl)[0] < stop:
                         within_pairs.append((part, ob))
             contact = self._first_within(a, d, within_pairs, table_best, stop)
-        return MoveCheck(status, best, contact, closest, a, b, ab_t)
+        return MoveCheck(best, contact, closest, a, b, ab_t)
 
     def _table_closest(self, part: _Part, a: np.ndarray, d: np.ndarray) -> Closest:
         pd = d * part.follows
@@ -1572,7 +1528,7 @@ class Engine:
             ``start_mm`` / ``end_mm`` are the tip before and after; the
             ``fraction`` of a contact is the share of the angle change.
         """
-        tip = _point(tip_mm, "tip_mm")
+        tip = as_point(tip_mm, "tip_mm")
         a0 = np.asarray(from_deg, dtype=np.float64).reshape(2)
         a1 = np.asarray(to_deg, dtype=np.float64).reshape(2)
         length = self._probe.total_length_mm
@@ -1628,161 +1584,17 @@ class Engine:
             p, _ = at(first_contact)
             if where is not None:
                 contact = Contact(where.object, where.probe_part, first_contact, p)
-                return MoveCheck("collision", 0.0, contact, None, tip, end_tip, ab_end)
+                return MoveCheck(0.0, contact, None, tip, end_tip, ab_end)
             if c.closest is None:  # not certified (MAX_ROTATION_SAMPLES) and nothing near
                 contact = Contact("", "probe", first_contact, p, False)
-                return MoveCheck("collision", c.min_clearance_mm, contact, None, tip, end_tip,
+                return MoveCheck(c.min_clearance_mm, contact, None, tip, end_tip,
                                  ab_end)
             contact = Contact(c.closest.object, c.closest.probe_part, first_contact,
                               c.closest.point_mm, False)
-            return MoveCheck("collision", c.min_clearance_mm, contact, None, tip, end_tip,
+            return MoveCheck(c.min_clearance_mm, contact, None, tip, end_tip,
                              ab_end)
         closest = best_c.closest if best_c is not None else None
-        return MoveCheck(self.safety.classify(best), best, None, closest, tip, end_tip, ab_end)
-
-    def check_ptmeas(self, current_mm: Sequence[float] | np.ndarray,
-                     surface_mm: Sequence[float] | np.ndarray,
-                     normal: Sequence[float] | np.ndarray, *, approach_mm: float = 2.0,
-                     search_mm: float = 2.0, retract_mm: float = 2.0,
-                     head_angles_deg: Sequence[float] | None = None,
-                     touch_tolerance_mm: float = 1.0) -> PtMeasCheck:
-        """Check one I++ ``PtMeas``: approach, search (touch) and retract.
-
-        The motions (docs/ippdme.md; ``n`` the unit normal, ``r`` the
-        tip radius, ``P`` the nominal surface point):
-
-        1. approach from ``current_mm`` to ``A = P + (approach_mm + r) n``;
-        2. search from ``A`` toward ``S = P - search_mm n`` until the tip
-           touches (nominally at ``C = P + r n``);
-        3. retract from the touch by ``retract_mm`` along ``n`` (back to ``A``
-           when negative).
-
-        Allowed contact, by pair and region: only the tip may touch, only the
-        object it first touches on the search line (the *target*), and only
-        if that first contact lies within ``touch_tolerance_mm`` of ``P``
-        (the path check and the guard pass ``inf``: the machine stops at the
-        first touch wherever it is on the search).  The tip's approach to its
-        target is exempt from the warn and stop thresholds (it is meant to come
-        close) but a contact with the target anywhere else (on the approach, on
-        the retract) is a collision.  The stylus, body and machine are checked
-        against everything with the normal thresholds, the tip against every
-        other object; against the target, on the search and the retract (at
-        the surface), only their contact counts.  When the
-        search finds no surface the tip runs on to ``S`` (a real CMM answers
-        "surface not found") and the whole search is checked like a move.
-
-        Parameters
-        ----------
-        current_mm : (3,) mm
-            Tip centre before the command.
-        surface_mm : (3,) mm
-            Nominal surface point ``P``.
-        normal : (3,)
-            Approach direction, out of the material (normalised here).
-        approach_mm, search_mm, retract_mm : float
-            ``Tool.PtMeasPar`` values.
-        head_angles_deg : (A, B), optional
-        touch_tolerance_mm : float
-            How far from ``P`` the tip's first contact may lie.
-
-        Returns
-        -------
-        PtMeasCheck
-
-        Raises
-        ------
-        ValueError
-            A zero normal or non-finite input.
-        """
-        cur = _point(current_mm, "current_mm")
-        p = _point(surface_mm, "surface_mm")
-        n = _point(normal, "normal")
-        norm = float(np.linalg.norm(n))
-        if norm < 1e-12:
-            raise ValueError("the PtMeas normal (IJK) has no length")
-        n = n / norm
-        r = self.probe.tip_radius_mm
-        ha = head_angles_deg
-        approach = p + (float(approach_mm) + r) * n
-        end = p - float(search_mm) * n
-
-        def tip_only(obj: str, part: str) -> bool:
-            return part != "tip"
-
-        probe = self.check_move(approach, end, ha, skip=tip_only, clearance=False)
-        first = probe.contact if probe.status == "collision" else None
-        # (segment, check, mode): 'full' thresholds, 'stop' (no warn), 'contact' (touch only)
-        segs: list[tuple[str, MoveCheck, str]] = []
-        target: str | None = None
-        found = first is not None and first.touching
-        if first is not None and first.touching:
-            touch = approach + first.fraction * (end - approach)
-            if first.fraction == 0.0 or float(np.linalg.norm(first.point_mm - p)) > \
-                    float(touch_tolerance_mm):
-                segs.append(("search", probe, "full"))
-            else:
-                target = first.object
-        else:
-            touch = end
-        ret = touch + float(retract_mm) * n if retract_mm >= 0 else approach
-        if target is None:
-            segs.insert(0, ("approach", self.check_move(cur, approach, ha), "full"))
-            if segs[-1][0] != "search":
-                segs.append(("search", self.check_move(approach, end, ha), "full"))
-            segs.append(("retract", self.check_move(touch, ret, ha), "full"))
-        else:
-            tgt = target
-
-            def others(obj: str, part: str) -> bool:
-                return obj == tgt
-
-            def shank(obj: str, part: str) -> bool:
-                return obj != tgt or part == "tip"
-
-            def pair(obj: str, part: str) -> bool:
-                return not (part == "tip" and obj == tgt)
-
-            length = float(np.linalg.norm(ret - touch))
-            off = min(self.safety.stop_mm + 0.01, length)
-            start = touch + off * (ret - touch) / max(length, 1e-12)
-            for seg, a0, a1, b0 in (("approach", cur, approach, cur),
-                                    ("search", approach, touch, approach),
-                                    ("retract", touch, ret, start)):
-                segs.append((seg, self.check_move(a0, a1, ha, skip=others), "full"))
-                # the stylus of a thin probe is closer to the target than stop_mm when the
-                # tip touches a flat face (r_tip - r_stylus): at the surface, only a real
-                # contact of the shank with the target counts
-                segs.append((seg, self.check_move(a0, a1, ha, skip=shank),
-                             "stop" if seg == "approach" else "contact"))
-                if seg != "search" and float(np.linalg.norm(a1 - b0)) > 0:
-                    segs.append((seg, self.check_move(b0, a1, ha, skip=pair,
-                                                      clearance=False), "contact"))
-        status = "clear"
-        best = math.inf
-        contact: Contact | None = None
-        closest: Closest | None = None
-        segment: str | None = None
-        for seg, chk, mode in segs:
-            if mode == "contact":
-                if chk.status == "collision" and chk.contact is not None and \
-                        chk.contact.touching and status != "collision":
-                    status, contact, segment, best = "collision", chk.contact, seg, 0.0
-                continue
-            if chk.status == "collision" and status != "collision":
-                status, contact, segment = "collision", chk.contact, seg
-            elif mode == "full" and _RANK[chk.status] > _RANK[status]:
-                status = chk.status
-            if mode == "full" and chk.min_clearance_mm < best:
-                best = chk.min_clearance_mm
-                closest = chk.closest
-                if status != "collision":
-                    segment = seg
-        if status == "collision":
-            closest = None
-            if contact is not None and contact.touching:
-                best = 0.0
-        return PtMeasCheck(status, best, contact, segment, closest, approach, touch, ret,
-                           target, found, tuple(c for _, c, _ in segs))
+        return MoveCheck(best, None, closest, tip, end_tip, ab_end)
 
 
 _PRISMS: dict[tuple[float, float, float, int], ConvexPolytope] = {}
@@ -1968,7 +1780,14 @@ MAX_ROTATION_SAMPLES = 4000
 ABSURD_MM = 1e7
 
 
-def _point(value: Any, name: str) -> np.ndarray:
+def as_point(value: Any, name: str) -> np.ndarray:
+    """``value`` as a float64 (3,) array of finite coordinates within :data:`ABSURD_MM`.
+
+    Raises
+    ------
+    ValueError
+        Naming ``name``: not three numbers, non-finite, or absurdly far.
+    """
     if type(value) is np.ndarray and value.shape == (3,) and value.dtype == np.float64:
         x, y, z = value.tolist()
         if -ABSURD_MM <= x <= ABSURD_MM and -ABSURD_MM <= y <= ABSURD_MM and \

@@ -56,15 +56,6 @@ class Safety:
             raise ValueError(f"need 0 <= stop_mm <= clearance_mm, got stop_mm={self.stop_mm}, "
                              f"clearance_mm={self.clearance_mm}")
 
-    def classify(self, min_clearance_mm: float, in_contact: bool = False) -> str:
-        """``'collision'`` (touching or below stop_mm), ``'warn'`` (below clearance_mm) or
-        ``'clear'``."""
-        if in_contact or min_clearance_mm < self.stop_mm:
-            return "collision"
-        if min_clearance_mm < self.clearance_mm:
-            return "warn"
-        return "clear"
-
 
 @dataclass(frozen=True)
 class Tracking:

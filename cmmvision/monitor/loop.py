@@ -468,7 +468,7 @@ class Monitor:
                     and now.min_clearance_mm - length >= self.engine.safety.clearance_mm:
                 # a translation by at most d lowers any distance by at most d: the
                 # envelope stays beyond clearance_mm, no sweep needed
-                envelope = MoveCheck("clear", math.inf, None, None)
+                envelope = MoveCheck(math.inf, None, None)
             elif moving and braking > 0:
                 if stop is None:
                     end = p + v * (braking / speed)

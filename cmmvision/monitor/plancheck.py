@@ -9,8 +9,8 @@ collision, the decisive pair, the first contact as a fraction of the whole
 command's path).  Both callers use it, so a program gets the same verdicts
 offline and through the guard, move by move.
 
-Probing rules (the allowed contact) are the engine's
-:meth:`~cmmvision.collision.engine.Engine.check_ptmeas`: only the tip may
+Probing rules (the allowed contact) are the policy's
+:func:`~cmmvision.monitor.policy.check_ptmeas`: only the tip may
 touch, only the object it first touches on the search line, and only near
 the nominal point; the search runs to the end of the search distance (or
 where the model clips it at the travel).  A scan's slide lets the tip touch
@@ -26,9 +26,10 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from cmmvision.collision.engine import Closest, Contact, Engine, MoveCheck, PtMeasCheck
+from cmmvision.collision.engine import Closest, Contact, Engine, MoveCheck
 from cmmvision.collision.probe import ProbeSpec
 from cmmvision.monitor import policy
+from cmmvision.monitor.policy import PtMeasCheck
 from cmmvision.motion import Plan, Rotation, Segment
 
 __all__ = ["PlanCheck", "check_plan", "StepResult"]
@@ -88,8 +89,7 @@ def _tip_only(obj: str, part: str) -> bool:
 
 
 def _leg(label: str, chk: MoveCheck, length: float) -> StepResult:
-    contact = chk.contact if chk.status == "collision" else None
-    return StepResult(label, length, chk.min_clearance_mm, contact, chk.closest,
+    return StepResult(label, length, chk.min_clearance_mm, chk.contact, chk.closest,
                       chk.start_mm, chk.end_mm)
 
 
@@ -134,8 +134,8 @@ def _probing(engine: Engine, p: Plan, first: int, retract: float | None
     n = pr.normal
     approach_mm = float((pr.approach_mm - pr.point_mm) @ n) - r
     search_mm = float((pr.point_mm - pr.stop_mm) @ n)
-    res = engine.check_ptmeas(approach.start_mm, pr.point_mm, n, approach_mm=approach_mm,
-                              search_mm=search_mm,
+    res = policy.check_ptmeas(engine, approach.start_mm, pr.point_mm, n,
+                              approach_mm=approach_mm, search_mm=search_mm,
                               retract_mm=pr.retract if retract is None else retract,
                               head_angles_deg=approach.head_deg,
                               touch_tolerance_mm=policy.PROBE_TOUCH_TOLERANCE_MM)

@@ -4,7 +4,10 @@ Pure functions over the engine's results and the scene's thresholds
 (:class:`~cmmvision.collision.scene.Safety`): below ``clearance_mm`` a move is
 a warning, below ``stop_mm`` or touching it is a (predicted) collision.  The
 path check and the guard decide through :func:`decide`, so that later
-refinements change every decision in one place.  A move that starts within
+refinements change every decision in one place.  The engine returns geometry
+only; :func:`move_status` and :func:`position_status` classify its results,
+and the probing rules (which parts may touch during a ``PtMeas``) are
+:func:`check_ptmeas`.  A move that starts within
 ``stop_mm`` (after a crash or a jog) and backs out is a recovery
 (:func:`recovery_verdict`).
 
@@ -19,14 +22,17 @@ is ``blind`` (no fresh frame or position), which the guard treats as stop.
 from __future__ import annotations
 
 import math
-from collections.abc import Iterable
+from collections.abc import Iterable, Sequence
 from dataclasses import dataclass
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
 from cmmvision.collision.scene import Safety
 from cmmvision.monitor.defaults import FRAME_TIMEOUT_S, POSITION_TIMEOUT_S
+
+if TYPE_CHECKING:  # (the engine imports the collision backend: only for the types here)
+    from cmmvision.collision.engine import Clearance, Closest, Contact, Engine, MoveCheck
 
 STATUSES = ("clear", "warn", "collision")
 #: How far from the nominal point a PtMeas's first touch may lie and still be the
@@ -66,6 +72,28 @@ def classify(min_clearance_mm: float, in_contact: bool, safety: Safety) -> str:
     if min_clearance_mm < safety.clearance_mm:
         return "warn"
     return "clear"
+
+
+def move_status(check: MoveCheck, safety: Safety) -> str:
+    """The status of an engine :class:`~cmmvision.collision.engine.MoveCheck` (a straight
+    move or a head rotation): ``'collision'`` when it touches or comes within
+    ``stop_mm`` (the engine reports that first approach as its ``contact``), else by
+    its minimum clearance (:func:`classify`)."""
+    if check.contact is not None:
+        return "collision"
+    return classify(check.min_clearance_mm, False, safety)
+
+
+def position_status(clearance: Clearance, safety: Safety) -> str:
+    """The status of an engine :class:`~cmmvision.collision.engine.Clearance` (one pose)."""
+    return classify(clearance.min_clearance_mm, clearance.in_contact, safety)
+
+
+def status_of(result: MoveCheck | Clearance, safety: Safety) -> str:
+    """:func:`move_status` of a move or rotation, :func:`position_status` of a pose."""
+    if hasattr(result, "contacts"):  # a Clearance
+        return position_status(result, safety)  # type: ignore[arg-type]
+    return move_status(result, safety)  # type: ignore[arg-type]
 
 
 def decide(min_clearance_mm: float, in_contact: bool, safety: Safety, *,
@@ -149,6 +177,206 @@ def recovery_verdict(start_mm: float, step_mm: float, rest_mm: float,
 def worst(statuses: Iterable[str]) -> str:
     """The most severe of some statuses (``'clear'`` for none)."""
     return max(statuses, key=_RANK.__getitem__, default="clear")
+
+
+# ----------------------------------------------------------- probing rules
+#
+# Which parts may touch during a probing: the allowed-contact rules, applied to the
+# engine's geometry (each motion a straight move, with the allowed pairs skipped).
+
+
+@dataclass(frozen=True)
+class PtMeasCheck:
+    """Result of :func:`check_ptmeas`: the three motions of one probing.
+
+    Parameters
+    ----------
+    status : str
+        Worst status of the three segments, where the tip's intended touch of
+        the target surface at the nominal point does not count.
+    min_clearance_mm : float
+        Over all segments, without the allowed tip-target contact.
+    contact : Contact or None
+        The first forbidden contact (``segment`` tells in which motion).
+    segment : str or None
+        ``'approach'``, ``'search'`` or ``'retract'`` of ``contact`` / ``closest``.
+    closest : Closest or None
+    approach_mm, touch_mm, retract_mm : ndarray, shape (3,)
+        Tip centre at the approach point, at the touch, and after the retract.
+    target : str or None
+        The object the tip touches as intended (None: no allowed touch).
+    surface_found : bool
+        Whether the search touches a surface (else the tip runs on to the end
+        of the search, and a real CMM reports "surface not found").
+    moves : tuple of MoveCheck
+        The underlying move checks (approach, search parts, retract parts).
+    """
+
+    status: str
+    min_clearance_mm: float
+    contact: Contact | None
+    segment: str | None
+    closest: Closest | None
+    approach_mm: np.ndarray
+    touch_mm: np.ndarray
+    retract_mm: np.ndarray
+    target: str | None
+    surface_found: bool
+    moves: tuple[MoveCheck, ...] = ()
+
+
+def check_ptmeas(engine: Engine, current_mm: Sequence[float] | np.ndarray,
+                 surface_mm: Sequence[float] | np.ndarray,
+                 normal: Sequence[float] | np.ndarray, *, approach_mm: float = 2.0,
+                 search_mm: float = 2.0, retract_mm: float = 2.0,
+                 head_angles_deg: Sequence[float] | None = None,
+                 touch_tolerance_mm: float = 1.0,
+                 safety: Safety | None = None) -> PtMeasCheck:
+    """Check one I++ ``PtMeas``: approach, search (touch) and retract.
+
+    The motions (docs/ippdme.md; ``n`` the unit normal, ``r`` the
+    tip radius, ``P`` the nominal surface point):
+
+    1. approach from ``current_mm`` to ``A = P + (approach_mm + r) n``;
+    2. search from ``A`` toward ``S = P - search_mm n`` until the tip
+       touches (nominally at ``C = P + r n``);
+    3. retract from the touch by ``retract_mm`` along ``n`` (back to ``A``
+       when negative).
+
+    Allowed contact, by pair and region: only the tip may touch, only the
+    object it first touches on the search line (the *target*), and only
+    if that first contact lies within ``touch_tolerance_mm`` of ``P``
+    (the path check and the guard pass ``inf``: the machine stops at the
+    first touch wherever it is on the search).  The tip's approach to its
+    target is exempt from the warn and stop thresholds (it is meant to come
+    close) but a contact with the target anywhere else (on the approach, on
+    the retract) is a collision.  The stylus, body and machine are checked
+    against everything with the normal thresholds, the tip against every
+    other object; against the target, on the search and the retract (at
+    the surface), only their contact counts.  When the
+    search finds no surface the tip runs on to ``S`` (a real CMM answers
+    "surface not found") and the whole search is checked like a move.
+
+    Parameters
+    ----------
+    engine : Engine
+        The geometry: each motion is one :meth:`Engine.check_move` with the
+        allowed pairs skipped.
+    current_mm : (3,) mm
+        Tip centre before the command.
+    surface_mm : (3,) mm
+        Nominal surface point ``P``.
+    normal : (3,)
+        Approach direction, out of the material (normalised here).
+    approach_mm, search_mm, retract_mm : float
+        ``Tool.PtMeasPar`` values.
+    head_angles_deg : (A, B), optional
+    touch_tolerance_mm : float
+        How far from ``P`` the tip's first contact may lie.
+    safety : Safety, optional
+        The margins; default the engine's world's.
+
+    Returns
+    -------
+    PtMeasCheck
+
+    Raises
+    ------
+    ValueError
+        A zero normal or non-finite input.
+    """
+    from cmmvision.collision.engine import as_point
+
+    safety = engine.safety if safety is None else safety
+    cur = as_point(current_mm, "current_mm")
+    p = as_point(surface_mm, "surface_mm")
+    n = as_point(normal, "normal")
+    norm = float(np.linalg.norm(n))
+    if not norm >= 1e-12 or not math.isfinite(norm):
+        raise ValueError("the PtMeas normal (IJK) has no length")
+    n = n / norm
+    r = engine.probe.tip_radius_mm
+    ha = head_angles_deg
+    approach = p + (float(approach_mm) + r) * n
+    end = p - float(search_mm) * n
+
+    def tip_only(obj: str, part: str) -> bool:
+        return part != "tip"
+
+    probe = engine.check_move(approach, end, ha, skip=tip_only, clearance=False)
+    first = probe.contact
+    # (segment, check, mode): 'full' thresholds, 'stop' (no warn), 'contact' (touch only)
+    segs: list[tuple[str, MoveCheck, str]] = []
+    target: str | None = None
+    found = first is not None and first.touching
+    if first is not None and first.touching:
+        touch = approach + first.fraction * (end - approach)
+        if first.fraction == 0.0 or float(np.linalg.norm(first.point_mm - p)) > \
+                float(touch_tolerance_mm):
+            segs.append(("search", probe, "full"))
+        else:
+            target = first.object
+    else:
+        touch = end
+    ret = touch + float(retract_mm) * n if retract_mm >= 0 else approach
+    if target is None:
+        segs.insert(0, ("approach", engine.check_move(cur, approach, ha), "full"))
+        if segs[-1][0] != "search":
+            segs.append(("search", engine.check_move(approach, end, ha), "full"))
+        segs.append(("retract", engine.check_move(touch, ret, ha), "full"))
+    else:
+        tgt = target
+
+        def others(obj: str, part: str) -> bool:
+            return obj == tgt
+
+        def shank(obj: str, part: str) -> bool:
+            return obj != tgt or part == "tip"
+
+        def pair(obj: str, part: str) -> bool:
+            return not (part == "tip" and obj == tgt)
+
+        length = float(np.linalg.norm(ret - touch))
+        off = min(safety.stop_mm + 0.01, length)
+        start = touch + off * (ret - touch) / max(length, 1e-12)
+        for seg, a0, a1, b0 in (("approach", cur, approach, cur),
+                                ("search", approach, touch, approach),
+                                ("retract", touch, ret, start)):
+            segs.append((seg, engine.check_move(a0, a1, ha, skip=others), "full"))
+            # the stylus of a thin probe is closer to the target than stop_mm when the
+            # tip touches a flat face (r_tip - r_stylus): at the surface, only a real
+            # contact of the shank with the target counts
+            segs.append((seg, engine.check_move(a0, a1, ha, skip=shank),
+                         "stop" if seg == "approach" else "contact"))
+            if seg != "search" and float(np.linalg.norm(a1 - b0)) > 0:
+                segs.append((seg, engine.check_move(b0, a1, ha, skip=pair,
+                                                    clearance=False), "contact"))
+    status = "clear"
+    best = math.inf
+    contact: Contact | None = None
+    closest: Closest | None = None
+    segment: str | None = None
+    for seg, chk, mode in segs:
+        if mode == "contact":
+            if chk.touching and status != "collision":
+                status, contact, segment, best = "collision", chk.contact, seg, 0.0
+            continue
+        chk_status = move_status(chk, safety)
+        if chk_status == "collision" and status != "collision":
+            status, contact, segment = "collision", chk.contact, seg
+        elif mode == "full" and _RANK[chk_status] > _RANK[status]:
+            status = chk_status
+        if mode == "full" and chk.min_clearance_mm < best:
+            best = chk.min_clearance_mm
+            closest = chk.closest
+            if status != "collision":
+                segment = seg
+    if status == "collision":
+        closest = None
+        if contact is not None and contact.touching:
+            best = 0.0
+    return PtMeasCheck(status, best, contact, segment, closest, approach, touch, ret,
+                       target, found, tuple(c for _, c, _ in segs))
 
 
 # ------------------------------------------------------------ live monitor
@@ -504,7 +732,7 @@ def judge_position(now: Any, envelope: Any, safety: Safety, *, braking_mm: float
         c = contacts[0]
         return verdict("stop", f"{c.probe_part} in contact with {c.object}", c.probe_part,
                        c.object)
-    if envelope is not None and envelope.status == "collision":
+    if envelope is not None and envelope.contact is not None:
         ct = envelope.contact
         part, obj = (ct.probe_part, ct.object) if ct is not None else (None, None)
         swept = braking_mm if cut_mm is None else cut_mm

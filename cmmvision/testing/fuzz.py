@@ -1242,7 +1242,7 @@ class FuzzHarness:
             if not cmm.machine.within_travel(pivot) or np.allclose(target, tip):
                 continue
             mc = eng.check_move(tip, target, ab, clearance=True)
-            if mc.status == "clear" and mc.min_clearance_mm >= CONTROL_FAR_MM:
+            if mc.contact is None and mc.min_clearance_mm >= CONTROL_FAR_MM:
                 return np.asarray(target, dtype=np.float64)
         return None
 

@@ -84,7 +84,7 @@ class ContactChecks(CMMState):
                 if pairs:
                     return f, (pairs[0].object, pairs[0].probe_part), None
             return 1.0, None, None
-        if check.status != "collision" or check.contact is None:
+        if check.contact is None:
             return 1.0, None, None
         return (float(check.contact.fraction), (check.contact.object, check.contact.probe_part),
                 np.asarray(check.contact.point_mm, dtype=np.float64))

@@ -14,6 +14,7 @@ from cmmvision.collision.probe import ProbeSpec
 from cmmvision.collision.scene import Safety
 from cmmvision.collision.world import World
 from cmmvision.frames import RigidTransform
+from cmmvision.monitor.policy import check_ptmeas, status_of
 
 ROOT = Path(__file__).resolve().parents[2]
 PROBE = ProbeSpec()  # tip r = 2, stylus 50 x 2.5, body 60 x 25
@@ -35,7 +36,7 @@ def _world(**kw) -> World:
 def test_clearance_above_a_face_is_exact(name, x):
     e = Engine(_world())
     c = e.clearance([x + 10.0, 190.0, 63.0])
-    assert c.status == "clear" and not c.in_contact
+    assert status_of(c, e.safety) == "clear" and not c.in_contact
     assert c.min_clearance_mm == pytest.approx(11.0, abs=1e-9)
     assert c.closest is not None
     assert c.closest.object == name and c.closest.probe_part == "tip"
@@ -69,9 +70,9 @@ def test_world_updates_are_picked_up_by_version():
     c = e.clearance([200.0, 200.0, 60.0])
     assert c.closest is not None
     assert c.closest.object == "hull" and c.min_clearance_mm == pytest.approx(8.0, abs=1e-6)
-    assert e.check_move([200, 200, 60], [215, 200, 60]).status == "collision"
+    assert status_of(e.check_move([200, 200, 60], [215, 200, 60]), e.safety) == "collision"
     w.remove("hull")
-    assert e.check_move([200, 200, 60], [215, 200, 60]).status == "clear"
+    assert status_of(e.check_move([200, 200, 60], [215, 200, 60]), e.safety) == "clear"
     with pytest.raises(KeyError):
         w.set_pose("nope", _at(0, 0, 0))
     with pytest.raises(ValueError, match="watertight"):
@@ -85,17 +86,17 @@ def test_probe_inside_a_solid_is_a_collision():
     e = Engine(_world())
     for x in (200.0, 500.0):  # primitive and mesh
         c = e.clearance([x, 200.0, 10.0])
-        assert c.status == "collision" and c.in_contact
+        assert status_of(c, e.safety) == "collision" and c.in_contact
         m = e.check_move([x, 200.0, 10.0], [x + 5.0, 205.0, 12.0])  # wholly inside
         assert m.contact is not None
-        assert m.status == "collision" and m.contact.fraction == 0.0
+        assert status_of(m, e.safety) == "collision" and m.contact.fraction == 0.0
 
 
 def test_move_fraction_of_first_contact_and_table():
     e = Engine(_world())
     m = e.check_move([100.0, 200.0, 30.0], [200.0, 200.0, 30.0])
     assert m.contact is not None
-    assert m.status == "collision" and m.contact.object == "block"
+    assert status_of(m, e.safety) == "collision" and m.contact.object == "block"
     assert m.contact.fraction == pytest.approx((150.0 - 2.0 - 100.0) / 100.0, abs=1e-5)
     assert m.contact.point_mm[0] == pytest.approx(150.0, abs=1e-3)
     t = e.check_move([700.0, 700.0, 40.0], [700.0, 700.0, -10.0])
@@ -107,13 +108,14 @@ def test_stop_band_is_a_collision_without_touching():
     e = Engine(_world())
     # passes 0.3 mm above the block's top (stop_mm = 0.5)
     m = e.check_move([100.0, 200.0, 52.3], [300.0, 200.0, 52.3])
-    assert m.status == "collision" and m.min_clearance_mm == pytest.approx(0.3, abs=1e-4)
+    assert status_of(m, e.safety) == "collision"
+    assert m.min_clearance_mm == pytest.approx(0.3, abs=1e-4)
     assert m.contact is not None and not m.contact.touching
     # the tip's sphere first comes within 0.5 of the edge x = 150 at this fraction
     dx = np.sqrt(2.5**2 - 2.3**2)
     assert m.contact.fraction == pytest.approx((150.0 - dx - 100.0) / 200.0, abs=1e-4)
     w = e.check_move([100.0, 200.0, 54.0], [300.0, 200.0, 54.0])
-    assert w.status == "warn" and w.min_clearance_mm == pytest.approx(2.0, abs=1e-6)
+    assert status_of(w, e.safety) == "warn" and w.min_clearance_mm == pytest.approx(2.0, abs=1e-6)
 
 
 def test_verdict_only_mode_agrees_on_status():
@@ -124,8 +126,8 @@ def test_verdict_only_mode_agrees_on_status():
         b = a + rng.normal(size=3) * 20
         full = e.check_move(a, b)
         fast = e.check_move(a, b, clearance=False)
-        assert fast.status == full.status
-        if full.status == "warn":
+        assert status_of(fast, e.safety) == status_of(full, e.safety)
+        if status_of(full, e.safety) == "warn":
             assert fast.min_clearance_mm == pytest.approx(full.min_clearance_mm, abs=1e-9)
 
 
@@ -133,7 +135,7 @@ def test_skip_allows_pairs():
     e = Engine(_world())
     a, b = [100.0, 200.0, 30.0], [200.0, 200.0, 30.0]
     m = e.check_move(a, b, skip=lambda obj, part: obj == "block")
-    assert m.status == "clear"
+    assert status_of(m, e.safety) == "clear"
 
 
 def test_machine_ram_hits_a_tall_part_the_probe_clears():
@@ -144,37 +146,37 @@ def test_machine_ram_hits_a_tall_part_the_probe_clears():
     # tip 40 mm beside the tower; the 90 mm ram overhangs it by 5 mm
     m = e.check_move([520.0, 200.0, 550.0], [520.0, 200.0, 300.0])
     assert m.contact is not None
-    assert m.status == "collision" and m.contact.probe_part == "ram"
+    assert status_of(m, e.safety) == "collision" and m.contact.probe_part == "ram"
     # the ram's bottom (pivot + 70 = tip + 180) reaches z = 500 when the tip is at 320
     assert m.contact.fraction == pytest.approx((550.0 - 320.0) / 250.0, abs=1e-4)
-    assert Engine(w, machine=False).check_move([520.0, 200.0, 550.0],
-                                                [520.0, 200.0, 300.0]).status == "clear"
+    free = Engine(w, machine=False).check_move([520.0, 200.0, 550.0], [520.0, 200.0, 300.0])
+    assert status_of(free, e.safety) == "clear"
 
 
 def test_ptmeas_touch_is_clear_and_forbidden_contacts_are_not():
     w = _world()
     w.add_box("post", [10.0, 10.0, 80.0], _at(230, 200, 40))  # sticks 30 mm above the block
     e = Engine(w)
-    ok = e.check_ptmeas([180.0, 200.0, 100.0], [180.0, 200.0, 50.0], [0, 0, 1],
+    ok = check_ptmeas(e, [180.0, 200.0, 100.0], [180.0, 200.0, 50.0], [0, 0, 1],
                         approach_mm=3, search_mm=5, retract_mm=3)
     assert ok.status == "clear" and ok.target == "block" and ok.surface_found
     np.testing.assert_allclose(ok.touch_mm, [180.0, 200.0, 52.0], atol=1e-6)
     # the real surface 0.6 mm below nominal: found within the search, still the target
-    low = e.check_ptmeas([180.0, 200.0, 100.0], [180.0, 200.0, 50.6], [0, 0, 1],
+    low = check_ptmeas(e, [180.0, 200.0, 100.0], [180.0, 200.0, 50.6], [0, 0, 1],
                          approach_mm=3, search_mm=5, retract_mm=3)
     assert low.status == "clear" and low.touch_mm[2] == pytest.approx(52.0, abs=1e-3)
     # approach from the side through the post: a collision on the approach
-    bad = e.check_ptmeas([260.0, 200.0, 54.0], [215.0, 200.0, 50.0], [0, 0, 1],
+    bad = check_ptmeas(e, [260.0, 200.0, 54.0], [215.0, 200.0, 50.0], [0, 0, 1],
                          approach_mm=3, search_mm=5, retract_mm=3)
     assert bad.status == "collision" and bad.segment == "approach"
     assert bad.contact is not None
     assert bad.contact.object == "post"
     # nothing there: the search runs on to its end, no touch
-    air = e.check_ptmeas([700.0, 700.0, 100.0], [700.0, 700.0, 60.0], [0, 0, 1],
+    air = check_ptmeas(e, [700.0, 700.0, 100.0], [700.0, 700.0, 60.0], [0, 0, 1],
                          approach_mm=3, search_mm=5, retract_mm=3)
     assert not air.surface_found and air.target is None and air.status == "clear"
     # only the tip may touch: a tilted stylus whose body meets the post while probing
-    body = e.check_ptmeas([221.0, 180.0, 100.0], [221.0, 200.0, 50.0], [0, 0, 1],
+    body = check_ptmeas(e, [221.0, 180.0, 100.0], [221.0, 200.0, 50.0], [0, 0, 1],
                           approach_mm=3, search_mm=5, retract_mm=3, head_angles_deg=(20, 90))
     assert body.status == "collision"
     assert body.contact is not None
@@ -189,7 +191,7 @@ def test_rotation_check_cannot_miss_a_thin_obstacle():
     # pivot at (0, 0, 110): the tip swings in the xz plane from below the pivot to +X
     r = e.check_rotation([0.0, 0.0, 0.0], (0.0, -90.0), (90.0, -90.0), max_step_deg=30.0)
     assert r.contact is not None
-    assert r.status == "collision" and r.contact.object == "sheet"
+    assert status_of(r, e.safety) == "collision" and r.contact.object == "sheet"
     np.testing.assert_allclose(r.end_mm, [110.0, 0.0, 110.0], atol=1e-9)
 
 
@@ -202,9 +204,9 @@ def test_engine_raises_on_non_finite_or_absurd_input_instead_of_answering(bad):
     with pytest.raises(ValueError, match="tip_mm"):
         eng.clearance([0.0, bad, 50.0])
     with pytest.raises(ValueError, match="surface_mm"):
-        eng.check_ptmeas([0.0, 0.0, 200.0], [0.0, 0.0, bad], [0.0, 0.0, 1.0])
+        check_ptmeas(eng, [0.0, 0.0, 200.0], [0.0, 0.0, bad], [0.0, 0.0, 1.0])
     # 1e6 mm is still answered (the motion model's own bound for absurd targets)
-    assert eng.check_move([1e6, 0.0, 50.0], [1e6, 10.0, 50.0]).status == "clear"
+    assert status_of(eng.check_move([1e6, 0.0, 50.0], [1e6, 10.0, 50.0]), eng.safety) == "clear"
 
 
 def test_rotation_check_is_bounded_work_and_fails_closed(monkeypatch):
@@ -224,11 +226,11 @@ def test_rotation_check_is_bounded_work_and_fails_closed(monkeypatch):
 
     e.clearance = counted  # type: ignore[method-assign]
     free = e.check_rotation([0.0, 0.0, 0.0], (0.0, -90.0), (90.0, -90.0))
-    assert free.status != "collision" and len(calls) > 20
+    assert status_of(free, e.safety) != "collision" and len(calls) > 20
     monkeypatch.setattr(engine_mod, "MAX_ROTATION_SAMPLES", 20)
     calls.clear()
     capped = e.check_rotation([0.0, 0.0, 0.0], (0.0, -90.0), (90.0, -90.0))
-    assert capped.status == "collision" and capped.contact is not None
+    assert status_of(capped, e.safety) == "collision" and capped.contact is not None
     assert not capped.contact.touching and len(calls) <= 22
 
 

@@ -18,6 +18,7 @@ from cmmvision.collision.probe import ProbeSpec
 from cmmvision.collision.scene import Safety, load_mesh
 from cmmvision.collision.world import World, WorldObject
 from cmmvision.frames import RigidTransform
+from cmmvision.monitor.policy import status_of
 
 ROOT = Path(__file__).resolve().parents[2]
 
@@ -153,21 +154,23 @@ def test_probe_inside_a_large_solid_is_decided_by_the_measured_distance():
     key = world.get("ring").key
     # in the hole, inside the ring's box but outside the solid: clear
     c = e.clearance([0.0, 0.0, -100.0])
-    assert c.status == "clear" and c.min_clearance_mm == pytest.approx(50.0 - 12.5, abs=0.2)
+    assert status_of(c, e.safety) == "clear"
+    assert c.min_clearance_mm == pytest.approx(50.0 - 12.5, abs=0.2)
     m = e.check_move([0.0, 0.0, -100.0], [10.0, 5.0, -90.0])
-    assert m.status == "clear"
+    assert status_of(m, e.safety) == "clear"
     # wholly inside the ring's material (the probe's box inside the ring's box): collision
     c = e.clearance([125.0, 0.0, -100.0])
-    assert c.status == "collision" and {p.object for p in c.contacts} == {"ring"}
+    assert status_of(c, e.safety) == "collision" and {p.object for p in c.contacts} == {"ring"}
     m = e.check_move([125.0, 0.0, -100.0], [126.0, 3.0, -95.0])
-    assert m.status == "collision" and m.contact is not None and m.contact.fraction == 0.0
+    assert status_of(m, e.safety) == "collision"
+    assert m.contact is not None and m.contact.fraction == 0.0
     # both decided from fcl's distance answers, without open3d's ray casting
     assert key not in engine_mod._OCCUPANCY_CACHE
     # the verdict alone measures no distance there: the point test decides, the same way
     v = e.check_move([125.0, 0.0, -100.0], [126.0, 3.0, -95.0], clearance=False)
-    assert v.status == "collision"
+    assert status_of(v, e.safety) == "collision"
     v = e.check_move([0.0, 0.0, -100.0], [10.0, 5.0, -90.0], clearance=False)
-    assert v.status == "clear"
+    assert status_of(v, e.safety) == "clear"
 
 
 def test_quad_faced_slab_answers_like_the_triangulated_one():
@@ -219,14 +222,14 @@ def test_verdict_and_minimum_clearance_paths_agree_near_parts():
         head = (float(rng.uniform(0.0, 60.0)), float(rng.uniform(-180.0, 180.0)))
         full = e.check_move(a, b, head)
         verdict = e.check_move(a, b, head, clearance=False)
-        assert full.status == verdict.status
-        seen[full.status] += 1
-        if full.status == "collision":
+        assert status_of(full, e.safety) == status_of(verdict, e.safety)
+        seen[status_of(full, e.safety)] += 1
+        if status_of(full, e.safety) == "collision":
             assert full.contact is not None and verdict.contact is not None
             assert full.contact.fraction == pytest.approx(verdict.contact.fraction, abs=1e-6)
             assert full.contact.touching == verdict.contact.touching
             parts.add(full.contact.probe_part)
-        elif full.status == "warn":
+        elif status_of(full, e.safety) == "warn":
             assert full.min_clearance_mm == pytest.approx(verdict.min_clearance_mm, abs=1e-6)
     assert min(seen.values()) > 10
     assert {"tip", "body"} <= parts  # the deferred parts did make first contacts

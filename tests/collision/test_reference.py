@@ -34,6 +34,7 @@ from cmmvision.collision.probe import ProbeSpec, head_direction
 from cmmvision.collision.scene import Safety, load_mesh
 from cmmvision.collision.world import World, WorldObject
 from cmmvision.frames import RigidTransform
+from cmmvision.monitor.policy import status_of
 
 ROOT = Path(__file__).resolve().parents[2]
 PROBE = ProbeSpec(tip_diameter_mm=4.0, stylus_length_mm=120.0, stylus_diameter_mm=2.5,
@@ -147,9 +148,9 @@ def test_engine_moves_agree_with_certified_dense_reference(setup):
         check = engine.check_move(a, b, head)
         if truth <= 0.0:
             collisions += 1
-            missed += check.status != "collision"
+            missed += status_of(check, engine.safety) != "collision"
             continue
-        if check.status == "collision":
+        if status_of(check, engine.safety) == "collision":
             # only a graze within the circumscribed prisms' sagitta may be flagged
             false_alarms += truth > engine.sagitta_mm + 1e-4
             continue
@@ -178,8 +179,8 @@ def test_engine_tip_moves_agree_with_fixed_step_sampling(setup):
             check = engine.check_move(a, b, (0.0, 0.0))
             sampled = float(tip.min())
             if sampled <= 0.0 or ref.inside(a):
-                assert check.status == "collision"
-            elif check.status != "collision":
+                assert status_of(check, engine.safety) == "collision"
+            elif status_of(check, engine.safety) != "collision":
                 # the engine also sees the (thin) stylus, so it can only be closer
                 assert check.min_clearance_mm <= sampled + 1e-4
                 if check.closest is not None and check.closest.probe_part == "tip":
@@ -197,7 +198,7 @@ def test_engine_clearance_agrees_with_reference(setup):
         truth = ref.min_clearance(p, p, head_direction(head))
         c = engine.clearance(p, head)
         if truth <= 0.0:
-            assert c.status == "collision" and c.in_contact
+            assert status_of(c, engine.safety) == "collision" and c.in_contact
         else:
             assert not c.in_contact
             assert c.min_clearance_mm == pytest.approx(truth, abs=2e-4)
@@ -213,12 +214,12 @@ def test_thin_wall_between_samples_is_caught(setup):
         assert engine.clearance([0.0, y, 30.0], (0.0, 0.0)).min_clearance_mm > 0.0 or \
             abs(y - THIN_Y_MM) < 2.5
     check = engine.check_move(a, b, (0.0, 0.0))
-    assert check.status == "collision" and check.contact is not None
+    assert status_of(check, engine.safety) == "collision" and check.contact is not None
     assert check.contact.object == "thin" and check.contact.probe_part == "tip"
     # first contact when the tip's front reaches y = 59.5: (59.5 - 2 - 56.9) / 7
     assert check.contact.fraction == pytest.approx(0.6 / 7.0, abs=1e-4)
     assert check.contact.point_mm[1] == pytest.approx(59.5, abs=1e-3)
     # and the bracket's own 1 mm wall (x = -60 .. -59) on a long horizontal move
     c2 = engine.check_move([-80.0, 0.0, 40.0], [-30.0, 0.0, 40.0], (0.0, 0.0))
-    assert c2.status == "collision" and c2.contact.object == "bracket"
+    assert status_of(c2, engine.safety) == "collision" and c2.contact.object == "bracket"
     assert c2.contact.fraction == pytest.approx((-60.0 - 2.0 + 80.0) / 50.0, abs=1e-4)

@@ -22,6 +22,7 @@ from cmmvision.ippdme.client import Client, IppError
 from cmmvision.ippdme.server import IppServer
 from cmmvision.ippdme.transport import MemoryNetwork
 from cmmvision.monitor.guard import CODE_COLLISION, CODE_STATE_UNKNOWN, Guard
+from cmmvision.monitor.policy import status_of
 from cmmvision.virtualcmm import VirtualCMM
 
 from .test_guard import SYNC, FakeCMM, _session, _setup, exchange, run
@@ -87,9 +88,9 @@ def test_state_left_by_an_earlier_session_is_read_before_the_first_move() -> Non
         np.testing.assert_allclose(cmm.tip_machine_mm(), start, atol=1e-9)
         # read as machine coordinates with the scene's vertical probe, the same move is
         # clear: that is what a guard that never asked would have let through
-        naive = Engine(World.from_scene(scene)).check_move(
-            [50.0, 60.0, 60.0], [50.0, 100.0, 60.0], (0.0, 0.0))
-        assert naive.status == "clear"
+        naive_engine = Engine(World.from_scene(scene))
+        naive = naive_engine.check_move([50.0, 60.0, 60.0], [50.0, 100.0, 60.0], (0.0, 0.0))
+        assert status_of(naive, naive_engine.safety) == "clear"
         # a coordinate-system change later in the session is followed
         await _send(client, tags, "ClearAllErrors()")
         await _send(client, tags, "SetCoordSystem(MachineCsy)")

@@ -19,7 +19,6 @@ SAFETY = Safety(clearance_mm=5.0, stop_mm=0.5)
 ])
 def test_classify_thresholds(clearance, contact, status):
     assert classify(clearance, contact, SAFETY) == status
-    assert SAFETY.classify(clearance, contact) == status
 
 
 def test_decide_gives_reasons():

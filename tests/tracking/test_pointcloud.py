@@ -11,6 +11,7 @@ import trimesh
 from cmmvision.collision.engine import Engine
 from cmmvision.collision.world import World
 from cmmvision.frames import RigidTransform
+from cmmvision.monitor.policy import status_of
 from cmmvision.sim.workspace import Body
 from cmmvision.tracking.markers import pose_deviation
 from cmmvision.tracking.pointcloud import (
@@ -85,9 +86,9 @@ def test_point_cloud_tracker_moves_fixture_and_finds_intruder(workspace):
     world = World.from_scene(scene)
     engine = Engine(world)
     move = ((260.0, 160.0, 40.0), (400.0, 160.0, 40.0))
-    assert engine.check_move(*move).status == "clear"
+    assert status_of(engine.check_move(*move), engine.safety) == "clear"
     assert tracker.apply(report, world) == 3
-    assert engine.check_move(*move).status == "collision"
+    assert status_of(engine.check_move(*move), engine.safety) == "collision"
     assert pose_deviation(world.get("fixture-plate").pose, truth)[0] < 1.0
 
 

@@ -11,6 +11,7 @@ import trimesh
 from cmmvision.collision.engine import Engine
 from cmmvision.collision.world import World
 from cmmvision.frames import RigidTransform
+from cmmvision.monitor.policy import status_of
 from cmmvision.sim.workspace import Body
 from cmmvision.tracking.markers import pose_deviation
 from cmmvision.tracking.tracker import TrackerOptions, WorkspaceTracker
@@ -46,10 +47,10 @@ def test_moved_fixture_moves_in_world_and_changes_the_verdict(workspace, scene):
     world = World.from_scene(scene)
     engine = Engine(world)
     down = ((355.0, 300.0, 100.0), (355.0, 300.0, 10.0))
-    assert engine.check_move(*down).status == "clear"
+    assert status_of(engine.check_move(*down), engine.safety) == "clear"
     assert tracker.apply(report, world) == 2
     assert pose_deviation(world.get("fixture-plate").pose, truth)[0] < 0.5
-    assert engine.check_move(*down).status == "collision"
+    assert status_of(engine.check_move(*down), engine.safety) == "collision"
 
     # the next frame (new noise, ROI search) changes nothing: no flicker
     again = tracker.process(render_scene(renderer, scene, {"fixture-plate": truth}, seed=2))
@@ -134,7 +135,7 @@ def test_unknown_box_added_to_world_then_removed_when_clear(workspace, scene, em
     world = World.from_scene(scene)
     engine = Engine(world)
     move = ((260.0, 160.0, 40.0), (400.0, 160.0, 40.0))
-    assert engine.check_move(*move).status == "clear"
+    assert status_of(engine.check_move(*move), engine.safety) == "clear"
 
     report = tracker.process(render_scene(renderer, scene, extra=[box], seed=4))
     assert len(report.seen_unknown) == 1  # the known fixtures and the riser are masked
@@ -146,7 +147,7 @@ def test_unknown_box_added_to_world_then_removed_when_clear(workspace, scene, em
     assert np.all(np.array(line["unknown"][0]["aabb_mm"][0]) <= corners.min(axis=0) + 1e-3)
     tracker.apply(report, world)
     assert "unknown-1" in world
-    assert engine.check_move(*move).status == "collision"
+    assert status_of(engine.check_move(*move), engine.safety) == "collision"
 
     clear_frame = render_scene(renderer, scene, seed=5)
     r1 = tracker.process(clear_frame)
@@ -156,7 +157,7 @@ def test_unknown_box_added_to_world_then_removed_when_clear(workspace, scene, em
     assert r2.unknown == () and r2.removed == ("unknown-1",)
     tracker.apply(r2, world)
     assert "unknown-1" not in world
-    assert engine.check_move(*move).status == "clear"
+    assert status_of(engine.check_move(*move), engine.safety) == "clear"
 
 
 def test_tracker_rejects_bad_inputs(workspace, scene):
