@@ -18,7 +18,7 @@ from cmmvision.ippdme.server import IppServer
 from cmmvision.ippdme.transport import MemoryNetwork
 from cmmvision.monitor.guard import Guard
 from cmmvision.monitor.loop import Monitor, MonitorConfig, replay, run_live
-from cmmvision.monitor.policy import Watchdogs
+from cmmvision.monitor.policy import Watchdogs, status_of
 from cmmvision.monitor.sources import (
     IppPositions,
     PositionSample,
@@ -218,14 +218,16 @@ def test_unknown_box_behind_the_probe_is_held_whole_and_the_probe_may_back_off(c
     assert v.status in ("clear", "warn") and m.status in ("clear", "warn")
     assert engine.clearance(tip).min_clearance_mm >= 1.0
     # toward the box: refused; back along the line of sight: clear
-    assert engine.check_move(tip, tip + [0.0, 60.0, 0.0]).status == "collision"
+    toward = engine.check_move(tip, tip + [0.0, 60.0, 0.0])
+    assert status_of(toward, engine.safety) == "collision"
     eye = cell["camera"][1].inverse().translation
     mid = tip + [0.0, 0.0, 55.0]  # the probe's middle
     back = 40.0 * (eye - mid) / np.linalg.norm(eye - mid)
-    assert engine.check_move(tip, tip + back).status == "warn"
+    assert status_of(engine.check_move(tip, tip + back), engine.safety) == "warn"
     # (sideways the probe would enter rays through which the camera sees the box, at
     # a depth it cannot tell: those moves are refused too)
-    assert engine.check_move(tip, tip + [20.0, 0.0, 0.0]).status == "collision"
+    side = engine.check_move(tip, tip + [20.0, 0.0, 0.0])
+    assert status_of(side, engine.safety) == "collision"
 
 
 def test_frames_before_the_first_position_are_not_tracked(cell):
