@@ -48,7 +48,7 @@ from typing import Any
 import numpy as np
 import trimesh
 
-from cmmvision.collision import engine as engine_mod
+from cmmvision.collision import backends, solids
 from cmmvision.collision.engine import Engine
 from cmmvision.collision.probe import ProbeSpec
 from cmmvision.collision.scene import Safety
@@ -84,12 +84,13 @@ def near_positions(rng: np.random.Generator, n: int) -> np.ndarray:
 
 
 class Recorder:
-    """Stands in for the ``fcl`` module inside the engine and times its raw calls."""
+    """Stands in for the collision library inside a backend module and times its raw
+    ``collide`` / ``distance`` calls."""
 
-    def __init__(self) -> None:
+    def __init__(self, lib: Any) -> None:
         self.seconds = 0.0
         self.calls = 0
-        self._fcl = engine_mod.fcl
+        self._fcl = lib
 
     def __getattr__(self, name: str) -> Any:
         return getattr(self._fcl, name)
@@ -109,14 +110,14 @@ class Recorder:
         return out
 
 
-def timed(fn: Any, args_list: list[tuple[Any, ...]],
-          repeats: int = 1) -> tuple[np.ndarray, np.ndarray]:
+def timed(fn: Any, args_list: list[tuple[Any, ...]], repeats: int = 1,
+          backend: str = "fcl") -> tuple[np.ndarray, np.ndarray]:
     """Per-query time of ``fn`` and the time spent inside the raw fcl calls it made.
 
     Two passes over the same queries: the time without instrumentation,
     then the time inside each fcl ``collide`` / ``distance`` call with the
-    engine's ``fcl`` replaced by a timing stand-in (which slows the wrapper,
-    not the calls).  With ``repeats > 1`` both passes run that many times and
+    backend's library module replaced by a timing stand-in (which slows the
+    wrapper, not the calls).  With ``repeats > 1`` both passes run that many times and
     each query keeps its smallest time of each kind.
     """
     walls, raws = [], []
@@ -126,15 +127,17 @@ def timed(fn: Any, args_list: list[tuple[Any, ...]],
             t0 = time.thread_time()
             fn(*args)
             wall.append(time.thread_time() - t0)
-        rec = Recorder()
-        engine_mod.fcl = rec  # type: ignore[assignment]
+        mod = backends.load(backend)
+        lib = backends.BACKENDS[backend]
+        rec = Recorder(getattr(mod, lib))
+        setattr(mod, lib, rec)
         try:
             for args in args_list:
                 rec.seconds = 0.0
                 fn(*args)
                 raw.append(rec.seconds)
         finally:
-            engine_mod.fcl = rec._fcl
+            setattr(mod, lib, rec._fcl)
         walls.append(wall)
         raws.append(raw)
     return np.min(walls, axis=0), np.min(raws, axis=0)
@@ -143,7 +146,8 @@ def timed(fn: Any, args_list: list[tuple[Any, ...]],
 def dense_move(engine: Engine, a: np.ndarray, b: np.ndarray, step_mm: float = 0.02,
                limit: int | None = None) -> tuple[float, int]:
     """Dense sampling of a move with fcl distances of the probe (time of ``limit`` samples)."""
-    fcl = engine_mod.fcl
+    import fcl
+
     parts = engine._parts(None)[:3]
     part = engine._obstacles["part"]
     n = int(np.ceil(np.linalg.norm(b - a) / step_mm)) + 1
@@ -154,8 +158,8 @@ def dense_move(engine: Engine, a: np.ndarray, b: np.ndarray, step_mm: float = 0.
         for q in parts:
             q.obj.setTranslation(q.center(p))
             res = fcl.CollisionResult()
-            if not fcl.collide(q.obj, part.fcl, fcl.CollisionRequest(), res):
-                fcl.distance(q.obj, part.fcl, fcl.DistanceRequest(True), fcl.DistanceResult())
+            if not fcl.collide(q.obj, part.obj, fcl.CollisionRequest(), res):
+                fcl.distance(q.obj, part.obj, fcl.DistanceRequest(True), fcl.DistanceResult())
     return (time.thread_time() - t0) / len(ts) * n, n
 
 
@@ -163,15 +167,15 @@ def bench_scene(label: str, count: int, queries: int, rng: np.random.Generator,
                 repeats: int = 3) -> dict:
     mesh = bumpy_sphere(count)
     tri = len(mesh.faces)
-    engine_mod._BVH_CACHE.clear()
-    engine_mod._OCCUPANCY_CACHE.clear()
+    solids._BVH_CACHE.clear()
+    solids._OCCUPANCY_CACHE.clear()
     world = world_of(mesh)
-    engine = Engine(world)
+    engine = Engine(world, backend="fcl")
     t0 = time.thread_time()
     engine._sync()
     build = time.thread_time() - t0
     t0 = time.thread_time()
-    Engine(world_of(mesh))._sync()  # a reload of the same mesh: the BVH comes from the cache
+    Engine(world_of(mesh), backend="fcl")._sync()  # a reload: the BVH comes from the cache
     reload = time.thread_time() - t0
     pos = near_positions(rng, queries)
     dirs = rng.normal(size=(queries, 3))

@@ -1,27 +1,19 @@
-"""The collision engine: clearances and exact linear-move checks on python-fcl.
+"""The collision engine: clearances and exact linear-move checks, on a backend.
 
-This is the only module that imports ``fcl``.  It follows the measured facts
-of ``FCL_NOTES.md`` (pitfall numbers in brackets):
+The engine is backend-neutral (tesseract's contact managers are the model):
+the request and result types (:mod:`cmmvision.collision.results`), the broad
+phase and the swept shapes are here and in :mod:`cmmvision.collision.shapes`;
+one module per collision library builds the shapes and answers ``collide`` /
+``distance`` (:mod:`cmmvision.collision.backends`: python-fcl, the default,
+and coal, an optional extra).  Only the backend modules import a library.
+The engine returns geometry (distances, contacts, fractions) and never
+classifies: :mod:`cmmvision.monitor.policy` makes the verdicts.
 
-* fresh ``CollisionResult`` / ``DistanceResult`` per query [2];
-* ``collide`` decides contact, ``distance`` is only asked of separated pairs [3];
-* nearest points are normalised in one place, :func:`_nearest_points` [4];
-* a BVH is a surface, so every solid also has an inside test [5]:
-  primitives and hulls analytically; a mesh by a box rule (a probe that
-  sticks out of the solid's bounding box is outside), else by the sign of a
-  distance fcl measured anyway (angle-weighted pseudo-normal at the nearest
-  triangle, :class:`_MeshSide`), else by open3d's ray-casting occupancy
-  (built lazily);
-* transforms only from (rotation matrix, translation), and capsule
-  rotations from unit quaternions in fcl's (w, x, y, z) order built by
-  :func:`_quat_z` (tested against ``getRotation``) [9];
-* cylinders and capsules are centred on their origin [10];
-* ``fcl.Convex`` faces are flattened with a count before each face [11];
-* ``fcl.continuousCollide`` is never called [1];
-* fcl objects are built once and moved with ``setTransform`` [13]; the
-  shapes a query needs (swept capsules, inflated shapes) live in reusable
-  slots that are re-sized and re-posed (:class:`_Shapes`); an Engine is
-  therefore not thread-safe [8]: give each thread its own.
+The measured facts of FCL_NOTES.md shape it: ``collide`` decides contact,
+``distance`` is only asked of separated pairs; a BVH is a surface, so every
+solid also has an inside test (:mod:`cmmvision.collision.solids`); shapes are
+built once and re-posed (the backend's :class:`~cmmvision.collision.shapes.ShapePool`);
+an Engine is not thread-safe: give each thread its own.
 
 Broad phase.  Every obstacle's world AABB is kept in one numpy array,
 refreshed only for objects whose revision changed (the World's version
@@ -44,8 +36,8 @@ and first-contact fraction are computed analytically from each part's lowest
 point (exact, and free).
 
 Linear moves.  The axes only translate, so a convex part sweeps the Minkowski
-sum of itself and the move segment.  The tip sphere sweeps an fcl ``Capsule``
-(exact); a cylinder moving along its own axis sweeps a longer ``Cylinder``
+sum of itself and the move segment.  The tip sphere sweeps a capsule
+(exact); a cylinder moving along its own axis sweeps a longer cylinder
 (exact); otherwise a cylinder sweeps the exact sum of its circumscribed
 prism and the segment (:mod:`cmmvision.collision.sweep`), so a verdict never
 misses a contact and a clearance is low by at most the prism's sagitta
@@ -58,724 +50,37 @@ bisection on the swept prefix ``hull(start, start + t d)``.
 
 from __future__ import annotations
 
-import array
 import math
-import threading
-from collections.abc import Callable, Sequence, Set
-from dataclasses import dataclass, field
+from collections.abc import Callable, Sequence
 from typing import Any
 
-import fcl
 import numpy as np
 
+from cmmvision.collision import backends
 from cmmvision.collision.probe import ProbeSpec, head_rotation
+from cmmvision.collision.results import Clearance, Closest, Contact, MoveCheck, PairClearance
 from cmmvision.collision.scene import TABLE, Safety
+from cmmvision.collision.shapes import _box, _holds_cap, _Layout, _Part, _prism, quat_z
+from cmmvision.collision.solids import (
+    _EVIDENCE_MM,
+    _box_inside,
+    _inside_pairs,
+    _Obstacle,
+    _ref_key,
+)
 from cmmvision.collision.sweep import (
     DEFAULT_SAGITTA_MM,
-    ConvexPolytope,
     bisect_first,
     box_polytope,
-    cylinder_prism,
-    edge_adjacency,
     prism_sides,
     sweep_polytope,
 )
-from cmmvision.collision.world import World, WorldObject
-from cmmvision.exceptions import CollisionError
+from cmmvision.collision.world import World
 
-_BVH_CACHE: dict[str, Any] = {}
-_OCCUPANCY_CACHE: dict[str, Any] = {}
-_SIDE_CACHE: dict[str, Any] = {}
-_CREQ = fcl.CollisionRequest()
-_CREQ_CONTACT = fcl.CollisionRequest(num_max_contacts=1, enable_contact=True)
-_DREQ = fcl.DistanceRequest(enable_nearest_points=True)
-_BVH_NODE = fcl.CollisionObject(fcl.BVHModel()).getNodeType()
-_SPHERE_NODE = fcl.CollisionObject(fcl.Sphere(1.0)).getNodeType()
+__all__ = ["Engine", "Clearance", "Closest", "Contact", "MoveCheck", "PairClearance",
+           "as_point", "ABSURD_MM", "MAX_ANGLE_LAYOUTS", "MAX_ROTATION_SAMPLES"]
 
-
-# ------------------------------------------------------------------ results
-@dataclass(frozen=True)
-class Closest:
-    """The nearest pair: object, probe (or machine) part, and the nearest points.
-
-    ``point_mm`` lies on the object, ``probe_point_mm`` on the part; both (3,), CMM mm.
-    """
-
-    object: str
-    probe_part: str
-    distance_mm: float
-    point_mm: np.ndarray
-    probe_point_mm: np.ndarray
-
-    def to_json(self) -> dict[str, Any]:
-        return {"object": self.object, "probe_part": self.probe_part,
-                "point_mm": _round(self.point_mm)}
-
-
-@dataclass(frozen=True)
-class Contact:
-    """A contact (or the first approach within ``stop_mm``) along a move.
-
-    ``fraction`` is how far along the move (0 to 1); ``point_mm`` (3,) is on the object.
-    """
-
-    object: str
-    probe_part: str
-    fraction: float
-    point_mm: np.ndarray
-    touching: bool = True
-
-    def to_json(self) -> dict[str, Any]:
-        return {"object": self.object, "probe_part": self.probe_part,
-                "fraction": round(float(self.fraction), 6), "point_mm": _round(self.point_mm)}
-
-
-@dataclass(frozen=True)
-class PairClearance:
-    """Distance of one (part, object) pair; ``0`` and ``in_contact`` when they touch."""
-
-    object: str
-    probe_part: str
-    distance_mm: float
-    in_contact: bool
-    point_mm: np.ndarray | None = None
-    probe_point_mm: np.ndarray | None = None
-
-
-@dataclass(frozen=True)
-class Clearance:
-    """Result of :meth:`Engine.clearance` at one probe position.
-
-    Geometry only: :func:`cmmvision.monitor.policy.position_status` makes the
-    verdict.
-
-    Parameters
-    ----------
-    min_clearance_mm : float
-        Smallest distance from any probe/machine part to any object or the table; 0 in contact.
-    in_contact : bool
-    closest : Closest or None
-        The nearest pair when separated.
-    contacts : tuple of PairClearance
-        The pairs in contact (surface contact or a part inside a solid).
-    pairs : tuple of PairClearance
-        Every pair within ``within_mm`` (default the warn threshold), nearest first.
-    """
-
-    min_clearance_mm: float
-    in_contact: bool
-    closest: Closest | None
-    contacts: tuple[PairClearance, ...] = ()
-    pairs: tuple[PairClearance, ...] = ()
-
-
-@dataclass(frozen=True)
-class MoveCheck:
-    """Result of :meth:`Engine.check_move` for a linear move.
-
-    Geometry only: :func:`cmmvision.monitor.policy.move_status` makes the
-    verdict.
-
-    Parameters
-    ----------
-    min_clearance_mm : float
-        Minimum clearance over the whole move (0 when touching); ``inf`` when
-        not computed (``clearance=False`` and nothing within ``clearance_mm``).
-    contact : Contact or None
-        The first contact (``touching``), or else the first approach within
-        ``stop_mm`` (``touching`` False); None when the move never comes that close.
-    closest : Closest or None
-        Where the minimum clearance is attained, when separated.
-    start_mm, end_mm : ndarray, shape (3,)
-    head_angles_deg : tuple of float
-    """
-
-    min_clearance_mm: float
-    contact: Contact | None
-    closest: Closest | None
-    start_mm: np.ndarray = field(repr=False, default_factory=lambda: np.zeros(3))
-    end_mm: np.ndarray = field(repr=False, default_factory=lambda: np.zeros(3))
-    head_angles_deg: tuple[float, float] = (0.0, 0.0)
-
-    @property
-    def touching(self) -> bool:
-        """Whether some part touches an object (or starts inside a solid) on the move."""
-        return self.contact is not None and self.contact.touching
-
-
-def _round(v: np.ndarray, nd: int = 4) -> list[float]:
-    return [round(float(x), nd) for x in np.asarray(v).reshape(-1)]
-
-
-# ------------------------------------------------------------- fcl helpers
-def _tf(rotation: np.ndarray, translation: np.ndarray) -> Any:
-    """An fcl.Transform from a 3x3 rotation matrix and a translation only [9]."""
-    return fcl.Transform(np.asarray(rotation, dtype=np.float64),
-                         np.asarray(translation, dtype=np.float64))
-
-
-def bvh_model(vertices: np.ndarray, faces: np.ndarray) -> Any:
-    """An fcl BVHModel (OBBRSS) of a triangle mesh."""
-    m = fcl.BVHModel()
-    m.beginModel(len(vertices), len(faces))
-    m.addSubModel(np.ascontiguousarray(vertices, dtype=np.float64),
-                  np.ascontiguousarray(faces, dtype=np.int64))
-    m.endModel()
-    return m
-
-
-def convex_geometry(vertices: np.ndarray, faces: np.ndarray) -> Any:
-    """An fcl.Convex with faces flattened as ``[3, i, j, k, 3, ...]`` [11]."""
-    f = np.asarray(faces, dtype=np.int64)
-    flat = np.empty((len(f), 4), dtype=np.int64)
-    flat[:, 0] = 3
-    flat[:, 1:] = f
-    return fcl.Convex(np.ascontiguousarray(vertices, dtype=np.float64), len(f), flat.ravel())
-
-
-def collide(o1: Any, o2: Any) -> bool:
-    """Whether two fcl objects touch (fresh result per call [2])."""
-    return bool(fcl.collide(o1, o2, _CREQ, fcl.CollisionResult()) > 0)
-
-
-def contact_point(o1: Any, o2: Any) -> np.ndarray | None:
-    """One contact position (world frame) of two touching objects, or None."""
-    res = fcl.CollisionResult()
-    if fcl.collide(o1, o2, _CREQ_CONTACT, res) and res.contacts:
-        return np.asarray(res.contacts[0].pos, dtype=np.float64)
-    return None
-
-
-def _quat_z(ux: float, uy: float, uz: float) -> tuple[float, float, float, float]:
-    """A unit quaternion ``(w, x, y, z)`` (fcl's order [9]) turning ``e_z`` onto ``u``.
-
-    The shortest arc: a turn by ``theta = atan2(s, u_z)`` (``s = |(u_x, u_y)|``)
-    about the axis ``e_z x u / s = (-u_y, u_x, 0) / s``, so
-    ``q = (cos(theta / 2), -u_y / s sin(theta / 2), u_x / s sin(theta / 2), 0)``;
-    accurate for every direction (``u = -e_z``: the half turn about x).
-    """
-    s = math.hypot(ux, uy)
-    if s == 0.0:
-        return (1.0, 0.0, 0.0, 0.0) if uz >= 0.0 else (0.0, 1.0, 0.0, 0.0)
-    half = 0.5 * math.atan2(s, uz)
-    k = math.sin(half) / s
-    return (math.cos(half), -uy * k, ux * k, 0.0)
-
-
-class _Shapes:
-    """Reusable fcl objects for the shapes a query builds (capsules, spheres, cylinders, boxes).
-
-    Building a geometry, a transform and a ``CollisionObject`` costs several
-    microseconds of Python per shape, more than a ``collide`` that the AABBs
-    reject, and every dropped object leaks [13].  So each shape lives in a
-    *slot* ``(kind, role, part, index)``, built once and then re-sized in
-    place (``radius``, ``lz``, ``side`` are fcl properties; ``computeLocalAABB``
-    refreshes the bounding data the object's pose uses) and re-posed with
-    ``setQuatRotation`` / ``setRotation`` and ``setTranslation``.  A slot's
-    object is valid until that slot is filled again, so shapes that must live
-    together use different roles: ``'sweep'`` (a part's sweep over the whole
-    move), ``'prefix'`` (sweeps during the bisection), ``'inflate'``,
-    ``'bound'``.  Not thread-safe, like the Engine that owns it [8].
-    """
-
-    def __init__(self) -> None:
-        self._slots: dict[tuple[str, str, str, int], tuple[Any, Any]] = {}
-
-    def _slot(self, key: tuple[str, str, str, int]) -> tuple[Any, Any]:
-        s = self._slots.get(key)
-        if s is None:
-            kind = key[0]
-            geom = (fcl.Sphere(1.0) if kind == "sphere" else fcl.Capsule(1.0, 1.0)
-                    if kind == "capsule" else fcl.Cylinder(1.0, 1.0) if kind == "cylinder"
-                    else fcl.Box(1.0, 1.0, 1.0))
-            s = self._slots[key] = (geom, fcl.CollisionObject(geom))
-        return s
-
-    def sphere(self, role: str, name: str, k: int, c: np.ndarray, r: float) -> Any:
-        """The ball of radius ``r`` about ``c``."""
-        geom, obj = self._slot(("sphere", role, name, k))
-        geom.radius = r
-        geom.computeLocalAABB()
-        obj.setTranslation(c)
-        return obj
-
-    def capsule(self, role: str, name: str, k: int, p0: np.ndarray, p1: np.ndarray,
-                r: float) -> Any:
-        """The capsule ``[p0, p1] (+) ball(r)`` (a ball when ``p0 == p1``) [10]."""
-        x0, y0, z0 = p0.tolist()
-        x1, y1, z1 = p1.tolist()
-        ax, ay, az = x1 - x0, y1 - y0, z1 - z0
-        length = math.sqrt(ax * ax + ay * ay + az * az)
-        if length == 0.0:
-            return self.sphere(role, name, k, p0, r)
-        return self._capsule_at(role, name, k, r, length,
-                                _quat_z(ax / length, ay / length, az / length),
-                                x0 + 0.5 * ax, y0 + 0.5 * ay, z0 + 0.5 * az)
-
-    def _capsule_at(self, role: str, name: str, k: int, r: float, length: float,
-                    q: tuple[float, float, float, float], x: float, y: float, z: float) -> Any:
-        """A capsule of radius ``r``, segment ``length``, rotation ``q``, centre (x, y, z)."""
-        geom, obj = self._slot(("capsule", role, name, k))
-        geom.radius = r
-        geom.lz = length
-        geom.computeLocalAABB()
-        obj.setQuatRotation(q)
-        obj.setTranslation(_Vertex("d", (x, y, z)))
-        return obj
-
-    def cylinder(self, role: str, name: str, k: int, rotation: np.ndarray, c: np.ndarray,
-                 r: float, lz: float) -> Any:
-        """The cylinder of radius ``r``, length ``lz``, centre ``c``, axis ``rotation[:, 2]``."""
-        geom, obj = self._slot(("cylinder", role, name, k))
-        geom.radius = r
-        geom.lz = lz
-        geom.computeLocalAABB()
-        obj.setRotation(rotation)
-        obj.setTranslation(c)
-        return obj
-
-    def box(self, role: str, name: str, k: int, rotation: np.ndarray,
-            c: np.ndarray | Sequence[float], size: np.ndarray | Sequence[float]) -> Any:
-        """The box of edge lengths ``size`` centred on ``c`` (an array or :class:`_Vertex`),
-        axes ``rotation``."""
-        geom, obj = self._slot(("box", role, name, k))
-        geom.side = size
-        geom.computeLocalAABB()
-        obj.setRotation(rotation)
-        obj.setTranslation(c)
-        return obj
-
-    def swept_capsule(self, role: str, name: str, c: np.ndarray,
-                      ends: tuple[tuple[float, float, float], tuple[float, float, float]],
-                      r: float, d: np.ndarray, *, start_edge: bool = False,
-                      qa: tuple[float, float, float, float] | None = None) -> list[Any]:
-        """The capsule ``[p0, p1] (+) ball(r)`` swept by ``d``, exactly, as fcl objects,
-        with ``p0, p1 = c + ends`` (``ends``: offsets as floats, :meth:`_Part.end_offsets`).
-
-        The sweep is ``parallelogram (+) ball(r)``: the parallelogram thickened by
-        ``r`` on both sides (a parallelepiped, an fcl.Convex) together with capsules
-        on its edges.  The edge ``[p0, p0 + d]`` is left out unless ``start_edge``: for
-        a stylus it lies inside the tip's own sweep (the tip's radius is at least ``r``).
-        """
-        cx, cy, cz = c.tolist()
-        (ux, uy, uz), (vx, vy, vz) = ends
-        x0, y0, z0 = cx + ux, cy + uy, cz + uz
-        x1, y1, z1 = cx + vx, cy + vy, cz + vz
-        dx, dy, dz = d.tolist()
-        ax, ay, az = x1 - x0, y1 - y0, z1 - z0
-        la = math.sqrt(ax * ax + ay * ay + az * az)
-        ld = math.sqrt(dx * dx + dy * dy + dz * dz)
-        if la == 0.0 or ld == 0.0:  # a ball, or no move: no parallelogram
-            p0 = np.array([x0, y0, z0])
-            out = [self.capsule(role, name, 0, p0, np.array([x1, y1, z1]), r),
-                   self.capsule(role, name, 1, p0, p0 + d, r)]
-            return out
-        # plain floats: these are built several times per query
-        if qa is None:  # (``qa``: the rotation to the axis direction, when known)
-            qa = _quat_z(ax / la, ay / la, az / la)
-        qd = _quat_z(dx / ld, dy / ld, dz / ld)
-        mx, my, mz = x0 + 0.5 * ax, y0 + 0.5 * ay, z0 + 0.5 * az
-        out = [self._capsule_at(role, name, 0, r, la, qa, mx, my, mz),
-               self._capsule_at(role, name, 1, r, la, qa, mx + dx, my + dy, mz + dz),
-               self._capsule_at(role, name, 2, r, ld, qd, x1 + 0.5 * dx, y1 + 0.5 * dy,
-                                z1 + 0.5 * dz)]
-        if start_edge:
-            out.append(self._capsule_at(role, name, 3, r, ld, qd, x0 + 0.5 * dx,
-                                        y0 + 0.5 * dy, z0 + 0.5 * dz))
-        nx, ny, nz = ay * dz - az * dy, az * dx - ax * dz, ax * dy - ay * dx  # axis x d
-        nn = math.sqrt(nx * nx + ny * ny + nz * nz)
-        if nn > 1e-12:
-            f = r / nn
-            out.append(_Deferred(slab_object, (x0, y0, z0, ax, ay, az, dx, dy, dz,
-                                               nx * f, ny * f, nz * f)))
-        return out
-
-
-class _Vertex(array.array):
-    """A float64 3-vector that python-fcl's ``Convex`` takes without a copy.
-
-    python-fcl converts each vertex with ``vertex.astype(numpy.float64)`` into a
-    typed memoryview; an ``array.array('d')`` that returns itself skips that
-    numpy call (about 0.5 us a vertex, a third of a slab's construction).
-    """
-
-    __slots__ = ()
-
-    def astype(self, dtype: Any) -> _Vertex:
-        return self
-
-
-_LOCAL = threading.local()  # per thread: the slab's 8 reused vertices
-
-
-def slab_object(*g: float) -> Any:
-    """An fcl object of the hexahedron ``p0 + i a + j d + k n`` (``i, j`` in {0, 1},
-    ``k`` in {-1, 1}; ``g = (p0, a, d, n)`` as 12 floats, ``(a, d, n)`` right handed),
-    built from its six quad faces [11].
-
-    Its 8 corners (``_SLAB`` order: index ``4 i + 2 j + (k + 1) / 2``) are written
-    in plain floats into reused vertices (python-fcl's ``Convex`` copies them), no
-    numpy on the way.
-    """
-    x, y, z, ax, ay, az, dx, dy, dz, nx, ny, nz = g
-    vs = getattr(_LOCAL, "slab", None)
-    if vs is None:
-        vs = _LOCAL.slab = [_Vertex("d", (0.0, 0.0, 0.0)) for _ in range(8)]
-    v0, v1, v2, v3, v4, v5, v6, v7 = vs
-    mx, my, mz = x - nx, y - ny, z - nz  # (i, j) = (0, 0), k = -1 and + 1
-    px, py, pz = x + nx, y + ny, z + nz
-    v0[0], v0[1], v0[2] = mx, my, mz
-    v1[0], v1[1], v1[2] = px, py, pz
-    v2[0], v2[1], v2[2] = mx + dx, my + dy, mz + dz  # (0, 1)
-    v3[0], v3[1], v3[2] = px + dx, py + dy, pz + dz
-    mx, my, mz, px, py, pz = mx + ax, my + ay, mz + az, px + ax, py + ay, pz + az  # (1, 0)
-    v4[0], v4[1], v4[2] = mx, my, mz
-    v5[0], v5[1], v5[2] = px, py, pz
-    v6[0], v6[1], v6[2] = mx + dx, my + dy, mz + dz  # (1, 1)
-    v7[0], v7[1], v7[2] = px + dx, py + dy, pz + dz
-    return fcl.CollisionObject(fcl.Convex(vs, _SLAB_QUAD_COUNT, _SLAB_FACES))
-
-
-def _nearest_points(o1: Any, o2: Any, res: Any, d: float) -> tuple[np.ndarray, np.ndarray]:
-    """Nearest points of ``distance(o1, o2)`` as (on o1, on o2), world frame [4].
-
-    Measured on python-fcl 0.7: with a BVHModel operand the mesh point comes
-    first whatever the argument order, and for a Sphere both points are in
-    the objects' local frames; shape-shape pairs come in (o1, o2) order in
-    the world frame.  The interpretation is checked against the distance.
-    """
-    p, q = (np.asarray(x, dtype=np.float64) for x in res.nearest_points)
-    t1, t2 = o1.getNodeType(), o2.getNodeType()
-    mesh1, mesh2 = t1 == _BVH_NODE, t2 == _BVH_NODE
-    if mesh1 or mesh2:
-        mesh_obj, shape_obj = (o1, o2) if mesh1 else (o2, o1)
-        pm, ps = p, q
-        if shape_obj.getNodeType() == _SPHERE_NODE:
-            pm = mesh_obj.getRotation() @ pm + mesh_obj.getTranslation()
-            ps = shape_obj.getRotation() @ ps + shape_obj.getTranslation()
-        a, b = (pm, ps) if mesh1 else (ps, pm)
-    else:
-        a, b = p, q
-    # Touching (d = 0, or fcl's denormal "distance" of a penetrating primitive,
-    # FCL_NOTES pitfall 3): fcl's points are arbitrary there, so no check.
-    if d > 1e-12 and abs(_norm(a - b) - d) > 1e-6 + 1e-6 * abs(d):
-        if abs(_norm(b - a) - d) > 1e-4 + 1e-4 * abs(d):
-            raise CollisionError(f"fcl nearest points inconsistent with distance {d}")
-    return a, b
-
-
-def distance(o1: Any, o2: Any) -> tuple[float, np.ndarray, np.ndarray]:
-    """Distance and nearest points (on o1, on o2) of two *separated* objects [3]."""
-    return _distance_tri(o1, o2)[:3]
-
-
-def _distance_tri(o1: Any, o2: Any) -> tuple[float, np.ndarray, np.ndarray, int]:
-    """:func:`distance` and the index of the mesh triangle holding the nearest point
-    (-1 without a mesh operand).  Measured on python-fcl 0.7: the mesh's triangle
-    comes in ``b1`` whatever the argument order (``b2`` is -1 for a shape)."""
-    d, res = _distance_raw(o1, o2)
-    a, b = _nearest_points(o1, o2, res, d)
-    return d, a, b, int(res.b1)
-
-
-def _distance_raw(o1: Any, o2: Any) -> tuple[float, Any]:
-    """fcl's distance (0 for its penetration answers) and its raw DistanceResult."""
-    res = fcl.DistanceResult()
-    d = float(fcl.distance(o1, o2, _DREQ, res))
-    if not d > 0.0:
-        # fcl's answer for a pair it finds penetrating (-1 for convex shapes, a
-        # denormal for a primitive in a mesh, FCL_NOTES pitfall 3), even where
-        # collide() said separated: count it as touching, the safe side.
-        d = 0.0
-    return d, res
-
-
-# --------------------------------------------------------------- obstacles
-class _Obstacle:
-    """An object of the world as fcl sees it, with an inside test."""
-
-    def __init__(self, obj: WorldObject) -> None:
-        self.name = obj.name
-        self.kind = obj.kind
-        self.revision = obj.revision
-        self.key = obj.key
-        self.world2object = obj.pose.inverse()
-        self.poly: ConvexPolytope | None = None
-        self.params = obj.params
-        self.mesh = obj.mesh
-        if obj.kind == "box":
-            geom: Any = fcl.Box(*obj.params)
-        elif obj.kind == "cylinder":
-            geom = fcl.Cylinder(obj.params[0], obj.params[1])
-        elif obj.kind == "sphere":
-            geom = fcl.Sphere(obj.params[0])
-        elif obj.kind == "convex":
-            self.poly = ConvexPolytope.from_mesh(obj.mesh.vertices, obj.mesh.faces)
-            geom = convex_geometry(self.poly.vertices, self.poly.faces)
-        else:
-            geom = _BVH_CACHE.get(obj.key)
-            if geom is None:
-                geom = bvh_model(obj.mesh.vertices, obj.mesh.faces)
-                _BVH_CACHE[obj.key] = geom
-        self.geometry = geom
-        self.fcl = fcl.CollisionObject(geom, _tf(obj.pose.rotation, obj.pose.translation))
-        self.bounds = obj.bounds_mm()
-        self.local_bounds = np.asarray(obj.mesh.bounds, dtype=np.float64)
-
-    def inside_from(self, part_point_mm: np.ndarray, surface_point_mm: np.ndarray,
-                    tri: int) -> bool | None:
-        """Whether ``part_point_mm`` is inside this solid, given the nearest point on the
-        surface (``surface_point_mm``, on mesh triangle ``tri``) from a distance query;
-        None when undecided (see :class:`_MeshSide`).  Primitives answer exactly."""
-        if self.kind != "mesh":
-            return self.contains(part_point_mm)
-        side = _mesh_side(self.key, self.mesh)
-        if side is None:
-            return None
-        out = side.outside(self.world2object.apply(part_point_mm),
-                           self.world2object.apply(surface_point_mm), tri)
-        return None if out is None else not out
-
-    def contains(self, point_mm: np.ndarray) -> bool:
-        """Whether a CMM point is inside this solid."""
-        if np.any(point_mm < self.bounds[0]) or np.any(point_mm > self.bounds[1]):
-            return False
-        p = self.world2object.apply(point_mm)
-        if self.kind == "box":
-            return bool(np.all(np.abs(p) <= 0.5 * np.asarray(self.params)))
-        if self.kind == "cylinder":
-            r, h = self.params
-            return bool(p[0] ** 2 + p[1] ** 2 <= r * r and abs(p[2]) <= 0.5 * h)
-        if self.kind == "sphere":
-            return bool(p @ p <= self.params[0] ** 2)
-        if self.kind == "convex":
-            assert self.poly is not None
-            return bool(self.poly.contains(p)[0])
-        return _mesh_contains(self.key, self.mesh, p)
-
-
-def _mesh_contains(key: str, mesh: Any, p_local: np.ndarray) -> bool:
-    """Point-in-solid for a watertight mesh (open3d ray-casting occupancy, cached)."""
-    scene = _OCCUPANCY_CACHE.get(key)
-    if scene is None:
-        try:
-            import open3d as o3d
-        except ImportError:  # pragma: no cover - open3d is a dependency
-            return bool(mesh.contains(p_local[None, :])[0])
-        core: Any = o3d.core
-        scene = o3d.t.geometry.RaycastingScene()
-        scene.add_triangles(core.Tensor(np.asarray(mesh.vertices, dtype=np.float32)),
-                            core.Tensor(np.asarray(mesh.faces, dtype=np.uint32)))
-        _OCCUPANCY_CACHE[key] = scene
-    import open3d as o3d
-
-    tensor: Any = o3d.core.Tensor
-    q = tensor(np.asarray(p_local, dtype=np.float32).reshape(1, 3))
-    return bool(scene.compute_occupancy(q, nthreads=1, nsamples=3).numpy()[0] > 0.5)
-
-
-class _MeshSide:
-    """Which side of a closed mesh a point is on, from its nearest surface point.
-
-    For a point ``p`` whose nearest point on a closed, consistently oriented
-    triangle mesh is ``q``, ``p`` is outside iff ``(p - q) . n(q) > 0`` where
-    ``n(q)`` is the angle-weighted pseudo-normal at ``q`` (Baerentzen & Aanaes
-    2005, "Signed distance computation using the angle weighted pseudonormal"):
-    the face normal inside a face, the normalised sum of the two face normals
-    on an edge, and the angle-weighted vertex normal at a vertex (trimesh's
-    ``weighted_vertex_normals``).  fcl's distance query gives ``p``, ``q`` and
-    the triangle of ``q``, so a pair whose distance is measured anyway needs
-    no ray casting.  Where the answer is not certain (``q`` not on the
-    triangle fcl named, or ``p - q`` nearly tangent) :meth:`outside` returns
-    None and the caller casts rays.  Built lazily (an edge sort and the vertex
-    normals: about a second and 60 MB for 1M triangles).
-    """
-
-    BARY_TOL = 1e-7  # barycentric coordinate counted as 0 (q on an edge / at a vertex)
-    PLANE_TOL = 1e-6  # q farther than this (relative) from fcl's triangle: not trusted
-    COS_TOL = 1e-6  # |cos(p - q, n)| below this: too tangent to decide
-
-    def __init__(self, mesh: Any) -> None:
-        import trimesh
-
-        self.vertices = np.asarray(mesh.vertices, dtype=np.float64)
-        self.faces = np.asarray(mesh.faces, dtype=np.int64)
-        self.face_normals = np.asarray(mesh.face_normals, dtype=np.float64)
-        self.adjacency = edge_adjacency(self.faces, len(self.vertices)).astype(np.int32)
-        self.vertex_normals = np.asarray(trimesh.geometry.weighted_vertex_normals(
-            len(self.vertices), self.faces, self.face_normals, mesh.face_angles))
-
-    def outside(self, p: np.ndarray, q: np.ndarray, tri: int) -> bool | None:
-        """Whether ``p`` (mesh frame) is outside, given its nearest mesh point ``q`` on
-        triangle ``tri``; None when undecided."""
-        if not 0 <= tri < len(self.faces):
-            return None
-        f = self.faces[tri]
-        (ax, ay, az), (bx, by, bz), (cx, cy, cz) = self.vertices[f].tolist()
-        qx, qy, qz = q.tolist()
-        e0 = (bx - ax, by - ay, bz - az)
-        e1 = (cx - ax, cy - ay, cz - az)
-        w = (qx - ax, qy - ay, qz - az)
-        d00 = e0[0] * e0[0] + e0[1] * e0[1] + e0[2] * e0[2]
-        d01 = e0[0] * e1[0] + e0[1] * e1[1] + e0[2] * e1[2]
-        d11 = e1[0] * e1[0] + e1[1] * e1[1] + e1[2] * e1[2]
-        d20 = w[0] * e0[0] + w[1] * e0[1] + w[2] * e0[2]
-        d21 = w[0] * e1[0] + w[1] * e1[1] + w[2] * e1[2]
-        den = d00 * d11 - d01 * d01
-        if not den > 0.0:
-            return None  # degenerate triangle
-        u1 = (d11 * d20 - d01 * d21) / den  # weight of B
-        u2 = (d00 * d21 - d01 * d20) / den  # weight of C
-        u0 = 1.0 - u1 - u2  # weight of A
-        fn = self.face_normals[tri].tolist()
-        scale = math.sqrt(max(d00, d11))
-        off_plane = abs(w[0] * fn[0] + w[1] * fn[1] + w[2] * fn[2])
-        tol = self.BARY_TOL
-        if off_plane > self.PLANE_TOL * scale or min(u0, u1, u2) < -1e3 * tol:
-            return None  # q is not on this triangle: do not trust the index
-        zero = (u0 <= tol, u1 <= tol, u2 <= tol)
-        nz = zero[0] + zero[1] + zero[2]
-        if nz == 0:
-            n = fn
-        elif nz == 1:  # on the edge opposite the zero weight; edge k runs f[k] -> f[k+1]
-            k = 1 if zero[0] else 2 if zero[1] else 0
-            gn = self.face_normals[int(self.adjacency[tri, k])].tolist()
-            n = [fn[0] + gn[0], fn[1] + gn[1], fn[2] + gn[2]]
-        else:  # at the vertex with the non-zero weight
-            v = int(f[0] if not zero[0] else f[1] if not zero[1] else f[2])
-            n = self.vertex_normals[v].tolist()
-        px, py, pz = p.tolist()
-        sx, sy, sz = px - qx, py - qy, pz - qz
-        dot = sx * n[0] + sy * n[1] + sz * n[2]
-        size = math.sqrt((sx * sx + sy * sy + sz * sz) * (n[0] ** 2 + n[1] ** 2 + n[2] ** 2))
-        if not abs(dot) > self.COS_TOL * size:
-            return None
-        return dot > 0.0
-
-
-def _mesh_side(key: str, mesh: Any) -> _MeshSide | None:
-    """The cached :class:`_MeshSide` of a mesh; None for a mesh that is not closed."""
-    if key not in _SIDE_CACHE:
-        try:
-            _SIDE_CACHE[key] = _MeshSide(mesh)
-        except ValueError:  # open or inconsistently oriented: rays decide
-            _SIDE_CACHE[key] = None
-    return _SIDE_CACHE[key]
-
-
-# ------------------------------------------------------------ moving parts
-@dataclass
-class _Part:
-    """A probe or machine part: its stationary fcl object and sweep templates."""
-
-    name: str
-    kind: str  # 'sphere' | 'cylinder' | 'box'
-    radius_mm: float
-    local_z0: float  # cylinder extent along the local axis (probe parts)
-    local_z1: float
-    rotation: np.ndarray  # part frame -> CMM (head rotation, or identity for machine)
-    offset_mm: np.ndarray  # centre of the part relative to the reference point
-    follows: np.ndarray  # how the part moves with the tip displacement (1 = fully)
-    half_mm: np.ndarray  # box half sizes
-    ignore: frozenset[str]
-    obj: Any = None
-    poly: ConvexPolytope | None = None  # circumscribed prism / box, in the part frame
-    reference: str = "tip"
-    capsule: bool = False  # its end caps lie inside the neighbours: sweep it as a capsule
-    bound: bool = False  # prism sweep (costly): pre-test on a bounding capsule sweep
-    _extent: np.ndarray | None = None
-    _ends: tuple[np.ndarray, np.ndarray] | None = None
-    _end_offsets: tuple[tuple[float, float, float], tuple[float, float, float]] | None = None
-    _quat: tuple[float, float, float, float] | None = None
-
-    def center(self, ref_mm: np.ndarray) -> np.ndarray:
-        return ref_mm * self.follows + self.offset_mm
-
-    def axis(self) -> np.ndarray:
-        return self.rotation[:, 2]
-
-    def ends(self) -> tuple[np.ndarray, np.ndarray]:
-        """Offsets of the ends of the part's axis segment from its centre (cached)."""
-        if self._ends is None:
-            u = self.axis()
-            self._ends = (self.local_z0 * u, self.local_z1 * u)
-        return self._ends
-
-    def end_offsets(self) -> tuple[tuple[float, float, float], tuple[float, float, float]]:
-        """:meth:`ends` as plain floats (cached), for :meth:`_Shapes.swept_capsule`."""
-        if self._end_offsets is None:
-            e0, e1 = self.ends()
-            x0, y0, z0 = e0.tolist()
-            x1, y1, z1 = e1.tolist()
-            self._end_offsets = ((x0, y0, z0), (x1, y1, z1))
-        return self._end_offsets
-
-    def axis_quat(self) -> tuple[float, float, float, float]:
-        """The rotation taking ``e_z`` to the part's axis, as fcl's quaternion (cached)."""
-        if self._quat is None:
-            self._quat = _quat_z(*self.axis().tolist())
-        return self._quat
-
-    def extent(self) -> np.ndarray:
-        """Half sizes (3,) of the part's CMM-axis-aligned bounding box (it only translates).
-
-        A cylinder of axis ``u``, half length ``h`` and radius ``r`` reaches
-        ``|u_i| h + r sqrt(1 - u_i^2)`` along axis ``i``; a box ``|R| half``.
-        """
-        e = self._extent
-        if e is None:
-            if self.kind == "sphere":
-                e = np.full(3, self.radius_mm)
-            elif self.kind == "cylinder":
-                u = self.axis()
-                half = 0.5 * (self.local_z1 - self.local_z0)
-                e = np.abs(u) * half + self.radius_mm * np.sqrt(np.clip(1.0 - u * u, 0.0, 1.0))
-            else:
-                e = np.abs(self.rotation) @ self.half_mm
-            self._extent = e
-        return e
-
-    def aabb(self, center: np.ndarray) -> np.ndarray:
-        e = self.extent()
-        return np.vstack([center - e, center + e])
-
-    def lowest_z(self, center: np.ndarray) -> float:
-        return float(self.aabb(center)[0, 2])
-
-
-
-
-@dataclass(frozen=True)
-class _Layout:
-    """The moving parts as arrays, for one vectorised broad phase per query.
-
-    Part ``k``'s centre is ``ref * follows[k] + offsets[k]`` and its CMM-axis
-    box ``centre -+ extents[k]``; ``tip[k]`` tells the parts of the joined probe,
-    which follow the tip fully, so their union box is ``tip + [probe_lo, probe_hi]``.
-    ``signs`` (``[follows, -follows]``, (P, 2, 3)) and ``signed_offsets``
-    (``[offsets - extents, -(offsets + extents)]``) give the boxes as ``[lo, -hi]``
-    in one product: ``ref * signs + signed_offsets``.
-    """
-
-    follows: np.ndarray  # (P, 3)
-    offsets: np.ndarray  # (P, 3)
-    extents: np.ndarray  # (P, 3)
-    tip: np.ndarray  # (P,) bool
-    probe_lo: np.ndarray  # (3,)
-    probe_hi: np.ndarray  # (3,)
-    signs: np.ndarray  # (P, 2, 3)
-    signed_offsets: np.ndarray  # (P, 2, 3)
-
-    @classmethod
-    def of(cls, parts: Sequence[_Part]) -> _Layout:
-        follows = np.array([p.follows for p in parts])
-        offsets = np.array([p.offset_mm for p in parts])
-        extents = np.array([p.extent() for p in parts])
-        tip = np.array([p.reference == "tip" for p in parts])
-        return cls(follows, offsets, extents, tip, (offsets - extents)[tip].min(axis=0),
-                   (offsets + extents)[tip].max(axis=0),
-                   np.stack([follows, -follows], axis=1),
-                   np.stack([offsets - extents, -(offsets + extents)], axis=1))
+_ZERO3 = np.zeros(3)
 
 
 class Engine:
@@ -792,14 +97,19 @@ class Engine:
     sagitta_mm : float
         Bound on how far the circumscribed prisms of swept cylinders stick
         out (the clearance of a swept cylinder is low by at most this).
+    backend : str, optional
+        The collision library: ``'fcl'`` (python-fcl) or ``'coal'`` (the
+        ``cmmvision[coal]`` extra); default :func:`cmmvision.collision.backends.default`
+        (the faster installed one, as measured: docs/benchmarks.md).
 
     Notes
     -----
-    Not thread-safe (fcl objects carry their poses): one Engine per thread.
+    Not thread-safe (backend objects carry their poses): one Engine per thread.
     """
 
     def __init__(self, world: World, probe: ProbeSpec | None = None, *, machine: bool = True,
-                 sagitta_mm: float = DEFAULT_SAGITTA_MM) -> None:
+                 sagitta_mm: float = DEFAULT_SAGITTA_MM, backend: str | None = None) -> None:
+        self._b: Any = backends.load(backend)
         self.world = world
         self.sagitta_mm = float(sagitta_mm)
         self.use_machine = bool(machine)
@@ -813,7 +123,12 @@ class Engine:
         self._synced = -1
         self._parts_cache: dict[tuple[float, float], list[_Part]] = {}
         self._layouts: dict[tuple[float, float], _Layout] = {}
-        self._shapes = _Shapes()
+        self._shapes = self._b.Shapes()
+
+    @property
+    def backend(self) -> str:
+        """The collision library this engine runs on (``'fcl'`` or ``'coal'``)."""
+        return str(self._b.NAME)
 
     # ------------------------------------------------------------ settings
     @property
@@ -848,10 +163,10 @@ class Engine:
                 if have is not None and have.key == obj.key:
                     have.revision = obj.revision
                     have.world2object = obj.pose.inverse()
-                    have.fcl.setTransform(_tf(obj.pose.rotation, obj.pose.translation))
+                    self._b.set_pose(have.obj, obj.pose.rotation, obj.pose.translation)
                     have.bounds = obj.bounds_mm()
                 else:
-                    self._obstacles[name] = _Obstacle(obj)
+                    self._obstacles[name] = _Obstacle(obj, self._b)
         self._names = list(self._obstacles)
         obs = [self._obstacles[n] for n in self._names]
         self._lo = np.array([o.bounds[0] for o in obs]).reshape(-1, 3)
@@ -876,15 +191,16 @@ class Engine:
             self._parts_cache.clear()
             self._layouts.clear()
         rot = head_rotation(key)
+        b = self._b
         parts = []
         specs = self._probe.parts()
         for k, pp in enumerate(specs):
             if pp.kind == "sphere":
-                geom: Any = fcl.Sphere(pp.radius_mm)
+                geom: Any = b.sphere(pp.radius_mm)
                 part = _Part(pp.name, "sphere", pp.radius_mm, 0.0, 0.0, rot, np.zeros(3),
                              np.ones(3), np.zeros(3), frozenset())
             else:
-                geom = fcl.Cylinder(pp.radius_mm, pp.length_mm)
+                geom = b.cylinder(pp.radius_mm, pp.length_mm)
                 mid = 0.5 * (pp.start_mm + pp.end_mm)
                 half = 0.5 * pp.length_mm
                 part = _Part(pp.name, "cylinder", pp.radius_mm, -half, half, rot,
@@ -894,18 +210,18 @@ class Engine:
                 part.capsule = k + 1 < len(specs) and _holds_cap(specs[k - 1], pp.radius_mm) \
                     and _holds_cap(specs[k + 1], pp.radius_mm)
                 part.bound = not part.capsule
-            part.obj = fcl.CollisionObject(geom, _tf(rot, np.zeros(3)))
+            part.obj = b.obj(geom, rot, np.zeros(3))
             parts.append(part)
         machine = self.world.machine if self.use_machine else None
         if machine is not None:
             pivot_off = self._probe.total_length_mm * rot[:, 2]
             for mp in machine.parts:
                 if mp.kind == "box":
-                    geom = fcl.Box(*mp.size_mm)
+                    geom = b.box(*mp.size_mm)
                     poly = _box(mp.size_mm)
                     half_mm = 0.5 * mp.size_mm
                 else:
-                    geom = fcl.Cylinder(mp.size_mm[0], mp.size_mm[2])
+                    geom = b.cylinder(mp.size_mm[0], mp.size_mm[2])
                     poly = _prism(mp.size_mm[0], -0.5 * mp.size_mm[2], 0.5 * mp.size_mm[2],
                                   prism_sides(mp.size_mm[0], self.sagitta_mm))
                     half_mm = np.zeros(3)
@@ -916,7 +232,7 @@ class Engine:
                              mp.follows * pivot_off + mp.center_mm, mp.follows.copy(), half_mm,
                              frozenset(mp.ignore), reference="pivot")
                 part.poly = poly
-                part.obj = fcl.CollisionObject(geom, _tf(np.eye(3), np.zeros(3)))
+                part.obj = b.obj(geom, np.eye(3), np.zeros(3))
                 parts.append(part)
         self._parts_cache[key] = parts
         self._layouts[key] = _Layout.of(parts)
@@ -1005,7 +321,7 @@ class Engine:
                 if ob.name in part.ignore:
                     continue
                 if lb_i <= 0.0:
-                    if collide(part.obj, ob.fcl):
+                    if self._b.collide(part.obj, ob.obj):
                         contacts.append(PairClearance(ob.name, part.name, 0.0, True))
                         touched.add(ob.name)
                         continue
@@ -1035,7 +351,7 @@ class Engine:
                     self._apart(part, c, _ZERO3, bound, ob):
                 continue  # at least `bound` away
             part.obj.setTranslation(c)
-            d, a, b, tri = _distance_tri(part.obj, ob.fcl)
+            d, a, b, tri = self._b.distance(part.obj, ob.obj)
             if d > _EVIDENCE_MM:
                 evidence.setdefault((_ref_key(part), ob.name), (a, b, tri))
             if d < within:
@@ -1096,8 +412,7 @@ class Engine:
         assert part.poly is not None
         d_local = part.rotation.T @ d
         poly = sweep_polytope(part.poly, d_local)
-        return [fcl.CollisionObject(convex_geometry(poly.vertices, poly.faces),
-                                    _tf(part.rotation, start_c))]
+        return [self._b.obj(self._b.convex(poly.vertices, poly.faces), part.rotation, start_c)]
 
     def _inflated(self, part: _Part, c0: np.ndarray, pd: np.ndarray, m: float) -> list[Any]:
         """fcl objects containing every point within ``m`` of the part's sweep.
@@ -1128,8 +443,7 @@ class Engine:
         if still:
             return [shapes.box("inflate", part.name, 0, part.rotation, c0, size)]
         poly = sweep_polytope(box_polytope(size), part.rotation.T @ pd)
-        return [fcl.CollisionObject(convex_geometry(poly.vertices, poly.faces),
-                                    _tf(part.rotation, c0))]
+        return [self._b.obj(self._b.convex(poly.vertices, poly.faces), part.rotation, c0)]
 
     def _bound_sweep(self, part: _Part, c0: np.ndarray, pd: np.ndarray) -> list[Any]:
         """A cheap superset of the part's sweep: its bounding capsule swept (exactly)."""
@@ -1146,9 +460,9 @@ class Engine:
         the surface cost more than the several exact shapes it would save.)
         """
         if part.bound and (pd[0] or pd[1] or pd[2]) and \
-                not collide(self._box_around(part, c0, pd, m), ob.fcl):
+                not self._b.collide(self._box_around(part, c0, pd, m), ob.obj):
             return True
-        return not _collide_any(self._inflated(part, c0, pd, m), ob.fcl)
+        return not self._b.collide_any(self._inflated(part, c0, pd, m), ob.obj)
 
     def _box_around(self, part: _Part, c0: np.ndarray, pd: np.ndarray, m: float) -> Any:
         """One box holding the cylinder part's sweep inflated by ``m``: a cheap first test
@@ -1178,8 +492,7 @@ class Engine:
         rho = part.radius_mm + m
         xc, yc = 0.5 * (x0 + x1), 0.5 * perp
         cx, cy, cz = c0.tolist()
-        centre = _Vertex("d", (cx + xc * ux + yc * ex, cy + xc * uy + yc * ey,
-                               cz + xc * uz + yc * ez))
+        centre = (cx + xc * ux + yc * ex, cy + xc * uy + yc * ey, cz + xc * uz + yc * ez)
         rot = np.array([[ux, ex, nx], [uy, ey, ny], [uz, ez, nz]])
         size = (x1 - x0 + 2.0 * rho, perp + 2.0 * rho, 2.0 * rho)
         return self._shapes.box("around", part.name, 0, rot, centre, size)
@@ -1189,10 +502,10 @@ class Engine:
         """Surface contact of a swept part; parts with costly sweeps are pre-tested on a
         box and on a bounding capsule sweep (no contact there, no contact at all)."""
         if part.bound and (pd[0] or pd[1] or pd[2]) and (
-                not collide(self._box_around(part, c0, pd, 0.0), ob.fcl) or
-                not _collide_any(self._bound_sweep(part, c0, pd), ob.fcl)):
+                not self._b.collide(self._box_around(part, c0, pd, 0.0), ob.obj) or
+                not self._b.collide_any(self._bound_sweep(part, c0, pd), ob.obj)):
             return False
-        return _collide_any(swept(part, c0, pd), ob.fcl)
+        return self._b.collide_any(swept(part, c0, pd), ob.obj)
 
     def check_move(self, start_mm: Sequence[float] | np.ndarray,
                    end_mm: Sequence[float] | np.ndarray,
@@ -1336,7 +649,7 @@ class Engine:
                     break  # a contact: the move is a collision
                 if lb_i >= bound:
                     continue  # (a deferred pair, now settled)
-                dist, pa, pb, tri = _distance_min(swept(part, c0, pd), ob.fcl)
+                dist, pa, pb, tri = self._b.distance_min(swept(part, c0, pd), ob.obj)
                 measured.append((dist, part, ob))
                 if dist > _EVIDENCE_MM and (part.reference != "tip" or ob.name not in unsure):
                     evidence.setdefault((_ref_key(part), ob.name), (pa, pb, tri))
@@ -1376,7 +689,7 @@ class Engine:
             for lb_i, part, (c0, pd), ob, _, _ in near:
                 if lb_i < stop and (id(part), id(ob)) not in done and \
                         not self._apart(part, c0, pd, stop, ob):
-                    if _distance_min(swept(part, c0, pd), ob.fcl)[0] < stop:
+                    if self._b.distance_min(swept(part, c0, pd), ob.obj)[0] < stop:
                         within_pairs.append((part, ob))
             contact = self._first_within(a, d, within_pairs, table_best, stop)
         return MoveCheck(best, contact, closest, a, b, ab_t)
@@ -1423,7 +736,7 @@ class Engine:
             ext = part.extent()
             length = _norm(pd)
             # the tip's prefix sweeps are capsules of one direction: only the length changes
-            q = _quat_z(*(pd / length).tolist()) if part.kind == "sphere" and length > 0 \
+            q = quat_z(*(pd / length).tolist()) if part.kind == "sphere" and length > 0 \
                 else None
 
             def hit(t: float, part: _Part = part, ob: Any = ob, c0: np.ndarray = c0,
@@ -1431,13 +744,13 @@ class Engine:
                     q: Any = q) -> bool:
                 if t == 0.0:
                     part.obj.setTranslation(c0)
-                    return collide(part.obj, ob.fcl) or (
+                    return self._b.collide(part.obj, ob.obj) or (
                         _box_inside(c0 - ext, c0 + ext, ob.bounds) and ob.contains(c0))
                 if q is not None:
                     x, y, z = (c0 + (0.5 * t) * pd).tolist()
                     cap = self._shapes._capsule_at("prefix", part.name, 0, part.radius_mm,
                                                    t * length, q, x, y, z)
-                    return collide(cap, ob.fcl)
+                    return self._b.collide(cap, ob.obj)
                 return self._pair_collides(part, ob, c0, t * pd, prefix)
 
             if best is not None and not hit(upper):
@@ -1460,12 +773,12 @@ class Engine:
         """
         t_lo = max(0.0, t - tol)
         part.obj.setTranslation(c0 + t_lo * pd)
-        if t > 0.0 and not collide(part.obj, ob.fcl):
-            delta, pa, pb = distance(part.obj, ob.fcl)
+        if t > 0.0 and not self._b.collide(part.obj, ob.obj):
+            delta, pa, pb, _ = self._b.distance(part.obj, ob.obj)
             speed = float(np.linalg.norm(pd))
             return (min(t, t_lo + delta / speed) if speed > 0 else t), pb
         part.obj.setTranslation(c0 + t * pd)
-        p = contact_point(part.obj, ob.fcl)
+        p = self._b.contact_point(part.obj, ob.obj)
         return t, (p if p is not None else c0 + t * pd)
 
     def _first_within(self, a: np.ndarray, d: np.ndarray, pairs: list[tuple[_Part, Any]],
@@ -1489,14 +802,15 @@ class Engine:
 
             def within(t: float, part: _Part = part, ob: Any = ob, c0: np.ndarray = c0,
                        pd: np.ndarray = pd) -> bool:
-                return _distance_min(self._swept(part, c0, t * pd, "prefix"), ob.fcl)[0] < stop
+                sw = self._swept(part, c0, t * pd, "prefix")
+                return bool(self._b.distance_min(sw, ob.obj)[0] < stop)
 
             upper = 1.0 if best is None else best.fraction
             if best is not None and not within(upper):
                 continue
             t = bisect_first(within, tol, upper)
             part.obj.setTranslation(c0 + t * pd)
-            _, pa, pb = distance(part.obj, ob.fcl)
+            _, pa, pb, _ = self._b.distance(part.obj, ob.obj)
             best = Contact(ob.name, part.name, float(t), pb, False)
         assert best is not None
         return best
@@ -1595,163 +909,6 @@ class Engine:
                              ab_end)
         closest = best_c.closest if best_c is not None else None
         return MoveCheck(best, None, closest, tip, end_tip, ab_end)
-
-
-_PRISMS: dict[tuple[float, float, float, int], ConvexPolytope] = {}
-_SLAB = box_polytope(np.array([2.0, 2.0, 2.0]))  # topology of a hexahedron, corners (+-1)^3
-# its six faces as outward quads (corner index 4 x + 2 y + z for x, y, z in {0, 1}), flattened
-# for fcl.Convex with a count before each face [11]: fewer faces build faster than triangles
-_SLAB_QUADS = ((0, 1, 3, 2), (4, 6, 7, 5), (0, 4, 5, 1), (2, 3, 7, 6), (0, 2, 6, 4), (1, 5, 7, 3))
-_SLAB_FACES = [x for q in _SLAB_QUADS for x in (4, *q)]
-_SLAB_QUAD_COUNT = len(_SLAB_QUADS)
-# slab corner = p0 + _SLAB_COEF @ [axis, d, n]: coefficients (0/1, 0/1, -1/1) of its 8 corners
-_SLAB_COEF = np.column_stack([0.5 * (_SLAB.vertices[:, :2] + 1.0), _SLAB.vertices[:, 2]])
-_ZERO3 = np.zeros(3)
-
-
-def _prism(radius: float, z0: float, z1: float, sides: int) -> ConvexPolytope:
-    key = (radius, z0, z1, sides)
-    poly = _PRISMS.get(key)
-    if poly is None:
-        poly = _PRISMS[key] = cylinder_prism(radius, z0, z1, sides)
-    return poly
-
-
-_BOXES: dict[tuple[float, float, float], ConvexPolytope] = {}
-
-
-def _box(size_mm: np.ndarray) -> ConvexPolytope:
-    """:func:`box_polytope` of a size, built once (a machine part's box is rebuilt for
-    every new head-angle pair otherwise: most of a head rotation's check)."""
-    x, y, z = (float(v) for v in size_mm)
-    poly = _BOXES.get((x, y, z))
-    if poly is None:
-        poly = _BOXES[(x, y, z)] = box_polytope(np.array([x, y, z]))
-    return poly
-
-
-def _holds_cap(neighbour: Any, radius: float) -> bool:
-    """Whether a probe part contains the hemispherical cap of radius ``radius`` at its joint."""
-    if neighbour.kind == "sphere":
-        return bool(neighbour.radius_mm >= radius)
-    return bool(neighbour.radius_mm >= radius and neighbour.length_mm >= radius)
-
-
-def _collide_any(objs: list[Any], other: Any) -> bool:
-    """Whether any of the objects (or :class:`_Deferred` objects) touches ``other``
-    (:func:`collide` inlined: this loop runs for every swept part)."""
-    mod = fcl  # (looked up per call: the benchmark swaps the module for a timing stand-in)
-    for o in objs:
-        if type(o) is _Deferred:
-            o = o.get()
-        if mod.collide(o, other, _CREQ, mod.CollisionResult()) > 0:
-            return True
-    return False
-
-
-class _Deferred:
-    """An fcl object ``make(*args)`` built on first use: the slab of a swept capsule,
-    which is not needed when one of the capsules before it in the list already touches."""
-
-    __slots__ = ("_make", "_args", "_obj")
-
-    def __init__(self, make: Callable[..., Any], args: tuple[Any, ...] = ()) -> None:
-        self._make: Callable[..., Any] | None = make
-        self._args = args
-        self._obj: Any = None
-
-    def get(self) -> Any:
-        if self._make is not None:
-            self._obj = self._make(*self._args)
-            self._make = None
-        return self._obj
-
-
-def _distance_min(objs: list[Any], other: Any) -> tuple[float, np.ndarray, np.ndarray, int]:
-    """Smallest distance (and nearest points: on the swept part, on ``other``; and the
-    mesh triangle of the latter, see :func:`_distance_tri`)."""
-    best: tuple[float, Any, Any] | None = None
-    for o in objs:
-        if type(o) is _Deferred:
-            o = o.get()
-        d, res = _distance_raw(o, other)
-        if best is None or d < best[0]:
-            best = (d, o, res)
-    assert best is not None
-    d, o, res = best
-    a, b = _nearest_points(o, other, res, d)  # (only for the nearest shape)
-    return d, a, b, int(res.b1)
-
-
-def _inside_pairs(overlap: Sequence[tuple[Any, Any, np.ndarray]], tip_mm: np.ndarray,
-                  probe_box: tuple[np.ndarray, np.ndarray] | None, *,
-                  skip_tip_of: Set[str] = frozenset(),
-                  unsure: Set[str] = frozenset(),
-                  evidence: dict[tuple[str, str], tuple[np.ndarray, np.ndarray, int]] | None
-                  = None) -> list[tuple[Any, Any]]:
-    """The (part, obstacle) pairs of ``overlap`` (no surface contact) where the part is
-    inside the solid.
-
-    A part without surface contact is wholly inside or wholly outside a solid.
-    The probe's parts are joined, so for every part that follows the tip one
-    point decides, once per obstacle: if the probe's bounding box
-    ``probe_box`` (the union of its parts' tight boxes, so some point of the
-    probe lies on each of its faces) is not inside the obstacle's box, a point
-    of the probe is outside the solid and so is all of it (no point test);
-    otherwise any point of the probe decides: the part point of a measured
-    distance to the obstacle (``evidence[("tip", obstacle)]``: part point,
-    surface point, triangle) by the surface's pseudo-normal
-    (:meth:`_Obstacle.inside_from`), else the tip by a point test.  Other parts
-    (machine) are decided the same way by their own box, evidence (keyed by
-    the part's name) and centre.  Obstacles in ``skip_tip_of`` are already in
-    contact with the tip; for obstacles in ``unsure`` some probe part was not
-    checked (an allowed contact), so neither the box rule nor evidence from
-    another part applies and the tip decides.
-    """
-    ev = evidence or {}
-    inside: dict[str, bool] = {}
-    hits = []
-    for part, ob, c in overlap:
-        if part.reference == "tip":
-            if ob.name in skip_tip_of:
-                continue
-            hit = inside.get(ob.name)
-            if hit is None:
-                sure = ob.name not in unsure
-                if sure and probe_box is not None and \
-                        not _box_inside(probe_box[0], probe_box[1], ob.bounds):
-                    hit = False
-                else:
-                    got = ev.get(("tip", ob.name)) if sure else None
-                    hit = ob.inside_from(*got) if got is not None else None
-                    if hit is None:
-                        hit = ob.contains(tip_mm)
-                inside[ob.name] = hit
-        else:
-            e = part.extent()
-            hit = _box_inside(c - e, c + e, ob.bounds)
-            if hit:
-                got = ev.get((part.name, ob.name))
-                known = ob.inside_from(*got) if got is not None else None
-                hit = ob.contains(c) if known is None else known
-        if hit:
-            hits.append((part, ob))
-    return hits
-
-
-_EVIDENCE_MM = 1e-6  # a measured distance above this decides inside/outside by its points
-
-
-def _ref_key(part: Any) -> str:
-    """Evidence key: the joined probe (``'tip'``) or the machine part's name."""
-    return "tip" if part.reference == "tip" else str(part.name)
-
-
-def _box_inside(lo: np.ndarray, hi: np.ndarray, bounds: np.ndarray) -> bool:
-    """Whether the box ``[lo, hi]`` lies inside ``bounds`` (``[[min], [max]]``)."""
-    (x0, y0, z0), (x1, y1, z1) = lo.tolist(), hi.tolist()
-    (a0, b0, c0), (a1, b1, c1) = bounds.tolist()
-    return a0 <= x0 and b0 <= y0 and c0 <= z0 and x1 <= a1 and y1 <= b1 and z1 <= c1
 
 
 def _fraction_tol(d: np.ndarray) -> float:

@@ -17,6 +17,7 @@ from cmmvision.frames import RigidTransform
 from cmmvision.monitor.policy import check_ptmeas, status_of
 
 ROOT = Path(__file__).resolve().parents[2]
+pytestmark = pytest.mark.usefixtures("engine_backend")
 PROBE = ProbeSpec()  # tip r = 2, stylus 50 x 2.5, body 60 x 25
 
 

@@ -10,7 +10,9 @@ import numpy as np
 import pytest
 import trimesh
 
-from cmmvision.collision.engine import _nearest_points, bvh_model, collide, convex_geometry
+from cmmvision.collision.backends.fcl_backend import _nearest_points, collide
+from cmmvision.collision.backends.fcl_backend import convex as convex_geometry
+from cmmvision.collision.backends.fcl_backend import mesh as bvh_model
 from cmmvision.collision.sweep import cylinder_prism
 
 
@@ -132,14 +134,14 @@ def test_fcl_manager_misses_moves_without_update():  # pitfall 12
 
 
 def test_engine_distance_counts_fcl_penetration_answers_as_touching():  # pitfall 3
-    from cmmvision.collision.engine import distance
+    from cmmvision.collision.backends.fcl_backend import distance
 
     v, f = _prism()
     conv = fcl.CollisionObject(convex_geometry(v, f), _tf([0, 0, 0]))
     inside = fcl.CollisionObject(fcl.Sphere(0.5), _tf([0.2, 0, 0]))
     raw = fcl.distance(conv, inside, fcl.DistanceRequest(), fcl.DistanceResult())
     assert raw < 0  # fcl's sentinel for a penetrating convex pair
-    d, _, _ = distance(conv, inside)
+    d, _, _, _ = distance(conv, inside)
     assert d == 0.0
     mesh = fcl.CollisionObject(_box_bvh(), _tf([0, 0, 0]))
     crossing = fcl.CollisionObject(fcl.Sphere(2.0), _tf([9.0, 0, 0]))

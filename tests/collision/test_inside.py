@@ -12,10 +12,17 @@ import open3d as o3d
 import pytest
 import trimesh
 
-from cmmvision.collision import engine as engine_mod
-from cmmvision.collision.engine import Engine, _distance_tri, _MeshSide, _quat_z, _Shapes, bvh_model
+from cmmvision.collision import shapes as shapes_mod
+from cmmvision.collision import solids
+from cmmvision.collision.backends import fcl_backend
+from cmmvision.collision.backends.fcl_backend import Shapes as _Shapes
+from cmmvision.collision.backends.fcl_backend import distance as _distance_tri
+from cmmvision.collision.backends.fcl_backend import mesh as bvh_model
+from cmmvision.collision.engine import Engine
 from cmmvision.collision.probe import ProbeSpec
 from cmmvision.collision.scene import Safety, load_mesh
+from cmmvision.collision.shapes import quat_z as _quat_z
+from cmmvision.collision.solids import _MeshSide
 from cmmvision.collision.world import World, WorldObject
 from cmmvision.frames import RigidTransform
 from cmmvision.monitor.policy import status_of
@@ -128,14 +135,14 @@ def test_reused_shapes_answer_like_fresh_ones():
         rot = np.column_stack([x, np.cross(z, x), z])
         fresh = fcl.CollisionObject(fcl.Capsule(r, length),
                                     fcl.Transform(rot, 0.5 * (p0 + p1)))
-        hit = engine_mod.collide(mine, mo)
-        assert hit == engine_mod.collide(fresh, mo)
+        hit = fcl_backend.collide(mine, mo)
+        assert hit == fcl_backend.collide(fresh, mo)
         if not hit:  # (libccd's GJK converges to ~1e-6 mm, differently per frame)
             assert _distance_tri(mine, mo)[0] == pytest.approx(_distance_tri(fresh, mo)[0],
                                                                abs=1e-5)
         box = shapes.box("t", "x", 0, rot, p0, np.array([r, 2 * r, 3 * r]))
         fresh_box = fcl.CollisionObject(fcl.Box(r, 2 * r, 3 * r), fcl.Transform(rot, p0))
-        assert engine_mod.collide(box, mo) == engine_mod.collide(fresh_box, mo)
+        assert fcl_backend.collide(box, mo) == fcl_backend.collide(fresh_box, mo)
 
 
 def _ring_world() -> World:
@@ -147,9 +154,10 @@ def _ring_world() -> World:
                  table_z_mm=-1000.0)
 
 
+@pytest.mark.usefixtures("engine_backend")
 def test_probe_inside_a_large_solid_is_decided_by_the_measured_distance():
     world = _ring_world()
-    engine_mod._OCCUPANCY_CACHE.clear()
+    solids._OCCUPANCY_CACHE.clear()
     e = Engine(world)
     key = world.get("ring").key
     # in the hole, inside the ring's box but outside the solid: clear
@@ -165,7 +173,7 @@ def test_probe_inside_a_large_solid_is_decided_by_the_measured_distance():
     assert status_of(m, e.safety) == "collision"
     assert m.contact is not None and m.contact.fraction == 0.0
     # both decided from fcl's distance answers, without open3d's ray casting
-    assert key not in engine_mod._OCCUPANCY_CACHE
+    assert key not in solids._OCCUPANCY_CACHE
     # the verdict alone measures no distance there: the point test decides, the same way
     v = e.check_move([125.0, 0.0, -100.0], [126.0, 3.0, -95.0], clearance=False)
     assert status_of(v, e.safety) == "collision"
@@ -177,7 +185,7 @@ def test_quad_faced_slab_answers_like_the_triangulated_one():
     """The swept capsule's slab (quad faces, corners in plain floats) = its triangulation."""
     mesh = trimesh.creation.icosphere(subdivisions=3, radius=20.0)
     mo = fcl.CollisionObject(bvh_model(mesh.vertices, mesh.faces), fcl.Transform())
-    tri = [int(x) for f in engine_mod._SLAB.faces for x in (3, *f)]
+    tri = [int(x) for f in shapes_mod._SLAB.faces for x in (3, *f)]
     rng = np.random.default_rng(11)
     hits = 0
     for _ in range(300):
@@ -185,11 +193,11 @@ def test_quad_faced_slab_answers_like_the_triangulated_one():
         n = np.cross(a, d)
         n *= rng.uniform(0.5, 3.0) / np.linalg.norm(n)
         p0 = rng.normal(size=3) * 15.0
-        v = p0 + engine_mod._SLAB_COEF @ np.array([a, d, n])
-        quad = engine_mod.slab_object(*p0.tolist(), *a.tolist(), *d.tolist(), *n.tolist())
-        ref = fcl.CollisionObject(fcl.Convex(v, len(engine_mod._SLAB.faces), tri))
-        hit = engine_mod.collide(quad, mo)
-        assert hit == engine_mod.collide(ref, mo)
+        v = p0 + shapes_mod._SLAB_COEF @ np.array([a, d, n])
+        quad = fcl_backend.slab_object(*p0.tolist(), *a.tolist(), *d.tolist(), *n.tolist())
+        ref = fcl.CollisionObject(fcl.Convex(v, len(shapes_mod._SLAB.faces), tri))
+        hit = fcl_backend.collide(quad, mo)
+        assert hit == fcl_backend.collide(ref, mo)
         hits += hit
         if not hit:
             assert _distance_tri(quad, mo)[0] == pytest.approx(_distance_tri(ref, mo)[0],
@@ -197,6 +205,7 @@ def test_quad_faced_slab_answers_like_the_triangulated_one():
     assert 30 < hits < 270  # both outcomes exercised
 
 
+@pytest.mark.usefixtures("engine_backend")
 def test_verdict_and_minimum_clearance_paths_agree_near_parts():
     """The verdict (clearance_mm pre-tests) and the minimum clearance (contact tests of
     stylus, body and machine deferred to the branch and bound) are two orders of the
@@ -238,7 +247,7 @@ def test_verdict_and_minimum_clearance_paths_agree_near_parts():
 def test_box_around_holds_the_inflated_sweep_of_a_cylinder_part():
     """The one-box first test of costly parts holds every point within ``m`` of the sweep."""
     world = World([], probe=ProbeSpec(), safety=Safety(5.0, 0.5), table_z_mm=-1000.0)
-    e = Engine(world)
+    e = Engine(world, backend="fcl")
     rng = np.random.default_rng(17)
     for head in [(0.0, 0.0), (35.0, 70.0), (90.0, -120.0)]:
         body = next(p for p in e._parts(head) if p.name == "body")

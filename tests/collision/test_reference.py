@@ -37,6 +37,7 @@ from cmmvision.frames import RigidTransform
 from cmmvision.monitor.policy import status_of
 
 ROOT = Path(__file__).resolve().parents[2]
+pytestmark = pytest.mark.usefixtures("engine_backend")
 PROBE = ProbeSpec(tip_diameter_mm=4.0, stylus_length_mm=120.0, stylus_diameter_mm=2.5,
                   body_length_mm=60.0, body_diameter_mm=25.0)
 THIN_Y_MM = 60.0
@@ -132,9 +133,9 @@ def _random_moves(rng: np.random.Generator, n: int, ref: Reference | None = None
 
 
 @pytest.fixture(scope="module")
-def setup():
+def setup(engine_backend):
     world, mesh = _parts_world()
-    return Engine(world), Reference(mesh)
+    return Engine(world, backend=engine_backend), Reference(mesh)
 
 
 def test_engine_moves_agree_with_certified_dense_reference(setup):
