@@ -38,6 +38,7 @@ sides of the ratio.  The load average is printed with the table.
 from __future__ import annotations
 
 import argparse
+import math
 import os
 import resource
 import subprocess
@@ -163,19 +164,42 @@ def dense_move(engine: Engine, a: np.ndarray, b: np.ndarray, step_mm: float = 0.
     return (time.thread_time() - t0) / len(ts) * n, n
 
 
+def raw_queries(engine: Engine, pos: np.ndarray, repeats: int) -> tuple[float, float]:
+    """Median time of one backend ``collide`` and one ``distance`` of the tip sphere
+    against the part at each position (the library call and the backend's normalising
+    of its answer, no engine)."""
+    b = engine._b
+    tip = engine._parts(None)[0].obj
+    part = engine._obstacles["part"].obj
+    tc, td = [], []
+    for p in pos:
+        tip.setTranslation(p)
+        best_c = best_d = math.inf
+        for _ in range(max(1, repeats)):
+            t0 = time.thread_time()
+            b.collide(tip, part)
+            t1 = time.thread_time()
+            b.distance(tip, part)
+            t2 = time.thread_time()
+            best_c, best_d = min(best_c, t1 - t0), min(best_d, t2 - t1)
+        tc.append(best_c)
+        td.append(best_d)
+    return float(np.median(tc)), float(np.median(td))
+
+
 def bench_scene(label: str, count: int, queries: int, rng: np.random.Generator,
-                repeats: int = 3) -> dict:
+                repeats: int = 3, backend: str = "fcl") -> dict:
     mesh = bumpy_sphere(count)
     tri = len(mesh.faces)
     solids._BVH_CACHE.clear()
     solids._OCCUPANCY_CACHE.clear()
     world = world_of(mesh)
-    engine = Engine(world, backend="fcl")
+    engine = Engine(world, backend=backend)
     t0 = time.thread_time()
     engine._sync()
     build = time.thread_time() - t0
     t0 = time.thread_time()
-    Engine(world_of(mesh), backend="fcl")._sync()  # a reload: the BVH comes from the cache
+    Engine(world_of(mesh), backend=backend)._sync()  # a reload: the BVH comes from the cache
     reload = time.thread_time() - t0
     pos = near_positions(rng, queries)
     dirs = rng.normal(size=(queries, 3))
@@ -183,13 +207,18 @@ def bench_scene(label: str, count: int, queries: int, rng: np.random.Generator,
     ends = pos + dirs * rng.uniform(1.0, 30.0, size=(queries, 1))
     engine.clearance(pos[0])  # warm-up (part templates, occupancy scene)
     engine.check_move(pos[0], ends[0])
-    c_wall, c_raw = timed(lambda p: engine.clearance(p), [(p,) for p in pos], repeats)
+    c_wall, c_raw = timed(lambda p: engine.clearance(p), [(p,) for p in pos], repeats,
+                          backend)
     v_wall, v_raw = timed(lambda a, b: engine.check_move(a, b, clearance=False),
-                          list(zip(pos, ends)), repeats)
-    m_wall, m_raw = timed(lambda a, b: engine.check_move(a, b), list(zip(pos, ends)), repeats)
+                          list(zip(pos, ends)), repeats, backend)
+    m_wall, m_raw = timed(lambda a, b: engine.check_move(a, b), list(zip(pos, ends)), repeats,
+                          backend)
+    collide_s, distance_s = raw_queries(engine, pos, repeats)
     statuses = [status_of(engine.check_move(a, b), engine.safety) for a, b in zip(pos, ends)]
-    dense = [dense_move(engine, a, b, limit=40)[0] for a, b in zip(pos[:10], ends[:10])]
-    return {"scene": label, "triangles": tri, "build_s": build, "reload_s": reload,
+    dense = ([dense_move(engine, a, b, limit=40)[0] for a, b in zip(pos[:10], ends[:10])]
+             if backend == "fcl" else [math.nan])
+    return {"scene": label, "backend": backend, "triangles": tri, "build_s": build,
+            "reload_s": reload, "collide_us": collide_s * 1e6, "distance_us": distance_s * 1e6,
             "clear_ms": np.median(c_wall) * 1e3, "clear_raw_ms": np.median(c_raw) * 1e3,
             "verdict_ms": np.median(v_wall) * 1e3, "verdict_raw_ms": np.median(v_raw) * 1e3,
             "move_ms": np.median(m_wall) * 1e3, "move_raw_ms": np.median(m_raw) * 1e3,
@@ -208,25 +237,55 @@ def memory_child() -> None:
     print(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0)
 
 
+def print_table(head: list[str], table: list[list[str]]) -> None:
+    widths = [max(len(h), *(len(row[i]) for row in table)) for i, h in enumerate(head)]
+    print("  ".join(h.rjust(w) for h, w in zip(head, widths)))
+    for row in table:
+        print("  ".join(c.rjust(w) for c, w in zip(row, widths)))
+
+
+def side_by_side(rows: list[dict]) -> None:
+    """One line per scene and query type: each backend's median and the faster one."""
+    names = sorted({r["backend"] for r in rows})
+    queries = [("collide", "collide_us", "us"), ("distance", "distance_us", "us"),
+               ("swept verdict", "verdict_ms", "ms"), ("move + clearance", "move_ms", "ms"),
+               ("clearance", "clear_ms", "ms"), ("BVH build", "build_s", "s")]
+    table = []
+    for scene in dict.fromkeys(r["scene"] for r in rows):
+        by = {r["backend"]: r for r in rows if r["scene"] == scene}
+        for label, key, unit in queries:
+            vals = {n: by[n][key] for n in names if n in by}
+            fast = min(vals, key=vals.__getitem__)
+            ratio = max(vals.values()) / vals[fast] if len(vals) > 1 else 1.0
+            table.append([scene, label] + [f"{vals[n]:.3f} {unit}" if n in vals else "-"
+                                           for n in names] + [fast, f"{ratio:.2f}x"])
+    print_table(["scene", "query"] + names + ["faster", "by"], table)
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--sizes", default="1k,20k,200k,1M")
     ap.add_argument("--queries", type=int, default=200)
     ap.add_argument("--repeats", type=int, default=3,
                     help="time each query this often and keep its smallest time")
+    ap.add_argument("--backends", default=",".join(backends.available()),
+                    help="collision backends to run, side by side (default: all installed)")
     ap.add_argument("--memory-child", action="store_true", help=argparse.SUPPRESS)
     args = ap.parse_args()
     if args.memory_child:
         memory_child()
         return
-    rng = np.random.default_rng(2026)
     load0 = os.getloadavg()[0]
-    rows = [bench_scene(s, SIZES[s], args.queries, rng, args.repeats)
-            for s in args.sizes.split(",")]
-    head = ["scene", "triangles", "BVH build s", "reload s", "clearance ms", "raw ms", "ratio",
-            "verdict ms", "raw ms", "ratio", "move+clear ms", "raw ms", "ratio",
-            "dense 0.02 mm ms", "speed-up", "collisions"]
-    table = [[r["scene"], str(r["triangles"]), f"{r['build_s']:.2f}", f"{r['reload_s']:.4f}",
+    rows = []
+    for s in args.sizes.split(","):
+        for name in args.backends.split(","):
+            rng = np.random.default_rng(2026)  # the same queries for every backend
+            rows.append(bench_scene(s, SIZES[s], args.queries, rng, args.repeats, name))
+    head = ["scene", "backend", "triangles", "BVH build s", "reload s", "clearance ms",
+            "raw ms", "ratio", "verdict ms", "raw ms", "ratio", "move+clear ms", "raw ms",
+            "ratio", "dense 0.02 mm ms", "speed-up", "collisions"]
+    table = [[r["scene"], r["backend"], str(r["triangles"]), f"{r['build_s']:.2f}",
+              f"{r['reload_s']:.4f}",
               f"{r['clear_ms']:.3f}", f"{r['clear_raw_ms']:.3f}",
               f"{r['clear_ms'] / r['clear_raw_ms']:.2f}",
               f"{r['verdict_ms']:.3f}", f"{r['verdict_raw_ms']:.3f}",
@@ -235,12 +294,12 @@ def main() -> None:
               f"{r['move_ms'] / r['move_raw_ms']:.2f}",
               f"{r['dense_ms']:.1f}", f"{r['dense_ms'] / r['move_ms']:.0f}x",
               f"{r['collisions']}/{r['queries']}"] for r in rows]
-    widths = [max(len(h), *(len(row[i]) for row in table)) for i, h in enumerate(head)]
     print(f"median CPU time per query, best of {args.repeats} per query; load average "
           f"{load0:.1f} before, {os.getloadavg()[0]:.1f} after")
-    print("  ".join(h.rjust(w) for h, w in zip(head, widths)))
-    for row in table:
-        print("  ".join(c.rjust(w) for c, w in zip(row, widths)))
+    print_table(head, table)
+    if len(args.backends.split(",")) > 1:
+        print()
+        side_by_side(rows)
     if "1M" in args.sizes.split(","):
         out = subprocess.run([sys.executable, __file__, "--memory-child"], capture_output=True,
                              text=True, check=True)

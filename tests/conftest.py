@@ -14,6 +14,20 @@ settings.register_profile("cmmvision", derandomize=True, database=None)
 settings.load_profile("cmmvision")
 
 
+@pytest.fixture(autouse=True, scope="session")
+def _bvh_cache_in_tmp(tmp_path_factory: pytest.TempPathFactory):
+    """The engine's BVH disk cache in a temporary folder, not the user's cache."""
+    import os
+
+    old = os.environ.get("CMMVISION_CACHE_DIR")
+    os.environ["CMMVISION_CACHE_DIR"] = str(tmp_path_factory.mktemp("cmmvision-cache"))
+    yield
+    if old is None:
+        os.environ.pop("CMMVISION_CACHE_DIR", None)
+    else:
+        os.environ["CMMVISION_CACHE_DIR"] = old
+
+
 @pytest.fixture
 def paper_camera() -> Camera:
     """The seed paper's camera: 1280x1024, 5.3 um pixels, 6 mm lens, mild distortion."""

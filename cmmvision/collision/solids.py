@@ -17,6 +17,7 @@ from typing import Any
 
 import numpy as np
 
+from cmmvision.collision import bvhcache
 from cmmvision.collision.sweep import ConvexPolytope, edge_adjacency
 from cmmvision.collision.world import WorldObject
 
@@ -26,11 +27,12 @@ _SIDE_CACHE: dict[str, Any] = {}
 
 
 def mesh_geometry(backend: Any, key: str, mesh: Any) -> Any:
-    """The backend's BVH of a mesh, built once per (backend, content key)."""
+    """The backend's BVH of a mesh, built once per (backend, content key) and process,
+    and kept on disk where the backend can (:mod:`cmmvision.collision.bvhcache`)."""
     k = (backend.NAME, key)
     geom = _BVH_CACHE.get(k)
     if geom is None:
-        geom = _BVH_CACHE[k] = backend.mesh(mesh.vertices, mesh.faces)
+        geom = _BVH_CACHE[k] = bvhcache.load_or_build(backend, key, mesh.vertices, mesh.faces)
     return geom
 
 

@@ -23,6 +23,7 @@ backends):
 from __future__ import annotations
 
 from collections.abc import Sequence
+from pathlib import Path
 from typing import Any
 
 import coal
@@ -31,6 +32,7 @@ import numpy as np
 from cmmvision.collision.shapes import _SLAB, _SLAB_COEF, Deferred, ShapePool
 
 NAME = "coal"
+LIB_VERSION = str(getattr(coal, "__version__", "unknown"))
 _CREQ = coal.CollisionRequest()
 _CREQ_CONTACT = coal.CollisionRequest(coal.CollisionRequestFlag.CONTACT, 1)
 _DREQ = coal.DistanceRequest(True, 0.0, 0.0)
@@ -78,6 +80,25 @@ def mesh(vertices: np.ndarray, faces: np.ndarray) -> Any:
     m.addTriangles(np.ascontiguousarray(faces, dtype=np.int64))
     m.endModel()
     return m
+
+
+def save_mesh(geom: Any, path: Path) -> None:
+    """Write a BVH to a binary file (:mod:`cmmvision.collision.bvhcache`)."""
+    geom.saveToBinary(str(path))
+
+
+def load_mesh(path: Path) -> Any:
+    """A BVH read back from :func:`save_mesh`'s file (raises on a bad file)."""
+    m = coal.BVHModelOBBRSS()
+    m.loadFromBinary(str(path))
+    return m
+
+
+def mesh_matches(geom: Any, vertices: np.ndarray, n_faces: int) -> bool:
+    """Whether a loaded BVH holds exactly these vertices and this many triangles."""
+    if int(geom.num_tris) != n_faces or int(geom.num_vertices) != len(vertices):
+        return False
+    return bool(np.array_equal(np.asarray(geom.vertices()), vertices))
 
 
 def obj(geom: Any, rotation: np.ndarray, translation: np.ndarray) -> Any:
