@@ -59,14 +59,14 @@ from cmmvision.sim.workspace import (  # noqa: E402
     machine_bodies,
     paper_workspace_camera,
 )
-from cmmvision.tracking.tracker import WorkspaceTracker, apply_report  # noqa: E402
-from tests.tracking.obstacle_scenes import (  # noqa: E402
+from cmmvision.testing.obstacle_scenes import (  # noqa: E402
     box_mesh,
     box_points,
     ideal_volume_mm3,
     probe_bodies,
     probe_meshes_cmm,
 )
+from cmmvision.tracking.tracker import WorkspaceTracker, apply_report  # noqa: E402
 
 CUBE = ((60.0, 60.0, 60.0), RigidTransform(np.eye(3), [620.0, 190.0, 0.0]))
 TABLE_BOX = ((60.0, 50.0, 80.0),

@@ -270,8 +270,10 @@ def open_camera_source(spec: str, scene: Scene, calibration: Calibration,
     cam = calibration.camera
     ref_img = None
     if spec.strip().lower() == "sim":
-        camera: Any = src.SimulatedCamera(scene, cam, calibration.cmm2camera, tip, fps=fps,
-                                          live=live)
+        from cmmvision.cli.simcamera import SimulatedCamera
+
+        camera: Any = SimulatedCamera(scene, cam, calibration.cmm2camera, tip, fps=fps,
+                                      live=live)
         ref_img = camera.empty_table() if reference is None else None
     else:
         camera = src.open_camera(spec, fps=fps)

@@ -718,6 +718,31 @@ def paper_workspace_camera() -> tuple[Camera, RigidTransform]:
     return cam, look_at(eye, target, up_cmm=(0.0, 1.0, 0.0))
 
 
+def ray_hits(meshes: Sequence[trimesh.Trimesh], rays: np.ndarray) -> np.ndarray:
+    """Where rays first meet any of ``meshes`` (open3d's ray casting).
+
+    Parameters
+    ----------
+    meshes : sequence of trimesh.Trimesh
+        In the rays' frame.
+    rays : (N, 6) array
+        Origin and direction of each ray.
+
+    Returns
+    -------
+    (N,) ndarray
+        The ray parameter of the first hit, in units of the direction's length
+        (``inf`` where the ray meets nothing).
+    """
+    o3d = _open3d()
+    scene = o3d.t.geometry.RaycastingScene()
+    for m in meshes:
+        scene.add_triangles(o3d.core.Tensor(np.asarray(m.vertices, dtype=np.float32)),
+                            o3d.core.Tensor(np.asarray(m.faces, dtype=np.uint32)))
+    hits = scene.cast_rays(o3d.core.Tensor(np.asarray(rays, dtype=np.float32)))
+    return np.asarray(hits["t_hit"].numpy(), dtype=np.float64)
+
+
 def _open3d() -> Any:
     """open3d, imported on first use (its import takes a second or more)."""
     import open3d

@@ -190,7 +190,7 @@ def test_unknown_box_behind_the_probe_is_held_whole_and_the_probe_may_back_off(c
     collision).  Moves toward the box are refused; backing off along the camera's
     line of sight is clear.
     """
-    from tests.tracking.obstacle_scenes import probe_bodies
+    from cmmvision.testing.obstacle_scenes import probe_bodies
 
     scene = cell["scene"]
     world = World.from_scene(scene)

@@ -19,15 +19,14 @@ import trimesh
 
 from cmmvision.frames import RigidTransform
 from cmmvision.sim.workspace import Body
-from cmmvision.tracking.obstacles import ExpectedView, KnownSurfaces, ObstacleDetector
-
-from .obstacle_scenes import (
+from cmmvision.testing.obstacle_scenes import (
     box_mesh,
     box_points,
     ideal_volume_mm3,
     probe_bodies,
     probe_meshes_cmm,
 )
+from cmmvision.tracking.obstacles import ExpectedView, KnownSurfaces, ObstacleDetector
 
 VOLUME_RATIO_MAX = 2.0
 

@@ -247,7 +247,12 @@ def _fixture_grid(center, size, inset_mm):
 def test_box_leaning_on_a_known_fixture_is_cut_at_its_face(workspace, empty_table):
     """The board leans on the fixture's front edge, between it and the camera: its
     volume ends at the fixture (and takes in the fixture's outline band it crosses)."""
-    from .obstacle_scenes import ideal_volume_mm3, lean_fixture, leaning_box, points_hidden_by
+    from cmmvision.testing.obstacle_scenes import (
+        ideal_volume_mm3,
+        lean_fixture,
+        leaning_box,
+        points_hidden_by,
+    )
 
     cam, cmm2camera, _ = workspace
     mesh, pose = leaning_box()
@@ -273,7 +278,7 @@ def test_box_leaning_on_a_known_fixture_is_cut_at_its_face(workspace, empty_tabl
 
 
 def test_box_on_a_known_fixture_stands_on_its_top(workspace, empty_table):
-    from .obstacle_scenes import box_mesh, box_points, ideal_volume_mm3
+    from cmmvision.testing.obstacle_scenes import box_mesh, box_points, ideal_volume_mm3
 
     cam, cmm2camera, _ = workspace
     fixture = {"name": "plate", "box_mm": [160.0, 120.0, 40.0],

@@ -1,4 +1,4 @@
-"""Scenes with known truth for the unknown-obstacle tests (not a test module).
+"""Scenes with known truth for the unknown-obstacle tests and benchmarks.
 
 Boxes given by their size and the pose of their bottom centre, the probe as
 rendered bodies and as masks, and the *ideal* conservative volume of a box: the
@@ -19,7 +19,7 @@ import trimesh
 
 from cmmvision.collision.probe import ProbeSpec
 from cmmvision.frames import RigidTransform
-from cmmvision.sim.workspace import Body
+from cmmvision.sim.workspace import Body, ray_hits
 
 
 def box_mesh(size: Sequence[float]) -> trimesh.Trimesh:
@@ -59,16 +59,6 @@ def probe_bodies(tip_mm: Sequence[float], probe: ProbeSpec | None = None) -> lis
             for k, m in enumerate(probe_meshes_cmm(tip_mm, probe))]
 
 
-def _scene(meshes: Sequence[trimesh.Trimesh]) -> Any:
-    import open3d as o3d
-
-    scene = o3d.t.geometry.RaycastingScene()
-    for m in meshes:
-        scene.add_triangles(o3d.core.Tensor(np.asarray(m.vertices, dtype=np.float32)),
-                            o3d.core.Tensor(np.asarray(m.faces, dtype=np.uint32)))
-    return scene
-
-
 def ideal_volume_mm3(camera: Any, cmm2camera: RigidTransform, box_cmm: trimesh.Trimesh,
                      known_cmm: Sequence[trimesh.Trimesh] = (), *, max_height_mm: float = 300.0,
                      table_z_mm: float = 0.0, step_px: float = 0.5) -> float:
@@ -78,8 +68,6 @@ def ideal_volume_mm3(camera: Any, cmm2camera: RigidTransform, box_cmm: trimesh.T
     Rays on a regular grid of normalized coordinates, ``step_px / focal_px`` apart,
     over the box's projected bounding rectangle.
     """
-    import open3d as o3d
-
     cam_pts = cmm2camera.apply(np.asarray(box_cmm.vertices))
     xy = cam_pts[:, :2] / cam_pts[:, 2:3]
     d = step_px / camera.focal_px
@@ -91,13 +79,13 @@ def ideal_volume_mm3(camera: Any, cmm2camera: RigidTransform, box_cmm: trimesh.T
     dirs = rays_cam @ cam2cmm.rotation.T
     origin = cam2cmm.translation
     rays = np.hstack([np.broadcast_to(origin, dirs.shape), dirs]).astype(np.float32)
-    hit_box = np.isfinite(_scene([box_cmm]).cast_rays(o3d.core.Tensor(rays))["t_hit"].numpy())
+    hit_box = np.isfinite(ray_hits([box_cmm], rays))
     dz = dirs[:, 2]
     z_table = (table_z_mm - origin[2]) / dz
     z_top = (max_height_mm - origin[2]) / dz if origin[2] > max_height_mm else np.zeros(len(dz))
     far = z_table
     if known_cmm:
-        t = _scene(known_cmm).cast_rays(o3d.core.Tensor(rays))["t_hit"].numpy()
+        t = ray_hits(known_cmm, rays)
         far = np.minimum(far, t)
     sel = hit_box & (dz < 0) & (far > z_top)
     return float(np.sum((far[sel] ** 3 - z_top[sel] ** 3) / 3.0) * d * d)
@@ -106,12 +94,10 @@ def ideal_volume_mm3(camera: Any, cmm2camera: RigidTransform, box_cmm: trimesh.T
 def points_hidden_by(camera_mm: Sequence[float], box_cmm: trimesh.Trimesh,
                      points_mm: np.ndarray) -> np.ndarray:
     """Which points the box hides from the camera (the segment camera -> point meets it)."""
-    import open3d as o3d
-
     eye = np.asarray(camera_mm, dtype=np.float64)
     d = np.asarray(points_mm, dtype=np.float64) - eye
     rays = np.hstack([np.broadcast_to(eye, d.shape), d]).astype(np.float32)
-    t = _scene([box_cmm]).cast_rays(o3d.core.Tensor(rays))["t_hit"].numpy()
+    t = ray_hits([box_cmm], rays)
     return t < 1.0
 
 
@@ -120,7 +106,7 @@ def leaning_box() -> tuple[trimesh.Trimesh, RigidTransform]:
     degrees toward +y so that its back face rests on the top front edge (y = 290,
     z = 60) of :func:`lean_fixture`, on the camera's side of it."""
     mesh = trimesh.creation.box(bounds=[[-20.0, -20.0, 0.0], [20.0, 0.0, 90.0]])
-    pose = RigidTransform(np.eye(3), [300.0, 268.0, 0.0]) \
+    pose = RigidTransform(np.eye(3), np.array([300.0, 268.0, 0.0])) \
         @ RigidTransform.from_euler_xyz_deg((-20.0, 0.0, 0.0), (0.0, 0.0, 0.0))
     return mesh, pose
 
