@@ -321,7 +321,10 @@ def measure_session(session: Session, method: str = DEFAULT_METHOD, *, processes
     if method not in METHODS:
         raise InputError(f"unknown method {method!r}", where="--method",
                          expected=", ".join(METHODS))
+    _one_camera(session)
     rows = session.rows
+    if not rows:
+        return []
     seeds = [getattr(r, "seed_px", None) for r in rows]
     found = _pool_map(_candidates_job,
                       [(str(r.image), s, r.problem) for r, s in zip(rows, seeds)],
@@ -337,6 +340,12 @@ def measure_session(session: Session, method: str = DEFAULT_METHOD, *, processes
         jobs.append((str(r.image), session.camera, method, session.diameter_mm, cand, pred,
                      how, edges, r.problem))
     return _pool_map(_measure_job, jobs, processes, progress or (lambda it, n: it))
+
+
+def _one_camera(session: Session) -> None:
+    if session.cameras:
+        raise ValueError("a session of several cameras: measure and calibrate each of "
+                         "session.split() (calibrate_cameras)")
 
 
 def _warn_few(rows: int, what: str) -> str:
@@ -363,6 +372,7 @@ def calibrate_measurements(session: Session, measurements: list[ImageMeasurement
         (:attr:`Calibration.warnings`) start with the session's own (a cut-off last
         line, duplicate rows), then outliers and rows too few to carry a fit.
     """
+    _one_camera(session)
     rows = session.rows
     if len(measurements) != len(rows):
         raise ValueError(f"{len(measurements)} measurements for {len(rows)} rows")
@@ -380,8 +390,10 @@ def calibrate_measurements(session: Session, measurements: list[ImageMeasurement
             found_by=m.found_by, edge_model=m.edge_model)
             for row, m in zip(rows, measurements)]
         return FailedCalibration(reason, camera, method, obs, session.camera_path.resolve(),
-                                 session.root.resolve(), warnings)
+                                 session.root.resolve(), warnings, session.camera_name)
 
+    if session.problem is not None:
+        return failed(session.problem)
     if len(usable) < MIN_OBSERVATIONS:
         return failed(f"only {len(usable)} usable observation{'s' if len(usable) != 1 else ''}"
                       f" of {len(rows)}; a calibration needs at least {MIN_OBSERVATIONS}")
@@ -451,7 +463,8 @@ def calibrate_measurements(session: Session, measurements: list[ImageMeasurement
         reprojection_mean_um=reg.mean_um, reprojection_rms_px=reg.rms_px, groups=groups,
         stability=stab, stability_paper=stab_paper, observations=obs,
         covariance=reg.covariance, camera_path=session.camera_path.resolve(),
-        session=session.root.resolve(), registration=registration, warnings=warnings)
+        session=session.root.resolve(), registration=registration, warnings=warnings,
+        camera_name=session.camera_name)
 
 
 def _center_covariances(measurements: list[ImageMeasurement]) -> np.ndarray | None:
@@ -469,6 +482,34 @@ def calibrate_session(session: Session, method: str = DEFAULT_METHOD, *, process
     """Measure every image and register: the whole pipeline (see the module docstring)."""
     meas = measure_session(session, method, processes=processes, progress=progress)
     return calibrate_measurements(session, meas, method), meas
+
+
+@dataclass(frozen=True)
+class CameraCalibration:
+    """One camera of a session of several: its sub-session, calibration and measurements."""
+
+    name: str
+    session: Session
+    calibration: Calibration | FailedCalibration
+    measurements: list[ImageMeasurement]
+
+
+def calibrate_cameras(session: Session, method: str = DEFAULT_METHOD, *, processes: int = 1,
+                      progress: Callable[[Iterable[Any], int], Iterable[Any]] | None = None,
+                      ) -> list[CameraCalibration]:
+    """Calibrate every camera of a session from the same sphere positions.
+
+    Each camera of :meth:`~cmmvision.calibration.session.Session.split` is
+    measured and registered on its own (as a one-camera session); a camera that
+    cannot be calibrated gives a :class:`FailedCalibration` with every row, and
+    the others are calibrated all the same.  A one-camera session gives one item
+    (named ``""``).  Relative poses: :mod:`cmmvision.calibration.multicam`.
+    """
+    out = []
+    for sub in session.split():
+        cal, meas = calibrate_session(sub, method, processes=processes, progress=progress)
+        out.append(CameraCalibration(sub.camera_name or "", sub, cal, meas))
+    return out
 
 
 # ------------------------------------------------------------------- rerun

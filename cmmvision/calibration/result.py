@@ -167,6 +167,12 @@ class Calibration:
     warnings : list of str
         About the input and the fit (a cut-off last line, duplicate rows, outliers,
         fewer than 6 good rows carrying the fit ...).
+    camera_name : str or None
+        The camera's name in a session of several cameras (``camera_name`` in
+        calibration.json); None for a one-camera session.
+    relative_poses : list of dict
+        To each other camera of the session (``relative_poses`` in
+        calibration.json, see :func:`cmmvision.calibration.multicam.relative_pose`).
     """
 
     cmm2camera: RigidTransform
@@ -183,6 +189,8 @@ class Calibration:
     session: Path | None = None
     registration: dict[str, Any] = field(default_factory=dict)
     warnings: list[str] = field(default_factory=list)
+    camera_name: str | None = None
+    relative_poses: list[dict[str, Any]] = field(default_factory=list)
 
     status = "ok"
 
@@ -210,11 +218,17 @@ class Calibration:
             "method": self.method,
             "session": rel(self.session),
             "camera": rel(self.camera_path),
+        }
+        if self.camera_name is not None:
+            out["camera_name"] = self.camera_name
+        out.update({
             "cmm_to_camera": self.cmm2camera.to_json(),
             "reprojection_mean_um": self.reprojection_mean_um,
             "reprojection_rms_px": self.reprojection_rms_px,
             "groups": [g.to_json() for g in self.groups],
-        }
+        })
+        if self.relative_poses:
+            out["relative_poses"] = self.relative_poses
         if self.stability is not None:
             out["stability"] = self.stability
             out["stability_paper"] = self.stability_paper
@@ -251,7 +265,7 @@ class FailedCalibration:
     ----------
     reason : str
         Why (``"only 4 usable observations; a calibration needs at least 6"``).
-    camera, method, observations, camera_path, session, warnings
+    camera, method, observations, camera_path, session, warnings, camera_name
         As in :class:`Calibration`; every unusable observation has its ``error``.
     """
 
@@ -262,6 +276,7 @@ class FailedCalibration:
     camera_path: Path | None = None
     session: Path | None = None
     warnings: list[str] = field(default_factory=list)
+    camera_name: str | None = None
 
     status = "failed"
 
@@ -278,6 +293,8 @@ class FailedCalibration:
         out: dict[str, Any] = {"format": FORMAT, "status": "failed", "error": self.reason,
                                "method": self.method, "session": rel(self.session),
                                "camera": rel(self.camera_path)}
+        if self.camera_name is not None:
+            out["camera_name"] = self.camera_name
         if self.warnings:
             out["warnings"] = list(self.warnings)
         out["observations"] = [o.to_json() for o in self.observations]
@@ -420,6 +437,11 @@ def load_calibration(path: str | Path) -> Calibration:
     sess = data.get("session")
     reg = data.get("registration")
     warn = data.get("warnings")
+    cam_name = data.get("camera_name")
+    if cam_name is not None and not isinstance(cam_name, str):
+        raise InputError(f"bad value {cam_name!r}", file=p, where="camera_name",
+                         expected="the camera's name")
+    rel_poses = data.get("relative_poses")
     return Calibration(
         cmm2camera=pose, camera=camera, method=method, reprojection_mean_um=mean_um,
         reprojection_rms_px=float("nan") if rms is None else rms, groups=groups,
@@ -427,4 +449,7 @@ def load_calibration(path: str | Path) -> Calibration:
         observations=obs, covariance=cov_arr, camera_path=cam_path.resolve(),
         session=(p.parent / sess).resolve() if isinstance(sess, str) else None,
         registration=reg if isinstance(reg, dict) else {},
-        warnings=[str(x) for x in warn] if isinstance(warn, list) else [])
+        warnings=[str(x) for x in warn] if isinstance(warn, list) else [],
+        camera_name=cam_name,
+        relative_poses=[r for r in rel_poses if isinstance(r, dict)]
+        if isinstance(rel_poses, list) else [])

@@ -8,6 +8,15 @@ A session is a folder::
       spheres.csv       image,group,x_mm,y_mm,z_mm  (group optional, default 0)
       images/...
 
+A session of several cameras maps each camera's name to its intrinsics in a
+``[cameras]`` table of ``session.toml`` (instead of ``camera``), and the
+``camera`` column of ``spheres.csv`` names the camera of each row.
+:meth:`Session.split` gives one single-camera session per camera, which the
+pipeline calibrates as it does any session.  There a camera with fewer than 6
+rows in a group is no input error (the other cameras are fine): its
+sub-session carries the reason (:attr:`Session.problem`) and calibrates to a
+failed calibration with every row.
+
 :func:`load_session` reads and checks it completely (every coordinate is a
 number, every group has at least 6 rows) and raises one
 :class:`~cmmvision.exceptions.InputError` naming the file, the key or CSV line,
@@ -40,17 +49,20 @@ from cmmvision.camera import Camera
 from cmmvision.exceptions import InputError
 from cmmvision.fileio import atomic_open, atomic_write, read_json_object, read_toml
 from cmmvision.frames import RigidTransform
+from cmmvision.naming import CAMERA_NAME_EXPECTED, is_camera_name
 
 __all__ = [
     "BadRow",
     "MIN_ROWS_PER_GROUP",
     "Session",
+    "SessionCamera",
     "SessionRow",
     "Truth",
     "TruthObservation",
     "load_session",
     "load_truth",
     "write_session",
+    "write_session_cameras",
     "write_truth",
 ]
 
@@ -81,6 +93,9 @@ class SessionRow:
     problem : str or None
         Why the row is bad before its image is read: the image file is missing
         or not an image file name, or the row duplicates an earlier one.
+    camera : str or None
+        The ``camera`` column: the name of the row's camera (a session of several
+        cameras); None in a one-camera session.
     """
 
     image: Path
@@ -90,11 +105,21 @@ class SessionRow:
     name: str = ""
     seed_px: tuple[float, float, float] | None = None
     problem: str | None = None
+    camera: str | None = None
 
     @property
     def usable(self) -> bool:
         """False for a row known to be bad before its image is read (see ``problem``)."""
         return self.problem is None
+
+
+@dataclass(frozen=True)
+class SessionCamera:
+    """One camera of a session with several (``[cameras]`` in ``session.toml``)."""
+
+    name: str
+    camera: Camera
+    path: Path
 
 
 @dataclass(frozen=True)
@@ -115,6 +140,15 @@ class Session:
     warnings : tuple of str
         About ``spheres.csv``, each starting with ``line N:`` (a last line without
         a line end, exact duplicate rows).
+    cameras : tuple of SessionCamera
+        A session of several cameras: every camera, in ``[cameras]`` order (then
+        ``camera``/``camera_path`` are the first one's, and the rows are every
+        camera's: calibrate the sessions of :meth:`split`).  Empty for one camera.
+    camera_name : str or None
+        The camera's name, in a session :meth:`split` made.
+    problems : tuple of (str, str)
+        ``(camera, reason)``: a camera that cannot be calibrated from its rows (a
+        group with fewer than 6); its sub-session's :attr:`problem`.
     """
 
     root: Path
@@ -124,6 +158,50 @@ class Session:
     rows: list[SessionRow]
     points_path: Path | None = None
     warnings: tuple[str, ...] = ()
+    cameras: tuple[SessionCamera, ...] = ()
+    camera_name: str | None = None
+    problems: tuple[tuple[str, str], ...] = ()
+
+    @property
+    def problem(self) -> str | None:
+        """Why this (one-camera) session's calibration cannot be made, or None."""
+        for name, reason in self.problems:
+            if name == self.camera_name:
+                return reason
+        return None
+
+    @property
+    def camera_names(self) -> list[str]:
+        """The cameras' names (a session of several cameras), else ``[]``."""
+        return [c.name for c in self.cameras]
+
+    def split(self) -> list[Session]:
+        """One single-camera session per camera, in ``[cameras]`` order.
+
+        A one-camera session gives ``[self]``.  Each sub-session has the camera's
+        rows only (their ``line`` still that of ``spheres.csv``), the camera's
+        name (:attr:`camera_name`) and its :attr:`problem`, if any; the
+        warnings of ``spheres.csv`` go with the camera whose rows they name, or
+        with the first camera.
+        """
+        if not self.cameras:
+            return [self]
+        line_camera = {f"line {r.line}": r.camera for r in self.rows}
+        first = self.cameras[0].name
+
+        def owner(warning: str) -> str | None:
+            return line_camera.get(warning.split(":", 1)[0], first)
+
+        out = []
+        for cam in self.cameras:
+            rows = [r for r in self.rows if r.camera == cam.name]
+            warns = tuple(w for w in self.warnings if owner(w) == cam.name)
+            out.append(Session(root=self.root, camera=cam.camera, camera_path=cam.path,
+                               diameter_mm=self.diameter_mm, rows=rows,
+                               points_path=self.points_path, warnings=warns,
+                               camera_name=cam.name,
+                               problems=tuple(p for p in self.problems if p[0] == cam.name)))
+        return out
 
     @property
     def groups(self) -> list[int]:
@@ -175,7 +253,8 @@ def load_session(path: str | Path) -> Session:
                              expected="a file name relative to the session folder")
         return value
 
-    camera_path = root / text_key("camera", "camera.yaml")
+    cameras = _cameras_table(meta, toml_path, root)
+    camera_path = cameras[0].path if cameras else root / text_key("camera", "camera.yaml")
     points_path = root / text_key("points", "spheres.csv")
     target = meta.get("target")
     if not isinstance(target, dict):
@@ -189,13 +268,43 @@ def load_session(path: str | Path) -> Session:
     if not (math.isfinite(dia) and dia > 0):
         raise InputError(f"must be positive, got {dia}", file=toml_path,
                          where="target.diameter_mm", expected="a positive diameter in mm")
-    camera = Camera.load(camera_path)
-    rows, warnings = _read_points(points_path, root)
+    camera = cameras[0].camera if cameras else Camera.load(camera_path)
+    names = tuple(c.name for c in cameras) or None
+    rows, warnings, problems = _read_points(points_path, root, names)
     return Session(root=root, camera=camera, camera_path=camera_path, diameter_mm=float(dia),
-                   rows=rows, points_path=points_path, warnings=tuple(warnings))
+                   rows=rows, points_path=points_path, warnings=tuple(warnings),
+                   cameras=cameras, problems=tuple(problems))
 
 
-def _read_points(path: Path, root: Path) -> tuple[list[SessionRow], list[str]]:
+def _cameras_table(meta: dict[str, Any], toml_path: Path, root: Path
+                   ) -> tuple[SessionCamera, ...]:
+    """``[cameras]``: name -> intrinsics file, each loaded; ``()`` without the table."""
+    if "cameras" not in meta:
+        return ()
+    if "camera" in meta:
+        raise InputError("both camera and [cameras]", file=toml_path, where="camera",
+                         expected="camera = FILE for one camera, or a [cameras] table "
+                                  "(name = FILE) for several")
+    table = meta["cameras"]
+    if not isinstance(table, dict) or not table:
+        raise InputError("not a table of cameras", file=toml_path, where="[cameras]",
+                         expected='a table name = "intrinsics.yaml", e.g. top = "top.yaml"')
+    out = []
+    for name, value in table.items():
+        if not is_camera_name(name):
+            raise InputError(f"bad camera name {name!r}", file=toml_path,
+                             where=f"[cameras].{name}", expected=CAMERA_NAME_EXPECTED)
+        if not isinstance(value, str) or not value:
+            raise InputError(f"bad value {value!r}", file=toml_path, where=f"[cameras].{name}",
+                             expected="the camera's intrinsics file relative to the "
+                                      "session folder")
+        path = root / value
+        out.append(SessionCamera(name, Camera.load(path), path))
+    return tuple(out)
+
+
+def _read_points(path: Path, root: Path, cameras: tuple[str, ...] | None = None
+                 ) -> tuple[list[SessionRow], list[str], list[tuple[str, str]]]:
     if not path.is_file():
         raise InputError("file not found", file=path,
                          expected="spheres.csv with columns image,group,x_mm,y_mm,z_mm")
@@ -210,12 +319,13 @@ def _read_points(path: Path, root: Path) -> tuple[list[SessionRow], list[str]]:
     if text and not text.endswith(("\n", "\r")):
         cut_line = len(lines)
     reader = csv.reader(io.StringIO(text, newline=""))
+    problems: list[tuple[str, str]] = []
     try:
-        rows = _parse_points(reader, path, root, cut_line, warnings)
+        rows = _parse_points(reader, path, root, cut_line, warnings, cameras, problems)
         if cut_line is not None:  # (after the rows' own warnings: in line order)
             warnings.append(f"line {cut_line}: no line end at the end of the file (cut off "
                             "while being written?); its row is used as read")
-        return rows, warnings
+        return rows, warnings, problems
     except csv.Error as exc:
         # oversized fields (beyond csv.field_size_limit), NUL bytes, a stray quote
         raise InputError(f"not valid CSV: {exc}", file=path, where=f"line {reader.line_num}",
@@ -223,7 +333,8 @@ def _read_points(path: Path, root: Path) -> tuple[list[SessionRow], list[str]]:
 
 
 def _parse_points(reader: Any, path: Path, root: Path, cut_line: int | None,
-                  warnings: list[str]) -> list[SessionRow]:
+                  warnings: list[str], cameras: tuple[str, ...] | None = None,
+                  problems: list[tuple[str, str]] | None = None) -> list[SessionRow]:
     try:
         header = next(reader)
     except StopIteration:
@@ -235,8 +346,18 @@ def _parse_points(reader: Any, path: Path, root: Path, cut_line: int | None,
         raise InputError(f"missing column{'s' if len(missing) > 1 else ''} "
                          f"{', '.join(missing)}", file=path, where="line 1",
                          expected="a header image,group,x_mm,y_mm,z_mm (group optional)")
-    col = {n: names.index(n) for n in ("image", "group", "x_mm", "y_mm", "z_mm", *_SEED_COLS)
+    col = {n: names.index(n) for n in ("image", "group", "x_mm", "y_mm", "z_mm", "camera",
+                                       *_SEED_COLS)
            if n in names}
+    if "camera" in col and cameras is None:
+        raise InputError("a camera column in a session of one camera", file=path,
+                         where="line 1",
+                         expected="no camera column, or a [cameras] table in session.toml "
+                                  "naming each camera's intrinsics file")
+    if cameras is not None and len(cameras) > 1 and "camera" not in col:
+        raise InputError("missing column camera", file=path, where="line 1",
+                         expected="a camera column naming each row's camera (one of "
+                                  f"{', '.join(cameras)}, the [cameras] of session.toml)")
     seeds_given = [c for c in _SEED_COLS if c in col]
     if seeds_given and len(seeds_given) != len(_SEED_COLS):
         raise InputError(f"seed columns {', '.join(seeds_given)} without "
@@ -286,6 +407,13 @@ def _parse_points(reader: Any, path: Path, root: Path, cut_line: int | None,
                 except ValueError:
                     raise bad(f"group is not an integer: {raw!r}", lineno,
                               "an integer group number") from None
+        row_camera = None
+        if cameras is not None:
+            row_camera = rec[col["camera"]].strip() if "camera" in col else cameras[0]
+            if row_camera not in cameras:
+                raise bad(f"unknown camera {row_camera!r}" if row_camera else "no camera",
+                          lineno, f"one of {', '.join(cameras)} (the [cameras] of "
+                                  "session.toml)")
         image = root / name
         problem = None
         fields = tuple(f.strip() for f in rec)
@@ -303,9 +431,12 @@ def _parse_points(reader: Any, path: Path, root: Path, cut_line: int | None,
                 problem = "image not found"
         rows.append(SessionRow(image=image, group=group, cmm_mm=np.array(xyz), line=lineno,
                                name=name, seed_px=_seed(rec, col, path, lineno),
-                               problem=problem))
+                               problem=problem, camera=row_camera))
     if not rows:
         raise InputError("no rows", file=path, expected="one row per image")
+    if cameras is not None:
+        _camera_problems(rows, duplicates, cameras, path, problems)
+        return rows
     counts = Counter(r.group for r in rows if r.line not in duplicates)
     for g, k in sorted(counts.items()):
         if k < MIN_ROWS_PER_GROUP:
@@ -314,6 +445,27 @@ def _parse_points(reader: Any, path: Path, root: Path, cut_line: int | None,
                              where=f"line {first}",
                              expected=f"at least {MIN_ROWS_PER_GROUP} rows per group")
     return rows
+
+
+def _camera_problems(rows: list[SessionRow], duplicates: set[int], cameras: tuple[str, ...],
+                     path: Path, problems: list[tuple[str, str]] | None) -> None:
+    """Each camera needs at least 6 rows per group: else a problem of that camera only."""
+    for cam in cameras:
+        mine = [r for r in rows if r.camera == cam and r.line not in duplicates]
+        if not mine:
+            reason = f"{path}: no row names camera {cam!r}"
+        else:
+            counts = Counter(r.group for r in mine)
+            short = [(g, k) for g, k in sorted(counts.items()) if k < MIN_ROWS_PER_GROUP]
+            if not short:
+                continue
+            g, k = short[0]
+            first = next(r.line for r in mine if r.group == g)
+            reason = (f"{path}: line {first}: camera {cam!r} has {k} row{'s' if k != 1 else ''}"
+                      f" in group {g} (at least {MIN_ROWS_PER_GROUP} rows per group and "
+                      "camera)")
+        if problems is not None:
+            problems.append((cam, reason))
 
 
 _SEED_COLS = ("seed_u_px", "seed_v_px", "seed_r_px")
@@ -376,6 +528,44 @@ def write_session(
     return root
 
 
+def write_session_cameras(
+    root: str | Path, cameras: Iterable[tuple[str, Camera]], diameter_mm: float,
+    rows: Iterable[tuple[str, int, str, Any]], *, points_name: str = "spheres.csv",
+) -> Path:
+    """Write a session of several cameras: ``session.toml`` with ``[cameras]``, one
+    ``NAME.yaml`` per camera and ``spheres.csv`` with the ``camera`` column.
+
+    Parameters
+    ----------
+    root : str or Path
+    cameras : iterable of (name, Camera)
+    diameter_mm : float
+    rows : iterable of (image, group, camera name, (x_mm, y_mm, z_mm))
+
+    Returns
+    -------
+    Path
+        The folder.
+    """
+    root = Path(root)
+    cams = list(cameras)
+    for name, _ in cams:
+        if not is_camera_name(name):
+            raise ValueError(f"bad camera name {name!r}: {CAMERA_NAME_EXPECTED}")
+    table = "".join(f'{name} = "{name}.yaml"\n' for name, _ in cams)
+    atomic_write(root / "session.toml",
+                 f'points = "{points_name}"\n\n[cameras]\n{table}\n'
+                 f"[target]\ndiameter_mm = {float(diameter_mm)!r}   # the standard sphere\n")
+    for name, cam in cams:
+        cam.save(root / f"{name}.yaml")
+    with atomic_open(root / points_name, "w", newline="") as fh:
+        w = csv.writer(fh, lineterminator="\n")
+        w.writerow(["image", "group", "camera", "x_mm", "y_mm", "z_mm"])
+        for image, group, cam_name, xyz in rows:
+            w.writerow([image, int(group), cam_name, *(f"{float(v):.6f}" for v in xyz)])
+    return root
+
+
 # -------------------------------------------------------------------- truth
 @dataclass(frozen=True)
 class TruthObservation:
@@ -428,6 +618,10 @@ class Truth:
     bad_rows : list of BadRow
     extra : dict
         Other top-level keys (preset name, seed, ...).
+    cameras : dict
+        A session of several cameras: name -> (Camera, cmm2camera) of every camera
+        (``cameras`` in truth.json; the top level is the first camera's, and each
+        observation has its ``camera`` in ``extra``).  Empty for one camera.
     """
 
     camera: Camera
@@ -436,15 +630,28 @@ class Truth:
     observations: list[TruthObservation]
     bad_rows: list[BadRow] = field(default_factory=list)
     extra: dict[str, Any] = field(default_factory=dict)
+    cameras: dict[str, tuple[Camera, RigidTransform]] = field(default_factory=dict)
 
     def by_image(self) -> dict[str, TruthObservation]:
         return {o.image: o for o in self.observations}
 
+    def for_camera(self, name: str) -> Truth:
+        """The truth of one camera of a session of several (KeyError if none)."""
+        camera, pose = self.cameras[name]
+        return Truth(camera, self.sphere_diameter_mm, pose,
+                     [o for o in self.observations if o.extra.get("camera") == name],
+                     [b for b in self.bad_rows if b.extra.get("camera") == name],
+                     dict(self.extra))
+
     def to_json(self) -> dict[str, Any]:
         cam = self.camera.to_dict()
-        return {"format": TRUTH_FORMAT, "camera": cam,
-                "sphere_diameter_mm": float(self.sphere_diameter_mm),
-                "cmm_to_camera": self.cmm2camera.to_json(),
+        out = {"format": TRUTH_FORMAT, "camera": cam,
+               "sphere_diameter_mm": float(self.sphere_diameter_mm),
+               "cmm_to_camera": self.cmm2camera.to_json()}
+        if self.cameras:
+            out["cameras"] = {name: {"camera": c.to_dict(), "cmm_to_camera": pose.to_json()}
+                              for name, (c, pose) in self.cameras.items()}
+        return {**out,
                 "observations": [o.to_json() for o in self.observations],
                 "bad_rows": [b.to_json() for b in self.bad_rows],
                 **self.extra}
@@ -525,11 +732,23 @@ def load_truth(path: str | Path) -> Truth:
                              expected='{"image": ..., "why": ...}')
         bad.append(BadRow(b["image"], str(b.get("why", "")),
                           {k: v for k, v in b.items() if k not in ("image", "why")}))
+    cameras: dict[str, tuple[Camera, RigidTransform]] = {}
+    raw_cams = data.get("cameras", {})
+    if not isinstance(raw_cams, dict):
+        raise InputError("not an object", file=p, where="cameras",
+                         expected="camera name -> {camera, cmm_to_camera}")
+    for name, entry in raw_cams.items():
+        if not isinstance(entry, dict) or not isinstance(entry.get("camera"), dict):
+            raise InputError("not a camera", file=p, where=f"cameras.{name}",
+                             expected="an object with camera and cmm_to_camera")
+        cameras[name] = (Camera._from_mapping(entry["camera"], p),
+                         RigidTransform.from_json(entry.get("cmm_to_camera"), file=p,
+                                                  where=f"cameras.{name}.cmm_to_camera"))
     top = {"format", "camera", "sphere_diameter_mm", "cmm_to_camera", "observations",
-           "bad_rows"}
+           "bad_rows", "cameras"}
     return Truth(camera=camera, sphere_diameter_mm=float(dia), cmm2camera=pose,
                  observations=obs, bad_rows=bad,
-                 extra={k: v for k, v in data.items() if k not in top})
+                 extra={k: v for k, v in data.items() if k not in top}, cameras=cameras)
 
 
 def image_suffix_ok(name: str) -> bool:

@@ -7,6 +7,7 @@ from pathlib import Path
 from typing import Any
 
 import click
+import numpy as np
 
 from cmmvision.calibration.centers import DEFAULT_METHOD, METHODS
 from cmmvision.cli import exit_codes, pass_console
@@ -26,17 +27,29 @@ def _fmt_px(v: Any) -> str:
 
 
 CALIBRATE_EPILOG = """\b
---json prints calibration.json's content (the same object --out writes).
+--json prints calibration.json's content (the same object --out writes); for a
+session of several cameras, {"cameras": [{"camera_name", "file",
+"calibration"}, ...], "relative_poses": [...]}.
 
-""" + exit_codes("calibrated; calibration.json written (\"status\": \"ok\")",
-                 "calibration failed: fewer than 6 usable images or no pose; calibration.json "
-                 "is written all the same (\"status\": \"failed\", every row with its error)")
+\b
+A session of several cameras ([cameras] in session.toml, a camera column in
+spheres.csv) writes one calibration.json per camera: --out DIR writes
+DIR/calibration_CAMERA.json, --out a pattern with {camera} (e.g.
+cal/{camera}.json) writes each there; the default is
+SESSION/calibration_CAMERA.json. --rerun takes {camera} too (else
+NAME_CAMERA.rrd).
+
+""" + exit_codes("calibrated; calibration.json written (\"status\": \"ok\"; every camera's)",
+                 "calibration failed: fewer than 6 usable images or no pose (for one camera "
+                 "of several: the others are written as usual); calibration.json is written "
+                 "all the same (\"status\": \"failed\", every row with its error)")
 
 
 @click.command(epilog=CALIBRATE_EPILOG)
 @click.argument("session", type=click.Path(path_type=Path))
 @click.option("--out", "out", type=click.Path(path_type=Path), default=None,
-              help="The main output: calibration.json (default SESSION/calibration.json).")
+              help="The main output: calibration.json (default SESSION/calibration.json); "
+                   "several cameras: a folder or a pattern with {camera}.")
 @click.option("--method", type=click.Choice(METHODS), default=DEFAULT_METHOD, show_default=True,
               help="Centre-image method.")
 @click.option("--rerun", "rerun_path", type=click.Path(path_type=Path), default=None,
@@ -47,40 +60,59 @@ CALIBRATE_EPILOG = """\b
 def calibrate(console: Console, session: Path, out: Path | None, method: str,
               rerun_path: Path | None, jobs: int) -> int:
     """Calibrate the camera to the CMM from a session folder (session.toml, camera.yaml,
-    spheres.csv, images/).
+    spheres.csv, images/); a session of several cameras calibrates each.
 
     Prints a table per image and the calibrated pose (--json: the calibration
     as JSON).  Bad rows (a missing or unreadable image, no sphere found) are
     listed, every one, and the rest calibrated; with fewer than 6 usable rows
     calibration.json (and the --rerun recording) is still written, with
-    "status": "failed" (exit 1).
+    "status": "failed" (exit 1).  Several cameras: each camera's calibration,
+    then the cameras' poses relative to each other with their uncertainty.
     """
-    from cmmvision.calibration.pipeline import calibrate_session, record_calibration
-    from cmmvision.calibration.result import FailedCalibration, write_calibration
+    from cmmvision.calibration.pipeline import calibrate_session
+    from cmmvision.calibration.result import write_calibration
     from cmmvision.calibration.session import load_session
 
     sess = load_session(session)
+    if sess.cameras:
+        return _calibrate_cameras(console, sess, out, method, rerun_path, jobs)
     cal, meas = calibrate_session(sess, method, processes=jobs,
                                   progress=_progress(console, "images"))
     out_path = out if out is not None else sess.root / "calibration.json"
     write_calibration(cal, out_path)
+    _warn_rows(console, sess, cal)
+    if rerun_path is not None:
+        _record(console, rerun_path, sess, cal, meas)
+    if console.as_json:
+        console.out(json.dumps(cal.to_json(out_path.parent)))
+        if not cal:
+            console.error(f"calibration failed: {getattr(cal, 'reason', '')}")
+            return 1
+        return 0
+    return _print_calibration(console, cal, out_path)
+
+
+def _warn_rows(console: Console, sess: Any, cal: Any) -> None:
     for o in cal.observations:  # every bad row, none left out
         if o.error:
             console.warn(f"{sess.points_path}: line {o.line}: {o.image}: {o.error}")
     for w in cal.warnings:
         console.warn(w)
-    if rerun_path is not None:
-        from cmmvision.viz.rerun_log import Recorder
 
-        with Recorder.for_command("calibrate", rerun_path) as rec:
-            record_calibration(rec, sess, cal, meas)
-        console.info(f"recording: {rerun_path}")
-    if console.as_json:
-        console.out(json.dumps(cal.to_json(out_path.parent)))
-        if isinstance(cal, FailedCalibration):
-            console.error(f"calibration failed: {cal.reason}")
-            return 1
-        return 0
+
+def _record(console: Console, rerun_path: Path, sess: Any, cal: Any, meas: Any) -> None:
+    from cmmvision.calibration.pipeline import record_calibration
+    from cmmvision.viz.rerun_log import Recorder
+
+    with Recorder.for_command("calibrate", rerun_path) as rec:
+        record_calibration(rec, sess, cal, meas)
+    console.info(f"recording: {rerun_path}")
+
+
+def _print_calibration(console: Console, cal: Any, out_path: Path) -> int:
+    """The per-image table and the pose (or why there is none); 0, or 1 when failed."""
+    from cmmvision.calibration.result import FailedCalibration
+
     rows = []
     for o in cal.observations:
         res = None if o.residual_px is None else float((o.residual_px ** 2).sum() ** 0.5)
@@ -92,7 +124,8 @@ def calibrate(console: Console, session: Path, out: Path | None, method: str,
         console.out(f"method {cal.method}: {len(cal.usable)}/{len(cal.observations)} images "
                     "usable; no calibration")
         console.out(f"wrote {out_path} (status failed)")
-        console.error(f"calibration failed: {cal.reason}")
+        who = f"camera {cal.camera_name}: " if cal.camera_name else ""
+        console.error(f"{who}calibration failed: {cal.reason}")
         return 1
     e = cal.cmm2camera.euler_xyz_rad
     t = cal.cmm2camera.translation
@@ -112,6 +145,119 @@ def calibrate(console: Console, session: Path, out: Path | None, method: str,
                     f"{cal.stability_paper['translation']:.4f})")
     console.out(f"wrote {out_path}")
     return 0
+
+
+def _camera_session(sess: Any, name: str | None, default: str | None) -> Any:
+    """The session of camera ``name`` (else ``default``, the calibration's) of a session of
+    several cameras; a session of one camera as it is."""
+    from cmmvision.exceptions import InputError
+
+    if not sess.cameras:
+        if name is not None:
+            raise InputError(f"no camera {name!r}: the session has one camera",
+                             file=sess.root, where="--camera",
+                             expected="no --camera for a session of one camera")
+        return sess
+    names = sess.camera_names
+    name = name or default
+    if name is None:
+        raise InputError(f"a session of several cameras ({', '.join(names)})", where="--camera",
+                         expected="--camera NAME, or a calibration.json with its camera_name")
+    for sub in sess.split():
+        if sub.camera_name == name:
+            return sub
+    raise InputError(f"no camera {name!r} in the session", file=sess.root, where="--camera",
+                     expected=f"one of {', '.join(names)}")
+
+
+def camera_output(pattern: Path | None, root: Path, name: str, *, where: str = "--out",
+                  default: str = "calibration_{camera}.json") -> Path:
+    """Where one camera's file of a session of several goes (see ``calibrate --help``).
+
+    ``pattern`` None: ``root/default``; a pattern with ``{camera}``: that, formatted;
+    a folder (an existing one, or a path without a suffix): ``folder/default``.
+
+    Raises
+    ------
+    InputError
+        For a file name without ``{camera}`` (every camera would write to it).
+    """
+    from cmmvision.exceptions import InputError
+
+    if pattern is None:
+        return root / default.format(camera=name)
+    text = str(pattern)
+    if "{camera}" in text:
+        return Path(text.replace("{camera}", name))
+    if pattern.is_dir() or not pattern.suffix:
+        return pattern / default.format(camera=name)
+    raise InputError(f"one file name {text!r} for several cameras", where=where,
+                     expected="a folder, or a pattern with {camera} such as "
+                              "cal/{camera}.json (one file per camera)")
+
+
+def _calibrate_cameras(console: Console, sess: Any, out: Path | None, method: str,
+                       rerun_path: Path | None, jobs: int) -> int:
+    """``calibrate`` on a session of several cameras."""
+    from dataclasses import replace
+
+    from cmmvision.calibration.multicam import relative_poses
+    from cmmvision.calibration.pipeline import calibrate_cameras
+    from cmmvision.calibration.result import Calibration, write_calibration
+
+    names = sess.camera_names
+    paths = {n: camera_output(out, sess.root, n) for n in names}
+    recordings = {}
+    if rerun_path is not None:
+        for n in names:
+            recordings[n] = (Path(str(rerun_path).replace("{camera}", n))
+                             if "{camera}" in str(rerun_path) else
+                             rerun_path.with_name(f"{rerun_path.stem}_{n}{rerun_path.suffix}"))
+    results = calibrate_cameras(sess, method, processes=jobs,
+                                progress=_progress(console, "images"))
+    ok = [(r.name, r.calibration) for r in results if isinstance(r.calibration, Calibration)]
+    rel = relative_poses(ok)
+    cals = {}
+    for r in results:
+        cal = r.calibration
+        if isinstance(cal, Calibration):
+            cal = replace(cal, relative_poses=[p.to_json() for p in rel
+                                               if r.name in (p.frm, p.to)])
+        cals[r.name] = cal
+        write_calibration(cal, paths[r.name])
+        _warn_rows(console, r.session, cal)
+        if r.name in recordings:
+            _record(console, recordings[r.name], r.session, cal, r.measurements)
+    failed = [n for n in names if not cals[n]]
+    if console.as_json:
+        console.out(json.dumps({
+            "cameras": [{"camera_name": n, "file": str(paths[n]),
+                         "calibration": cals[n].to_json(paths[n].parent)} for n in names],
+            "relative_poses": [p.to_json() for p in rel]}))
+        for n in failed:
+            console.error(f"camera {n}: calibration failed: "
+                          f"{getattr(cals[n], 'reason', '')}")
+        return 1 if failed else 0
+    for n in names:
+        console.out(f"== camera {n}")
+        _print_calibration(console, cals[n], paths[n])
+        console.out("")
+    if rel:
+        console.out("relative poses (from -> to: rotation, baseline between the camera "
+                    "centres, standard deviations from both cameras' covariances):")
+        rows = []
+        for p in rel:
+            std = p.std
+            rows.append([f"{p.frm} -> {p.to}", f"{p.rotation_deg:.4f}", f"{p.baseline_mm:.3f}",
+                         "-" if p.baseline_std_mm is None else f"{p.baseline_std_mm:.4f}",
+                         "-" if std is None else f"{1e6 * float(np.max(std[:3])):.1f}",
+                         "-" if std is None else f"{1e3 * float(np.max(std[3:])):.1f}"])
+        console.table(["cameras", "rotation_deg", "baseline_mm", "baseline_std_mm",
+                       "max_angle_std_urad", "max_translation_std_um"], rows)
+    for n in names:
+        console.out(f"camera {n}: wrote {paths[n]}"
+                    + (" (status failed)" if not cals[n] else ""))
+    return 1 if failed else 0
 
 
 CHECK_EPILOG = """\b
@@ -156,14 +302,20 @@ sees the sphere) is a FAIL, with its report.
               help="Also write the report as JUnit XML (one test case per figure).")
 @click.option("--method", type=click.Choice(METHODS), default=None,
               help="Centre-image method (default: the calibration's).")
+@click.option("--camera", "camera_name", default=None,
+              help="A session of several cameras: the camera to check (default: the "
+                   "calibration's camera_name).")
 @pass_console
 def check(console: Console, session: Path, calibration_path: Path,
           max_reprojection_um: float | None, max_reprojection_px: float | None,
           max_pose_change_mm: float | None, max_rotation_deg: float | None,
           max_image_residual_px: float | None, min_usable_images: int | None,
           config_path: Path | None, out: Path | None, json_out: Path | None,
-          junit: Path | None, method: str | None) -> int:
-    """Re-measure SESSION against an existing calibration: has the camera moved?"""
+          junit: Path | None, method: str | None, camera_name: str | None) -> int:
+    """Re-measure SESSION against an existing calibration: has the camera moved?
+
+    A session of several cameras is checked for one camera: --camera NAME, or the
+    calibration's own camera (its camera_name)."""
     from cmmvision.calibration.check import CheckLimits, load_limits, run_check
     from cmmvision.calibration.result import load_calibration
     from cmmvision.calibration.session import load_session
@@ -178,7 +330,7 @@ def check(console: Console, session: Path, calibration_path: Path,
                              max_image_residual_px=max_image_residual_px,
                              min_usable_images=min_usable_images)
     cal = load_calibration(calibration_path)
-    sess = load_session(session)
+    sess = _camera_session(load_session(session), camera_name, cal.camera_name)
     inputs = {"session": str(sess.root.resolve()),
               "calibration": str(calibration_path.resolve()),
               "config": None if config_path is None else str(config_path.resolve())}

@@ -12,7 +12,6 @@ cached in memory by (path, size, mtime), so a scene reloads fast.
 
 from __future__ import annotations
 
-import re
 from collections.abc import Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -26,6 +25,7 @@ from cmmvision.collision.probe import ProbeSpec, probe_from_table
 from cmmvision.exceptions import InputError
 from cmmvision.fileio import read_toml
 from cmmvision.frames import RigidTransform
+from cmmvision.naming import CAMERA_NAME_EXPECTED, is_camera_name
 
 SCENE_KEYS = {"units", "description", "machine", "probe", "safety", "tracking", "object", "tool",
               "camera"}
@@ -36,8 +36,6 @@ SHAPE_KEYS = ("mesh", "box_mm", "cylinder_mm", "sphere_mm")
 MARKER_KEYS = {"dictionary", "id", "size_mm", "translation_mm", "euler_xyz_deg",
                "rests_on_table"}
 CAMERA_KEYS = {"name", "calibration", "source", "reference"}
-#: A camera's name: also a file-name part and a recording's entity-path part.
-CAMERA_NAME = re.compile(r"^[A-Za-z0-9][A-Za-z0-9_.-]*$")
 MESH_SUFFIXES = {".stl", ".obj", ".ply", ".glb", ".gltf", ".off"}
 TABLE = "table"
 
@@ -521,10 +519,9 @@ def _cameras(raw: Any, file: Path) -> tuple[SceneCamera, ...]:
         if name is None:
             raise InputError("missing key", file=file, where=f"{where}.name",
                              expected="the camera's name, e.g. \"top\"")
-        if not isinstance(name, str) or not CAMERA_NAME.match(name):
+        if not is_camera_name(name):
             raise InputError(f"bad value {name!r}", file=file, where=f"{where}.name",
-                             expected="a name of letters, digits, '_', '.' and '-' "
-                                      "(it names files and recordings)")
+                             expected=CAMERA_NAME_EXPECTED)
         if any(c.name == name for c in out):
             raise InputError(f"duplicate camera name {name!r}", file=file,
                              where=f"{where}.name", expected="unique names")

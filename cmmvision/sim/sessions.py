@@ -36,6 +36,7 @@ from cmmvision.calibration.session import (
     Truth,
     TruthObservation,
     write_session,
+    write_session_cameras,
     write_truth,
 )
 from cmmvision.camera import Camera
@@ -54,8 +55,9 @@ from cmmvision.sim.spheres import (
     undistort_px,
 )
 
-__all__ = ["Preset", "PRESETS_DIR", "list_presets", "load_preset", "sample_cut_position",
-           "sample_positions", "simulate_session"]
+__all__ = ["Preset", "PresetCamera", "PRESETS_DIR", "list_presets", "load_preset",
+           "sample_cut_position", "sample_positions", "sample_positions_cmm",
+           "simulate_session"]
 
 T = TypeVar("T")
 ProgressFn = Callable[..., Iterator[Any]]
@@ -126,6 +128,18 @@ class Preset:
     occlusion_intensity: float = 0.22
     no_sphere_rows: int = 0
     cut_rows: int = 0
+    #: Several cameras (``[[camera]]`` tables): every one, the first also as
+    #: ``camera`` / ``cmm2camera``; empty for a one-camera preset.
+    cameras: tuple[PresetCamera, ...] = ()
+
+
+@dataclass(frozen=True)
+class PresetCamera:
+    """One camera of a preset with several: its name, intrinsics and ``cmm2camera``."""
+
+    name: str
+    camera: Camera
+    cmm2camera: RigidTransform
 
 
 def list_presets() -> list[str]:
@@ -136,9 +150,10 @@ def list_presets() -> list[str]:
 class _Reader:
     """Typed access to a parsed TOML document with errors naming file and key."""
 
-    def __init__(self, data: dict[str, Any], file: Path) -> None:
+    def __init__(self, data: dict[str, Any], file: Path, prefix: str = "") -> None:
         self.data = data
         self.file = file
+        self.prefix = prefix
 
     def _get(self, key: str, default: Any) -> Any:
         node: Any = self.data
@@ -148,7 +163,7 @@ class _Reader:
                 raise InputError("not a table", file=self.file, where=".".join(parts[:i]))
             if part not in node:
                 if default is _REQUIRED:
-                    raise InputError("missing key", file=self.file, where=key)
+                    raise InputError("missing key", file=self.file, where=self.prefix + key)
                 return default
             node = node[part]
         return node
@@ -157,20 +172,21 @@ class _Reader:
                hi: float | None = None, positive: bool = False) -> float:
         v = self._get(key, _REQUIRED if default is None else default)
         if isinstance(v, bool) or not isinstance(v, int | float):
-            raise InputError(f"not a number: {v!r}", file=self.file, where=key,
+            raise InputError(f"not a number: {v!r}", file=self.file, where=self.prefix + key,
                              expected="a number")
         v = float(v)
         if positive and not v > 0:
-            raise InputError(f"must be positive, got {v}", file=self.file, where=key)
+            raise InputError(f"must be positive, got {v}", file=self.file, where=self.prefix + key)
         if (lo is not None and v < lo) or (hi is not None and v > hi):
-            raise InputError(f"out of range: {v}", file=self.file, where=key,
+            raise InputError(f"out of range: {v}", file=self.file, where=self.prefix + key,
                              expected=f"a number in [{lo}, {hi}]")
         return v
 
     def integer(self, key: str, default: Any = None, *, lo: int = 0) -> int:
         v = self._get(key, _REQUIRED if default is None else default)
         if isinstance(v, bool) or not isinstance(v, int) or v < lo:
-            raise InputError(f"not an integer >= {lo}: {v!r}", file=self.file, where=key,
+            raise InputError(f"not an integer >= {lo}: {v!r}", file=self.file,
+                             where=self.prefix + key,
                              expected=f"an integer >= {lo}")
         return int(v)
 
@@ -181,14 +197,15 @@ class _Reader:
               and all(isinstance(x, int | float) and not isinstance(x, bool) for x in v))
         if not ok:
             want = " or ".join(str(s) for s in sizes)
-            raise InputError(f"not a list of {want} numbers: {v!r}", file=self.file, where=key,
+            raise InputError(f"not a list of {want} numbers: {v!r}", file=self.file,
+                             where=self.prefix + key,
                              expected=f"[{', '.join(['number'] * sizes[0])}]")
         return np.asarray(v, dtype=np.float64)
 
     def text(self, key: str, default: str) -> str:
         v = self._get(key, default)
         if not isinstance(v, str):
-            raise InputError(f"not a string: {v!r}", file=self.file, where=key)
+            raise InputError(f"not a string: {v!r}", file=self.file, where=self.prefix + key)
         return v
 
 
@@ -221,16 +238,14 @@ def load_preset(name_or_path: str | Path) -> Preset:
     path = _resolve_preset(name_or_path)
     data = read_toml(path, expected="a preset TOML file")
     r = _Reader(data, path)
-    width = r.integer("camera.width", lo=1)
-    height = r.integer("camera.height", lo=1)
-    pix = r.number("camera.pixel_size_mm", positive=True)
-    focal = r.number("camera.focal_mm", positive=True)
-    pp = r.vector("camera.principal_px", 2, [(width - 1) / 2, (height - 1) / 2])
-    dist = r.vector("camera.distortion", (4, 5, 8, 12, 14), [0.0] * 5)
-    camera = Camera.from_focal(width, height, focal, pix, distortion=dist,
-                               principal_px=(float(pp[0]), float(pp[1])))
-    pose = RigidTransform.from_euler_xyz(r.vector("pose.euler_xyz_rad", 3),
-                                         r.vector("pose.translation_mm", 3))
+    cameras: tuple[PresetCamera, ...] = ()
+    if isinstance(data.get("camera"), list):
+        cameras = _preset_cameras(data["camera"], path)
+        camera, pose = cameras[0].camera, cameras[0].cmm2camera
+    else:
+        camera = _preset_camera(r, "camera.")
+        pose = RigidTransform.from_euler_xyz(r.vector("pose.euler_xyz_rad", 3),
+                                             r.vector("pose.translation_mm", 3))
     vmin = r.vector("cmm.volume_min_mm", 3)
     vmax = r.vector("cmm.volume_max_mm", 3)
     if np.any(vmax <= vmin):
@@ -292,7 +307,43 @@ def load_preset(name_or_path: str | Path) -> Preset:
         occlusion_intensity=r.number("occlusion.intensity", 0.22, lo=0.0, hi=1.0),
         no_sphere_rows=r.integer("bad_rows.no_sphere", 0),
         cut_rows=r.integer("bad_rows.cut_by_border", 0),
+        cameras=cameras,
     )
+
+
+def _preset_camera(r: _Reader, prefix: str) -> Camera:
+    width = r.integer(f"{prefix}width", lo=1)
+    height = r.integer(f"{prefix}height", lo=1)
+    pix = r.number(f"{prefix}pixel_size_mm", positive=True)
+    focal = r.number(f"{prefix}focal_mm", positive=True)
+    pp = r.vector(f"{prefix}principal_px", 2, [(width - 1) / 2, (height - 1) / 2])
+    dist = r.vector(f"{prefix}distortion", (4, 5, 8, 12, 14), [0.0] * 5)
+    return Camera.from_focal(width, height, focal, pix, distortion=dist,
+                             principal_px=(float(pp[0]), float(pp[1])))
+
+
+def _preset_cameras(tables: list[Any], path: Path) -> tuple[PresetCamera, ...]:
+    """``[[camera]]``: name, the ``[camera]`` keys and the ``[pose]`` keys of each camera."""
+    from cmmvision.naming import CAMERA_NAME_EXPECTED, is_camera_name
+
+    out: list[PresetCamera] = []
+    for i, table in enumerate(tables):
+        where = f"camera[{i}]"
+        if not isinstance(table, dict):
+            raise InputError("not a table", file=path, where=where, expected="a TOML table")
+        name = table.get("name")
+        if not is_camera_name(name) or any(c.name == name for c in out):
+            raise InputError(f"bad or repeated name {name!r}", file=path, where=f"{where}.name",
+                             expected=f"a unique {CAMERA_NAME_EXPECTED}")
+        r = _Reader(table, path, prefix=f"{where}.")
+        pose = RigidTransform.from_euler_xyz(r.vector("euler_xyz_rad", 3),
+                                             r.vector("translation_mm", 3))
+        out.append(PresetCamera(str(name), _preset_camera(r, ""), pose))
+    if len(out) < 2:
+        raise InputError(f"{len(out)} [[camera]] table{'s' if len(out) != 1 else ''}",
+                         file=path, where="camera",
+                         expected="a [camera] table, or two or more [[camera]] tables")
+    return tuple(out)
 
 
 # ------------------------------------------------------------------ sampling
@@ -352,6 +403,60 @@ def sample_positions(preset: Preset, n: int, rng: np.random.Generator,
                 f"preset {preset.name!r}: no sphere position of about {d_px:.0f} px found "
                 f"inside both the image and the CMM volume after {max_tries} tries; "
                 "check [pose], [cmm] and [sampling]")
+    return out
+
+
+def _visible_to_all(preset: Preset, x_cmm: np.ndarray) -> bool:
+    """Whether every camera of a preset with several sees the whole sphere at ``x_cmm``
+    (with ``margin_px``) at an image diameter within ``diameter_px``."""
+    m = preset.margin_px
+    for pc in preset.cameras:
+        cam = pc.camera
+        c = pc.cmm2camera.apply(x_cmm)
+        if c[2] <= preset.diameter_mm:
+            return False
+        d_px = cam.focal_px * preset.diameter_mm / float(np.linalg.norm(c))
+        if not preset.diameter_px[0] <= d_px <= preset.diameter_px[1]:
+            return False
+        pts = exact_outline_px(cam, c, preset.diameter_mm, 64, uniform="angle")
+        if not (np.all(np.isfinite(pts)) and pts[:, 0].min() >= m and pts[:, 1].min() >= m
+                and pts[:, 0].max() <= cam.width - 1 - m
+                and pts[:, 1].max() <= cam.height - 1 - m):
+            return False
+    return True
+
+
+def sample_positions_cmm(preset: Preset, n: int, rng: np.random.Generator,
+                         max_tries: int = 2000) -> np.ndarray:
+    """Sphere centres of one group for a preset with several cameras, CMM frame, shape (n, 3).
+
+    A Latin hypercube over the CMM volume (``volume_min_mm`` .. ``volume_max_mm``);
+    a draw is kept only when every camera sees the whole sphere
+    (:func:`_visible_to_all`), else redrawn (after half the tries, anywhere in the
+    volume).
+
+    Raises
+    ------
+    CmmvisionError
+        When no such position is found (cameras that do not share the volume).
+    """
+    lo, hi = preset.volume_min_mm, preset.volume_max_mm
+    strata = np.column_stack([rng.permutation(n) for _ in range(3)]).astype(np.float64)
+    out = np.zeros((n, 3))
+    for i in range(n):
+        for attempt in range(max_tries):
+            q = (strata[i] + rng.uniform(size=3)) / n
+            if attempt >= max_tries // 2:
+                q = rng.uniform(size=3)
+            x = lo + q * (hi - lo)
+            if _visible_to_all(preset, x):
+                out[i] = x
+                break
+        else:
+            raise CmmvisionError(
+                f"preset {preset.name!r}: no sphere position inside the CMM volume that "
+                f"every camera sees whole after {max_tries} tries; check the cameras' poses, "
+                "[cmm] and [sampling]")
     return out
 
 
@@ -450,6 +555,8 @@ def simulate_session(
                          where="--groups/--positions", expected="at least 1 each")
     seed = p.seed if seed is None else int(seed)
     out = Path(out_dir)
+    if p.cameras:
+        return _simulate_cameras(p, out, seed, progress)
     _prepare_out(out)
     cam = p.camera
     pose = p.cmm2camera
@@ -526,5 +633,84 @@ def simulate_session(
                          "ellipse_center_definition":
                              "best-fit (Sampson) ellipse of the exact captured outline, "
                              "720 points uniform in arc length"})
+    write_truth(out / "truth.json", truth)
+    return out
+
+
+def _simulate_cameras(p: Preset, out: Path, seed: int, progress: ProgressFn | None) -> Path:
+    """A session of several cameras (see :func:`simulate_session`).
+
+    Per group, ``positions`` CMM points every camera sees whole
+    (:func:`sample_positions_cmm`); at each, every camera takes one image
+    (``images/{camera}/gGG_pPP.png``) and the CMM reports one point, the same
+    noisy point in every camera's row.  ``truth.json``'s top level is the first
+    camera's (docs/formats/simulator.md); ``cameras`` holds each camera's
+    intrinsics and ``cmm_to_camera``, and each observation its ``camera``.
+    """
+    if p.no_sphere_rows or p.cut_rows:
+        raise InputError("bad rows are not simulated with several cameras", file=p.source,
+                         where="[bad_rows]", expected="no_sphere = 0 and cut_by_border = 0")
+    _prepare_out(out)
+    for pc in p.cameras:
+        folder = out / "images" / pc.name
+        folder.mkdir(parents=True, exist_ok=True)
+        for old in folder.iterdir():
+            if _STALE.match(old.name):
+                old.unlink()
+    root_seq = np.random.SeedSequence(seed)
+    plan: list[dict[str, Any]] = []
+    for g, gseq in enumerate(root_seq.spawn(p.groups)):
+        geo_seq, cmm_seq, img_seq = gseq.spawn(3)
+        xs = sample_positions_cmm(p, p.positions, np.random.default_rng(geo_seq))
+        cmm_rng = np.random.default_rng(cmm_seq)
+        noisy = xs + cmm_rng.normal(scale=p.cmm_noise_um * 1e-3, size=xs.shape)
+        img_seqs = img_seq.spawn(len(xs) * len(p.cameras))
+        for i, x in enumerate(xs):
+            for k, pc in enumerate(p.cameras):
+                plan.append({"group": g, "index": i, "camera": pc, "cmm": x,
+                             "cmm_noisy": noisy[i],
+                             "rng": np.random.default_rng(img_seqs[i * len(p.cameras) + k])})
+    rows: list[tuple[str, int, str, np.ndarray]] = []
+    observations: list[TruthObservation] = []
+    wrap = progress or _identity_progress
+    for item in wrap(plan, total=len(plan), desc="rendering"):
+        g, i, pc = item["group"], item["index"], item["camera"]
+        rng: np.random.Generator = item["rng"]
+        cam = pc.camera
+        c = pc.cmm2camera.apply(item["cmm"])
+        name = f"images/{pc.name}/g{g:02d}_p{i:02d}.png"
+        clutter = p.clutter_objects if rng.uniform() < p.clutter_fraction else 0
+        opts = replace(p.render, clutter=clutter)
+        extra: dict[str, Any] = {"camera": pc.name}
+        ell = exact_ellipse_px(cam, c, p.diameter_mm)
+        if rng.uniform() < p.occlusion_fraction:
+            frac = float(rng.uniform(*p.occlusion_outline))
+            direction = float(rng.uniform(0, 2 * np.pi))
+            occ = Occluder.covering(ell.center_px, float(np.mean(ell.semi_axes_px)), frac,
+                                    direction, p.occlusion_intensity)
+            opts = replace(opts, occluder=occ)
+            extra["occluded_outline_fraction"] = round(frac, 4)
+            extra["occluder"] = {"point_px": list(occ.point_px), "normal": list(occ.normal)}
+        if clutter:
+            extra["clutter"] = clutter
+        img = render_frame(cam, [SphereSpec((float(c[0]), float(c[1]), float(c[2])),
+                                            p.diameter_mm)], opts, rng)
+        observations.append(TruthObservation(
+            image=name, group=g, cmm_mm=item["cmm"], center_cam_mm=c,
+            center_px=true_center_px(cam, c), ellipse_center_px=ell.center_px,
+            extra={"ellipse": ell.to_json(), **extra}))
+        atomic_write_image(out / name, img)
+        rows.append((name, g, pc.name, item["cmm_noisy"]))
+    write_session_cameras(out, [(pc.name, pc.camera) for pc in p.cameras], p.diameter_mm,
+                          rows)
+    first = p.cameras[0]
+    truth = Truth(camera=first.camera, sphere_diameter_mm=p.diameter_mm,
+                  cmm2camera=first.cmm2camera, observations=observations,
+                  extra={"preset": p.name, "seed": seed, "groups": p.groups,
+                         "positions": p.positions, "cmm_noise_um": p.cmm_noise_um,
+                         "ellipse_center_definition":
+                             "best-fit (Sampson) ellipse of the exact captured outline, "
+                             "720 points uniform in arc length"},
+                  cameras={pc.name: (pc.camera, pc.cmm2camera) for pc in p.cameras})
     write_truth(out / "truth.json", truth)
     return out

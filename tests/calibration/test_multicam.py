@@ -1,0 +1,222 @@
+"""Sessions of several cameras: reading, calibrating each camera, relative poses."""
+
+from __future__ import annotations
+
+import json
+import shutil
+
+import numpy as np
+import pytest
+
+from cmmvision.calibration.multicam import relative_pose
+from cmmvision.calibration.pipeline import calibrate_cameras
+from cmmvision.calibration.registration import pose_error
+from cmmvision.calibration.result import Calibration, load_calibration
+from cmmvision.calibration.session import load_session, load_truth
+from cmmvision.cli import run
+from cmmvision.exceptions import InputError
+from cmmvision.frames import RigidTransform
+from cmmvision.sim.sessions import load_preset, simulate_session
+
+
+@pytest.fixture(scope="module")
+def two(tmp_path_factory):
+    """A two-camera session: 1 group x 7 positions, every position seen by both."""
+    root = tmp_path_factory.mktemp("multicam") / "two"
+    simulate_session("two-cameras", root, seed=3, groups=1, positions=7)
+    return root
+
+
+def _write(root, toml, csv, cameras=("top", "side"), *, camera):
+    root.mkdir(exist_ok=True)
+    (root / "session.toml").write_text(toml)
+    for name in cameras:
+        camera.save(root / f"{name}.yaml")
+    (root / "spheres.csv").write_text(csv)
+    return root
+
+
+MULTI_TOML = 'points = "spheres.csv"\n[cameras]\ntop = "top.yaml"\nside = "side.yaml"\n' \
+             '[target]\ndiameter_mm = 25.0\n'
+
+
+def _rows(camera, n, group=0, start=0):
+    return "".join(f"images/{camera}{k}.png,{group},{camera},{k}.0,2.0,3.0\n"
+                   for k in range(start, start + n))
+
+
+def test_session_cameras_rows_name_their_camera(tmp_path, paper_camera):
+    csv = "image,group,camera,x_mm,y_mm,z_mm\n" + _rows("top", 6) + _rows("side", 7)
+    sess = load_session(_write(tmp_path / "s", MULTI_TOML, csv, camera=paper_camera))
+    assert sess.camera_names == ["top", "side"]
+    assert [r.camera for r in sess.rows] == ["top"] * 6 + ["side"] * 7
+    top, side = sess.split()
+    assert top.camera_name == "top" and len(top.rows) == 6 and top.problem is None
+    assert side.camera_name == "side" and [r.line for r in side.rows] == list(range(8, 15))
+    assert side.camera_path == tmp_path / "s" / "side.yaml" and not side.cameras
+
+
+@pytest.mark.parametrize(("toml", "csv", "match"), [
+    (MULTI_TOML, "image,group,camera,x_mm,y_mm,z_mm\n" + _rows("top", 6) +
+     "images/f.png,0,front,1,2,3\n",
+     r"spheres\.csv: line 8: unknown camera 'front' \(expected one of top, side"),
+    (MULTI_TOML, "image,group,camera,x_mm,y_mm,z_mm\n" + _rows("top", 6) +
+     "images/f.png,0,,1,2,3\n", r"spheres\.csv: line 8: no camera \(expected one of top"),
+    (MULTI_TOML, "image,group,x_mm,y_mm,z_mm\nimages/a.png,0,1,2,3\n",
+     r"spheres\.csv: line 1: missing column camera \(expected a camera column"),
+    ('camera = "top.yaml"\n[target]\ndiameter_mm = 25.0\n',
+     "image,group,camera,x_mm,y_mm,z_mm\n" + _rows("top", 6),
+     r"line 1: a camera column in a session of one camera"),
+    ('camera = "top.yaml"\n' + MULTI_TOML, "image,x_mm,y_mm,z_mm\n",
+     r"session\.toml: camera: both camera and \[cameras\]"),
+    ('points = "spheres.csv"\n[cameras]\n"a b" = "top.yaml"\n[target]\ndiameter_mm = 25.0\n',
+     "image,x_mm,y_mm,z_mm\n", r"\[cameras\]\.a b: bad camera name 'a b'"),
+    ('points = "spheres.csv"\n[cameras]\ntop = 3\n[target]\ndiameter_mm = 25.0\n',
+     "image,x_mm,y_mm,z_mm\n", r"\[cameras\]\.top: bad value 3"),
+    ('points = "spheres.csv"\ncameras = 1\n[target]\ndiameter_mm = 25.0\n',
+     "image,x_mm,y_mm,z_mm\n", r"\[cameras\]: not a table of cameras"),
+])
+def test_session_cameras_bad_input_names_the_line_or_key(tmp_path, paper_camera, toml, csv,
+                                                         match):
+    root = _write(tmp_path / "s", toml, csv, camera=paper_camera)
+    with pytest.raises(InputError, match=match):
+        load_session(root)
+
+
+def test_session_camera_with_too_few_rows_fails_alone(tmp_path, paper_camera):
+    csv = ("image,group,camera,x_mm,y_mm,z_mm\n" + _rows("top", 6) + _rows("side", 6)
+           + _rows("side", 4, group=1, start=6))
+    sess = load_session(_write(tmp_path / "s", MULTI_TOML, csv, camera=paper_camera))
+    top, side = sess.split()
+    assert top.problem is None
+    assert side.problem is not None and "line 14: camera 'side' has 4 rows in group 1" \
+        in side.problem
+
+
+def test_session_one_camera_table_needs_no_column(tmp_path, paper_camera):
+    toml = 'points = "spheres.csv"\n[cameras]\ntop = "top.yaml"\n[target]\ndiameter_mm = 25.0\n'
+    csv = "image,x_mm,y_mm,z_mm\n" + "".join(f"images/{k}.png,{k},0,0\n" for k in range(6))
+    sess = load_session(_write(tmp_path / "s", toml, csv, ("top",), camera=paper_camera))
+    (only,) = sess.split()
+    assert only.camera_name == "top" and len(only.rows) == 6
+
+
+def test_calibrate_cameras_each_camera_near_truth(two):
+    sess = load_session(two)
+    truth = load_truth(two)
+    assert set(truth.cameras) == {"front", "side"}
+    results = calibrate_cameras(sess)
+    assert [r.name for r in results] == ["front", "side"]
+    for r in results:
+        assert isinstance(r.calibration, Calibration) and r.calibration.camera_name == r.name
+        t = truth.for_camera(r.name)
+        assert len(t.observations) == 7 and len(r.session.rows) == 7
+        rot, tr = pose_error(r.calibration.cmm2camera, t.cmm2camera)
+        std = np.sqrt(np.diag(r.calibration.covariance))
+        assert rot < 1e-4 and tr < 0.05
+        assert tr < 5 * np.linalg.norm(std[3:])  # the error within its uncertainty
+    rel = relative_pose("front", results[0].calibration, "side", results[1].calibration)
+    true_rel = truth.cameras["side"][1] @ truth.cameras["front"][1].inverse()
+    rot, tr = pose_error(rel.a2b, true_rel)
+    assert rot < 1e-4 and tr < 0.05
+    assert tr < 5 * np.linalg.norm(rel.std[3:])
+
+
+def test_relative_pose_covariance_matches_monte_carlo(paper_camera, rng):
+    a = RigidTransform.from_euler_xyz([1.57, -0.01, 0.0], [-94.0, -395.0, 446.0])
+    b = RigidTransform.from_euler_xyz([-2.07, 0.78, 2.78], [-46.0, -417.0, 655.0])
+    ca = np.diag([1e-10, 2e-10, 1e-10, 1e-6, 4e-6, 1e-6])
+    cb = np.diag([3e-10, 1e-10, 2e-10, 2e-6, 1e-6, 9e-6])
+    rel = relative_pose("a", Calibration(a, paper_camera, "cone", None, 0.0, covariance=ca),
+                        "b", Calibration(b, paper_camera, "cone", None, 0.0, covariance=cb))
+    samples = []
+    for _ in range(4000):
+        pa = np.concatenate([a.euler_xyz_rad, a.translation]) + rng.multivariate_normal(
+            np.zeros(6), ca)
+        pb = np.concatenate([b.euler_xyz_rad, b.translation]) + rng.multivariate_normal(
+            np.zeros(6), cb)
+        ab = RigidTransform.from_euler_xyz(pb[:3], pb[3:]) @ \
+            RigidTransform.from_euler_xyz(pa[:3], pa[3:]).inverse()
+        samples.append(np.concatenate([ab.euler_xyz_rad, ab.translation]))
+    std_mc = np.std(np.array(samples), axis=0)
+    np.testing.assert_allclose(rel.std, std_mc, rtol=0.08)
+    np.testing.assert_allclose(rel.a2b.as_matrix(), (b @ a.inverse()).as_matrix(), atol=1e-12)
+
+
+def test_cli_calibrate_several_cameras_writes_one_file_each(two, tmp_path, capsys):
+    code = run(["-q", "calibrate", str(two), "--out", str(tmp_path / "cal")])
+    text = capsys.readouterr().out
+    assert code == 0
+    for name in ("front", "side"):
+        path = tmp_path / "cal" / f"calibration_{name}.json"
+        assert f"camera {name}: wrote {path}" in text
+        data = json.loads(path.read_text())
+        assert data["status"] == "ok" and data["camera_name"] == name
+        assert data["camera"].endswith(f"two/{name}.yaml")
+        assert len(data["observations"]) == 7
+        assert all(o["image"].startswith(f"images/{name}/") for o in data["observations"])
+        (rp,) = data["relative_poses"]
+        assert (rp["from"], rp["to"]) == ("front", "side") and rp["baseline_std_mm"] > 0
+        assert load_calibration(path).camera_name == name
+    assert "front -> side" in text
+
+
+def test_cli_calibrate_several_cameras_out_pattern_and_json(two, tmp_path, capsys):
+    code = run(["-q", "--json", "calibrate", str(two), "--out", str(tmp_path / "c_{camera}.json")])
+    data = json.loads(capsys.readouterr().out)
+    assert code == 0
+    assert [c["camera_name"] for c in data["cameras"]] == ["front", "side"]
+    assert data["cameras"][1]["file"] == str(tmp_path / "c_side.json")
+    assert (tmp_path / "c_front.json").is_file() and len(data["relative_poses"]) == 1
+
+
+def test_cli_calibrate_several_cameras_one_file_name_is_refused(two, tmp_path, capsys):
+    code = run(["-q", "calibrate", str(two), "--out", str(tmp_path / "cal.json")])
+    assert code == 2
+    err = capsys.readouterr().err
+    assert "--out: one file name" in err and "{camera}" in err
+    assert not (tmp_path / "cal.json").exists()
+
+
+def test_cli_calibrate_camera_with_too_few_rows_fails_others_written(two, tmp_path, capsys):
+    sess = shutil.copytree(two, tmp_path / "s")
+    lines = (sess / "spheres.csv").read_text().splitlines(keepends=True)
+    kept = [ln for ln in lines if not (",side," in ln and ("p05" in ln or "p06" in ln))]
+    (sess / "spheres.csv").write_text("".join(kept))
+    code = run(["-q", "calibrate", str(sess), "--out", str(tmp_path / "cal")])
+    captured = capsys.readouterr()
+    assert code == 1
+    front = json.loads((tmp_path / "cal" / "calibration_front.json").read_text())
+    side = json.loads((tmp_path / "cal" / "calibration_side.json").read_text())
+    assert front["status"] == "ok" and "relative_poses" not in front
+    assert side["status"] == "failed" and "camera 'side' has 5 rows in group 0" in side["error"]
+    assert len(side["observations"]) == 5  # nothing lost: every row of the camera
+    assert "camera side: calibration failed" in captured.err
+
+
+def test_presets_several_cameras_load(tmp_path):
+    p = load_preset("three-cameras")
+    assert [c.name for c in p.cameras] == ["front", "side", "top"]
+    assert p.camera is p.cameras[0].camera
+    bad = tmp_path / "bad.toml"
+    text = (p.source.read_text().replace('name = "side"', 'name = "front"'))
+    bad.write_text(text)
+    with pytest.raises(InputError, match=r"camera\[1\]\.name: bad or repeated name 'front'"):
+        load_preset(bad)
+
+
+def test_cli_check_works_per_camera(two, tmp_path, capsys):
+    assert run(["-q", "calibrate", str(two), "--out", str(tmp_path / "cal")]) == 0
+    capsys.readouterr()
+    side = tmp_path / "cal" / "calibration_side.json"
+    # the calibration names its camera: the session's side rows are checked against it
+    assert run(["-q", "--json", "check", str(two), "--calibration", str(side)]) == 0
+    report = json.loads(capsys.readouterr().out)
+    assert report["passed"] is True and len(report["observations"]) == 7
+    # the front rows against the side calibration: another camera, refused
+    code = run(["-q", "check", str(two), "--calibration", str(side), "--camera", "front"])
+    assert code == 2
+    assert "front.yaml: the session's camera is not the calibration's camera" in \
+        capsys.readouterr().err
+    code = run(["-q", "check", str(two), "--calibration", str(side), "--camera", "back"])
+    assert code == 2 and "--camera: no camera 'back' in the session" in capsys.readouterr().err
