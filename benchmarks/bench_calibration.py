@@ -29,7 +29,16 @@ Run:  .venv/bin/python benchmarks/bench_calibration.py [--quick] [--seeds N] [--
 4. The real photographs (``../shared/real/spherecalib-va`` beside the checkout,
    or ``$CMMVISION_REAL_SESSION``): images found, reprojection RMS with all
    eight and with S5 (the LiDAR outlier) left out, per edge estimator.
-5. Speed: median CPU time per stage of one image (read, find, edges, fits and
+5. Several cameras (``two-cameras``, ``three-cameras``): every camera calibrated
+   from the same sphere positions, then all poses and the positions refined
+   jointly (:func:`cmmvision.calibration.multicam.refine_jointly`, the CMM's
+   noise given); at the preset's CMM noise (0.5 um) and at a poor CMM's
+   (20 um, the same images and measurements, only spheres.csv redrawn).  Per
+   camera the pose error against truth (rotation urad, translation um) and the
+   relative pose error of every pair, separate vs joint, and the errors in units
+   of their reported standard deviation (|error| / sigma, RMS over the
+   translation's three axes: about 1 when the uncertainty is honest).
+6. Speed: median CPU time per stage of one image (read, find, edges, fits and
    centre; 30 images, one core, the machine's load average printed), and the
    time of a whole session calibration incl. I/O.
 """
@@ -147,6 +156,78 @@ def print_session_table(res: dict[str, dict[str, dict[str, list[float]]]], nseed
         for num, den in (("paper", "conventional"), (DEFAULT_METHOD, "paper")):
             print(f"| {preset} | ratio {num}/{den} | " + " | ".join(
                 f"{_mean(per[num], c[0]) / _mean(per[den], c[0]):.3f}" for c in COLS) + " |")
+
+
+def _z_rms(est: np.ndarray, true: np.ndarray, cov: np.ndarray | None) -> float:
+    """RMS of the translation error per axis over its standard deviation."""
+    if cov is None:
+        return float("nan")
+    return float(np.sqrt(np.mean(((est - true) / np.sqrt(np.diag(cov)[3:])) ** 2)))
+
+
+def bench_cameras(presets: list[str], seeds: list[int], groups: int, positions: int,
+                  tmp: Path, noises_um: tuple[float, ...] = (0.5, 20.0)) -> None:
+    """Part 5 of the module docstring: several cameras, separate and joint."""
+    from cmmvision.calibration.multicam import refine_jointly, relative_poses
+    from cmmvision.calibration.result import Calibration
+
+    rows: dict[tuple[str, float, str, str], list[tuple[float, ...]]] = {}
+    for preset in presets:
+        for seed in seeds:
+            folder = tmp / f"{preset}_{seed}"
+            simulate_session(preset, folder, seed=seed, groups=groups, positions=positions)
+            sess = load_session(folder)
+            truth = load_truth(folder)
+            subs = sess.split()
+            meas = [measure_session(sub) for sub in subs]
+            true_cmm = {o.image: o.cmm_mm for o in truth.observations}
+            for noise in noises_um:
+                rng = np.random.default_rng(seed)
+                pos_noise: dict[tuple[int, tuple[float, ...]], np.ndarray] = {}
+                cals = []
+                for sub, m in zip(subs, meas):
+                    new_rows = []
+                    for r in sub.rows:
+                        key = (r.group, tuple(np.round(true_cmm[r.name], 9)))
+                        if key not in pos_noise:  # one CMM reading per position
+                            pos_noise[key] = rng.normal(scale=noise * 1e-3, size=3)
+                        new_rows.append(dataclasses.replace(
+                            r, cmm_mm=true_cmm[r.name] + pos_noise[key]))
+                    cal = calibrate_measurements(dataclasses.replace(sub, rows=new_rows), m)
+                    assert isinstance(cal, Calibration), cal
+                    cals.append((sub.camera_name or "", cal))
+                joint = refine_jointly(cals, noise * 1e-3)
+                for k, (name, cal) in enumerate(cals):
+                    tp = truth.cameras[name][1]
+                    for how, pose, cov in (("separate", cal.cmm2camera, cal.covariance),
+                                           ("joint", joint.poses[k],
+                                            joint.camera_covariance(k))):
+                        rot, tr = pose_error(pose, tp)
+                        rows.setdefault((preset, noise, name, how), []).append(
+                            (rot * 1e6, tr * 1e3,
+                             _z_rms(pose.translation, tp.translation, cov)))
+                for rel in relative_poses(cals):
+                    a, b = joint.names.index(rel.frm), joint.names.index(rel.to)
+                    true_rel = truth.cameras[rel.to][1] @ truth.cameras[rel.frm][1].inverse()
+                    jr = joint.relative(a, b)
+                    for how, r in (("separate", rel), ("joint", jr)):
+                        rot, tr = pose_error(r.a2b, true_rel)
+                        rows.setdefault((preset, noise, f"{rel.frm}->{rel.to}", how), []).append(
+                            (rot * 1e6, tr * 1e3,
+                             _z_rms(r.a2b.translation, true_rel.translation, r.covariance)))
+            print(f"  {preset} seed {seed}: {len(sess.rows)} images", file=sys.stderr)
+    print(f"\n## Several cameras: pose errors against truth, mean over {len(seeds)} seed(s) "
+          f"({groups} x {positions} positions, every camera)")
+    print("| preset | CMM noise um | camera or pair | rot urad separate | rot urad joint | "
+          "trans um separate | trans um joint | z separate | z joint |")
+    print("|---|---|---|---|---|---|---|---|---|")
+    keys = sorted({k[:3] for k in rows}, key=lambda k: (k[0], k[1], "->" in k[2]))
+    for preset, noise, who in keys:
+        sep = np.array(rows[(preset, noise, who, "separate")])
+        jnt = np.array(rows[(preset, noise, who, "joint")])
+        print(f"| {preset} | {noise:g} | {who} | {sep[:, 0].mean():.2f} | {jnt[:, 0].mean():.2f} "
+              f"| {sep[:, 1].mean():.2f} | {jnt[:, 1].mean():.2f} | {sep[:, 2].mean():.2f} | "
+              f"{jnt[:, 2].mean():.2f} |")
 
 
 def bench_monte_carlo(presets: list[str], k: int, n_pos: int, tmp: Path,
@@ -379,7 +460,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--edge-groups", type=int, default=2,
                     help="groups of 10 positions per seed in the edge part")
     ap.add_argument("--skip", default="",
-                    help="comma list of parts to skip: sessions,mc,mcview,edges,real,speed")
+                    help="comma list of parts to skip: sessions,mc,mcview,edges,real,cameras,"
+                         "speed")
     args = ap.parse_args(argv)
     skip = set(filter(None, args.skip.split(",")))
     presets = [p for p in args.presets.split(",") if p]
@@ -401,6 +483,9 @@ def main(argv: list[str] | None = None) -> int:
             bench_monte_carlo(["paper", "wide"], mc, npos, tmp)
         if "mcview" not in skip:
             bench_monte_carlo(["paper", "wide"], mc, npos, tmp, view_light=True)
+        if "cameras" not in skip:
+            bench_cameras(["two-cameras", "three-cameras"], seeds, 2 if args.quick else 4, 10,
+                          tmp)
         if "speed" not in skip:
             bench_speed(tmp, nspeed)
     return 0

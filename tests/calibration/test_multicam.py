@@ -220,3 +220,57 @@ def test_cli_check_works_per_camera(two, tmp_path, capsys):
         capsys.readouterr().err
     code = run(["-q", "check", str(two), "--calibration", str(side), "--camera", "back"])
     assert code == 2 and "--camera: no camera 'back' in the session" in capsys.readouterr().err
+
+
+def _synthetic(preset, rng, n, cmm_noise_mm, px_sigma):
+    """Two cameras' calibrations from exact centre images plus noise, and the truth."""
+    from cmmvision.calibration.registration import register
+    from cmmvision.calibration.result import ObservationResult
+
+    lo, hi = preset.volume_min_mm, preset.volume_max_mm
+    x_true = lo + rng.uniform(size=(n, 3)) * (hi - lo)
+    y = x_true + rng.normal(scale=cmm_noise_mm, size=x_true.shape)
+    cals = []
+    for pc in preset.cameras:
+        uv = pc.camera.project(pc.cmm2camera.apply(x_true)) + rng.normal(scale=px_sigma,
+                                                                           size=(n, 2))
+        cov = np.broadcast_to(np.eye(2) * px_sigma ** 2, (n, 2, 2)).copy()
+        reg = register(y, uv, pc.camera, center_cov_px2=cov)
+        obs = [ObservationResult(f"images/{pc.name}/{k}.png", 0, uv[k], None, 100,
+                                 cmm_mm=y[k], center_cov_px2=cov[k]) for k in range(n)]
+        cals.append((pc.name, Calibration(reg.cmm2camera, pc.camera, "cone", None, reg.rms_px,
+                                          observations=obs, covariance=reg.covariance)))
+    return cals, x_true, y
+
+
+def test_joint_refinement_helps_when_the_cmm_is_noisy():
+    from cmmvision.calibration.multicam import refine_jointly, relative_poses
+
+    preset = load_preset("two-cameras")
+    true_rel = preset.cameras[1].cmm2camera @ preset.cameras[0].cmm2camera.inverse()
+    sep, jnt, pos_cmm, pos_joint = [], [], [], []
+    for seed in range(5):
+        rng = np.random.default_rng(seed)
+        cals, x_true, y = _synthetic(preset, rng, 30, 0.02, 0.01)
+        joint = refine_jointly(cals, 0.02)
+        (rel,) = relative_poses(cals)
+        sep.append(pose_error(rel.a2b, true_rel)[0])
+        jnt.append(pose_error(joint.relative(0, 1).a2b, true_rel)[0])
+        pos_cmm.append(np.linalg.norm(y - x_true, axis=1).mean())
+        pos_joint.append(np.linalg.norm(joint.positions_mm - x_true, axis=1).mean())
+    # two cameras triangulate the positions better than a 20 um CMM reads them
+    assert np.mean(pos_joint) < 0.5 * np.mean(pos_cmm)
+    assert np.mean(jnt) < 0.6 * np.mean(sep)
+
+
+def test_joint_refinement_changes_nothing_with_an_exact_cmm():
+    from cmmvision.calibration.multicam import refine_jointly
+
+    preset = load_preset("two-cameras")
+    cals, _, _ = _synthetic(preset, np.random.default_rng(7), 20, 0.0, 0.01)
+    joint = refine_jointly(cals, 1e-6)
+    for k, (_, cal) in enumerate(cals):
+        rot, tr = pose_error(joint.poses[k], cal.cmm2camera)
+        assert rot < 1e-7 and tr < 1e-5
+        np.testing.assert_allclose(np.sqrt(np.diag(joint.camera_covariance(k))),
+                                   np.sqrt(np.diag(cal.covariance)), rtol=0.05)
