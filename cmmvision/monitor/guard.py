@@ -23,9 +23,10 @@ server).  It is a server to the one and a client to the other
   the head reaches, PtMeas approach, search to the end of the search
   distance and retract, Home, tool changes with the new tool's geometry,
   scans with their retract, all in the active coordinate system), and the
-  plan checked by :func:`cmmvision.monitor.plancheck.check_plan` in a worker
-  thread, so ``AbortE`` is never delayed: it is forwarded the moment it is
-  read.  ``SetTool`` is checked too (the new tool is at the pivot).
+  plan checked by :func:`cmmvision.monitor.plancheck.check_plan` (in a worker
+  thread unless it is a few straight moves), so ``AbortE`` is never delayed
+  by a long check: it is forwarded the moment it is read.  ``SetTool`` is
+  checked too (the new tool is at the pivot).
 * **Numbers and tools.**  What the model refuses is answered by the guard
   itself and never forwarded: a non-finite or absurd number (0509), a
   direction whose norm overflows (0509) or is below ``1e-9`` (1010), a target
@@ -172,8 +173,11 @@ class Guard:
     Notes
     -----
     Checks run in one worker thread (so the event loop keeps reading and
-    ``AbortE`` is never delayed); the engine is used from that thread only.
-    The world may be updated from the event loop meanwhile (the live
+    ``AbortE`` is never delayed by a long check), except a plan of a few
+    straight moves (a GoTo, Home), which is checked on the event loop itself
+    when the thread is idle (about 0.3 ms; the hop to the thread and back cost
+    several ms on a loaded machine).  The engine is never used by both at
+    once.  The world may be updated from the event loop meanwhile (the live
     monitor): the engine reads the objects once per query, under the GIL, and
     sees either the old or the new pose of an object.
 

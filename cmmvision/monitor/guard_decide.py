@@ -227,6 +227,19 @@ def short_text(text: str) -> str:
     return out[:200] or "refused"
 
 
+#: Straight moves a plan may have to be checked on the event loop (:func:`_short_plan`).
+_INLINE_STEPS: Final = 3
+
+
+def _short_plan(p: Plan) -> bool:
+    """A plan quick to check: at most :data:`_INLINE_STEPS` straight moves of one tool
+    at one head pose (no rotation, probing, tool change: those may take long)."""
+    steps = p.steps
+    return (len(steps) <= _INLINE_STEPS and p.probing is None and p.scan is None
+            and all(isinstance(st, Segment) and st.kind == "move" for st in steps)
+            and len({(id(st.probe), st.head_deg) for st in steps}) == 1)
+
+
 def _cannot_measure(tool: str | None) -> bool:
     """Tools a server refuses to measure with (1503 / 0507) [S 6.3.2.14]."""
     return tool in ("NoTool", "UnDefTool", "BaseTool")
@@ -314,10 +327,15 @@ class Decider:
         self.blind: str | None = None
         self._journal = journal
         self._executor = ThreadPoolExecutor(max_workers=1, thread_name_prefix="guard-check")
+        self._in_flight = 0  # jobs in the check thread (a world update, a long check)
 
     async def run_in_check_thread(self, fn: Callable[..., Any], *args: Any) -> Any:
         """Run ``fn(*args)`` in the check thread (never interleaved with a check)."""
-        return await asyncio.get_running_loop().run_in_executor(self._executor, fn, *args)
+        self._in_flight += 1
+        try:
+            return await asyncio.get_running_loop().run_in_executor(self._executor, fn, *args)
+        finally:
+            self._in_flight -= 1
 
     def close(self) -> None:
         """Release the check thread."""
@@ -492,6 +510,12 @@ class Decider:
         assert isinstance(p, Plan)
         if not p.moves:
             return Decision(True, "clear", f"{name}: no motion", plan=p)
+        if self._in_flight == 0 and _short_plan(p):
+            # a few straight moves (GoTo, Home) cost about 0.3 ms to check: on the event
+            # loop itself, since a hop to the check thread and back costs more under load
+            # (two thread wake-ups).  Nothing else uses the engine meanwhile: the check
+            # thread is idle and cannot be given work while the loop is busy here
+            return self._check(cmd, p)
         return await self.run_in_check_thread(self._check, cmd, p)
 
     async def _sync(self, s: SessionView) -> str | None:
