@@ -10,6 +10,9 @@ the guard is checking a move.
 
     .venv/bin/python benchmarks/bench_guard.py [--n 300] [--triangles 200000]
 
+The row "a line proxy parsing nothing" is the floor of any proxy on the same
+sockets (what the guard's own work is measured above).
+
 Targets (issue 5): median added latency < 0.2 ms per non-moving command and
 < 2 ms per checked move against a 200k-triangle scene; (issue 11) an AbortE
 reaches the CMM within 50 ms however many commands are piled up before it.
@@ -23,6 +26,7 @@ import socket
 import statistics
 import threading
 import time
+from collections.abc import Awaitable, Callable
 
 import numpy as np
 import trimesh
@@ -30,6 +34,7 @@ import trimesh
 from cmmvision.collision.engine import Engine
 from cmmvision.collision.probe import ProbeSpec
 from cmmvision.collision.world import World, WorldObject, mesh_key
+from cmmvision.exceptions import ConnectionClosed
 from cmmvision.frames import RigidTransform
 from cmmvision.ippdme.protocol import parse_command
 from cmmvision.ippdme.transport import LineStream, open_connection, server_address, start_server
@@ -92,6 +97,28 @@ def moves(rng: np.random.Generator, n: int) -> list[tuple[np.ndarray, np.ndarray
             b = np.array([CENTER[0] + 150.0, a[1], z])
         out.append((a, b))
     return out
+
+
+def line_proxy(host: str, port: int) -> Callable[[LineStream], Awaitable[None]]:
+    """A proxy that relays lines both ways and parses nothing: the floor of any proxy
+    (two more sockets per round trip), the row the guard's own work is measured above."""
+    async def handle(client: LineStream) -> None:
+        up = await open_connection(host, port)
+
+        async def back() -> None:
+            while True:
+                client.write_raw((await up.read_line()).encode("ascii") + b"\r\n")
+
+        task = asyncio.get_running_loop().create_task(back())
+        try:
+            while True:
+                up.write_raw((await client.read_line()).encode("ascii") + b"\r\n")
+        except ConnectionClosed:
+            pass
+        finally:
+            task.cancel()
+            await up.aclose()
+    return handle
 
 
 async def roundtrip(stream: LineStream, line: str) -> float:
@@ -180,8 +207,10 @@ async def main(n: int, triangles: int) -> None:
     host, port = server_address(server)
     guard = Guard(world, engine, (host, port))
     gserver = await guard.start(("127.0.0.1", 0))
+    pserver = await start_server(line_proxy(host, port), "127.0.0.1", 0)
     direct = await open_connection(host, port)
     via = await open_connection(*server_address(gserver))
+    proxied = await open_connection(*server_address(pserver))
     tags = iter(range(1, 99000))
 
     def tag() -> str:
@@ -193,10 +222,14 @@ async def main(n: int, triangles: int) -> None:
     rng = np.random.default_rng(1)
     plain = {"GetDMEVersion()": ([], []), "Get(X(), Y(), Z())": ([], []),
              "SetProp(Tool.GoToPar.Speed(100))": ([], [])}
+    floor: tuple[list[float], list[float]] = ([], [])
+    await roundtrip(proxied, f"{tag()} StartSession()")
     for _ in range(n):
         for cmd, (d, g) in plain.items():
             d.append(await roundtrip(direct, f"{tag()} {cmd}"))
             g.append(await roundtrip(via, f"{tag()} {cmd}"))
+        floor[0].append(await roundtrip(direct, f"{tag()} GetDMEVersion()"))
+        floor[1].append(await roundtrip(proxied, f"{tag()} GetDMEVersion()"))
     move_d: list[float] = []
     move_g: list[float] = []
     for a, b in moves(rng, n):
@@ -238,6 +271,7 @@ async def main(n: int, triangles: int) -> None:
     print(head)
     print("-" * len(head))
     rows = [(c, d, g, 0.2) for c, (d, g) in plain.items()]
+    rows.append(("(a line proxy parsing nothing)", floor[0], floor[1], 0.2))
     rows.append(("GoTo near the 200k mesh (checked)", move_d, move_g, 2.0))
     for name, d, g, target in rows:
         added = [y - x for x, y in zip(d, g)]
@@ -249,10 +283,11 @@ async def main(n: int, triangles: int) -> None:
           f"{med(flood_ms):10.3f} {max(flood_ms):10.3f} {50.0:10.3f} "
           f"{med(flood_ms) / 50.0:7.2f}  (p90 column: max)")
     print(f"moves checked {guard.stats.moves_checked}, refused {guard.stats.refused}")
-    for s in (direct, via):
+    for s in (direct, via, proxied):
         await s.aclose()
     guard.close()
     gserver.close()
+    pserver.close()
     server.close()
 
 
