@@ -22,7 +22,7 @@ import json
 import os
 import secrets
 import tomllib
-from collections.abc import Iterator
+from collections.abc import Iterable, Iterator, Mapping
 from contextlib import contextmanager
 from pathlib import Path
 from typing import IO, TYPE_CHECKING, Any
@@ -62,6 +62,44 @@ def read_toml(path: str | Path, *, expected: str, where: str | None = None) -> d
         return tomllib.loads(p.read_text(encoding="utf-8-sig"))
     except (tomllib.TOMLDecodeError, UnicodeDecodeError) as exc:
         raise InputError(f"not valid TOML: {exc}", file=p, where=where) from None
+
+
+def check_keys(table: Any, allowed: Iterable[str], *, file: str | Path | None,
+               where: str | None = None) -> Mapping[str, Any]:
+    """A TOML table whose keys are all known: the one key checker of every reader.
+
+    Parameters
+    ----------
+    table : Any
+        The parsed value that must be a table.
+    allowed : iterable of str
+        Its known keys.
+    file : str or Path or None
+        The file, for the message.
+    where : str, optional
+        The table's place (``"object[0]"``, ``"[safety]"``); None for the top level.
+
+    Returns
+    -------
+    Mapping
+        ``table``.
+
+    Raises
+    ------
+    InputError
+        When ``table`` is not a table, or for the first unknown key (in sorted
+        order): ``WHERE.KEY: unknown key 'KEY' (expected one of ...)``.
+    """
+    if not isinstance(table, Mapping):
+        raise InputError("not a table", file=file, where=where, expected="a TOML table")
+    known = set(allowed)
+    unknown = sorted(set(table) - known)
+    if unknown:
+        key = unknown[0]
+        raise InputError(f"unknown key {key!r}", file=file,
+                         where=key if where is None else f"{where}.{key}",
+                         expected="one of " + ", ".join(sorted(known)))
+    return table
 
 
 def read_json_object(

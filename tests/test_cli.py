@@ -10,6 +10,8 @@ import pytest
 from cmmvision import __version__
 from cmmvision.cli import COMMANDS, LazyGroup, run
 from cmmvision.cli.console import Console
+from cmmvision.cli.options import address, xyz
+from cmmvision.exceptions import InputError
 
 
 def test_cli_version(capsys):
@@ -176,3 +178,23 @@ def test_cli_serve_json_prints_where_it_listens(capsys):
         cmm.end_session()
     th.join(30)
     assert codes == [0] and capsys.readouterr().out == ""
+
+
+def test_options_xyz_takes_three_finite_numbers() -> None:
+    assert xyz("1, 2.5,-3", "--start") == (1.0, 2.5, -3.0)
+    for bad in ("1,2", "1,2,3,4", "a,b,c", "nan,0,0", "0,inf,0", "1e12,0,0"):
+        with pytest.raises(InputError,
+                           match=r"--start: not three numbers: .* \(expected X,Y,Z in mm\)"):
+            xyz(bad, "--start", expected="X,Y,Z in mm")
+    with pytest.raises(InputError, match="not three numbers"):
+        xyz("2e6,0,0", "--home", max_abs=1e6)
+
+
+def test_options_address_host_port_or_port() -> None:
+    assert address("10.0.0.5:1294", "--cmm") == ("10.0.0.5", 1294)
+    assert address("1295", "--listen") == ("127.0.0.1", 1295)
+    assert address("127.0.0.1:0", "--listen") == ("127.0.0.1", 0)  # any free port
+    with pytest.raises(InputError, match=r"--cmm: port 0 in '127.0.0.1:0'"):
+        address("127.0.0.1:0", "--cmm", connect=True)
+    with pytest.raises(InputError, match=r"--cmm: bad port in 'host:x'"):
+        address("host:x", "--cmm", connect=True)

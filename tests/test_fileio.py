@@ -10,6 +10,7 @@ from cmmvision.fileio import (
     atomic_open,
     atomic_write,
     atomic_write_image,
+    check_keys,
     open_live_log,
 )
 
@@ -65,3 +66,13 @@ def test_fileio_live_log_is_flushed_per_line(tmp_path):
         assert p.read_text() == '{"a": 1}\n'  # on disk before close
     finally:
         fh.close()
+
+
+def test_check_keys_names_the_first_unknown_key_and_the_known_ones() -> None:
+    assert check_keys({"a": 1}, {"a", "b"}, file="f.toml", where="t") == {"a": 1}
+    with pytest.raises(InputError, match=r"t\.zz: unknown key 'zz' \(expected one of a, b\)"):
+        check_keys({"zz": 1, "a": 2, "zzz": 3}, ("b", "a"), file="f.toml", where="t")
+    with pytest.raises(InputError, match=r"^f\.toml: top: unknown key 'top'"):
+        check_keys({"top": 1}, {"a"}, file="f.toml")
+    with pytest.raises(InputError, match=r"t: not a table \(expected a TOML table\)"):
+        check_keys([1, 2], {"a"}, file="f.toml", where="t")

@@ -82,7 +82,7 @@ from cmmvision.calibration.registration import MIN_OBSERVATIONS, euler_jacobian,
 from cmmvision.calibration.result import Calibration
 from cmmvision.calibration.session import Session
 from cmmvision.exceptions import CalibrationError, InputError
-from cmmvision.fileio import read_toml
+from cmmvision.fileio import check_keys, read_toml
 from cmmvision.frames import RigidTransform, euler_xyz_to_matrix, relative_angle
 
 CHECK_FORMAT = "cmmvision.check/1"
@@ -163,11 +163,9 @@ def load_limits(path: str | Path) -> CheckLimits:
     if not isinstance(lim, dict):
         raise InputError("missing table", file=p, where="[limits]",
                          expected=f"a [limits] table with {', '.join(_LIMIT_KEYS)}")
+    check_keys(lim, (*_LIMIT_KEYS, "k_sigma"), file=p, where="limits")
     vals: dict[str, Any] = {}
     for k, v in lim.items():
-        if k not in (*_LIMIT_KEYS, "k_sigma"):
-            raise InputError("unknown key", file=p, where=f"limits.{k}",
-                             expected=", ".join((*_LIMIT_KEYS, "k_sigma")))
         vals[k] = _positive(v, p, f"limits.{k}")
         if k == "min_usable_images":
             if vals[k] != int(vals[k]) or vals[k] < MIN_OBSERVATIONS:
@@ -176,14 +174,9 @@ def load_limits(path: str | Path) -> CheckLimits:
                                  expected=f"a whole number of images, at least "
                                           f"{MIN_OBSERVATIONS}")
             vals[k] = int(vals[k])
-    warn_raw = data.get("warn", {})
-    if not isinstance(warn_raw, dict):
-        raise InputError("not a table", file=p, where="warn", expected="a [warn] table")
+    warn_raw = check_keys(data.get("warn", {}), _LIMIT_KEYS, file=p, where="warn")
     warn: dict[str, float] = {}
     for k, v in warn_raw.items():
-        if k not in _LIMIT_KEYS:
-            raise InputError("unknown key", file=p, where=f"warn.{k}",
-                             expected=", ".join(_LIMIT_KEYS))
         warn[k] = _positive(v, p, f"warn.{k}")
         if k in vals and (warn[k] > vals[k] if k != "min_usable_images" else warn[k] < vals[k]):
             raise InputError(f"warn level {warn[k]:g} is beyond the limit {vals[k]:g}", file=p,

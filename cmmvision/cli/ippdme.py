@@ -10,7 +10,7 @@ import click
 
 from cmmvision.cli import exit_codes, pass_console
 from cmmvision.cli.console import Console
-from cmmvision.cli.options import IPP_PORT, fps_option, frame_timeout_option
+from cmmvision.cli.options import IPP_PORT, address, fps_option, frame_timeout_option, xyz
 from cmmvision.cli.signals import sigterm_as_interrupt
 from cmmvision.exceptions import InputError
 from cmmvision.fileio import read_toml
@@ -72,14 +72,8 @@ def serve(console: Console, scene_path: Path | None, host: str, port: int,
         from cmmvision.collision.scene import load_scene
 
         scene = load_scene(scene_path)
-    home_mm = None
-    if home is not None:
-        try:
-            home_mm = [float(v) for v in home.split(",")]
-        except ValueError:
-            home_mm = []
-        if len(home_mm) != 3 or not all(abs(v) < 1e6 for v in home_mm):
-            raise InputError(f"--home {home!r}", where="--home", expected="X,Y,Z in mm")
+    home_mm = None if home is None else xyz(home, "--home", expected="X,Y,Z in mm",
+                                              max_abs=1e6)
     named = _read_tools(tools)
     if not named and scene is not None and scene.tools:
         # the scene's [probe] mounted at start, and its [[tool]] tables in the changer
@@ -120,16 +114,6 @@ def serve(console: Console, scene_path: Path | None, host: str, port: int,
 
 # ---------------------------------------------------------------- guard
 # (appended by the guard's engineer; ``serve`` above belongs to the virtual CMM)
-
-
-def _address(text: str, option: str) -> tuple[str, int]:
-    from cmmvision.monitor.guard import parse_address
-
-    try:
-        return parse_address(text)
-    except ValueError as exc:
-        raise InputError(str(exc), where=option, expected="HOST:PORT, e.g. 127.0.0.1:1294"
-                         ) from None
 
 
 def _command_names(text: str | None) -> frozenset[str]:
@@ -221,20 +205,12 @@ def guard(console: Console, listen: str, cmm_address: str, scene_path: Path,
     from cmmvision.monitor.guard import Guard, GuardPolicy
     from cmmvision.viz.rerun_log import Recorder
 
-    host, port = _address(listen, "--listen")
-    cmm = _address(cmm_address, "--cmm")
+    host, port = address(listen, "--listen")
+    cmm = address(cmm_address, "--cmm", connect=True)
     if connections < 0:
         raise InputError(f"--connections {connections}", where="--connections",
                          expected="0 or more")
-    home_mm = None
-    if home is not None:
-        try:
-            vals = tuple(float(v) for v in home.split(","))
-        except ValueError:
-            vals = ()
-        if len(vals) != 3:
-            raise InputError(f"bad value {home!r}", where="--home", expected="X,Y,Z in mm")
-        home_mm = (vals[0], vals[1], vals[2])
+    home_mm = None if home is None else xyz(home, "--home", expected="X,Y,Z in mm")
     if (calibration_path is None) != (camera_spec is None):
         raise InputError("--calibration and --camera go together",
                          where="--calibration / --camera", expected="both or neither")

@@ -21,7 +21,7 @@ import click
 
 from cmmvision.cli import exit_codes, pass_console
 from cmmvision.cli.console import Console
-from cmmvision.cli.options import POSITION_TIMEOUT_S, fps_option, frame_timeout_option
+from cmmvision.cli.options import POSITION_TIMEOUT_S, address, fps_option, frame_timeout_option
 from cmmvision.cli.signals import sigterm_as_interrupt
 from cmmvision.exceptions import InputError
 
@@ -30,19 +30,6 @@ if TYPE_CHECKING:
 
     from cmmvision.calibration.result import Calibration
     from cmmvision.collision.scene import Scene
-
-
-def _address(text: str) -> tuple[str, int]:
-    host, sep, port = text.rpartition(":")
-    if not sep:
-        host, port = "127.0.0.1", text
-    try:
-        num = int(port)
-    except ValueError:
-        num = -1
-    if not 0 < num < 65536:
-        raise InputError(f"bad address {text!r}", where="--cmm", expected="HOST:PORT")
-    return host or "127.0.0.1", num
 
 
 MONITOR_EPILOG = """\b
@@ -127,7 +114,7 @@ def monitor(console: Console, scene_path: Path, calibration_path: Path, camera_s
     if duration_s is not None and not duration_s > 0:
         raise InputError(f"--duration {duration_s}", where="--duration",
                          expected="a positive number of seconds")
-    address = _address(cmm) if cmm is not None else None
+    cmm_at = address(cmm, "--cmm", connect=True) if cmm is not None else None
     scene = load_scene(scene_path)
     cal = load_calibration(calibration_path)
     samples = src.read_position_log(positions_path) if positions_path is not None else None
@@ -192,8 +179,8 @@ def monitor(console: Console, scene_path: Path, calibration_path: Path, camera_s
                 replay(mon, frames, samples or (), duration_s=duration_s, stats=stats)
             else:
                 positions: Any
-                if address is not None:
-                    positions = src.IppPositions(*address)
+                if cmm_at is not None:
+                    positions = src.IppPositions(*cmm_at)
                 else:
                     positions = samples
                 asyncio.run(run_live(mon, camera, positions, duration_s=duration_s,

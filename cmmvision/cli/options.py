@@ -8,11 +8,13 @@ here, so the defaults cannot drift apart again.
 
 from __future__ import annotations
 
+import math
 from collections.abc import Callable
 from typing import Any, TypeVar
 
 import click
 
+from cmmvision.exceptions import InputError
 from cmmvision.monitor.defaults import CAMERA_FPS, FRAME_TIMEOUT_S, POSITION_TIMEOUT_S
 
 F = TypeVar("F", bound=Callable[..., Any])
@@ -21,7 +23,7 @@ F = TypeVar("F", bound=Callable[..., Any])
 IPP_PORT = 1294
 
 __all__ = ["CAMERA_FPS", "FRAME_TIMEOUT_S", "IPP_PORT", "POSITION_TIMEOUT_S",
-           "fps_option", "frame_timeout_option"]
+           "fps_option", "frame_timeout_option", "address", "xyz"]
 
 
 def frame_timeout_option(what: str) -> Callable[[F], F]:
@@ -78,3 +80,46 @@ def merge_alias(new: Any, old: Any, new_flag: str, old_flag: str) -> Any:
         raise InputError(f"both {new_flag} and {old_flag} given", where=new_flag,
                          expected=f"{new_flag} only ({old_flag} is its old name)")
     return old
+
+
+
+def address(text: str, option: str, *, connect: bool = False) -> tuple[str, int]:
+    """An option's ``HOST:PORT`` (or ``PORT``, on 127.0.0.1) as ``(host, port)``.
+
+    ``connect``: the address of a server to connect to, where port 0 (a listener's
+    "any free port") cannot be meant.
+
+    Raises
+    ------
+    InputError
+        Naming the option, for a missing or bad port.
+    """
+    from cmmvision.ippdme.transport import parse_address
+
+    try:
+        host, port = parse_address(text)
+    except ValueError as exc:
+        raise InputError(str(exc), where=option, expected="HOST:PORT, e.g. 127.0.0.1:1294"
+                         ) from None
+    if connect and port == 0:
+        raise InputError(f"port 0 in {text!r}", where=option,
+                         expected="the port the server listens on, e.g. 127.0.0.1:1294")
+    return host, port
+
+
+def xyz(text: str, option: str, *, expected: str = "X,Y,Z",
+        max_abs: float = 1e9) -> tuple[float, float, float]:
+    """An option's ``X,Y,Z``: three finite numbers, each of magnitude below ``max_abs``.
+
+    Raises
+    ------
+    InputError
+        Naming the option and what it expects (``expected``).
+    """
+    try:
+        vals = [float(v) for v in text.replace(" ", "").split(",")]
+    except ValueError:
+        vals = []
+    if len(vals) != 3 or not all(math.isfinite(v) and abs(v) < max_abs for v in vals):
+        raise InputError(f"not three numbers: {text!r}", where=option, expected=expected)
+    return vals[0], vals[1], vals[2]

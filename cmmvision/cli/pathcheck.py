@@ -9,20 +9,8 @@ import click
 
 from cmmvision.cli import exit_codes, pass_console
 from cmmvision.cli.console import Console
-from cmmvision.exceptions import InputError
+from cmmvision.cli.options import xyz
 from cmmvision.fileio import atomic_write
-
-
-def _start(value: str) -> tuple[float, float, float]:
-    try:
-        parts = [float(v) for v in value.split(",")]
-    except ValueError:
-        parts = []
-    if len(parts) != 3 or not all(abs(p) < 1e9 for p in parts):
-        raise InputError(f"bad value {value!r}", where="--start",
-                         expected="X,Y,Z in mm, e.g. --start 350,500,300")
-    return parts[0], parts[1], parts[2]
-
 
 CHECK_PATH_EPILOG = """\b
 Prints a table of the moves and a summary line; --json prints the report
@@ -53,7 +41,7 @@ def check_path(console: Console, scene: Path, program: Path, start: str, out: Pa
     from cmmvision.ippdme.program import read_program
     from cmmvision.monitor.pathcheck import check_program, log_report
 
-    start_mm = _start(start)
+    start_mm = xyz(start, "--start", expected="X,Y,Z in mm, e.g. --start 350,500,300")
     sc = load_scene(scene)
     steps = read_program(program)
     lines = program.read_text(encoding="ascii").splitlines()

@@ -9,6 +9,7 @@ import click
 
 from cmmvision.cli import exit_codes, pass_console
 from cmmvision.cli.console import Console
+from cmmvision.cli.options import xyz
 from cmmvision.exceptions import InputError
 from cmmvision.fileio import atomic_write_image
 
@@ -83,16 +84,6 @@ def presets(console: Console) -> int:
     return 0
 
 
-def _triple(text: str, option: str) -> tuple[float, float, float]:
-    try:
-        vals = [float(v) for v in text.replace(" ", "").split(",")]
-    except ValueError:
-        vals = []
-    if len(vals) != 3:
-        raise InputError(f"not three numbers: {text!r}", where=option, expected="X,Y,Z")
-    return vals[0], vals[1], vals[2]
-
-
 @simulate.command("image", epilog="""\b
 Prints the sphere's true image centre; --json prints the truth as an object
 {"image", "center_cam_mm", "center_px", "ellipse"}.
@@ -137,12 +128,12 @@ def image(console: Console, camera_path: Path, center: str, diameter_mm: float, 
     )
 
     cam = Camera.load(camera_path)
-    c = _triple(center, "--center-mm")
+    c = xyz(center, "--center-mm")
     if c[2] <= diameter_mm / 2:
         raise InputError(f"Z = {c[2]} mm", where="--center-mm",
                          expected="a sphere in front of the camera (Z > radius)")
     opts = RenderOptions(bit_depth=int(bits), full_well_e=10000.0 if noise else None,
-                         psf_sigma_px=psf_sigma_px, light_dir_cam=_triple(light, "--light"),
+                         psf_sigma_px=psf_sigma_px, light_dir_cam=xyz(light, "--light"),
                          ambient=ambient, clutter=clutter)
     ell = exact_ellipse_px(cam, c, diameter_mm)
     if occlude > 0:

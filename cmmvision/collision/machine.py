@@ -48,7 +48,7 @@ from typing import Any
 import numpy as np
 
 from cmmvision.exceptions import InputError
-from cmmvision.fileio import read_toml
+from cmmvision.fileio import check_keys, read_toml
 
 MACHINE_KEYS = {"name", "description", "table_z_mm", "travel_mm", "home_mm", "part"}
 PART_KEYS = {"name", "box_mm", "cylinder_mm", "center_mm", "follows", "ignore"}
@@ -139,10 +139,7 @@ def load_machine(path: str | Path) -> MachineModel:
 
 def machine_from_dict(data: Mapping[str, Any], *, file: Path) -> MachineModel:
     """Build a :class:`MachineModel` from parsed TOML (see :func:`load_machine`)."""
-    unknown = sorted(set(data) - MACHINE_KEYS)
-    if unknown:
-        raise InputError(f"unknown key {unknown[0]!r}", file=file, where=unknown[0],
-                         expected="one of " + ", ".join(sorted(MACHINE_KEYS)))
+    check_keys(data, MACHINE_KEYS, file=file)
     for key in ("travel_mm", "home_mm"):
         if key not in data:
             raise InputError("missing key", file=file, where=key)
@@ -166,13 +163,7 @@ def machine_from_dict(data: Mapping[str, Any], *, file: Path) -> MachineModel:
     names: set[str] = set()
     for i, raw in enumerate(raw_parts):
         where = f"part[{i}]"
-        if not isinstance(raw, Mapping):
-            raise InputError("not a table", file=file, where=where)
-        unknown = sorted(set(raw) - PART_KEYS)
-        if unknown:
-            raise InputError(f"unknown key {unknown[0]!r}", file=file,
-                             where=f"{where}.{unknown[0]}",
-                             expected="one of " + ", ".join(sorted(PART_KEYS)))
+        check_keys(raw, PART_KEYS, file=file, where=where)
         name = raw.get("name")
         if not isinstance(name, str) or not name or name in names:
             raise InputError(f"bad or duplicate name {name!r}", file=file, where=f"{where}.name",

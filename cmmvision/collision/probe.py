@@ -48,6 +48,7 @@ import numpy as np
 from scipy.spatial.transform import Rotation
 
 from cmmvision.exceptions import InputError
+from cmmvision.fileio import check_keys
 
 if TYPE_CHECKING:  # pragma: no cover
     import trimesh
@@ -202,12 +203,7 @@ def probe_from_table(table: Mapping[str, Any], *, file: str | Path | None = None
     InputError
         Unknown keys, or values that are not positive numbers, naming the key.
     """
-    if not isinstance(table, Mapping):
-        raise InputError("not a table", file=file, where=where, expected="a TOML table")
-    unknown = sorted(set(table) - PROBE_KEYS)
-    if unknown:
-        raise InputError(f"unknown key {unknown[0]!r}", file=file, where=f"{where}.{unknown[0]}",
-                         expected="one of " + ", ".join(sorted(PROBE_KEYS)))
+    check_keys(table, PROBE_KEYS, file=file, where=where)
     kwargs: dict[str, Any] = {}
     for key, value in table.items():
         if key == "name":

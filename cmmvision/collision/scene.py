@@ -23,7 +23,7 @@ import trimesh
 from cmmvision.collision.machine import MachineModel, load_machine
 from cmmvision.collision.probe import ProbeSpec, probe_from_table
 from cmmvision.exceptions import InputError
-from cmmvision.fileio import read_toml
+from cmmvision.fileio import check_keys, read_toml
 from cmmvision.frames import RigidTransform
 from cmmvision.naming import CAMERA_NAME_EXPECTED, is_camera_name
 
@@ -214,15 +214,6 @@ def _pose(table: Mapping[str, Any], file: Path, where: str) -> RigidTransform:
     return RigidTransform.from_euler_xyz_deg(e, t)
 
 
-def _check_keys(table: Any, allowed: set[str], file: Path, where: str) -> None:
-    if not isinstance(table, Mapping):
-        raise InputError("not a table", file=file, where=where, expected="a TOML table")
-    unknown = sorted(set(table) - allowed)
-    if unknown:
-        raise InputError(f"unknown key {unknown[0]!r}", file=file, where=f"{where}.{unknown[0]}",
-                         expected="one of " + ", ".join(sorted(allowed)))
-
-
 def load_mesh(path: str | Path, *, file: str | Path | None = None,
               where: str | None = None) -> trimesh.Trimesh:
     """Load a mesh file as one watertight ``trimesh.Trimesh`` (repaired if needed).
@@ -316,7 +307,7 @@ def _probe(table: Any, file: Path, where: str = "[probe]") -> ProbeSpec:
 
 
 def _marker(table: Any, file: Path, where: str) -> Marker:
-    _check_keys(table, MARKER_KEYS, file, where)
+    check_keys(table, MARKER_KEYS, file=file, where=where)
     for key in ("dictionary", "id", "size_mm"):
         if key not in table:
             raise InputError("missing key", file=file, where=f"{where}.{key}")
@@ -344,7 +335,7 @@ def _marker(table: Any, file: Path, where: str) -> Marker:
 
 def _object(raw: Any, index: int, file: Path) -> SceneObject:
     where = f"object[{index}]"
-    _check_keys(raw, OBJECT_KEYS, file, where)
+    check_keys(raw, OBJECT_KEYS, file=file, where=where)
     name = raw.get("name")
     if not isinstance(name, str) or not name.strip():
         raise InputError("missing or empty name", file=file, where=f"{where}.name",
@@ -413,7 +404,7 @@ def load_scene(path: str | Path) -> Scene:
 
 def scene_from_dict(data: Mapping[str, Any], *, file: Path) -> Scene:
     """Build a :class:`Scene` from parsed TOML (see :func:`load_scene`)."""
-    _check_keys(data, SCENE_KEYS, file, "scene")
+    check_keys(data, SCENE_KEYS, file=file, where="scene")
     units = data.get("units", "mm")
     if units != "mm":
         raise InputError(f"bad value {units!r}", file=file, where="units", expected='"mm"')
@@ -422,7 +413,7 @@ def scene_from_dict(data: Mapping[str, Any], *, file: Path) -> Scene:
     head_index = 7.5
     if "machine" in data:
         mt = data["machine"]
-        _check_keys(mt, MACHINE_KEYS, file, "[machine]")
+        check_keys(mt, MACHINE_KEYS, file=file, where="[machine]")
         if "file" in mt:
             mfile = mt["file"]
             if not isinstance(mfile, str):
@@ -461,7 +452,7 @@ def scene_from_dict(data: Mapping[str, Any], *, file: Path) -> Scene:
                                  expected="0 <= head_index_deg <= 90")
     probe = _probe(data.get("probe", {}), file)
     safety_t = data.get("safety", {})
-    _check_keys(safety_t, {"clearance_mm", "stop_mm"}, file, "[safety]")
+    check_keys(safety_t, {"clearance_mm", "stop_mm"}, file=file, where="[safety]")
     clearance = _number(safety_t.get("clearance_mm", 5.0), file, "[safety].clearance_mm",
                         "a distance in mm")
     stop = _number(safety_t.get("stop_mm", 0.5), file, "[safety].stop_mm", "a distance in mm")
@@ -469,7 +460,7 @@ def scene_from_dict(data: Mapping[str, Any], *, file: Path) -> Scene:
         raise InputError(f"stop_mm = {stop} with clearance_mm = {clearance}", file=file,
                          where="[safety]", expected="0 <= stop_mm <= clearance_mm")
     tracking_t = data.get("tracking", {})
-    _check_keys(tracking_t, {"max_height_mm", "max_deviation_mm"}, file, "[tracking]")
+    check_keys(tracking_t, {"max_height_mm", "max_deviation_mm"}, file=file, where="[tracking]")
     tracking = Tracking(
         _number(tracking_t.get("max_height_mm", 300.0), file, "[tracking].max_height_mm",
                 "a height in mm", positive=True),
@@ -514,7 +505,7 @@ def _cameras(raw: Any, file: Path) -> tuple[SceneCamera, ...]:
     out: list[SceneCamera] = []
     for i, table in enumerate(raw):
         where = f"camera[{i}]"
-        _check_keys(table, CAMERA_KEYS, file, where)
+        check_keys(table, CAMERA_KEYS, file=file, where=where)
         name = table.get("name")
         if name is None:
             raise InputError("missing key", file=file, where=f"{where}.name",

@@ -37,7 +37,7 @@ from cmmvision.exceptions import ConnectionClosed, ProtocolError
 
 __all__ = ["DEFAULT_PORT", "MAX_LINE", "MAX_BUFFER", "LineStream", "FramingError",
            "IllegalCharacter", "LineTooLong", "Handler", "open_connection", "start_server",
-           "server_address", "MemoryNetwork", "MemoryServer", "memory_pipe"]
+           "server_address", "parse_address", "MemoryNetwork", "MemoryServer", "memory_pipe"]
 
 log = logging.getLogger(__name__)
 
@@ -392,6 +392,26 @@ def server_address(server: asyncio.Server) -> tuple[str, int]:
     sock = server.sockets[0]
     host, port = sock.getsockname()[:2]
     return str(host), int(port)
+
+
+def parse_address(text: str, *, default_host: str = "127.0.0.1") -> tuple[str, int]:
+    """``HOST:PORT`` (or ``PORT``) to ``(host, port)``.
+
+    Raises
+    ------
+    ValueError
+        For a missing or bad port.
+    """
+    host, sep, port = text.rpartition(":")
+    if not sep:
+        host, port = default_host, text
+    try:
+        p = int(port)
+    except ValueError:
+        raise ValueError(f"bad port in {text!r} (expected HOST:PORT)") from None
+    if not 0 <= p <= 65535:
+        raise ValueError(f"port {p} out of range in {text!r}")
+    return (host.strip("[]") or default_host), p
 
 
 # ---------------------------------------------------------------- in memory

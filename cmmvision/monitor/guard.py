@@ -101,7 +101,7 @@ from typing import Any
 from cmmvision.collision.engine import Engine
 from cmmvision.collision.probe import ProbeSpec
 from cmmvision.collision.world import World
-from cmmvision.ippdme.transport import DEFAULT_PORT, LineStream, open_connection
+from cmmvision.ippdme.transport import DEFAULT_PORT, LineStream, open_connection, parse_address
 from cmmvision.monitor.guard_decide import (
     CODE_COLLISION,
     CODE_HOME_UNKNOWN,
@@ -288,8 +288,7 @@ class Guard:
         if callable(cmm):
             return await cmm()
         if isinstance(cmm, str):
-            host, _, port = cmm.rpartition(":")
-            return await open_connection(host or "127.0.0.1", int(port))
+            return await open_connection(*parse_address(cmm))
         return await open_connection(cmm[0], int(cmm[1]))
 
     async def handle(self, client: LineStream) -> None:
@@ -309,23 +308,5 @@ class Guard:
         self.journal.close()
 
 
-def parse_address(text: str, *, default_host: str = "127.0.0.1") -> tuple[str, int]:
-    """``HOST:PORT`` (or ``PORT``) to ``(host, port)``.
-
-    Raises
-    ------
-    ValueError
-        For a missing or bad port.
-    """
-    host, sep, port = text.rpartition(":")
-    if not sep:
-        host, port = default_host, text
-    try:
-        p = int(port)
-    except ValueError:
-        raise ValueError(f"bad port in {text!r} (expected HOST:PORT)") from None
-    if not 0 <= p <= 65535:
-        raise ValueError(f"port {p} out of range in {text!r}")
-    return (host.strip("[]") or default_host), p
 
 
