@@ -14,8 +14,9 @@ there, any refusal other than one that saves the machine is a false one.
     .venv/bin/python benchmarks/bench_fuzz.py --merge chunk1.pickle chunk2.pickle ...
 
 A long campaign runs in chunks (different seeds, side by side); ``--save`` keeps a
-chunk's totals, ``--merge`` prints the tables of all chunks together.  Ctrl-C or
-SIGTERM ends a run early with the tables (and ``--save``) of what was played.
+chunk's totals (every 50 random programs too), ``--merge`` prints the tables of
+all chunks together.  Ctrl-C or SIGTERM ends a run early with the tables (and
+``--save``) of what was played.
 
 Prints: programs, commands, crashes (2504), hangs, refusals by the oracle's
 verdict, false refusals grouped by the guard's reason, time.  ``--report``
@@ -73,6 +74,14 @@ def main(argv: list[str] | None = None) -> int:
     signal.signal(signal.SIGTERM, stop)  # like Ctrl-C: the tables of what was played
     runner = FuzzRunner()
     fuzz, demo, real = Campaign(), Campaign(realistic=True), Campaign(realistic=True)
+
+    def save() -> None:
+        if args.save is not None:  # written whole: a killed run keeps its last save
+            tmp = args.save.with_name(args.save.name + ".tmp")
+            with tmp.open("wb") as fh:
+                pickle.dump({"seed": args.seed, "max_steps": args.max_steps, "demo": demo,
+                             "realistic": real, "random": fuzz}, fh)
+            tmp.replace(args.save)
     t0 = t1 = time.perf_counter()
     interrupted = False
     try:
@@ -84,12 +93,18 @@ def main(argv: list[str] | None = None) -> int:
         for i in tqdm(range(args.realistic), desc="realistic", file=sys.stderr):
             src = RngSource(np.random.default_rng([args.seed, 2, i]))
             real.add(runner.run(runner.realistic(src), i))
+            if (i + 1) % 10 == 0:
+                real.seconds = time.perf_counter() - t1
+                save()
         real.seconds = time.perf_counter() - t1
         t1 = time.perf_counter()
         for i in tqdm(range(args.programs), desc="random", file=sys.stderr):
             src = RngSource(np.random.default_rng([args.seed, 0, i]))
             fuzz.add(runner.run(generate_program(src, runner.cell, max_steps=args.max_steps),
                                 i))
+            if (i + 1) % 50 == 0:
+                fuzz.seconds = time.perf_counter() - t1
+                save()
     except KeyboardInterrupt:  # Ctrl-C: the table of what was played so far
         interrupted = True
     finally:
@@ -98,10 +113,7 @@ def main(argv: list[str] | None = None) -> int:
     if interrupted:
         print("(interrupted: the tables count the programs played so far)")
 
-    if args.save is not None:
-        with args.save.open("wb") as fh:
-            pickle.dump({"seed": args.seed, "max_steps": args.max_steps, "demo": demo,
-                         "realistic": real, "random": fuzz}, fh)
+    save()
     return _report(demo, real, fuzz, f"seed {args.seed}", args.max_steps, args.report)
 
 

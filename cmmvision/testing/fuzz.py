@@ -64,6 +64,7 @@ import re
 import threading
 import time
 import tomllib
+import traceback
 from collections import Counter
 from collections.abc import Callable, Coroutine, Iterable, Sequence
 from dataclasses import dataclass, field
@@ -763,6 +764,7 @@ class Campaign:
                 ("crashes (2504)", kinds.get("crash", 0)),
                 ("hangs (unanswered)", kinds.get("hang", 0)),
                 ("connections dropped by the guard", kinds.get("dropped", 0)),
+                ("harness errors (the program not judged)", kinds.get("harness", 0)),
                 ("refusals (judged by the oracle)", len(self.refusals)),
                 ("  would crash (2504)", verdicts.get("crash", 0)),
                 ("  the CMM refuses too", verdicts.get("cmm-refuses", 0)),
@@ -1072,6 +1074,11 @@ class FuzzHarness:
         except TimeoutError:
             result.failures.append(Failure(index, "hang", "(program)",
                                            "the program did not finish in 120 s"))
+        except Exception as exc:  # the harness or the oracle failed: count it, go on
+            where = traceback.extract_tb(exc.__traceback__)[-1]
+            result.failures.append(Failure(
+                index, "harness", "(program)",
+                f"{type(exc).__name__}: {exc} ({Path(where.filename).name}:{where.lineno})"))
         if any(f.kind != "crash" for f in result.failures):
             await self._build()  # a wedged guard must not spoil the next programs
         return result

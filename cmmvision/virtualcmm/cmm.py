@@ -241,13 +241,11 @@ class VirtualCMM(ProbeCommands, ToolCommands):
         if len(a) != 7 or not isinstance(a[0], Name) or a[0].path not in ALL_CSYS \
                 or a[0].path == "MachineCsy":
             raise cmd_error(509, cmd)
-        try:
-            x0, y0, z0, theta, psi, phi = (number_value(v) for v in a[1:])
-        except ValueError:
-            raise cmd_error(509, cmd) from None
-        if not 0.0 <= theta <= 180.0:
-            raise cmd_error(1007, cmd)
-        self.csy_params[a[0].path] = (x0, y0, z0, theta, psi % 360.0, phi % 360.0)
+        # the motion model's checks (finite numbers, an origin within any machine's
+        # volume, theta 0..180): a non-finite origin once got in here and made every
+        # later command's state unbuildable
+        tf = dict(self._plan(cmd).after.transforms)[a[0].path]
+        self.csy_params[a[0].path] = (*tf.origin_mm, tf.theta_deg, tf.psi_deg, tf.phi_deg)
         self.version += 1
 
     def _get_csy_transformation(self, cmd: Command, reply: Reply) -> None:

@@ -535,6 +535,9 @@ def test_ptmeas_on_a_sphere_reports_the_radial_normal(tmp_path: Path) -> None:
     ('FindTool("Nope")', 1502),
     ('ChangeTool("UnDefTool")', 1502),
     ("SetCsyTransformation(MachineCsy, 0, 0, 0, 0, 0, 0)", 509),
+    ("SetCsyTransformation(PartCsy, 0, 0, -1e309, 0, 0, 0)", 509),   # the model's checks
+    ("SetCsyTransformation(PartCsy, 1E+300, 0, 0, 0, 0, 0)", 509),
+    ("SetCsyTransformation(PartCsy, 0, 0, 0, 190, 0, 0)", 1007),
     ("GetProp(Tool.PtMeasPar.Speed())", None),       # fine with a probe ...
     ("GetErrorInfo(9999)", 504),                     # a warning, no text
 ])
@@ -550,6 +553,8 @@ def test_bad_arguments_get_their_error(command: str, code: int | None) -> None:
         except IppError as exc:
             codes = [exc.error.code]
         assert codes == ([] if code is None else [code])
+        await c.clear_all_errors()
+        await c.goto(100, 100, 300)                  # nothing left the machine unusable
     run(body, cmm)
 
 
