@@ -796,3 +796,56 @@ def _subsamples(rows: np.ndarray, cols: np.ndarray, ss: int, i0: int = 0,
     su = (cols[:, None] + j0 + ou[None, :]).ravel()
     sv = (rows[:, None] + i0 + ov[None, :]).ravel()
     return su, sv
+
+
+def camera_rig(count: int = 3) -> dict[str, tuple[Camera, RigidTransform]]:
+    """Up to four cameras around the paper's table, each with its own lens and pose.
+
+    ``front`` is :func:`paper_workspace_camera`; ``right`` looks from +x (8 mm
+    lens, 35 degrees from vertical), ``back`` from +y and a little -x (5 mm lens,
+    30 degrees), ``left`` from -x and a little -y (6.5 mm lens, 40 degrees); all look at (300, 250,
+    0) mm from 650-750 mm above the table, 1280 x 1024 px of 5.3 um.
+
+    Returns
+    -------
+    dict of name to (Camera, cmm2camera)
+    """
+    if not 1 <= count <= 4:
+        raise ValueError(f"camera_rig has 1 to 4 cameras, got {count}")
+    target = np.array([300.0, 250.0, 0.0])
+    out = {"front": paper_workspace_camera()}
+    specs = [("right", 8.0, (-0.10, 0.05, -1e-4, 2e-4, 0.0), (636.0, 514.0), 35.0, 0.0, 750.0),
+             ("back", 5.0, (-0.15, 0.10, 1e-4, 1e-4, -0.02), (644.0, 506.0), 30.0, 100.0, 650.0),
+             ("left", 6.5, (-0.11, 0.07, 0.0, -2e-4, -0.005), (639.0, 511.0), 40.0, 190.0, 700.0)]
+    for name, f_mm, dist, pp, tilt_deg, azimuth_deg, height in specs[:count - 1]:
+        cam = Camera.from_focal(1280, 1024, f_mm, 0.0053, distortion=dist, principal_px=pp)
+        az = np.deg2rad(azimuth_deg)
+        off = height * np.tan(np.deg2rad(tilt_deg))
+        eye = target + np.array([off * np.cos(az), off * np.sin(az), height])
+        out[name] = (cam, look_at(eye, target, up_cmm=(0.0, 0.0, 1.0)))
+    return out
+
+
+def render_views(renderers: Mapping[str, WorkspaceRenderer], bodies: Sequence[Body],
+                 markers: Sequence[MarkerDecal] = (), *, seed: int = 0,
+                 **kwargs: Any) -> dict[str, WorkspaceFrame]:
+    """One frame of the same scene from every camera (each its own noise seed).
+
+    Each frame's ``body_index`` and ``depth_mm`` are the exact per-pixel ground
+    truth of what that camera sees first: an object's silhouette in a camera is
+    ``frame.body_index == frame.names.index(name) + 1`` (where nothing nearer hides
+    it; render it alone for its whole silhouette).
+
+    Parameters
+    ----------
+    renderers : mapping of camera name to WorkspaceRenderer
+    bodies, markers
+        As for :meth:`WorkspaceRenderer.render`.
+    seed : int
+        Camera ``k`` (in mapping order) draws its noise from ``seed + 1000 k``.
+    **kwargs
+        Passed to :meth:`WorkspaceRenderer.render` (noise, blur, exposure).
+    """
+    return {name: r.render(bodies, markers, rng=np.random.default_rng(seed + 1000 * k),
+                           **kwargs)
+            for k, (name, r) in enumerate(renderers.items())}

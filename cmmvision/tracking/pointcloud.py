@@ -321,3 +321,39 @@ class PointCloudTracker:
     def apply(self, report: FrameReport, world: World) -> int:
         """Update a collision World (see :func:`~cmmvision.tracking.tracker.apply_report`)."""
         return apply_report(report, world)
+
+
+def signed_distance_mm(meshes_cmm: Sequence[trimesh.Trimesh], points_mm: np.ndarray
+                       ) -> np.ndarray:
+    """Signed distance of points to the union of closed meshes, negative inside, mm.
+
+    open3d's ``RaycastingScene.compute_signed_distance`` (float32, about the points'
+    centre to keep the rounding small); used by the visual-hull carving
+    (:mod:`cmmvision.tracking.carving`) to take the known solids out of what no
+    camera can rule out.  Without meshes every distance is ``inf``.
+
+    Parameters
+    ----------
+    meshes_cmm : sequence of trimesh.Trimesh
+        Closed meshes in CMM coordinates.
+    points_mm : ndarray, shape (N, 3)
+
+    Returns
+    -------
+    ndarray, shape (N,), float64
+    """
+    pts = np.asarray(points_mm, dtype=np.float64).reshape(-1, 3)
+    if not len(meshes_cmm) or not len(pts):
+        return np.full(len(pts), np.inf)
+    o3d = _open3d()
+    c = pts.mean(axis=0)
+    query = o3d.core.Tensor((pts - c).astype(np.float32))
+    out = np.full(len(pts), np.inf)
+    for m in meshes_cmm:  # one scene per mesh: overlapping solids would flip the parity sign
+        scene = o3d.t.geometry.RaycastingScene()
+        scene.add_triangles(
+            o3d.core.Tensor((np.asarray(m.vertices, dtype=np.float64) - c).astype(np.float32)),
+            o3d.core.Tensor(np.asarray(m.faces, dtype=np.uint32)))
+        sd = np.asarray(scene.compute_signed_distance(query).numpy(), dtype=np.float64)
+        out = np.minimum(out, sd)
+    return out

@@ -99,6 +99,10 @@ class TrackerOptions:
     learn_known : bool
         Learn the known objects' appearance so unknown objects on them are seen
         (otherwise the known objects' whole silhouettes are skipped).
+    learn_outline : bool
+        Learn their outline band too, so it is compared, not skipped (the
+        multi-camera tracker: a skipped band is hidden from that camera, and the
+        bands of three cameras leave chunks of hidden space around every fixture).
     hidden_extent_mm : float
         How far an unknown region may continue behind the skipped (known-world)
         blocks it touches (:class:`~cmmvision.tracking.obstacles.ObstacleDetector`).
@@ -138,6 +142,7 @@ class TrackerOptions:
     threshold: float = 18.0
     min_pixels: int = 200
     learn_known: bool = True
+    learn_outline: bool = False
     hidden_extent_mm: float = 150.0
     gap_mm: float = 1.0
     max_marker_rms_px: float = 0.5
@@ -171,6 +176,11 @@ class ObjectObservation:
         The refined marker corners.
     why : str or None
         Why the object was not detected.
+    covariance : ndarray, shape (6, 6), or None
+        Of this frame's estimate (:class:`~cmmvision.tracking.markers.PoseEstimate`).
+    cameras : tuple of str
+        The cameras whose views of the marker the estimate used (multi-camera
+        tracking; empty for one camera).
     """
 
     name: str
@@ -184,11 +194,14 @@ class ObjectObservation:
     rms_px: float | None = None
     corners_px: np.ndarray | None = None
     why: str | None = None
+    covariance: np.ndarray | None = field(default=None, repr=False)
+    cameras: tuple[str, ...] = ()
 
     def to_json(self) -> dict[str, Any]:
         """The ``objects`` entry of docs/formats/track-report.md."""
         if not self.detected or self.pose is None:
             return {"name": self.name, "detected": False, "why": self.why or "not detected"}
+        extra: dict[str, Any] = {"cameras": list(self.cameras)} if self.cameras else {}
         return {
             "name": self.name,
             "detected": True,
@@ -196,7 +209,7 @@ class ObjectObservation:
             "euler_xyz_deg": [round(float(v), 4) + 0.0 for v in self.pose.euler_xyz_deg],
             "deviation_mm": round(float(self.deviation_mm or 0.0), 3),
             "deviation_deg": round(float(self.deviation_deg or 0.0), 4),
-        }
+        } | extra
 
 
 @dataclass(frozen=True)
@@ -496,12 +509,21 @@ class WorkspaceTracker:
         raise KeyError(name)
 
     # ------------------------------------------------------------ per frame
-    def _rois(self) -> list[tuple[int, int, int, int]] | None:
+    def use_filters(self, filters: dict[str, PoseFilter]) -> None:
+        """Report (and mask with) the poses of shared filters, the multi-camera tracker's
+        (:class:`~cmmvision.tracking.multiview.MultiCameraTracker`); until :meth:`reset`."""
+        self._filters = filters
+
+    def _rois(self, names: Any = None) -> list[tuple[int, int, int, int]] | None:
+        """Regions to search for the markers (of the objects ``names``, default all),
+        predicted from their poses; None: search the whole frame."""
         o = self.options
         if not self._all_found_last or self._frame % o.full_frame_every == 0:
             return None
         rois = []
         for t in self._tracked:
+            if names is not None and t.name not in names:
+                continue
             pose = self.current_pose(t.name)
             pts = (self.cmm2camera @ pose @ t.marker.marker2object).apply(
                 marker_corners_local(t.marker.size_mm))
@@ -641,7 +663,8 @@ class WorkspaceTracker:
         key = tuple((k, pose.as_matrix().tobytes()) for k, _, pose in obj_items)
         if key != self._learned_key:
             k3 = np.ones((2 * d + 1, 2 * d + 1), np.uint8)
-            interior = cv2.erode(objects.astype(np.uint8), k3).astype(bool) & ~moving
+            inner = cv2.dilate if self.options.learn_outline else cv2.erode
+            interior = inner(objects.astype(np.uint8), k3).astype(bool) & ~moving
             if self.options.learn_known:
                 det.learn(img, interior)
             self._learned_key = key
