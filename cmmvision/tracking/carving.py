@@ -137,6 +137,12 @@ class _Projection:
     bj: np.ndarray
     z: np.ndarray  # camera depth
     valid: np.ndarray
+    xn: np.ndarray  # normalized (ideal) image coordinates
+    yn: np.ndarray
+
+    def take(self, idx: np.ndarray) -> _Projection:
+        return _Projection(self.bi[idx], self.bj[idx], self.z[idx], self.valid[idx],
+                           self.xn[idx], self.yn[idx])
 
 
 @dataclass
@@ -194,12 +200,36 @@ class VisualHullCarver:
         valid = z > 1.0
         bi = np.full(len(pts), -1.0)
         bj = np.full(len(pts), -1.0)
+        with np.errstate(divide="ignore", invalid="ignore"):
+            xn = np.where(valid, pc[:, 0] / z, 0.0)
+            yn = np.where(valid, pc[:, 1] / z, 0.0)
         if valid.any():
             px = cam.camera.project(pc[valid])
             f = cam.factor
             bj[valid] = (px[:, 0] + 0.5) / f
             bi[valid] = (px[:, 1] + 0.5) / f
-        return _Projection(bi, bj, z, valid)
+        return _Projection(bi, bj, z, valid, xn, yn)
+
+    def _half_extent(self, cam: CameraEvidence, proj: _Projection, half_mm: float
+                     ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Half-widths (blocks) of a cube's image along v (rows) and u (columns), and the
+        half-depth of the cube (mm), at the valid voxels.
+
+        The pinhole's Jacobian at the centre, ``d(x/z)/dX = (R_0 - x_n R_2) / z``
+        (and likewise for y), sums the cube's three half-edges; the near face's larger
+        scale (``z - half-depth``), ``footprint_slack`` for the lens distortion and half a
+        pixel for the partly covered pixel are added.
+        """
+        r = cam.cmm2camera.rotation
+        v = proj.valid
+        xn, yn, z = proj.xn[v], proj.yn[v], proj.z[v]
+        hz = half_mm * np.abs(r[2]).sum()
+        zn = np.maximum(z - hz, 1.0)
+        ju = np.abs(r[0][None, :] - xn[:, None] * r[2][None, :]).sum(axis=1)
+        jv = np.abs(r[1][None, :] - yn[:, None] * r[2][None, :]).sum(axis=1)
+        k = self.slack * half_mm * cam.camera.focal_px / zn
+        f = cam.factor
+        return (k * jv + 0.5) / f, (k * ju + 0.5) / f, np.full(len(z), hz)
 
     def _coarse(self, cam: CameraEvidence) -> _Projection:
         p = self._coarse_proj.get(cam.key)
@@ -230,12 +260,13 @@ class VisualHullCarver:
         """Per voxel: its footprint meets this camera's image."""
         cam = st.cam
         h, w = cam.free.shape
-        rb = np.zeros(len(proj.z))
+        ri = np.zeros(len(proj.z))
+        rj = np.zeros(len(proj.z))
         v = proj.valid
-        rb[v] = (self.slack * half_mm * _SQRT3 * cam.camera.focal_px / proj.z[v] + 1.0) \
-            / cam.factor
-        return v & (proj.bi + rb >= 0) & (proj.bj + rb >= 0) & (proj.bi - rb < h) \
-            & (proj.bj - rb < w)
+        if v.any():
+            ri[v], rj[v], _ = self._half_extent(cam, proj, half_mm)
+        return v & (proj.bi + ri >= 0) & (proj.bj + rj >= 0) & (proj.bi - ri < h) \
+            & (proj.bj - rj < w)
 
     def _classify(self, st: _CamState, proj: _Projection, half_mm: float,
                   alone: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -253,13 +284,13 @@ class VisualHullCarver:
         if not v.any():
             return out, inside, evidence
         z = proj.z[v]
-        rad_mm = half_mm * _SQRT3
-        rb = (self.slack * rad_mm * cam.camera.focal_px / z + 1.0) / cam.factor
+        ri, rj, rad_mm = self._half_extent(cam, proj, half_mm)
+        rb = np.maximum(ri, rj)
         bi, bj = proj.bi[v], proj.bj[v]
-        i0 = np.floor(bi - rb).astype(np.int64)
-        i1 = np.floor(bi + rb).astype(np.int64) + 1
-        j0 = np.floor(bj - rb).astype(np.int64)
-        j1 = np.floor(bj + rb).astype(np.int64) + 1
+        i0 = np.floor(bi - ri).astype(np.int64)
+        i1 = np.floor(bi + ri).astype(np.int64) + 1
+        j0 = np.floor(bj - rj).astype(np.int64)
+        j1 = np.floor(bj + rj).astype(np.int64) + 1
         whole = (i0 >= 0) & (j0 >= 0) & (i1 <= h) & (j1 <= w)
         a0, a1 = np.clip(i0, 0, h), np.clip(i1, 0, h)
         b0, b1 = np.clip(j0, 0, w), np.clip(j1, 0, w)
@@ -327,7 +358,7 @@ class VisualHullCarver:
         evidence = np.zeros(len(idx), dtype=bool)
         for st in states:
             p = self._coarse(st.cam)
-            sub = _Projection(p.bi[idx], p.bj[idx], p.z[idx], p.valid[idx])
+            sub = p.take(idx)
             o, ins, ev = self._classify(st, sub, size / 2, alone)
             keep = ~o
             idx, inside, evidence = idx[keep], (inside & ins)[keep], (evidence | ev)[keep]
@@ -363,7 +394,7 @@ class VisualHullCarver:
             alive &= count > 0
             for st, p in zip(states, projs, strict=True):
                 sel = np.nonzero(alive)[0]
-                sub = _Projection(p.bi[sel], p.bj[sel], p.z[sel], p.valid[sel])
+                sub = p.take(sel)
                 o, i_c, _ = self._classify(st, sub, size / 2, count[sel] == 1)
                 alive[sel[o]] = False
                 inside[sel] &= i_c
@@ -428,6 +459,10 @@ class VisualHullCarver:
 
     def _volumes(self, parts: list[tuple[np.ndarray, np.ndarray, float]],
                  states: Sequence[_CamState], near_moving: set[int]) -> list[CarvedVolume]:
+        """Each coarse component at the finest level: its connected parts (26-neighbours)
+        that some camera sees changed, as closed meshes."""
+        from scipy import ndimage
+
         fine = self.levels[-1]
         labels: list[int] = np.unique(np.concatenate([lab for _, lab, _ in parts])).tolist() \
             if parts else []
@@ -447,35 +482,49 @@ class VisualHullCarver:
             base = c.min(axis=0)
             occ = np.zeros(tuple(c.max(axis=0) - base + 1), dtype=bool)
             occ[tuple((c - base).T)] = True
-            verts, faces, occ = voxel_mesh(occ, fine, self.lo + base * fine)
-            volume = float(occ.sum()) * fine**3
-            centres = self.lo + (np.argwhere(occ) + base + 0.5) * fine
-            best = (0, (0, 0, 0, 0), "")
-            n_cams = 0
+            comp, n_comp = ndimage.label(occ, structure=np.ones((3, 3, 3)))
+            cell = np.argwhere(occ)
+            cell_comp = comp[tuple(cell.T)]
+            centres = self.lo + (cell + base + 0.5) * fine
+            hits = []  # per camera: (block row, col) of each cell, and whether changed
             for st in states:
                 p = self._project(st.cam, centres)
-                ok = p.valid & (p.bi >= 0) & (p.bj >= 0)
                 hh, ww = st.cam.changed.shape
-                ok &= (p.bi < hh) & (p.bj < ww)
-                bi = p.bi[ok].astype(np.int64)
-                bj = p.bj[ok].astype(np.int64)
-                hit = st.cam.changed[bi, bj]
-                if not hit.any():
+                ok = p.valid & (p.bi >= 0) & (p.bj >= 0) & (p.bi < hh) & (p.bj < ww)
+                bi = np.where(ok, p.bi, 0).astype(np.int64)
+                bj = np.where(ok, p.bj, 0).astype(np.int64)
+                hits.append((bi, bj, ok & st.cam.changed[bi, bj]))
+            seen = np.zeros(n_comp + 1, dtype=bool)
+            for _, _, hit in hits:
+                seen[cell_comp[hit]] = True
+            for k in np.nonzero(seen)[0]:
+                if k == 0:
                     continue
-                n_cams += 1
-                blocks = np.unique(bi[hit] * ww + bj[hit])
-                f = st.cam.factor
-                px = len(blocks) * f * f
-                if px > best[0]:
-                    rr, cc = np.divmod(blocks, ww)
-                    best = (px, (int(cc.min()) * f, int(rr.min()) * f, (int(cc.max()) + 1) * f,
-                                 (int(rr.max()) + 1) * f), st.cam.key)
-            if n_cams == 0:  # hidden space with nothing seen in it
-                continue
-            out.append(CarvedVolume(verts, faces, volume,
-                                    np.vstack([verts.min(axis=0), verts.max(axis=0)]),
-                                    best[0], n_cams, best[1], best[2],
-                                    int(label) in near_moving))
+                mine = cell_comp == k
+                lo_c = cell[mine].min(axis=0)
+                hi_c = cell[mine].max(axis=0) + 1
+                sub = comp[tuple(slice(a_, b_) for a_, b_ in zip(lo_c, hi_c, strict=True))] == k
+                verts, faces, grown = voxel_mesh(sub, fine, self.lo + (base + lo_c) * fine)
+                best = (0, (0, 0, 0, 0), "")
+                n_cams = 0
+                for st, (bi, bj, hit) in zip(states, hits, strict=True):
+                    h_k = hit & mine
+                    if not h_k.any():
+                        continue
+                    n_cams += 1
+                    ww = st.cam.changed.shape[1]
+                    blocks = np.unique(bi[h_k] * ww + bj[h_k])
+                    f = st.cam.factor
+                    px = len(blocks) * f * f
+                    if px > best[0]:
+                        rr, cc = np.divmod(blocks, ww)
+                        best = (px, (int(cc.min()) * f, int(rr.min()) * f,
+                                     (int(cc.max()) + 1) * f, (int(rr.max()) + 1) * f),
+                                st.cam.key)
+                out.append(CarvedVolume(verts, faces, float(grown.sum()) * fine**3,
+                                        np.vstack([verts.min(axis=0), verts.max(axis=0)]),
+                                        best[0], n_cams, best[1], best[2],
+                                        int(label) in near_moving))
         out.sort(key=lambda v: -v.volume_mm3)
         return out
 
