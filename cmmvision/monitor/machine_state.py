@@ -42,7 +42,7 @@ home position is known) from a known position.
 
 from __future__ import annotations
 
-from collections.abc import Iterable, Sequence
+from collections.abc import Callable, Iterable, Sequence
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -583,13 +583,16 @@ class MachineState:
         self.forget_position(f"{why}: the reference point is another tip")
 
     def _done(self, txn: _Txn) -> None:
-        cmd = txn.command
-        name = cmd.name
+        """A transaction completed (``%``): what it did to the machine, by command.
+
+        A moving command implies DisableUser; a command that ended with an error of
+        class 2 or more changed nothing but, if it could have moved, the pose; the
+        others go to their handler (:data:`_DONE`), and a moving command without one
+        leaves the machine at an unreported position.
+        """
+        name = txn.command.name
         severe = [code for sev, code in txn.errors if sev >= 2]
-        warned = [code for sev, code in txn.errors if sev < 2]
-        if name in ("GoTo", "PtMeas", "Home", "ChangeTool", "AlignTool", "ReQualify") or (
-                name.startswith("Scan") and not name.endswith("Hint")) or name in (
-                "AlignPart", "CenterPart", "TiltPart", "TiltCenterPart"):
+        if _disables_user(name):
             self.user_enabled = False  # implied DisableUser
         if severe:
             if name == "StartSession" or name == "EndSession":
@@ -597,87 +600,109 @@ class MachineState:
             if any(code not in NO_MOTION_ERRORS for code in severe) and _moves(name):
                 self.forget_pose(f"{name} ended with error {severe[0]:04d}")
             return
-        if name == "StartSession":
-            # the server restores the previous session's tool and csy [S 6.3.1.1]
-            self.forget_machine("StartSession: tool and coordinate system as the CMM has "
-                                "them")
-            self.in_session = True
-            self.server_error = False
-            self.ptmeas_report = ("X", "Y", "Z")
-            self.scan_report = ("X", "Y", "Z", "Q")
-            self.daemons.clear()
-            self.locked_axes = frozenset()
-        elif name == "EndSession":
-            self.in_session = False
-            self.daemons.clear()
-        elif name in ("ClearAllErrors",):
-            self.server_error = False
-        elif name == "Home":
-            self.homed = True
-            if txn.target_mm is not None:
-                self.set_position(txn.target_mm, "Home")
-            elif self.home_tip_mm is not None:
-                self.set_position(self.home_tip_mm, "Home")
-            else:
-                self.forget_position("homed, but the home position is not known")
-        elif name == "GoTo":
-            if txn.head_angles_deg is not None:
-                self.head_angles_deg = txn.head_angles_deg
-            if txn.target_mm is not None:
-                self.set_position(txn.target_mm, "GoTo target")
-            else:
-                target, ab = self.goto_target(cmd)
-                self.head_angles_deg = ab
-                if target is not None:
-                    self.set_position(target, "GoTo target")
-        elif name == "PtMeas":
-            self._ptmeas_done(txn)
-        elif name == "AlignTool":
-            self._rotated(txn.head_angles_deg, txn.target_mm)
-        elif name in ("ChangeTool", "SetTool"):
-            self._tool_changed(_string_arg(cmd), name)
-        elif name == "FindTool":
-            self.found_tool = _string_arg(cmd)
-        elif name == "SetCoordSystem":
-            if cmd.args and isinstance(cmd.args[0], Name):
-                self.csy = cmd.args[0].path
-        elif name == "SetCsyTransformation":
-            self._set_csy(cmd)
-        elif name == "SetProp":
-            items = _items(cmd.args)
-            if warned:
-                # a value was clamped: which one is not said; forget the probing ones set
-                for path in items:
-                    key = path[:-4] if path.endswith(".Act") else path
-                    if key.startswith("Tool.PtMeasPar."):
-                        self.probing = ProbingDistances()
-            else:
-                self._props(items)
-        elif name == "OnPtMeasReport":
-            self.ptmeas_report = tuple(a.path for a in cmd.args if isinstance(a, Name))
-        elif name == "OnScanReport":
-            self.scan_report = tuple(a.path for a in cmd.args if isinstance(a, Name))
-        elif name == "OnMoveReportE":
-            self.daemons[cmd.tag] = tuple(a.path for a in cmd.args if isinstance(a, Name))
-        elif name == "StopDaemon":
-            for a in cmd.args:
-                if isinstance(a, EventTag):
-                    self.daemons.pop(a.tag, None)
-        elif name == "StopAllDaemons":
-            self.daemons.clear()
-        elif name == "EnableUser":
-            self.user_enabled = True
-            self.forget_pose("EnableUser: the operator may move the machine")
-        elif name == "DisableUser":
-            self.user_enabled = False
-        elif name == "LockAxis":
-            self.locked_axes = frozenset(a.path for a in cmd.args if isinstance(a, Name))
-        elif name == "AbortE":
-            self.server_error = True
-            self.forget_pose("AbortE: the machine stopped somewhere unknown")
-        elif _moves(name) and name not in ("Home", "GoTo", "PtMeas"):
+        handler = _DONE.get(name)
+        if handler is not None:
+            handler(self, txn)
+        elif _moves(name):
             # scans, ReQualify, part moves: the end position is not predictable
             self.forget_position(f"{name} moved the machine to an unreported position")
+
+    # the handlers of _done, one per command (the table _DONE below the class)
+    def _start_session_done(self, txn: _Txn) -> None:
+        # the server restores the previous session's tool and csy [S 6.3.1.1]
+        self.forget_machine("StartSession: tool and coordinate system as the CMM has them")
+        self.in_session = True
+        self.server_error = False
+        self.ptmeas_report = ("X", "Y", "Z")
+        self.scan_report = ("X", "Y", "Z", "Q")
+        self.daemons.clear()
+        self.locked_axes = frozenset()
+
+    def _end_session_done(self, txn: _Txn) -> None:
+        self.in_session = False
+        self.daemons.clear()
+
+    def _clear_errors_done(self, txn: _Txn) -> None:
+        self.server_error = False
+
+    def _home_done(self, txn: _Txn) -> None:
+        self.homed = True
+        if txn.target_mm is not None:
+            self.set_position(txn.target_mm, "Home")
+        elif self.home_tip_mm is not None:
+            self.set_position(self.home_tip_mm, "Home")
+        else:
+            self.forget_position("homed, but the home position is not known")
+
+    def _goto_done(self, txn: _Txn) -> None:
+        if txn.head_angles_deg is not None:
+            self.head_angles_deg = txn.head_angles_deg
+        if txn.target_mm is not None:
+            self.set_position(txn.target_mm, "GoTo target")
+            return
+        target, ab = self.goto_target(txn.command)
+        self.head_angles_deg = ab
+        if target is not None:
+            self.set_position(target, "GoTo target")
+
+    def _align_tool_done(self, txn: _Txn) -> None:
+        self._rotated(txn.head_angles_deg, txn.target_mm)
+
+    def _tool_done(self, txn: _Txn) -> None:
+        self._tool_changed(_string_arg(txn.command), txn.command.name)
+
+    def _find_tool_done(self, txn: _Txn) -> None:
+        self.found_tool = _string_arg(txn.command)
+
+    def _set_coord_system_done(self, txn: _Txn) -> None:
+        args = txn.command.args
+        if args and isinstance(args[0], Name):
+            self.csy = args[0].path
+
+    def _set_csy_done(self, txn: _Txn) -> None:
+        self._set_csy(txn.command)
+
+    def _set_prop_done(self, txn: _Txn) -> None:
+        items = _items(txn.command.args)
+        if any(sev < 2 for sev, _ in txn.errors):
+            # a value was clamped: which one is not said; forget the probing ones set
+            for path in items:
+                key = path[:-4] if path.endswith(".Act") else path
+                if key.startswith("Tool.PtMeasPar."):
+                    self.probing = ProbingDistances()
+        else:
+            self._props(items)
+
+    def _ptmeas_report_done(self, txn: _Txn) -> None:
+        self.ptmeas_report = _names(txn.command.args)
+
+    def _scan_report_done(self, txn: _Txn) -> None:
+        self.scan_report = _names(txn.command.args)
+
+    def _move_report_done(self, txn: _Txn) -> None:
+        self.daemons[txn.command.tag] = _names(txn.command.args)
+
+    def _stop_daemon_done(self, txn: _Txn) -> None:
+        for a in txn.command.args:
+            if isinstance(a, EventTag):
+                self.daemons.pop(a.tag, None)
+
+    def _stop_all_daemons_done(self, txn: _Txn) -> None:
+        self.daemons.clear()
+
+    def _enable_user_done(self, txn: _Txn) -> None:
+        self.user_enabled = True
+        self.forget_pose("EnableUser: the operator may move the machine")
+
+    def _disable_user_done(self, txn: _Txn) -> None:
+        self.user_enabled = False
+
+    def _lock_axis_done(self, txn: _Txn) -> None:
+        self.locked_axes = frozenset(_names(txn.command.args))
+
+    def _abort_done(self, txn: _Txn) -> None:
+        self.server_error = True
+        self.forget_pose("AbortE: the machine stopped somewhere unknown")
 
     def _rotated(self, angles: tuple[float, float] | None, target_mm: np.ndarray | None) -> None:
         """The head turned about its pivot to ``angles``: the tip swung round."""
@@ -810,6 +835,45 @@ class MachineState:
             "user_enabled": self.user_enabled,
             "server_error": self.server_error,
         }
+
+
+#: What a completed command did, by name (:meth:`MachineState._done`).
+_DONE: dict[str, Callable[[MachineState, _Txn], None]] = {
+    "StartSession": MachineState._start_session_done,
+    "EndSession": MachineState._end_session_done,
+    "ClearAllErrors": MachineState._clear_errors_done,
+    "Home": MachineState._home_done,
+    "GoTo": MachineState._goto_done,
+    "PtMeas": MachineState._ptmeas_done,
+    "AlignTool": MachineState._align_tool_done,
+    "ChangeTool": MachineState._tool_done,
+    "SetTool": MachineState._tool_done,
+    "FindTool": MachineState._find_tool_done,
+    "SetCoordSystem": MachineState._set_coord_system_done,
+    "SetCsyTransformation": MachineState._set_csy_done,
+    "SetProp": MachineState._set_prop_done,
+    "OnPtMeasReport": MachineState._ptmeas_report_done,
+    "OnScanReport": MachineState._scan_report_done,
+    "OnMoveReportE": MachineState._move_report_done,
+    "StopDaemon": MachineState._stop_daemon_done,
+    "StopAllDaemons": MachineState._stop_all_daemons_done,
+    "EnableUser": MachineState._enable_user_done,
+    "DisableUser": MachineState._disable_user_done,
+    "LockAxis": MachineState._lock_axis_done,
+    "AbortE": MachineState._abort_done,
+}
+
+
+def _names(args: Iterable[Arg]) -> tuple[str, ...]:
+    """The paths of the name arguments (``X(), Y(), Tool.A()`` -> ``("X", "Y", "Tool.A")``)."""
+    return tuple(a.path for a in args if isinstance(a, Name))
+
+
+def _disables_user(name: str) -> bool:
+    """Whether a command implies DisableUser (it moves the machine, or may)."""
+    return (name in ("GoTo", "PtMeas", "Home", "ChangeTool", "AlignTool", "ReQualify",
+                     "AlignPart", "CenterPart", "TiltPart", "TiltCenterPart")
+            or (name.startswith("Scan") and not name.endswith("Hint")))
 
 
 def _moves(name: str) -> bool:
