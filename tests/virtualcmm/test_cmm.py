@@ -34,6 +34,19 @@ def box_scene(tmp_path: Path) -> Scene:
     return scene_from_dict(data, file=tmp_path / "scene.toml")
 
 
+#: Makes a virtual CMM over box_scene with the given keywords (the box_cmm fixture).
+MakeCMM = Callable[..., VirtualCMM]
+
+
+@pytest.fixture
+def box_cmm(tmp_path: Path) -> MakeCMM:
+    """A virtual CMM over :func:`box_scene`, the cell most of these tests drive
+    (``speed_factor=200`` unless given; any other VirtualCMM keyword)."""
+    def make(**kw: Any) -> VirtualCMM:
+        return VirtualCMM(box_scene(tmp_path), **{"speed_factor": 200.0, **kw})
+    return make
+
+
 def run(coro_fn: Callable[..., Awaitable[Any]], cmm: VirtualCMM) -> Any:
     """Run ``coro_fn(client, cmm)`` against ``cmm`` behind a server on an in-memory network."""
     async def main() -> Any:
@@ -92,8 +105,8 @@ def test_motion_rotation_keeps_the_pivot() -> None:
 
 
 # ------------------------------------------------------------------- motion
-def test_goto_takes_the_profile_time_on_the_straight_segment(tmp_path: Path) -> None:
-    cmm = VirtualCMM(box_scene(tmp_path), speed_factor=20.0)
+def test_goto_takes_the_profile_time_on_the_straight_segment(box_cmm: MakeCMM) -> None:
+    cmm = box_cmm(speed_factor=20.0)
 
     async def body(c: Client, cmm: VirtualCMM) -> None:
         await c.home()
@@ -122,9 +135,9 @@ def test_goto_takes_the_profile_time_on_the_straight_segment(tmp_path: Path) -> 
     run(body, cmm)
 
 
-def test_home_sets_homed_and_moves_to_the_home_position(tmp_path: Path) -> None:
+def test_home_sets_homed_and_moves_to_the_home_position(box_cmm: MakeCMM) -> None:
     machine = default_machine(home_mm=(10.0, 20.0, 400.0))
-    cmm = VirtualCMM(box_scene(tmp_path), machine=machine, speed_factor=100.0)
+    cmm = box_cmm(machine=machine, speed_factor=100.0)
 
     async def body(c: Client, cmm: VirtualCMM) -> None:
         assert not await c.is_homed()
@@ -138,8 +151,8 @@ def test_home_sets_homed_and_moves_to_the_home_position(tmp_path: Path) -> None:
     run(body, cmm)
 
 
-def test_goto_outside_travel_is_refused_without_moving(tmp_path: Path) -> None:
-    cmm = VirtualCMM(box_scene(tmp_path), speed_factor=100.0)
+def test_goto_outside_travel_is_refused_without_moving(box_cmm: MakeCMM) -> None:
+    cmm = box_cmm(speed_factor=100.0)
 
     async def body(c: Client, cmm: VirtualCMM) -> None:
         await c.home()
@@ -153,8 +166,8 @@ def test_goto_outside_travel_is_refused_without_moving(tmp_path: Path) -> None:
 
 
 # ---------------------------------------------------------------- collisions
-def test_colliding_goto_stops_at_first_contact_with_2504(tmp_path: Path) -> None:
-    cmm = VirtualCMM(box_scene(tmp_path), speed_factor=100.0)
+def test_colliding_goto_stops_at_first_contact_with_2504(box_cmm: MakeCMM) -> None:
+    cmm = box_cmm(speed_factor=100.0)
 
     async def body(c: Client, cmm: VirtualCMM) -> None:
         await c.home()
@@ -174,9 +187,9 @@ def test_colliding_goto_stops_at_first_contact_with_2504(tmp_path: Path) -> None
     run(body, cmm)
 
 
-def test_moving_parts_collide_too(tmp_path: Path) -> None:
+def test_moving_parts_collide_too(box_cmm: MakeCMM) -> None:
     """The stylus hits the cube's edge while the tip passes beside it."""
-    cmm = VirtualCMM(box_scene(tmp_path), speed_factor=100.0)
+    cmm = box_cmm(speed_factor=100.0)
 
     async def body(c: Client, cmm: VirtualCMM) -> None:
         await c.home()
@@ -188,8 +201,8 @@ def test_moving_parts_collide_too(tmp_path: Path) -> None:
     run(body, cmm)
 
 
-def test_rotation_into_an_object_is_a_collision(tmp_path: Path) -> None:
-    cmm = VirtualCMM(box_scene(tmp_path), speed_factor=100.0)
+def test_rotation_into_an_object_is_a_collision(box_cmm: MakeCMM) -> None:
+    cmm = box_cmm(speed_factor=100.0)
 
     async def body(c: Client, cmm: VirtualCMM) -> None:
         await c.home()
@@ -209,10 +222,10 @@ def test_rotation_into_an_object_is_a_collision(tmp_path: Path) -> None:
     ((150.0, 210.0, 60.0), (-1, 0, 0), 0, 148.0),      # -X face
     ((230.0, 250.0, 70.0), (0, 1, 0), 1, 252.0),       # +Y face
 ])
-def test_ptmeas_reports_tip_centre_at_contact(tmp_path: Path, nominal: tuple[float, ...],
+def test_ptmeas_reports_tip_centre_at_contact(box_cmm: MakeCMM, nominal: tuple[float, ...],
                                               ijk: tuple[int, ...], axis: int,
                                               expected: float) -> None:
-    cmm = VirtualCMM(box_scene(tmp_path), speed_factor=200.0)
+    cmm = box_cmm()
 
     async def body(c: Client, cmm: VirtualCMM) -> None:
         await c.home()
@@ -234,9 +247,9 @@ def test_ptmeas_reports_tip_centre_at_contact(tmp_path: Path, nominal: tuple[flo
     run(body, cmm)
 
 
-def test_ptmeas_searches_past_the_nominal_point(tmp_path: Path) -> None:
+def test_ptmeas_searches_past_the_nominal_point(box_cmm: MakeCMM) -> None:
     """The surface 2 mm below the nominal point is found within Search (5 mm)."""
-    cmm = VirtualCMM(box_scene(tmp_path), speed_factor=200.0)
+    cmm = box_cmm()
 
     async def body(c: Client, cmm: VirtualCMM) -> None:
         await c.home()
@@ -246,8 +259,8 @@ def test_ptmeas_searches_past_the_nominal_point(tmp_path: Path) -> None:
     run(body, cmm)
 
 
-def test_ptmeas_without_surface_is_1006_at_end_of_search(tmp_path: Path) -> None:
-    cmm = VirtualCMM(box_scene(tmp_path), speed_factor=200.0)
+def test_ptmeas_without_surface_is_1006_at_end_of_search(box_cmm: MakeCMM) -> None:
+    cmm = box_cmm()
 
     async def body(c: Client, cmm: VirtualCMM) -> None:
         await c.home()
@@ -272,8 +285,8 @@ def test_ptmeas_nominal_mode_touches_at_the_nominal_point() -> None:
     run(body, cmm)
 
 
-def test_ptmeas_with_notool_is_1503(tmp_path: Path) -> None:
-    cmm = VirtualCMM(box_scene(tmp_path), speed_factor=200.0)
+def test_ptmeas_with_notool_is_1503(box_cmm: MakeCMM) -> None:
+    cmm = box_cmm()
 
     async def body(c: Client, cmm: VirtualCMM) -> None:
         await c.home()
@@ -305,8 +318,8 @@ def test_csy_transformation_matches_nist_recording() -> None:
     run(body, cmm)
 
 
-def test_part_csy_transforms_get_and_goto(tmp_path: Path) -> None:
-    cmm = VirtualCMM(box_scene(tmp_path), speed_factor=200.0)
+def test_part_csy_transforms_get_and_goto(box_cmm: MakeCMM) -> None:
+    cmm = box_cmm()
 
     async def body(c: Client, cmm: VirtualCMM) -> None:
         await c.home()
@@ -334,8 +347,8 @@ def test_part_csy_transforms_get_and_goto(tmp_path: Path) -> None:
 
 
 # ------------------------------------------------------------- tools, heads
-def test_head_angles_swing_the_tip_about_the_pivot(tmp_path: Path) -> None:
-    cmm = VirtualCMM(box_scene(tmp_path), speed_factor=200.0)
+def test_head_angles_swing_the_tip_about_the_pivot(box_cmm: MakeCMM) -> None:
+    cmm = box_cmm()
 
     async def body(c: Client, cmm: VirtualCMM) -> None:
         await c.home()
@@ -356,8 +369,8 @@ def test_head_angles_swing_the_tip_about_the_pivot(tmp_path: Path) -> None:
     run(body, cmm)
 
 
-def test_align_tool_answers_the_reached_vector(tmp_path: Path) -> None:
-    cmm = VirtualCMM(box_scene(tmp_path), speed_factor=200.0)
+def test_align_tool_answers_the_reached_vector(box_cmm: MakeCMM) -> None:
+    cmm = box_cmm()
 
     async def body(c: Client, cmm: VirtualCMM) -> None:
         await c.home()
@@ -371,8 +384,8 @@ def test_align_tool_answers_the_reached_vector(tmp_path: Path) -> None:
     run(body, cmm)
 
 
-def test_tools_and_parameters(tmp_path: Path) -> None:
-    cmm = VirtualCMM(box_scene(tmp_path), speed_factor=200.0)
+def test_tools_and_parameters(box_cmm: MakeCMM) -> None:
+    cmm = box_cmm()
 
     async def body(c: Client, cmm: VirtualCMM) -> None:
         assert await c.enum_tools() == ["NoTool", "RefTool", "Probe1"]
@@ -401,8 +414,8 @@ def test_tools_and_parameters(tmp_path: Path) -> None:
     run(body, cmm)
 
 
-def test_change_tool_keeps_the_pivot(tmp_path: Path) -> None:
-    cmm = VirtualCMM(box_scene(tmp_path), speed_factor=200.0)
+def test_change_tool_keeps_the_pivot(box_cmm: MakeCMM) -> None:
+    cmm = box_cmm()
 
     async def body(c: Client, cmm: VirtualCMM) -> None:
         await c.home()
@@ -412,8 +425,8 @@ def test_change_tool_keeps_the_pivot(tmp_path: Path) -> None:
     run(body, cmm)
 
 
-def test_machine_queries(tmp_path: Path) -> None:
-    cmm = VirtualCMM(box_scene(tmp_path), speed_factor=200.0)
+def test_machine_queries(box_cmm: MakeCMM) -> None:
+    cmm = box_cmm()
 
     async def body(c: Client, cmm: VirtualCMM) -> None:
         tr = await c.call("GetMachineClass")
@@ -460,8 +473,8 @@ def test_demo_cell_program_with_a_colliding_move_reports_2504() -> None:
     assert 80.0 + 2.0 < z < 80.0 + 2.0 + 0.01            # stopped on top of the pin
 
 
-def test_jog_while_user_enabled_moves_unseen_but_reported(tmp_path: Path) -> None:
-    cmm = VirtualCMM(box_scene(tmp_path), speed_factor=200.0)
+def test_jog_while_user_enabled_moves_unseen_but_reported(box_cmm: MakeCMM) -> None:
+    cmm = box_cmm()
 
     async def body(c: Client, cmm: VirtualCMM) -> None:
         await c.home()
@@ -480,10 +493,10 @@ def test_jog_while_user_enabled_moves_unseen_but_reported(tmp_path: Path) -> Non
     run(body, cmm)
 
 
-def test_change_tool_into_the_part_is_a_crash_and_can_back_out(tmp_path: Path) -> None:
+def test_change_tool_into_the_part_is_a_crash_and_can_back_out(box_cmm: MakeCMM) -> None:
     long_probe = ProbeSpec(tip_diameter_mm=4.0, stylus_length_mm=55.0,
                            stylus_diameter_mm=2.5, body_length_mm=60.0, body_diameter_mm=25.0)
-    cmm = VirtualCMM(box_scene(tmp_path), speed_factor=200.0,
+    cmm = box_cmm(speed_factor=200.0,
                      tools={"Short": PROBE, "Long": long_probe})
 
     async def body(c: Client, cmm: VirtualCMM) -> None:
@@ -570,8 +583,8 @@ def test_notool_has_no_ptmeaspar() -> None:
     run(body, cmm)
 
 
-def test_scan_on_line_follows_the_surface(tmp_path: Path) -> None:
-    cmm = VirtualCMM(box_scene(tmp_path), speed_factor=500.0)
+def test_scan_on_line_follows_the_surface(box_cmm: MakeCMM) -> None:
+    cmm = box_cmm(speed_factor=500.0)
 
     async def body(c: Client, cmm: VirtualCMM) -> None:
         await c.home()
