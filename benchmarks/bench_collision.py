@@ -237,6 +237,69 @@ def memory_child() -> None:
     print(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0)
 
 
+BIG_SUBDIVISIONS = 7  # an icosphere of 20 * 4^7 = 327,680 triangles
+
+
+def restart_child(scene_path: str, backend: str) -> None:
+    """One start: load the scene, build the engine, check the first move, then check-path's
+    per-move cost on the demo inspection; print JSON (seconds, ms per move)."""
+    import json
+
+    from cmmvision import api
+    from cmmvision.collision.scene import load_scene
+    from cmmvision.resources import data_path
+
+    t0 = time.perf_counter()
+    scene = load_scene(scene_path)
+    engine = Engine(World.from_scene(scene), backend=backend)
+    engine.check_move([350.0, 500.0, 200.0], [350.0, 500.0, 150.0])
+    start_s = time.perf_counter() - t0
+    prg = data_path("collision", "demo", "inspection.prg")
+    api.check_program(engine, prg, (350, 500, 200))  # warm-up (head-angle layouts)
+    t1 = time.perf_counter()
+    report = api.check_program(engine, prg, (350, 500, 200))
+    per_move_ms = (time.perf_counter() - t1) * 1e3 / max(1, len(report.moves))
+    print(json.dumps({"start_s": start_s, "per_move_ms": per_move_ms,
+                      "moves": len(report.moves)}))
+
+
+def restart_bench(names: list[str]) -> None:
+    """Restart cost: a fresh process on the demo cell, and on the demo cell with the
+    bracket replaced by a 327,680-triangle mesh (cold, then warm BVH disk cache)."""
+    import json
+    import tempfile
+    from pathlib import Path
+
+    from cmmvision.resources import data_path
+
+    demo = Path(data_path("collision", "demo", "scene.toml"))
+    with tempfile.TemporaryDirectory() as tmp:
+        mesh = trimesh.creation.icosphere(subdivisions=BIG_SUBDIVISIONS, radius=40.0)
+        mesh.apply_translation([0.0, 0.0, 40.0])
+        mesh.export(Path(tmp) / "big.stl")
+        text = demo.read_text().replace("../../models/", f"{demo.parents[2].as_posix()}/models/")
+        small = Path(tmp) / "small.toml"
+        small.write_text(text)
+        big = Path(tmp) / "big.toml"
+        big.write_text(text.replace(f"{demo.parents[2].as_posix()}/models/parts/bracket.stl",
+                                    (Path(tmp) / "big.stl").as_posix()))
+        rows = []
+        for name in names:
+            cache = Path(tmp) / f"cache-{name}"
+            for label, scene in (("demo cell", small), ("327,680 triangles, cold cache", big),
+                                 ("327,680 triangles, warm cache", big)):
+                env = dict(os.environ, CMMVISION_CACHE_DIR=str(cache))
+                out = subprocess.run([sys.executable, __file__, "--restart-child", str(scene),
+                                      "--backends", name], capture_output=True, text=True,
+                                     check=True, env=env)
+                r = json.loads(out.stdout.strip().splitlines()[-1])
+                rows.append([name, label, f"{r['start_s']:.2f}", f"{r['per_move_ms']:.2f}",
+                             str(r["moves"]), f"{os.getloadavg()[0]:.1f}"])
+    print("start = load the scene, build the engine, check one move (fresh process);"
+          " per move = check-path of the demo inspection")
+    print_table(["backend", "cell", "start s", "per move ms", "moves", "load"], rows)
+
+
 def print_table(head: list[str], table: list[list[str]]) -> None:
     widths = [max(len(h), *(len(row[i]) for row in table)) for i, h in enumerate(head)]
     print("  ".join(h.rjust(w) for h, w in zip(head, widths)))
@@ -270,10 +333,19 @@ def main() -> None:
                     help="time each query this often and keep its smallest time")
     ap.add_argument("--backends", default=",".join(backends.available()),
                     help="collision backends to run, side by side (default: all installed)")
+    ap.add_argument("--restart", action="store_true",
+                    help="only the restart cost: demo cell against a 327,680-triangle cell")
     ap.add_argument("--memory-child", action="store_true", help=argparse.SUPPRESS)
+    ap.add_argument("--restart-child", help=argparse.SUPPRESS)
     args = ap.parse_args()
     if args.memory_child:
         memory_child()
+        return
+    if args.restart_child:
+        restart_child(args.restart_child, args.backends)
+        return
+    if args.restart:
+        restart_bench(args.backends.split(","))
         return
     load0 = os.getloadavg()[0]
     rows = []

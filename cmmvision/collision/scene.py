@@ -243,18 +243,25 @@ def load_mesh(path: str | Path, *, file: str | Path | None = None,
     cached = _MESH_CACHE.get(key)
     if cached is not None:
         return cached
-    try:
-        loaded = trimesh.load(str(p), force="mesh", process=True)
-    except Exception as exc:  # trimesh raises many types for bad files
-        raise InputError(f"cannot read mesh {p.name} ({exc})", file=ctx_file,
-                         where=where) from None
-    if not isinstance(loaded, trimesh.Trimesh) or len(loaded.faces) == 0:
-        raise InputError(f"mesh {p.name} has no triangles", file=ctx_file, where=where)
-    mesh = repair_mesh(loaded)
-    if not mesh.is_watertight:
-        raise InputError(f"mesh {p.name} is not watertight even after repair "
-                         "(merge vertices, fix normals, fill holes)", file=ctx_file,
-                         where=where, expected="a closed surface (objects are solids)")
+
+    def build() -> trimesh.Trimesh:
+        try:
+            loaded = trimesh.load(str(p), force="mesh", process=True)
+        except Exception as exc:  # trimesh raises many types for bad files
+            raise InputError(f"cannot read mesh {p.name} ({exc})", file=ctx_file,
+                             where=where) from None
+        if not isinstance(loaded, trimesh.Trimesh) or len(loaded.faces) == 0:
+            raise InputError(f"mesh {p.name} has no triangles", file=ctx_file, where=where)
+        mesh = repair_mesh(loaded)
+        if not mesh.is_watertight:
+            raise InputError(f"mesh {p.name} is not watertight even after repair "
+                             "(merge vertices, fix normals, fill holes)", file=ctx_file,
+                             where=where, expected="a closed surface (objects are solids)")
+        return mesh
+
+    from cmmvision.collision.bvhcache import cached_mesh  # (the repaired mesh, on disk)
+
+    mesh = cached_mesh(p, build)
     _MESH_CACHE[key] = mesh
     return mesh
 

@@ -14,6 +14,7 @@ from cmmvision.collision.engine import Engine
 from cmmvision.collision.probe import ProbeSpec
 from cmmvision.collision.scene import Safety
 from cmmvision.collision.world import World, WorldObject, mesh_key
+from cmmvision.exceptions import InputError
 from cmmvision.frames import RigidTransform
 
 
@@ -92,3 +93,29 @@ def test_cache_off_and_python_fcl_build_every_time(cache, monkeypatch):
     assert bvhcache.cache_dir() is None
     _clearance(mesh)
     assert not cache.exists()
+
+
+def test_a_restart_reads_the_repaired_mesh_from_the_cache(cache, tmp_path, monkeypatch):
+    from cmmvision.collision import scene as scene_mod
+
+    path = tmp_path / "part.stl"
+    trimesh.creation.icosphere(subdivisions=3, radius=20.0).export(path)
+    scene_mod._MESH_CACHE.clear()
+    first = scene_mod.load_mesh(path)
+    entries = list((cache.parent / "mesh").glob("*.npz"))
+    assert len(entries) == 1
+
+    def no_load(*a, **kw):
+        raise AssertionError("read and repaired again although the cache holds it")
+
+    scene_mod._MESH_CACHE.clear()
+    monkeypatch.setattr(scene_mod.trimesh, "load", no_load)
+    again = scene_mod.load_mesh(path)
+    np.testing.assert_array_equal(again.vertices, first.vertices)
+    np.testing.assert_array_equal(again.faces, first.faces)
+    assert mesh_key(again) == mesh_key(first)
+    # a damaged entry is not trusted: the file is read again (and here that fails loudly)
+    entries[0].write_bytes(b"PK\x03\x04 not a zip")
+    scene_mod._MESH_CACHE.clear()
+    with pytest.raises(InputError, match="read and repaired again"):
+        scene_mod.load_mesh(path)

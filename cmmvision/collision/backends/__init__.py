@@ -40,7 +40,7 @@ _MODULES = {"fcl": "cmmvision.collision.backends.fcl_backend",
 #: Preference when several are installed, fastest first: measured on the engine's own
 #: queries (collide, distance, swept verdict, clearance; 20k, 200k and 1M triangles),
 #: see docs/benchmarks.md "Collision backends".
-PREFERENCE = ("fcl", "coal")
+PREFERENCE = ("coal", "fcl")
 #: Environment variable naming the backend to use instead of :func:`default`'s choice.
 ENV = "CMMVISION_COLLISION_BACKEND"
 
