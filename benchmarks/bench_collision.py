@@ -265,7 +265,8 @@ def restart_child(scene_path: str, backend: str) -> None:
 
 def restart_bench(names: list[str]) -> None:
     """Restart cost: a fresh process on the demo cell, and on the demo cell with the
-    bracket replaced by a 327,680-triangle mesh (cold, then warm BVH disk cache)."""
+    bracket replaced by a 327,680-triangle mesh: without the disk cache (every start as
+    before it), then with it cold and warm."""
     import json
     import tempfile
     from pathlib import Path
@@ -286,9 +287,17 @@ def restart_bench(names: list[str]) -> None:
         rows = []
         for name in names:
             cache = Path(tmp) / f"cache-{name}"
-            for label, scene in (("demo cell", small), ("327,680 triangles, cold cache", big),
-                                 ("327,680 triangles, warm cache", big)):
-                env = dict(os.environ, CMMVISION_CACHE_DIR=str(cache))
+            for label, scene, where in (
+                    ("demo cell, cache off", small, "off"), ("327,680 triangles, cache off", big,
+                                                           "off"),
+                    ("demo cell, warm cache", small, str(cache)),
+                    ("327,680 triangles, cold cache", big, str(cache)),
+                    ("327,680 triangles, warm cache", big, str(cache))):
+                if label.startswith("demo cell, warm"):  # fill the cache with the demo cell
+                    subprocess.run([sys.executable, __file__, "--restart-child", str(scene),
+                                    "--backends", name], capture_output=True, check=True,
+                                   env=dict(os.environ, CMMVISION_CACHE_DIR=where))
+                env = dict(os.environ, CMMVISION_CACHE_DIR=where)
                 out = subprocess.run([sys.executable, __file__, "--restart-child", str(scene),
                                       "--backends", name], capture_output=True, text=True,
                                      check=True, env=env)
