@@ -33,8 +33,10 @@ Run:  .venv/bin/python benchmarks/bench_calibration.py [--quick] [--seeds N] [--
    from the same sphere positions, then all poses and the positions refined
    jointly (:func:`cmmvision.calibration.multicam.refine_jointly`, the CMM's
    noise given); at the preset's CMM noise (0.5 um) and at a poor CMM's
-   (20 um, the same images and measurements, only spheres.csv redrawn).  Per
-   camera the pose error against truth (rotation urad, translation um) and the
+   (20 um, the same images and measurements, only spheres.csv redrawn); beside
+   them each camera alone with the CMM's noise propagated into its images
+   (``register(point_cov_mm2=)``, errors in variables).  Per camera the pose
+   error against truth (rotation urad, translation um) and the
    relative pose error of every pair, separate vs joint, and the errors in units
    of their reported standard deviation (|error| / sigma, RMS over the
    translation's three axes: about 1 when the uncertainty is honest).
@@ -62,11 +64,12 @@ from cmmvision.calibration.detect import find_sphere
 from cmmvision.calibration.edges import EdgeOptions, extract_edges
 from cmmvision.calibration.pipeline import (
     ImageMeasurement,
+    _center_covariances,
     calibrate_measurements,
     calibrate_session,
     measure_session,
 )
-from cmmvision.calibration.registration import kabsch, pose_error
+from cmmvision.calibration.registration import kabsch, pose_error, register
 from cmmvision.calibration.session import load_session, load_truth
 from cmmvision.sim.sessions import load_preset, simulate_session
 from cmmvision.sim.spheres import render_sphere
@@ -185,6 +188,7 @@ def bench_cameras(presets: list[str], seeds: list[int], groups: int, positions: 
                 rng = np.random.default_rng(seed)
                 pos_noise: dict[tuple[int, tuple[float, ...]], np.ndarray] = {}
                 cals = []
+                eiv = []
                 for sub, m in zip(subs, meas):
                     new_rows = []
                     for r in sub.rows:
@@ -196,10 +200,18 @@ def bench_cameras(presets: list[str], seeds: list[int], groups: int, positions: 
                     cal = calibrate_measurements(dataclasses.replace(sub, rows=new_rows), m)
                     assert isinstance(cal, Calibration), cal
                     cals.append((sub.camera_name or "", cal))
+                    # the camera alone with the CMM's noise modelled (errors in variables)
+                    ok = [i for i, mm in enumerate(m) if mm.ok]
+                    eiv.append(register(
+                        np.array([new_rows[i].cmm_mm for i in ok]),
+                        np.array([m[i].center.center_px for i in ok]),
+                        sub.camera, center_cov_px2=_center_covariances([m[i] for i in ok]),
+                        point_cov_mm2=(noise * 1e-3) ** 2))
                 joint = refine_jointly(cals, noise * 1e-3)
                 for k, (name, cal) in enumerate(cals):
                     tp = truth.cameras[name][1]
                     for how, pose, cov in (("separate", cal.cmm2camera, cal.covariance),
+                                           ("eiv", eiv[k].cmm2camera, eiv[k].covariance),
                                            ("joint", joint.poses[k],
                                             joint.camera_covariance(k))):
                         rot, tr = pose_error(pose, tp)
@@ -218,16 +230,20 @@ def bench_cameras(presets: list[str], seeds: list[int], groups: int, positions: 
             print(f"  {preset} seed {seed}: {len(sess.rows)} images", file=sys.stderr)
     print(f"\n## Several cameras: pose errors against truth, mean over {len(seeds)} seed(s) "
           f"({groups} x {positions} positions, every camera)")
-    print("| preset | CMM noise um | camera or pair | rot urad separate | rot urad joint | "
-          "trans um separate | trans um joint | z separate | z joint |")
-    print("|---|---|---|---|---|---|---|---|---|")
+    print("(separate: each camera alone, the CMM points exact; eiv: each camera alone with "
+          "the CMM's noise propagated into its images; joint: every pose and the positions "
+          "together. Relative poses: separate from the two separate fits.)")
+    hows = ("separate", "eiv", "joint")
+    print("| preset | CMM noise um | camera or pair | rot urad " + " / ".join(hows)
+          + " | trans um " + " / ".join(hows) + " | z " + " / ".join(hows) + " |")
+    print("|---|---|---|---|---|---|")
     keys = sorted({k[:3] for k in rows}, key=lambda k: (k[0], k[1], "->" in k[2]))
     for preset, noise, who in keys:
-        sep = np.array(rows[(preset, noise, who, "separate")])
-        jnt = np.array(rows[(preset, noise, who, "joint")])
-        print(f"| {preset} | {noise:g} | {who} | {sep[:, 0].mean():.2f} | {jnt[:, 0].mean():.2f} "
-              f"| {sep[:, 1].mean():.2f} | {jnt[:, 1].mean():.2f} | {sep[:, 2].mean():.2f} | "
-              f"{jnt[:, 2].mean():.2f} |")
+        vals = {h: np.array(rows[(preset, noise, who, h)]) for h in hows
+                if (preset, noise, who, h) in rows}
+        cells = [" / ".join(f"{vals[h][:, c].mean():.2f}" if h in vals else "-" for h in hows)
+                 for c in range(3)]
+        print(f"| {preset} | {noise:g} | {who} | " + " | ".join(cells) + " |")
 
 
 def bench_monte_carlo(presets: list[str], k: int, n_pos: int, tmp: Path,

@@ -1,16 +1,23 @@
-"""Several cameras calibrated from the same sphere positions: their relative poses.
+"""Several cameras calibrated from the same sphere positions: relative poses, joint fit.
 
 Each camera is registered to the CMM on its own
 (:func:`cmmvision.calibration.pipeline.calibrate_cameras`); the pose of one
-camera relative to another follows from the two: with ``X_a = R_a X + T_a`` and
-``X_b = R_b X + T_b``, ``a2b`` is ``X_b = R_ab X_a + T_ab``, ``R_ab = R_b R_a^T``,
-``T_ab = T_b - R_ab T_a``.  Its covariance is propagated from the two cameras'
-6x6 pose covariances (``(alpha, beta, gamma, tx, ty, tz)``, rad and mm) through
-the Jacobian of that composition (central differences), the two treated as
-independent: each camera's pose error comes from its own images, and the CMM
-points' common error (0.5 um per axis in the presets) is far below what the
-images leave (see docs/calibration.md, "Several cameras", for the measurement
-of a joint fit against truth).
+camera relative to another follows from the two (:func:`relative_pose`): with
+``X_a = R_a X + T_a`` and ``X_b = R_b X + T_b``, ``a2b`` is
+``X_b = R_ab X_a + T_ab``, ``R_ab = R_b R_a^T``, ``T_ab = T_b - R_ab T_a``.  Its
+covariance is propagated from the two cameras' 6x6 pose covariances
+(``(alpha, beta, gamma, tx, ty, tz)``, rad and mm) through the Jacobian of that
+composition (central differences), the two treated as independent.
+
+:func:`refine_jointly` fits every pose and the sphere positions together, the
+CMM readings taken as noisy (a given sigma per axis), so that the cameras
+triangulate the positions.  Measured against the simulator's truth
+(``benchmarks/bench_calibration.py`` part 5, docs/benchmarks.md): with the
+presets' 0.5 um CMM it changes the poses by less than 3 % of their error (the
+CMM reads the sphere more precisely than an image locates it), with a 20 um CMM
+it halves each camera's rotation error and cuts the relative poses' 3-7x.  So
+the separate fits are the default and ``calibrate --cmm-sigma-um`` asks for the
+joint one (:func:`with_joint_pose` writes it into each camera's calibration).
 """
 
 from __future__ import annotations
@@ -291,3 +298,38 @@ def refine_jointly(calibrations: Sequence[tuple[str, Calibration]], cmm_sigma_mm
     cov = blocks @ cov_all @ blocks.T
     return JointRefinement(tuple(n for n, _ in calibrations), tuple(poses),
                            0.5 * (cov + cov.T), y + p[6 * nc:].reshape(npos, 3), cmm_sigma_mm)
+
+
+def with_joint_pose(cal: Calibration, joint: JointRefinement, k: int) -> Calibration:
+    """``cal`` with camera ``k``'s pose and covariance from ``joint``.
+
+    The residuals and figures (``residual_px``, F_RT, RMS) are recomputed against
+    the new pose and the CMM points as read, and ``registration`` gains
+    ``joint``: the CMM sigma assumed, the cameras and positions refined together,
+    and the separate fit's pose (``separate_cmm_to_camera``).
+    """
+    from dataclasses import replace
+
+    pose = joint.poses[k]
+    obs = []
+    dist = []
+    for o in cal.observations:
+        if o.center_px is None or o.cmm_mm is None:
+            obs.append(o)
+            continue
+        res = o.center_px - cal.camera.project(pose.apply(o.cmm_mm))
+        res = np.asarray(res, dtype=float).reshape(2)
+        obs.append(replace(o, residual_px=res))
+        if not o.outlier:
+            dist.append(float(np.hypot(res[0], res[1])))
+    d = np.array(dist)
+    pix = cal.camera.pixel_size_mm
+    reg = dict(cal.registration)
+    reg["joint"] = {"cmm_sigma_um": joint.cmm_sigma_mm * 1e3, "cameras": list(joint.names),
+                    "positions": int(len(joint.positions_mm)),
+                    "separate_cmm_to_camera": cal.cmm2camera.to_json()}
+    return replace(cal, cmm2camera=pose, covariance=joint.camera_covariance(k),
+                   observations=obs, registration=reg,
+                   reprojection_rms_px=float(np.sqrt(np.mean(d * d))) if len(d) else float("nan"),
+                   reprojection_mean_um=None if pix is None or not len(d)
+                   else float(np.mean(d) * pix * 1e3))

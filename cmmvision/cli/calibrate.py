@@ -56,9 +56,14 @@ NAME_CAMERA.rrd).
               help="Save a Rerun recording (.rrd) of images, fits and the 3D scene.")
 @click.option("--jobs", type=click.IntRange(1, 64), default=1, show_default=True,
               help="Processes measuring images in parallel.")
+@click.option("--cmm-sigma-um", type=click.FloatRange(min=0, min_open=True, max=1e4),
+              default=None,
+              help="Several cameras: the CMM's standard deviation per axis, um; refines "
+                   "every pose and the sphere positions jointly (worth it when the CMM is "
+                   "noisier than the images: docs/calibration.md).")
 @pass_console
 def calibrate(console: Console, session: Path, out: Path | None, method: str,
-              rerun_path: Path | None, jobs: int) -> int:
+              rerun_path: Path | None, jobs: int, cmm_sigma_um: float | None) -> int:
     """Calibrate the camera to the CMM from a session folder (session.toml, camera.yaml,
     spheres.csv, images/); a session of several cameras calibrates each.
 
@@ -75,7 +80,13 @@ def calibrate(console: Console, session: Path, out: Path | None, method: str,
 
     sess = load_session(session)
     if sess.cameras:
-        return _calibrate_cameras(console, sess, out, method, rerun_path, jobs)
+        return _calibrate_cameras(console, sess, out, method, rerun_path, jobs, cmm_sigma_um)
+    if cmm_sigma_um is not None:
+        from cmmvision.exceptions import InputError
+
+        raise InputError("a session of one camera", where="--cmm-sigma-um",
+                         expected="--cmm-sigma-um only with a session of several cameras "
+                                  "(the joint refinement)")
     cal, meas = calibrate_session(sess, method, processes=jobs,
                                   progress=_progress(console, "images"))
     out_path = out if out is not None else sess.root / "calibration.json"
@@ -197,11 +208,11 @@ def camera_output(pattern: Path | None, root: Path, name: str, *, where: str = "
 
 
 def _calibrate_cameras(console: Console, sess: Any, out: Path | None, method: str,
-                       rerun_path: Path | None, jobs: int) -> int:
+                       rerun_path: Path | None, jobs: int, cmm_sigma_um: float | None) -> int:
     """``calibrate`` on a session of several cameras."""
     from dataclasses import replace
 
-    from cmmvision.calibration.multicam import relative_poses
+    from cmmvision.calibration.multicam import refine_jointly, relative_poses, with_joint_pose
     from cmmvision.calibration.pipeline import calibrate_cameras
     from cmmvision.calibration.result import Calibration, write_calibration
 
@@ -217,9 +228,18 @@ def _calibrate_cameras(console: Console, sess: Any, out: Path | None, method: st
                                 progress=_progress(console, "images"))
     ok = [(r.name, r.calibration) for r in results if isinstance(r.calibration, Calibration)]
     rel = relative_poses(ok)
+    joined: dict[str, Calibration] = {}
+    if cmm_sigma_um is not None and len(ok) >= 2:
+        joint = refine_jointly(ok, cmm_sigma_um * 1e-3)
+        joined = {n: with_joint_pose(c, joint, k) for k, (n, c) in enumerate(ok)}
+        rel = [joint.relative(i, j) for i in range(len(ok)) for j in range(i + 1, len(ok))]
+        console.info(f"joint refinement of {len(ok)} cameras and {len(joint.positions_mm)} "
+                     f"sphere positions (CMM sigma {cmm_sigma_um:g} um)")
+    elif cmm_sigma_um is not None:
+        console.warn("--cmm-sigma-um: fewer than 2 cameras calibrated, no joint refinement")
     cals = {}
     for r in results:
-        cal = r.calibration
+        cal = joined.get(r.name, r.calibration)
         if isinstance(cal, Calibration):
             cal = replace(cal, relative_poses=[p.to_json() for p in rel
                                                if r.name in (p.frm, p.to)])

@@ -274,3 +274,41 @@ def test_joint_refinement_changes_nothing_with_an_exact_cmm():
         assert rot < 1e-7 and tr < 1e-5
         np.testing.assert_allclose(np.sqrt(np.diag(joint.camera_covariance(k))),
                                    np.sqrt(np.diag(cal.covariance)), rtol=0.05)
+
+
+def test_cli_calibrate_joint_refinement_with_the_cmm_sigma(two, tmp_path, capsys):
+    sess = shutil.copytree(two, tmp_path / "s")
+    truth = load_truth(sess)
+    rng = np.random.default_rng(11)
+    lines = (sess / "spheres.csv").read_text().splitlines()
+    by = {o.image: o.cmm_mm for o in truth.observations}
+    noise: dict[tuple[float, ...], np.ndarray] = {}
+    out = [lines[0]]
+    for ln in lines[1:]:  # a 20 um CMM: one reading per position, in both cameras' rows
+        image, group, cam = ln.split(",")[:3]
+        x = by[image]
+        e = noise.setdefault(tuple(x), rng.normal(scale=0.02, size=3))
+        out.append(",".join([image, group, cam, *(f"{v:.6f}" for v in x + e)]))
+    (sess / "spheres.csv").write_text("\n".join(out) + "\n")
+    code = run(["-q", "calibrate", str(sess), "--out", str(tmp_path / "joint"),
+                "--cmm-sigma-um", "20"])
+    assert code == 0
+    capsys.readouterr()
+    assert run(["-q", "calibrate", str(sess), "--out", str(tmp_path / "sep")]) == 0
+    for name in ("front", "side"):
+        data = json.loads((tmp_path / "joint" / f"calibration_{name}.json").read_text())
+        joint = data["registration"]["joint"]
+        assert joint["cmm_sigma_um"] == 20 and joint["cameras"] == ["front", "side"]
+        assert joint["positions"] == 7
+        sep = json.loads((tmp_path / "sep" / f"calibration_{name}.json").read_text())
+        assert joint["separate_cmm_to_camera"] == sep["cmm_to_camera"]
+        cal = load_calibration(tmp_path / "joint" / f"calibration_{name}.json")
+        rot, tr = pose_error(cal.cmm2camera, truth.cameras[name][1])
+        assert rot < 5e-4 and tr < 0.2
+        assert cal.cmm2camera.to_json() != sep["cmm_to_camera"]
+    (rp,) = data["relative_poses"]
+    assert rp["baseline_std_mm"] > 0
+    one = tmp_path / "one"
+    simulate_session("paper", one, seed=2, groups=1, positions=6)
+    assert run(["-q", "calibrate", str(one), "--cmm-sigma-um", "5"]) == 2
+    assert "--cmm-sigma-um: a session of one camera" in capsys.readouterr().err
