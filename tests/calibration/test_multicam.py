@@ -161,10 +161,14 @@ def test_cli_calibrate_several_cameras_writes_one_file_each(two, tmp_path, capsy
     assert "front -> side" in text
 
 
-def test_cli_calibrate_several_cameras_out_pattern_and_json(two, tmp_path, capsys):
-    code = run(["-q", "--json", "calibrate", str(two), "--out", str(tmp_path / "c_{camera}.json")])
+def test_cli_calibrate_several_cameras_out_pattern_and_json(two, tmp_path, capsys,
+                                                            check_recording):
+    code = run(["-q", "--json", "calibrate", str(two), "--out", str(tmp_path / "c_{camera}.json"),
+                "--rerun", str(tmp_path / "rec.rrd")])
     data = json.loads(capsys.readouterr().out)
     assert code == 0
+    for name in ("front", "side"):  # one recording per camera
+        check_recording(tmp_path / f"rec_{name}.rrd", "calibrate")
     assert [c["camera_name"] for c in data["cameras"]] == ["front", "side"]
     assert data["cameras"][1]["file"] == str(tmp_path / "c_side.json")
     assert (tmp_path / "c_front.json").is_file() and len(data["relative_poses"]) == 1
