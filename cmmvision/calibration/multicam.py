@@ -13,9 +13,10 @@ composition (central differences), the two treated as independent.
 CMM readings taken as noisy (a given sigma per axis), so that the cameras
 triangulate the positions.  Measured against the simulator's truth
 (``benchmarks/bench_calibration.py`` part 5, docs/benchmarks.md): with the
-presets' 0.5 um CMM it changes the poses by less than 3 % of their error (the
+presets' 0.5 um CMM it changes the pose errors by less than 4 % (the
 CMM reads the sphere more precisely than an image locates it), with a 20 um CMM
-it halves each camera's rotation error and cuts the relative poses' 3-7x.  So
+it halves each camera's rotation error and cuts the relative poses' 4-7x (modelling the
+CMM's noise in each camera alone gains almost nothing: the gain is the sharing).  So
 the separate fits are the default and ``calibrate --cmm-sigma-um`` asks for the
 joint one (:func:`with_joint_pose` writes it into each camera's calibration).
 """
