@@ -39,20 +39,34 @@ CAMERA_KEYS = {"name", "calibration", "source", "reference"}
 MESH_SUFFIXES = {".stl", ".obj", ".ply", ".glb", ".gltf", ".off"}
 TABLE = "table"
 
+#: ``[safety] uncertainty_k`` when the scene does not say: 3 standard deviations.
+DEFAULT_UNCERTAINTY_K = 3.0
+#: The largest ``uncertainty_k`` a scene may ask for (beyond it a typo is likelier).
+MAX_UNCERTAINTY_K = 10.0
+
 _MESH_CACHE: dict[tuple[str, int, int], trimesh.Trimesh] = {}
 
 
 @dataclass(frozen=True)
 class Safety:
-    """Thresholds of a scene: below ``clearance_mm`` a warning, below ``stop_mm`` a collision."""
+    """Thresholds of a scene: below ``clearance_mm`` a warning, below ``stop_mm`` a collision.
+
+    ``uncertainty_k``: objects whose pose a camera measured are inflated by this many
+    standard deviations of their pose uncertainty (:mod:`cmmvision.collision.uncertainty`;
+    0 turns the inflation off).
+    """
 
     clearance_mm: float = 5.0
     stop_mm: float = 0.5
+    uncertainty_k: float = DEFAULT_UNCERTAINTY_K
 
     def __post_init__(self) -> None:
         if not (0.0 <= self.stop_mm <= self.clearance_mm) or not np.isfinite(self.clearance_mm):
             raise ValueError(f"need 0 <= stop_mm <= clearance_mm, got stop_mm={self.stop_mm}, "
                              f"clearance_mm={self.clearance_mm}")
+        if not 0.0 <= self.uncertainty_k <= MAX_UNCERTAINTY_K:
+            raise ValueError(f"need 0 <= uncertainty_k <= {MAX_UNCERTAINTY_K:g}, got "
+                             f"{self.uncertainty_k}")
 
 
 @dataclass(frozen=True)
@@ -459,13 +473,20 @@ def scene_from_dict(data: Mapping[str, Any], *, file: Path) -> Scene:
                                  expected="0 <= head_index_deg <= 90")
     probe = _probe(data.get("probe", {}), file)
     safety_t = data.get("safety", {})
-    check_keys(safety_t, {"clearance_mm", "stop_mm"}, file=file, where="[safety]")
+    check_keys(safety_t, {"clearance_mm", "stop_mm", "uncertainty_k"}, file=file,
+               where="[safety]")
     clearance = _number(safety_t.get("clearance_mm", 5.0), file, "[safety].clearance_mm",
                         "a distance in mm")
     stop = _number(safety_t.get("stop_mm", 0.5), file, "[safety].stop_mm", "a distance in mm")
     if not 0.0 <= stop <= clearance:
         raise InputError(f"stop_mm = {stop} with clearance_mm = {clearance}", file=file,
                          where="[safety]", expected="0 <= stop_mm <= clearance_mm")
+    k_sigma = _number(safety_t.get("uncertainty_k", DEFAULT_UNCERTAINTY_K), file,
+                      "[safety].uncertainty_k", "a number of standard deviations")
+    if not 0.0 <= k_sigma <= MAX_UNCERTAINTY_K:
+        raise InputError(f"bad value {k_sigma!r}", file=file, where="[safety].uncertainty_k",
+                         expected=f"a number of standard deviations, 0 <= uncertainty_k <= "
+                                  f"{MAX_UNCERTAINTY_K:g} (0: no inflation)")
     tracking_t = data.get("tracking", {})
     check_keys(tracking_t, {"max_height_mm", "max_deviation_mm"}, file=file, where="[tracking]")
     tracking = Tracking(
@@ -489,7 +510,8 @@ def scene_from_dict(data: Mapping[str, Any], *, file: Path) -> Scene:
     tools = _tools(data.get("tool", []), file)
     cameras = _cameras(data.get("camera", []), file)
     table_z = machine.table_z_mm if machine is not None else 0.0
-    return Scene(file, tuple(objects), probe, Safety(clearance, stop), tracking, machine,
+    return Scene(file, tuple(objects), probe, Safety(clearance, stop, k_sigma), tracking,
+                 machine,
                  table_z, travel, home, head_index, tools, cameras)
 
 

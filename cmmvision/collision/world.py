@@ -8,6 +8,14 @@ and removes them (:meth:`World.remove`).  Every change bumps
 engine rebuilds only what changed.  The table (the solid below
 ``table_z_mm``) is implicit and named ``'table'``.
 
+Each object may carry a safety margin (:meth:`World.set_margin`): ``k`` standard
+deviations of the uncertainty of its pose, for objects a camera placed (tracked
+markers, unknown obstacles; :mod:`cmmvision.collision.uncertainty` computes it).
+An object whose pose comes from the scene file alone has none.  The engine
+ignores margins (it measures the solids as they are); the policy
+(:mod:`cmmvision.monitor.margins`) subtracts an object's margin from its
+distances, which is the distance to the solid grown by the margin.
+
 A World is not thread-safe; one writer (the tracking loop) and readers that
 copy what they need is the intended use.
 """
@@ -15,6 +23,7 @@ copy what they need is the intended use.
 from __future__ import annotations
 
 import hashlib
+import math
 from collections.abc import Iterator
 from dataclasses import dataclass, field, replace
 from typing import Any
@@ -112,6 +121,8 @@ class World:
         self.home_mm: np.ndarray | None = None
         self.head_index_deg = 7.5
         self.tools: tuple[tuple[str, ProbeSpec], ...] = ()
+        self._margins: dict[str, float] = {}
+        self._margin_version = 0
         for obj in objects:
             self._put(obj)
 
@@ -142,6 +153,51 @@ class World:
     @property
     def names(self) -> tuple[str, ...]:
         return tuple(self._objects)
+
+    @property
+    def margins(self) -> dict[str, float]:
+        """Safety margins by object name, mm (only objects with a margin > 0)."""
+        return dict(self._margins)
+
+    @property
+    def margin_version(self) -> int:
+        """Incremented whenever a margin changes."""
+        return self._margin_version
+
+    def margin_mm(self, name: str) -> float:
+        """The safety margin of an object (0 when it has none), mm."""
+        return self._margins.get(name, 0.0)
+
+    def set_margin(self, name: str, margin_mm: float) -> bool:
+        """Give an object a safety margin (0 removes it); True when it changed.
+
+        Parameters
+        ----------
+        name : str
+            An object of the world.
+        margin_mm : float
+            ``k`` sigma of the object's pose uncertainty, mm (finite, >= 0).
+
+        Raises
+        ------
+        KeyError
+            If there is no such object.
+        ValueError
+            If ``margin_mm`` is negative, NaN or infinite.
+        """
+        self.get(name)
+        m = float(margin_mm)
+        if not (m >= 0.0 and math.isfinite(m)):
+            raise ValueError(f"margin_mm must be a finite number >= 0, got {margin_mm!r}")
+        old = self._margins.get(name, 0.0)
+        if m == old:
+            return False
+        if m > 0.0:
+            self._margins[name] = m
+        else:
+            self._margins.pop(name, None)
+        self._margin_version += 1
+        return True
 
     def __contains__(self, name: object) -> bool:
         return name in self._objects
@@ -252,6 +308,8 @@ class World:
         """Remove an object (KeyError if absent)."""
         self.get(name)
         del self._objects[name]
+        if self._margins.pop(name, None) is not None:
+            self._margin_version += 1
         self._version += 1
 
 

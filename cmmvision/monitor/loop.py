@@ -70,7 +70,7 @@ import math
 import time
 from collections import deque
 from collections.abc import AsyncIterator, Callable, Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from typing import TYPE_CHECKING, Any
 
 import numpy as np
@@ -79,6 +79,7 @@ import trimesh
 from cmmvision.collision.engine import Engine, MoveCheck
 from cmmvision.collision.probe import head_rotation, probe_meshes
 from cmmvision.exceptions import CollisionError
+from cmmvision.monitor import margins as margin_rules
 from cmmvision.monitor.policy import (
     MONITOR_STATUSES,
     BrakingModel,
@@ -181,6 +182,9 @@ class PositionReport:
     commanded_stop_mm : ndarray, shape (3,), or None
         The commanded end point the braking envelope was cut at (None: the
         full braking distance was swept).
+    margin_mm : float
+        The uncertainty margin of the object that decided (0: none); its
+        distances are to the object grown by it (:mod:`cmmvision.monitor.margins`).
     """
 
     t_s: float
@@ -191,11 +195,12 @@ class PositionReport:
     blind: str | None
     check_ms: float
     commanded_stop_mm: np.ndarray | None = None
+    margin_mm: float = 0.0
 
     def to_json(self) -> dict[str, Any]:
         v = self.verdict
         env = v.envelope_clearance_mm
-        return {"t_s": round(self.t_s, 6), "tip_mm": [round(float(x), 4) for x in self.tip_mm],
+        out = {"t_s": round(self.t_s, 6), "tip_mm": [round(float(x), 4) for x in self.tip_mm],
                 "speed_mm_s": round(v.speed_mm_s, 3), "status": self.status,
                 "verdict": v.status, "reason": v.reason, "probe_part": v.probe_part,
                 "object": v.object, "clearance_mm": _num(v.clearance_mm),
@@ -205,6 +210,9 @@ class PositionReport:
                 "commanded_stop_mm": None if self.commanded_stop_mm is None
                 else [round(float(x), 4) for x in self.commanded_stop_mm],
                 "blind": self.blind}
+        if self.margin_mm > 0:
+            out["margin_mm"] = round(self.margin_mm, 4)
+        return out
 
 
 @dataclass(frozen=True)
@@ -315,6 +323,9 @@ class Monitor:
         self._detected: dict[str, bool] = {}
         self._held_unknown: set[str] = set()
         self._skip_logged = False
+        cal = getattr(tracker, "cmm2camera", None)
+        self._margins = None if cal is None else margin_rules.MarginBook(
+            scene.safety.uncertainty_k, cal, getattr(tracker, "covariance", None))
         self._log_static()
         self._start_blind()
 
@@ -461,8 +472,13 @@ class Monitor:
         length = braking if stop is None else min(braking, stop[1])
         if stop is not None and stop[2]:
             probing = True  # a PtMeas search / retract or a scan: the tip may touch
+        margins = margin_rules.margins_of(self.engine)
+        safety = self.engine.safety
         try:
-            now = self.engine.clearance(p, head)
+            now, _ = margin_rules.inflate_clearance(
+                self.engine.clearance(p, head, within_mm=safety.clearance_mm
+                                      + margin_rules.largest_margin(margins)),
+                margins, safety)
             envelope = None
             if moving and braking > 0 and not cfg.exact_envelope \
                     and now.min_clearance_mm - length >= self.engine.safety.clearance_mm:
@@ -477,8 +493,9 @@ class Monitor:
                 else:
                     end = p + stop[3] * braking  # along the commanded leg
                 skip = (lambda obj, part: part == _TIP) if probing else None
-                envelope = self.engine.check_move(p, end, head, clearance=cfg.exact_envelope,
-                                                  skip=skip)
+                envelope = margin_rules.check_move(self.engine, p, end, head,
+                                                   clearance=cfg.exact_envelope, skip=skip,
+                                                   margins=margins).check
             verdict = judge_position(now, envelope, self.engine.safety, braking_mm=braking,
                                      speed_mm_s=speed, tip_may_touch=probing,
                                      envelope_mm=length if length < braking else None)
@@ -486,11 +503,15 @@ class Monitor:
             verdict = PositionVerdict("stop", f"collision check failed: {exc}", None, None,
                                       0.0, None, braking, speed)
         check_ms = 1e3 * (time.perf_counter() - t0)
+        m_used = margins.get(verdict.object, 0.0) if verdict.object else 0.0
+        if m_used > 0 and verdict.status != "clear":
+            verdict = replace(verdict, reason=f"{verdict.reason} (uncertainty margin "
+                                              f"{m_used:.3f} mm of {verdict.object} included)")
         self._update_blind(t)
         status = "blind" if self._blind is not None else verdict.status
         report = PositionReport(t, p, v, verdict, status, self._blind, check_ms,
                                 None if verdict.envelope_mm is None or stop is None
-                                else stop[0])
+                                else stop[0], m_used)
         self._last_position = report
         self._log_position(report)
         if status != self._status:
@@ -631,10 +652,18 @@ class Monitor:
         rec.set_time(paths.CMM_TIME, seconds=t)
         changes = apply_report(report, self.world)
         events = self._frame_events(report, t)
+        moved: dict[str, float] = {}
+        if self._margins is not None:
+            moved = self._margins.update(report, self.world)
+            for name, m in moved.items():
+                text = f"uncertainty margin of {name}: {m:.3f} mm " \
+                       f"(k = {self._margins.k_sigma:g})"
+                events.append(text)
+                self._event(t, text)
         self._last_frame_t = t
         self._log_frame(report, frame, index)
         self._update_blind(t)
-        if changes and self._last_position is not None:
+        if (changes or moved) and self._last_position is not None:
             last = self._last_position
             self._judge(last.tip_mm, last.velocity_mm_s, max(t, last.t_s))
         result = FrameResult(t, index, report, changes, tuple(events), track_ms,

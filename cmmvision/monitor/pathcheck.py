@@ -286,6 +286,8 @@ def _row(engine: Engine, state: MachineState, p: Plan, line: int, text: str) -> 
             extra["segment"] = ptm.segment
         end = ptm.retract_mm
     _angles_extra(p.after, extra)
+    if res.margin_mm > 0:
+        extra["margin_mm"] = round(float(res.margin_mm), 4)
     if end is None:
         end = p.steps[-1].end_mm
     return PathMove(line, text, start, end, res.status, res.min_clearance_mm, res.closest,

@@ -15,6 +15,10 @@ touch, only the object it first touches on the search line, and only near
 the nominal point; the search runs to the end of the search distance (or
 where the model clips it at the travel).  A scan's slide lets the tip touch
 (it follows the surface); every other part is checked throughout.
+
+Margins: objects the cameras placed carry a safety margin in the world; every
+leg is judged against the solids grown by them (:mod:`cmmvision.monitor.margins`),
+and the result says the margin that decided (``margin_mm``).
 """
 
 from __future__ import annotations
@@ -22,12 +26,13 @@ from __future__ import annotations
 import math
 import time
 from collections.abc import Callable
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 
 from cmmvision.collision.engine import Closest, Contact, Engine, MoveCheck
 from cmmvision.collision.probe import ProbeSpec
+from cmmvision.monitor import margins as margin_rules
 from cmmvision.monitor import policy
 from cmmvision.monitor.policy import PtMeasCheck
 from cmmvision.motion import Plan, Rotation, Segment
@@ -46,6 +51,7 @@ class StepResult:
     closest: Closest | None
     start_mm: np.ndarray
     end_mm: np.ndarray
+    margin_mm: float = 0.0
 
 
 @dataclass(frozen=True)
@@ -55,7 +61,9 @@ class PlanCheck:
     ``contact`` is the first forbidden contact (or first approach within
     ``stop_mm``) with ``fraction`` over the whole path; ``label`` the step it
     is in (or the step of the minimum clearance); ``ptmeas`` the probing's
-    own result (touch point, target) for PtMeas and scans.
+    own result (touch point, target) for PtMeas and scans; ``margin_mm`` the
+    safety margin of the object that decided (0: none, see
+    :mod:`cmmvision.monitor.margins`).
     """
 
     status: str
@@ -67,6 +75,7 @@ class PlanCheck:
     ptmeas: PtMeasCheck | None = None
     check_ms: float = 0.0
     steps: tuple[StepResult, ...] = field(default=(), repr=False)
+    margin_mm: float = 0.0
 
     @property
     def pair(self) -> tuple[str | None, str | None]:
@@ -88,22 +97,44 @@ def _tip_only(obj: str, part: str) -> bool:
     return part == "tip"
 
 
-def _leg(label: str, chk: MoveCheck, length: float) -> StepResult:
+def _leg(label: str, chk: MoveCheck, length: float, margin_mm: float = 0.0) -> StepResult:
     return StepResult(label, length, chk.min_clearance_mm, chk.contact, chk.closest,
-                      chk.start_mm, chk.end_mm)
+                      chk.start_mm, chk.end_mm, margin_mm)
 
 
 def _move(engine: Engine, seg: Segment, clearance: bool,
           skip: Callable[[str, str], bool] | None = None) -> StepResult:
     _use_probe(engine, seg.probe, seg.head_deg)
-    chk = engine.check_move(seg.start_mm, seg.end_mm, seg.head_deg, clearance=clearance,
-                            skip=skip)
-    return _leg(seg.label, chk, seg.length_mm)
+    res = margin_rules.check_move(engine, seg.start_mm, seg.end_mm, seg.head_deg,
+                                  clearance=clearance, skip=skip)
+    return _leg(seg.label, res.check, seg.length_mm, res.margin_mm)
+
+
+def _largest(engine: Engine, leg: StepResult, keep: str | None = None) -> StepResult:
+    """A leg judged with the largest margin of any object (rotations, probing: no
+    per-object filter); the tip's intended touch of ``keep`` keeps none."""
+    m = margin_rules.largest_margin(margin_rules.margins_of(engine))
+    cl = leg.closest
+    if not m > 0 or leg.contact is not None or (
+            cl is not None and cl.probe_part == "tip" and cl.object == keep):
+        return leg
+    eff = leg.min_clearance_mm - m
+    contact = None
+    if eff < engine.safety.stop_mm:
+        contact = Contact(cl.object if cl else "", cl.probe_part if cl else "", 0.0,
+                          cl.point_mm if cl else leg.start_mm, False)
+    return replace(leg, min_clearance_mm=eff, contact=contact,
+                   closest=replace(cl, distance_mm=eff) if cl is not None else None,
+                   margin_mm=m)
 
 
 def _place(engine: Engine, seg: Segment) -> StepResult:
     _use_probe(engine, seg.probe, seg.head_deg)
-    c = engine.clearance(seg.start_mm, seg.head_deg)
+    margins = margin_rules.margins_of(engine)
+    within = engine.safety.clearance_mm + margin_rules.largest_margin(margins)
+    c, m = margin_rules.inflate_clearance(
+        engine.clearance(seg.start_mm, seg.head_deg, within_mm=within), margins,
+        engine.safety)
     contact = None
     if c.in_contact:
         hit = c.contacts[0]
@@ -113,13 +144,14 @@ def _place(engine: Engine, seg: Segment) -> StepResult:
         contact = Contact(c.closest.object, c.closest.probe_part, 0.0, c.closest.point_mm,
                           False)
     return StepResult(seg.label, 0.0, 0.0 if c.in_contact else c.min_clearance_mm, contact,
-                      c.closest, seg.start_mm, seg.end_mm)
+                      c.closest, seg.start_mm, seg.end_mm, 0.0 if c.in_contact else m)
 
 
 def _rotation(engine: Engine, rot: Rotation) -> StepResult:
     _use_probe(engine, rot.probe, rot.start_deg)
     chk = engine.check_rotation(rot.start_mm, rot.start_deg, rot.end_deg)
-    return _leg(rot.label, chk, float(np.linalg.norm(rot.end_mm - rot.start_mm)))
+    return _largest(engine, _leg(rot.label, chk,
+                                 float(np.linalg.norm(rot.end_mm - rot.start_mm))))
 
 
 def _probing(engine: Engine, p: Plan, first: int, retract: float | None
@@ -167,17 +199,17 @@ def check_plan(engine: Engine, p: Plan, *, clearance: bool = True) -> PlanCheck:
     steps = p.steps
     if p.command == "PtMeas" and p.probing is not None:
         ptm, length = _probing(engine, p, 0, None)
-        legs.append(StepResult(f"PtMeas {ptm.segment or 'approach'}", length,
-                               ptm.min_clearance_mm,
-                               ptm.contact if ptm.status == "collision" else None,
-                               ptm.closest, steps[0].start_mm, ptm.retract_mm))
+        legs.append(_largest(engine, StepResult(
+            f"PtMeas {ptm.segment or 'approach'}", length, ptm.min_clearance_mm,
+            ptm.contact if ptm.status == "collision" else None, ptm.closest,
+            steps[0].start_mm, ptm.retract_mm), keep=ptm.target))
         steps = ()
     elif p.scan is not None and p.probing is not None:
         ptm, length = _probing(engine, p, 0, 0.0)
-        legs.append(StepResult(f"{p.command} {ptm.segment or 'approach'}", length,
-                               ptm.min_clearance_mm,
-                               ptm.contact if ptm.status == "collision" else None,
-                               ptm.closest, steps[0].start_mm, ptm.touch_mm))
+        legs.append(_largest(engine, StepResult(
+            f"{p.command} {ptm.segment or 'approach'}", length, ptm.min_clearance_mm,
+            ptm.contact if ptm.status == "collision" else None, ptm.closest,
+            steps[0].start_mm, ptm.touch_mm), keep=ptm.target))
         steps = steps[2:]
     for step in steps:
         if legs and legs[-1].contact is not None:
@@ -202,17 +234,23 @@ def _combine(engine: Engine, legs: list[StepResult], ptm: PtMeasCheck | None,
     closest: Closest | None = None
     label: str | None = None
     contact: Contact | None = None
+    margin = 0.0
+    best_margin = 0.0
     for leg in legs:
         if contact is None and leg.contact is not None:
             c = leg.contact
             frac = (offset + c.fraction * leg.length_mm) / total if total > 0 else 0.0
             contact = Contact(c.object, c.probe_part, frac, c.point_mm, c.touching)
             label = leg.label
+            margin = leg.margin_mm
         if leg.min_clearance_mm < best:
             best, closest = leg.min_clearance_mm, leg.closest
+            best_margin = leg.margin_mm
             if contact is None:
                 label = leg.label
         offset += leg.length_mm
+    if contact is None:
+        margin = best_margin
     touching = contact is not None and contact.touching
     if touching:
         best = 0.0
@@ -231,4 +269,7 @@ def _combine(engine: Engine, legs: list[StepResult], ptm: PtMeasCheck | None,
             cl = closest
             contact = Contact(cl.object if cl else "", cl.probe_part if cl else "", 0.0,
                               cl.point_mm if cl else legs[0].start_mm, False)
-    return PlanCheck(status, best, contact, closest, label, reason, ptm, ms, tuple(legs))
+    if margin > 0 and status != "clear":
+        reason = f"{reason}; uncertainty margin {margin:.3f} mm included"
+    return PlanCheck(status, best, contact, closest, label, reason, ptm, ms, tuple(legs),
+                     margin)

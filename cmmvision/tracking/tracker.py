@@ -434,6 +434,8 @@ class WorkspaceTracker:
             raise TypeError("calibration must be a Calibration or a (Camera, RigidTransform)")
         self.camera: Camera = camera
         self.cmm2camera: RigidTransform = cmm2camera
+        #: The calibration's 6 x 6 covariance (None: not known), for the margins.
+        self.covariance: np.ndarray | None = getattr(calibration, "covariance", None)
         self.scene = scene
         self.options = options or TrackerOptions()
         self.max_height_mm = float(getattr(getattr(scene, "tracking", None), "max_height_mm",
@@ -627,7 +629,7 @@ class WorkspaceTracker:
         pose, changed = flt.update(est.object2cmm)
         d_mm, d_deg = object_deviation(pose, t.nominal, t.extreme_mm)
         return ObjectObservation(t.name, True, pose, est.object2cmm, d_mm, d_deg, changed, mid,
-                                 est.rms_px, det.corners_px)
+                                 est.rms_px, det.corners_px, covariance=est.covariance)
 
     def _known_mask(self, img: np.ndarray, pivot: Any, extra: Sequence[trimesh.Trimesh]
                     ) -> tuple[np.ndarray, np.ndarray, KnownSurfaces]:
