@@ -511,8 +511,7 @@ def scene_from_dict(data: Mapping[str, Any], *, file: Path) -> Scene:
     cameras = _cameras(data.get("camera", []), file)
     table_z = machine.table_z_mm if machine is not None else 0.0
     return Scene(file, tuple(objects), probe, Safety(clearance, stop, k_sigma), tracking,
-                 machine,
-                 table_z, travel, home, head_index, tools, cameras)
+                 machine, table_z, travel, home, head_index, tools, cameras)
 
 
 def _path_value(table: Mapping[str, Any], key: str, file: Path, where: str,
