@@ -478,7 +478,7 @@ class Monitor:
             now, _ = margin_rules.inflate_clearance(
                 self.engine.clearance(p, head, within_mm=safety.clearance_mm
                                       + margin_rules.largest_margin(margins)),
-                margins, safety)
+                margins)
             envelope = None
             if moving and braking > 0 and not cfg.exact_envelope \
                     and now.min_clearance_mm - length >= self.engine.safety.clearance_mm:

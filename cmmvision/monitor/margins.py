@@ -58,7 +58,7 @@ def largest_margin(margins: Mapping[str, float]) -> float:
     return max(margins.values(), default=0.0)
 
 
-def inflate_clearance(c: Clearance, margins: Mapping[str, float], safety: Any
+def inflate_clearance(c: Clearance, margins: Mapping[str, float]
                       ) -> tuple[Clearance, float]:
     """A position's clearance to the grown solids, and the margin of its nearest pair.
 
@@ -89,7 +89,7 @@ def inflate_clearance(c: Clearance, margins: Mapping[str, float], safety: Any
         m = margins.get(c.closest.object, 0.0) if c.closest is not None else 0.0
         best = c.min_clearance_mm - m
         closest = replace(c.closest, distance_mm=best) if c.closest is not None else None
-    return Clearance(safety.classify(best, False), best, False, closest, c.contacts, pairs), m
+    return Clearance(best, False, closest, c.contacts, pairs), m
 
 
 @dataclass(frozen=True)
@@ -151,7 +151,7 @@ def check_move(engine: Engine, start_mm: Any, end_mm: Any,
         found.append((raw - v, v, r, gskip))
     best_eff, best_m, best_r, _ = min(found, key=lambda x: x[0])
     contacts: list[tuple[Contact, float]] = []
-    if base.status == "collision" and base.contact is not None:
+    if base.contact is not None:
         contacts.append((base.contact, 0.0))
     for eff, v, r, group_skip in found[1:]:
         if eff < safety.stop_mm:
@@ -163,14 +163,12 @@ def check_move(engine: Engine, start_mm: Any, end_mm: Any,
     head = base.head_angles_deg
     if contacts:
         first, fm = min(contacts, key=lambda x: x[0].fraction)
-        return MarginMove(MoveCheck("collision", max(best_eff, 0.0), first, None, a, b, head),
-                          fm)
+        return MarginMove(MoveCheck(max(best_eff, 0.0), first, None, a, b, head), fm)
     closest = None if best_r.closest is None else replace(best_r.closest,
                                                           distance_mm=best_eff)
-    status = safety.classify(best_eff, False)
     if not clearance and best_eff >= safety.clearance_mm:
-        return MarginMove(MoveCheck("clear", math.inf, None, None, a, b, head), 0.0)
-    return MarginMove(MoveCheck(status, best_eff, None, closest, a, b, head), best_m)
+        return MarginMove(MoveCheck(math.inf, None, None, a, b, head), 0.0)
+    return MarginMove(MoveCheck(best_eff, None, closest, a, b, head), best_m)
 
 
 def _group_skip(group: set[str], skip: Callable[[str, str], bool] | None

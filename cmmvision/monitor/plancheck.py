@@ -133,8 +133,7 @@ def _place(engine: Engine, seg: Segment) -> StepResult:
     margins = margin_rules.margins_of(engine)
     within = engine.safety.clearance_mm + margin_rules.largest_margin(margins)
     c, m = margin_rules.inflate_clearance(
-        engine.clearance(seg.start_mm, seg.head_deg, within_mm=within), margins,
-        engine.safety)
+        engine.clearance(seg.start_mm, seg.head_deg, within_mm=within), margins)
     contact = None
     if c.in_contact:
         hit = c.contacts[0]

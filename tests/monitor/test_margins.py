@@ -13,6 +13,7 @@ from cmmvision.collision.world import World
 from cmmvision.ippdme.program import parse_program
 from cmmvision.monitor import margins
 from cmmvision.monitor.pathcheck import check_program
+from cmmvision.monitor.policy import move_status
 
 
 def _scene(radius_mm: float):
@@ -47,9 +48,9 @@ def test_margin_move_equals_the_grown_sphere(move, m):
     a, b = (np.array(p) for p in move)
     want = grown.check_move(a, b)
     got = margins.check_move(inflated, a, b)
-    assert got.check.status == want.status
+    assert move_status(got.check, inflated.safety) == move_status(want, grown.safety)
     assert got.check.min_clearance_mm == pytest.approx(want.min_clearance_mm, abs=1e-4)
-    if want.status == "collision":
+    if move_status(want, grown.safety) == "collision":
         assert got.check.contact is not None and want.contact is not None
         assert got.check.contact.object == want.contact.object == "ball"
         assert got.check.contact.fraction == pytest.approx(want.contact.fraction, abs=1e-5)
@@ -64,7 +65,7 @@ def test_margin_clearance_and_check_path_row_report_it():
     world = _world(20.0, 1.5)
     engine = Engine(world)
     c = engine.clearance([300.0, 300.0, 75.0], within_mm=5.0 + 1.5)
-    got, m = margins.inflate_clearance(c, world.margins, world.safety)
+    got, m = margins.inflate_clearance(c, world.margins)
     assert m == 1.5
     assert got.min_clearance_mm == pytest.approx(c.min_clearance_mm - 1.5, abs=1e-9)
     assert got.closest is not None and got.closest.object == "ball"
