@@ -683,11 +683,13 @@ class Decider:
                     f"{safety.stop_mm:g} mm)" if res.status == "collision" else
                     f"Refused ({res.status}): {part} near {obj} ({label}, clearance "
                     f"{clr:.3f} mm; {res.reason})")
+            text += _margin_note(res.margin_mm, obj)
             return Decision(False, res.status, text, CODE_COLLISION, 3,
                             0.0 if res.status == "collision" and clr > 0 and
                             res.contact is not None and res.contact.touching else clr,
                             part, obj, p, res.check_ms)
         reason = "clear" if res.status == "clear" else f"warn: {part} {clr:.3f} mm from {obj}"
+        reason += _margin_note(res.margin_mm, obj)
         return Decision(True, res.status, reason, 0, 0, clr, part, obj, p, res.check_ms)
 
     def _recovery(self, plan: Plan) -> Verdict | None:
@@ -725,3 +727,11 @@ class Decider:
             rest = min(rest, 0.0 if mc.contact is not None and mc.contact.touching
                        else float(mc.min_clearance_mm))
         return recovery_verdict(start, at(p1, first.head_deg), rest, engine.safety)
+
+
+def _margin_note(margin_mm: float, obj: str | None) -> str:
+    """`` (uncertainty margin 0.412 mm of fixture included)`` when the deciding object
+    has a margin (its clearance is to the object grown by it), else ``""``."""
+    if not margin_mm > 0:
+        return ""
+    return f" (uncertainty margin {margin_mm:.3f} mm of {obj or 'the object'} included)"

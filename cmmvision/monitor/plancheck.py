@@ -268,7 +268,5 @@ def _combine(engine: Engine, legs: list[StepResult], ptm: PtMeasCheck | None,
             cl = closest
             contact = Contact(cl.object if cl else "", cl.probe_part if cl else "", 0.0,
                               cl.point_mm if cl else legs[0].start_mm, False)
-    if margin > 0 and status != "clear":
-        reason = f"{reason}; uncertainty margin {margin:.3f} mm included"
     return PlanCheck(status, best, contact, closest, label, reason, ptm, ms, tuple(legs),
                      margin)

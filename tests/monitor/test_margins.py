@@ -193,3 +193,31 @@ def test_monitor_reports_the_margin_it_judged_with():
     assert r.to_json()["margin_mm"] == round(margin, 4)
     assert any(text.startswith(f"uncertainty margin of ball: {margin:.3f} mm (k = 3)")
                for _, _, text in m.events)
+
+
+def test_guard_refuses_within_the_margin_and_says_so(tmp_path):
+    import json
+
+    from .test_guard import PROBE, _session, _setup, cube_world, exchange, run
+
+    r = PROBE.tip_radius_mm
+    z = 100.0 + r + 1.2  # the tip passes 1.2 mm over the cube's top
+
+    async def main() -> None:
+        world = cube_world(tmp_path)
+        guard, fake, client, _ = await _setup(tmp_path, world=world)
+        await _session(client)
+        fake.position = (120.0, 200.0, z)
+        await exchange(client, "00002 Get(X(), Y(), Z())")
+        got = await exchange(client, f"00003 GoTo(X(280), Y(200), Z({z}))")
+        assert got[-1] == "00003 %" and "Error" not in got[1]  # a warning: passed
+        world.set_margin("cube", 0.9)  # a camera placed the cube: 0.3 mm from the grown one
+        got = await exchange(client, f"00004 GoTo(X(120), Y(200), Z({z}))")
+        assert "Predicted collision: tip would hit cube" in got[1]
+        assert "uncertainty margin 0.900 mm of cube included" in got[1]
+        rec = [json.loads(x) for x in (tmp_path / "decisions.jsonl").read_text().splitlines()]
+        assert rec[-2]["status"] == "warn" and "margin" not in rec[-2]["reason"]
+        assert rec[-1]["status"] == "collision"
+        assert rec[-1]["min_clearance_mm"] == pytest.approx(0.3, abs=1e-3)
+        assert "uncertainty margin 0.900 mm of cube included" in rec[-1]["reason"]
+    run(main)
