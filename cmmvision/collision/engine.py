@@ -119,6 +119,7 @@ class Engine(SweptParts):
         self._diag: list[float] = []  # diagonal of each obstacle's box
         self._synced = -1
         self._parts_cache: dict[tuple[float, float], list[_Part]] = {}
+        self._machine_objs: dict[str, tuple[Any, Any]] = {}  # (object, polytope) per part
         self._layouts: dict[tuple[float, float], _Layout] = {}
         self._shapes = self._b.Shapes()
 
@@ -213,23 +214,27 @@ class Engine(SweptParts):
         if machine is not None:
             pivot_off = self._probe.total_length_mm * rot[:, 2]
             for mp in machine.parts:
-                if mp.kind == "box":
-                    geom = b.box(*mp.size_mm)
-                    poly = _box(mp.size_mm)
-                    half_mm = 0.5 * mp.size_mm
-                else:
-                    geom = b.cylinder(mp.size_mm[0], mp.size_mm[2])
-                    poly = _prism(mp.size_mm[0], -0.5 * mp.size_mm[2], 0.5 * mp.size_mm[2],
-                                  prism_sides(mp.size_mm[0], self.sagitta_mm))
-                    half_mm = np.zeros(3)
+                # the machine's parts do not turn with the head: one object each, shared by
+                # every head-angle layout (each query poses the parts it uses)
+                tmpl = self._machine_objs.get(mp.name)
+                if tmpl is None:
+                    if mp.kind == "box":
+                        geom = b.box(*mp.size_mm)
+                        poly = _box(mp.size_mm)
+                    else:
+                        geom = b.cylinder(mp.size_mm[0], mp.size_mm[2])
+                        poly = _prism(mp.size_mm[0], -0.5 * mp.size_mm[2], 0.5 * mp.size_mm[2],
+                                      prism_sides(mp.size_mm[0], self.sagitta_mm))
+                    tmpl = self._machine_objs[mp.name] = (b.obj(geom, np.eye(3), np.zeros(3)),
+                                                          poly)
+                half_mm = 0.5 * mp.size_mm if mp.kind == "box" else np.zeros(3)
                 # centre = follows * (tip + pivot_off) + center_mm
                 kind = "box" if mp.kind == "box" else "cylinder"
                 part = _Part(mp.name, kind, float(mp.size_mm[0]) if kind == "cylinder" else 0.0,
                              -0.5 * mp.size_mm[2], 0.5 * mp.size_mm[2], np.eye(3),
                              mp.follows * pivot_off + mp.center_mm, mp.follows.copy(), half_mm,
                              frozenset(mp.ignore), reference="pivot")
-                part.poly = poly
-                part.obj = b.obj(geom, np.eye(3), np.zeros(3))
+                part.obj, part.poly = tmpl
                 parts.append(part)
         self._parts_cache[key] = parts
         self._layouts[key] = _Layout.of(parts)
@@ -576,8 +581,11 @@ class Engine(SweptParts):
         clearance is evaluated at angle steps of at most ``max_step_deg`` and
         an interval is accepted only when the clearance at its ends exceeds
         how far any point of the probe can move inside it (``L * dtheta / 2``
-        with ``L`` the pivot-to-tip-surface distance and ``dtheta`` the larger
-        angle change in radians); otherwise it is split (down to 1e-3 deg).
+        with ``L`` the pivot-to-tip-surface distance and ``dtheta`` the angle
+        the probe turns through, in radians: at most ``hypot(dA, dB)``, since the
+        head's A axis (x turned by B) is perpendicular to its B axis (z), so the
+        angular velocity is ``|(dA, dB)|``); otherwise it is split (down to
+        1e-3 deg).
         So contact between samples cannot be missed.  Machine parts do not
         move during a rotation.
 
@@ -606,6 +614,7 @@ class Engine(SweptParts):
 
         end_tip = at(1.0)[0]
         span = float(np.max(np.abs(a1 - a0)))
+        turn = float(np.hypot(*(a1 - a0)))  # bound on the angle turned through, deg
         n = max(1, int(math.ceil(span / max_step_deg)))
         cache: dict[float, Clearance] = {}
 
@@ -636,7 +645,7 @@ class Engine(SweptParts):
                     best, best_c = c.min_clearance_mm, c
             if first_contact is not None and t0 >= first_contact:
                 continue
-            move = reach * math.radians(span * (t1 - t0)) / 2.0
+            move = reach * math.radians(turn * (t1 - t0)) / 2.0
             if min(c0.min_clearance_mm, c1.min_clearance_mm) <= move and \
                     span * (t1 - t0) > 1e-3:
                 mid = 0.5 * (t0 + t1)

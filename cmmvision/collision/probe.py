@@ -39,13 +39,13 @@ sphere) and each part starts where the previous one ends.
 
 from __future__ import annotations
 
+import math
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
 import numpy as np
-from scipy.spatial.transform import Rotation
 
 from cmmvision.exceptions import InputError
 from cmmvision.fileio import check_keys
@@ -80,8 +80,12 @@ def head_rotation(head_angles_deg: Sequence[float] | np.ndarray) -> np.ndarray:
     ab = np.asarray(head_angles_deg, dtype=np.float64).reshape(-1)
     if ab.shape != (2,) or not np.all(np.isfinite(ab)):
         raise ValueError(f"head angles must be 2 finite numbers (A, B) in degrees, got {ab}")
-    # extrinsic x then z: R = Rz(B) @ Rx(A)
-    return Rotation.from_euler("xz", ab, degrees=True).as_matrix()
+    # extrinsic x then z: R = Rz(B) @ Rx(A), written out (scipy's Rotation.from_euler("xz")
+    # gives the same matrix, tested, at ~20x the cost: a head rotation's check evaluates
+    # this at every sampled angle)
+    a, b = math.radians(float(ab[0])), math.radians(float(ab[1]))
+    ca, sa, cb, sb = math.cos(a), math.sin(a), math.cos(b), math.sin(b)
+    return np.array([[cb, -sb * ca, sb * sa], [sb, cb * ca, -cb * sa], [0.0, sa, ca]])
 
 
 @dataclass(frozen=True)

@@ -247,3 +247,37 @@ def test_probe_layouts_per_head_angle_stay_bounded(monkeypatch):
     # answers are unchanged by the eviction: the same pose, built again
     assert e.clearance(tip, (3.0, 0.0)).min_clearance_mm == pytest.approx(
         Engine(_world()).clearance(tip, (3.0, 0.0)).min_clearance_mm)
+
+
+def test_rotation_bound_covers_the_probe_turning_about_both_axes():
+    """check_rotation accepts an interval when the clearance at its ends exceeds how far
+    the probe can move inside it: ``reach * dtheta / 2`` with ``dtheta`` the angle the
+    probe turns through.  Turning A and B together, that angle is up to ``hypot(dA, dB)``
+    (the A axis is perpendicular to the B axis), more than ``max(|dA|, |dB|)``."""
+    from cmmvision.collision.probe import head_rotation
+
+    rng = np.random.default_rng(8)
+    longer = 0
+    for _ in range(40):
+        a0 = rng.uniform([0.0, -180.0], [90.0, 180.0])
+        da = rng.uniform(-1.0, 1.0, 2) * 3.0
+        t = np.linspace(0.0, 1.0, 201)
+        axis = np.array([head_rotation(a0 + ti * da)[:, 2] for ti in t])
+        path = float(np.linalg.norm(np.diff(axis, axis=0), axis=1).sum())  # unit reach
+        assert path <= np.radians(np.hypot(*da)) * (1 + 1e-9)
+        longer += path > np.radians(np.max(np.abs(da))) * 1.01
+    assert longer > 5  # the old bound (the larger angle change alone) was too short
+
+
+def test_head_rotation_is_scipys_extrinsic_xz():
+    from scipy.spatial.transform import Rotation
+
+    from cmmvision.collision.probe import head_rotation
+
+    rng = np.random.default_rng(12)
+    for ab in list(rng.uniform(-400.0, 400.0, (200, 2))) + [np.array([90.0, -180.0])]:
+        np.testing.assert_allclose(head_rotation(ab),
+                                   Rotation.from_euler("xz", ab, degrees=True).as_matrix(),
+                                   atol=1e-14)
+    with pytest.raises(ValueError, match="head angles"):
+        head_rotation([float("nan"), 0.0])
