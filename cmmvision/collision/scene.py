@@ -545,13 +545,13 @@ def _cameras(raw: Any, file: Path) -> tuple[SceneCamera, ...]:
             raise InputError(f"duplicate camera name {name!r}", file=file,
                              where=f"{where}.name", expected="unique names")
         where = f"camera {name!r}"
-        if "calibration" not in table:
+        calibration = _path_value(table, "calibration", file, where,
+                                  "a path to the camera's calibration.json, relative to "
+                                  "the scene file")
+        if calibration is None:
             raise InputError("missing key", file=file, where=f"{where}.calibration",
                              expected="the camera's calibration.json, relative to the "
                                       "scene file")
-        calibration = _path_value(table, "calibration", file, where,
-                                  "a path to the camera's calibration.json, relative to "
-                                  "the scene file") or file.parent
         source: str | None = None
         if "source" in table:
             value = table["source"]
