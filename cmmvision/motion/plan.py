@@ -650,8 +650,11 @@ def _tool(state: MachineState, cmd: Command, tools: Mapping[str, ProbeSpec] | No
         raise _stop(cmd, f"{cmd.name}: the geometry of the active tool is not known",
                     need="tool")
     start = _start(state, cmd)
-    pivot = start + old.total_length_mm * head_direction(state.head_deg)
-    tip = pivot - new_probe.total_length_mm * head_direction(state.head_deg)
+    if new_probe.total_length_mm == old.total_length_mm:
+        tip = start.copy()  # exact: through the pivot and back rounds (a 'place' of no change)
+    else:
+        pivot = start + old.total_length_mm * head_direction(state.head_deg)
+        tip = pivot - new_probe.total_length_mm * head_direction(state.head_deg)
     steps: list[Step] = []
     if new_probe != old or not np.array_equal(tip, start):
         steps.append(Segment(tip, tip, state.head_deg, new_probe,

@@ -234,6 +234,19 @@ def test_tool_names_with_angles_turn_the_head():
     assert ok(state(), 'SetTool("Probe1")').steps == ()
 
 
+def test_changing_to_the_mounted_tool_moves_nothing_wherever_the_tip_is():
+    # through the pivot and back rounds for about a third of all positions; a 'place'
+    # step of the same tool at the same pose was then checked (and refused within
+    # stop_mm: a probe left against a part could not even re-select its own tool)
+    rng = np.random.default_rng(3)
+    for tip in rng.uniform(40.0, 500.0, (40, 3)):
+        s = state(tip_mm=tuple(float(v) for v in tip))
+        for line in ('ChangeTool("Probe1")', 'SetTool("Probe1")'):
+            p = ok(s, line)
+            assert p.steps == (), (tip, line)
+            assert p.after.tip_mm == s.tip_mm
+
+
 def test_scan_on_line_ends_with_the_retract():
     p = ok(state(), "ScanOnLine(100,200,50,140,200,50,0,0,1,10)")
     assert p.scan is not None and len(p.scan.stations_mm) == 5
