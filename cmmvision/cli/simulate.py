@@ -21,7 +21,8 @@ def simulate() -> None:
 
 @simulate.command("session", epilog="""\b
 Prints one line saying what was written; --json prints it as an object
-{"session", "images", "groups", "bad_rows", "preset", "seed"}.
+{"session", "images", "groups", "bad_rows", "preset", "seed"} (and "cameras",
+their names, for a preset of several cameras).
 
 """ + exit_codes("the session was written"))
 @click.option("--preset", default="paper", show_default=True,
@@ -48,12 +49,14 @@ def session(console: Console, preset: str, out_dir: Path, seed: int | None,
 
     truth = load_truth(out)
     n_obs, n_bad = len(truth.observations), len(truth.bad_rows)
+    cams = list(truth.cameras)
     if console.as_json:
         console.json({"session": str(out), "images": n_obs + n_bad,
                       "groups": truth.extra["groups"], "bad_rows": n_bad, "preset": p.name,
-                      "seed": truth.extra["seed"]})
+                      "seed": truth.extra["seed"], **({"cameras": cams} if cams else {})})
     else:
-        console.out(f"{out}: {n_obs + n_bad} images in {truth.extra['groups']} groups "
+        who = f" from {len(cams)} cameras ({', '.join(cams)})" if cams else ""
+        console.out(f"{out}: {n_obs + n_bad} images{who} in {truth.extra['groups']} groups "
                     f"({n_bad} bad rows), preset {p.name}, seed {truth.extra['seed']}")
     return 0
 

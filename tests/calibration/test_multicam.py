@@ -316,3 +316,22 @@ def test_cli_calibrate_joint_refinement_with_the_cmm_sigma(two, tmp_path, capsys
     simulate_session("paper", one, seed=2, groups=1, positions=6)
     assert run(["-q", "calibrate", str(one), "--cmm-sigma-um", "5"]) == 2
     assert "--cmm-sigma-um: a session of one camera" in capsys.readouterr().err
+
+
+def test_cli_simulate_session_of_several_cameras_says_so(tmp_path, capsys):
+    out = tmp_path / "three"
+    code = run(["-q", "simulate", "session", "--preset", "three-cameras", "--out", str(out),
+                "--groups", "1", "--positions", "2"])
+    assert code == 0
+    assert capsys.readouterr().out.strip() == (
+        f"{out}: 6 images from 3 cameras (front, side, top) in 1 groups (0 bad rows), "
+        "preset three-cameras, seed 20252")
+    truth = load_truth(out)
+    for name in ("front", "side", "top"):
+        t = truth.for_camera(name)
+        assert [o.image for o in t.observations] == [f"images/{name}/g00_p00.png",
+                                                     f"images/{name}/g00_p01.png"]
+        assert (out / f"images/{name}/g00_p01.png").is_file()
+    # one CMM point per position, the same in every camera's row
+    rows = (out / "spheres.csv").read_text().splitlines()[1:]
+    assert len({ln.split(",", 3)[3] for ln in rows}) == 2
