@@ -14,6 +14,11 @@ view with the machine's head and ram.  Cases:
   rendered positions in turn), so the masks, the probe's grown shapes and the
   volume are all computed again every frame.
 
+With ``--multi``: the several-camera tables (``cmmvision.sim.workspace.camera_rig``,
+``cmmvision.tracking.multiview``): per case and for 1, 2 and 3 cameras the object's
+volume, that of its exact visual hull (``cmmvision.sim.hull``) and of the carved
+obstacle, and the share of the object inside; then the 3-camera frame time.
+
 Tables printed:
 
 1. per frame, one core (``cv2.setNumThreads(1)``, ``OMP_NUM_THREADS=1``):
@@ -105,7 +110,13 @@ def cases(renderer, scene, probe):
 def main() -> None:
     ap = argparse.ArgumentParser()
     ap.add_argument("--frames", type=int, default=40, help="timed frames per case")
+    ap.add_argument("--multi", action="store_true",
+                    help="the several-camera tables instead (volumes against the exact "
+                         "visual hull for 1, 2, 3 cameras; the 3-camera frame time)")
     args = ap.parse_args()
+    if args.multi:
+        multiview(args.frames)
+        return
     cv2.setNumThreads(1)
     cam, cmm2camera = paper_workspace_camera()
     renderer = WorkspaceRenderer(cam, cmm2camera)
@@ -193,6 +204,100 @@ def main() -> None:
     for r in world_rows:
         print(f"{r[0]:<18}{r[1]:>8.2f}{r[2]:>15.2f}{r[3]:>11.3f}")
     print(f"(rendering the {sum(len(c[1]) for c in all_cases)} frames took {render_s:.1f} s)")
+
+
+# ------------------------------------------------------------------ several cameras
+MULTI_CASES = (
+    ("box on table", (60.0, 50.0, 80.0),
+     RigidTransform.from_euler_xyz_deg((0, 0, 30), (450.0, 430.0, 0.0)), None),
+    ("cube under probe", (60.0, 60.0, 60.0), RigidTransform(np.eye(3), [380.0, 160.0, 0.0]),
+     np.array([360.0, 140.0, 90.0])),
+    ("tall post", (30.0, 30.0, 160.0),
+     RigidTransform.from_euler_xyz_deg((0, 0, 10), (200.0, 420.0, 0.0)), None),
+)
+
+
+def multiview(frames_timed: int) -> None:
+    """Unknown volumes from 1, 2 and 3 cameras against the exact visual hull, and the
+    3-camera frame time (``--multi``)."""
+    from cmmvision.sim.hull import exact_visual_hull
+    from cmmvision.sim.workspace import camera_rig, render_views, scene_bodies
+    from cmmvision.tracking.multiview import MultiCameraTracker
+
+    data = five_object_scene()
+    data.pop("machine")  # the rig's cameras see the table from the sides: no bridge
+    scene = scene_from_dict(data, file=Path("bench_scene.toml"))
+    rig = camera_rig(3)
+    rends = {n: WorkspaceRenderer(c, p) for n, (c, p) in rig.items()}
+    bodies, markers = scene_bodies(scene)
+    t0 = time.perf_counter()
+    refs = render_views(rends, bodies, markers, seed=1)
+    rendered = {}
+    for k, (name, size, pose, tip) in enumerate(MULTI_CASES):
+        extra = [Body("unknown", box_mesh(size), pose)]
+        if tip is not None:
+            extra += probe_bodies(tip)
+        rendered[name] = render_views(rends, [*bodies, *extra], markers, seed=10 + k)
+    render_s = time.perf_counter() - t0
+    known = [o.name for o in scene.objects]
+    rows, timing = [], []
+    for name, size, pose, tip in MULTI_CASES:
+        target = box_mesh(size)
+        target.apply_transform(pose.as_matrix())
+        probe = probe_meshes_cmm(tip) if tip is not None else []
+        pts = np.vstack([box_points(size, pose, n=8), target.sample(2000, seed=3)])
+        for names in (("front",), ("front", "right"), ("front", "right", "back")):
+            tracker = MultiCameraTracker(scene, {n: rig[n] for n in names},
+                                         {n: refs[n].image for n in names})
+            imgs = {n: rendered[name][n].image for n in names}
+            report = tracker.process(imgs, extra_meshes_cmm=probe)
+            hits = [u for u in report.seen_unknown if u.contains(pts).any()]
+            inside = np.zeros(len(pts), dtype=bool)
+            for u in hits:
+                inside |= u.contains(pts)
+            vol = sum(u.volume_mm3 for u in hits)
+            lo = np.min([u.aabb_mm[0] for u in hits] + [target.bounds[0]], axis=0) - 6.0
+            hi = np.max([u.aabb_mm[1] for u in hits] + [target.bounds[1]], axis=0) + 6.0
+            floor = exact_visual_hull(
+                {n: rends[n] for n in names}, {n: rendered[name][n] for n in names}, target,
+                known, roi_mm=np.vstack([lo, hi]), step_mm=1.0 if len(names) > 1 else 2.0,
+                known_solids=tracker._known_solids(), moving=probe)
+            rows.append([name, len(names), target.volume, floor.volume_mm3, vol,
+                         vol / floor.volume_mm3, float(inside.mean()), len(report.seen_unknown)])
+            if len(names) == 3:
+                wall, cpu, mk, un = [], [], [], []
+                for _ in range(frames_timed):
+                    tracker.reset()
+                    t = time.perf_counter()
+                    c = time.process_time()
+                    r = tracker.process(imgs, extra_meshes_cmm=probe)
+                    cpu.append(1e3 * (time.process_time() - c))
+                    wall.append(1e3 * (time.perf_counter() - t))
+                    mk.append(r.timings_ms["markers"])
+                    un.append(r.timings_ms["unknown"])
+                timing.append([name, frames_timed, statistics.median(mk),
+                               statistics.median(un), statistics.median(wall),
+                               statistics.median(cpu)])
+            tracker.close()
+    load = os.getloadavg()[0]
+    print("unknown volumes from several cameras (camera_rig: front, right, back; "
+          "1280x1024 each; 5 marker-tracked fixtures), mm^3")
+    print(f"{'case':<18}{'cams':>5}{'object':>10}{'exact hull':>12}{'carved':>10}"
+          f"{'carved/hull':>12}{'hull/obj':>9}{'inside':>8}{'regions':>8}")
+    for r in rows:
+        print(f"{r[0]:<18}{r[1]:>5}{r[2]:>10.0f}{r[3]:>12.0f}{r[4]:>10.0f}{r[5]:>12.3f}"
+              f"{r[3] / r[2]:>9.2f}{r[6]:>8.3f}{r[7]:>8d}")
+    print("(exact hull: what no camera can rule out from the simulator's exact per-pixel "
+          "silhouettes, 1 mm grid, 2 mm with one camera; inside: share of an 8x8x8 grid and "
+          "2000 surface points of the object inside its obstacles; target carved/hull <= 1.2, "
+          "inside 1.000)")
+    print()
+    print(f"3-camera frame (5 markers + carving; fresh state, so every marker is measured), "
+          f"ms; load average {load:.1f} on {os.cpu_count()} cores")
+    print(f"{'case':<18}{'n':>4}{'markers':>9}{'unknown':>9}{'median':>9}{'cpu med':>9}")
+    for r in timing:
+        print(f"{r[0]:<18}{r[1]:>4}{r[2]:>9.1f}{r[3]:>9.1f}{r[4]:>9.1f}{r[5]:>9.1f}")
+    print(f"(target: 50 ms on 2 cores; rendering took {render_s:.1f} s)")
 
 
 if __name__ == "__main__":

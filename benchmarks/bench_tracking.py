@@ -244,7 +244,12 @@ def main() -> None:
                     help="noise seeds per pose set of the covariance check (1: skip it)")
     ap.add_argument("--cov-sets", type=int, default=4,
                     help="pose sets (5 free markers each) of the covariance check")
+    ap.add_argument("--multi", action="store_true",
+                    help="only the several-camera table: free markers from 1, 2, 3 cameras")
     args = ap.parse_args()
+    if args.multi:
+        multiview(args.accuracy_frames)
+        return
     cv2.setNumThreads(1)
     cam, cmm2camera = paper_workspace_camera()
     renderer = WorkspaceRenderer(cam, cmm2camera)
@@ -290,6 +295,56 @@ def main() -> None:
     print()
     print(f"simulator render, 1280x1024, 5 objects + 5 markers: {render_s:.3f} s per frame "
           f"(target ~1 s); the machine moving over it (render_moving): {moving_s:.3f} s")
+
+
+
+def multiview(n_frames: int) -> None:
+    """Free (6-DOF) markers seen by 1, 2 and 3 cameras of ``camera_rig``: the joint pose
+    (``cmmvision.tracking.joint``) against the rendered truth."""
+    from cmmvision.sim.workspace import camera_rig, render_views
+    from cmmvision.tracking.joint import MarkerView, joint_object_pose
+
+    rig = camera_rig(3)
+    rends = {n: WorkspaceRenderer(c, p) for n, (c, p) in rig.items()}
+    det = MarkerDetector([DICT])
+    ident = RigidTransform.identity()
+    errs: dict[int, list[tuple[float, float]]] = {1: [], 2: [], 3: []}
+    cpu: dict[int, list[float]] = {1: [], 2: [], 3: []}
+    for k in range(n_frames):
+        rng = np.random.default_rng(100 + k)
+        truths = random_truths(rng, "free")
+        decals = [MarkerDecal(DICT, 20 + i, 40.0, t) for i, t in enumerate(truths)]
+        frames = render_views(rends, [], decals, seed=200 + k)
+        views: dict[int, dict[str, MarkerView]] = {}
+        for name, fr in frames.items():
+            cam = rends[name].camera
+            for d in refine_many(fr.image, det.detect(fr.image), cam):
+                views.setdefault(d.marker_id, {})[name] = MarkerView(
+                    d, cam, rends[name].cmm2camera)
+        for i, truth in enumerate(truths):
+            seen = views.get(20 + i, {})
+            spec = MarkerSpec(DICT, 20 + i, 40.0)
+            for n, names in ((1, ("front",)), (2, ("front", "right")),
+                             (3, ("front", "right", "back"))):
+                use = [seen[c] for c in names if c in seen]
+                if len(use) < n:
+                    continue
+                c0 = time.process_time()
+                est = joint_object_pose(use, spec, ident)
+                cpu[n].append(1e3 * (time.process_time() - c0))
+                errs[n].append(pose_deviation(est.object2cmm, truth))
+    print("free markers (40 mm, tilted up to 15 deg, 0-100 mm high) from several cameras "
+          "(camera_rig: front, right, back), pose error vs truth")
+    print(f"{'cameras':<9}{'n':>4}{'mean mm':>9}{'max mm':>9}{'mean deg':>10}{'max deg':>9}"
+          f"{'fit ms':>8}")
+    for n in (1, 2, 3):
+        e = np.array(errs[n]) if errs[n] else np.zeros((0, 2))
+        if not len(e):
+            continue
+        print(f"{n:<9}{len(e):>4}{e[:, 0].mean():>9.4f}{e[:, 0].max():>9.4f}"
+              f"{e[:, 1].mean():>10.4f}{e[:, 1].max():>9.4f}{statistics.median(cpu[n]):>8.2f}")
+    print("(target with two or more cameras: 0.1 mm / 0.05 deg; 1: the front camera alone, "
+          "the one-camera fit; fit ms: the pose fit's CPU time, edges measured before)")
 
 
 if __name__ == "__main__":

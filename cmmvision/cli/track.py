@@ -59,11 +59,16 @@ lines --out writes).
 @click.argument("scene", type=click.Path(path_type=Path))
 @click.argument("more_images", nargs=-1, type=click.Path(path_type=Path))
 @click.option("--calibration", "calibration_path", type=click.Path(path_type=Path),
-              required=True, help="calibration.json (its camera.yaml is found beside it).")
+              default=None, help="calibration.json (its camera.yaml is found beside it).")
+@click.option("--camera", "cameras", multiple=True, metavar="NAME=calibration.json",
+              help="Several cameras: one per camera (then --images NAME=DIR and "
+                   "--reference NAME=EMPTY.png name it too).")
 @click.option("--images", "images", type=click.Path(path_type=Path), multiple=True,
-              help="An image folder or image files (more may follow as arguments).")
-@click.option("--reference", "reference", type=click.Path(path_type=Path), default=None,
-              help="An image of the empty table from the same camera (finds unknown objects).")
+              help="An image folder or image files (more may follow as arguments); with "
+                   "--camera, NAME=DIR per camera, the frames' files named alike.")
+@click.option("--reference", "references", multiple=True,
+              help="An image of the empty table from the same camera (finds unknown "
+                   "objects); with --camera, NAME=EMPTY.png per camera.")
 @click.option("--out", "out", type=click.Path(path_type=Path), default=None,
               help="The main output: write the report (JSON lines) to this file.")
 @click.option("--rerun", "rerun", type=click.Path(path_type=Path), default=None,
@@ -71,9 +76,27 @@ lines --out writes).
                    "unknown regions, the scene with the objects where their markers put them.")
 @pass_console
 def track(console: Console, scene: Path, more_images: tuple[Path, ...],
-          calibration_path: Path, images: tuple[Path, ...], reference: Path | None,
-          out: Path | None, rerun: Path | None) -> int:
+          calibration_path: Path | None, cameras: tuple[str, ...], images: tuple[Path, ...],
+          references: tuple[str, ...], out: Path | None, rerun: Path | None) -> int:
     """Find the scene's marker-tracked objects and unknown obstacles in still images."""
+    if cameras:
+        if calibration_path is not None:
+            raise InputError("--calibration with --camera", where="--calibration",
+                             expected="one camera (--calibration) or several (--camera)")
+        if more_images:
+            raise InputError("image arguments with --camera", where="IMAGES",
+                             expected="--images NAME=DIR per camera")
+        from cmmvision.cli.track_multi import run_multi
+
+        return run_multi(console, scene, cameras, images, references, out, rerun)
+    if calibration_path is None:
+        raise InputError("no camera given", where="--calibration",
+                         expected="--calibration calibration.json, or --camera "
+                                  "NAME=calibration.json per camera")
+    if len(references) > 1:
+        raise InputError("--reference given more than once", where="--reference",
+                         expected="one empty-table image (or --camera for several cameras)")
+    reference = Path(references[0]) if references else None
     from cmmvision.calibration.result import load_calibration
     from cmmvision.collision.scene import load_scene
     from cmmvision.tracking.tracker import WorkspaceTracker

@@ -364,8 +364,8 @@ class VisualHullCarver:
             idx, inside, evidence = idx[keep], (inside & ins)[keep], (evidence | ev)[keep]
             alone = alone[keep]
         ijk = self._coarse_ijk[idx]
-        ijk, inside, keep, by_moving = self._solids(ijk, size, inside, known_solids, moving,
-                                                    final=len(self.levels) == 1)
+        ijk, inside, keep = self._solids(ijk, size, inside, known_solids, moving,
+                                         final=len(self.levels) == 1)
         evidence = evidence[keep]
         grid = np.zeros(self.coarse_shape, dtype=bool)
         grid[tuple(ijk.T)] = True
@@ -373,7 +373,6 @@ class VisualHullCarver:
         lab = labels[tuple(ijk.T)]
         seen = np.zeros(n_lab + 1, dtype=bool)
         seen[np.unique(lab[evidence])] = True
-        near_moving = set(np.unique(lab[by_moving]).tolist())
         keep = seen[lab]
         ijk, inside, lab = ijk[keep], inside[keep], lab[keep]
         final: list[tuple[np.ndarray, np.ndarray, float]] = []  # (ijk, label, size)
@@ -386,7 +385,8 @@ class VisualHullCarver:
             if not len(ijk):
                 break
             inside = np.ones(len(ijk), dtype=bool)
-            alive = np.ones(len(ijk), dtype=bool)
+            alive = self._in_domain(ijk, size)
+            evid = np.zeros(len(ijk), dtype=bool)
             pts = self.centres(ijk, size)
             projs = [self._project(st.cam, pts) for st in states]
             count = np.sum([self._touches(st, p, size / 2) for st, p in
@@ -394,18 +394,50 @@ class VisualHullCarver:
             alive &= count > 0
             for st, p in zip(states, projs, strict=True):
                 sel = np.nonzero(alive)[0]
-                sub = p.take(sel)
-                o, i_c, _ = self._classify(st, sub, size / 2, count[sel] == 1)
+                o, i_c, e_c = self._classify(st, p.take(sel), size / 2, count[sel] == 1)
                 alive[sel[o]] = False
                 inside[sel] &= i_c
-            alive &= self._in_domain(ijk, size)
-            ijk, inside, lab = ijk[alive], inside[alive], lab[alive]
-            ijk, inside, keep, by_moving = self._solids(
-                ijk, size, inside, known_solids, moving, final=level_i == len(self.levels) - 1)
-            near_moving |= set(np.unique(lab[by_moving]).tolist())
+                evid[sel] |= e_c
+            ijk, inside, lab, evid = ijk[alive], inside[alive], lab[alive], evid[alive]
+            last = level_i == len(self.levels) - 1
+            if not last:
+                ijk, inside, lab, final = self._prune(ijk, inside, lab, evid, final, size)
+            ijk, inside, keep = self._solids(ijk, size, inside, known_solids, moving, final=last)
             lab = lab[keep]
         final.append((ijk, lab, size))
-        return self._volumes(final, states, near_moving)
+        return self._volumes(final, states, moving)
+
+    def _prune(self, ijk: np.ndarray, inside: np.ndarray, lab: np.ndarray, evid: np.ndarray,
+               final: list[tuple[np.ndarray, np.ndarray, float]], size: float,
+               max_cells: int = 4_000_000) -> tuple[Any, ...]:
+        """Drop the parts (connected at this level, with the voxels kept whole before)
+        that no camera sees changed, and relabel what stays by those parts."""
+        from scipy import ndimage
+
+        shape = tuple(int(v) for v in np.ceil((self.hi - self.lo) / size) + 1)
+        if int(np.prod(shape)) > max_cells or not len(ijk):
+            return ijk, inside, lab, final
+        grid = np.zeros(shape, dtype=bool)
+        grid[tuple(ijk.T)] = True
+        for f_ijk, _, f_size in final:
+            m = int(round(f_size / size))
+            off = np.indices((m, m, m)).reshape(3, -1).T
+            cells = (f_ijk[:, None, :] * m + off[None]).reshape(-1, 3)
+            cells = cells[np.all(cells < shape, axis=1)]
+            grid[tuple(cells.T)] = True
+        labels, n = ndimage.label(grid, structure=np.ones((3, 3, 3)))
+        good = np.zeros(n + 1, dtype=bool)
+        good[labels[tuple(ijk[evid].T)]] = True
+        good[0] = False
+        new_lab = labels[tuple(ijk.T)]
+        keep = good[new_lab]
+        pruned = []
+        for f_ijk, _, f_size in final:
+            m = int(round(f_size / size))
+            f_lab = labels[tuple(np.minimum(f_ijk * m, np.array(shape) - 1).T)]
+            k = good[f_lab]
+            pruned.append((f_ijk[k], f_lab[k], f_size))
+        return ijk[keep], inside[keep], new_lab[keep], pruned
 
     def _in_domain(self, ijk: np.ndarray, size: float) -> np.ndarray:
         """Voxels that overlap the working volume (the grid's last row may stick out)."""
@@ -413,7 +445,7 @@ class VisualHullCarver:
 
     def _solids(self, ijk: np.ndarray, size: float, inside: np.ndarray,
                 known: Sequence[trimesh.Trimesh], moving: Sequence[trimesh.Trimesh], *,
-                final: bool) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+                final: bool) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Take out voxels inside known solids and within ``gap_mm`` of moving parts.
 
         Voxels that straddle a known surface become boundary voxels (split further)
@@ -425,14 +457,12 @@ class VisualHullCarver:
         -------
         ijk, inside : the voxels kept
         keep : ndarray, bool, over the input
-        by_moving : ndarray, bool, over the input: voxels a moving part removed or split
         """
         from cmmvision.tracking.pointcloud import signed_distance_mm
 
         n = len(ijk)
         rad = size / 2 * _SQRT3
         remove = np.zeros(n, dtype=bool)
-        by_moving = np.zeros(n, dtype=bool)
         inside = inside.copy()
         if n:
             pts = self.centres(ijk, size)
@@ -448,17 +478,17 @@ class VisualHullCarver:
                 if is_moving:
                     gone = sd < (grow + rad if final else -rad)
                     straddle = ~gone & (sd < grow + rad)
-                    by_moving[near[gone | straddle]] = True
                 else:
                     gone = sd < -rad
                     straddle = ~gone & (sd < rad)
                 remove[near[gone]] = True
                 inside[near[straddle]] = False
         keep = ~remove
-        return ijk[keep], inside[keep], keep, by_moving
+        return ijk[keep], inside[keep], keep
 
     def _volumes(self, parts: list[tuple[np.ndarray, np.ndarray, float]],
-                 states: Sequence[_CamState], near_moving: set[int]) -> list[CarvedVolume]:
+                 states: Sequence[_CamState], moving: Sequence[trimesh.Trimesh]
+                 ) -> list[CarvedVolume]:
         """Each coarse component at the finest level: its connected parts (26-neighbours)
         that some camera sees changed, as closed meshes."""
         from scipy import ndimage
@@ -483,10 +513,13 @@ class VisualHullCarver:
             occ = np.zeros(tuple(c.max(axis=0) - base + 1), dtype=bool)
             occ[tuple((c - base).T)] = True
             comp, n_comp = ndimage.label(occ, structure=np.ones((3, 3, 3)))
-            cell = np.argwhere(occ)
-            cell_comp = comp[tuple(cell.T)]
-            centres = self.lo + (cell + base + 0.5) * fine
-            hits = []  # per camera: (block row, col) of each cell, and whether changed
+            # the kept voxels at their own sizes (far fewer than the finest cells), each
+            # in the part of its first cell
+            vox = [(ijk[lab == label], size) for ijk, lab, size in parts]
+            centres = np.concatenate([self.centres(v, sz) for v, sz in vox if len(v)])
+            first = np.concatenate([v * int(round(sz / fine)) for v, sz in vox if len(v)])
+            cell_comp = comp[tuple((first - base).T)]
+            hits = []  # per camera: (block row, col) of each voxel, and whether changed
             for st in states:
                 p = self._project(st.cam, centres)
                 hh, ww = st.cam.changed.shape
@@ -497,13 +530,14 @@ class VisualHullCarver:
             seen = np.zeros(n_comp + 1, dtype=bool)
             for _, _, hit in hits:
                 seen[cell_comp[hit]] = True
+            objects = ndimage.find_objects(comp)
             for k in np.nonzero(seen)[0]:
                 if k == 0:
                     continue
                 mine = cell_comp == k
-                lo_c = cell[mine].min(axis=0)
-                hi_c = cell[mine].max(axis=0) + 1
-                sub = comp[tuple(slice(a_, b_) for a_, b_ in zip(lo_c, hi_c, strict=True))] == k
+                sl = objects[k - 1]
+                lo_c = np.array([q.start for q in sl])
+                sub = comp[sl] == k
                 verts, faces, grown = voxel_mesh(sub, fine, self.lo + (base + lo_c) * fine)
                 best = (0, (0, 0, 0, 0), "")
                 n_cams = 0
@@ -521,10 +555,12 @@ class VisualHullCarver:
                         best = (px, (int(cc.min()) * f, int(rr.min()) * f,
                                      (int(cc.max()) + 1) * f, (int(rr.max()) + 1) * f),
                                 st.cam.key)
-                out.append(CarvedVolume(verts, faces, float(grown.sum()) * fine**3,
-                                        np.vstack([verts.min(axis=0), verts.max(axis=0)]),
-                                        best[0], n_cams, best[1], best[2],
-                                        int(label) in near_moving))
+                box = np.vstack([verts.min(axis=0), verts.max(axis=0)])
+                reach = self.gap_mm + 2.0 * fine
+                near = any(np.all(m.bounds[0] - reach <= box[1]) and
+                           np.all(box[0] <= m.bounds[1] + reach) for m in moving)
+                out.append(CarvedVolume(verts, faces, float(grown.sum()) * fine**3, box,
+                                        best[0], n_cams, best[1], best[2], near))
         out.sort(key=lambda v: -v.volume_mm3)
         return out
 
