@@ -79,20 +79,16 @@ def track(console: Console, scene: Path, more_images: tuple[Path, ...],
           calibration_path: Path | None, cameras: tuple[str, ...], images: tuple[Path, ...],
           references: tuple[str, ...], out: Path | None, rerun: Path | None) -> int:
     """Find the scene's marker-tracked objects and unknown obstacles in still images."""
-    if cameras:
+    if cameras or calibration_path is None:
         if calibration_path is not None:
             raise InputError("--calibration with --camera", where="--calibration",
                              expected="one camera (--calibration) or several (--camera)")
         if more_images:
-            raise InputError("image arguments with --camera", where="IMAGES",
+            raise InputError("image arguments with several cameras", where="IMAGES",
                              expected="--images NAME=DIR per camera")
         from cmmvision.cli.track_multi import run_multi
 
         return run_multi(console, scene, cameras, images, references, out, rerun)
-    if calibration_path is None:
-        raise InputError("no camera given", where="--calibration",
-                         expected="--calibration calibration.json, or --camera "
-                                  "NAME=calibration.json per camera")
     if len(references) > 1:
         raise InputError("--reference given more than once", where="--reference",
                          expected="one empty-table image (or --camera for several cameras)")

@@ -1,5 +1,9 @@
 """``cmmvision track --camera NAME=calibration.json ...``: the multi-camera form.
 
+Without ``--camera`` (and without ``--calibration``) the scene's ``[[camera]]``
+tables name the cameras, their calibrations and references (``--reference
+NAME=...`` overrides one); ``--images NAME=DIR`` still gives each camera's frames.
+
 docs/formats/track-report.md: one JSON line per frame (the file name the cameras'
 folders share), its poses and unknown boxes from all cameras together, then the
 summary line; the exit codes of the one-camera form.  A frame missing from a
@@ -59,9 +63,23 @@ def run_multi(console: Console, scene_path: Path, cameras: tuple[str, ...],
     from cmmvision.collision.scene import load_scene
     from cmmvision.tracking.multiview import MultiCameraTracker
 
+    sc = load_scene(scene_path)
     cals_raw = named_values(cameras, "--camera", "calibration.json")
-    dirs_raw = named_values(tuple(str(p) for p in images), "--images", "DIR")
     refs_raw = named_values(references, "--reference", "EMPTY.png")
+    if not cals_raw:  # the scene's [[camera]] entries, their references unless given
+        from cmmvision.calibration.cameras import load_scene_cameras
+
+        declared = load_scene_cameras(sc)
+        if not declared:
+            raise InputError("no camera given", where="--calibration",
+                             expected="--calibration calibration.json, --camera "
+                                      "NAME=calibration.json per camera, or [[camera]] "
+                                      "tables in the scene")
+        cals_raw = {c.name: str(c.calibration_path) for c in declared}
+        for c in declared:
+            if c.reference is not None and c.name not in refs_raw:
+                refs_raw[c.name] = str(c.reference)
+    dirs_raw = named_values(tuple(str(p) for p in images), "--images", "DIR")
     for option, given in (("--images", dirs_raw), ("--reference", refs_raw)):
         extra = sorted(set(given) - set(cals_raw))
         if extra:
@@ -71,7 +89,6 @@ def run_multi(console: Console, scene_path: Path, cameras: tuple[str, ...],
     if missing:
         raise InputError(f"no images for camera {missing[0]!r}", where="--images",
                          expected=f"--images {missing[0]}=DIR")
-    sc = load_scene(scene_path)
     cals = {n: load_calibration(Path(p)) for n, p in cals_raw.items()}
     refs = {}
     for name, p in refs_raw.items():

@@ -85,3 +85,18 @@ def test_track_without_any_camera_exits_2(cell, capsys, monkeypatch):
     monkeypatch.chdir(cell)
     assert run(["-q", "track", "scene.toml", "--images", "front/frames"]) == 2
     assert "no camera given" in capsys.readouterr().err
+
+
+def test_track_takes_the_scenes_cameras(cell, capsys, monkeypatch):
+    monkeypatch.chdir(cell)
+    data = scene_dict()
+    data["camera"] = [{"name": n, "calibration": f"{n}/calibration.json",
+                       "reference": f"{n}/empty.png"} for n in ("front", "right")]
+    (cell / "scene_cams.toml").write_text(tomli_w.dumps(data))
+    code = run(["-q", "track", "--json", "scene_cams.toml", "--images", "front=front/frames",
+                "--images", "right=right/frames"])
+    lines = [json.loads(x) for x in capsys.readouterr().out.strip().splitlines()]
+    assert code == 1
+    assert lines[0]["objects"][0]["cameras"] == ["front", "right"]
+    assert lines[-1]["cameras"] == ["front", "right"] and lines[-1]["unknown_checked"]
+    assert lines[1]["cameras_missing"] == ["right"] and lines[1]["unknown"]
