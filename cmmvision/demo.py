@@ -100,6 +100,9 @@ EXTRA_CLAMP_NAME = "clamp-extra"
 EXTRA_CLAMP_POSE = RigidTransform.from_euler_xyz_deg((0.0, 0.0, 0.0), (150.0, 520.0, 0.0))
 #: The program line (1-based, in demo.prg) of the descent that would hit the clamp.
 CLAMP_MOVE_LINE = 31
+#: The demo's cameras: the first tracks (``calibration.json``), the second is
+#: calibrated from the same sphere positions (``calibration_side.json``).
+CAMERA_NAMES = ("front", "side")
 #: Simulated seconds of the virtual CMM per real second.
 SPEED_FACTOR = 25.0
 #: Refusal codes of the guard are 8001..8007 (cmmvision.monitor.guard.GUARD_CODES).
@@ -146,9 +149,12 @@ class DemoSummary:
     stages_s : dict of str to float
         Wall time per stage, s.
     calibration : dict
-        ``images``, ``usable``, ``f_rt_um`` (the paper's mean reprojection error),
-        ``rms_px``, ``rotation_error_deg`` and ``translation_error_mm`` of the
-        calibrated pose against the true one.
+        The tracking (first) camera's ``images``, ``usable``, ``f_rt_um`` (the
+        paper's mean reprojection error), ``rms_px``, ``rotation_error_deg`` and
+        ``translation_error_mm`` of the calibrated pose against the true one;
+        ``cameras``: the same per camera with its ``name`` and ``file``;
+        ``relative_poses``: ``from``, ``to``, ``baseline_mm``, ``rotation_deg``,
+        ``baseline_std_mm`` of each pair of calibrated cameras.
     frames : int
         Camera frames tracked.
     fixture : dict
@@ -160,7 +166,8 @@ class DemoSummary:
         (:func:`cmmvision.tracking.markers.object_deviation`); not the distance
         between the origins, which a turn in place leaves at zero.
     unknown_obstacles : list of dict
-        ``name`` and ``aabb_mm`` of each unknown obstacle in the world at the end.
+        ``name``, ``aabb_mm`` and ``volume_l`` (litres) of each unknown obstacle in
+        the world at the end.
     commands : int
         Program commands sent (including the clean-up after a refusal).
     moves_checked : int
@@ -227,9 +234,13 @@ class DemoSummary:
         out = [
             f"demo {'(quick) ' if self.quick else ''}finished in {self.wall_time_s:.1f} s"
             f" ({', '.join(f'{k} {v:.1f} s' for k, v in self.stages_s.items())})",
-            f"calibration: {c['usable']}/{c['images']} images, F_RT {c['f_rt_um']:.3f} um, "
-            f"RMS {c['rms_px']:.4f} px; pose vs truth {c['rotation_error_deg']:.4f} deg, "
-            f"{c['translation_error_mm']:.3f} mm",
+            *(f"calibration of {k['name']}: {k['usable']}/{k['images']} images, F_RT "
+              f"{k['f_rt_um']:.3f} um, RMS {k['rms_px']:.4f} px; pose vs truth "
+              f"{k['rotation_error_deg']:.4f} deg, {k['translation_error_mm']:.3f} mm"
+              for k in c.get("cameras", [{"name": "camera", **c}])),
+            *(f"cameras {r['from']} -> {r['to']}: baseline {r['baseline_mm']:.2f} mm, "
+              f"rotation {r['rotation_deg']:.2f} deg (calibrated)"
+              for r in c.get("relative_poses", [])),
             f"tracking: {self.frames} frames; {f['name']} found moved up to "
             f"{f['found_deviation_mm']:.2f} mm (farthest point) / "
             f"{f['found_deviation_deg']:.2f} deg from nominal (true "
@@ -239,9 +250,11 @@ class DemoSummary:
         if self.unknown_obstacles:
             for u in self.unknown_obstacles:
                 lo, hi = u["aabb_mm"]
-                out.append(f"unknown obstacle {u['name']}: box "
+                vol = (f" ({u['volume_l']:.2f} l, {u.get('cameras', 1)} camera"
+                       f"{'s' if u.get('cameras', 1) > 1 else ''})" if "volume_l" in u else "")
+                out.append(f"unknown obstacle {u['name']}: "
                            f"[{lo[0]:.0f}, {lo[1]:.0f}, {lo[2]:.0f}]..[{hi[0]:.0f}, "
-                           f"{hi[1]:.0f}, {hi[2]:.0f}] mm")
+                           f"{hi[1]:.0f}, {hi[2]:.0f}] mm{vol}")
         else:
             out.append("unknown obstacles: none seen")
         clear = ("-" if self.min_clearance_mm is None
@@ -265,7 +278,11 @@ class DemoSummary:
 
 @dataclass(frozen=True)
 class DemoCell:
-    """The demo cell: the CAD scene, the true cell, the camera and its true pose."""
+    """The demo cell: the CAD scene, the true cell, the cameras and their true poses.
+
+    ``camera`` / ``cmm2camera`` are the first camera's (``front``, the one that
+    tracks); ``cameras`` holds every camera as ``(name, camera, cmm2camera)``.
+    """
 
     scene: Scene  # the CAD
     true_scene: Scene  # the same with the fixture moved and the extra clamp
@@ -273,6 +290,7 @@ class DemoCell:
     cmm2camera: RigidTransform  # the true pose
     fixture: str
     fixture_true_pose: RigidTransform
+    cameras: tuple[tuple[str, Camera, RigidTransform], ...] = ()
 
 
 def demo_cell(scene_path: str | Path = SCENE_FILE) -> DemoCell:
@@ -305,24 +323,51 @@ def demo_cell(scene_path: str | Path = SCENE_FILE) -> DemoCell:
     objects = tuple(replace(o, pose=true_pose) if o.name == fixture.name else o
                     for o in scene.objects) + (clamp,)
     camera, cmm2camera = paper_workspace_camera()
+    side, side_pose = side_camera()
     return DemoCell(scene, replace(scene, objects=objects), camera, cmm2camera,
-                    fixture.name, true_pose)
+                    fixture.name, true_pose,
+                    cameras=((CAMERA_NAMES[0], camera, cmm2camera),
+                             (CAMERA_NAMES[1], side, side_pose)))
+
+
+def side_camera() -> tuple[Camera, RigidTransform]:
+    """The demo's second camera: from the right (+x) of the table, across the first.
+
+    An 8 mm lens (1280 x 1024 px of 5.3 um), 750 mm above the table, its axis
+    35 degrees from vertical, aimed at (300, 250, 0) mm like the first camera
+    (:func:`cmmvision.sim.workspace.paper_workspace_camera`, which looks from the
+    front, -y): the two look along roughly orthogonal directions, so what one
+    camera sees as a long ray (the depth of the clamp from the front) the other
+    sees across.
+    """
+    from cmmvision.camera import Camera
+    from cmmvision.sim.workspace import look_at
+
+    cam = Camera.from_focal(1280, 1024, 8.0, 0.0053, distortion=(-0.10, 0.05, -1e-4, 2e-4, 0.0),
+                            principal_px=(636.0, 514.0))
+    target = np.array([300.0, 250.0, 0.0])
+    height = 750.0
+    eye = target + np.array([height * math.tan(math.radians(35.0)), 0.0, height])
+    return cam, look_at(eye, target, up_cmm=(0.0, 0.0, 1.0))
 
 
 def calibration_preset(cell: DemoCell, *, quick: bool) -> Preset:
-    """A simulation preset for the workspace camera: the paper's optics at the tracking pose.
+    """A simulation preset for the demo's two cameras: the paper's optics and image
+    formation, the cell's camera poses.
 
-    The sphere is carried over the table (x 20..680, y 20..980, z 60..450 mm,
-    inside the bridge CMM's reach) at 36..90 px image diameters (about 330..780 mm
-    from the camera).  Quick: 2 groups of 8 positions; otherwise 4 of 10.
+    The sphere is carried over the table (x 20..680, y 20..600, z 60..450 mm,
+    inside the bridge CMM's reach) where both cameras see it whole at 36..90 px
+    image diameters; at each position both take an image and the CMM reports one
+    point.  Quick: 2 groups of 8 positions; otherwise 4 of 10.
     """
-    from cmmvision.sim.sessions import load_preset
+    from cmmvision.sim.sessions import PresetCamera, load_preset
 
     p = load_preset("paper")
-    return replace(p, name="demo", description="the demo cell's workspace camera",
+    return replace(p, name="demo", description="the demo cell's two workspace cameras",
                    camera=cell.camera, cmm2camera=cell.cmm2camera,
+                   cameras=tuple(PresetCamera(n, c, pose) for n, c, pose in cell.cameras),
                    volume_min_mm=np.array([20.0, 20.0, 60.0]),
-                   volume_max_mm=np.array([680.0, 980.0, 450.0]),
+                   volume_max_mm=np.array([680.0, 600.0, 450.0]),
                    diameter_px=(36.0, 90.0), groups=2 if quick else 4,
                    positions=8 if quick else 10)
 
@@ -432,7 +477,7 @@ def run_demo(out_dir: str | Path = "demo-out", *, quick: bool = False,
     try:
         cell = demo_cell()
         t0 = time.perf_counter()
-        say("calibration: simulating the sphere session of the workspace camera")
+        say("calibration: simulating the sphere session of the two workspace cameras")
         cal_info, calibration = _calibrate(cell, out, quick=quick, seed=seed, wrap=wrap,
                                            recorder=recorder)
         stages["calibration"] = time.perf_counter() - t0
@@ -461,7 +506,13 @@ def run_demo(out_dir: str | Path = "demo-out", *, quick: bool = False,
 
 def _calibrate(cell: DemoCell, out: Path, *, quick: bool, seed: int, wrap: ProgressFn,
                recorder: Any) -> tuple[dict[str, Any], Any]:
-    from cmmvision.calibration.pipeline import calibrate_session, record_calibration
+    """Both cameras from one simulated session (one CMM point per position, an image
+    from each camera): one calibration.json per camera, the relative pose in each;
+    the first camera's is ``calibration.json``, the others ``calibration_NAME.json``.
+    Returns the summary's ``calibration`` (the first camera's figures at the top
+    level, every camera under ``cameras``) and the first camera's calibration."""
+    from cmmvision.calibration.multicam import relative_poses
+    from cmmvision.calibration.pipeline import calibrate_cameras, record_calibration
     from cmmvision.calibration.result import Calibration, write_calibration
     from cmmvision.calibration.session import load_session
     from cmmvision.sim.sessions import simulate_session
@@ -476,21 +527,47 @@ def _calibrate(cell: DemoCell, out: Path, *, quick: bool, seed: int, wrap: Progr
     def measure_progress(it: Iterable[Any], n: int) -> Iterator[Any]:
         return wrap(it, total=n, desc="calibrating")
 
-    calibration, measurements = calibrate_session(session, progress=measure_progress)
-    write_calibration(calibration, out / "calibration.json")
-    if not isinstance(calibration, Calibration):
-        raise CalibrationError(f"demo calibration failed: {calibration.reason}")
-    rot, trans = pose_error(calibration.cmm2camera, cell.cmm2camera)
-    info = {"images": len(session.rows), "usable": len(calibration.usable),
-            "method": calibration.method,
-            "f_rt_um": round(float(calibration.reprojection_mean_um or float("nan")), 4),
-            "rms_px": round(float(calibration.reprojection_rms_px), 5),
-            "rotation_error_deg": round(rot, 5), "translation_error_mm": round(trans, 4)}
-    record_calibration(recorder, session, calibration, measurements, jpeg_quality=60)
-    log_event(recorder, f"calibration: F_RT {info['f_rt_um']} um, RMS {info['rms_px']} px, "
-                            f"pose error {info['rotation_error_deg']} deg / "
-                            f"{info['translation_error_mm']} mm vs truth")
-    return info, calibration
+    results = calibrate_cameras(session, progress=measure_progress)
+    truth = {name: pose for name, _, pose in cell.cameras}
+    ok = [(r.name, r.calibration) for r in results if isinstance(r.calibration, Calibration)]
+    rel = relative_poses(ok)
+    cameras: list[dict[str, Any]] = []
+    first: Any = None
+    for k, r in enumerate(results):
+        cal = r.calibration
+        if isinstance(cal, Calibration):
+            cal = replace(cal, relative_poses=[p.to_json() for p in rel
+                                               if r.name in (p.frm, p.to)])
+        file = out / ("calibration.json" if k == 0 else f"calibration_{r.name}.json")
+        write_calibration(cal, file)
+        if not isinstance(cal, Calibration):
+            raise CalibrationError(f"demo calibration of camera {r.name} failed: {cal.reason}")
+        rot, trans = pose_error(cal.cmm2camera, truth[r.name])
+        cameras.append({
+            "name": r.name, "file": file.name, "images": len(r.session.rows),
+            "usable": len(cal.usable), "method": cal.method,
+            "f_rt_um": round(float(cal.reprojection_mean_um or float("nan")), 4),
+            "rms_px": round(float(cal.reprojection_rms_px), 5),
+            "rotation_error_deg": round(rot, 5), "translation_error_mm": round(trans, 4)})
+        if k == 0:  # the tracking camera: its images, pose and residuals in the recording
+            first = cal
+            record_calibration(recorder, r.session, cal, r.measurements, jpeg_quality=60)
+        c = cameras[-1]
+        log_event(recorder, f"calibration of camera {r.name}: F_RT {c['f_rt_um']} um, RMS "
+                            f"{c['rms_px']} px, pose error {c['rotation_error_deg']} deg / "
+                            f"{c['translation_error_mm']} mm vs truth")
+    info = {**{k: v for k, v in cameras[0].items() if k not in ("name", "file")},
+            "cameras": cameras,
+            "relative_poses": [{"from": p.frm, "to": p.to,
+                                "baseline_mm": round(float(p.baseline_mm), 3),
+                                "rotation_deg": round(float(p.rotation_deg), 4),
+                                "baseline_std_mm": (None if p.baseline_std_mm is None else
+                                                    round(float(p.baseline_std_mm), 5))}
+                               for p in rel]}
+    for p in info["relative_poses"]:
+        log_event(recorder, f"cameras {p['from']} -> {p['to']}: baseline "
+                            f"{p['baseline_mm']} mm, rotation {p['rotation_deg']} deg")
+    return info, first
 
 
 @dataclass
@@ -566,7 +643,8 @@ async def _session(cell: DemoCell, calibration: Any, out: Path, *, recorder: Any
     # the part by design: the guard's closest move is over the other moves)
     closest = guard.stats.closest_move
     unknown = [{"name": o.name, "aabb_mm": [[round(float(v), 1) for v in row]
-                                            for row in o.bounds_mm()]}
+                                            for row in o.bounds_mm()],
+                "volume_l": round(_volume_mm3(o) * 1e-6, 3)}
                for o in world.objects if o.origin == "obstacle"]
     return {"frames": run.frames, "frame_s": run.frame_s, "fixture": _fixture_report(cell, tracker),
             "unknown_obstacles": unknown,
@@ -699,6 +777,14 @@ def _fixture_report(cell: DemoCell, tracker: Any) -> dict[str, Any]:
             "true_deviation_mm": round(float(true_mm), 4),
             "true_deviation_deg": round(float(true_deg), 4),
             "error_mm": round(float(error_mm), 4)}
+
+
+def _volume_mm3(obj: Any) -> float:
+    """The volume of a world object's solid (its mesh; a box or hull when not closed)."""
+    mesh = obj.mesh
+    if mesh.is_volume:
+        return float(abs(mesh.volume))
+    return float(mesh.convex_hull.volume)
 
 
 class _suppress:

@@ -15,6 +15,7 @@ import json
 from pathlib import Path
 from typing import Any
 
+import numpy as np
 import pytest
 
 from cmmvision.calibration.result import load_calibration
@@ -101,6 +102,37 @@ def test_demo_calibration_quality(demo_run: tuple[int, dict[str, Any], Path]) ->
     rot, trans = pose_error(cal.cmm2camera, demo_cell().cmm2camera)
     assert rot == pytest.approx(c["rotation_error_deg"], abs=1e-4)
     assert trans == pytest.approx(c["translation_error_mm"], abs=1e-3)
+
+
+def test_demo_calibrates_two_cameras_from_one_session(
+        demo_run: tuple[int, dict[str, Any], Path]) -> None:
+    _, summary, out = demo_run
+    cams = summary["calibration"]["cameras"]
+    assert [k["name"] for k in cams] == ["front", "side"]
+    assert [k["file"] for k in cams] == ["calibration.json", "calibration_side.json"]
+    truth = {name: pose for name, _, pose in demo_cell().cameras}
+    # the same sphere positions: one CMM point per position in both cameras' rows
+    rows = (out / "calibration-session" / "spheres.csv").read_text().splitlines()
+    for k in cams:
+        assert k["usable"] == k["images"] == 16
+        assert k["rotation_error_deg"] < 0.01 and k["translation_error_mm"] < 0.2
+        cal = load_calibration(out / k["file"])
+        assert cal.camera_name == k["name"]
+        rot, trans = pose_error(cal.cmm2camera, truth[k["name"]])
+        assert trans == pytest.approx(k["translation_error_mm"], abs=1e-3)
+        assert [r["to" if r["from"] == k["name"] else "from"] for r in cal.relative_poses] \
+            == [n for n in truth if n != k["name"]]
+    points: dict[str, list[str]] = {"front": [], "side": []}
+    for r in rows[1:]:
+        cells = r.split(",")
+        points[cells[2]].append(",".join(cells[3:]))
+    assert len(points["front"]) == 16 and points["front"] == points["side"]
+    # the calibrated baseline against the true distance between the camera centres
+    (rel,) = summary["calibration"]["relative_poses"]
+    centres = [truth[n].inverse().translation for n in ("front", "side")]
+    assert (rel["from"], rel["to"]) == ("front", "side")
+    assert rel["baseline_mm"] == pytest.approx(float(np.linalg.norm(centres[0] - centres[1])),
+                                               abs=0.2)
 
 
 def test_demo_recording_contents(demo_run: tuple[int, dict[str, Any], Path],
