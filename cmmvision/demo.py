@@ -4,19 +4,22 @@
 ``collision/demo/scene.toml`` (the bridge CMM, a probe, a fixture plate with a
 marker, a bracket, a clamp and a pin)::
 
-    simulate a calibration session (the workspace camera)  ->  calibrate
+    simulate a calibration session (two workspace cameras)  ->  calibrate each
     true cell = CAD scene + a clamp the CAD lacks + the fixture shifted
     camera frames of the true cell  ->  WorkspaceTracker  ->  World (the guard's)
     measuring software (ippdme Client)  ->  Guard  ->  virtual CMM (true cell)
 
-1. **Calibration.**  The camera that watches the table is the seed paper's
-   camera at the tracking pose (:func:`cmmvision.sim.workspace.paper_workspace_camera`:
-   700 mm above the table, tilted 25 degrees).  A small session of sphere
-   images at CMM positions the camera sees is simulated
-   (:func:`cmmvision.sim.sessions.simulate_session`) and calibrated
-   (:func:`cmmvision.calibration.pipeline.calibrate_session`); F_RT, the
-   reprojection RMS and the pose error against the true pose are reported.
-   From here on the tracker uses the *calibrated* pose, the renderer the true one.
+1. **Calibration.**  Two cameras watch the table (:data:`CAMERA_NAMES`, from
+   :func:`cmmvision.sim.workspace.camera_rig`): ``front``, the seed paper's
+   camera at the tracking pose (700 mm above the table, tilted 25 degrees), and
+   ``right``, looking across it from +x.  One session of sphere images at CMM
+   positions both cameras see is simulated
+   (:func:`cmmvision.sim.sessions.simulate_session`, one CMM point per position
+   and an image from each camera) and each camera calibrated
+   (:func:`cmmvision.calibration.pipeline.calibrate_cameras`, relative poses from
+   :mod:`cmmvision.calibration.multicam`); F_RT, the reprojection RMS and the pose
+   error against the true pose are reported per camera.  From here on the
+   tracker uses the *calibrated* pose of ``front``, the renderer the true one.
 2. **The true cell** differs from the CAD scene in two ways: the fixture plate
    lies shifted and turned from its nominal place (its marker says where), and a
    second clamp (``models/fixtures/clamp.stl``) stands on the table left of the
@@ -50,7 +53,8 @@ The summary (:class:`DemoSummary`) goes to ``summary.json``; the recording
 images, the 3D cell, the guard's checked moves coloured by status, the camera
 frames with marker detections and changed regions, the events, the clearance
 time series and the summary as a document.  Files written in ``out_dir``:
-``calibration-session/``, ``calibration.json``, ``frames/`` (the empty-table
+``calibration-session/``, ``calibration.json`` (``front``),
+``calibration_right.json``, ``frames/`` (the empty-table
 reference and the first camera frame), ``guard-log.jsonl``, ``summary.json``,
 ``demo.rrd``.
 """
@@ -100,9 +104,11 @@ EXTRA_CLAMP_NAME = "clamp-extra"
 EXTRA_CLAMP_POSE = RigidTransform.from_euler_xyz_deg((0.0, 0.0, 0.0), (150.0, 520.0, 0.0))
 #: The program line (1-based, in demo.prg) of the descent that would hit the clamp.
 CLAMP_MOVE_LINE = 31
-#: The demo's cameras: the first tracks (``calibration.json``), the second is
-#: calibrated from the same sphere positions (``calibration_side.json``).
-CAMERA_NAMES = ("front", "side")
+#: The demo's cameras (:func:`cmmvision.sim.workspace.camera_rig`): ``front``, the
+#: paper's camera looking along +y, tracks (``calibration.json``); ``right`` looks
+#: from +x, across it (8 mm lens, 35 degrees from vertical; ``calibration_right.json``);
+#: both are calibrated from the same sphere positions.
+CAMERA_NAMES = ("front", "right")
 #: Simulated seconds of the virtual CMM per real second.
 SPEED_FACTOR = 25.0
 #: Refusal codes of the guard are 8001..8007 (cmmvision.monitor.guard.GUARD_CODES).
@@ -166,8 +172,8 @@ class DemoSummary:
         (:func:`cmmvision.tracking.markers.object_deviation`); not the distance
         between the origins, which a turn in place leaves at zero.
     unknown_obstacles : list of dict
-        ``name``, ``aabb_mm`` and ``volume_l`` (litres) of each unknown obstacle in
-        the world at the end.
+        ``name``, ``aabb_mm``, ``volume_l`` (litres) and ``cameras`` (how many
+        cameras' frames made it) of each unknown obstacle in the world at the end.
     commands : int
         Program commands sent (including the clean-up after a refusal).
     moves_checked : int
@@ -179,6 +185,10 @@ class DemoSummary:
         2504 errors the virtual CMM reported (0: nothing was hit).
     stopped_at : str or None
         The program line where the program stopped, or None when it ran to the end.
+    margins_mm : dict of str to float, or None
+        The safety margin of each object a camera placed (``k`` sigma of its pose
+        uncertainty, ``[safety] uncertainty_k``) in the world at the end; None where
+        the world carries no margins.
     """
 
     out_dir: Path
@@ -196,6 +206,7 @@ class DemoSummary:
     min_clearance_command: str | None
     cmm_collisions: int
     stopped_at: str | None
+    margins_mm: dict[str, float] | None = None
     quick: bool = False
     notes: list[str] = field(default_factory=list)
 
@@ -224,6 +235,7 @@ class DemoSummary:
             "min_clearance_command": self.min_clearance_command,
             "cmm_collisions": self.cmm_collisions,
             "stopped_at": self.stopped_at,
+            "margins_mm": self.margins_mm,
             "notes": list(self.notes),
         }
 
@@ -250,13 +262,18 @@ class DemoSummary:
         if self.unknown_obstacles:
             for u in self.unknown_obstacles:
                 lo, hi = u["aabb_mm"]
-                vol = (f" ({u['volume_l']:.2f} l, {u.get('cameras', 1)} camera"
-                       f"{'s' if u.get('cameras', 1) > 1 else ''})" if "volume_l" in u else "")
+                n = u.get("cameras", 1)
+                vol = (f" ({u['volume_l']:.2f} l from {n} camera{'s' if n > 1 else ''})"
+                       if "volume_l" in u else "")
                 out.append(f"unknown obstacle {u['name']}: "
                            f"[{lo[0]:.0f}, {lo[1]:.0f}, {lo[2]:.0f}]..[{hi[0]:.0f}, "
                            f"{hi[1]:.0f}, {hi[2]:.0f}] mm{vol}")
         else:
             out.append("unknown obstacles: none seen")
+        if self.margins_mm is not None:
+            out.append("margins (k sigma of each tracked object's pose uncertainty): " + (
+                ", ".join(f"{k} {v:.3f} mm" for k, v in self.margins_mm.items())
+                or "none"))
         clear = ("-" if self.min_clearance_mm is None
                  else f"{self.min_clearance_mm:.2f} mm ({self.min_clearance_command})")
         out.append(f"guard: {self.commands} commands, {self.moves_checked} moves checked, "
@@ -302,7 +319,7 @@ def demo_cell(scene_path: str | Path = SCENE_FILE) -> DemoCell:
         When the demo's data files are missing (a broken install).
     """
     from cmmvision.collision.scene import SceneObject, load_mesh, load_scene
-    from cmmvision.sim.workspace import paper_workspace_camera
+    from cmmvision.sim.workspace import camera_rig
 
     shipped = (PROGRAM_FILE, CLAMP_MESH) + ((SCENE_FILE,) if Path(scene_path) == SCENE_FILE
                                             else ())
@@ -322,33 +339,11 @@ def demo_cell(scene_path: str | Path = SCENE_FILE) -> DemoCell:
                         source=CLAMP_MESH)
     objects = tuple(replace(o, pose=true_pose) if o.name == fixture.name else o
                     for o in scene.objects) + (clamp,)
-    camera, cmm2camera = paper_workspace_camera()
-    side, side_pose = side_camera()
+    rig = camera_rig(len(CAMERA_NAMES))
+    cameras = tuple((name, *rig[name]) for name in CAMERA_NAMES)
+    camera, cmm2camera = rig[CAMERA_NAMES[0]]
     return DemoCell(scene, replace(scene, objects=objects), camera, cmm2camera,
-                    fixture.name, true_pose,
-                    cameras=((CAMERA_NAMES[0], camera, cmm2camera),
-                             (CAMERA_NAMES[1], side, side_pose)))
-
-
-def side_camera() -> tuple[Camera, RigidTransform]:
-    """The demo's second camera: from the right (+x) of the table, across the first.
-
-    An 8 mm lens (1280 x 1024 px of 5.3 um), 750 mm above the table, its axis
-    35 degrees from vertical, aimed at (300, 250, 0) mm like the first camera
-    (:func:`cmmvision.sim.workspace.paper_workspace_camera`, which looks from the
-    front, -y): the two look along roughly orthogonal directions, so what one
-    camera sees as a long ray (the depth of the clamp from the front) the other
-    sees across.
-    """
-    from cmmvision.camera import Camera
-    from cmmvision.sim.workspace import look_at
-
-    cam = Camera.from_focal(1280, 1024, 8.0, 0.0053, distortion=(-0.10, 0.05, -1e-4, 2e-4, 0.0),
-                            principal_px=(636.0, 514.0))
-    target = np.array([300.0, 250.0, 0.0])
-    height = 750.0
-    eye = target + np.array([height * math.tan(math.radians(35.0)), 0.0, height])
-    return cam, look_at(eye, target, up_cmm=(0.0, 0.0, 1.0))
+                    fixture.name, true_pose, cameras=cameras)
 
 
 def calibration_preset(cell: DemoCell, *, quick: bool) -> Preset:
@@ -388,9 +383,11 @@ def _identity(iterable: Iterable[T], **_: Any) -> Iterator[T]:
 
 
 class _Camera:
-    """The synthetic workspace camera: frames of the true cell at a machine position."""
+    """A synthetic workspace camera (default the first): frames of the true cell at a
+    machine position."""
 
-    def __init__(self, cell: DemoCell, seed: int) -> None:
+    def __init__(self, cell: DemoCell, seed: int, camera: Camera | None = None,
+                 cmm2camera: RigidTransform | None = None) -> None:
         from cmmvision.sim.workspace import Body, WorkspaceRenderer, scene_bodies
 
         self.cell = cell
@@ -398,7 +395,8 @@ class _Camera:
         # sticker is turned only 1.5 degrees, and an ordered 4 x 4 grid put its nearly
         # axis-aligned edges up to 1/8 px off (0.1 mm of the plate's position, an error
         # of the frame, not of the tracking); the n-rooks pattern resolves 1/16 px
-        self.renderer = WorkspaceRenderer(cell.camera, cell.cmm2camera, ray_grid_px=16)
+        self.renderer = WorkspaceRenderer(camera or cell.camera,
+                                          cmm2camera or cell.cmm2camera, ray_grid_px=16)
         self._body = Body
         self.bodies, self.markers = scene_bodies(cell.true_scene)
         self.rng = np.random.default_rng(seed)
@@ -478,7 +476,7 @@ def run_demo(out_dir: str | Path = "demo-out", *, quick: bool = False,
         cell = demo_cell()
         t0 = time.perf_counter()
         say("calibration: simulating the sphere session of the two workspace cameras")
-        cal_info, calibration = _calibrate(cell, out, quick=quick, seed=seed, wrap=wrap,
+        cal_info, calibrations = _calibrate(cell, out, quick=quick, seed=seed, wrap=wrap,
                                            recorder=recorder)
         stages["calibration"] = time.perf_counter() - t0
         say(f"calibration: F_RT {cal_info['f_rt_um']:.3f} um, RMS {cal_info['rms_px']:.4f} px, "
@@ -486,7 +484,7 @@ def run_demo(out_dir: str | Path = "demo-out", *, quick: bool = False,
             f"{cal_info['translation_error_mm']:.3f} mm")
         t0 = time.perf_counter()
         every = frame_every or (8 if quick else 3)
-        result = asyncio.run(_session(cell, calibration, out, recorder=recorder, say=say,
+        result = asyncio.run(_session(cell, calibrations, out, recorder=recorder, say=say,
                                       wrap=wrap, seed=seed, frame_every=every,
                                       first_frames=1 if quick else 2))
         frame_s = float(result.pop("frame_s"))
@@ -510,7 +508,8 @@ def _calibrate(cell: DemoCell, out: Path, *, quick: bool, seed: int, wrap: Progr
     from each camera): one calibration.json per camera, the relative pose in each;
     the first camera's is ``calibration.json``, the others ``calibration_NAME.json``.
     Returns the summary's ``calibration`` (the first camera's figures at the top
-    level, every camera under ``cameras``) and the first camera's calibration."""
+    level, every camera under ``cameras``) and every camera's calibration by name
+    (the first first)."""
     from cmmvision.calibration.multicam import relative_poses
     from cmmvision.calibration.pipeline import calibrate_cameras, record_calibration
     from cmmvision.calibration.result import Calibration, write_calibration
@@ -532,7 +531,7 @@ def _calibrate(cell: DemoCell, out: Path, *, quick: bool, seed: int, wrap: Progr
     ok = [(r.name, r.calibration) for r in results if isinstance(r.calibration, Calibration)]
     rel = relative_poses(ok)
     cameras: list[dict[str, Any]] = []
-    first: Any = None
+    calibrations: dict[str, Any] = {}
     for k, r in enumerate(results):
         cal = r.calibration
         if isinstance(cal, Calibration):
@@ -542,6 +541,7 @@ def _calibrate(cell: DemoCell, out: Path, *, quick: bool, seed: int, wrap: Progr
         write_calibration(cal, file)
         if not isinstance(cal, Calibration):
             raise CalibrationError(f"demo calibration of camera {r.name} failed: {cal.reason}")
+        calibrations[r.name] = cal
         rot, trans = pose_error(cal.cmm2camera, truth[r.name])
         cameras.append({
             "name": r.name, "file": file.name, "images": len(r.session.rows),
@@ -550,7 +550,6 @@ def _calibrate(cell: DemoCell, out: Path, *, quick: bool, seed: int, wrap: Progr
             "rms_px": round(float(cal.reprojection_rms_px), 5),
             "rotation_error_deg": round(rot, 5), "translation_error_mm": round(trans, 4)})
         if k == 0:  # the tracking camera: its images, pose and residuals in the recording
-            first = cal
             record_calibration(recorder, r.session, cal, r.measurements, jpeg_quality=60)
         c = cameras[-1]
         log_event(recorder, f"calibration of camera {r.name}: F_RT {c['f_rt_um']} um, RMS "
@@ -567,7 +566,7 @@ def _calibrate(cell: DemoCell, out: Path, *, quick: bool, seed: int, wrap: Progr
     for p in info["relative_poses"]:
         log_event(recorder, f"cameras {p['from']} -> {p['to']}: baseline "
                             f"{p['baseline_mm']} mm, rotation {p['rotation_deg']} deg")
-    return info, first
+    return info, calibrations
 
 
 @dataclass
@@ -583,12 +582,16 @@ class _Run:
     stopped_at: str | None = None
 
 
-async def _session(cell: DemoCell, calibration: Any, out: Path, *, recorder: Any,
+async def _session(cell: DemoCell, calibrations: dict[str, Any], out: Path, *, recorder: Any,
                    say: Callable[[str], None], wrap: ProgressFn, seed: int,
                    frame_every: int, first_frames: int) -> dict[str, Any]:
     """The cell live: the virtual CMM of the true cell behind the guard, the monitor
     tracking camera frames into the guard's world, the program played to its end or
-    to the first refusal; the session part of the summary."""
+    to the first refusal; the session part of the summary.
+
+    The first camera tracks (its one-camera tracker through the monitor); the
+    frame taker renders every camera of ``cameras`` and hands a tracker of
+    several cameras all their images."""
     from cmmvision.collision.world import World
     from cmmvision.ippdme.client import Client
     from cmmvision.ippdme.program import read_program
@@ -599,16 +602,22 @@ async def _session(cell: DemoCell, calibration: Any, out: Path, *, recorder: Any
     from cmmvision.virtualcmm import VirtualCMM
 
     steps = read_program(PROGRAM_FILE)
-    camera = _Camera(cell, seed)
+    first = next(iter(calibrations))
+    names = [first]
+    cameras = {name: _Camera(cell, seed + 1000 * k, cam, pose)
+               for k, (name, cam, pose) in enumerate(cell.cameras) if name in names}
     vcmm = VirtualCMM(cell.true_scene, speed_factor=SPEED_FACTOR)
     say("tracking: the reference image of the empty table")
-    reference = await asyncio.to_thread(camera.empty, vcmm.pivot_mm())
     frames_dir = out / "frames"
     frames_dir.mkdir(exist_ok=True)
-    _write_png(frames_dir / "reference.png", reference)
-    tracker = WorkspaceTracker(cell.scene, calibration, reference_image=reference)
+    references = {}
+    for name, camera in cameras.items():
+        references[name] = await asyncio.to_thread(camera.empty, vcmm.pivot_mm())
+        _write_png(frames_dir / ("reference.png" if name == first else
+                                 f"reference_{name}.png"), references[name])
+    tracker = WorkspaceTracker(cell.scene, calibrations[first], reference_image=references[first])
     world = World.from_scene(cell.scene)
-    _record_cell(recorder, cell, calibration)
+    _record_cell(recorder, cell, calibrations[first])
 
     log_path = out / "guard-log.jsonl"
     log_path.unlink(missing_ok=True)
@@ -623,7 +632,7 @@ async def _session(cell: DemoCell, calibration: Any, out: Path, *, recorder: Any
     run = _Run()
     client = await Client.connect("127.0.0.1", guard_port, timeout=60.0)
     try:
-        await _play(steps, client, _FrameTaker(camera, vcmm, monitor, frames_dir, run),
+        await _play(steps, client, _FrameTaker(cameras, vcmm, monitor, frames_dir, run),
                     vcmm, monitor, run, say=say, wrap=wrap, frame_every=frame_every,
                     first_frames=first_frames)
     finally:
@@ -644,10 +653,15 @@ async def _session(cell: DemoCell, calibration: Any, out: Path, *, recorder: Any
     closest = guard.stats.closest_move
     unknown = [{"name": o.name, "aabb_mm": [[round(float(v), 1) for v in row]
                                             for row in o.bounds_mm()],
-                "volume_l": round(_volume_mm3(o) * 1e-6, 3)}
+                "volume_l": round(_volume_mm3(o) * 1e-6, 3), "cameras": len(names)}
                for o in world.objects if o.origin == "obstacle"]
+    # margins: k sigma of each camera-placed object's pose uncertainty, where this
+    # cmmvision's world carries them (World.margins)
+    margins = getattr(world, "margins", None)
     return {"frames": run.frames, "frame_s": run.frame_s, "fixture": _fixture_report(cell, tracker),
             "unknown_obstacles": unknown,
+            "margins_mm": (None if margins is None else
+                           {k: round(float(v), 4) for k, v in sorted(margins.items())}),
             "commands": run.commands, "moves_checked": guard.stats.moves_checked,
             "moves_refused": run.refused,
             "min_clearance_mm": None if closest is None else closest[0],
@@ -679,25 +693,33 @@ def _monitor(cell: DemoCell, world: Any, tracker: Any, recorder: Any, vcmm: Any,
 
 
 class _FrameTaker:
-    """One camera frame at the machine's current position, through the monitor."""
+    """One frame from every camera at the machine's current position, through the
+    monitor (a tracker of one camera gets the first camera's image)."""
 
-    def __init__(self, camera: _Camera, vcmm: Any, monitor: Any, frames_dir: Path,
-                 run: _Run) -> None:
-        self.camera, self.vcmm, self.monitor = camera, vcmm, monitor
+    def __init__(self, cameras: dict[str, _Camera], vcmm: Any, monitor: Any,
+                 frames_dir: Path, run: _Run) -> None:
+        self.cameras, self.vcmm, self.monitor = cameras, vcmm, monitor
+        self.first = next(iter(cameras))
         self.frames_dir, self.run = frames_dir, run
+
+    def _render(self, pivot_mm: np.ndarray) -> dict[str, np.ndarray]:
+        return {name: cam.frame(pivot_mm) for name, cam in self.cameras.items()}
 
     async def __call__(self) -> None:
         run, monitor, vcmm = self.run, self.monitor, self.vcmm
         tf = time.perf_counter()
         monitor.on_position(vcmm.tip_machine_mm(),  # where the machine is, to mask it
                             velocity_mm_s=vcmm.tip_velocity_mm_s())
-        img = await asyncio.to_thread(self.camera.frame, vcmm.pivot_mm())
+        imgs = await asyncio.to_thread(self._render, vcmm.pivot_mm())
+        img = imgs[self.first]
         t_capture = monitor.clock()
-        report = await asyncio.to_thread(monitor.track, img)
+        report = await asyncio.to_thread(monitor.track, imgs if len(imgs) > 1 else img)
         monitor.apply_frame(report, t_capture, frame=img)  # no guard check is in flight
         run.frames += 1
         if run.frames == 1:  # one frame kept for `cmmvision track` (README)
-            _write_png(self.frames_dir / "0001.png", img)
+            for name, one in imgs.items():
+                _write_png(self.frames_dir / ("0001.png" if name == self.first else
+                                              f"0001_{name}.png"), one)
         run.frame_s += time.perf_counter() - tf
 
 

@@ -20,7 +20,13 @@ import pytest
 
 from cmmvision.calibration.result import load_calibration
 from cmmvision.cli import run
-from cmmvision.demo import CLAMP_MOVE_LINE, PROGRAM_FILE, demo_cell, pose_error
+from cmmvision.collision.world import World
+from cmmvision.demo import (
+    CLAMP_MOVE_LINE,
+    PROGRAM_FILE,
+    demo_cell,
+    pose_error,
+)
 from cmmvision.frames import RigidTransform
 
 
@@ -89,6 +95,23 @@ def test_demo_finds_the_fixture_and_the_clamp(demo_run: tuple[int, dict[str, Any
     # the box holds the extra clamp (x 110..200, y 507.5..532.5, z 0..60)
     assert lo[0] <= 110 and hi[0] >= 200 and lo[1] <= 507.5 and hi[1] >= 532.5
     assert lo[2] <= 0.0 and hi[2] >= 60.0
+    # its volume holds the clamp's own (90 x 25 x 60 mm at most: 0.135 l)
+    u = unknown[0]
+    assert 0.135 < u["volume_l"] < (hi[0] - lo[0]) * (hi[1] - lo[1]) * (hi[2] - lo[2]) * 1e-6
+    assert u["cameras"] == 1  # the first camera tracks
+
+
+def test_demo_reports_the_margins(demo_run: tuple[int, dict[str, Any], Path]) -> None:
+    _, summary, _ = demo_run
+    margins = summary["margins_mm"]
+    if not hasattr(World, "margins"):  # a world without uncertainty margins
+        assert margins is None
+        return
+    # the objects the cameras placed carry k sigma of their pose uncertainty; the
+    # scene's own objects none
+    assert margins is not None and margins.get("fixture-plate", 0.0) > 0.0
+    assert all(v > 0.0 for v in margins.values())
+    assert not {"bracket", "clamp", "pin"} & set(margins)
 
 
 def test_demo_calibration_quality(demo_run: tuple[int, dict[str, Any], Path]) -> None:
@@ -108,8 +131,8 @@ def test_demo_calibrates_two_cameras_from_one_session(
         demo_run: tuple[int, dict[str, Any], Path]) -> None:
     _, summary, out = demo_run
     cams = summary["calibration"]["cameras"]
-    assert [k["name"] for k in cams] == ["front", "side"]
-    assert [k["file"] for k in cams] == ["calibration.json", "calibration_side.json"]
+    assert [k["name"] for k in cams] == ["front", "right"]
+    assert [k["file"] for k in cams] == ["calibration.json", "calibration_right.json"]
     truth = {name: pose for name, _, pose in demo_cell().cameras}
     # the same sphere positions: one CMM point per position in both cameras' rows
     rows = (out / "calibration-session" / "spheres.csv").read_text().splitlines()
@@ -122,15 +145,15 @@ def test_demo_calibrates_two_cameras_from_one_session(
         assert trans == pytest.approx(k["translation_error_mm"], abs=1e-3)
         assert [r["to" if r["from"] == k["name"] else "from"] for r in cal.relative_poses] \
             == [n for n in truth if n != k["name"]]
-    points: dict[str, list[str]] = {"front": [], "side": []}
+    points: dict[str, list[str]] = {"front": [], "right": []}
     for r in rows[1:]:
         cells = r.split(",")
         points[cells[2]].append(",".join(cells[3:]))
-    assert len(points["front"]) == 16 and points["front"] == points["side"]
+    assert len(points["front"]) == 16 and points["front"] == points["right"]
     # the calibrated baseline against the true distance between the camera centres
     (rel,) = summary["calibration"]["relative_poses"]
-    centres = [truth[n].inverse().translation for n in ("front", "side")]
-    assert (rel["from"], rel["to"]) == ("front", "side")
+    centres = [truth[n].inverse().translation for n in ("front", "right")]
+    assert (rel["from"], rel["to"]) == ("front", "right")
     assert rel["baseline_mm"] == pytest.approx(float(np.linalg.norm(centres[0] - centres[1])),
                                                abs=0.2)
 
