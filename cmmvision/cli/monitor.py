@@ -76,13 +76,20 @@ recording closed.
 @click.option("--out", "out", type=click.Path(path_type=Path), default=None,
               help="The main output: write the lines (as JSON lines, with the summary) "
                    "to this file.")
+@click.option("--watch", "watch_name", default=None, metavar="OBJECT",
+              help="A scene object whose marker is fixed in the camera's view: re-measured "
+                   "in every frame, it marks the camera stale when it moves (knocked).")
+@click.option("--sim-knock", "sim_knock_s", type=float, default=None, metavar="SECONDS",
+              help="With --camera sim: knock the simulated camera by 0.5 deg this many "
+                   "seconds into the run.")
 @pass_console
 def monitor(console: Console, scene_path: Path, calibration_path: Path, camera_spec: str | None,
             reference: Path | None, cmm: str | None, positions_path: Path | None,
             rerun_path: Path | None, rerun_connect: bool, duration_s: float | None,
             frame_timeout_s: float, position_timeout_s: float, decel_mm_s2: float,
             reaction_s: float, fps: float, speed: float | None, each_position: bool,
-            out: Path | None) -> int:
+            out: Path | None, watch_name: str | None = None,
+            sim_knock_s: float | None = None) -> int:
     """Watch a running CMM: clearance now and over the braking envelope, per position.
 
     Needs a position source (--cmm or --positions).
@@ -130,7 +137,21 @@ def monitor(console: Console, scene_path: Path, calibration_path: Path, camera_s
     if camera_spec is not None:
         live_sim = samples is None or (speed is not None and speed > 0)
         camera, ref_img = open_camera_source(camera_spec, scene, cal, current_tip, fps=fps,
-                                             live=live_sim, reference=reference)
+                                             live=live_sim, reference=reference,
+                                             knock_at_s=sim_knock_s)
+    elif sim_knock_s is not None:
+        raise InputError("--sim-knock without --camera sim", where="--sim-knock",
+                         expected="--camera sim")
+    self_check = None
+    if watch_name is not None:
+        from cmmvision.monitor.watch import self_check_for
+
+        if camera_spec is None:
+            raise InputError("--watch without --camera", where="--watch",
+                             expected="a camera to watch")
+        self_check = self_check_for(scene, watch_name, cal, calibration_path,
+                                    camera_name=getattr(cal, "camera_name", None)
+                                    or calibration_path.stem)
     world = World.from_scene(scene)
     tracker = WorkspaceTracker(scene, cal, reference_image=ref_img) if camera is not None \
         else None
@@ -166,7 +187,7 @@ def monitor(console: Console, scene_path: Path, calibration_path: Path, camera_s
             emit(r.to_json())
 
     mon = Monitor(scene, world, tracker=tracker, recorder=recorder, config=config,
-                  on_status=on_status, on_report=on_report)
+                  on_status=on_status, on_report=on_report, self_check=self_check)
     monitor_ref.append(mon)
     stats = RunStats()
     interrupted = False
@@ -201,6 +222,10 @@ def monitor(console: Console, scene_path: Path, calibration_path: Path, camera_s
                "events": len(mon.events), "ok": stops == 0}
     if interrupted:
         summary["interrupted"] = True
+    if mon.stale_cameras:
+        summary["stale_cameras"] = mon.stale_cameras
+        for why in mon.stale_cameras.values():
+            console.warn(why)
     if sink is not None:
         sink.write(json.dumps(summary, separators=(", ", ": ")) + "\n")
         sink.close()
@@ -240,7 +265,8 @@ def _print_position(console: Console, row: dict[str, Any]) -> None:
 
 def open_camera_source(spec: str, scene: Scene, calibration: Calibration,
                        tip: Callable[[], Any], *, fps: float,
-                       live: bool, reference: Path | None) -> tuple[Any, Any]:
+                       live: bool, reference: Path | None,
+                       knock_at_s: float | None = None) -> tuple[Any, Any]:
     """The ``--camera`` source and the empty-table reference image (or None).
 
     ``sim`` renders frames of ``scene`` with the machine where ``tip()`` says
@@ -260,9 +286,12 @@ def open_camera_source(spec: str, scene: Scene, calibration: Calibration,
         from cmmvision.cli.simcamera import SimulatedCamera
 
         camera: Any = SimulatedCamera(scene, cam, calibration.cmm2camera, tip, fps=fps,
-                                      live=live)
+                                      live=live, knock_at_s=knock_at_s)
         ref_img = camera.empty_table() if reference is None else None
     else:
+        if knock_at_s is not None:
+            raise InputError("--sim-knock with a real camera", where="--sim-knock",
+                             expected="--camera sim")
         camera = src.open_camera(spec, fps=fps)
     if reference is not None:
         from cmmvision.cli.track import read_grey

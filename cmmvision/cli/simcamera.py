@@ -7,6 +7,7 @@ takes frames from any source and does not import the simulator
 
 from __future__ import annotations
 
+import time
 from collections.abc import Callable, Iterable
 from typing import TYPE_CHECKING, Any
 
@@ -20,7 +21,15 @@ if TYPE_CHECKING:
     from cmmvision.collision.scene import Scene
     from cmmvision.frames import RigidTransform
 
-__all__ = ["SimulatedCamera"]
+__all__ = ["SimulatedCamera", "default_knock"]
+
+
+def default_knock(angle_deg: float = 0.5) -> RigidTransform:
+    """A knock of ``angle_deg`` about the camera's x axis (its image shifts along v)."""
+    from cmmvision.frames import RigidTransform, rotvec_to_matrix
+
+    return RigidTransform(rotvec_to_matrix(np.array([np.radians(angle_deg), 0.0, 0.0])),
+                          np.zeros(3))
 
 
 class SimulatedCamera:
@@ -43,16 +52,29 @@ class SimulatedCamera:
         Positions are rounded to this for the frame cache.
     live : bool
         Stamp frames with the driver's clock instead of ``i / fps``.
+    knock_at_s : float, optional
+        From this frame time on (s; live: since the first frame) the camera is
+        knocked: it renders from ``knock @ cmm2camera`` (a test of the monitor's
+        self-check; the calibration still says ``cmm2camera``).
+    knock : RigidTransform, optional
+        The knock, in the camera frame (default :func:`default_knock`: 0.5 deg
+        about the camera's x axis).
     """
 
     def __init__(self, scene: Scene, camera: Camera, cmm2camera: RigidTransform,
                  position: Callable[[], Any], *, fps: float = CAMERA_FPS,
                  truth: dict[str, Any] | None = None, extra: Iterable[Any] = (),
-                 cache_mm: float = 1.0, live: bool = False, noise_sigma: float = 1.0) -> None:
+                 cache_mm: float = 1.0, live: bool = False, noise_sigma: float = 1.0,
+                 knock_at_s: float | None = None, knock: RigidTransform | None = None) -> None:
         from cmmvision.sim.workspace import WorkspaceRenderer
 
         self.scene = scene
         self.renderer = WorkspaceRenderer(camera, cmm2camera)
+        self.knock_at_s = None if knock_at_s is None else float(knock_at_s)
+        self.knock = knock if knock is not None else default_knock()
+        self.knocked_renderer = None if knock_at_s is None else WorkspaceRenderer(
+            camera, self.knock @ cmm2camera)
+        self._t_first: float | None = None
         self.position = position
         self.fps = float(fps)
         self.truth = dict(truth or {})
@@ -68,13 +90,17 @@ class SimulatedCamera:
         """A reference image of the empty table (for the unknown-object search)."""
         return self.renderer.render([], [], rng=np.random.default_rng(99)).image
 
-    def render_at(self, tip_mm: Any) -> np.ndarray:
-        """The frame with the tip at ``tip_mm`` (None: no machine drawn), cached."""
+    def render_at(self, tip_mm: Any, knocked: bool = False) -> np.ndarray:
+        """The frame with the tip at ``tip_mm`` (None: no machine drawn), cached;
+        ``knocked``: from the knocked camera (needs ``knock_at_s``)."""
         from cmmvision.sim.workspace import Body, scene_bodies
         from cmmvision.tracking.tracker import machine_meshes
 
-        key = None if tip_mm is None else tuple(
-            np.round(np.asarray(tip_mm, dtype=np.float64) / self.cache_mm).astype(int))
+        renderer = self.renderer
+        if knocked and self.knocked_renderer is not None:
+            renderer = self.knocked_renderer
+        key = (knocked, None if tip_mm is None else tuple(
+            np.round(np.asarray(tip_mm, dtype=np.float64) / self.cache_mm).astype(int)))
         hit = self._cache.get(key)
         if hit is not None:
             return hit
@@ -93,7 +119,7 @@ class SimulatedCamera:
                 for k, m in enumerate(machine_meshes(self.scene.machine, probe.pivot_mm(tip))):
                     bodies.append(Body(f"machine-{k}", m, albedo=0.55))
         bodies.extend(self.extra)
-        img = self.renderer.render(bodies, markers, noise_sigma=self.noise_sigma,
+        img = renderer.render(bodies, markers, noise_sigma=self.noise_sigma,
                                    rng=np.random.default_rng(len(self._cache))).image
         self.renders += 1
         if len(self._cache) > 256:
@@ -101,10 +127,22 @@ class SimulatedCamera:
         self._cache[key] = img
         return img
 
+    def knocked_at(self, t_s: float | None) -> bool:
+        """Whether a frame of time ``t_s`` (None: now, live) shows the knocked camera."""
+        if self.knock_at_s is None:
+            return False
+        if t_s is None:
+            now = time.monotonic()
+            if self._t_first is None:
+                self._t_first = now
+            t_s = now - self._t_first
+        return t_s >= self.knock_at_s
+
     def read(self) -> FrameItem | None:
         t = None if self.live else self._i / self.fps
         self._i += 1
-        return (t, lambda: self.render_at(self.position()))
+        knocked = self.knocked_at(t)
+        return (t, lambda: self.render_at(self.position(), knocked))
 
     def close(self) -> None:
         self._cache.clear()

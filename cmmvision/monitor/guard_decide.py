@@ -325,6 +325,9 @@ class Decider:
         self.world_ok = world_ok
         #: Why the world is stale (the monitor is blind), or None.
         self.blind: str | None = None
+        #: Asked with every plan before its check: a reason (a stale camera the move
+        #: depends on, :meth:`cmmvision.monitor.loop.Monitor.plan_ok`) refuses it.
+        self.plan_ok: Callable[[Plan], str | None] | None = None
         self._journal = journal
         self._executor = ThreadPoolExecutor(max_workers=1, thread_name_prefix="guard-check")
         self._in_flight = 0  # jobs in the check thread (a world update, a long check)
@@ -667,6 +670,13 @@ class Decider:
         """Check a plan with the engine (runs in the worker thread): the verdict of
         :func:`cmmvision.monitor.plancheck.check_plan`, refused when the policy says so."""
         assert self.engine is not None
+        if self.plan_ok is not None:
+            try:
+                why = self.plan_ok(p)
+            except Exception as exc:  # a broken hook fails closed
+                why = f"camera check failed: {exc}"
+            if why:
+                return refuse(CODE_STALE_WORLD, f"motion refused: {why}")
         res = check_plan(self.engine, p, clearance=self.policy.clearance)
         safety = self.engine.safety
         part, obj = res.pair

@@ -107,6 +107,7 @@ from cmmvision.viz.rerun_log import (
 if TYPE_CHECKING:  # pragma: no cover
     from cmmvision.collision.scene import Scene
     from cmmvision.collision.world import World
+    from cmmvision.monitor.watch import SelfCheck
     from cmmvision.tracking.tracker import FrameReport, WorkspaceTracker
 
 __all__ = ["MonitorConfig", "PositionReport", "FrameResult", "Monitor", "RunStats", "probe_meshes",
@@ -278,6 +279,11 @@ class Monitor:
         of the leg the machine is on, and the tip may touch on a probing leg.
         Default: the ``guard``'s, when one is given; without either, the full
         braking distance is swept.  May be set later (``monitor.commanded = ...``).
+    self_check : SelfCheck, optional
+        The camera's reference watch and calibration file
+        (:mod:`cmmvision.monitor.watch`): a knocked camera is marked stale, and the
+        ``guard`` refuses every move that depends on it (:meth:`plan_ok`) until a
+        re-calibration (the file replaced, or :meth:`set_calibration`).
     """
 
     def __init__(self, scene: Scene, world: World, engine: Engine | None = None,
@@ -286,7 +292,8 @@ class Monitor:
                  clock: Callable[[], float] | None = None,
                  on_status: Callable[[PositionReport], Any] | None = None,
                  on_report: Callable[[PositionReport], Any] | None = None,
-                 commanded: Callable[[], Any] | None = None) -> None:
+                 commanded: Callable[[], Any] | None = None,
+                 self_check: SelfCheck | None = None) -> None:
         self.scene = scene
         self.world = world
         self.engine = engine if engine is not None else Engine(world)
@@ -326,6 +333,10 @@ class Monitor:
         cal = getattr(tracker, "cmm2camera", None)
         self._margins = None if cal is None else margin_rules.MarginBook(
             scene.safety.uncertainty_k, cal, getattr(tracker, "covariance", None))
+        self.self_check = self_check
+        decider = getattr(guard, "decider", None)
+        if self_check is not None and decider is not None:
+            decider.plan_ok = self.plan_ok
         self._log_static()
         self._start_blind()
 
@@ -365,8 +376,74 @@ class Monitor:
     # -------------------------------------------------------- watchdogs
     def tick(self, t: float | None = None) -> str | None:
         """Run the watchdogs at time ``t`` (default: the clock); returns the blind reason."""
-        self._update_blind(self.clock() if t is None else float(t))
+        tt = self.clock() if t is None else float(t)
+        self._poll_calibration(tt)
+        self._update_blind(tt)
         return self._blind
+
+    # ------------------------------------------------------- self-check
+    @property
+    def stale_cameras(self) -> dict[str, str]:
+        """Cameras marked stale (knocked), with why."""
+        sc = self.self_check
+        return {} if sc is None or sc.stale is None else {sc.name: sc.stale}
+
+    def plan_ok(self, plan: Any) -> str | None:
+        """The guard's per-move hook: why ``plan`` may not run (it depends on a stale
+        camera: the camera sees some of the space it sweeps, the probe and
+        ``clearance_mm`` around its tip path included), or None."""
+        sc = self.self_check
+        if sc is None or sc.stale is None:
+            return None
+        pts = [getattr(st, k) for st in plan.steps for k in ("start_mm", "end_mm")
+               if getattr(st, k, None) is not None]
+        reach = self.engine.probe.total_length_mm + self.engine.safety.clearance_mm
+        return sc.plan_reason(pts, reach)
+
+    def set_calibration(self, calibration: Any, t: float | None = None) -> None:
+        """A re-calibration of the camera: the tracker, the margins and the reference
+        watch use it; obstacles the old one placed are dropped (the next frame places
+        them anew) and the camera is no longer stale."""
+        tt = self.clock() if t is None else float(t)
+        tr = self.tracker
+        if tr is not None and hasattr(tr, "set_calibration"):
+            tr.set_calibration(calibration)
+        for obj in self.world.objects:
+            if obj.origin == "obstacle":
+                self.world.remove(obj.name)
+        self._held_unknown = set()
+        if self._margins is not None:
+            self._margins = margin_rules.MarginBook(
+                self.scene.safety.uncertainty_k, calibration.cmm2camera,
+                getattr(calibration, "covariance", None))
+        sc = self.self_check
+        if sc is not None and (sc.watch.cmm2camera is not calibration.cmm2camera):
+            sc.watch.set_calibration(calibration.cmm2camera,
+                                     getattr(calibration, "covariance", None))
+        name = sc.name if sc is not None else "camera"
+        self._event(tt, f"camera {name} re-calibrated: the new calibration is in use, its "
+                        "reference is measured anew")
+
+    def _poll_calibration(self, t: float) -> None:
+        sc = self.self_check
+        if sc is None:
+            return
+        cal = sc.poll(t)
+        if cal is not None:
+            self.set_calibration(cal, t)
+        elif sc.problem is not None:
+            self._event(t, sc.problem, "WARN")
+            sc.problem = None
+
+    def _self_check_frame(self, frame: np.ndarray, t: float) -> None:
+        sc = self.self_check
+        if sc is None:
+            return
+        self._poll_calibration(t)
+        was = sc.stale
+        sc.watch.observe(frame, t)
+        if sc.stale is not None and was is None:
+            self._event(t, sc.stale, "ERROR")
 
     def world_ok(self) -> str | None:
         """The guard's ``world_ok`` hook: the blind reason when blind counts as stop."""
@@ -603,6 +680,7 @@ class Monitor:
         """
         t = self.clock() if t is None else float(t)
         t0 = time.perf_counter()
+        self._self_check_frame(frame, t)
         if self._last_position is None:
             return self._skip_frame(t, t0)
         report = self.track(frame)

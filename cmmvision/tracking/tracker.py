@@ -450,6 +450,7 @@ class WorkspaceTracker:
         self._detector = MarkerDetector(t.marker.dictionary for t in self._tracked)
         self._obstacles: ObstacleDetector | None = None
         self._view: ExpectedView | None = None
+        self._reference: np.ndarray | None = None
         if reference_image is not None:
             self.set_reference(reference_image)
         self.reset()
@@ -476,8 +477,27 @@ class WorkspaceTracker:
         self._measured: dict[tuple[str, int], tuple[np.ndarray, MarkerDetection,
                                                     PoseEstimate]] = {}
 
+    def set_calibration(self, calibration: Calibration | tuple[Camera, RigidTransform]
+                        ) -> None:
+        """A new calibration of the camera (a re-calibration): the state is forgotten
+        (:meth:`reset`) and the reference image, if any, is used again with it."""
+        if isinstance(calibration, tuple):
+            camera, cmm2camera = calibration
+        else:
+            camera, cmm2camera = calibration.camera, calibration.cmm2camera
+        if not isinstance(camera, Camera) or not isinstance(cmm2camera, RigidTransform):
+            raise TypeError("calibration must be a Calibration or a (Camera, RigidTransform)")
+        self.camera, self.cmm2camera = camera, cmm2camera
+        self.covariance = getattr(calibration, "covariance", None)
+        self._obstacles = None
+        self._view = None
+        if self._reference is not None:
+            self.set_reference(self._reference)
+        self.reset()
+
     def set_reference(self, reference_image: np.ndarray) -> None:
         """Use a new empty-table reference image."""
+        self._reference = reference_image
         o = self.options
         self._obstacles = ObstacleDetector(
             self.camera, self.cmm2camera, reference_image, factor=o.factor,
