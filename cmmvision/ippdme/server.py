@@ -337,14 +337,21 @@ class _Connection:
             else:
                 await self.backend.execute(cmd, Reply(self.send, tag, cmd.name))
         except CommandError as exc:
-            self.send_error(tag, exc.error)
-            self._maybe_error_state(exc.error)
+            self._failed(tag, exc.error)
         except Exception:  # a backend bug must not kill the connection
-            log.exception("I++ command %s failed", cmd.format())
-            err = Error.from_code(511, cmd.name)
-            self.send_error(tag, err)
-            self._maybe_error_state(err)
+            self._backend_bug(tag, cmd)
         self.done(tag)
+
+    def _failed(self, tag: str, error: Error) -> None:
+        """A command of ``tag`` failed with ``error`` (its ``!``; class 2+ sets the error
+        state)."""
+        self.send_error(tag, error)
+        self._maybe_error_state(error)
+
+    def _backend_bug(self, tag: str, cmd: Command) -> None:
+        """The backend raised something not an I++ error: logged, answered 0511."""
+        log.exception("I++ command %s failed", cmd.format())
+        self._failed(tag, Error.from_code(511, cmd.name))
 
     async def _abort(self, cmd: Command | None, event: Error | None = None) -> None:
         """Stop now: the running and pending commands end with 0006 (``event``: an
@@ -424,15 +431,11 @@ class _Connection:
         try:
             await self._execute(cmd)
         except CommandError as exc:
-            self.send_error(tag, exc.error)
-            self._maybe_error_state(exc.error)
+            self._failed(tag, exc.error)
         except asyncio.CancelledError:
             raise
         except Exception:  # a backend bug must not kill the connection
-            log.exception("I++ command %s failed", cmd.format())
-            err = Error.from_code(511, cmd.name)
-            self.send_error(tag, err)
-            self._maybe_error_state(err)
+            self._backend_bug(tag, cmd)
         self.done(tag)
 
     async def _execute(self, cmd: Command) -> None:
