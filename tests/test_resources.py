@@ -60,5 +60,6 @@ def test_installed_layout_finds_presets_and_demo_cell_from_any_folder(tmp_path):
     got = json.loads(first)
     assert got["root"] == str(site / "cmmvision" / "_data") and got["checkout"] is None
     assert {"fixture-plate", "bracket", "clamp-extra"} <= set(got["objects"])
-    assert {p["name"] for p in json.loads(presets)} == {"paper", "wide", "noisy", "defocus",
-                                                        "blur"}
+    shipped = {p.stem for p in (ROOT / "calibration" / "presets").glob("*.toml")}
+    assert {"paper", "two-cameras"} <= shipped
+    assert {p["name"] for p in json.loads(presets)} == shipped
