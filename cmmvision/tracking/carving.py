@@ -165,13 +165,15 @@ class VisualHullCarver:
     gap_mm : float
         Least distance kept from the moving parts.
     footprint_slack : float
-        The footprint radius is over-estimated by this factor (lens distortion).
+        The footprint is over-estimated by this factor beyond the largest local
+        magnification of the lens over the pinhole (measured once per camera: 1
+        for barrel distortion), for the projection's curvature across a voxel.
     depth_tol_mm : float
         A voxel must be this much in front of a free surface to be ruled out.
     """
 
     def __init__(self, lo_mm: Any, hi_mm: Any, *, levels_mm: Sequence[float] = (32, 16, 8, 4, 2),
-                 gap_mm: float = 1.0, footprint_slack: float = 1.15,
+                 gap_mm: float = 1.0, footprint_slack: float = 1.03,
                  depth_tol_mm: float = 1.0) -> None:
         lv = [float(s) for s in levels_mm]
         if not lv or any(b * 2 != a for a, b in zip(lv, lv[1:], strict=False)):
@@ -189,6 +191,7 @@ class VisualHullCarver:
         g = np.indices(self.coarse_shape).reshape(3, -1).T
         self._coarse_ijk = g.astype(np.int64)
         self._coarse_proj: dict[str, _Projection] = {}
+        self._slack: dict[str, float] = {}
 
     # -------------------------------------------------------------- geometry
     def centres(self, ijk: np.ndarray, size_mm: float) -> np.ndarray:
@@ -210,6 +213,27 @@ class VisualHullCarver:
             bi[valid] = (px[:, 1] + 0.5) / f
         return _Projection(bi, bj, z, valid, xn, yn)
 
+    def _lens_slack(self, cam: CameraEvidence) -> float:
+        """How much the lens magnifies a small step over the pinhole, at most over the
+        image (1 for barrel distortion), times ``footprint_slack``; once per camera."""
+        held = self._slack.get(cam.key)
+        if held is None:
+            c = cam.camera
+            u, v = np.meshgrid(np.linspace(0, c.width - 1, 17), np.linspace(0, c.height - 1, 17))
+            n = c.undistort_points(np.column_stack([u.ravel(), v.ravel()]))
+            n = n[np.all(np.isfinite(n), axis=1)]
+            eps = 1e-4
+            ratio = 1.0
+            for d in ((eps, 0.0), (0.0, eps), (eps, eps), (eps, -eps)):
+                step = np.asarray(d)
+                a = c.distort_normalized(n)
+                b = c.distort_normalized(n + step)
+                moved = np.linalg.norm(b - a, axis=1) / (np.linalg.norm(step) * c.focal_px)
+                ratio = max(ratio, float(moved.max()))
+            held = self.slack * ratio
+            self._slack[cam.key] = held
+        return held
+
     def _half_extent(self, cam: CameraEvidence, proj: _Projection, half_mm: float
                      ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Half-widths (blocks) of a cube's image along v (rows) and u (columns), and the
@@ -227,7 +251,7 @@ class VisualHullCarver:
         zn = np.maximum(z - hz, 1.0)
         ju = np.abs(r[0][None, :] - xn[:, None] * r[2][None, :]).sum(axis=1)
         jv = np.abs(r[1][None, :] - yn[:, None] * r[2][None, :]).sum(axis=1)
-        k = self.slack * half_mm * cam.camera.focal_px / zn
+        k = self._lens_slack(cam) * half_mm * cam.camera.focal_px / zn
         f = cam.factor
         return (k * jv + 0.5) / f, (k * ju + 0.5) / f, np.full(len(z), hz)
 
