@@ -78,7 +78,8 @@ recording closed.
                    "to this file.")
 @click.option("--watch", "watch_name", default=None, metavar="OBJECT",
               help="A scene object whose marker is fixed in the camera's view: re-measured "
-                   "in every frame, it marks the camera stale when it moves (knocked).")
+                   "in every frame, it marks the camera stale when it moves (knocked); "
+                   "default: the watch of the scene's [[camera]] with this calibration.")
 @click.option("--sim-knock", "sim_knock_s", type=float, default=None, metavar="SECONDS",
               help="With --camera sim: knock the simulated camera by 0.5 deg this many "
                    "seconds into the run.")
@@ -143,6 +144,10 @@ def monitor(console: Console, scene_path: Path, calibration_path: Path, camera_s
         raise InputError("--sim-knock without --camera sim", where="--sim-knock",
                          expected="--camera sim")
     self_check = None
+    if watch_name is None and camera_spec is not None:  # the scene's [[camera]] may name one
+        here = calibration_path.resolve()
+        watch_name = next((c.watch for c in scene.cameras
+                           if c.watch is not None and c.calibration == here), None)
     if watch_name is not None:
         from cmmvision.monitor.watch import self_check_for
 

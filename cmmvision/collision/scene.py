@@ -35,7 +35,7 @@ OBJECT_KEYS = {"name", "mesh", "box_mm", "cylinder_mm", "sphere_mm", "translatio
 SHAPE_KEYS = ("mesh", "box_mm", "cylinder_mm", "sphere_mm")
 MARKER_KEYS = {"dictionary", "id", "size_mm", "translation_mm", "euler_xyz_deg",
                "rests_on_table"}
-CAMERA_KEYS = {"name", "calibration", "source", "reference"}
+CAMERA_KEYS = {"name", "calibration", "source", "reference", "watch"}
 MESH_SUFFIXES = {".stl", ".obj", ".ply", ".glb", ".gltf", ".off"}
 TABLE = "table"
 
@@ -150,6 +150,9 @@ class SceneCamera:
         Image of the empty table from this camera, absolute.
     index : int
         Position in the file (``camera[index]``), for messages.
+    watch : str or None
+        A scene object whose marker is fixed in this camera's view: the monitor
+        re-measures it to notice a knocked camera (:mod:`cmmvision.monitor.watch`).
     """
 
     name: str
@@ -157,6 +160,7 @@ class SceneCamera:
     source: str | None = None
     reference: Path | None = None
     index: int = 0
+    watch: str | None = None
 
     @property
     def where(self) -> str:
@@ -509,6 +513,13 @@ def scene_from_dict(data: Mapping[str, Any], *, file: Path) -> Scene:
         objects.append(obj)
     tools = _tools(data.get("tool", []), file)
     cameras = _cameras(data.get("camera", []), file)
+    markers = {o.name: o.marker is not None for o in objects}
+    for c in cameras:
+        if c.watch is not None and not markers.get(c.watch, False):
+            raise InputError(f"{c.watch!r} is " + ("an object without a marker"
+                                                    if c.watch in markers else "no object"),
+                             file=file, where=f"{c.where}.watch",
+                             expected="the name of an object with an [object.marker]")
     table_z = machine.table_z_mm if machine is not None else 0.0
     return Scene(file, tuple(objects), probe, Safety(clearance, stop, k_sigma), tracking,
                  machine, table_z, travel, home, head_index, tools, cameras)
@@ -573,7 +584,12 @@ def _cameras(raw: Any, file: Path) -> tuple[SceneCamera, ...]:
                 source = str((file.parent / text).resolve())
         reference = _path_value(table, "reference", file, where,
                                 "an image of the empty table, relative to the scene file")
-        out.append(SceneCamera(name, calibration, source, reference, i))
+        watch = table.get("watch")
+        if watch is not None and (not isinstance(watch, str) or not watch.strip()):
+            raise InputError(f"bad value {watch!r}", file=file, where=f"{where}.watch",
+                             expected="the name of an object with a marker fixed in this "
+                                      "camera's view")
+        out.append(SceneCamera(name, calibration, source, reference, i, watch))
     return tuple(out)
 
 

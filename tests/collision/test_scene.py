@@ -201,7 +201,7 @@ def test_scene_cameras_parsed_with_paths_relative_to_the_scene(tmp_path):
      r"camera 'top'\.reference: bad value ''"),
     ('[[camera]]\nname = "top"\ncalibration = "a.json"\nlens = "x"\n',
      r"camera\[0\]\.lens: unknown key 'lens' \(expected one of calibration, name, reference, "
-     r"source\)"),
+     r"source, watch\)"),
     ('[[camera]]\nname = "top"\ncalibration = "a.json"\n'
      '[[camera]]\nname = "top"\ncalibration = "b.json"\n',
      r"camera\[1\]\.name: duplicate camera name 'top' \(expected unique names\)"),

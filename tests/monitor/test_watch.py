@@ -37,6 +37,11 @@ id = 11
 size_mm = 40.0
 translation_mm = [0.0, 0.0, 2.0]
 rests_on_table = true
+
+[[camera]]
+name = "top"
+calibration = "cal_top.json"
+watch = "ref-plate"
 """
 COV = np.diag([5e-5, 5e-5, 5e-5, 0.05, 0.05, 0.05]) ** 2
 
@@ -201,9 +206,25 @@ def test_monitor_cli_watch_and_sim_knock(tmp_path, capsys):
     assert "object 'riser' has no marker" in capsys.readouterr().err
     assert cli([*base, "--watch", "nothing"]) == 2
     assert "no object named 'nothing' in the scene" in capsys.readouterr().err
-    assert cli([*base, "--watch", "ref-plate", "--sim-knock", "0.5"]) == 0
+    assert cli([*base, "--sim-knock", "0.5"]) == 0  # the watch of the scene's [[camera]]
     cap = capsys.readouterr()
     summary = json.loads(cap.out.splitlines()[-1])
     why = summary["stale_cameras"]["cal_top"]
     assert why.startswith("camera cal_top stale: its reference marker 11 moved")
     assert "warning: camera cal_top stale" in cap.err
+
+
+@pytest.mark.parametrize("watch, where, expected", [
+    (3, "camera 'top'.watch: bad value 3", "the name of an object with a marker"),
+    ("nothing", "camera 'top'.watch: 'nothing' is no object", "an [object.marker]"),
+    ("riser", "camera 'top'.watch: 'riser' is an object without a marker", "[object.marker]"),
+])
+def test_scene_camera_watch_names_an_object_with_a_marker(tmp_path, watch, where, expected):
+    from cmmvision.exceptions import InputError
+
+    data = tomllib.loads(TRACKED_TOML + REF)
+    assert scene_from_dict(data, file=tmp_path / "s.toml").cameras[0].watch == "ref-plate"
+    data["camera"][0]["watch"] = watch
+    with pytest.raises(InputError) as err:
+        scene_from_dict(data, file=tmp_path / "s.toml")
+    assert where in str(err.value) and expected in str(err.value)
