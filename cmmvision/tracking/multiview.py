@@ -82,8 +82,9 @@ class CarveOptions:
         tracker's 4: the blocks bound how tight the hull is).
     levels_mm : tuple of float
         Voxel sizes, coarsest first, halving (:class:`~cmmvision.tracking.carving.
-        VisualHullCarver`); the finest bounds the hull's excess (about 1.15x the exact
-        visual hull at 1 mm, 1.2x at 2 mm, which costs a quarter of the time).
+        VisualHullCarver`); the finest bounds the hull's excess (1.09-1.23x the exact
+        visual hull at 1 mm, docs/benchmarks.md; a 2 mm finest level costs about a
+        quarter of the time for a little more: 1.22x on one box).
     domain_mm : array_like, shape (2, 3), optional
         The working volume's corners; default: the box around the table area that
         every camera sees (searched within ``reach_mm`` of where the first camera's
