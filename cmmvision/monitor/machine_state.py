@@ -48,6 +48,7 @@ from typing import Any
 
 import numpy as np
 
+from cmmvision.frames import vector_angle
 from cmmvision.ippdme.protocol import (
     ACK,
     DATA,
@@ -62,9 +63,14 @@ from cmmvision.ippdme.protocol import (
     Response,
     String,
 )
+from cmmvision.motion import head_direction
 from cmmvision.motion import state as motion
 from cmmvision.motion.plan import head_angles_from_vector as _angles_of_unit
 from cmmvision.motion.state import DEFINABLE_CSY, SELECTABLE_CSY, CsyTransform
+
+#: How far an AlignTool answer's vector may be from the predicted one and still be
+#: it (rad): the answer's printed digits.
+_ANSWER_RAD = 1e-4
 
 __all__ = ["CsyTransform", "ProbingDistances", "MachineState", "SELECTABLE_CSY",
            "DEFINABLE_CSY", "NO_MOTION_ERRORS", "head_angles_from_vector"]
@@ -490,7 +496,14 @@ class MachineState:
                 try:
                     uvec = self.transform().direction_to_machine(np.array(nums[:3]))
                     keep = (txn.head_angles_deg or self.head_angles_deg)[1]
-                    txn.head_angles_deg = head_angles_from_vector(uvec, keep)
+                    ab = head_angles_from_vector(uvec, keep)
+                    pred = txn.head_angles_deg
+                    # the answer is printed to a few digits: where it agrees with the
+                    # model's angles (and their target), keep those (A 114.99998 for
+                    # 115 put the pivot 0.00002 mm past the travel: a false 1008)
+                    if pred is None or vector_angle(
+                            head_direction(ab), head_direction(pred)) > _ANSWER_RAD:
+                        txn.head_angles_deg = ab
                 except ValueError:
                     pass
         elif name == "OnMoveReportE":

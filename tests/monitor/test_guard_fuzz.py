@@ -113,6 +113,24 @@ def test_fuzz_head_rotation_after_a_tool_change_is_planned_with_the_new_tool(
     assert not r.refusals, r.report()
 
 
+def test_fuzz_align_tool_to_the_head_limit_keeps_the_models_angles(
+        runner: FuzzRunner) -> None:
+    # found by the long campaign (seed 204): AlignTool(0, 0, -1) turns the head to A 115
+    # at the top of the travel; its answer "(0, 0.906308, -0.422618)" reads as A
+    # 114.99998, and the next GoTo's pivot came out 0.00002 mm above the travel (1008)
+    program = Program(("StartSession()", "Home()",
+                       "SetCsyTransformation(PartCsy, 197.971, 84.286, 12.418, 0, 90, 0)",
+                       "SetCoordSystem(PartCsy)", "EndSession()"),
+                      (Step("cmd", "StartSession()"), Step("cmd", "ClearAllErrors()"),
+                       Step("cmd", "Home()"),
+                       Step("cmd", "AlignTool(0.000, 0.0, -1.000, 0.0)", "none"),
+                       Step("cmd", "GoTo(Y(-247.6888143414787))"),
+                       Step("cmd", "EndSession()")))
+    r = runner.run(program)
+    assert not r.failures, r.report()
+    assert not r.refusals, r.report()
+
+
 @pytest.mark.parametrize("seed", range(6))
 def test_fuzz_demo_program_with_client_habits_has_no_false_refusal(runner: FuzzRunner,
                                                                     seed: int) -> None:
