@@ -14,9 +14,12 @@ Run:  .venv/bin/python benchmarks/bench_calibration.py [--quick] [--seeds N] [--
    session's truth, spread over the field), rendered K times with different
    noise seeds; per method the bias (|mean error|), the scatter (RMS deviation
    from the mean) and the total RMS error, in px, RMS over the positions; the
-   scatter is compared with the Cramer-Rao bound of the cone fit for the
-   rendered edge (sigma^2 (J^T J)^-1 with sigma the measured edge-point noise,
-   projected to pixels).
+   scatter is compared with the standard deviation the cone fit reports
+   (``sqrt(trace cov_px)``: the correlated-error covariance of
+   :func:`~cmmvision.calibration.centers.correlated_covariance`) and with the
+   plain independent-points formula ``sigma^2 (J^T J)^-1`` (``iid``), as
+   ratios observed / predicted pooled over the positions (1: honest), and per
+   position for the cone.
 3. Edges: the edge estimators on simulated sessions whose image formation the
    edge model was not tuned to (``defocus``: a disc PSF of 1.5 px standard
    deviation and ~4 DN of noise; ``blur``: a 2 px Gaussian PSF, a camera tone
@@ -28,7 +31,11 @@ Run:  .venv/bin/python benchmarks/bench_calibration.py [--quick] [--seeds N] [--
    of the other two.
 4. The real photographs (``../shared/real/spherecalib-va`` beside the checkout,
    or ``$CMMVISION_REAL_SESSION``): images found, reprojection RMS with all
-   eight and with S5 (the LiDAR outlier) left out, per edge estimator.
+   eight and with S5 (the LiDAR outlier) left out, per edge estimator; then,
+   on the default edges, the registration weighted by the centre covariances
+   (the default), unweighted, and with the LiDAR's point uncertainty (1, 2,
+   3 mm per axis) propagated into the image: RMS, the extra sigma the fit
+   needed and the normalized residuals.
 5. Several cameras (``two-cameras``, ``three-cameras``): every camera calibrated
    from the same sphere positions, then all poses and the positions refined
    jointly (:func:`cmmvision.calibration.multicam.refine_jointly`, the CMM's
@@ -252,8 +259,9 @@ def bench_monte_carlo(presets: list[str], k: int, n_pos: int, tmp: Path,
     viewing ray (a diagnostic: symmetric limb shading, so no edge asymmetry)."""
     print(f"\n## Bias and scatter: {n_pos} fixed positions x {k} noise seeds (px, RMS over "
           f"positions){' -- diagnostic: light along the viewing ray' if view_light else ''}")
-    print("| preset | method | bias | scatter | total | total/scatter | scatter/CRB |")
-    print("|---|---|---|---|---|---|---|")
+    print("| preset | method | bias | scatter | total | total/scatter | "
+          "scatter / reported sigma (cone) | scatter / iid sigma | per position |")
+    print("|---|---|---|---|---|---|---|---|---|")
     for preset in presets:
         p = load_preset(preset)
         folder = tmp / f"{preset}_geom"
@@ -263,6 +271,7 @@ def bench_monte_carlo(presets: list[str], k: int, n_pos: int, tmp: Path,
         obs = truth.observations[:n_pos]
         errs: dict[str, list[list[np.ndarray]]] = {m: [[] for _ in obs] for m in METHODS}
         crb: list[list[float]] = [[] for _ in obs]
+        iid: list[list[float]] = [[] for _ in obs]
         for j, o in enumerate(obs):
             opts = p.render
             if view_light:
@@ -284,8 +293,13 @@ def bench_monte_carlo(presets: list[str], k: int, n_pos: int, tmp: Path,
                         continue
                     errs[method][j].append(est.center_px - o.center_px)
                     if method == "cone" and est.cov_px is not None:
-                        crb[j].append(float(np.sqrt(np.trace(est.cov_px))))
+                        crb[j].append(float(np.trace(est.cov_px)))
+                        plain = estimate_center(edges.points_px, p.camera, method,
+                                                diameter_mm=p.diameter_mm, correlated=False)
+                        if not isinstance(plain, FailedFit) and plain.cov_px is not None:
+                            iid[j].append(float(np.trace(plain.cov_px)))
         crb_pos = np.array([np.mean(c) for c in crb])
+        iid_pos = np.array([np.mean(c) for c in iid])
         for method in METHODS:
             bias, scat, tot = [], [], []
             for e in errs[method]:
@@ -297,9 +311,12 @@ def bench_monte_carlo(presets: list[str], k: int, n_pos: int, tmp: Path,
             b = float(np.sqrt(np.mean(np.square(bias))))
             sc = float(np.sqrt(np.mean(np.square(scat))))
             t = float(np.sqrt(np.mean(np.square(tot))))
-            ratio_crb = float(np.sqrt(np.mean(np.square(scat))) / np.sqrt(np.mean(crb_pos**2)))
+            ratio = float(np.sqrt(np.mean(np.square(scat)) / np.mean(crb_pos)))
+            ratio_iid = float(np.sqrt(np.mean(np.square(scat)) / np.mean(iid_pos)))
+            per = "" if method != "cone" else " ".join(
+                f"{s_ / np.sqrt(c_):.2f}" for s_, c_ in zip(scat, crb_pos))
             print(f"| {preset} | {method} | {b:.4f} | {sc:.4f} | {t:.4f} | {t / sc:.2f} | "
-                  f"{ratio_crb:.2f} |")
+                  f"{ratio:.2f} | {ratio_iid:.2f} | {per} |")
 
 
 EDGE_VARIANTS = ("none", "model", "auto")
@@ -389,6 +406,26 @@ def bench_real() -> None:
         model = np.mean([m.edge_model.get("edge") == "model" for m in meas if m.ok])
         print(f"| {variant} | {len(ok)} / {len(meas)} | {', '.join(hows)} | {rms_all:.3f} | "
               f"{rms_5:.3f} | {min(npts)}-{max(npts)} | {100 * model:.0f} % |")
+        if variant == "auto":
+            last = (meas, ok, uv, cmm, keep)
+    meas, ok, uv, cmm, keep = last
+    cov = np.array([meas[i].center.cov_px for i in ok])  # type: ignore[union-attr]
+    sig = np.sqrt(np.trace(cov, axis1=1, axis2=2))
+    print(f"\ncentre sigma the cone fit reports (sqrt trace): {sig.min():.2f}-{sig.max():.2f} px")
+    print("| registration | RMS px, all 8 | extra sigma px | normalized residuals | "
+          "RMS px without S5 | extra sigma px |")
+    print("|---|---|---|---|---|---|")
+    variants = [("weighted by the centre covariances (default)", cov, None),
+                ("unweighted", None, None)]
+    variants += [(f"+ LiDAR points {s_:.0f} mm per axis, propagated", cov, s_ ** 2)
+                 for s_ in (1.0, 2.0, 3.0)]
+    for label, c, pc in variants:
+        r8 = register(cmm, uv, sess.camera, center_cov_px2=c, point_cov_mm2=pc)
+        r7 = register(cmm[keep], uv[keep], sess.camera,
+                      center_cov_px2=None if c is None else c[keep], point_cov_mm2=pc)
+        z = " ".join(f"{v:.2f}" for v in r8.normalized_residuals)
+        print(f"| {label} | {r8.rms_px:.3f} | {r8.extra_sigma_px:.2f} | {z} | {r7.rms_px:.3f} | "
+              f"{r7.extra_sigma_px:.2f} |")
 
 
 def bench_speed(tmp: Path, n_images: int, reps: int = 3) -> None:
@@ -473,6 +510,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--presets", default="paper,wide,noisy,defocus,blur",
                     help="presets of the session and edge parts (the Monte Carlo uses paper "
                          "and wide)")
+    ap.add_argument("--mc-presets", default="paper,wide",
+                    help="presets of the Monte Carlo (bias, scatter, reported sigma)")
     ap.add_argument("--edge-groups", type=int, default=2,
                     help="groups of 10 positions per seed in the edge part")
     ap.add_argument("--skip", default="",
@@ -496,7 +535,7 @@ def main(argv: list[str] | None = None) -> int:
         if "real" not in skip:
             bench_real()
         if "mc" not in skip:
-            bench_monte_carlo(["paper", "wide"], mc, npos, tmp)
+            bench_monte_carlo([p for p in args.mc_presets.split(",") if p], mc, npos, tmp)
         if "mcview" not in skip:
             bench_monte_carlo(["paper", "wide"], mc, npos, tmp, view_light=True)
         if "cameras" not in skip:

@@ -25,6 +25,15 @@ around the outline (an oblique light on an off-axis sphere) moves it.
 Table 3 (noise): the paper preset's noise (10 000 e- full well, 8 bit), Monte
 Carlo over seeds on one geometry: mean edge offset (bias) and the per-point
 scatter, for each edge estimator.
+
+Table 4 (what a camera does after the sensor, which the renderer does not
+model): the paper preset's renders (10 positions of its session x 2 noise
+seeds) post-processed by JPEG compression, unsharp-mask sharpening (gain k,
+Gaussian sigma s) and vignetting (``cos^4`` of the off-axis angle), then the
+centre image (``cone``) with the paper's Gaussian edge (``none``), the edge
+model always (``model``) and the per-image choice (``auto``): centre RMS
+against truth (px), how often ``auto`` used the model, and the ratio of
+``auto`` to the better of the other two (the target: at most 1.1).
 """
 
 from __future__ import annotations
@@ -191,13 +200,95 @@ def noise_table(quick: bool) -> None:
               f"{np.mean(sds):12.4f} | {int(np.mean(counts)):6d}")
 
 
+def _jpeg(img: np.ndarray, quality: int) -> np.ndarray:
+    ok, buf = cv2.imencode(".jpg", img, [cv2.IMWRITE_JPEG_QUALITY, quality])
+    assert ok
+    return np.asarray(cv2.imdecode(buf, cv2.IMREAD_UNCHANGED))
+
+
+def _sharpen(img: np.ndarray, gain: float, sigma_px: float = 1.0) -> np.ndarray:
+    f = img.astype(np.float32)
+    return np.clip(f + gain * (f - cv2.GaussianBlur(f, (0, 0), sigma_px)), 0, 255).astype(np.uint8)
+
+
+def _vignette(img: np.ndarray, cam: Camera) -> np.ndarray:
+    h, w = img.shape
+    y, x = np.mgrid[0:h, 0:w]
+    r2 = ((x - cam.cx) ** 2 + (y - cam.cy) ** 2) / cam.fx ** 2
+    return np.clip(img.astype(np.float32) / (1.0 + r2) ** 2, 0, 255).astype(np.uint8)
+
+
+POST = {
+    "none (the renders)": lambda im, cam: im,
+    "JPEG q75": lambda im, cam: _jpeg(im, 75),
+    "sharpen k=1 + JPEG q85": lambda im, cam: _jpeg(_sharpen(im, 1.0), 85),
+    "sharpen k=3 s=0.7 + JPEG q80": lambda im, cam: _jpeg(_sharpen(im, 3.0, 0.7), 80),
+    "sharpen k=4": lambda im, cam: _sharpen(im, 4.0),
+    "sharpen k=5 + JPEG q90": lambda im, cam: _jpeg(_sharpen(im, 5.0), 90),
+    "vignetting cos^4": lambda im, cam: _vignette(im, cam),
+}
+
+
+def post_table(quick: bool) -> None:
+    import tempfile
+    from pathlib import Path
+
+    from cmmvision.calibration.centers import estimate_center
+    from cmmvision.calibration.session import load_truth
+    from cmmvision.sim.sessions import load_preset, simulate_session
+
+    p = load_preset("paper")
+    seeds = (500,) if quick else (500, 501)
+    print("\nTable 4: camera post-processing the renderer does not model; paper preset, "
+          f"10 positions x {len(seeds)} seeds, cone centre RMS against truth (px)")
+    print("| post-processing | none | model | auto | auto used the model | "
+          "ratio auto / better |")
+    print("|---|---|---|---|---|---|")
+    with tempfile.TemporaryDirectory(prefix="bench_edges_") as d:
+        folder = Path(d) / "paper"
+        simulate_session("paper", folder, seed=1, groups=1, positions=10)
+        obs = load_truth(folder).observations[:10]
+        for name, post in POST.items():
+            errs: dict[str, list[float]] = {"none": [], "model": [], "auto": []}
+            used = seen = 0
+            for s in seeds:
+                for o in obs:
+                    img = render_sphere(p.camera, o.center_cam_mm, p.diameter_mm,
+                                        options=p.render, rng=np.random.default_rng(s))
+                    img = post(img, p.camera)
+                    cand = find_sphere(img)
+                    if not cand:
+                        continue
+                    for bc, out in errs.items():
+                        e = extract_edges(img, cand, options=EdgeOptions(
+                            camera=p.camera, bias_correction=bc))
+                        est = estimate_center(e.points_px, p.camera, "cone",
+                                              diameter_mm=p.diameter_mm) if e.ok else None
+                        out.append(float(np.linalg.norm(est.center_px - o.center_px))
+                                   if est else float("nan"))
+                        if bc == "auto" and e.ok:
+                            used += e.model_report.get("edge") == "model"
+                            seen += 1
+            rms = {k: float(np.sqrt(np.nanmean(np.square(v)))) for k, v in errs.items()}
+            best = min(rms["none"], rms["model"])
+            print(f"| {name} | {rms['none']:.4f} | {rms['model']:.4f} | {rms['auto']:.4f} | "
+                  f"{used} / {seen} | {rms['auto'] / best:.3f} |", flush=True)
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--quick", action="store_true", help="fewer repetitions and cases")
+    ap.add_argument("--tables", default="1,2,3,4", help="comma list of the tables to print")
     args = ap.parse_args()
-    speed_table(5 if args.quick else 21)
-    bias_table(args.quick)
-    noise_table(args.quick)
+    tables = set(args.tables.split(","))
+    if "1" in tables:
+        speed_table(5 if args.quick else 21)
+    if "2" in tables:
+        bias_table(args.quick)
+    if "3" in tables:
+        noise_table(args.quick)
+    if "4" in tables:
+        post_table(args.quick)
 
 
 if __name__ == "__main__":

@@ -239,8 +239,8 @@ class ConeFit:
 _MAX_LAG_FRACTION = 0.25
 
 
-def correlated_covariance(jac: np.ndarray, residuals: np.ndarray, xy: np.ndarray
-                          ) -> tuple[np.ndarray, float]:
+def correlated_covariance(jac: np.ndarray, residuals: np.ndarray, xy: np.ndarray, *,
+                          correlated: bool = True) -> tuple[np.ndarray, float]:
     """Covariance of a least-squares fit to edge points whose errors are correlated.
 
     The errors of neighbouring edge points are not independent: the blur and
@@ -270,6 +270,8 @@ def correlated_covariance(jac: np.ndarray, residuals: np.ndarray, xy: np.ndarray
     residuals : ndarray, shape (N,)
     xy : ndarray, shape (N, 2)
         The points (any planar coordinates), for their order along the outline.
+    correlated : bool
+        False: the plain ``sigma^2 (J^T J)^-1`` (independent errors; ``L = 0``).
 
     Returns
     -------
@@ -283,6 +285,8 @@ def correlated_covariance(jac: np.ndarray, residuals: np.ndarray, xy: np.ndarray
     """
     n, p = jac.shape
     bread = np.linalg.inv(jac.T @ jac)
+    if not correlated:
+        return float(residuals @ residuals) / max(n - p, 1) * bread, 0.0
     ang = np.arctan2(*(xy - xy.mean(axis=0)).T[::-1])
     order = np.argsort(ang)
     gaps = np.diff(np.concatenate([ang[order], ang[order[:1]] + 2 * np.pi]))
@@ -303,7 +307,8 @@ def correlated_covariance(jac: np.ndarray, residuals: np.ndarray, xy: np.ndarray
 
 def fit_cone(xy: np.ndarray, camera: Camera, radius_mm: float, start_cam_mm: np.ndarray, *,
              edge_offset_px: float = 0.0, distance_mm: float | None = None,
-             loss: str = "linear", f_scale_px: float = 1.0) -> ConeFit | FailedFit:
+             loss: str = "linear", f_scale_px: float = 1.0,
+             correlated: bool = True) -> ConeFit | FailedFit:
     """Fit the tangent cone of a sphere of known radius to undistorted edge points.
 
     Parameters
@@ -322,6 +327,9 @@ def fit_cone(xy: np.ndarray, camera: Camera, radius_mm: float, start_cam_mm: np.
         Known ``|C|``: fit the direction and the edge shift instead.
     loss, f_scale_px
         Robust loss for ``scipy.optimize.least_squares`` (f_scale in px).
+    correlated : bool
+        The covariance of :func:`correlated_covariance` (True), or the plain one
+        for independent edge errors.
 
     Returns
     -------
@@ -401,7 +409,7 @@ def fit_cone(xy: np.ndarray, camera: Camera, radius_mm: float, start_cam_mm: np.
             e = fun3(c)
             jac = jac3(c)
             try:
-                cov, lag = correlated_covariance(jac, e, xy)
+                cov, lag = correlated_covariance(jac, e, xy, correlated=correlated)
             except np.linalg.LinAlgError:
                 return FailedFit("cone fit is singular")
             return ConeFit(c, cov, float(edge_offset_px), 0.0, e, lag)
@@ -431,7 +439,7 @@ def fit_cone(xy: np.ndarray, camera: Camera, radius_mm: float, start_cam_mm: np.
         e = fun_d(p)
         jac = jac_d(p)
         try:
-            cov_p, lag = correlated_covariance(jac, e, xy)
+            cov_p, lag = correlated_covariance(jac, e, xy, correlated=correlated)
         except np.linalg.LinAlgError:
             return FailedFit("cone fit is singular")
         cov = dc @ cov_p[:2, :2] @ dc.T
@@ -602,8 +610,8 @@ def _coverage(angles: np.ndarray) -> float:
 
 def estimate_center(points_px: Any, camera: Camera, method: str = DEFAULT_METHOD, *,
                     diameter_mm: float | None = None, edge_offset_px: float = 0.0,
-                    distance_mm: float | None = None,
-                    robust: bool = True) -> CenterEstimate | FailedFit:
+                    distance_mm: float | None = None, robust: bool = True,
+                    correlated: bool = True) -> CenterEstimate | FailedFit:
     """The image of the sphere centre from captured edge points.
 
     Parameters
@@ -621,6 +629,9 @@ def estimate_center(points_px: Any, camera: Camera, method: str = DEFAULT_METHOD
     robust : bool
         Select the inlier edge points first (:func:`robust_ellipse`, shared by
         every method); False fits every point.
+    correlated : bool
+        ``cone``'s covariance counts correlated edge errors
+        (:func:`correlated_covariance`); False: the plain independent-points one.
 
     Returns
     -------
@@ -635,7 +646,8 @@ def estimate_center(points_px: Any, camera: Camera, method: str = DEFAULT_METHOD
         For an unknown method, or ``cone`` without ``diameter_mm``.
     """
     est = _estimate(points_px, camera, method, diameter_mm=diameter_mm,
-                    edge_offset_px=edge_offset_px, distance_mm=distance_mm, robust=robust)
+                    edge_offset_px=edge_offset_px, distance_mm=distance_mm, robust=robust,
+                    correlated=correlated)
     if isinstance(est, FailedFit):
         return est
     pts = np.asarray(points_px, dtype=np.float64)
@@ -650,8 +662,8 @@ def estimate_center(points_px: Any, camera: Camera, method: str = DEFAULT_METHOD
 
 def _estimate(points_px: Any, camera: Camera, method: str = DEFAULT_METHOD, *,
                     diameter_mm: float | None = None, edge_offset_px: float = 0.0,
-                    distance_mm: float | None = None,
-                    robust: bool = True) -> CenterEstimate | FailedFit:
+                    distance_mm: float | None = None, robust: bool = True,
+                    correlated: bool = True) -> CenterEstimate | FailedFit:
     """The work of :func:`estimate_center` (without its final sanity check)."""
     if method not in METHODS:
         raise ValueError(f"unknown method {method!r}; expected one of {', '.join(METHODS)}")
@@ -720,7 +732,7 @@ def _estimate(points_px: Any, camera: Camera, method: str = DEFAULT_METHOD, *,
     radius = 0.5 * float(diameter_mm)
     start = axis * (radius / np.sin(rho))
     fit = fit_cone(xy, camera, radius, start, edge_offset_px=edge_offset_px,
-                   distance_mm=distance_mm)
+                   distance_mm=distance_mm, correlated=correlated)
     if isinstance(fit, FailedFit):
         return fit
     c3 = fit.center_cam_mm
