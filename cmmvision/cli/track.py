@@ -128,15 +128,7 @@ def track(console: Console, scene: Path, more_images: tuple[Path, ...],
             report = tracker.process(img)
             line: dict[str, Any] = report.to_json(path.as_posix())
             _record_image(rec, index, img, report, line)
-            counts["images"] += 1
-            for o in report.objects:
-                if o.detected:
-                    counts["detected"] += 1
-                    if (o.deviation_mm or 0.0) > max_dev:
-                        counts["deviating"] += 1
-                else:
-                    counts["missing"] += 1
-            counts["unknown"] += len(report.seen_unknown)
+            count_report(counts, report, max_dev)
             text = json.dumps(line, separators=(", ", ": "))
             if console.as_json:
                 console.out(text)
@@ -206,6 +198,19 @@ def _record_image(rec: Any, index: int, img: Any, report: Any, line: dict[str, A
         lo, hi = u["aabb_mm"]
         log_event(rec, f"{name}: unknown object in the box {_xyz(lo)} .. {_xyz(hi)} mm",
                   level="WARN")
+
+
+def count_report(counts: dict[str, int], report: Any, max_dev_mm: float) -> None:
+    """Add one frame's report to the summary counts (images, detected, deviating, missing,
+    unknown), as the one-camera and the several-camera forms of ``track`` count them."""
+    counts["images"] += 1
+    for o in report.objects:
+        if o.detected:
+            counts["detected"] += 1
+            counts["deviating"] += int((o.deviation_mm or 0.0) > max_dev_mm)
+        else:
+            counts["missing"] += 1
+    counts["unknown"] += len(report.seen_unknown)
 
 
 def _print_image(console: Console, line: dict[str, Any], max_dev_mm: float) -> None:

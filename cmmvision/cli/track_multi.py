@@ -19,6 +19,7 @@ from pathlib import Path
 from typing import Any
 
 from cmmvision.cli.console import Console
+from cmmvision.cli.track import count_report
 from cmmvision.exceptions import InputError
 from cmmvision.fileio import atomic_open, read_grey
 
@@ -133,14 +134,7 @@ def run_multi(console: Console, scene_path: Path, cameras: tuple[str, ...],
                     line["cameras_missing"] = absent
                 for u, region in zip(line["unknown"], report.seen_unknown, strict=True):
                     u["volume_mm3"] = round(region.volume_mm3, 1)
-                counts["images"] += 1
-                for o in report.objects:
-                    if o.detected:
-                        counts["detected"] += 1
-                        counts["deviating"] += int((o.deviation_mm or 0.0) > max_dev)
-                    else:
-                        counts["missing"] += 1
-                counts["unknown"] += len(report.seen_unknown)
+                count_report(counts, report, max_dev)
                 text = json.dumps(line, separators=(", ", ": "))
                 if console.as_json:
                     console.out(text)

@@ -45,6 +45,7 @@ from cmmvision.fileio import atomic_write_image, read_toml
 from cmmvision.frames import RigidTransform
 from cmmvision.resources import data_path
 from cmmvision.sim.spheres import (
+    Ellipse,
     Occluder,
     RenderOptions,
     SphereSpec,
@@ -607,14 +608,7 @@ def simulate_session(
                 "center_px": [float(v) for v in true_center_px(cam, c)]}))
         else:
             ell = exact_ellipse_px(cam, c, p.diameter_mm)
-            if rng.uniform() < p.occlusion_fraction:
-                frac = float(rng.uniform(*p.occlusion_outline))
-                direction = float(rng.uniform(0, 2 * np.pi))
-                occ = Occluder.covering(ell.center_px, float(np.mean(ell.semi_axes_px)), frac,
-                                        direction, p.occlusion_intensity)
-                opts = replace(opts, occluder=occ)
-                extra["occluded_outline_fraction"] = round(frac, 4)
-                extra["occluder"] = {"point_px": list(occ.point_px), "normal": list(occ.normal)}
+            opts = _maybe_occlude(p, rng, ell, opts, extra)
             if clutter:
                 extra["clutter"] = clutter
             img = render_frame(cam, [spec], opts, rng)
@@ -635,6 +629,21 @@ def simulate_session(
                              "720 points uniform in arc length"})
     write_truth(out / "truth.json", truth)
     return out
+
+
+def _maybe_occlude(p: Preset, rng: np.random.Generator, ell: Ellipse, opts: RenderOptions,
+                   extra: dict[str, Any]) -> RenderOptions:
+    """The preset's occluder over part of the sphere's outline, drawn with its chance
+    (``occlusion_fraction``), noted in the row's truth ``extra``; the render options to use."""
+    if rng.uniform() < p.occlusion_fraction:
+        frac = float(rng.uniform(*p.occlusion_outline))
+        direction = float(rng.uniform(0, 2 * np.pi))
+        occ = Occluder.covering(ell.center_px, float(np.mean(ell.semi_axes_px)), frac,
+                                direction, p.occlusion_intensity)
+        opts = replace(opts, occluder=occ)
+        extra["occluded_outline_fraction"] = round(frac, 4)
+        extra["occluder"] = {"point_px": list(occ.point_px), "normal": list(occ.normal)}
+    return opts
 
 
 def _simulate_cameras(p: Preset, out: Path, seed: int, progress: ProgressFn | None) -> Path:
@@ -683,14 +692,7 @@ def _simulate_cameras(p: Preset, out: Path, seed: int, progress: ProgressFn | No
         opts = replace(p.render, clutter=clutter)
         extra: dict[str, Any] = {"camera": pc.name}
         ell = exact_ellipse_px(cam, c, p.diameter_mm)
-        if rng.uniform() < p.occlusion_fraction:
-            frac = float(rng.uniform(*p.occlusion_outline))
-            direction = float(rng.uniform(0, 2 * np.pi))
-            occ = Occluder.covering(ell.center_px, float(np.mean(ell.semi_axes_px)), frac,
-                                    direction, p.occlusion_intensity)
-            opts = replace(opts, occluder=occ)
-            extra["occluded_outline_fraction"] = round(frac, 4)
-            extra["occluder"] = {"point_px": list(occ.point_px), "normal": list(occ.normal)}
+        opts = _maybe_occlude(p, rng, ell, opts, extra)
         if clutter:
             extra["clutter"] = clutter
         img = render_frame(cam, [SphereSpec((float(c[0]), float(c[1]), float(c[2])),
