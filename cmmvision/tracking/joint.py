@@ -27,7 +27,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from cmmvision.camera import Camera
-from cmmvision.frames import RigidTransform, rotvec_to_matrix
+from cmmvision.frames import RigidTransform
 from cmmvision.tracking.markers import (
     _ALL_COLUMNS,
     _TABLE_COLUMNS,
@@ -36,6 +36,7 @@ from cmmvision.tracking.markers import (
     PoseEstimate,
     _image_lines,
     _observations,
+    _pose_step,
     _scatter,
     object_pose,
 )
@@ -131,12 +132,8 @@ def joint_object_pose(
                 dn_s = dn @ mom
                 grad += f2 * np.tensordot(dn_s, n, axes=([0, 2], [0, 1]))
                 info += f2 * np.tensordot(dn_s, dn, axes=([0, 2], [0, 2]))
-            delta = np.linalg.solve(info, -grad)
-            step = np.zeros(6)
-            step[cols] = delta
-            rot = rotvec_to_matrix(step[3:]) @ rot
-            pos = pos + step[:3]
-            if np.abs(step[:3]).max() < 1e-4 and np.abs(step[3:]).max() < 1e-7:
+            rot, pos, converged = _pose_step(rot, pos, info, grad, cols)
+            if converged:
                 break
         residuals = []
         for v, obs, m_pts, _ in data:

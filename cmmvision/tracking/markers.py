@@ -764,6 +764,19 @@ def _observations(detection: MarkerDetection, spec: MarkerSpec,
                          np.ones(8))
 
 
+
+def _pose_step(rot: np.ndarray, pos: np.ndarray, info: np.ndarray, grad: np.ndarray,
+               cols: Any) -> tuple[np.ndarray, np.ndarray, bool]:
+    """One Gauss-Newton step of a marker pose over the free columns ``cols`` (translation
+    mm, then rotation vector rad): the new rotation and position, and whether the step was
+    below 1e-4 mm and 1e-7 rad (converged)."""
+    delta = np.linalg.solve(info, -grad)
+    step = np.zeros(6)
+    step[cols] = delta
+    rot = rotvec_to_matrix(step[3:]) @ rot
+    pos = pos + step[:3]
+    return rot, pos, bool(np.abs(step[:3]).max() < 1e-4 and np.abs(step[3:]).max() < 1e-7)
+
 def _image_lines(obs: _Observations, rot: np.ndarray, pos: np.ndarray,
                  cmm2camera: RigidTransform) -> tuple[np.ndarray, np.ndarray]:
     """The model segments' image lines, scaled to give distances, and their Jacobian.
@@ -940,12 +953,8 @@ def object_pose(
             dn_s = dn @ moments  # (K, c, 3)
             grad = np.tensordot(dn_s, n, axes=([0, 2], [0, 1]))
             info = np.tensordot(dn_s, dn, axes=([0, 2], [0, 2]))
-            delta = np.linalg.solve(info, -grad)
-            step = np.zeros(6)
-            step[cols] = delta
-            rot = rotvec_to_matrix(step[3:]) @ rot
-            pos = pos + step[:3]
-            if np.abs(step[:3]).max() < 1e-4 and np.abs(step[3:]).max() < 1e-7:
+            rot, pos, converged = _pose_step(rot, pos, info, grad, cols)
+            if converged:
                 break
         n, dn = _image_lines(obs, rot, pos, cmm2camera)
         res = f * np.sum(n[obs.line] * m_pts, axis=1)  # px
